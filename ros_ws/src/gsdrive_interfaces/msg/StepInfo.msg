@@ -1,0 +1,19 @@
+# What one simulator step did, term by term (the reward is their weighted sum).
+# Simulation time after the step.
+builtin_interfaces/Time stamp
+uint32 step_index
+# Weighted reward terms (already multiplied by their config weights).
+float64 reward_survival
+float64 reward_progress
+float64 reward_collision_dynamic
+float64 reward_collision_static
+float64 reward_comfort
+# Events and measurements of the step.
+bool collided_dynamic
+bool collided_static
+bool off_road
+bool route_complete
+bool time_limit
+# Route progress of this step [m] and in total [m].
+float64 progress_m
+float64 route_progress_m

@@ -1,0 +1,1 @@
+"""GSDrive-ROS wire contract: `core` (pure types) and `ros` (names, QoS, codecs, MCAP)."""

@@ -1,0 +1,141 @@
+"""The anchor grid of the action space and the trajectory spec.
+
+The policy's action is a pair of categorical choices, one longitudinal anchor (x, forward)
+and one lateral anchor (y, left), that together name the next waypoint 0.5 s ahead in the
+ego frame. Sim, policy, checkpoints and actions all carry the grid's hash, so a policy
+trained on one grid can never silently drive a simulator that reads another.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    """Shape of every trajectory in the stack.
+
+    Attributes:
+        num_points: Future points per trajectory (the first is dt_s ahead).
+        dt_s: Time between consecutive points [s]; also the policy step.
+    """
+
+    num_points: int = 6
+    dt_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.num_points < 1:
+            raise ValueError(f'num_points must be >= 1, got {self.num_points}')
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ValueError(f'dt_s must be positive, got {self.dt_s}')
+
+    @property
+    def horizon_s(self) -> float:
+        return self.num_points * self.dt_s
+
+    def times_s(self) -> np.ndarray:  # [num_points]
+        return self.dt_s * np.arange(1, self.num_points + 1, dtype=np.float64)
+
+
+TRAJECTORY_SPEC = TrajectorySpec()
+
+
+@dataclass(frozen=True)
+class AnchorGrid:
+    """Uniformly spaced anchors on each axis of the next-waypoint space (ego frame).
+
+    Attributes:
+        x_min_m, x_max_m: Longitudinal range [m] (forward positive).
+        num_x: Number of longitudinal anchors.
+        y_min_m, y_max_m: Lateral range [m] (left positive).
+        num_y: Number of lateral anchors.
+    """
+
+    x_min_m: float = -0.65
+    x_max_m: float = 10.1
+    num_x: int = 9
+    y_min_m: float = -4.2
+    y_max_m: float = 3.5
+    num_y: int = 9
+
+    def __post_init__(self) -> None:
+        for lo, hi, n, axis in ((self.x_min_m, self.x_max_m, self.num_x, 'x'),
+                                (self.y_min_m, self.y_max_m, self.num_y, 'y')):
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+                raise ValueError(f'anchor grid {axis} range must be finite and increasing: '
+                                 f'[{lo}, {hi}]')
+            if n < 2:
+                raise ValueError(f'anchor grid needs >= 2 anchors on {axis}, got {n}')
+
+    @property
+    def anchors_x(self) -> np.ndarray:  # [num_x]
+        return np.linspace(self.x_min_m, self.x_max_m, self.num_x)
+
+    @property
+    def anchors_y(self) -> np.ndarray:  # [num_y]
+        return np.linspace(self.y_min_m, self.y_max_m, self.num_y)
+
+    @property
+    def spacing_x_m(self) -> float:
+        return (self.x_max_m - self.x_min_m) / (self.num_x - 1)
+
+    @property
+    def spacing_y_m(self) -> float:
+        return (self.y_max_m - self.y_min_m) / (self.num_y - 1)
+
+    @property
+    def hash(self) -> str:
+        """Stable 16-hex-digit hash of the grid definition."""
+        canon = json.dumps({k: (round(v, 9) if isinstance(v, float) else v)
+                            for k, v in asdict(self).items()}, sort_keys=True)
+        return hashlib.sha256(canon.encode()).hexdigest()[:16]
+
+    def waypoint(self, index_x: int, index_y: int) -> tuple[float, float]:
+        """The waypoint (x, y) [m] that a pair of anchor indices names."""
+        self.check_indices(index_x, index_y)
+        return float(self.anchors_x[index_x]), float(self.anchors_y[index_y])
+
+    def check_indices(self, index_x: int, index_y: int) -> None:
+        if not (0 <= index_x < self.num_x and 0 <= index_y < self.num_y):
+            raise ValueError(f'anchor indices ({index_x}, {index_y}) outside the '
+                             f'{self.num_x}x{self.num_y} grid')
+
+    def nearest(self, x_m: np.ndarray, y_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Indices of the anchors nearest to waypoints (any matching shapes)."""
+        x_m, y_m = np.asarray(x_m, dtype=np.float64), np.asarray(y_m, dtype=np.float64)
+        if not (np.isfinite(x_m).all() and np.isfinite(y_m).all()):
+            raise ValueError('waypoints contain NaN/inf')
+        ix = np.abs(x_m[..., None] - self.anchors_x).argmin(-1)
+        iy = np.abs(y_m[..., None] - self.anchors_y).argmin(-1)
+        return ix, iy
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> AnchorGrid:
+        try:
+            return cls(float(data['x_min_m']), float(data['x_max_m']), int(data['num_x']),
+                       float(data['y_min_m']), float(data['y_max_m']), int(data['num_y']))
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f'malformed anchor grid description: missing or bad {exc}') from exc
+
+
+DEFAULT_ANCHOR_GRID = AnchorGrid()
+
+
+class AnchorGridMismatch(ValueError):
+    """An action, checkpoint or message refers to another anchor grid than the receiver's."""
+
+
+def check_grid_hash(received: str, expected: AnchorGrid, what: str) -> None:
+    """Raise AnchorGridMismatch when `received` is not the hash of `expected`."""
+    if received != expected.hash:
+        raise AnchorGridMismatch(
+            f'{what} uses anchor grid {received!r}, expected {expected.hash!r} '
+            f'({expected.num_x}x{expected.num_y})')

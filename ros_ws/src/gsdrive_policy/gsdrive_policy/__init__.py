@@ -1,0 +1,1 @@
+"""GSDrive policy: the network and inference API (core) and the policy node (ros)."""

@@ -1,0 +1,1 @@
+"""Policy core: pure torch, never imports rclpy or message modules."""

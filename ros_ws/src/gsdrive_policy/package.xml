@@ -1,0 +1,21 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>gsdrive_policy</name>
+  <version>0.1.0</version>
+  <description>GSDrive policy: lift-splat BEV, OT-guided flow-matching multi-mode trajectory head with CFG, anchor-logit and residual action heads, and the policy node.</description>
+  <maintainer email="gsdrive@example.com">GSDrive-ROS developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>gsdrive_msgs_py</exec_depend>
+  <exec_depend>gsdrive_interfaces</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

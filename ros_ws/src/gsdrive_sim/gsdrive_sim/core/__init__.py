@@ -1,0 +1,1 @@
+"""Simulator core: pure torch/numpy, never imports rclpy or message modules."""

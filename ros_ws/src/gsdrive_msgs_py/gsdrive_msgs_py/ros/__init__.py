@@ -1,0 +1,1 @@
+"""ROS 2 side of the wire contract: names, QoS presets, codecs, MCAP record/replay."""

@@ -1,0 +1,141 @@
+"""`ros2 run gsdrive_msgs_py record`: record live topics into an episode MCAP.
+
+Subscribes to the gsdrive topics (all topics under the namespace, plus /tf and
+/tf_static, by default; or an explicit list), matching each publisher's offered QoS as
+rosbag2 does, and writes the serialised CDR bytes as they arrive. SIGINT/SIGTERM finish
+the file: everything received before the signal is in it and the MCAP is valid.
+
+    ros2 run gsdrive_msgs_py record --ros-args -p output:=episodes/run1.mcap \
+        -p namespace:=/gsdrive -p source:=sim -p seed:=7
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+
+from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
+from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
+from gsdrive_msgs_py.core.anchors import DEFAULT_ANCHOR_GRID
+from gsdrive_msgs_py.core.convert import rig_from_msg
+from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, EpisodeInfo, McapEpisodeWriter
+from gsdrive_msgs_py.core.names import Topics
+from gsdrive_msgs_py.ros.qos import adapt_subscription_qos, offered_qos_yaml
+from gsdrive_msgs_py.ros.typesupport import import_message_type
+
+RIG_TYPE = 'gsdrive_interfaces/msg/CameraRig'
+ACTION_TYPE = 'gsdrive_interfaces/msg/AnchorAction'
+
+
+class Recorder(Node):
+    """Records topics to one MCAP file until shut down."""
+
+    def __init__(self) -> None:
+        super().__init__('gsdrive_record')
+        p = self.declare_parameter
+        p('output', '', ParameterDescriptor(
+            description='Output .mcap path (default: episodes/episode_<UTC time>.mcap)'))
+        p('namespace', '/gsdrive', ParameterDescriptor(
+            description='Stack namespace whose topics are recorded by default'))
+        p('topics', [''], ParameterDescriptor(
+            description='Exact topics to record; empty: every topic under the namespace '
+                        'plus /tf and /tf_static'))
+        p('discovery_period_s', 0.25, ParameterDescriptor(
+            description='How often to look for new topics [s]'))
+        p('source', 'live', ParameterDescriptor(description='Episode source for the metadata'))
+        p('scene_id', '', ParameterDescriptor(description='Scene id for the metadata'))
+        p('seed', -1, ParameterDescriptor(description='Scenario seed for the metadata'))
+        p('sim_config_json', '{}', ParameterDescriptor(
+            description='Simulator configuration (JSON object) for the metadata'))
+        g = self.get_parameter
+        self.topics = Topics(g('namespace').value)
+        self.explicit = [t for t in g('topics').value if t]
+        output = g('output').value or time.strftime('episodes/episode_%Y%m%d_%H%M%S.mcap',
+                                                    time.gmtime())
+        self.writer = McapEpisodeWriter(Path(output))
+        self._subs: dict[str, object] = {}
+        self._skipped: set[str] = set()
+        self._rig = None
+        self._grid_hash = ''
+        self.create_timer(g('discovery_period_s').value, self._discover)
+        self.get_logger().info(f'recording to {self.writer.path}')
+
+    def _wanted(self, topic: str) -> bool:
+        if self.explicit:
+            return topic in self.explicit
+        return self.topics.owns(topic) or topic in (self.topics.tf, self.topics.tf_static)
+
+    def _discover(self) -> None:
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self._subs or topic in self._skipped or not self._wanted(topic):
+                continue
+            typename = types[0]
+            try:
+                msg_type = import_message_type(typename)
+                msgdef = self.writer.registry.msgdef(typename)
+            except (ImportError, KeyError) as exc:
+                self.get_logger().warning(f'not recording {topic}: {exc}')
+                self._skipped.add(topic)
+                continue
+            offered = [i.qos_profile for i in self.get_publishers_info_by_topic(topic)]
+            if not offered:
+                continue
+            self.writer.add_channel(topic, typename, offered_qos_yaml(offered), msgdef)
+            self._subs[topic] = self.create_subscription(
+                msg_type, topic, self._callback(topic, typename),
+                adapt_subscription_qos(offered), raw=True)
+            self.get_logger().info(f'recording {topic} [{typename}]')
+
+    def _callback(self, topic: str, typename: str):
+        def on_message(data: bytes) -> None:
+            self.writer.write(topic, data, self.get_clock().now().nanoseconds)
+            if typename == RIG_TYPE:
+                self._rig = rig_from_msg(deserialize_message(data, CameraRigMsg))
+            elif typename == ACTION_TYPE and not self._grid_hash:
+                self._grid_hash = deserialize_message(data, AnchorActionMsg).anchor_grid_hash
+        return on_message
+
+    def finish(self) -> None:
+        """Write the episode metadata and close the file."""
+        try:
+            sim_config = json.loads(self.get_parameter('sim_config_json').value or '{}')
+        except json.JSONDecodeError as exc:
+            self.get_logger().error(f'sim_config_json is not JSON ({exc}); stored empty')
+            sim_config = {}
+        grid = DEFAULT_ANCHOR_GRID if self._grid_hash in ('', DEFAULT_ANCHOR_GRID.hash) \
+            else None
+        info = EpisodeInfo(source=self.get_parameter('source').value,
+                           scene_id=self.get_parameter('scene_id').value,
+                           seed=int(self.get_parameter('seed').value), rig=self._rig,
+                           anchor_grid=grid, sim_config=sim_config)
+        meta = info.to_metadata()
+        if grid is None:
+            meta['anchor_grid_hash'] = self._grid_hash
+        self.writer.add_metadata(EPISODE_METADATA_NAME, meta)
+        self.writer.close()
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = Recorder()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.finish()
+        node.get_logger().info(
+            f'finished {node.writer.path}: {node.writer.message_count} messages')
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

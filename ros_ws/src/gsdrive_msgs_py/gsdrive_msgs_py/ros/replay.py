@@ -1,0 +1,162 @@
+"""`ros2 run gsdrive_msgs_py replay`: publish an episode MCAP on its original topics.
+
+Messages go out with the log's timing (scaled by `rate`), from `start_offset_s` into the
+episode, optionally looping, each topic with the QoS it was offered with when recorded
+(latched topics stay latched). `/clock` is published from the log times unless
+`publish_clock` is false; recorded clock topics are not re-published (the generated clock
+replaces them). This is how a recorded real drive stands in for the sim node.
+
+    ros2 run gsdrive_msgs_py replay --ros-args -p input:=episodes/run1.mcap -p rate:=0.5 \
+        -p remap:="['/gsdrive/camera/front/image_raw:=/car/front/image']"
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+
+from gsdrive_msgs_py.core.episode import ChannelInfo, EpisodeReadError, iter_messages
+from gsdrive_msgs_py.core.names import Topics
+from gsdrive_msgs_py.ros.codecs import clock_msg
+from gsdrive_msgs_py.ros.contract import CLOCK_QOS, RELIABLE_QOS
+from gsdrive_msgs_py.ros.qos import qos_from_yaml
+from gsdrive_msgs_py.ros.typesupport import import_message_type
+
+CLOCK_TYPE = 'rosgraph_msgs/msg/Clock'
+
+
+def parse_remaps(entries: list[str]) -> dict[str, str]:
+    """['/a:=/b', ...] -> {'/a': '/b'}; a malformed entry is a ValueError."""
+    out = {}
+    for e in entries:
+        if not e:
+            continue
+        src, sep, dst = e.partition(':=')
+        if not sep or not src.startswith('/') or not dst.startswith('/'):
+            raise ValueError(f'remap {e!r} must look like /from/topic:=/to/topic')
+        out[src] = dst
+    return out
+
+
+class Replayer(Node):
+    """Publishes one episode file; `play()` returns when it is done (or shut down)."""
+
+    def __init__(self) -> None:
+        super().__init__('gsdrive_replay')
+        p = self.declare_parameter
+        p('input', '', ParameterDescriptor(description='Episode .mcap to publish'))
+        p('rate', 1.0, ParameterDescriptor(description='Playback speed factor (> 0)'))
+        p('loop', False, ParameterDescriptor(description='Start over at the end'))
+        p('start_offset_s', 0.0, ParameterDescriptor(
+            description='Skip this much of the episode [s of log time]'))
+        p('remap', [''], ParameterDescriptor(description="Topic remaps '/from:=/to'"))
+        p('publish_clock', True, ParameterDescriptor(
+            description='Publish rosgraph_msgs/Clock from the log times'))
+        p('clock_topic', '', ParameterDescriptor(
+            description="Clock topic (default '<namespace>/clock'; remap /clock to it)"))
+        p('namespace', '/gsdrive', ParameterDescriptor(
+            description='Namespace of the default clock topic'))
+        p('delay_s', 1.0, ParameterDescriptor(
+            description='Wait before the first message so subscribers discover us [s]'))
+        g = self.get_parameter
+        self.path = Path(g('input').value)
+        self.rate = float(g('rate').value)
+        if not self.rate > 0:
+            raise ValueError(f'rate must be > 0, got {self.rate}')
+        self.loop = bool(g('loop').value)
+        self.offset_ns = int(float(g('start_offset_s').value) * 1e9)
+        self.remaps = parse_remaps(list(g('remap').value))
+        self.delay_s = float(g('delay_s').value)
+        self._clock_pub = None
+        if g('publish_clock').value:
+            clock_topic = g('clock_topic').value or Topics(g('namespace').value).clock
+            self._clock_pub = self.create_publisher(import_message_type(CLOCK_TYPE),
+                                                    clock_topic, CLOCK_QOS)
+        self._pubs: dict[str, object] = {}
+        self._skipped: set[str] = set()
+        self.published = 0
+        if not self.path.is_file():
+            raise FileNotFoundError(f'no episode file {self.path}')
+
+    def _publisher(self, channel: ChannelInfo):
+        topic = channel.topic
+        if topic in self._pubs or topic in self._skipped:
+            return self._pubs.get(topic)
+        if channel.typename == CLOCK_TYPE and self._clock_pub is not None:
+            self._skipped.add(topic)
+            return None
+        try:
+            msg_type = import_message_type(channel.typename)
+        except ImportError as exc:
+            self.get_logger().warning(f'not replaying {topic}: {exc}')
+            self._skipped.add(topic)
+            return None
+        offered = qos_from_yaml(channel.metadata.get('offered_qos_profiles', ''))
+        qos: QoSProfile = offered[0] if offered else RELIABLE_QOS
+        out_topic = self.remaps.get(topic, topic)
+        self._pubs[topic] = self.create_publisher(msg_type, out_topic, qos)
+        return self._pubs[topic]
+
+    def play(self) -> None:
+        """Publish the episode (again and again with loop) until done or shut down."""
+        time.sleep(self.delay_s)
+        while rclpy.ok():
+            self._play_once()
+            if not self.loop:
+                break
+
+    def _play_once(self) -> None:
+        channels: dict[str, ChannelInfo] = {}
+        first_ns = None
+        wall0 = time.monotonic()
+        try:
+            for raw in iter_messages(self.path, decode=False, channels_out=channels):
+                if first_ns is None:
+                    first_ns = raw.log_time_ns + self.offset_ns
+                if raw.log_time_ns < first_ns:
+                    continue
+                pub = self._publisher(channels[raw.topic])
+                if pub is None:
+                    continue
+                due = wall0 + (raw.log_time_ns - first_ns) / 1e9 / self.rate
+                while rclpy.ok():
+                    wait = due - time.monotonic()
+                    if wait <= 0:
+                        break
+                    time.sleep(min(wait, 0.05))
+                if not rclpy.ok():
+                    return
+                if self._clock_pub is not None:
+                    self._clock_pub.publish(clock_msg(raw.log_time_ns))
+                pub.publish(raw.msg)
+                self.published += 1
+        except EpisodeReadError as exc:
+            self.get_logger().error(f'{exc}; replayed the readable part')
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = Replayer()
+        node.play()
+        node.get_logger().info(f'replayed {node.published} messages from {node.path}')
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (FileNotFoundError, ValueError) as exc:
+        rclpy.logging.get_logger('gsdrive_replay').error(str(exc))
+        raise SystemExit(2) from exc
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

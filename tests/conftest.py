@@ -1,0 +1,128 @@
+"""Test-wide settings: the project's ROS environment, a DDS domain of the suite's own, and
+cleanup of leaked FastDDS shared-memory segments."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+INSTALL = ROOT / 'ros_ws' / 'install'
+HELPERS = Path(__file__).resolve().parent / 'helpers'
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    missing = [v for v in ('AMENT_PREFIX_PATH', 'FASTRTPS_DEFAULT_PROFILES_FILE')
+               if not os.environ.get(v)]
+    if missing or not INSTALL.is_dir():
+        pytest.exit(f'ROS environment missing ({", ".join(missing) or "no ros_ws/install"}): '
+                    'run the suite with `make test` (or `source scripts/env.sh` after '
+                    '`make build`)', returncode=4)
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    fastdds = Path(sys.executable).parent / 'fastdds'
+    if fastdds.exists():
+        subprocess.run([str(fastdds), 'shm', 'clean'], capture_output=True, timeout=60,
+                       check=False)
+
+
+def executable(pkg: str, exe: str) -> Path:
+    """Where `ros2 run <pkg> <exe>` finds an executable."""
+    return INSTALL / pkg / 'lib' / pkg / exe
+
+
+class Proc:
+    """A child process with its output captured to a file (read it with `.output()`)."""
+
+    def __init__(self, argv: list[str], log_path: Path, env: dict | None = None) -> None:
+        self.log_path = log_path
+        self._log = open(log_path, 'wb')
+        self.popen = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT,
+                                      env=env or os.environ.copy(), start_new_session=True)
+
+    def output(self) -> str:
+        self._log.flush()
+        return self.log_path.read_text(errors='replace')
+
+    def wait_for_output(self, text: str, timeout_s: float = 20.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if text in self.output():
+                return
+            if self.popen.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f'{text!r} not printed within {timeout_s} s '
+                             f'(exit {self.popen.poll()}):\n{self.output()}')
+
+    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 20.0) -> int:
+        if self.popen.poll() is None:
+            self.popen.send_signal(sig)
+        try:
+            rc = self.popen.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.popen.pid, signal.SIGKILL)
+            rc = self.popen.wait()
+            raise AssertionError(f'process did not exit on {sig}:\n{self.output()}') from None
+        finally:
+            self._log.close()
+        return rc
+
+
+@pytest.fixture
+def spawn(tmp_path: Path) -> Iterator:
+    """spawn(argv) -> Proc; every process still running at teardown is killed."""
+    procs: list[Proc] = []
+
+    def _spawn(argv: list[str], name: str = 'proc') -> Proc:
+        proc = Proc([str(a) for a in argv], tmp_path / f'{name}_{len(procs)}.log')
+        procs.append(proc)
+        return proc
+
+    yield _spawn
+    for proc in procs:
+        if proc.popen.poll() is None:
+            os.killpg(proc.popen.pid, signal.SIGKILL)
+            proc.popen.wait()
+
+
+@pytest.fixture
+def rclpy_node(request: pytest.FixtureRequest) -> Iterator:
+    """An rclpy node on its own context, spun by a background executor thread."""
+    import threading
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = rclpy.create_node(f'test_{request.node.name[:40]}'.replace('[', '_')
+                             .replace(']', '_').replace('-', '_'), context=ctx)
+    executor = SingleThreadedExecutor(context=ctx)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    yield node
+    executor.shutdown()
+    thread.join(timeout=5)
+    node.destroy_node()
+    rclpy.shutdown(context=ctx)
+
+
+def wait_until(predicate, timeout_s: float = 15.0, what: str = 'condition') -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f'timed out after {timeout_s} s waiting for {what}')

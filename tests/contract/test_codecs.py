@@ -1,0 +1,308 @@
+"""Codecs: core -> ROS message -> core is exact; bad input gets a clear error.
+
+Each round trip runs twice: through the rclpy message object, and through its CDR bytes
+decoded by rosbags (the path the MCAP episode reader takes).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+
+from gsdrive_msgs_py.core import (
+    DEFAULT_ANCHOR_GRID,
+    AnchorAction,
+    AnchorGrid,
+    AnchorGridMismatch,
+    CameraRig,
+    Detections,
+    EgoState,
+    MultiModeTrajectory,
+    Route,
+    nuscenes_rig,
+)
+from gsdrive_msgs_py.core.mcap_io import TypeRegistry
+from gsdrive_msgs_py.ros import codecs
+from gsdrive_msgs_py.ros.typesupport import import_message_type, typename_of
+
+
+def via_cdr(msg):
+    """The same message, serialised by rclpy and decoded by rosbags."""
+    reg = TypeRegistry.shared()
+    return reg.deserialize(serialize_message(msg), typename_of(type(msg)))
+
+
+BOTH = pytest.mark.parametrize('wire', [lambda m: m, via_cdr], ids=['rclpy', 'cdr'])
+
+
+def rigs_close(a: CameraRig, b: CameraRig) -> bool:
+    """Equal but for the rotation, which travels as a quaternion (1e-12)."""
+    return (a.names == b.names and [c.frame_id for c in a.cameras] ==
+            [c.frame_id for c in b.cameras]
+            and [c.intrinsics for c in a.cameras] == [c.intrinsics for c in b.cameras]
+            and np.allclose(a.T_ego_camera, b.T_ego_camera, atol=1e-12, rtol=0))
+
+
+@BOTH
+@pytest.mark.parametrize('size', [(448, 256), (7, 5), (1, 1), (1600, 900)])
+def test_image_round_trip_any_size(wire, size) -> None:
+    w, h = size
+    img = np.random.default_rng(w * h).integers(0, 256, (h, w, 3), dtype=np.uint8)
+    msg = codecs.image_to_msg(img, 1_234_567_890_123, 'cam_front_optical')
+    assert (msg.encoding, msg.step, msg.header.frame_id) == ('rgb8', 3 * w, 'cam_front_optical')
+    back = codecs.image_from_msg(wire(msg))
+    assert back.dtype == np.uint8 and np.array_equal(back, img)
+    assert codecs.stamp_to_ns(msg.header.stamp) == 1_234_567_890_123
+
+
+def test_image_bgr8_and_row_padding() -> None:
+    img = np.random.default_rng(1).integers(0, 256, (4, 5, 3), dtype=np.uint8)
+    msg = codecs.image_to_msg(img, 0, 'f')
+    msg.encoding = 'bgr8'
+    assert np.array_equal(codecs.image_from_msg(msg), img[:, :, ::-1])
+    padded = np.zeros((4, 20), dtype=np.uint8)
+    padded[:, :15] = img.reshape(4, 15)
+    msg = codecs.image_to_msg(img, 0, 'f')
+    msg.step, msg.data = 20, padded.tobytes()
+    assert np.array_equal(codecs.image_from_msg(msg), img)
+
+
+def test_image_errors() -> None:
+    img = np.zeros((4, 5, 3), dtype=np.uint8)
+    msg = codecs.image_to_msg(img, 0, 'f')
+    msg.encoding = 'mono8'
+    with pytest.raises(codecs.ImageFormatError, match="encoding 'mono8' not supported"):
+        codecs.image_from_msg(msg)
+    msg = codecs.image_to_msg(img, 0, 'f')
+    msg.height = 5
+    with pytest.raises(codecs.ImageFormatError, match='expected step \\* height'):
+        codecs.image_from_msg(msg)
+    msg = codecs.image_to_msg(img, 0, 'f')
+    with pytest.raises(codecs.ImageFormatError, match='expected 448x256'):
+        codecs.image_from_msg(msg, expected_size=(448, 256))
+    msg.step = 3
+    with pytest.raises(codecs.ImageFormatError, match='step 3'):
+        codecs.image_from_msg(msg)
+    with pytest.raises(codecs.ImageFormatError, match='uint8'):
+        codecs.image_to_msg(img.astype(np.float32), 0, 'f')
+    with pytest.raises(codecs.ImageFormatError, match='uint8'):
+        codecs.image_to_msg(np.zeros((4, 5), dtype=np.uint8), 0, 'f')
+
+
+@BOTH
+def test_camera_info_round_trip(wire) -> None:
+    rig = nuscenes_rig()
+    for cam in rig.cameras:
+        msg = codecs.camera_info_to_msg(cam.intrinsics, 5, cam.frame_id)
+        assert msg.distortion_model == 'plumb_bob' and list(msg.d) == [0.0] * 5
+        np.testing.assert_array_equal(np.asarray(msg.p).reshape(3, 4)[:, :3], cam.intrinsics.K)
+        intr, D = codecs.intrinsics_from_camera_info(wire(msg))
+        assert intr == cam.intrinsics and not D.any()
+
+
+def test_camera_info_errors() -> None:
+    msg = codecs.camera_info_to_msg(nuscenes_rig()['front'].intrinsics, 0, 'f')
+    msg.k[0] = float('nan')
+    with pytest.raises(ValueError, match='9 finite'):
+        codecs.intrinsics_from_camera_info(msg)
+    msg = codecs.camera_info_to_msg(nuscenes_rig()['front'].intrinsics, 0, 'f')
+    msg.distortion_model = 'fisheye_unknown'
+    with pytest.raises(ValueError, match='unsupported distortion'):
+        codecs.intrinsics_from_camera_info(msg)
+
+
+@BOTH
+def test_rig_round_trip(wire) -> None:
+    rig = nuscenes_rig(224, 128)
+    back = codecs.rig_from_msg(wire(codecs.rig_to_msg(rig, 9)), expected_frame='base_link')
+    assert rigs_close(back, rig) and back.digest() == rig.digest()
+    with pytest.raises(codecs.FrameMismatch, match="frame 'map', expected 'base_link'"):
+        codecs.rig_from_msg(codecs.rig_to_msg(rig, 9, frame_id='map'), 'base_link')
+
+
+def _dets(n: int) -> Detections:
+    rng = np.random.default_rng(n)
+    return Detections(
+        stamp_ns=3_000_000_001, center_m=rng.normal(size=(n, 3)),
+        size_m=rng.uniform(0.5, 5, size=(n, 3)), yaw_rad=rng.uniform(-3, 3, n),
+        velocity_mps=rng.normal(size=(n, 3)), category=tuple(['car', 'pedestrian'] * n)[:n],
+        track_id=np.arange(n) + 10, score=rng.uniform(0, 1, n).astype(np.float32))
+
+
+@BOTH
+@pytest.mark.parametrize('n', [0, 1, 17])
+def test_detections_round_trip(wire, n) -> None:
+    dets = _dets(n)
+    back = codecs.detections_from_msg(wire(codecs.detections_to_msg(dets)), 'base_link')
+    assert back == dets and len(back) == n
+
+
+def test_detections_errors_and_markers() -> None:
+    dets = _dets(3)
+    msg = codecs.detections_to_msg(dets)
+    msg.detections[1].center.x = float('inf')
+    with pytest.raises(ValueError, match='center_m contains NaN/inf'):
+        codecs.detections_from_msg(msg)
+    with pytest.raises(codecs.FrameMismatch):
+        codecs.detections_from_msg(codecs.detections_to_msg(dets), expected_frame='map')
+    with pytest.raises(ValueError, match='category has 1 entries, expected 2'):
+        Detections(0, center_m=np.zeros((2, 3)), size_m=np.ones((2, 3)), yaw_rad=[0, 0],
+                   velocity_mps=np.zeros((2, 3)), category=['car'], track_id=[1, 2],
+                   score=[1, 1])
+    markers = codecs.detections_to_markers(dets).markers
+    assert markers[0].action == markers[0].DELETEALL
+    cubes = [m for m in markers if m.type == m.CUBE]
+    assert len(cubes) == 3 and cubes[0].scale.x == pytest.approx(dets.size_m[0, 0])
+    assert all(m.header.frame_id == 'base_link' for m in markers)
+    assert len({(m.ns, m.id) for m in markers}) == len(markers)
+
+
+@BOTH
+def test_trajectory_round_trip(wire) -> None:
+    rng = np.random.default_rng(0)
+    traj = MultiModeTrajectory(7, rng.normal(size=(5, 6, 2)).astype(np.float32),
+                               rng.dirichlet(np.ones(5)).astype(np.float32), 0.5, 2)
+    back = codecs.trajectory_from_msg(wire(codecs.trajectory_to_msg(traj)), 'base_link')
+    assert back == traj and back.best_mode() == 2
+
+
+def test_trajectory_errors() -> None:
+    pts = np.zeros((2, 6, 2), dtype=np.float32)
+    pts[1, 3, 0] = np.nan
+    with pytest.raises(ValueError, match='points_xy contains NaN/inf'):
+        MultiModeTrajectory(0, pts, [0.5, 0.5])
+    good = MultiModeTrajectory(0, np.zeros((2, 6, 2)), [0.5, 0.5])
+    msg = codecs.trajectory_to_msg(good)
+    msg.num_points = 5
+    with pytest.raises(ValueError, match='expected modes \\* points \\* 2'):
+        codecs.trajectory_from_msg(msg)
+    msg = codecs.trajectory_to_msg(good)
+    msg.points_xy[4] = float('inf')
+    with pytest.raises(ValueError, match='NaN/inf'):
+        codecs.trajectory_from_msg(msg)
+    with pytest.raises(ValueError, match='chosen_mode 2'):
+        MultiModeTrajectory(0, np.zeros((2, 6, 2)), [0.5, 0.5], chosen_mode=2)
+    with pytest.raises(ValueError, match='shape'):
+        MultiModeTrajectory(0, np.zeros((2, 6)), [0.5, 0.5])
+
+
+@BOTH
+def test_plan_path_round_trip(wire) -> None:
+    pts = np.array([[1.0, 0.1], [2.5, 0.3], [4.0, 0.2]])
+    msg = codecs.plan_to_path(pts, 10_000_000_000)
+    assert codecs.stamp_to_ns(msg.poses[2].header.stamp) == 11_500_000_000
+    np.testing.assert_array_equal(codecs.plan_from_path(wire(msg), 'base_link'), pts)
+    with pytest.raises(ValueError, match='NaN'):
+        codecs.plan_to_path(np.array([[np.nan, 0.0]]), 0)
+
+
+@BOTH
+def test_action_round_trip(wire) -> None:
+    act = AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 6, 4, 2_500_000_000)
+    back = codecs.action_from_msg(wire(codecs.action_to_msg(act)), 'base_link')
+    assert back == act
+    back.validate(DEFAULT_ANCHOR_GRID)
+
+
+def test_action_errors() -> None:
+    act = AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 6, 4, 0)
+    msg = codecs.action_to_msg(act)
+    msg.waypoint_x_m = float('nan')
+    with pytest.raises(ValueError, match='action waypoint has NaN/inf'):
+        codecs.action_from_msg(msg)
+    with pytest.raises(AnchorGridMismatch):
+        act.validate(AnchorGrid(num_x=11))
+    msg = codecs.action_to_msg(act)
+    msg.anchor_x_index = 40
+    with pytest.raises(ValueError, match='outside the 9x9 grid'):
+        codecs.action_from_msg(msg).validate(DEFAULT_ANCHOR_GRID)
+    msg = codecs.action_to_msg(act)
+    msg.waypoint_y_m += 1.0
+    with pytest.raises(ValueError, match='does not match anchors'):
+        codecs.action_from_msg(msg).validate(DEFAULT_ANCHOR_GRID)
+
+
+@BOTH
+@pytest.mark.parametrize('yaw', [0.0, 0.5, -2.9, math.pi - 1e-9])
+def test_odometry_round_trip(wire, yaw) -> None:
+    ego = EgoState(4_000_000_000, 105.25, -33.5, yaw, 7.25, -0.125, z_m=0.5)
+    msg = codecs.ego_to_odometry(ego)
+    assert msg.child_frame_id == 'base_link' and msg.header.frame_id == 'map'
+    back = codecs.ego_from_odometry(wire(msg), 'map', 'base_link')
+    assert back.yaw_rad == pytest.approx(yaw, abs=1e-12)  # travels as a quaternion
+    assert back == EgoState(ego.stamp_ns, ego.x_m, ego.y_m, back.yaw_rad, ego.speed_mps,
+                            ego.yaw_rate_rps, ego.z_m)
+    with pytest.raises(codecs.FrameMismatch, match='child frame'):
+        codecs.ego_from_odometry(msg, expected_child_frame='odom')
+
+
+def test_odometry_errors() -> None:
+    msg = codecs.ego_to_odometry(EgoState(0, 0, 0, 0, 1, 0))
+    msg.twist.twist.linear.x = float('nan')
+    with pytest.raises(ValueError, match='ego state has NaN/inf'):
+        codecs.ego_from_odometry(msg)
+    msg = codecs.ego_to_odometry(EgoState(0, 0, 0, 0, 1, 0))
+    msg.pose.pose.orientation.w = 0.0
+    msg.pose.pose.orientation.z = 0.0
+    with pytest.raises(ValueError, match='invalid quaternion'):
+        codecs.transform_to_matrix(type('T', (), {
+            'rotation': msg.pose.pose.orientation, 'translation': msg.pose.pose.position})())
+
+
+@BOTH
+def test_route_round_trip(wire) -> None:
+    route = Route(1, np.array([[0.0, 0.0], [10.0, 0.5], [20.0, 3.0]]))
+    back = codecs.route_from_path(wire(codecs.route_to_path(route)), 'map')
+    assert back == route
+    with pytest.raises(ValueError, match='>= 2 points'):
+        Route(0, np.zeros((1, 2)))
+    with pytest.raises(codecs.FrameMismatch):
+        codecs.route_from_path(codecs.route_to_path(route), 'base_link')
+
+
+@BOTH
+def test_clock_and_stamps(wire) -> None:
+    msg = codecs.clock_msg(12_000_000_007)
+    assert codecs.stamp_to_ns(wire(msg).clock) == 12_000_000_007
+    with pytest.raises(ValueError, match='>= 0'):
+        codecs.ns_to_stamp(-1)
+
+
+def test_tf_messages_decode_with_rosbags() -> None:
+    rig = nuscenes_rig()
+    reg = TypeRegistry.shared()
+    data = reg.tf_message([(5, 'base_link', c.frame_id, c.T_ego_camera) for c in rig.cameras])
+    tf = reg.deserialize(data, 'tf2_msgs/msg/TFMessage')
+    assert [t.child_frame_id for t in tf.transforms] == [c.frame_id for c in rig.cameras]
+    for t, cam in zip(tf.transforms, rig.cameras):
+        np.testing.assert_allclose(codecs.transform_to_matrix(t.transform), cam.T_ego_camera,
+                                   atol=1e-12)
+    # The rclpy TransformStamped list and the rosbags one agree.
+    live = codecs.rig_transforms(rig, 5)
+    assert [t.child_frame_id for t in live] == [t.child_frame_id for t in tf.transforms]
+
+
+def test_type_hashes_agree_with_rclpy() -> None:
+    """rosbags' RIHS01 for our custom types equals the one rosidl generated."""
+    import json
+    import os
+    from pathlib import Path
+
+    reg = TypeRegistry.shared()
+    for prefix in os.environ['AMENT_PREFIX_PATH'].split(':'):
+        f = Path(prefix) / 'share/gsdrive_interfaces/msg/AgentDetectionArray.json'
+        if f.exists():
+            generated = json.loads(f.read_text())['type_hashes'][0]['hash_string']
+            break
+    else:
+        pytest.fail('AgentDetectionArray.json not installed')
+    assert reg.type_hash('gsdrive_interfaces/msg/AgentDetectionArray') == generated
+    assert import_message_type('gsdrive_interfaces/msg/AgentDetectionArray').__name__ == \
+        'AgentDetectionArray'
+    with pytest.raises(ImportError, match='not installed'):
+        import_message_type('tf2_msgs_missing/msg/TFMessage')
+    with pytest.raises(ValueError, match='pkg/msg/Type'):
+        import_message_type('sensor_msgs/Image')

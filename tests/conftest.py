@@ -15,6 +15,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 INSTALL = ROOT / 'ros_ws' / 'install'
+SRC_DIR = ROOT / 'ros_ws' / 'src'
 HELPERS = Path(__file__).resolve().parent / 'helpers'
 
 
@@ -26,6 +27,8 @@ def pytest_configure(config: pytest.Config) -> None:
                     'run the suite with `make test` (or `source scripts/env.sh` after '
                     '`make build`)', returncode=4)
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    os.environ['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'  # child logs reach us at once
+    os.environ['PYTHONUNBUFFERED'] = '1'
     os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
 
 
@@ -51,7 +54,8 @@ class Proc:
                                       env=env or os.environ.copy(), start_new_session=True)
 
     def output(self) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return self.log_path.read_text(errors='replace')
 
     def wait_for_output(self, text: str, timeout_s: float = 20.0) -> None:

@@ -197,7 +197,8 @@ def iter_messages(path: str | Path, topics: set[str] | None = None,
     with open(path, 'rb') as f:
         counted = _CountingFile(f)
         try:
-            for record in StreamReader(counted, record_size_limit=1 << 30).records:
+            for record in StreamReader(counted, validate_crcs=True,
+                                       record_size_limit=1 << 30).records:
                 if isinstance(record, Schema):
                     schemas[record.id] = record
                 elif isinstance(record, Channel):

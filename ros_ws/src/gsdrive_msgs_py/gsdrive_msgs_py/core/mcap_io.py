@@ -171,11 +171,12 @@ class McapEpisodeWriter:
 
     Args:
         path: Output .mcap file (parent directories are created).
-        chunk_size: Bytes per zstd chunk.
+        chunk_size: Bytes per zstd chunk; a process killed without closing loses at most
+            the open chunk (the rest stays readable).
         registry: Type registry (the process-wide one by default).
     """
 
-    def __init__(self, path: str | Path, chunk_size: int = 4 * 1024 * 1024,
+    def __init__(self, path: str | Path, chunk_size: int = 1024 * 1024,
                  registry: TypeRegistry | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -30,13 +30,14 @@ class RosEpisodeWriter:
         path: Output .mcap path.
         info: Episode description written as the 'gsdrive_episode' metadata record.
         topics: Names to write under.
+        chunk_size: Bytes per zstd chunk (a crash loses at most the open chunk).
     """
 
-    def __init__(self, path: str | Path, info: EpisodeInfo,
-                 topics: Topics | None = None) -> None:
+    def __init__(self, path: str | Path, info: EpisodeInfo, topics: Topics | None = None,
+                 chunk_size: int = 1024 * 1024) -> None:
         self.topics = topics or Topics()
         self.info = info
-        self._mcap = McapEpisodeWriter(path)
+        self._mcap = McapEpisodeWriter(path, chunk_size=chunk_size)
         self._closed = False
 
     @property

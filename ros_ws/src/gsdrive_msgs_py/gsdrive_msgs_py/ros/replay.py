@@ -19,6 +19,8 @@ import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
 from rclpy.qos import QoSProfile
 
 from gsdrive_msgs_py.core.episode import ChannelInfo, EpisodeReadError, iter_messages
@@ -64,6 +66,11 @@ class Replayer(Node):
             description='Namespace of the default clock topic'))
         p('delay_s', 1.0, ParameterDescriptor(
             description='Wait before the first message so subscribers discover us [s]'))
+        p('wait_for_topics', [''], ParameterDescriptor(
+            description='Before playing, wait (up to wait_timeout_s) until each of these '
+                        'output topics has a subscriber'))
+        p('wait_timeout_s', 15.0, ParameterDescriptor(
+            description='Longest wait for wait_for_topics [s]'))
         g = self.get_parameter
         self.path = Path(g('input').value)
         self.rate = float(g('rate').value)
@@ -73,6 +80,8 @@ class Replayer(Node):
         self.offset_ns = int(float(g('start_offset_s').value) * 1e9)
         self.remaps = parse_remaps(list(g('remap').value))
         self.delay_s = float(g('delay_s').value)
+        self.wait_for = [t for t in g('wait_for_topics').value if t]
+        self.wait_timeout_s = float(g('wait_timeout_s').value)
         self._clock_pub = None
         if g('publish_clock').value:
             clock_topic = g('clock_topic').value or Topics(g('namespace').value).clock
@@ -83,6 +92,37 @@ class Replayer(Node):
         self.published = 0
         if not self.path.is_file():
             raise FileNotFoundError(f'no episode file {self.path}')
+        for channel in self._channels().values():
+            self._publisher(channel)
+
+    def _channels(self) -> dict[str, ChannelInfo]:
+        """Every channel of the file: from its summary, or by streaming a damaged file."""
+        channels: dict[str, ChannelInfo] = {}
+        try:
+            with open(self.path, 'rb') as f:
+                summary = make_reader(f).get_summary()
+        except (McapError, EOFError, ValueError):
+            summary = None
+        if summary is not None:
+            for ch in summary.channels.values():
+                schema = summary.schemas[ch.schema_id]
+                channels[ch.topic] = ChannelInfo(ch.topic, schema.name, schema.data.decode(),
+                                                 dict(ch.metadata))
+            return channels
+        for _ in iter_messages(self.path, decode=False, on_error='stop',
+                               channels_out=channels):
+            pass
+        return channels
+
+    def _wait_for_subscribers(self) -> None:
+        deadline = time.monotonic() + self.wait_timeout_s
+        pending = list(self.wait_for)
+        while pending and rclpy.ok() and time.monotonic() < deadline:
+            pending = [t for t in pending if self.count_subscribers(t) == 0]
+            time.sleep(0.02)
+        if pending:
+            self.get_logger().warning(f'no subscriber on {pending} after '
+                                      f'{self.wait_timeout_s} s; playing anyway')
 
     def _publisher(self, channel: ChannelInfo):
         topic = channel.topic
@@ -105,7 +145,9 @@ class Replayer(Node):
 
     def play(self) -> None:
         """Publish the episode (again and again with loop) until done or shut down."""
+        self._wait_for_subscribers()
         time.sleep(self.delay_s)
+        self.get_logger().info(f'playing {self.path}')
         while rclpy.ok():
             self._play_once()
             if not self.loop:

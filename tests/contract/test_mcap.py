@@ -1,0 +1,201 @@
+"""Episode MCAPs: written in-process, read back as frames and by third-party readers;
+truncated and corrupt files give a clear error and keep their readable part."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, Detections, EgoState, Route
+from gsdrive_msgs_py.core import nuscenes_rig
+from gsdrive_msgs_py.core.episode import (
+    EpisodeReader,
+    EpisodeReadError,
+    iter_messages,
+    read_episode_info,
+    split_msgdef,
+)
+from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
+from gsdrive_msgs_py.ros import codecs
+from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
+from gsdrive_msgs_py.ros.qos import qos_from_yaml
+
+T0 = 1_000_000_000
+DT = 500_000_000
+RIG = nuscenes_rig(64, 32)
+
+
+def smooth_image(k: int, cam: int) -> np.ndarray:
+    """A compressible but unique image per (tick, camera)."""
+    y, x = np.mgrid[0:32, 0:64]
+    return np.stack([(x * 4 + k) % 256, (y * 8 + cam * 40) % 256, (x + y + 7 * k) % 256],
+                    axis=-1).astype(np.uint8)
+
+
+def write_episode(path: Path, ticks: int = 8, with_actions: bool = True) -> EpisodeInfo:
+    info = EpisodeInfo(source='sim', scene_id='straight_3lane', seed=42, rig=RIG,
+                       anchor_grid=DEFAULT_ANCHOR_GRID, sim_config={'dt_s': 0.5})
+    with RosEpisodeWriter(path, info, chunk_size=32 * 1024) as w:
+        w.write_static(RIG, Route(T0, np.array([[0.0, 0.0], [50.0, 0.0], [80.0, 10.0]])), T0)
+        for k in range(ticks):
+            s = T0 + k * DT
+            imgs = {c: smooth_image(k, i) for i, c in enumerate(RIG.names)}
+            dets = Detections(s, center_m=[[10.0 - k, 3.5, 0.8]], size_m=[[4.5, 1.9, 1.6]],
+                              yaw_rad=[0.0], velocity_mps=[[2.0, 0, 0]], category=['car'],
+                              track_id=[3], score=[1.0])
+            w.write_observation(s, RIG, imgs, EgoState(s, 2.0 * k, 0.0, 0.0, 4.0, 0.0), dets)
+            if with_actions:
+                act = AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 4, k % 9, s)
+                w.write_msg(w.topics.action, codecs.action_to_msg(act), s + 50_000_000)
+    return info
+
+
+@pytest.fixture(scope='module')
+def episode(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp('ep') / 'episode.mcap'
+    write_episode(path)
+    return path
+
+
+def test_frames_read_back_exactly(episode: Path) -> None:
+    reader = EpisodeReader(episode)
+    frames = list(reader)
+    assert len(frames) == 8 and reader.frames_dropped == 0
+    for k, f in enumerate(frames):
+        assert f.stamp_ns == T0 + k * DT
+        assert set(f.images) == set(RIG.names)
+        for i, c in enumerate(RIG.names):
+            assert np.array_equal(f.images[c], smooth_image(k, i))
+            assert f.intrinsics[c] == RIG[c].intrinsics
+        assert f.ego.x_m == 2.0 * k and f.ego.stamp_ns == f.stamp_ns
+        assert len(f.detections) == 1 and f.detections.center_m[0, 0] == 10.0 - k
+        assert f.action.index_y == k % 9 and f.action.stamp_ns == f.stamp_ns
+        assert f.rig.digest() == RIG.digest() and f.route.points_xy.shape == (3, 2)
+    info = reader.info
+    assert (info.source, info.scene_id, info.seed) == ('sim', 'straight_3lane', 42)
+    assert info.rig == RIG and info.anchor_grid == DEFAULT_ANCHOR_GRID
+    assert info.sim_config == {'dt_s': 0.5}
+
+
+def test_third_party_readers(episode: Path) -> None:
+    from mcap_ros2.reader import read_ros2_messages
+    from rosbags.highlevel import AnyReader
+
+    expected = sum(1 for _ in iter_messages(episode))
+    with AnyReader([episode]) as reader:
+        topics = {c.topic: c.msgtype for c in reader.connections}
+        n = 0
+        for conn, _, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            n += 1
+            if conn.msgtype == 'gsdrive_interfaces/msg/AgentDetectionArray':
+                assert msg.detections[0].category == 'car'
+    assert n == expected
+    assert topics['/tf_static'] == topics['/tf'] == 'tf2_msgs/msg/TFMessage'
+    assert topics['/gsdrive/camera/rig'] == 'gsdrive_interfaces/msg/CameraRig'
+    names = [m.channel.topic for m in read_ros2_messages(str(episode))]
+    assert len(names) == expected
+
+
+def test_schemas_channels_and_metadata(episode: Path) -> None:
+    from mcap.reader import make_reader
+
+    with open(episode, 'rb') as f:
+        reader = make_reader(f)
+        header = reader.get_header()
+        summary = reader.get_summary()
+    assert header.profile == 'ros2'
+    assert summary.statistics.message_count == sum(1 for _ in iter_messages(episode))
+    assert {c.compression for c in summary.chunk_indexes} == {'zstd'}
+    schemas = {s.name: s for s in summary.schemas.values()}
+    assert all(s.encoding == 'ros2msg' for s in schemas.values())
+    text = schemas['gsdrive_interfaces/msg/AgentDetectionArray'].data.decode()
+    parts = dict(split_msgdef('gsdrive_interfaces/msg/AgentDetectionArray', text))
+    assert 'gsdrive_interfaces/msg/AgentDetection' in parts
+    assert 'float64 yaw_rad' in parts['gsdrive_interfaces/msg/AgentDetection']
+    assert 'std_msgs/msg/Header' in parts and 'builtin_interfaces/msg/Time' in parts
+    for ch in summary.channels.values():
+        assert ch.message_encoding == 'cdr'
+        assert ch.metadata['topic_type_hash'].startswith('RIHS01_')
+        profiles = yaml.safe_load(ch.metadata['offered_qos_profiles'])
+        assert profiles and 'reliability' in profiles[0]
+        qos = qos_from_yaml(ch.metadata['offered_qos_profiles'])[0]
+        if ch.topic in ('/gsdrive/camera/rig', '/gsdrive/route', '/tf_static'):
+            assert qos.durability.name == 'TRANSIENT_LOCAL'
+        if ch.topic.endswith('image_raw'):
+            assert qos.depth == 2 and qos.reliability.name == 'RELIABLE'
+    assert read_episode_info(episode).seed == 42
+
+
+def test_truncated_file_error_keeps_readable_part(episode: Path, tmp_path: Path) -> None:
+    data = episode.read_bytes()
+    cut = tmp_path / 'cut.mcap'
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    reader = EpisodeReader(cut)
+    frames = []
+    with pytest.raises(EpisodeReadError) as err:
+        for f in reader:
+            frames.append(f)
+    e = err.value
+    assert str(cut) in str(e) and 'readable up to log time' in str(e)
+    assert 0 < e.messages_read and 0 < e.byte_offset <= e.file_size == len(data) * 6 // 10
+    assert frames, 'frames before the damage are yielded'
+    for k, f in enumerate(frames):
+        assert np.array_equal(f.images['front'], smooth_image(k, 0))
+    # The same file in 'stop' mode just ends after the readable part.
+    assert len(list(EpisodeReader(cut, on_error='stop'))) >= len(frames)
+    with pytest.raises(EpisodeReadError, match='cut.mcap'):
+        read_episode_info(cut)
+
+
+def test_corrupt_bytes_and_garbage(episode: Path, tmp_path: Path) -> None:
+    data = bytearray(episode.read_bytes())
+    mid = len(data) // 2
+    data[mid:mid + 64] = b'\xff' * 64
+    bad = tmp_path / 'corrupt.mcap'
+    bad.write_bytes(bytes(data))
+    with pytest.raises(EpisodeReadError, match='corrupt.mcap'):
+        for _ in iter_messages(bad):
+            pass
+    junk = tmp_path / 'junk.mcap'
+    junk.write_bytes(b'not an mcap at all')
+    with pytest.raises(EpisodeReadError, match='junk.mcap.*no message'):
+        list(EpisodeReader(junk))
+    with pytest.raises(FileNotFoundError, match='no episode file'):
+        list(EpisodeReader(tmp_path / 'missing.mcap'))
+
+
+def test_missing_camera_frames_are_dropped(tmp_path: Path) -> None:
+    path = tmp_path / 'partial.mcap'
+    info = EpisodeInfo(source='test')
+    with RosEpisodeWriter(path, info) as w:
+        for k in range(3):
+            s = T0 + k * DT
+            for i, cam in enumerate(RIG.cameras):
+                if k == 1 and cam.name == 'back':
+                    continue
+                w.write_msg(w.topics.image(cam.name),
+                            codecs.image_to_msg(smooth_image(k, i), s, cam.frame_id), s)
+    reader = EpisodeReader(path)
+    assert [f.stamp_ns for f in reader] == [T0, T0 + 2 * DT] and reader.frames_dropped == 1
+    frames = list(EpisodeReader(path, require_all_cameras=False))
+    assert len(frames) == 3 and 'back' not in frames[1].images
+    assert frames[0].ego is None and len(frames[0].detections) == 0
+
+
+def test_stamps_within_tolerance_group_into_one_frame(tmp_path: Path) -> None:
+    """Real cameras are not triggered together: stamps a few ms apart form one frame."""
+    path = tmp_path / 'jitter.mcap'
+    with RosEpisodeWriter(path, EpisodeInfo(source='test')) as w:
+        for k in range(4):
+            for i, cam in enumerate(RIG.cameras):
+                s = T0 + k * 100_000_000 + i * 3_000_000
+                w.write_msg(w.topics.image(cam.name),
+                            codecs.image_to_msg(smooth_image(k, i), s, cam.frame_id), s)
+    frames = list(EpisodeReader(path, tolerance_ns=20_000_000, window_ns=50_000_000))
+    assert len(frames) == 4
+    assert all(np.array_equal(f.images['back_right'], smooth_image(k, 5))
+               for k, f in enumerate(frames))

@@ -1,0 +1,83 @@
+"""Publish the contract's sensor topics at a rate, like a sim or a car (tests only).
+
+Each tick k publishes six images whose pixel [0, 0] holds (k % 256, k // 256, camera),
+their CameraInfo, detections (+ markers), odometry and the clock; the camera rig and the
+route are latched once. It prints 'tick k' after each tick.
+
+    python sensor_publisher.py --namespace /gsdrive --rate 10 --ticks 0   # 0: forever
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import rclpy
+from rclpy.executors import ExternalShutdownException
+
+from gsdrive_msgs_py.core import Detections, EgoState, Route, Topics, nuscenes_rig
+from gsdrive_msgs_py.ros import codecs
+from gsdrive_msgs_py.ros.contract import publisher_qos
+from gsdrive_msgs_py.ros.typesupport import import_message_type
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument('--namespace', default='/gsdrive')
+    parser.add_argument('--rate', type=float, default=10.0)
+    parser.add_argument('--ticks', type=int, default=0)
+    parser.add_argument('--width', type=int, default=64)
+    parser.add_argument('--height', type=int, default=32)
+    args, ros_args = parser.parse_known_args()
+    rclpy.init(args=ros_args)
+    node = rclpy.create_node('sensor_publisher')
+    t = Topics(args.namespace)
+    rig = nuscenes_rig(args.width, args.height)
+    pubs = {}
+
+    def pub(topic: str, msg) -> None:
+        if topic not in pubs:
+            pubs[topic] = node.create_publisher(type(msg), topic, publisher_qos(t, topic))
+        pubs[topic].publish(msg)
+
+    pub(t.camera_rig, codecs.rig_to_msg(rig, 1_000_000_000))
+    pub(t.route, codecs.route_to_path(Route(1_000_000_000, np.array([[0.0, 0], [100.0, 0]]))))
+    for cam in rig.cameras:  # create the per-tick publishers before announcing readiness
+        pubs[t.image(cam.name)] = node.create_publisher(
+            import_message_type('sensor_msgs/msg/Image'), t.image(cam.name),
+            publisher_qos(t, t.image(cam.name)))
+    print('publisher ready', flush=True)
+    period = 1.0 / args.rate
+    k = 0
+    next_t = time.monotonic()
+    try:
+        while rclpy.ok() and (args.ticks == 0 or k < args.ticks):
+            stamp = 1_000_000_000 + k * int(period * 1e9)
+            for i, cam in enumerate(rig.cameras):
+                img = np.full((args.height, args.width, 3), 80, dtype=np.uint8)
+                img[0, 0] = (k % 256, k // 256, i)
+                pub(t.image(cam.name), codecs.image_to_msg(img, stamp, cam.frame_id))
+                pub(t.camera_info(cam.name),
+                    codecs.camera_info_to_msg(cam.intrinsics, stamp, cam.frame_id))
+            dets = Detections(stamp, center_m=[[8.0, 2.0, 0.8]], size_m=[[4.5, 1.9, 1.6]],
+                              yaw_rad=[0.0], velocity_mps=[[1.0, 0, 0]], category=['car'],
+                              track_id=[1], score=[1.0])
+            pub(t.detections, codecs.detections_to_msg(dets))
+            pub(t.detection_markers, codecs.detections_to_markers(dets))
+            pub(t.odometry, codecs.ego_to_odometry(EgoState(stamp, 0.5 * k, 0, 0, 5.0, 0)))
+            pub(t.clock, codecs.clock_msg(stamp))
+            print(f'tick {k}', flush=True)
+            k += 1
+            next_t += period
+            time.sleep(max(0.0, next_t - time.monotonic()))
+        time.sleep(0.5)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

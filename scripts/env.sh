@@ -16,7 +16,11 @@ case ":${AMENT_PREFIX_PATH:-}:" in
 esac
 if [ -f "$GSDRIVE_ROOT/ros_ws/install/setup.sh" ]; then
   # colcon's setup.sh does not add the venv to AMENT_PREFIX_PATH: it was exported above.
+  # It reads unset variables, so lift `set -u` around it (and restore it).
+  case $- in *u*) _gsd_nounset=1; set +u ;; *) _gsd_nounset=0 ;; esac
   COLCON_CURRENT_PREFIX="$GSDRIVE_ROOT/ros_ws/install" . "$GSDRIVE_ROOT/ros_ws/install/setup.sh"
+  [ "$_gsd_nounset" = 1 ] && set -u
+  unset _gsd_nounset
 fi
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST

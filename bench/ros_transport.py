@@ -3,8 +3,9 @@
 A sender process publishes the contract's camera topics (publisher QoS of the sim) at
 `--rate-hz` for `--duration-s`; this process receives them with the policy's subscriber
 QoS and measures, per message, latency = receive time - header stamp, where the sender
-stamps each message with the system clock right before publishing it. The `record` executable records the same stream meanwhile; its
-CPU time over the stream is `record_cpu_fraction` (1.0 = one core).
+stamps each message with the system clock right before publishing it. The `record`
+executable records the same stream meanwhile; its CPU time over the stream is
+`record_cpu_fraction` (1.0 = one core).
 
     source scripts/env.sh
     python bench/ros_transport.py --out artifacts/bench/ros_transport.json
@@ -37,11 +38,11 @@ def _cpu_seconds(pid: int) -> float:
 
 def run_sender(args: argparse.Namespace) -> None:
     import rclpy
+    from sensor_msgs.msg import CameraInfo, Image
 
     from gsdrive_msgs_py.core import Topics, nuscenes_rig
     from gsdrive_msgs_py.ros import codecs
     from gsdrive_msgs_py.ros.contract import CAMERA_PUB_QOS
-    from sensor_msgs.msg import CameraInfo, Image
 
     rclpy.init()
     node = rclpy.create_node('bench_sender')
@@ -87,11 +88,11 @@ def run_receiver(args: argparse.Namespace) -> dict:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.experimental import EventsExecutor
+    from sensor_msgs.msg import CameraInfo, Image
 
     from gsdrive_msgs_py.core import CAMERA_NAMES, Topics
     from gsdrive_msgs_py.ros.codecs import stamp_to_ns
     from gsdrive_msgs_py.ros.contract import CAMERA_SUB_QOS
-    from sensor_msgs.msg import CameraInfo, Image
 
     rclpy.init()
     node = rclpy.create_node('bench_receiver')
@@ -204,7 +205,7 @@ def main() -> None:
     parser.add_argument('--duration-s', type=float, default=30.0)
     parser.add_argument('--subscribers', type=int, default=1, help=argparse.SUPPRESS)
     parser.add_argument('--executor', choices=('events', 'single'), default='single',
-                        help='receiver executor (rclpy.experimental.EventsExecutor hung at shutdown here)')
+                        help='receiver executor (EventsExecutor hung at shutdown here)')
     parser.add_argument('--no-record', action='store_true', help='skip the recorder')
     args = parser.parse_args()
     if args.role == 'send':

@@ -10,7 +10,9 @@ if [ ! -x "$venv/bin/python" ]; then
   echo "[bootstrap] creating $venv with $($py --version)"
   "$py" -m venv "$venv"
 fi
-"$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$here/requirements.txt"
+# (This machine's pip config names local index folders that may not exist; drop that noise.)
+"$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r "$here/requirements.txt" \
+  2> >(grep -v 'is ignored: it is neither a file nor a directory' >&2)
 
 # The rosidl wheels export CMake files that name the wheel builder's interpreter; point them
 # at this venv's Python headers and numpy so rosidl builds of gsdrive_interfaces work.

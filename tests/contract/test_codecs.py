@@ -277,7 +277,7 @@ def test_tf_messages_decode_with_rosbags() -> None:
     data = reg.tf_message([(5, 'base_link', c.frame_id, c.T_ego_camera) for c in rig.cameras])
     tf = reg.deserialize(data, 'tf2_msgs/msg/TFMessage')
     assert [t.child_frame_id for t in tf.transforms] == [c.frame_id for c in rig.cameras]
-    for t, cam in zip(tf.transforms, rig.cameras):
+    for t, cam in zip(tf.transforms, rig.cameras, strict=True):
         np.testing.assert_allclose(codecs.transform_to_matrix(t.transform), cam.T_ego_camera,
                                    atol=1e-12)
     # The rclpy TransformStamped list and the rosbags one agree.

@@ -9,8 +9,14 @@ import numpy as np
 import pytest
 import yaml
 
-from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, Detections, EgoState, Route
-from gsdrive_msgs_py.core import nuscenes_rig
+from gsdrive_msgs_py.core import (
+    DEFAULT_ANCHOR_GRID,
+    AnchorAction,
+    Detections,
+    EgoState,
+    Route,
+    nuscenes_rig,
+)
 from gsdrive_msgs_py.core.episode import (
     EpisodeReader,
     EpisodeReadError,

@@ -105,13 +105,14 @@ def test_recorder_killed_keeps_everything(spawn, tmp_path: Path, sig) -> None:
 
 
 def test_replay_timing_offset_remap_and_clock(spawn, rclpy_node, tmp_path: Path) -> None:
-    from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
-    from gsdrive_msgs_py.core import nuscenes_rig, Route
-    from gsdrive_msgs_py.ros import codecs
-    from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
+    from nav_msgs.msg import Path as PathMsg
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image
-    from nav_msgs.msg import Path as PathMsg
+
+    from gsdrive_msgs_py.core import Route, nuscenes_rig
+    from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
+    from gsdrive_msgs_py.ros import codecs
+    from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
 
     t = Topics('/rp')
     rig = nuscenes_rig(16, 8)
@@ -151,11 +152,12 @@ def test_replay_timing_offset_remap_and_clock(spawn, rclpy_node, tmp_path: Path)
 
 
 def test_replay_loop_and_no_clock(spawn, rclpy_node, tmp_path: Path) -> None:
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import Image
+
     from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
     from gsdrive_msgs_py.ros import codecs
     from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
-    from rosgraph_msgs.msg import Clock
-    from sensor_msgs.msg import Image
 
     t = Topics('/lp')
     path = tmp_path / 'loop.mcap'

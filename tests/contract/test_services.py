@@ -9,8 +9,13 @@ import pytest
 
 from conftest import HELPERS, wait_until
 from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
-from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, AnchorGrid, Topics
-from gsdrive_msgs_py.core import MultiModeTrajectory
+from gsdrive_msgs_py.core import (
+    DEFAULT_ANCHOR_GRID,
+    AnchorAction,
+    AnchorGrid,
+    MultiModeTrajectory,
+    Topics,
+)
 from gsdrive_msgs_py.ros import codecs
 
 pytestmark = pytest.mark.ros

@@ -124,7 +124,8 @@ class MultiModeTrajectory:
     def __post_init__(self) -> None:
         pts = np.array(self.points_xy, dtype=np.float32, copy=True)
         if pts.ndim != 3 or pts.shape[2] != 2 or pts.shape[0] < 1 or pts.shape[1] < 1:
-            raise ValueError(f'points_xy must have shape [modes, points, 2], got {list(pts.shape)}')
+            raise ValueError(
+                f'points_xy must have shape [modes, points, 2], got {list(pts.shape)}')
         scores = _frozen_vector(self.mode_scores, np.float32, pts.shape[0], 'mode_scores')
         _finite('trajectory points_xy', pts)
         _finite('trajectory mode_scores', scores)

@@ -28,9 +28,8 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from gsdrive_interfaces.msg import AgentDetection, AgentDetectionArray
+from gsdrive_interfaces.msg import AgentDetection, AgentDetectionArray, CameraExtrinsic
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
-from gsdrive_interfaces.msg import CameraExtrinsic
 from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
 from gsdrive_interfaces.msg import MultiModeTrajectory as MultiModeTrajectoryMsg
 from gsdrive_msgs_py.core.convert import (  # noqa: F401  (re-exported decoders)
@@ -192,7 +191,7 @@ def plan_to_path(points_xy: np.ndarray, stamp_ns: int, frame_id: str = EGO_FRAME
                     pose=Pose(position=Point(x=float(p[0]), y=float(p[1]), z=0.0),
                               orientation=yaw_to_quaternion(
                                   math.atan2(p[1] - q[1], p[0] - q[0]))))
-        for i, (p, q) in enumerate(zip(pts, prev))])
+        for i, (p, q) in enumerate(zip(pts, prev, strict=True))])
 
 
 def action_to_msg(action: AnchorAction) -> AnchorActionMsg:
@@ -222,7 +221,7 @@ def route_to_path(route: Route) -> Path:
                     pose=Pose(position=Point(x=float(p[0]), y=float(p[1]), z=0.0),
                               orientation=yaw_to_quaternion(
                                   math.atan2(n[1] - p[1], n[0] - p[0]))))
-        for p, n in zip(pts, nxt)])
+        for p, n in zip(pts, nxt, strict=True)])
 
 
 def clock_msg(stamp_ns: int) -> Clock:

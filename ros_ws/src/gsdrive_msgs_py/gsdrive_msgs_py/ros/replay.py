@@ -16,11 +16,11 @@ import time
 from pathlib import Path
 
 import rclpy
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from mcap.exceptions import McapError
-from mcap.reader import make_reader
 from rclpy.qos import QoSProfile
 
 from gsdrive_msgs_py.core.episode import ChannelInfo, EpisodeReadError, iter_messages

@@ -306,3 +306,49 @@ def test_type_hashes_agree_with_rclpy() -> None:
         import_message_type('tf2_msgs_missing/msg/TFMessage')
     with pytest.raises(ValueError, match='pkg/msg/Type'):
         import_message_type('sensor_msgs/Image')
+
+
+@BOTH
+def test_compressed_images(wire) -> None:
+    y, x = np.mgrid[0:32, 0:48]
+    img = np.stack([x * 5, y * 7, (x + y) * 2], axis=-1).astype(np.uint8)
+    png = codecs.compressed_image_to_msg(img, 3, 'f', fmt='png')
+    assert np.array_equal(codecs.compressed_image_from_msg(wire(png)), img)
+    jpg = codecs.compressed_image_to_msg(img, 3, 'f', fmt='jpeg', jpeg_quality=95)
+    back = codecs.compressed_image_from_msg(wire(jpg), expected_size=(48, 32))
+    assert np.abs(back.astype(int) - img).mean() < 3.0  # lossy, but RGB order kept
+    bad = codecs.compressed_image_to_msg(img, 3, 'f', fmt='png')
+    bad.format = 'theora'
+    with pytest.raises(codecs.ImageFormatError, match="'theora' not supported"):
+        codecs.compressed_image_from_msg(bad)
+    bad = codecs.compressed_image_to_msg(img, 3, 'f', fmt='png')
+    bad.data = bytes(bad.data[:40])
+    with pytest.raises(codecs.ImageFormatError, match='cannot decode'):
+        codecs.compressed_image_from_msg(bad)
+    with pytest.raises(codecs.ImageFormatError, match='expected 64x32'):
+        codecs.compressed_image_from_msg(png, expected_size=(64, 32))
+
+
+def test_undistort_matches_opencv_projection() -> None:
+    """A distorted image of a smooth pattern undistorts back to the pinhole view."""
+    import cv2
+
+    intr = nuscenes_rig(160, 96)['front'].intrinsics
+    D = np.array([-0.25, 0.08, 0.001, -0.001, 0.0])
+    y, x = np.mgrid[0:96, 0:160]
+    ideal = np.stack([127 + 100 * np.sin(x / 6.0) * np.cos(y / 6.0)] * 3,
+                     axis=-1).astype(np.uint8)
+    # Synthesize the distorted view: for each distorted pixel, sample the ideal image.
+    pts = np.stack([x.ravel(), y.ravel()], axis=-1).astype(np.float64)[:, None, :]
+    und = cv2.undistortPoints(pts, intr.K, D, P=intr.K).reshape(96, 160, 2).astype(np.float32)
+    distorted = cv2.remap(ideal, und[..., 0], und[..., 1], cv2.INTER_LINEAR)
+    fixed = codecs.undistort_image(distorted, intr, D)
+    inner = (slice(20, 76), slice(30, 130))
+    err_fixed = np.abs(fixed[inner].astype(int) - ideal[inner]).mean()
+    err_raw = np.abs(distorted[inner].astype(int) - ideal[inner]).mean()
+    assert err_fixed < 0.3 * err_raw
+    assert codecs.undistort_image(ideal, intr, np.zeros(5)) is ideal
+    with pytest.raises(ValueError, match='unsupported distortion model'):
+        codecs.undistort_image(ideal, intr, D, 'weird')
+    with pytest.raises(codecs.ImageFormatError, match='its CameraInfo says'):
+        codecs.undistort_image(ideal[:50], intr, D)

@@ -206,3 +206,57 @@ def plan_from_path(msg: Any, expected_frame: str | None = None) -> np.ndarray:  
     if not np.isfinite(pts).all():
         raise ValueError('plan contains NaN/inf')
     return pts
+
+
+def compressed_image_from_msg(msg: Any,
+                              expected_size: tuple[int, int] | None = None) -> np.ndarray:
+    """sensor_msgs/CompressedImage (jpeg or png) -> [H, W, 3] uint8 RGB.
+
+    The `format` field may be 'jpeg', 'png' or image_transport's 'bgr8; jpeg compressed
+    bgr8' form; the payload itself is what cv2 decodes.
+    """
+    import cv2
+
+    fmt = str(msg.format).lower()
+    if not any(k in fmt for k in ('jpeg', 'jpg', 'png')):
+        raise ImageFormatError(f'compressed image format {msg.format!r} not supported '
+                               '(jpeg or png)')
+    data = _bytes_view(msg.data)
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if bgr is None:
+        raise ImageFormatError(f'cannot decode {data.size} bytes of {msg.format!r} image data')
+    h, w = bgr.shape[:2]
+    if expected_size is not None and (w, h) != tuple(expected_size):
+        raise ImageFormatError(f'image is {w}x{h}, expected {expected_size[0]}x'
+                               f'{expected_size[1]}')
+    return np.ascontiguousarray(bgr[:, :, ::-1])
+
+
+def undistort_image(image: np.ndarray, intrinsics: CameraIntrinsics, D: np.ndarray,
+                    distortion_model: str = 'plumb_bob') -> np.ndarray:
+    """Remove lens distortion, keeping the pinhole intrinsics K (what the policy assumes).
+
+    Args:
+        image: [H, W, 3] uint8.
+        intrinsics: The camera's K and size.
+        D: Distortion coefficients (plumb_bob: 5, rational_polynomial: 8, equidistant: 4).
+        distortion_model: CameraInfo.distortion_model.
+    Returns:
+        [H, W, 3] uint8, undistorted; the input itself when D is all zeros.
+    """
+    import cv2
+
+    D = np.asarray(D, dtype=np.float64).reshape(-1)
+    if not D.any():
+        return image
+    if image.shape[:2] != (intrinsics.height, intrinsics.width):
+        raise ImageFormatError(f'image is {image.shape[1]}x{image.shape[0]}, its CameraInfo '
+                               f'says {intrinsics.width}x{intrinsics.height}')
+    K = intrinsics.K
+    if distortion_model == 'equidistant':
+        if D.size != 4:
+            raise ValueError(f'equidistant distortion needs 4 coefficients, got {D.size}')
+        return cv2.fisheye.undistortImage(image, K, D, Knew=K)
+    if distortion_model not in ('plumb_bob', 'rational_polynomial'):
+        raise ValueError(f'unsupported distortion model {distortion_model!r}')
+    return cv2.undistort(image, K, D)

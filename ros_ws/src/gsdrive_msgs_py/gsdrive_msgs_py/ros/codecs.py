@@ -24,7 +24,7 @@ from geometry_msgs.msg import (
 )
 from nav_msgs.msg import Odometry, Path
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -37,6 +37,7 @@ from gsdrive_msgs_py.core.convert import (  # noqa: F401  (re-exported decoders)
     ImageFormatError,
     action_from_msg,
     check_frame,
+    compressed_image_from_msg,
     detections_from_msg,
     ego_from_odometry,
     image_from_msg,
@@ -47,6 +48,7 @@ from gsdrive_msgs_py.core.convert import (  # noqa: F401  (re-exported decoders)
     stamp_to_ns,
     trajectory_from_msg,
     transform_to_matrix,
+    undistort_image,
     yaw_from_quaternion,
 )
 from gsdrive_msgs_py.core.geometry import rotmat_to_quat_wxyz, yaw_to_quat_wxyz
@@ -81,6 +83,25 @@ def image_to_msg(image: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
     return Image(header=header(stamp_ns, frame_id), height=h, width=w, encoding='rgb8',
                  is_bigendian=0, step=3 * w,
                  data=array.array('B', np.ascontiguousarray(image).tobytes()))
+
+
+def compressed_image_to_msg(image: np.ndarray, stamp_ns: int, frame_id: str,
+                            fmt: str = 'jpeg', jpeg_quality: int = 90) -> CompressedImage:
+    """[H, W, 3] uint8 RGB -> sensor_msgs/CompressedImage ('jpeg' or 'png')."""
+    import cv2
+
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ImageFormatError(f'image must be [H, W, 3] uint8, got {list(image.shape)} '
+                               f'{image.dtype}')
+    if fmt not in ('jpeg', 'png'):
+        raise ImageFormatError(f'compressed format must be jpeg or png, got {fmt!r}')
+    params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if fmt == 'jpeg' else []
+    ok, buf = cv2.imencode('.jpg' if fmt == 'jpeg' else '.png',
+                           np.ascontiguousarray(image[:, :, ::-1]), params)
+    if not ok:
+        raise ImageFormatError(f'cv2 could not encode a {fmt} image')
+    return CompressedImage(header=header(stamp_ns, frame_id), format=fmt,
+                           data=array.array('B', buf.tobytes()))
 
 
 def camera_info_to_msg(intr: CameraIntrinsics, stamp_ns: int, frame_id: str) -> CameraInfo:

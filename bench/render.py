@@ -155,17 +155,17 @@ def run_case(n: int, width: int, height: int, backend: str, repeats: int,
         fast = rasterize(gs, viewmats, Ks, width, height, cfg, backend)
         ref = rasterize(gs, viewmats, Ks, width, height, cfg, 'torch')
         # Stage breakdown of the compiled forward (project -> bin -> composite).
-        args = (*gs.tensors(), torch.zeros(0), viewmats, Ks, width, height, cfg.near_m,
-                cfg.far_m, cfg.eps2d, cfg.alpha_min, cfg.sigma_cutoff, cfg.clamp_jacobian, 0)
-        packed = ext.project_fwd(*args)
-        offsets, ids = ext.bin_splats(packed, width, height)
+        args = (*gs.tensors(), viewmats, Ks, width, height, cfg.near_m, cfg.far_m, cfg.eps2d,
+                cfg.alpha_min, cfg.sigma_cutoff, cfg.clamp_jacobian, 0)
+        packed, cam_rows = ext.project_compact(*args)
+        offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
         cut = (list(cfg.background), cfg.alpha_max, cfg.alpha_min,
                -0.5 * cfg.sigma_cutoff ** 2, cfg.transmittance_min)
         simd = 512 if ext.has_avx512() and backend == 'cpp' else 256
-        t_project = _time(lambda: ext.project_fwd(*args), repeats)
-        t_bin = _time(lambda: ext.bin_splats(packed, width, height), repeats)
-        t_comp = _time(lambda: ext.render_fwd(packed, offsets, ids, width, height, *cut, simd),
-                       repeats)
+        t_project = _time(lambda: ext.project_compact(*args), repeats)
+        t_bin = _time(lambda: ext.bin_splats(packed, cam_rows, width, height), repeats)
+        t_comp = _time(lambda: ext.render_fwd(packed, offsets, ids, 6, width, height, *cut,
+                                              simd), repeats)
     params = GaussianSet(*(t.clone().requires_grad_() for t in gs.tensors()))
     w = torch.rand(6, height, width, 3, generator=torch.Generator().manual_seed(seed))
 

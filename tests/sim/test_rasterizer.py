@@ -182,9 +182,12 @@ def test_empty_scene_is_background() -> None:
     viewmats, Ks = cameras(torch.float32)
     cfg = RasterConfig(background=(0.25, 0.5, 0.75))
     for backend in backends():
-        out = rasterize(gs, viewmats, Ks, W, H, cfg, backend=backend)
+        params = with_grad(gs, torch.float32)
+        out = rasterize(params, viewmats, Ks, W, H, cfg, backend=backend)
         assert torch.equal(out.alpha, torch.zeros(2, H, W)), backend
         assert torch.allclose(out.color, torch.tensor([0.25, 0.5, 0.75]).expand(2, H, W, 3))
+        (out.color.sum() + out.alpha.sum()).backward()  # nothing visible: zero, not an error
+        assert all(not p.grad.any() for p in params.tensors()), backend
 
 
 def test_no_per_tile_cap() -> None:
@@ -219,7 +222,9 @@ def test_tile_lists_are_front_to_back_and_agree() -> None:
     for t in range(bins.tile_offsets.shape[0] - 1):
         ids = bins.flat_ids[bins.tile_offsets[t]:bins.tile_offsets[t + 1]]
         assert torch.all(depth[ids][1:] >= depth[ids][:-1])
-    offsets, ids = render_cpp.load_extension().bin_splats(render_cpp.pack_splats(proj), W, H)
+    cam_rows = torch.tensor([0, len(gs), 2 * len(gs)])
+    offsets, ids = render_cpp.load_extension().bin_splats(render_cpp.pack_splats(proj),
+                                                          cam_rows, W, H)
     assert torch.equal(offsets, bins.tile_offsets)
     assert torch.equal(ids.long(), bins.flat_ids)
 
@@ -318,6 +323,11 @@ def test_compiled_projection_matches_torch_projection(sh_degree: int) -> None:
     assert torch.equal(valid, got[..., 10] > 0)
     assert valid.sum() > 20
     assert torch.allclose(got[valid], expected[valid], rtol=1e-5, atol=1e-5)
+    compact, cam_rows = render_cpp.load_extension().project_compact(
+        *gs.tensors(), viewmats, Ks, W, H, cfg.near_m, cfg.far_m, cfg.eps2d, cfg.alpha_min,
+        cfg.sigma_cutoff, cfg.clamp_jacobian, sh_degree)
+    assert cam_rows.tolist() == [0, int(valid[0].sum()), int(valid.sum())]
+    assert torch.equal(compact, got[valid])  # camera-major, Gaussian order within a camera
 
 
 def test_compiled_grad_and_no_grad_paths_agree() -> None:

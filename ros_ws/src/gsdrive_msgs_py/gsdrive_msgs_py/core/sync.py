@@ -107,7 +107,7 @@ class StampSynchronizer:
                             members[stream] = m
                     self.dropped += idx
                     self._last_emitted_ns = pivot_ns
-                    for stream, q in self._queues.items():
+                    for q in self._queues.values():
                         keep = [e for e in q if e[0] > pivot_ns + self.tolerance_ns]
                         q.clear()
                         q.extend(keep)

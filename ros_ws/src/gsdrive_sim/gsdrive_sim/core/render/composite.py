@@ -114,6 +114,8 @@ def composite(proj: Projection, bins: TileBins, width: int, height: int,
         i += nt
     if results:
         out_tiles = out_tiles.index_copy(0, torch.cat(done_ids), torch.cat(results))
+    else:  # nothing visible: stay on the autograd graph (zero gradients, not an error)
+        out_tiles = out_tiles + feats[:0].sum()
     img = out_tiles.reshape(C, ty, tx, ts, ts, 5).permute(0, 1, 3, 2, 4, 5)
     img = img.reshape(C, ty * ts, tx * ts, 5)[:, :height, :width]
     t_final = img[..., 4]

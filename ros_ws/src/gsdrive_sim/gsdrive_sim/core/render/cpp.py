@@ -156,9 +156,11 @@ class _Composite(torch.autograd.Function):
         ext = load_extension()
         cut = (list(config.background), config.alpha_max, config.alpha_min,
                -0.5 * config.sigma_cutoff ** 2, config.transmittance_min)
-        offsets, ids = ext.bin_splats(packed, width, height)
+        C, N = packed.shape[:2]
+        cam_rows = torch.arange(C + 1, dtype=torch.int64) * N
+        offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
         color, depth, alpha, t_final, n_contrib = ext.render_fwd(
-            packed, offsets, ids, width, height, *cut, simd_bits)
+            packed, offsets, ids, C, width, height, *cut, simd_bits)
         ctx.save_for_backward(packed, offsets, ids, t_final, n_contrib)
         ctx.meta = (width, height, cut, simd_bits)
         return color, depth, alpha
@@ -177,7 +179,7 @@ class _Composite(torch.autograd.Function):
 
         grad = load_extension().render_bwd(
             packed, offsets, ids, t_final, n_contrib, prep(g_color, 3), prep(g_depth),
-            prep(g_alpha), width, height, *cut, simd_bits)
+            prep(g_alpha), C, width, height, *cut, simd_bits)
         return grad, None, None, None, None
 
 
@@ -233,6 +235,23 @@ class _Project(torch.autograd.Function):
                 None)
 
 
+def _render_no_grad(f32: list[Tensor], cams: list[Tensor], width: int, height: int,
+                    config: RasterConfig, degree: int,
+                    simd_bits: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Forward only: project just the visible splats, bin, composite (all in C++)."""
+    ext = load_extension()
+    with torch.no_grad():
+        packed, cam_rows = ext.project_compact(
+            *(t.detach() for t in f32), *cams, width, height, config.near_m, config.far_m,
+            config.eps2d, config.alpha_min, config.sigma_cutoff, config.clamp_jacobian, degree)
+        offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
+        color, depth, alpha, _, _ = ext.render_fwd(
+            packed, offsets, ids, cams[0].shape[0], width, height, list(config.background),
+            config.alpha_max, config.alpha_min, -0.5 * config.sigma_cutoff ** 2,
+            config.transmittance_min, simd_bits)
+    return color, depth, alpha
+
+
 def rasterize_gaussians(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int,
                         height: int, config: RasterConfig, simd: str = 'best') -> RenderOutput:
     """Render with the compiled path (projection, binning, compositing and their backward).
@@ -264,11 +283,6 @@ def rasterize_gaussians(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, wi
         packed = _Project.apply(*f32[:4], colors, *cams, width, height, config)
         color, depth, alpha = _Composite.apply(packed, width, height, config, bits)
     else:
-        with torch.no_grad():
-            packed = load_extension().project_fwd(
-                *(t.detach() for t in f32), torch.zeros(0), *cams, width, height,
-                config.near_m, config.far_m, config.eps2d, config.alpha_min,
-                config.sigma_cutoff, config.clamp_jacobian, degree)
-            color, depth, alpha = _Composite.apply(packed, width, height, config, bits)
+        color, depth, alpha = _render_no_grad(f32, cams, width, height, config, degree, bits)
     dtype = gaussians.means.dtype
     return RenderOutput(color.to(dtype), depth.to(dtype), alpha.to(dtype))

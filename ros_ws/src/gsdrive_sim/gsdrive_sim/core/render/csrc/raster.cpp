@@ -65,8 +65,8 @@ bool cpu_has_avx512() {
 void check_packed(const torch::Tensor& packed) {
   TORCH_CHECK(packed.device().is_cpu(), "packed splats must be on the CPU");
   TORCH_CHECK(packed.scalar_type() == torch::kFloat32, "packed splats must be float32");
-  TORCH_CHECK(packed.dim() == 3 && packed.size(2) == gsd::kStride,
-              "packed splats must be [C, N, 16], got ", packed.sizes());
+  TORCH_CHECK((packed.dim() == 3 || packed.dim() == 2) && packed.size(-1) == gsd::kStride,
+              "packed splats must be [C, N, 16] or [M, 16], got ", packed.sizes());
   TORCH_CHECK(packed.is_contiguous(), "packed splats must be contiguous");
 }
 
@@ -123,13 +123,19 @@ int num_threads() { return std::max(1, at::get_num_threads()); }
 
 }  // namespace
 
-// Tile lists, front to back: [offsets int64 [C*TY*TX + 1], ids int32 [P] (c * N + n)].
-std::vector<torch::Tensor> bin_splats(const torch::Tensor& packed, int64_t width,
-                                      int64_t height) {
+// Tile lists, front to back: [offsets int64 [C*TY*TX + 1], ids int32 [P]] where ids are rows
+// of the packed splats viewed as [M, 16] and camera c owns rows cam_rows[c]..cam_rows[c+1].
+std::vector<torch::Tensor> bin_splats(const torch::Tensor& packed, const torch::Tensor& cam_rows,
+                                      int64_t width, int64_t height) {
   check_packed(packed);
-  const int C = (int)packed.size(0);
-  const int64_t N = packed.size(1);
-  TORCH_CHECK((int64_t)C * N < (int64_t)INT32_MAX, "too many splats for int32 ids");
+  TORCH_CHECK(cam_rows.scalar_type() == torch::kInt64 && cam_rows.dim() == 1 &&
+                  cam_rows.numel() >= 2 && cam_rows.is_contiguous(),
+              "cam_rows must be int64 [C + 1]");
+  const int C = (int)cam_rows.numel() - 1;
+  const int64_t* rows = cam_rows.data_ptr<int64_t>();
+  const int64_t M = packed.numel() / gsd::kStride;
+  TORCH_CHECK(rows[0] == 0 && rows[C] <= M, "cam_rows out of range");
+  TORCH_CHECK(M < (int64_t)INT32_MAX, "too many splats for int32 ids");
   const int TX = (int)((width + gsd::kTile - 1) / gsd::kTile);
   const int TY = (int)((height + gsd::kTile - 1) / gsd::kTile);
   const int64_t per_cam = (int64_t)TX * TY;
@@ -142,7 +148,9 @@ std::vector<torch::Tensor> bin_splats(const torch::Tensor& packed, int64_t width
   for (int c = 0; c < C; ++c) {
     std::vector<uint32_t> keys;
     std::vector<int32_t> vals;
-    const float* gc = g + (int64_t)c * N * gsd::kStride;
+    const int64_t base = rows[c], N = rows[c + 1] - rows[c];
+    TORCH_CHECK(N >= 0, "cam_rows must not decrease");
+    const float* gc = g + base * gsd::kStride;
     for (int64_t n = 0; n < N; ++n) {
       const float* q = gc + n * gsd::kStride;
       if (!(q[10] > 0.0f)) continue;
@@ -166,7 +174,7 @@ std::vector<torch::Tensor> bin_splats(const torch::Tensor& packed, int64_t width
           if (tile_hits(q, tx, ty, (int)width, (int)height)) {
             ++cnt[ty * TX + tx];
             pt.push_back(ty * TX + tx);
-            ps.push_back((int32_t)(c * N + n));
+            ps.push_back((int32_t)(base + n));
           }
     }
   }
@@ -190,7 +198,7 @@ std::vector<torch::Tensor> bin_splats(const torch::Tensor& packed, int64_t width
 namespace {
 
 gsd::RasterArgs make_args(const torch::Tensor& packed, const torch::Tensor& offsets,
-                          const torch::Tensor& ids, int64_t width, int64_t height,
+                          const torch::Tensor& ids, int64_t n_cams, int64_t width, int64_t height,
                           const std::vector<double>& bg, double alpha_max, double alpha_min,
                           double power_min, double t_min) {
   check_packed(packed);
@@ -205,7 +213,7 @@ gsd::RasterArgs make_args(const torch::Tensor& packed, const torch::Tensor& offs
   a.H = (int)height;
   a.TX = (int)((width + gsd::kTile - 1) / gsd::kTile);
   a.TY = (int)((height + gsd::kTile - 1) / gsd::kTile);
-  TORCH_CHECK(offsets.numel() == packed.size(0) * a.TX * a.TY + 1, "offsets size mismatch");
+  TORCH_CHECK(offsets.numel() == n_cams * a.TX * a.TY + 1, "offsets size mismatch");
   a.alpha_max = (float)alpha_max;
   a.alpha_min = (float)alpha_min;
   a.power_min = (float)power_min;
@@ -237,14 +245,14 @@ bool use_avx512(int64_t simd) {
 
 // Forward: [color [C,H,W,3], depth [C,H,W], alpha [C,H,W], t_final [C,H,W], n_contrib int32].
 std::vector<torch::Tensor> render_fwd(const torch::Tensor& packed, const torch::Tensor& offsets,
-                                      const torch::Tensor& ids, int64_t width, int64_t height,
-                                      std::vector<double> bg, double alpha_max,
+                                      const torch::Tensor& ids, int64_t n_cams, int64_t width,
+                                      int64_t height, std::vector<double> bg, double alpha_max,
                                       double alpha_min, double power_min, double t_min,
                                       int64_t simd) {
-  gsd::RasterArgs a = make_args(packed, offsets, ids, width, height, bg, alpha_max, alpha_min,
-                                power_min, t_min);
+  gsd::RasterArgs a = make_args(packed, offsets, ids, n_cams, width, height, bg, alpha_max,
+                                alpha_min, power_min, t_min);
   const bool wide = use_avx512(simd);
-  const int64_t C = packed.size(0);
+  const int64_t C = n_cams;
   auto color = torch::empty({C, height, width, 3}, torch::kFloat32);
   auto depth = torch::empty({C, height, width}, torch::kFloat32);
   auto alpha = torch::empty({C, height, width}, torch::kFloat32);
@@ -272,13 +280,13 @@ torch::Tensor render_bwd(const torch::Tensor& packed, const torch::Tensor& offse
                          const torch::Tensor& ids, const torch::Tensor& t_final,
                          const torch::Tensor& n_contrib, const torch::Tensor& g_color,
                          const torch::Tensor& g_depth, const torch::Tensor& g_alpha,
-                         int64_t width, int64_t height, std::vector<double> bg,
+                         int64_t n_cams, int64_t width, int64_t height, std::vector<double> bg,
                          double alpha_max, double alpha_min, double power_min, double t_min,
                          int64_t simd) {
-  gsd::RasterArgs a = make_args(packed, offsets, ids, width, height, bg, alpha_max, alpha_min,
-                                power_min, t_min);
+  gsd::RasterArgs a = make_args(packed, offsets, ids, n_cams, width, height, bg, alpha_max,
+                                alpha_min, power_min, t_min);
   const bool wide = use_avx512(simd);
-  const int64_t C = packed.size(0);
+  const int64_t C = n_cams;
   for (const torch::Tensor* t : {&t_final, &g_color, &g_depth, &g_alpha}) {
     TORCH_CHECK(t->scalar_type() == torch::kFloat32 && t->is_contiguous(),
                 "backward inputs must be contiguous float32");
@@ -291,7 +299,9 @@ torch::Tensor render_bwd(const torch::Tensor& packed, const torch::Tensor& offse
   a.g_depth = g_depth.data_ptr<float>();
   a.g_alpha = g_alpha.data_ptr<float>();
   const int nt = num_threads();
-  auto gbuf = torch::zeros({nt, packed.size(0), packed.size(1), gsd::kStride}, torch::kFloat32);
+  std::vector<int64_t> gshape{nt};
+  for (int64_t d : packed.sizes()) gshape.push_back(d);
+  auto gbuf = torch::zeros(gshape, torch::kFloat32);
   float* gb = gbuf.data_ptr<float>();
   const int64_t per_thread = packed.numel();
   const int64_t n_tiles = C * a.TX * a.TY;
@@ -361,6 +371,7 @@ struct GaussPre {
   float Rg[9];  // rotation, row-major
   float s[3];   // scales
   float M[9];   // Rg diag(s)
+  float s_max;  // largest scale
   float opac, r2;
 };
 
@@ -376,6 +387,7 @@ inline void gauss_pre(const float* q, const float* ls, float logit, float alpha_
                       2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
                       2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)};
   for (int k = 0; k < 3; ++k) g->s[k] = std::exp(ls[k]);
+  g->s_max = std::max(g->s[0], std::max(g->s[1], g->s[2]));
   for (int i = 0; i < 9; ++i) {
     g->Rg[i] = R[i];
     g->M[i] = R[i] * g->s[i % 3];
@@ -421,6 +433,16 @@ inline bool project_geom(const GaussPre& g, const float* mn, const float* V, con
     e->u_free = u0 >= ulo && u0 <= uhi;
     e->v_free = v0 >= vlo && v0 <= vhi;
   }
+  // Early frustum cull with a bound on the support half-extent (rx = sqrt(r2 sxx)): every
+  // row of B = R_cam M has norm <= max scale, so |a0| <= fx / z * s_max * (1 + |u|).
+  {
+    const float ax = fx * e->inv_z * g.s_max * (1.0f + std::fabs(e->u));
+    const float ay = fy * e->inv_z * g.s_max * (1.0f + std::fabs(e->v));
+    const float bx = std::sqrt(g.r2 * (ax * ax + o.eps)) * 1.01f + 0.01f;
+    const float by = std::sqrt(g.r2 * (ay * ay + o.eps)) * 1.01f + 0.01f;
+    if (!(e->mx + bx > 0.0f && e->mx - bx < o.W && e->my + by > 0.0f && e->my - by < o.H))
+      return false;
+  }
   for (int k = 0; k < 3; ++k) {
     for (int i = 0; i < 3; ++i)
       e->B[3 * i + k] = V[4 * i] * g.M[k] + V[4 * i + 1] * g.M[3 + k] + V[4 * i + 2] * g.M[6 + k];
@@ -442,6 +464,40 @@ inline bool project_geom(const GaussPre& g, const float* mn, const float* V, con
   e->cb = -e->sxy * inv_det;
   e->cc = e->sxx * inv_det;
   return true;
+}
+
+// The 16 packed floats of a visible splat (colours given, or from SH up to `degree`).
+inline void fill_splat(const GaussPre& g, const Geom& e, const float* mn, const float* campos,
+                       const float* shn, int degree, const float* given_rgb, float* o) {
+  o[0] = e.mx;
+  o[1] = e.my;
+  o[2] = e.ca;
+  o[3] = e.cb;
+  o[4] = e.cc;
+  o[5] = g.opac;
+  if (given_rgb != nullptr) {
+    for (int ch = 0; ch < 3; ++ch) o[6 + ch] = given_rgb[ch];
+  } else {
+    float basis[16];
+    if (degree > 0) {
+      const float d[3] = {mn[0] - campos[0], mn[1] - campos[1], mn[2] - campos[2]};
+      const float dn = std::max(std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), 1e-12f);
+      sh_basis(d[0] / dn, d[1] / dn, d[2] / dn, degree, basis);
+    } else {
+      basis[0] = kShC0;
+    }
+    const int n_coeffs = (degree + 1) * (degree + 1);
+    for (int ch = 0; ch < 3; ++ch) {
+      float acc = 0.0f;
+      for (int k = 0; k < n_coeffs; ++k) acc += basis[k] * shn[3 * k + ch];
+      o[6 + ch] = std::max(acc + 0.5f, 0.0f);
+    }
+  }
+  o[9] = e.p[2];
+  o[10] = e.rx;
+  o[11] = e.ry;
+  o[12] = g.r2;
+  o[13] = o[14] = o[15] = 0.0f;
 }
 
 }  // namespace
@@ -479,7 +535,6 @@ torch::Tensor project_fwd(const torch::Tensor& means, const torch::Tensor& log_s
   const float* vp = viewmats.data_ptr<float>();
   const float* kp = Ks.data_ptr<float>();
   const int64_t S = sh.size(1);
-  const int n_coeffs = (int)((degree + 1) * (degree + 1));
   const ProjOpts opts{(float)width, (float)height, (float)eps2d, (float)near_m, (float)far_m,
                       clamp_jacobian};
   const float cut2 = (float)(sigma_cutoff * sigma_cutoff);
@@ -498,39 +553,88 @@ torch::Tensor project_fwd(const torch::Tensor& means, const torch::Tensor& log_s
       Geom e;
       if (!project_geom(g, mn, vp + 16 * c, kp + 9 * c, opts, &e)) continue;
       float* o = out + (c * N + n) * gsd::kStride;
-      o[0] = e.mx;
-      o[1] = e.my;
-      o[2] = e.ca;
-      o[3] = e.cb;
-      o[4] = e.cc;
-      o[5] = g.opac;
-      if (given) {
-        for (int ch = 0; ch < 3; ++ch) o[6 + ch] = colp[(c * N + n) * 3 + ch];
-      } else {
-        float basis[16];
-        if (degree > 0) {
-          const float d[3] = {mn[0] - campos[3 * c], mn[1] - campos[3 * c + 1],
-                              mn[2] - campos[3 * c + 2]};
-          const float dn =
-              std::max(std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]), 1e-12f);
-          sh_basis(d[0] / dn, d[1] / dn, d[2] / dn, (int)degree, basis);
-        } else {
-          basis[0] = kShC0;
-        }
-        const float* shn = shp + n * S * 3;
-        for (int ch = 0; ch < 3; ++ch) {
-          float acc = 0.0f;
-          for (int k = 0; k < n_coeffs; ++k) acc += basis[k] * shn[3 * k + ch];
-          o[6 + ch] = std::max(acc + 0.5f, 0.0f);
-        }
-      }
-      o[9] = e.p[2];
-      o[10] = e.rx;
-      o[11] = e.ry;
-      o[12] = g.r2;
+      fill_splat(g, e, mn, campos.data() + 3 * c, shp + n * S * 3, (int)degree,
+                 given ? colp + (c * N + n) * 3 : nullptr, o);
     }
   }
   return packed;
+}
+
+// Forward-only projection of the visible splats only: [packed [V, 16], cam_rows int64 [C + 1]]
+// with camera c's splats in rows cam_rows[c]..cam_rows[c+1], in Gaussian order (what the
+// simulator renders: no [C, N] arrays to fill and scan).
+std::vector<torch::Tensor> project_compact(
+    const torch::Tensor& means, const torch::Tensor& log_scales, const torch::Tensor& quats,
+    const torch::Tensor& opacity_logits, const torch::Tensor& sh, const torch::Tensor& viewmats,
+    const torch::Tensor& Ks, int64_t width, int64_t height, double near_m, double far_m,
+    double eps2d, double alpha_min, double sigma_cutoff, bool clamp_jacobian, int64_t degree) {
+  const int64_t N = means.size(0), C = viewmats.size(0);
+  check_f32(means, "means", {N, 3});
+  check_f32(log_scales, "log_scales", {N, 3});
+  check_f32(quats, "quats", {N, 4});
+  check_f32(opacity_logits, "opacity_logits", {N});
+  check_f32(sh, "sh", {N, -1, 3});
+  check_f32(viewmats, "viewmats", {C, 4, 4});
+  check_f32(Ks, "Ks", {C, 3, 3});
+  TORCH_CHECK(degree >= 0 && degree <= 3 && sh.size(1) >= (degree + 1) * (degree + 1),
+              "bad SH degree");
+  const float* mp = means.data_ptr<float>();
+  const float* lp = log_scales.data_ptr<float>();
+  const float* qp = quats.data_ptr<float>();
+  const float* op = opacity_logits.data_ptr<float>();
+  const float* shp = sh.data_ptr<float>();
+  const float* vp = viewmats.data_ptr<float>();
+  const float* kp = Ks.data_ptr<float>();
+  const int64_t S = sh.size(1);
+  const ProjOpts opts{(float)width, (float)height, (float)eps2d, (float)near_m, (float)far_m,
+                      clamp_jacobian};
+  const float cut2 = (float)(sigma_cutoff * sigma_cutoff);
+  std::vector<float> campos(3 * C);
+  for (int64_t c = 0; c < C; ++c) {
+    const float* V = vp + 16 * c;
+    for (int i = 0; i < 3; ++i)
+      campos[3 * c + i] = -(V[0 * 4 + i] * V[3] + V[1 * 4 + i] * V[7] + V[2 * 4 + i] * V[11]);
+  }
+  constexpr int64_t kChunk = 2048;
+  const int64_t n_chunks = (N + kChunk - 1) / kChunk;
+  std::vector<std::vector<float>> bufs(n_chunks * C);
+#pragma omp parallel for schedule(dynamic, 1) num_threads(num_threads())
+  for (int64_t ch = 0; ch < n_chunks; ++ch) {
+    for (int64_t n = ch * kChunk; n < std::min(N, (ch + 1) * kChunk); ++n) {
+      GaussPre g;
+      gauss_pre(qp + 4 * n, lp + 3 * n, op[n], (float)alpha_min, cut2, &g);
+      const float* mn = mp + 3 * n;
+      for (int64_t c = 0; c < C; ++c) {
+        Geom e;
+        if (!project_geom(g, mn, vp + 16 * c, kp + 9 * c, opts, &e)) continue;
+        std::vector<float>& b = bufs[ch * C + c];
+        if (b.empty()) b.reserve(kChunk * gsd::kStride / 4);
+        b.resize(b.size() + gsd::kStride);
+        fill_splat(g, e, mn, campos.data() + 3 * c, shp + n * S * 3, (int)degree, nullptr,
+                   b.data() + b.size() - gsd::kStride);
+      }
+    }
+  }
+  auto cam_rows = torch::empty({C + 1}, torch::kInt64);
+  int64_t* rows = cam_rows.data_ptr<int64_t>();
+  std::vector<int64_t> start(n_chunks * C);
+  rows[0] = 0;
+  for (int64_t c = 0; c < C; ++c) {
+    int64_t at = rows[c];
+    for (int64_t ch = 0; ch < n_chunks; ++ch) {
+      start[ch * C + c] = at;
+      at += (int64_t)bufs[ch * C + c].size() / gsd::kStride;
+    }
+    rows[c + 1] = at;
+  }
+  auto packed = torch::empty({rows[C], gsd::kStride}, torch::kFloat32);
+  float* out = packed.data_ptr<float>();
+#pragma omp parallel for schedule(dynamic, 1) num_threads(num_threads())
+  for (int64_t i = 0; i < n_chunks * C; ++i) {
+    if (!bufs[i].empty())
+      std::memcpy(out + start[i] * gsd::kStride, bufs[i].data(), bufs[i].size() * 4);
+  }
+  return {packed, cam_rows};
 }
 
 // Backward of the geometric projection: from grad_packed [C, N, 16] (mean2d, conic, opacity,
@@ -663,6 +767,7 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("render_bwd", &render_bwd, "backward compositing");
   m.def("project_fwd", &project_fwd, "projection to packed splats");
   m.def("project_bwd", &project_bwd, "backward of the geometric projection");
+  m.def("project_compact", &project_compact, "forward-only projection of visible splats");
   m.def("has_avx2", &cpu_has_avx2, "CPU has AVX2 and FMA");
   m.def("has_avx512", &cpu_has_avx512, "CPU has AVX-512 F/DQ/BW/VL");
 }

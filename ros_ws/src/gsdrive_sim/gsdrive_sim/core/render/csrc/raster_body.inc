@@ -45,75 +45,69 @@ static inline uint32_t eval_row(const gsd::RasterArgs& A, const Splat& s, V adx2
          mbits(vge(*alpha, vset1(A.alpha_min)));
 }
 
+// Forward compositing of one tile, row by row: the 16 pixels of a row live in registers
+// (T, rgb, depth, last contributor) and the row stops as soon as all of them are done.
 static void fwd_tile(const gsd::RasterArgs& A, int64_t tile) {
   const int64_t per_cam = (int64_t)A.TX * A.TY;
   const int64_t cam = tile / per_cam;
   const int rem = (int)(tile % per_cam);
   const int x0 = (rem % A.TX) * 16, y0 = (rem / A.TX) * 16;
   const int nrows = clampi(A.H - y0, 0, 16), ncols = clampi(A.W - x0, 0, 16);
-  alignas(64) float T[256], CR[256], CG[256], CB[256], CD[256], NC[256];
-  uint32_t active[16];
   const uint32_t lane_bits = ncols == 16 ? 0xFFFFu : ((1u << ncols) - 1u);
-  int n_active = 0;
-  for (int j = 0; j < 16; ++j) {
-    active[j] = j < nrows ? lane_bits : 0u;
-    n_active += __builtin_popcount(active[j]);
-  }
-  for (int i = 0; i < 256; ++i) {
-    T[i] = 1.0f;
-    CR[i] = CG[i] = CB[i] = CD[i] = NC[i] = 0.0f;
-  }
   const V lanes = vadd(vlanes(), vset1((float)x0));
   const float xlo = (float)x0 + 0.5f, xhi = (float)(x0 + ncols) - 0.5f;
   const V one = vset1(1.0f), zero = vset1(0.0f), t_min = vset1(A.t_min);
   const int64_t start = A.offsets[tile], end = A.offsets[tile + 1];
-  for (int64_t k = start; k < end && n_active > 0; ++k) {
-    const Splat s = load_splat(A.g + (int64_t)gsd::kStride * A.ids[k]);
-    int jlo, jhi;
-    row_range(s, y0, nrows, &jlo, &jhi);
-    if (jlo > jhi) continue;
-    const V dx = vsub(lanes, vset1(s.mx));
-    const V adx2 = vmul(vmul(vset1(s.ca), dx), dx);
-    const V kk = vset1((float)(k - start + 1));
-    for (int j = jlo; j <= jhi; ++j) {
-      if (!active[j]) continue;
-      const float dy = ((float)(y0 + j) + 0.5f) - s.my;
+  alignas(64) float T[16], CR[16], CG[16], CB[16], CD[16], NC[16];
+  for (int j = 0; j < nrows; ++j) {
+    const float py = (float)(y0 + j) + 0.5f;
+    V Tv = one, R = zero, G = zero, B = zero, D = zero, L = zero;
+    uint32_t active = lane_bits;
+    for (int64_t k = start; k < end; ++k) {
+      const float* q = A.g + (int64_t)gsd::kStride * A.ids[k];
+      const float dy = py - q[1];
+      if (dy > q[11] || dy < -q[11]) continue;
+      const Splat s = load_splat(q);
       if (!row_hits(s, dy, xlo, xhi)) continue;
+      const V dx = vsub(lanes, vset1(s.mx));
+      const V adx2 = vmul(vmul(vset1(s.ca), dx), dx);
       V power, gauss, raw, alpha;
-      const uint32_t m = eval_row(A, s, adx2, dx, dy, &power, &gauss, &raw, &alpha) & active[j];
+      const uint32_t m = eval_row(A, s, adx2, dx, dy, &power, &gauss, &raw, &alpha) & active;
       if (!m) continue;
-      float* Tj = T + 16 * j;
-      const V Tv = vload(Tj);
       const V test = vmul(Tv, vsub(one, alpha));
       const uint32_t stop = m & mbits(vlt(test, t_min));
       const uint32_t con = m & ~stop;
-      if (stop) {
-        active[j] &= ~stop;
-        n_active -= __builtin_popcount(stop);
+      if (con) {
+        const M cm = mfrom(con);
+        const V w = vselect(cm, vmul(alpha, Tv), zero);
+        R = vfma(w, vset1(s.r), R);
+        G = vfma(w, vset1(s.g), G);
+        B = vfma(w, vset1(s.b), B);
+        D = vfma(w, vset1(s.z), D);
+        Tv = vselect(cm, test, Tv);
+        L = vselect(cm, vset1((float)(k - start + 1)), L);
       }
-      if (!con) continue;
-      const M cm = mfrom(con);
-      const V w = vselect(cm, vmul(alpha, Tv), zero);
-      vstore(CR + 16 * j, vfma(w, vset1(s.r), vload(CR + 16 * j)));
-      vstore(CG + 16 * j, vfma(w, vset1(s.g), vload(CG + 16 * j)));
-      vstore(CB + 16 * j, vfma(w, vset1(s.b), vload(CB + 16 * j)));
-      vstore(CD + 16 * j, vfma(w, vset1(s.z), vload(CD + 16 * j)));
-      vstore(Tj, vselect(cm, test, Tv));
-      vstore(NC + 16 * j, vselect(cm, kk, vload(NC + 16 * j)));
+      if (stop) {
+        active &= ~stop;
+        if (!active) break;
+      }
     }
-  }
-  for (int j = 0; j < nrows; ++j) {
+    vstore(T, Tv);
+    vstore(CR, R);
+    vstore(CG, G);
+    vstore(CB, B);
+    vstore(CD, D);
+    vstore(NC, L);
     const int64_t row = (cam * A.H + y0 + j) * A.W + x0;
     for (int i = 0; i < ncols; ++i) {
-      const int p = 16 * j + i;
       const int64_t o = row + i;
-      A.color[3 * o + 0] = CR[p] + T[p] * A.bg[0];
-      A.color[3 * o + 1] = CG[p] + T[p] * A.bg[1];
-      A.color[3 * o + 2] = CB[p] + T[p] * A.bg[2];
-      A.depth[o] = CD[p];
-      A.alpha[o] = 1.0f - T[p];
-      A.t_final[o] = T[p];
-      A.n_contrib[o] = (int32_t)NC[p];
+      A.color[3 * o + 0] = CR[i] + T[i] * A.bg[0];
+      A.color[3 * o + 1] = CG[i] + T[i] * A.bg[1];
+      A.color[3 * o + 2] = CB[i] + T[i] * A.bg[2];
+      A.depth[o] = CD[i];
+      A.alpha[o] = 1.0f - T[i];
+      A.t_final[o] = T[i];
+      A.n_contrib[o] = (int32_t)NC[i];
     }
   }
 }

@@ -7,6 +7,7 @@ float64 reward_survival
 float64 reward_progress
 float64 reward_collision_dynamic
 float64 reward_collision_static
+float64 reward_off_road
 float64 reward_comfort
 # Events and measurements of the step.
 bool collided_dynamic

@@ -1,0 +1,78 @@
+"""IL samples from episode MCAPs: expert futures, actions, resizing."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, EgoState, Route, nuscenes_rig
+from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
+from gsdrive_msgs_py.ros import codecs
+from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
+from training.data import DatasetConfig, episode_samples, world_to_ego
+
+T0, DT = 1_000_000_000, 500_000_000
+R, W = 40.0, 0.1  # arc radius [m], yaw rate [rad/s]
+
+
+def arc_ego(k: int) -> EgoState:
+    t = k * 0.5
+    return EgoState(T0 + k * DT, R * math.sin(W * t) + 3.0, R * (1 - math.cos(W * t)) - 2.0,
+                    W * t, R * W, W)
+
+
+def write_arc(path: Path, ticks: int, skip: set[int] = frozenset(), actions: bool = True
+              ) -> None:
+    rig = nuscenes_rig(64, 32)
+    with RosEpisodeWriter(path, EpisodeInfo(source='test')) as w:
+        w.write_static(rig, Route(T0, np.array([[0.0, 0.0], [100.0, 0.0]])), T0)
+        for k in range(ticks):
+            if k in skip:
+                continue
+            s = T0 + k * DT
+            imgs = {c: np.full((32, 64, 3), 10 * i + k, dtype=np.uint8)
+                    for i, c in enumerate(rig.names)}
+            w.write_observation(s, rig, imgs, arc_ego(k), None)
+            if actions:
+                w.write_msg(w.topics.action, codecs.action_to_msg(
+                    AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 5, k % 9, s)), s)
+
+
+def test_future_trajectory_is_the_ego_frame_arc(tmp_path: Path) -> None:
+    path = tmp_path / 'arc.mcap'
+    write_arc(path, 12)
+    samples = episode_samples(path, DatasetConfig(image_width=32, image_height=16))
+    assert len(samples) == 12 - 6
+    for k, s in enumerate(samples):
+        assert s.stamp_ns == T0 + k * DT and s.action_xy == (5, k % 9)
+        # Relative motion on a circle: the same in every ego frame.
+        t = np.arange(1, 7) * 0.5
+        expected = np.stack([R * np.sin(W * t), R * (1 - np.cos(W * t))], axis=-1)
+        np.testing.assert_allclose(s.future_xy, expected, atol=1e-4)
+        assert s.images['front'].shape == (16, 32, 3) and s.images['back'][0, 0, 0] == 30 + k
+        assert s.intrinsics['front'].width == 32 and s.intrinsics['front'].fx == \
+            pytest.approx(nuscenes_rig(64, 32)['front'].intrinsics.fx / 2)
+        assert s.rig is not None and len(s.detections) == 0
+
+
+def test_gaps_drop_the_samples_that_need_them_and_actions_derive(tmp_path: Path) -> None:
+    path = tmp_path / 'gap.mcap'
+    write_arc(path, 14, skip={9}, actions=False)
+    samples = episode_samples(path, DatasetConfig(image_width=0, image_height=0))
+    # Frame k needs k+1..k+6: frames 3..8 need 9 (missing), 9 is missing, 8+ run out.
+    assert [(s.stamp_ns - T0) // DT for s in samples] == [0, 1, 2]
+    assert all(s.images == {} for s in samples)
+    first = samples[0].future_xy[0]
+    ix, iy = DEFAULT_ANCHOR_GRID.nearest(first[0], first[1])
+    assert samples[0].action_xy == (int(ix), int(iy))
+
+
+def test_world_to_ego_and_config_errors() -> None:
+    ego = EgoState(0, 10.0, 5.0, math.pi / 2, 0.0, 0.0)
+    np.testing.assert_allclose(world_to_ego(np.array([[10.0, 7.0], [9.0, 5.0]]), ego),
+                               [[2.0, 0.0], [0.0, 1.0]], atol=1e-12)
+    with pytest.raises(ValueError, match='0x0 for none'):
+        DatasetConfig(image_width=10, image_height=0)

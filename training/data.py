@@ -1,0 +1,161 @@
+"""Imitation-learning samples from episode MCAPs (any source: sim, replayed drive, importer).
+
+Each frame of an episode becomes a sample when the episode continues for the whole
+trajectory horizon after it: the expert's future trajectory is the ego's own future poses
+at +0.5 s ... +3.0 s, expressed in the ego frame of the frame; the expert action is the
+action recorded for that frame (the sim's expert) or, in logs without actions, the anchor
+pair nearest to the first future point.
+
+Images are resized to the policy's input once, when an episode is loaded; intrinsics are
+scaled to match.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from gsdrive_msgs_py.core import (
+    DEFAULT_ANCHOR_GRID,
+    TRAJECTORY_SPEC,
+    AnchorGrid,
+    CameraIntrinsics,
+    CameraRig,
+    Detections,
+    EgoState,
+    Route,
+    TrajectorySpec,
+)
+from gsdrive_msgs_py.core.episode import EpisodeReader, Frame
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """How episodes become samples.
+
+    Attributes:
+        image_width, image_height: Policy input size [px] (0 x 0: no images, for the
+            image-free variant).
+        spec: Trajectory spec of the expert futures.
+        grid: Anchor grid of the expert actions.
+        stamp_tolerance_ns: Largest error of a future pose's stamp vs the spec's times.
+    """
+
+    image_width: int = 112
+    image_height: int = 64
+    spec: TrajectorySpec = field(default_factory=lambda: TRAJECTORY_SPEC)
+    grid: AnchorGrid = field(default_factory=lambda: DEFAULT_ANCHOR_GRID)
+    stamp_tolerance_ns: int = 50_000_000
+
+    def __post_init__(self) -> None:
+        if (self.image_width == 0) != (self.image_height == 0) or self.image_width < 0 \
+                or self.image_height < 0:
+            raise ValueError(f'image size must be positive (or 0x0 for none), got '
+                             f'{self.image_width}x{self.image_height}')
+
+    @property
+    def with_images(self) -> bool:
+        return self.image_width > 0
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One IL example.
+
+    Attributes:
+        episode: Source file.
+        stamp_ns: Frame stamp.
+        images: Camera name -> [H, W, 3] uint8 at the policy size (empty without images).
+        intrinsics: Camera name -> intrinsics at the policy size.
+        rig: Camera rig (extrinsics) of the episode.
+        detections: Agents at the frame (ego frame).
+        ego: Ego state at the frame (world frame).
+        route: The route (world frame).
+        future_xy: [T, 2] expert trajectory in the ego frame [m].
+        action_xy: (index_x, index_y) expert anchor indices.
+    """
+
+    episode: str
+    stamp_ns: int
+    images: dict[str, np.ndarray]
+    intrinsics: dict[str, CameraIntrinsics]
+    rig: CameraRig | None
+    detections: Detections
+    ego: EgoState
+    route: Route | None
+    future_xy: np.ndarray  # [T, 2]
+    action_xy: tuple[int, int]
+
+
+def world_to_ego(points_xy: np.ndarray, ego: EgoState) -> np.ndarray:  # [N, 2]
+    """World-frame points [N, 2] -> the ego frame of `ego`."""
+    c, s = np.cos(ego.yaw_rad), np.sin(ego.yaw_rad)
+    d = np.asarray(points_xy, dtype=np.float64) - (ego.x_m, ego.y_m)
+    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=-1)
+
+
+def _resize(frame: Frame, config: DatasetConfig) -> tuple[dict, dict]:
+    if not config.with_images:
+        return {}, {}
+    size = (config.image_width, config.image_height)
+    images = {name: cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+              for name, img in frame.images.items()}
+    intr = {name: i.scaled(*size) for name, i in frame.intrinsics.items()}
+    return images, intr
+
+
+def episode_samples(path: str | Path, config: DatasetConfig = DatasetConfig(),
+                    on_error: str = 'raise') -> list[Sample]:
+    """Every complete sample of one episode MCAP, in time order.
+
+    Args:
+        path: Episode file.
+        config: Sample construction.
+        on_error: 'raise' on a damaged file, or 'stop' (use its readable part).
+    """
+    frames = [f for f in EpisodeReader(path, on_error=on_error) if f.ego is not None]
+    spec = config.spec
+    dt_ns = int(round(spec.dt_s * 1e9))
+    by_stamp = {f.stamp_ns: f for f in frames}
+    stamps = np.array(sorted(by_stamp), dtype=np.int64)
+    samples = []
+    for f in frames:
+        future = []
+        for j in range(1, spec.num_points + 1):
+            target = f.stamp_ns + j * dt_ns
+            k = int(np.searchsorted(stamps, target))
+            near = [s for s in stamps[max(k - 1, 0):k + 1] if abs(s - target)
+                    <= config.stamp_tolerance_ns]
+            if not near:
+                break
+            future.append(by_stamp[int(near[0])].ego)
+        if len(future) < spec.num_points:
+            continue
+        fut = world_to_ego(np.array([(e.x_m, e.y_m) for e in future]), f.ego)
+        if f.action is not None:
+            config.grid.check_indices(f.action.index_x, f.action.index_y)
+            action = (f.action.index_x, f.action.index_y)
+        else:
+            ix, iy = config.grid.nearest(fut[0, 0], fut[0, 1])
+            action = (int(ix), int(iy))
+        images, intr = _resize(f, config)
+        samples.append(Sample(str(path), f.stamp_ns, images, intr, f.rig, f.detections,
+                              f.ego, f.route, fut.astype(np.float32), action))
+    log.info('%s: %d frames, %d samples', path, len(frames), len(samples))
+    return samples
+
+
+def load_samples(paths: Sequence[str | Path],
+                 config: DatasetConfig = DatasetConfig()) -> list[Sample]:
+    """Samples of several episodes (in the order given)."""
+    out: list[Sample] = []
+    for p in paths:
+        out.extend(episode_samples(p, config))
+    return out

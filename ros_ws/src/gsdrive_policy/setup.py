@@ -21,6 +21,8 @@ setup(
     description='GSDrive policy: lift-splat BEV, OT-guided flow-matching multi-mode trajectory head with CFG, anchor-logit and residual action heads, and the policy node.',
     license='Apache-2.0',
     entry_points={
-        'console_scripts': [],
+        'console_scripts': [
+            'policy_node = gsdrive_policy.ros.policy_node:main',
+        ],
     },
 )

@@ -9,6 +9,7 @@ of constant-speed, constant-curvature trajectories so the network can run.
 from __future__ import annotations
 
 import math
+import pickle
 from pathlib import Path
 from typing import NamedTuple
 
@@ -127,7 +128,7 @@ def load_clusters(path: str | Path) -> TrajectoryClusters:
     """
     try:
         data = torch.load(Path(path), map_location='cpu', weights_only=True)
-    except (OSError, RuntimeError, EOFError) as exc:
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as exc:
         raise ValueError(f'cannot read clusters from {path}: {exc}') from exc
     if not isinstance(data, dict) or set(data) != {'centers', 'counts', 'inertia'}:
         raise ValueError(f'{path} is not a clusters file (keys centers, counts, inertia)')
@@ -148,7 +149,7 @@ def arc_trajectory(speed_mps: float, curvature_1pm: float,
 
 
 def default_centers(num_modes: int, spec: TrajectorySpec = TRAJECTORY_SPEC) -> Tensor:
-    """A deterministic fan of arcs (0.5-15 m/s, |curvature| <= 0.12 1/m), k-means'ed to M.
+    """A deterministic fan of arcs (0.5-15 m/s, |yaw rate| <= 0.5 rad/s), k-means'ed to M.
 
     Args:
         num_modes: M.
@@ -158,8 +159,8 @@ def default_centers(num_modes: int, spec: TrajectorySpec = TRAJECTORY_SPEC) -> T
         [M, T, 2] centres [m].
     """
     speeds = torch.linspace(0.5, 15.0, 8).tolist()
-    curvs = [math.copysign(c * c, c) * 0.12 for c in torch.linspace(-1, 1, 9).tolist()]
-    fan = torch.stack([arc_trajectory(v, k, spec) for v in speeds for k in curvs])
+    yaw_rates = [math.copysign(c * c, c) * 0.5 for c in torch.linspace(-1, 1, 9).tolist()]
+    fan = torch.stack([arc_trajectory(v, w / v, spec) for v in speeds for w in yaw_rates])
     if num_modes > fan.shape[0]:
         raise ValueError(f'default_centers supports up to {fan.shape[0]} modes, '
                          f'got {num_modes}')

@@ -73,11 +73,13 @@ class SinkhornResult(NamedTuple):
 
     Attributes:
         plan: [B, n, m] transport plan P.
+        log_plan: [B, n, m] log P (finite where P underflows to 0).
         f: [B, n] source potential (eps log(u / a)).
         g: [B, m] target potential (eps log(v / b)).
     """
 
     plan: Tensor
+    log_plan: Tensor
     f: Tensor
     g: Tensor
 
@@ -176,7 +178,7 @@ def sinkhorn_log(cost: Tensor, a: Tensor, b: Tensor, eps: float, iters: int,
                                            dim=1)
     log_plan = log_a.unsqueeze(2) + log_b.unsqueeze(1) \
         + (f.unsqueeze(2) + g.unsqueeze(1) - cost) / eps
-    return SinkhornResult(log_plan.exp(), f, g)
+    return SinkhornResult(log_plan.exp(), log_plan, f, g)
 
 
 def ot_coupling(x0: Tensor, x1: Tensor, eps: float, iters: int,
@@ -194,42 +196,46 @@ def ot_coupling(x0: Tensor, x1: Tensor, eps: float, iters: int,
         rho: Source-marginal relaxation [m^2], or None.
 
     Returns:
-        [B, n, m] plan P*.
+        [B, n, m] log P* (log domain: a far mode's mass may underflow in float32).
     """
     cost = squared_cost(x0, x1)
     bsz, n, m = cost.shape
     a = cost.new_full((bsz, n), 1.0 / n)
     b = cost.new_full((bsz, m), 1.0 / m)
-    return sinkhorn_log(cost, a, b, eps, iters, rho_a=rho, rho_b=None).plan
+    return sinkhorn_log(cost, a, b, eps, iters, rho_a=rho, rho_b=None).log_plan
 
 
-def ot_path_sample(x0: Tensor, x1: Tensor, plan: Tensor, t: Tensor) -> OTTargets:
+def ot_path_sample(x0: Tensor, x1: Tensor, log_plan: Tensor, t: Tensor) -> OTTargets:
     """OT-guided interpolation, velocity target and marginal weights (the paper's equations).
+
+    The ratios P_ij / a_i and a_i / sum_k a_k are softmaxes of log P (over j, resp. of
+    logsumexp_j log P over i), so a mode whose mass underflows still gets a finite
+    conditional w_j^(i) (and a zero weight w_i).
 
     Args:
         x0: [B, n, *S] sources tau0_i.
         x1: [B, m, *S] targets tau1_j.
-        plan: [B, n, m] coupling P*.
+        log_plan: [B, n, m] log of the coupling P*.
         t: [B, n] interpolation times t^v.
 
     Returns:
         OTTargets(t, x_t [B, n, *S], velocity [B, n, *S], weights [B, n], plan).
     """
-    bsz, n, m = plan.shape
+    bsz, n, m = log_plan.shape
     if x0.shape[:2] != (bsz, n) or x1.shape[:2] != (bsz, m) or x0.shape[2:] != x1.shape[2:]:
-        raise ValueError(f'plan {list(plan.shape)} does not match x0 {list(x0.shape)} and '
+        raise ValueError(f'plan {list(log_plan.shape)} does not match x0 {list(x0.shape)} and '
                          f'x1 {list(x1.shape)}')
     if t.shape != (bsz, n):
         raise ValueError(f't must be [{bsz}, {n}], got {list(t.shape)}')
-    a = plan.sum(dim=2)  # [B, n] a_i
-    cond = plan / a.unsqueeze(2)  # [B, n, m] w_j^(i) = P_ij / a_i
+    log_a = torch.logsumexp(log_plan, dim=2)  # [B, n] log a_i
+    cond = (log_plan - log_a.unsqueeze(2)).exp()  # [B, n, m] w_j^(i) = P_ij / a_i
     te = _expand_t(t, x0).unsqueeze(2)  # [B, n, 1, 1...]
     pairs = (1 - te) * x0.unsqueeze(2) + te * x1.unsqueeze(1)  # [B, n, m, *S]
     w = _expand_t(cond, pairs)
     x_t = (w * pairs).sum(dim=2)  # [B, n, *S]
     velocity = (w * (x1.unsqueeze(1) - x0.unsqueeze(2))).sum(dim=2)  # [B, n, *S]
-    weights = a / a.sum(dim=1, keepdim=True)  # [B, n] w_i
-    return OTTargets(t, x_t, velocity, weights, plan)
+    weights = log_a.softmax(dim=1)  # [B, n] w_i = a_i / sum_k a_k
+    return OTTargets(t, x_t, velocity, weights, log_plan.exp())
 
 
 def ot_velocity_loss(v_pred: Tensor, v_target: Tensor, weights: Tensor) -> Tensor:

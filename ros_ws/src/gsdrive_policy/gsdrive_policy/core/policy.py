@@ -349,10 +349,10 @@ class GSDrivePolicy(nn.Module):
         gt = ground_truth.to(fused.dtype)
         x0 = self.centers.unsqueeze(0).expand(b, -1, -1, -1).to(fused.dtype)
         with torch.no_grad():
-            plan = ot_coupling(x0, gt.unsqueeze(1), fc.sinkhorn_eps, fc.sinkhorn_iters,
+            log_plan = ot_coupling(x0, gt.unsqueeze(1), fc.sinkhorn_eps, fc.sinkhorn_iters,
                                fc.sinkhorn_rho)
         t = uniform_times(tuple(x0.shape[:2]), generator, fused.device).to(fused.dtype)
-        ot = ot_path_sample(x0, gt.unsqueeze(1), plan, t)
+        ot = ot_path_sample(x0, gt.unsqueeze(1), log_plan, t)
         cond, dropped = drop_condition(fused, self.flow.null_cond, fc.cond_dropout, generator)
         v_pred = self.flow(ot.x_t, t, cond)
         traj = integrate(lambda x, tt: self.flow(x, tt, fused), x0, fc.train_ode_steps,

@@ -1,0 +1,270 @@
+"""`ros2 run gsdrive_policy policy_node`: the GSDrive policy as a ROS 2 node.
+
+Subscribes to six camera image topics (rgb8/bgr8 `Image`, or jpeg/png `CompressedImage`
+with `image_transport:=compressed`) + their CameraInfo, the camera rig (or a calibration
+YAML), detections (optional), ego odometry and the route; synchronises them by stamp;
+runs the policy; publishes the multi-mode trajectories, the chosen plan (nav_msgs/Path)
+and the anchor action, all stamped with the input stamp. Bad or missing inputs are
+reported (log, throttled, and /diagnostics) and never stop the node.
+
+    ros2 run gsdrive_policy policy_node --ros-args -p checkpoint:=runs/il/small.pt
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import rclpy
+import torch
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from nav_msgs.msg import Odometry, Path
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+
+from gsdrive_interfaces.msg import AgentDetectionArray
+from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
+from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
+from gsdrive_interfaces.msg import MultiModeTrajectory as MultiModeTrajectoryMsg
+from gsdrive_msgs_py.core import (
+    CAMERA_NAMES,
+    AnchorAction,
+    Camera,
+    CameraRig,
+    MultiModeTrajectory,
+    Route,
+)
+from gsdrive_msgs_py.core.sync import StampSynchronizer, SyncedSet
+from gsdrive_msgs_py.ros import codecs
+from gsdrive_msgs_py.ros.contract import (
+    CAMERA_SUB_QOS,
+    EGO_FRAME,
+    LATCHED_QOS,
+    RELIABLE_QOS,
+    WORLD_FRAME,
+    Topics,
+)
+from gsdrive_policy.core.checkpoint import load_checkpoint
+from gsdrive_policy.core.observation import observation_from_core
+
+
+def _d(text: str) -> ParameterDescriptor:
+    return ParameterDescriptor(description=text)
+
+
+class PolicyNode(Node):
+    """A shell around `GSDrivePolicy.act`: subscriptions, synchronisation, publishing."""
+
+    def __init__(self) -> None:
+        super().__init__('gsdrive_policy')
+        p = self.declare_parameter
+        p('checkpoint', '', _d('Policy checkpoint (.pt) to load'))
+        p('namespace', '/gsdrive', _d('Namespace of the default topic names'))
+        p('cameras', list(CAMERA_NAMES), _d('Rig camera names, in the policy\'s order'))
+        p('image_topics', [''], _d('Image topic per camera (default: the contract\'s)'))
+        p('camera_info_topics', [''], _d('CameraInfo topic per camera (default: contract)'))
+        p('image_transport', 'raw', _d("'raw' (sensor_msgs/Image rgb8 or bgr8) or "
+                                       "'compressed' (sensor_msgs/CompressedImage)"))
+        p('calibration_yaml', '', _d('Camera extrinsics from this YAML instead of the '
+                                     'rig topic (CameraRig.save_yaml layout)'))
+        p('use_detections', True, _d('Subscribe to detections (the policy runs without)'))
+        p('sync_tolerance_s', 0.03, _d('Largest stamp difference within one input set [s]'))
+        p('stale_after_s', 2.0, _d('Report inputs missing for this long [s]'))
+        p('cfg_scale', 2.0, _d('Classifier-free guidance scale at inference'))
+        p('ode_steps', 0, _d('Flow ODE steps (0: the checkpoint config\'s)'))
+        p('device', 'cpu', _d("Torch device, e.g. 'cpu' or 'cuda:0'"))
+        g = lambda name: self.get_parameter(name).value  # noqa: E731
+        t = self.topics = Topics(g('namespace'))
+        self.cameras = list(g('cameras'))
+        image_topics = [x for x in g('image_topics') if x] or [
+            t.compressed_image(c) if g('image_transport') == 'compressed' else t.image(c)
+            for c in self.cameras]
+        info_topics = [x for x in g('camera_info_topics') if x] or [
+            t.camera_info(c) for c in self.cameras]
+        if len(image_topics) != len(self.cameras) or len(info_topics) != len(self.cameras):
+            raise ValueError(f'need one image and one camera_info topic per camera '
+                             f'({len(self.cameras)}); got {len(image_topics)} and '
+                             f'{len(info_topics)}')
+        if g('image_transport') not in ('raw', 'compressed'):
+            raise ValueError(f"image_transport must be 'raw' or 'compressed', got "
+                             f"{g('image_transport')!r}")
+        self.device = torch.device(g('device'))
+        ckpt = load_checkpoint(g('checkpoint'), self.device)
+        self.policy, self.cfg, self.trained_rig = ckpt.policy, ckpt.config, ckpt.rig
+        self.grid = self.cfg.grid
+        self.cfg_scale = float(g('cfg_scale'))
+        self.ode_steps = int(g('ode_steps')) or None
+        self.stale_after_ns = int(float(g('stale_after_s')) * 1e9)
+
+        self.extrinsics: dict[str, np.ndarray] = {}
+        if g('calibration_yaml'):
+            calib = CameraRig.load_yaml(g('calibration_yaml'))
+            self.extrinsics = {c.name: c.T_ego_camera for c in calib.cameras}
+        else:
+            self.create_subscription(CameraRigMsg, t.camera_rig, self._on_rig, LATCHED_QOS)
+        self.infos: dict[str, tuple] = {}
+        self.route: Route | None = None
+        streams = [f'cam:{c}' for c in self.cameras] + ['odom']
+        self.sync = StampSynchronizer(
+            streams, ['dets'] if g('use_detections') else [],
+            tolerance_ns=int(float(g('sync_tolerance_s')) * 1e9))
+        msg_type = CompressedImage if g('image_transport') == 'compressed' else Image
+        for cam, img_topic, info_topic in zip(self.cameras, image_topics, info_topics,
+                                              strict=True):
+            self.create_subscription(msg_type, img_topic, self._pusher(f'cam:{cam}'),
+                                     CAMERA_SUB_QOS)
+            self.create_subscription(CameraInfo, info_topic, self._info_cb(cam),
+                                     CAMERA_SUB_QOS)
+        self.create_subscription(Odometry, t.odometry, self._pusher('odom'), RELIABLE_QOS)
+        if g('use_detections'):
+            self.create_subscription(AgentDetectionArray, t.detections, self._pusher('dets'),
+                                     RELIABLE_QOS)
+        self.create_subscription(Path, t.route, self._on_route, LATCHED_QOS)
+        self.pub_traj = self.create_publisher(MultiModeTrajectoryMsg, t.trajectories,
+                                              RELIABLE_QOS)
+        self.pub_plan = self.create_publisher(Path, t.plan, RELIABLE_QOS)
+        self.pub_action = self.create_publisher(AnchorActionMsg, t.action, RELIABLE_QOS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
+        self._last_output_wall = time.monotonic()
+        self._rig_warned = False
+        self.outputs = 0
+        self.create_timer(1.0, self._report)
+        self.get_logger().info(f'policy {self.cfg.name!r} from {g("checkpoint")} '
+                               f'({self.policy.num_parameters()} parameters) ready')
+
+    # ---- inputs ---------------------------------------------------------------------------
+    def _pusher(self, stream: str):
+        def push(msg) -> None:
+            self.sync.push(stream, codecs.stamp_to_ns(msg.header.stamp), msg,
+                           time.monotonic_ns())
+            synced = self.sync.pop()
+            if synced is not None:
+                self._run(synced)
+        return push
+
+    def _info_cb(self, cam: str):
+        def on_info(msg: CameraInfo) -> None:
+            try:
+                self.infos[cam] = (*codecs.intrinsics_from_camera_info(msg),
+                                   msg.distortion_model, msg.header.frame_id)
+            except ValueError as exc:
+                self.get_logger().warning(f'camera {cam}: bad CameraInfo: {exc}',
+                                          throttle_duration_sec=5.0)
+        return on_info
+
+    def _on_rig(self, msg: CameraRigMsg) -> None:
+        try:
+            rig = codecs.rig_from_msg(msg, expected_frame=EGO_FRAME)
+        except ValueError as exc:
+            self.get_logger().warning(f'bad camera rig message: {exc}',
+                                      throttle_duration_sec=5.0)
+            return
+        self.extrinsics = {c.name: c.T_ego_camera for c in rig.cameras}
+
+    def _on_route(self, msg: Path) -> None:
+        try:
+            self.route = codecs.route_from_path(msg, expected_frame=WORLD_FRAME)
+        except ValueError as exc:
+            self.get_logger().warning(f'bad route: {exc}', throttle_duration_sec=5.0)
+
+    # ---- one policy step ------------------------------------------------------------------
+    def _decode(self, cam: str, msg) -> np.ndarray:
+        if cam not in self.infos:
+            raise ValueError(f'camera {cam}: no CameraInfo yet')
+        intr, D, model, _ = self.infos[cam]
+        size = (intr.width, intr.height)
+        if isinstance(msg, CompressedImage):
+            img = codecs.compressed_image_from_msg(msg, expected_size=size)
+        else:
+            img = codecs.image_from_msg(msg, expected_size=size)
+        return codecs.undistort_image(img, intr, D, model)
+
+    def _rig(self) -> CameraRig:
+        missing = [c for c in self.cameras if c not in self.extrinsics]
+        if missing:
+            raise ValueError(f'no extrinsics for cameras {missing} (rig topic or '
+                             'calibration_yaml)')
+        rig = CameraRig(tuple(Camera(c, self.infos[c][3], self.infos[c][0],
+                                     self.extrinsics[c]) for c in self.cameras))
+        if self.trained_rig is not None and not self._rig_warned:
+            w, h = self.trained_rig.cameras[0].intrinsics.width, \
+                self.trained_rig.cameras[0].intrinsics.height
+            if rig.scaled(w, h).digest() != self.trained_rig.digest():
+                self.get_logger().warning('camera rig differs from the one the policy was '
+                                          'trained on (intrinsics or extrinsics)')
+            self._rig_warned = True
+        return rig
+
+    def _run(self, synced: SyncedSet) -> None:
+        stamp = synced.stamp_ns
+        try:
+            ego = codecs.ego_from_odometry(synced.items['odom'], expected_frame=WORLD_FRAME)
+            dets = synced.items.get('dets')
+            dets = codecs.detections_from_msg(dets) if dets is not None else None
+            route = self.route or Route(stamp, np.array(
+                [[ego.x_m, ego.y_m], [ego.x_m + 50 * np.cos(ego.yaw_rad),
+                                      ego.y_m + 50 * np.sin(ego.yaw_rad)]]))
+            images = rig = None
+            if self.cfg.use_images:
+                images = [self._decode(c, synced.items[f'cam:{c}']) for c in self.cameras]
+                rig = self._rig()
+            obs = observation_from_core(images, rig, ego, route, dets, self.cfg, self.device)
+        except ValueError as exc:
+            self.get_logger().warning(f'skipping inputs at {stamp}: {exc}',
+                                      throttle_duration_sec=2.0)
+            return
+        out = self.policy.act(obs, cfg_scale=self.cfg_scale, ode_steps=self.ode_steps)
+        traj = out.trajectories[0].float().cpu().numpy()
+        probs = out.mode_probs[0].float().cpu().numpy()
+        best = int(probs.argmax())
+        self.pub_traj.publish(codecs.trajectory_to_msg(MultiModeTrajectory(
+            stamp, traj, probs, self.cfg.spec.dt_s, best)))
+        self.pub_plan.publish(codecs.plan_to_path(traj[best], stamp, dt_s=self.cfg.spec.dt_s))
+        self.pub_action.publish(codecs.action_to_msg(AnchorAction.from_indices(
+            self.grid, int(out.action_x[0]), int(out.action_y[0]), stamp)))
+        self._last_output_wall = time.monotonic()
+        self.outputs += 1
+
+    # ---- health ---------------------------------------------------------------------------
+    def _report(self) -> None:
+        now = time.monotonic()
+        stale = now - self._last_output_wall > self.stale_after_ns / 1e9
+        missing = self.sync.missing()
+        late = [s for s, t in self.sync.last_arrival_ns.items()
+                if now * 1e9 - t > self.stale_after_ns]
+        status = DiagnosticStatus(
+            name='gsdrive_policy: inputs', hardware_id='gsdrive_policy',
+            level=DiagnosticStatus.WARN if stale else DiagnosticStatus.OK,
+            message=(f'no output for {now - self._last_output_wall:.1f} s; missing '
+                     f'{missing or late}' if stale else 'ok'),
+            values=[KeyValue(key='outputs', value=str(self.outputs)),
+                    KeyValue(key='dropped_sets', value=str(self.sync.dropped)),
+                    KeyValue(key='missing', value=','.join(missing)),
+                    KeyValue(key='late', value=','.join(late))])
+        self.pub_diag.publish(DiagnosticArray(header=codecs.header(time.time_ns(), ''),
+                                              status=[status]))
+        if stale:
+            self.get_logger().warning(status.message, throttle_duration_sec=5.0)
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = PolicyNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (FileNotFoundError, ValueError) as exc:
+        rclpy.logging.get_logger('gsdrive_policy').error(str(exc))
+        raise SystemExit(2) from exc
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

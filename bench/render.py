@@ -5,8 +5,9 @@
 Cases: 50k Gaussians at 6x224x128 and 6x448x256, 200k at 6x224x128. One JSON record per
 case: timings are medians over `repeats` runs after warm-up (the CPU is shared, so expect
 noise; min and max are recorded too). `psnr_vs_reference_db` compares the colour images with
-the vectorised torch backend. The scene comes from gsdrive_sim.core.procedural when it
-exposes `build_street_scene(seed=...)`, else from the synthetic street below.
+the vectorised torch backend. The scene is the procedural street builder's
+(gsdrive_sim.core.procedural.build_street, ego on a spawn point, actors placed), or the
+synthetic street below when that package is not importable.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
 from gsdrive_msgs_py.core.rig import nuscenes_rig
 from gsdrive_sim.core.gaussians import GaussianSet
 from gsdrive_sim.core.render import RasterConfig, rasterize
@@ -104,21 +106,33 @@ def synthetic_street(n: int, seed: int) -> GaussianSet:
     return GaussianSet.from_rgb(*t)
 
 
-def street_scene(n: int, seed: int) -> tuple[GaussianSet, str]:
-    """The procedural builder's scene if it exposes one, else the synthetic street."""
+def street_scene(n: int, seed: int, width: int, height: int,
+                 kind: str = 'auto') -> tuple[GaussianSet, torch.Tensor, torch.Tensor, str]:
+    """(Gaussians, viewmats [6, 4, 4], Ks [6, 3, 3], source) of a street seen from the ego.
+
+    The procedural builder (gsdrive_sim.core.procedural.build_street, ego on a spawn point,
+    actors placed around it) when it is importable, else the synthetic street with the ego at
+    the origin (or when kind is 'synthetic').
+    """
     try:
-        from gsdrive_sim.core import procedural  # noqa: PLC0415
-        builder = getattr(procedural, 'build_street_scene', None)
+        if kind == 'synthetic':
+            raise ImportError('synthetic scene requested')
+        from gsdrive_sim.core.procedural import StreetConfig, build_street  # noqa: PLC0415
+        from gsdrive_sim.core.procedural.placement import pick_ego_spawn, place_actors  # noqa: PLC0415
+        from gsdrive_sim.core.render_rig import ego_pose, rig_viewmats  # noqa: PLC0415
     except ImportError:
-        builder = None
-    if builder is not None:
-        gs = builder(seed=seed)
-        if not isinstance(gs, GaussianSet):
-            gs = gs.static if hasattr(gs, 'static') else None
-        if isinstance(gs, GaussianSet) and len(gs) >= n:
-            idx = torch.randperm(len(gs), generator=torch.Generator().manual_seed(seed))[:n]
-            return GaussianSet(*(t[idx] for t in gs.tensors())), 'procedural'
-    return synthetic_street(n, seed), 'synthetic'
+        viewmats, Ks = rig_cameras(width, height)
+        return synthetic_street(n, seed), viewmats, Ks, 'synthetic'
+    scene = build_street(seed, StreetConfig(n_gaussians=n))
+    rng = np.random.default_rng([seed, 99])
+    ego_k = pick_ego_spawn(scene.road_map, rng, approach_junction=True)
+    x, y, yaw = scene.road_map.spawn_points[ego_k]
+    poses = place_actors(scene.road_map, ego_k, scene.actor_sizes().numpy(), rng)
+    gs = scene.compose(torch.from_numpy(poses).float()).detach()
+    gs = GaussianSet(*(t.float().contiguous() for t in gs.tensors()))
+    rig = nuscenes_rig(width, height)
+    viewmats = rig_viewmats(ego_pose(float(x), float(y), float(yaw)), rig).float()
+    return gs, viewmats, torch.tensor(rig.K, dtype=torch.float32), 'procedural'
 
 
 def rig_cameras(width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -145,9 +159,8 @@ def psnr_db(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 def run_case(n: int, width: int, height: int, backend: str, repeats: int,
-             seed: int) -> dict:
-    gs, source = street_scene(n, seed)
-    viewmats, Ks = rig_cameras(width, height)
+             seed: int, scene: str = 'auto') -> dict:
+    gs, viewmats, Ks, source = street_scene(n, seed, width, height, scene)
     cfg = RasterConfig(background=(0.55, 0.7, 0.9))
     ext = render_cpp.load_extension()
     with torch.no_grad():
@@ -156,8 +169,8 @@ def run_case(n: int, width: int, height: int, backend: str, repeats: int,
         ref = rasterize(gs, viewmats, Ks, width, height, cfg, 'torch')
         # Stage breakdown of the compiled forward (project -> bin -> composite).
         args = (*gs.tensors(), viewmats, Ks, width, height, cfg.near_m, cfg.far_m, cfg.eps2d,
-                cfg.alpha_min, cfg.sigma_cutoff, cfg.clamp_jacobian, 0)
-        packed, cam_rows = ext.project_compact(*args)
+                cfg.alpha_min, cfg.sigma_cutoff, cfg.clamp_jacobian, 0, True)
+        packed, cam_rows, _ = ext.project_compact(*args)
         offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
         cut = (list(cfg.background), cfg.alpha_max, cfg.alpha_min,
                -0.5 * cfg.sigma_cutoff ** 2, cfg.transmittance_min)
@@ -179,7 +192,7 @@ def run_case(n: int, width: int, height: int, backend: str, repeats: int,
     pairs = int(ids.shape[0])
     med = statistics.median(fwd)
     return {
-        'n_gaussians': n, 'width': width, 'height': height, 'cameras': 6,
+        'n_gaussians': len(gs), 'n_requested': n, 'width': width, 'height': height, 'cameras': 6,
         'backend': backend, 'scene': source,
         'ms_per_frame_median': round(med, 2),
         'ms_per_frame_min': round(min(fwd), 2), 'ms_per_frame_max': round(max(fwd), 2),
@@ -201,6 +214,8 @@ def main() -> None:
     parser.add_argument('--backend', default='cpp', help='backend to time (default cpp)')
     parser.add_argument('--repeats', type=int, default=15, help='timed runs per case')
     parser.add_argument('--seed', type=int, default=0, help='scene seed')
+    parser.add_argument('--scene', choices=('auto', 'synthetic'), default='auto',
+                        help='auto: the procedural builder if importable, else synthetic')
     parser.add_argument('--cases', default='all',
                         help='comma-separated case indices (0: 50k@224, 1: 50k@448, 2: 200k)')
     args = parser.parse_args()
@@ -208,7 +223,7 @@ def main() -> None:
     records = []
     for i in picks:
         n, width, height = CASES[i]
-        rec = run_case(n, width, height, args.backend, args.repeats, args.seed)
+        rec = run_case(n, width, height, args.backend, args.repeats, args.seed, args.scene)
         print(json.dumps(rec), flush=True)
         records.append(rec)
     args.out.parent.mkdir(parents=True, exist_ok=True)

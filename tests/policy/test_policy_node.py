@@ -78,7 +78,7 @@ class Inputs:
     def frame(self, k: int, skip: str | None = None, encoding: dict | None = None) -> int:
         stamp = T0 + k * 500_000_000
         rng = np.random.default_rng(k)
-        for i, cam in enumerate(RIG.cameras):
+        for cam in RIG.cameras:
             self.infos[cam.name].publish(
                 codecs.camera_info_to_msg(cam.intrinsics, stamp, cam.frame_id))
             if cam.name == skip:
@@ -107,7 +107,7 @@ class Inputs:
         for attempt in range(30):
             stamp = self.frame(k + attempt, **kwargs)
             try:
-                wait_until(lambda: stamp in self.stamps(), 1.0, what)
+                wait_until(lambda s=stamp: s in self.stamps(), 1.0, what)
                 return stamp
             except AssertionError:
                 continue

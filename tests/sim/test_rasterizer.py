@@ -7,6 +7,7 @@ import math
 
 import pytest
 import torch
+
 from gsdrive_sim.core.gaussians import GaussianSet, num_sh_coeffs
 from gsdrive_sim.core.render import (
     RasterConfig,
@@ -315,19 +316,34 @@ def test_compiled_projection_matches_torch_projection(sh_degree: int) -> None:
     gs = random_scene(40, seed=13, sh_degree=sh_degree, dtype=torch.float32)
     viewmats, Ks = cameras(torch.float32)
     cfg = RasterConfig()
-    expected = render_cpp.pack_splats(project(gs, viewmats, Ks, W, H, cfg))
-    got = render_cpp.load_extension().project_fwd(
-        *gs.tensors(), torch.zeros(0), viewmats, Ks, W, H, cfg.near_m, cfg.far_m, cfg.eps2d, cfg.alpha_min,
-        cfg.sigma_cutoff, cfg.clamp_jacobian, sh_degree)
+    expected = render_cpp.pack_splats(project(gs, viewmats, Ks, W, H, cfg))  # [C, N, 16]
     valid = expected[..., 10] > 0
-    assert torch.equal(valid, got[..., 10] > 0)
-    assert valid.sum() > 20
-    assert torch.allclose(got[valid], expected[valid], rtol=1e-5, atol=1e-5)
-    compact, cam_rows = render_cpp.load_extension().project_compact(
+    got, cam_rows, flat = render_cpp.load_extension().project_compact(
         *gs.tensors(), viewmats, Ks, W, H, cfg.near_m, cfg.far_m, cfg.eps2d, cfg.alpha_min,
-        cfg.sigma_cutoff, cfg.clamp_jacobian, sh_degree)
+        cfg.sigma_cutoff, cfg.clamp_jacobian, sh_degree, True)
+    assert valid.sum() > 20
     assert cam_rows.tolist() == [0, int(valid[0].sum()), int(valid.sum())]
-    assert torch.equal(compact, got[valid])  # camera-major, Gaussian order within a camera
+    assert torch.equal(flat.long(), torch.nonzero(valid.reshape(-1)).reshape(-1))
+    assert torch.allclose(got, expected[valid], rtol=1e-5, atol=1e-5)
+
+
+def test_torch_projection_with_compiled_compositing_matches() -> None:
+    gs = random_scene(12, seed=15, sh_degree=1, dtype=torch.float32)
+    viewmats, Ks = cameras(torch.float32)
+    weights = loss_weights(16)
+    grads = []
+    for mixed in (False, True):
+        params = with_grad(gs, torch.float32)
+        if mixed:
+            cfg = RasterConfig()
+            out = render_cpp.rasterize_projected(project(params, viewmats, Ks, W, H, cfg),
+                                                 W, H, cfg)
+        else:
+            out = rasterize(params, viewmats, Ks, W, H, backend='torch')
+        loss_of(out, weights).backward()
+        grads.append([p.grad for p in params.tensors()])
+    for a, b in zip(*grads, strict=True):
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-4 * b.abs().max().item())
 
 
 def test_compiled_grad_and_no_grad_paths_agree() -> None:

@@ -50,8 +50,13 @@ def resolve_backend(backend: str, device: torch.device) -> str:
     return 'torch'
 
 
-def rasterize(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int, height: int,
-              config: RasterConfig = DEFAULT_CONFIG, backend: str = 'auto') -> RenderOutput:
+def rasterize(gaussians: GaussianSet,
+              viewmats: Tensor,  # [C, 4, 4]
+              Ks: Tensor,  # [C, 3, 3]
+              width: int,
+              height: int,
+              config: RasterConfig = DEFAULT_CONFIG,
+              backend: str = 'auto') -> RenderOutput:
     """Render N Gaussians into C cameras (colour, expected depth, alpha).
 
     Args:
@@ -68,7 +73,9 @@ def rasterize(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int, 
 
     Returns:
         RenderOutput(color [C, H, W, 3], depth [C, H, W], alpha [C, H, W]) in the dtype of
-        the Gaussians (the compiled path computes in float32).
+        the Gaussians (the compiled path computes in float32). Gradients reach every
+        GaussianSet tensor in all backends; only the torch backend also differentiates
+        w.r.t. viewmats and Ks.
     """
     device = gaussians.device
     check_cameras(viewmats, Ks, width, height, device)

@@ -1,11 +1,13 @@
 """Compiled CPU backend: a small C++ torch extension built on first use and cached.
 
-The extension (csrc/raster.cpp) bins the projected splats into tiles (one depth radix sort
-+ counting-sort scatter, so every tile list is front to back) and composites them with OpenMP
-over tiles and SIMD over 16-pixel tile rows, AVX-512 where the CPU has it and AVX2 (+FMA)
-otherwise; its backward runs the compositing in reverse per pixel and returns gradients
-w.r.t. the projected splats, from which autograd runs the torch projection backward. When
-no gradient is needed (simulation), the projection runs in C++ as well (`project_fwd`).
+The extension (csrc/raster.cpp) runs all three stages: the projection of the visible
+(camera, Gaussian) pairs only (`project_compact`), tile binning (one depth radix sort +
+counting-sort scatter, so every tile list is front to back) and compositing with OpenMP over
+tiles and SIMD over 16-pixel tile rows, AVX-512 where the CPU has it and AVX2 (+FMA)
+otherwise. Its backward runs the compositing in reverse per pixel (`render_bwd`, gradients
+w.r.t. 2D means, conics, colours, opacities, depths), then the projection backward
+(`project_bwd`) to means, log-scales, quaternions and opacity logits; with gradients the SH
+colours of the visible pairs are evaluated in torch so autograd covers them.
 
 Build: torch.utils.cpp_extension.load with ninja into $GSDRIVE_CACHE_DIR (default
 ~/.cache/gsdrive)/render/<hash of sources, flags and torch version>. Set
@@ -28,7 +30,7 @@ from torch import Tensor
 
 from gsdrive_sim.core.gaussians import GaussianSet
 from gsdrive_sim.core.render.config import RasterConfig, RenderOutput
-from gsdrive_sim.core.render.project import Projection, resolve_sh_degree, shade
+from gsdrive_sim.core.render.project import Projection, resolve_sh_degree, shade_pairs
 
 _log = logging.getLogger(__name__)
 
@@ -65,7 +67,7 @@ def source_hash() -> str:
 def _build() -> ModuleType:
     if os.environ.get('GSDRIVE_RENDER_DISABLE_CPP'):
         raise CompilerUnavailableError('disabled by GSDRIVE_RENDER_DISABLE_CPP')
-    compiler = os.environ.get('CXX', 'c++')
+    compiler = (os.environ.get('CXX') or 'c++').split()[0]
     if shutil.which(compiler) is None:
         raise CompilerUnavailableError(
             f'no C++ compiler ({compiler!r} not on PATH): install g++ (e.g. apt-get install '
@@ -77,9 +79,9 @@ def _build() -> ModuleType:
 
     key = source_hash()
     build_dir = cache_dir() / key
-    build_dir.mkdir(parents=True, exist_ok=True)
     _log.info('loading the compiled rasterizer from %s (building on first use)', build_dir)
     try:
+        build_dir.mkdir(parents=True, exist_ok=True)
         module = cpp_extension.load(
             name=f'gsdrive_raster_{key}', sources=[str(CSRC / 'raster.cpp')],
             extra_cflags=list(CFLAGS), extra_ldflags=list(LDFLAGS),
@@ -148,39 +150,37 @@ def pack_splats(proj: Projection) -> Tensor:  # -> [C, N, 16] float32
 
 
 class _Composite(torch.autograd.Function):
-    """Binning + compositing of packed splats; backward in C++ to the packed splats."""
+    """Binning + compositing of packed splats [M, 16] (camera c owns rows cam_rows[c]..);
+    backward in C++ to the packed splats."""
 
     @staticmethod
-    def forward(ctx, packed: Tensor, width: int, height: int, config: RasterConfig,
-                simd_bits: int) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(ctx, packed: Tensor, cam_rows: Tensor, n_cams: int, width: int, height: int,
+                config: RasterConfig, simd_bits: int) -> tuple[Tensor, Tensor, Tensor]:
         ext = load_extension()
         cut = (list(config.background), config.alpha_max, config.alpha_min,
                -0.5 * config.sigma_cutoff ** 2, config.transmittance_min)
-        C, N = packed.shape[:2]
-        cam_rows = torch.arange(C + 1, dtype=torch.int64) * N
         offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
         color, depth, alpha, t_final, n_contrib = ext.render_fwd(
-            packed, offsets, ids, C, width, height, *cut, simd_bits)
+            packed, offsets, ids, n_cams, width, height, *cut, simd_bits)
         ctx.save_for_backward(packed, offsets, ids, t_final, n_contrib)
-        ctx.meta = (width, height, cut, simd_bits)
+        ctx.meta = (n_cams, width, height, cut, simd_bits)
         return color, depth, alpha
 
     @staticmethod
     def backward(ctx, g_color: Tensor | None, g_depth: Tensor | None,
                  g_alpha: Tensor | None) -> tuple[Tensor | None, ...]:
         packed, offsets, ids, t_final, n_contrib = ctx.saved_tensors
-        width, height, cut, simd_bits = ctx.meta
-        C = packed.shape[0]
+        n_cams, width, height, cut, simd_bits = ctx.meta
 
         def prep(g: Tensor | None, *shape: int) -> Tensor:
             if g is None:
-                return torch.zeros(C, height, width, *shape, dtype=torch.float32)
+                return torch.zeros(n_cams, height, width, *shape, dtype=torch.float32)
             return g.to(torch.float32).contiguous()
 
         grad = load_extension().render_bwd(
             packed, offsets, ids, t_final, n_contrib, prep(g_color, 3), prep(g_depth),
-            prep(g_alpha), C, width, height, *cut, simd_bits)
-        return grad, None, None, None, None
+            prep(g_alpha), n_cams, width, height, *cut, simd_bits)
+        return grad, None, None, None, None, None, None
 
 
 def rasterize_projected(proj: Projection, width: int, height: int, config: RasterConfig,
@@ -200,39 +200,43 @@ def rasterize_projected(proj: Projection, width: int, height: int, config: Raste
         raise ValueError(f'the compiled backend needs CPU tensors, got {proj.means2d.device}')
     bits = _simd_bits(simd)
     packed = pack_splats(proj)
-    color, depth, alpha = _Composite.apply(packed, width, height, config, bits)
+    C, N = packed.shape[:2]
+    cam_rows = torch.arange(C + 1, dtype=torch.int64) * N
+    color, depth, alpha = _Composite.apply(packed.reshape(C * N, -1), cam_rows, C, width,
+                                           height, config, bits)
     dtype = proj.means2d.dtype
     return RenderOutput(color.to(dtype), depth.to(dtype), alpha.to(dtype))
 
 
 class _Project(torch.autograd.Function):
-    """C++ projection to packed splats; backward in C++ to means, scales, quats, opacity.
+    """C++ projection of the visible splats; backward in C++ to means, scales, quats, opacity.
 
-    Colours come in precomputed (torch SH, so autograd covers the view-dependent part);
-    their gradient is the colour columns of the packed gradient. No gradient to cameras.
+    Returns packed [V, 16] (colour columns 0: the caller adds torch SH colours, so autograd
+    covers the view-dependent part), cam_rows [C + 1] and flat [V] (c * N + n). No gradient
+    flows to the cameras.
     """
 
     @staticmethod
     def forward(ctx, means: Tensor, log_scales: Tensor, quats: Tensor, logits: Tensor,
-                colors: Tensor, viewmats: Tensor, Ks: Tensor, width: int, height: int,
-                config: RasterConfig) -> Tensor:
+                viewmats: Tensor, Ks: Tensor, width: int, height: int,
+                config: RasterConfig) -> tuple[Tensor, Tensor, Tensor]:
         opts = (width, height, config.near_m, config.far_m, config.eps2d, config.alpha_min,
                 config.sigma_cutoff, config.clamp_jacobian)
         empty_sh = torch.zeros(means.shape[0], 1, 3)
-        packed = load_extension().project_fwd(means, log_scales, quats, logits, empty_sh,
-                                              colors, viewmats, Ks, *opts, 0)
-        ctx.save_for_backward(means, log_scales, quats, logits, viewmats, Ks, packed)
+        packed, cam_rows, flat = load_extension().project_compact(
+            means, log_scales, quats, logits, empty_sh, viewmats, Ks, *opts, 0, False)
+        ctx.save_for_backward(means, log_scales, quats, logits, viewmats, Ks, flat)
         ctx.opts = opts
-        return packed
+        ctx.mark_non_differentiable(cam_rows, flat)
+        return packed, cam_rows, flat
 
     @staticmethod
-    def backward(ctx, grad_packed: Tensor) -> tuple[Tensor | None, ...]:
-        means, log_scales, quats, logits, viewmats, Ks, packed = ctx.saved_tensors
+    def backward(ctx, grad_packed: Tensor, *_: Tensor | None) -> tuple[Tensor | None, ...]:
+        means, log_scales, quats, logits, viewmats, Ks, flat = ctx.saved_tensors
         grad_packed = grad_packed.to(torch.float32).contiguous()
         g_means, g_ls, g_q, g_logit = load_extension().project_bwd(
-            means, log_scales, quats, logits, viewmats, Ks, packed, grad_packed, *ctx.opts)
-        return (g_means, g_ls, g_q, g_logit, grad_packed[..., 6:9], None, None, None, None,
-                None)
+            means, log_scales, quats, logits, viewmats, Ks, flat, grad_packed, *ctx.opts)
+        return g_means, g_ls, g_q, g_logit, None, None, None, None, None
 
 
 def _render_no_grad(f32: list[Tensor], cams: list[Tensor], width: int, height: int,
@@ -241,9 +245,10 @@ def _render_no_grad(f32: list[Tensor], cams: list[Tensor], width: int, height: i
     """Forward only: project just the visible splats, bin, composite (all in C++)."""
     ext = load_extension()
     with torch.no_grad():
-        packed, cam_rows = ext.project_compact(
+        packed, cam_rows, _ = ext.project_compact(
             *(t.detach() for t in f32), *cams, width, height, config.near_m, config.far_m,
-            config.eps2d, config.alpha_min, config.sigma_cutoff, config.clamp_jacobian, degree)
+            config.eps2d, config.alpha_min, config.sigma_cutoff, config.clamp_jacobian, degree,
+            True)
         offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
         color, depth, alpha, _, _ = ext.render_fwd(
             packed, offsets, ids, cams[0].shape[0], width, height, list(config.background),
@@ -256,8 +261,9 @@ def rasterize_gaussians(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, wi
                         height: int, config: RasterConfig, simd: str = 'best') -> RenderOutput:
     """Render with the compiled path (projection, binning, compositing and their backward).
 
-    Without gradients the SH colours are evaluated in C++ too; with gradients they are
-    evaluated in torch and the rest of the projection backward runs in C++.
+    Only visible (camera, Gaussian) pairs are materialised. Without gradients the SH colours
+    are evaluated in C++ too; with gradients they are evaluated in torch for the visible
+    pairs and the rest of the projection backward runs in C++.
 
     Args:
         gaussians: N Gaussians on the CPU (computed in float32).
@@ -276,12 +282,15 @@ def rasterize_gaussians(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, wi
     degree = resolve_sh_degree(gaussians, config)
     f32 = [t.to(torch.float32).contiguous() for t in gaussians.tensors()]
     cams = [m.detach().to(torch.float32).contiguous() for m in (viewmats, Ks)]
+    C, N = cams[0].shape[0], len(gaussians)
     needs_grad = torch.is_grad_enabled() and any(t.requires_grad for t in gaussians.tensors())
     if needs_grad:
-        g32 = GaussianSet(*f32)
-        colors = shade(g32, cams[0], config).contiguous()
-        packed = _Project.apply(*f32[:4], colors, *cams, width, height, config)
-        color, depth, alpha = _Composite.apply(packed, width, height, config, bits)
+        geom, cam_rows, flat = _Project.apply(*f32[:4], *cams, width, height, config)
+        flat = flat.long()
+        rgb = shade_pairs(GaussianSet(*f32), cams[0], flat // N, flat % N, config)
+        packed = torch.cat([geom[:, :6], rgb, geom[:, 9:]], dim=1).contiguous()
+        color, depth, alpha = _Composite.apply(packed, cam_rows, C, width, height, config,
+                                               bits)
     else:
         color, depth, alpha = _render_no_grad(f32, cams, width, height, config, degree, bits)
     dtype = gaussians.means.dtype

@@ -2,6 +2,8 @@
 
 gsplat's own cutoffs differ slightly from RasterConfig's (its alpha clamp is 0.999 and its
 support is a 3-sigma circle per tile), so this path is close to, not equal to, the others.
+Render mode 'RGB+D' gives the same un-normalised expected depth as the other backends.
+Untested here (no CUDA machine); never installed by this project.
 """
 
 from __future__ import annotations
@@ -36,5 +38,5 @@ def rasterize_gsplat(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width
         torch.sigmoid(gaussians.opacity_logits), gaussians.sh[:, :(degree + 1) ** 2],
         viewmats, Ks, width, height, near_plane=config.near_m, far_plane=config.far_m,
         eps2d=config.eps2d, sh_degree=degree, render_mode='RGB+D', tile_size=config.tile_size,
-        backgrounds=bg[None].expand(C, 3), packed=False)
+        backgrounds=torch.cat([bg, bg.new_zeros(1)])[None].expand(C, 4), packed=False)
     return RenderOutput(img[..., :3], img[..., 3], alpha[..., 0])

@@ -183,3 +183,30 @@ def shade(gaussians: GaussianSet, viewmats: Tensor, config: RasterConfig) -> Ten
     basis = sh_basis(dirs, degree)  # [C, N, S]
     sh = gaussians.sh[:, :num_sh_coeffs(degree), :]  # [N, S, 3]
     return torch.clamp(torch.einsum('cns,nsk->cnk', basis, sh) + 0.5, min=0.0)
+
+
+def shade_pairs(gaussians: GaussianSet, viewmats: Tensor, cam: Tensor, idx: Tensor,
+                config: RasterConfig) -> Tensor:  # -> [V, 3]
+    """RGB of Gaussian idx[v] seen from camera cam[v] (only the visible pairs).
+
+    Args:
+        gaussians: N Gaussians.
+        viewmats: [C, 4, 4] world -> camera.
+        cam: [V] int64 camera of each pair.
+        idx: [V] int64 Gaussian of each pair.
+        config: Its sh_degree picks the degree.
+
+    Returns:
+        [V, 3] max(SH + 0.5, 0), differentiable w.r.t. sh (and means for degree > 0).
+    """
+    degree = resolve_sh_degree(gaussians, config)
+    if degree == 0:
+        return torch.clamp(SH_C0 * gaussians.sh[idx, 0, :] + 0.5, min=0.0)
+    viewmats = viewmats.to(gaussians.means.dtype)
+    R, t = viewmats[:, :3, :3], viewmats[:, :3, 3]
+    campos = -torch.einsum('cji,cj->ci', R, t)  # [C, 3]
+    dirs = gaussians.means[idx] - campos[cam]  # [V, 3]
+    dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    basis = sh_basis(dirs, degree)  # [V, S]
+    sh = gaussians.sh[idx, :num_sh_coeffs(degree), :]  # [V, S, 3]
+    return torch.clamp(torch.einsum('vs,vsk->vk', basis, sh) + 0.5, min=0.0)

@@ -34,12 +34,13 @@ def _project_one(mean: Tensor, log_scale: Tensor, quat: Tensor, opacity_logit: T
         lim_y = 0.3 * 0.5 * height / fy
         u = torch.clamp(u, float(-(cx / fx + lim_x)), float((width - cx) / fx + lim_x))
         v = torch.clamp(v, float(-(cy / fy + lim_y)), float((height - cy) / fy + lim_y))
-    zero = torch.zeros((), dtype=mean.dtype)
+    zero = torch.zeros((), dtype=mean.dtype, device=mean.device)
     J = torch.stack([torch.stack([fx / z, zero, -fx * u / z]),
                      torch.stack([zero, fy / z, -fy * v / z])])  # [2, 3]
     Rg = quat_to_rotmat(quat[None])[0]
     cov3d = Rg @ torch.diag(torch.exp(2.0 * log_scale)) @ Rg.T
-    cov2d = J @ R @ cov3d @ R.T @ J.T + config.eps2d * torch.eye(2, dtype=mean.dtype)
+    blur = config.eps2d * torch.eye(2, dtype=mean.dtype, device=mean.device)
+    cov2d = J @ R @ cov3d @ R.T @ J.T + blur
     if float(torch.linalg.det(cov2d.detach())) <= 1e-12:
         return None
     conic = torch.linalg.inv(cov2d)
@@ -65,7 +66,7 @@ def rasterize_reference(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, wi
         RenderOutput(color [C, H, W, 3], depth [C, H, W], alpha [C, H, W]).
     """
     check_cameras(viewmats, Ks, width, height, gaussians.device)
-    dtype = gaussians.means.dtype
+    dtype, dev = gaussians.means.dtype, gaussians.device
     degree = resolve_sh_degree(gaussians, config)
     bg = config.background_tensor(gaussians.device, dtype)
     power_min = -0.5 * config.sigma_cutoff ** 2
@@ -83,10 +84,10 @@ def rasterize_reference(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, wi
         splats.sort(key=lambda s: float(s['depth'].detach()))
         for j in range(height):
             for i in range(width):
-                pixel = torch.tensor([i + 0.5, j + 0.5], dtype=dtype)
-                color = torch.zeros(3, dtype=dtype)
-                depth = torch.zeros((), dtype=dtype)
-                T = torch.ones((), dtype=dtype)
+                pixel = torch.tensor([i + 0.5, j + 0.5], dtype=dtype, device=dev)
+                color = torch.zeros(3, dtype=dtype, device=dev)
+                depth = torch.zeros((), dtype=dtype, device=dev)
+                T = torch.ones((), dtype=dtype, device=dev)
                 for s in splats:
                     d = pixel - s['mean2d']
                     power = -0.5 * (d @ s['conic'] @ d)

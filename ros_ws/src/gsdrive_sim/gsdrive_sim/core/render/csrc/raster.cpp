@@ -502,72 +502,16 @@ inline void fill_splat(const GaussPre& g, const Geom& e, const float* mn, const 
 
 }  // namespace
 
-// Projection to the packed [C, N, 16] splats that `project` + `pack_splats` give, in one pass
-// (rx = 0 marks a culled splat). Colours come from `colors` [C, N, 3] when it is non-empty
-// (the autograd path computes them in torch), else from the SH coefficients up to `degree`.
-torch::Tensor project_fwd(const torch::Tensor& means, const torch::Tensor& log_scales,
-                          const torch::Tensor& quats, const torch::Tensor& opacity_logits,
-                          const torch::Tensor& sh, const torch::Tensor& colors,
-                          const torch::Tensor& viewmats, const torch::Tensor& Ks, int64_t width,
-                          int64_t height, double near_m, double far_m, double eps2d,
-                          double alpha_min, double sigma_cutoff, bool clamp_jacobian,
-                          int64_t degree) {
-  const int64_t N = means.size(0), C = viewmats.size(0);
-  check_f32(means, "means", {N, 3});
-  check_f32(log_scales, "log_scales", {N, 3});
-  check_f32(quats, "quats", {N, 4});
-  check_f32(opacity_logits, "opacity_logits", {N});
-  check_f32(sh, "sh", {N, -1, 3});
-  check_f32(viewmats, "viewmats", {C, 4, 4});
-  check_f32(Ks, "Ks", {C, 3, 3});
-  const bool given = colors.numel() > 0;
-  if (given) check_f32(colors, "colors", {C, N, 3});
-  TORCH_CHECK(degree >= 0 && degree <= 3 && sh.size(1) >= (degree + 1) * (degree + 1),
-              "bad SH degree");
-  auto packed = torch::zeros({C, N, gsd::kStride}, torch::kFloat32);
-  float* out = packed.data_ptr<float>();
-  const float* mp = means.data_ptr<float>();
-  const float* lp = log_scales.data_ptr<float>();
-  const float* qp = quats.data_ptr<float>();
-  const float* op = opacity_logits.data_ptr<float>();
-  const float* shp = sh.data_ptr<float>();
-  const float* colp = given ? colors.data_ptr<float>() : nullptr;
-  const float* vp = viewmats.data_ptr<float>();
-  const float* kp = Ks.data_ptr<float>();
-  const int64_t S = sh.size(1);
-  const ProjOpts opts{(float)width, (float)height, (float)eps2d, (float)near_m, (float)far_m,
-                      clamp_jacobian};
-  const float cut2 = (float)(sigma_cutoff * sigma_cutoff);
-  std::vector<float> campos(3 * C);
-  for (int64_t c = 0; c < C; ++c) {
-    const float* V = vp + 16 * c;
-    for (int i = 0; i < 3; ++i)
-      campos[3 * c + i] = -(V[0 * 4 + i] * V[3] + V[1 * 4 + i] * V[7] + V[2 * 4 + i] * V[11]);
-  }
-#pragma omp parallel for schedule(dynamic, 512) num_threads(num_threads())
-  for (int64_t n = 0; n < N; ++n) {
-    GaussPre g;
-    gauss_pre(qp + 4 * n, lp + 3 * n, op[n], (float)alpha_min, cut2, &g);
-    const float* mn = mp + 3 * n;
-    for (int64_t c = 0; c < C; ++c) {
-      Geom e;
-      if (!project_geom(g, mn, vp + 16 * c, kp + 9 * c, opts, &e)) continue;
-      float* o = out + (c * N + n) * gsd::kStride;
-      fill_splat(g, e, mn, campos.data() + 3 * c, shp + n * S * 3, (int)degree,
-                 given ? colp + (c * N + n) * 3 : nullptr, o);
-    }
-  }
-  return packed;
-}
-
-// Forward-only projection of the visible splats only: [packed [V, 16], cam_rows int64 [C + 1]]
-// with camera c's splats in rows cam_rows[c]..cam_rows[c+1], in Gaussian order (what the
-// simulator renders: no [C, N] arrays to fill and scan).
+// Projection of the visible splats only: [packed [V, 16], cam_rows int64 [C + 1], flat int32
+// [V]] with camera c's splats in rows cam_rows[c]..cam_rows[c+1], in Gaussian order, and
+// flat = c * N + n per row (no [C, N] arrays to fill and scan). With `with_color` false the
+// colour columns stay 0 (the autograd path fills them from torch SH).
 std::vector<torch::Tensor> project_compact(
     const torch::Tensor& means, const torch::Tensor& log_scales, const torch::Tensor& quats,
     const torch::Tensor& opacity_logits, const torch::Tensor& sh, const torch::Tensor& viewmats,
     const torch::Tensor& Ks, int64_t width, int64_t height, double near_m, double far_m,
-    double eps2d, double alpha_min, double sigma_cutoff, bool clamp_jacobian, int64_t degree) {
+    double eps2d, double alpha_min, double sigma_cutoff, bool clamp_jacobian, int64_t degree,
+    bool with_color) {
   const int64_t N = means.size(0), C = viewmats.size(0);
   check_f32(means, "means", {N, 3});
   check_f32(log_scales, "log_scales", {N, 3});
@@ -598,6 +542,8 @@ std::vector<torch::Tensor> project_compact(
   constexpr int64_t kChunk = 2048;
   const int64_t n_chunks = (N + kChunk - 1) / kChunk;
   std::vector<std::vector<float>> bufs(n_chunks * C);
+  std::vector<std::vector<int32_t>> flats(n_chunks * C);
+  const float zero_rgb[3] = {0.0f, 0.0f, 0.0f};
 #pragma omp parallel for schedule(dynamic, 1) num_threads(num_threads())
   for (int64_t ch = 0; ch < n_chunks; ++ch) {
     for (int64_t n = ch * kChunk; n < std::min(N, (ch + 1) * kChunk); ++n) {
@@ -610,8 +556,9 @@ std::vector<torch::Tensor> project_compact(
         std::vector<float>& b = bufs[ch * C + c];
         if (b.empty()) b.reserve(kChunk * gsd::kStride / 4);
         b.resize(b.size() + gsd::kStride);
-        fill_splat(g, e, mn, campos.data() + 3 * c, shp + n * S * 3, (int)degree, nullptr,
-                   b.data() + b.size() - gsd::kStride);
+        fill_splat(g, e, mn, campos.data() + 3 * c, shp + n * S * 3, (int)degree,
+                   with_color ? nullptr : zero_rgb, b.data() + b.size() - gsd::kStride);
+        flats[ch * C + c].push_back((int32_t)(c * N + n));
       }
     }
   }
@@ -627,24 +574,28 @@ std::vector<torch::Tensor> project_compact(
     }
     rows[c + 1] = at;
   }
+  TORCH_CHECK(C * N < (int64_t)INT32_MAX, "too many splats for int32 ids");
   auto packed = torch::empty({rows[C], gsd::kStride}, torch::kFloat32);
+  auto flat = torch::empty({rows[C]}, torch::kInt32);
   float* out = packed.data_ptr<float>();
+  int32_t* fl = flat.data_ptr<int32_t>();
 #pragma omp parallel for schedule(dynamic, 1) num_threads(num_threads())
   for (int64_t i = 0; i < n_chunks * C; ++i) {
-    if (!bufs[i].empty())
-      std::memcpy(out + start[i] * gsd::kStride, bufs[i].data(), bufs[i].size() * 4);
+    if (bufs[i].empty()) continue;
+    std::memcpy(out + start[i] * gsd::kStride, bufs[i].data(), bufs[i].size() * 4);
+    std::memcpy(fl + start[i], flats[i].data(), flats[i].size() * 4);
   }
-  return {packed, cam_rows};
+  return {packed, cam_rows, flat};
 }
 
-// Backward of the geometric projection: from grad_packed [C, N, 16] (mean2d, conic, opacity,
-// z; the colour columns are handled by the caller) to [g_means [N,3], g_log_scales [N,3],
-// g_quats [N,4], g_opacity_logits [N]]. Splats with packed rx = 0 (culled) get nothing.
+// Backward of the geometric projection: from grad_packed [V, 16] of the rows that
+// project_compact returned (flat = c * N + n per row; the colour columns are handled by the
+// caller) to [g_means [N,3], g_log_scales [N,3], g_quats [N,4], g_opacity_logits [N]].
 std::vector<torch::Tensor> project_bwd(const torch::Tensor& means, const torch::Tensor& log_scales,
                                        const torch::Tensor& quats,
                                        const torch::Tensor& opacity_logits,
                                        const torch::Tensor& viewmats, const torch::Tensor& Ks,
-                                       const torch::Tensor& packed,
+                                       const torch::Tensor& flat,
                                        const torch::Tensor& grad_packed, int64_t width,
                                        int64_t height, double near_m, double far_m,
                                        double eps2d, double alpha_min, double sigma_cutoff,
@@ -656,8 +607,22 @@ std::vector<torch::Tensor> project_bwd(const torch::Tensor& means, const torch::
   check_f32(opacity_logits, "opacity_logits", {N});
   check_f32(viewmats, "viewmats", {C, 4, 4});
   check_f32(Ks, "Ks", {C, 3, 3});
-  check_f32(packed, "packed", {C, N, gsd::kStride});
-  check_f32(grad_packed, "grad_packed", {C, N, gsd::kStride});
+  const int64_t V = flat.numel();
+  TORCH_CHECK(flat.scalar_type() == torch::kInt32 && flat.is_contiguous(), "flat must be int32");
+  check_f32(grad_packed, "grad_packed", {V, gsd::kStride});
+  // Rows of each Gaussian (CSR by n), so the loop below owns one Gaussian per iteration.
+  const int32_t* fl = flat.data_ptr<int32_t>();
+  std::vector<int64_t> first(N + 1, 0);
+  for (int64_t r = 0; r < V; ++r) {
+    TORCH_CHECK(fl[r] >= 0 && fl[r] < C * N, "flat index out of range");
+    ++first[fl[r] % N + 1];
+  }
+  for (int64_t n = 0; n < N; ++n) first[n + 1] += first[n];
+  std::vector<int64_t> rows_of(V);
+  {
+    std::vector<int64_t> cursor(first.begin(), first.end() - 1);
+    for (int64_t r = 0; r < V; ++r) rows_of[cursor[fl[r] % N]++] = r;
+  }
   auto g_means = torch::zeros({N, 3}, torch::kFloat32);
   auto g_ls = torch::zeros({N, 3}, torch::kFloat32);
   auto g_q = torch::zeros({N, 4}, torch::kFloat32);
@@ -668,7 +633,6 @@ std::vector<torch::Tensor> project_bwd(const torch::Tensor& means, const torch::
   const float* op = opacity_logits.data_ptr<float>();
   const float* vp = viewmats.data_ptr<float>();
   const float* kp = Ks.data_ptr<float>();
-  const float* pk = packed.data_ptr<float>();
   const float* gp = grad_packed.data_ptr<float>();
   float* gm = g_means.data_ptr<float>();
   float* gl = g_ls.data_ptr<float>();
@@ -679,14 +643,16 @@ std::vector<torch::Tensor> project_bwd(const torch::Tensor& means, const torch::
   const float cut2 = (float)(sigma_cutoff * sigma_cutoff);
 #pragma omp parallel for schedule(dynamic, 512) num_threads(num_threads())
   for (int64_t n = 0; n < N; ++n) {
+    if (first[n] == first[n + 1]) continue;
     GaussPre g;
     gauss_pre(qp + 4 * n, lp + 3 * n, op[n], (float)alpha_min, cut2, &g);
     const float* mn = mp + 3 * n;
     float gM[9] = {0}, gmean[3] = {0, 0, 0}, gop = 0.0f;
     bool any = false;
-    for (int64_t c = 0; c < C; ++c) {
-      const int64_t idx = (c * N + n) * gsd::kStride;
-      if (!(pk[idx + 10] > 0.0f)) continue;
+    for (int64_t i = first[n]; i < first[n + 1]; ++i) {
+      const int64_t row = rows_of[i];
+      const int64_t c = fl[row] / N;
+      const int64_t idx = row * gsd::kStride;
       const float* V = vp + 16 * c;
       const float* K = kp + 9 * c;
       Geom e;
@@ -765,7 +731,6 @@ PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("bin_splats", &bin_splats, "tile lists, front to back");
   m.def("render_fwd", &render_fwd, "forward compositing");
   m.def("render_bwd", &render_bwd, "backward compositing");
-  m.def("project_fwd", &project_fwd, "projection to packed splats");
   m.def("project_bwd", &project_bwd, "backward of the geometric projection");
   m.def("project_compact", &project_compact, "forward-only projection of visible splats");
   m.def("has_avx2", &cpu_has_avx2, "CPU has AVX2 and FMA");

@@ -1,0 +1,111 @@
+"""A scaled-down IL run: train, resume and evaluate open-loop, on small arc episodes."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gsdrive_msgs_py.core import EgoState, Route, nuscenes_rig
+from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
+from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
+from gsdrive_policy.core.checkpoint import load_checkpoint
+from training.il import Evaluate, Train, evaluate, train
+from training.metrics import constant_velocity, open_loop_metrics
+
+T0, DT = 1_000_000_000, 500_000_000
+
+
+def write_arc(path: Path, speed: float, yaw_rate: float, ticks: int = 16) -> None:
+    rig = nuscenes_rig(32, 16)
+    with RosEpisodeWriter(path, EpisodeInfo(source='test')) as w:
+        w.write_static(rig, Route(T0, np.array([[0.0, 0.0], [200.0, 0.0]])), T0)
+        for k in range(ticks):
+            t = 0.5 * k
+            yaw = yaw_rate * t
+            if abs(yaw_rate) > 1e-9:
+                r = speed / yaw_rate
+                x, y = r * math.sin(yaw), r * (1 - math.cos(yaw))
+            else:
+                x, y = speed * t, 0.0
+            imgs = {c: np.zeros((16, 32, 3), dtype=np.uint8) for c in rig.names}
+            w.write_observation(T0 + k * DT, rig, imgs,
+                                EgoState(T0 + k * DT, x, y, yaw, speed, yaw_rate), None)
+
+
+@pytest.fixture(scope='module')
+def episodes(tmp_path_factory) -> tuple[Path, Path]:
+    root = tmp_path_factory.mktemp('episodes')
+    (root / 'train').mkdir()
+    (root / 'test').mkdir()
+    for i, (v, w) in enumerate([(5, 0.0), (8, 0.15), (6, -0.2), (10, 0.05), (4, 0.3)]):
+        write_arc(root / 'train' / f'ep{i}.mcap', v, w)
+    for i, (v, w) in enumerate([(7, 0.1), (5, -0.1)]):
+        write_arc(root / 'test' / f'ep{i}.mcap', v, w)
+    return root / 'train', root / 'test'
+
+
+def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch) -> None:
+    import training.il as il
+
+    train_dir, test_dir = episodes
+    mse = []
+    orig = il.il_loss
+
+    def spy(out, cfg):
+        loss = orig(out, cfg)
+        mse.append(float(loss.mse))
+        return loss
+
+    monkeypatch.setattr(il, 'il_loss', spy)
+    args = Train(train_episodes=train_dir, out_dir=tmp_path / 'run', config='image_free',
+                 steps=36, batch_size=8, lr=2e-3, log_every=6, checkpoint_every=18, seed=1)
+    last = train(args)
+    # The pipeline learns: the trajectory loss drops well below its starting value.
+    assert np.mean(mse[-6:]) < 0.5 * np.mean(mse[:3]), mse
+    ck = load_checkpoint(last)
+    assert ck.step == 36 and ck.config.name == 'image_free'
+    assert (tmp_path / 'run' / 'step_18.pt').exists()
+    assert any((tmp_path / 'run' / 'tb').iterdir())
+    # Clusters come from the training futures, not the default fan.
+    from gsdrive_policy.core.clusters import default_centers
+    assert not torch.allclose(ck.policy.centers, default_centers(ck.config.flow.num_modes))
+    n_before = len(mse)
+    resumed = train(Train(**{**args.__dict__, 'steps': 40, 'resume': last}))
+    assert len(mse) - n_before == 4, 'a resume runs only the remaining steps'
+    ck2 = load_checkpoint(resumed)
+    assert ck2.step == 40 and math.isfinite(ck2.metadata['loss']['total'])
+    with pytest.raises(ValueError, match="holds config 'image_free'"):
+        train(Train(**{**args.__dict__, 'config': 'small', 'resume': last}))
+    out = tmp_path / 'report' / 'il.json'
+    result = evaluate(Evaluate(checkpoint=resumed, train_episodes=train_dir,
+                               test_episodes=test_dir, out=out, mlp_steps=300))
+    assert set(result['methods']) == {'model', 'constant_velocity', 'mlp_regressor'}
+    saved = json.loads(out.read_text())
+    assert saved['config'] == 'image_free' and saved['checkpoint_step'] == 40
+    for m in saved['methods'].values():
+        assert m['samples'] == 2 * (16 - 6) and all(math.isfinite(v) for v in m.values())
+    # On curved test arcs a fitted regressor beats driving straight ahead.
+    assert saved['methods']['mlp_regressor']['top_ade_m'] < \
+        saved['methods']['constant_velocity']['top_ade_m']
+    assert '| model |' in out.with_suffix('.md').read_text()
+    with pytest.raises(FileNotFoundError, match='no episode'):
+        train(Train(train_episodes=tmp_path / 'empty', out_dir=tmp_path / 'x'))
+
+
+def test_metrics_on_a_hand_case() -> None:
+    gt = torch.tensor([[[1.0, 0.0], [2.0, 0.0]]])
+    pred = torch.tensor([[[[1.0, 1.0], [2.0, 1.0]], [[1.0, 0.0], [2.0, 2.0]]]])
+    m = open_loop_metrics(pred, torch.tensor([[0.9, 0.1]]), gt)
+    assert m['min_ade_m'] == pytest.approx(1.0) and m['min_fde_m'] == pytest.approx(1.0)
+    assert m['top_ade_m'] == pytest.approx(1.0) and m['top_fde_m'] == pytest.approx(1.0)
+    m = open_loop_metrics(pred, torch.tensor([[0.1, 0.9]]), gt)
+    assert m['top_fde_m'] == pytest.approx(2.0)
+    cv = constant_velocity(torch.tensor([4.0]))
+    assert cv.shape == (1, 1, 6, 2) and cv[0, 0, -1, 0] == pytest.approx(12.0)
+    with pytest.raises(ValueError, match='shapes do not fit'):
+        open_loop_metrics(pred, torch.ones(1, 3), gt)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import logging
 import math
 
+import numpy as np
 import pytest
 import torch
 
+from gsdrive_msgs_py.core.rig import nuscenes_rig
 from gsdrive_sim.core.gaussians import GaussianSet, num_sh_coeffs
 from gsdrive_sim.core.render import (
     RasterConfig,
@@ -353,3 +355,31 @@ def test_compiled_grad_and_no_grad_paths_agree() -> None:
     tracked = rasterize(with_grad(gs, torch.float32), viewmats, Ks, W, H, backend='cpp')
     for a, b in zip(plain, tracked, strict=True):
         assert (a - b.detach()).abs().max() < 1e-5
+
+
+def test_compiled_path_psnr_against_torch_on_a_street_rig() -> None:
+    # A few thousand street-like Gaussians in the six nuScenes cameras (the bench check,
+    # smaller): the compiled path must agree with the vectorised torch reference.
+    g = torch.Generator().manual_seed(17)
+    n = 4000
+    ground = torch.rand(n, 3, generator=g) * torch.tensor([60.0, 20.0, 0.0]) - torch.tensor(
+        [30.0, 10.0, 0.0])
+    walls = torch.rand(n // 2, 3, generator=g) * torch.tensor([60.0, 0.3, 6.0]) - torch.tensor(
+        [30.0, -9.0, 0.0])
+    means = torch.cat([ground, walls])
+    m = means.shape[0]
+    scales = torch.rand(m, 3, generator=g) * 0.4 + 0.05
+    scales[:n, 2] = 0.02
+    gs = GaussianSet.from_rgb(means, scales, torch.randn(m, 4, generator=g),
+                              torch.rand(m, generator=g) * 0.6 + 0.35,
+                              torch.rand(m, 3, generator=g))
+    rig = nuscenes_rig(112, 64)
+    viewmats = torch.tensor(np.linalg.inv(rig.T_ego_camera), dtype=torch.float32)
+    Ks = torch.tensor(rig.K, dtype=torch.float32)
+    ref = rasterize(gs, viewmats, Ks, 112, 64, backend='torch')
+    assert ref.alpha.mean() > 0.3
+    for backend in backends():
+        out = rasterize(gs, viewmats, Ks, 112, 64, backend=backend)
+        mse = torch.mean((out.color - ref.color) ** 2).item()
+        psnr = 10.0 * math.log10(1.0 / max(mse, 1e-20))
+        assert psnr > 50.0, (backend, psnr)

@@ -21,6 +21,8 @@ setup(
     description='GSDrive simulator: 3D Gaussian Splatting street scenes rendered to six cameras, driving dynamics, rewards, probing, and the sim node.',
     license='Apache-2.0',
     entry_points={
-        'console_scripts': [],
+        'console_scripts': [
+            'sim_node = gsdrive_sim.ros.sim_node:main',
+        ],
     },
 )

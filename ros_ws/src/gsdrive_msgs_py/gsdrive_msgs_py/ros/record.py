@@ -17,7 +17,6 @@ from pathlib import Path
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 
@@ -28,6 +27,7 @@ from gsdrive_msgs_py.core.convert import rig_from_msg
 from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, EpisodeInfo, McapEpisodeWriter
 from gsdrive_msgs_py.core.names import Topics
 from gsdrive_msgs_py.ros.qos import adapt_subscription_qos, offered_qos_yaml
+from gsdrive_msgs_py.ros.spin import spin_until_shutdown
 from gsdrive_msgs_py.ros.typesupport import import_message_type
 
 RIG_TYPE = 'gsdrive_interfaces/msg/CameraRig'
@@ -126,9 +126,7 @@ def main(args: list[str] | None = None) -> None:
     rclpy.init(args=args)
     node = Recorder()
     try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        spin_until_shutdown(node)
     finally:
         node.finish()
         node.get_logger().info(

@@ -10,7 +10,8 @@ The paper's equations, as implemented:
   over the 6 points of the squared point distance, [m^2]), solved by log-domain Sinkhorn
   with a fixed number of iterations, batched over a leading dim. P = diag(u) K diag(v),
   K = exp(-C / eps_1), i.e. P_ij = a_i b_j exp((f_i + g_j - C_ij) / eps_1) with the dual
-  potentials f = eps log(u / a), g = eps log(v / b).
+  potentials f = eps log(u / a), g = eps log(v / b). (The paper writes "+ eps_1 H(pi)";
+  the usual entropic sign, minimising <P, C> - eps H(P), is what its P* form implies.)
 - Interpolation: tau_t^(i) = sum_j P_ij / a_i [(1 - t) tau0_i + t tau1_j], a_i = sum_j P_ij.
 - Velocity target: nu_t^(i) = sum_j w_j^(i) (tau1_j - tau0_i), w_j^(i) = P_ij / a_i.
 - Loss: L_v = E_t [sum_i w_i ||V(tau_t^(i), t) - nu^(i)||^2], w_i = a_i / sum_k a_k
@@ -30,7 +31,9 @@ The coupling choice (the paper can be read both ways):
   penalty rho (target marginal kept hard; `sinkhorn_rho`). Then P_i is proportional to
   a_i exp(-C_i / (eps + rho)) and w_i = softmax_i(-C_i / (eps + rho)): a soft
   winner-take-all over modes whose temperature is eps + rho [m^2]. rho -> infinity
-  recovers the balanced (constant-weight) case, rho -> 0 hard winner-take-all.
+  recovers the balanced (constant-weight) case, eps + rho -> 0 a hard winner-take-all.
+  Defaults eps = 0.5, rho = 1.5: a mode 1 m (RMS) off the expert outweighs one 2 m off by
+  exp(3 / 2) = 4.5.
   Tests check this closed form, the balanced 2x2 case by hand, and POT on random problems.
 
 Sampling starts at the cluster centres (t = 0) and integrates V to t = 1 with a fixed

@@ -180,7 +180,8 @@ class GSDrivePolicy(nn.Module):
                              f'got {list(centers.shape)}')
         if not torch.isfinite(centers).all():
             raise ValueError('centres contain NaN/inf')
-        self.centers.copy_(centers.to(self.centers))
+        with torch.no_grad():
+            self.centers.copy_(centers.to(self.centers))
 
     def num_parameters(self) -> int:
         """Number of trainable parameters."""
@@ -272,7 +273,7 @@ class GSDrivePolicy(nn.Module):
     @torch.no_grad()
     def act(self, obs: Observation, generator: torch.Generator | None = None,
             cfg_scale: float | None = None, ode_steps: int | None = None) -> PolicyOutput:
-        """Inference API: images in, action out (no autograd).
+        """Inference API: images in, action out (no autograd; call `eval()` first).
 
         Args:
             obs: Observation batch.

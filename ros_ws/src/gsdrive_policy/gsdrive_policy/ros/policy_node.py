@@ -46,6 +46,7 @@ from gsdrive_msgs_py.ros.contract import (
     WORLD_FRAME,
     Topics,
 )
+from gsdrive_msgs_py.ros.spin import spin_until_shutdown
 from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.observation import observation_from_core
 
@@ -254,7 +255,7 @@ def main(args: list[str] | None = None) -> None:
     node = None
     try:
         node = PolicyNode()
-        rclpy.spin(node)
+        spin_until_shutdown(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (FileNotFoundError, ValueError) as exc:

@@ -150,8 +150,10 @@ def pack_splats(proj: Projection) -> Tensor:  # -> [C, N, 16] float32
 
 
 class _Composite(torch.autograd.Function):
-    """Binning + compositing of packed splats [M, 16] (camera c owns rows cam_rows[c]..);
-    backward in C++ to the packed splats."""
+    """Binning + compositing of packed splats [M, 16]; backward in C++ to the packed splats.
+
+    Camera c owns rows cam_rows[c]..cam_rows[c + 1] of `packed`.
+    """
 
     @staticmethod
     def forward(ctx, packed: Tensor, cam_rows: Tensor, n_cams: int, width: int, height: int,

@@ -1,0 +1,225 @@
+"""Ego vehicle dynamics: a kinematic bicycle with limits, and the waypoint controller.
+
+The action of a step is the waypoint the ego should reach dt (0.5 s) later, in the ego
+frame at the start of the step (rear-axle midpoint, x forward, y left). The controller
+plans once per step:
+
+- curvature: the circle through the ego that is tangent to its heading and passes through
+  the waypoint, kappa = 2 y / (x^2 + y^2), i.e. a mean steering angle delta_m = atan(L kappa)
+  over the step; since the steering ramps from its current angle delta_0 at the rate limit
+  r, the commanded angle delta* is the one whose ramp-then-hold profile has that mean over
+  dt (lag compensation, closed form: Delta - Delta |Delta| / (2 r dt) = delta_m - delta_0,
+  saturating at |Delta| = r dt), clipped to the steering limit;
+- distance: the signed arc length of that circle to the waypoint, s* = sign(x) d a / sin a
+  with d = |waypoint|, a = atan2(y, |x|); acceleration a* = 2 (s* - v0 dt) / dt^2 (the
+  constant acceleration that covers s* in dt), clipped to [-max_decel, max_accel].
+
+It then integrates the bicycle over `substeps` sub-steps of dt / substeps: the speed ramps
+at a* (clamped at the speed limits, and at 0 when the target is ahead so that braking never
+turns into reversing), the steering ramps toward delta* at most at the steer-rate limit,
+and each sub-step moves along the arc of its mean curvature (exact for constant curvature:
+chord = arc * sinc(dpsi / 2) along the mid heading). The next step re-plans from the pose
+reached, so tracking is closed-loop at the step rate. Everything is batched over a leading
+dim and vectorised over the sub-steps (a fixed number of torch ops whatever `substeps`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Geometry and limits of the ego vehicle.
+
+    Attributes:
+        wheelbase_m: Rear to front axle [m].
+        length_m, width_m, height_m: Box size [m].
+        rear_overhang_m: Rear axle to the rear bumper [m] (places the box on the ego frame).
+        max_steer_rad: Front-wheel steering limit [rad].
+        max_steer_rate_rps: Steering rate limit [rad/s].
+        max_accel_mps2: Throttle limit [m/s^2].
+        max_decel_mps2: Braking limit (positive) [m/s^2].
+        max_speed_mps: Forward speed limit [m/s].
+        max_reverse_speed_mps: Reverse speed limit (positive) [m/s].
+    """
+
+    wheelbase_m: float = 2.8
+    length_m: float = 4.7
+    width_m: float = 1.9
+    height_m: float = 1.6
+    rear_overhang_m: float = 0.95
+    max_steer_rad: float = 0.55
+    max_steer_rate_rps: float = 0.9
+    max_accel_mps2: float = 3.0
+    max_decel_mps2: float = 8.0
+    max_speed_mps: float = 22.0
+    max_reverse_speed_mps: float = 3.0
+
+    def __post_init__(self) -> None:
+        for name in ('wheelbase_m', 'length_m', 'width_m', 'height_m', 'max_steer_rad',
+                     'max_steer_rate_rps', 'max_accel_mps2', 'max_decel_mps2',
+                     'max_speed_mps'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f'VehicleParams.{name} must be finite and > 0, got {v}')
+        if not 0 <= self.rear_overhang_m < self.length_m:
+            raise ValueError(f'rear_overhang_m must be in [0, length_m), got '
+                             f'{self.rear_overhang_m}')
+        if not self.max_steer_rad < 0.5 * math.pi:
+            raise ValueError(f'max_steer_rad must be < pi/2, got {self.max_steer_rad}')
+        if not (math.isfinite(self.max_reverse_speed_mps) and self.max_reverse_speed_mps >= 0):
+            raise ValueError(f'max_reverse_speed_mps must be >= 0, got '
+                             f'{self.max_reverse_speed_mps}')
+
+    @property
+    def box_offset_m(self) -> float:
+        """Rear axle to the centre of the box footprint, along x [m]."""
+        return 0.5 * self.length_m - self.rear_overhang_m
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Integration of one step.
+
+    Attributes:
+        dt_s: Step length [s] (the waypoint is this far ahead in time).
+        substeps: Integration sub-steps per step.
+    """
+
+    dt_s: float = 0.5
+    substeps: int = 10
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ValueError(f'dt_s must be > 0, got {self.dt_s}')
+        if not 1 <= self.substeps <= 1000:
+            raise ValueError(f'substeps must be in 1..1000, got {self.substeps}')
+
+
+class EgoKinematics(NamedTuple):
+    """Ego motion state (world frame), each [B]."""
+
+    x_m: Tensor
+    y_m: Tensor
+    yaw_rad: Tensor
+    speed_mps: Tensor
+    steer_rad: Tensor
+
+
+class StepDynamics(NamedTuple):
+    """Result of integrating one step.
+
+    Attributes:
+        state: The ego at the end of the step.
+        yaw_rate_rps: [B] yaw rate at the end of the step.
+        accel_mps2: [B, 2] mean (longitudinal, lateral) acceleration over the step.
+        commanded_accel_mps2: [B] a* after clipping.
+        target_steer_rad: [B] delta* after clipping.
+    """
+
+    state: EgoKinematics
+    yaw_rate_rps: Tensor
+    accel_mps2: Tensor
+    commanded_accel_mps2: Tensor
+    target_steer_rad: Tensor
+
+
+def plan_to_waypoint(waypoint_xy: Tensor,  # [B, 2] ego frame [m]
+                     ) -> tuple[Tensor, Tensor]:  # ([B] curvature [1/m], [B] arc [m])
+    """Curvature and signed arc length of the circle from the ego to a waypoint."""
+    x, y = waypoint_xy[:, 0], waypoint_xy[:, 1]
+    d2 = x * x + y * y
+    d = torch.sqrt(d2)
+    kappa = torch.where(d2 > 1e-12, 2.0 * y / d2.clamp_min(1e-12), torch.zeros_like(d2))
+    a = torch.atan2(y, x.abs())
+    sin_a = torch.sin(a)
+    ratio = torch.where(sin_a.abs() > 1e-9, a / torch.where(sin_a.abs() > 1e-9, sin_a, 1.0),
+                        torch.ones_like(a))
+    sign = torch.where(x < 0, -1.0, 1.0).to(d)
+    return kappa, sign * d * ratio
+
+
+def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m]
+                 params: VehicleParams, config: DynamicsConfig) -> StepDynamics:
+    """Track a waypoint for one step (see the module docstring)."""
+    dt, n = config.dt_s, config.substeps
+    h = dt / n
+    L = params.wheelbase_m
+    v0, d0 = ego.speed_mps, ego.steer_rad
+    kappa, arc = plan_to_waypoint(waypoint_xy)
+    steer_m = torch.atan(L * kappa).clamp(-params.max_steer_rad, params.max_steer_rad)
+    rt = params.max_steer_rate_rps * dt
+    want = steer_m - d0
+    mag = want.abs()
+    delta = torch.where(mag < 0.5 * rt, rt * (1.0 - torch.sqrt((1.0 - 2.0 * mag / rt)
+                                                               .clamp_min(0.0))), rt)
+    steer_t = (d0 + torch.sign(want) * delta).clamp(-params.max_steer_rad,
+                                                     params.max_steer_rad)
+    accel = (2.0 * (arc - v0 * dt) / (dt * dt)).clamp(-params.max_decel_mps2,
+                                                      params.max_accel_mps2)
+    t = torch.arange(n + 1, dtype=v0.dtype, device=v0.device) * h  # [S + 1]
+    ahead = arc >= 0
+    lo = torch.where(ahead & (v0 >= 0), 0.0, -params.max_reverse_speed_mps).to(v0)
+    hi = torch.where(~ahead & (v0 <= 0), 0.0, params.max_speed_mps).to(v0)
+    v = torch.minimum(torch.maximum(v0[:, None] + accel[:, None] * t, lo[:, None]),
+                      hi[:, None])  # [B, S + 1]
+    ramp = params.max_steer_rate_rps * t  # [S + 1]
+    delta = d0[:, None] + torch.minimum(torch.maximum((steer_t - d0)[:, None], -ramp), ramp)
+    dist = 0.5 * (v[:, 1:] + v[:, :-1]) * h  # [B, S] signed arc per sub-step
+    curv = torch.tan(0.5 * (delta[:, 1:] + delta[:, :-1])) / L  # [B, S]
+    dpsi = dist * curv
+    psi_end = ego.yaw_rad[:, None] + torch.cumsum(dpsi, dim=1)  # [B, S]
+    psi_mid = psi_end - 0.5 * dpsi
+    chord = dist * torch.sinc(dpsi / (2.0 * math.pi))
+    x = ego.x_m + (chord * torch.cos(psi_mid)).sum(1)
+    y = ego.y_m + (chord * torch.sin(psi_mid)).sum(1)
+    v_end, d_end = v[:, -1], delta[:, -1]
+    yaw_rate = v_end * torch.tan(d_end) / L
+    v_mid = 0.5 * (v[:, 1:] + v[:, :-1])
+    a_lat = (v_mid * v_mid * curv).mean(1)
+    a_long = (v_end - v0) / dt
+    return StepDynamics(EgoKinematics(x, y, psi_end[:, -1], v_end, d_end), yaw_rate,
+                        torch.stack([a_long, a_lat], dim=1), accel, steer_t)
+
+
+def ego_box(xy: Tensor,  # [..., 2] rear axle [m]
+            yaw: Tensor,  # [...]
+            params: VehicleParams) -> Tensor:  # [..., 5] (cx, cy, length, width, yaw)
+    """The ego's oriented footprint box from its rear-axle pose."""
+    off = params.box_offset_m
+    cx = xy[..., 0] + off * torch.cos(yaw)
+    cy = xy[..., 1] + off * torch.sin(yaw)
+    return torch.stack([cx, cy, torch.full_like(cx, params.length_m),
+                        torch.full_like(cx, params.width_m), yaw], dim=-1)
+
+
+def world_to_ego(points_xy: Tensor,  # [B, ..., 2] world [m]
+                 ego_xy: Tensor,  # [B, 2]
+                 ego_yaw: Tensor,  # [B]
+                 ) -> Tensor:  # [B, ..., 2] ego frame
+    """Express world points in the ego frame of each batch element."""
+    extra = points_xy.ndim - 2
+    shape = (ego_xy.shape[0],) + (1,) * extra
+    c, s = torch.cos(ego_yaw).reshape(shape), torch.sin(ego_yaw).reshape(shape)
+    dx = points_xy[..., 0] - ego_xy[:, 0].reshape(shape)
+    dy = points_xy[..., 1] - ego_xy[:, 1].reshape(shape)
+    return torch.stack([c * dx + s * dy, -s * dx + c * dy], dim=-1)
+
+
+def ego_to_world(points_xy: Tensor,  # [B, ..., 2] ego frame [m]
+                 ego_xy: Tensor,  # [B, 2]
+                 ego_yaw: Tensor,  # [B]
+                 ) -> Tensor:  # [B, ..., 2] world
+    """Express ego-frame points in the world frame."""
+    extra = points_xy.ndim - 2
+    shape = (ego_xy.shape[0],) + (1,) * extra
+    c, s = torch.cos(ego_yaw).reshape(shape), torch.sin(ego_yaw).reshape(shape)
+    px, py = points_xy[..., 0], points_xy[..., 1]
+    return torch.stack([ego_xy[:, 0].reshape(shape) + c * px - s * py,
+                        ego_xy[:, 1].reshape(shape) + s * px + c * py], dim=-1)

@@ -1,0 +1,475 @@
+"""Driving scenarios on procedural streets: agent logs, the expert ego log and its route.
+
+`make_scenario(seed, ScenarioConfig())` is deterministic in the seed and renders nothing:
+it plans the street's road map (no Gaussians: `Scenario.build_scene` builds those when a
+camera needs them), puts the ego on a lane with a route through lane successors (random
+turns at junctions), puts the scene's actor vehicles on other spawn points, each with a path
+along its lanes (some with a lane change to a same-direction neighbour), and simulates
+everyone, ego included, with the IDM of `gsdrive_sim.core.agents` (curve speeds, car
+following, yielding to whatever enters the corridor ahead) at the step rate. That joint
+run is the log: agents replay it, and the ego's part is the expert. A safety pass then
+checks the expert's boxes against every agent (with a clearance) and the drivable area:
+an agent the expert would touch is removed and everything re-simulated; a route that
+leaves the road is replaced by another draw.
+
+Seeds split like the paper's 600/200 scenes: `SPLITS['train']` = [0, 600),
+`SPLITS['test']` = [10000, 10200).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from gsdrive_msgs_py.core import TRAJECTORY_SPEC
+from gsdrive_sim.core.agents import (
+    IdmParams,
+    Paths,
+    find_leaders,
+    idm_step,
+    make_paths,
+    path_boxes,
+    path_pose,
+    polyline_curvature,
+)
+from gsdrive_sim.core.collision import RasterMap, boxes_overlap
+from gsdrive_sim.core.dynamics import VehicleParams
+from gsdrive_sim.core.procedural import StreetConfig, build_street
+from gsdrive_sim.core.procedural import assets as _assets
+from gsdrive_sim.core.procedural import builder as _builder
+from gsdrive_sim.core.procedural.layout import resample
+from gsdrive_sim.core.procedural.placement import pick_ego_spawn, place_actors
+from gsdrive_sim.core.road_map import RoadMap
+from gsdrive_sim.core.scene import GaussianScene
+
+logger = logging.getLogger(__name__)
+
+SPLITS: dict[str, tuple[int, int]] = {'train': (0, 600), 'test': (10_000, 10_200)}
+
+
+def split_seeds(split: str) -> range:
+    """The scenario seeds of a split ('train' or 'test')."""
+    if split not in SPLITS:
+        raise ValueError(f'unknown split {split!r}; choose one of {sorted(SPLITS)}')
+    lo, hi = SPLITS[split]
+    return range(lo, hi)
+
+
+def split_of(seed: int) -> str | None:
+    """The split a seed belongs to, or None."""
+    for name, (lo, hi) in SPLITS.items():
+        if lo <= seed < hi:
+            return name
+    return None
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """How scenarios are drawn.
+
+    Attributes:
+        street: Procedural street options (its `n_actors` vehicles become the agents; its
+            `n_gaussians` only matters for `Scenario.build_scene`).
+        max_expert_steps: Longest expert log [steps of TRAJECTORY_SPEC.dt_s].
+        time_limit_slack_steps: Steps the ego gets beyond the expert's log.
+        log_padding_steps: Extra logged steps past the time limit, so probes near the end
+            still see agents move (covers probe horizons up to this).
+        lane_change_prob: Probability that an agent with a neighbour lane changes lanes.
+        reactive_agents: Agents follow IDM reacting to the ego instead of replaying the log
+            (a `SimConfig` may override it).
+        ego_speed_factor: Range of the expert's desired speed as a fraction of the limit.
+        agent_speed_factor: Same for the agents.
+        initial_speed_factor: Range of initial speeds as a fraction of the desired speed.
+        expert_clearance_m: Clearance the expert keeps to every agent box [m].
+        route_attempts: Draws of ego spawn and route before giving up on staying on road.
+        min_route_ahead_m: Route length wanted ahead of the ego [m].
+        idm: IDM settings shared by the expert and the agents.
+        vehicle: The ego vehicle.
+    """
+
+    street: StreetConfig = field(default_factory=lambda: StreetConfig(n_gaussians=50_000))
+    max_expert_steps: int = 40
+    time_limit_slack_steps: int = 10
+    log_padding_steps: int = 16
+    lane_change_prob: float = 0.35
+    reactive_agents: bool = False
+    ego_speed_factor: tuple[float, float] = (0.7, 0.95)
+    agent_speed_factor: tuple[float, float] = (0.5, 0.95)
+    initial_speed_factor: tuple[float, float] = (0.4, 0.9)
+    expert_clearance_m: float = 0.35
+    route_attempts: int = 6
+    min_route_ahead_m: float = 150.0
+    idm: IdmParams = field(default_factory=IdmParams)
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.max_expert_steps <= 10_000:
+            raise ValueError(f'max_expert_steps must be in 1..10000, got {self.max_expert_steps}')
+        if self.time_limit_slack_steps < 0 or self.log_padding_steps < 0:
+            raise ValueError('time_limit_slack_steps and log_padding_steps must be >= 0')
+        if not 0.0 <= self.lane_change_prob <= 1.0:
+            raise ValueError(f'lane_change_prob must be in [0, 1], got {self.lane_change_prob}')
+        for name in ('ego_speed_factor', 'agent_speed_factor', 'initial_speed_factor'):
+            lo, hi = getattr(self, name)
+            if not 0.0 <= lo <= hi <= 1.5:
+                raise ValueError(f'{name} must be 0 <= lo <= hi <= 1.5, got {(lo, hi)}')
+        if self.expert_clearance_m < 0 or self.route_attempts < 1:
+            raise ValueError('expert_clearance_m must be >= 0 and route_attempts >= 1')
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """One scenario: the map, the agents' paths and log, the expert log and route.
+
+    Logs are sampled at TRAJECTORY_SPEC.dt_s; index t is sim step t. A agents, T + 1 log
+    rows with T = time_limit_steps + log_padding_steps.
+
+    Attributes:
+        seed: Scenario seed.
+        config: How it was drawn.
+        road_map: Drivable area, lanes, static obstacles.
+        agent_ids: Actor ids of the agents in the scene ('actor_<i>').
+        agent_categories: Their categories ('car', 'truck', 'bus').
+        agent_sizes: [A, 3] boxes (length, width, height) [m].
+        agent_paths: A polylines [P_i, 2], the path of every agent box centre.
+        agent_desired_speed_mps: [A] IDM desired speeds.
+        log_s_m: [T + 1, A] arc length along the path.
+        log_speed_mps: [T + 1, A].
+        log_pose: [T + 1, A, 3] (x, y, yaw) of the boxes.
+        log_valid: [T + 1, A] bool (False: removed or left the map).
+        ego_log: [T + 1, 4] expert (x, y, yaw, speed) of the rear axle.
+        ego_route_s_m: [T + 1] route arc length of the expert.
+        ego_initial_steer_rad: Steering of the expert at t = 0.
+        ego_desired_speed_mps: Expert's desired speed.
+        route_xy: [R, 2] the expert route (world, 1 m spacing), from the start of its lane.
+        route_start_s_m: Route arc length of the ego at t = 0.
+        goal_s_m: Route arc length that completes the route.
+        expert_steps: Steps the expert log takes to the goal.
+        time_limit_steps: Step index at which an episode is truncated.
+        removed_agents: Agents removed by the safety pass.
+    """
+
+    seed: int
+    config: ScenarioConfig
+    road_map: RoadMap
+    agent_ids: tuple[str, ...]
+    agent_categories: tuple[str, ...]
+    agent_sizes: np.ndarray
+    agent_paths: tuple[np.ndarray, ...]
+    agent_desired_speed_mps: np.ndarray
+    log_s_m: np.ndarray
+    log_speed_mps: np.ndarray
+    log_pose: np.ndarray
+    log_valid: np.ndarray
+    ego_log: np.ndarray
+    ego_route_s_m: np.ndarray
+    ego_initial_steer_rad: float
+    ego_desired_speed_mps: float
+    route_xy: np.ndarray
+    route_start_s_m: float
+    goal_s_m: float
+    expert_steps: int
+    time_limit_steps: int
+    removed_agents: tuple[int, ...] = ()
+
+    @property
+    def num_agents(self) -> int:
+        return len(self.agent_ids)
+
+    @property
+    def log_steps(self) -> int:
+        """Last log index T."""
+        return self.log_s_m.shape[0] - 1
+
+    @property
+    def route_s_m(self) -> np.ndarray:  # [R]
+        return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.route_xy, axis=0),
+                                                               axis=1))])
+
+    @property
+    def split(self) -> str | None:
+        return split_of(self.seed)
+
+    def build_scene(self, device: torch.device | str = 'cpu',
+                    n_gaussians: int | None = None) -> GaussianScene:
+        """The Gaussian street of this scenario (actor k is agent k).
+
+        Args:
+            device: Device of the Gaussians.
+            n_gaussians: Override of the street's Gaussian budget (the map and the vehicle
+                sizes do not depend on it).
+        """
+        street = self.config.street
+        if n_gaussians is not None:
+            street = dataclasses.replace(street, n_gaussians=int(n_gaussians))
+        scene = build_street(self.seed, street, device)
+        sizes = scene.actor_sizes().numpy()
+        if sizes.shape != self.agent_sizes.shape or not np.allclose(sizes, self.agent_sizes):
+            raise ValueError(f'scene of seed {self.seed} has actor sizes {sizes.tolist()}, the '
+                             f'scenario {self.agent_sizes.tolist()}')
+        return scene
+
+
+# --- the road map without Gaussians ---------------------------------------------------------
+
+
+def street_road_map(seed: int, config: StreetConfig,
+                    ) -> tuple[RoadMap, np.ndarray, tuple[str, ...]]:
+    """The road map and actor boxes [A, 3] and categories `build_street` would make.
+
+    Skips every Gaussian but the vehicle assets' few needed for their sizes; the sizes and
+    obstacles are drawn before any density-dependent detail, so they match `build_street`
+    (tested).
+    """
+    plan = _builder.plan_street(seed, config)
+    probe = _builder._Density(1.0, 1.0, 1.0, 1.0, 5.0, 30, 150, 300)
+    road_map = _builder._road_map(plan, _builder._parked_assets(plan, probe), config)
+    sizes, cats = [], []
+    for i, style in enumerate(plan.actor_styles):
+        asset = _assets.vehicle_asset(np.random.default_rng([seed, 4, i]), style, 30)
+        sizes.append(asset.size)
+        cats.append(asset.category)
+    return road_map, np.asarray(sizes, dtype=np.float64).reshape(-1, 3), tuple(cats)
+
+
+# --- paths on lanes ---------------------------------------------------------------------------
+
+
+def _lane_chain(road_map: RoadMap, first: int, min_length_m: float,
+                rng: np.random.Generator) -> list[int]:
+    chain, total = [first], road_map.lanes[first].length_m
+    while total < min_length_m and len(chain) < 12:
+        succ = road_map.lanes[chain[-1]].successors
+        if not succ:
+            break
+        nxt = int(succ[int(rng.integers(len(succ)))])
+        chain.append(nxt)
+        total += road_map.lanes[nxt].length_m
+    return chain
+
+
+def _join(pieces: list[np.ndarray], spacing_m: float = 1.0) -> np.ndarray:
+    pts = [pieces[0]]
+    for p in pieces[1:]:
+        pts.append(p[1:] if np.linalg.norm(p[0] - pts[-1][-1]) < 1e-6 else p)
+    out = resample(np.concatenate(pts), spacing_m)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(out, axis=0), axis=1) > 1e-6])
+    return out[keep]
+
+
+def _chain_polyline(road_map: RoadMap, chain: list[int]) -> np.ndarray:
+    return _join([np.asarray(road_map.lanes[k].centreline) for k in chain])
+
+
+def _lane_change_path(road_map: RoadMap, lane: int, target: int, s_start: float,
+                      s_len: float, rng: np.random.Generator, min_length_m: float,
+                      ) -> np.ndarray:
+    """Lane `lane` until s_start, a smooth blend into `target` over s_len, then target's
+    successors."""
+    src = resample(np.asarray(road_map.lanes[lane].centreline), 1.0)
+    dst = np.asarray(road_map.lanes[target].centreline)
+    ls = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(src, axis=0), axis=1))])
+    ld = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dst, axis=0), axis=1))])
+    scale = ld[-1] / ls[-1]
+    s_end = s_start + s_len
+    part = ls <= s_end
+    w = np.clip((ls[part] - s_start) / s_len, 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)
+    sd = ls[part] * scale
+    pd = np.stack([np.interp(sd, ld, dst[:, 0]), np.interp(sd, ld, dst[:, 1])], axis=1)
+    blend = (1.0 - w)[:, None] * src[part] + w[:, None] * pd
+    rest = ld > s_end * scale
+    tail = [dst[rest]] if rest.any() else []
+    chain = _lane_chain(road_map, target, min_length_m, rng)[1:]
+    pieces = [blend] + tail + [np.asarray(road_map.lanes[k].centreline) for k in chain]
+    return _join(pieces)
+
+
+# --- the joint IDM run ------------------------------------------------------------------------
+
+
+def _simulate(paths: Paths, s0: np.ndarray, v0: np.ndarray, active: np.ndarray, steps: int,
+              idm: IdmParams, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Everyone on their paths for `steps` steps: s, speed [steps + 1, N], valid."""
+    s = torch.as_tensor(s0, dtype=torch.float64)[None]
+    v = torch.as_tensor(v0, dtype=torch.float64)[None]
+    valid = torch.as_tensor(active, dtype=torch.bool)[None]
+    out_s, out_v, out_ok = [s[0]], [v[0]], [valid[0]]
+    for _ in range(steps):
+        boxes = path_boxes(paths, s)
+        lead = find_leaders(paths, s, valid, boxes, v, valid, idm)
+        s, v, valid = idm_step(paths, s, v, valid, lead, idm, dt_s)
+        out_s.append(s[0])
+        out_v.append(v[0])
+        out_ok.append(valid[0])
+    return (torch.stack(out_s).numpy(), torch.stack(out_v).numpy(),
+            torch.stack(out_ok).numpy())
+
+
+def make_scenario(seed: int, config: ScenarioConfig = ScenarioConfig()) -> Scenario:
+    """Draw the scenario of a seed (see the module docstring); no rendering, no Gaussians."""
+    if seed < 0:
+        raise ValueError(f'seed must be >= 0, got {seed}')
+    dt = TRAJECTORY_SPEC.dt_s
+    road_map, sizes, cats = street_road_map(seed, config.street)
+    raster = RasterMap(*road_map.drivable_raster(), device='cpu')
+    n_agents = sizes.shape[0]
+    time_limit_cap = config.max_expert_steps + config.time_limit_slack_steps
+    total_steps = time_limit_cap + config.log_padding_steps
+    best = None
+    for attempt in range(config.route_attempts):
+        rng = np.random.default_rng([seed, 11, attempt])
+        result = _draw(seed, config, road_map, raster, sizes, rng, total_steps, dt)
+        if best is None or result['off_road_steps'] < best['off_road_steps']:
+            best = result
+        if result['off_road_steps'] == 0:
+            break
+    assert best is not None
+    if best['off_road_steps']:
+        logger.warning('scenario %d: the expert leaves the road or turns tighter than it can '
+                       'steer (%d steps flagged); kept the best draw',
+                       seed, best['off_road_steps'])
+    r = best
+    expert_steps = r['expert_steps']
+    return Scenario(
+        seed=int(seed), config=config, road_map=road_map,
+        agent_ids=tuple(f'actor_{i}' for i in range(n_agents)), agent_categories=cats,
+        agent_sizes=sizes, agent_paths=tuple(r['agent_paths']),
+        agent_desired_speed_mps=r['agent_v0'],
+        log_s_m=r['s'][:, :n_agents], log_speed_mps=r['v'][:, :n_agents],
+        log_pose=r['pose'], log_valid=r['valid'][:, :n_agents],
+        ego_log=r['ego_log'], ego_route_s_m=r['s'][:, -1], ego_initial_steer_rad=r['steer0'],
+        ego_desired_speed_mps=float(r['ego_v0']), route_xy=r['route'],
+        route_start_s_m=float(r['s'][0, -1]), goal_s_m=r['goal_s'],
+        expert_steps=expert_steps,
+        time_limit_steps=expert_steps + config.time_limit_slack_steps,
+        removed_agents=tuple(r['removed']))
+
+
+@functools.lru_cache(maxsize=64)
+def cached_scenario(seed: int, config: ScenarioConfig = ScenarioConfig()) -> Scenario:
+    """`make_scenario`, memoised per process (scenarios are immutable)."""
+    return make_scenario(seed, config)
+
+
+def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMap,
+          sizes: np.ndarray, rng: np.random.Generator, total_steps: int, dt: float) -> dict:
+    veh = config.vehicle
+    n_agents = sizes.shape[0]
+    # Ego spawn and route.
+    spawn = pick_ego_spawn(road_map, rng, ahead_m=60.0, behind_m=20.0,
+                           approach_junction=bool(rng.random() < 0.6))
+    ego_lane = int(road_map.spawn_lane_ids[spawn])
+    ego_s = float(road_map.spawn_s_m[spawn])
+    chain = _lane_chain(road_map, ego_lane, ego_s + config.min_route_ahead_m, rng)
+    route = _chain_polyline(road_map, chain)
+    limit = road_map.lanes[ego_lane].speed_limit_mps
+    ego_v0 = limit * rng.uniform(*config.ego_speed_factor)
+    ego_init_v = ego_v0 * rng.uniform(*config.initial_speed_factor)
+    # Agents on other spawn points.
+    poses = place_actors(road_map, spawn, sizes, rng, min_gap_m=3.0, ego_clearance_m=9.0)
+    plain = np.array([not ln.in_junction for ln in road_map.lanes])
+    lane_ids = np.flatnonzero(plain)
+    agent_paths, agent_s0, agent_v0, agent_v_init, active = [], [], [], [], []
+    for i in range(n_agents):
+        x, y, z, yaw = poses[i]
+        if z < -50.0:
+            agent_paths.append(np.array([[1e6 + 100.0 * i, 0.0], [1e6 + 100.0 * i + 1.0, 0.0]]))
+            agent_s0.append(0.0)
+            agent_v0.append(1.0)
+            agent_v_init.append(0.0)
+            active.append(False)
+            continue
+        lid, s_lane, _, _ = road_map.project_to_lanes(np.array([[x, y]]), lane_ids)
+        lane, s_lane = int(lid[0]), float(s_lane[0])
+        ln = road_map.lanes[lane]
+        neighbours = [k for k in (ln.left_id, ln.right_id) if k >= 0]
+        s_start = s_lane + float(rng.uniform(8.0, 40.0))
+        s_len = float(rng.uniform(30.0, 45.0))
+        if (neighbours and rng.random() < config.lane_change_prob
+                and s_start + s_len < ln.length_m - 5.0):
+            target = neighbours[int(rng.integers(len(neighbours)))]
+            path = _lane_change_path(road_map, lane, target, s_start, s_len, rng,
+                                     s_lane + 250.0)
+        else:
+            path = _chain_polyline(road_map, _lane_chain(road_map, lane, s_lane + 250.0, rng))
+        agent_paths.append(path)
+        agent_s0.append(s_lane)
+        v_des = ln.speed_limit_mps * rng.uniform(*config.agent_speed_factor)
+        agent_v0.append(v_des)
+        agent_v_init.append(v_des * rng.uniform(*config.initial_speed_factor))
+        active.append(True)
+    polylines = agent_paths + [route]
+    all_sizes = np.concatenate([sizes, [[veh.length_m, veh.width_m, veh.height_m]]])
+    offsets = np.concatenate([np.zeros(n_agents), [veh.box_offset_m]])
+    v_des_all = np.array(agent_v0 + [ego_v0])
+    paths = make_paths(polylines, all_sizes, v_des_all, offsets)
+    route_s0 = float(road_map.project_to_lanes(road_map.spawn_points[spawn:spawn + 1, :2],
+                                               [ego_lane])[1][0])
+    # The route starts at the start of the ego lane, so its arc length is the lane's.
+    s0 = np.array(agent_s0 + [route_s0])
+    v_init = np.array(agent_v_init + [ego_init_v])
+    active = np.array(active + [True])
+    removed: list[int] = []
+    clear = config.expert_clearance_m
+    route_len = float(paths.length_m[-1])
+    while True:
+        s, v, valid = _simulate(paths, s0, v_init, active, total_steps, config.idm, dt)
+        reach = np.flatnonzero(s[:, -1] >= route_len - 15.0 - veh.box_offset_m)
+        expert_steps = max(1, int(min(config.max_expert_steps,
+                                      reach[0] if reach.size else 10 ** 9)))
+        horizon = expert_steps + config.time_limit_slack_steps + 1
+        boxes = path_boxes(paths, torch.as_tensor(s)).numpy()  # [T + 1, N, 5]
+        ego_box = boxes[:horizon, -1].copy()
+        ego_box[:, 2:4] += 2.0 * clear
+        hits = boxes_overlap(torch.as_tensor(ego_box)[:, None],
+                             torch.as_tensor(boxes[:horizon, :-1]))
+        hits = (hits & torch.as_tensor(valid[:horizon, :-1])).numpy()  # [horizon, A]
+        if not hits.any():
+            break
+        first = np.where(hits.any(0), hits.argmax(0), 10 ** 9)  # earliest contact
+        worst = int(first.argmin())
+        active[worst] = False
+        removed.append(worst)
+    # Expert log, goal, off-road check.
+    e_s = s[:, -1]
+    xy, yaw = path_pose(paths, torch.as_tensor(s).T[None])  # [1, N, T + 1, ...]
+    xy, yaw = xy[0].transpose(0, 1).numpy(), yaw[0].T.numpy()  # [T + 1, N, 2], [T + 1, N]
+    off = raster.off_road(torch.as_tensor(boxes[:expert_steps + 1, -1])).numpy()
+    # Curves tighter than the steering allows (with a margin) count as leaving the road.
+    kappa_max = 0.8 * math.tan(veh.max_steer_rad) / veh.wheelbase_m
+    route_kappa = polyline_curvature(np.asarray(route))
+    driven = np.arange(len(route)) <= e_s[min(expert_steps + 1, len(e_s) - 1)] + 5.0
+    off = off.astype(bool)
+    if (route_kappa[driven] > kappa_max).any():
+        off = off | True
+    pose = np.concatenate([boxes[:, :-1, :2], boxes[:, :-1, 4:5]], axis=-1)
+    pose[~valid[:, :-1]] = (1e6, 0.0, 0.0)
+    kappa0 = _signed_curvature(np.asarray(route), route_s0)
+    return {
+        'agent_paths': agent_paths, 'agent_v0': np.array(agent_v0), 's': s, 'v': v,
+        'valid': valid, 'pose': pose,
+        'ego_log': np.concatenate([xy[:, -1], yaw[:, -1:], v[:, -1:]], axis=1),
+        'steer0': float(np.clip(math.atan(veh.wheelbase_m * kappa0), -veh.max_steer_rad,
+                                veh.max_steer_rad)),
+        'ego_v0': ego_v0, 'route': route, 'goal_s': float(e_s[expert_steps]) - 0.5,
+        'expert_steps': expert_steps, 'removed': removed,
+        'off_road_steps': int(off.sum()),
+    }
+
+
+def _signed_curvature(route: np.ndarray, s_m: float, window_m: float = 4.0) -> float:
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    d = np.diff(route, axis=0)
+    yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    mid = 0.5 * (s[1:] + s[:-1])
+    lo, hi = max(s_m - 0.5 * window_m, mid[0]), min(s_m + 0.5 * window_m, mid[-1])
+    if hi <= lo:
+        return 0.0
+    return float((np.interp(hi, mid, yaw) - np.interp(lo, mid, yaw)) / (hi - lo))

@@ -1,0 +1,615 @@
+"""The driving simulator: immutable batched state, exact stepping, render-free probing.
+
+API (what the sim node, the gymnasium env and trainers call)::
+
+    scenario = make_scenario(seed)                         # gsdrive_sim.core.scenario
+    sim = Simulator(scenario, SimConfig(), device='cpu')
+    state = sim.reset(seed=0)                               # SimState, B = 1
+    state = sim.reset_batch([0, 1, 2])                      # B = 3 (same scenario, own RNG)
+    state, out = sim.step(state, waypoint_xy)               # waypoint_xy [B, 2] ego frame [m]
+    out.reward            # [B] float64, sum of the weighted terms
+    out.terms             # RewardTerms: survival, progress, collision_dynamic,
+                          #   collision_static, off_road, comfort_accel, comfort_jerk ([B] each)
+    out.terminated        # [B] bool: collision, off-road or route complete
+    out.truncated         # [B] bool: time limit only (and not terminated)
+    out.info              # StepInfo: collided_dynamic, collided_static, off_road,
+                          #   route_complete, time_limit ([B] bool), progress_m,
+                          #   route_progress_m, speed_mps, accel_mps2, jerk_mps3 ([B] float),
+                          #   step_index ([B] int64, index of the new state)
+    returns = sim.probe(state, trajectories, horizon=6, gamma=0.9)  # [B, K]
+    images = sim.render(state, rig, b=0, backend='auto')   # RenderOutput color [C, H, W, 3]
+    sim.ego_state(state, b) -> EgoState          # world frame
+    sim.detections(state, b) -> Detections       # ego frame, valid agents only
+    sim.route(state, b) -> Route                 # world frame, the expert route
+    sim.stamp_ns(state, b) -> int                # SIM_EPOCH_NS + step * 0.5 s
+    sim.expert_waypoint(state) -> Tensor [B, 2]  # the expert's next waypoint (ego frame)
+    sim.waypoint_from_action(index_xy) -> Tensor [B, 2]   # anchor indices -> waypoint
+    sim.observation(state, b) -> Observation     # render-free part of the gym observation
+    sim.done(state) -> Tensor [B] bool
+
+State, snapshot, restore: `SimState` is a frozen dataclass of tensors with a leading batch
+dim; `step` never mutates its input. A snapshot is keeping the object, a restore is passing
+it to `step` again. Randomness (reset perturbations, optional action noise) comes from a
+counter-based generator whose key and counter live in the state, so a restored state
+replays bit-identically.
+
+Time: sim time starts at `SIM_EPOCH_NS` (1e9 ns) and advances `TRAJECTORY_SPEC.dt_s`
+(0.5 s) per step. Stepping an element that is already done (terminated or truncated)
+leaves it unchanged with zero reward and its flags repeated; the node should refuse that.
+
+Probing (`probe`): the K candidates [B, K, T, 2] (ego frame of `state`, point j at
+(j + 1) * 0.5 s) are mapped to the world frame once; if the horizon H exceeds T they are
+extended at constant velocity from their last segment (the segment from the ego to the
+first point when T = 1). The batch is expanded to B * K and stepped H times with the very
+same `step` code (ego dynamics, agents, collisions, rewards, RNG); at probe step h the
+waypoint is candidate point h re-expressed in the ego frame of the probe state at step h.
+The return is sum_{h=0}^{H-1} gamma^h r_h, where r_h is the reward of the transition from
+probe state h to h + 1: H rewards (the paper's sum_{h=0}^{H} counts H + 1; we count the
+rewards of the H transitions the trajectory drives). A candidate that terminates stops
+earning. `state` itself is untouched.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from gsdrive_msgs_py.core import (
+    DEFAULT_ANCHOR_GRID,
+    TRAJECTORY_SPEC,
+    AnchorGrid,
+    CameraRig,
+    Detections,
+    EgoState,
+    Route,
+)
+from gsdrive_sim.core.agents import find_leaders, idm_step, make_paths, path_pose
+from gsdrive_sim.core.collision import RasterMap, boxes_overlap
+from gsdrive_sim.core.dynamics import (
+    DynamicsConfig,
+    EgoKinematics,
+    bicycle_step,
+    ego_box,
+    ego_to_world,
+    world_to_ego,
+)
+from gsdrive_sim.core.render import RasterConfig, RenderOutput
+from gsdrive_sim.core.render_rig import ego_pose, render_rig
+from gsdrive_sim.core.reward import RewardConfig, RewardTerms, base_reward
+from gsdrive_sim.core.scenario import Scenario
+from gsdrive_sim.core.scene import GaussianScene
+from gsdrive_sim.core.state import (
+    SIM_EPOCH_NS,
+    SimState,
+    rng_key_from_seed,
+    rng_normal,
+)
+
+logger = logging.getLogger(__name__)
+
+_DTYPE = torch.float64
+# RNG streams: one per use, so adding a use never shifts another's numbers.
+_STREAM_RESET = 1
+_STREAM_ACTION = 2
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Simulator options (the vehicle and the IDM come from the scenario's config).
+
+    Attributes:
+        dynamics: Step length and integration sub-steps (dt_s must match the trajectory
+            spec's step).
+        reward: Weights of the base reward.
+        reactive_agents: Override of the scenario's agent mode (None: the scenario's).
+        anchor_grid: The action grid (`waypoint_from_action`).
+        time_limit_steps: Override of the scenario's time limit (None: the scenario's).
+        reset_lateral_noise_m: Std of a lateral offset of the ego at reset [m].
+        reset_yaw_noise_rad: Std of a heading offset at reset [rad].
+        reset_speed_noise_mps: Std of a speed offset at reset [m/s].
+        action_noise_m: Std of a Gaussian perturbation of every waypoint [m].
+        route_points: Route samples ahead of the ego in an observation.
+        route_spacing_m: Their spacing [m].
+        max_detections: Rows of the padded detection array of an observation.
+        detection_range_m: Agents farther than this from the ego are not detected [m].
+        scene_n_gaussians: Gaussian budget of the scene built for rendering (None: the
+            scenario's street config).
+        route_window_m: Route projection searches [s - window / 4, s + window] [m].
+    """
+
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    reactive_agents: bool | None = None
+    anchor_grid: AnchorGrid = DEFAULT_ANCHOR_GRID
+    time_limit_steps: int | None = None
+    reset_lateral_noise_m: float = 0.0
+    reset_yaw_noise_rad: float = 0.0
+    reset_speed_noise_mps: float = 0.0
+    action_noise_m: float = 0.0
+    route_points: int = 20
+    route_spacing_m: float = 2.0
+    max_detections: int = 16
+    detection_range_m: float = 60.0
+    scene_n_gaussians: int | None = None
+    route_window_m: float = 40.0
+
+    def __post_init__(self) -> None:
+        if abs(self.dynamics.dt_s - TRAJECTORY_SPEC.dt_s) > 1e-12:
+            raise ValueError(f'dynamics.dt_s {self.dynamics.dt_s} must equal the trajectory '
+                             f'step {TRAJECTORY_SPEC.dt_s}')
+        if self.time_limit_steps is not None and self.time_limit_steps < 1:
+            raise ValueError(f'time_limit_steps must be >= 1, got {self.time_limit_steps}')
+        for name in ('reset_lateral_noise_m', 'reset_yaw_noise_rad', 'reset_speed_noise_mps',
+                     'action_noise_m'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f'SimConfig.{name} must be finite and >= 0, got {v}')
+        if self.route_points < 2 or self.max_detections < 1:
+            raise ValueError('route_points must be >= 2 and max_detections >= 1')
+        for name in ('route_spacing_m', 'detection_range_m', 'route_window_m'):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f'SimConfig.{name} must be finite and > 0, got {v}')
+
+
+class StepInfo(NamedTuple):
+    """What happened in a step, each [B].
+
+    Attributes:
+        collided_dynamic: The ego box overlaps an agent box.
+        collided_static: The ego box overlaps a static obstacle.
+        off_road: A footprint corner left the drivable area.
+        route_complete: The ego reached the route's goal.
+        time_limit: The new step index reached the time limit.
+        progress_m: Metres gained along the route this step.
+        route_progress_m: Route arc length of the ego.
+        speed_mps: Ego speed at the end of the step.
+        accel_long_mps2, accel_lat_mps2: Mean accelerations of the step.
+        jerk_mps3: Norm of the acceleration change per second.
+        step_index: Step index of the new state (int64).
+    """
+
+    collided_dynamic: Tensor
+    collided_static: Tensor
+    off_road: Tensor
+    route_complete: Tensor
+    time_limit: Tensor
+    progress_m: Tensor
+    route_progress_m: Tensor
+    speed_mps: Tensor
+    accel_long_mps2: Tensor
+    accel_lat_mps2: Tensor
+    jerk_mps3: Tensor
+    step_index: Tensor
+
+
+class StepOutput(NamedTuple):
+    """reward [B], terms, terminated [B], truncated [B], info."""
+
+    reward: Tensor
+    terms: RewardTerms
+    terminated: Tensor
+    truncated: Tensor
+    info: StepInfo
+
+
+class Observation(NamedTuple):
+    """The render-free part of an observation of one batch element (numpy).
+
+    Attributes:
+        detections: [D, 10] rows (x, y, z, length, width, height, yaw, vx, vy, track_id)
+            in the ego frame (velocity world-fixed, expressed in ego axes), zero padded.
+        detections_mask: [D] bool, True for a real row.
+        ego: [2] (speed [m/s], yaw rate [rad/s]).
+        route: [R, 2] route points ahead of the ego, ego frame [m].
+    """
+
+    detections: np.ndarray
+    detections_mask: np.ndarray
+    ego: np.ndarray
+    route: np.ndarray
+
+
+class Simulator:
+    """One scenario, simulated in batches of independent copies (see the module docstring).
+
+    Args:
+        scenario: The map, logs and route.
+        config: Simulator options.
+        device: Where every tensor lives.
+    """
+
+    def __init__(self, scenario: Scenario, config: SimConfig | None = None,
+                 device: torch.device | str = 'cpu') -> None:
+        self.scenario = scenario
+        self.config = config = SimConfig() if config is None else config
+        self.device = dev = torch.device(device)
+        self.vehicle = scenario.config.vehicle
+        self.idm = scenario.config.idm
+        self.reactive = (scenario.config.reactive_agents if config.reactive_agents is None
+                         else config.reactive_agents)
+        self.time_limit_steps = (scenario.time_limit_steps if config.time_limit_steps is None
+                                 else config.time_limit_steps)
+        self.dt_s = config.dynamics.dt_s
+        rm = scenario.road_map
+
+        def t(a: np.ndarray, dtype: torch.dtype = _DTYPE) -> Tensor:
+            return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=dev)
+
+        self.raster = RasterMap(*rm.drivable_raster(), device=dev)
+        obs = rm.obstacles
+        self.obstacle_boxes = t(np.stack([obs[:, 0], obs[:, 1], obs[:, 3], obs[:, 4],
+                                          obs[:, 6]], axis=1).reshape(-1, 5))  # [O, 5]
+        self.log_pose = t(scenario.log_pose)  # [T + 1, A, 3]
+        self.log_speed = t(scenario.log_speed_mps)  # [T + 1, A]
+        self.log_s = t(scenario.log_s_m)
+        self.log_valid = t(scenario.log_valid, torch.bool)
+        self.log_last = scenario.log_steps
+        self.agent_sizes = t(scenario.agent_sizes).reshape(-1, 3)  # [A, 3]
+        self.agent_paths = make_paths(list(scenario.agent_paths), scenario.agent_sizes,
+                                      scenario.agent_desired_speed_mps, device=dev)
+        self.ego_log = t(scenario.ego_log)  # [T + 1, 4]
+        self.ego_route_s = t(scenario.ego_route_s_m)  # [T + 1]
+        route = scenario.route_xy
+        self.route_xy = t(route)  # [R, 2]
+        self.route_a = t(route[:-1])  # [R - 1, 2] segment starts
+        d = np.diff(route, axis=0)
+        self.route_d = t(d)
+        self.route_len2 = t(np.maximum((d * d).sum(1), 1e-12))
+        self.route_seg_s = t(scenario.route_s_m[:-1])
+        self.route_s = t(scenario.route_s_m)
+        self.goal_s_m = float(scenario.goal_s_m)
+        self._scene: GaussianScene | None = None
+
+    # --- reset ----------------------------------------------------------------------------
+
+    def reset(self, seed: int = 0) -> SimState:
+        """A fresh episode, B = 1; the seed keys the state's RNG."""
+        return self.reset_batch([seed])
+
+    def reset_batch(self, seeds: Sequence[int]) -> SimState:
+        """A fresh episode per seed (B = len(seeds)), all of this scenario."""
+        if len(seeds) < 1:
+            raise ValueError('reset_batch needs at least one seed')
+        dev, cfg = self.device, self.config
+        b = len(seeds)
+        key = rng_key_from_seed([int(s) for s in seeds], dev)
+        counter = torch.zeros(b, dtype=torch.int64, device=dev)
+        noise = rng_normal(key, counter, 3, _STREAM_RESET)  # [B, 3]
+        e0 = self.ego_log[0]
+        yaw = e0[2] + cfg.reset_yaw_noise_rad * noise[:, 1]
+        lat = cfg.reset_lateral_noise_m * noise[:, 0]
+        xy = e0[None, :2] + lat[:, None] * torch.stack([-torch.sin(e0[2]), torch.cos(e0[2])])
+        speed = (e0[3] + cfg.reset_speed_noise_mps * noise[:, 2]).clamp_min(0.0)
+        steer = torch.full((b,), self.scenario.ego_initial_steer_rad, dtype=_DTYPE,
+                           device=dev)
+        start_s = torch.full((b,), self.scenario.route_start_s_m, dtype=_DTYPE, device=dev)
+        route_s = self._project_route(xy, start_s)
+        false = torch.zeros(b, dtype=torch.bool, device=dev)
+        return SimState(
+            step=torch.zeros(b, dtype=torch.int64, device=dev), ego_xy_m=xy,
+            ego_yaw_rad=yaw, ego_speed_mps=speed, ego_steer_rad=steer,
+            ego_yaw_rate_rps=speed * torch.tan(steer) / self.vehicle.wheelbase_m,
+            ego_accel_mps2=torch.zeros(b, 2, dtype=_DTYPE, device=dev), route_s_m=route_s,
+            agent_pose=self.log_pose[0].expand(b, -1, -1).clone(),
+            agent_speed_mps=self.log_speed[0].expand(b, -1).clone(),
+            agent_s_m=self.log_s[0].expand(b, -1).clone(),
+            agent_valid=self.log_valid[0].expand(b, -1).clone(),
+            terminated=false, truncated=false.clone(), rng_key=key,
+            rng_counter=counter + 1)
+
+    # --- step -----------------------------------------------------------------------------
+
+    def step(self, state: SimState, waypoint_xy: Tensor,  # [B, 2] ego frame [m]
+             ) -> tuple[SimState, StepOutput]:
+        """Advance every batch element by one step towards its waypoint.
+
+        Raises:
+            ValueError: waypoint_xy is not [B, 2] or holds NaN/inf.
+        """
+        b = state.batch_size
+        wp = torch.as_tensor(waypoint_xy, device=self.device).to(_DTYPE)
+        if tuple(wp.shape) != (b, 2):
+            raise ValueError(f'waypoint_xy must be [{b}, 2], got {list(wp.shape)}')
+        if not bool(torch.isfinite(wp).all()):
+            raise ValueError(f'waypoint_xy contains NaN/inf: {wp.tolist()}')
+        return self._step(state, wp)
+
+    def _step(self, state: SimState, wp: Tensor) -> tuple[SimState, StepOutput]:
+        cfg, veh = self.config, self.vehicle
+        if cfg.action_noise_m > 0:
+            wp = wp + cfg.action_noise_m * rng_normal(state.rng_key, state.rng_counter, 2,
+                                                      _STREAM_ACTION)
+        ego = EgoKinematics(state.ego_xy_m[:, 0], state.ego_xy_m[:, 1], state.ego_yaw_rad,
+                            state.ego_speed_mps, state.ego_steer_rad)
+        dyn = bicycle_step(ego, wp, veh, cfg.dynamics)
+        xy = torch.stack([dyn.state.x_m, dyn.state.y_m], dim=1)
+        yaw = dyn.state.yaw_rad
+        step = state.step + 1
+        if self.reactive:
+            a_pose, a_speed, a_s, a_valid = self._agents_reactive(state)
+        else:
+            idx = step.clamp(max=self.log_last)
+            a_pose, a_speed = self.log_pose[idx], self.log_speed[idx]
+            a_s, a_valid = self.log_s[idx], self.log_valid[idx]
+        box = ego_box(xy, yaw, veh)  # [B, 5]
+        a_boxes = torch.cat([a_pose[..., :2], self.agent_sizes[None, :, :2].expand(
+            a_pose.shape[0], -1, -1), a_pose[..., 2:3]], dim=-1)  # [B, A, 5]
+        hit_dyn = (boxes_overlap(box[:, None], a_boxes) & a_valid).any(1)
+        hit_static = boxes_overlap(box[:, None], self.obstacle_boxes[None]).any(1)
+        off = self.raster.off_road(box)
+        route_s = self._project_route(xy, state.route_s_m)
+        progress = route_s - state.route_s_m
+        terms, jerk = base_reward(progress, hit_dyn, hit_static, off, dyn.accel_mps2,
+                                  state.ego_accel_mps2, self.dt_s, cfg.reward)
+        complete = route_s >= self.goal_s_m
+        terminated = hit_dyn | hit_static | off | complete
+        time_limit = step >= self.time_limit_steps
+        truncated = time_limit & ~terminated
+        new = SimState(step=step, ego_xy_m=xy, ego_yaw_rad=yaw,
+                       ego_speed_mps=dyn.state.speed_mps, ego_steer_rad=dyn.state.steer_rad,
+                       ego_yaw_rate_rps=dyn.yaw_rate_rps, ego_accel_mps2=dyn.accel_mps2,
+                       route_s_m=route_s, agent_pose=a_pose, agent_speed_mps=a_speed,
+                       agent_s_m=a_s, agent_valid=a_valid, terminated=terminated,
+                       truncated=truncated, rng_key=state.rng_key,
+                       rng_counter=state.rng_counter + 1)
+        info = StepInfo(hit_dyn, hit_static, off, complete, time_limit, progress, route_s,
+                        dyn.state.speed_mps, dyn.accel_mps2[:, 0], dyn.accel_mps2[:, 1], jerk,
+                        step)
+        done = state.done
+        if bool(done.any()):
+            # Finished elements stay as they were, earn nothing and repeat their flags.
+            keep = ~done
+            new = SimState(**{k: _where_batch(done, o, n) for (k, o), n in
+                              zip(state.tensors().items(), new.tensors().values(),
+                                  strict=True)})
+            terms = terms.masked(keep)
+            info = StepInfo(*(_where_batch(done, torch.zeros_like(v), v) if v.dtype != torch.bool
+                              else v & keep for v in info))
+            info = info._replace(step_index=new.step, route_progress_m=new.route_s_m)
+            terminated, truncated = new.terminated, new.truncated
+        return new, StepOutput(terms.total(), terms, terminated, truncated, info)
+
+    def _agents_reactive(self, state: SimState) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        paths = self.agent_paths
+        b = state.batch_size
+        a_boxes = torch.cat([state.agent_pose[..., :2], self.agent_sizes[None, :, :2].expand(
+            b, -1, -1), state.agent_pose[..., 2:3]], dim=-1)  # [B, A, 5]
+        e_box = ego_box(state.ego_xy_m, state.ego_yaw_rad, self.vehicle)[:, None]  # [B, 1, 5]
+        boxes = torch.cat([a_boxes, e_box], dim=1)
+        speeds = torch.cat([state.agent_speed_mps, state.ego_speed_mps[:, None]], dim=1)
+        ok = torch.cat([state.agent_valid, torch.ones(b, 1, dtype=torch.bool,
+                                                      device=self.device)], dim=1)
+        lead = find_leaders(paths, state.agent_s_m, state.agent_valid, boxes, speeds, ok,
+                            self.idm)
+        s, v, valid = idm_step(paths, state.agent_s_m, state.agent_speed_mps,
+                               state.agent_valid, lead, self.idm, self.dt_s)
+        xy, yaw = path_pose(paths, s)
+        pose = torch.cat([xy, yaw[..., None]], dim=-1)
+        pose = torch.where(valid[..., None], pose, state.agent_pose)
+        return pose, v, s, valid
+
+    def _project_route(self, xy: Tensor,  # [B, 2]
+                       prev_s: Tensor,  # [B]
+                       ) -> Tensor:  # [B] route arc length
+        """Nearest route point among segments near the previous arc length."""
+        rel = xy[:, None, :] - self.route_a[None]  # [B, S, 2]
+        d = self.route_d[None]
+        u = ((rel * d).sum(-1) / self.route_len2[None]).clamp(0.0, 1.0)  # [B, S]
+        ex = rel[..., 0] - u * d[..., 0]
+        ey = rel[..., 1] - u * d[..., 1]
+        dist2 = ex * ex + ey * ey
+        w = self.config.route_window_m
+        seg_s = self.route_seg_s[None]
+        outside = (seg_s < prev_s[:, None] - 0.25 * w - 1.0) | (seg_s > prev_s[:, None] + w)
+        best = torch.where(outside, math.inf, dist2).argmin(1, keepdim=True)  # [B, 1]
+        u_b = torch.gather(u, 1, best)[:, 0]
+        return (torch.gather(seg_s.expand(xy.shape[0], -1), 1, best)[:, 0]
+                + u_b * torch.sqrt(self.route_len2[best[:, 0]]))
+
+    # --- probing --------------------------------------------------------------------------
+
+    def probe_waypoints_world(self, state: SimState,
+                              trajectories: Tensor,  # [B, K, T, 2] ego frame of state [m]
+                              horizon: int) -> Tensor:  # [B, K, H, 2] world [m]
+        """The world-frame targets of every probe step (extended at constant velocity)."""
+        b = state.batch_size
+        traj = torch.as_tensor(trajectories, device=self.device).to(_DTYPE)
+        if traj.ndim != 4 or traj.shape[0] != b or traj.shape[-1] != 2 or traj.shape[2] < 1:
+            raise ValueError(f'trajectories must be [{b}, K, T >= 1, 2], got '
+                             f'{list(traj.shape)}')
+        if not bool(torch.isfinite(traj).all()):
+            raise ValueError('trajectories contain NaN/inf')
+        if horizon < 1:
+            raise ValueError(f'horizon must be >= 1, got {horizon}')
+        k, t = traj.shape[1], traj.shape[2]
+        world = ego_to_world(traj.reshape(b, k * t, 2), state.ego_xy_m,
+                             state.ego_yaw_rad).reshape(b, k, t, 2)
+        if horizon <= t:
+            return world[:, :, :horizon]
+        last = world[:, :, -1]
+        prev = world[:, :, -2] if t >= 2 else state.ego_xy_m[:, None].expand(-1, k, -1)
+        j = torch.arange(1, horizon - t + 1, dtype=_DTYPE, device=self.device)
+        extra = last[:, :, None] + j[None, None, :, None] * (last - prev)[:, :, None]
+        return torch.cat([world, extra], dim=2)
+
+    def probe(self, state: SimState,
+              trajectories: Tensor,  # [B, K, T, 2] ego frame of state [m]
+              horizon: int, gamma: float) -> Tensor:  # [B, K] float64
+        """Discounted base-reward returns of K candidate trajectories (module docstring)."""
+        if not (math.isfinite(gamma) and 0.0 <= gamma <= 1.0):
+            raise ValueError(f'gamma must be in [0, 1], got {gamma}')
+        targets = self.probe_waypoints_world(state, trajectories, horizon)  # [B, K, H, 2]
+        b, k = targets.shape[:2]
+        targets = targets.reshape(b * k, horizon, 2)
+        st = state.repeat_interleave(k)
+        ret = torch.zeros(b * k, dtype=_DTYPE, device=self.device)
+        disc = 1.0
+        for h in range(horizon):
+            wp = world_to_ego(targets[:, h], st.ego_xy_m, st.ego_yaw_rad)
+            st, out = self._step(st, wp)
+            ret = ret + disc * out.reward
+            disc *= gamma
+        return ret.reshape(b, k)
+
+    # --- actions, expert ------------------------------------------------------------------
+
+    def waypoint_from_action(self, index_xy: Tensor | np.ndarray,  # [B, 2] int
+                             ) -> Tensor:  # [B, 2] ego frame [m]
+        """Anchor indices (x, y) -> waypoints on the config's anchor grid."""
+        idx = torch.as_tensor(np.asarray(index_xy), dtype=torch.long).reshape(-1, 2)
+        g = self.config.anchor_grid
+        if (idx[:, 0].min() < 0 or idx[:, 0].max() >= g.num_x or idx[:, 1].min() < 0
+                or idx[:, 1].max() >= g.num_y):
+            raise ValueError(f'anchor indices {idx.tolist()} outside the {g.num_x}x{g.num_y} '
+                             'grid')
+        ax = torch.as_tensor(g.anchors_x, dtype=_DTYPE)
+        ay = torch.as_tensor(g.anchors_y, dtype=_DTYPE)
+        return torch.stack([ax[idx[:, 0]], ay[idx[:, 1]]], dim=1).to(self.device)
+
+    def expert_waypoint(self, state: SimState) -> Tensor:  # [B, 2] ego frame [m]
+        """The expert's action: where the rule-based driver wants to be one step ahead.
+
+        Longitudinally it closes on the expert log: the distance to go is the log's route
+        arc length at the next step minus the ego's. Laterally it is pure pursuit of the
+        route point `lookahead` ahead, with lookahead = clamp(2 x distance, 4, 20) m
+        (longer than a step, so the loop is damped): the waypoint is the point at that
+        distance on the pursuit circle, which the controller then drives exactly.
+        """
+        idx = (state.step + 1).clamp(max=self.log_last)
+        ds = (self.ego_route_s[idx] - state.route_s_m).clamp_min(0.0)  # [B]
+        look = (2.0 * ds).clamp(4.0, 20.0)
+        target = world_to_ego(self._route_point(state.route_s_m + look), state.ego_xy_m,
+                              state.ego_yaw_rad)  # [B, 2]
+        d2 = (target * target).sum(-1).clamp_min(1e-9)
+        kappa = 2.0 * target[:, 1] / d2
+        phi = kappa * ds
+        small = phi.abs() < 1e-6
+        safe = torch.where(small, 1.0, kappa)
+        x = torch.where(small, ds, torch.sin(phi) / safe)
+        y = torch.where(small, 0.5 * kappa * ds * ds, (1.0 - torch.cos(phi)) / safe)
+        return torch.stack([x, y], dim=1)
+
+    def _route_point(self, s: Tensor,  # [...] route arc length [m]
+                     ) -> Tensor:  # [..., 2] world [m]
+        rs = self.route_s
+        k = (torch.searchsorted(rs, s.contiguous(), right=True) - 1).clamp(0, rs.shape[0] - 2)
+        u = ((s - rs[k]) / (rs[k + 1] - rs[k])).clamp(0.0, 1.0)[..., None]
+        return self.route_xy[k] + u * (self.route_xy[k + 1] - self.route_xy[k])
+
+    def done(self, state: SimState) -> Tensor:  # [B] bool
+        return state.done
+
+    # --- what the node publishes ----------------------------------------------------------
+
+    def stamp_ns(self, state: SimState, b: int = 0) -> int:
+        return SIM_EPOCH_NS + int(state.step[b]) * int(round(self.dt_s * 1e9))
+
+    def ego_state(self, state: SimState, b: int = 0) -> EgoState:
+        x, y = state.ego_xy_m[b].tolist()
+        return EgoState(self.stamp_ns(state, b), x, y, float(state.ego_yaw_rad[b]),
+                        float(state.ego_speed_mps[b]), float(state.ego_yaw_rate_rps[b]))
+
+    def route(self, state: SimState, b: int = 0) -> Route:
+        return Route(self.stamp_ns(state, b), self.scenario.route_xy)
+
+    def _agents_ego_frame(self, state: SimState, b: int) -> tuple[np.ndarray, ...]:
+        pose = state.agent_pose[b:b + 1]  # [1, A, 3]
+        rel = world_to_ego(pose[..., :2], state.ego_xy_m[b:b + 1],
+                           state.ego_yaw_rad[b:b + 1])[0].cpu().numpy()  # [A, 2]
+        yaw_w = pose[0, :, 2].cpu().numpy()
+        ego_yaw = float(state.ego_yaw_rad[b])
+        yaw = np.arctan2(np.sin(yaw_w - ego_yaw), np.cos(yaw_w - ego_yaw))
+        v = state.agent_speed_mps[b].cpu().numpy()
+        vel = np.stack([v * np.cos(yaw), v * np.sin(yaw)], axis=1)
+        ok = state.agent_valid[b].cpu().numpy() & (np.linalg.norm(rel, axis=1)
+                                                   <= self.config.detection_range_m)
+        return rel, yaw, vel, ok
+
+    def detections(self, state: SimState, b: int = 0) -> Detections:
+        """Valid agents within range, in the ego frame (track id = agent index + 1)."""
+        rel, yaw, vel, ok = self._agents_ego_frame(state, b)
+        sizes = self.scenario.agent_sizes
+        idx = np.flatnonzero(ok)
+        centre = np.concatenate([rel[idx], 0.5 * sizes[idx, 2:3]], axis=1)
+        return Detections(
+            self.stamp_ns(state, b), center_m=centre, size_m=sizes[idx], yaw_rad=yaw[idx],
+            velocity_mps=np.concatenate([vel[idx], np.zeros((len(idx), 1))], axis=1),
+            category=tuple(self.scenario.agent_categories[i] for i in idx),
+            track_id=(idx + 1).astype(np.uint32), score=np.ones(len(idx), dtype=np.float32))
+
+    def route_ahead(self, state: SimState) -> Tensor:  # [B, R, 2] ego frame [m]
+        """Route points ahead of the ego (spacing and count from the config)."""
+        cfg = self.config
+        s = state.route_s_m[:, None] + cfg.route_spacing_m * torch.arange(
+            1, cfg.route_points + 1, dtype=_DTYPE, device=self.device)  # [B, R]
+        return world_to_ego(self._route_point(s), state.ego_xy_m, state.ego_yaw_rad)
+
+    def observation(self, state: SimState, b: int = 0) -> Observation:
+        """The render-free observation of element b (see `Observation`)."""
+        rel, yaw, vel, ok = self._agents_ego_frame(state, b)
+        sizes = self.scenario.agent_sizes
+        d = self.config.max_detections
+        idx = np.flatnonzero(ok)
+        idx = idx[np.argsort(np.linalg.norm(rel[idx], axis=1), kind='stable')][:d]
+        rows = np.zeros((d, 10), dtype=np.float32)
+        n = len(idx)
+        rows[:n, 0:2] = rel[idx]
+        rows[:n, 2] = 0.5 * sizes[idx, 2]
+        rows[:n, 3:6] = sizes[idx]
+        rows[:n, 6] = yaw[idx]
+        rows[:n, 7:9] = vel[idx]
+        rows[:n, 9] = idx + 1
+        mask = np.zeros(d, dtype=bool)
+        mask[:n] = True
+        ego = np.array([float(state.ego_speed_mps[b]), float(state.ego_yaw_rate_rps[b])],
+                       dtype=np.float32)
+        route = self.route_ahead(state.select(b))[0].cpu().numpy().astype(np.float32)
+        return Observation(rows, mask, ego, route)
+
+    # --- rendering ------------------------------------------------------------------------
+
+    def scene(self) -> GaussianScene:
+        """The scenario's Gaussian scene on the sim's device (built once, on first use)."""
+        if self._scene is None:
+            self._scene = self.scenario.build_scene(self.device, self.config.scene_n_gaussians)
+        return self._scene
+
+    def use_scene(self, scene: GaussianScene) -> None:
+        """Render from `scene` (e.g. loaded from a file) instead of building the scenario's.
+
+        Its actors must match the scenario's agents (the same count and box sizes).
+        """
+        sizes = scene.actor_sizes().numpy()
+        if sizes.shape != self.scenario.agent_sizes.shape or \
+                not np.allclose(sizes, self.scenario.agent_sizes):
+            raise ValueError(f'scene actors {sizes.tolist()} do not match the scenario '
+                             f'agents {self.scenario.agent_sizes.tolist()}')
+        self._scene = scene.to(self.device)
+
+    def render(self, state: SimState, rig: CameraRig, b: int = 0, backend: str = 'auto',
+               config: RasterConfig | None = None) -> RenderOutput:
+        """The rig's cameras from the ego of element b (hidden agents are not drawn)."""
+        if not 0 <= b < state.batch_size:
+            raise ValueError(f'batch index {b} outside batch of {state.batch_size}')
+        scene = self.scene()
+        pose = state.agent_pose[b]
+        poses = torch.stack([pose[:, 0], pose[:, 1], torch.zeros_like(pose[:, 0]),
+                             pose[:, 2]], dim=1)  # [A, 4]
+        T = ego_pose(float(state.ego_xy_m[b, 0]), float(state.ego_xy_m[b, 1]),
+                     float(state.ego_yaw_rad[b]))
+        return render_rig(scene, poses if scene.num_actors else None, T, rig, config,
+                          backend, self.device, state.agent_valid[b].clone())
+
+
+def _where_batch(cond: Tensor,  # [B] bool
+                 a: Tensor, b: Tensor) -> Tensor:
+    """Per batch element: a where cond, else b (any trailing dims)."""
+    return torch.where(cond.reshape(-1, *([1] * (a.ndim - 1))), a, b)

@@ -1,0 +1,197 @@
+"""One simulated episode at a time, as the sim node needs it (batch size 1).
+
+`SimSession` holds the current `SimState` (immutable; the session only swaps the
+reference), turns the core's tensors into the contract's core types, and refuses what the
+node must refuse (step before reset or after the episode ended, NaN waypoints, a scene
+file that does not exist).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gsdrive_msgs_py.core import CameraRig, Detections, EgoState, Route
+from gsdrive_sim.core.scenario import Scenario, make_scenario
+from gsdrive_sim.core.scene import GaussianScene
+from gsdrive_sim.core.sim import SimConfig, Simulator
+
+log = logging.getLogger(__name__)
+
+
+class SimSessionError(RuntimeError):
+    """A request the current episode cannot serve (the node answers it as an error)."""
+
+
+@dataclass(frozen=True)
+class SimSessionConfig:
+    """What the node's parameters choose.
+
+    Attributes:
+        scenario_seed: Procedural scenario used when a reset names none.
+        scene_file: Gaussian scene file to drive in instead ('' = procedural).
+        backend: Rasterizer backend.
+        device: Torch device.
+        reactive_agents: IDM agents that yield, instead of log replay.
+    """
+
+    scenario_seed: int = 0
+    scene_file: str = ''
+    backend: str = 'auto'
+    device: str = 'cpu'
+    reactive_agents: bool = False
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """One step of the episode, as plain Python values."""
+
+    reward: float
+    terminated: bool
+    truncated: bool
+    terms: dict[str, float]
+    collided_dynamic: bool
+    collided_static: bool
+    off_road: bool
+    route_complete: bool
+    time_limit: bool
+    progress_m: float
+    route_progress_m: float
+    step_index: int
+
+
+class SimSession:
+    """The node's episode: reset, step, probe, render, restore."""
+
+    def __init__(self, config: SimSessionConfig, rig: CameraRig) -> None:
+        self.config = config
+        self.rig = rig
+        self.device = torch.device(config.device)
+        self.sim: Simulator | None = None
+        self.state = None
+        self.seed = 0
+
+    @property
+    def ready(self) -> bool:
+        return self.state is not None
+
+    @property
+    def done(self) -> bool:
+        return bool(self.sim.done(self.state)[0]) if self.ready else False
+
+    def _scenario(self, scene_id: str) -> tuple[Scenario, GaussianScene | None, str]:
+        """(scenario, scene loaded from a file or None, description) of a reset request."""
+        source = scene_id or self.config.scene_file
+        if not source:
+            seed = self.config.scenario_seed
+        elif source.isdigit():
+            seed = int(source)
+        else:
+            path = Path(source)
+            if not path.is_file():
+                raise SimSessionError(f'scene file {path} not found')
+            try:
+                scene = GaussianScene.load(path, self.device)
+            except ValueError as exc:
+                raise SimSessionError(str(exc)) from exc
+            seed = scene.metadata.get('seed')
+            if not isinstance(seed, int):
+                raise SimSessionError(f'scene file {path} names no procedural seed in its '
+                                      'metadata; its scenario cannot be drawn')
+            return make_scenario(seed), scene, f'scene {path} (scenario {seed})'
+        return make_scenario(seed), None, f'procedural scenario {seed}'
+
+    def reset(self, scene_id: str, seed: int) -> str:
+        """Start an episode (scene_id: '' = configured, digits = procedural seed, or a
+        scene file); returns a one-line summary."""
+        scenario, scene, what = self._scenario(scene_id)
+        config = SimConfig(reactive_agents=self.config.reactive_agents or None)
+        self.sim = Simulator(scenario, config, device=self.device)
+        if scene is not None:
+            try:
+                self.sim.use_scene(scene)
+            except ValueError as exc:
+                raise SimSessionError(str(exc)) from exc
+        self.seed = int(seed)
+        self.state = self.sim.reset(seed=self.seed)
+        return f'{what}, seed {self.seed}'
+
+    def _require(self) -> None:
+        if not self.ready:
+            raise SimSessionError('no episode: call reset first')
+
+    def step(self, waypoint_xy: np.ndarray) -> StepResult:
+        """Advance 0.5 s towards a waypoint [2] in the ego frame [m]."""
+        self._require()
+        if self.done:
+            raise SimSessionError('the episode has ended: call reset')
+        wp = np.asarray(waypoint_xy, dtype=np.float64).reshape(2)
+        if not np.isfinite(wp).all():
+            raise SimSessionError(f'waypoint has NaN/inf: {wp.tolist()}')
+        self.state, out = self.sim.step(self.state,
+                                        torch.tensor(wp[None], device=self.device))
+        info = out.info
+        terms = {name: float(getattr(out.terms, name)[0]) for name in out.terms._fields}
+        comfort = terms.get('comfort_accel', 0.0) + terms.get('comfort_jerk', 0.0)
+        return StepResult(
+            reward=float(out.reward[0]), terminated=bool(out.terminated[0]),
+            truncated=bool(out.truncated[0]),
+            terms={'survival': terms.get('survival', 0.0),
+                   'progress': terms.get('progress', 0.0),
+                   'collision_dynamic': terms.get('collision_dynamic', 0.0),
+                   'collision_static': terms.get('collision_static', 0.0),
+                   'off_road': terms.get('off_road', 0.0),
+                   'comfort': comfort},
+            collided_dynamic=bool(info.collided_dynamic[0]),
+            collided_static=bool(info.collided_static[0]), off_road=bool(info.off_road[0]),
+            route_complete=bool(info.route_complete[0]), time_limit=bool(info.time_limit[0]),
+            progress_m=float(info.progress_m[0]),
+            route_progress_m=float(info.route_progress_m[0]),
+            step_index=int(info.step_index[0]))
+
+    def probe(self, trajectories_xy: np.ndarray, horizon: int, gamma: float) -> np.ndarray:
+        """Discounted returns [K] of K candidate trajectories [K, T, 2] (ego frame)."""
+        self._require()
+        if horizon < 1 or not 0.0 < gamma <= 1.0:
+            raise SimSessionError(f'probe needs horizon >= 1 and gamma in (0, 1], got '
+                                  f'{horizon} and {gamma}')
+        traj = torch.as_tensor(np.asarray(trajectories_xy, dtype=np.float64),
+                               device=self.device)[None]
+        return self.sim.probe(self.state, traj, horizon=horizon, gamma=gamma)[0].cpu().numpy()
+
+    def restore(self, state) -> None:
+        self.state = state
+
+    def render(self) -> dict[str, np.ndarray]:
+        """Camera name -> [H, W, 3] uint8 RGB of the current state."""
+        self._require()
+        out = self.sim.render(self.state, self.rig, b=0, backend=self.config.backend)
+        rgb = (out.color.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+        return {cam.name: rgb[i] for i, cam in enumerate(self.rig.cameras)}
+
+    def braking_waypoint(self) -> np.ndarray:
+        """A waypoint straight ahead that a comfortable stop reaches in one step."""
+        v = max(self.ego_state().speed_mps, 0.0)
+        dt, decel = 0.5, 3.0
+        t_stop = min(dt, v / decel)
+        return np.array([v * t_stop - 0.5 * decel * t_stop ** 2, 0.0])
+
+    def stamp_ns(self) -> int:
+        self._require()
+        return self.sim.stamp_ns(self.state, 0)
+
+    def ego_state(self) -> EgoState:
+        self._require()
+        return self.sim.ego_state(self.state, 0)
+
+    def detections(self) -> Detections:
+        self._require()
+        return self.sim.detections(self.state, 0)
+
+    def route(self) -> Route:
+        self._require()
+        return self.sim.route(self.state, 0)

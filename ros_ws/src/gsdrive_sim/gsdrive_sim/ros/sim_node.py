@@ -1,0 +1,273 @@
+"""`ros2 run gsdrive_sim sim_node`: the GSDrive simulator as a ROS 2 node.
+
+Publishes the six camera images + CameraInfo, the camera rig (latched), detections (+
+markers), ego odometry, the route (latched) and `<ns>/clock` under the contract's names,
+and serves reset / step / snapshot / restore / probe.
+
+Modes:
+- lockstep (default): the simulation advances when an action stamped with the latest
+  observation's stamp arrives on `<ns>/policy/action` (or when a trainer calls `step`).
+- realtime: a timer steps at `rate_hz` with the latest action; when no action arrived for
+  `stale_action_timeout_s`, the ego brakes to a stop (logged).
+
+    ros2 run gsdrive_sim sim_node --ros-args -p scenario_seed:=3 -p mode:=lockstep
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
+from gsdrive_interfaces.msg import StepInfo
+from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
+from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, nuscenes_rig
+from gsdrive_msgs_py.ros import codecs
+from gsdrive_msgs_py.ros.contract import Topics, publisher_qos
+from gsdrive_msgs_py.ros.spin import spin_until_shutdown
+from gsdrive_sim.core.snapshots import SnapshotError, SnapshotStore
+from gsdrive_sim.ros.session import SimSession, SimSessionConfig, SimSessionError, StepResult
+
+
+def _desc(text: str, lo: float | None = None, hi: float | None = None,
+          integer: bool = False) -> ParameterDescriptor:
+    d = ParameterDescriptor(description=text)
+    if lo is not None and integer:
+        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    elif lo is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+    return d
+
+
+class SimNode(Node):
+    """A shell around `SimSession`: parameters, publishers, services, timers."""
+
+    def __init__(self) -> None:
+        super().__init__('gsdrive_sim')
+        p = self.declare_parameter
+        p('namespace', '/gsdrive', _desc('Namespace of every topic and service'))
+        p('scenario_seed', 0, _desc('Procedural scenario seed used when reset names none',
+                                     0, 2**31 - 1, integer=True))
+        p('scene_file', '', _desc('Gaussian scene .npz to drive in (empty: procedural)'))
+        p('mode', 'lockstep', _desc("'lockstep' (advance on an action or step call) or "
+                                    "'realtime' (timer at rate_hz)"))
+        p('rate_hz', 2.0, _desc('Realtime step rate [Hz] (2 Hz = simulated time)', 0.1, 50.0))
+        p('stale_action_timeout_s', 1.0, _desc(
+            'Realtime: brake to a stop after this long without an action [s]', 0.05, 60.0))
+        p('width', 448, _desc('Image width [px]', 16, 4096, integer=True))
+        p('height', 256, _desc('Image height [px]', 16, 4096, integer=True))
+        p('max_snapshots', 64, _desc('Snapshots kept (oldest evicted)', 1, 100000,
+                                     integer=True))
+        p('backend', 'auto', _desc("Rasterizer backend: auto, cpp, cpp_avx2, torch, gsplat"))
+        p('device', 'cpu', _desc("Torch device, e.g. 'cpu' or 'cuda:0'"))
+        p('reactive_agents', False, _desc('Agents follow IDM and yield instead of the log'))
+        p('auto_reset', False, _desc('Start the next episode when one ends'))
+        g = lambda name: self.get_parameter(name).value  # noqa: E731
+        self.mode = g('mode')
+        if self.mode not in ('lockstep', 'realtime'):
+            raise ValueError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
+        self.topics = Topics(g('namespace'))
+        self.rig = nuscenes_rig(int(g('width')), int(g('height')))
+        self.config = SimSessionConfig(
+            scenario_seed=int(g('scenario_seed')), scene_file=g('scene_file'),
+            backend=g('backend'), device=g('device'),
+            reactive_agents=bool(g('reactive_agents')))
+        self.session = SimSession(self.config, self.rig)
+        self.snapshots: SnapshotStore = SnapshotStore(int(g('max_snapshots')))
+        self.stale_timeout_s = float(g('stale_action_timeout_s'))
+        self.auto_reset = bool(g('auto_reset'))
+
+        t = self.topics
+        self._pubs: dict[str, object] = {}
+        self.create_service(Reset, t.srv_reset, self._on_reset)
+        self.create_service(Step, t.srv_step, self._on_step)
+        self.create_service(Snapshot, t.srv_snapshot, self._on_snapshot)
+        self.create_service(Restore, t.srv_restore, self._on_restore)
+        self.create_service(Probe, t.srv_probe, self._on_probe)
+        self.create_subscription(AnchorActionMsg, t.action, self._on_action,
+                                 publisher_qos(t, t.action))
+        self._latest_action: AnchorAction | None = None
+        self._latest_action_wall = 0.0
+        # The first episode starts from a timer: no heavy work in __init__.
+        self._start_timer = self.create_timer(0.0, self._start)
+        if self.mode == 'realtime':
+            self.create_timer(1.0 / float(g('rate_hz')), self._on_tick)
+        self.get_logger().info(f'sim node in {self.mode} mode under {t.namespace}')
+
+    # ---- publishing ----------------------------------------------------------------------
+    def _publish(self, topic: str, msg: object) -> None:
+        if topic not in self._pubs:
+            self._pubs[topic] = self.create_publisher(type(msg), topic,
+                                                      publisher_qos(self.topics, topic))
+        self._pubs[topic].publish(msg)
+
+    def _publish_static(self) -> None:
+        stamp = self.session.stamp_ns()
+        self._publish(self.topics.camera_rig, codecs.rig_to_msg(self.rig, stamp))
+        self._publish(self.topics.route, codecs.route_to_path(self.session.route()))
+
+    def _publish_observation(self) -> None:
+        s, t = self.session, self.topics
+        stamp = s.stamp_ns()
+        self._publish(t.clock, codecs.clock_msg(stamp))
+        images = s.render()
+        for cam in self.rig.cameras:
+            self._publish(t.image(cam.name),
+                          codecs.image_to_msg(images[cam.name], stamp, cam.frame_id))
+            self._publish(t.camera_info(cam.name),
+                          codecs.camera_info_to_msg(cam.intrinsics, stamp, cam.frame_id))
+        dets = s.detections()
+        self._publish(t.detections, codecs.detections_to_msg(dets))
+        self._publish(t.detection_markers, codecs.detections_to_markers(dets))
+        self._publish(t.odometry, codecs.ego_to_odometry(s.ego_state()))
+
+    # ---- episode control -----------------------------------------------------------------
+    def _start(self) -> None:
+        self._start_timer.cancel()
+        try:
+            self._reset('', 0)
+        except SimSessionError as exc:
+            self.get_logger().error(f'could not start the first episode: {exc}')
+
+    def _reset(self, scene_id: str, seed: int) -> str:
+        summary = self.session.reset(scene_id, seed)
+        self.snapshots.new_episode()
+        self._latest_action = None
+        self._publish_static()
+        self._publish_observation()
+        self.get_logger().info(f'reset: {summary}')
+        return summary
+
+    def _advance(self, waypoint_xy: np.ndarray):
+        out = self.session.step(waypoint_xy)
+        self._publish_observation()
+        if (out.terminated or out.truncated) and self.auto_reset:
+            self._reset('', self.session.seed + 1)
+        return out
+
+    # ---- services --------------------------------------------------------------------------
+    def _on_reset(self, req: Reset.Request, res: Reset.Response) -> Reset.Response:
+        try:
+            res.message = self._reset(req.scene_id, int(req.seed))
+            res.success = True
+            res.stamp = codecs.ns_to_stamp(self.session.stamp_ns())
+        except SimSessionError as exc:
+            res.success, res.message = False, str(exc)
+            self.get_logger().error(f'reset failed: {exc}')
+        return res
+
+    def _on_step(self, req: Step.Request, res: Step.Response) -> Step.Response:
+        try:
+            action = self._validated(req.action)
+            out = self._advance(np.array([action.waypoint_x_m, action.waypoint_y_m]))
+        except (ValueError, SimSessionError) as exc:
+            res.success, res.message = False, str(exc)
+            return res
+        res.success = True
+        res.reward, res.terminated, res.truncated = out.reward, out.terminated, out.truncated
+        res.info = step_info_msg(out, self.session.stamp_ns())
+        return res
+
+    def _on_snapshot(self, req: Snapshot.Request, res: Snapshot.Response
+                     ) -> Snapshot.Response:
+        if not self.session.ready:
+            res.success, res.message = False, 'no episode: call reset first'
+            return res
+        res.success, res.token = True, self.snapshots.put(self.session.state)
+        return res
+
+    def _on_restore(self, req: Restore.Request, res: Restore.Response) -> Restore.Response:
+        try:
+            self.session.restore(self.snapshots.get(req.token))
+        except SnapshotError as exc:
+            res.success, res.message = False, str(exc)
+            return res
+        self._publish_observation()
+        res.success, res.stamp = True, codecs.ns_to_stamp(self.session.stamp_ns())
+        return res
+
+    def _on_probe(self, req: Probe.Request, res: Probe.Response) -> Probe.Response:
+        try:
+            traj = codecs.trajectory_from_msg(req.candidates, expected_frame='base_link')
+            res.returns = self.session.probe(traj.points_xy, int(req.horizon_steps),
+                                             float(req.gamma)).tolist()
+            res.success = True
+        except (ValueError, SimSessionError) as exc:
+            res.success, res.message = False, str(exc)
+        return res
+
+    # ---- actions -----------------------------------------------------------------------------
+    def _validated(self, msg: AnchorActionMsg) -> AnchorAction:
+        action = codecs.action_from_msg(msg, expected_frame='base_link')
+        action.validate(DEFAULT_ANCHOR_GRID)
+        return action
+
+    def _on_action(self, msg: AnchorActionMsg) -> None:
+        try:
+            action = self._validated(msg)
+        except ValueError as exc:
+            self.get_logger().warning(f'rejected action: {exc}', throttle_duration_sec=2.0)
+            return
+        self._latest_action, self._latest_action_wall = action, time.monotonic()
+        if self.mode != 'lockstep' or not self.session.ready:
+            return
+        if action.stamp_ns != self.session.stamp_ns():
+            self.get_logger().warning(
+                f'ignoring action for stamp {action.stamp_ns}, latest observation is '
+                f'{self.session.stamp_ns()}', throttle_duration_sec=2.0)
+            return
+        try:
+            self._advance(np.array([action.waypoint_x_m, action.waypoint_y_m]))
+        except SimSessionError as exc:
+            self.get_logger().warning(str(exc), throttle_duration_sec=2.0)
+
+    def _on_tick(self) -> None:
+        if not self.session.ready or self.session.done:
+            return
+        fresh = (self._latest_action is not None
+                 and time.monotonic() - self._latest_action_wall <= self.stale_timeout_s)
+        if fresh:
+            a = self._latest_action
+            waypoint = np.array([a.waypoint_x_m, a.waypoint_y_m])
+        else:
+            waypoint = self.session.braking_waypoint()
+            self.get_logger().warning(
+                f'no action for {self.stale_timeout_s} s: braking', throttle_duration_sec=2.0)
+        self._advance(waypoint)
+
+
+def step_info_msg(out: StepResult, stamp_ns: int) -> StepInfo:
+    """A StepResult as gsdrive_interfaces/StepInfo."""
+    return StepInfo(
+        stamp=codecs.ns_to_stamp(stamp_ns), step_index=out.step_index,
+        reward_survival=out.terms['survival'], reward_progress=out.terms['progress'],
+        reward_collision_dynamic=out.terms['collision_dynamic'],
+        reward_collision_static=out.terms['collision_static'],
+        reward_off_road=out.terms['off_road'],
+        reward_comfort=out.terms['comfort'], collided_dynamic=out.collided_dynamic,
+        collided_static=out.collided_static, off_road=out.off_road,
+        route_complete=out.route_complete, time_limit=out.time_limit,
+        progress_m=out.progress_m, route_progress_m=out.route_progress_m)
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SimNode()
+        spin_until_shutdown(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == '__main__':
+    main()

@@ -1,0 +1,171 @@
+"""The sim node, driven from another process through its services and its action topic,
+recorded with the recorder; and realtime mode braking without actions."""
+
+from __future__ import annotations
+
+import math
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from nav_msgs.msg import Odometry
+
+from conftest import executable, wait_until
+from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
+from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
+from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, MultiModeTrajectory, Topics
+from gsdrive_msgs_py.core.episode import EpisodeReader, read_episode_info
+from gsdrive_msgs_py.ros import codecs
+from gsdrive_msgs_py.ros.contract import RELIABLE_QOS
+
+pytestmark = pytest.mark.ros
+GRID = DEFAULT_ANCHOR_GRID
+
+
+def start_sim(spawn, ns: str, *extra: str):
+    proc = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-p',
+                  f'namespace:={ns}', '-p', 'width:=64', '-p', 'height:=32',
+                  '-p', 'scenario_seed:=3', '-p', 'max_snapshots:=3', *extra], name='sim')
+    proc.wait_for_output('reset: procedural scenario 3', 120)
+    return proc
+
+
+class Client:
+    def __init__(self, node, ns: str) -> None:
+        t = Topics(ns)
+        self.clients = {n: node.create_client(s, getattr(t, f'srv_{n}')) for n, s in (
+            ('reset', Reset), ('step', Step), ('snapshot', Snapshot), ('restore', Restore),
+            ('probe', Probe))}
+        for c in self.clients.values():
+            assert c.wait_for_service(timeout_sec=30.0)
+
+    def __call__(self, name: str, request):
+        future = self.clients[name].call_async(request)
+        wait_until(future.done, 60.0, f'{name} response')
+        return future.result()
+
+
+def action(x: float, y: float, stamp_ns: int = 0) -> AnchorActionMsg:
+    ix, iy = GRID.nearest(np.array(x), np.array(y))
+    return codecs.action_to_msg(AnchorAction.from_indices(GRID, int(ix), int(iy), stamp_ns))
+
+
+def candidates(speed: float) -> MultiModeTrajectory:
+    """Straight ahead at three speeds, and gentle left / right drifts."""
+    t = np.arange(1, 7) * 0.5
+    modes = [np.stack([v * t, d * t], -1) for v, d in
+             ((speed, 0.0), (speed + 2, 0.0), (max(speed - 2, 1), 0.0), (speed, 0.6),
+              (speed, -0.6))]
+    return MultiModeTrajectory(0, np.stack(modes), np.full(len(modes), 0.2))
+
+
+def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) -> None:
+    ns = '/simsrv'
+    sim = start_sim(spawn, ns)
+    out = tmp_path / 'episode.mcap'
+    rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
+                 f'output:={out}', '-p', f'namespace:={ns}', '-p', 'source:=sim',
+                 '-p', 'seed:=3'], name='rec')
+    rec.wait_for_output(f'recording {ns}/camera/front/image_raw', 60)
+    rec.wait_for_output(f'recording {ns}/ego/odom', 60)
+    call = Client(rclpy_node, ns)
+    odoms = []
+    rclpy_node.create_subscription(Odometry, Topics(ns).odometry, odoms.append, RELIABLE_QOS)
+
+    assert call('reset', Reset.Request(scene_id='3', seed=1)).success
+    # Snapshot, 3 steps, restore, the same 3 steps: identical outcomes.
+    token = call('snapshot', Snapshot.Request()).token
+
+    def three() -> list:
+        out = [call('step', Step.Request(action=action(4.0, 0.3))) for _ in range(3)]
+        return [(r.success, r.reward, r.terminated, r.truncated, r.info.route_progress_m)
+                for r in out]
+
+    first = three()
+    assert call('restore', Restore.Request(token=token)).success
+    assert three() == first
+    # From the snapshot again, drive the episode to its end, each step chosen by probing.
+    assert call('restore', Restore.Request(token=token)).success
+    steps, speed, res = 0, 4.0, None
+    for _ in range(120):
+        probe = call('probe', Probe.Request(candidates=codecs.trajectory_to_msg(
+            candidates(speed)), horizon_steps=6, gamma=0.9))
+        assert probe.success and len(probe.returns) == 5, probe.message
+        best = candidates(speed).points_xy[int(np.argmax(probe.returns))]
+        res = call('step', Step.Request(action=action(float(best[0, 0]), float(best[0, 1]))))
+        assert res.success, res.message
+        steps += 1
+        speed = max(2.0, 2.0 * float(best[0, 0]))
+        if res.terminated or res.truncated:
+            break
+    assert res.terminated or res.truncated
+    info = res.info
+    assert info.step_index == steps and (info.route_complete or info.time_limit
+                                             or info.off_road or info.collided_dynamic
+                                             or info.collided_static)
+    # Bad requests answer errors; the node keeps running.
+    after = call('step', Step.Request(action=action(4.0, 0.0)))
+    assert not after.success and 'reset' in after.message
+    nan = action(4.0, 0.0)
+    nan.waypoint_x_m = math.nan
+    assert call('reset', Reset.Request(seed=2)).success
+    assert 'NaN' in call('step', Step.Request(action=nan)).message
+    assert 'not found' in call('reset', Reset.Request(scene_id='/no/such/scene.npz')).message
+    assert 'before the last reset' in call('restore', Restore.Request(token=token)).message
+    assert 'unknown' in call('restore', Restore.Request(token='bogus')).message
+    tokens = [call('snapshot', Snapshot.Request()).token for _ in range(4)]
+    assert 'evicted' in call('restore', Restore.Request(token=tokens[0])).message
+    bad = codecs.trajectory_to_msg(candidates(4.0))
+    bad.points_xy[0] = math.inf
+    assert 'NaN/inf' in call('probe', Probe.Request(candidates=bad, horizon_steps=6,
+                                                    gamma=0.9)).message
+    assert call('step', Step.Request(action=action(4.0, 0.0))).success
+    assert sim.popen.poll() is None
+    assert rec.stop() == 0, rec.output()
+    assert sim.stop() == 0, sim.output()
+
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([out]) as reader:
+        counts = {}
+        for conn, _, _ in reader.messages():
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+    t = Topics(ns)
+    assert counts[t.image('front')] == counts[t.odometry] >= steps
+    assert counts[t.camera_rig] >= 1 and counts[t.route] >= 1
+    frames = list(EpisodeReader(out, topics=t))
+    assert len(frames) >= steps - 2 and frames[-1].images['front'].shape == (32, 64, 3)
+    assert read_episode_info(out).source == 'sim'
+
+
+def test_lockstep_follows_stamped_actions(spawn, rclpy_node) -> None:
+    ns = '/simlock'
+    sim = start_sim(spawn, ns)
+    t = Topics(ns)
+    odoms: list[Odometry] = []
+    rclpy_node.create_subscription(Odometry, t.odometry, odoms.append, RELIABLE_QOS)
+    pub = rclpy_node.create_publisher(AnchorActionMsg, t.action, RELIABLE_QOS)
+    Client(rclpy_node, ns)('reset', Reset.Request(seed=0))
+    wait_until(lambda: odoms, 30, 'first observation')
+    wait_until(lambda: pub.get_subscription_count() > 0, 30, 'sim subscribes to actions')
+    stamp = codecs.stamp_to_ns(odoms[-1].header.stamp)
+    pub.publish(action(4.0, 0.0, stamp - 500_000_000))  # stale: ignored
+    pub.publish(action(4.0, 0.0, stamp))
+    wait_until(lambda: codecs.stamp_to_ns(odoms[-1].header.stamp) == stamp + 500_000_000, 30,
+               'the step the action asked for')
+    wait_until(lambda: 'ignoring action for stamp' in sim.output(), 10, 'stale action log')
+    assert sim.stop(signal.SIGTERM) == 0, sim.output()
+
+
+def test_realtime_brakes_without_actions(spawn, rclpy_node) -> None:
+    ns = '/simrt'
+    sim = start_sim(spawn, ns, '-p', 'mode:=realtime', '-p', 'rate_hz:=8.0',
+                    '-p', 'stale_action_timeout_s:=0.2')
+    odoms: list[Odometry] = []
+    rclpy_node.create_subscription(Odometry, Topics(ns).odometry, odoms.append, RELIABLE_QOS)
+    wait_until(lambda: len(odoms) >= 12, 60, 'realtime steps')
+    speeds = [o.twist.twist.linear.x for o in odoms]
+    assert speeds[-1] < 0.5 and speeds[-1] <= speeds[0]
+    assert 'braking' in sim.output()
+    assert sim.stop() == 0, sim.output()

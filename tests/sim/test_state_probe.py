@@ -1,0 +1,142 @@
+"""SimState: counter-based RNG, snapshot/restore determinism (states, rewards, images),
+probing equal to K real rollouts, termination and truncation, bad inputs."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from _sim_helpers import scenario
+
+from gsdrive_msgs_py.core import TRAJECTORY_SPEC, nuscenes_rig
+from gsdrive_sim.core.dynamics import world_to_ego
+from gsdrive_sim.core.sim import SimConfig, Simulator
+from gsdrive_sim.core.state import SIM_EPOCH_NS, SimState, rng_key_from_seed, rng_uniform
+
+NOISY = SimConfig(action_noise_m=0.05, reset_lateral_noise_m=0.1, reset_speed_noise_mps=0.2,
+                  scene_n_gaussians=8_000)
+
+
+def _actions(sim: Simulator, state: SimState, n: int) -> list[torch.Tensor]:
+    """A fixed action sequence: expert waypoints with a swerve (no state dependence)."""
+    out = []
+    for i in range(n):
+        wp = torch.tensor([[4.0 + 0.1 * i, 0.3 * (-1) ** i]], dtype=torch.float64)
+        out.append(wp)
+    return out
+
+
+def test_rng_is_a_pure_function_of_key_and_counter() -> None:
+    key = rng_key_from_seed([1, 2, 1])
+    ctr = torch.tensor([5, 5, 5])
+    u = rng_uniform(key, ctr, 1000)
+    assert torch.equal(u[0], u[2]) and not torch.equal(u[0], u[1])
+    assert float(u.min()) >= 0.0 and float(u.max()) < 1.0
+    assert abs(float(u.mean()) - 0.5) < 0.03
+    assert not torch.equal(rng_uniform(key, ctr + 1, 1000), u)
+    assert torch.equal(rng_uniform(key, ctr, 1000), u)
+
+
+def test_snapshot_restore_is_bit_identical_states_rewards_images() -> None:
+    sim = Simulator(scenario(3), NOISY)
+    rig = nuscenes_rig(64, 32)
+    state = sim.reset(7)
+    for wp in _actions(sim, state, 2):
+        state, _ = sim.step(state, wp)
+    snapshot = state
+    saved = snapshot.map(torch.clone)
+    actions = _actions(sim, state, 20)
+
+    def run(s: SimState) -> tuple[list[SimState], list[torch.Tensor], list[torch.Tensor]]:
+        states, rewards, images = [], [], []
+        for i, wp in enumerate(actions):
+            s, out = sim.step(s, wp)
+            states.append(s)
+            rewards.append(torch.stack(list(out.terms) + [out.reward]))
+            if i % 4 == 0:
+                images.append(sim.render(s, rig).color)
+        return states, rewards, images
+
+    a = run(snapshot)
+    b = run(snapshot)
+    assert snapshot.equal(saved)  # stepping never mutates a state
+    assert all(x.equal(y) for x, y in zip(a[0], b[0], strict=True))
+    assert all(torch.equal(x, y) for x, y in zip(a[1], b[1], strict=True))
+    assert all(torch.equal(x, y) for x, y in zip(a[2], b[2], strict=True))
+    assert float(a[2][0].std()) > 0.01  # the images show something
+    # The RNG moved the ego (action noise) differently from a noise-free run.
+    clean = Simulator(scenario(3), SimConfig()).step(snapshot, actions[0])[0]
+    assert not torch.equal(clean.ego_xy_m, a[0][0].ego_xy_m)
+
+
+@pytest.mark.parametrize('reactive', [False, True])
+def test_probe_equals_k_real_rollouts_and_leaves_state_untouched(reactive: bool) -> None:
+    sim = Simulator(scenario(4, reactive), NOISY)
+    state = sim.reset_batch([1, 2])
+    for _ in range(3):
+        state, _ = sim.step(state, sim.expert_waypoint(state))
+    saved = state.map(torch.clone)
+    b, k, t, h = 2, 4, TRAJECTORY_SPEC.num_points, 8
+    base = torch.stack([sim.expert_waypoint(state) * (i + 1) for i in range(t)], dim=1)
+    lateral = torch.linspace(-0.8, 0.8, k, dtype=torch.float64)
+    traj = base[:, None].repeat(1, k, 1, 1)  # [B, K, T, 2]
+    traj[..., 1] += lateral[None, :, None] * torch.arange(1, t + 1, dtype=torch.float64)
+    traj[1, 3] = torch.tensor([0.5, 6.0], dtype=torch.float64) * torch.arange(
+        1, t + 1, dtype=torch.float64)[:, None]  # sharp left: leaves the road
+    gamma = 0.9
+    returns = sim.probe(state, traj, h, gamma)
+    assert returns.shape == (b, k)
+    assert state.equal(saved)
+    targets = sim.probe_waypoints_world(state, traj, h)  # [B, K, H, 2]
+    terminated_any = False
+    for bi in range(b):
+        for ki in range(k):
+            s = state.select(bi)
+            total, disc = torch.zeros(1, dtype=torch.float64), 1.0
+            for hi in range(h):
+                wp = world_to_ego(targets[bi, ki, hi][None], s.ego_xy_m, s.ego_yaw_rad)
+                s, out = sim.step(s, wp)
+                total += disc * out.reward
+                disc *= gamma
+            terminated_any |= bool(s.terminated[0])
+            torch.testing.assert_close(returns[bi, ki:ki + 1], total, rtol=1e-12, atol=1e-12)
+    assert terminated_any
+    # Beyond T points the candidate continues at its last segment's velocity.
+    last, prev = targets[:, :, t - 1], targets[:, :, t - 2]
+    torch.testing.assert_close(targets[:, :, t], 2 * last - prev)
+
+
+def test_termination_truncation_and_frozen_done_elements() -> None:
+    sim = Simulator(scenario(3), SimConfig(time_limit_steps=3))
+    state = sim.reset_batch([0, 0])
+    wps = torch.tensor([[3.0, 0.0], [1.5, 3.5]], dtype=torch.float64)
+    flags = []
+    for _ in range(6):
+        state, out = sim.step(state, wps)
+        flags.append((out.terminated.tolist(), out.truncated.tolist()))
+    assert flags[2][1][0] and not flags[2][0][0]  # time limit truncates element 0
+    assert any(f[0][1] for f in flags[:3])  # element 1 drives off the road
+    assert out.info.off_road[1].item() is False  # after the end: flags repeat, info clear
+    assert out.reward.tolist() == [0.0, 0.0]
+    frozen = state
+    state, _ = sim.step(state, wps)
+    assert state.equal(frozen)
+    assert sim.stamp_ns(state, 0) == SIM_EPOCH_NS + 3 * 500_000_000
+
+
+def test_bad_inputs_raise_value_errors() -> None:
+    sim = Simulator(scenario(3), SimConfig())
+    state = sim.reset(0)
+    with pytest.raises(ValueError, match='NaN'):
+        sim.step(state, torch.tensor([[float('nan'), 0.0]]))
+    with pytest.raises(ValueError, match=r'\[1, 2\]'):
+        sim.step(state, torch.zeros(2, 2))
+    with pytest.raises(ValueError, match='NaN'):
+        sim.probe(state, torch.full((1, 2, 6, 2), float('nan')), 6, 0.9)
+    with pytest.raises(ValueError, match='trajectories'):
+        sim.probe(state, torch.zeros(1, 6, 2), 6, 0.9)
+    with pytest.raises(ValueError, match='gamma'):
+        sim.probe(state, torch.zeros(1, 2, 6, 2), 6, 1.5)
+    with pytest.raises(ValueError, match='anchor'):
+        sim.waypoint_from_action([[9, 0]])
+    with pytest.raises(ValueError, match='batch'):
+        state.select(3)

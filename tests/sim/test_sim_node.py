@@ -160,11 +160,14 @@ def test_lockstep_follows_stamped_actions(spawn, rclpy_node) -> None:
 
 def test_realtime_brakes_without_actions(spawn, rclpy_node) -> None:
     ns = '/simrt'
+    # Reactive agents yield to the stopping ego (replayed ones could rear-end it and end
+    # the episode early).
     sim = start_sim(spawn, ns, '-p', 'mode:=realtime', '-p', 'rate_hz:=8.0',
-                    '-p', 'stale_action_timeout_s:=0.2')
+                    '-p', 'stale_action_timeout_s:=0.2', '-p', 'reactive_agents:=true')
     odoms: list[Odometry] = []
     rclpy_node.create_subscription(Odometry, Topics(ns).odometry, odoms.append, RELIABLE_QOS)
-    wait_until(lambda: len(odoms) >= 12, 60, 'realtime steps')
+    wait_until(lambda: len(odoms) >= 8 and odoms[-1].twist.twist.linear.x < 0.5, 60,
+               'realtime steps that brake to a stop')
     speeds = [o.twist.twist.linear.x for o in odoms]
     assert speeds[-1] < 0.5 and speeds[-1] <= speeds[0]
     assert 'braking' in sim.output()

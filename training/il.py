@@ -56,6 +56,8 @@ class Train:
     """Optimiser steps in total (a resumed run continues up to this)."""
     batch_size: int = 8
     lr: float = 3e-4
+    """Peak learning rate (linear warm-up, then cosine decay to 5% of it)."""
+    warmup_steps: int = 50
     weight_decay: float = 1e-4
     grad_clip: float = 5.0
     """Gradient norm clip."""
@@ -164,6 +166,11 @@ def train(args: Train) -> Path:
     opt = torch.optim.AdamW(policy.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     if optimizer_state is not None:
         opt.load_state_dict(optimizer_state)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: lr_factor(s, args.warmup_steps, args.steps), last_epoch=-1)
+    for group in opt.param_groups:  # resume at the right point of the schedule
+        group['lr'] = args.lr * lr_factor(start_step, args.warmup_steps, args.steps)
+    sched.last_epoch = start_step
     labels = assign_modes(data.gt, policy.centers)
     loss_cfg = ILLossConfig()
     args.out_dir.mkdir(parents=True, exist_ok=True)
@@ -183,12 +190,14 @@ def train(args: Train) -> Path:
         loss.total.backward()
         grad = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.grad_clip)
         opt.step()
+        sched.step()
         if not math.isfinite(float(loss.total)):
             raise FloatingPointError(f'IL loss became {float(loss.total)} at step {step}')
         if step % args.log_every == 0 or step == args.steps - 1:
             for name, value in loss._asdict().items():
                 tb.add_scalar(f'losses/{name}', float(value), step)
             tb.add_scalar('charts/grad_norm', float(grad), step)
+            tb.add_scalar('charts/lr', opt.param_groups[0]['lr'], step)
             tb.add_scalar('charts/samples_per_s',
                           (step - start_step + 1) * args.batch_size / (time.monotonic() - t0),
                           step)
@@ -204,6 +213,14 @@ def train(args: Train) -> Path:
     if not last.exists():  # a resume that had nothing left to do
         save_checkpoint(last, policy, start_step, rig, opt.state_dict(), meta)
     return last
+
+
+def lr_factor(step: int, warmup: int, total: int) -> float:
+    """Linear warm-up over `warmup` steps, then cosine decay to 0.05 at `total`."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, total - warmup))
+    return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def fit_mlp(data: Batches, steps: int, seed: int, max_agents: int = 8) -> MLPRegressor:

@@ -58,14 +58,15 @@ def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch) -> None:
 
     def spy(out, cfg):
         loss = orig(out, cfg)
-        mse.append(float(loss.mse))
+        mse.append(float(loss.mse + loss.velocity))
         return loss
 
     monkeypatch.setattr(il, 'il_loss', spy)
     args = Train(train_episodes=train_dir, out_dir=tmp_path / 'run', config='image_free',
-                 steps=36, batch_size=8, lr=2e-3, log_every=6, checkpoint_every=18, seed=1)
+                 steps=36, batch_size=8, lr=2e-3, warmup_steps=2, log_every=6,
+                 checkpoint_every=18, seed=1)
     last = train(args)
-    # The pipeline learns: the trajectory loss drops well below its starting value.
+    # The pipeline learns: the trajectory loss (MSE + OT velocity) drops well below its start.
     assert np.mean(mse[-6:]) < 0.5 * np.mean(mse[:3]), mse
     ck = load_checkpoint(last)
     assert ck.step == 36 and ck.config.name == 'image_free'
@@ -109,3 +110,13 @@ def test_metrics_on_a_hand_case() -> None:
     assert cv.shape == (1, 1, 6, 2) and cv[0, 0, -1, 0] == pytest.approx(12.0)
     with pytest.raises(ValueError, match='shapes do not fit'):
         open_loop_metrics(pred, torch.ones(1, 3), gt)
+
+
+def test_lr_schedule() -> None:
+    from training.il import lr_factor
+
+    assert lr_factor(0, 10, 100) == pytest.approx(0.1)
+    assert lr_factor(9, 10, 100) == pytest.approx(1.0)
+    assert lr_factor(10, 10, 100) == pytest.approx(1.0)
+    assert lr_factor(100, 10, 100) == pytest.approx(0.05)
+    assert lr_factor(55, 10, 100) == pytest.approx(0.05 + 0.95 * 0.5)

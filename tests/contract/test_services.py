@@ -1,4 +1,4 @@
-"""The simulator service types and codecs across two processes (a stub server)."""
+"""The simulator service types and codecs across two processes (a small test server)."""
 
 from __future__ import annotations
 
@@ -19,14 +19,14 @@ from gsdrive_msgs_py.core import (
 from gsdrive_msgs_py.ros import codecs
 
 pytestmark = pytest.mark.ros
-NS = '/stubsim'
+NS = '/testsim'
 
 
 @pytest.fixture
 def sim(spawn, rclpy_node):
-    proc = spawn([sys.executable, HELPERS / 'sim_service_stub.py', '--namespace', NS],
-                 name='stub')
-    proc.wait_for_output('stub sim ready')
+    proc = spawn([sys.executable, HELPERS / 'sim_test_server.py', '--namespace', NS],
+                 name='server')
+    proc.wait_for_output('test sim server ready')
     t = Topics(NS)
     clients = {name: rclpy_node.create_client(srv, getattr(t, f'srv_{name}'))
                for name, srv in (('reset', Reset), ('step', Step), ('snapshot', Snapshot),

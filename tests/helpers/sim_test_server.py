@@ -6,7 +6,7 @@ action, wrong anchor grid, unknown or stale snapshot token, step after terminati
 types and codecs are exercised across two processes. The driving-simulation issue puts
 the real implementation into gsdrive_sim's sim node.
 
-    python sim_service_stub.py --namespace /stub
+    python sim_test_server.py --namespace /testsim
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ STEP_NS = 500_000_000
 EPISODE_STEPS = 4
 
 
-class StubSim(Node):
+class TestSimServer(Node):
     def __init__(self, namespace: str, max_snapshots: int) -> None:
-        super().__init__('sim_service_stub')
+        super().__init__('sim_test_server')
         t = Topics(namespace)
         self.create_service(Reset, t.srv_reset, self.reset)
         self.create_service(Step, t.srv_step, self.step)
@@ -42,7 +42,7 @@ class StubSim(Node):
         self.episode = 0
         self.state = None  # (x_m, step_index)
         self.snapshots: OrderedDict[str, tuple[int, tuple[float, int]]] = OrderedDict()
-        self.get_logger().info('stub sim ready')
+        self.get_logger().info('test sim server ready')
 
     def stamp_ns(self) -> int:
         return 1_000_000_000 + self.state[1] * STEP_NS
@@ -134,7 +134,7 @@ def main() -> None:
     parser.add_argument('--max-snapshots', type=int, default=2)
     args, ros_args = parser.parse_known_args()
     rclpy.init(args=ros_args)
-    node = StubSim(args.namespace, args.max_snapshots)
+    node = TestSimServer(args.namespace, args.max_snapshots)
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -5,8 +5,8 @@
 One env step = the six nuScenes cameras rendered at 224x128 from a ~50k-Gaussian scenario
 scene + one state step. The probed step adds `Simulator.probe` of K = 5 candidates over
 H = 6 steps (render-free, batched) before the state step, as a trainer does. Both are
-timed in the same run, interleaved; the JSON holds medians (the CPU is shared: expect noise) and `ratio` = step_ms_probe /
-step_ms_no_probe.
+timed in the same run, interleaved; the JSON holds medians (the CPU is shared: expect
+noise) and `ratio` = step_ms_probe / step_ms_no_probe.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+
 from gsdrive_msgs_py.core.rig import nuscenes_rig
 from gsdrive_sim.core.procedural import LAYOUTS, StreetConfig, build_street
 from gsdrive_sim.core.procedural.placement import pick_ego_spawn, place_actors

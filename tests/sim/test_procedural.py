@@ -11,6 +11,7 @@ from functools import cache
 import numpy as np
 import pytest
 import torch
+
 from gsdrive_msgs_py.core.rig import nuscenes_rig
 from gsdrive_sim.core.procedural import (
     LAYOUTS,

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from gsdrive_msgs_py.core.rig import nuscenes_rig
 from gsdrive_sim.core.gaussians import GaussianSet, quat_to_rotmat
 from gsdrive_sim.core.road_map import Lane, RoadMap

@@ -1,1 +1,1 @@
-"""GSDrive simulator: Gaussian scenes, rasterizer, dynamics, rewards (core) and the sim node (ros)."""
+"""GSDrive simulator: Gaussian scenes, rasterizer, dynamics, rewards (core), sim node (ros)."""

@@ -8,6 +8,8 @@ All three mean "shut down": only an RCLError while the context is still valid is
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
@@ -23,3 +25,27 @@ def spin_until_shutdown(node: Node) -> None:
     except RCLError:
         if node.context.ok():
             raise
+
+
+def run_node(make_node: Callable[[], Node], args: list[str] | None, name: str) -> None:
+    """The main() of a node executable: init, build, spin until a signal, clean up.
+
+    A node that cannot start because of its inputs (a missing file, a bad parameter:
+    FileNotFoundError / ValueError from its constructor) logs why and exits with code 2.
+    """
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = make_node()
+        spin_until_shutdown(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (FileNotFoundError, ValueError) as exc:
+        if node is not None:
+            raise
+        rclpy.logging.get_logger(name).error(str(exc))
+        raise SystemExit(2) from exc
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()

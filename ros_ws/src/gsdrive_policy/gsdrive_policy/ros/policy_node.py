@@ -15,12 +15,10 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
@@ -46,7 +44,7 @@ from gsdrive_msgs_py.ros.contract import (
     WORLD_FRAME,
     Topics,
 )
-from gsdrive_msgs_py.ros.spin import spin_until_shutdown
+from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.observation import observation_from_core
 
@@ -251,20 +249,7 @@ class PolicyNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PolicyNode()
-        spin_until_shutdown(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (FileNotFoundError, ValueError) as exc:
-        rclpy.logging.get_logger('gsdrive_policy').error(str(exc))
-        raise SystemExit(2) from exc
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(PolicyNode, args, 'gsdrive_policy')
 
 
 if __name__ == '__main__':

@@ -58,7 +58,8 @@ class GaussianSet:
                 raise ValueError(f'GaussianSet.{name} must have shape {list(shape)}, '
                                  f'got {list(t.shape)}')
         if self.sh.ndim != 3 or self.sh.shape[0] != n or self.sh.shape[2] != 3:
-            raise ValueError(f'GaussianSet.sh must have shape [N, S, 3], got {list(self.sh.shape)}')
+            raise ValueError(
+                f'GaussianSet.sh must have shape [N, S, 3], got {list(self.sh.shape)}')
         sh_degree_of(self.sh.shape[1])
         devices = {t.device for t in self.tensors()}
         if len(devices) != 1:
@@ -100,7 +101,8 @@ class GaussianSet:
         """Concatenate sets (their SH degrees must agree)."""
         if not sets:
             raise ValueError('GaussianSet.cat needs at least one set')
-        return GaussianSet(*(torch.cat(parts, dim=0) for parts in zip(*(s.tensors() for s in sets))))
+        parts = zip(*(s.tensors() for s in sets), strict=True)
+        return GaussianSet(*(torch.cat(p, dim=0) for p in parts))
 
     @staticmethod
     def from_rgb(means: torch.Tensor, scales: torch.Tensor, quats: torch.Tensor,

@@ -18,9 +18,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
@@ -29,7 +27,7 @@ from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
 from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, nuscenes_rig
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.contract import Topics, publisher_qos
-from gsdrive_msgs_py.ros.spin import spin_until_shutdown
+from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_sim.core.snapshots import SnapshotError, SnapshotStore
 from gsdrive_sim.ros.session import SimSession, SimSessionConfig, SimSessionError, StepResult
 
@@ -256,17 +254,7 @@ def step_info_msg(out: StepResult, stamp_ns: int) -> StepInfo:
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimNode()
-        spin_until_shutdown(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+    run_node(SimNode, args, 'gsdrive_sim')
 
 
 if __name__ == '__main__':

@@ -1,0 +1,16 @@
+"""The house style (ruff, configured in pyproject.toml) holds for all Python in the repo."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_ruff_is_clean() -> None:
+    ruff = Path(sys.executable).parent / 'ruff'
+    out = subprocess.run([str(ruff), 'check', 'ros_ws/src', 'training', 'tests', 'bench',
+                          'scripts'], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stdout + out.stderr

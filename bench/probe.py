@@ -5,8 +5,8 @@
 One env step = the six nuScenes cameras rendered at 224x128 from a ~50k-Gaussian scenario
 scene + one state step. The probed step adds `Simulator.probe` of K = 5 candidates over
 H = 6 steps (render-free, batched) before the state step, as a trainer does. Both are
-timed in the same run, interleaved; the JSON holds medians (the CPU is shared: expect
-noise) and `ratio` = step_ms_probe / step_ms_no_probe.
+timed in the same run, interleaved in ABBA order after a warm-up; the JSON holds medians
+(the CPU is shared: expect noise) and `ratio` = step_ms_probe / step_ms_no_probe.
 """
 
 from __future__ import annotations
@@ -62,16 +62,20 @@ def main() -> None:
         t3 = time.perf_counter()
         return t3 - t0, t2 - t1, t1 - t0
 
-    for _ in range(2):
+    for _ in range(3):
+        env_step(False)
         env_step(True)
     plain, probed, state_ms, probe_ms = [], [], [], []
-    for _ in range(args.repeats):
-        total, st, _ = env_step(False)
-        plain.append(total)
-        state_ms.append(st)
-        total, _, pr = env_step(True)
-        probed.append(total)
-        probe_ms.append(pr)
+    for i in range(args.repeats):
+        # Alternate which arm goes first (ABBA), so drift on a shared CPU hits both alike.
+        for probe in ((False, True) if i % 2 == 0 else (True, False)):
+            total, st, pr = env_step(probe)
+            if probe:
+                probed.append(total)
+                probe_ms.append(pr)
+            else:
+                plain.append(total)
+                state_ms.append(st)
     step_no = 1e3 * statistics.median(plain)
     step_pr = 1e3 * statistics.median(probed)
     record = {

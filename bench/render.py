@@ -158,9 +158,18 @@ def psnr_db(a: torch.Tensor, b: torch.Tensor) -> float:
     return float('inf') if mse == 0.0 else 10.0 * math.log10(1.0 / mse)
 
 
+def _load_1min() -> float:
+    """The 1-minute load average (other processes share this CPU: read timings with it)."""
+    try:
+        return float(Path('/proc/loadavg').read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return float('nan')
+
+
 def run_case(n: int, width: int, height: int, backend: str, repeats: int,
              seed: int, scene: str = 'auto') -> dict:
     gs, viewmats, Ks, source = street_scene(n, seed, width, height, scene)
+    load_before = _load_1min()
     cfg = RasterConfig(background=(0.55, 0.7, 0.9))
     ext = render_cpp.load_extension()
     with torch.no_grad():
@@ -205,6 +214,7 @@ def run_case(n: int, width: int, height: int, backend: str, repeats: int,
         'max_abs_diff_vs_reference': float((fast.color - ref.color).abs().max()),
         'pairs': pairs, 'pairs_per_s': round(pairs / (med * 1e-3)),
         'repeats': repeats, 'threads': torch.get_num_threads(),
+        'loadavg_1min_before': load_before, 'loadavg_1min_after': _load_1min(),
     }
 
 

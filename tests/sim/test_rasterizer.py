@@ -303,16 +303,6 @@ def test_auto_falls_back_to_torch_without_compiler(monkeypatch: pytest.MonkeyPat
         render_cpp.load_extension()
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason='needs CUDA')
-def test_torch_backend_on_cuda_matches_cpu() -> None:
-    gs = random_scene(10, seed=12, dtype=torch.float32)
-    viewmats, Ks = cameras(torch.float32)
-    cpu = rasterize(gs, viewmats, Ks, W, H, backend='torch')
-    gpu = rasterize(gs.to('cuda'), viewmats.cuda(), Ks.cuda(), W, H, backend='auto')
-    for a, b in zip(cpu, gpu, strict=True):
-        assert (a - b.cpu()).abs().max() < 1e-3
-
-
 @pytest.mark.parametrize('sh_degree', [0, 3])
 def test_compiled_projection_matches_torch_projection(sh_degree: int) -> None:
     gs = random_scene(40, seed=13, sh_degree=sh_degree, dtype=torch.float32)

@@ -8,6 +8,8 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
+    # The rasterizer's C++ sources are compiled on first use: they must be installed too.
+    package_data={'gsdrive_sim': ['core/render/csrc/*']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
@@ -15,7 +17,7 @@ setup(
         ('share/' + package_name + '/config', glob('config/*.yaml')),
     ],
     install_requires=['setuptools'],
-    zip_safe=True,
+    zip_safe=False,
     maintainer='GSDrive-ROS developers',
     maintainer_email='gsdrive@example.com',
     description=('GSDrive simulator: 3D Gaussian Splatting street scenes rendered to six cameras, '

@@ -211,29 +211,48 @@ def find_leaders(paths: Paths, s: Tensor,  # [B, N]
     cap = torch.sqrt(v_curve * v_curve + 2.0 * params.comfort_decel_mps2 * sigma).amin(-1)
     c, si = torch.cos(boxes[..., 4]), torch.sin(boxes[..., 4])
     half_axis = (0.5 * (boxes[..., 2] - boxes[..., 3])).clamp_min(0.0)  # [B, M]
-    lam = torch.tensor([-1.0, 0.0, 1.0], device=dev, dtype=dt)
-    cap_x = boxes[..., 0, None] + c[..., None] * half_axis[..., None] * lam  # [B, M, 3]
-    cap_y = boxes[..., 1, None] + si[..., None] * half_axis[..., None] * lam
-    dx = pts[:, :, None, :, None, 0] - cap_x[:, None, :, None, :]  # [B, N, M, S, 3]
-    dy = pts[:, :, None, :, None, 1] - cap_y[:, None, :, None, :]
-    dist = torch.sqrt(dx * dx + dy * dy).amin(-1)  # [B, N, M, S]
+    ax = (c * half_axis)[:, None, :, None]  # [B, 1, M, 1]
+    ay = (si * half_axis)[:, None, :, None]
+    bx, by = boxes[:, None, :, 0, None], boxes[:, None, :, 1, None]  # [B, 1, M, 1]
+    # Capsule axis points at lambda = -1, 0, 1.
+    axis_pts = ((bx - ax, by - ay), (bx, by), (bx + ax, by + ay))
     reach = (0.5 * (paths.size[None, :, 1, None] + boxes[:, None, :, 3])
              + params.lateral_margin_m)  # [B, N, M]
-    hit = dist < reach[..., None]
-    not_self = torch.ones(n, m, dtype=torch.bool, device=dev)
-    not_self[torch.arange(n), torch.arange(n)] = False
-    ok = valid[:, :, None] & obstacle_valid[:, None, :] & not_self[None]
-    hit = hit & ok[..., None]
-    first = torch.where(hit, sigma, math.inf).amin(-1)  # [B, N, M]
-    gap, j = first.min(-1)  # [B, N]
-    k = torch.where(hit.any(-1), hit.float().argmax(-1), 0)  # [B, N, M] first sample
-    k_lead = torch.gather(k, 2, j[..., None])[..., 0]  # [B, N]
+    not_self = ~torch.eye(n, m, dtype=torch.bool, device=dev)
+    ok = valid[:, :, None] & obstacle_valid[:, None, :] & not_self[None]  # [B, N, M]
+    # The [B, N, M, S] pair tests run on chunks of path vehicles of under ATen's parallel
+    # grain: each op stays on one thread, so a busy CPU cannot stall it on a worker.
+    rows = max(1, _PAIR_CHUNK // max(b * m * sigma.shape[0], 1))
+    gaps, leads, firsts_k = [], [], []
+    for n0 in range(0, max(n, 1), rows):
+        rs = slice(n0, n0 + rows)
+        px = pts[:, rs, None, :, 0]  # [B, r, 1, S]
+        py = pts[:, rs, None, :, 1]
+        d2 = None
+        for cx, cy in axis_pts:
+            dx, dy = px - cx, py - cy
+            e2 = dx * dx + dy * dy  # [B, r, M, S]
+            d2 = e2 if d2 is None else torch.minimum(d2, e2)
+        # The nearest of the three: sqrt of the smallest square (sqrt is monotone, exact).
+        hit = (torch.sqrt(d2) < reach[:, rs, :, None]) & ok[:, rs, :, None]
+        first = torch.where(hit, sigma, math.inf).amin(-1)  # [B, r, M]
+        j = first.argmin(-1)  # [B, r] (the first minimum)
+        # The leader's first sample in the corridor (0 when none: argmax of all-False).
+        hit_j = torch.gather(hit, 2, j[:, :, None, None].expand(-1, -1, 1, hit.shape[-1]))
+        gaps.append(first.amin(-1))
+        leads.append(j)
+        firsts_k.append(hit_j[:, :, 0].to(torch.uint8).argmax(-1))
+    gap, j, k_lead = (torch.cat(t, 1) if len(t) > 1 else t[0] for t in (gaps, leads, firsts_k))
     h_lead = torch.gather(head, 2, k_lead[..., None])[..., 0]
     yaw_j = torch.gather(boxes[..., 4], 1, j)
     v_j = torch.gather(speeds, 1, j)
     v_along = v_j * torch.cos(yaw_j - h_lead)
     gap = gap - 0.5 * paths.size[None, :, 0]
     return Leaders(gap, torch.where(torch.isfinite(gap), v_along, 0.0), cap)
+
+
+# Elements of one [B, n, M, S] pair-test chunk in `find_leaders` (ATen's parallel grain).
+_PAIR_CHUNK = 32_768
 
 
 def idm_step(paths: Paths, s: Tensor,  # [B, N]
@@ -249,6 +268,7 @@ def idm_step(paths: Paths, s: Tensor,  # [B, N]
     has = torch.isfinite(gap)
     gap = torch.where(has, gap, 1e9)
     v, x = speed, s
+    lead_dx = v_lead.clamp_min(0.0) * h  # the leader's advance per sub-step (held)
     for _ in range(params.substeps):
         s_star = params.min_gap_m + (v * params.headway_s + v * (v - v_lead) / root
                                      ).clamp_min(0.0)
@@ -257,7 +277,7 @@ def idm_step(paths: Paths, s: Tensor,  # [B, N]
         a = a.clamp(-params.max_decel_mps2, params.max_accel_mps2)
         v_new = (v + a * h).clamp_min(0.0)
         dx = 0.5 * (v + v_new) * h
-        gap = gap - dx + v_lead.clamp_min(0.0) * h
+        gap = gap - dx + lead_dx
         x = x + dx
         v = v_new
     x = torch.where(valid, x, s)

@@ -33,18 +33,35 @@ def boxes_overlap(a: Tensor,  # [..., 5]
                   b: Tensor,  # [..., 5] (broadcast against a)
                   ) -> Tensor:  # [...] bool
     """Separating-axis test of oriented boxes (broadcasting over leading dims)."""
-    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    ca, sa = torch.cos(a[..., 4]), torch.sin(a[..., 4])
-    cb, sb = torch.cos(b[..., 4]), torch.sin(b[..., 4])
-    hla, hwa = 0.5 * a[..., 2], 0.5 * a[..., 3]
-    hlb, hwb = 0.5 * b[..., 2], 0.5 * b[..., 3]
+    return sat_overlap(a[..., 0], a[..., 1], torch.cos(a[..., 4]), torch.sin(a[..., 4]),
+                       0.5 * a[..., 2], 0.5 * a[..., 3],
+                       b[..., 0], b[..., 1], torch.cos(b[..., 4]), torch.sin(b[..., 4]),
+                       0.5 * b[..., 2], 0.5 * b[..., 3])
+
+
+def box_features(box: Tensor,  # [..., 5]
+                 ) -> Tensor:  # [..., 6] (cx, cy, cos yaw, sin yaw, half length, half width)
+    """What `sat_overlap` needs of a box, for boxes tested many times (precompute once)."""
+    return torch.stack([box[..., 0], box[..., 1], torch.cos(box[..., 4]),
+                        torch.sin(box[..., 4]), 0.5 * box[..., 2], 0.5 * box[..., 3]], dim=-1)
+
+
+def sat_overlap(ax: Tensor, ay: Tensor, ca: Tensor, sa: Tensor,
+                hla: Tensor | float, hwa: Tensor | float,
+                bx: Tensor, by: Tensor, cb: Tensor, sb: Tensor,
+                hlb: Tensor | float, hwb: Tensor | float) -> Tensor:  # [...] bool
+    """Separating-axis test on box parts: centres, cos/sin of the yaws, half extents.
+
+    Every argument broadcasts against the others (half extents may be plain floats).
+    """
+    dx, dy = bx - ax, by - ay
     # |cos| and |sin| of the relative yaw give every cross-projection of the box axes.
     cr = (ca * cb + sa * sb).abs()  # |ea1 . eb1| = |ea2 . eb2|
     sr = (sa * cb - ca * sb).abs()  # |ea1 . eb2| = |ea2 . eb1|
     pa1 = (dx * ca + dy * sa).abs()  # centre offset on a's length axis
-    pa2 = (-dx * sa + dy * ca).abs()
+    pa2 = (dy * ca - dx * sa).abs()
     pb1 = (dx * cb + dy * sb).abs()
-    pb2 = (-dx * sb + dy * cb).abs()
+    pb2 = (dy * cb - dx * sb).abs()
     sep = ((pa1 > hla + hlb * cr + hwb * sr) | (pa2 > hwa + hlb * sr + hwb * cr)
            | (pb1 > hlb + hla * cr + hwa * sr) | (pb2 > hwb + hla * sr + hwa * cr))
     return ~sep
@@ -99,15 +116,24 @@ class RasterMap:
         self.height, self.width = int(grid.shape[0]), int(grid.shape[1])
         self.x0, self.y0 = float(origin[0]), float(origin[1])
         self.inv_res = 1.0 / float(resolution_m)
+        # The grid with a border of non-drivable cells: a cell index clamped to [-1, size]
+        # then lands off the raster exactly when the point is, with no separate bounds test.
+        padded = torch.zeros(self.height + 2, self.width + 2, dtype=torch.bool, device=device)
+        padded[1:-1, 1:-1] = self.grid
+        self._padded = padded.reshape(-1)
+
+    def lookup_xy(self, x: Tensor,  # [...] world [m]
+                  y: Tensor,  # [...] (same shape)
+                  ) -> Tensor:  # [...] bool
+        """Drivable? (coordinates apart); points off the raster are not."""
+        c = torch.floor((x - self.x0) * self.inv_res).long().clamp_(-1, self.width)
+        r = torch.floor((y - self.y0) * self.inv_res).long().clamp_(-1, self.height)
+        return self._padded[r * (self.width + 2) + c + (self.width + 3)]
 
     def lookup(self, xy: Tensor,  # [..., 2] world [m]
                ) -> Tensor:  # [...] bool
         """Drivable? Points off the raster are not."""
-        c = torch.floor((xy[..., 0] - self.x0) * self.inv_res).long()
-        r = torch.floor((xy[..., 1] - self.y0) * self.inv_res).long()
-        ok = (c >= 0) & (c < self.width) & (r >= 0) & (r < self.height)
-        idx = r.clamp(0, self.height - 1) * self.width + c.clamp(0, self.width - 1)
-        return self.flat[idx] & ok
+        return self.lookup_xy(xy[..., 0], xy[..., 1])
 
     def off_road(self, box: Tensor,  # [..., 5]
                  ) -> Tensor:  # [...] bool

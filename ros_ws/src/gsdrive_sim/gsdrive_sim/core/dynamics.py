@@ -25,6 +25,7 @@ dim and vectorised over the sub-steps (a fixed number of torch ops whatever `sub
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -133,16 +134,29 @@ class StepDynamics(NamedTuple):
 def plan_to_waypoint(waypoint_xy: Tensor,  # [B, 2] ego frame [m]
                      ) -> tuple[Tensor, Tensor]:  # ([B] curvature [1/m], [B] arc [m])
     """Curvature and signed arc length of the circle from the ego to a waypoint."""
-    x, y = waypoint_xy[:, 0], waypoint_xy[:, 1]
+    x, y = waypoint_xy.unbind(1)
     d2 = x * x + y * y
     d = torch.sqrt(d2)
-    kappa = torch.where(d2 > 1e-12, 2.0 * y / d2.clamp_min(1e-12), torch.zeros_like(d2))
+    kappa = torch.where(d2 > 1e-12, 2.0 * y / d2.clamp_min(1e-12), 0.0)
     a = torch.atan2(y, x.abs())
     sin_a = torch.sin(a)
-    ratio = torch.where(sin_a.abs() > 1e-9, a / torch.where(sin_a.abs() > 1e-9, sin_a, 1.0),
-                        torch.ones_like(a))
-    sign = torch.where(x < 0, -1.0, 1.0).to(d)
-    return kappa, sign * d * ratio
+    big = sin_a.abs() > 1e-9
+    ratio = torch.where(big, a / torch.where(big, sin_a, 1.0), 1.0)
+    # sign(x) * d is exact, so negating d where x < 0 is the same number.
+    return kappa, torch.where(x < 0, -d, d) * ratio
+
+
+@functools.lru_cache(maxsize=32)
+def _substep_times(n: int, h: float, steer_rate: float, dtype: torch.dtype,
+                   device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """Sub-step times t [S + 1] and the steering ramp +-(rate x t) (shared, never mutated).
+
+    Made outside inference mode, so a first call from a probe caches ordinary tensors.
+    """
+    with torch.inference_mode(False):
+        t = torch.arange(n + 1, dtype=dtype, device=device) * h
+        ramp = steer_rate * t
+        return t, ramp, -ramp
 
 
 def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m]
@@ -163,15 +177,16 @@ def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m
                                                      params.max_steer_rad)
     accel = (2.0 * (arc - v0 * dt) / (dt * dt)).clamp(-params.max_decel_mps2,
                                                       params.max_accel_mps2)
-    t = torch.arange(n + 1, dtype=v0.dtype, device=v0.device) * h  # [S + 1]
+    t, ramp, neg_ramp = _substep_times(n, h, params.max_steer_rate_rps, v0.dtype,
+                                       v0.device)  # [S + 1] each
     ahead = arc >= 0
     lo = torch.where(ahead & (v0 >= 0), 0.0, -params.max_reverse_speed_mps).to(v0)
     hi = torch.where(~ahead & (v0 <= 0), 0.0, params.max_speed_mps).to(v0)
     v = torch.minimum(torch.maximum(v0[:, None] + accel[:, None] * t, lo[:, None]),
                       hi[:, None])  # [B, S + 1]
-    ramp = params.max_steer_rate_rps * t  # [S + 1]
-    delta = d0[:, None] + torch.minimum(torch.maximum((steer_t - d0)[:, None], -ramp), ramp)
-    dist = 0.5 * (v[:, 1:] + v[:, :-1]) * h  # [B, S] signed arc per sub-step
+    delta = d0[:, None] + torch.minimum(torch.maximum((steer_t - d0)[:, None], neg_ramp), ramp)
+    v_mid = 0.5 * (v[:, 1:] + v[:, :-1])  # [B, S]
+    dist = v_mid * h  # [B, S] signed arc per sub-step
     curv = torch.tan(0.5 * (delta[:, 1:] + delta[:, :-1])) / L  # [B, S]
     dpsi = dist * curv
     psi_end = ego.yaw_rad[:, None] + torch.cumsum(dpsi, dim=1)  # [B, S]
@@ -181,7 +196,6 @@ def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m
     y = ego.y_m + (chord * torch.sin(psi_mid)).sum(1)
     v_end, d_end = v[:, -1], delta[:, -1]
     yaw_rate = v_end * torch.tan(d_end) / L
-    v_mid = 0.5 * (v[:, 1:] + v[:, :-1])
     a_lat = (v_mid * v_mid * curv).mean(1)
     a_long = (v_end - v0) / dt
     return StepDynamics(EgoKinematics(x, y, psi_end[:, -1], v_end, d_end), yaw_rate,

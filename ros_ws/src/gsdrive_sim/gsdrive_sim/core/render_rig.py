@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 import torch
-from gsdrive_msgs_py.core.rig import CameraRig
 
+from gsdrive_msgs_py.core.rig import CameraRig
 from gsdrive_sim.core.render import RasterConfig, RenderOutput, rasterize
 from gsdrive_sim.core.scene import GaussianScene
 

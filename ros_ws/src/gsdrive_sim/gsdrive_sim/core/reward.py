@@ -63,7 +63,7 @@ class RewardTerms(NamedTuple):
 
     def masked(self, keep: Tensor) -> RewardTerms:
         """Terms with the elements where `keep` [B] is False set to 0."""
-        return RewardTerms(*(torch.where(keep, t, torch.zeros_like(t)) for t in self))
+        return RewardTerms(*(torch.where(keep, t, 0.0) for t in self))
 
 
 def base_reward(progress_m: Tensor,  # [B] metres gained along the route

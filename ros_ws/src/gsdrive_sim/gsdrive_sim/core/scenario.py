@@ -40,9 +40,7 @@ from gsdrive_sim.core.agents import (
 )
 from gsdrive_sim.core.collision import RasterMap, boxes_overlap
 from gsdrive_sim.core.dynamics import VehicleParams
-from gsdrive_sim.core.procedural import StreetConfig, build_street
-from gsdrive_sim.core.procedural import assets as _assets
-from gsdrive_sim.core.procedural import builder as _builder
+from gsdrive_sim.core.procedural import StreetConfig, build_street, street_map
 from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.procedural.placement import pick_ego_spawn, place_actors
 from gsdrive_sim.core.road_map import RoadMap
@@ -223,19 +221,11 @@ def street_road_map(seed: int, config: StreetConfig,
                     ) -> tuple[RoadMap, np.ndarray, tuple[str, ...]]:
     """The road map and actor boxes [A, 3] and categories `build_street` would make.
 
-    Skips every Gaussian but the vehicle assets' few needed for their sizes; the sizes and
-    obstacles are drawn before any density-dependent detail, so they match `build_street`
-    (tested).
+    `procedural.street_map`: no Gaussians, the sizes come from the assets' first draws, so
+    they match `build_street` exactly (tested).
     """
-    plan = _builder.plan_street(seed, config)
-    probe = _builder._Density(1.0, 1.0, 1.0, 1.0, 5.0, 30, 150, 300)
-    road_map = _builder._road_map(plan, _builder._parked_assets(plan, probe), config)
-    sizes, cats = [], []
-    for i, style in enumerate(plan.actor_styles):
-        asset = _assets.vehicle_asset(np.random.default_rng([seed, 4, i]), style, 30)
-        sizes.append(asset.size)
-        cats.append(asset.category)
-    return road_map, np.asarray(sizes, dtype=np.float64).reshape(-1, 3), tuple(cats)
+    m = street_map(seed, config)
+    return m.road_map, m.actor_sizes, m.actor_categories
 
 
 # --- paths on lanes ---------------------------------------------------------------------------

@@ -71,7 +71,7 @@ from gsdrive_msgs_py.core import (
     Route,
 )
 from gsdrive_sim.core.agents import find_leaders, idm_step, make_paths, path_pose
-from gsdrive_sim.core.collision import RasterMap, boxes_overlap
+from gsdrive_sim.core.collision import RasterMap, box_features, sat_overlap
 from gsdrive_sim.core.dynamics import (
     DynamicsConfig,
     EgoKinematics,
@@ -267,6 +267,34 @@ class Simulator:
         self.route_s = t(scenario.route_s_m)
         self.goal_s_m = float(scenario.goal_s_m)
         self._scene: GaussianScene | None = None
+        self._prepare_step()
+
+    def _prepare_step(self) -> None:
+        """Per-scenario tensors of `_step`, made once: a step is a few hundred tiny tensor
+        ops, so everything that does not depend on the state is precomputed here.
+
+        Collision partners are held as `box_features` rows (cx, cy, cos, sin, half length,
+        half width): the agents at every log step followed by the static obstacles, so log
+        replay tests the ego against all of them with one gather and one `sat_overlap`.
+        """
+        dev, veh = self.device, self.vehicle
+        n_log = self.log_pose.shape[0]
+        n_obs = self.obstacle_boxes.shape[0]
+        self._obstacle_feat = box_features(self.obstacle_boxes)  # [O, 6]
+        self._agent_half = 0.5 * self.agent_sizes[:, :2]  # [A, 2]
+        log_boxes = torch.cat([self.log_pose[..., :2], self.agent_sizes[None, :, :2].expand(
+            n_log, -1, -1), self.log_pose[..., 2:3]], dim=-1)  # [T + 1, A, 5]
+        self._log_others = torch.cat([box_features(log_boxes), self._obstacle_feat[None].expand(
+            n_log, -1, -1)], dim=1)  # [T + 1, A + O, 6]
+        self._obstacle_ok = torch.ones(n_obs, dtype=torch.bool, device=dev)  # [O]
+        self._log_others_ok = torch.cat([self.log_valid, self._obstacle_ok[None].expand(
+            n_log, -1)], dim=1)  # [T + 1, A + O]
+        # The ego footprint: half extents and the corner offsets of `box_corners_torch`.
+        hl, hw = 0.5 * veh.length_m, 0.5 * veh.width_m
+        self._ego_half = (hl, hw)
+        self._ego_corner_x = torch.tensor([hl, -hl, -hl, hl], dtype=_DTYPE, device=dev)
+        self._ego_corner_y = torch.tensor([hw, hw, -hw, -hw], dtype=_DTYPE, device=dev)
+        self.route_len = torch.sqrt(self.route_len2)  # [R - 1] segment lengths
 
     # --- reset ----------------------------------------------------------------------------
 
@@ -327,30 +355,49 @@ class Simulator:
         if cfg.action_noise_m > 0:
             wp = wp + cfg.action_noise_m * rng_normal(state.rng_key, state.rng_counter, 2,
                                                       _STREAM_ACTION)
-        ego = EgoKinematics(state.ego_xy_m[:, 0], state.ego_xy_m[:, 1], state.ego_yaw_rad,
-                            state.ego_speed_mps, state.ego_steer_rad)
+        ex, ey = state.ego_xy_m.unbind(1)
+        ego = EgoKinematics(ex, ey, state.ego_yaw_rad, state.ego_speed_mps, state.ego_steer_rad)
         dyn = bicycle_step(ego, wp, veh, cfg.dynamics)
-        xy = torch.stack([dyn.state.x_m, dyn.state.y_m], dim=1)
-        yaw = dyn.state.yaw_rad
+        x, y, yaw = dyn.state.x_m, dyn.state.y_m, dyn.state.yaw_rad
+        xy = torch.stack([x, y], dim=1)
         step = state.step + 1
+        n_agents = self.agent_sizes.shape[0]
         if self.reactive:
             a_pose, a_speed, a_s, a_valid = self._agents_reactive(state)
+            b = state.batch_size
+            ax, ay, ayaw = a_pose.unbind(-1)
+            half = self._agent_half[None].expand(b, -1, -1)
+            agents = torch.stack([ax, ay, torch.cos(ayaw), torch.sin(ayaw), half[..., 0],
+                                  half[..., 1]], dim=-1)  # [B, A, 6]
+            others = torch.cat([agents, self._obstacle_feat[None].expand(b, -1, -1)], dim=1)
+            others_ok = torch.cat([a_valid, self._obstacle_ok[None].expand(b, -1)], dim=1)
         else:
             idx = step.clamp(max=self.log_last)
             a_pose, a_speed = self.log_pose[idx], self.log_speed[idx]
             a_s, a_valid = self.log_s[idx], self.log_valid[idx]
-        box = ego_box(xy, yaw, veh)  # [B, 5]
-        a_boxes = torch.cat([a_pose[..., :2], self.agent_sizes[None, :, :2].expand(
-            a_pose.shape[0], -1, -1), a_pose[..., 2:3]], dim=-1)  # [B, A, 5]
-        hit_dyn = (boxes_overlap(box[:, None], a_boxes) & a_valid).any(1)
-        hit_static = boxes_overlap(box[:, None], self.obstacle_boxes[None]).any(1)
-        off = self.raster.off_road(box)
+            others = self._log_others[idx]  # [B, A + O, 6]
+            others_ok = self._log_others_ok[idx]  # [B, A + O]
+        # The ego box (`ego_box`): centre ahead of the rear axle, axes, half extents.
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        off = veh.box_offset_m
+        cx, cy = (x + off * c)[:, None], (y + off * s)[:, None]  # [B, 1]
+        c1, s1 = c[:, None], s[:, None]
+        bx, by, bc, bs, bhl, bhw = others.unbind(-1)  # [B, A + O] each
+        hl, hw = self._ego_half
+        hit = sat_overlap(cx, cy, c1, s1, hl, hw, bx, by, bc, bs, bhl, bhw) & others_ok
+        hit_dyn = hit[:, :n_agents].any(1)
+        hit_static = hit[:, n_agents:].any(1)
+        # Off-road: a footprint corner (`box_corners_torch`) outside the drivable raster.
+        lx, ly = self._ego_corner_x, self._ego_corner_y  # [4]
+        px = cx + c1 * lx - s1 * ly  # [B, 4]
+        py = cy + s1 * lx + c1 * ly
+        off_road = ~self.raster.lookup_xy(px, py).all(dim=1)
         route_s = self._project_route(xy, state.route_s_m)
         progress = route_s - state.route_s_m
-        terms, jerk = base_reward(progress, hit_dyn, hit_static, off, dyn.accel_mps2,
+        terms, jerk = base_reward(progress, hit_dyn, hit_static, off_road, dyn.accel_mps2,
                                   state.ego_accel_mps2, self.dt_s, cfg.reward)
         complete = route_s >= self.goal_s_m
-        terminated = hit_dyn | hit_static | off | complete
+        terminated = hit_dyn | hit_static | off_road | complete
         time_limit = step >= self.time_limit_steps
         truncated = time_limit & ~terminated
         new = SimState(step=step, ego_xy_m=xy, ego_yaw_rad=yaw,
@@ -360,19 +407,20 @@ class Simulator:
                        agent_s_m=a_s, agent_valid=a_valid, terminated=terminated,
                        truncated=truncated, rng_key=state.rng_key,
                        rng_counter=state.rng_counter + 1)
-        info = StepInfo(hit_dyn, hit_static, off, complete, time_limit, progress, route_s,
-                        dyn.state.speed_mps, dyn.accel_mps2[:, 0], dyn.accel_mps2[:, 1], jerk,
-                        step)
+        accel = dyn.accel_mps2.unbind(1)
+        info = StepInfo(hit_dyn, hit_static, off_road, complete, time_limit, progress, route_s,
+                        dyn.state.speed_mps, accel[0], accel[1], jerk, step)
         done = state.done
         if bool(done.any()):
             # Finished elements stay as they were, earn nothing and repeat their flags.
             keep = ~done
-            new = SimState(**{k: _where_batch(done, o, n) for (k, o), n in
-                              zip(state.tensors().items(), new.tensors().values(),
-                                  strict=True)})
+            old = state.tensors()
+            masks = {t.ndim: _batch_mask(done, t.ndim) for t in old.values()}
+            new = SimState(**{k: torch.where(masks[o.ndim], o, n) for (k, o), n in
+                              zip(old.items(), new.tensors().values(), strict=True)})
             terms = terms.masked(keep)
-            info = StepInfo(*(_where_batch(done, torch.zeros_like(v), v) if v.dtype != torch.bool
-                              else v & keep for v in info))
+            info = StepInfo(*(torch.where(done, 0, v) if v.dtype != torch.bool else v & keep
+                              for v in info))
             info = info._replace(step_index=new.step, route_progress_m=new.route_s_m)
             terminated, truncated = new.terminated, new.truncated
         return new, StepOutput(terms.total(), terms, terminated, truncated, info)
@@ -400,19 +448,19 @@ class Simulator:
                        prev_s: Tensor,  # [B]
                        ) -> Tensor:  # [B] route arc length
         """Nearest route point among segments near the previous arc length."""
-        rel = xy[:, None, :] - self.route_a[None]  # [B, S, 2]
-        d = self.route_d[None]
-        u = ((rel * d).sum(-1) / self.route_len2[None]).clamp(0.0, 1.0)  # [B, S]
-        ex = rel[..., 0] - u * d[..., 0]
-        ey = rel[..., 1] - u * d[..., 1]
-        dist2 = ex * ex + ey * ey
+        d = self.route_d  # [S, 2]
+        rel = xy[:, None, :] - self.route_a  # [B, S, 2]
+        u = ((rel * d).sum(-1) / self.route_len2).clamp(0.0, 1.0)  # [B, S]
+        e = rel - u[..., None] * d
+        dist2 = (e * e).sum(-1)
         w = self.config.route_window_m
-        seg_s = self.route_seg_s[None]
-        outside = (seg_s < prev_s[:, None] - 0.25 * w - 1.0) | (seg_s > prev_s[:, None] + w)
+        prev = prev_s[:, None]
+        seg_s = self.route_seg_s  # [S]
+        outside = (seg_s < prev - 0.25 * w - 1.0) | (seg_s > prev + w)
         best = torch.where(outside, math.inf, dist2).argmin(1, keepdim=True)  # [B, 1]
         u_b = torch.gather(u, 1, best)[:, 0]
-        return (torch.gather(seg_s.expand(xy.shape[0], -1), 1, best)[:, 0]
-                + u_b * torch.sqrt(self.route_len2[best[:, 0]]))
+        best = best[:, 0]
+        return seg_s[best] + u_b * self.route_len[best]
 
     # --- probing --------------------------------------------------------------------------
 
@@ -447,7 +495,19 @@ class Simulator:
         if not (math.isfinite(gamma) and 0.0 <= gamma <= 1.0):
             raise ValueError(f'gamma must be in [0, 1], got {gamma}')
         targets = self.probe_waypoints_world(state, trajectories, horizon)  # [B, K, H, 2]
-        b, k = targets.shape[:2]
+        if torch.is_grad_enabled() and (targets.requires_grad or any(
+                t.requires_grad for t in state.tensors().values())):
+            return self._probe(state, targets, gamma)
+        # Nothing to differentiate: the rollout's intermediate states are never seen, so it
+        # runs in inference mode (less work per tensor op); the returns are copied out of it.
+        with torch.inference_mode():
+            returns = self._probe(state, targets, gamma)
+        return returns.clone()
+
+    def _probe(self, state: SimState,
+               targets: Tensor,  # [B, K, H, 2] world [m]
+               gamma: float) -> Tensor:  # [B, K]
+        b, k, horizon = targets.shape[:3]
         targets = targets.reshape(b * k, horizon, 2)
         st = state.repeat_interleave(k)
         ret = torch.zeros(b * k, dtype=_DTYPE, device=self.device)
@@ -609,7 +669,7 @@ class Simulator:
                           backend, self.device, state.agent_valid[b].clone())
 
 
-def _where_batch(cond: Tensor,  # [B] bool
-                 a: Tensor, b: Tensor) -> Tensor:
-    """Per batch element: a where cond, else b (any trailing dims)."""
-    return torch.where(cond.reshape(-1, *([1] * (a.ndim - 1))), a, b)
+def _batch_mask(cond: Tensor,  # [B] bool
+                ndim: int) -> Tensor:  # [B, 1, ...] with ndim dims
+    """A per-batch-element condition shaped to broadcast against ndim-dim tensors."""
+    return cond.reshape(-1, *([1] * (ndim - 1)))

@@ -119,18 +119,9 @@ def _wheel(buf: GaussianBuffer, x: float, y_out: float, side: float, r: float,
             frame_quats(tang, np.broadcast_to([0.0, 1.0, 0.0], tang.shape)), 0.98, TYRE)
 
 
-def vehicle_asset(rng: np.random.Generator, style: str | None = None,
-                  n_gaussians: int = 1200) -> Asset:
-    """A vehicle in its box frame: body paint, glass, lights, plates, wheels, shadow.
-
-    Args:
-        rng: Randomness (size, paint, details).
-        style: One of VEHICLE_STYLES (default: drawn, cars most often).
-        n_gaussians: About how many Gaussians to spend.
-
-    Returns:
-        The asset; its category is 'car', 'truck' or 'bus'.
-    """
+def _vehicle_shape(rng: np.random.Generator, style: str | None,
+                   ) -> tuple[str, float, float, float, float, float, tuple[float, ...]]:
+    """The first draws of `vehicle_asset`: style, size (L, W, H), body heights, cabin."""
     if style is None:
         style = str(rng.choice(VEHICLE_STYLES, p=[0.36, 0.2, 0.24, 0.1, 0.05, 0.05]))
     if style not in VEHICLE_STYLES:
@@ -154,6 +145,23 @@ def vehicle_asset(rng: np.random.Generator, style: str | None = None,
     else:
         L, W, H, c, zb = u(10.5, 12.0), 2.5, u(3.0, 3.2), 0.32, 1.05
         cab = (-L / 2 + 0.05, L / 2 - 0.05, 0.02, 0.12)
+    return style, L, W, H, c, zb, cab
+
+
+def vehicle_asset(rng: np.random.Generator, style: str | None = None,
+                  n_gaussians: int = 1200) -> Asset:
+    """A vehicle in its box frame: body paint, glass, lights, plates, wheels, shadow.
+
+    Args:
+        rng: Randomness (size, paint, details).
+        style: One of VEHICLE_STYLES (default: drawn, cars most often).
+        n_gaussians: About how many Gaussians to spend.
+
+    Returns:
+        The asset; its category is 'car', 'truck' or 'bus'.
+    """
+    style, L, W, H, c, zb, cab = _vehicle_shape(rng, style)
+    u = rng.uniform
     paint = pick_body_colour(rng)
     if style == 'bus':
         paint = np.array([(0.85, 0.1, 0.08), (0.92, 0.92, 0.9), (0.1, 0.3, 0.6),
@@ -379,9 +387,24 @@ def sign_asset(rng: np.random.Generator) -> Asset:
     return Asset(buf, (0.2, 0.6, 2.9), 'pole')
 
 
+def _cone_height(rng: np.random.Generator) -> float:
+    return rng.uniform(0.5, 0.75)
+
+
+def _barrier_dims(rng: np.random.Generator) -> tuple[bool, float, float, float]:
+    """(striped panel?, L, W, H): the first draws of `barrier_asset`."""
+    if rng.random() < 0.5:
+        return True, rng.uniform(1.4, 2.0), 0.5, 1.0
+    return False, rng.uniform(2.0, 3.0), 0.6, 0.8
+
+
+def _bin_dims(rng: np.random.Generator) -> tuple[float, float, float]:
+    return rng.uniform(1.8, 3.0), rng.uniform(1.2, 1.6), rng.uniform(1.0, 1.4)
+
+
 def cone_asset(rng: np.random.Generator) -> Asset:
     """A traffic cone (orange, white band)."""
-    h = rng.uniform(0.5, 0.75)
+    h = _cone_height(rng)
     buf = GaussianBuffer()
     buf.add([[0.0, 0.0, 0.02]], [0.16, 0.16, 0.015], [1.0, 0, 0, 0], 0.99,
             (0.55, 0.2, 0.04))
@@ -397,8 +420,8 @@ def cone_asset(rng: np.random.Generator) -> Asset:
 def barrier_asset(rng: np.random.Generator, step: float = 0.15) -> Asset:
     """A road barrier: red/white striped panel on feet, or a concrete block."""
     buf = GaussianBuffer()
-    if rng.random() < 0.5:
-        L, W, H = rng.uniform(1.4, 2.0), 0.5, 1.0
+    panel, L, W, H = _barrier_dims(rng)
+    if panel:
         for x in (-L / 2 + 0.1, L / 2 - 0.1):
             _column(buf, x, 0.0, 0.0, 0.6, 0.04, (0.3, 0.3, 0.3))
         q = np.array([(-L / 2, 0.0, 0.6), (L / 2, 0.0, 0.6), (-L / 2, 0.0, H), (L / 2, 0.0, H)])
@@ -412,7 +435,6 @@ def barrier_asset(rng: np.random.Generator, step: float = 0.15) -> Asset:
         q2[[0, 1], 0], q2[[2, 3], 0] = q[[1, 0], 0], q[[3, 2], 0]
         _add_quad(buf, rng, q2, min(step, 0.1), stripes)
         return Asset(buf, (L, W, H), 'barrier')
-    L, W, H = rng.uniform(2.0, 3.0), 0.6, 0.8
     grey = np.array([0.72, 0.72, 0.7])
     for _f, q in _box_quads(-L / 2, L / 2, -W / 2, W / 2, 0.0, H, 'FBLRT').items():
         _add_quad(buf, rng, q, step, lambda a, b: np.broadcast_to(grey, (len(a), 3)).copy())
@@ -421,7 +443,7 @@ def barrier_asset(rng: np.random.Generator, step: float = 0.15) -> Asset:
 
 def bin_asset(rng: np.random.Generator, step: float = 0.2) -> Asset:
     """A skip / large waste container."""
-    L, W, H = rng.uniform(1.8, 3.0), rng.uniform(1.2, 1.6), rng.uniform(1.0, 1.4)
+    L, W, H = _bin_dims(rng)
     col = np.array([(0.15, 0.35, 0.2), (0.1, 0.2, 0.45), (0.75, 0.55, 0.1),
                     (0.35, 0.35, 0.37)][int(rng.integers(4))])
     buf = GaussianBuffer()
@@ -430,6 +452,27 @@ def bin_asset(rng: np.random.Generator, step: float = 0.2) -> Asset:
     buf.add([[0.0, 0.0, 0.015]], [0.5 * L, 0.5 * W, 0.005], [1.0, 0, 0, 0], 0.5,
             (0.02, 0.02, 0.02))
     return Asset(buf, (L, W, H), 'bin')
+
+
+def asset_size(kind: str, rng: np.random.Generator,
+               ) -> tuple[tuple[float, float, float], str]:
+    """The box size (l, w, h) and category of the asset of `kind` built from `rng`, without
+    building its Gaussians (the size comes from the generator's first draws).
+
+    Args:
+        kind: A vehicle style (VEHICLE_STYLES), 'cone', 'barrier' or 'bin'.
+        rng: The generator the asset would be built from (it is advanced).
+    """
+    if kind in VEHICLE_STYLES:
+        style, L, W, H = _vehicle_shape(rng, kind)[:4]
+        return (L, W, H), VEHICLE_CATEGORY[style]
+    if kind == 'cone':
+        return (0.36, 0.36, _cone_height(rng)), 'cone'
+    if kind == 'barrier':
+        return _barrier_dims(rng)[1:], 'barrier'
+    if kind == 'bin':
+        return _bin_dims(rng), 'bin'
+    raise ValueError(f'no size rule for asset kind {kind!r}')
 
 
 def place(asset: Asset, x: float, y: float, yaw: float, z: float = 0.0) -> GaussianBuffer:

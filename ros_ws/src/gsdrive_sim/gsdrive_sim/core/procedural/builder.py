@@ -18,6 +18,7 @@ import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -661,9 +662,27 @@ def _parked_assets(plan: _Plan, dens: _Density) -> list[tuple[A.Asset, str, floa
     return out
 
 
+def _parked_boxes(plan: _Plan) -> list[tuple[tuple[float, float, float], str, float, float,
+                                             float]]:
+    """(size, category, x, y, yaw) of every parked car and obstacle, as `_parked_assets`
+    would make them, without their Gaussians."""
+    out = []
+    for kind, x, y, yaw, seed in plan.parked:
+        size, cat = A.asset_size(kind, np.random.default_rng(seed))
+        out.append((size, 'parked_car' if kind in A.VEHICLE_STYLES else cat, x, y, yaw))
+    return out
+
+
 def _road_map(plan: _Plan, parked: list, config: StreetConfig) -> RoadMap:
+    """The map of a plan whose parked objects are `_parked_assets` entries."""
+    return _road_map_of_boxes(plan, [(a.size, c, x, y, yaw) for a, c, x, y, yaw in parked],
+                              config)
+
+
+def _road_map_of_boxes(plan: _Plan, parked: list, config: StreetConfig) -> RoadMap:
+    """The map of a plan whose parked objects are `_parked_boxes` entries."""
     lanes = plan.layout.lanes
-    boxes = [(x, y, 0.0, a.size[0], a.size[1], a.size[2], yaw) for a, _, x, y, yaw in parked]
+    boxes = [(x, y, 0.0, size[0], size[1], size[2], yaw) for size, _, x, y, yaw in parked]
     cats = [c for _, c, _, _, _ in parked]
     spawn, spawn_lane, spawn_s = [], [], []
     for lane in lanes:
@@ -728,8 +747,7 @@ def build_street(seed: int, config: StreetConfig = StreetConfig(),
         raise ValueError(f'seed must be >= 0, got {seed}')
     plan = plan_street(seed, config)
     # The map does not depend on the density (object sizes are drawn before any detail).
-    probe = _Density(1.0, 1.0, 1.0, 1.0, 5.0, 30, 150, 300)
-    road_map = _road_map(plan, _parked_assets(plan, probe), config)
+    road_map = _road_map_of_boxes(plan, _parked_boxes(plan), config)
     dens = _Density.for_budget(plan, road_map, float(config.n_gaussians))
     obj_buf, actors, parked = _objects(plan, dens, seed)
     n_obj = len(obj_buf) + sum(len(a.buffer) for a in actors)
@@ -756,6 +774,39 @@ def build_street(seed: int, config: StreetConfig = StreetConfig(),
             'road_step_m': round(dens.scaled(factor).road, 4), 'n_gaussians': total}
     logger.debug('built %s street seed %d: %d Gaussians', plan.layout.kind, seed, total)
     return GaussianScene(background, nodes, road_map, meta)
+
+
+class StreetMap(NamedTuple):
+    """What the driving simulation needs of a street, without its Gaussians.
+
+    Attributes:
+        road_map: The map `build_street` puts on its scene (drivable area, lanes,
+            obstacles, spawn points).
+        actor_sizes: [A, 3] box (length, width, height) of every actor [m].
+        actor_categories: Their categories ('car', 'truck', 'bus').
+    """
+
+    road_map: RoadMap
+    actor_sizes: np.ndarray
+    actor_categories: tuple[str, ...]
+
+
+def street_map(seed: int, config: StreetConfig = StreetConfig()) -> StreetMap:
+    """The road map and actor boxes of `build_street(seed, config)`, cheaply.
+
+    Builds no Gaussian: object and actor sizes come from the first draws of their assets'
+    generators (`assets.asset_size`), so they equal the built scene's exactly.
+    """
+    if seed < 0:
+        raise ValueError(f'seed must be >= 0, got {seed}')
+    plan = plan_street(seed, config)
+    road_map = _road_map_of_boxes(plan, _parked_boxes(plan), config)
+    sizes, cats = [], []
+    for i, style in enumerate(plan.actor_styles):
+        size, cat = A.asset_size(style, np.random.default_rng([seed, 4, i]))
+        sizes.append(size)
+        cats.append(cat)
+    return StreetMap(road_map, np.asarray(sizes, dtype=np.float64).reshape(-1, 3), tuple(cats))
 
 
 def obstacle_footprints(road_map: RoadMap) -> np.ndarray:  # [O, 4, 2]

@@ -69,7 +69,7 @@ class Proc:
         raise AssertionError(f'{text!r} not printed within {timeout_s} s '
                              f'(exit {self.popen.poll()}):\n{self.output()}')
 
-    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 20.0) -> int:
+    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 60.0) -> int:
         if self.popen.poll() is None:
             self.popen.send_signal(sig)
         try:

@@ -55,8 +55,12 @@ def cache_dir() -> Path:
 
 
 def source_hash() -> str:
-    """Hash of the C++ sources, flags and torch version (the cache key)."""
-    h = hashlib.sha256()
+    """Hash of the C++ sources, their folder, flags and torch version (the cache key).
+
+    The folder is part of the key because the build files name the sources by path: two
+    checkouts sharing one build folder would rebuild each other's extension every time.
+    """
+    h = hashlib.sha256(str(CSRC.resolve()).encode())
     for name in SOURCES:
         h.update((CSRC / name).read_bytes())
     h.update(' '.join(CFLAGS + LDFLAGS).encode())

@@ -13,12 +13,11 @@ import pytest
 import torch
 
 from gsdrive_msgs_py.core.rig import nuscenes_rig
-from gsdrive_sim.core.gaussians import GaussianSet, quat_to_rotmat
+from gsdrive_sim.core.gaussians import GaussianSet, quat_to_rotmat, sh_basis
 from gsdrive_sim.core.road_map import Lane, RoadMap
 from gsdrive_sim.core.scene import (
     ActorNode,
     GaussianScene,
-    eval_sh_basis,
     load_ply,
     load_scene,
     poses_to_matrices,
@@ -111,8 +110,8 @@ def test_sh_rotates_with_the_actor(degree: int) -> None:
     sh_world = out.sh[27:]
     d = torch.nn.functional.normalize(torch.randn(16, 3, generator=torch.Generator()
                                                   .manual_seed(5)), dim=1)
-    col_world = torch.einsum('ms,nsc->nmc', eval_sh_basis(d, degree), sh_world)
-    col_box = torch.einsum('ms,nsc->nmc', eval_sh_basis(d @ R, degree), sh_box)  # R^T d
+    col_world = torch.einsum('ms,nsc->nmc', sh_basis(d, degree), sh_world)
+    col_box = torch.einsum('ms,nsc->nmc', sh_basis(d @ R, degree), sh_box)  # R^T d
     torch.testing.assert_close(col_world, col_box, atol=2e-4, rtol=0)
     # Identity rotation leaves the coefficients alone.
     D = sh_rotation_matrices(torch.eye(3)[None].double(), degree)

@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gsdrive_sim.core.gaussians import GaussianSet, num_sh_coeffs, sh_degree_of
+from gsdrive_sim.core.gaussians import GaussianSet, num_sh_coeffs, sh_basis, sh_degree_of
 from gsdrive_sim.core.road_map import OBSTACLE_COLUMNS, Lane, RoadMap
 
 logger = logging.getLogger(__name__)
@@ -260,31 +260,6 @@ def rotmat_to_quat(R: torch.Tensor) -> torch.Tensor:  # [N, 3, 3] -> [N, 4]
     return torch.where(q[:, :1] < 0, -q, q)
 
 
-_SH_C1 = 0.4886025119029199
-_SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-          0.5462742152960396)
-_SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-          -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
-
-
-def eval_sh_basis(dirs: torch.Tensor, degree: int) -> torch.Tensor:  # [M, 3] -> [M, S]
-    """Real SH basis of unit directions in the 3DGS ordering and signs (degree 0..3)."""
-    x, y, z = dirs.unbind(-1)
-    out = [torch.full_like(x, 0.28209479177387814)]
-    if degree >= 1:
-        out += [-_SH_C1 * y, _SH_C1 * z, -_SH_C1 * x]
-    if degree >= 2:
-        xx, yy, zz = x * x, y * y, z * z
-        out += [_SH_C2[0] * x * y, _SH_C2[1] * y * z, _SH_C2[2] * (2 * zz - xx - yy),
-                _SH_C2[3] * x * z, _SH_C2[4] * (xx - yy)]
-    if degree >= 3:
-        out += [_SH_C3[0] * y * (3 * xx - yy), _SH_C3[1] * x * y * z,
-                _SH_C3[2] * y * (4 * zz - xx - yy), _SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-                _SH_C3[4] * x * (4 * zz - xx - yy), _SH_C3[5] * z * (xx - yy),
-                _SH_C3[6] * x * (xx - 3 * yy)]
-    return torch.stack(out, dim=-1)
-
-
 def _fibonacci_dirs(m: int) -> torch.Tensor:  # [m, 3] float64
     i = torch.arange(m, dtype=torch.float64) + 0.5
     z = 1 - 2 * i / m
@@ -300,10 +275,10 @@ def sh_rotation_matrices(R: torch.Tensor, degree: int) -> torch.Tensor:
     that colour_world(d) = colour_box(R^T d).
     """
     dirs = _fibonacci_dirs(64).to(R.device)
-    Y = eval_sh_basis(dirs, degree)  # [64, S]
+    Y = sh_basis(dirs, degree)  # [64, S]
     pinv = torch.linalg.pinv(Y).to(R.dtype)  # [S, 64]
     rot_dirs = torch.einsum('mi,aij->amj', dirs.to(R.dtype), R)  # rows d^T R = (R^T d)^T
-    return torch.einsum('sm,amt->ast', pinv, eval_sh_basis(rot_dirs, degree))
+    return torch.einsum('sm,amt->ast', pinv, sh_basis(rot_dirs, degree))
 
 
 # --- scene files (.npz) ----------------------------------------------------------------------

@@ -11,14 +11,14 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from gsdrive_sim.core.gaussians import SH_C0, GaussianSet, num_sh_coeffs, quat_to_rotmat
+from gsdrive_sim.core.gaussians import (
+    SH_C0,
+    GaussianSet,
+    num_sh_coeffs,
+    quat_to_rotmat,
+    sh_basis,
+)
 from gsdrive_sim.core.render.config import RasterConfig
-
-SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-         0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
 
 
 class Projection(NamedTuple):
@@ -60,24 +60,6 @@ def check_cameras(viewmats: Tensor, Ks: Tensor, width: int, height: int,
         raise ValueError(f'cameras on {viewmats.device}/{Ks.device}, Gaussians on {device}')
     if width <= 0 or height <= 0:
         raise ValueError(f'image size must be positive, got {width}x{height}')
-
-
-def sh_basis(dirs: Tensor, degree: int) -> Tensor:  # [..., 3] -> [..., (degree + 1)^2]
-    """Real SH basis of unit directions (the 3DGS sign convention)."""
-    x, y, z = dirs.unbind(-1)
-    out = [torch.full_like(x, SH_C0)]
-    if degree >= 1:
-        out += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
-    if degree >= 2:
-        xx, yy, zz = x * x, y * y, z * z
-        out += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy),
-                SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
-    if degree >= 3:
-        out += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z,
-                SH_C3[2] * y * (4 * zz - xx - yy), SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-                SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
-                SH_C3[6] * x * (xx - 3 * yy)]
-    return torch.stack(out, dim=-1)
 
 
 def resolve_sh_degree(gaussians: GaussianSet, config: RasterConfig) -> int:

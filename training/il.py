@@ -85,7 +85,10 @@ class Evaluate:
     """Held-out episodes."""
     out: Path = Path('reports/il_open_loop.json')
     """Metrics JSON; a Markdown table is written beside it (.md)."""
-    cfg_scale: float = 2.0
+    cfg_scale: float = 0.0
+    """Guidance scale at inference (0: the checkpoint config's)."""
+    ode_steps: int = 0
+    """Flow ODE steps at inference (0: the checkpoint config's)."""
     mlp_steps: int = 1500
     seed: int = 0
     batch_size: int = 32
@@ -258,14 +261,16 @@ def evaluate(args: Evaluate) -> dict:
         for start in range(0, len(test), args.batch_size):
             idx = torch.arange(start, min(start + args.batch_size, len(test)))
             obs, _ = test.get(idx)
-            out = ck.policy.act(obs, cfg_scale=args.cfg_scale)
+            out = ck.policy.act(obs, cfg_scale=args.cfg_scale or None,
+                                ode_steps=args.ode_steps or None)
             preds['model'].append(out.trajectories.float())
             probs['model'].append(out.mode_probs.float())
             preds['constant_velocity'].append(constant_velocity(test.speed[idx]))
             preds['mlp_regressor'].append(mlp(mlp_features(obs.ego, obs.route, obs.detections,
                                                            obs.detection_mask)))
     result = {'config': cfg.name, 'checkpoint': str(args.checkpoint),
-              'checkpoint_step': ck.step, 'cfg_scale': args.cfg_scale, 'seed': args.seed,
+              'checkpoint_step': ck.step, 'cfg_scale': args.cfg_scale or cfg.flow.cfg_scale,
+              'ode_steps': args.ode_steps or cfg.flow.ode_steps, 'seed': args.seed,
               'test_episodes': str(args.test_episodes), 'methods': {}}
     for name, chunks in preds.items():
         pred = torch.cat(chunks)
@@ -280,7 +285,7 @@ def evaluate(args: Evaluate) -> dict:
 def markdown_table(result: dict) -> str:
     rows = [f'Open-loop, held-out episodes ({result["test_episodes"]}), config '
             f'`{result["config"]}`, checkpoint step {result["checkpoint_step"]}, CFG scale '
-            f'{result["cfg_scale"]}.', '',
+            f'{result["cfg_scale"]}, {result["ode_steps"]} ODE steps.', '',
             '| method | minADE [m] | minFDE [m] | top-mode ADE [m] | top-mode FDE [m] | samples |',
             '|---|---|---|---|---|---|']
     for name, m in result['methods'].items():

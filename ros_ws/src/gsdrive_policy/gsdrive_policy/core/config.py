@@ -158,11 +158,16 @@ class FlowConfig:
         d_model: Width of the velocity network V_theta.
         num_layers: Velocity-network layers (mode self-attention, cross-attention to the fused
             queries, FFN).
-        ode_steps: Fixed ODE steps at inference (known latency).
+        ode_steps: Fixed ODE steps at inference (known latency). Equal to train_ode_steps
+            by default: L_MSE trains the roll-out with exactly those steps, and the first IL
+            run (reports/il_small) scored far better with them (label-mode ADE 0.46 m at 2
+            steps vs 1.28 m at 4, CFG 1.0).
         train_ode_steps: ODE steps of the differentiable roll-out whose output T enters
             L_MSE and the action CE in training.
         solver: 'euler' or 'midpoint'.
-        cfg_scale: Default guidance scale at inference (NOTES: 2.0; rollouts pass 1.0).
+        cfg_scale: Default guidance scale at inference. NOTES gives 2.0 at inference and 1.0
+            in rollouts; we default to 1.0 because 2.0 degraded the first IL run on held-out
+            scenes (top-mode ADE 0.56 m -> 1.38 m, reports/il_small). Pass 2.0 to compare.
         cond_dropout: Probability of replacing the condition by the learned null condition in
             training (CFG).
         sinkhorn_eps: Entropic regulariser epsilon_1 [m^2] (cost = mean squared point
@@ -176,10 +181,10 @@ class FlowConfig:
     num_modes: int = 16
     d_model: int = 256
     num_layers: int = 2
-    ode_steps: int = 4
+    ode_steps: int = 2
     train_ode_steps: int = 2
     solver: str = 'midpoint'
-    cfg_scale: float = 2.0
+    cfg_scale: float = 1.0
     cond_dropout: float = 0.1
     sinkhorn_eps: float = 0.5
     sinkhorn_rho: float | None = 1.5

@@ -278,7 +278,7 @@ class GSDrivePolicy(nn.Module):
         Args:
             obs: Observation batch.
             generator: If given, actions are sampled from the logits with it; else argmax.
-            cfg_scale: Guidance scale (default cfg.flow.cfg_scale = 2.0; 1.0 in rollouts).
+            cfg_scale: Guidance scale (default cfg.flow.cfg_scale; 1.0 in rollouts).
             ode_steps: ODE steps (default cfg.flow.ode_steps).
 
         Returns:

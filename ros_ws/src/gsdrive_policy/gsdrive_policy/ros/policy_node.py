@@ -71,7 +71,7 @@ class PolicyNode(Node):
         p('use_detections', True, _d('Subscribe to detections (the policy runs without)'))
         p('sync_tolerance_s', 0.03, _d('Largest stamp difference within one input set [s]'))
         p('stale_after_s', 2.0, _d('Report inputs missing for this long [s]'))
-        p('cfg_scale', 2.0, _d('Classifier-free guidance scale at inference'))
+        p('cfg_scale', 0.0, _d('Classifier-free guidance scale (0: the checkpoint config\'s)'))
         p('ode_steps', 0, _d('Flow ODE steps (0: the checkpoint config\'s)'))
         p('device', 'cpu', _d("Torch device, e.g. 'cpu' or 'cuda:0'"))
         g = lambda name: self.get_parameter(name).value  # noqa: E731
@@ -93,7 +93,7 @@ class PolicyNode(Node):
         ckpt = load_checkpoint(g('checkpoint'), self.device)
         self.policy, self.cfg, self.trained_rig = ckpt.policy, ckpt.config, ckpt.rig
         self.grid = self.cfg.grid
-        self.cfg_scale = float(g('cfg_scale'))
+        self.cfg_scale = float(g('cfg_scale')) or None
         self.ode_steps = int(g('ode_steps')) or None
         self.stale_after_ns = int(float(g('stale_after_s')) * 1e9)
 

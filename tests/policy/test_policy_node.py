@@ -141,10 +141,17 @@ def test_policy_node_drives_and_survives_bad_inputs(spawn, rclpy_node, checkpoin
 
     io.until_answered(100, 'action for a bgr8 camera', encoding={'back': 'bgr8'})
     s3 = io.frame(200, skip='front_left')  # a missing camera: no action for that stamp
-    s4 = io.frame(201, encoding={'front': 'mono16'})  # a wrong encoding: reported, skipped
-    io.until_answered(202, 'action after bad inputs')  # and it resumes
-    assert s3 not in io.stamps() and s4 not in io.stamps()
-    wait_until(lambda: "encoding 'mono16' not supported" in node.output(), 10, 'warning')
+    bad = []
+    for k in range(201, 231):  # a wrong encoding: reported and skipped (inputs may be lost)
+        bad.append(io.frame(k, encoding={'front': 'mono16'}))
+        try:
+            wait_until(lambda: "encoding 'mono16' not supported" in node.output(), 0.5, 'warn')
+            break
+        except AssertionError:
+            continue
+    assert "encoding 'mono16' not supported" in node.output()
+    io.until_answered(300, 'action after bad inputs')  # and it resumes
+    assert s3 not in io.stamps() and not set(bad) & set(io.stamps())
     assert node.popen.poll() is None
     assert node.stop() == 0, node.output()
 

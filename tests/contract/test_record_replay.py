@@ -89,8 +89,10 @@ def test_recorder_killed_keeps_everything(spawn, tmp_path: Path, sig) -> None:
     # No gaps, and nothing published before the signal is missing (one tick in flight).
     assert front == list(range(front[0], front[-1] + 1))
     assert front[-1] >= published[-1] - 1
-    for cam in ('front_left', 'back'):
-        assert _ticks_in(out, t.image(cam))[-3:] == front[-3:]
+    for cam in ('front_left', 'back'):  # the same, up to the tick in flight at the signal
+        ticks = _ticks_in(out, t.image(cam))
+        assert ticks == list(range(ticks[0], ticks[-1] + 1))
+        assert abs(ticks[-1] - front[-1]) <= 1 and ticks[-1] >= published[-1] - 1
     from rosbags.highlevel import AnyReader
 
     with AnyReader([out]) as reader:

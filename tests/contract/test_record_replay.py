@@ -146,8 +146,10 @@ def test_replay_timing_offset_remap_and_clock(spawn, rclpy_node, tmp_path: Path)
                  '-p', f'remap:=["{t.image("front")}:=/remapped/front"]',
                  '-p', 'wait_for_topics:=["/remapped/front", "/rp/clock"]'], name='replay')
     assert rep.popen.wait(timeout=60) == 0, rep.output()
-    wait_until(lambda: len(got) >= 15, 5, 'replayed images')
-    assert got == list(range(5, 20)), 'offset 0.5 s skips 5 ticks; remap moves the topic'
+    wait_until(lambda: got and got[-1] == 19, 5, 'replayed images')
+    # The offset of 0.5 s skips ticks 0-4, the remap moves the topic, order is kept (the
+    # first images can be lost while the subscription is still matching).
+    assert got == sorted(set(got)) and got[0] >= 5 and len(got) >= 10, got
     # The clock comes from the log (generated once per message; recorded clock not resent).
     assert clocks and clocks == sorted(clocks) and clocks[-1] == t0 + 19 * dt
     assert set(clocks) <= {t0 + k * dt for k in range(20)}

@@ -130,3 +130,12 @@ def wait_until(predicate, timeout_s: float = 15.0, what: str = 'condition') -> N
             return
         time.sleep(0.02)
     raise AssertionError(f'timed out after {timeout_s} s waiting for {what}')
+
+
+def wait_for_services(clients, timeout_s: float = 30.0) -> None:
+    """wait_for_service on every client, then a settle time: wait_for_service only sees the
+    request direction; a response sent before the server has matched the client's reply
+    reader is lost (the call then never returns), which happened under load."""
+    for c in clients:
+        assert c.wait_for_service(timeout_sec=timeout_s), f'{c.srv_name} never appeared'
+    time.sleep(1.0)

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import HELPERS, wait_until
+from conftest import HELPERS, wait_for_services, wait_until
 from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
 from gsdrive_msgs_py.core import (
     DEFAULT_ANCHOR_GRID,
@@ -31,8 +31,7 @@ def sim(spawn, rclpy_node):
     clients = {name: rclpy_node.create_client(srv, getattr(t, f'srv_{name}'))
                for name, srv in (('reset', Reset), ('step', Step), ('snapshot', Snapshot),
                                  ('restore', Restore), ('probe', Probe))}
-    for c in clients.values():
-        assert c.wait_for_service(timeout_sec=20.0)
+    wait_for_services(clients.values())
 
     def call(name, request):
         future = clients[name].call_async(request)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from nav_msgs.msg import Odometry
 
-from conftest import executable, wait_until
+from conftest import executable, wait_for_services, wait_until
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
 from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
 from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, MultiModeTrajectory, Topics
@@ -38,8 +38,7 @@ class Client:
         self.clients = {n: node.create_client(s, getattr(t, f'srv_{n}')) for n, s in (
             ('reset', Reset), ('step', Step), ('snapshot', Snapshot), ('restore', Restore),
             ('probe', Probe))}
-        for c in self.clients.values():
-            assert c.wait_for_service(timeout_sec=30.0)
+        wait_for_services(self.clients.values())
 
     def __call__(self, name: str, request):
         future = self.clients[name].call_async(request)

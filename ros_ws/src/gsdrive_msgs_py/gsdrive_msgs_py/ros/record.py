@@ -12,13 +12,17 @@ the file: everything received before the signal is in it and the MCAP is valid.
 from __future__ import annotations
 
 import json
+import signal
+import threading
 import time
 from pathlib import Path
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
+from rclpy.signals import SignalHandlerOptions
 
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
 from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
@@ -27,7 +31,6 @@ from gsdrive_msgs_py.core.convert import rig_from_msg
 from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, EpisodeInfo, McapEpisodeWriter
 from gsdrive_msgs_py.core.names import Topics
 from gsdrive_msgs_py.ros.qos import adapt_subscription_qos, offered_qos_yaml
-from gsdrive_msgs_py.ros.spin import spin_until_shutdown
 from gsdrive_msgs_py.ros.typesupport import import_message_type
 
 RIG_TYPE = 'gsdrive_interfaces/msg/CameraRig'
@@ -123,14 +126,24 @@ class Recorder(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
+    # rclpy's own handlers raise KeyboardInterrupt wherever the signal lands, possibly in
+    # the middle of an MCAP write (leaving chunk and index inconsistent). Here a signal only
+    # sets a flag; the loop below sees it between callbacks and then finishes the file.
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     node = Recorder()
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     try:
-        spin_until_shutdown(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
     finally:
         node.finish()
         node.get_logger().info(
             f'finished {node.writer.path}: {node.writer.message_count} messages')
+        executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
 

@@ -300,9 +300,12 @@ class EpisodeReader:
     @property
     def info(self) -> EpisodeInfo | None:
         """Episode metadata, once iteration has read it (or from a complete file)."""
-        if EPISODE_METADATA_NAME in self.metadata:
-            return EpisodeInfo.from_metadata(self.metadata[EPISODE_METADATA_NAME])
-        return read_episode_info(self.path)
+        if EPISODE_METADATA_NAME not in self.metadata:  # read the file's summary once
+            info = read_episode_info(self.path)
+            if info is None:
+                return None
+            self.metadata[EPISODE_METADATA_NAME] = info.to_metadata()
+        return EpisodeInfo.from_metadata(self.metadata[EPISODE_METADATA_NAME])
 
     def __iter__(self) -> Iterator[Frame]:
         t = self.topics

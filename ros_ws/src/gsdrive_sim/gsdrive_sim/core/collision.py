@@ -112,23 +112,27 @@ class RasterMap:
     def __init__(self, grid: np.ndarray, origin: tuple[float, float], resolution_m: float,
                  device: torch.device | str) -> None:
         self.grid = torch.from_numpy(np.ascontiguousarray(grid)).to(device)
-        self.flat = self.grid.reshape(-1)
         self.height, self.width = int(grid.shape[0]), int(grid.shape[1])
         self.x0, self.y0 = float(origin[0]), float(origin[1])
         self.inv_res = 1.0 / float(resolution_m)
+        # The same numbers as 0-d tensors for `lookup_xy`: a compiled step then reads them
+        # as data, so one graph serves every map (Python floats would be baked in).
+        self._x0, self._y0, self._inv_res = (torch.tensor(v, dtype=torch.float64, device=device)
+                                             for v in (self.x0, self.y0, self.inv_res))
         # The grid with a border of non-drivable cells: a cell index clamped to [-1, size]
         # then lands off the raster exactly when the point is, with no separate bounds test.
         padded = torch.zeros(self.height + 2, self.width + 2, dtype=torch.bool, device=device)
         padded[1:-1, 1:-1] = self.grid
-        self._padded = padded.reshape(-1)
+        self._padded = padded
 
     def lookup_xy(self, x: Tensor,  # [...] world [m]
                   y: Tensor,  # [...] (same shape)
                   ) -> Tensor:  # [...] bool
         """Drivable? (coordinates apart); points off the raster are not."""
-        c = torch.floor((x - self.x0) * self.inv_res).long().clamp_(-1, self.width)
-        r = torch.floor((y - self.y0) * self.inv_res).long().clamp_(-1, self.height)
-        return self._padded[r * (self.width + 2) + c + (self.width + 3)]
+        h, w = self._padded.shape  # height + 2, width + 2
+        c = torch.floor((x - self._x0) * self._inv_res).long().clamp(-1, w - 2) + 1
+        r = torch.floor((y - self._y0) * self._inv_res).long().clamp(-1, h - 2) + 1
+        return self._padded[r, c]
 
     def lookup(self, xy: Tensor,  # [..., 2] world [m]
                ) -> Tensor:  # [...] bool

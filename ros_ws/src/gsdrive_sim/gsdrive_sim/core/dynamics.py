@@ -177,8 +177,10 @@ def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m
                                                      params.max_steer_rad)
     accel = (2.0 * (arc - v0 * dt) / (dt * dt)).clamp(-params.max_decel_mps2,
                                                       params.max_accel_mps2)
-    t, ramp, neg_ramp = _substep_times(n, h, params.max_steer_rate_rps, v0.dtype,
-                                       v0.device)  # [S + 1] each
+    # A compiled graph computes them in place (the cache is Python state it cannot trace).
+    times = _substep_times.__wrapped__ if torch.compiler.is_compiling() else _substep_times
+    t, ramp, neg_ramp = times(n, h, params.max_steer_rate_rps, v0.dtype,
+                              v0.device)  # [S + 1] each
     ahead = arc >= 0
     lo = torch.where(ahead & (v0 >= 0), 0.0, -params.max_reverse_speed_mps).to(v0)
     hi = torch.where(~ahead & (v0 <= 0), 0.0, params.max_speed_mps).to(v0)

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -122,6 +122,9 @@ class SimConfig:
         scene_n_gaussians: Gaussian budget of the scene built for rendering (None: the
             scenario's street config).
         route_window_m: Route projection searches [s - window / 4, s + window] [m].
+        compile_probe: Run `probe` through torch.compile (what trainers want): 4-5x faster
+            on a CPU after a one-off compile per process, horizon and agent mode (40-120 s
+            on 2 cores); one graph then serves every scenario and batch size.
     """
 
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
@@ -139,6 +142,7 @@ class SimConfig:
     detection_range_m: float = 60.0
     scene_n_gaussians: int | None = None
     route_window_m: float = 40.0
+    compile_probe: bool = False
 
     def __post_init__(self) -> None:
         if abs(self.dynamics.dt_s - TRAJECTORY_SPEC.dt_s) > 1e-12:
@@ -295,6 +299,10 @@ class Simulator:
         self._ego_corner_x = torch.tensor([hl, -hl, -hl, hl], dtype=_DTYPE, device=dev)
         self._ego_corner_y = torch.tensor([hw, hw, -hw, -hw], dtype=_DTYPE, device=dev)
         self.route_len = torch.sqrt(self.route_len2)  # [R - 1] segment lengths
+        # Scenario numbers the step compares against, as 0-d tensors: the compiled probe
+        # reads them as data, so one graph serves every scenario (see `_rollout`).
+        self._goal_s = torch.tensor(self.goal_s_m, dtype=_DTYPE, device=dev)
+        self._time_limit = torch.tensor(self.time_limit_steps, dtype=torch.int64, device=dev)
 
     # --- reset ----------------------------------------------------------------------------
 
@@ -351,10 +359,24 @@ class Simulator:
         return self._step(state, wp)
 
     def _step(self, state: SimState, wp: Tensor) -> tuple[SimState, StepOutput]:
+        return self._transition(state, wp + self._action_noise(state.rng_key,
+                                                               state.rng_counter))
+
+    def _action_noise(self, key: Tensor, counter: Tensor,  # [N] int64 each
+                      ) -> Tensor | float:  # [N, 2] [m], or 0.0 without action noise
+        """The waypoint perturbation drawn at RNG (key, counter)."""
+        noise = self.config.action_noise_m
+        if noise <= 0:
+            return 0.0
+        return noise * rng_normal(key, counter, 2, _STREAM_ACTION)
+
+    def _transition(self, state: SimState, wp: Tensor) -> tuple[SimState, StepOutput]:
+        """One step to the (perturbed) waypoint: everything of `step` but the RNG draw.
+
+        The compiled probe runs exactly this (int64 RNG arithmetic stays out of compiled
+        graphs: Inductor folds wrapping constants with unbounded integers).
+        """
         cfg, veh = self.config, self.vehicle
-        if cfg.action_noise_m > 0:
-            wp = wp + cfg.action_noise_m * rng_normal(state.rng_key, state.rng_counter, 2,
-                                                      _STREAM_ACTION)
         ex, ey = state.ego_xy_m.unbind(1)
         ego = EgoKinematics(ex, ey, state.ego_yaw_rad, state.ego_speed_mps, state.ego_steer_rad)
         dyn = bicycle_step(ego, wp, veh, cfg.dynamics)
@@ -372,7 +394,7 @@ class Simulator:
             others = torch.cat([agents, self._obstacle_feat[None].expand(b, -1, -1)], dim=1)
             others_ok = torch.cat([a_valid, self._obstacle_ok[None].expand(b, -1)], dim=1)
         else:
-            idx = step.clamp(max=self.log_last)
+            idx = step.clamp(max=self.log_pose.shape[0] - 1)
             a_pose, a_speed = self.log_pose[idx], self.log_speed[idx]
             a_s, a_valid = self.log_s[idx], self.log_valid[idx]
             others = self._log_others[idx]  # [B, A + O, 6]
@@ -396,9 +418,9 @@ class Simulator:
         progress = route_s - state.route_s_m
         terms, jerk = base_reward(progress, hit_dyn, hit_static, off_road, dyn.accel_mps2,
                                   state.ego_accel_mps2, self.dt_s, cfg.reward)
-        complete = route_s >= self.goal_s_m
+        complete = route_s >= self._goal_s
         terminated = hit_dyn | hit_static | off_road | complete
-        time_limit = step >= self.time_limit_steps
+        time_limit = step >= self._time_limit
         truncated = time_limit & ~terminated
         new = SimState(step=step, ego_xy_m=xy, ego_yaw_rad=yaw,
                        ego_speed_mps=dyn.state.speed_mps, ego_steer_rad=dyn.state.steer_rad,
@@ -411,7 +433,9 @@ class Simulator:
         info = StepInfo(hit_dyn, hit_static, off_road, complete, time_limit, progress, route_s,
                         dyn.state.speed_mps, accel[0], accel[1], jerk, step)
         done = state.done
-        if bool(done.any()):
+        # Compiled (the probe), the masking always runs: a data-dependent branch would
+        # split the graph; eagerly it is skipped when nothing is done (most steps).
+        if torch.compiler.is_compiling() or bool(done.any()):
             # Finished elements stay as they were, earn nothing and repeat their flags.
             keep = ~done
             old = state.tensors()
@@ -508,16 +532,19 @@ class Simulator:
                targets: Tensor,  # [B, K, H, 2] world [m]
                gamma: float) -> Tensor:  # [B, K]
         b, k, horizon = targets.shape[:3]
-        targets = targets.reshape(b * k, horizon, 2)
+        n = b * k
         st = state.repeat_interleave(k)
-        ret = torch.zeros(b * k, dtype=_DTYPE, device=self.device)
-        disc = 1.0
-        for h in range(horizon):
-            wp = world_to_ego(targets[:, h], st.ego_xy_m, st.ego_yaw_rad)
-            st, out = self._step(st, wp)
-            ret = ret + disc * out.reward
-            disc *= gamma
-        return ret.reshape(b, k)
+        # Every probe step's action noise, drawn up front: an element still running at
+        # probe step h has RNG counter c + h, as in h real steps.
+        ctr = st.rng_counter[:, None] + torch.arange(horizon, device=self.device)  # [N, H]
+        noise = self._action_noise(st.rng_key.repeat_interleave(horizon), ctr.reshape(-1))
+        noise = (noise.reshape(n, horizon, 2) if isinstance(noise, Tensor)
+                 else torch.zeros(n, horizon, 2, dtype=_DTYPE, device=self.device))
+        disc = torch.tensor([gamma ** h for h in range(horizon)], dtype=_DTYPE,
+                            device=self.device)
+        args = (self, st, targets.reshape(n, horizon, 2), noise, disc)
+        rollout = _compiled_rollout() if self.config.compile_probe else _rollout
+        return rollout(*args).reshape(b, k)
 
     # --- actions, expert ------------------------------------------------------------------
 
@@ -667,6 +694,46 @@ class Simulator:
                      float(state.ego_yaw_rad[b]))
         return render_rig(scene, poses if scene.num_actors else None, T, rig, config,
                           backend, self.device, state.agent_valid[b].clone())
+
+
+def _rollout(sim: Simulator, state: SimState,
+             targets: Tensor,  # [N, H, 2] world [m]
+             noise: Tensor,  # [N, H, 2] action noise of every step [m]
+             disc: Tensor,  # [H] gamma^h
+             ) -> Tensor:  # [N] discounted returns
+    """The probe's H steps (`Simulator.probe`), written to compile into one graph."""
+    ret = torch.zeros_like(disc[0]).expand(targets.shape[0])
+    for h in range(targets.shape[1]):
+        wp = world_to_ego(targets[:, h], state.ego_xy_m, state.ego_yaw_rad)
+        state, out = sim._transition(state, wp + noise[:, h])
+        ret = ret + disc[h] * out.reward
+    return ret
+
+
+_COMPILED: dict[str, Callable[..., Tensor]] = {}
+
+
+def _compiled_rollout() -> Callable[..., Tensor]:
+    """`_rollout` under torch.compile (made once per process; eager where it fails).
+
+    Shapes are dynamic (batch, candidates, agents, obstacles, map and route sizes), so
+    every scenario shares one graph per horizon, agent mode and config. The first call
+    compiles (tens of seconds on a CPU; torch caches the result on disk).
+    """
+    if 'fn' not in _COMPILED:
+        fn = torch.compile(_rollout, dynamic=True, fullgraph=True)
+
+        def guarded(*args: object) -> Tensor:
+            try:
+                return fn(*args)
+            except Exception as e:  # no compiler, an unsupported op on this platform ...
+                logger.warning('compiling the probe failed (%s: %s); it runs eagerly from '
+                               'now on', type(e).__name__, e)
+                _COMPILED['fn'] = _rollout
+                return _rollout(*args)
+
+        _COMPILED['fn'] = guarded
+    return _COMPILED['fn']
 
 
 def _batch_mask(cond: Tensor,  # [B] bool

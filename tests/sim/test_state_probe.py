@@ -3,6 +3,8 @@ probing equal to K real rollouts, termination and truncation, bad inputs."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from _sim_helpers import scenario
@@ -68,14 +70,23 @@ def test_snapshot_restore_is_bit_identical_states_rewards_images() -> None:
     assert not torch.equal(clean.ego_xy_m, a[0][0].ego_xy_m)
 
 
-@pytest.mark.parametrize('reactive', [False, True])
-def test_probe_equals_k_real_rollouts_and_leaves_state_untouched(reactive: bool) -> None:
-    sim = Simulator(scenario(4, reactive), NOISY)
+# The compiled probe's tests share one horizon, so each agent mode compiles once (the
+# graph unrolls the horizon: a short one compiles faster; the eager tests go past T).
+COMPILED = dataclasses.replace(NOISY, compile_probe=True)
+COMPILED_H = 3
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize('compiled', [False, True], ids=['eager', 'compiled'])
+@pytest.mark.parametrize('reactive', [False, True], ids=['log', 'reactive'])
+def test_probe_equals_k_real_rollouts_and_leaves_state_untouched(reactive: bool,
+                                                                 compiled: bool) -> None:
+    sim = Simulator(scenario(4, reactive), COMPILED if compiled else NOISY)
     state = sim.reset_batch([1, 2])
     for _ in range(3):
         state, _ = sim.step(state, sim.expert_waypoint(state))
     saved = state.map(torch.clone)
-    b, k, t, h = 2, 4, TRAJECTORY_SPEC.num_points, 8
+    b, k, t, h = 2, 4, TRAJECTORY_SPEC.num_points, COMPILED_H if compiled else 8
     base = torch.stack([sim.expert_waypoint(state) * (i + 1) for i in range(t)], dim=1)
     lateral = torch.linspace(-0.8, 0.8, k, dtype=torch.float64)
     traj = base[:, None].repeat(1, k, 1, 1)  # [B, K, T, 2]
@@ -100,9 +111,35 @@ def test_probe_equals_k_real_rollouts_and_leaves_state_untouched(reactive: bool)
             terminated_any |= bool(s.terminated[0])
             torch.testing.assert_close(returns[bi, ki:ki + 1], total, rtol=1e-12, atol=1e-12)
     assert terminated_any
-    # Beyond T points the candidate continues at its last segment's velocity.
-    last, prev = targets[:, :, t - 1], targets[:, :, t - 2]
-    torch.testing.assert_close(targets[:, :, t], 2 * last - prev)
+    if h > t:  # beyond T points the candidate continues at its last segment's velocity
+        last, prev = targets[:, :, t - 1], targets[:, :, t - 2]
+        torch.testing.assert_close(targets[:, :, t], 2 * last - prev)
+
+
+def _probe_inputs(sim: Simulator, seeds: list[int], k: int) -> tuple[SimState, torch.Tensor]:
+    state = sim.reset_batch(seeds)
+    base = torch.stack([sim.expert_waypoint(state) * (i + 1) for i in range(6)], dim=1)
+    traj = base[:, None].repeat(1, k, 1, 1)
+    traj[..., 1] += torch.linspace(-1.0, 1.0, k, dtype=torch.float64)[None, :, None]
+    return state, traj
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize('reactive', [False, True], ids=['log', 'reactive'])
+def test_one_compiled_probe_graph_serves_every_scenario_and_batch(reactive: bool) -> None:
+    from torch._dynamo.utils import counters
+    first = Simulator(scenario(4, reactive), COMPILED)
+    first.probe(*_probe_inputs(first, [1, 2], 4), COMPILED_H, 0.9)  # compiles unless done
+    graphs = counters['stats']['unique_graphs']
+    other = Simulator(scenario(11, reactive), COMPILED)
+    sizes = [(s.agent_sizes.shape[0], s.obstacle_boxes.shape[0], s.route_xy.shape[0])
+             for s in (first, other)]
+    assert sizes[0] != sizes[1]  # other agents, obstacles and route: other tensor shapes
+    state, traj = _probe_inputs(other, [5, 6, 7], 3)
+    got = other.probe(state, traj, COMPILED_H, 0.5)
+    assert counters['stats']['unique_graphs'] == graphs  # no recompilation
+    eager = Simulator(scenario(11, reactive), NOISY).probe(state, traj, COMPILED_H, 0.5)
+    torch.testing.assert_close(got, eager, rtol=1e-12, atol=1e-12)
 
 
 def test_termination_truncation_and_frozen_done_elements() -> None:

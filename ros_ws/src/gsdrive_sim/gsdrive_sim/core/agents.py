@@ -220,12 +220,16 @@ def find_leaders(paths: Paths, s: Tensor,  # [B, N]
              + params.lateral_margin_m)  # [B, N, M]
     not_self = ~torch.eye(n, m, dtype=torch.bool, device=dev)
     ok = valid[:, :, None] & obstacle_valid[:, None, :] & not_self[None]  # [B, N, M]
-    # The [B, N, M, S] pair tests run on chunks of path vehicles of under ATen's parallel
-    # grain: each op stays on one thread, so a busy CPU cannot stall it on a worker.
-    rows = max(1, _PAIR_CHUNK // max(b * m * sigma.shape[0], 1))
+    # Eagerly, the [B, N, M, S] pair tests run on chunks of path vehicles of under ATen's
+    # parallel grain: each op stays on one thread, so a busy CPU cannot stall it on a
+    # worker. Compiled, they fuse into one kernel (and chunk bounds would fix the shapes).
+    if torch.compiler.is_compiling():
+        chunks = [slice(None)]
+    else:
+        rows = max(1, _PAIR_CHUNK // max(b * m * sigma.shape[0], 1))
+        chunks = [slice(n0, n0 + rows) for n0 in range(0, max(n, 1), rows)]
     gaps, leads, firsts_k = [], [], []
-    for n0 in range(0, max(n, 1), rows):
-        rs = slice(n0, n0 + rows)
+    for rs in chunks:
         px = pts[:, rs, None, :, 0]  # [B, r, 1, S]
         py = pts[:, rs, None, :, 1]
         d2 = None

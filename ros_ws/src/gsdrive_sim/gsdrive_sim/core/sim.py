@@ -59,6 +59,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+import torch.fx.experimental._config as fx_config
 from torch import Tensor
 
 from gsdrive_msgs_py.core import (
@@ -542,9 +543,8 @@ class Simulator:
                  else torch.zeros(n, horizon, 2, dtype=_DTYPE, device=self.device))
         disc = torch.tensor([gamma ** h for h in range(horizon)], dtype=_DTYPE,
                             device=self.device)
-        args = (self, st, targets.reshape(n, horizon, 2), noise, disc)
         rollout = _compiled_rollout() if self.config.compile_probe else _rollout
-        return rollout(*args).reshape(b, k)
+        return rollout(self, st, targets.reshape(n, horizon, 2), noise, disc).reshape(b, k)
 
     # --- actions, expert ------------------------------------------------------------------
 
@@ -716,16 +716,25 @@ _COMPILED: dict[str, Callable[..., Tensor]] = {}
 def _compiled_rollout() -> Callable[..., Tensor]:
     """`_rollout` under torch.compile (made once per process; eager where it fails).
 
-    Shapes are dynamic (batch, candidates, agents, obstacles, map and route sizes), so
-    every scenario shares one graph per horizon, agent mode and config. The first call
-    compiles (tens of seconds on a CPU; torch caches the result on disk).
+    One graph holds all H steps: a compiled call costs a few hundred microseconds of
+    guards and wrappers (its inputs are the state and every scenario tensor), paid once
+    per probe instead of once per step. Shapes are dynamic (rows, agents, obstacles, map
+    and route sizes), so every scenario and batch shares the graph of a horizon, agent
+    mode and config. The first call compiles: about a minute on 2 CPU cores, more for
+    reactive agents and long horizons (torch caches the kernels on disk).
     """
     if 'fn' not in _COMPILED:
-        fn = torch.compile(_rollout, dynamic=True, fullgraph=True)
+        # Scalar CPU kernels: the rows are few (B x K), and torch 2.13's vectorised loop
+        # tails trip a false index-bounds check in the reactive agents' gathers.
+        fn = torch.compile(_rollout, dynamic=True, fullgraph=True,
+                           options={'cpp.simdlen': 1})
 
         def guarded(*args: object) -> Tensor:
             try:
-                return fn(*args)
+                # No duck shaping: equal sizes (say 8 rows and an 8-step horizon) would
+                # share one symbol, and the horizon's specialisation would fix both.
+                with fx_config.patch(use_duck_shape=False):
+                    return fn(*args)
             except Exception as e:  # no compiler, an unsupported op on this platform ...
                 logger.warning('compiling the probe failed (%s: %s); it runs eagerly from '
                                'now on', type(e).__name__, e)

@@ -4,14 +4,18 @@
 
 One env step = the six nuScenes cameras rendered at 224x128 from a ~50k-Gaussian scenario
 scene + one state step. The probed step adds `Simulator.probe` of K = 5 candidates over
-H = 6 steps (render-free, batched) before the state step, as a trainer does. Both are
-timed in the same run, interleaved in ABBA order after a warm-up; the JSON holds medians
-(the CPU is shared: expect noise) and `ratio` = step_ms_probe / step_ms_no_probe.
+H = 6 steps (render-free, batched) before the state step, as a trainer does. Three arms
+are timed in the same run, rotated every repeat after a warm-up: no probe, the compiled
+probe (`SimConfig(compile_probe=True)`, what trainers run; its one-off compile is timed
+apart as `compile_s`) and the eager probe. The JSON holds medians (the CPU is shared:
+expect noise): `ratio` = step_ms_probe / step_ms_no_probe for the compiled probe,
+`ratio_eager` for the eager one.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -49,12 +53,18 @@ def main() -> None:
     traj[..., 1] = traj[..., 1] + offsets[None, :, None] * torch.linspace(
         0.1, 0.6, 6, dtype=wp.dtype, device=device)
 
-    def env_step(probe: bool) -> tuple[float, float, float]:
+    compiled = Simulator(scenario, dataclasses.replace(sim.config, compile_probe=True), device)
+    t0 = time.perf_counter()
+    compiled.probe(state0, traj, args.horizon, 0.9)  # the one-off compile
+    compile_s = time.perf_counter() - t0
+    probers = {'none': None, 'compiled': compiled, 'eager': sim}
+
+    def env_step(arm: str) -> tuple[float, float, float]:
         # The order of a trainer's env step: probe the candidates from the current state,
         # step it, render the new observation.
         t0 = time.perf_counter()
-        if probe:
-            sim.probe(state0, traj, args.horizon, 0.9)
+        if probers[arm] is not None:
+            probers[arm].probe(state0, traj, args.horizon, 0.9)
         t1 = time.perf_counter()
         state1, _ = sim.step(state0, wp)
         t2 = time.perf_counter()
@@ -62,28 +72,36 @@ def main() -> None:
         t3 = time.perf_counter()
         return t3 - t0, t2 - t1, t1 - t0
 
+    arms = list(probers)
     for _ in range(3):
-        env_step(False)
-        env_step(True)
-    plain, probed, state_ms, probe_ms = [], [], [], []
+        for arm in arms:
+            env_step(arm)
+    total: dict[str, list[float]] = {a: [] for a in arms}
+    probe_s: dict[str, list[float]] = {a: [] for a in arms}
+    state_s: list[float] = []
     for i in range(args.repeats):
-        # Alternate which arm goes first (ABBA), so drift on a shared CPU hits both alike.
-        for probe in ((False, True) if i % 2 == 0 else (True, False)):
-            total, st, pr = env_step(probe)
-            if probe:
-                probed.append(total)
-                probe_ms.append(pr)
-            else:
-                plain.append(total)
-                state_ms.append(st)
-    step_no = 1e3 * statistics.median(plain)
-    step_pr = 1e3 * statistics.median(probed)
+        # Rotate which arm goes first, so drift on a shared CPU hits all alike.
+        for arm in arms[i % 3:] + arms[:i % 3]:
+            t, st, pr = env_step(arm)
+            total[arm].append(t)
+            probe_s[arm].append(pr)
+            if arm == 'none':
+                state_s.append(st)
+
+    def ms(v: list[float]) -> float:
+        return round(1e3 * statistics.median(v), 3)
+
+    step_no = ms(total['none'])
     record = {
-        'step_ms_no_probe': round(step_no, 3), 'step_ms_probe': round(step_pr, 3),
-        'ratio': round(step_pr / step_no, 4),
-        'probe_ms_median': round(1e3 * statistics.median(probe_ms), 3),
-        'state_step_ms_median': round(1e3 * statistics.median(state_ms), 3),
-        'render_ms_median': round(step_no - 1e3 * statistics.median(state_ms), 3),
+        'step_ms_no_probe': step_no, 'step_ms_probe': ms(total['compiled']),
+        'ratio': round(ms(total['compiled']) / step_no, 4),
+        'probe_ms_median': ms(probe_s['compiled']),
+        'step_ms_probe_eager': ms(total['eager']),
+        'ratio_eager': round(ms(total['eager']) / step_no, 4),
+        'probe_ms_median_eager': ms(probe_s['eager']),
+        'compile_s': round(compile_s, 1),
+        'state_step_ms_median': ms(state_s),
+        'render_ms_median': round(step_no - ms(state_s), 3),
         'k': args.k, 'horizon': args.horizon, 'repeats': args.repeats,
         'backend': args.backend, 'n_gaussians': scene.num_gaussians(),
         'image_size': [224, 128], 'cameras': len(rig.cameras), 'device': str(device),

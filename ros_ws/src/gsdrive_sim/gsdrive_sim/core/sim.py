@@ -533,18 +533,23 @@ class Simulator:
                targets: Tensor,  # [B, K, H, 2] world [m]
                gamma: float) -> Tensor:  # [B, K]
         b, k, horizon = targets.shape[:3]
-        n = b * k
-        st = state.repeat_interleave(k)
-        # Every probe step's action noise, drawn up front: an element still running at
-        # probe step h has RNG counter c + h, as in h real steps.
-        ctr = st.rng_counter[:, None] + torch.arange(horizon, device=self.device)  # [N, H]
-        noise = self._action_noise(st.rng_key.repeat_interleave(horizon), ctr.reshape(-1))
-        noise = (noise.reshape(n, horizon, 2) if isinstance(noise, Tensor)
-                 else torch.zeros(n, horizon, 2, dtype=_DTYPE, device=self.device))
+        noise = None
+        if self.config.action_noise_m > 0:
+            # Every probe step's action noise, drawn up front (int64 RNG arithmetic stays
+            # out of compiled graphs): row b * K + k of the probe batch, still running at
+            # probe step h, has element b's key and counter c + h, as in h real steps.
+            key = state.rng_key.repeat_interleave(k * horizon)  # [N * H]
+            ctr = (state.rng_counter.repeat_interleave(k)[:, None]
+                   + torch.arange(horizon, device=self.device)).reshape(-1)
+            noise = self._action_noise(key, ctr).reshape(b * k, horizon, 2)
         disc = torch.tensor([gamma ** h for h in range(horizon)], dtype=_DTYPE,
                             device=self.device)
-        rollout = _compiled_rollout() if self.config.compile_probe else _rollout
-        return rollout(self, st, targets.reshape(n, horizon, 2), noise, disc).reshape(b, k)
+        if not self.config.compile_probe:
+            return _rollout(self, state, targets, noise, disc)
+        # The graph's guards tell views (a slice of a step's output) from fresh tensors (a
+        # reset) and inference tensors from others: fresh copies made here keep to one graph.
+        return _compiled_rollout()(self, state.map(torch.clone), targets.clone(),
+                                   None if noise is None else noise.clone(), disc)
 
     # --- actions, expert ------------------------------------------------------------------
 
@@ -697,17 +702,20 @@ class Simulator:
 
 
 def _rollout(sim: Simulator, state: SimState,
-             targets: Tensor,  # [N, H, 2] world [m]
-             noise: Tensor,  # [N, H, 2] action noise of every step [m]
+             targets: Tensor,  # [B, K, H, 2] world [m]
+             noise: Tensor | None,  # [B * K, H, 2] action noise of every step [m]
              disc: Tensor,  # [H] gamma^h
-             ) -> Tensor:  # [N] discounted returns
+             ) -> Tensor:  # [B, K] discounted returns
     """The probe's H steps (`Simulator.probe`), written to compile into one graph."""
-    ret = torch.zeros_like(disc[0]).expand(targets.shape[0])
-    for h in range(targets.shape[1]):
+    b, k, horizon = targets.shape[:3]
+    state = state.repeat_interleave(k)
+    targets = targets.flatten(0, 1)  # [B * K, H, 2]
+    ret = torch.zeros_like(disc[0]).expand(b * k)
+    for h in range(horizon):
         wp = world_to_ego(targets[:, h], state.ego_xy_m, state.ego_yaw_rad)
-        state, out = sim._transition(state, wp + noise[:, h])
+        state, out = sim._transition(state, wp if noise is None else wp + noise[:, h])
         ret = ret + disc[h] * out.reward
-    return ret
+    return ret.reshape(b, k)
 
 
 _COMPILED: dict[str, Callable[..., Tensor]] = {}
@@ -733,7 +741,8 @@ def _compiled_rollout() -> Callable[..., Tensor]:
             try:
                 # No duck shaping: equal sizes (say 8 rows and an 8-step horizon) would
                 # share one symbol, and the horizon's specialisation would fix both.
-                with fx_config.patch(use_duck_shape=False):
+                with fx_config.patch(use_duck_shape=False), \
+                        torch._dynamo.config.patch(specialize_float=True):
                     return fn(*args)
             except Exception as e:  # no compiler, an unsupported op on this platform ...
                 logger.warning('compiling the probe failed (%s: %s); it runs eagerly from '

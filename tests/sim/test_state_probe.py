@@ -177,3 +177,11 @@ def test_bad_inputs_raise_value_errors() -> None:
         sim.waypoint_from_action([[9, 0]])
     with pytest.raises(ValueError, match='batch'):
         state.select(3)
+
+
+def test_the_node_session_passes_compile_probe_to_the_simulator() -> None:
+    from gsdrive_sim.ros.session import SimSession, SimSessionConfig
+    for flag in (False, True):
+        session = SimSession(SimSessionConfig(compile_probe=flag), nuscenes_rig(64, 32))
+        session.reset('', 0)
+        assert session.sim.config.compile_probe is flag

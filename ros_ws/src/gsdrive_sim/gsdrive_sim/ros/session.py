@@ -37,6 +37,7 @@ class SimSessionConfig:
         backend: Rasterizer backend.
         device: Torch device.
         reactive_agents: IDM agents that yield, instead of log replay.
+        compile_probe: Probe through torch.compile (`SimConfig.compile_probe`).
     """
 
     scenario_seed: int = 0
@@ -44,6 +45,7 @@ class SimSessionConfig:
     backend: str = 'auto'
     device: str = 'cpu'
     reactive_agents: bool = False
+    compile_probe: bool = False
 
 
 @dataclass(frozen=True)
@@ -109,7 +111,8 @@ class SimSession:
         """Start an episode (scene_id: '' = configured, digits = procedural seed, or a
         scene file); returns a one-line summary."""
         scenario, scene, what = self._scenario(scene_id)
-        config = SimConfig(reactive_agents=self.config.reactive_agents or None)
+        config = SimConfig(reactive_agents=self.config.reactive_agents or None,
+                           compile_probe=self.config.compile_probe)
         self.sim = Simulator(scenario, config, device=self.device)
         if scene is not None:
             try:

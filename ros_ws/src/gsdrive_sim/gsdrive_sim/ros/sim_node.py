@@ -65,6 +65,9 @@ class SimNode(Node):
         p('device', 'cpu', _desc("Torch device, e.g. 'cpu' or 'cuda:0'"))
         p('reactive_agents', False, _desc('Agents follow IDM and yield instead of the log'))
         p('auto_reset', False, _desc('Start the next episode when one ends'))
+        p('compile_probe', False, _desc(
+            'Probe through torch.compile: 3x faster probes; the first probe call of a '
+            'horizon and agent mode compiles for about a minute on 2 cores'))
         g = lambda name: self.get_parameter(name).value  # noqa: E731
         self.mode = g('mode')
         if self.mode not in ('lockstep', 'realtime'):
@@ -74,7 +77,8 @@ class SimNode(Node):
         self.config = SimSessionConfig(
             scenario_seed=int(g('scenario_seed')), scene_file=g('scene_file'),
             backend=g('backend'), device=g('device'),
-            reactive_agents=bool(g('reactive_agents')))
+            reactive_agents=bool(g('reactive_agents')),
+            compile_probe=bool(g('compile_probe')))
         self.session = SimSession(self.config, self.rig)
         self.snapshots: SnapshotStore = SnapshotStore(int(g('max_snapshots')))
         self.stale_timeout_s = float(g('stale_action_timeout_s'))

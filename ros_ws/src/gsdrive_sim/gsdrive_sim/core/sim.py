@@ -46,7 +46,10 @@ waypoint is candidate point h re-expressed in the ego frame of the probe state a
 The return is sum_{h=0}^{H-1} gamma^h r_h, where r_h is the reward of the transition from
 probe state h to h + 1: H rewards (the paper's sum_{h=0}^{H} counts H + 1; we count the
 rewards of the H transitions the trajectory drives). A candidate that terminates stops
-earning. `state` itself is untouched.
+earning. `state` itself is untouched. Action noise for all H steps is drawn up front from
+the state's RNG (the counters a real rollout would use); with `compile_probe` the H steps
+then run as one torch.compile graph of the same `_transition` code (equal to the eager
+probe to ~1e-15; `_compiled_rollout`).
 """
 
 from __future__ import annotations
@@ -123,9 +126,10 @@ class SimConfig:
         scene_n_gaussians: Gaussian budget of the scene built for rendering (None: the
             scenario's street config).
         route_window_m: Route projection searches [s - window / 4, s + window] [m].
-        compile_probe: Run `probe` through torch.compile (what trainers want): 4-5x faster
-            on a CPU after a one-off compile per process, horizon and agent mode (40-120 s
-            on 2 cores); one graph then serves every scenario and batch size.
+        compile_probe: Run `probe`'s H steps as one torch.compile graph (what trainers
+            want): ~3x faster on 2 CPU cores (1.5 against 4.4 ms at K=5, H=6) after a
+            one-off compile per process, horizon and agent mode (30-90 s there); the graph
+            then serves every scenario and batch size.
     """
 
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
@@ -741,6 +745,8 @@ def _compiled_rollout() -> Callable[..., Tensor]:
             try:
                 # No duck shaping: equal sizes (say 8 rows and an 8-step horizon) would
                 # share one symbol, and the horizon's specialisation would fix both.
+                # Config floats become constants (the scenario's numbers are tensors):
+                # fewer graph inputs, a cheaper call.
                 with fx_config.patch(use_duck_shape=False), \
                         torch._dynamo.config.patch(specialize_float=True):
                     return fn(*args)

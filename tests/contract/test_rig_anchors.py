@@ -130,3 +130,20 @@ def test_trajectory_spec() -> None:
         TrajectorySpec(num_points=0)
     with pytest.raises(ValueError):
         TrajectorySpec(dt_s=float('inf'))
+
+
+def test_require_finite_names_the_class_and_the_bound() -> None:
+    from dataclasses import dataclass
+
+    from gsdrive_msgs_py.core.checks import require_finite
+
+    @dataclass
+    class Limits:
+        a: float = 1.0
+        b: float = 0.0
+
+    require_finite(Limits(), ('a', 'b'), positive=False)
+    with pytest.raises(ValueError, match=r'Limits\.b must be finite and > 0, got 0\.0'):
+        require_finite(Limits(), ('a', 'b'), positive=True)
+    with pytest.raises(ValueError, match=r'Limits\.a must be finite and >= 0, got nan'):
+        require_finite(Limits(a=float('nan')), ('a',), positive=False)

@@ -16,13 +16,13 @@ the mode loss a weight above the CE, here 1.0.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch.nn.functional as F
 from torch import Tensor
 
+from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_policy.core.flow import ot_velocity_loss
 from gsdrive_policy.core.logits import soft_cross_entropy
 from gsdrive_policy.core.policy import TrainOutput
@@ -47,10 +47,7 @@ class ILLossConfig:
     mu: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ('w_mode', 'w_traj', 'w_action', 'mu'):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f'{name} must be finite and >= 0, got {v}')
+        require_finite(self, ('w_mode', 'w_traj', 'w_action', 'mu'), positive=False)
         if not 0.0 <= self.zeta <= 1.0:
             raise ValueError(f'zeta must lie in [0, 1], got {self.zeta}')
 

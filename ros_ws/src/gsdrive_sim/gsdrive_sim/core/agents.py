@@ -25,6 +25,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gsdrive_msgs_py.core.checks import require_finite
+
 
 @dataclass(frozen=True)
 class IdmParams:
@@ -55,11 +57,8 @@ class IdmParams:
     substeps: int = 5
 
     def __post_init__(self) -> None:
-        for name in ('max_accel_mps2', 'comfort_decel_mps2', 'max_decel_mps2', 'headway_s',
-                     'exponent', 'lookahead_m'):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f'IdmParams.{name} must be finite and > 0, got {v}')
+        require_finite(self, ('max_accel_mps2', 'comfort_decel_mps2', 'max_decel_mps2',
+                              'headway_s', 'exponent', 'lookahead_m'), positive=True)
         if not (self.min_gap_m >= 0 and self.lateral_margin_m >= 0):
             raise ValueError('min_gap_m and lateral_margin_m must be >= 0')
         if self.lookahead_samples < 2 or self.substeps < 1:

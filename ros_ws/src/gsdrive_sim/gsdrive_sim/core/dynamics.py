@@ -33,6 +33,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from gsdrive_msgs_py.core.checks import require_finite
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -63,12 +65,9 @@ class VehicleParams:
     max_reverse_speed_mps: float = 3.0
 
     def __post_init__(self) -> None:
-        for name in ('wheelbase_m', 'length_m', 'width_m', 'height_m', 'max_steer_rad',
-                     'max_steer_rate_rps', 'max_accel_mps2', 'max_decel_mps2',
-                     'max_speed_mps'):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f'VehicleParams.{name} must be finite and > 0, got {v}')
+        require_finite(self, ('wheelbase_m', 'length_m', 'width_m', 'height_m',
+                              'max_steer_rad', 'max_steer_rate_rps', 'max_accel_mps2',
+                              'max_decel_mps2', 'max_speed_mps'), positive=True)
         if not 0 <= self.rear_overhang_m < self.length_m:
             raise ValueError(f'rear_overhang_m must be in [0, length_m), got '
                              f'{self.rear_overhang_m}')

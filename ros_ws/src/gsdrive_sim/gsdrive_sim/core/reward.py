@@ -18,12 +18,13 @@ jerk), every term already multiplied by its weight and signed (bonuses >= 0, pen
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import torch
 from torch import Tensor
+
+from gsdrive_msgs_py.core.checks import require_finite
 
 
 @dataclass(frozen=True)
@@ -40,10 +41,7 @@ class RewardConfig:
     comfortable_jerk_mps3: float = 4.0
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f'RewardConfig.{f.name} must be finite and >= 0, got {v}')
+        require_finite(self, (f.name for f in fields(self)), positive=False)
 
 
 class RewardTerms(NamedTuple):

@@ -74,6 +74,7 @@ from gsdrive_msgs_py.core import (
     EgoState,
     Route,
 )
+from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_sim.core.agents import find_leaders, idm_step, make_paths, path_pose
 from gsdrive_sim.core.collision import RasterMap, box_features, sat_overlap
 from gsdrive_sim.core.dynamics import (
@@ -155,17 +156,12 @@ class SimConfig:
                              f'step {TRAJECTORY_SPEC.dt_s}')
         if self.time_limit_steps is not None and self.time_limit_steps < 1:
             raise ValueError(f'time_limit_steps must be >= 1, got {self.time_limit_steps}')
-        for name in ('reset_lateral_noise_m', 'reset_yaw_noise_rad', 'reset_speed_noise_mps',
-                     'action_noise_m'):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f'SimConfig.{name} must be finite and >= 0, got {v}')
+        require_finite(self, ('reset_lateral_noise_m', 'reset_yaw_noise_rad',
+                              'reset_speed_noise_mps', 'action_noise_m'), positive=False)
         if self.route_points < 2 or self.max_detections < 1:
             raise ValueError('route_points must be >= 2 and max_detections >= 1')
-        for name in ('route_spacing_m', 'detection_range_m', 'route_window_m'):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f'SimConfig.{name} must be finite and > 0, got {v}')
+        require_finite(self, ('route_spacing_m', 'detection_range_m', 'route_window_m'),
+                       positive=True)
 
 
 class StepInfo(NamedTuple):
@@ -399,7 +395,7 @@ class Simulator:
             others = torch.cat([agents, self._obstacle_feat[None].expand(b, -1, -1)], dim=1)
             others_ok = torch.cat([a_valid, self._obstacle_ok[None].expand(b, -1)], dim=1)
         else:
-            idx = step.clamp(max=self.log_pose.shape[0] - 1)
+            idx = step.clamp(max=self.log_pose.shape[0] - 1)  # a shape, not an int: see `_rollout`
             a_pose, a_speed = self.log_pose[idx], self.log_speed[idx]
             a_s, a_valid = self.log_s[idx], self.log_valid[idx]
             others = self._log_others[idx]  # [B, A + O, 6]

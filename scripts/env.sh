@@ -22,6 +22,11 @@ if [ -f "$GSDRIVE_ROOT/ros_ws/install/setup.sh" ]; then
   [ "$_gsd_nounset" = 1 ] && set -u
   unset _gsd_nounset
 fi
+# The repository root, so `training` and `bench` import from any working directory.
+case ":${PYTHONPATH:-}:" in
+  *":$GSDRIVE_ROOT:"*) ;;
+  *) export PYTHONPATH="$GSDRIVE_ROOT${PYTHONPATH:+:$PYTHONPATH}" ;;
+esac
 export RMW_IMPLEMENTATION=rmw_fastrtps_cpp
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 export FASTRTPS_DEFAULT_PROFILES_FILE="$GSDRIVE_ROOT/scripts/fastdds_profile.xml"

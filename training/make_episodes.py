@@ -4,9 +4,9 @@
     python -m training.make_episodes --split test --count 30 --out data/episodes/test
 
 Seeds come from the scenario splits (`gsdrive_sim.core.scenario.split_seeds`: train
-[0, 600), test [10000, 10200)), so train and test scenes never overlap. Files that already
-exist are kept (rerunning resumes), and a summary JSON lists every episode's steps,
-outcome and wall time.
+[0, 600), val [20000, 20200), test [10000, 10200)), so the splits never share a scene.
+Files that already exist are kept (rerunning resumes), and a summary JSON lists every
+episode's steps, outcome and wall time.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ class Args:
 
     out: Path
     """Directory for `seed_<n>.mcap` files and `episodes.json`."""
-    split: Literal['train', 'test'] = 'train'
+    split: Literal['train', 'val', 'test'] = 'train'
     count: int = 100
     """Number of scenarios, the first seeds of the split."""
     width: int = 224

@@ -216,8 +216,8 @@ def test_action_errors() -> None:
     with pytest.raises(AnchorGridMismatch):
         act.validate(AnchorGrid(num_x=11))
     msg = codecs.action_to_msg(act)
-    msg.anchor_x_index = 40
-    with pytest.raises(ValueError, match='outside the 9x9 grid'):
+    msg.anchor_x_index = 140
+    with pytest.raises(ValueError, match='outside the 121x61 grid'):
         codecs.action_from_msg(msg).validate(DEFAULT_ANCHOR_GRID)
     msg = codecs.action_to_msg(act)
     msg.waypoint_y_m += 1.0

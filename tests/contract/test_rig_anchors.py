@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from gsdrive_msgs_py.core import (
+    ANCHOR_GRIDS,
     CAMERA_NAMES,
     DEFAULT_ANCHOR_GRID,
+    RELEASE_ANCHOR_GRID,
     TRAJECTORY_SPEC,
     AnchorGrid,
     AnchorGridMismatch,
@@ -92,19 +94,36 @@ def test_rig_rejects_bad_extrinsics_and_duplicates() -> None:
         rig['roof']
 
 
-def test_anchor_grid_matches_paper_settings() -> None:
+def test_default_grid_can_drive_straight_and_hold_any_speed() -> None:
     g = DEFAULT_ANCHOR_GRID
+    assert (g.num_x, g.num_y) == (121, 61)
+    assert g.spacing_x_m == pytest.approx(0.1) and g.spacing_y_m == pytest.approx(0.1)
+    # Straight ahead (y = 0) and standing still (x = 0) are anchors, not rounding errors.
+    assert np.abs(g.anchors_y).min() < 1e-12 and np.abs(g.anchors_x).min() < 1e-12
+    # Holding any speed from 0 to the vehicle's 22 m/s: the waypoint v dt is within half
+    # a spacing (0.05 m, i.e. 0.1 m/s of mean speed) of an anchor.
+    speeds = np.linspace(0.0, 22.0, 441)
+    ix, iy = g.nearest(speeds * 0.5, np.zeros_like(speeds))
+    assert np.abs(g.anchors_x[ix] - speeds * 0.5).max() <= 0.05 + 1e-9
+    assert (g.anchors_y[iy] == 0.0).all()
+    assert g.waypoint(120, 0) == (pytest.approx(11.0), pytest.approx(-3.0))
+    with pytest.raises(ValueError, match='outside'):
+        g.waypoint(121, 0)
+    with pytest.raises(ValueError, match='NaN'):
+        g.nearest(np.array([np.nan]), np.array([0.0]))
+
+
+def test_release_grid_is_the_papers_and_cannot_drive_straight() -> None:
+    g = RELEASE_ANCHOR_GRID
     assert (g.num_x, g.num_y) == (9, 9)
     assert g.anchors_x[0] == pytest.approx(-0.65) and g.anchors_x[-1] == pytest.approx(10.1)
     assert g.anchors_y[0] == pytest.approx(-4.2) and g.anchors_y[-1] == pytest.approx(3.5)
-    assert g.waypoint(8, 0) == (pytest.approx(10.1), pytest.approx(-4.2))
+    assert g.hash != DEFAULT_ANCHOR_GRID.hash and ANCHOR_GRIDS['release'] == g
+    # The defect the default grid fixes: the nearest lateral anchor to 0 is 0.35 m off.
+    assert np.abs(g.anchors_y).min() == pytest.approx(0.35)
     ix, iy = g.nearest(np.array([5.0, 10.0]), np.array([0.0, 3.4]))
-    assert ix.tolist() == [int(np.abs(g.anchors_x - 5.0).argmin()), 8]
-    assert iy.tolist() == [int(np.abs(g.anchors_y).argmin()), 8]
-    with pytest.raises(ValueError, match='outside'):
-        g.waypoint(9, 0)
-    with pytest.raises(ValueError, match='NaN'):
-        g.nearest(np.array([np.nan]), np.array([0.0]))
+    assert g.anchors_x[ix].tolist() == pytest.approx([4.725, 10.1])
+    assert g.anchors_y[iy].tolist() == pytest.approx([-0.35, 3.5])
 
 
 def test_anchor_grid_hash_detects_any_change() -> None:

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID
+from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, RELEASE_ANCHOR_GRID, AnchorGrid
 from gsdrive_policy.core.config import LogitsConfig
 from gsdrive_policy.core.logits import (
     AnchorLogits,
@@ -28,7 +28,8 @@ def _traj(points_xy: list[tuple[float, float]]) -> torch.Tensor:
 
 
 def _numpy_axis(coord: float, anchors: np.ndarray, delta: float) -> np.ndarray:
-    s = np.exp(-np.abs(coord - anchors) / (CFG.tau_s * delta))
+    tau = 1.0 / (2 * (len(anchors) - 1))  # the default: half a spacing on each axis
+    s = np.exp(-np.abs(coord - anchors) / (tau * delta))
     z = s / 0.5
     return z - np.log(np.exp(z).sum())
 
@@ -36,48 +37,53 @@ def _numpy_axis(coord: float, anchors: np.ndarray, delta: float) -> np.ndarray:
 def test_construction_on_a_hand_case() -> None:
     mod = AnchorLogits(GRID, CFG).double()
     ax, ay = GRID.anchors_x, GRID.anchors_y
-    pts = [(ax[3], ay[6]), (ax[5] + 0.3, ay[1] - 0.2)]
-    w = np.array([0.25, 0.75])
+    h = GRID.spacing_x_m  # points between anchors, inside the grid
+    pts = [(ax[3], ay[6]), (ax[5] + 0.2 * h, ay[1] - 0.2 * h)]
+    w = np.array([0.1, 0.9])
     out = mod(_traj(pts), torch.tensor(np.log(w))[None])
     dx, dy = GRID.x_max_m - GRID.x_min_m, GRID.y_max_m - GRID.y_min_m
     for axis, anchors, delta, got in ((0, ax, dx, out.x), (1, ay, dy, out.y)):
         per_mode = np.stack([_numpy_axis(p[axis], anchors, delta) for p in pts])  # [2, N]
         expected = np.log((np.exp(per_mode) * w[:, None]).sum(0))
-        np.testing.assert_allclose(got[0].numpy(), expected, atol=1e-12)
+        # The module keeps its anchors in float32: ~1e-7 m against a 0.05 m kernel scale.
+        np.testing.assert_allclose(got[0].numpy(), expected, rtol=0, atol=1e-5)
         # A log-probability: sums to one over the anchors.
         assert float(got.exp().sum()) == pytest.approx(1.0)
-    # The 0.75 mode dominates: its anchors win on both axes.
+    # The 0.9 mode dominates: its anchors win on both axes.
     assert int(out.x.argmax()) == 5 and int(out.y.argmax()) == 1
 
 
-def test_targets_are_sharp_on_the_nearest_anchor() -> None:
-    mod = AnchorLogits(GRID, CFG).double()
+@pytest.mark.parametrize('grid', [DEFAULT_ANCHOR_GRID, RELEASE_ANCHOR_GRID],
+                         ids=['default', 'release'])
+def test_targets_are_sharp_on_the_nearest_anchor(grid: AnchorGrid) -> None:
+    mod = AnchorLogits(grid, CFG).double()
     g = torch.Generator().manual_seed(0)
     n = 400
-    x = GRID.x_min_m + (GRID.x_max_m - GRID.x_min_m) * torch.rand(n, generator=g,
+    x = grid.x_min_m + (grid.x_max_m - grid.x_min_m) * torch.rand(n, generator=g,
                                                                   dtype=torch.float64)
-    y = GRID.y_min_m + (GRID.y_max_m - GRID.y_min_m) * torch.rand(n, generator=g,
+    y = grid.y_min_m + (grid.y_max_m - grid.y_min_m) * torch.rand(n, generator=g,
                                                                   dtype=torch.float64)
     traj = torch.stack([x, y], -1).view(n, 1, 2).expand(-1, 6, -1)
     tgt = mod.targets(traj)
-    ix, iy = GRID.nearest(x.numpy(), y.numpy())
+    ix, iy = grid.nearest(x.numpy(), y.numpy())
     np.testing.assert_array_equal(tgt.x.argmax(-1).numpy(), ix)  # the argmax is the nearest
     np.testing.assert_array_equal(tgt.y.argmax(-1).numpy(), iy)
-    for logits, coord, anchors, h in ((tgt.x, x, GRID.anchors_x, GRID.spacing_x_m),
-                                      (tgt.y, y, GRID.anchors_y, GRID.spacing_y_m)):
+    for logits, coord, anchors, h in ((tgt.x, x, grid.anchors_x, grid.spacing_x_m),
+                                      (tgt.y, y, grid.anchors_y, grid.spacing_y_m)):
         top2 = logits.topk(2, dim=-1).values
         margin = (top2[:, 0] - top2[:, 1]).numpy()
         offset = np.abs(coord.numpy()[:, None] - anchors).min(1) / h  # in spacings
         near = offset <= 0.25
         assert near.sum() > 50
         assert margin[near].min() >= 0.76  # >= 0.76 nats within a quarter spacing
-    on_anchor = mod.targets(_traj([(GRID.anchors_x[4], GRID.anchors_y[4])])[0])
+    on_anchor = mod.targets(_traj([(grid.anchors_x[4], grid.anchors_y[4])])[0])
     for logits in on_anchor:
         top2 = logits[0].topk(2).values
-        assert float(top2[0] - top2[1]) == pytest.approx(2 * (1 - math.exp(-2)), abs=1e-6)
+        assert float(top2[0] - top2[1]) == pytest.approx(2 * (1 - math.exp(-2)), abs=1e-5)
         # The formula's ceiling: s <= 1 at temperature 0.5 caps the top probability.
-        bound = math.e ** 2 / (math.e ** 2 + 8)
-        assert 0.45 < float(logits.exp().max()) < bound
+        n = logits.shape[-1]
+        bound = math.e ** 2 / (math.e ** 2 + n - 1)
+        assert 0.9 * bound < float(logits.exp().max()) < bound
 
 
 def test_points_beyond_the_grid_target_the_edge_anchor() -> None:

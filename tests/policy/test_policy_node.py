@@ -129,7 +129,8 @@ def test_policy_node_drives_and_survives_bad_inputs(spawn, rclpy_node, checkpoin
     s1 = io.until_answered(1, 'first action')
     a = io.actions[-1]
     assert a.anchor_grid_hash == DEFAULT_ANCHOR_GRID.hash and a.header.frame_id == 'base_link'
-    assert 0 <= a.anchor_x_index < 9 and 0 <= a.anchor_y_index < 9
+    grid = DEFAULT_ANCHOR_GRID
+    assert 0 <= a.anchor_x_index < grid.num_x and 0 <= a.anchor_y_index < grid.num_y
     assert (a.waypoint_x_m, a.waypoint_y_m) == pytest.approx(
         DEFAULT_ANCHOR_GRID.waypoint(a.anchor_x_index, a.anchor_y_index))
     wait_until(lambda: io.trajs and io.plans, 10, 'trajectories and plan')

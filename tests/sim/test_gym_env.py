@@ -43,7 +43,7 @@ def test_episode_runs_to_an_end_and_reports_terms() -> None:
             break
     assert terminated or truncated
     with pytest.raises(ValueError, match='action'):
-        env.step(np.array([99, 0]))
+        env.step(np.array([grid.num_x, 0]))
 
 
 def test_vector_env_steps_a_batch_of_scenes() -> None:

@@ -41,11 +41,14 @@ def test_deterministic_from_the_seed_and_cheap() -> None:
 
 def test_splits_are_disjoint_and_sized_like_the_paper() -> None:
     train, test = set(split_seeds('train')), set(split_seeds('test'))
-    assert len(train) == 600 and len(test) == 200 and not train & test
+    val = set(split_seeds('val'))
+    assert len(train) == 600 and len(test) == 200 and len(val) == 200
+    assert not train & test and not train & val and not val & test
     assert split_of(0) == 'train' and split_of(10_000) == 'test' and split_of(5000) is None
-    assert set(SPLITS) == {'train', 'test'}
+    assert split_of(20_000) == 'val'
+    assert set(SPLITS) == {'train', 'val', 'test'}
     with pytest.raises(ValueError, match='split'):
-        split_seeds('val')
+        split_seeds('dev')
 
 
 def test_road_map_and_actor_sizes_match_the_built_scene() -> None:

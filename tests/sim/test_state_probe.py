@@ -4,6 +4,7 @@ probing equal to K real rollouts, termination and truncation, bad inputs."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -174,7 +175,7 @@ def test_bad_inputs_raise_value_errors() -> None:
     with pytest.raises(ValueError, match='gamma'):
         sim.probe(state, torch.zeros(1, 2, 6, 2), 6, 1.5)
     with pytest.raises(ValueError, match='anchor'):
-        sim.waypoint_from_action([[9, 0]])
+        sim.waypoint_from_action([[sim.config.anchor_grid.num_x, 0]])
     with pytest.raises(ValueError, match='batch'):
         state.select(3)
 
@@ -185,3 +186,59 @@ def test_the_node_session_passes_compile_probe_to_the_simulator() -> None:
         session = SimSession(SimSessionConfig(compile_probe=flag), nuscenes_rig(64, 32))
         session.reset('', 0)
         assert session.sim.config.compile_probe is flag
+
+
+def _crossing(sim: Simulator, speed_mps: float) -> tuple[SimState, torch.Tensor]:
+    """The ego at `speed_mps` and agent 0 crossing its path at the same speed, placed so
+    that the two boxes are apart at the start and at the end of the step but overlap a
+    quarter of the way through."""
+    state = sim.reset(0)
+    state = state.replace(ego_speed_mps=torch.full_like(state.ego_speed_mps, speed_mps))
+    yaw = state.ego_yaw_rad
+    fwd = torch.stack([torch.cos(yaw), torch.sin(yaw)], dim=1)[0]
+    left = torch.stack([-torch.sin(yaw), torch.cos(yaw)], dim=1)[0]
+    half = 0.5 * speed_mps * sim.dt_s
+    meet = state.ego_xy_m[0] + (half + sim.vehicle.box_offset_m) * fwd  # box at dt / 2
+    # The agent drives 4 x half across the ego's path and is at `meet` at t = dt / 4; the
+    # ego's box is there at dt / 2: they overlap in between.
+    start = meet - 0.5 * half * left
+    end = meet + 1.5 * half * left
+    a_yaw = float(yaw[0]) + math.pi / 2
+    pose0 = state.agent_pose.clone()
+    pose0[0, 0] = torch.tensor([start[0], start[1], a_yaw])
+    log_pose = sim.log_pose.clone()
+    log_pose[0, 0] = pose0[0, 0]
+    log_pose[1, 0] = torch.tensor([end[0], end[1], a_yaw])
+    sim.log_pose = log_pose
+    valid = sim.log_valid.clone()
+    valid[:2, 0] = True
+    sim.log_valid = valid
+    state = state.replace(agent_pose=pose0, agent_valid=valid[0:1].clone())
+    wp = torch.tensor([[speed_mps * sim.dt_s, 0.0]], dtype=torch.float64)
+    return state, wp
+
+
+def test_fast_crossing_cars_collide_between_step_ends() -> None:
+    from gsdrive_sim.core.collision import boxes_overlap
+    from gsdrive_sim.core.dynamics import ego_box
+
+    sim = Simulator(scenario(3), SimConfig())
+    state, wp = _crossing(sim, 20.0)
+    size = sim.agent_sizes[0]
+
+    def agent_box(pose: torch.Tensor) -> torch.Tensor:
+        return torch.stack([pose[0], pose[1], size[0], size[1], pose[2]])
+
+    start_hit = boxes_overlap(ego_box(state.ego_xy_m[0], state.ego_yaw_rad[0], sim.vehicle),
+                              agent_box(state.agent_pose[0, 0]))
+    new, out = sim.step(state, wp)
+    end_hit = boxes_overlap(ego_box(new.ego_xy_m[0], new.ego_yaw_rad[0], sim.vehicle),
+                            agent_box(new.agent_pose[0, 0]))
+    # Both ends apart (an end-of-step test would let them pass through each other) ...
+    assert not bool(start_hit) and not bool(end_hit)
+    assert float(new.ego_speed_mps[0]) == pytest.approx(20.0)
+    # ... yet they met in between: the sub-step sweep sees it, and the probe too.
+    assert bool(out.info.collided_dynamic[0]) and bool(out.terminated[0])
+    assert float(out.terms.collision_dynamic[0]) == -sim.config.reward.collision_penalty
+    ret = sim.probe(state, wp[:, None, None], 1, 0.9)
+    torch.testing.assert_close(ret[0], out.reward)

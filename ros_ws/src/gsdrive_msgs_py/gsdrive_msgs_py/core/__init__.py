@@ -1,7 +1,9 @@
 """Pure types of the GSDrive wire contract: no rclpy, no message modules."""
 
 from gsdrive_msgs_py.core.anchors import (
+    ANCHOR_GRIDS,
     DEFAULT_ANCHOR_GRID,
+    RELEASE_ANCHOR_GRID,
     TRAJECTORY_SPEC,
     AnchorGrid,
     AnchorGridMismatch,
@@ -32,9 +34,9 @@ from gsdrive_msgs_py.core.types import (
 )
 
 __all__ = [
-    'CAMERA_NAMES', 'DEFAULT_ANCHOR_GRID', 'DEFAULT_NAMESPACE', 'EGO_FRAME', 'TRAJECTORY_SPEC',
-    'WORLD_FRAME', 'AnchorAction', 'AnchorGrid', 'AnchorGridMismatch', 'Camera',
-    'CameraIntrinsics', 'CameraRig', 'Detections', 'EgoState', 'MultiModeTrajectory', 'Route',
-    'Topics', 'TrajectorySpec', 'check_grid_hash', 'normalize_namespace', 'nuscenes_rig',
-    'optical_frame_id',
+    'ANCHOR_GRIDS', 'CAMERA_NAMES', 'DEFAULT_ANCHOR_GRID', 'DEFAULT_NAMESPACE', 'EGO_FRAME',
+    'RELEASE_ANCHOR_GRID', 'TRAJECTORY_SPEC', 'WORLD_FRAME', 'AnchorAction', 'AnchorGrid',
+    'AnchorGridMismatch', 'Camera', 'CameraIntrinsics', 'CameraRig', 'Detections', 'EgoState',
+    'MultiModeTrajectory', 'Route', 'Topics', 'TrajectorySpec', 'check_grid_hash',
+    'normalize_namespace', 'nuscenes_rig', 'optical_frame_id',
 ]

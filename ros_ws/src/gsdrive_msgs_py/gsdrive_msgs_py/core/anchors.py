@@ -4,6 +4,18 @@ The policy's action is a pair of categorical choices, one longitudinal anchor (x
 and one lateral anchor (y, left), that together name the next waypoint 0.5 s ahead in the
 ego frame. Sim, policy, checkpoints and actions all carry the grid's hash, so a policy
 trained on one grid can never silently drive a simulator that reads another.
+
+The default grid (`DEFAULT_ANCHOR_GRID`) is 121 x 61 anchors, 0.1 m apart on both axes:
+x in [-1, 11] m (reverse at 2 m/s to the vehicle's 22 m/s) and y in [-3, 3] m, so driving
+straight (y = 0) and stopping (x = 0) are anchors. The sim's controller turns the waypoint
+into the step's mean velocity, so an x anchor is a speed (0.2 m/s apart) and rounding to
+the nearest one changes the acceleration by at most 0.4 m/s^2; a y anchor changes the
+lateral acceleration by at most 2 x 0.05 / dt^2 = 0.4 m/s^2 at any speed. Measured on the
+validation split (`bench/closed_loop.py`), the rule expert snapped to its nearest anchor
+pair is then as successful and as comfortable as the continuous one. The paper's count
+(9 x 9: the authors' release, `RELEASE_ANCHOR_GRID`, x in [-0.65, 10.1], y in [-4.2, 3.5])
+has no y = 0 anchor and x anchors 1.34 m (2.7 m/s) apart; the snapped expert on it is
+neither (it stays available, with its own hash, for fidelity runs).
 """
 
 from __future__ import annotations
@@ -56,12 +68,12 @@ class AnchorGrid:
         num_y: Number of lateral anchors.
     """
 
-    x_min_m: float = -0.65
-    x_max_m: float = 10.1
-    num_x: int = 9
-    y_min_m: float = -4.2
-    y_max_m: float = 3.5
-    num_y: int = 9
+    x_min_m: float = -1.0
+    x_max_m: float = 11.0
+    num_x: int = 121
+    y_min_m: float = -3.0
+    y_max_m: float = 3.0
+    num_y: int = 61
 
     def __post_init__(self) -> None:
         for lo, hi, n, axis in ((self.x_min_m, self.x_max_m, self.num_x, 'x'),
@@ -127,6 +139,9 @@ class AnchorGrid:
 
 
 DEFAULT_ANCHOR_GRID = AnchorGrid()
+RELEASE_ANCHOR_GRID = AnchorGrid(x_min_m=-0.65, x_max_m=10.1, num_x=9, y_min_m=-4.2,
+                                 y_max_m=3.5, num_y=9)
+ANCHOR_GRIDS = {'default': DEFAULT_ANCHOR_GRID, 'release': RELEASE_ANCHOR_GRID}
 
 
 class AnchorGridMismatch(ValueError):

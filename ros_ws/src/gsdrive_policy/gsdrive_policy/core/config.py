@@ -212,10 +212,12 @@ class LogitsConfig:
     """Action logits from trajectories, the residual head and their mix.
 
     Attributes:
-        tau_s: Kernel scale of s = exp(-|x - a| / (tau_s * Delta_max)). With Delta_max the
-            grid range, tau_s * Delta_max = half an anchor spacing for 9 anchors (1 / 16):
-            that maximises the nearest-vs-runner-up margin at quarter-spacing offsets
-            (see logits.py).
+        tau_s: Kernel scale of s = exp(-|x - a| / (tau_s * Delta_max)), with Delta_max the
+            grid range. None (the default): tau_s * Delta_max = half an anchor spacing on
+            each axis, i.e. tau_s = 1 / (2 (N - 1)) per axis (1 / 16 for the paper's 9
+            anchors, 1 / 240 and 1 / 120 for the default 121 x 61 grid): that maximises
+            the nearest-vs-runner-up margin at quarter-spacing offsets (see logits.py).
+            A number is used on both axes, as the paper writes it.
         temperature: Softmax temperature of the per-mode similarity (the paper: 0.5).
         alpha_l: Weight of the trajectory logits in the mix (NOTES: 0.8 in IL).
         action_point: Index of the trajectory point the action anchors refer to (0 = the
@@ -225,7 +227,7 @@ class LogitsConfig:
         hidden: Hidden width of the residual / direct MLP.
     """
 
-    tau_s: float = 1.0 / 16.0
+    tau_s: float | None = None
     temperature: float = 0.5
     alpha_l: float = 0.8
     action_point: int = 0
@@ -233,7 +235,8 @@ class LogitsConfig:
     hidden: int = 256
 
     def __post_init__(self) -> None:
-        _positive('tau_s', self.tau_s)
+        if self.tau_s is not None:
+            _positive('tau_s', self.tau_s)
         _positive('temperature', self.temperature)
         _in_unit('alpha_l', self.alpha_l)
         if self.action_head not in ('residual', 'direct'):

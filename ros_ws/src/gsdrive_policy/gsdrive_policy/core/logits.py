@@ -11,7 +11,9 @@ their sum), so Logit is itself a log-probability.
 
 Choices the paper leaves open:
 - Delta_max = the anchor range (x_max - x_min, y_max - y_min), so tau_s Delta_max is in
-  units of the grid: with 9 anchors one spacing h = Delta_max / 8.
+  units of the grid: with N anchors one spacing h = Delta_max / (N - 1). By default
+  tau_s = 1 / (2 (N - 1)) on each axis (`LogitsConfig.tau_s` None), i.e. L = h / 2 for
+  any grid (1 / 16 for the paper's 9 anchors).
 - Since s lies in (0, 1] and the temperature is 0.5, the logits span at most 2 nats: the
   nearest anchor can never exceed e^2 / (e^2 + N - 1) = 0.48 probability for N = 9 (a
   bound of the formula, not of tau_s). What tau_s controls is the margin between the
@@ -50,6 +52,11 @@ class AxisLogits(NamedTuple):
 
     x: Tensor
     y: Tensor
+
+
+def axis_tau_s(tau_s: float | None, num_anchors: int) -> float:
+    """The kernel scale of one axis: `tau_s`, or half a spacing (1 / (2 (N - 1))) if None."""
+    return 1.0 / (2.0 * (num_anchors - 1)) if tau_s is None else tau_s
 
 
 def anchor_similarity(coord: Tensor, anchors: Tensor, tau_s: float, delta_max: float) -> Tensor:
@@ -91,6 +98,8 @@ class AnchorLogits(nn.Module):
         self.cfg = cfg
         self.delta_x = grid.x_max_m - grid.x_min_m
         self.delta_y = grid.y_max_m - grid.y_min_m
+        self.tau_x = axis_tau_s(cfg.tau_s, grid.num_x)
+        self.tau_y = axis_tau_s(cfg.tau_s, grid.num_y)
         self.range_x = (grid.x_min_m, grid.x_max_m)
         self.range_y = (grid.y_min_m, grid.y_max_m)
         self.register_buffer('anchors_x', torch.tensor(grid.anchors_x, dtype=torch.float32),
@@ -116,9 +125,9 @@ class AnchorLogits(nn.Module):
         px = p[..., 0].clamp(self.range_x[0], self.range_x[1])
         py = p[..., 1].clamp(self.range_y[0], self.range_y[1])
         lw = log_mode_weights.unsqueeze(-1)  # [B, M, 1]
-        lx = mode_log_probs(px, self.anchors_x.to(p.dtype), c.tau_s, self.delta_x,
+        lx = mode_log_probs(px, self.anchors_x.to(p.dtype), self.tau_x, self.delta_x,
                             c.temperature)
-        ly = mode_log_probs(py, self.anchors_y.to(p.dtype), c.tau_s, self.delta_y,
+        ly = mode_log_probs(py, self.anchors_y.to(p.dtype), self.tau_y, self.delta_y,
                             c.temperature)
         return AxisLogits(torch.logsumexp(lx + lw, dim=1), torch.logsumexp(ly + lw, dim=1))
 

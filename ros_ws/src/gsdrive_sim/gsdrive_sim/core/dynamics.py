@@ -11,8 +11,16 @@ plans once per step:
   dt (lag compensation, closed form: Delta - Delta |Delta| / (2 r dt) = delta_m - delta_0,
   saturating at |Delta| = r dt), clipped to the steering limit;
 - distance: the signed arc length of that circle to the waypoint, s* = sign(x) d a / sin a
-  with d = |waypoint|, a = atan2(y, |x|); acceleration a* = 2 (s* - v0 dt) / dt^2 (the
-  constant acceleration that covers s* in dt), clipped to [-max_decel, max_accel].
+  with d = |waypoint|, a = atan2(y, |x|). The waypoint names the step's mean velocity
+  v* = s* / dt, and the default `speed` controller reaches it by the end of the step:
+  a* = (v* - v0) / dt, clipped to [-max_decel, max_accel]. That is first-order speed
+  tracking (the waypoint-speed PID of TCP / TransFuser, with its gain set so the target is
+  met in one step): at a steady speed the ego lands on the waypoint, and a waypoint off by
+  e metres changes the speed by e / dt and the acceleration by e / dt^2 (0.4 m/s^2 for a
+  5 cm anchor rounding). The `position` controller of the first release instead covers s*
+  exactly with a* = 2 (s* - v0 dt) / dt^2; its end speed 2 s* / dt - v0 mirrors v0 around
+  s* / dt, an undamped speed oscillation under any rounding of s* (a 1.34 m anchor spacing
+  made it swing between the +3 / -8 m/s^2 limits). It stays available for fidelity runs.
 
 It then integrates the bicycle over `substeps` sub-steps of dt / substeps: the speed ramps
 at a* (clamped at the speed limits, and at 0 when the target is ahead so that braking never
@@ -89,17 +97,25 @@ class DynamicsConfig:
 
     Attributes:
         dt_s: Step length [s] (the waypoint is this far ahead in time).
-        substeps: Integration sub-steps per step.
+        substeps: Integration sub-steps per step (collisions and off-road are also tested
+            at every sub-step, so none can tunnel through a step).
+        controller: 'speed' (the waypoint is the step's mean velocity, reached by the end
+            of the step) or 'position' (cover the waypoint's arc exactly: the release's
+            dead-beat controller, kept for fidelity runs); see the module docstring.
     """
 
     dt_s: float = 0.5
     substeps: int = 10
+    controller: str = 'speed'
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.dt_s) and self.dt_s > 0):
             raise ValueError(f'dt_s must be > 0, got {self.dt_s}')
         if not 1 <= self.substeps <= 1000:
             raise ValueError(f'substeps must be in 1..1000, got {self.substeps}')
+        if self.controller not in ('speed', 'position'):
+            raise ValueError(f"controller must be 'speed' or 'position', got "
+                             f'{self.controller!r}')
 
 
 class EgoKinematics(NamedTuple):
@@ -121,6 +137,9 @@ class StepDynamics(NamedTuple):
         accel_mps2: [B, 2] mean (longitudinal, lateral) acceleration over the step.
         commanded_accel_mps2: [B] a* after clipping.
         target_steer_rad: [B] delta* after clipping.
+        substep_xy_m: [B, S, 2] rear-axle positions at the end of each sub-step (the last
+            is the state's).
+        substep_yaw_rad: [B, S] headings at the end of each sub-step.
     """
 
     state: EgoKinematics
@@ -128,6 +147,8 @@ class StepDynamics(NamedTuple):
     accel_mps2: Tensor
     commanded_accel_mps2: Tensor
     target_steer_rad: Tensor
+    substep_xy_m: Tensor
+    substep_yaw_rad: Tensor
 
 
 def plan_to_waypoint(waypoint_xy: Tensor,  # [B, 2] ego frame [m]
@@ -174,8 +195,11 @@ def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m
                                                                .clamp_min(0.0))), rt)
     steer_t = (d0 + torch.sign(want) * delta).clamp(-params.max_steer_rad,
                                                      params.max_steer_rad)
-    accel = (2.0 * (arc - v0 * dt) / (dt * dt)).clamp(-params.max_decel_mps2,
-                                                      params.max_accel_mps2)
+    if config.controller == 'speed':
+        accel = (arc / dt - v0) / dt
+    else:
+        accel = 2.0 * (arc - v0 * dt) / (dt * dt)
+    accel = accel.clamp(-params.max_decel_mps2, params.max_accel_mps2)
     # A compiled graph computes them in place (the cache is Python state it cannot trace).
     times = _substep_times.__wrapped__ if torch.compiler.is_compiling() else _substep_times
     t, ramp, neg_ramp = times(n, h, params.max_steer_rate_rps, v0.dtype,
@@ -193,14 +217,15 @@ def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m
     psi_end = ego.yaw_rad[:, None] + torch.cumsum(dpsi, dim=1)  # [B, S]
     psi_mid = psi_end - 0.5 * dpsi
     chord = dist * torch.sinc(dpsi / (2.0 * math.pi))
-    x = ego.x_m + (chord * torch.cos(psi_mid)).sum(1)
-    y = ego.y_m + (chord * torch.sin(psi_mid)).sum(1)
+    xs = ego.x_m[:, None] + torch.cumsum(chord * torch.cos(psi_mid), dim=1)  # [B, S]
+    ys = ego.y_m[:, None] + torch.cumsum(chord * torch.sin(psi_mid), dim=1)
     v_end, d_end = v[:, -1], delta[:, -1]
     yaw_rate = v_end * torch.tan(d_end) / L
     a_lat = (v_mid * v_mid * curv).mean(1)
     a_long = (v_end - v0) / dt
-    return StepDynamics(EgoKinematics(x, y, psi_end[:, -1], v_end, d_end), yaw_rate,
-                        torch.stack([a_long, a_lat], dim=1), accel, steer_t)
+    return StepDynamics(EgoKinematics(xs[:, -1], ys[:, -1], psi_end[:, -1], v_end, d_end),
+                        yaw_rate, torch.stack([a_long, a_lat], dim=1), accel, steer_t,
+                        torch.stack([xs, ys], dim=-1), psi_end)
 
 
 def ego_box(xy: Tensor,  # [..., 2] rear axle [m]

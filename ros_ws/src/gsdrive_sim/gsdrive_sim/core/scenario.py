@@ -7,13 +7,18 @@ turns at junctions), puts the scene's actor vehicles on other spawn points, each
 along its lanes (some with a lane change to a same-direction neighbour), and simulates
 everyone, ego included, with the IDM of `gsdrive_sim.core.agents` (curve speeds, car
 following, yielding to whatever enters the corridor ahead) at the step rate. That joint
-run is the log: agents replay it, and the ego's part is the expert. A safety pass then
+run is the log: agents replay it, and the ego's part is the expert. The expert's IDM is
+comfort-limited (its step-rate acceleration held in [-expert_max_decel, IDM max accel] and
+changed by at most expert_max_jerk x dt per step, inside nuPlan's comfort box), so the
+expert never needs an emergency stop; an agent that would then force one ends up in
+contact with the expert's clearance box and is removed by the safety pass. A safety pass then
 checks the expert's boxes against every agent (with a clearance) and the drivable area:
 an agent the expert would touch is removed and everything re-simulated; a route that
 leaves the road is replaced by another draw.
 
 Seeds split like the paper's 600/200 scenes: `SPLITS['train']` = [0, 600),
-`SPLITS['test']` = [10000, 10200).
+`SPLITS['test']` = [10000, 10200), plus `SPLITS['val']` = [20000, 20200), where every
+setting (inference, reward weights, training knobs) is chosen; test is for final tables.
 """
 
 from __future__ import annotations
@@ -48,11 +53,15 @@ from gsdrive_sim.core.scene import GaussianScene
 
 logger = logging.getLogger(__name__)
 
-SPLITS: dict[str, tuple[int, int]] = {'train': (0, 600), 'test': (10_000, 10_200)}
+# Positions per step at which the safety pass looks for contacts with the expert.
+_SAFETY_SUBSTEPS = 5
+
+SPLITS: dict[str, tuple[int, int]] = {'train': (0, 600), 'val': (20_000, 20_200),
+                                      'test': (10_000, 10_200)}
 
 
 def split_seeds(split: str) -> range:
-    """The scenario seeds of a split ('train' or 'test')."""
+    """The scenario seeds of a split ('train', 'val' or 'test')."""
     if split not in SPLITS:
         raise ValueError(f'unknown split {split!r}; choose one of {sorted(SPLITS)}')
     lo, hi = SPLITS[split]
@@ -85,6 +94,10 @@ class ScenarioConfig:
         agent_speed_factor: Same for the agents.
         initial_speed_factor: Range of initial speeds as a fraction of the desired speed.
         expert_clearance_m: Clearance the expert keeps to every agent box [m].
+        expert_max_decel_mps2: Hardest braking of the expert (positive) [m/s^2]; nuPlan's
+            comfort bound is 4.05, the margin is for the anchor rounding of a policy.
+        expert_max_jerk_mps3: Largest change of the expert's acceleration per second at the
+            step rate [m/s^3] (nuPlan's bound: 4.13).
         route_attempts: Draws of ego spawn and route before giving up on staying on road.
         min_route_ahead_m: Route length wanted ahead of the ego [m].
         idm: IDM settings shared by the expert and the agents.
@@ -101,6 +114,8 @@ class ScenarioConfig:
     agent_speed_factor: tuple[float, float] = (0.5, 0.95)
     initial_speed_factor: tuple[float, float] = (0.4, 0.9)
     expert_clearance_m: float = 0.35
+    expert_max_decel_mps2: float = 3.0
+    expert_max_jerk_mps3: float = 2.0
     route_attempts: int = 6
     min_route_ahead_m: float = 150.0
     idm: IdmParams = field(default_factory=IdmParams)
@@ -117,6 +132,8 @@ class ScenarioConfig:
             lo, hi = getattr(self, name)
             if not 0.0 <= lo <= hi <= 1.5:
                 raise ValueError(f'{name} must be 0 <= lo <= hi <= 1.5, got {(lo, hi)}')
+        if not (self.expert_max_decel_mps2 > 0 and self.expert_max_jerk_mps3 > 0):
+            raise ValueError('expert_max_decel_mps2 and expert_max_jerk_mps3 must be > 0')
         if self.expert_clearance_m < 0 or self.route_attempts < 1:
             raise ValueError('expert_clearance_m must be >= 0 and route_attempts >= 1')
 
@@ -285,16 +302,42 @@ def _lane_change_path(road_map: RoadMap, lane: int, target: int, s_start: float,
 
 
 def _simulate(paths: Paths, s0: np.ndarray, v0: np.ndarray, active: np.ndarray, steps: int,
-              idm: IdmParams, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Everyone on their paths for `steps` steps: s, speed [steps + 1, N], valid."""
+              idm: IdmParams, dt_s: float, ego_decel_mps2: float, ego_jerk_mps3: float,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Everyone on their paths for `steps` steps: s, speed [steps + 1, N], valid.
+
+    The last row is the expert: its IDM acceleration over each step is clamped to
+    [-ego_decel, IDM max accel] and to within ego_jerk x dt of its previous step's, and it
+    then moves at that constant acceleration (no reversing).
+    """
     s = torch.as_tensor(s0, dtype=torch.float64)[None]
     v = torch.as_tensor(v0, dtype=torch.float64)[None]
     valid = torch.as_tensor(active, dtype=torch.bool)[None]
     out_s, out_v, out_ok = [s[0]], [v[0]], [valid[0]]
-    for _ in range(steps):
+    a_prev = 0.0
+    for step in range(steps):
         boxes = path_boxes(paths, s)
         lead = find_leaders(paths, s, valid, boxes, v, valid, idm)
+        s_old, v_old = s, v
         s, v, valid = idm_step(paths, s, v, valid, lead, idm, dt_s)
+        a = float(v[0, -1] - v_old[0, -1]) / dt_s
+        lo, hi = -ego_decel_mps2, idm.max_accel_mps2
+        if step > 0:
+            jump = ego_jerk_mps3 * dt_s
+            lo, hi = max(lo, a_prev - jump), min(hi, a_prev + jump)
+        a = min(max(a, lo), hi)
+        ve0 = float(v_old[0, -1])
+        ve1 = ve0 + a * dt_s
+        if ve1 < 0.0:  # stops within the step: no reversing
+            ds_e = 0.5 * ve0 * ve0 / max(-a, 1e-9)
+            ve1 = 0.0
+        else:
+            ds_e = 0.5 * (ve0 + ve1) * dt_s
+        a_prev = (ve1 - ve0) / dt_s
+        s = s.clone()
+        v = v.clone()
+        s[0, -1] = s_old[0, -1] + ds_e
+        v[0, -1] = ve1
         out_s.append(s[0])
         out_v.append(v[0])
         out_ok.append(valid[0])
@@ -410,17 +453,28 @@ def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMa
     clear = config.expert_clearance_m
     route_len = float(paths.length_m[-1])
     while True:
-        s, v, valid = _simulate(paths, s0, v_init, active, total_steps, config.idm, dt)
+        s, v, valid = _simulate(paths, s0, v_init, active, total_steps, config.idm, dt,
+                                config.expert_max_decel_mps2, config.expert_max_jerk_mps3)
         reach = np.flatnonzero(s[:, -1] >= route_len - 15.0 - veh.box_offset_m)
         expert_steps = max(1, int(min(config.max_expert_steps,
                                       reach[0] if reach.size else 10 ** 9)))
         horizon = expert_steps + config.time_limit_slack_steps + 1
         boxes = path_boxes(paths, torch.as_tensor(s)).numpy()  # [T + 1, N, 5]
-        ego_box = boxes[:horizon, -1].copy()
+        # Contacts are looked for between the steps too (the simulator tests collisions
+        # at every sub-step): positions along the paths at `_SAFETY_SUBSTEPS` per step.
+        s_h = torch.as_tensor(s[:horizon])
+        frac = torch.arange(_SAFETY_SUBSTEPS, dtype=torch.float64) / _SAFETY_SUBSTEPS
+        s_sub = s_h[:-1, None] + frac[None, :, None] * (s_h[1:] - s_h[:-1])[:, None]
+        s_sub = torch.cat([s_sub.reshape(-1, s.shape[1]), s_h[-1:]])  # [(H - 1) S + 1, N]
+        sub = path_boxes(paths, s_sub)
+        ego_box = sub[:, -1].clone()
         ego_box[:, 2:4] += 2.0 * clear
-        hits = boxes_overlap(torch.as_tensor(ego_box)[:, None],
-                             torch.as_tensor(boxes[:horizon, :-1]))
-        hits = (hits & torch.as_tensor(valid[:horizon, :-1])).numpy()  # [horizon, A]
+        ok_sub = torch.as_tensor(valid[:horizon, :-1])
+        ok_sub = torch.cat([(ok_sub[:-1] & ok_sub[1:]).repeat_interleave(_SAFETY_SUBSTEPS, 0),
+                            ok_sub[-1:]])
+        hits_sub = (boxes_overlap(ego_box[:, None], sub[:, :-1]) & ok_sub).numpy()
+        hits = np.zeros((horizon, n_agents), dtype=bool)  # [horizon, A]: by step
+        np.logical_or.at(hits, np.arange(hits_sub.shape[0]) // _SAFETY_SUBSTEPS, hits_sub)
         if not hits.any():
             break
         first = np.where(hits.any(0), hits.argmax(0), 10 ** 9)  # earliest contact

@@ -80,6 +80,7 @@ from gsdrive_sim.core.collision import RasterMap, box_features, sat_overlap
 from gsdrive_sim.core.dynamics import (
     DynamicsConfig,
     EgoKinematics,
+    StepDynamics,
     bicycle_step,
     ego_box,
     ego_to_world,
@@ -87,7 +88,13 @@ from gsdrive_sim.core.dynamics import (
 )
 from gsdrive_sim.core.render import RasterConfig, RenderOutput
 from gsdrive_sim.core.render_rig import ego_pose, render_rig
-from gsdrive_sim.core.reward import RewardConfig, RewardTerms, base_reward
+from gsdrive_sim.core.reward import (
+    RewardConfig,
+    RewardTerms,
+    RouteEvents,
+    base_reward,
+    off_route,
+)
 from gsdrive_sim.core.scenario import Scenario
 from gsdrive_sim.core.scene import GaussianScene
 from gsdrive_sim.core.state import (
@@ -168,13 +175,19 @@ class StepInfo(NamedTuple):
     """What happened in a step, each [B].
 
     Attributes:
-        collided_dynamic: The ego box overlaps an agent box.
-        collided_static: The ego box overlaps a static obstacle.
-        off_road: A footprint corner left the drivable area.
+        collided_dynamic: The ego box overlapped an agent box at some sub-step.
+        collided_static: The ego box overlapped a static obstacle at some sub-step.
+        off_road: A footprint corner left the drivable area at some sub-step.
+        deviated: The ego ended the step more than `RewardConfig.max_deviation_m` from
+            the route.
+        wrong_way: The ego ended the step facing more than `RewardConfig.wrong_way_rad`
+            away from the route.
         route_complete: The ego reached the route's goal.
         time_limit: The new step index reached the time limit.
         progress_m: Metres gained along the route this step.
         route_progress_m: Route arc length of the ego.
+        lateral_offset_m: Signed offset from the route (left positive) [m].
+        heading_error_rad: Ego heading minus the route's [rad].
         speed_mps: Ego speed at the end of the step.
         accel_long_mps2, accel_lat_mps2: Mean accelerations of the step.
         jerk_mps3: Norm of the acceleration change per second.
@@ -184,10 +197,14 @@ class StepInfo(NamedTuple):
     collided_dynamic: Tensor
     collided_static: Tensor
     off_road: Tensor
+    deviated: Tensor
+    wrong_way: Tensor
     route_complete: Tensor
     time_limit: Tensor
     progress_m: Tensor
     route_progress_m: Tensor
+    lateral_offset_m: Tensor
+    heading_error_rad: Tensor
     speed_mps: Tensor
     accel_long_mps2: Tensor
     accel_lat_mps2: Tensor
@@ -278,22 +295,12 @@ class Simulator:
         """Per-scenario tensors of `_step`, made once: a step is a few hundred tiny tensor
         ops, so everything that does not depend on the state is precomputed here.
 
-        Collision partners are held as `box_features` rows (cx, cy, cos, sin, half length,
-        half width): the agents at every log step followed by the static obstacles, so log
-        replay tests the ego against all of them with one gather and one `sat_overlap`.
+        Static obstacles are held as `box_features` rows (cx, cy, cos, sin, half length,
+        half width), tested against the ego at every sub-step with one `sat_overlap`.
         """
         dev, veh = self.device, self.vehicle
-        n_log = self.log_pose.shape[0]
-        n_obs = self.obstacle_boxes.shape[0]
         self._obstacle_feat = box_features(self.obstacle_boxes)  # [O, 6]
         self._agent_half = 0.5 * self.agent_sizes[:, :2]  # [A, 2]
-        log_boxes = torch.cat([self.log_pose[..., :2], self.agent_sizes[None, :, :2].expand(
-            n_log, -1, -1), self.log_pose[..., 2:3]], dim=-1)  # [T + 1, A, 5]
-        self._log_others = torch.cat([box_features(log_boxes), self._obstacle_feat[None].expand(
-            n_log, -1, -1)], dim=1)  # [T + 1, A + O, 6]
-        self._obstacle_ok = torch.ones(n_obs, dtype=torch.bool, device=dev)  # [O]
-        self._log_others_ok = torch.cat([self.log_valid, self._obstacle_ok[None].expand(
-            n_log, -1)], dim=1)  # [T + 1, A + O]
         # The ego footprint: half extents and the corner offsets of `box_corners_torch`.
         hl, hw = 0.5 * veh.length_m, 0.5 * veh.width_m
         self._ego_half = (hl, hw)
@@ -384,43 +391,23 @@ class Simulator:
         x, y, yaw = dyn.state.x_m, dyn.state.y_m, dyn.state.yaw_rad
         xy = torch.stack([x, y], dim=1)
         step = state.step + 1
-        n_agents = self.agent_sizes.shape[0]
         if self.reactive:
             a_pose, a_speed, a_s, a_valid = self._agents_reactive(state)
-            b = state.batch_size
-            ax, ay, ayaw = a_pose.unbind(-1)
-            half = self._agent_half[None].expand(b, -1, -1)
-            agents = torch.stack([ax, ay, torch.cos(ayaw), torch.sin(ayaw), half[..., 0],
-                                  half[..., 1]], dim=-1)  # [B, A, 6]
-            others = torch.cat([agents, self._obstacle_feat[None].expand(b, -1, -1)], dim=1)
-            others_ok = torch.cat([a_valid, self._obstacle_ok[None].expand(b, -1)], dim=1)
         else:
             idx = step.clamp(max=self.log_pose.shape[0] - 1)  # a shape, not an int: see `_rollout`
             a_pose, a_speed = self.log_pose[idx], self.log_speed[idx]
             a_s, a_valid = self.log_s[idx], self.log_valid[idx]
-            others = self._log_others[idx]  # [B, A + O, 6]
-            others_ok = self._log_others_ok[idx]  # [B, A + O]
-        # The ego box (`ego_box`): centre ahead of the rear axle, axes, half extents.
-        c, s = torch.cos(yaw), torch.sin(yaw)
-        off = veh.box_offset_m
-        cx, cy = (x + off * c)[:, None], (y + off * s)[:, None]  # [B, 1]
-        c1, s1 = c[:, None], s[:, None]
-        bx, by, bc, bs, bhl, bhw = others.unbind(-1)  # [B, A + O] each
-        hl, hw = self._ego_half
-        hit = sat_overlap(cx, cy, c1, s1, hl, hw, bx, by, bc, bs, bhl, bhw) & others_ok
-        hit_dyn = hit[:, :n_agents].any(1)
-        hit_static = hit[:, n_agents:].any(1)
-        # Off-road: a footprint corner (`box_corners_torch`) outside the drivable raster.
-        lx, ly = self._ego_corner_x, self._ego_corner_y  # [4]
-        px = cx + c1 * lx - s1 * ly  # [B, 4]
-        py = cy + s1 * lx + c1 * ly
-        off_road = ~self.raster.lookup_xy(px, py).all(dim=1)
+        hit_dyn, hit_static, off_road = self._sweep(state, dyn, a_pose, a_valid)
         route_s = self._project_route(xy, state.route_s_m)
         progress = route_s - state.route_s_m
-        terms, jerk = base_reward(progress, hit_dyn, hit_static, off_road, dyn.accel_mps2,
-                                  state.ego_accel_mps2, self.dt_s, cfg.reward)
+        lateral, heading_err = self._route_offsets(xy, yaw, route_s)
         complete = route_s >= self._goal_s
-        terminated = hit_dyn | hit_static | off_road | complete
+        steps_left = (self._time_limit - step).clamp_min(0).to(_DTYPE)
+        route_ev = RouteEvents(lateral, heading_err, complete, steps_left)
+        deviated, wrong_way = off_route(route_ev, cfg.reward)
+        terms, jerk = base_reward(progress, hit_dyn, hit_static, off_road, route_ev,
+                                  dyn.accel_mps2, state.ego_accel_mps2, self.dt_s, cfg.reward)
+        terminated = hit_dyn | hit_static | off_road | deviated | wrong_way | complete
         time_limit = step >= self._time_limit
         truncated = time_limit & ~terminated
         new = SimState(step=step, ego_xy_m=xy, ego_yaw_rad=yaw,
@@ -431,7 +418,8 @@ class Simulator:
                        truncated=truncated, rng_key=state.rng_key,
                        rng_counter=state.rng_counter + 1)
         accel = dyn.accel_mps2.unbind(1)
-        info = StepInfo(hit_dyn, hit_static, off_road, complete, time_limit, progress, route_s,
+        info = StepInfo(hit_dyn, hit_static, off_road, deviated, wrong_way, complete,
+                        time_limit, progress, route_s, lateral, heading_err,
                         dyn.state.speed_mps, accel[0], accel[1], jerk, step)
         done = state.done
         # Compiled (the probe), the masking always runs: a data-dependent branch would
@@ -449,6 +437,65 @@ class Simulator:
             info = info._replace(step_index=new.step, route_progress_m=new.route_s_m)
             terminated, truncated = new.terminated, new.truncated
         return new, StepOutput(terms.total(), terms, terminated, truncated, info)
+
+    def _sweep(self, state: SimState, dyn: StepDynamics,
+               a_pose: Tensor,  # [B, A, 3] agents at the end of the step
+               a_valid: Tensor,  # [B, A] bool
+               ) -> tuple[Tensor, Tensor, Tensor]:  # [B] bool each
+        """Collisions (dynamic, static) and off-road at every dynamics sub-step.
+
+        The ego is where the integrator put it at the end of each sub-step; agents move
+        linearly (position, and heading the short way round) from their pose at the start
+        of the step to the end, and count at a sub-step only when valid at both ends (the
+        last sub-step: at the end). At 20 m/s a sub-step is 1 m, a fifth of a car: two cars
+        cannot pass through each other between tests.
+        """
+        veh = self.vehicle
+        n_sub = dyn.substep_yaw_rad.shape[1]
+        yaw = dyn.substep_yaw_rad  # [B, S]
+        c, s = torch.cos(yaw), torch.sin(yaw)
+        off = veh.box_offset_m
+        cx = dyn.substep_xy_m[..., 0] + off * c  # [B, S] ego box centre
+        cy = dyn.substep_xy_m[..., 1] + off * s
+        frac = torch.arange(1, n_sub + 1, dtype=_DTYPE, device=self.device) / n_sub  # [S]
+        p0 = state.agent_pose  # [B, A, 3]
+        d_xy = a_pose[..., :2] - p0[..., :2]
+        d_yaw = torch.remainder(a_pose[..., 2] - p0[..., 2] + math.pi, 2.0 * math.pi) - math.pi
+        f = frac[None, :, None]  # [1, S, 1]
+        ax = p0[:, None, :, 0] + f * d_xy[:, None, :, 0]  # [B, S, A]
+        ay = p0[:, None, :, 1] + f * d_xy[:, None, :, 1]
+        ayaw = p0[:, None, :, 2] + f * d_yaw[:, None]
+        last = (frac >= 1.0)[None, :, None]  # [1, S, 1]
+        a_ok = torch.where(last, a_valid[:, None], (a_valid & state.agent_valid)[:, None])
+        hl, hw = self._ego_half
+        e = (cx[..., None], cy[..., None], c[..., None], s[..., None])  # [B, S, 1] each
+        half = self._agent_half  # [A, 2]
+        hit_a = sat_overlap(*e, hl, hw, ax, ay, torch.cos(ayaw), torch.sin(ayaw),
+                            half[:, 0], half[:, 1]) & a_ok  # [B, S, A]
+        ob = self._obstacle_feat  # [O, 6]
+        hit_o = sat_overlap(*e, hl, hw, *ob.unbind(-1))  # [B, S, O]
+        lx, ly = self._ego_corner_x, self._ego_corner_y  # [4]
+        px = cx[..., None] + c[..., None] * lx - s[..., None] * ly  # [B, S, 4]
+        py = cy[..., None] + s[..., None] * lx + c[..., None] * ly
+        road = self.raster.lookup_xy(px, py)  # [B, S, 4]
+        return (hit_a.flatten(1).any(1), hit_o.flatten(1).any(1),
+                ~road.flatten(1).all(1))
+
+    def _route_offsets(self, xy: Tensor,  # [B, 2] world [m]
+                       yaw: Tensor,  # [B]
+                       route_s: Tensor,  # [B] the ego's route arc length
+                       ) -> tuple[Tensor, Tensor]:  # lateral [B] [m], heading error [B]
+        """Signed lateral offset (left positive) from the route at `route_s`, and the ego
+        heading minus the route's there, wrapped to [-pi, pi]."""
+        rs = self.route_s
+        k = (torch.searchsorted(rs, route_s.contiguous(), right=True) - 1).clamp(
+            0, rs.shape[0] - 2)
+        d = self.route_d[k]  # [B, 2]
+        t = d / self.route_len[k][:, None]
+        rel = xy - self._route_point(route_s)
+        lateral = t[:, 0] * rel[:, 1] - t[:, 1] * rel[:, 0]
+        err = yaw - torch.atan2(d[:, 1], d[:, 0])
+        return lateral, torch.remainder(err + math.pi, 2.0 * math.pi) - math.pi
 
     def _agents_reactive(self, state: SimState) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         paths = self.agent_paths
@@ -569,14 +616,34 @@ class Simulator:
     def expert_waypoint(self, state: SimState) -> Tensor:  # [B, 2] ego frame [m]
         """The expert's action: where the rule-based driver wants to be one step ahead.
 
-        Longitudinally it closes on the expert log: the distance to go is the log's route
-        arc length at the next step minus the ego's. Laterally it is pure pursuit of the
-        route point `lookahead` ahead, with lookahead = clamp(2 x distance, 4, 20) m
-        (longer than a step, so the loop is damped): the waypoint is the point at that
-        distance on the pursuit circle, which the controller then drives exactly.
+        Longitudinally it follows the expert log. With the `speed` controller (the waypoint
+        is the step's mean velocity, reached by the step's end) it asks for the log's speed
+        at the next step plus a correction of the position error it would have then,
+        v* = max(v_log(t+1) + e / 2 s, 0), e = s_log(t+1) - s - dt (v0 + v_log(t+1)) / 2,
+        i.e. the arc ds = v* dt; with the `position` controller ds is the log's arc length
+        at the next step minus the ego's (the first release's expert). Laterally it is
+        pure pursuit of the route point `lookahead` ahead, with lookahead =
+        clamp(2 x distance, 4, 20) m (longer than a step, so the loop is damped): the
+        waypoint is the point at that distance on the pursuit circle, which the controller
+        then drives exactly.
         """
         idx = (state.step + 1).clamp(max=self.log_last)
-        ds = (self.ego_route_s[idx] - state.route_s_m).clamp_min(0.0)  # [B]
+        to_go = self.ego_route_s[idx] - state.route_s_m  # [B]
+        if self.config.dynamics.controller == 'speed':
+            v_next = self.ego_log[idx, 3]
+            err = to_go - 0.5 * self.dt_s * (state.ego_speed_mps + v_next)
+            ds = (v_next + err / self._expert_error_tau_s).clamp_min(0.0) * self.dt_s
+        else:
+            ds = to_go.clamp_min(0.0)
+        return self.lane_keeping_waypoint(state, ds)
+
+    _expert_error_tau_s = 2.0
+
+    def lane_keeping_waypoint(self, state: SimState,
+                              ds: Tensor,  # [B] arc length to drive this step [m]
+                              ) -> Tensor:  # [B, 2] ego frame [m]
+        """The waypoint `ds` along the pure-pursuit circle toward the route (the expert's
+        lateral rule: lookahead clamp(2 ds, 4, 20) m on the route ahead)."""
         look = (2.0 * ds).clamp(4.0, 20.0)
         target = world_to_ego(self._route_point(state.route_s_m + look), state.ego_xy_m,
                               state.ego_yaw_rad)  # [B, 2]

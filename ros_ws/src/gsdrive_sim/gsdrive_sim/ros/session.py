@@ -59,10 +59,14 @@ class StepResult:
     collided_dynamic: bool
     collided_static: bool
     off_road: bool
+    deviated: bool
+    wrong_way: bool
     route_complete: bool
     time_limit: bool
     progress_m: float
     route_progress_m: float
+    lateral_offset_m: float
+    heading_error_rad: float
     step_index: int
 
 
@@ -148,12 +152,19 @@ class SimSession:
                    'collision_dynamic': terms.get('collision_dynamic', 0.0),
                    'collision_static': terms.get('collision_static', 0.0),
                    'off_road': terms.get('off_road', 0.0),
-                   'comfort': comfort},
+                   'comfort': comfort,
+                   'completion': terms.get('completion', 0.0),
+                   'off_route': terms.get('off_route', 0.0),
+                   'deviation': terms.get('deviation', 0.0),
+                   'heading': terms.get('heading', 0.0)},
             collided_dynamic=bool(info.collided_dynamic[0]),
             collided_static=bool(info.collided_static[0]), off_road=bool(info.off_road[0]),
+            deviated=bool(info.deviated[0]), wrong_way=bool(info.wrong_way[0]),
             route_complete=bool(info.route_complete[0]), time_limit=bool(info.time_limit[0]),
             progress_m=float(info.progress_m[0]),
             route_progress_m=float(info.route_progress_m[0]),
+            lateral_offset_m=float(info.lateral_offset_m[0]),
+            heading_error_rad=float(info.heading_error_rad[0]),
             step_index=int(info.step_index[0]))
 
     def probe(self, trajectories_xy: np.ndarray, horizon: int, gamma: float) -> np.ndarray:

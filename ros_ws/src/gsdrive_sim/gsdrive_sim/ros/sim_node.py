@@ -251,10 +251,14 @@ def step_info_msg(out: StepResult, stamp_ns: int) -> StepInfo:
         reward_collision_dynamic=out.terms['collision_dynamic'],
         reward_collision_static=out.terms['collision_static'],
         reward_off_road=out.terms['off_road'],
-        reward_comfort=out.terms['comfort'], collided_dynamic=out.collided_dynamic,
-        collided_static=out.collided_static, off_road=out.off_road,
-        route_complete=out.route_complete, time_limit=out.time_limit,
-        progress_m=out.progress_m, route_progress_m=out.route_progress_m)
+        reward_comfort=out.terms['comfort'], reward_completion=out.terms['completion'],
+        reward_off_route=out.terms['off_route'], reward_deviation=out.terms['deviation'],
+        reward_heading=out.terms['heading'], collided_dynamic=out.collided_dynamic,
+        collided_static=out.collided_static, off_road=out.off_road, deviated=out.deviated,
+        wrong_way=out.wrong_way, route_complete=out.route_complete,
+        time_limit=out.time_limit, progress_m=out.progress_m,
+        route_progress_m=out.route_progress_m, lateral_offset_m=out.lateral_offset_m,
+        heading_error_rad=out.heading_error_rad)
 
 
 def main(args: list[str] | None = None) -> None:

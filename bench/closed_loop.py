@@ -1,0 +1,90 @@
+"""Is the closed loop well posed? The reference drivers on the validation split.
+
+    python bench/closed_loop.py --out artifacts/bench/closed_loop.json [--count 50]
+
+Render-free: the rule-based expert (continuous waypoints), the expert snapped to its
+nearest anchor pair of the default grid (the best a policy of this action space can do by
+imitating it), the same on the authors' release grid with the release's dead-beat
+controller (the fidelity row), constant-velocity lane keeping and standing still, each on
+the first `count` validation scenes in both agent modes (log replay and reactive). The JSON
+has, over both modes:
+
+- `expert_sr`, `snapped_expert_sr`: success rates (route completed, no collision, no
+  off-road, no time-out);
+- `expert_comfortable_fraction`, `snapped_expert_comfortable_fraction`: episodes within
+  nuPlan's comfort thresholds;
+- `stop_return_ratio`: standing still's mean return over the expert's, averaged over the
+  two agent modes (each mode's ratio is there too);
+- per method and mode, every metric of `training.driving_metrics.aggregate`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gsdrive_msgs_py.core import RELEASE_ANCHOR_GRID
+from gsdrive_sim.core.dynamics import DynamicsConfig
+from gsdrive_sim.core.scenario import split_seeds
+from gsdrive_sim.core.sim import SimConfig
+from training.closed_loop import evaluate_methods, markdown_table, reference_drivers, summarise
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--out', type=Path, required=True)
+    parser.add_argument('--count', type=int, default=50, help='validation scenes')
+    parser.add_argument('--split', default='val')
+    args = parser.parse_args()
+    seeds = list(split_seeds(args.split))[:args.count]
+    t0 = time.perf_counter()
+    config = SimConfig()
+    results = evaluate_methods(reference_drivers(config), seeds, (False, True), config,
+                               progress=True)
+    release = dataclasses.replace(config, anchor_grid=RELEASE_ANCHOR_GRID,
+                                  dynamics=DynamicsConfig(controller='position'))
+    results += [dataclasses.replace(r, method='snapped_expert_release') for r in
+                evaluate_methods({'snapped_expert': reference_drivers(release)[
+                    'snapped_expert']}, seeds, (False, True), release, progress=True)]
+    summary = summarise(results)
+
+    def mean_return(method: str, reactive: bool) -> float:
+        return float(np.mean([r.trace.episode_return for r in results
+                              if r.method == method and r.reactive == reactive]))
+
+    ratios = {('reactive' if r else 'log_replay'): mean_return('stop', r)
+              / mean_return('expert', r) for r in (False, True)}
+    out = {
+        'split': args.split, 'scenes': len(seeds), 'modes': ['log_replay', 'reactive'],
+        'grid_hash': config.anchor_grid.hash,
+        'expert_sr': summary['expert']['all']['success_rate'],
+        'snapped_expert_sr': summary['snapped_expert']['all']['success_rate'],
+        'expert_comfortable_fraction': summary['expert']['all']['comfortable_fraction'],
+        'snapped_expert_comfortable_fraction':
+            summary['snapped_expert']['all']['comfortable_fraction'],
+        'stop_return_ratio': float(np.mean(list(ratios.values()))),
+        'stop_return_ratio_by_mode': ratios,
+        'release_grid_snapped_expert_sr':
+            summary['snapped_expert_release']['all']['success_rate'],
+        'release_grid_snapped_expert_comfortable_fraction':
+            summary['snapped_expert_release']['all']['comfortable_fraction'],
+        'mean_return': {m: {mode: mean_return(m, mode == 'reactive')
+                            for mode in ('log_replay', 'reactive')}
+                        for m in summary},
+        'wall_s': round(time.perf_counter() - t0, 1),
+        'summary': summary,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1) + '\n')
+    print(markdown_table(summary))  # noqa: T201 (benchmark output)
+    print(json.dumps({k: v for k, v in out.items() if k not in ('summary', 'mean_return')},  # noqa: T201
+                     indent=1))
+
+
+if __name__ == '__main__':
+    main()

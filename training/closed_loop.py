@@ -1,0 +1,257 @@
+"""Closed-loop evaluation in-process: drivers drive procedural scenes, metrics per method.
+
+    python -m training.closed_loop --split val --count 20 --checkpoint runs/il_small/last.pt \
+        --out reports/il_small/closed_loop_val.json
+
+Every method drives the same scenes (`split` seeds) through the batched simulator core, one
+episode per scene and agent mode, to the episode's end; each episode becomes an `EpisodeLog`
+and `training.driving_metrics` scores it (ER, DS, MA, LC, MAJ, MSA, CR, SR, comfort). The
+methods:
+
+- `expert`: the rule-based expert (privileged: it reads the expert log), the upper bound;
+- `snapped_expert`: the expert rounded to its nearest anchor pair each step (what the
+  action space lets a perfect imitator do);
+- `constant_velocity`: keep the current speed and follow the route (pure pursuit; blind to
+  agents), the lane-keeping lower bound;
+- `stop`: brake and stand still (what the reward must not pay for);
+- `policy` (with `--checkpoint`): the learned policy driving from the six rendered cameras,
+  detections, ego state and route, its observation built by the same function the policy
+  node uses (`observation_from_core` on `Simulator.ego_state / route / detections`).
+
+Settings (ODE steps, CFG scale) are chosen on the validation split; the test split is for
+the final tables.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+from tqdm import tqdm
+
+from gsdrive_msgs_py.core import CameraRig, nuscenes_rig
+from gsdrive_policy.core.checkpoint import load_checkpoint
+from gsdrive_policy.core.observation import observation_from_core
+from gsdrive_policy.core.policy import GSDrivePolicy
+from gsdrive_sim.core.drive import (
+    Driver,
+    EpisodeTrace,
+    constant_velocity_driver,
+    expert_driver,
+    run_episodes,
+    snapped_driver,
+    stop_driver,
+)
+from gsdrive_sim.core.scenario import ScenarioConfig, cached_scenario, split_seeds
+from gsdrive_sim.core.sim import SimConfig, Simulator
+from gsdrive_sim.core.state import SimState
+from training.driving_metrics import EpisodeLog, EpisodeMetrics, aggregate, episode_metrics
+
+log = logging.getLogger('training.closed_loop')
+
+REFERENCE_METHODS = ('expert', 'snapped_expert', 'constant_velocity', 'stop')
+# Columns of the report: (aggregate key, header, format).
+TABLE = (('episode_reward', 'ER', '{:.2f}'), ('mean_speed_mps', 'DS [m/s]', '{:.2f}'),
+         ('max_abs_accel_mps2', 'MA [m/s^2]', '{:.2f}'), ('lane_changes', 'LC', '{:.2f}'),
+         ('max_abs_jerk_mps3', 'MAJ [m/s^3]', '{:.2f}'),
+         ('msa_motion_rad', 'MSA [rad]', '{:.3f}'), ('max_steer_rad', 'max steer [rad]',
+                                                     '{:.3f}'),
+         ('collision_rate', 'CR', '{:.2f}'), ('success_rate', 'SR', '{:.2f}'),
+         ('comfortable_fraction', 'comfortable', '{:.2f}'))
+
+
+def trace_to_log(trace: EpisodeTrace) -> EpisodeLog:
+    """The simulator's episode as the metrics' input (events per transition)."""
+    ev = trace.events
+    return EpisodeLog(
+        t_s=trace.t_s, x_m=trace.x_m, y_m=trace.y_m, yaw_rad=trace.yaw_rad,
+        speed_mps=trace.speed_mps, yaw_rate_rps=trace.yaw_rate_rps, steer_rad=trace.steer_rad,
+        reward=trace.reward, collided=ev['collided_dynamic'] | ev['collided_static'],
+        off_road=ev['off_road'] | ev['deviated'] | ev['wrong_way'],
+        route_complete=ev['route_complete'], time_limit=ev['time_limit'],
+        route_xy=trace.route_xy)
+
+
+def policy_driver(policy: GSDrivePolicy, rig: CameraRig, cfg_scale: float | None = None,
+                  ode_steps: int | None = None, backend: str = 'auto') -> Driver:
+    """The learned policy: render the rig, build the node's observation, act greedily."""
+    device = next(policy.parameters()).device
+
+    def drive(sim: Simulator, state: SimState) -> torch.Tensor:
+        wps = []
+        for b in range(state.batch_size):
+            images = None
+            if policy.cfg.use_images:
+                color = sim.render(state, rig, b, backend).color  # [C, H, W, 3]
+                arr = (color.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+                images = list(arr)
+            obs = observation_from_core(images, rig, sim.ego_state(state, b),
+                                        sim.route(state, b), sim.detections(state, b),
+                                        policy.cfg, device)
+            out = policy.act(obs, cfg_scale=cfg_scale, ode_steps=ode_steps)
+            wps.append(out.waypoint[0].to(torch.float64))
+        return torch.stack(wps).to(sim.device)
+
+    return drive
+
+
+def reference_drivers(sim_config: SimConfig) -> dict[str, Driver]:
+    return {'expert': expert_driver, 'snapped_expert': snapped_driver(sim_config.anchor_grid),
+            'constant_velocity': constant_velocity_driver, 'stop': stop_driver}
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """One method's episode on one scene: the scene, its agent mode, trace and metrics."""
+
+    method: str
+    scene_seed: int
+    reactive: bool
+    trace: EpisodeTrace
+    metrics: EpisodeMetrics
+
+
+def evaluate_methods(drivers: dict[str, Driver], seeds: Sequence[int],
+                     reactive_modes: Sequence[bool] = (False, True),
+                     sim_config: SimConfig | None = None,
+                     scenario_config: ScenarioConfig | None = None, device: str = 'cpu',
+                     progress: bool = False) -> list[EpisodeResult]:
+    """Every driver on every scene and agent mode, one episode each (reset seed 0)."""
+    sim_config = sim_config or SimConfig()
+    scenario_config = scenario_config or ScenarioConfig()
+    results = []
+    jobs = [(s, r) for r in reactive_modes for s in seeds]
+    for seed, reactive in tqdm(jobs, desc='scenes', disable=not progress):
+        scenario = cached_scenario(int(seed), scenario_config)
+        sim = Simulator(scenario, dataclasses.replace(sim_config, reactive_agents=reactive),
+                        device)
+        for name, driver in drivers.items():
+            trace = run_episodes(sim, driver)[0]
+            results.append(EpisodeResult(name, int(seed), reactive, trace,
+                                         episode_metrics(trace_to_log(trace))))
+    return results
+
+
+def summarise(results: Sequence[EpisodeResult]) -> dict:
+    """Per method (and per agent mode): the aggregated metrics and mean return."""
+    out: dict = {}
+    for name in dict.fromkeys(r.method for r in results):
+        mine = [r for r in results if r.method == name]
+        entry = {'all': aggregate([r.metrics for r in mine])}
+        for reactive in (False, True):
+            part = [r.metrics for r in mine if r.reactive == reactive]
+            if part:
+                entry['reactive' if reactive else 'log_replay'] = aggregate(part)
+        out[name] = entry
+    return out
+
+
+def markdown_table(summary: dict, part: str = 'all') -> str:
+    """Methods x metrics, the means over episodes."""
+    head = '| method | ' + ' | '.join(h for _, h, _ in TABLE) + ' |'
+    rows = [head, '|' + '---|' * (len(TABLE) + 1)]
+    for name, entry in summary.items():
+        agg = entry[part]
+        cells = [(fmt.format(agg[k]) if agg.get(k) is not None else '-') for k, _, fmt in TABLE]
+        rows.append(f'| {name} | ' + ' | '.join(cells) + ' |')
+    return '\n'.join(rows) + '\n'
+
+
+@dataclass(frozen=True)
+class Args:
+    """Drive a split's scenes with the reference drivers (and a checkpoint) and score them."""
+
+    out: Path
+    """JSON report (a Markdown table is written beside it, same name, .md)."""
+    split: str = 'val'
+    """Scenes: 'val' to choose settings, 'test' for final tables."""
+    count: int = 20
+    """The first `count` seeds of the split."""
+    checkpoint: Path | None = None
+    """A policy checkpoint to drive beside the references."""
+    cfg_scale: float | None = None
+    """Guidance scale (default: the checkpoint's config)."""
+    ode_steps: int | None = None
+    """ODE steps (default: the checkpoint's config)."""
+    modes: tuple[str, ...] = ('log_replay', 'reactive')
+    """Agent modes to run."""
+    methods: tuple[str, ...] = REFERENCE_METHODS
+    """Reference methods to run beside the policy."""
+    width: int = 224
+    """Camera width for the policy [px] (its training episodes were 224 x 128)."""
+    height: int = 128
+    device: str = 'cpu'
+    backend: str = 'auto'
+    seed: int = 0
+    """Torch seed (inference is greedy; this only pins anything left random)."""
+    extra: dict[str, str] = field(default_factory=dict)
+    """Free-form notes stored in the report."""
+
+
+def run(args: Args) -> dict:
+    torch.manual_seed(args.seed)
+    seeds = list(split_seeds(args.split))[:args.count]
+    sim_config = SimConfig()
+    refs = reference_drivers(sim_config)
+    unknown = set(args.methods) - set(refs)
+    if unknown:
+        raise ValueError(f'unknown methods {sorted(unknown)}; choose from {sorted(refs)}')
+    drivers = {m: refs[m] for m in args.methods}
+    meta: dict = {'split': args.split, 'seeds': seeds, 'grid': sim_config.anchor_grid.to_dict(),
+                  'grid_hash': sim_config.anchor_grid.hash, **args.extra}
+    if args.checkpoint is not None:
+        ck = load_checkpoint(args.checkpoint, args.device)
+        rig = ck.rig.scaled(args.width, args.height) if ck.rig is not None else \
+            nuscenes_rig(args.width, args.height)
+        drivers['policy'] = policy_driver(ck.policy, rig, args.cfg_scale, args.ode_steps,
+                                          args.backend)
+        meta.update(checkpoint=str(args.checkpoint), step=ck.step,
+                    cfg_scale=args.cfg_scale if args.cfg_scale is not None
+                    else ck.config.flow.cfg_scale,
+                    ode_steps=args.ode_steps if args.ode_steps is not None
+                    else ck.config.flow.ode_steps)
+    modes = [m == 'reactive' for m in args.modes]
+    t0 = time.perf_counter()
+    results = evaluate_methods(drivers, seeds, modes, sim_config, device=args.device,
+                               progress=True)
+    summary = summarise(results)
+    report = {'meta': {**meta, 'wall_s': round(time.perf_counter() - t0, 1)},
+              'summary': summary,
+              'episodes': [{'method': r.method, 'scene_seed': r.scene_seed,
+                            'reactive': r.reactive, 'outcome': r.trace.outcome,
+                            'steps': int(r.trace.reward.shape[0]), **r.metrics.to_dict()}
+                           for r in results]}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(report, indent=1, default=_json) + '\n')
+    md = [f'Closed loop, split {args.split}, {len(seeds)} scenes x {len(modes)} agent modes\n']
+    for part in ('all', 'log_replay', 'reactive'):
+        if any(part in e for e in summary.values()):
+            md += [f'\n{part}:\n\n', markdown_table(summary, part)]
+    args.out.with_suffix('.md').write_text(''.join(md))
+    return report
+
+
+def _json(value: object) -> object:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f'not JSON serialisable: {type(value).__name__}')
+
+
+def main() -> None:
+    logging.basicConfig(level=logging.INFO, format='%(message)s')
+    report = run(tyro.cli(Args))
+    print(markdown_table(report['summary']))  # noqa: T201 (CLI output)
+
+
+if __name__ == '__main__':
+    main()

@@ -28,8 +28,7 @@ def _traj(points_xy: list[tuple[float, float]]) -> torch.Tensor:
 
 
 def _numpy_axis(coord: float, anchors: np.ndarray, delta: float) -> np.ndarray:
-    tau = 1.0 / (2 * (len(anchors) - 1))  # the default: half a spacing on each axis
-    s = np.exp(-np.abs(coord - anchors) / (tau * delta))
+    s = np.exp(-np.abs(coord - anchors) / (CFG.tau_s * delta))
     z = s / 0.5
     return z - np.log(np.exp(z).sum())
 
@@ -37,8 +36,7 @@ def _numpy_axis(coord: float, anchors: np.ndarray, delta: float) -> np.ndarray:
 def test_construction_on_a_hand_case() -> None:
     mod = AnchorLogits(GRID, CFG).double()
     ax, ay = GRID.anchors_x, GRID.anchors_y
-    h = GRID.spacing_x_m  # points between anchors, inside the grid
-    pts = [(ax[3], ay[6]), (ax[5] + 0.2 * h, ay[1] - 0.2 * h)]
+    pts = [(ax[30], ay[40]), (ax[60] + 0.03, ay[10] - 0.04)]
     w = np.array([0.1, 0.9])
     out = mod(_traj(pts), torch.tensor(np.log(w))[None])
     dx, dy = GRID.x_max_m - GRID.x_min_m, GRID.y_max_m - GRID.y_min_m
@@ -50,13 +48,14 @@ def test_construction_on_a_hand_case() -> None:
         # A log-probability: sums to one over the anchors.
         assert float(got.exp().sum()) == pytest.approx(1.0)
     # The 0.9 mode dominates: its anchors win on both axes.
-    assert int(out.x.argmax()) == 5 and int(out.y.argmax()) == 1
+    assert int(out.x.argmax()) == 60 and int(out.y.argmax()) == 10
 
 
 @pytest.mark.parametrize('grid', [DEFAULT_ANCHOR_GRID, RELEASE_ANCHOR_GRID],
                          ids=['default', 'release'])
 def test_targets_are_sharp_on_the_nearest_anchor(grid: AnchorGrid) -> None:
-    mod = AnchorLogits(grid, CFG).double()
+    # Half a spacing (tau_s None; the default 1 / 16 on the release's 9 anchors).
+    mod = AnchorLogits(grid, LogitsConfig(tau_s=None)).double()
     g = torch.Generator().manual_seed(0)
     n = 400
     x = grid.x_min_m + (grid.x_max_m - grid.x_min_m) * torch.rand(n, generator=g,
@@ -84,6 +83,26 @@ def test_targets_are_sharp_on_the_nearest_anchor(grid: AnchorGrid) -> None:
         n = logits.shape[-1]
         bound = math.e ** 2 / (math.e ** 2 + n - 1)
         assert 0.9 * bound < float(logits.exp().max()) < bound
+
+
+def test_default_kernel_targets_the_nearest_anchor_and_credits_its_neighbours() -> None:
+    mod = AnchorLogits(GRID, CFG).double()
+    g = torch.Generator().manual_seed(3)
+    x = 0.5 + 9.0 * torch.rand(200, generator=g, dtype=torch.float64)
+    y = -2.0 + 4.0 * torch.rand(200, generator=g, dtype=torch.float64)
+    tgt = mod.targets(torch.stack([x, y], -1).view(200, 1, 2).expand(-1, 6, -1))
+    ix, iy = GRID.nearest(x.numpy(), y.numpy())
+    np.testing.assert_array_equal(tgt.x.argmax(-1).numpy(), ix)
+    np.testing.assert_array_equal(tgt.y.argmax(-1).numpy(), iy)
+    # Graded: the target decreases monotonically away from the nearest anchor, and the
+    # anchors within 0.5 m get a real share (the residual head learns from them too).
+    p = tgt.x.softmax(-1)
+    rows = torch.arange(200)
+    near = torch.as_tensor(ix)
+    assert bool((p[rows, (near + 3).clamp(max=GRID.num_x - 1)] < p[rows, near]).all())
+    share = torch.stack([p[rows, (near + d).clamp(0, GRID.num_x - 1)]
+                         for d in range(-5, 6)]).sum(0)
+    assert float(share.min()) > 2.5 * 11 / GRID.num_x  # ~0.27: 3x what uniform gives
 
 
 def test_points_beyond_the_grid_target_the_edge_anchor() -> None:

@@ -92,6 +92,11 @@ class Topics:
     def action(self) -> str:
         return self._n('policy/action')
 
+    @property
+    def step_info(self) -> str:
+        """What each simulator step did (reward terms, events): `gsdrive_interfaces/StepInfo`."""
+        return self._n('sim/step_info')
+
     # Simulator services.
     @property
     def srv_reset(self) -> str:
@@ -128,7 +133,7 @@ class Topics:
         """Every topic a sim publishes for an episode (what `record` takes by default)."""
         per_cam = tuple(t for cam in cameras for t in (self.image(cam), self.camera_info(cam)))
         return per_cam + (self.camera_rig, self.detections, self.detection_markers,
-                          self.odometry, self.route, self.clock)
+                          self.odometry, self.route, self.clock, self.step_info)
 
     def all_topics(self, cameras: tuple[str, ...] = CAMERA_NAMES) -> tuple[str, ...]:
         return self.sensor_topics(cameras) + (self.trajectories, self.plan, self.action,

@@ -213,11 +213,14 @@ class LogitsConfig:
 
     Attributes:
         tau_s: Kernel scale of s = exp(-|x - a| / (tau_s * Delta_max)), with Delta_max the
-            grid range. None (the default): tau_s * Delta_max = half an anchor spacing on
-            each axis, i.e. tau_s = 1 / (2 (N - 1)) per axis (1 / 16 for the paper's 9
-            anchors, 1 / 240 and 1 / 120 for the default 121 x 61 grid): that maximises
-            the nearest-vs-runner-up margin at quarter-spacing offsets (see logits.py).
-            A number is used on both axes, as the paper writes it.
+            grid range. 1 / 16 (the first release's value, kept): a kernel length of
+            0.75 m on x and 0.375 m on y for the default 121 x 61 grid (7.5 and 3.75 anchor
+            spacings), so the CE target credits the anchors around the expert's waypoint
+            in proportion to their distance and each residual logit is trained by every
+            waypoint within a metre or two of it (a spike on the nearest anchor alone
+            would train each of 121 logits only on the rare samples nearest to it).
+            None: half an anchor spacing on each axis, 1 / (2 (N - 1)) (the sharpest
+            nearest-vs-runner-up margin; equal to 1 / 16 for the paper's 9 anchors).
         temperature: Softmax temperature of the per-mode similarity (the paper: 0.5).
         alpha_l: Weight of the trajectory logits in the mix (NOTES: 0.8 in IL).
         action_point: Index of the trajectory point the action anchors refer to (0 = the
@@ -227,7 +230,7 @@ class LogitsConfig:
         hidden: Hidden width of the residual / direct MLP.
     """
 
-    tau_s: float | None = None
+    tau_s: float | None = 1.0 / 16.0
     temperature: float = 0.5
     alpha_l: float = 0.8
     action_point: int = 0

@@ -11,9 +11,9 @@ their sum), so Logit is itself a log-probability.
 
 Choices the paper leaves open:
 - Delta_max = the anchor range (x_max - x_min, y_max - y_min), so tau_s Delta_max is in
-  units of the grid: with N anchors one spacing h = Delta_max / (N - 1). By default
-  tau_s = 1 / (2 (N - 1)) on each axis (`LogitsConfig.tau_s` None), i.e. L = h / 2 for
-  any grid (1 / 16 for the paper's 9 anchors).
+  units of the grid: with N anchors one spacing h = Delta_max / (N - 1). tau_s = 1 / 16
+  (the default) is L = h / 2 for the paper's 9 anchors and a smooth 7.5-spacing kernel on
+  the default 121-anchor x axis; `LogitsConfig.tau_s` None is L = h / 2 on any grid.
 - Since s lies in (0, 1] and the temperature is 0.5, the logits span at most 2 nats: the
   nearest anchor can never exceed e^2 / (e^2 + N - 1) = 0.48 probability for N = 9 (a
   bound of the formula, not of tau_s). What tau_s controls is the margin between the

@@ -3,10 +3,12 @@
     python -m gsdrive_sim.ros.record_scenario --seed 3 --out episode.mcap [--width 448]
 
 Every step writes the six rendered cameras + CameraInfo, detections (+ markers), odometry,
-/tf and /clock (`RosEpisodeWriter.write_observation`) and the expert's action on the anchor
-grid; the camera rig, /tf_static and the route are written once. The simulator is driven
-with the expert's continuous waypoint (`Simulator.expert_waypoint`); the recorded
-`AnchorAction` is the grid anchor nearest to it (the label an imitation learner sees).
+/tf and /clock (`RosEpisodeWriter.write_observation`), the expert's action on the anchor
+grid and the step's `StepInfo` (reward terms and events, on `sim/step_info`, stamped with
+the state it led to); the camera rig, /tf_static and the route are written once. The
+simulator is driven with the expert's continuous waypoint (`Simulator.expert_waypoint`);
+the recorded `AnchorAction` is the grid anchor nearest to it (the label an imitation
+learner sees).
 The final observation, after the episode ends, is written without an action.
 """
 
@@ -28,6 +30,8 @@ from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
 from gsdrive_sim.core.scenario import ScenarioConfig, make_scenario
 from gsdrive_sim.core.sim import SimConfig, Simulator
+from gsdrive_sim.ros.session import step_result
+from gsdrive_sim.ros.sim_node import step_info_msg
 
 logger = logging.getLogger(__name__)
 
@@ -90,9 +94,12 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
             writer.write_msg(topics.action, codecs.action_to_msg(action), stamp)
             state, step_out = sim.step(state, wp)
             steps += 1
+            writer.write_msg(topics.step_info,
+                             step_info_msg(step_result(step_out), sim.stamp_ns(state)),
+                             sim.stamp_ns(state))
             flags = step_out.info
-            for name in ('collided_dynamic', 'collided_static', 'off_road', 'route_complete',
-                         'time_limit'):
+            for name in ('collided_dynamic', 'collided_static', 'off_road', 'deviated',
+                         'wrong_way', 'route_complete', 'time_limit'):
                 if bool(getattr(flags, name)[0]):
                     outcome = name
                     break

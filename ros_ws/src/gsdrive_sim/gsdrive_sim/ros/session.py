@@ -18,7 +18,7 @@ import torch
 from gsdrive_msgs_py.core import CameraRig, Detections, EgoState, Route
 from gsdrive_sim.core.scenario import Scenario, make_scenario
 from gsdrive_sim.core.scene import GaussianScene
-from gsdrive_sim.core.sim import SimConfig, Simulator
+from gsdrive_sim.core.sim import SimConfig, Simulator, StepOutput
 
 log = logging.getLogger(__name__)
 
@@ -141,31 +141,7 @@ class SimSession:
             raise SimSessionError(f'waypoint has NaN/inf: {wp.tolist()}')
         self.state, out = self.sim.step(self.state,
                                         torch.tensor(wp[None], device=self.device))
-        info = out.info
-        terms = {name: float(getattr(out.terms, name)[0]) for name in out.terms._fields}
-        comfort = terms.get('comfort_accel', 0.0) + terms.get('comfort_jerk', 0.0)
-        return StepResult(
-            reward=float(out.reward[0]), terminated=bool(out.terminated[0]),
-            truncated=bool(out.truncated[0]),
-            terms={'survival': terms.get('survival', 0.0),
-                   'progress': terms.get('progress', 0.0),
-                   'collision_dynamic': terms.get('collision_dynamic', 0.0),
-                   'collision_static': terms.get('collision_static', 0.0),
-                   'off_road': terms.get('off_road', 0.0),
-                   'comfort': comfort,
-                   'completion': terms.get('completion', 0.0),
-                   'off_route': terms.get('off_route', 0.0),
-                   'deviation': terms.get('deviation', 0.0),
-                   'heading': terms.get('heading', 0.0)},
-            collided_dynamic=bool(info.collided_dynamic[0]),
-            collided_static=bool(info.collided_static[0]), off_road=bool(info.off_road[0]),
-            deviated=bool(info.deviated[0]), wrong_way=bool(info.wrong_way[0]),
-            route_complete=bool(info.route_complete[0]), time_limit=bool(info.time_limit[0]),
-            progress_m=float(info.progress_m[0]),
-            route_progress_m=float(info.route_progress_m[0]),
-            lateral_offset_m=float(info.lateral_offset_m[0]),
-            heading_error_rad=float(info.heading_error_rad[0]),
-            step_index=int(info.step_index[0]))
+        return step_result(out)
 
     def probe(self, trajectories_xy: np.ndarray, horizon: int, gamma: float) -> np.ndarray:
         """Discounted returns [K] of K candidate trajectories [K, T, 2] (ego frame)."""
@@ -209,3 +185,32 @@ class SimSession:
     def route(self) -> Route:
         self._require()
         return self.sim.route(self.state, 0)
+
+
+def step_result(out: StepOutput, b: int = 0) -> StepResult:
+    """Batch element b of a simulator step as plain Python values (comfort terms summed)."""
+    info = out.info
+    terms = {name: float(getattr(out.terms, name)[b]) for name in out.terms._fields}
+    comfort = terms.get('comfort_accel', 0.0) + terms.get('comfort_jerk', 0.0)
+    return StepResult(
+        reward=float(out.reward[b]), terminated=bool(out.terminated[b]),
+        truncated=bool(out.truncated[b]),
+        terms={'survival': terms.get('survival', 0.0),
+               'progress': terms.get('progress', 0.0),
+               'collision_dynamic': terms.get('collision_dynamic', 0.0),
+               'collision_static': terms.get('collision_static', 0.0),
+               'off_road': terms.get('off_road', 0.0),
+               'comfort': comfort,
+               'completion': terms.get('completion', 0.0),
+               'off_route': terms.get('off_route', 0.0),
+               'deviation': terms.get('deviation', 0.0),
+               'heading': terms.get('heading', 0.0)},
+        collided_dynamic=bool(info.collided_dynamic[b]),
+        collided_static=bool(info.collided_static[b]), off_road=bool(info.off_road[b]),
+        deviated=bool(info.deviated[b]), wrong_way=bool(info.wrong_way[b]),
+        route_complete=bool(info.route_complete[b]), time_limit=bool(info.time_limit[b]),
+        progress_m=float(info.progress_m[b]),
+        route_progress_m=float(info.route_progress_m[b]),
+        lateral_offset_m=float(info.lateral_offset_m[b]),
+        heading_error_rad=float(info.heading_error_rad[b]),
+        step_index=int(info.step_index[b]))

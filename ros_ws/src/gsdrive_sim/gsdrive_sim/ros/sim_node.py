@@ -147,6 +147,7 @@ class SimNode(Node):
 
     def _advance(self, waypoint_xy: np.ndarray):
         out = self.session.step(waypoint_xy)
+        self._publish(self.topics.step_info, step_info_msg(out, self.session.stamp_ns()))
         self._publish_observation()
         if (out.terminated or out.truncated) and self.auto_reset:
             self._reset('', self.session.seed + 1)

@@ -35,6 +35,7 @@ bench: build
 	source scripts/env.sh && mkdir -p artifacts/bench && \
 	  python bench/render.py --out artifacts/bench/render.json && \
 	  python bench/probe.py --out artifacts/bench/probe.json && \
+	  python bench/closed_loop.py --out artifacts/bench/closed_loop.json && \
 	  python bench/policy.py --out artifacts/bench/policy.json && \
 	  python bench/ros_transport.py --out artifacts/bench/ros_transport.json
 

@@ -227,7 +227,12 @@ def lr_factor(step: int, warmup: int, total: int) -> float:
 
 
 def fit_mlp(data: Batches, steps: int, seed: int, max_agents: int = 8) -> MLPRegressor:
-    """The single-mode MLP baseline, trained with MSE on the training split."""
+    """The single-mode MLP baseline, trained with MSE on the training split.
+
+    The learning rate decays to zero (cosine), so the result is a converged fit rather than
+    one step of a fixed-rate wobble (which side of a close call it lands on would depend
+    on the stopping step and the CPU's matrix kernels).
+    """
     feats = torch.cat([mlp_features(o.ego, o.route, o.detections, o.detection_mask,
                                     max_agents) for o in data.obs])
     gen = torch.Generator().manual_seed(seed)
@@ -235,12 +240,14 @@ def fit_mlp(data: Batches, steps: int, seed: int, max_agents: int = 8) -> MLPReg
         torch.manual_seed(seed)
         mlp = MLPRegressor(feats.shape[1]).to(feats.device)
     opt = torch.optim.Adam(mlp.parameters(), lr=1e-3)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, max(steps, 1))
     for _ in range(steps):
         idx = torch.randperm(len(data), generator=gen)[:64].to(feats.device)
         loss = (mlp(feats[idx])[:, 0] - data.gt[idx]).square().mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        sched.step()
     return mlp.eval()
 
 

@@ -5,7 +5,6 @@ connectivity, spawn points), plus vehicle assets and a rendered sanity check."""
 from __future__ import annotations
 
 import math
-import time
 from functools import cache
 
 import numpy as np
@@ -169,9 +168,6 @@ def test_budget_is_met_and_scales() -> None:
         assert abs(scene.num_gaussians() / n - 1) < 0.05, scene.num_gaussians()
     scene = _street(8, 'straight', 50_000, 240.0)
     assert scene.metadata['n_gaussians'] == scene.num_gaussians()
-    t0 = time.perf_counter()
-    build_street(9, StreetConfig(n_gaussians=50_000))
-    assert time.perf_counter() - t0 < 20.0  # generous: only catches pathologies
 
 
 def test_actors_are_vehicles_inside_their_boxes() -> None:

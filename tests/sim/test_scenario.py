@@ -4,7 +4,6 @@ Gaussians, an expert that drives its whole log cleanly, reactive agents that yie
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import numpy as np
 import pytest
@@ -23,10 +22,15 @@ from gsdrive_sim.core.scenario import (
 from gsdrive_sim.core.sim import SimConfig, Simulator
 
 
-def test_deterministic_from_the_seed_and_cheap() -> None:
-    t0 = time.perf_counter()
+def test_deterministic_from_the_seed_and_cheap(monkeypatch: pytest.MonkeyPatch) -> None:
+    import gsdrive_sim.core.scenario as scenario_module
+
+    def no_gaussians(*args: object, **kwargs: object) -> None:
+        raise AssertionError('make_scenario must not build the Gaussian street')
+
+    # Cheap because it plans the road map only: building the Gaussians would fail here.
+    monkeypatch.setattr(scenario_module, 'build_street', no_gaussians)
     a = make_scenario(21, ScenarioConfig(street=SMALL_STREET))
-    elapsed = time.perf_counter() - t0
     b = make_scenario(21, ScenarioConfig(street=SMALL_STREET))
     for name in ('log_pose', 'log_speed_mps', 'log_valid', 'ego_log', 'route_xy',
                  'agent_sizes'):
@@ -34,8 +38,6 @@ def test_deterministic_from_the_seed_and_cheap() -> None:
     assert a.goal_s_m == b.goal_s_m and a.time_limit_steps == b.time_limit_steps
     c = make_scenario(22, ScenarioConfig(street=SMALL_STREET))
     assert not np.array_equal(a.ego_log[:3], c.ego_log[:3])
-    # No rendering, no Gaussians: generous bound for a shared CPU (typically ~0.5 s).
-    assert elapsed < 5.0
     assert a.log_steps >= a.time_limit_steps + a.config.log_padding_steps
 
 

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from gsdrive_msgs_py.core import EgoState, Route, nuscenes_rig
+from gsdrive_msgs_py.core import TRAJECTORY_SPEC, EgoState, Route, nuscenes_rig
 from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
 from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
 from gsdrive_policy.core.checkpoint import load_checkpoint
@@ -20,21 +21,35 @@ from training.metrics import constant_velocity, open_loop_metrics
 T0, DT = 1_000_000_000, 500_000_000
 
 
+# Constant-speed, constant-yaw-rate arcs (speed [m/s], yaw rate [rad/s]). The test arcs turn
+# hard, so their futures bend far from straight ahead, and lie inside the training arcs' range
+# of speed and yaw rate, both of which the MLP baseline is given. Every curved training arc
+# has its mirror image, so only a fit that uses the turn direction can predict the bend.
+TRAIN_ARCS = [(6, 0.0), (9, 0.4), (9, -0.4), (4, 0.4), (4, -0.4), (7, 0.2), (7, -0.2), (5, 0.2),
+              (5, -0.2)]
+TEST_ARCS = [(7, 0.3), (6, -0.3)]
+
+
+def arc_xy(speed: float, yaw_rate: float, t_s: np.ndarray) -> np.ndarray:  # [T] -> [T, 2]
+    """Points of an arc that starts at the origin heading +x, at times `t_s` [m]."""
+    if abs(yaw_rate) < 1e-9:
+        return np.stack([speed * t_s, np.zeros_like(t_s)], axis=-1)
+    r = speed / yaw_rate
+    return np.stack([r * np.sin(yaw_rate * t_s), r * (1 - np.cos(yaw_rate * t_s))], axis=-1)
+
+
 def write_arc(path: Path, speed: float, yaw_rate: float, ticks: int = 16) -> None:
     rig = nuscenes_rig(32, 16)
     with RosEpisodeWriter(path, EpisodeInfo(source='test')) as w:
         w.write_static(rig, Route(T0, np.array([[0.0, 0.0], [200.0, 0.0]])), T0)
         for k in range(ticks):
             t = 0.5 * k
+            x, y = arc_xy(speed, yaw_rate, np.array([t]))[0]
             yaw = yaw_rate * t
-            if abs(yaw_rate) > 1e-9:
-                r = speed / yaw_rate
-                x, y = r * math.sin(yaw), r * (1 - math.cos(yaw))
-            else:
-                x, y = speed * t, 0.0
             imgs = {c: np.zeros((16, 32, 3), dtype=np.uint8) for c in rig.names}
             w.write_observation(T0 + k * DT, rig, imgs,
-                                EgoState(T0 + k * DT, x, y, yaw, speed, yaw_rate), None)
+                                EgoState(T0 + k * DT, float(x), float(y), yaw, speed,
+                                         yaw_rate), None)
 
 
 @pytest.fixture(scope='module')
@@ -42,14 +57,26 @@ def episodes(tmp_path_factory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp('episodes')
     (root / 'train').mkdir()
     (root / 'test').mkdir()
-    for i, (v, w) in enumerate([(5, 0.0), (8, 0.15), (6, -0.2), (10, 0.05), (4, 0.3)]):
+    for i, (v, w) in enumerate(TRAIN_ARCS):
         write_arc(root / 'train' / f'ep{i}.mcap', v, w)
-    for i, (v, w) in enumerate([(7, 0.1), (5, -0.1)]):
+    for i, (v, w) in enumerate(TEST_ARCS):
         write_arc(root / 'test' / f'ep{i}.mcap', v, w)
     return root / 'train', root / 'test'
 
 
-def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch) -> None:
+@pytest.fixture
+def one_thread() -> Iterator[None]:
+    """One torch thread for the test: its ops are tiny, and on a loaded shared CPU two
+    OpenMP threads made it 60-220 s instead of ~9 s, near pytest's 300 s timeout."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch, one_thread) -> None:
     import training.il as il
 
     train_dir, test_dir = episodes
@@ -66,7 +93,8 @@ def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch) -> None:
                  steps=36, batch_size=8, lr=2e-3, warmup_steps=2, log_every=6,
                  checkpoint_every=18, seed=1)
     last = train(args)
-    # The pipeline learns: the trajectory loss (MSE + OT velocity) drops well below its start.
+    # The pipeline learns: the trajectory loss (MSE + OT velocity) drops well below its start
+    # (to 0.09-0.17 of it over seeds 1-8, with AVX-512 and AVX2 kernels; 0.16 for seed 1).
     assert np.mean(mse[-6:]) < 0.5 * np.mean(mse[:3]), mse
     ck = load_checkpoint(last)
     assert ck.step == 36 and ck.config.name == 'image_free'
@@ -90,9 +118,23 @@ def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch) -> None:
     assert saved['config'] == 'image_free' and saved['checkpoint_step'] == 40
     for m in saved['methods'].values():
         assert m['samples'] == 2 * (16 - 6) and all(math.isfinite(v) for v in m.values())
-    # On curved test arcs a fitted regressor beats driving straight ahead.
-    assert saved['methods']['mlp_regressor']['top_ade_m'] < \
-        saved['methods']['constant_velocity']['top_ade_m']
+    # Constant velocity is exact geometry: on an arc its error at t is the distance from
+    # (v t, 0) to the arc, the same for every frame, so its ADE is known in closed form
+    # (3.64 m on TEST_ARCS).
+    t_s = TRAJECTORY_SPEC.times_s()
+    cv_ade = np.mean([np.linalg.norm(arc_xy(v, w, t_s) - arc_xy(v, 0.0, t_s), axis=-1).mean()
+                      for v, w in TEST_ARCS])
+    cv = saved['methods']['constant_velocity']
+    assert cv['top_ade_m'] == pytest.approx(cv_ade, rel=1e-4) and cv['min_ade_m'] == \
+        cv['top_ade_m']
+    # The MLP can learn the bend that constant velocity cannot represent; a fit blind to the
+    # turn direction would predict no lateral offset and score >= 3.5 m. At a fixed lr on 90
+    # samples its held-out ADE swings from step to step (by up to 0.47 m) and with the CPU's
+    # matrix kernels: over seeds 0-9 x stopping steps 200-400, with AVX-512 and AVX2 MKL
+    # kernels, it stayed in 0.62-1.74 m (1.21 m here), a margin of 1.9-3.0 m over constant
+    # velocity. Asking for 1 m leaves 0.9 m of headroom below the worst of those.
+    mlp_ade = saved['methods']['mlp_regressor']['top_ade_m']
+    assert mlp_ade < cv['top_ade_m'] - 1.0, (mlp_ade, cv['top_ade_m'])
     assert '| model |' in out.with_suffix('.md').read_text()
     with pytest.raises(FileNotFoundError, match='no episode'):
         train(Train(train_episodes=tmp_path / 'empty', out_dir=tmp_path / 'x'))

@@ -14,6 +14,7 @@ from nav_msgs.msg import Odometry
 
 from conftest import executable, wait_for_services, wait_until
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
+from gsdrive_interfaces.msg import StepInfo
 from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
 from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, MultiModeTrajectory, Topics
 from gsdrive_msgs_py.core.episode import EpisodeReader, read_episode_info
@@ -72,6 +73,8 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     call = Client(rclpy_node, ns)
     odoms = []
     rclpy_node.create_subscription(Odometry, Topics(ns).odometry, odoms.append, RELIABLE_QOS)
+    infos = []
+    rclpy_node.create_subscription(StepInfo, Topics(ns).step_info, infos.append, RELIABLE_QOS)
 
     assert call('reset', Reset.Request(scene_id='3', seed=1)).success
     # Snapshot, 3 steps, restore, the same 3 steps: identical outcomes.
@@ -83,6 +86,9 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
                 for r in out]
 
     first = three()
+    # Every step is published on sim/step_info too, as the service answered it.
+    wait_until(lambda: len(infos) >= 3, 10.0, 'step info messages')
+    assert [i.route_progress_m for i in infos[:3]] == [f[4] for f in first]
     assert call('restore', Restore.Request(token=token)).success
     assert three() == first
     # From the snapshot again, drive the episode to its end, each step chosen by probing.

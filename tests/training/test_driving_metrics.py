@@ -429,9 +429,8 @@ def test_mcap_of_a_recorded_scenario(tmp_path: Path) -> None:
         assert value is not None and math.isfinite(value), name
     assert m.mean_speed_mps > 0.0 and m.lane_changes is not None
     assert m.max_steer_rad is None  # odometry has no steering angle
-    if ep.collided is None:  # the recorder writes no StepInfo (yet)
-        assert m.success is None and m.episode_reward is None
-        assert {'collided', 'success', 'episode_reward'} <= {
-            u.split(':')[0] for u in m.unavailable}
-    else:
-        assert m.episode_reward is not None and m.collided is not None
+    # The recorder writes each step's StepInfo: rewards and events are there too.
+    assert ep.collided is not None and m.collided is False and m.off_road is False
+    assert m.episode_reward is not None and m.episode_reward > 0.0
+    # 12 of the episode's steps: the route is not complete yet, so no success.
+    assert m.route_complete is False and m.success is False

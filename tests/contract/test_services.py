@@ -42,7 +42,8 @@ def sim(spawn, rclpy_node):
     assert proc.stop() == 0, proc.output()
 
 
-def action(ix: int, iy: int = 4, stamp_ns: int = 0) -> Step.Request:
+def action(ix: int, iy: int = 30, stamp_ns: int = 0) -> Step.Request:
+    """The anchor pair (ix, iy); iy = 30 is y = 0 (straight ahead)."""
     return Step.Request(action=codecs.action_to_msg(
         AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, ix, iy, stamp_ns)))
 
@@ -52,7 +53,7 @@ def test_episode_through_services(sim) -> None:
     assert res.success and codecs.stamp_to_ns(res.stamp) == 1_000_000_000
     total, steps = 0.0, 0
     while True:
-        r = sim('step', action(6))
+        r = sim('step', action(60))
         assert r.success, r.message
         steps += 1
         total += r.reward
@@ -60,17 +61,17 @@ def test_episode_through_services(sim) -> None:
         if r.terminated or r.truncated:
             break
     assert steps == 4 and r.truncated and not r.terminated and r.info.time_limit
-    assert total == pytest.approx(4 * DEFAULT_ANCHOR_GRID.anchors_x[6])
-    again = sim('step', action(6))
+    assert total == pytest.approx(4 * DEFAULT_ANCHOR_GRID.anchors_x[60])
+    again = sim('step', action(60))
     assert not again.success and 'reset' in again.message
 
 
 def test_snapshot_restore_and_bad_tokens(sim) -> None:
     assert sim('reset', Reset.Request(seed=3)).success
     token = sim('snapshot', Snapshot.Request()).token
-    first = [sim('step', action(5)).info.route_progress_m for _ in range(2)]
+    first = [sim('step', action(50)).info.route_progress_m for _ in range(2)]
     assert sim('restore', Restore.Request(token=token)).success
-    second = [sim('step', action(5)).info.route_progress_m for _ in range(2)]
+    second = [sim('step', action(50)).info.route_progress_m for _ in range(2)]
     assert first == second
     bad = sim('restore', Restore.Request(token='snap-999'))
     assert not bad.success and 'unknown or evicted' in bad.message
@@ -84,19 +85,19 @@ def test_snapshot_restore_and_bad_tokens(sim) -> None:
 
 
 def test_bad_requests_answer_errors(sim) -> None:
-    assert not sim('step', action(1)).success  # before reset
+    assert not sim('step', action(10)).success  # before reset
     assert 'not found' in sim('reset', Reset.Request(scene_id='missing_scene')).message
     assert sim('reset', Reset.Request(seed=1)).success
-    req = action(2)
+    req = action(20)
     req.action.waypoint_x_m = float('nan')
     assert 'NaN' in sim('step', req).message
     other = AnchorGrid(num_x=11)
     req = Step.Request(action=codecs.action_to_msg(AnchorAction.from_indices(other, 2, 2, 0)))
     assert 'anchor grid' in sim('step', req).message
-    req = action(2)
+    req = action(20)
     req.action.header.frame_id = 'map'
     assert "frame 'map'" in sim('step', req).message
-    assert sim('step', action(2)).success  # the server is still fine
+    assert sim('step', action(20)).success  # the server is still fine
 
 
 def test_probe_returns_per_candidate(sim) -> None:

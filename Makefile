@@ -7,7 +7,7 @@ VENV_STAMP := $(VENV)/.gsdrive-requirements
 BUILD_STAMP := ros_ws/install/.gsdrive-build
 PKG_SOURCES := $(shell find ros_ws/src -name package.xml -o -name setup.py -o -name setup.cfg \
 	-o -name CMakeLists.txt -o -name '*.msg' -o -name '*.srv' -o -path '*/launch/*' \
-	-o -path '*/config/*' | grep -v '/__pycache__/')
+	-o -path '*/config/*' -o -path '*/models/*' | grep -v '/__pycache__/')
 PYTEST_ARGS ?=
 
 .PHONY: all venv build test bench clean distclean

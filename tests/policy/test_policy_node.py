@@ -114,10 +114,11 @@ class Inputs:
         raise AssertionError(f'no action for frames {k}..{k + 29} ({what})')
 
 
-def start(spawn, checkpoint: Path, ns: str, *extra: str):
-    proc = spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                  '-p', f'checkpoint:={checkpoint}', '-p', f'namespace:={ns}', *extra],
-                 name='policy')
+def start(spawn, checkpoint: Path | None, ns: str, *extra: str):
+    """The node with `checkpoint`, or with none given (the shipped default policy)."""
+    given = ['-p', f'checkpoint:={checkpoint}'] if checkpoint is not None else []
+    proc = spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args', *given,
+                  '-p', f'namespace:={ns}', *extra], name='policy')
     proc.wait_for_output('ready', 60)
     return proc
 
@@ -157,9 +158,11 @@ def test_policy_node_drives_and_survives_bad_inputs(spawn, rclpy_node, checkpoin
     assert node.stop() == 0, node.output()
 
 
-def test_compressed_images_without_detections(spawn, rclpy_node, checkpoint) -> None:
-    node = start(spawn, checkpoint, '/pc', '-p', 'image_transport:=compressed',
+def test_default_policy_with_compressed_images_without_detections(spawn, rclpy_node) -> None:
+    # No checkpoint parameter: the policy that ships with the package drives.
+    node = start(spawn, None, '/pc', '-p', 'image_transport:=compressed',
                  '-p', 'use_detections:=false')
+    assert "policy 'small' from " in node.output() and 'models/il_small.pt' in node.output()
     io = Inputs(rclpy_node, '/pc', compressed=True)
     io.wait_matched()
     io.until_answered(7, 'action from jpeg inputs')

@@ -13,6 +13,8 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/launch', glob('launch/*.py')),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
+        # The default policy (`policy_node` loads it when no checkpoint is given).
+        ('share/' + package_name + '/models', glob('models/*.pt') + glob('models/*.sha256')),
     ],
     install_requires=['setuptools'],
     zip_safe=True,

@@ -8,6 +8,9 @@ A checkpoint is one `torch.save` of plain data (no pickled classes), so
      'anchor_grid': {...}, 'anchor_grid_hash': '...', 'rig': <CameraRig dict> | None,
      'step': int, 'optimizer': <state_dict> | None, 'metadata': {...}}
 
+Weights may be stored as float16 (`save_checkpoint(..., weights_dtype=torch.float16)`, what
+the shipped default policy does to halve its size); loading always builds a float32 network.
+
 Loading checks everything a consumer relies on and raises a ValueError that names the file:
 unreadable or truncated file, not a GSDrive checkpoint, a config that does not build, weights
 that do not fit the config, and (AnchorGridMismatch) an anchor grid other than the
@@ -17,6 +20,7 @@ receiver's.
 from __future__ import annotations
 
 import dataclasses
+import pickle
 import typing
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -81,14 +85,27 @@ class LoadedCheckpoint(NamedTuple):
 
 def save_checkpoint(path: str | Path, policy: GSDrivePolicy, step: int,
                     rig: CameraRig | None = None, optimizer: dict | None = None,
-                    metadata: dict | None = None) -> None:
-    """Write a checkpoint atomically (a crash mid-write leaves the old file intact)."""
+                    metadata: dict | None = None,
+                    weights_dtype: torch.dtype | None = None) -> None:
+    """Write a checkpoint atomically (a crash mid-write leaves the old file intact).
+
+    Args:
+        weights_dtype: Store the learned parameters in this dtype (e.g. torch.float16);
+            buffers (cluster centres, norm statistics) stay as they are. None: all as is.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     grid = policy.cfg.grid
+    learned = {name for name, _ in policy.named_parameters()}
+
+    def stored(name: str, v: torch.Tensor) -> torch.Tensor:
+        v = v.detach().cpu()
+        cast = weights_dtype is not None and name in learned and v.is_floating_point()
+        return v.to(weights_dtype) if cast else v
+
     payload = {
         'format': FORMAT, 'config': config_to_dict(policy.cfg),
-        'state_dict': {k: v.detach().cpu() for k, v in policy.state_dict().items()},
+        'state_dict': {k: stored(k, v) for k, v in policy.state_dict().items()},
         'clusters': policy.centers.detach().cpu().clone(),
         'anchor_grid': grid.to_dict(), 'anchor_grid_hash': grid.hash,
         'rig': rig.to_dict() if rig is not None else None, 'step': int(step),
@@ -107,7 +124,8 @@ def load_checkpoint(path: str | Path, device: torch.device | str = 'cpu',
         raise FileNotFoundError(f'no checkpoint file {path}')
     try:
         data = torch.load(path, map_location='cpu', weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError) as exc:
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError,
+            pickle.UnpicklingError) as exc:  # what torch.load raises on non-checkpoints
         raise ValueError(f'{path}: not a readable checkpoint (truncated or corrupt?): '
                          f'{exc}') from exc
     if not isinstance(data, dict) or data.get('format') != FORMAT:
@@ -126,7 +144,7 @@ def load_checkpoint(path: str | Path, device: torch.device | str = 'cpu',
         raise ValueError(f'{path}: config grid {config.grid.hash} disagrees with the '
                          f'recorded hash {data["anchor_grid_hash"]}')
     policy = GSDrivePolicy(config)
-    try:
+    try:  # float16-stored weights are copied into the float32 parameters
         policy.load_state_dict(data['state_dict'], strict=True)
     except RuntimeError as exc:
         raise ValueError(f'{path}: weights do not fit config {config.name!r}: '

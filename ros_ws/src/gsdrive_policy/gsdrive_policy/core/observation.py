@@ -24,7 +24,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from gsdrive_msgs_py.core import EGO_FRAME, WORLD_FRAME, CameraRig, Detections, EgoState, Route
+from gsdrive_msgs_py.core import (
+    EGO_FRAME,
+    WORLD_FRAME,
+    CameraRig,
+    Detections,
+    EgoState,
+    Route,
+    nuscenes_rig,
+)
 from gsdrive_policy.core.agents import DETECTION_DIM, detection_rows
 from gsdrive_policy.core.config import PolicyConfig
 
@@ -241,3 +249,28 @@ def observation_from_core(images: Sequence[np.ndarray] | None, rig: CameraRig | 
     r = route_in_ego_frame(route, ego, cfg.fusion.route_points, cfg.fusion.route_spacing_m)
     route_t = torch.from_numpy(r).to(device).unsqueeze(0)
     return Observation(im, K, T, det, mask, ego_t, route_t)
+
+
+def synthetic_observation(cfg: PolicyConfig, batch: int, num_agents: int,
+                          generator: torch.Generator) -> Observation:
+    """A random but well-formed observation batch for `cfg` (tests, reference outputs).
+
+    Deterministic in the generator's seed: images uniform in [0, 1] on the nuScenes rig at
+    the config's size, detections ~ N(0, 10 m), speed in [0, 10) m/s, a gently bent route.
+    """
+    g = generator
+    im = K = T = None
+    if cfg.use_images:
+        rig = nuscenes_rig(cfg.image_width, cfg.image_height)
+        im = torch.rand(batch, cfg.num_cameras, 3, cfg.image_height, cfg.image_width,
+                        generator=g)
+        K = torch.tensor(rig.K, dtype=torch.float32).expand(batch, -1, -1, -1).clone()
+        T = torch.tensor(rig.T_ego_camera, dtype=torch.float32).expand(batch, -1, -1, -1).clone()
+    det = torch.randn(batch, num_agents, DETECTION_DIM, generator=g) * 10.0
+    mask = torch.ones(batch, num_agents, dtype=torch.bool)
+    ego = torch.stack([torch.rand(batch, generator=g) * 10.0,
+                       torch.randn(batch, generator=g) * 0.1], dim=1)
+    steps = torch.arange(cfg.fusion.route_points, dtype=torch.float32) * 4.0
+    route = torch.stack([steps.expand(batch, -1),
+                         torch.randn(batch, 1, generator=g) * steps * 0.05], dim=-1)
+    return Observation(im, K, T, det, mask, ego, route)

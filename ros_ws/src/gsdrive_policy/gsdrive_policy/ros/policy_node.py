@@ -7,15 +7,18 @@ runs the policy; publishes the multi-mode trajectories, the chosen plan (nav_msg
 and the anchor action, all stamped with the input stamp. Bad or missing inputs are
 reported (log, throttled, and /diagnostics) and never stop the node.
 
+    ros2 run gsdrive_policy policy_node                       # the shipped default policy
     ros2 run gsdrive_policy policy_node --ros-args -p checkpoint:=runs/il/small.pt
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path as FilePath
 
 import numpy as np
 import torch
+from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import ParameterDescriptor
@@ -48,6 +51,19 @@ from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.observation import observation_from_core
 
+DEFAULT_CHECKPOINT = 'models/il_small.pt'
+
+
+def default_checkpoint() -> FilePath:
+    """The shipped default policy in the installed package's share (raises if missing)."""
+    try:
+        share = FilePath(get_package_share_directory('gsdrive_policy'))
+    except PackageNotFoundError as exc:
+        raise FileNotFoundError('gsdrive_policy is not installed (colcon build, then source '
+                                'the install), so its default policy cannot be found; pass '
+                                '-p checkpoint:=FILE') from exc
+    return share / DEFAULT_CHECKPOINT
+
 
 def _d(text: str) -> ParameterDescriptor:
     return ParameterDescriptor(description=text)
@@ -59,7 +75,8 @@ class PolicyNode(Node):
     def __init__(self) -> None:
         super().__init__('gsdrive_policy')
         p = self.declare_parameter
-        p('checkpoint', '', _d('Policy checkpoint (.pt) to load'))
+        p('checkpoint', '', _d('Policy checkpoint (.pt) to load (default: the shipped '
+                               f'{DEFAULT_CHECKPOINT})'))
         p('namespace', '/gsdrive', _d('Namespace of the default topic names'))
         p('cameras', list(CAMERA_NAMES), _d('Rig camera names, in the policy\'s order'))
         p('image_topics', [''], _d('Image topic per camera (default: the contract\'s)'))
@@ -90,7 +107,8 @@ class PolicyNode(Node):
             raise ValueError(f"image_transport must be 'raw' or 'compressed', got "
                              f"{g('image_transport')!r}")
         self.device = torch.device(g('device'))
-        ckpt = load_checkpoint(g('checkpoint'), self.device)
+        ckpt_path = g('checkpoint') or default_checkpoint()
+        ckpt = load_checkpoint(ckpt_path, self.device)
         self.policy, self.cfg, self.trained_rig = ckpt.policy, ckpt.config, ckpt.rig
         self.grid = self.cfg.grid
         self.cfg_scale = float(g('cfg_scale')) or None
@@ -130,7 +148,7 @@ class PolicyNode(Node):
         self._rig_warned = False
         self.outputs = 0
         self.create_timer(1.0, self._report)
-        self.get_logger().info(f'policy {self.cfg.name!r} from {g("checkpoint")} '
+        self.get_logger().info(f'policy {self.cfg.name!r} from {ckpt_path} '
                                f'({self.policy.num_parameters()} parameters) ready')
 
     # ---- inputs ---------------------------------------------------------------------------

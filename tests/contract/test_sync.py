@@ -63,3 +63,31 @@ def test_bad_configuration() -> None:
         StampSynchronizer(['a'], ['a'])
     with pytest.raises(KeyError, match='unknown stream'):
         StampSynchronizer(['a']).push('z', 0, None)
+
+
+S = 1_000_000_000
+
+
+@pytest.mark.parametrize('pivot_first', [True, False], ids=['pivot-first', 'pivot-last'])
+def test_time_jumping_back_starts_a_new_timeline(pivot_first: bool) -> None:
+    # Episode 1 at 1.0, 1.5, 2.0 s; a reset; episode 2 from 1.0 s again (a reset, an
+    # auto-reset, a restore or a looping replay all look like this to the policy).
+    sync = StampSynchronizer(['front', 'back'], ['dets'], tolerance_ns=30 * MS)
+    for k in range(3):
+        t = S + k * S // 2
+        sync.push('front', t, f'f{k}')
+        sync.push('back', t, f'b{k}')
+        assert sync.pop().stamp_ns == t
+    order = ['front', 'back'] if pivot_first else ['back', 'front']
+    for k in range(3):
+        t = S + k * S // 2
+        for stream in order:
+            sync.push(stream, t, f'{stream[0]}{k}-ep2')
+        got = sync.pop()
+        assert got is not None and got.stamp_ns == t, (k, got)
+        assert got.items == {'front': f'f{k}-ep2', 'back': f'b{k}-ep2', 'dets': None}
+    assert sync.time_jumps == 1
+    # A late message from before the emitted set (within one timeline) is still ignored.
+    sync.push('back', S, 'late')
+    sync.push('front', 2 * S, 'f-new')
+    assert sync.pop() is None and sync.time_jumps == 1

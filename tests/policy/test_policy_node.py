@@ -154,6 +154,9 @@ def test_policy_node_drives_and_survives_bad_inputs(spawn, rclpy_node, checkpoin
     assert "encoding 'mono16' not supported" in node.output()
     io.until_answered(300, 'action after bad inputs')  # and it resumes
     assert s3 not in io.stamps() and not set(bad) & set(io.stamps())
+    # Time jumps back (a sim reset: the next episode starts at 1 s again): it keeps acting.
+    io.until_answered(40, 'action after time jumped back')
+    assert 'input time jumped back' in node.output()
     assert node.popen.poll() is None
     assert node.stop() == 0, node.output()
 

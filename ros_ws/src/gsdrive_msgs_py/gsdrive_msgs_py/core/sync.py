@@ -7,6 +7,16 @@ stream has a message whose stamp lies within `tolerance_ns` of a pivot stream's 
 stamp order; a pivot message that cannot be completed before a newer set completes is
 dropped and counted, so a missing camera never stalls the pipeline.
 
+Time that jumps back (a simulator reset, a replay that loops, a restored snapshot: each
+episode's sim time starts again at 1 s) is detected per stream: one publisher's messages
+arrive in order, so a stamp older than the stream's previous one by more than
+`jump_back_ns` (a quarter second by default: half a simulator step, longer than any
+reordering between publishers) means its clock went back. That stream's queue (stamps of
+the old timeline) is cleared and its new messages are kept even though they are older
+than the last emitted set; once the pivot stream jumps too, the synchronizer starts over
+on the new timeline (`time_jumps` counts these; the node logs them), so sets keep flowing
+after every reset.
+
 It is pure logic: callbacks push `(stream, stamp_ns, payload)`, the consumer pops sets.
 """
 
@@ -41,35 +51,52 @@ class StampSynchronizer:
         optional: Streams that join a set when a message matches.
         tolerance_ns: Largest |stamp - pivot stamp| of a member.
         queue_size: Messages kept per stream.
+        jump_back_ns: A stream whose stamp goes back by more than this has jumped back in
+            time (a reset); smaller steps back are late messages, ignored.
     """
 
     def __init__(self, required: list[str], optional: list[str] | None = None,
-                 tolerance_ns: int = 20_000_000, queue_size: int = 8) -> None:
+                 tolerance_ns: int = 20_000_000, queue_size: int = 8,
+                 jump_back_ns: int = 250_000_000) -> None:
         if not required:
             raise ValueError('a synchronizer needs at least one required stream')
         optional = list(optional or [])
         if len(set(required) | set(optional)) != len(required) + len(optional):
             raise ValueError(f'stream names must be unique: {required} {optional}')
-        if tolerance_ns < 0 or queue_size < 1:
-            raise ValueError(f'bad tolerance {tolerance_ns} or queue size {queue_size}')
+        if tolerance_ns < 0 or queue_size < 1 or jump_back_ns <= tolerance_ns:
+            raise ValueError(f'bad tolerance {tolerance_ns}, queue size {queue_size} or '
+                             f'jump_back_ns {jump_back_ns} (must exceed the tolerance)')
         self.required, self.optional = list(required), optional
         self.tolerance_ns, self.queue_size = int(tolerance_ns), int(queue_size)
+        self.jump_back_ns = int(jump_back_ns)
         self._queues: dict[str, deque] = {s: deque(maxlen=queue_size)
                                           for s in self.required + self.optional}
         self._lock = threading.Lock()
         self._last_emitted_ns = -1
+        self._last_pushed_ns: dict[str, int] = {}
+        self._jumped: set[str] = set()
         self.dropped = 0
+        self.time_jumps = 0
         self.last_arrival_ns: dict[str, int] = {}
 
     def push(self, stream: str, stamp_ns: int, payload: Any, arrival_ns: int = 0) -> None:
-        """Add one message; messages older than the last emitted set are ignored."""
+        """Add one message; messages older than the last emitted set are ignored, unless
+        the stream's time jumped back (see the module docstring)."""
         if stream not in self._queues:
             raise KeyError(f'unknown stream {stream!r}; known: {list(self._queues)}')
         with self._lock:
             self.last_arrival_ns[stream] = arrival_ns
-            if stamp_ns <= self._last_emitted_ns:
-                return
             q = self._queues[stream]
+            last = self._last_pushed_ns.get(stream)
+            self._last_pushed_ns[stream] = stamp_ns
+            if last is not None and stamp_ns < last - self.jump_back_ns:
+                q.clear()  # this stream's old timeline
+                if stamp_ns <= self._last_emitted_ns:  # ahead of the pivot's jump: keep it
+                    self._jumped.add(stream)
+                if stream == self.required[0]:
+                    self._start_over()
+            if stamp_ns <= self._last_emitted_ns and stream not in self._jumped:
+                return
             for i, (s, _) in enumerate(q):  # keep each queue sorted by stamp
                 if s == stamp_ns:
                     q[i] = (stamp_ns, payload)
@@ -79,6 +106,15 @@ class StampSynchronizer:
                 items = sorted(q, key=lambda e: e[0])
                 q.clear()
                 q.extend(items)
+
+    def _start_over(self) -> None:
+        """The pivot's time went back: forget the old timeline."""
+        self.time_jumps += 1
+        self._last_emitted_ns = -1
+        for name, q in self._queues.items():
+            if name not in self._jumped:  # not jumped yet: all it holds is old
+                q.clear()
+        self._jumped.clear()
 
     def _match(self, stream: str, pivot_ns: int) -> tuple[int, Any] | None:
         best, best_dt = None, self.tolerance_ns + 1

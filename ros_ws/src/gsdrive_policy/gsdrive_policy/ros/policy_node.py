@@ -154,8 +154,12 @@ class PolicyNode(Node):
     # ---- inputs ---------------------------------------------------------------------------
     def _pusher(self, stream: str):
         def push(msg) -> None:
-            self.sync.push(stream, codecs.stamp_to_ns(msg.header.stamp), msg,
-                           time.monotonic_ns())
+            stamp = codecs.stamp_to_ns(msg.header.stamp)
+            jumps = self.sync.time_jumps
+            self.sync.push(stream, stamp, msg, time.monotonic_ns())
+            if self.sync.time_jumps != jumps:
+                self.get_logger().info(f'input time jumped back to {stamp / 1e9:.3f} s (a reset '
+                                       'or a replay loop): synchronizer buffers cleared')
             synced = self.sync.pop()
             if synced is not None:
                 self._run(synced)
@@ -258,6 +262,7 @@ class PolicyNode(Node):
                      f'{missing or late}' if stale else 'ok'),
             values=[KeyValue(key='outputs', value=str(self.outputs)),
                     KeyValue(key='dropped_sets', value=str(self.sync.dropped)),
+                    KeyValue(key='time_jumps', value=str(self.sync.time_jumps)),
                     KeyValue(key='missing', value=','.join(missing)),
                     KeyValue(key='late', value=','.join(late))])
         self.pub_diag.publish(DiagnosticArray(header=codecs.header(time.time_ns(), ''),

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from nav_msgs.msg import Odometry
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
 
 from conftest import executable, wait_for_services, wait_until
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
@@ -126,7 +128,18 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     bad.points_xy[0] = math.inf
     assert 'NaN/inf' in call('probe', Probe.Request(candidates=bad, horizon_steps=6,
                                                     gamma=0.9)).message
+    huge = codecs.trajectory_to_msg(candidates(4.0))
+    assert 'horizon in [1, 64]' in call('probe', Probe.Request(
+        candidates=huge, horizon_steps=100_000, gamma=0.9)).message
+    assert 'seed must be in' in call('reset', Reset.Request(scene_id='3', seed=2 ** 63)).message
     assert call('step', Step.Request(action=action(4.0, 0.0))).success
+    # Parameters are read at start-up: setting one is refused, not silently ignored.
+    params = AsyncParameterClient(rclpy_node, 'gsdrive_sim')
+    assert params.wait_for_services(10.0)
+    future = params.set_parameters([Parameter('mode', value='realtime')])
+    wait_until(future.done, 10.0, 'set_parameters response')
+    result = future.result().results[0]
+    assert not result.successful and 'read-only' in result.reason
     assert sim.popen.poll() is None
     time.sleep(0.5)  # let the last observation reach the recorder
     assert rec.stop() == 0, rec.output()

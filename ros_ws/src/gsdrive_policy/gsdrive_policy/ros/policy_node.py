@@ -66,7 +66,8 @@ def default_checkpoint() -> FilePath:
 
 
 def _d(text: str) -> ParameterDescriptor:
-    return ParameterDescriptor(description=text)
+    """Every parameter is read once at start-up: read-only (`ros2 param set` refuses)."""
+    return ParameterDescriptor(description=text + ' (read at start-up)', read_only=True)
 
 
 class PolicyNode(Node):

@@ -23,6 +23,12 @@ from gsdrive_sim.core.sim import SimConfig, Simulator, StepOutput
 log = logging.getLogger(__name__)
 
 
+# Probe bounds: a trainer probes K <= 10 candidates over H <= 15 steps (the paper's
+# ablation range); these leave room and keep one call to well under a second.
+MAX_PROBE_CANDIDATES = 64
+MAX_PROBE_HORIZON = 64
+
+
 class SimSessionError(RuntimeError):
     """A request the current episode cannot serve (the node answers it as an error)."""
 
@@ -114,17 +120,20 @@ class SimSession:
     def reset(self, scene_id: str, seed: int) -> str:
         """Start an episode (scene_id: '' = configured, digits = procedural seed, or a
         scene file); returns a one-line summary."""
+        if not 0 <= int(seed) < 2 ** 63:
+            raise SimSessionError(f'seed must be in [0, 2^63), got {seed}')
         scenario, scene, what = self._scenario(scene_id)
         config = SimConfig(reactive_agents=self.config.reactive_agents or None,
                            compile_probe=self.config.compile_probe)
-        self.sim = Simulator(scenario, config, device=self.device)
+        # Built aside and swapped in at the end: a failed reset leaves the episode as it was.
+        sim = Simulator(scenario, config, device=self.device)
         if scene is not None:
             try:
-                self.sim.use_scene(scene)
+                sim.use_scene(scene)
             except ValueError as exc:
                 raise SimSessionError(str(exc)) from exc
-        self.seed = int(seed)
-        self.state = self.sim.reset(seed=self.seed)
+        state = sim.reset(seed=int(seed))
+        self.sim, self.seed, self.state = sim, int(seed), state
         return f'{what}, seed {self.seed}'
 
     def _require(self) -> None:
@@ -146,11 +155,16 @@ class SimSession:
     def probe(self, trajectories_xy: np.ndarray, horizon: int, gamma: float) -> np.ndarray:
         """Discounted returns [K] of K candidate trajectories [K, T, 2] (ego frame)."""
         self._require()
-        if horizon < 1 or not 0.0 < gamma <= 1.0:
-            raise SimSessionError(f'probe needs horizon >= 1 and gamma in (0, 1], got '
-                                  f'{horizon} and {gamma}')
-        traj = torch.as_tensor(np.asarray(trajectories_xy, dtype=np.float64),
-                               device=self.device)[None]
+        if self.done:
+            raise SimSessionError('the episode has ended: nothing to probe (call reset)')
+        if not (1 <= horizon <= MAX_PROBE_HORIZON) or not 0.0 < gamma <= 1.0:
+            raise SimSessionError(f'probe needs horizon in [1, {MAX_PROBE_HORIZON}] and gamma '
+                                  f'in (0, 1], got {horizon} and {gamma}')
+        arr = np.asarray(trajectories_xy, dtype=np.float64)
+        if arr.ndim != 3 or not 1 <= arr.shape[0] <= MAX_PROBE_CANDIDATES:
+            raise SimSessionError(f'probe takes 1 to {MAX_PROBE_CANDIDATES} candidates '
+                                  f'[K, T, 2], got shape {list(arr.shape)}')
+        traj = torch.as_tensor(arr, device=self.device)[None]
         return self.sim.probe(self.state, traj, horizon=horizon, gamma=gamma)[0].cpu().numpy()
 
     def restore(self, state) -> None:

@@ -29,12 +29,20 @@ from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.contract import Topics, publisher_qos
 from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_sim.core.snapshots import SnapshotError, SnapshotStore
-from gsdrive_sim.ros.session import SimSession, SimSessionConfig, SimSessionError, StepResult
+from gsdrive_sim.ros.session import (
+    MAX_PROBE_CANDIDATES,
+    SimSession,
+    SimSessionConfig,
+    SimSessionError,
+    StepResult,
+)
 
 
 def _desc(text: str, lo: float | None = None, hi: float | None = None,
           integer: bool = False) -> ParameterDescriptor:
-    d = ParameterDescriptor(description=text)
+    # Every parameter is read once at start-up: read-only, so `ros2 param set` says so
+    # instead of reporting success and changing nothing.
+    d = ParameterDescriptor(description=text + ' (read at start-up)', read_only=True)
     if lo is not None and integer:
         d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
     elif lo is not None:
@@ -196,6 +204,9 @@ class SimNode(Node):
 
     def _on_probe(self, req: Probe.Request, res: Probe.Response) -> Probe.Response:
         try:
+            if len(req.candidates.mode_scores) > MAX_PROBE_CANDIDATES:  # before decoding it
+                raise SimSessionError(f'probe takes at most {MAX_PROBE_CANDIDATES} candidates, '
+                                      f'got {len(req.candidates.mode_scores)}')
             traj = codecs.trajectory_from_msg(req.candidates, expected_frame='base_link')
             res.returns = self.session.probe(traj.points_xy, int(req.horizon_steps),
                                              float(req.gamma)).tolist()

@@ -1,0 +1,80 @@
+"""The sim node's episode session: resets that fail leave the episode as it was, and bad
+seeds and probe requests get clear errors (no ROS needed)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gsdrive_msgs_py.core import nuscenes_rig
+from gsdrive_sim.core.scenario import make_scenario
+from gsdrive_sim.ros.session import (
+    MAX_PROBE_CANDIDATES,
+    MAX_PROBE_HORIZON,
+    SimSession,
+    SimSessionConfig,
+    SimSessionError,
+)
+
+
+@pytest.fixture
+def session() -> SimSession:
+    s = SimSession(SimSessionConfig(scenario_seed=3), nuscenes_rig(32, 16))
+    s.reset('', 0)
+    s.step(np.array([4.0, 0.0]))
+    return s
+
+
+def _mismatched_scene_file(tmp_path: Path) -> Path:
+    """A scene whose metadata names scenario 4 but whose actors are scenario 3's."""
+    scene = make_scenario(3).build_scene('cpu', 5_000)
+    other = make_scenario(4)
+    assert other.agent_sizes.shape != make_scenario(3).agent_sizes.shape or \
+        not np.allclose(other.agent_sizes, make_scenario(3).agent_sizes)
+    scene = dataclasses.replace(scene, metadata={**scene.metadata, 'seed': 4})
+    path = tmp_path / 'mismatch.gsscene'
+    scene.save(path)
+    return path
+
+
+def test_a_failed_reset_leaves_the_episode_exactly_as_it_was(session: SimSession,
+                                                              tmp_path: Path) -> None:
+    before = (session.sim, session.seed, session.state)
+    snap = session.state.map(lambda t: t.clone())
+    path = _mismatched_scene_file(tmp_path)
+    with pytest.raises(SimSessionError, match='do not match'):
+        session.reset(str(path), 5)
+    with pytest.raises(SimSessionError, match='not found'):
+        session.reset(str(tmp_path / 'missing.gsscene'), 5)
+    assert (session.sim, session.seed, session.state) == before
+    assert session.state.equal(snap)
+    out = session.step(np.array([4.0, 0.0]))  # and it keeps driving the same episode
+    assert out.step_index == 2
+
+
+def test_seeds_outside_the_state_rng_are_refused(session: SimSession) -> None:
+    with pytest.raises(SimSessionError, match=r'seed must be in \[0, 2\^63\)'):
+        session.reset('', 2 ** 63)
+    with pytest.raises(SimSessionError, match='seed'):
+        session.reset('', -1)
+    assert session.reset('', 2 ** 63 - 1).endswith(f'seed {2 ** 63 - 1}')
+
+
+def test_probe_requests_are_bounded(session: SimSession) -> None:
+    traj = np.tile(np.array([[4.0, 0.0]]) * np.arange(1, 7)[:, None], (3, 1, 1))
+    assert session.probe(traj, 6, 0.9).shape == (3,)
+    with pytest.raises(SimSessionError, match=f'horizon in \\[1, {MAX_PROBE_HORIZON}\\]'):
+        session.probe(traj, MAX_PROBE_HORIZON + 1, 0.9)
+    with pytest.raises(SimSessionError, match='horizon'):
+        session.probe(traj, 0, 0.9)
+    with pytest.raises(SimSessionError, match=f'1 to {MAX_PROBE_CANDIDATES} candidates'):
+        session.probe(np.zeros((MAX_PROBE_CANDIDATES + 1, 6, 2)), 6, 0.9)
+    with pytest.raises(SimSessionError, match='candidates'):
+        session.probe(np.zeros((6, 2)), 6, 0.9)
+    while not session.done:  # drive off the road: the episode ends
+        session.step(np.array([1.0, 3.0]))
+    with pytest.raises(SimSessionError, match='episode has ended'):
+        session.probe(traj, 6, 0.9)

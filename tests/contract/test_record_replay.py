@@ -105,6 +105,12 @@ def test_recorder_killed_keeps_everything(spawn, tmp_path: Path, sig) -> None:
     assert info.rig is not None and len(info.rig) == 6
     frames = list(EpisodeReader(out, topics=t))
     assert len(frames) >= len(front) - 2 and frames[-1].ego is not None
+    if sig == signal.SIGINT:  # what `record` writes, `replay` plays (its offered QoS too)
+        rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p',
+                     f'input:={out}', '-p', 'rate:=8.0', '-p', f'namespace:={ns}'],
+                    name='replay')
+        assert rep.popen.wait(timeout=60) == 0, rep.output()
+        assert 'replayed' in rep.output()
 
 
 def test_replay_timing_offset_remap_and_clock(spawn, rclpy_node, tmp_path: Path) -> None:
@@ -193,3 +199,13 @@ def test_replay_bad_input_fails_clearly(spawn, tmp_path: Path) -> None:
                  f'input:={tmp_path / "nope.mcap"}', '-p', 'remap:=["broken"]'], name='bad2')
     assert rep.popen.wait(timeout=30) == 2
     assert 'must look like /from/topic:=/to/topic' in rep.output()
+
+
+def test_recorder_refuses_an_existing_output(spawn, tmp_path: Path) -> None:
+    out = tmp_path / 'taken.mcap'
+    out.write_bytes(b'an earlier episode' * 1000)
+    rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
+                 f'output:={out}', '-p', 'namespace:=/refuse'], name='rec')
+    assert rec.popen.wait(timeout=30) == 2
+    assert 'exists' in rec.output() and 'overwrite:=true' in rec.output()
+    assert out.read_bytes() == b'an earlier episode' * 1000  # untouched

@@ -108,6 +108,8 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
         if res.terminated or res.truncated:
             break
     assert res.terminated or res.truncated
+    # The end of an episode is said, with its outcome (realtime users see it too).
+    wait_until(lambda: 'episode ended at step' in sim.output(), 10.0, 'the end-of-episode log')
     info = res.info
     assert info.step_index == steps and (info.route_complete or info.time_limit
                                              or info.off_road or info.collided_dynamic

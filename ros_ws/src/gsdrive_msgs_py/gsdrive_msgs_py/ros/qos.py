@@ -105,14 +105,30 @@ def qos_from_yaml(text: str) -> list[QoSProfile]:
     out = []
     for e in entries:
         depth = int(e.get('depth', 10)) or 10
+        # What the ROS graph reports of a publisher (what recorders store, rosbag2's too)
+        # has history 'unknown' and depth 0: DDS discovery does not carry them. A
+        # publisher needs real ones: keep_last 10, and the documented defaults for any
+        # other policy the graph left unknown.
+        history = _policy(_HISTORY, e.get('history', 'keep_last'), 'history')
+        if history in (HistoryPolicy.UNKNOWN, HistoryPolicy.SYSTEM_DEFAULT):
+            history = HistoryPolicy.KEEP_LAST
+        reliability = _policy(_RELIABILITY, e.get('reliability', 'reliable'), 'reliability')
+        if reliability == ReliabilityPolicy.UNKNOWN:
+            reliability = ReliabilityPolicy.RELIABLE
+        durability = _policy(_DURABILITY, e.get('durability', 'volatile'), 'durability')
+        if durability == DurabilityPolicy.UNKNOWN:
+            durability = DurabilityPolicy.VOLATILE
+        liveliness = _policy(_LIVELINESS, e.get('liveliness', 'automatic'), 'liveliness')
+        if liveliness == LivelinessPolicy.UNKNOWN:
+            liveliness = LivelinessPolicy.AUTOMATIC
         out.append(QoSProfile(
-            history=_policy(_HISTORY, e.get('history', 'keep_last'), 'history'),
+            history=history,
             depth=depth,
-            reliability=_policy(_RELIABILITY, e.get('reliability', 'reliable'), 'reliability'),
-            durability=_policy(_DURABILITY, e.get('durability', 'volatile'), 'durability'),
+            reliability=reliability,
+            durability=durability,
             deadline=_duration_from(e.get('deadline', {})),
             lifespan=_duration_from(e.get('lifespan', {})),
-            liveliness=_policy(_LIVELINESS, e.get('liveliness', 'automatic'), 'liveliness'),
+            liveliness=liveliness,
             liveliness_lease_duration=_duration_from(e.get('liveliness_lease_duration', {})),
             avoid_ros_namespace_conventions=bool(e.get('avoid_ros_namespace_conventions',
                                                        False)),

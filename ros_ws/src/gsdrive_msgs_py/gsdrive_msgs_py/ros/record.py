@@ -45,6 +45,8 @@ class Recorder(Node):
         p = self.declare_parameter
         p('output', '', ParameterDescriptor(
             description='Output .mcap path (default: episodes/episode_<UTC time>.mcap)'))
+        p('overwrite', False, ParameterDescriptor(
+            description='Replace an existing output file (default: refuse, like rosbag2)'))
         p('namespace', '/gsdrive', ParameterDescriptor(
             description='Stack namespace whose topics are recorded by default'))
         p('topics', [''], ParameterDescriptor(
@@ -60,9 +62,12 @@ class Recorder(Node):
         g = self.get_parameter
         self.topics = Topics(g('namespace').value)
         self.explicit = [t for t in g('topics').value if t]
-        output = g('output').value or time.strftime('episodes/episode_%Y%m%d_%H%M%S.mcap',
-                                                    time.gmtime())
-        self.writer = McapEpisodeWriter(Path(output))
+        output = Path(g('output').value or time.strftime(
+            'episodes/episode_%Y%m%d_%H%M%S.mcap', time.gmtime()))
+        if output.exists() and not g('overwrite').value:
+            raise FileExistsError(f'{output} exists ({output.stat().st_size} bytes); not '
+                                  'overwriting it (-p overwrite:=true to replace it)')
+        self.writer = McapEpisodeWriter(output)
         self._subs: dict[str, object] = {}
         self._skipped: set[str] = set()
         self._rig = None
@@ -133,7 +138,12 @@ def main(args: list[str] | None = None) -> None:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    node = Recorder()
+    try:
+        node = Recorder()
+    except (FileExistsError, FileNotFoundError, ValueError) as exc:
+        rclpy.logging.get_logger('gsdrive_record').error(str(exc))
+        rclpy.try_shutdown()
+        raise SystemExit(2) from exc
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:

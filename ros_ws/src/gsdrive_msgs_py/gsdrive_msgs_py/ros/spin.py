@@ -30,8 +30,9 @@ def spin_until_shutdown(node: Node) -> None:
 def run_node(make_node: Callable[[], Node], args: list[str] | None, name: str) -> None:
     """The main() of a node executable: init, build, spin until a signal, clean up.
 
-    A node that cannot start because of its inputs (a missing file, a bad parameter:
-    FileNotFoundError / ValueError from its constructor) logs why and exits with code 2.
+    A node that cannot start because of its inputs (a missing file, an output that exists,
+    a bad parameter: FileNotFoundError / FileExistsError / ValueError from its constructor)
+    logs why and exits with code 2.
     """
     rclpy.init(args=args)
     node = None
@@ -40,7 +41,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None, name: str) -
         spin_until_shutdown(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
         if node is not None:
             raise
         rclpy.logging.get_logger(name).error(str(exc))

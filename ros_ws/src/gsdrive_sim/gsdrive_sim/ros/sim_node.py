@@ -157,8 +157,14 @@ class SimNode(Node):
         out = self.session.step(waypoint_xy)
         self._publish(self.topics.step_info, step_info_msg(out, self.session.stamp_ns()))
         self._publish_observation()
-        if (out.terminated or out.truncated) and self.auto_reset:
-            self._reset('', self.session.seed + 1)
+        if out.terminated or out.truncated:
+            self.get_logger().info(
+                f'episode ended at step {out.step_index}: {episode_outcome(out)} '
+                f'(route {out.route_progress_m:.1f} m; {self.topics.step_info} has every '
+                f'event); ' + ('starting the next one' if self.auto_reset
+                               else f'call {self.topics.srv_reset} for the next one'))
+            if self.auto_reset:
+                self._reset('', self.session.seed + 1)
         return out
 
     # ---- services --------------------------------------------------------------------------
@@ -253,6 +259,15 @@ class SimNode(Node):
             self.get_logger().warning(
                 f'no action for {self.stale_timeout_s} s: braking', throttle_duration_sec=2.0)
         self._advance(waypoint)
+
+
+def episode_outcome(out: StepResult) -> str:
+    """Why an episode ended: the first event set of the step that ended it."""
+    for name in ('collided_dynamic', 'collided_static', 'off_road', 'deviated', 'wrong_way',
+                 'route_complete', 'time_limit'):
+        if getattr(out, name):
+            return name
+    return 'unknown'
 
 
 def step_info_msg(out: StepResult, stamp_ns: int) -> StepInfo:

@@ -31,7 +31,7 @@ from gsdrive_msgs_py.core import (
     Route,
     TrajectorySpec,
 )
-from gsdrive_msgs_py.core.episode import EpisodeReader, Frame
+from gsdrive_msgs_py.core.episode import EpisodeReader, EpisodeReadError, Frame
 
 log = logging.getLogger(__name__)
 
@@ -152,10 +152,27 @@ def episode_samples(path: str | Path, config: DatasetConfig = DatasetConfig(),
     return samples
 
 
-def load_samples(paths: Sequence[str | Path],
-                 config: DatasetConfig = DatasetConfig()) -> list[Sample]:
-    """Samples of several episodes (in the order given)."""
+def load_samples(paths: Sequence[str | Path], config: DatasetConfig = DatasetConfig(),
+                 skip_damaged: bool = False) -> list[Sample]:
+    """Samples of several episodes (in the order given).
+
+    Args:
+        paths: Episode files.
+        config: Sample construction.
+        skip_damaged: Skip a truncated or corrupt file with a warning that names it (and
+            what was wrong) instead of raising `EpisodeReadError`.
+    """
     out: list[Sample] = []
+    skipped = []
     for p in paths:
-        out.extend(episode_samples(p, config))
+        try:
+            out.extend(episode_samples(p, config))
+        except EpisodeReadError as exc:
+            if not skip_damaged:
+                raise
+            skipped.append(str(p))
+            log.warning('skipping damaged episode %s: %s', p, exc)
+    if skipped:
+        log.warning('skipped %d damaged episode(s) of %d: %s', len(skipped), len(paths),
+                    ', '.join(skipped))
     return out

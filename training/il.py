@@ -69,6 +69,8 @@ class Train:
     """Checkpoint to continue from (weights, optimiser, step)."""
     max_episodes: int = 0
     """Use at most this many training episodes (0: all)."""
+    skip_damaged: bool = False
+    """Skip truncated or corrupt episode files (a warning names each) instead of stopping."""
     device: str = 'cpu'
     threads: int = 0
     """torch threads (0: torch's default)."""
@@ -158,7 +160,7 @@ def train(args: Train) -> Path:
     else:
         cfg = get_config(args.config)
     files = episode_files(args.train_episodes, args.max_episodes)
-    samples = load_samples(files, dataset_config(cfg))
+    samples = load_samples(files, dataset_config(cfg), args.skip_damaged)
     data = Batches(samples, cfg, device)
     rig = next((s.rig for s in samples if s.rig is not None), None)
     if args.resume is None:

@@ -76,3 +76,20 @@ def test_world_to_ego_and_config_errors() -> None:
                                [[2.0, 0.0], [0.0, 1.0]], atol=1e-12)
     with pytest.raises(ValueError, match='0x0 for none'):
         DatasetConfig(image_width=10, image_height=0)
+
+
+def test_damaged_files_stop_loading_or_are_skipped_by_name(tmp_path: Path, caplog) -> None:
+    from gsdrive_msgs_py.core.episode import EpisodeReadError
+    from training.data import load_samples
+
+    good, bad = tmp_path / 'good.mcap', tmp_path / 'bad.mcap'
+    write_arc(good, 10)
+    write_arc(bad, 10)
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])  # truncated mid-file
+    cfg = DatasetConfig(image_width=32, image_height=16)
+    with pytest.raises(EpisodeReadError, match='bad.mcap'):
+        load_samples([good, bad], cfg)
+    with caplog.at_level('WARNING', logger='training.data'):
+        samples = load_samples([bad, good], cfg, skip_damaged=True)
+    assert len(samples) == 10 - 6  # every sample of the good file, none of the bad one
+    assert 'skipping damaged episode' in caplog.text and str(bad) in caplog.text

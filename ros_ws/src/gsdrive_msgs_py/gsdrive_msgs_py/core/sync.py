@@ -81,7 +81,8 @@ class StampSynchronizer:
 
     def push(self, stream: str, stamp_ns: int, payload: Any, arrival_ns: int = 0) -> None:
         """Add one message; messages older than the last emitted set are ignored, unless
-        the stream's time jumped back (see the module docstring)."""
+        the stream's time jumped back (see the module docstring). Messages at the last
+        emitted stamp can form that set again (a republished observation)."""
         if stream not in self._queues:
             raise KeyError(f'unknown stream {stream!r}; known: {list(self._queues)}')
         with self._lock:
@@ -95,7 +96,9 @@ class StampSynchronizer:
                     self._jumped.add(stream)
                 if stream == self.required[0]:
                     self._start_over()
-            if stamp_ns <= self._last_emitted_ns and stream not in self._jumped:
+            # The last emitted stamp itself is taken again: a source that republishes an
+            # observation nobody answered (the simulator in lockstep) gets a new answer.
+            if stamp_ns < self._last_emitted_ns and stream not in self._jumped:
                 return
             for i, (s, _) in enumerate(q):  # keep each queue sorted by stamp
                 if s == stamp_ns:

@@ -73,6 +73,10 @@ class SimNode(Node):
         p('device', 'cpu', _desc("Torch device, e.g. 'cpu' or 'cuda:0'"))
         p('reactive_agents', False, _desc('Agents follow IDM and yield instead of the log'))
         p('auto_reset', False, _desc('Start the next episode when one ends'))
+        p('lockstep_republish_s', 1.0, _desc(
+            'Lockstep: publish the current observation again after this long without the '
+            'action that answers it (a policy that started late, or a lost message); '
+            '0: never', 0.0, 60.0))
         p('compile_probe', False, _desc(
             'Probe through torch.compile: 3x faster probes; the first probe call of a '
             'horizon and agent mode compiles for about a minute on 2 cores'))
@@ -107,6 +111,10 @@ class SimNode(Node):
         self._start_timer = self.create_timer(0.0, self._start)
         if self.mode == 'realtime':
             self.create_timer(1.0 / float(g('rate_hz')), self._on_tick)
+        self._last_observation_wall = time.monotonic()
+        self.republish_s = float(g('lockstep_republish_s'))
+        if self.mode == 'lockstep' and self.republish_s > 0:
+            self.create_timer(min(self.republish_s, 0.25), self._on_idle)
         self.get_logger().info(f'sim node in {self.mode} mode under {t.namespace}')
 
     # ---- publishing ----------------------------------------------------------------------
@@ -135,6 +143,7 @@ class SimNode(Node):
         self._publish(t.detections, codecs.detections_to_msg(dets))
         self._publish(t.detection_markers, codecs.detections_to_markers(dets))
         self._publish(t.odometry, codecs.ego_to_odometry(s.ego_state()))
+        self._last_observation_wall = time.monotonic()
 
     # ---- episode control -----------------------------------------------------------------
     def _start(self) -> None:
@@ -245,6 +254,18 @@ class SimNode(Node):
             self._advance(np.array([action.waypoint_x_m, action.waypoint_y_m]))
         except SimSessionError as exc:
             self.get_logger().warning(str(exc), throttle_duration_sec=2.0)
+
+    def _on_idle(self) -> None:
+        """Lockstep: nobody answered the current observation for a while, so publish it
+        again (same stamp): nodes may start in any order, and a lost message only costs a
+        pause."""
+        if not self.session.ready or self.session.done:
+            return
+        if time.monotonic() - self._last_observation_wall >= self.republish_s:
+            self.get_logger().info(
+                f'no action for the observation at {self.session.stamp_ns() / 1e9:.1f} s '
+                f'after {self.republish_s} s: publishing it again', throttle_duration_sec=10.0)
+            self._publish_observation()
 
     def _on_tick(self) -> None:
         if not self.session.ready or self.session.done:

@@ -83,7 +83,7 @@ def run_episodes(sim: Simulator, driver: Driver, seeds: Sequence[int] = (0,),
     state = sim.reset_batch(list(seeds))
     limit = sim.time_limit_steps + 1 if max_steps is None else max_steps
     snaps, rewards, events = [_snapshot(state)], [], {k: [] for k in EVENTS}
-    ended = state.done.clone()
+    ended = state.done.cpu().clone()
     lengths = torch.full((state.batch_size,), limit, dtype=torch.int64)
     for k in range(limit):
         if bool(ended.all()):

@@ -33,8 +33,9 @@ task well posed (the terms RAD uses: position and heading deviation):
 
 Why these weights (per 0.5 s step; see `bench/closed_loop.py` for the measured ratios on
 the validation split): at a typical 10 m/s, progress pays 0.2 x 5 m = 1.0 per step and
-survival 0.2, so a car that stands still earns a fifth of what a driving one earns per
-step and nothing at the end; the first release's +1 survival against 0.1 per m made
+survival 0.2, so a car that stands still earns a sixth of what a driving one earns per
+step and nothing at the end (16 % of the expert's return over 50 validation scenes and
+both agent modes); the first release's +1 survival against 0.1 per m made
 standing still worth 87-97 % of the expert's return. Completion's 5 is five steps of
 driving: finishing the route is the goal, and without a bonus ending the episode early
 would forfeit survival. Failures cost 5 (collision, off-road, off-route) on top of the

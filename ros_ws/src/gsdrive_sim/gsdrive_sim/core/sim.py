@@ -8,13 +8,15 @@ API (what the sim node, the gymnasium env and trainers call)::
     state = sim.reset_batch([0, 1, 2])                      # B = 3 (same scenario, own RNG)
     state, out = sim.step(state, waypoint_xy)               # waypoint_xy [B, 2] ego frame [m]
     out.reward            # [B] float64, sum of the weighted terms
-    out.terms             # RewardTerms: survival, progress, collision_dynamic,
-                          #   collision_static, off_road, comfort_accel, comfort_jerk ([B] each)
-    out.terminated        # [B] bool: collision, off-road or route complete
+    out.terms             # RewardTerms: survival, progress, completion, collision_dynamic,
+                          #   collision_static, off_road, off_route, deviation, heading,
+                          #   comfort_accel, comfort_jerk ([B] each; see reward.py)
+    out.terminated        # [B] bool: collision, off-road, off-route or route complete
     out.truncated         # [B] bool: time limit only (and not terminated)
-    out.info              # StepInfo: collided_dynamic, collided_static, off_road,
-                          #   route_complete, time_limit ([B] bool), progress_m,
-                          #   route_progress_m, speed_mps, accel_mps2, jerk_mps3 ([B] float),
+    out.info              # StepInfo: collided_dynamic, collided_static, off_road, deviated,
+                          #   wrong_way, route_complete, time_limit ([B] bool), progress_m,
+                          #   route_progress_m, lateral_offset_m, heading_error_rad,
+                          #   speed_mps, accel_mps2, jerk_mps3 ([B] float),
                           #   step_index ([B] int64, index of the new state)
     returns = sim.probe(state, trajectories, horizon=6, gamma=0.9)  # [B, K]
     images = sim.render(state, rig, b=0, backend='auto')   # RenderOutput color [C, H, W, 3]
@@ -32,6 +34,9 @@ dim; `step` never mutates its input. A snapshot is keeping the object, a restore
 it to `step` again. Randomness (reset perturbations, optional action noise) comes from a
 counter-based generator whose key and counter live in the state, so a restored state
 replays bit-identically.
+
+Collisions and off-road are tested at every dynamics sub-step (`_sweep`), in real steps and
+probes alike, so fast cars cannot pass through each other within a step.
 
 Time: sim time starts at `SIM_EPOCH_NS` (1e9 ns) and advances `TRAJECTORY_SPEC.dt_s`
 (0.5 s) per step. Stepping an element that is already done (terminated or truncated)
@@ -637,6 +642,7 @@ class Simulator:
             ds = to_go.clamp_min(0.0)
         return self.lane_keeping_waypoint(state, ds)
 
+    # Time constant of the expert's correction of its position error to the log [s].
     _expert_error_tau_s = 2.0
 
     def lane_keeping_waypoint(self, state: SimState,

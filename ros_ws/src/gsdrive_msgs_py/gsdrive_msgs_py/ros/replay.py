@@ -19,6 +19,7 @@ import rclpy
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -180,6 +181,15 @@ class Replayer(Node):
                 self.published += 1
         except EpisodeReadError as exc:
             self.get_logger().error(f'{exc}; replayed the readable part')
+        self.flush()
+
+    def flush(self, timeout_s: float = 2.0) -> None:
+        """Wait until reliable subscribers acknowledged what was published: exiting right
+        after the last publish would drop the samples DDS had not delivered yet."""
+        for pub in list(self._pubs.values()) + [self._clock_pub]:
+            if pub is not None and not pub.wait_for_all_acked(Duration(seconds=timeout_s)):
+                self.get_logger().warning(f'{pub.topic_name}: not every subscriber '
+                                          f'acknowledged within {timeout_s} s')
 
 
 def main(args: list[str] | None = None) -> None:

@@ -140,7 +140,7 @@ class SimConfig:
             scenario's street config).
         route_window_m: Route projection searches [s - window / 4, s + window] [m].
         compile_probe: Run `probe`'s H steps as one torch.compile graph (what trainers
-            want): ~3x faster on 2 CPU cores (1.5 against 4.4 ms at K=5, H=6) after a
+            want): ~3x faster on 2 CPU cores (2.7 against 9.0 ms at K=5, H=6) after a
             one-off compile per process, horizon and agent mode (30-90 s there); the graph
             then serves every scenario and batch size.
     """

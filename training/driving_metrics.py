@@ -62,6 +62,7 @@ from typing import Any, Literal, NamedTuple
 
 import numpy as np
 
+from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_msgs_py.core.episode import EpisodeReader, iter_messages
 from gsdrive_msgs_py.core.names import Topics
 
@@ -105,15 +106,12 @@ class ComfortThresholds:
     max_abs_yaw_rate_rps: float = 0.95
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            if not math.isfinite(getattr(self, f.name)):
-                raise ValueError(f'{f.name} must be finite, got {getattr(self, f.name)}')
-        if not self.min_lon_accel_mps2 < self.max_lon_accel_mps2:
-            raise ValueError(f'min_lon_accel_mps2 ({self.min_lon_accel_mps2}) must be below '
-                             f'max_lon_accel_mps2 ({self.max_lon_accel_mps2})')
-        for name in ('max_abs_jerk_mps3', 'max_abs_lat_accel_mps2', 'max_abs_yaw_rate_rps'):
-            if getattr(self, name) <= 0.0:
-                raise ValueError(f'{name} must be > 0, got {getattr(self, name)}')
+        require_finite(self, ('max_abs_jerk_mps3', 'max_abs_lat_accel_mps2',
+                              'max_abs_yaw_rate_rps'), positive=True)
+        if not (math.isfinite(self.min_lon_accel_mps2) and math.isfinite(
+                self.max_lon_accel_mps2) and self.min_lon_accel_mps2 < self.max_lon_accel_mps2):
+            raise ValueError(f'min_lon_accel_mps2 ({self.min_lon_accel_mps2}) must be finite '
+                             f'and below max_lon_accel_mps2 ({self.max_lon_accel_mps2})')
 
 
 @dataclass(frozen=True)
@@ -139,11 +137,9 @@ class MetricsConfig:
     comfort: ComfortThresholds = field(default_factory=ComfortThresholds)
 
     def __post_init__(self) -> None:
-        for name in ('lane_change_threshold_m', 'reversal_deadband_m', 'route_search_back_m',
-                     'route_search_ahead_m', 'min_motion_m'):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f'{name} must be finite and >= 0, got {value}')
+        require_finite(self, ('lane_change_threshold_m', 'reversal_deadband_m',
+                              'route_search_back_m', 'route_search_ahead_m', 'min_motion_m'),
+                       positive=False)
 
 
 def _read_only(arr: np.ndarray) -> np.ndarray:

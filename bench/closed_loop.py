@@ -29,10 +29,11 @@ from pathlib import Path
 import numpy as np
 
 from gsdrive_msgs_py.core import RELEASE_ANCHOR_GRID
+from gsdrive_sim.core.drive import snapped_driver
 from gsdrive_sim.core.dynamics import DynamicsConfig
 from gsdrive_sim.core.scenario import split_seeds
 from gsdrive_sim.core.sim import SimConfig
-from training.closed_loop import evaluate_methods, markdown_table, reference_drivers, summarise
+from training.closed_loop import REFERENCE_DRIVERS, evaluate_methods, markdown_table, summarise
 
 
 def main() -> None:
@@ -44,13 +45,12 @@ def main() -> None:
     seeds = list(split_seeds(args.split))[:args.count]
     t0 = time.perf_counter()
     config = SimConfig()
-    results = evaluate_methods(reference_drivers(config), seeds, (False, True), config,
+    results = evaluate_methods(REFERENCE_DRIVERS, seeds, (False, True), config,
                                progress=True)
     release = dataclasses.replace(config, anchor_grid=RELEASE_ANCHOR_GRID,
                                   dynamics=DynamicsConfig(controller='position'))
-    results += [dataclasses.replace(r, method='snapped_expert_release') for r in
-                evaluate_methods({'snapped_expert': reference_drivers(release)[
-                    'snapped_expert']}, seeds, (False, True), release, progress=True)]
+    results += evaluate_methods({'snapped_expert_release': snapped_driver}, seeds,
+                                (False, True), release, progress=True)
     summary = summarise(results)
 
     def mean_return(method: str, reactive: bool) -> float:

@@ -57,7 +57,6 @@ from training.driving_metrics import EpisodeLog, EpisodeMetrics, aggregate, epis
 
 log = logging.getLogger('training.closed_loop')
 
-REFERENCE_METHODS = ('expert', 'snapped_expert', 'constant_velocity', 'stop')
 # Columns of the report: (aggregate key, header, format).
 TABLE = (('episode_reward', 'ER', '{:.2f}'), ('mean_speed_mps', 'DS [m/s]', '{:.2f}'),
          ('max_abs_accel_mps2', 'MA [m/s^2]', '{:.2f}'), ('lane_changes', 'LC', '{:.2f}'),
@@ -90,9 +89,7 @@ def policy_driver(policy: GSDrivePolicy, rig: CameraRig, cfg_scale: float | None
         for b in range(state.batch_size):
             images = None
             if policy.cfg.use_images:
-                color = sim.render(state, rig, b, backend).color  # [C, H, W, 3]
-                arr = (color.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
-                images = list(arr)
+                images = list(sim.render_rgb8(state, rig, b, backend))
             obs = observation_from_core(images, rig, sim.ego_state(state, b),
                                         sim.route(state, b), sim.detections(state, b),
                                         policy.cfg, device)
@@ -103,9 +100,9 @@ def policy_driver(policy: GSDrivePolicy, rig: CameraRig, cfg_scale: float | None
     return drive
 
 
-def reference_drivers(sim_config: SimConfig) -> dict[str, Driver]:
-    return {'expert': expert_driver, 'snapped_expert': snapped_driver(sim_config.anchor_grid),
-            'constant_velocity': constant_velocity_driver, 'stop': stop_driver}
+REFERENCE_DRIVERS: dict[str, Driver] = {
+    'expert': expert_driver, 'snapped_expert': snapped_driver,
+    'constant_velocity': constant_velocity_driver, 'stop': stop_driver}
 
 
 @dataclass(frozen=True)
@@ -183,7 +180,7 @@ class Args:
     """ODE steps (default: the checkpoint's config)."""
     modes: tuple[str, ...] = ('log_replay', 'reactive')
     """Agent modes to run."""
-    methods: tuple[str, ...] = REFERENCE_METHODS
+    methods: tuple[str, ...] = ('expert', 'snapped_expert', 'constant_velocity', 'stop')
     """Reference methods to run beside the policy."""
     width: int = 224
     """Camera width for the policy [px] (its training episodes were 224 x 128)."""
@@ -200,11 +197,11 @@ def run(args: Args) -> dict:
     torch.manual_seed(args.seed)
     seeds = list(split_seeds(args.split))[:args.count]
     sim_config = SimConfig()
-    refs = reference_drivers(sim_config)
-    unknown = set(args.methods) - set(refs)
+    unknown = set(args.methods) - set(REFERENCE_DRIVERS)
     if unknown:
-        raise ValueError(f'unknown methods {sorted(unknown)}; choose from {sorted(refs)}')
-    drivers = {m: refs[m] for m in args.methods}
+        raise ValueError(f'unknown methods {sorted(unknown)}; choose from '
+                         f'{sorted(REFERENCE_DRIVERS)}')
+    drivers = {m: REFERENCE_DRIVERS[m] for m in args.methods}
     meta: dict = {'split': args.split, 'seeds': seeds, 'grid': sim_config.anchor_grid.to_dict(),
                   'grid_hash': sim_config.anchor_grid.hash, **args.extra}
     if args.checkpoint is not None:

@@ -4,14 +4,10 @@ from __future__ import annotations
 
 import torch
 
-from gsdrive_policy.core.config import PolicyConfig
-from gsdrive_policy.core.observation import Observation, synthetic_observation
+from gsdrive_policy.core.observation import synthetic_observation
 
-
-def random_observation(cfg: PolicyConfig, batch: int, num_agents: int,
-                       generator: torch.Generator) -> Observation:
-    """A random but well-formed observation batch for `cfg`."""
-    return synthetic_observation(cfg, batch, num_agents, generator)
+# A random but well-formed observation batch for a config (the core's seeded builder).
+random_observation = synthetic_observation
 
 
 def straight_trajectories(batch: int, speed_mps: float = 5.0) -> torch.Tensor:

@@ -20,11 +20,11 @@ from gsdrive_sim.core.procedural import StreetConfig
 from gsdrive_sim.core.scenario import ScenarioConfig, cached_scenario
 from gsdrive_sim.core.sim import SimConfig, Simulator
 from training.closed_loop import (
+    REFERENCE_DRIVERS,
     Args,
     evaluate_methods,
     markdown_table,
     policy_driver,
-    reference_drivers,
     run,
     summarise,
     trace_to_log,
@@ -36,7 +36,7 @@ SEEDS = (20_000, 20_001, 20_002)
 
 
 def test_reference_drivers_rank_as_they_should() -> None:
-    results = evaluate_methods(reference_drivers(SimConfig()), SEEDS, (False, True),
+    results = evaluate_methods(REFERENCE_DRIVERS, SEEDS, (False, True),
                                scenario_config=SMALL)
     summary = summarise(results)
     expert, snapped = summary['expert']['all'], summary['snapped_expert']['all']
@@ -57,7 +57,7 @@ def test_snapped_expert_on_the_release_grid_is_what_the_review_measured() -> Non
     metrics = []
     for seed in SEEDS:
         sim = Simulator(cached_scenario(seed, SMALL), config)
-        trace = run_episodes(sim, snapped_driver(RELEASE_ANCHOR_GRID))[0]
+        trace = run_episodes(sim, snapped_driver)[0]
         metrics.append(episode_metrics(trace_to_log(trace)))
     assert not any(m.comfortable for m in metrics)
     assert max(m.max_abs_jerk_mps3 for m in metrics) > 10.0
@@ -65,7 +65,7 @@ def test_snapped_expert_on_the_release_grid_is_what_the_review_measured() -> Non
 
 def test_trace_metrics_match_the_trace() -> None:
     sim = Simulator(cached_scenario(SEEDS[0], SMALL), SimConfig())
-    trace = run_episodes(sim, reference_drivers(SimConfig())['expert'])[0]
+    trace = run_episodes(sim, REFERENCE_DRIVERS['expert'])[0]
     m = episode_metrics(trace_to_log(trace))
     assert m.episode_reward == pytest.approx(trace.episode_return)
     assert m.mean_speed_mps == pytest.approx(float(trace.speed_mps.mean()))

@@ -6,7 +6,7 @@ speeds, steering, per-step rewards and events). The drivers here are the privile
 references that need no images:
 
 - `expert_driver`: the rule-based expert (`Simulator.expert_waypoint`), the upper bound;
-- `snapped_driver(grid)`: the expert rounded to its nearest anchor pair on a grid, i.e. the
+- `snapped_driver`: the expert rounded to its nearest anchor pair of the sim's grid, i.e. the
   best a policy of that action space can do by imitating the expert;
 - `stop_driver`: brake to a stop and stay (what the reward must not pay for);
 - `scaled_expert_driver(f)`: the expert's waypoint scaled by f (f < 1 dawdles);
@@ -23,14 +23,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gsdrive_msgs_py.core import AnchorGrid
-from gsdrive_sim.core.sim import Simulator
+from gsdrive_sim.core.sim import EPISODE_EVENTS, Simulator
 from gsdrive_sim.core.state import SimState
 
 Driver = Callable[[Simulator, SimState], Tensor]  # (sim, state) -> [B, 2] ego frame [m]
 
-EVENTS = ('collided_dynamic', 'collided_static', 'off_road', 'deviated', 'wrong_way',
-          'route_complete', 'time_limit')
+EVENTS = EPISODE_EVENTS
 
 
 @dataclass(frozen=True)
@@ -123,18 +121,11 @@ def expert_driver(sim: Simulator, state: SimState) -> Tensor:
     return sim.expert_waypoint(state)
 
 
-def snapped_driver(grid: AnchorGrid) -> Driver:
-    """The expert rounded to the nearest anchor pair of `grid`."""
-    ax = torch.as_tensor(grid.anchors_x, dtype=torch.float64)
-    ay = torch.as_tensor(grid.anchors_y, dtype=torch.float64)
-
-    def drive(sim: Simulator, state: SimState) -> Tensor:
-        wp = sim.expert_waypoint(state).cpu()
-        ix = (wp[:, :1] - ax).abs().argmin(1)
-        iy = (wp[:, 1:] - ay).abs().argmin(1)
-        return torch.stack([ax[ix], ay[iy]], dim=1).to(sim.device)
-
-    return drive
+def snapped_driver(sim: Simulator, state: SimState) -> Tensor:
+    """The expert rounded to the nearest anchor pair of the simulator's grid."""
+    wp = sim.expert_waypoint(state).cpu().numpy()
+    ix, iy = sim.config.anchor_grid.nearest(wp[:, 0], wp[:, 1])
+    return sim.waypoint_from_action(np.stack([ix, iy], axis=1))
 
 
 def stop_driver(sim: Simulator, state: SimState) -> Tensor:

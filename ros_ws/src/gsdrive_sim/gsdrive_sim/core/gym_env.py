@@ -120,8 +120,7 @@ class GSDriveEnv(gym.Env):
 
     def _render_images(self) -> np.ndarray:  # [C, H, W, 3] uint8
         assert self.sim is not None and self.state is not None
-        color = self.sim.render(self.state, self.rig, 0, self.backend).color
-        return (color.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+        return self.sim.render_rgb8(self.state, self.rig, 0, self.backend)
 
     def _observation(self) -> dict[str, np.ndarray]:
         assert self.sim is not None and self.state is not None

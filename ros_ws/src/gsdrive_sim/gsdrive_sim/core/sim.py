@@ -176,6 +176,11 @@ class SimConfig:
                        positive=True)
 
 
+# The events that end an episode, in the order an outcome is named by (the first set).
+EPISODE_EVENTS = ('collided_dynamic', 'collided_static', 'off_road', 'deviated', 'wrong_way',
+                  'route_complete', 'time_limit')
+
+
 class StepInfo(NamedTuple):
     """What happened in a step, each [B].
 
@@ -403,9 +408,9 @@ class Simulator:
             a_pose, a_speed = self.log_pose[idx], self.log_speed[idx]
             a_s, a_valid = self.log_s[idx], self.log_valid[idx]
         hit_dyn, hit_static, off_road = self._sweep(state, dyn, a_pose, a_valid)
-        route_s = self._project_route(xy, state.route_s_m)
+        route_s, seg = self._project_route_segment(xy, state.route_s_m)
         progress = route_s - state.route_s_m
-        lateral, heading_err = self._route_offsets(xy, yaw, route_s)
+        lateral, heading_err = self._route_offsets(xy, yaw, route_s, seg)
         complete = route_s >= self._goal_s
         steps_left = (self._time_limit - step).clamp_min(0).to(_DTYPE)
         route_ev = RouteEvents(lateral, heading_err, complete, steps_left)
@@ -489,15 +494,13 @@ class Simulator:
     def _route_offsets(self, xy: Tensor,  # [B, 2] world [m]
                        yaw: Tensor,  # [B]
                        route_s: Tensor,  # [B] the ego's route arc length
+                       seg: Tensor,  # [B] long, the route segment it projects on
                        ) -> tuple[Tensor, Tensor]:  # lateral [B] [m], heading error [B]
         """Signed lateral offset (left positive) from the route at `route_s`, and the ego
         heading minus the route's there, wrapped to [-pi, pi]."""
-        rs = self.route_s
-        k = (torch.searchsorted(rs, route_s.contiguous(), right=True) - 1).clamp(
-            0, rs.shape[0] - 2)
-        d = self.route_d[k]  # [B, 2]
-        t = d / self.route_len[k][:, None]
-        rel = xy - self._route_point(route_s)
+        d = self.route_d[seg]  # [B, 2]
+        t = d / self.route_len[seg][:, None]
+        rel = xy - (self.route_a[seg] + (route_s - self.route_seg_s[seg])[:, None] * t)
         lateral = t[:, 0] * rel[:, 1] - t[:, 1] * rel[:, 0]
         err = yaw - torch.atan2(d[:, 1], d[:, 0])
         return lateral, torch.remainder(err + math.pi, 2.0 * math.pi) - math.pi
@@ -525,6 +528,12 @@ class Simulator:
                        prev_s: Tensor,  # [B]
                        ) -> Tensor:  # [B] route arc length
         """Nearest route point among segments near the previous arc length."""
+        return self._project_route_segment(xy, prev_s)[0]
+
+    def _project_route_segment(self, xy: Tensor,  # [B, 2]
+                               prev_s: Tensor,  # [B]
+                               ) -> tuple[Tensor, Tensor]:  # s [B] [m], segment [B] long
+        """`_project_route`, with the index of the segment the point projects on."""
         d = self.route_d  # [S, 2]
         rel = xy[:, None, :] - self.route_a  # [B, S, 2]
         u = ((rel * d).sum(-1) / self.route_len2).clamp(0.0, 1.0)  # [B, S]
@@ -537,7 +546,7 @@ class Simulator:
         best = torch.where(outside, math.inf, dist2).argmin(1, keepdim=True)  # [B, 1]
         u_b = torch.gather(u, 1, best)[:, 0]
         best = best[:, 0]
-        return seg_s[best] + u_b * self.route_len[best]
+        return seg_s[best] + u_b * self.route_len[best], best
 
     # --- probing --------------------------------------------------------------------------
 
@@ -758,6 +767,12 @@ class Simulator:
             raise ValueError(f'scene actors {sizes.tolist()} do not match the scenario '
                              f'agents {self.scenario.agent_sizes.tolist()}')
         self._scene = scene.to(self.device)
+
+    def render_rgb8(self, state: SimState, rig: CameraRig, b: int = 0,
+                    backend: str = 'auto') -> np.ndarray:  # [C, H, W, 3] uint8
+        """`render`'s colour as 8-bit RGB images (what the node publishes and episodes hold)."""
+        color = self.render(state, rig, b, backend).color
+        return (color.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
 
     def render(self, state: SimState, rig: CameraRig, b: int = 0, backend: str = 'auto',
                config: RasterConfig | None = None) -> RenderOutput:

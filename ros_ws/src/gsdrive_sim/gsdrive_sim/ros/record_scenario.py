@@ -29,7 +29,7 @@ from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
 from gsdrive_sim.core.scenario import ScenarioConfig, make_scenario
-from gsdrive_sim.core.sim import SimConfig, Simulator
+from gsdrive_sim.core.sim import EPISODE_EVENTS, SimConfig, Simulator
 from gsdrive_sim.ros.session import step_result
 from gsdrive_sim.ros.sim_node import step_info_msg
 
@@ -81,8 +81,7 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
         writer.write_static(rig, sim.route(state), sim.stamp_ns(state))
         while True:
             stamp = sim.stamp_ns(state)
-            color = sim.render(state, rig, 0, backend).color
-            pixels = (color.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+            pixels = sim.render_rgb8(state, rig, 0, backend)
             images = {cam.name: pixels[i] for i, cam in enumerate(rig.cameras)}
             writer.write_observation(stamp, rig, images, sim.ego_state(state),
                                      sim.detections(state))
@@ -98,8 +97,7 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
                              step_info_msg(step_result(step_out), sim.stamp_ns(state)),
                              sim.stamp_ns(state))
             flags = step_out.info
-            for name in ('collided_dynamic', 'collided_static', 'off_road', 'deviated',
-                         'wrong_way', 'route_complete', 'time_limit'):
+            for name in EPISODE_EVENTS:
                 if bool(getattr(flags, name)[0]):
                     outcome = name
                     break

@@ -173,8 +173,7 @@ class SimSession:
     def render(self) -> dict[str, np.ndarray]:
         """Camera name -> [H, W, 3] uint8 RGB of the current state."""
         self._require()
-        out = self.sim.render(self.state, self.rig, b=0, backend=self.config.backend)
-        rgb = (out.color.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+        rgb = self.sim.render_rgb8(self.state, self.rig, 0, self.config.backend)
         return {cam.name: rgb[i] for i, cam in enumerate(self.rig.cameras)}
 
     def braking_waypoint(self) -> np.ndarray:
@@ -205,20 +204,10 @@ def step_result(out: StepOutput, b: int = 0) -> StepResult:
     """Batch element b of a simulator step as plain Python values (comfort terms summed)."""
     info = out.info
     terms = {name: float(getattr(out.terms, name)[b]) for name in out.terms._fields}
-    comfort = terms.get('comfort_accel', 0.0) + terms.get('comfort_jerk', 0.0)
+    terms['comfort'] = terms.pop('comfort_accel') + terms.pop('comfort_jerk')
     return StepResult(
         reward=float(out.reward[b]), terminated=bool(out.terminated[b]),
-        truncated=bool(out.truncated[b]),
-        terms={'survival': terms.get('survival', 0.0),
-               'progress': terms.get('progress', 0.0),
-               'collision_dynamic': terms.get('collision_dynamic', 0.0),
-               'collision_static': terms.get('collision_static', 0.0),
-               'off_road': terms.get('off_road', 0.0),
-               'comfort': comfort,
-               'completion': terms.get('completion', 0.0),
-               'off_route': terms.get('off_route', 0.0),
-               'deviation': terms.get('deviation', 0.0),
-               'heading': terms.get('heading', 0.0)},
+        truncated=bool(out.truncated[b]), terms=terms,
         collided_dynamic=bool(info.collided_dynamic[b]),
         collided_static=bool(info.collided_static[b]), off_road=bool(info.off_road[b]),
         deviated=bool(info.deviated[b]), wrong_way=bool(info.wrong_way[b]),

@@ -28,6 +28,7 @@ from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, nuscenes_rig
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.contract import Topics, publisher_qos
 from gsdrive_msgs_py.ros.spin import run_node
+from gsdrive_sim.core.sim import EPISODE_EVENTS
 from gsdrive_sim.core.snapshots import SnapshotError, SnapshotStore
 from gsdrive_sim.ros.session import (
     MAX_PROBE_CANDIDATES,
@@ -284,8 +285,7 @@ class SimNode(Node):
 
 def episode_outcome(out: StepResult) -> str:
     """Why an episode ended: the first event set of the step that ended it."""
-    for name in ('collided_dynamic', 'collided_static', 'off_road', 'deviated', 'wrong_way',
-                 'route_complete', 'time_limit'):
+    for name in EPISODE_EVENTS:
         if getattr(out, name):
             return name
     return 'unknown'

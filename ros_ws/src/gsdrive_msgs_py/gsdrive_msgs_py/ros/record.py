@@ -31,6 +31,7 @@ from gsdrive_msgs_py.core.convert import rig_from_msg
 from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, EpisodeInfo, McapEpisodeWriter
 from gsdrive_msgs_py.core.names import Topics
 from gsdrive_msgs_py.ros.qos import adapt_subscription_qos, offered_qos_yaml
+from gsdrive_msgs_py.ros.spin import START_ERRORS
 from gsdrive_msgs_py.ros.typesupport import import_message_type
 
 RIG_TYPE = 'gsdrive_interfaces/msg/CameraRig'
@@ -140,7 +141,7 @@ def main(args: list[str] | None = None) -> None:
         signal.signal(sig, lambda *_: stop.set())
     try:
         node = Recorder()
-    except (FileExistsError, FileNotFoundError, ValueError) as exc:
+    except START_ERRORS as exc:
         rclpy.logging.get_logger('gsdrive_record').error(str(exc))
         rclpy.try_shutdown()
         raise SystemExit(2) from exc

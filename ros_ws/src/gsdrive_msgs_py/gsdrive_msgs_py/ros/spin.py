@@ -16,6 +16,10 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 
+# What a node constructor raises when its inputs are bad: logged, exit code 2.
+START_ERRORS = (FileNotFoundError, FileExistsError, ValueError)
+
+
 def spin_until_shutdown(node: Node) -> None:
     """rclpy.spin(node), returning normally on SIGINT/SIGTERM."""
     try:
@@ -41,7 +45,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None, name: str) -
         spin_until_shutdown(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+    except START_ERRORS as exc:
         if node is not None:
             raise
         rclpy.logging.get_logger(name).error(str(exc))

@@ -15,7 +15,6 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-
 # What a node constructor raises when its inputs are bad: logged, exit code 2.
 START_ERRORS = (FileNotFoundError, FileExistsError, ValueError)
 

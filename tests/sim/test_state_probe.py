@@ -102,18 +102,17 @@ def _world_targets(traj: np.ndarray,  # [T, 2] ego frame of state
     return np.concatenate([world, np.array(extra).reshape(-1, 2)])[:horizon]
 
 
-@pytest.mark.timeout(900)
-@pytest.mark.parametrize('compiled', [False, True], ids=['eager', 'compiled'])
 @pytest.mark.parametrize('reactive', [False, True], ids=['log', 'reactive'])
-def test_probe_equals_k_real_rollouts_of_the_anchors_it_reports(reactive: bool,
-                                                                compiled: bool) -> None:
-    sim = Simulator(scenario(4, reactive), COMPILED if compiled else NOISY)
+def test_probe_equals_k_real_rollouts_of_the_anchors_it_reports(reactive: bool) -> None:
+    # Eager; the compiled probe equals the eager one, returns and anchors (the next test):
+    # each compiled graph costs 50-70 s of tracing here, so the suite builds two.
+    sim = Simulator(scenario(4, reactive), NOISY)
     grid = sim.config.anchor_grid
     state = sim.reset_batch([1, 2])
     for _ in range(3):
         state, _ = sim.step(state, sim.expert_waypoint(state))
     saved = state.map(torch.clone)
-    b, k, t, h = 2, 4, TRAJECTORY_SPEC.num_points, COMPILED_H if compiled else 8
+    b, k, t, h = 2, 4, TRAJECTORY_SPEC.num_points, 8
     base = torch.stack([sim.expert_waypoint(state) * (i + 1) for i in range(t)], dim=1)
     lateral = torch.linspace(-0.8, 0.8, k, dtype=torch.float64)
     traj = base[:, None].repeat(1, k, 1, 1)  # [B, K, T, 2]
@@ -183,13 +182,14 @@ def _probe_inputs(sim: Simulator, seeds: list[int], k: int) -> tuple[SimState, t
 
 
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize(('reactive', 'execution'), [(False, 'anchors'), (True, 'anchors'),
-                                                     (False, 'continuous')],
-                         ids=['log', 'reactive', 'log-continuous'])
-def test_one_compiled_probe_graph_serves_every_scenario_and_batch(reactive: bool,
-                                                                  execution: str) -> None:
+@pytest.mark.parametrize('reactive', [False, True], ids=['log', 'reactive'])
+def test_one_compiled_probe_graph_serves_every_scenario_and_batch(reactive: bool) -> None:
+    # The default execution (anchors), in both agent modes: the graphs trainers run. The
+    # continuous execution is the same `_rollout` code behind one branch; its eager
+    # probe is tested against real rollouts above.
     from torch._dynamo.utils import counters
-    compiled = dataclasses.replace(COMPILED, probe_execution=execution)
+    compiled = COMPILED
+    assert compiled.probe_execution == 'anchors'
     first = Simulator(scenario(4, reactive), compiled)
     first.probe(*_probe_inputs(first, [1, 2], 4), COMPILED_H, 0.9)  # compiles unless done
     graphs = counters['stats']['unique_graphs']
@@ -203,11 +203,10 @@ def test_one_compiled_probe_graph_serves_every_scenario_and_batch(reactive: bool
     eager = Simulator(scenario(11, reactive), dataclasses.replace(compiled, compile_probe=False))
     torch.testing.assert_close(got, eager.probe(state, traj, COMPILED_H, 0.5), rtol=1e-12,
                                atol=1e-12)
-    if execution == 'anchors':
-        got_actions = other.probe(state, traj, COMPILED_H, 0.5, return_actions=True).actions
-        assert counters['stats']['unique_graphs'] == graphs
-        want = eager.probe(state, traj, COMPILED_H, 0.5, return_actions=True).actions
-        assert torch.equal(got_actions, want)
+    got_actions = other.probe(state, traj, COMPILED_H, 0.5, return_actions=True).actions
+    assert counters['stats']['unique_graphs'] == graphs
+    want = eager.probe(state, traj, COMPILED_H, 0.5, return_actions=True).actions
+    assert torch.equal(got_actions, want)
 
 
 def test_termination_truncation_and_frozen_done_elements() -> None:

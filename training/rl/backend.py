@@ -35,6 +35,7 @@ import dataclasses
 import logging
 from collections import OrderedDict
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -48,6 +49,7 @@ from gsdrive_policy.core.observation import Observation, observation_from_core
 from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from gsdrive_sim.core.sim import SimConfig, Simulator
 from gsdrive_sim.core.state import SimState
+from training.rl.timing import SectionTimer
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +96,8 @@ class RolloutBackend(abc.ABC):
     """N environments for PPO collection (module docstring: the conventions)."""
 
     num_envs: int
+    timer: SectionTimer | None = None
+    """Set by the trainer: a back end that renders times it here as 'render'."""
 
     @abc.abstractmethod
     def reset(self, env_ids: Sequence[int] | None = None) -> list[Observation]:
@@ -239,7 +243,8 @@ class InProcessBackend(RolloutBackend):
         state = self._state(i) if state is None else state
         cfg, images = self.policy_config, None
         if cfg.use_images:
-            images = list(sim.render_rgb8(state, self.rig, 0, self.config.render_backend))
+            with self.timer('render') if self.timer is not None else nullcontext():
+                images = list(sim.render_rgb8(state, self.rig, 0, self.config.render_backend))
         return observation_from_core(images, self.rig, sim.ego_state(state), sim.route(state),
                                      sim.detections(state), cfg, self.device)
 

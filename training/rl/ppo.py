@@ -123,6 +123,7 @@ from training.rl.ppo_math import (
     value_loss,
 )
 from training.rl.ros_backend import RosBackend, RosBackendConfig
+from training.rl.timing import SectionTimer
 
 log = logging.getLogger(__name__)
 
@@ -339,36 +340,49 @@ class PPOTrainer:
                            for i, name in enumerate(('actions', 'candidates', 'minibatches'))}
         self.update_index = 0
         self.obs: list[Observation] | None = None
+        self.timer = SectionTimer()
+        """Wall time per part of collection and update (training.rl.timing); the back end
+        times its renders into it too."""
+        backend.timer = self.timer
 
     # --- collection -----------------------------------------------------------------------
 
-    def _forward(self, policy: GSDrivePolicy, obs: list[Observation]) -> Any:
+    def _forward(self, policy: GSDrivePolicy, batch: Observation,
+                 fused: Tensor | None = None) -> Any:
         rl = self.args.rl
-        return policy(Observation.collate(obs), None, rl.cfg_scale, rl.ode_steps)
+        return policy(batch, None, rl.cfg_scale, rl.ode_steps, fused)
 
-    def _probe_returns(self, obs: list[Observation]) -> Tensor:  # [N, K] float64
-        """K candidates per env drawn from `obs`, probed from the back end's current states."""
+    def _probe_returns(self, batch: Observation,
+                       fused: Tensor | None = None) -> Tensor:  # [N, K] float64
+        """K candidates per env drawn from `batch` (the N current observations, `fused` their
+        encoding when known), probed from the back end's current states."""
         rl, rw = self.args.rl, self.args.reward
         hi = self.policy.cfg.flow.cfg_scale if rl.candidate_scale_max is None \
             else rl.candidate_scale_max
-        cand = self.policy.sample_candidates(Observation.collate(obs), rw.num_candidates,
-                                             self.generators['candidates'], (0.0, hi),
-                                             rl.ode_steps, rl.mode_rule)
-        return self.backend.probe(cand.trajectories, rw.horizon, rw.gamma)
+        with self.timer('candidates'):
+            cand = self.policy.sample_candidates(batch, rw.num_candidates,
+                                                 self.generators['candidates'], (0.0, hi),
+                                                 rl.ode_steps, rl.mode_rule, fused)
+        with self.timer('probe'):
+            return self.backend.probe(cand.trajectories, rw.horizon, rw.gamma)
 
     @torch.no_grad()
-    def shaped_reward(self, res: StepResult) -> tuple[Tensor, Tensor]:  # [N], [N] float64
+    def shaped_reward(self, res: StepResult, batch: Observation | None = None,
+                      fused: Tensor | None = None) -> tuple[Tensor, Tensor]:  # [N], [N] f64
         """r_t of the transitions `res` reports, and their probe terms (max over K).
 
         The probe runs from the back end's current states, the ones the actions led to
-        (s_{t+1}), with candidates drawn from `res.observations`; transitions that ended
-        the episode get no probe term (module docstring).
+        (s_{t+1}), with candidates drawn from `res.observations` (`batch`: them collated,
+        `fused`: the policy's encoding of them, when the caller has them); transitions that
+        ended the episode get no probe term (module docstring).
         """
         rl, rw = self.args.rl, self.args.reward
         n, k = res.reward.shape[0], rw.num_candidates
         live = ~(res.terminated | res.truncated)
         if rl.probe and bool(live.any()):
-            returns_k = self._probe_returns(res.observations)
+            if batch is None:
+                batch, fused = Observation.collate(res.observations), None
+            returns_k = self._probe_returns(batch, fused)
         else:
             returns_k = torch.zeros(n, k, dtype=torch.float64)
             rw = dataclasses.replace(rw, w_probe=0.0, w_probe_mean=0.0)
@@ -380,37 +394,46 @@ class PPOTrainer:
 
     @torch.no_grad()
     def collect(self) -> Rollout:
-        """`num_steps` steps of every env with the current policy (sampled actions)."""
-        cfg, rl = self.args.ppo, self.args.rl
+        """`num_steps` steps of every env with the current policy (sampled actions).
+
+        Per step the policy encodes the new observations once, for its forward pass (the
+        next action and V(s_{t+1})) and the probe's candidates; the frozen reference's
+        logits are computed after the last step, for the whole rollout in one batch.
+        """
+        cfg, rl, timer = self.args.ppo, self.args.rl, self.timer
         if self.obs is None:
-            self.obs = self.backend.reset()
+            with timer('env_step'):
+                self.obs = self.backend.reset()
         n = cfg.num_envs
         rows: dict[str, list] = {key: [] for key in (
-            'obs', 'actions', 'logp', 'values', 'ref_x', 'ref_y', 'rewards', 'r_env', 'probe',
-            'next_values', 'terminated', 'truncated')}
+            'obs', 'actions', 'logp', 'values', 'rewards', 'r_env', 'probe', 'next_values',
+            'terminated', 'truncated')}
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
         obs = self.obs
-        out = self._forward(self.policy, obs)
+        with timer('policy_forward'):
+            out = self._forward(self.policy, Observation.collate(obs))
         for _ in range(cfg.num_steps):
-            ref = self._forward(self.reference, obs)
             lx, ly = action_logits(out.logits_x, out.logits_y, rl.logit_scale)
             actions = sample_actions(lx, ly, self.generators['actions'])
             logp = pair_log_prob(lx, ly, actions[:, 0], actions[:, 1])
-            res = self.backend.step(actions.cpu())
+            with timer('env_step'):
+                res = self.backend.step(actions.cpu())
             done = res.terminated | res.truncated
-            next_out = self._forward(self.policy, res.observations)
-            next_values = next_out.value.clone()
-            trunc = [i for i in range(n) if bool(res.truncated[i])]
-            if trunc:
-                finals = [res.final_observations[i] for i in trunc]
-                next_values[trunc] = self._forward(self.policy, finals).value
-            next_values[res.terminated.to(next_values.device)] = 0.0
-            r_env = res.reward
-            reward, best = self.shaped_reward(res)
+            with timer('policy_forward'):
+                batch = Observation.collate(res.observations)
+                fused = self.policy.encode(batch)
+                next_out = self._forward(self.policy, batch, fused)
+                next_values = next_out.value.clone()
+                trunc = [i for i in range(n) if bool(res.truncated[i])]
+                if trunc:
+                    finals = [res.final_observations[i] for i in trunc]
+                    next_values[trunc] = self._forward(self.policy,
+                                                       Observation.collate(finals)).value
+                next_values[res.terminated.to(next_values.device)] = 0.0
+            reward, best = self.shaped_reward(res, batch, fused)
             for key, value in (('obs', obs), ('actions', actions), ('logp', logp),
-                               ('values', out.value), ('ref_x', ref.logits_x),
-                               ('ref_y', ref.logits_y), ('rewards', reward), ('r_env', r_env),
+                               ('values', out.value), ('rewards', reward), ('r_env', res.reward),
                                ('probe', best), ('next_values', next_values),
                                ('terminated', res.terminated), ('truncated', res.truncated)):
                 rows[key].append(value)
@@ -420,16 +443,20 @@ class PPOTrainer:
                     ep_lengths.append(int(res.episode_length[i]))
             obs, out = res.observations, next_out
         self.obs = obs
+        with timer('reference_forward'):
+            ref = self._forward(self.reference,
+                                Observation.collate([o for row in rows['obs'] for o in row]))
+        t = cfg.num_steps
 
         def stack(key: str, dtype: torch.dtype | None = None) -> Tensor:
-            t = torch.stack([v.to(self.device) for v in rows[key]])
-            return t if dtype is None else t.to(dtype)
+            v = torch.stack([v.to(self.device) for v in rows[key]])
+            return v if dtype is None else v.to(dtype)
 
         return Rollout(rows['obs'], stack('actions'), stack('logp'), stack('values'),
-                       stack('ref_x'), stack('ref_y'), stack('rewards', torch.float32),
-                       stack('r_env', torch.float32), stack('probe', torch.float32),
-                       stack('next_values'), stack('terminated'), stack('truncated'),
-                       ep_returns, ep_lengths)
+                       ref.logits_x.view(t, n, -1), ref.logits_y.view(t, n, -1),
+                       stack('rewards', torch.float32), stack('r_env', torch.float32),
+                       stack('probe', torch.float32), stack('next_values'),
+                       stack('terminated'), stack('truncated'), ep_returns, ep_lengths)
 
     # --- the update -----------------------------------------------------------------------
 
@@ -440,6 +467,10 @@ class PPOTrainer:
 
     def update(self, ro: Rollout) -> UpdateStats:
         """The PPO epochs on one rollout (value head only during the warm-up)."""
+        with self.timer('ppo_update'):
+            return self._update(ro)
+
+    def _update(self, ro: Rollout) -> UpdateStats:
         cfg, rl = self.args.ppo, self.args.rl
         adv, ret = gae(ro.rewards, ro.values, ro.next_values, ro.terminated, ro.truncated,
                        cfg.gamma, cfg.gae_lambda)

@@ -247,7 +247,8 @@ class GSDrivePolicy(nn.Module):
         return _Heads(mode_logits, log_w, logits, traj, self.value_head(pooled))
 
     def forward(self, obs: Observation, generator: torch.Generator | None = None,
-                cfg_scale: float | None = None, ode_steps: int | None = None) -> PolicyOutput:
+                cfg_scale: float | None = None, ode_steps: int | None = None,
+                fused: Tensor | None = None) -> PolicyOutput:
         """Differentiable inference pass (see `act` for the no-grad API).
 
         Args:
@@ -255,13 +256,15 @@ class GSDrivePolicy(nn.Module):
             generator: If given, actions are sampled from the logits with it; else argmax.
             cfg_scale: Guidance scale (default cfg.flow.cfg_scale; NOTES: 1.0 in rollouts).
             ode_steps: ODE steps (default cfg.flow.ode_steps).
+            fused: `encode(obs)` when the caller already has it (not recomputed then).
 
         Returns:
             PolicyOutput.
         """
         scale = self.cfg.flow.cfg_scale if cfg_scale is None else cfg_scale
         steps = self.cfg.flow.ode_steps if ode_steps is None else ode_steps
-        fused = self.encode(obs)
+        if fused is None:
+            fused = self.encode(obs)
         traj = self.sample_trajectories(fused, scale, steps)
         h = self._heads(fused, traj)
         if generator is None:
@@ -294,7 +297,8 @@ class GSDrivePolicy(nn.Module):
     def sample_candidates(self, obs: Observation, k: int, generator: torch.Generator,
                           scale_range: tuple[float, float] | None = None,
                           ode_steps: int | None = None,
-                          mode_rule: CandidateModeRule = 'top') -> Candidates:
+                          mode_rule: CandidateModeRule = 'top',
+                          fused: Tensor | None = None) -> Candidates:
         """K candidate futures per observation (the paper's probing samples).
 
         The head is run K times with guidance scales drawn uniformly from `scale_range`
@@ -312,6 +316,8 @@ class GSDrivePolicy(nn.Module):
             scale_range: (low, high) guidance scales.
             ode_steps: ODE steps (default cfg.flow.ode_steps).
             mode_rule: 'top' or 'sample', see above.
+            fused: `encode(obs)` when the caller already has it (the RL trainer shares it
+                with the policy's forward on the same observation).
 
         Returns:
             Candidates with [B, K] leading dims.
@@ -322,7 +328,8 @@ class GSDrivePolicy(nn.Module):
             raise ValueError(f"mode_rule must be 'top' or 'sample', got {mode_rule!r}")
         lo, hi = (0.0, self.cfg.flow.cfg_scale) if scale_range is None else scale_range
         steps = self.cfg.flow.ode_steps if ode_steps is None else ode_steps
-        fused = self.encode(obs)
+        if fused is None:
+            fused = self.encode(obs)
         b = fused.shape[0]
         u = uniform_times((b, k), generator, fused.device)
         scales = lo + (hi - lo) * u  # [B, K]

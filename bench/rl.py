@@ -1,0 +1,135 @@
+"""Benchmark the RL stage: env-steps per second of PPO collection and of the whole loop.
+
+    python bench/rl.py --out artifacts/bench/rl.json [--updates 3] [--skip-ros]
+
+Three arms, each a `PPOTrainer` at the paper's rollout (4 envs x 8 steps per update, K = 5
+candidates over H = 6 steps, probing on, the compiled probe), timed after one warm-up
+update (the probe compile, the scenes' first renders):
+
+- images: the shipped `small` IL policy (six cameras rendered at its 112x64 input), the
+  in-process back end;
+- state: the `image_free` config (no cameras), the in-process back end;
+- ros: the `small` policy against 4 lockstep sim nodes started here (`RosBackend`),
+  images rendered by the nodes at 112x64 and decoded from their topics.
+
+Every measured update trains the whole policy (no value warm-up). Per arm: medians over
+the measured updates of the collection and update wall times, env-steps per second
+(`num_envs x num_steps` over them) and where the loop's time goes (the trainer's
+`SectionTimer`: env step with the renders inside it, policy forward, reference forward,
+candidate sampling, probe, PPO update), as shares of the loop's wall time.
+JSON keys: collect_steps_per_s_images, loop_steps_per_s_images, collect_steps_per_s_state,
+loop_steps_per_s_state, collect_steps_per_s_ros, loop_steps_per_s_ros, ros_over_inprocess
+(wall-time ratio of the whole loop, images) and `arms.<arm>` with the details.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from gsdrive_policy.core.config import get_config
+from gsdrive_policy.core.policy import GSDrivePolicy
+from training.rl.backend import BackendConfig
+from training.rl.ppo import Args, PPOTrainer, initial_policy, make_backend
+from training.rl.ppo_math import PPOConfig
+from training.rl.ros_backend import RosBackendConfig
+
+SECTIONS = ('env_step', 'render', 'policy_forward', 'reference_forward', 'candidates',
+            'probe', 'ppo_update')
+
+
+def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -> dict:
+    """`warmup` + `updates` PPO updates of one trainer; medians of the measured ones."""
+    backend = make_backend(args, policy.cfg, rig)
+    try:
+        trainer = PPOTrainer(policy, backend, args)
+        steps = args.ppo.num_envs * args.ppo.num_steps
+        collect_s, update_s = [], []
+        shares: dict[str, list[float]] = {name: [] for name in SECTIONS}
+        for u in range(warmup + updates):
+            trainer.timer.reset()
+            t0 = time.perf_counter()
+            rollout = trainer.collect()
+            t1 = time.perf_counter()
+            trainer.update(rollout)
+            t2 = time.perf_counter()
+            if u < warmup:
+                continue
+            collect_s.append(t1 - t0)
+            update_s.append(t2 - t1)
+            seconds = trainer.timer.seconds()
+            for name in SECTIONS:
+                shares[name].append(seconds.get(name, 0.0) / (t2 - t0))
+    finally:
+        close = getattr(backend, 'close', None)
+        if close is not None:
+            close()
+    collect, update = statistics.median(collect_s), statistics.median(update_s)
+    loop = statistics.median([c + u for c, u in zip(collect_s, update_s, strict=True)])
+    return {'config': policy.cfg.name, 'backend': args.backend_kind,
+            'env_steps_per_update': steps, 'updates_measured': updates,
+            'collect_s_median': round(collect, 4), 'update_s_median': round(update, 4),
+            'loop_s_median': round(loop, 4),
+            'collect_steps_per_s': round(steps / collect, 3),
+            'loop_steps_per_s': round(steps / loop, 3),
+            'share_of_loop': {name: round(statistics.median(v), 4)
+                              for name, v in shares.items()},
+            'collect_s': [round(x, 4) for x in collect_s],
+            'update_s': [round(x, 4) for x in update_s]}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--out', type=Path, required=True)
+    parser.add_argument('--updates', type=int, default=3, help='measured updates per arm')
+    parser.add_argument('--warmup', type=int, default=1, help='unmeasured first updates')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--skip-ros', action='store_true', help='no ROS arm (no sim nodes)')
+    parser.add_argument('--device', default='cpu')
+    opts = parser.parse_args()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        base = Args(out_dir=Path(tmp), seed=opts.seed, device=opts.device, progress=False,
+                    ppo=PPOConfig(value_warmup_updates=0),
+                    backend=BackendConfig(compile_probe=True))
+        arms: dict[str, dict] = {}
+        policy, rig = initial_policy(base)
+        arms['images'] = run_arm(base, policy, rig, opts.updates, opts.warmup)
+        state_args = dataclasses.replace(base, init=None, config='image_free')
+        state_policy = GSDrivePolicy(get_config('image_free'), seed=opts.seed).to(opts.device)
+        arms['state'] = run_arm(state_args, state_policy, None, opts.updates, opts.warmup)
+        if not opts.skip_ros:
+            ros_args = dataclasses.replace(base, backend_kind='ros', ros=RosBackendConfig(
+                namespaces=tuple(f'/bench_rl{i}' for i in range(base.ppo.num_envs)),
+                start_nodes=True, compile_probe=True, device=opts.device,
+                log_dir=Path(tmp) / 'nodes'))
+            policy, rig = initial_policy(base)
+            arms['ros'] = run_arm(ros_args, policy, rig, opts.updates, opts.warmup)
+
+    out = {'torch_threads': torch.get_num_threads(), 'cpu_count': os.cpu_count(),
+           'platform': platform.platform(), 'device': opts.device, 'seed': opts.seed,
+           'num_envs': base.ppo.num_envs, 'num_steps': base.ppo.num_steps,
+           'num_candidates': base.reward.num_candidates, 'horizon': base.reward.horizon}
+    for arm, res in arms.items():
+        out[f'collect_steps_per_s_{arm}'] = res['collect_steps_per_s']
+        out[f'loop_steps_per_s_{arm}'] = res['loop_steps_per_s']
+    if 'ros' in arms:
+        out['ros_over_inprocess'] = round(arms['ros']['loop_s_median']
+                                          / arms['images']['loop_s_median'], 3)
+    out['arms'] = arms
+    opts.out.parent.mkdir(parents=True, exist_ok=True)
+    opts.out.write_text(json.dumps(out, indent=2) + '\n')
+    print(json.dumps({k: v for k, v in out.items() if k != 'arms'}, indent=2))
+
+
+if __name__ == '__main__':
+    main()

@@ -12,7 +12,10 @@ update (the probe compile, the scenes' first renders):
 - ros: the `small` policy against 4 lockstep sim nodes started here (`RosBackend`),
   images rendered by the nodes at 112x64 and decoded from their topics.
 
-Every measured update trains the whole policy (no value warm-up). Per arm: medians over
+Scenes are drawn from the first 32 train seeds, their scenarios built before the clock
+starts and their simulators kept (`BackendConfig.scene_count`, `max_cached_sims`), as in
+a long run where every scene has been met once; the simulators' construction still shows
+as `scene_build`. Every measured update trains the whole policy (no value warm-up). Per arm: medians over
 the measured updates of the collection and update wall times, env-steps per second
 (`num_envs x num_steps` over them) and where the loop's time goes (the trainer's
 `SectionTimer`: env step with the renders inside it, policy forward, reference forward,
@@ -38,12 +41,14 @@ import torch
 
 from gsdrive_policy.core.config import get_config
 from gsdrive_policy.core.policy import GSDrivePolicy
+from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from training.rl.backend import BackendConfig
 from training.rl.ppo import Args, PPOTrainer, initial_policy, make_backend
 from training.rl.ppo_math import PPOConfig
 from training.rl.ros_backend import RosBackendConfig
 
-SECTIONS = ('env_step', 'render', 'policy_forward', 'reference_forward', 'candidates',
+SCENES = 32
+SECTIONS = ('env_step', 'scene_build', 'render', 'policy_forward', 'reference_forward', 'candidates',
             'probe', 'ppo_update')
 
 
@@ -97,10 +102,13 @@ def main() -> None:
     parser.add_argument('--device', default='cpu')
     opts = parser.parse_args()
 
+    for seed in split_seeds('train')[:SCENES]:
+        cached_scenario(seed)
     with tempfile.TemporaryDirectory() as tmp:
         base = Args(out_dir=Path(tmp), seed=opts.seed, device=opts.device, progress=False,
                     ppo=PPOConfig(value_warmup_updates=0),
-                    backend=BackendConfig(compile_probe=True))
+                    backend=BackendConfig(compile_probe=True, scene_count=SCENES,
+                                          max_cached_sims=SCENES))
         arms: dict[str, dict] = {}
         policy, rig = initial_policy(base)
         arms['images'] = run_arm(base, policy, rig, opts.updates, opts.warmup)
@@ -110,7 +118,7 @@ def main() -> None:
         if not opts.skip_ros:
             ros_args = dataclasses.replace(base, backend_kind='ros', ros=RosBackendConfig(
                 namespaces=tuple(f'/bench_rl{i}' for i in range(base.ppo.num_envs)),
-                start_nodes=True, compile_probe=True, device=opts.device,
+                scene_count=SCENES, start_nodes=True, compile_probe=True, device=opts.device,
                 log_dir=Path(tmp) / 'nodes'))
             policy, rig = initial_policy(base)
             arms['ros'] = run_arm(ros_args, policy, rig, opts.updates, opts.warmup)

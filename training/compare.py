@@ -6,8 +6,10 @@
     python -m training.compare --smoke --out /tmp/rl --methods ppo gsdrive     # seconds
 
 For each trained method (`training.rl.baselines`: `ppo`, `rad`, `gsdrive`, `direct_head`)
-and seed: train with `training.rl.ppo.train`, then drive the first `test_count` scenes of
-the test split (both agent modes by default, one episode each, greedy) with
+and seed: train with `training.rl.ppo.train` (on the train split's first `scene_count`
+scenes), then drive the first `test_count` scenes of the test split (`--eval-split val`
+drives the validation split instead, where settings are chosen; both agent modes by
+default, one episode each, greedy) with
 `training.closed_loop.evaluate_methods` through `policy_driver`. `il` is the initial policy
 without RL (the IL checkpoint; with the image-free config, which has no shipped IL
 checkpoint, the seed's fresh random init, so there "il" means "no training"), `expert` the
@@ -109,7 +111,13 @@ class Args:
     sweep_k: tuple[int, ...] = (1, 3, 5, 7, 10)
     sweep_h: tuple[int, ...] = (1, 3, 6, 10, 15)
     test_count: int = 20
-    """The first this many scenes of the test split."""
+    """The first this many scenes of the evaluation split."""
+    eval_split: Literal['val', 'test'] = 'test'
+    """Where the runs are driven: 'val' to choose settings (reports elsewhere), 'test' only
+    for the final tables."""
+    scene_count: int | None = 200
+    """Training scenes: the train split's first this many seeds (None: all 600; the IL
+    checkpoints saw 0-199). Every scene's simulator is kept (`max_cached_sims`)."""
     modes: tuple[Mode, ...] = ('log_replay', 'reactive')
     """Agent modes of the evaluation (one episode per scene and mode)."""
     num_envs: int = 4
@@ -185,7 +193,9 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
                     value_warmup_updates=warmup)
     return ppo.Args(init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg,
                     backend=BackendConfig(time_limit_steps=args.time_limit_steps,
-                                          compile_probe=args.compile_probe),
+                                          compile_probe=args.compile_probe,
+                                          scene_count=args.scene_count,
+                                          max_cached_sims=args.scene_count or 600),
                     checkpoint_every=args.checkpoint_every, device=args.device,
                     threads=args.threads, progress=args.progress)
 
@@ -352,7 +362,8 @@ def markdown(report: dict[str, Any]) -> str:
     """The methods x metrics table and the sweeps' tables."""
     meta = report['meta']
     lines = [f'# RL comparison ({meta["config"]} config)\n',
-             f'Test split, first {len(meta["scenes"])} scenes x {len(meta["modes"])} agent '
+             f'{meta.get("eval_split", "test").capitalize()} split, first '
+             f'{len(meta["scenes"])} scenes x {len(meta["modes"])} agent '
              f'mode(s) ({", ".join(meta["modes"])}), one greedy episode each; '
              f'{meta["updates"]} PPO updates of {meta["num_envs"]} envs x {meta["num_steps"]} '
              f'steps per run; mean ± sample std over training seeds (n).'
@@ -385,7 +396,7 @@ def run(args: Args) -> dict[str, Any]:
     args = args.resolved()
     if args.threads:
         torch.set_num_threads(args.threads)
-    scenes = list(split_seeds('test'))[:args.test_count]
+    scenes = list(split_seeds(args.eval_split))[:args.test_count]
     jobs, sweeps = make_jobs(args)
     t0 = time.perf_counter()
     by_name: dict[str, list[dict[str, Any]]] = {}
@@ -403,7 +414,8 @@ def run(args: Args) -> dict[str, Any]:
     report: dict[str, Any] = {
         'meta': {'config': args.config, 'updates': args.updates, 'seeds': list(args.seeds),
                  'num_envs': args.num_envs, 'num_steps': args.num_steps,
-                 'scenes': scenes, 'modes': list(args.modes), 'smoke': args.smoke,
+                 'eval_split': args.eval_split, 'scenes': scenes,
+                 'modes': list(args.modes), 'smoke': args.smoke,
                  'init': None if args.init is None else str(args.init),
                  'metrics': METRICS, 'std': 'sample std over seeds (ddof=1); 0 for one seed',
                  'rad_gaps': list(RAD_GAPS), 'wall_s': round(time.perf_counter() - t0, 1)},

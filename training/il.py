@@ -16,13 +16,14 @@ a single-mode MLP regressor fitted on the training split.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -52,6 +53,9 @@ class Train:
     """Checkpoints (`last.pt`, `step_<n>.pt`) and TensorBoard logs (`tb/`) go here."""
     config: str = 'small'
     """Policy config: small, paper or image_free."""
+    action_head: Literal['residual', 'direct'] = 'residual'
+    """The config's action head: 'residual' (the method) or 'direct' (the paper's ablation:
+    logits from an MLP alone; RL's `direct_head` method starts from such a checkpoint)."""
     steps: int = 2000
     """Optimiser steps in total (a resumed run continues up to this)."""
     batch_size: int = 8
@@ -154,11 +158,15 @@ def train(args: Train) -> Path:
     if args.resume is not None:
         ck = load_checkpoint(args.resume, device)
         policy, cfg, start_step, optimizer_state = ck.policy, ck.config, ck.step, ck.optimizer
-        if cfg.name != args.config:
-            raise ValueError(f'{args.resume} holds config {cfg.name!r}, not {args.config!r}')
+        if cfg.name != args.config or cfg.logits.action_head != args.action_head:
+            raise ValueError(f'{args.resume} holds config {cfg.name!r} with the '
+                             f'{cfg.logits.action_head} head, not {args.config!r} with the '
+                             f'{args.action_head} head')
         policy.train()
     else:
         cfg = get_config(args.config)
+        cfg = dataclasses.replace(cfg, logits=dataclasses.replace(
+            cfg.logits, action_head=args.action_head))
     files = episode_files(args.train_episodes, args.max_episodes)
     samples = load_samples(files, dataset_config(cfg), args.skip_damaged)
     data = Batches(samples, cfg, device)

@@ -110,6 +110,11 @@ def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch, one_thread
     assert ck2.step == 40 and math.isfinite(ck2.metadata['loss']['total'])
     with pytest.raises(ValueError, match="holds config 'image_free'"):
         train(Train(**{**args.__dict__, 'config': 'small', 'resume': last}))
+    with pytest.raises(ValueError, match='residual head, not .* direct head'):
+        train(Train(**{**args.__dict__, 'action_head': 'direct', 'resume': last}))
+    direct = train(Train(**{**args.__dict__, 'action_head': 'direct', 'steps': 2,
+                            'out_dir': tmp_path / 'direct'}))
+    assert load_checkpoint(direct).config.logits.action_head == 'direct'
     out = tmp_path / 'report' / 'il.json'
     result = evaluate(Evaluate(checkpoint=resumed, train_episodes=train_dir,
                                test_episodes=test_dir, out=out, mlp_steps=300))

@@ -15,7 +15,7 @@ import torch
 from gsdrive_msgs_py.core import nuscenes_rig
 from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.config import FlowConfig, FusionConfig, LogitsConfig, get_config
-from gsdrive_policy.core.observation import synthetic_observation
+from gsdrive_policy.core.observation import Observation, synthetic_observation
 from gsdrive_policy.core.policy import GSDrivePolicy
 from gsdrive_sim.core.scenario import split_seeds
 from training.closed_loop import policy_driver
@@ -121,6 +121,30 @@ def test_rollout_conventions(tmp_path: Path) -> None:
     cont = ~done[:-1]
     torch.testing.assert_close(ro.next_values[:-1][cont], ro.values[1:][cont])
     assert len(ro.episode_returns) == int(done.sum())
+
+
+def test_reference_logits_scene_pool_and_timed_sections(tmp_path: Path) -> None:
+    args = tiny_args(tmp_path, backend=BackendConfig(time_limit_steps=6, scene_count=3))
+    tr = trainer(args)
+    ro = tr.collect()
+    # The reference's logits, computed for the whole rollout in one batch, are its logits
+    # on each row's observations (batching changes only float32 rounding).
+    for t in (0, 7):
+        ref = tr._forward(tr.reference, Observation.collate(ro.observations[t]))
+        torch.testing.assert_close(ro.ref_logits_x[t], ref.logits_x, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(ro.ref_logits_y[t], ref.logits_y, rtol=1e-5, atol=1e-5)
+    assert tr.backend.episodes > 4 and set(tr.backend._sims) <= {0, 1, 2}
+    tr.update(ro)
+    seconds, counts = tr.timer.seconds(), tr.timer.counts()
+    for name in ('env_step', 'policy_forward', 'reference_forward', 'candidates', 'probe',
+                 'ppo_update'):
+        assert seconds[name] > 0, name
+    live_steps = int((~(ro.terminated | ro.truncated)).any(1).sum())  # probed steps
+    assert counts['reference_forward'] == 1 and counts['probe'] == live_steps > 0
+    assert counts['ppo_update'] == 1
+    for bad in (0, len(split_seeds('train')) + 1):
+        with pytest.raises(ValueError, match='scene_count'):
+            BackendConfig(scene_count=bad)
 
 
 def test_probing_never_chooses_the_action(tmp_path: Path) -> None:

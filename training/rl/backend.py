@@ -135,6 +135,9 @@ class BackendConfig:
 
     Attributes:
         split: Scenario split the scenes are drawn from (training: 'train', never 'test').
+        scene_count: Draw from the split's first this many seeds (None: all of them). A
+            scene's first draw builds its scenario and simulator (0.1-0.2 s here); with
+            `max_cached_sims` >= `scene_count` each is built once per process.
         reactive_agents: Agent mode override (None: each scenario's).
         time_limit_steps: Episode time limit override (None: each scenario's).
         render_backend: Renderer backend of `Simulator.render_rgb8` ('auto', ...).
@@ -145,6 +148,7 @@ class BackendConfig:
     """
 
     split: str = 'train'
+    scene_count: int | None = None
     reactive_agents: bool | None = None
     time_limit_steps: int | None = None
     render_backend: str = 'auto'
@@ -152,7 +156,10 @@ class BackendConfig:
     max_cached_sims: int = 16
 
     def __post_init__(self) -> None:
-        split_seeds(self.split)  # raises on an unknown split
+        seeds = split_seeds(self.split)  # raises on an unknown split
+        if self.scene_count is not None and not 1 <= self.scene_count <= len(seeds):
+            raise ValueError(f'BackendConfig.scene_count must be in [1, {len(seeds)}] (the '
+                             f'{self.split!r} split), got {self.scene_count}')
         if self.time_limit_steps is not None and self.time_limit_steps < 1:
             raise ValueError(f'BackendConfig.time_limit_steps must be >= 1, got '
                              f'{self.time_limit_steps}')
@@ -201,7 +208,8 @@ class InProcessBackend(RolloutBackend):
         self.device = torch.device(device)
         self.num_envs = num_envs
         self._sim_config = config.sim_config()
-        self._scene_pool = np.asarray(split_seeds(config.split), dtype=np.int64)
+        self._scene_pool = np.asarray(split_seeds(config.split)[:config.scene_count],
+                                      dtype=np.int64)
         self._rng = np.random.default_rng(seed)
         self._sims: OrderedDict[int, Simulator] = OrderedDict()
         n = self.num_envs
@@ -217,7 +225,8 @@ class InProcessBackend(RolloutBackend):
     def _sim(self, scene_seed: int) -> Simulator:
         sim = self._sims.get(scene_seed)
         if sim is None:
-            sim = Simulator(cached_scenario(scene_seed), self._sim_config, self.device)
+            with self.timer('scene_build') if self.timer is not None else nullcontext():
+                sim = Simulator(cached_scenario(scene_seed), self._sim_config, self.device)
             self._sims[scene_seed] = sim
             while len(self._sims) > self.config.max_cached_sims:
                 self._sims.popitem(last=False)

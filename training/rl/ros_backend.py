@@ -132,6 +132,8 @@ class RosBackendConfig:
     Attributes:
         namespaces: One sim node per namespace, one env each (N = len(namespaces)).
         split: Scenario split the scenes are drawn from (training: 'train').
+        scene_count: Draw from the split's first this many seeds (None: all of them), as
+            `BackendConfig.scene_count`.
         start_nodes: Start one local `sim_node` per namespace (lockstep) and stop them on
             `close`; False: the nodes already run (here or on other hosts of the domain).
         width: Image width of started nodes [px] (the policy's input width).
@@ -147,6 +149,7 @@ class RosBackendConfig:
 
     namespaces: tuple[str, ...] = ('/rl0', '/rl1', '/rl2', '/rl3')
     split: str = 'train'
+    scene_count: int | None = None
     start_nodes: bool = False
     width: int = 112
     height: int = 64
@@ -159,7 +162,10 @@ class RosBackendConfig:
     call_timeout_s: float = 60.0
 
     def __post_init__(self) -> None:
-        split_seeds(self.split)  # raises on an unknown split
+        seeds = split_seeds(self.split)  # raises on an unknown split
+        if self.scene_count is not None and not 1 <= self.scene_count <= len(seeds):
+            raise ValueError(f'RosBackendConfig.scene_count must be in [1, {len(seeds)}] '
+                             f'(the {self.split!r} split), got {self.scene_count}')
         names = [Topics(ns).namespace for ns in self.namespaces]
         if not names or len(set(names)) != len(names):
             raise ValueError(f'RosBackendConfig.namespaces must be distinct and non-empty, '
@@ -277,7 +283,8 @@ class RosBackend(RolloutBackend):
         self.policy_config = policy_config
         self.device = torch.device(device)
         self.num_envs = len(config.namespaces)
-        self._scene_pool = np.asarray(split_seeds(config.split), dtype=np.int64)
+        self._scene_pool = np.asarray(split_seeds(config.split)[:config.scene_count],
+                                      dtype=np.int64)
         self._rng = np.random.default_rng(seed)
         self._return = np.zeros(self.num_envs, dtype=np.float64)
         self._length = np.zeros(self.num_envs, dtype=np.int64)
@@ -548,6 +555,7 @@ class RosBackend(RolloutBackend):
 
     def state_dict(self) -> dict[str, Any]:
         return {'config': {'split': self.config.split,
+                           'scene_count': self.config.scene_count,
                            'reactive_agents': self.config.reactive_agents,
                            'num_envs': self.num_envs},
                 'rng': self._rng.bit_generator.state,

@@ -15,8 +15,10 @@ update (the probe compile, the scenes' first renders):
 Scenes are drawn from the first 32 train seeds, their scenarios built before the clock
 starts and their simulators kept (`BackendConfig.scene_count`, `max_cached_sims`), as in
 a long run where every scene has been met once; the simulators' construction still shows
-as `scene_build`. Every measured update trains the whole policy (no value warm-up). Per arm: medians over
-the measured updates of the collection and update wall times, env-steps per second
+as `scene_build`. Every measured update trains the whole policy (no value warm-up).
+
+Per arm: medians over the measured updates of the collection and update wall times,
+env-steps per second
 (`num_envs x num_steps` over them) and where the loop's time goes (the trainer's
 `SectionTimer`: env step with the renders inside it, policy forward, reference forward,
 candidate sampling, probe, PPO update), as shares of the loop's wall time.
@@ -48,8 +50,8 @@ from training.rl.ppo_math import PPOConfig
 from training.rl.ros_backend import RosBackendConfig
 
 SCENES = 32
-SECTIONS = ('env_step', 'scene_build', 'render', 'policy_forward', 'reference_forward', 'candidates',
-            'probe', 'ppo_update')
+SECTIONS = ('env_step', 'scene_build', 'render', 'policy_forward', 'reference_forward',
+            'candidates', 'probe', 'ppo_update')
 
 
 def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -> dict:

@@ -9,10 +9,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
-from training import compare
+from training import compare, rl_report
 from training.compare import METRICS, Args, seed_stats
 
 
@@ -68,3 +69,35 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
                              sweep=('K',), sweep_k=(1, 5), smoke=True))
     assert again['methods'] == report['methods'] and again['sweeps'] == report['sweeps']
     assert math.isfinite(again['meta']['wall_s'])
+    # The report: the paper's tables with ours beside, and a re-driven scene.
+    md_path = rl_report.write_report(rl_report.Args(results=out / 'results.json',
+                                                    runs_dir=runs, scene=False))
+    text = md_path.read_text()
+    ours = rl_report.fmt(report['methods']['gsdrive']['cr'], 'cr')
+    assert '52.97' in text and '| 1 | 5 |' in text.replace('| K | ', '| ')
+    assert f'| {rl_report.LABELS["gsdrive"]}, ours |' in text and ours in text
+    info = rl_report.scene_figure(runs, report['meta']['scenes'][0], 'log_replay', 0,
+                                  tmp_path / 'scene.png')
+    assert set(info['outcomes']) == {'gsdrive', 'ppo'}
+    img = cv2.imread(str(tmp_path / 'scene.png'))
+    assert img is not None and img.shape[1] > 2 * 224 and img.std() > 10
+
+
+def test_report_curves_from_tensorboard_logs(tmp_path: Path) -> None:
+    from torch.utils.tensorboard import SummaryWriter
+    for seed, offset in ((0, 0.0), (1, 2.0)):
+        tb = SummaryWriter(str(tmp_path / 'gsdrive' / f'seed{seed}' / 'tb'))
+        for step in range(1, 6):
+            for ret in (step + offset, step + offset + 1.0):  # two episodes per update
+                tb.add_scalar('charts/episode_return', ret, step)
+        tb.close()
+    steps, values = rl_report.method_curve(tmp_path, 'gsdrive', [0, 1])
+    assert steps.tolist() == [1, 2, 3, 4, 5]
+    # per update: the mean of each seed's episodes (step + 0.5, step + 2.5), then of seeds
+    np.testing.assert_allclose(values, np.arange(1, 6) + 1.5)
+    mean, std = rl_report.rolling(np.array([1.0, 3.0, 5.0, 7.0]), 2)
+    np.testing.assert_allclose(mean, [1.0, 2.0, 4.0, 6.0])
+    np.testing.assert_allclose(std, [0.0, 1.0, 1.0, 1.0])
+    assert rl_report.method_curve(tmp_path, 'ppo', [0]) is None
+    rl_report.plot_curves({'gsdrive': (steps, values)}, 2, tmp_path / 'c.png', 'title')
+    assert cv2.imread(str(tmp_path / 'c.png')) is not None

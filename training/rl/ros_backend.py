@@ -70,6 +70,7 @@ end). The number of namespaces must equal `--ppo.num-envs`.
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -142,6 +143,8 @@ class RosBackendConfig:
         compile_probe: Started nodes' `compile_probe`.
         render_backend: Started nodes' rasterizer `backend`.
         device: Started nodes' torch `device`.
+        node_threads: Started nodes' torch threads (OMP_NUM_THREADS; 0: this process's
+            setting). One each: N nodes and the trainer share the cores.
         log_dir: Where started nodes write their logs (`<namespace>.log`).
         discovery_timeout_s: How long to wait for every node's services to appear [s].
         call_timeout_s: How long one request and its observation may take [s].
@@ -157,6 +160,7 @@ class RosBackendConfig:
     compile_probe: bool = False
     render_backend: str = 'auto'
     device: str = 'cpu'
+    node_threads: int = 1
     log_dir: Path = Path('runs/ros_backend')
     discovery_timeout_s: float = 120.0
     call_timeout_s: float = 60.0
@@ -173,6 +177,9 @@ class RosBackendConfig:
         if self.width < 16 or self.height < 16:
             raise ValueError(f'RosBackendConfig width/height must be >= 16, got '
                              f'{self.width}x{self.height}')
+        if self.node_threads < 0:
+            raise ValueError(f'RosBackendConfig.node_threads must be >= 0, got '
+                             f'{self.node_threads}')
         if self.discovery_timeout_s <= 0 or self.call_timeout_s <= 0:
             raise ValueError('RosBackendConfig timeouts must be > 0, got '
                              f'{self.discovery_timeout_s} and {self.call_timeout_s}')
@@ -181,6 +188,9 @@ class RosBackendConfig:
 def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
     """One lockstep `sim_node` process per namespace of `config` (logs in `log_dir`)."""
     exe = executable('gsdrive_sim', 'sim_node')
+    env = os.environ.copy()
+    if config.node_threads > 0:
+        env['OMP_NUM_THREADS'] = str(config.node_threads)
     procs: list[NodeProcess] = []
     try:
         for ns in config.namespaces:
@@ -193,7 +203,7 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
                     '-p', f'backend:={config.render_backend}',
                     '-p', f'device:={config.device}']
             procs.append(NodeProcess(f'sim_node {ns}', argv,
-                                     Path(config.log_dir) / f'{name}.log'))
+                                     Path(config.log_dir) / f'{name}.log', env))
     except BaseException:
         for proc in procs:
             proc.kill()

@@ -10,6 +10,7 @@ The trainer is `training.rl.ppo` (its docstring says what it decides and why).
 from __future__ import annotations
 
 import logging
+import os
 
 import tyro
 
@@ -18,7 +19,9 @@ from training.rl.ppo import Args, train
 
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format='%(levelname)s %(name)s: %(message)s')
-    print(train(tyro.cli(Args)))
+    last = train(tyro.cli(Args))
+    if int(os.environ.get('RANK', '0')) == 0:  # under torchrun: one line, not one per rank
+        print(last)  # noqa: T201 (CLI output)
 
 
 if __name__ == '__main__':

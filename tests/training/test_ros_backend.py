@@ -33,6 +33,7 @@ from training.ros_processes import NodeProcess
 pytestmark = pytest.mark.ros
 
 NAMESPACES = ('/rl_test0', '/rl_test1')
+TIME_LIMIT = 2  # steps: env 0 truncates before its collision at step 3 (below)
 # Fixed anchor actions (x, y) per env: env 1 ends its first episode at step 1 and env 0 at
 # step 3 (collisions), so the run holds auto-resets.
 ACTIONS = torch.tensor([[120, 60], [60, 0]])
@@ -49,7 +50,7 @@ def tiny_policy() -> GSDrivePolicy:
 
 @pytest.fixture(scope='module')
 def nodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[list[NodeProcess]]:
-    config = RosBackendConfig(namespaces=NAMESPACES,
+    config = RosBackendConfig(namespaces=NAMESPACES, time_limit_steps=TIME_LIMIT,
                               log_dir=tmp_path_factory.mktemp('sim_nodes'))
     procs = start_sim_nodes(config)
     yield procs
@@ -58,26 +59,28 @@ def nodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[list[NodeProcess
 
 
 def backend_config(**changes: object) -> RosBackendConfig:
-    return dataclasses.replace(RosBackendConfig(namespaces=NAMESPACES, call_timeout_s=60.0),
-                               **changes)
+    return dataclasses.replace(RosBackendConfig(namespaces=NAMESPACES, call_timeout_s=60.0,
+                                                time_limit_steps=TIME_LIMIT), **changes)
 
 
 def assert_same_observation(a, b, what: str) -> None:
-    for name in ('images', 'K', 'detections', 'detection_mask', 'ego', 'route'):
+    for name in ('images', 'K', 'detections', 'detection_mask', 'ego'):
         x, y = getattr(a, name), getattr(b, name)
         if x is None or y is None:
             assert x is None and y is None, f'{what}: {name}'
             continue
         assert torch.equal(x, y), f'{what}: {name} differs'
-    # The extrinsics travel as quaternions (module docstring): equal to 1e-15.
+    # The extrinsics and the ego yaw travel as quaternions (module docstring): the camera
+    # poses equal to 1e-15, the route in the ego frame to 1e-15 m (seen: 1.4e-17 m once).
     torch.testing.assert_close(a.T_ego_camera, b.T_ego_camera, rtol=0.0, atol=1e-15)
+    torch.testing.assert_close(a.route, b.route, rtol=0.0, atol=1e-15)
 
 
 @pytest.mark.timeout(240)
 def test_same_trajectories_as_in_process(nodes: list[NodeProcess]) -> None:
     cfg = get_config('small')
     rig = nuscenes_rig(cfg.image_width, cfg.image_height)
-    local = InProcessBackend(BackendConfig(), 2, cfg, rig, seed=0)
+    local = InProcessBackend(BackendConfig(time_limit_steps=TIME_LIMIT), 2, cfg, rig, seed=0)
     with RosBackend(backend_config(), cfg, seed=0, processes=nodes) as ros:
         obs_ros, obs_local = ros.reset(), local.reset()
         assert [e.scene_seed for e in ros.envs] == local.scene_seeds
@@ -87,7 +90,7 @@ def test_same_trajectories_as_in_process(nodes: list[NodeProcess]) -> None:
         assert torch.equal(ros.steps_left(), local.steps_left())
         candidates = torch.linspace(0.5, 6.0, 6)[None, None, :, None].expand(2, 3, 6, 2) \
             * torch.tensor([1.0, 0.05]) * torch.tensor([1.0, 2.0, 3.0])[None, :, None, None]
-        resets = 0
+        resets = truncations = 0
         for t in range(6):
             a, b = ros.step(ACTIONS), local.step(ACTIONS)
             for field in ('reward', 'terminated', 'truncated', 'steps_left', 'episode_length'):
@@ -97,9 +100,14 @@ def test_same_trajectories_as_in_process(nodes: list[NodeProcess]) -> None:
             for i in range(2):
                 assert_same_observation(a.observations[i], b.observations[i], f'step {t} {i}')
             resets += int((a.terminated | a.truncated).sum())
+            truncations += int(a.truncated.sum())
+            for i in range(2):  # the true last observation of a truncated episode
+                if bool(a.truncated[i]):
+                    assert_same_observation(a.final_observations[i], b.final_observations[i],
+                                            f'final observation, step {t} {i}')
             assert torch.equal(ros.probe(candidates.float(), 4, 0.9),
                                local.probe(candidates.float(), 4, 0.9)), f'probe at step {t}'
-        assert resets >= 2
+        assert resets >= 2 and truncations >= 1  # the nodes' time limit (TIME_LIMIT)
         assert [e.scene_seed for e in ros.envs] == local.scene_seeds
 
         # Resume: a fresh state_dict replayed on the nodes continues the same way.

@@ -10,7 +10,8 @@
 The trainer sees a `RolloutBackend` (training.rl.backend: the conventions) and cannot tell
 this one from `InProcessBackend`: for the same seed both draw the same scenes and reset
 seeds (`draw_episode`, env by env in env order, auto-resets included) and, for the same
-actions, give the same rewards, terminations, time limits and observations.
+actions, give the same rewards, terminations, time limits and observations (give both the
+same `time_limit_steps`).
 
 How an env is driven (the design card's path):
 
@@ -37,11 +38,12 @@ copy of that observation would otherwise pass for the new episode's.
 
 What does not match `InProcessBackend` to the bit: the camera extrinsics travel as
 quaternions (CameraRig message), so `Observation.T_ego_camera` differs from the in-process
-one by up to 2.2e-16 (entries that are 0 in process); images, intrinsics, detections, ego
-and route tensors, rewards and events are equal. The in-process back end's
-`time_limit_steps` and `reactive_agents=False` (forced log replay) have no sim node
-parameter: the nodes run each scenario's time limit, and `reactive_agents` False there
-means each scenario's agent mode (the in-process default, None).
+one by up to 2.2e-16 (entries that are 0 in process), and so does the ego's yaw (Odometry),
+which can move the route in the ego frame by an ulp (1.4e-17 m seen, next to a point at
+0); images, intrinsics, detections, ego tensors, rewards and events are equal. The
+in-process back end's `reactive_agents=False` (forced log replay) has no sim node
+parameter: `reactive_agents` False there means each scenario's agent mode (the
+in-process default, None). The time limit has one (`time_limit_steps`, both back ends).
 
 Errors: a node that dies (a started one: its exit is seen at once, with its log's end) or
 does not answer within `call_timeout_s` raises `RosBackendError` naming its namespace.
@@ -140,6 +142,9 @@ class RosBackendConfig:
         width: Image width of started nodes [px] (the policy's input width).
         height: Image height of started nodes [px].
         reactive_agents: Started nodes' `reactive_agents` (False: each scenario's mode).
+        time_limit_steps: The nodes' episode time limit (None: each scenario's). Started
+            nodes get it as their `time_limit_steps` parameter; nodes that already run must
+            have been started with the same value (the back end counts `steps_left` by it).
         compile_probe: Started nodes' `compile_probe`.
         render_backend: Started nodes' rasterizer `backend`.
         device: Started nodes' torch `device`.
@@ -157,6 +162,7 @@ class RosBackendConfig:
     width: int = 112
     height: int = 64
     reactive_agents: bool = False
+    time_limit_steps: int | None = None
     compile_probe: bool = False
     render_backend: str = 'auto'
     device: str = 'cpu'
@@ -177,6 +183,9 @@ class RosBackendConfig:
         if self.width < 16 or self.height < 16:
             raise ValueError(f'RosBackendConfig width/height must be >= 16, got '
                              f'{self.width}x{self.height}')
+        if self.time_limit_steps is not None and self.time_limit_steps < 1:
+            raise ValueError(f'RosBackendConfig.time_limit_steps must be >= 1, got '
+                             f'{self.time_limit_steps}')
         if self.node_threads < 0:
             raise ValueError(f'RosBackendConfig.node_threads must be >= 0, got '
                              f'{self.node_threads}')
@@ -199,6 +208,7 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
                     '-p', f'namespace:={ns}', '-p', 'mode:=lockstep',
                     '-p', f'width:={config.width}', '-p', f'height:={config.height}',
                     '-p', f'reactive_agents:={str(config.reactive_agents).lower()}',
+                    '-p', f'time_limit_steps:={config.time_limit_steps or 0}',
                     '-p', f'compile_probe:={str(config.compile_probe).lower()}',
                     '-p', f'backend:={config.render_backend}',
                     '-p', f'device:={config.device}']
@@ -560,12 +570,14 @@ class RosBackend(RolloutBackend):
         return torch.tensor(rows, dtype=torch.float64)
 
     def steps_left(self) -> Tensor:  # [N] int64
-        return torch.tensor([cached_scenario(env.scene_seed).time_limit_steps
+        limit = self.config.time_limit_steps
+        return torch.tensor([(limit or cached_scenario(env.scene_seed).time_limit_steps)
                              - len(env.actions) for env in self.envs], dtype=torch.int64)
 
     def state_dict(self) -> dict[str, Any]:
         return {'config': {'split': self.config.split,
                            'scene_count': self.config.scene_count,
+                           'time_limit_steps': self.config.time_limit_steps,
                            'reactive_agents': self.config.reactive_agents,
                            'num_envs': self.num_envs},
                 'rng': self._rng.bit_generator.state,

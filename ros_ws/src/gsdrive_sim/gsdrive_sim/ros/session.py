@@ -44,6 +44,8 @@ class SimSessionConfig:
         device: Torch device.
         reactive_agents: IDM agents that yield, instead of log replay.
         compile_probe: Probe through torch.compile (`SimConfig.compile_probe`).
+        time_limit_steps: Episode time limit [steps] (0: each scenario's; the RL back ends'
+            `time_limit_steps`).
     """
 
     scenario_seed: int = 0
@@ -52,6 +54,7 @@ class SimSessionConfig:
     device: str = 'cpu'
     reactive_agents: bool = False
     compile_probe: bool = False
+    time_limit_steps: int = 0
 
 
 @dataclass(frozen=True)
@@ -129,7 +132,8 @@ class SimSession:
             sim = self.sim  # the same procedural scene (auto-reset): keep its renderer
         else:
             config = SimConfig(reactive_agents=self.config.reactive_agents or None,
-                               compile_probe=self.config.compile_probe)
+                               compile_probe=self.config.compile_probe,
+                               time_limit_steps=self.config.time_limit_steps or None)
             # Built aside and swapped in at the end: a failed reset leaves the episode as
             # it was.
             sim = Simulator(scenario, config, device=self.device)

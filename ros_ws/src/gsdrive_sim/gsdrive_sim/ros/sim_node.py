@@ -93,6 +93,8 @@ class SimNode(Node):
         p('compile_probe', False, _desc(
             'Probe through torch.compile: 3x faster probes; the first probe call of a '
             'horizon and agent mode compiles for about a minute on 2 cores'))
+        p('time_limit_steps', 0, _desc('Episode time limit [steps] (0: each scenario\'s)', 0,
+                                       1_000_000, integer=True))
         g = lambda name: self.get_parameter(name).value  # noqa: E731
         self.mode = g('mode')
         if self.mode not in ('lockstep', 'realtime'):
@@ -103,7 +105,8 @@ class SimNode(Node):
             scenario_seed=int(g('scenario_seed')), scene_file=g('scene_file'),
             backend=g('backend'), device=g('device'),
             reactive_agents=bool(g('reactive_agents')),
-            compile_probe=bool(g('compile_probe')))
+            compile_probe=bool(g('compile_probe')),
+            time_limit_steps=int(g('time_limit_steps')))
         self.session = SimSession(self.config, self.rig)
         self.snapshots: SnapshotStore = SnapshotStore(int(g('max_snapshots')))
         self.stale_timeout_s = float(g('stale_action_timeout_s'))

@@ -126,6 +126,10 @@ class Args:
     """Steps per env per update (the paper: 8)."""
     value_warmup_updates: int | None = None
     """Value-only updates first (None: `PPOConfig`'s, 50)."""
+    learning_rate: float | None = None
+    """PPO learning rate (None: `PPOConfig`'s, the release's 1e-5). Choose on val."""
+    kl_coef: float | None = None
+    """Coefficient of the adaptive KL penalty (None: `PPOConfig`'s, 1.0). Choose on val."""
     time_limit_steps: int | None = None
     """Training episodes' time limit (None: each scenario's); evaluation uses the scenario's."""
     compile_probe: bool = False
@@ -188,9 +192,11 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
     warmup = PPOConfig().value_warmup_updates if args.value_warmup_updates is None \
         else args.value_warmup_updates
     batch = args.num_envs * args.num_steps
+    knobs = {k: v for k, v in (('learning_rate', args.learning_rate),
+                               ('kl_coef', args.kl_coef)) if v is not None}
     cfg = PPOConfig(num_envs=args.num_envs, num_steps=args.num_steps,
                     minibatch_size=math.gcd(PPOConfig().minibatch_size, batch),
-                    value_warmup_updates=warmup)
+                    value_warmup_updates=warmup, **knobs)
     return ppo.Args(init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg,
                     backend=BackendConfig(time_limit_steps=args.time_limit_steps,
                                           compile_probe=args.compile_probe,
@@ -413,6 +419,8 @@ def run(args: Args) -> dict[str, Any]:
         by_name.setdefault(job.name, []).append(result)
     report: dict[str, Any] = {
         'meta': {'config': args.config, 'updates': args.updates, 'seeds': list(args.seeds),
+                 'learning_rate': args.learning_rate or PPOConfig().learning_rate,
+                 'kl_coef': PPOConfig().kl_coef if args.kl_coef is None else args.kl_coef,
                  'num_envs': args.num_envs, 'num_steps': args.num_steps,
                  'eval_split': args.eval_split, 'scenes': scenes,
                  'modes': list(args.modes), 'smoke': args.smoke,

@@ -64,6 +64,18 @@ def draw_episode(rng: np.random.Generator, scene_pool: np.ndarray) -> tuple[int,
     return scene_seed, int(rng.integers(0, 2 ** 31 - 1))
 
 
+def scene_pool(split: str, scene_count: int | None, owner: str) -> np.ndarray:  # [S] int64
+    """The scene seeds a back end draws from: `split`'s first `scene_count` (None: all).
+
+    `owner` names the config in the error of a bad count (or split).
+    """
+    seeds = split_seeds(split)  # raises on an unknown split
+    if scene_count is not None and not 1 <= scene_count <= len(seeds):
+        raise ValueError(f'{owner}.scene_count must be in [1, {len(seeds)}] (the {split!r} '
+                         f'split), got {scene_count}')
+    return np.asarray(seeds[:scene_count], dtype=np.int64)
+
+
 class StepResult(NamedTuple):
     """What `RolloutBackend.step` returns, one entry per env.
 
@@ -156,10 +168,7 @@ class BackendConfig:
     max_cached_sims: int = 16
 
     def __post_init__(self) -> None:
-        seeds = split_seeds(self.split)  # raises on an unknown split
-        if self.scene_count is not None and not 1 <= self.scene_count <= len(seeds):
-            raise ValueError(f'BackendConfig.scene_count must be in [1, {len(seeds)}] (the '
-                             f'{self.split!r} split), got {self.scene_count}')
+        scene_pool(self.split, self.scene_count, 'BackendConfig')
         if self.time_limit_steps is not None and self.time_limit_steps < 1:
             raise ValueError(f'BackendConfig.time_limit_steps must be >= 1, got '
                              f'{self.time_limit_steps}')
@@ -208,8 +217,7 @@ class InProcessBackend(RolloutBackend):
         self.device = torch.device(device)
         self.num_envs = num_envs
         self._sim_config = config.sim_config()
-        self._scene_pool = np.asarray(split_seeds(config.split)[:config.scene_count],
-                                      dtype=np.int64)
+        self._scene_pool = scene_pool(config.split, config.scene_count, 'BackendConfig')
         self._rng = np.random.default_rng(seed)
         self._sims: OrderedDict[int, Simulator] = OrderedDict()
         n = self.num_envs

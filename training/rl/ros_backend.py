@@ -113,8 +113,8 @@ from gsdrive_msgs_py.ros.contract import (
 )
 from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_policy.core.observation import Observation, observation_from_core
-from gsdrive_sim.core.scenario import cached_scenario, split_seeds
-from training.rl.backend import RolloutBackend, StepResult, draw_episode
+from gsdrive_sim.core.scenario import cached_scenario
+from training.rl.backend import RolloutBackend, StepResult, draw_episode, scene_pool
 from training.ros_processes import NodeProcess, NodeProcessError, executable
 
 log = logging.getLogger(__name__)
@@ -172,10 +172,7 @@ class RosBackendConfig:
     call_timeout_s: float = 60.0
 
     def __post_init__(self) -> None:
-        seeds = split_seeds(self.split)  # raises on an unknown split
-        if self.scene_count is not None and not 1 <= self.scene_count <= len(seeds):
-            raise ValueError(f'RosBackendConfig.scene_count must be in [1, {len(seeds)}] '
-                             f'(the {self.split!r} split), got {self.scene_count}')
+        scene_pool(self.split, self.scene_count, 'RosBackendConfig')
         names = [Topics(ns).namespace for ns in self.namespaces]
         if not names or len(set(names)) != len(names):
             raise ValueError(f'RosBackendConfig.namespaces must be distinct and non-empty, '
@@ -303,8 +300,7 @@ class RosBackend(RolloutBackend):
         self.policy_config = policy_config
         self.device = torch.device(device)
         self.num_envs = len(config.namespaces)
-        self._scene_pool = np.asarray(split_seeds(config.split)[:config.scene_count],
-                                      dtype=np.int64)
+        self._scene_pool = scene_pool(config.split, config.scene_count, 'RosBackendConfig')
         self._rng = np.random.default_rng(seed)
         self._return = np.zeros(self.num_envs, dtype=np.float64)
         self._length = np.zeros(self.num_envs, dtype=np.int64)

@@ -3,8 +3,9 @@
     python bench/rl.py --out artifacts/bench/rl.json [--updates 3] [--skip-ros]
 
 Three arms, each a `PPOTrainer` at the paper's rollout (4 envs x 8 steps per update, K = 5
-candidates over H = 6 steps, probing on, the compiled probe), timed after one warm-up
-update (the probe compile, the scenes' first renders):
+candidates over H = 6 steps, probing on, the compiled probe), timed after two warm-up
+updates (the probe compiles, the scenes' first renders; six for the ROS arm, whose four
+nodes each compile the probe of an agent mode on their first probe in it, ~35 s each):
 
 - images: the shipped `small` IL policy (six cameras rendered at its 112x64 input), the
   in-process back end;
@@ -98,7 +99,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--out', type=Path, required=True)
     parser.add_argument('--updates', type=int, default=3, help='measured updates per arm')
-    parser.add_argument('--warmup', type=int, default=1, help='unmeasured first updates')
+    parser.add_argument('--warmup', type=int, default=2, help='unmeasured first updates')
+    parser.add_argument('--ros-warmup', type=int, default=6,
+                        help='unmeasured first updates of the ROS arm: each of its 4 nodes '
+                             'compiles its probe on its first probe in each agent mode')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--skip-ros', action='store_true', help='no ROS arm (no sim nodes)')
     parser.add_argument('--device', default='cpu')
@@ -121,9 +125,9 @@ def main() -> None:
             ros_args = dataclasses.replace(base, backend_kind='ros', ros=RosBackendConfig(
                 namespaces=tuple(f'/bench_rl{i}' for i in range(base.ppo.num_envs)),
                 scene_count=SCENES, start_nodes=True, compile_probe=True, device=opts.device,
-                log_dir=Path(tmp) / 'nodes'))
+                log_dir=Path(tmp) / 'nodes', call_timeout_s=900.0))  # the nodes' compiles
             policy, rig = initial_policy(base)
-            arms['ros'] = run_arm(ros_args, policy, rig, opts.updates, opts.warmup)
+            arms['ros'] = run_arm(ros_args, policy, rig, opts.updates, opts.ros_warmup)
 
     out = {'torch_threads': torch.get_num_threads(), 'cpu_count': os.cpu_count(),
            'platform': platform.platform(), 'device': opts.device, 'seed': opts.seed,

@@ -68,6 +68,9 @@ class Args:
     """Write the RL comparison's report from its results.json."""
 
     results: Path = Path('reports/rl/results.json')
+    sweeps_results: Path | None = None
+    """Another compare results.json whose sweeps fill Tables IV-V (None: `results`'s own;
+    the sweeps may have run at fewer seeds than the methods)."""
     runs_dir: Path = Path('runs/compare')
     """Where the compare runs' checkpoints and TensorBoard logs are (curves, the scene)."""
     window: int = 10
@@ -295,6 +298,8 @@ def write_report(args: Args) -> Path:
     report = json.loads(args.results.read_text())
     out_dir = args.results.parent
     meta, methods, sweeps = report['meta'], report['methods'], report.get('sweeps', {})
+    if args.sweeps_results is not None:
+        sweeps = json.loads(args.sweeps_results.read_text()).get('sweeps', {})
     seeds = meta['seeds']
     lines = [f'# RL comparison: our numbers beside the paper\'s ({meta["config"]} config)\n',
              f'{meta.get("eval_split", "test").capitalize()} split: the first '
@@ -307,6 +312,10 @@ def write_report(args: Args) -> Path:
              f'[`results.json`](results.json) (`python -m training.compare` wrote it).\n',
              '## Table I: closed-loop metrics\n', *table_i(methods), '',
              '## Table III: action head and probing rewards\n', *table_iii(methods), '']
+    if sweeps and args.sweeps_results is not None:
+        lines += [f'Tables IV-V: from [{args.sweeps_results.parent.name}/'
+                  f'{args.sweeps_results.name}]({args.sweeps_results.parent.name}/'
+                  f'{args.sweeps_results.name}) (the n in each cell is its seeds).\n']
     if 'K' in sweeps:
         lines += ['## Table IV: CR and SR over K (H = 6)\n',
                   *sweep_table('K', sweeps['K'], PAPER_K), '']

@@ -76,6 +76,15 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
     ours = rl_report.fmt(report['methods']['gsdrive']['cr'], 'cr')
     assert '52.97' in text and '| 1 | 5 |' in text.replace('| K | ', '| ')
     assert f'| {rl_report.LABELS["gsdrive"]}, ours |' in text and ours in text
+    assert 'Table IV' in text and 'Table V:' not in text  # the smoke run swept K only
+    # Sweeps from another results.json (they may have run at fewer seeds).
+    only = {**report, 'sweeps': {'H': report['sweeps']['K']}}
+    (tmp_path / 'other').mkdir()
+    (tmp_path / 'other' / 'results.json').write_text(json.dumps(only))
+    text = rl_report.write_report(rl_report.Args(
+        results=out / 'results.json', runs_dir=runs, scene=False,
+        sweeps_results=tmp_path / 'other' / 'results.json')).read_text()
+    assert 'Table V:' in text and 'Table IV' not in text and 'other/results.json' in text
     info = rl_report.scene_figure(runs, report['meta']['scenes'][0], 'log_replay', 0,
                                   tmp_path / 'scene.png')
     assert set(info['outcomes']) == {'gsdrive', 'ppo'}

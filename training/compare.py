@@ -11,8 +11,10 @@ scenes), then drive the first `test_count` scenes of the test split (`--eval-spl
 drives the validation split instead, where settings are chosen; both agent modes by
 default, one episode each, greedy) with
 `training.closed_loop.evaluate_methods` through `policy_driver`. `il` is the initial policy
-without RL (the IL checkpoint; with the image-free config, which has no shipped IL
-checkpoint, the seed's fresh random init, so there "il" means "no training"), `expert` the
+without RL (the IL checkpoint: `init`, by default the shipped `il_small.pt` for `small`;
+the image-free one is `reports/rl/init/il_image_free.pt`, and without an `init` the
+image-free config starts from the seed's fresh random init, so there "il" means "no
+training"), `expert` the
 sim's rule-based expert (the upper bound). Both are evaluated, not trained; deterministic
 ones (an IL checkpoint, the expert) are driven once and count one seed.
 

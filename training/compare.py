@@ -203,7 +203,8 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
                     backend=BackendConfig(time_limit_steps=args.time_limit_steps,
                                           compile_probe=args.compile_probe,
                                           scene_count=args.scene_count,
-                                          max_cached_sims=args.scene_count or 600),
+                                          max_cached_sims=(args.scene_count
+                                                           or len(split_seeds('train')))),
                     checkpoint_every=args.checkpoint_every, device=args.device,
                     threads=args.threads, progress=args.progress)
 

@@ -35,7 +35,7 @@ import dataclasses
 import logging
 from collections import OrderedDict
 from collections.abc import Sequence
-from contextlib import nullcontext
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -110,6 +110,18 @@ class RolloutBackend(abc.ABC):
     num_envs: int
     timer: SectionTimer | None = None
     """Set by the trainer: a back end that renders times it here as 'render'."""
+
+    def _timed(self, name: str) -> AbstractContextManager[None]:
+        """`timer(name)`, or nothing while no trainer has set a timer."""
+        return self.timer(name) if self.timer is not None else nullcontext()
+
+    def _check_candidates(self, candidates: Tensor) -> Tensor:  # [N, K, T, 2]
+        """`probe`'s input as a tensor, or a ValueError naming the shape it must have."""
+        c = torch.as_tensor(candidates)
+        if c.ndim != 4 or c.shape[0] != self.num_envs or c.shape[-1] != 2:
+            raise ValueError(f'candidates must be [{self.num_envs}, K, T, 2], got '
+                             f'{tuple(c.shape)}')
+        return c
 
     @abc.abstractmethod
     def reset(self, env_ids: Sequence[int] | None = None) -> list[Observation]:
@@ -233,7 +245,7 @@ class InProcessBackend(RolloutBackend):
     def _sim(self, scene_seed: int) -> Simulator:
         sim = self._sims.get(scene_seed)
         if sim is None:
-            with self.timer('scene_build') if self.timer is not None else nullcontext():
+            with self._timed('scene_build'):
                 sim = Simulator(cached_scenario(scene_seed), self._sim_config, self.device)
             self._sims[scene_seed] = sim
             while len(self._sims) > self.config.max_cached_sims:
@@ -260,7 +272,7 @@ class InProcessBackend(RolloutBackend):
         state = self._state(i) if state is None else state
         cfg, images = self.policy_config, None
         if cfg.use_images:
-            with self.timer('render') if self.timer is not None else nullcontext():
+            with self._timed('render'):
                 images = list(sim.render_rgb8(state, self.rig, 0, self.config.render_backend))
         return observation_from_core(images, self.rig, sim.ego_state(state), sim.route(state),
                                      sim.detections(state), cfg, self.device)
@@ -314,10 +326,7 @@ class InProcessBackend(RolloutBackend):
 
     def probe(self, candidates: Tensor,  # [N, K, T, 2]
               horizon: int, gamma: float) -> Tensor:  # [N, K] float64
-        c = torch.as_tensor(candidates)
-        if c.ndim != 4 or c.shape[0] != self.num_envs or c.shape[-1] != 2:
-            raise ValueError(f'candidates must be [{self.num_envs}, K, T, 2], got '
-                             f'{tuple(c.shape)}')
+        c = self._check_candidates(candidates)
         rows = []
         for i in range(self.num_envs):
             sim = self._sim(self.scene_seeds[i])

@@ -543,10 +543,7 @@ class RosBackend(RolloutBackend):
 
     def probe(self, candidates: Tensor,  # [N, K, T, 2]
               horizon: int, gamma: float) -> Tensor:  # [N, K] float64
-        c = torch.as_tensor(candidates)
-        if c.ndim != 4 or c.shape[0] != self.num_envs or c.shape[-1] != 2:
-            raise ValueError(f'candidates must be [{self.num_envs}, K, T, 2], got '
-                             f'{tuple(c.shape)}')
+        c = self._check_candidates(candidates)
         k = c.shape[1]
         pts = c.detach().cpu().numpy()
         calls = {}

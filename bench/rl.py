@@ -25,7 +25,8 @@ env-steps per second
 candidate sampling, probe, PPO update), as shares of the loop's wall time.
 JSON keys: collect_steps_per_s_images, loop_steps_per_s_images, collect_steps_per_s_state,
 loop_steps_per_s_state, collect_steps_per_s_ros, loop_steps_per_s_ros, ros_over_inprocess
-(wall-time ratio of the whole loop, images) and `arms.<arm>` with the details.
+(wall-time ratio of the whole loop, images), `goals.<key>.{goal, value, met}` (issue 11's
+targets) and `arms.<arm>` with the details.
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ from training.rl.ppo_math import PPOConfig
 from training.rl.ros_backend import RosBackendConfig
 
 SCENES = 32
+# Issue 11's goals on this 2-core CPU: key -> (goal, 'min' = at least / 'max' = at most).
+GOALS = {'collect_steps_per_s_images': (30.0, 'min'), 'loop_steps_per_s_images': (10.0, 'min'),
+         'loop_steps_per_s_state': (300.0, 'min'), 'ros_over_inprocess': (1.5, 'max')}
 SECTIONS = ('env_step', 'scene_build', 'render', 'policy_forward', 'reference_forward',
             'candidates', 'probe', 'ppo_update')
 
@@ -139,6 +143,9 @@ def main() -> None:
     if 'ros' in arms:
         out['ros_over_inprocess'] = round(arms['ros']['loop_s_median']
                                           / arms['images']['loop_s_median'], 3)
+    out['goals'] = {key: {'goal': goal, 'value': out[key],
+                          'met': out[key] >= goal if kind == 'min' else out[key] <= goal}
+                    for key, (goal, kind) in GOALS.items() if key in out}
     out['arms'] = arms
     opts.out.parent.mkdir(parents=True, exist_ok=True)
     opts.out.write_text(json.dumps(out, indent=2) + '\n')

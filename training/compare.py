@@ -132,6 +132,10 @@ class Args:
     """PPO learning rate (None: `PPOConfig`'s, the release's 1e-5). Choose on val."""
     kl_coef: float | None = None
     """Coefficient of the adaptive KL penalty (None: `PPOConfig`'s, 1.0). Choose on val."""
+    freeze: Literal['none', 'backbone', 'encoder'] | None = None
+    """What keeps its IL weights in RL (None: `RLConfig`'s, 'backbone'). Choose on val."""
+    alpha_l: float | None = None
+    """alpha_L of the logit mix in RL (None: `RLConfig`'s, 0.5; IL: 0.8). Choose on val."""
     time_limit_steps: int | None = None
     """Training episodes' time limit (None: each scenario's); evaluation uses the scenario's."""
     compile_probe: bool = False
@@ -199,7 +203,10 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
     cfg = PPOConfig(num_envs=args.num_envs, num_steps=args.num_steps,
                     minibatch_size=math.gcd(PPOConfig().minibatch_size, batch),
                     value_warmup_updates=warmup, **knobs)
+    rl = {k: v for k, v in (('freeze', args.freeze), ('alpha_l', args.alpha_l))
+          if v is not None}
     return ppo.Args(init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg,
+                    rl=ppo.RLConfig(**rl),
                     backend=BackendConfig(time_limit_steps=args.time_limit_steps,
                                           compile_probe=args.compile_probe,
                                           scene_count=args.scene_count,
@@ -424,6 +431,8 @@ def run(args: Args) -> dict[str, Any]:
         'meta': {'config': args.config, 'updates': args.updates, 'seeds': list(args.seeds),
                  'learning_rate': args.learning_rate or PPOConfig().learning_rate,
                  'kl_coef': PPOConfig().kl_coef if args.kl_coef is None else args.kl_coef,
+                 'freeze': args.freeze or ppo.RLConfig().freeze,
+                 'alpha_l': ppo.RLConfig().alpha_l if args.alpha_l is None else args.alpha_l,
                  'num_envs': args.num_envs, 'num_steps': args.num_steps,
                  'eval_split': args.eval_split, 'scenes': scenes,
                  'modes': list(args.modes), 'smoke': args.smoke,

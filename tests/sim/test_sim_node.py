@@ -196,3 +196,47 @@ def test_realtime_brakes_without_actions(spawn, rclpy_node) -> None:
     assert speeds[-1] < 0.5 and speeds[-1] <= speeds[0]
     assert 'braking' in sim.output()
     assert sim.stop() == 0, sim.output()
+
+
+def test_lockstep_republishes_the_sent_messages_without_rendering_again() -> None:
+    """An unanswered observation goes out again as it was sent: an idle lockstep node (an RL
+    env during the PPO update) renders nothing."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image
+
+    from gsdrive_msgs_py.ros.contract import publisher_qos
+    from gsdrive_sim.ros.sim_node import SimNode
+
+    ctx = rclpy.Context()
+    ctx.init()
+    try:
+        ns = '/republish_inproc'
+        node = SimNode(context=ctx, parameter_overrides=[
+            Parameter('namespace', value=ns), Parameter('width', value=32),
+            Parameter('height', value=16), Parameter('scenario_seed', value=3),
+            Parameter('lockstep_republish_s', value=0.2)])
+        renders = []
+        render = node.session.render
+        node.session.render = lambda: renders.append(1) or render()
+        listener = rclpy.create_node('republish_listener', context=ctx)
+        t = Topics(ns)
+        topic = t.image(node.rig.cameras[0].name)
+        got: list[tuple[int, bytes]] = []
+        listener.create_subscription(
+            Image, topic, lambda m: got.append((codecs.stamp_to_ns(m.header.stamp),
+                                                bytes(m.data))), publisher_qos(t, topic))
+        executor = SingleThreadedExecutor(context=ctx)
+        executor.add_node(node)
+        executor.add_node(listener)
+        deadline = time.monotonic() + 120
+        while len(got) < 4 and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        assert len(got) >= 4, 'the first observation and three republished copies'
+        assert len(set(got)) == 1  # one stamp, one image
+        assert len(renders) == 1  # the first observation's render, nothing since
+        executor.shutdown()
+        listener.destroy_node()
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()

@@ -14,7 +14,14 @@ import torch
 
 from gsdrive_msgs_py.core import nuscenes_rig
 from gsdrive_policy.core.checkpoint import load_checkpoint
-from gsdrive_policy.core.config import FlowConfig, FusionConfig, LogitsConfig, get_config
+from gsdrive_policy.core.config import (
+    BackboneConfig,
+    FlowConfig,
+    FusionConfig,
+    LogitsConfig,
+    LSSConfig,
+    get_config,
+)
 from gsdrive_policy.core.observation import Observation, synthetic_observation
 from gsdrive_policy.core.policy import GSDrivePolicy
 from gsdrive_sim.core.scenario import split_seeds
@@ -38,6 +45,18 @@ def tiny_policy(seed: int = 0) -> GSDrivePolicy:
     cfg = dataclasses.replace(
         base, fusion=FusionConfig(d_model=32, num_heads=2, num_layers=1, num_queries=4),
         flow=FlowConfig(d_model=32, num_layers=1, num_modes=8), logits=LogitsConfig(hidden=32))
+    return GSDrivePolicy(cfg, seed=seed)
+
+
+def tiny_image_policy(seed: int = 0) -> GSDrivePolicy:
+    """`tiny_policy` with six 48x32 cameras through a tiny backbone and BEV."""
+    cfg = dataclasses.replace(
+        tiny_policy(seed).cfg, name='tiny_images', use_images=True, image_width=48,
+        image_height=32,
+        backbone=BackboneConfig(stem_channels=8, widths=(8, 8, 16, 16), blocks=(1, 1, 1, 1),
+                                neck_channels=16),
+        lss=LSSConfig(bev_cells=16, bev_range_m=32.0, bev_channels=4, depth_bins=8,
+                      depth_max_m=34.0, bev_token_cells=4))
     return GSDrivePolicy(cfg, seed=seed)
 
 
@@ -84,6 +103,8 @@ def test_logit_scale_sharpens_sampling_only() -> None:
     assert float((a1[:, 0] == 2).float().mean()) > 0.8  # p = 0.96 at scale 16 (0.39 at 1)
     with pytest.raises(ValueError, match='logit_scale'):
         RLConfig(logit_scale=0.0)
+    with pytest.raises(ValueError, match='freeze'):
+        RLConfig(freeze='heads')
 
 
 def test_backend_observes_as_the_closed_loop_driver() -> None:
@@ -145,6 +166,43 @@ def test_reference_logits_scene_pool_and_timed_sections(tmp_path: Path) -> None:
     for bad in (0, len(split_seeds('train')) + 1):
         with pytest.raises(ValueError, match='scene_count'):
             BackendConfig(scene_count=bad)
+
+
+@pytest.mark.parametrize('freeze', ['backbone', 'none', 'encoder'])
+def test_frozen_parts_keep_their_weights(tmp_path: Path, freeze: str) -> None:
+    """By default RL keeps the camera backbone's IL weights and reuses each observation's
+    features from collection in the reference and the update; 'none' trains it, 'encoder'
+    trains only the heads."""
+    args = tiny_args(tmp_path, ppo=PPOConfig(value_warmup_updates=0),
+                     rl=RLConfig(freeze=freeze))
+    train_backbone = freeze == 'none'
+    policy = tiny_image_policy()
+    backend = InProcessBackend(args.backend, 4, policy.cfg, nuscenes_rig(48, 32), args.seed)
+    tr = PPOTrainer(policy, backend, args)
+    before = params(tr.policy)
+    ro = tr.collect()
+    if train_backbone:
+        assert ro.image_features is None
+    else:
+        assert ro.image_features.shape[:3] == (8, 4, 6)
+        for t in (0, 7):  # the features of the observations the actions were taken from
+            batch = Observation.collate(ro.observations[t])
+            torch.testing.assert_close(ro.image_features[t], tr.policy.image_features(batch),
+                                       rtol=1e-5, atol=1e-6)
+    for t in (0, 7):  # with or without them, the reference's logits of each row
+        ref = tr._forward(tr.reference, Observation.collate(ro.observations[t]))
+        torch.testing.assert_close(ro.ref_logits_x[t], ref.logits_x, rtol=1e-5, atol=1e-5)
+    tr.update(ro)
+    after = params(tr.policy)
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert any(k.startswith('backbone.') for k in moved) == train_backbone
+    for part in ('lss.', 'fusion.', 'flow.'):
+        assert any(k.startswith(part) for k in moved) == (freeze != 'encoder'), part
+    for part in ('mode_head.', 'action_mlp.', 'value_head.'):
+        assert any(k.startswith(part) for k in moved), part
+    with pytest.raises(ValueError, match='image_features'):
+        batch = Observation.collate(ro.observations[0])
+        tr.policy.encode(batch, tr.policy.image_features(batch)[:2])
 
 
 def test_probing_never_chooses_the_action(tmp_path: Path) -> None:

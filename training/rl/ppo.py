@@ -54,6 +54,17 @@ decides:
   so the release's 1e-5 moves the sampled policy faster than it would unscaled: on the
   `small` IL policy the first five PPO updates clip 14-39 % of the samples and the old ->
   new KL early stop ends some of them after 5-15 of their 16 steps.
+- Frozen backbone (a deviation; `RLConfig.freeze`: 'none' trains it too). RL trains
+  everything after the camera backbone (the lift-splat BEV, the fusion, the flow head, the
+  action, mode and value heads); the ResNet keeps its IL weights. The paper does not say
+  which parts RL updates. Ours, because: its BatchNorm already stays in eval mode (below);
+  a 4M-parameter perception net is the part least served by 32-sample policy gradients;
+  and the backbone is most of the cost. On the `small` policy here, forward + backward of
+  a minibatch of 4 takes 284 ms, of which the backbone's forward alone is 85 ms. Each step's
+  features are computed once in collection and kept in the rollout. The frozen reference's
+  logits and every PPO minibatch start from them, instead of running the backbone again
+  (the reference's backbone is the same frozen IL one). The image-free config has no
+  backbone, so this changes nothing there.
 - Eval mode. The network stays in eval mode in collection and update (BatchNorm uses the IL
   running statistics; nothing in the policy draws from the global RNG).
 - Advantages are normalised over the whole rollout (32 samples), not per minibatch of 4.
@@ -132,6 +143,9 @@ CHECKPOINT_KIND = 'gsdrive-ppo/1'
 RANK_STATE_KIND = 'gsdrive-ppo-rank/1'
 # UpdateStats fields logged under losses/ (the rest go to charts/).
 LOSS_NAMES = ('policy_loss', 'value_loss', 'entropy', 'kl_penalty')
+# RLConfig.freeze -> the policy's modules that keep their IL weights in RL.
+FREEZE = {'none': (), 'backbone': ('backbone',),
+          'encoder': ('backbone', 'lss', 'agents', 'ego_route', 'fusion', 'flow')}
 
 
 @dataclass(frozen=True)
@@ -153,6 +167,12 @@ class RLConfig:
             learning rate). The IL checkpoint's value head is untrained and the returns are
             tens per episode; at the release's 1e-5 Adam moves each weight about 1e-5 per
             step, so the warm-up's 800 steps could not fit them.
+        freeze: What keeps its IL weights in RL (module docstring). 'backbone' (ours): the
+            camera backbone, whose features are then reused from collection (no effect on
+            an image-free config); 'none': nothing; 'encoder': everything that makes the
+            fused queries and the trajectories (backbone, lift-splat, agent and ego/route
+            encoders, fusion, flow head), so RL trains only the mode, residual action and
+            value heads.
     """
 
     logit_scale: float = 16.0
@@ -163,6 +183,7 @@ class RLConfig:
     mode_rule: Literal['top', 'sample'] = 'top'
     probe: bool = True
     value_learning_rate: float | None = 1e-3
+    freeze: Literal['none', 'backbone', 'encoder'] = 'backbone'
 
     def __post_init__(self) -> None:
         if self.value_learning_rate is not None and not (
@@ -176,6 +197,9 @@ class RLConfig:
             raise ValueError(f'RLConfig.alpha_l must be in [0, 1], got {self.alpha_l}')
         if self.ode_steps is not None and self.ode_steps < 1:
             raise ValueError(f'RLConfig.ode_steps must be >= 1, got {self.ode_steps}')
+        if self.freeze not in FREEZE:
+            raise ValueError(f'RLConfig.freeze must be one of {sorted(FREEZE)}, got '
+                             f'{self.freeze!r}')
         if self.mode_rule not in ('top', 'sample'):
             raise ValueError(f"RLConfig.mode_rule must be 'top' or 'sample', got "
                              f'{self.mode_rule!r}')
@@ -278,6 +302,9 @@ class Rollout(NamedTuple):
     truncated: Tensor  # [T, N] bool
     episode_returns: list[float]
     episode_lengths: list[int]
+    image_features: Tensor | None = None
+    """[T, N, C, F, Hf, Wf] the frozen backbone's features of `observations` (None: the
+    backbone trains, or the config has none)."""
 
 
 class UpdateStats(NamedTuple):
@@ -328,11 +355,19 @@ class PPOTrainer:
             p.requires_grad_(False)
         self.backend = backend
         self.device = next(self.policy.parameters()).device
+        for name in FREEZE[args.rl.freeze]:
+            module = getattr(self.policy, name)
+            if module is not None:
+                module.requires_grad_(False)
+        self.frozen_backbone = self.policy.backbone is not None and 'backbone' in FREEZE[
+            args.rl.freeze]
+        """The backbone keeps its IL weights; its features are computed once per observation
+        (`_image_features`) and reused by the reference and the update."""
         value_ids = {id(p) for p in self.policy.value_head.parameters()}
         lr = args.ppo.learning_rate
         self.optimizer = torch.optim.Adam([
-            {'params': [p for p in self.policy.parameters() if id(p) not in value_ids],
-             'lr': lr},
+            {'params': [p for p in self.policy.parameters()
+                        if id(p) not in value_ids and p.requires_grad], 'lr': lr},
             {'params': list(self.policy.value_head.parameters()),
              'lr': args.rl.value_learning_rate or lr}])
         self.kl = AdaptiveKL(args.kl)
@@ -346,6 +381,12 @@ class PPOTrainer:
         backend.timer = self.timer
 
     # --- collection -----------------------------------------------------------------------
+
+    @torch.no_grad()
+    def _image_features(self, batch: Observation) -> Tensor | None:
+        """The frozen backbone's features of `batch` (None when the backbone trains or the
+        config has none: `encode` then runs it itself)."""
+        return self.policy.image_features(batch) if self.frozen_backbone else None
 
     def _forward(self, policy: GSDrivePolicy, batch: Observation,
                  fused: Tensor | None = None) -> Any:
@@ -411,8 +452,11 @@ class PPOTrainer:
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
         obs = self.obs
+        features: list[Tensor | None] = []
         with timer('policy_forward'):
-            out = self._forward(self.policy, Observation.collate(obs))
+            batch = Observation.collate(obs)
+            feats = self._image_features(batch)
+            out = self._forward(self.policy, batch, self.policy.encode(batch, feats))
         for _ in range(cfg.num_steps):
             lx, ly = action_logits(out.logits_x, out.logits_y, rl.logit_scale)
             actions = sample_actions(lx, ly, self.generators['actions'])
@@ -422,7 +466,8 @@ class PPOTrainer:
             done = res.terminated | res.truncated
             with timer('policy_forward'):
                 batch = Observation.collate(res.observations)
-                fused = self.policy.encode(batch)
+                next_feats = self._image_features(batch)
+                fused = self.policy.encode(batch, next_feats)
                 next_out = self._forward(self.policy, batch, fused)
                 next_values = next_out.value.clone()
                 trunc = [i for i in range(n) if bool(res.truncated[i])]
@@ -437,16 +482,19 @@ class PPOTrainer:
                                ('probe', best), ('next_values', next_values),
                                ('terminated', res.terminated), ('truncated', res.truncated)):
                 rows[key].append(value)
+            features.append(feats)
             for i in range(n):
                 if bool(done[i]):
                     ep_returns.append(float(res.episode_return[i]))
                     ep_lengths.append(int(res.episode_length[i]))
-            obs, out = res.observations, next_out
+            obs, out, feats = res.observations, next_out, next_feats
         self.obs = obs
-        with timer('reference_forward'):
-            ref = self._forward(self.reference,
-                                Observation.collate([o for row in rows['obs'] for o in row]))
         t = cfg.num_steps
+        image_features = None if features[0] is None else torch.stack(features)
+        with timer('reference_forward'):
+            flat = Observation.collate([o for row in rows['obs'] for o in row])
+            ref = self._forward(self.reference, flat, self.reference.encode(
+                flat, None if image_features is None else image_features.flatten(0, 1)))
 
         def stack(key: str, dtype: torch.dtype | None = None) -> Tensor:
             v = torch.stack([v.to(self.device) for v in rows[key]])
@@ -456,7 +504,8 @@ class PPOTrainer:
                        ref.logits_x.view(t, n, -1), ref.logits_y.view(t, n, -1),
                        stack('rewards', torch.float32), stack('r_env', torch.float32),
                        stack('probe', torch.float32), stack('next_values'),
-                       stack('terminated'), stack('truncated'), ep_returns, ep_lengths)
+                       stack('terminated'), stack('truncated'), ep_returns, ep_lengths,
+                       image_features)
 
     # --- the update -----------------------------------------------------------------------
 
@@ -480,10 +529,11 @@ class PPOTrainer:
         actions = ro.actions.flatten(0, 1)
         logp_old, v_old = ro.log_probs.flatten(), ro.values.flatten()
         ref_x, ref_y = ro.ref_logits_x.flatten(0, 1), ro.ref_logits_y.flatten(0, 1)
+        feats = None if ro.image_features is None else ro.image_features.flatten(0, 1)
         warmup = self.update_index < cfg.value_warmup_updates
         c2 = cfg.ent_coef(self.progress())
         params = list(self.policy.value_head.parameters()) if warmup \
-            else list(self.policy.parameters())
+            else [p for p in self.policy.parameters() if p.requires_grad]
         sums: dict[str, float] = {}
         steps, stopped = 0, False
         for _ in range(cfg.epochs):
@@ -492,15 +542,16 @@ class PPOTrainer:
                 idx = order[start:start + cfg.minibatch_size]
                 obs = Observation.collate([flat_obs[i] for i in idx.tolist()])
                 idx = idx.to(self.device)
+                f = None if feats is None else feats[idx]
                 stats: dict[str, Tensor | float] = {}
                 if warmup:
                     with torch.no_grad():
-                        fused = self.policy.encode(obs)
+                        fused = self.policy.encode(obs, f)
                     v = self.policy.value_head(pool_queries(fused))
                     loss = cfg.value_coef * value_loss(v, v_old[idx], ret[idx], cfg.value_clip)
                     stats['value_loss'] = loss.detach() / max(cfg.value_coef, 1e-12)
                 else:
-                    out = self.policy(obs, None, rl.cfg_scale, rl.ode_steps)
+                    out = self._forward(self.policy, obs, self.policy.encode(obs, f))
                     lx, ly = action_logits(out.logits_x, out.logits_y, rl.logit_scale)
                     rx, ry = action_logits(ref_x[idx], ref_y[idx], rl.logit_scale)
                     ax, ay = actions[idx, 0], actions[idx, 1]

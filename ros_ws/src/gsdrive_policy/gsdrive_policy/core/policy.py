@@ -191,27 +191,48 @@ class GSDrivePolicy(nn.Module):
         """Number of trainable parameters."""
         return sum(p.numel() for p in self.parameters() if p.requires_grad)
 
-    def encode(self, obs: Observation) -> Tensor:
+    def image_features(self, obs: Observation) -> Tensor | None:
+        """The backbone's camera features, or None for an image-free config.
+
+        Args:
+            obs: Observation batch (images required unless the config is image-free).
+
+        Returns:
+            [B, C, F, Hf, Wf] stride-16 features of the C cameras, or None.
+        """
+        if self.backbone is None:
+            return None
+        if obs.images is None:
+            raise ValueError(f'config {self.cfg.name!r} needs images')
+        b, c, _, h, w = obs.images.shape
+        if (h, w) != (self.cfg.image_height, self.cfg.image_width) \
+                or c != self.cfg.num_cameras:
+            raise ValueError(f'images must be [B, {self.cfg.num_cameras}, 3, '
+                             f'{self.cfg.image_height}, {self.cfg.image_width}] for '
+                             f'config {self.cfg.name!r}, got {list(obs.images.shape)}')
+        feats = self.backbone(obs.images.flatten(0, 1))  # [B C, F, Hf, Wf]
+        return feats.view(b, c, *feats.shape[1:])
+
+    def encode(self, obs: Observation, image_features: Tensor | None = None) -> Tensor:
         """Fused queries from an observation.
 
         Args:
             obs: Observation batch (images required unless the config is image-free).
+            image_features: `image_features(obs)` when the caller already has them (the RL
+                trainer keeps a frozen backbone's features from collection to the update).
 
         Returns:
             [B, Q, d] fused queries.
         """
         bev_tok = None
         if self.backbone is not None:
-            if obs.images is None:
-                raise ValueError(f'config {self.cfg.name!r} needs images')
-            b, c, _, h, w = obs.images.shape
-            if (h, w) != (self.cfg.image_height, self.cfg.image_width) \
-                    or c != self.cfg.num_cameras:
-                raise ValueError(f'images must be [B, {self.cfg.num_cameras}, 3, '
-                                 f'{self.cfg.image_height}, {self.cfg.image_width}] for '
-                                 f'config {self.cfg.name!r}, got {list(obs.images.shape)}')
-            feats = self.backbone(obs.images.flatten(0, 1))  # [B C, F, Hf, Wf]
-            feats = feats.view(b, c, *feats.shape[1:])
+            feats = self.image_features(obs) if image_features is None else image_features
+            h, w = self.cfg.image_height, self.cfg.image_width
+            if image_features is not None and \
+                    tuple(feats.shape[:2]) != (obs.batch_size, self.cfg.num_cameras):
+                raise ValueError(f'image_features {list(feats.shape)} do not match the '
+                                 f'batch of {obs.batch_size} observations of '
+                                 f'{self.cfg.num_cameras} cameras')
             bev_tok = self.lss(feats, obs.K, obs.T_ego_camera, (h, w)).tokens
         agent_tok = self.agents(obs.detections, obs.detection_mask)
         ego_tok, route_tok = self.ego_route(obs.ego, obs.route)

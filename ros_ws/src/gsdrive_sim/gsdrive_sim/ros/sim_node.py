@@ -66,8 +66,10 @@ def _desc(text: str, lo: float | None = None, hi: float | None = None,
 class SimNode(Node):
     """A shell around `SimSession`: parameters, publishers, services, timers."""
 
-    def __init__(self) -> None:
-        super().__init__('gsdrive_sim')
+    def __init__(self, **node_kwargs: object) -> None:
+        """`node_kwargs` go to rclpy's Node (a `context`, `parameter_overrides`: how a test
+        builds one in-process)."""
+        super().__init__('gsdrive_sim', **node_kwargs)
         p = self.declare_parameter
         p('namespace', '/gsdrive', _desc('Namespace of every topic and service'))
         p('scenario_seed', 0, _desc('Procedural scenario seed used when reset names none',
@@ -141,6 +143,8 @@ class SimNode(Node):
         if self.mode == 'realtime':
             self.create_timer(1.0 / float(g('rate_hz')), self._on_tick)
         self._last_observation_wall = time.monotonic()
+        self._sent: tuple[int, list[tuple[str, object]]] | None = None
+        """The last observation's stamp and messages (lockstep republishes them as sent)."""
         self.republish_s = float(g('lockstep_republish_s'))
         if self.mode == 'lockstep' and self.republish_s > 0:
             self.create_timer(min(self.republish_s, 0.25), self._on_idle)
@@ -158,20 +162,26 @@ class SimNode(Node):
     def _publish_observation(self) -> None:
         s, t = self.session, self.topics
         stamp = s.stamp_ns()
-        self._publish(t.clock, codecs.clock_msg(stamp))
         images = s.render()
+        msgs: list[tuple[str, object]] = [(t.clock, codecs.clock_msg(stamp))]
         for cam in self.rig.cameras:
-            self._publish(t.image(cam.name),
-                          codecs.image_to_msg(images[cam.name], stamp, cam.frame_id))
-            self._publish(t.camera_info(cam.name),
-                          codecs.camera_info_to_msg(cam.intrinsics, stamp, cam.frame_id))
+            msgs.append((t.image(cam.name),
+                         codecs.image_to_msg(images[cam.name], stamp, cam.frame_id)))
+            msgs.append((t.camera_info(cam.name),
+                         codecs.camera_info_to_msg(cam.intrinsics, stamp, cam.frame_id)))
         dets = s.detections()
-        self._publish(t.detections, codecs.detections_to_msg(dets))
-        self._publish(t.detection_markers, codecs.detections_to_markers(dets))
-        self._publish(t.odometry, codecs.ego_to_odometry(s.ego_state()))
-        self._last_observation_wall = time.monotonic()
+        msgs += [(t.detections, codecs.detections_to_msg(dets)),
+                 (t.detection_markers, codecs.detections_to_markers(dets)),
+                 (t.odometry, codecs.ego_to_odometry(s.ego_state()))]
+        self._sent = (stamp, msgs)
+        self._send(msgs)
         if not self._observed_ns or self._observed_ns[-1] != stamp:
             self._observed_ns.append(stamp)
+
+    def _send(self, msgs: list[tuple[str, object]]) -> None:
+        for topic, msg in msgs:
+            self._publish(topic, msg)
+        self._last_observation_wall = time.monotonic()
 
     # ---- episode control -----------------------------------------------------------------
     def _start(self) -> None:
@@ -310,7 +320,10 @@ class SimNode(Node):
             self.get_logger().info(
                 f'no action for the observation at {self.session.stamp_ns() / 1e9:.1f} s '
                 f'after {self.republish_s} s: publishing it again', throttle_duration_sec=10.0)
-            self._publish_observation()
+            if self._sent is not None and self._sent[0] == self.session.stamp_ns():
+                self._send(self._sent[1])  # the same messages: nothing to render again
+            else:
+                self._publish_observation()
 
     def _on_tick(self) -> None:
         if not self.session.ready or self.session.done:

@@ -302,8 +302,7 @@ def train_run(args: Args, job: Job) -> tuple[Path, dict[str, Any]]:
         if last.exists():
             train_args = dataclasses.replace(train_args, resume=last)
             log.info('%s %s: resuming %s', job.name, job.tag, last)
-        backend = spec.backend(policy.cfg, _rig(args.config, None))
-        ppo.train(train_args, policy.to(args.device), backend)
+        ppo.train(train_args, policy.to(args.device))
         if not args.keep_checkpoints:
             for path in out_dir.glob('update_*.pt'):
                 path.unlink()

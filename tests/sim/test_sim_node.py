@@ -240,3 +240,26 @@ def test_lockstep_republishes_the_sent_messages_without_rendering_again() -> Non
         node.destroy_node()
     finally:
         ctx.try_shutdown()
+
+
+def test_reward_parameters_set_the_base_reward(spawn, rclpy_node) -> None:
+    """RAD's event reward through the node's `reward.<field>` parameters: a clean step earns
+    exactly 0 (penalties only), where the default reward pays survival and progress; a bad
+    value stops the node at start-up, naming the field."""
+    from gsdrive_sim.core.reward import reward_parameter_args
+    from training.rl.baselines import rad_reward_config
+
+    ns = '/simreward'
+    sim = start_sim(spawn, ns, *reward_parameter_args(rad_reward_config()))
+    call = Client(rclpy_node, ns)
+    assert call('reset', Reset.Request(scene_id='3', seed=1)).success
+    res = call('step', Step.Request(action=action(4.0, 0.0)))
+    assert res.success and not res.terminated, res.message
+    assert res.reward == 0.0 and res.info.route_progress_m > 0
+    assert sim.stop() == 0, sim.output()
+
+    bad = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-p',
+                 'namespace:=/simreward_bad', '-p', 'reward.collision_penalty:=-1.0'],
+                name='sim_bad')
+    assert bad.popen.wait(timeout=120) == 2
+    assert 'collision_penalty' in bad.output()

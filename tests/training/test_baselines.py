@@ -13,11 +13,16 @@ from gsdrive_policy.core.config import get_config
 from gsdrive_policy.core.heads import pool_queries
 from gsdrive_policy.core.observation import synthetic_observation
 from gsdrive_policy.core.policy import GSDrivePolicy
-from gsdrive_sim.core.reward import RewardConfig, RouteEvents, base_reward, off_route
+from gsdrive_sim.core.reward import (
+    RewardConfig,
+    RouteEvents,
+    base_reward,
+    off_route,
+    reward_parameter_args,
+)
 from training.rl.backend import InProcessBackend
 from training.rl.baselines import (
     TRAINED_METHODS,
-    RewardBackend,
     check_init,
     method_spec,
     rad_reward_config,
@@ -54,8 +59,10 @@ def test_gsdrive_is_the_trainer_defaults() -> None:
 
 def test_each_method_differs_from_gsdrive_exactly_where_it_should() -> None:
     gs = method_spec('gsdrive', BASE)
+    rad_reward = {f'{where}.reward.{k}' for where in ('backend', 'ros')
+                  for k in diff(rad_reward_config(), RewardConfig())}
     expected_args = {'ppo': {'rl.probe', 'reward.w_probe'},
-                     'rad': {'rl.probe', 'reward.w_probe'}, 'direct_head': set(),
+                     'rad': {'rl.probe', 'reward.w_probe'} | rad_reward, 'direct_head': set(),
                      'gsdrive': set()}
     assert set(expected_args) == set(TRAINED_METHODS)
     for name, fields in expected_args.items():
@@ -123,15 +130,30 @@ def test_rad_reward_on_hand_built_steps() -> None:
 def test_rad_backend_trains_on_the_event_reward() -> None:
     spec = method_spec('rad', dataclasses.replace(BASE, ppo=dataclasses.replace(
         BASE.ppo, num_envs=2, num_steps=2, minibatch_size=2)))
+    assert spec.args.backend.reward == spec.args.ros.reward == rad_reward_config()
     policy = GSDrivePolicy(get_config('image_free'), seed=0)
-    backend = spec.backend(policy.cfg, None)
-    assert isinstance(backend, RewardBackend) and isinstance(backend, InProcessBackend)
+    backend = InProcessBackend(spec.args.backend, 2, policy.cfg, None, 0)
     backend.reset()
     sim = backend._sim(backend.scene_seeds[0])
     assert sim.config.reward == rad_reward_config()
     out = backend.step(torch.tensor([[60, 30], [60, 30]]))
     assert out.reward.shape == (2,) and bool((out.reward <= 0).all())  # penalties only
-    assert method_spec('gsdrive', BASE).backend(policy.cfg, None) is None
+
+
+def test_reward_parameter_words_are_doubles_of_every_field() -> None:
+    """The sim node's `reward.<field>` parameters are doubles: every value is written with
+    a decimal point (ROS reads '5' as an integer and refuses it for a double)."""
+    words = reward_parameter_args(rad_reward_config(penalty=2.0))
+    assert words[0::2] == ['-p'] * len(dataclasses.fields(RewardConfig))
+    values = dict(w.split(':=') for w in words[1::2])
+    assert values['reward.collision_penalty'] == '2.0'
+    assert values['reward.survival_bonus'] == '0.0'
+    tiny = reward_parameter_args(dataclasses.replace(RewardConfig(), jerk_penalty_per_mps3=1e-05))
+    assert dict(w.split(':=') for w in tiny[1::2])['reward.jerk_penalty_per_mps3'] == '1.0e-05'
+    for text in values.values():
+        assert '.' in text.partition('e')[0], text
+    assert {k.removeprefix('reward.'): float(v) for k, v in values.items()} == \
+        dataclasses.asdict(rad_reward_config(penalty=2.0))
 
 
 def test_direct_head_policy_has_no_trajectory_logits() -> None:

@@ -36,7 +36,7 @@ import logging
 from collections import OrderedDict
 from collections.abc import Sequence
 from contextlib import AbstractContextManager, nullcontext
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -46,6 +46,7 @@ from torch import Tensor
 from gsdrive_msgs_py.core import CameraRig
 from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_policy.core.observation import Observation, observation_from_core
+from gsdrive_sim.core.reward import RewardConfig
 from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from gsdrive_sim.core.sim import SimConfig, Simulator
 from gsdrive_sim.core.state import SimState
@@ -169,6 +170,7 @@ class BackendConfig:
             probes).
         max_cached_sims: Simulators kept per scene seed (a scene's first render builds its
             Gaussians, 0.4-0.9 s here; later draws of the scene reuse it).
+        reward: Base reward of every step and probe (the RAD baseline's event rewards).
     """
 
     split: str = 'train'
@@ -178,6 +180,7 @@ class BackendConfig:
     render_backend: str = 'auto'
     compile_probe: bool = False
     max_cached_sims: int = 16
+    reward: RewardConfig = field(default_factory=RewardConfig)
 
     def __post_init__(self) -> None:
         scene_pool(self.split, self.scene_count, 'BackendConfig')
@@ -191,7 +194,7 @@ class BackendConfig:
     def sim_config(self) -> SimConfig:
         return SimConfig(reactive_agents=self.reactive_agents,
                          time_limit_steps=self.time_limit_steps,
-                         compile_probe=self.compile_probe)
+                         compile_probe=self.compile_probe, reward=self.reward)
 
 
 class InProcessBackend(RolloutBackend):

@@ -2,8 +2,7 @@
 
     spec = method_spec('rad', Args(init=None, config='image_free'))
     policy_cfg = spec.policy_config(get_config('image_free'))
-    backend = spec.backend(policy_cfg, rig=None)              # None: the trainer's default
-    train(spec.args, GSDrivePolicy(policy_cfg), backend)
+    train(spec.args, GSDrivePolicy(policy_cfg))   # in-process, or `backend_kind='ros'`
 
 Issue 11 ("The comparison the paper makes") names the methods; each is GSDrive's trainer
 (`training.rl.ppo`) with the fewest changes that make it that method, so the comparison
@@ -41,11 +40,9 @@ measures the one thing each changes:
 `il` (the initial policy, no RL) and `expert` (the sim's rule-based expert) are evaluated,
 not trained: they have no spec here (`training.compare`).
 
-Hook the trainer lacks: `BackendConfig` (training.rl.backend) has no reward field, so its
-`sim_config()` always builds the default `RewardConfig`. `MethodSpec.backend` works around
-it with `RewardBackend` (an `InProcessBackend` whose simulators use the method's reward);
-the change that removes it is a `reward: RewardConfig` field on `BackendConfig` passed to
-`SimConfig` in `sim_config()` (and, for the ROS back end, the sim nodes' reward parameters).
+A changed base reward (RAD's) goes to both back ends' configs: `BackendConfig.reward` (the
+in-process simulators) and `RosBackendConfig.reward` (the `reward.<field>` parameters of
+the sim nodes the ROS back end starts), so every method runs on either back end.
 """
 
 from __future__ import annotations
@@ -54,10 +51,8 @@ import dataclasses
 import math
 from typing import Literal, NamedTuple
 
-from gsdrive_msgs_py.core import CameraRig
 from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_sim.core.reward import RewardConfig
-from training.rl.backend import InProcessBackend, RolloutBackend
 from training.rl.ppo import Args
 
 TRAINED_METHODS = ('ppo', 'rad', 'gsdrive', 'direct_head')
@@ -80,14 +75,13 @@ class MethodSpec(NamedTuple):
 
     Attributes:
         name: Method name (a results.json key).
-        args: The trainer's `Args`.
-        sim_reward: Base reward of the training simulators (None: the sim's default).
+        args: The trainer's `Args` (a changed sim reward in `backend.reward` and
+            `ros.reward`).
         action_head: The policy's `LogitsConfig.action_head`.
     """
 
     name: str
     args: Args
-    sim_reward: RewardConfig | None = None
     action_head: ActionHead = 'residual'
 
     def policy_config(self, cfg: PolicyConfig) -> PolicyConfig:
@@ -97,31 +91,11 @@ class MethodSpec(NamedTuple):
         return dataclasses.replace(cfg, logits=dataclasses.replace(
             cfg.logits, action_head=self.action_head))
 
-    def backend(self, policy_config: PolicyConfig, rig: CameraRig | None,
-                ) -> RolloutBackend | None:
-        """The training environments when the method changes the sim's reward, else None
-        (the trainer then builds its own from `args`)."""
-        if self.sim_reward is None:
-            return None
-        a = self.args
-        if a.backend_kind != 'inprocess':
-            raise ValueError(f'{self.name}: a changed sim reward needs the in-process back end '
-                             f'(the sim nodes take their reward from their parameters)')
-        return RewardBackend(self.sim_reward, a.backend, a.ppo.num_envs, policy_config, rig,
-                             a.seed, a.device)
-
-
-class RewardBackend(InProcessBackend):
-    """An `InProcessBackend` whose simulators use `reward` (module docstring: the hook).
-
-    Args:
-        reward: Base reward of every simulator (and of their probes).
-        *args: `InProcessBackend`'s arguments, in its order.
-    """
-
-    def __init__(self, reward: RewardConfig, *args: object, **kwargs: object) -> None:
-        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
-        self._sim_config = dataclasses.replace(self._sim_config, reward=reward)
+    @property
+    def sim_reward(self) -> RewardConfig | None:
+        """The sim's base reward when the method changes it (None: the default)."""
+        reward = self.args.backend.reward
+        return None if reward == RewardConfig() else reward
 
 
 def rad_reward_config(penalty: float = 1.0, max_deviation_m: float | None = None,
@@ -172,7 +146,11 @@ def rad(base: Args, reward: RewardConfig | None = None) -> MethodSpec:
         base: The gsdrive settings.
         reward: The event reward (default: `rad_reward_config()`).
     """
-    return MethodSpec('rad', _no_probe(base), rad_reward_config() if reward is None else reward)
+    reward = rad_reward_config() if reward is None else reward
+    args = _no_probe(base)
+    return MethodSpec('rad', dataclasses.replace(
+        args, backend=dataclasses.replace(args.backend, reward=reward),
+        ros=dataclasses.replace(args.ros, reward=reward)))
 
 
 def direct_head(base: Args) -> MethodSpec:

@@ -76,7 +76,7 @@ import os
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -113,6 +113,7 @@ from gsdrive_msgs_py.ros.contract import (
 )
 from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_policy.core.observation import Observation, observation_from_core
+from gsdrive_sim.core.reward import RewardConfig, reward_parameter_args
 from gsdrive_sim.core.scenario import cached_scenario
 from training.rl.backend import RolloutBackend, StepResult, draw_episode, scene_pool
 from training.ros_processes import NodeProcess, NodeProcessError, executable
@@ -146,6 +147,9 @@ class RosBackendConfig:
             nodes get it as their `time_limit_steps` parameter; nodes that already run must
             have been started with the same value (the back end counts `steps_left` by it).
         compile_probe: Started nodes' `compile_probe`.
+        reward: Started nodes' base reward (their `reward.<field>` parameters). Nodes that
+            already run keep the reward they were started with: start them with
+            `reward_parameter_args`' words for a changed one.
         render_backend: Started nodes' rasterizer `backend`.
         device: Started nodes' torch `device`.
         node_threads: Started nodes' torch threads (OMP_NUM_THREADS; 0: this process's
@@ -164,6 +168,7 @@ class RosBackendConfig:
     reactive_agents: bool = False
     time_limit_steps: int | None = None
     compile_probe: bool = False
+    reward: RewardConfig = field(default_factory=RewardConfig)
     render_backend: str = 'auto'
     device: str = 'cpu'
     node_threads: int = 1
@@ -208,7 +213,7 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
                     '-p', f'time_limit_steps:={config.time_limit_steps or 0}',
                     '-p', f'compile_probe:={str(config.compile_probe).lower()}',
                     '-p', f'backend:={config.render_backend}',
-                    '-p', f'device:={config.device}']
+                    '-p', f'device:={config.device}', *reward_parameter_args(config.reward)]
             procs.append(NodeProcess(f'sim_node {ns}', argv,
                                      Path(config.log_dir) / f'{name}.log', env))
     except BaseException:

@@ -85,6 +85,30 @@ class RewardConfig:
             raise ValueError('max_deviation_m and wrong_way_rad must be > 0')
 
 
+REWARD_PARAMETER_PREFIX = 'reward.'
+"""The sim node's parameter of RewardConfig field f is `reward.<f>` (a double)."""
+
+
+def reward_parameter_args(config: RewardConfig) -> list[str]:
+    """`--ros-args` words that give a sim node `config` (every field, as a double).
+
+    Args:
+        config: The base reward.
+
+    Returns:
+        ['-p', 'reward.<field>:=<value>', ...] for every field, each value written with a
+        decimal point so that ROS reads a double.
+    """
+    words = []
+    for f in fields(config):
+        text = repr(float(getattr(config, f.name)))
+        mantissa, e, exponent = text.partition('e')
+        if '.' not in mantissa:
+            text = f'{mantissa}.0{e}{exponent}'
+        words += ['-p', f'{REWARD_PARAMETER_PREFIX}{f.name}:={text}']
+    return words
+
+
 class RewardTerms(NamedTuple):
     """Weighted reward terms, each [B] float64 (see the module docstring)."""
 

@@ -9,13 +9,14 @@ file that does not exist).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from gsdrive_msgs_py.core import CameraRig, Detections, EgoState, Route
+from gsdrive_sim.core.reward import RewardConfig
 from gsdrive_sim.core.scenario import Scenario, cached_scenario
 from gsdrive_sim.core.scene import GaussianScene
 from gsdrive_sim.core.sim import SimConfig, Simulator, StepOutput
@@ -46,6 +47,8 @@ class SimSessionConfig:
         compile_probe: Probe through torch.compile (`SimConfig.compile_probe`).
         time_limit_steps: Episode time limit [steps] (0: each scenario's; the RL back ends'
             `time_limit_steps`).
+        reward: Base reward of every step and probe (the RL baselines change it: RAD's
+            event rewards).
     """
 
     scenario_seed: int = 0
@@ -55,6 +58,7 @@ class SimSessionConfig:
     reactive_agents: bool = False
     compile_probe: bool = False
     time_limit_steps: int = 0
+    reward: RewardConfig = field(default_factory=RewardConfig)
 
 
 @dataclass(frozen=True)
@@ -133,7 +137,8 @@ class SimSession:
         else:
             config = SimConfig(reactive_agents=self.config.reactive_agents or None,
                                compile_probe=self.config.compile_probe,
-                               time_limit_steps=self.config.time_limit_steps or None)
+                               time_limit_steps=self.config.time_limit_steps or None,
+                               reward=self.config.reward)
             # Built aside and swapped in at the end: a failed reset leaves the episode as
             # it was.
             sim = Simulator(scenario, config, device=self.device)

@@ -14,12 +14,18 @@ Modes:
   stale peer) is ignored (logged).
 
     ros2 run gsdrive_sim sim_node --ros-args -p scenario_seed:=3 -p mode:=lockstep
+
+The base reward's weights and thresholds are the parameters `reward.<field>`, one double
+per `RewardConfig` field (`gsdrive_sim.core.reward`; `reward_parameter_args` writes them
+all): an RL trainer that changes the reward (the RAD baseline's event rewards) starts its
+sim nodes with them.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import fields
 
 import numpy as np
 from nav_msgs.msg import Odometry, Path
@@ -37,6 +43,7 @@ from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, nuscenes_rig
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.contract import Topics, publisher_qos
 from gsdrive_msgs_py.ros.spin import run_node
+from gsdrive_sim.core.reward import REWARD_PARAMETER_PREFIX, RewardConfig
 from gsdrive_sim.core.sim import EPISODE_EVENTS
 from gsdrive_sim.core.snapshots import SnapshotError, SnapshotStore
 from gsdrive_sim.ros.session import (
@@ -97,6 +104,9 @@ class SimNode(Node):
             'horizon and agent mode compiles for about a minute on 2 cores'))
         p('time_limit_steps', 0, _desc('Episode time limit [steps] (0: each scenario\'s)', 0,
                                        1_000_000, integer=True))
+        for f in fields(RewardConfig):
+            p(REWARD_PARAMETER_PREFIX + f.name, float(getattr(RewardConfig(), f.name)),
+              _desc(f'Base reward: RewardConfig.{f.name} (gsdrive_sim.core.reward)'))
         g = lambda name: self.get_parameter(name).value  # noqa: E731
         self.mode = g('mode')
         if self.mode not in ('lockstep', 'realtime'):
@@ -108,7 +118,9 @@ class SimNode(Node):
             backend=g('backend'), device=g('device'),
             reactive_agents=bool(g('reactive_agents')),
             compile_probe=bool(g('compile_probe')),
-            time_limit_steps=int(g('time_limit_steps')))
+            time_limit_steps=int(g('time_limit_steps')),
+            reward=RewardConfig(**{f.name: float(g(REWARD_PARAMETER_PREFIX + f.name))
+                                   for f in fields(RewardConfig)}))
         self.session = SimSession(self.config, self.rig)
         self.snapshots: SnapshotStore = SnapshotStore(int(g('max_snapshots')))
         self.stale_timeout_s = float(g('stale_action_timeout_s'))

@@ -268,10 +268,17 @@ def make_jobs(args: Args) -> tuple[list[Job], dict[str, dict[int, str]]]:
 # --- one run ---------------------------------------------------------------------------------
 
 
-def _rig(config_name: str, rig: CameraRig | None) -> CameraRig | None:
-    cfg = get_config(config_name)
+def eval_rig(args: Args) -> CameraRig | None:
+    """The cameras every method of an image config is driven with: the rig of the initial
+    (IL) checkpoint, the one its training episodes were rendered with (`small`: 224 x 128;
+    each policy resizes to its input). The RL checkpoints hold the rig their rollouts were
+    rendered with (the policy's input size), so a checkpoint's own rig would drive IL and
+    RL on different images. None for an image-free config."""
+    cfg = get_config(args.config)
     if not cfg.use_images:
         return None
+    init = args.init or ppo.DEFAULT_INIT
+    rig = load_checkpoint(init).rig if init.exists() else None
     return rig if rig is not None else nuscenes_rig(cfg.image_width, cfg.image_height)
 
 
@@ -315,10 +322,10 @@ def initial_driver(args: Args, seed: int | None) -> tuple[Driver, dict[str, Any]
     """`il`: the initial policy, greedy (the IL checkpoint, or seed's fresh policy)."""
     if seed is not None:
         policy = GSDrivePolicy(get_config(args.config), seed=seed).to(args.device).eval()
-        return policy_driver(policy, _rig(args.config, None)), {'init': None}
+        return policy_driver(policy, eval_rig(args)), {'init': None}
     init = args.init or ppo.DEFAULT_INIT
     ck = load_checkpoint(init, args.device)
-    return policy_driver(ck.policy, _rig(args.config, ck.rig)), {'init': str(init)}
+    return policy_driver(ck.policy, eval_rig(args)), {'init': str(init)}
 
 
 def run_job(args: Args, job: Job, scenes: Sequence[int]) -> dict[str, Any]:
@@ -331,7 +338,7 @@ def run_job(args: Args, job: Job, scenes: Sequence[int]) -> dict[str, Any]:
     else:
         last, info = train_run(args, job)
         ck = load_checkpoint(last, args.device)
-        driver = policy_driver(ck.policy, _rig(args.config, ck.rig))
+        driver = policy_driver(ck.policy, eval_rig(args))
         info['checkpoint'] = str(last)
         info['updates'] = ck.step
     t0 = time.perf_counter()

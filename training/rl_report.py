@@ -71,6 +71,9 @@ class Args:
     sweeps_results: Path | None = None
     """Another compare results.json whose sweeps fill Tables IV-V (None: `results`'s own;
     the sweeps may have run at fewer seeds than the methods)."""
+    pair_results: Path | None = None
+    """A compare results.json of the headline pair (gsdrive, ppo) with another policy
+    config (the `small` image policy): its Table I rows go in a section of their own."""
     runs_dir: Path = Path('runs/compare')
     """Where the compare runs' checkpoints and TensorBoard logs are (curves, the scene)."""
     window: int = 10
@@ -312,6 +315,16 @@ def write_report(args: Args) -> Path:
              f'[`results.json`](results.json) (`python -m training.compare` wrote it).\n',
              '## Table I: closed-loop metrics\n', *table_i(methods), '',
              '## Table III: action head and probing rewards\n', *table_iii(methods), '']
+    if args.pair_results is not None:
+        pair = json.loads(args.pair_results.read_text())
+        rel = args.pair_results.relative_to(out_dir) if args.pair_results.is_relative_to(
+            out_dir) else args.pair_results
+        pm = pair['meta']
+        lines += [f'## The headline pair with the `{pm["config"]}` policy (cameras)\n',
+                  f'From [`{rel}`]({rel}): {pm["updates"]} updates per run, seeds '
+                  f'{pm["seeds"]}, {pm.get("eval_split", "test")} split, the first '
+                  f'{len(pm["scenes"])} scenes x {len(pm["modes"])} agent modes.\n',
+                  *table_i(pair['methods']), '']
     if sweeps and args.sweeps_results is not None:
         lines += [f'Tables IV-V: from [{args.sweeps_results.parent.name}/'
                   f'{args.sweeps_results.name}]({args.sweeps_results.parent.name}/'

@@ -25,6 +25,19 @@ def test_seed_stats() -> None:
     assert seed_stats([None]) == {'mean': None, 'std': None, 'seeds': [None]}
 
 
+def test_every_image_policy_is_driven_with_the_il_checkpoints_cameras() -> None:
+    """IL and the RL runs of an image config see the same renders: the IL checkpoint's rig
+    (224 x 128 for the shipped small policy), not each checkpoint's own (RL rollouts render
+    at the policy's 112 x 64 input)."""
+    from gsdrive_policy.core.checkpoint import load_checkpoint
+    from training.rl.ppo import DEFAULT_INIT
+
+    rig = compare.eval_rig(Args(config='small'))
+    assert rig is not None and rig.digest() == load_checkpoint(DEFAULT_INIT).rig.digest()
+    assert rig.cameras[0].intrinsics.width == 224
+    assert compare.eval_rig(Args(config='image_free')) is None
+
+
 def test_direct_head_needs_its_own_checkpoint() -> None:
     with pytest.raises(ValueError, match='direct-head-init'):
         compare.make_jobs(Args(methods=('direct_head',), config='small'))

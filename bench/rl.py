@@ -5,7 +5,8 @@
 Three arms, each a `PPOTrainer` at the paper's rollout (4 envs x 8 steps per update, K = 5
 candidates over H = 6 steps, probing on, the compiled probe), timed after two warm-up
 updates (the probe compiles, the scenes' first renders; six for the ROS arm, whose four
-nodes each compile the probe of an agent mode on their first probe in it, ~35 s each):
+nodes each compile the probe of an agent mode on their first probe in it, ~35 s each, and
+then six for the images arm too, so that both measure the same updates):
 
 - images: the shipped `small` IL policy (six cameras rendered at its 112x64 input), the
   in-process back end;
@@ -16,7 +17,10 @@ nodes each compile the probe of an agent mode on their first probe in it, ~35 s 
 Scenes are drawn from the first 32 train seeds, their scenarios built before the clock
 starts and their simulators kept (`BackendConfig.scene_count`, `max_cached_sims`), as in
 a long run where every scene has been met once; the simulators' construction still shows
-as `scene_build`. Every measured update trains the whole policy (no value warm-up).
+as `scene_build`. The sim nodes keep theirs too (`RosBackendConfig.node_cached_scenes`,
+32). Every measured update trains the policy (no value warm-up; the camera backbone keeps
+its IL weights, `RLConfig.freeze`), and its gradient steps are recorded (the KL early
+stop ends some updates before their 16 minibatches).
 
 Per arm: medians over the measured updates of the collection and update wall times,
 env-steps per second
@@ -65,17 +69,18 @@ def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -
     try:
         trainer = PPOTrainer(policy, backend, args)
         steps = args.ppo.num_envs * args.ppo.num_steps
-        collect_s, update_s = [], []
+        collect_s, update_s, grad_steps = [], [], []
         shares: dict[str, list[float]] = {name: [] for name in SECTIONS}
         for u in range(warmup + updates):
             trainer.timer.reset()
             t0 = time.perf_counter()
             rollout = trainer.collect()
             t1 = time.perf_counter()
-            trainer.update(rollout)
+            stats = trainer.update(rollout)
             t2 = time.perf_counter()
             if u < warmup:
                 continue
+            grad_steps.append(stats.gradient_steps)
             collect_s.append(t1 - t0)
             update_s.append(t2 - t1)
             seconds = trainer.timer.seconds()
@@ -95,6 +100,7 @@ def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -
             'loop_steps_per_s': round(steps / loop, 3),
             'share_of_loop': {name: round(statistics.median(v), 4)
                               for name, v in shares.items()},
+            'gradient_steps': grad_steps,
             'collect_s': [round(x, 4) for x in collect_s],
             'update_s': [round(x, 4) for x in update_s]}
 
@@ -121,7 +127,11 @@ def main() -> None:
                                           max_cached_sims=SCENES))
         arms: dict[str, dict] = {}
         policy, rig = initial_policy(base)
-        arms['images'] = run_arm(base, policy, rig, opts.updates, opts.warmup)
+        # With the ROS arm, the images arm warms up as long: both back ends give the same
+        # trajectories for a seed, so both then measure the same updates (the same KL early
+        # stops, the same gradient steps) and their ratio is the back ends' alone.
+        arms['images'] = run_arm(base, policy, rig, opts.updates,
+                                 opts.warmup if opts.skip_ros else opts.ros_warmup)
         state_args = dataclasses.replace(base, init=None, config='image_free')
         state_policy = GSDrivePolicy(get_config('image_free'), seed=opts.seed).to(opts.device)
         arms['state'] = run_arm(state_args, state_policy, None, opts.updates, opts.warmup)

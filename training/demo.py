@@ -80,10 +80,12 @@ log = logging.getLogger('training.demo')
 RECORDER_NODE = 'gsdrive_record'
 SIM_NODE = 'gsdrive_sim'
 RESET_SEED = 0  # every episode's reset seed (the sim's start-up episode uses 0)
+RL_CHECKPOINT = 'gsdrive_small.pt'  # beside the default policy in gsdrive_policy's models/
 
 # Method keys of the report, in table order, and their row names.
 METHODS = {'policy_ros': 'IL policy, over ROS', 'policy': 'IL policy, in-process',
-           'expert': 'expert (privileged)', 'constant_velocity': 'constant velocity'}
+           'rl_policy': 'GSDrive RL policy, in-process', 'expert': 'expert (privileged)',
+           'constant_velocity': 'constant velocity'}
 
 
 class DemoError(RuntimeError):
@@ -112,7 +114,12 @@ class Args:
     stall_timeout_s: float = 90.0
     """An episode fails when no step happens for this long [s]."""
     in_process: bool = True
-    """Also drive the scenes in-process (policy, expert, constant velocity)."""
+    """Also drive the scenes in-process (policy, RL policy, expert, constant velocity)."""
+    rl_checkpoint: Path | None = None
+    """The RL policy driven beside the IL one in-process (default: the GSDrive checkpoint
+    that ships with gsdrive_policy, `models/gsdrive_small.pt`)."""
+    rl: bool = True
+    """Drive the RL policy in-process too (`--no-rl`: IL only)."""
     video: bool = True
     """Write the MP4 of one episode."""
 
@@ -310,14 +317,22 @@ def drive_in_process(args: Args, seeds: Sequence[int]) -> list[EpisodeResult]:
     """The policy, the expert and constant velocity on the same scenes, no ROS."""
     ckpt = load_checkpoint(args.checkpoint or _default_checkpoint(), 'cpu')
     rig = nuscenes_rig(args.width, args.height)  # the sim node's rig
-    drivers = {'policy': policy_driver(ckpt.policy, rig, wire=True),
-               'expert': expert_driver, 'constant_velocity': constant_velocity_driver}
+    drivers = {'policy': policy_driver(ckpt.policy, rig, wire=True)}
+    if args.rl:
+        rl = load_checkpoint(args.rl_checkpoint or rl_checkpoint(), 'cpu')
+        drivers['rl_policy'] = policy_driver(rl.policy, rig, wire=True)
+    drivers.update(expert=expert_driver, constant_velocity=constant_velocity_driver)
     return evaluate_methods(drivers, seeds, (False,), SimConfig(), progress=True)
 
 
 def _default_checkpoint() -> Path:
     from gsdrive_policy.ros.policy_node import default_checkpoint
     return default_checkpoint()
+
+
+def rl_checkpoint() -> Path:
+    """The GSDrive (PPO + probing) checkpoint that ships beside the default IL policy."""
+    return _default_checkpoint().with_name(RL_CHECKPOINT)
 
 
 # ---- report ----------------------------------------------------------------------------
@@ -379,6 +394,8 @@ def run(args: Args) -> dict:
     report = {'meta': {'split': args.split, 'seeds': seeds, 'reset_seed': RESET_SEED,
                        'width': args.width, 'height': args.height,
                        'checkpoint': str(args.checkpoint or _default_checkpoint()),
+                       'rl_checkpoint': (str(args.rl_checkpoint or rl_checkpoint())
+                                         if args.in_process and args.rl else None),
                        'wall_s_ros': round(wall_ros, 1),
                        'wall_s_in_process': round(wall_in_process, 1)},
               'summary': summary, 'episodes': scenes}

@@ -42,6 +42,27 @@ def test_the_default_policy_is_installed_and_intact() -> None:
     assert meta['weights_dtype'] == 'float16' and meta['train_args']['seed'] == '0'
 
 
+def test_the_gsdrive_rl_policy_ships_beside_it() -> None:
+    """`make demo` drives the GSDrive (PPO + probing) checkpoint beside the IL default: it
+    is installed, intact, a PPO run from the default IL policy, and infers as exported."""
+    from gsdrive_policy.ros.policy_node import default_checkpoint
+
+    source = SOURCE.with_name('gsdrive_small.pt')
+    path = default_checkpoint().with_name(source.name)
+    assert path.is_file() and path.stat().st_size <= 16e6, path
+    recorded = (source.parent / (source.name + '.sha256')).read_text().split()[0]
+    assert _sha256(path) == recorded == _sha256(source)
+    ck = load_checkpoint(path)
+    assert ck.config.name == 'small' and ck.optimizer is None and ck.step == 200
+    train = ck.metadata['train_args']
+    assert train['init'] == 'ros_ws/src/gsdrive_policy/models/il_small.pt'
+    assert "'probe': True" in train['rl'] and "'w_probe': 0.5" in train['reward']
+    ref, got = ck.metadata['reference_outputs'], reference_outputs(ck.policy)
+    diff = {k: float(np.abs(np.asarray(ref[k]) - np.asarray(got[k])).max()) for k in ref}
+    assert diff['logits_x'] <= 0.01 and diff['logits_y'] <= 0.01, diff
+    assert diff['waypoint'] <= DEFAULT_ANCHOR_GRID.spacing_x_m + 1e-6, diff
+
+
 def test_float16_weights_infer_like_the_float32_network() -> None:
     ck = load_checkpoint(SOURCE)
     assert all(p.dtype == torch.float32 for p in ck.policy.parameters())

@@ -101,3 +101,21 @@ def test_braking_for_stale_actions_keeps_to_the_lane(seed: int) -> None:
             break
     assert not out.terminated and s.ego_state().speed_mps < 0.05
     assert np.allclose(s.braking_waypoint(), 0.0)
+
+
+def test_resets_reuse_the_simulators_of_recent_scenes() -> None:
+    """A reset to a procedural scene met in the last `max_cached_scenes` reuses its
+    simulator (Gaussians, renderer); older ones are built again. The episode is the same."""
+    s = SimSession(SimSessionConfig(scenario_seed=3, max_cached_scenes=2), nuscenes_rig(32, 16))
+    s.reset('3', 1)
+    first_sim, first_frame = s.sim, s.render()
+    s.reset('4', 1)
+    s.reset('3', 1)
+    assert s.sim is first_sim
+    assert all(np.array_equal(first_frame[c], s.render()[c]) for c in first_frame)
+    s.reset('4', 2)
+    s.reset('5', 0)  # evicts 3, the least recently used
+    s.reset('3', 1)
+    assert s.sim is not first_sim
+    with pytest.raises(ValueError, match='max_cached_scenes'):
+        SimSessionConfig(max_cached_scenes=0)

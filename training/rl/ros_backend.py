@@ -147,6 +147,8 @@ class RosBackendConfig:
             nodes get it as their `time_limit_steps` parameter; nodes that already run must
             have been started with the same value (the back end counts `steps_left` by it).
         compile_probe: Started nodes' `compile_probe`.
+        node_cached_scenes: Started nodes' `max_cached_scenes` (each keeps the simulators of
+            this many scenes it met; the in-process back end's `max_cached_sims`).
         reward: Started nodes' base reward (their `reward.<field>` parameters). Nodes that
             already run keep the reward they were started with: start them with
             `reward_parameter_args`' words for a changed one.
@@ -168,6 +170,7 @@ class RosBackendConfig:
     reactive_agents: bool = False
     time_limit_steps: int | None = None
     compile_probe: bool = False
+    node_cached_scenes: int = 32
     reward: RewardConfig = field(default_factory=RewardConfig)
     render_backend: str = 'auto'
     device: str = 'cpu'
@@ -188,6 +191,9 @@ class RosBackendConfig:
         if self.time_limit_steps is not None and self.time_limit_steps < 1:
             raise ValueError(f'RosBackendConfig.time_limit_steps must be >= 1, got '
                              f'{self.time_limit_steps}')
+        if self.node_cached_scenes < 1:
+            raise ValueError(f'RosBackendConfig.node_cached_scenes must be >= 1, got '
+                             f'{self.node_cached_scenes}')
         if self.node_threads < 0:
             raise ValueError(f'RosBackendConfig.node_threads must be >= 0, got '
                              f'{self.node_threads}')
@@ -213,7 +219,9 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
                     '-p', f'time_limit_steps:={config.time_limit_steps or 0}',
                     '-p', f'compile_probe:={str(config.compile_probe).lower()}',
                     '-p', f'backend:={config.render_backend}',
-                    '-p', f'device:={config.device}', *reward_parameter_args(config.reward)]
+                    '-p', f'device:={config.device}',
+                    '-p', f'max_cached_scenes:={config.node_cached_scenes}',
+                    *reward_parameter_args(config.reward)]
             procs.append(NodeProcess(f'sim_node {ns}', argv,
                                      Path(config.log_dir) / f'{name}.log', env))
     except BaseException:

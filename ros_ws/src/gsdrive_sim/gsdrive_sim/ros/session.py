@@ -9,6 +9,7 @@ file that does not exist).
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -49,6 +50,9 @@ class SimSessionConfig:
             `time_limit_steps`).
         reward: Base reward of every step and probe (the RL baselines change it: RAD's
             event rewards).
+        max_cached_scenes: Procedural scenes whose simulators are kept (least recently used
+            evicted): a reset to one of them reuses its Gaussians and renderer instead of
+            building them again (0.4-0.9 s here). An RL env draws a new scene every episode.
     """
 
     scenario_seed: int = 0
@@ -59,6 +63,11 @@ class SimSessionConfig:
     compile_probe: bool = False
     time_limit_steps: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
+    max_cached_scenes: int = 4
+
+    def __post_init__(self) -> None:
+        if self.max_cached_scenes < 1:
+            raise ValueError(f'max_cached_scenes must be >= 1, got {self.max_cached_scenes}')
 
 
 @dataclass(frozen=True)
@@ -94,6 +103,7 @@ class SimSession:
         self.state = None
         self.seed = 0
         self._scene_file: str | None = None  # the scene file of the current episode
+        self._sims: OrderedDict[int, Simulator] = OrderedDict()  # procedural, by seed
 
     @property
     def ready(self) -> bool:
@@ -131,9 +141,8 @@ class SimSession:
         if not 0 <= int(seed) < 2 ** 63:
             raise SimSessionError(f'seed must be in [0, 2^63), got {seed}')
         scenario, scene, what = self._scenario(scene_id)
-        if (self.sim is not None and scene is None and self._scene_file is None
-                and scenario.seed == self.sim.scenario.seed):
-            sim = self.sim  # the same procedural scene (auto-reset): keep its renderer
+        if scene is None and scenario.seed in self._sims:
+            sim = self._sims[scenario.seed]  # a procedural scene met before: its renderer
         else:
             config = SimConfig(reactive_agents=self.config.reactive_agents or None,
                                compile_probe=self.config.compile_probe,
@@ -148,6 +157,11 @@ class SimSession:
                 except ValueError as exc:
                     raise SimSessionError(str(exc)) from exc
         state = sim.reset(seed=int(seed))
+        if scene is None:
+            self._sims[scenario.seed] = sim
+            self._sims.move_to_end(scenario.seed)
+            while len(self._sims) > self.config.max_cached_scenes:
+                self._sims.popitem(last=False)
         self._scene_file = None if scene is None else scene_id or self.config.scene_file
         self.sim, self.seed, self.state = sim, int(seed), state
         return f'{what}, seed {self.seed}'

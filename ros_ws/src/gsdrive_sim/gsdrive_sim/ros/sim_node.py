@@ -102,6 +102,9 @@ class SimNode(Node):
         p('compile_probe', False, _desc(
             'Probe through torch.compile: 3x faster probes; the first probe call of a '
             'horizon and agent mode compiles for about a minute on 2 cores'))
+        p('max_cached_scenes', 4, _desc(
+            'Procedural scenes whose simulators are kept for later resets (an RL env draws '
+            'a new scene every episode)', 1, 10000, integer=True))
         p('time_limit_steps', 0, _desc('Episode time limit [steps] (0: each scenario\'s)', 0,
                                        1_000_000, integer=True))
         for f in fields(RewardConfig):
@@ -119,6 +122,7 @@ class SimNode(Node):
             reactive_agents=bool(g('reactive_agents')),
             compile_probe=bool(g('compile_probe')),
             time_limit_steps=int(g('time_limit_steps')),
+            max_cached_scenes=int(g('max_cached_scenes')),
             reward=RewardConfig(**{f.name: float(g(REWARD_PARAMETER_PREFIX + f.name))
                                    for f in fields(RewardConfig)}))
         self.session = SimSession(self.config, self.rig)

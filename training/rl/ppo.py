@@ -59,12 +59,13 @@ decides:
   action, mode and value heads); the ResNet keeps its IL weights. The paper does not say
   which parts RL updates. Ours, because: its BatchNorm already stays in eval mode (below);
   a 4M-parameter perception net is the part least served by 32-sample policy gradients;
-  and the backbone is most of the cost. On the `small` policy here, forward + backward of
-  a minibatch of 4 takes 284 ms, of which the backbone's forward alone is 85 ms. Each step's
-  features are computed once in collection and kept in the rollout. The frozen reference's
-  logits and every PPO minibatch start from them, instead of running the backbone again
-  (the reference's backbone is the same frozen IL one). The image-free config has no
-  backbone, so this changes nothing there.
+  and the backbone is most of the cost. On the `small` policy here (one torch thread,
+  beside other runs), forward + backward of a minibatch of 4 took 284 ms; 142 ms with the
+  backbone frozen, of which its no-grad forward was 85 ms, so about 57 ms from kept
+  features. Each step's features are computed once in collection and kept in the rollout.
+  The frozen reference's logits and every PPO minibatch start from them, instead of
+  running the backbone again (the reference's backbone is the same frozen IL one). The
+  image-free config has no backbone, so this changes nothing there.
 - Eval mode. The network stays in eval mode in collection and update (BatchNorm uses the IL
   running statistics; nothing in the policy draws from the global RNG).
 - Advantages are normalised over the whole rollout (32 samples), not per minibatch of 4.

@@ -26,7 +26,7 @@ from gsdrive_policy.core.observation import Observation, synthetic_observation
 from gsdrive_policy.core.policy import GSDrivePolicy
 from gsdrive_sim.core.scenario import split_seeds
 from training.closed_loop import policy_driver
-from training.rl.backend import BackendConfig, InProcessBackend
+from training.rl.backend import BackendConfig, EpisodeTally, InProcessBackend
 from training.rl.ppo import (
     DEFAULT_INIT,
     Args,
@@ -105,6 +105,40 @@ def test_logit_scale_sharpens_sampling_only() -> None:
         RLConfig(logit_scale=0.0)
     with pytest.raises(ValueError, match='freeze'):
         RLConfig(freeze='heads')
+
+
+def test_episode_tally_by_hand() -> None:
+    """The bookkeeping both back ends share: returns and lengths run per env, an ended
+    episode reports them once, a time limit that also terminates counts as terminated."""
+    t = EpisodeTally(3)
+    for i in range(3):
+        t.start(i)
+    t.begin()
+    assert t.record(0, 1.0, False, False) == (False, False)
+    assert t.record(1, 2.0, False, True) == (False, True)
+    assert t.record(2, -5.0, True, True) == (True, False)  # terminated wins
+    for i in (1, 2):
+        t.start(i)
+    first = t.result([], [None] * 3, torch.zeros(3, dtype=torch.int64))
+    assert first.reward.tolist() == [1.0, 2.0, -5.0]
+    assert first.terminated.tolist() == [False, False, True]
+    assert first.truncated.tolist() == [False, True, False]
+    assert first.episode_length.tolist() == [0, 1, 1]
+    assert torch.isnan(first.episode_return[0])
+    assert first.episode_return[1:].tolist() == [2.0, -5.0]
+    t.begin()
+    t.record(0, 0.5, True, False)
+    t.record(1, 1.0, False, False)
+    t.record(2, 1.0, False, False)
+    second = t.result([], [None] * 3, torch.zeros(3, dtype=torch.int64))
+    assert second.episode_return[0] == 1.5 and second.episode_length[0] == 2
+    assert first.reward.tolist() == [1.0, 2.0, -5.0]  # the first step's result is its own
+    assert t.episodes == 5
+    saved = t.state_dict()
+    other = EpisodeTally(3)
+    other.load_state_dict(saved)
+    assert other.state_dict() == saved == {'episode_return': [1.5, 1.0, 1.0],
+                                           'episode_length': [2, 1, 1], 'episodes': 5}
 
 
 def test_backend_observes_as_the_closed_loop_driver() -> None:

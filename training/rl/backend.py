@@ -105,12 +105,78 @@ class StepResult(NamedTuple):
     episode_length: Tensor
 
 
+class EpisodeTally:
+    """Each env's running episode return and length, the episodes started, and one step's
+    per-env StepResult fields: the bookkeeping every back end shares.
+
+    Args:
+        num_envs: N.
+    """
+
+    def __init__(self, num_envs: int) -> None:
+        self._return = np.zeros(num_envs, dtype=np.float64)
+        self._length = np.zeros(num_envs, dtype=np.int64)
+        self.episodes = 0
+        self.begin()
+
+    def begin(self) -> None:
+        """A new step: its per-env fields start empty (call first in every `step`)."""
+        n = self._return.shape[0]
+        self.reward = torch.zeros(n, dtype=torch.float64)
+        self.terminated = torch.zeros(n, dtype=torch.bool)
+        self.truncated = torch.zeros(n, dtype=torch.bool)
+        self.episode_return = torch.full((n,), float('nan'), dtype=torch.float64)
+        self.episode_length = torch.zeros(n, dtype=torch.int64)
+
+    def start(self, i: int) -> None:
+        """Env i begins a new episode."""
+        self._return[i] = 0.0
+        self._length[i] = 0
+        self.episodes += 1
+
+    def record(self, i: int, reward: float, terminated: bool, truncated: bool
+               ) -> tuple[bool, bool]:
+        """Env i's transition of this step; (terminated, truncated), truncated only where
+        the episode did not also terminate. An ended episode's return and length are kept
+        for the StepResult (the env is then `start`ed by the caller)."""
+        trunc = truncated and not terminated
+        self.reward[i], self.terminated[i], self.truncated[i] = reward, terminated, trunc
+        self._return[i] += reward
+        self._length[i] += 1
+        if terminated or trunc:
+            self.episode_return[i] = self._return[i]
+            self.episode_length[i] = int(self._length[i])
+        return terminated, trunc
+
+    def result(self, observations: list[Observation], finals: list[Observation | None],
+               steps_left: Tensor) -> StepResult:
+        """The step's StepResult, from the fields `record` filled since `begin`."""
+        return StepResult(observations, self.reward, self.terminated, self.truncated, finals,
+                          steps_left, self.episode_return, self.episode_length)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {'episode_return': self._return.tolist(),
+                'episode_length': self._length.tolist(), 'episodes': self.episodes}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._return = np.asarray(state['episode_return'], dtype=np.float64)
+        self._length = np.asarray(state['episode_length'], dtype=np.int64)
+        self.episodes = int(state['episodes'])
+
+
 class RolloutBackend(abc.ABC):
     """N environments for PPO collection (module docstring: the conventions)."""
 
     num_envs: int
+    tally: EpisodeTally
+    """Episode returns, lengths and counts (`EpisodeTally`), set by the back end."""
     timer: SectionTimer | None = None
     """Set by the trainer: a back end that renders times it here as 'render'."""
+
+    @property
+    def episodes(self) -> int:
+        """Episodes started so far."""
+        return self.tally.episodes
 
     def _timed(self, name: str) -> AbstractContextManager[None]:
         """`timer(name)`, or nothing while no trainer has set a timer."""
@@ -239,9 +305,7 @@ class InProcessBackend(RolloutBackend):
         self.scene_seeds = [-1] * n
         self.reset_seeds = [-1] * n
         self.states: list[SimState | None] = [None] * n
-        self._return = np.zeros(n, dtype=np.float64)
-        self._length = np.zeros(n, dtype=np.int64)
-        self.episodes = 0
+        self.tally = EpisodeTally(n)
 
     # --- envs -----------------------------------------------------------------------------
 
@@ -266,9 +330,7 @@ class InProcessBackend(RolloutBackend):
     def _new_episode(self, i: int) -> None:
         self.scene_seeds[i], self.reset_seeds[i] = draw_episode(self._rng, self._scene_pool)
         self.states[i] = self._sim(self.scene_seeds[i]).reset(self.reset_seeds[i])
-        self._return[i] = 0.0
-        self._length[i] = 0
-        self.episodes += 1
+        self.tally.start(i)
 
     def _observe(self, i: int, state: SimState | None = None) -> Observation:
         sim = self._sim(self.scene_seeds[i])
@@ -297,35 +359,24 @@ class InProcessBackend(RolloutBackend):
         if a.shape != (self.num_envs, 2) or a.is_floating_point() or a.dtype == torch.bool:
             raise ValueError(f'actions must be integer [{self.num_envs}, 2] anchor indices, '
                              f'got {a.dtype} {tuple(a.shape)}')
-        n = self.num_envs
-        reward = torch.zeros(n, dtype=torch.float64)
-        terminated = torch.zeros(n, dtype=torch.bool)
-        truncated = torch.zeros(n, dtype=torch.bool)
-        ep_return = torch.full((n,), float('nan'), dtype=torch.float64)
-        ep_length = torch.zeros(n, dtype=torch.int64)
+        self.tally.begin()
         observations: list[Observation] = []
         finals: list[Observation | None] = []
-        for i in range(n):
+        for i in range(self.num_envs):
             sim = self._sim(self.scene_seeds[i])
             state, out = sim.step(self._state(i), sim.waypoint_from_action(a[i:i + 1].cpu()))
-            r, term = float(out.reward[0]), bool(out.terminated[0])
-            trunc = bool(out.truncated[0]) and not term
-            reward[i], terminated[i], truncated[i] = r, term, trunc
-            self._return[i] += r
-            self._length[i] += 1
+            term, trunc = self.tally.record(i, float(out.reward[0]), bool(out.terminated[0]),
+                                            bool(out.truncated[0]))
             final = None
             if term or trunc:
                 if trunc:
                     final = self._observe(i, state)
-                ep_return[i] = self._return[i]
-                ep_length[i] = int(self._length[i])
                 self._new_episode(i)
             else:
                 self.states[i] = state
             finals.append(final)
             observations.append(self._observe(i))
-        return StepResult(observations, reward, terminated, truncated, finals,
-                          self.steps_left(), ep_return, ep_length)
+        return self.tally.result(observations, finals, self.steps_left())
 
     def probe(self, candidates: Tensor,  # [N, K, T, 2]
               horizon: int, gamma: float) -> Tensor:  # [N, K] float64
@@ -350,8 +401,7 @@ class InProcessBackend(RolloutBackend):
                 'scene_seeds': list(self.scene_seeds), 'reset_seeds': list(self.reset_seeds),
                 'states': [{k: v.detach().cpu().clone() for k, v in
                             self._state(i).tensors().items()} for i in range(self.num_envs)],
-                'episode_return': self._return.tolist(),
-                'episode_length': self._length.tolist(), 'episodes': self.episodes}
+                **self.tally.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if len(state['states']) != self.num_envs:
@@ -365,6 +415,4 @@ class InProcessBackend(RolloutBackend):
         self.reset_seeds = [int(s) for s in state['reset_seeds']]
         self.states = [SimState(**{k: v.to(self.device) for k, v in s.items()})
                        for s in state['states']]
-        self._return = np.asarray(state['episode_return'], dtype=np.float64)
-        self._length = np.asarray(state['episode_length'], dtype=np.int64)
-        self.episodes = int(state['episodes'])
+        self.tally.load_state_dict(state)

@@ -115,7 +115,13 @@ from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_policy.core.observation import Observation, observation_from_core
 from gsdrive_sim.core.reward import RewardConfig, reward_parameter_args
 from gsdrive_sim.core.scenario import cached_scenario
-from training.rl.backend import RolloutBackend, StepResult, draw_episode, scene_pool
+from training.rl.backend import (
+    EpisodeTally,
+    RolloutBackend,
+    StepResult,
+    draw_episode,
+    scene_pool,
+)
 from training.ros_processes import NodeProcess, NodeProcessError, executable
 
 log = logging.getLogger(__name__)
@@ -315,9 +321,7 @@ class RosBackend(RolloutBackend):
         self.num_envs = len(config.namespaces)
         self._scene_pool = scene_pool(config.split, config.scene_count, 'RosBackendConfig')
         self._rng = np.random.default_rng(seed)
-        self._return = np.zeros(self.num_envs, dtype=np.float64)
-        self._length = np.zeros(self.num_envs, dtype=np.int64)
-        self.episodes = 0
+        self.tally = EpisodeTally(self.num_envs)
         self._owned: list[NodeProcess] = []
         if processes is not None:
             if len(processes) != self.num_envs:
@@ -498,9 +502,7 @@ class RosBackend(RolloutBackend):
             env = self.envs[i]
             env.scene_seed, env.reset_seed = draw_episode(self._rng, self._scene_pool)
             env.actions = []
-            self._return[i] = 0.0
-            self._length[i] = 0
-            self.episodes += 1
+            self.tally.start(i)
         self._start(ids)
 
     # --- RolloutBackend -------------------------------------------------------------------
@@ -530,29 +532,19 @@ class RosBackend(RolloutBackend):
         n = self.num_envs
         pairs = {i: (int(a[i, 0]), int(a[i, 1])) for i in range(n)}
         res = self._advance(pairs)
-        reward = torch.zeros(n, dtype=torch.float64)
-        terminated = torch.zeros(n, dtype=torch.bool)
-        truncated = torch.zeros(n, dtype=torch.bool)
-        ep_return = torch.full((n,), float('nan'), dtype=torch.float64)
-        ep_length = torch.zeros(n, dtype=torch.int64)
+        self.tally.begin()
         finals: list[Observation | None] = [None] * n
         ended = []
         for i in range(n):
-            r, term = float(res[i].reward), bool(res[i].terminated)
-            trunc = bool(res[i].truncated) and not term
-            reward[i], terminated[i], truncated[i] = r, term, trunc
+            term, trunc = self.tally.record(i, float(res[i].reward), bool(res[i].terminated),
+                                            bool(res[i].truncated))
             self.envs[i].actions.append(pairs[i])
-            self._return[i] += r
-            self._length[i] += 1
             if term or trunc:
                 if trunc:
                     finals[i] = self.envs[i].observation
-                ep_return[i] = self._return[i]
-                ep_length[i] = int(self._length[i])
                 ended.append(i)
         self._new_episodes(ended)
-        return StepResult(self.observations(), reward, terminated, truncated, finals,
-                          self.steps_left(), ep_return, ep_length)
+        return self.tally.result(self.observations(), finals, self.steps_left())
 
     def probe(self, candidates: Tensor,  # [N, K, T, 2]
               horizon: int, gamma: float) -> Tensor:  # [N, K] float64
@@ -590,8 +582,7 @@ class RosBackend(RolloutBackend):
                 'scene_seeds': [e.scene_seed for e in self.envs],
                 'reset_seeds': [e.reset_seed for e in self.envs],
                 'actions': [list(map(list, e.actions)) for e in self.envs],
-                'episode_return': self._return.tolist(),
-                'episode_length': self._length.tolist(), 'episodes': self.episodes}
+                **self.tally.state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Reset every node to its saved episode and replay its actions (bit-for-bit)."""
@@ -606,9 +597,7 @@ class RosBackend(RolloutBackend):
             env.actions = [(int(x), int(y)) for x, y in acts]
         # `_advance` records no actions (only `step` does): the replay keeps the lists.
         self._start(range(self.num_envs), replay=True)
-        self._return = np.asarray(state['episode_return'], dtype=np.float64)
-        self._length = np.asarray(state['episode_length'], dtype=np.int64)
-        self.episodes = int(state['episodes'])
+        self.tally.load_state_dict(state)
 
     # --- teardown ---------------------------------------------------------------------------
 

@@ -13,8 +13,10 @@ What it does:
    from `sim/step_info`.
 2. **In-process**, on the same scenes and reset seeds: the batched simulator core drives
    the same policy (its observation built by `observation_from_core`, the function the
-   policy node uses, from the same renders), the rule-based expert (privileged: the upper
-   bound) and the constant-velocity lane keeper (the lower bound). Lockstep is
+   policy node uses, from the same renders), the shipped GSDrive RL policy
+   (`gsdrive_small.pt`, or `--rl-checkpoint`; `--no-rl` skips it), the rule-based expert
+   (privileged: the upper bound) and the constant-velocity lane keeper (the lower bound).
+   Lockstep is
    deterministic, so the ROS and the in-process policy rows must agree; the report says by
    how much they differ.
 3. **Artifacts** under `--out`: `episodes/*.mcap` (Foxglove opens them), `metrics.json`,
@@ -314,7 +316,8 @@ def _drive_episode(monitor: _Monitor, mark: int, seed: int, procs: Sequence[Node
 # ---- in-process ------------------------------------------------------------------------
 
 def drive_in_process(args: Args, seeds: Sequence[int]) -> list[EpisodeResult]:
-    """The policy, the expert and constant velocity on the same scenes, no ROS."""
+    """The policy, the RL policy, the expert and constant velocity on the same scenes,
+    no ROS."""
     ckpt = load_checkpoint(args.checkpoint or _default_checkpoint(), 'cpu')
     rig = nuscenes_rig(args.width, args.height)  # the sim node's rig
     drivers = {'policy': policy_driver(ckpt.policy, rig, wire=True)}

@@ -278,8 +278,14 @@ def eval_rig(args: Args) -> CameraRig | None:
     if not cfg.use_images:
         return None
     init = args.init or ppo.DEFAULT_INIT
-    rig = load_checkpoint(init).rig if init.exists() else None
+    rig = _checkpoint_rig(init) if init.exists() else None
     return rig if rig is not None else nuscenes_rig(cfg.image_width, cfg.image_height)
+
+
+@functools.cache
+def _checkpoint_rig(path: Path) -> CameraRig | None:
+    """A checkpoint's rig, read once per process (every run's evaluation asks for it)."""
+    return load_checkpoint(path).rig
 
 
 def train_run(args: Args, job: Job) -> tuple[Path, dict[str, Any]]:

@@ -107,8 +107,9 @@ class SimNode(Node):
             'a new scene every episode)', 1, 10000, integer=True))
         p('time_limit_steps', 0, _desc('Episode time limit [steps] (0: each scenario\'s)', 0,
                                        1_000_000, integer=True))
+        default_reward = RewardConfig()
         for f in fields(RewardConfig):
-            p(REWARD_PARAMETER_PREFIX + f.name, float(getattr(RewardConfig(), f.name)),
+            p(REWARD_PARAMETER_PREFIX + f.name, float(getattr(default_reward, f.name)),
               _desc(f'Base reward: RewardConfig.{f.name} (gsdrive_sim.core.reward)'))
         g = lambda name: self.get_parameter(name).value  # noqa: E731
         self.mode = g('mode')

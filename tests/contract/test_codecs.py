@@ -352,3 +352,61 @@ def test_undistort_matches_opencv_projection() -> None:
         codecs.undistort_image(ideal, intr, D, 'weird')
     with pytest.raises(codecs.ImageFormatError, match='its CameraInfo says'):
         codecs.undistort_image(ideal[:50], intr, D)
+
+
+@BOTH
+@pytest.mark.parametrize('n', [0, 1, 257])
+def test_point_cloud_round_trip(wire, n) -> None:
+    pts = np.random.default_rng(n).normal(0.0, 20.0, (n, 3)).astype(np.float32)
+    msg = wire(codecs.points_to_pointcloud2(pts, 5_000_000_123, 'base_link'))
+    assert codecs.stamp_to_ns(msg.header.stamp) == 5_000_000_123
+    back = codecs.points_from_pointcloud2(msg, 'base_link')
+    assert back.dtype == np.float32 and np.array_equal(back, pts)
+
+
+def test_point_cloud_other_layouts_and_errors() -> None:
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    # A LiDAR layout: float64 z before x, y, an intensity, padded rows; a NaN is a no-return.
+    rec = np.zeros((2, 3), dtype=[('z', '<f8'), ('i', '<f4'), ('x', '<f8'), ('y', '<f8'),
+                                  ('pad', 'u1', (4,))])
+    rec['x'], rec['y'], rec['z'] = np.arange(6).reshape(2, 3), 7.0, -1.0
+    rec['x'][1, 2] = np.nan
+    step = rec.dtype.itemsize
+    rows = np.zeros((2, 3 * step + 5), np.uint8)
+    rows[:, :3 * step] = rec.view(np.uint8).reshape(2, -1)
+    fields = [PointField(name='z', offset=0, datatype=PointField.FLOAT64, count=1),
+              PointField(name='i', offset=8, datatype=PointField.FLOAT32, count=1),
+              PointField(name='x', offset=12, datatype=PointField.FLOAT64, count=1),
+              PointField(name='y', offset=20, datatype=PointField.FLOAT64, count=1)]
+    msg = PointCloud2(height=2, width=3, fields=fields, is_bigendian=False, point_step=step,
+                      row_step=3 * step + 5, data=rows.tobytes(), is_dense=False)
+    msg.header.frame_id = 'lidar'
+    pts = codecs.points_from_pointcloud2(via_cdr(msg))
+    assert pts.shape == (5, 3) and np.array_equal(pts[:, 0], [0, 1, 2, 3, 4])
+    assert (pts[:, 1] == 7.0).all() and (pts[:, 2] == -1.0).all()
+    with pytest.raises(codecs.FrameMismatch, match='lidar'):
+        codecs.points_from_pointcloud2(msg, 'base_link')
+    bad = codecs.points_to_pointcloud2(np.zeros((4, 3), np.float32), 0)
+    bad.fields = bad.fields[:2]
+    with pytest.raises(ValueError, match=r"no field\(s\) \['z'\]"):
+        codecs.points_from_pointcloud2(bad)
+    bad = codecs.points_to_pointcloud2(np.zeros((4, 3), np.float32), 0)
+    bad.fields[1].datatype = PointField.UINT16
+    with pytest.raises(ValueError, match='one float type'):
+        codecs.points_from_pointcloud2(bad)
+    bad = codecs.points_to_pointcloud2(np.zeros((4, 3), np.float32), 0)
+    bad.width = 5
+    with pytest.raises(ValueError, match='row_step 48 < width 5'):
+        codecs.points_from_pointcloud2(bad)
+    bad.width, bad.row_step = 5, 60
+    with pytest.raises(ValueError, match='holds 48 bytes, expected'):
+        codecs.points_from_pointcloud2(bad)
+    bad = codecs.points_to_pointcloud2(np.zeros((4, 3), np.float32), 0)
+    bad.is_bigendian = True
+    with pytest.raises(ValueError, match='big-endian'):
+        codecs.points_from_pointcloud2(bad)
+    with pytest.raises(ValueError, match=r'\[P, 3\]'):
+        codecs.points_to_pointcloud2(np.zeros((4, 2)), 0)
+    with pytest.raises(ValueError, match='NaN'):
+        codecs.points_to_pointcloud2(np.full((1, 3), np.nan), 0)

@@ -43,6 +43,11 @@ def smooth_image(k: int, cam: int) -> np.ndarray:
                     axis=-1).astype(np.uint8)
 
 
+def lidar_points(k: int) -> np.ndarray:  # [k + 2, 3]
+    return np.column_stack([np.arange(k + 2), np.full(k + 2, k), np.ones(k + 2)]).astype(
+        np.float32)
+
+
 def write_episode(path: Path, ticks: int = 8, with_actions: bool = True) -> EpisodeInfo:
     info = EpisodeInfo(source='sim', scene_id='straight_3lane', seed=42, rig=RIG,
                        anchor_grid=DEFAULT_ANCHOR_GRID, sim_config={'dt_s': 0.5})
@@ -55,6 +60,7 @@ def write_episode(path: Path, ticks: int = 8, with_actions: bool = True) -> Epis
                               yaw_rad=[0.0], velocity_mps=[[2.0, 0, 0]], category=['car'],
                               track_id=[3], score=[1.0])
             w.write_observation(s, RIG, imgs, EgoState(s, 2.0 * k, 0.0, 0.0, 4.0, 0.0), dets)
+            w.write_points(s, lidar_points(k))
             if with_actions:
                 act = AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 4, k % 9, s)
                 w.write_msg(w.topics.action, codecs.action_to_msg(act), s + 50_000_000)
@@ -82,6 +88,7 @@ def test_frames_read_back_exactly(episode: Path) -> None:
         assert len(f.detections) == 1 and f.detections.center_m[0, 0] == 10.0 - k
         assert f.action.index_y == k % 9 and f.action.stamp_ns == f.stamp_ns
         assert f.rig.digest() == RIG.digest() and f.route.points_xy.shape == (3, 2)
+        assert np.array_equal(f.points, lidar_points(k))
     info = reader.info
     assert (info.source, info.scene_id, info.seed) == ('sim', 'straight_3lane', 42)
     assert info.rig == RIG and info.anchor_grid == DEFAULT_ANCHOR_GRID
@@ -330,3 +337,20 @@ def test_metadata_written_at_start_and_close_reads_the_last(tmp_path: Path) -> N
     reader = EpisodeReader(path)
     list(reader)
     assert reader.info.seed == 1
+
+
+def test_point_clouds_outside_the_ego_frame_are_skipped(tmp_path: Path) -> None:
+    path = tmp_path / 'lidar_frame.mcap'
+    info = EpisodeInfo(source='sim', scene_id='x', seed=0, rig=RIG,
+                       anchor_grid=DEFAULT_ANCHOR_GRID, sim_config={})
+    with RosEpisodeWriter(path, info) as w:
+        w.write_static(RIG, None, T0)
+        for k in range(3):
+            s = T0 + k * DT
+            w.write_observation(s, RIG, {c: smooth_image(k, i) for i, c in enumerate(RIG.names)},
+                                EgoState(s, 0.0, 0.0, 0.0, 0.0, 0.0), None)
+            w.write_points(s, lidar_points(k), frame_id='lidar_top' if k == 1 else 'base_link')
+    reader = EpisodeReader(path)
+    frames = list(reader)
+    assert [f.points is None for f in frames] == [False, True, False]
+    assert reader.points_skipped == 1

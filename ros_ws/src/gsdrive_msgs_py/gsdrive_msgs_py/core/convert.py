@@ -260,3 +260,51 @@ def undistort_image(image: np.ndarray, intrinsics: CameraIntrinsics, D: np.ndarr
     if distortion_model not in ('plumb_bob', 'rational_polynomial'):
         raise ValueError(f'unsupported distortion model {distortion_model!r}')
     return cv2.undistort(image, K, D)
+
+
+# sensor_msgs/PointField datatype codes and the numpy types they name.
+POINT_FIELD_DTYPES = {1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16, 5: np.int32,
+                      6: np.uint32, 7: np.float32, 8: np.float64}
+
+
+def points_from_pointcloud2(msg: Any, expected_frame: str | None = None,
+                            ) -> np.ndarray:  # [P, 3] float32
+    """sensor_msgs/PointCloud2 -> [P, 3] float32 x, y, z in the message's frame (a copy).
+
+    Any field layout with x, y and z fields of one float type (float32 or float64) reads,
+    organised (height > 1) or not, padded rows included; points with a NaN/inf coordinate
+    are dropped (a LiDAR's no-return). Big-endian clouds are refused.
+    """
+    check_frame(msg, expected_frame, 'point cloud')
+    if bool(msg.is_bigendian):
+        raise ValueError('point cloud is big-endian; only little-endian clouds are supported')
+    fields = {f.name: f for f in msg.fields}
+    missing = [n for n in ('x', 'y', 'z') if n not in fields]
+    if missing:
+        raise ValueError(f'point cloud has no field(s) {missing}; fields are {sorted(fields)}')
+    kinds = {POINT_FIELD_DTYPES.get(int(fields[n].datatype)) for n in ('x', 'y', 'z')}
+    if len(kinds) != 1 or kinds.pop() not in (np.float32, np.float64):
+        raise ValueError('point cloud x, y, z must share one float type (PointField FLOAT32 '
+                         f'or FLOAT64), got datatypes '
+                         f'{[int(fields[n].datatype) for n in ("x", "y", "z")]}')
+    dtype = POINT_FIELD_DTYPES[int(fields['x'].datatype)]
+    width, height = int(msg.width), int(msg.height)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    size = np.dtype(dtype).itemsize
+    for n in ('x', 'y', 'z'):
+        if int(fields[n].offset) + size > point_step:
+            raise ValueError(f'point cloud field {n!r} at offset {int(fields[n].offset)} does '
+                             f'not fit the point step {point_step}')
+    if row_step < width * point_step:
+        raise ValueError(f'point cloud row_step {row_step} < width {width} x point_step '
+                         f'{point_step}')
+    data = _bytes_view(msg.data)
+    if data.size != row_step * height:
+        raise ValueError(f'point cloud holds {data.size} bytes, expected row_step {row_step} x '
+                         f'height {height} = {row_step * height}')
+    if width * height == 0:
+        return np.zeros((0, 3), np.float32)
+    rows = data.reshape(height, row_step)[:, :width * point_step].reshape(-1, point_step)
+    out = np.stack([rows[:, int(fields[n].offset):int(fields[n].offset) + size].copy()
+                    .view(dtype)[:, 0] for n in ('x', 'y', 'z')], axis=1).astype(np.float32)
+    return out[np.isfinite(out).all(axis=1)]

@@ -8,6 +8,7 @@ types, so no message package needs to be installed.
     for frame in reader:
         frame.images['front']     # [H, W, 3] uint8 RGB
         frame.ego.speed_mps, frame.detections.center_m, frame.rig.T_ego_camera
+        frame.points                # [P, 3] LiDAR / depth points in the ego frame, or None
 
 A truncated or corrupt file raises `EpisodeReadError` naming the file and how far it was
 readable, after every frame before the damage has been yielded (the readable part stays
@@ -39,7 +40,7 @@ from rosbags.typesys.base import TypesysError
 
 from gsdrive_msgs_py.core import convert
 from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, MSGDEF_SEPARATOR, EpisodeInfo
-from gsdrive_msgs_py.core.names import Topics
+from gsdrive_msgs_py.core.names import EGO_FRAME, Topics
 from gsdrive_msgs_py.core.rig import CAMERA_NAMES, CameraIntrinsics, CameraRig
 from gsdrive_msgs_py.core.types import AnchorAction, Detections, EgoState, Route
 
@@ -94,6 +95,8 @@ class Frame:
         action: The action answering this frame, when the episode recorded one.
         episode_index: Which episode of the file the frame belongs to (0 for the first;
             a new one starts where the header stamps restart).
+        points: [P, 3] float32 LiDAR (or depth) points in the ego frame at the frame stamp,
+            when the episode has a point cloud topic (clouds in another frame are skipped).
     """
 
     stamp_ns: int
@@ -105,6 +108,7 @@ class Frame:
     route: Route | None
     action: AnchorAction | None = None
     episode_index: int = 0
+    points: np.ndarray | None = None
 
 
 def split_msgdef(typename: str, text: str) -> list[tuple[str, str]]:
@@ -406,6 +410,7 @@ class EpisodeReader:
         self.frames_dropped = 0
         self.images_repeated = 0
         self.episodes = 0
+        self.points_skipped = 0
         self.metadata: dict[str, dict[str, str]] = {}
 
     @property
@@ -423,14 +428,15 @@ class EpisodeReader:
         image_topic = {t.image(c): c for c in self.cameras}
         info_topic = {t.camera_info(c): c for c in self.cameras}
         wanted = set(image_topic) | set(info_topic) | {
-            t.camera_rig, t.detections, t.odometry, t.route, t.action}
+            t.camera_rig, t.detections, t.odometry, t.route, t.action, t.lidar}
         splitter = EpisodeSplitter(state_topics=(t.camera_rig, t.route))
         intrinsics = {c: _PerEpisode() for c in self.cameras}
         rig, route = _PerEpisode(), _PerEpisode()
         stamped: dict[str, dict[int, deque]] = {t.detections: {}, t.odometry: {},
-                                                t.action: {}}
+                                                t.action: {}, t.lidar: {}}
         groups: list[_Group] = []
         self.frames_dropped = self.images_repeated = self.episodes = 0
+        self.points_skipped = 0
 
         def nearest(topic: str, group: _Group) -> Any:
             return _nearest(stamped[topic].get(group.episode, ()), group.stamp_ns,
@@ -452,7 +458,8 @@ class EpisodeReader:
                 intrinsics={c: i for c, i in intr.items() if i is not None}, rig=rig.get(e),
                 detections=det if det is not None else Detections(group.stamp_ns),
                 ego=nearest(t.odometry, group), route=route.get(e),
-                action=nearest(t.action, group), episode_index=e)
+                action=nearest(t.action, group), episode_index=e,
+                points=nearest(t.lidar, group))
 
         def forget_before(episode: int) -> None:
             for state in (rig, route, *intrinsics.values()):
@@ -494,6 +501,16 @@ class EpisodeReader:
                 rig.set(episode, convert.rig_from_msg(msg))
             elif topic == t.route:
                 route.set(episode, convert.route_from_path(msg))
+            elif topic == t.lidar:
+                if msg.header.frame_id != EGO_FRAME:
+                    if not self.points_skipped:
+                        log.warning('%s: point clouds on %s are in frame %r, not %r; skipped',
+                                    self.path, topic, msg.header.frame_id, EGO_FRAME)
+                    self.points_skipped += 1
+                    continue
+                bufs = stamped[topic]
+                bufs.setdefault(episode, deque(maxlen=64)).append(
+                    (stamp, convert.points_from_pointcloud2(msg)))
             else:
                 value = {t.detections: convert.detections_from_msg,
                          t.odometry: convert.ego_from_odometry,

@@ -59,6 +59,11 @@ class Topics:
         return self._n('camera/rig')
 
     @property
+    def lidar(self) -> str:
+        """sensor_msgs/PointCloud2 (float32 x, y, z in the ego frame): LiDAR or depth points."""
+        return self._n('lidar/points')
+
+    @property
     def detections(self) -> str:
         return self._n('perception/detections')
 

@@ -24,7 +24,7 @@ from geometry_msgs.msg import (
 )
 from nav_msgs.msg import Odometry, Path
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CameraInfo, CompressedImage, Image
+from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -43,6 +43,7 @@ from gsdrive_msgs_py.core.convert import (  # noqa: F401  (re-exported decoders)
     image_from_msg,
     intrinsics_from_camera_info,
     plan_from_path,
+    points_from_pointcloud2,
     rig_from_msg,
     route_from_path,
     stamp_to_ns,
@@ -83,6 +84,23 @@ def image_to_msg(image: np.ndarray, stamp_ns: int, frame_id: str) -> Image:
     return Image(header=header(stamp_ns, frame_id), height=h, width=w, encoding='rgb8',
                  is_bigendian=0, step=3 * w,
                  data=array.array('B', np.ascontiguousarray(image).tobytes()))
+
+
+def points_to_pointcloud2(points: np.ndarray,  # [P, 3]
+                          stamp_ns: int, frame_id: str = EGO_FRAME) -> PointCloud2:
+    """[P, 3] x, y, z [m] -> an unorganised sensor_msgs/PointCloud2 of float32 x, y, z."""
+    pts = np.asarray(points)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f'points must be [P, 3], got {list(pts.shape)}')
+    if not np.isfinite(pts).all():
+        raise ValueError('points hold NaN/inf')
+    pts = np.ascontiguousarray(pts, dtype='<f4')
+    fields = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1)
+              for i, n in enumerate('xyz')]
+    return PointCloud2(header=header(stamp_ns, frame_id), height=1, width=pts.shape[0],
+                       fields=fields, is_bigendian=False, point_step=12,
+                       row_step=12 * pts.shape[0], data=array.array('B', pts.tobytes()),
+                       is_dense=True)
 
 
 def compressed_image_to_msg(image: np.ndarray, stamp_ns: int, frame_id: str,

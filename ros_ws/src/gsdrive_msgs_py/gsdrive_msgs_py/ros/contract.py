@@ -24,7 +24,7 @@ from gsdrive_msgs_py.ros.qos import (  # noqa: F401
 def publisher_qos(topics: Topics, topic: str) -> QoSProfile:
     """The QoS a stack node publishes `topic` with (what episode MCAPs record as offered)."""
     if topic.endswith('/image_raw') or topic.endswith('/camera_info') \
-            or topic.endswith('/image_raw/compressed'):
+            or topic.endswith('/image_raw/compressed') or topic == topics.lidar:
         return CAMERA_PUB_QOS
     if topic in (topics.camera_rig, topics.route, topics.tf_static):
         return LATCHED_QOS

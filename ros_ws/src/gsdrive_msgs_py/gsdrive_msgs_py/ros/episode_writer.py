@@ -88,6 +88,12 @@ class RosEpisodeWriter:
                             stamp_ns, offered_qos_yaml([RELIABLE_QOS]))
         self.write_msg(self.topics.clock, codecs.clock_msg(stamp_ns), stamp_ns)
 
+    def write_points(self, stamp_ns: int, points: np.ndarray,  # [P, 3]
+                     frame_id: str = EGO_FRAME) -> None:
+        """One LiDAR (or depth) sweep: [P, 3] points in `frame_id` (the ego frame)."""
+        self.write_msg(self.topics.lidar, codecs.points_to_pointcloud2(points, stamp_ns,
+                                                                       frame_id), stamp_ns)
+
     def close(self) -> None:
         """Write the episode metadata and finish the file (valid MCAP afterwards)."""
         if self._closed:

@@ -114,3 +114,47 @@ def render_rig(scene: GaussianScene, actor_poses: torch.Tensor | None,
     sky_rgb = sky_image(viewmats, Ks.to(torch.float64), width, height).to(out.color.dtype)
     color = out.color + (1.0 - out.alpha)[..., None] * (sky_rgb - bg)
     return RenderOutput(color, out.depth, out.alpha)
+
+
+def to_rgb8(color: torch.Tensor) -> np.ndarray:  # [..., 3] float -> [..., 3] uint8
+    """Rendered colour in [0, 1] as 8-bit RGB (what the node publishes and episodes hold)."""
+    return (color.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+
+
+def depth_points(out: RenderOutput, rig: CameraRig, stride: int = 4, min_alpha: float = 0.95,
+                 max_range_m: float = 80.0) -> torch.Tensor:  # [P, 3] ego frame
+    """Back-project a rig render's depth into points in the ego frame (a pseudo-LiDAR).
+
+    Pixels on a `stride` grid whose accumulated alpha is at least `min_alpha` (a surface,
+    not the sky) give the point at their expected surface depth (depth / alpha) along
+    their ray, kept when within `max_range_m` of the camera.
+
+    Args:
+        out: A render of `rig` (depth [C, H, W], alpha [C, H, W]).
+        rig: The rig it was rendered through (intrinsics and T_ego_camera).
+        stride: Pixel step of the sampling grid (>= 1).
+        min_alpha: Alpha a pixel needs to count as a surface, in (0, 1].
+        max_range_m: Farthest depth kept [m].
+
+    Returns:
+        [P, 3] float32 points in the ego frame, cameras in rig order.
+    """
+    if stride < 1 or not 0.0 < min_alpha <= 1.0 or max_range_m <= 0.0:
+        raise ValueError(f'need stride >= 1, min_alpha in (0, 1], max_range_m > 0; got '
+                         f'{stride}, {min_alpha}, {max_range_m}')
+    c, h, w = out.depth.shape
+    if c != len(rig):
+        raise ValueError(f'render has {c} cameras, the rig {len(rig)}')
+    dev = out.depth.device
+    v, u = torch.meshgrid(torch.arange(stride // 2, h, stride, device=dev),
+                          torch.arange(stride // 2, w, stride, device=dev), indexing='ij')
+    alpha = out.alpha[:, v, u].double()  # [C, h', w']
+    z = out.depth[:, v, u].double() / alpha.clamp_min(1e-6)
+    pix = torch.stack([u + 0.5, v + 0.5, torch.ones_like(u, dtype=torch.float64)], -1)
+    K_inv = torch.linalg.inv(torch.from_numpy(np.asarray(rig.K)).to(dev, torch.float64))
+    rays = torch.einsum('cij,hwj->chwi', K_inv, pix.double())  # z = 1 in the optical frame
+    p_cam = rays * z[..., None]
+    T = torch.from_numpy(np.asarray(rig.T_ego_camera)).to(dev, torch.float64)
+    p_ego = torch.einsum('cij,chwj->chwi', T[:, :3, :3], p_cam) + T[:, None, None, :3, 3]
+    keep = (alpha >= min_alpha) & (z > 0) & (z <= max_range_m)
+    return p_ego[keep].float()

@@ -117,7 +117,7 @@ from gsdrive_sim.core.dynamics import (
     world_to_ego,
 )
 from gsdrive_sim.core.render import RasterConfig, RenderOutput
-from gsdrive_sim.core.render_rig import ego_pose, render_rig
+from gsdrive_sim.core.render_rig import ego_pose, render_rig, to_rgb8
 from gsdrive_sim.core.reward import (
     RewardConfig,
     RewardTerms,
@@ -868,8 +868,7 @@ class Simulator:
     def render_rgb8(self, state: SimState, rig: CameraRig, b: int = 0,
                     backend: str = 'auto') -> np.ndarray:  # [C, H, W, 3] uint8
         """`render`'s colour as 8-bit RGB images (what the node publishes and episodes hold)."""
-        color = self.render(state, rig, b, backend).color
-        return (color.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+        return to_rgb8(self.render(state, rig, b, backend).color)
 
     def render(self, state: SimState, rig: CameraRig, b: int = 0, backend: str = 'auto',
                config: RasterConfig | None = None) -> RenderOutput:

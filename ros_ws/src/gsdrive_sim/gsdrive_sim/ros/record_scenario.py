@@ -3,7 +3,9 @@
     python -m gsdrive_sim.ros.record_scenario --seed 3 --out episode.mcap [--width 448]
 
 Every step writes the six rendered cameras + CameraInfo, detections (+ markers), odometry,
-/tf and /clock (`RosEpisodeWriter.write_observation`), the expert's action on the anchor
+/tf and /clock (`RosEpisodeWriter.write_observation`), the rendered depth as a point cloud
+in the ego frame (a pseudo-LiDAR, `render_rig.depth_points`, every `lidar_stride`-th pixel;
+0 writes none), the expert's action on the anchor
 grid and the step's `StepInfo` (reward terms and events, on `sim/step_info`, stamped with
 the state it led to); the camera rig, /tf_static and the route are written once. The
 simulator is driven with the expert's continuous waypoint (`Simulator.expert_waypoint`);
@@ -28,6 +30,7 @@ from gsdrive_msgs_py.core import AnchorAction, nuscenes_rig
 from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
+from gsdrive_sim.core.render_rig import depth_points, to_rgb8
 from gsdrive_sim.core.scenario import ScenarioConfig, make_scenario
 from gsdrive_sim.core.sim import EPISODE_EVENTS, SimConfig, Simulator
 from gsdrive_sim.ros.session import step_result
@@ -48,7 +51,8 @@ class RecordResult(NamedTuple):
 def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 256,
                     scenario_config: ScenarioConfig | None = None,
                     sim_config: SimConfig | None = None, device: torch.device | str = 'cpu',
-                    backend: str = 'auto', max_steps: int | None = None) -> RecordResult:
+                    backend: str = 'auto', max_steps: int | None = None,
+                    lidar_stride: int = 4) -> RecordResult:
     """Drive the expert through scenario `seed` and record the episode to `out`.
 
     Args:
@@ -60,7 +64,10 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
         device: Torch device.
         backend: Rasterizer backend.
         max_steps: Stop after this many steps (default: when the episode ends).
+        lidar_stride: Pixel step of the depth points written on the lidar topic (0: none).
     """
+    if lidar_stride < 0:
+        raise ValueError(f'lidar_stride must be >= 0, got {lidar_stride}')
     t0 = time.perf_counter()
     scenario_config = scenario_config or ScenarioConfig()
     sim_config = sim_config or SimConfig()
@@ -81,10 +88,13 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
         writer.write_static(rig, sim.route(state), sim.stamp_ns(state))
         while True:
             stamp = sim.stamp_ns(state)
-            pixels = sim.render_rgb8(state, rig, 0, backend)
+            render = sim.render(state, rig, 0, backend)
+            pixels = to_rgb8(render.color)
             images = {cam.name: pixels[i] for i, cam in enumerate(rig.cameras)}
             writer.write_observation(stamp, rig, images, sim.ego_state(state),
                                      sim.detections(state))
+            if lidar_stride:
+                writer.write_points(stamp, depth_points(render, rig, lidar_stride).numpy())
             if bool(state.done[0]) or (max_steps is not None and steps >= max_steps):
                 break
             wp = sim.expert_waypoint(state)
@@ -127,12 +137,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument('--backend', default='auto')
     parser.add_argument('--device', default='cpu')
     parser.add_argument('--max-steps', type=int, default=None)
+    parser.add_argument('--lidar-stride', type=int, default=4,
+                        help='pixel step of the depth points on the lidar topic (0: none)')
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format='%(message)s')
     result = record_scenario(args.seed, args.out, args.width, args.height,
                              sim_config=SimConfig(scene_n_gaussians=args.n_gaussians),
                              device=args.device, backend=args.backend,
-                             max_steps=args.max_steps)
+                             max_steps=args.max_steps, lidar_stride=args.lidar_stride)
     logger.info('%s: %d steps, %.1f s, %s', result.path, result.steps, result.wall_s,
                 result.outcome)
 

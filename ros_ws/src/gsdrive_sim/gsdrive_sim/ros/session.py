@@ -17,6 +17,8 @@ import numpy as np
 import torch
 
 from gsdrive_msgs_py.core import CameraRig, Detections, EgoState, Route
+from gsdrive_sim.core.log_scenario import METADATA_KEY as LOG_SCENARIO_KEY
+from gsdrive_sim.core.log_scenario import scenario_from_json
 from gsdrive_sim.core.reward import RewardConfig
 from gsdrive_sim.core.scenario import Scenario, cached_scenario
 from gsdrive_sim.core.scene import GaussianScene
@@ -128,10 +130,20 @@ class SimSession:
                 scene = GaussianScene.load(path, self.device)
             except ValueError as exc:
                 raise SimSessionError(str(exc)) from exc
+            if LOG_SCENARIO_KEY in scene.metadata:  # a scene reconstructed from a log
+                if scene.road_map is None:
+                    raise SimSessionError(f'scene file {path} has a log scenario but no road '
+                                          'map')
+                try:
+                    scenario = scenario_from_json(scene.metadata[LOG_SCENARIO_KEY],
+                                                  scene.road_map)
+                except ValueError as exc:
+                    raise SimSessionError(f'scene file {path}: {exc}') from exc
+                return scenario, scene, f'scene {path} (log scenario)'
             seed = scene.metadata.get('seed')
             if not isinstance(seed, int):
-                raise SimSessionError(f'scene file {path} names no procedural seed in its '
-                                      'metadata; its scenario cannot be drawn')
+                raise SimSessionError(f'scene file {path} names no procedural seed and no log '
+                                      'scenario in its metadata; its scenario cannot be drawn')
             return cached_scenario(seed), scene, f'scene {path} (scenario {seed})'
         return cached_scenario(seed), None, f'procedural scenario {seed}'
 

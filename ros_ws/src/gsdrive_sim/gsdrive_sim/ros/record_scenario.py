@@ -32,6 +32,7 @@ from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
 from gsdrive_sim.core.render_rig import depth_points, to_rgb8
 from gsdrive_sim.core.scenario import ScenarioConfig, make_scenario
+from gsdrive_sim.core.scene import GaussianScene
 from gsdrive_sim.core.sim import EPISODE_EVENTS, SimConfig, Simulator
 from gsdrive_sim.ros.session import step_result
 from gsdrive_sim.ros.sim_node import step_info_msg
@@ -52,7 +53,8 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
                     scenario_config: ScenarioConfig | None = None,
                     sim_config: SimConfig | None = None, device: torch.device | str = 'cpu',
                     backend: str = 'auto', max_steps: int | None = None,
-                    lidar_stride: int = 4) -> RecordResult:
+                    lidar_stride: int = 4, scene: GaussianScene | None = None,
+                    reset_seed: int = 0) -> RecordResult:
     """Drive the expert through scenario `seed` and record the episode to `out`.
 
     Args:
@@ -65,6 +67,9 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
         backend: Rasterizer backend.
         max_steps: Stop after this many steps (default: when the episode ends).
         lidar_stride: Pixel step of the depth points written on the lidar topic (0: none).
+        scene: Render this scene instead of the scenario's (its actors must match the
+            agents), e.g. the same street with an object added.
+        reset_seed: Seed of `Simulator.reset`.
     """
     if lidar_stride < 0:
         raise ValueError(f'lidar_stride must be >= 0, got {lidar_stride}')
@@ -73,15 +78,20 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
     sim_config = sim_config or SimConfig()
     scenario = make_scenario(seed, scenario_config)
     sim = Simulator(scenario, sim_config, device)
+    if scene is not None:
+        sim.use_scene(scene)
     rig = nuscenes_rig(width, height)
     grid = sim_config.anchor_grid
-    info = EpisodeInfo(source='sim', scene_id=f'procedural:{seed}', seed=int(seed), rig=rig,
+    # An edited scene is not the procedural scenario's: its id says so (readers that need
+    # the true scene, e.g. the reconstruction's evaluation, must not take the seed's).
+    scene_id = f'procedural:{seed}' if scene is None else f'procedural:{seed}/edited'
+    info = EpisodeInfo(source='sim', scene_id=scene_id, seed=int(seed), rig=rig,
                        anchor_grid=grid,
                        sim_config={'scenario': _plain(dataclasses.asdict(scenario_config)),
                                    'sim': _plain(dataclasses.asdict(sim_config))})
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    state = sim.reset(0)
+    state = sim.reset(reset_seed)
     steps, outcome = 0, 'max_steps'
     with RosEpisodeWriter(out, info) as writer:
         topics = writer.topics

@@ -1,0 +1,1 @@
+"""3DGS reconstruction of Gaussian scenes from driving logs (episode MCAPs)."""

@@ -45,7 +45,8 @@ bench: build
 	  python bench/policy.py --out artifacts/bench/policy.json && \
 	  python bench/ros_transport.py --out artifacts/bench/ros_transport.json && \
 	  python bench/soak.py --out artifacts/bench/soak.json && \
-	  python bench/rl.py --out artifacts/bench/rl.json
+	  python bench/rl.py --out artifacts/bench/rl.json && \
+	  python bench/recon.py --out artifacts/bench/recon.json
 
 clean:
 	rm -rf ros_ws/build ros_ws/install ros_ws/log

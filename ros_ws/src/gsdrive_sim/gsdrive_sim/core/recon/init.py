@@ -12,6 +12,7 @@ import torch
 
 from gsdrive_sim.core.gaussians import GaussianSet
 from gsdrive_sim.core.recon.views import ViewSet
+from gsdrive_sim.core.scene import rotmat_to_quat
 
 
 def voxel_downsample(points: torch.Tensor,  # [P, 3]
@@ -29,16 +30,35 @@ def voxel_downsample(points: torch.Tensor,  # [P, 3]
 def knn_distance(points: torch.Tensor, k: int = 3,  # [N, 3]
                  block: int = 2048) -> torch.Tensor:  # [N]
     """Root mean square distance of each point to its k nearest other points."""
+    return _knn(points, k, block)[0]
+
+
+def _knn(points: torch.Tensor, k: int, block: int = 2048,
+         ) -> tuple[torch.Tensor, torch.Tensor]:  # [N] rms distance, [N, k] neighbour index
     n = points.shape[0]
     if n <= 1:
-        return torch.ones(n, dtype=points.dtype)
+        return torch.ones(n, dtype=points.dtype), torch.zeros(n, 0, dtype=torch.long)
     k = min(k, n - 1)
-    out = torch.empty(n, dtype=points.dtype)
+    dist = torch.empty(n, dtype=points.dtype)
+    index = torch.empty(n, k, dtype=torch.long)
     for i in range(0, n, block):
         d2 = torch.cdist(points[i:i + block], points).pow(2)
-        near = d2.topk(k + 1, dim=1, largest=False).values[:, 1:]  # drop the point itself
-        out[i:i + block] = near.mean(dim=1).sqrt()
-    return out
+        near = d2.topk(k + 1, dim=1, largest=False)  # the point itself comes first
+        dist[i:i + block] = near.values[:, 1:].mean(dim=1).sqrt()
+        index[i:i + block] = near.indices[:, 1:]
+    return dist, index
+
+
+def surface_frames(points: torch.Tensor, neighbours: torch.Tensor,  # [N, 3], [N, k]
+                   ) -> torch.Tensor:  # [N, 3, 3]
+    """Rotations whose third column is the local surface normal (PCA of the neighbours)."""
+    nb = points[neighbours] - points[:, None]  # [N, k, 3]
+    cov = nb.transpose(1, 2) @ nb  # [N, 3, 3]
+    _, vecs = torch.linalg.eigh(cov.double())  # ascending: column 0 is the normal
+    R = torch.stack([vecs[..., 2], vecs[..., 1], vecs[..., 0]], -1)
+    det = torch.linalg.det(R)
+    R[..., 2] *= det.sign()[:, None]  # a proper rotation
+    return R.to(points.dtype)
 
 
 def point_colours(points: torch.Tensor, views: ViewSet,  # [N, 3]
@@ -67,7 +87,8 @@ def point_colours(points: torch.Tensor, views: ViewSet,  # [N, 3]
 
 def init_gaussians(views: ViewSet, voxel_m: float = 0.15, max_points: int = 60_000,
                    initial_opacity: float = 0.1, sh_degree: int = 0,
-                   generator: torch.Generator | None = None) -> GaussianSet:
+                   generator: torch.Generator | None = None,
+                   flatness: float | None = 0.1) -> GaussianSet:
     """Gaussians from the views' depth points (see the module docstring).
 
     Args:
@@ -78,6 +99,8 @@ def init_gaussians(views: ViewSet, voxel_m: float = 0.15, max_points: int = 60_0
         initial_opacity: Opacity every Gaussian starts with.
         sh_degree: SH degree of the colours (the higher bands start at 0).
         generator: Randomness of the subset.
+        flatness: Start each Gaussian as a disc in the local surface plane (PCA of its 8
+            nearest points), its normal axis this fraction of the others; None: spheres.
 
     Returns:
         float32 Gaussians in the world frame, on the CPU.
@@ -91,9 +114,14 @@ def init_gaussians(views: ViewSet, voxel_m: float = 0.15, max_points: int = 60_0
         pts = pts[keep.sort().values]
     rgb, seen = point_colours(pts, views)
     pts, rgb = pts[seen], rgb[seen]
-    scale = knn_distance(pts).clamp(0.01, 2.0)
     n = pts.shape[0]
+    scale = knn_distance(pts).clamp(0.01, 2.0)
+    scales = scale[:, None].expand(n, 3).contiguous()
     quats = torch.zeros(n, 4)
     quats[:, 0] = 1.0
-    return GaussianSet.from_rgb(pts, scale[:, None].expand(n, 3).contiguous(), quats,
-                                torch.full((n,), float(initial_opacity)), rgb, sh_degree)
+    if flatness is not None and n > 3:
+        _, nbrs = _knn(pts, 8)
+        quats = rotmat_to_quat(surface_frames(pts, nbrs))
+        scales = scales * torch.tensor([1.0, 1.0, float(flatness)])
+    return GaussianSet.from_rgb(pts, scales, quats, torch.full((n,), float(initial_opacity)),
+                                rgb, sh_degree)

@@ -46,6 +46,7 @@ class ReconConfig:
         iterations: Optimisation steps (one frame of all cameras each).
         lambda_ssim: Weight of 1 - SSIM against L1.
         lambda_depth: Weight of the LiDAR depth term (0: none).
+        lambda_flat: Weight of the flatness term, the mean smallest scale [m] (0: none).
         lr_means: Learning rate of the means, as a fraction of the scene extent, at step 0.
         lr_means_final: The same at the last step (exponential decay in between).
         lr_log_scales, lr_quats, lr_opacity, lr_sh_dc, lr_sh_rest: Learning rates.
@@ -63,6 +64,7 @@ class ReconConfig:
     iterations: int = 3000
     lambda_ssim: float = 0.2
     lambda_depth: float = 0.05
+    lambda_flat: float = 0.0
     lr_means: float = 1.6e-4
     lr_means_final: float = 1.6e-6
     lr_log_scales: float = 5e-3
@@ -240,6 +242,8 @@ class Reconstruction:
                 z = out.depth[valid] / out.alpha[valid].clamp_min(1e-3)
                 depth_loss = (z / lidar[valid] - 1.0).abs().mean()
                 loss = loss + c.lambda_depth * depth_loss
+        if c.lambda_flat > 0:
+            loss = loss + c.lambda_flat * self.params['log_scales'].exp().min(1).values.mean()
         loss.backward()
         self._accumulate(f)
         self.optimizer.step()

@@ -30,7 +30,7 @@ from gsdrive_sim.core.recon.optimize import ReconConfig, Reconstruction
 from gsdrive_sim.core.recon.views import load_views, split_frames
 from gsdrive_sim.core.render import rasterize
 from gsdrive_sim.ros.record_scenario import record_scenario
-from training.reconstruct import evaluate, true_background
+from training.reconstruct import evaluate, heldout_figure, true_background
 
 GOALS = {'psnr_heldout_db': ('>=', 28.0), 'minutes': ('<=', 10.0)}
 
@@ -58,6 +58,8 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=15)
     parser.add_argument('--backend', default='auto')
     parser.add_argument('--device', default='cpu')
+    parser.add_argument('--png', type=Path, default=None,
+                        help='write a held-out frame, logged above reconstructed, here')
     parser.add_argument('--episode', type=Path, default=None,
                         help='fit this episode instead of recording one')
     args = parser.parse_args()
@@ -75,17 +77,20 @@ def main() -> None:
     truth = true_background(views, device)
     gen = torch.Generator().manual_seed(0)
     # The schedule (densification until 60 %, the means' learning-rate decay) is laid out
-    # over the steps that fit the budget, estimated from the first 20 steps.
+    # over the steps that fit the budget, estimated from 20 steps after 5 of warm-up, with
+    # the Gaussian count expected after densification (2.5x: measured on train seeds).
     t_start = time.perf_counter()
     init = init_gaussians(train, generator=gen).to(device)
-    probe = Reconstruction(train, init, ReconConfig(iterations=20, densify_from=10 ** 6),
+    probe = Reconstruction(train, init, ReconConfig(iterations=25, densify_from=10 ** 6),
                            torch.Generator().manual_seed(1), args.backend)
+    for _ in range(5):
+        probe.step()
     t0 = time.perf_counter()
     for _ in range(20):
         probe.step()
     per_step_s = (time.perf_counter() - t0) / 20
     budget_s = args.minutes * 60 - (time.perf_counter() - t_start)
-    iterations = max(1, min(args.iterations, int(budget_s / (per_step_s * 1.15))))
+    iterations = max(1, min(args.iterations, int(budget_s / (per_step_s * 1.6))))
     config = ReconConfig(iterations=iterations, densify_until=int(0.6 * iterations))
     recon = Reconstruction(train, init, config, gen, args.backend)
     history = []
@@ -104,6 +109,12 @@ def main() -> None:
     minutes = (time.perf_counter() - t_start) / 60
     final = evaluate(recon.gaussians(), held, recon.raster, args.backend, truth)
     history.append({'step': recon.step_count, 'minutes': minutes, **final})
+
+    if args.png is not None:
+        k = held.num_frames // 2
+        heldout_figure(recon.gaussians(), held, k, recon.raster, args.backend, args.png,
+                       f"after {minutes:.1f} min (PSNR {final['psnr_db']:.2f} dB)",
+                       f'held-out frame {held_idx[k]} of scenario {args.seed}')
 
     # One iteration, by stage (the trained state: its Gaussian count).
     width, height = train.size

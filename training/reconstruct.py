@@ -124,6 +124,27 @@ def evaluate(gaussians: GaussianSet, views: ViewSet, raster: RasterConfig, backe
     return {k: sum(v) / len(v) for k, v in scores.items() if v}
 
 
+@torch.no_grad()
+def heldout_figure(gaussians: GaussianSet, views: ViewSet, frame: int, raster: RasterConfig,
+                   backend: str, path: Path, caption: str = '', label: str = '') -> None:
+    """A PNG of one frame of `views`: the logged cameras above, the reconstruction below
+    (`label` names the frame, `caption` the reconstruction)."""
+    import cv2
+    import numpy as np
+
+    from gsdrive_sim.core.render_rig import to_rgb8
+    from training.visualize import camera_grid
+
+    width, height = views.size
+    color = composite_sky(rasterize(gaussians, views.viewmats[frame], views.Ks[frame], width,
+                                    height, raster, backend), views.sky[frame], raster)
+    logged = to_rgb8(views.images[frame])
+    top = camera_grid(logged, views.camera_names, f'logged, {label or f"frame {frame}"}')
+    bottom = camera_grid(to_rgb8(color), views.camera_names, f'reconstructed {caption}')
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.concatenate([top, bottom], 0))
+
+
 def true_background(views: ViewSet, device: torch.device) -> GaussianSet | None:
     """The static Gaussians of the procedural scene an episode was recorded from."""
     seed = procedural_seed(views.info)
@@ -199,6 +220,11 @@ def run(args: Fit | Update) -> dict:
         for k, v in final.items():
             writer.add_scalar(f'eval/{k}', v, args.recon.iterations)
         report['heldout'] = final
+        figure = args.out.with_name(args.out.stem + '_heldout.png')
+        k = held.num_frames // 2
+        heldout_figure(g, held, k, recon.raster, args.backend, figure,
+                       f"(PSNR {final['psnr_db']:.2f} dB)", f'held-out frame {held_idx[k]}')
+        report['figure'] = str(figure)
     writer.close()
     report.update(history=history, n_gaussians=len(g), optimise_minutes=optimise_s / 60,
                   minutes=(time.perf_counter() - t0) / 60)

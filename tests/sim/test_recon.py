@@ -232,6 +232,7 @@ def test_cli_fit_and_update_write_scenes_the_sim_session_drives(episode: Path,
     assert {'psnr_db', 'ssim', 'psnr_truth_db', 'ssim_truth'} <= set(report['heldout'])
     assert [h['step'] for h in report['history']] == [10, 20]
     assert any((tmp_path / 'scene_a_tb').iterdir())  # TensorBoard events
+    assert Path(report['figure']).stat().st_size > 1000  # logged vs reconstructed PNG
     scene = GaussianScene.load(out)
     assert scene.metadata['seed'] == SEED and scene.road_map is not None
     assert scene.num_actors == cached_scenario(SEED).num_agents

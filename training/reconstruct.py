@@ -197,7 +197,8 @@ def run(args: Fit | Update) -> dict:
         report['heldout_before'] = before
     history = []
     t_opt = time.perf_counter()
-    bar = tqdm(range(1, args.recon.iterations + 1), desc=report['command'], unit='it')
+    bar = tqdm(range(1, args.recon.iterations + 1), desc=report['command'], unit='it',
+               mininterval=2.0)
     for it in bar:
         s = recon.step()
         bar.set_postfix(loss=f'{s.loss:.4f}', n=s.num_gaussians)

@@ -8,7 +8,8 @@ of wall time (or `--iterations` steps, whichever ends first), scoring the held-o
 every `--eval-every-s` seconds: PSNR / SSIM against the logged images (actor pixels
 excluded) and against the true scene's background. Then one iteration is profiled: the
 rasterizer's forward + backward, the loss (L1 + SSIM + depth, forward + backward), the
-Adam step and one densification call, as shares of their sum (medians). The default seed is
+Adam step and a densification call (amortised over `densify_every` steps), as shares of
+their sum (medians). The default seed is
 a validation scenario (settings were chosen on train seeds; none on test).
 """
 
@@ -146,7 +147,8 @@ def main() -> None:
     stages = {'rasterizer': median_ms(raster_fb, args.repeats),
               'loss': median_ms(loss_fb, args.repeats),
               'optimizer': median_ms(adam, args.repeats)}
-    stages['densify'] = median_ms(lambda: recon.densify_and_prune(prune_large=False), 1)
+    densify_call_ms = median_ms(lambda: recon.densify_and_prune(prune_large=False), 1)
+    stages['densify'] = densify_call_ms / config.densify_every  # one call per densify_every
     total = sum(stages.values())
     result = {
         'seed': args.seed, 'image_size': [width, height], 'frames': views.num_frames,
@@ -157,6 +159,7 @@ def main() -> None:
         'ms_per_iteration': fit_s * 1000 / recon.step_count,
         'n_gaussians': recon.num_gaussians, 'init_gaussians': len(init),
         'stage_ms': stages, 'stage_share': {k: v / total for k, v in stages.items()},
+        'densify_call_ms': densify_call_ms,
         'history': history, 'config': dataclasses.asdict(config),
         'threads': args.threads, 'backend': args.backend, 'device': str(device),
     }

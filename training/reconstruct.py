@@ -7,7 +7,8 @@
 
 `fit` initialises Gaussians from the episode's LiDAR / depth points and optimises them
 through the project's rasterizer (`gsdrive_sim.core.recon`: L1 + SSIM + depth, densify and
-prune); `update` starts from an existing scene, seeds Gaussians where the new drive sees
+prune), with the tracked objects seen on enough pixels fitted in their box frames;
+`update` starts from an existing scene, seeds Gaussians where the new drive sees
 geometry the scene does not explain, and optimises on the new drive (keeping the scene's
 actors, road map and scenario). A scene of a procedural episode keeps its seed (the sim
 draws that scenario); any other episode's scene carries a scenario built from its log
@@ -34,6 +35,7 @@ from tqdm import tqdm
 from gsdrive_msgs_py.core.episode import EpisodeReader
 from gsdrive_sim.core.gaussians import GaussianSet
 from gsdrive_sim.core.log_scenario import attach_log_scenario, scenario_from_frames
+from gsdrive_sim.core.recon.actors import actor_tracks
 from gsdrive_sim.core.recon.init import init_gaussians
 from gsdrive_sim.core.recon.optimize import (
     ReconConfig,
@@ -71,6 +73,8 @@ class Common:
     """Voxel edge of the point initialisation [m]."""
     max_points: int = 60_000
     """Most Gaussians the initialisation makes."""
+    fit_actors: bool = True
+    """Fit the tracked objects seen on enough pixels (else they keep template assets)."""
     eval_every: int = 500
     """Steps between held-out evaluations (0: only at the end)."""
     seed: int = 0
@@ -186,7 +190,10 @@ def run(args: Fit | Update) -> dict:
         init = init_gaussians(train, args.voxel_m, args.max_points,
                               sh_degree=args.recon.sh_degree, generator=gen).to(device)
     report['init_gaussians'] = len(init)
-    recon = Reconstruction(train, init, args.recon, gen, args.backend)
+    tracks = (actor_tracks(train, args.recon.sh_degree)
+              if args.fit_actors and existing is None else None)
+    recon = Reconstruction(train, init, args.recon, gen, args.backend, actors=tracks)
+    report['fitted_actors'] = [a.track_id for a in recon.fitted]
     truth = true_background(views, device) if held is not None else None
     logdir = args.logdir or args.out.with_name(args.out.stem + '_tb')
     writer = SummaryWriter(str(logdir))
@@ -234,7 +241,8 @@ def run(args: Fit | Update) -> dict:
         scene = GaussianScene(g.to('cpu'), existing.actors, existing.road_map,
                               {**existing.metadata, 'updated_with': str(args.episode)})
     else:
-        scene = reconstructed_scene(g, views.info, views.detections, meta)
+        scene = reconstructed_scene(g, views.info, views.detections, meta,
+                                    recon.actor_gaussians())
         if log_scenario is not None:
             scene = attach_log_scenario(scene, log_scenario)
     args.out.parent.mkdir(parents=True, exist_ok=True)

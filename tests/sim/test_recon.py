@@ -229,6 +229,7 @@ def test_cli_fit_and_update_write_scenes_the_sim_session_drives(episode: Path,
           '--max-points', '2000', '--eval-every', '10', '--threads', '1'])
     report = json.loads(out.with_suffix('.json').read_text())
     assert report['heldout_frames'] == [2, 6] and report['n_gaussians'] > 1000
+    assert isinstance(report['fitted_actors'], list)
     assert {'psnr_db', 'ssim', 'psnr_truth_db', 'ssim_truth'} <= set(report['heldout'])
     assert [h['step'] for h in report['history']] == [10, 20]
     assert any((tmp_path / 'scene_a_tb').iterdir())  # TensorBoard events
@@ -271,3 +272,43 @@ def test_a_nuscenes_scene_reconstructs_and_drives_the_sim_session(tmp_path: Path
     for _ in range(2):
         result = session.step(np.array([4.0, 0.0]))
     assert np.isfinite(result.reward)
+
+
+def test_actor_tracks_follow_the_agents_and_fitting_beats_the_template(episode: Path) -> None:
+    from gsdrive_sim.core.recon.actors import actor_tracks
+    from gsdrive_sim.core.recon.optimize import psnr
+
+    views = load_views(episode)
+    tracks = actor_tracks(views)
+    assert [a.track_id for a in tracks] == sorted(a.track_id for a in tracks) and tracks
+    log_pose = cached_scenario(SEED).log_pose  # [T + 1, A, 3]: the agents' boxes
+    for a in tracks:
+        for f in a.valid.nonzero().flatten().tolist():
+            x, y, yaw = log_pose[f, a.track_id - 1]
+            T = a.T_world_box[f].double()
+            assert abs(T[0, 3] - x) < 1e-3 and abs(T[1, 3] - y) < 1e-3 and abs(T[2, 3]) < 1e-3
+            assert abs(math.atan2(T[1, 0], T[0, 0]) - yaw) < 1e-4
+    big = max(tracks, key=lambda a: a.pixels)
+    assert big.pixels > 100
+    gen = torch.Generator().manual_seed(0)
+    init = init_gaussians(views, 0.2, 4000, generator=gen)
+    rec = Reconstruction(views, init, ReconConfig(iterations=120, min_actor_pixels=100,
+                                                  densify_until=0), gen, actors=[big])
+    assert [a.track_id for a in rec.fitted] == [big.track_id]
+
+    def actor_psnr() -> float:
+        out = []
+        for f in big.valid.nonzero().flatten().tolist():
+            with torch.no_grad():
+                color, _ = rec.render(views, f, rec._with_actors(rec.gaussians(), f, True))
+            if big.masks[f].any():
+                out.append(psnr(color, views.images[f], big.masks[f]))
+        return sum(out) / len(out)
+
+    template = actor_psnr()
+    for _ in range(rec.config.iterations):
+        rec.step()
+    fitted = actor_psnr()
+    assert fitted > template + 2.0, (template, fitted)
+    g = rec.actor_gaussians()[big.track_id]
+    assert len(g) == len(big.template)  # actors are fitted, not densified

@@ -7,7 +7,10 @@ sim log's sky needs no Gaussians), and minimises
     (1 - lambda_ssim) * L1 + lambda_ssim * (1 - SSIM) + lambda_depth * L_depth
 
 over the static background: pixels inside projected actor boxes take the logged value in
-the prediction, so they cost nothing. SSIM is pytorch-msssim's (11 px Gaussian window).
+the prediction, so they cost nothing. Actor tracks passed in with enough pixels
+(`min_actor_pixels`) are fitted too: their box-frame Gaussians are placed by each frame's
+box pose and rendered with the background, and their boxes' pixels count (the other
+actors' stay excluded). SSIM is pytorch-msssim's (11 px Gaussian window).
 L_depth is the mean relative error |z / z_lidar - 1| of the rendered surface depth
 (depth / alpha) at the pixels a LiDAR / depth point projects into.
 
@@ -32,6 +35,7 @@ import torch
 from pytorch_msssim import ssim as ms_ssim
 
 from gsdrive_sim.core.gaussians import GaussianSet, quat_to_rotmat
+from gsdrive_sim.core.recon.actors import ActorTrack, place
 from gsdrive_sim.core.recon.views import ViewSet
 from gsdrive_sim.core.render import RasterConfig, RenderOutput, rasterize
 
@@ -59,6 +63,8 @@ class ReconConfig:
         opacity_reset_every: Steps between opacity resets (0: never).
         max_gaussians: Densification stops adding beyond this count.
         sh_degree: SH degree fitted (0: view-independent colour).
+        min_actor_pixels: An actor track is fitted when its boxes cover at least this many
+            training pixels (else it keeps its template).
     """
 
     iterations: int = 3000
@@ -82,6 +88,7 @@ class ReconConfig:
     opacity_reset_every: int = 0
     max_gaussians: int = 150_000
     sh_degree: int = 0
+    min_actor_pixels: int = 200
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -142,11 +149,14 @@ class Reconstruction:
         backend: Rasterizer backend ('auto': the compiled CPU path, or gsplat / torch on
             CUDA).
         raster: Rasterizer options (its background is replaced by the sky).
+        actors: Actor tracks of `views` (`actors.actor_tracks`); those with enough pixels
+            are fitted.
     """
 
     def __init__(self, views: ViewSet, init: GaussianSet, config: ReconConfig | None = None,
                  generator: torch.Generator | None = None, backend: str = 'auto',
-                 raster: RasterConfig | None = None) -> None:
+                 raster: RasterConfig | None = None,
+                 actors: list[ActorTrack] | None = None) -> None:
         self.config = config = config or ReconConfig()
         self.views = views
         self.device = views.images.device
@@ -161,9 +171,23 @@ class Reconstruction:
         self.step_count = 0
         self.params: dict[str, torch.nn.Parameter] = {}
         self._set_params(self._split_sh(init.to(self.device), config.sh_degree))
-        self.optimizer = torch.optim.Adam(
-            [{'params': [self.params[name]], 'lr': self._base_lr(name), 'name': name}
-             for name in _PARAMS], eps=1e-15)
+        self.fitted = [a for a in actors or () if a.pixels >= config.min_actor_pixels]
+        self.actor_params: list[dict[str, torch.nn.Parameter]] = []
+        groups = [{'params': [self.params[name]], 'lr': self._base_lr(name), 'name': name}
+                  for name in _PARAMS]
+        for i, a in enumerate(self.fitted):
+            t = self._split_sh(a.template.to(self.device), config.sh_degree)
+            ap = {k: torch.nn.Parameter(v.detach().float().contiguous().clone())
+                  for k, v in t.items()}
+            self.actor_params.append(ap)
+            for name in _PARAMS:
+                lr = (config.lr_means * max(a.size) if name == 'means'
+                      else self._base_lr(name))
+                groups.append({'params': [ap[name]], 'lr': lr, 'name': f'actor{i}.{name}'})
+        self.optimizer = torch.optim.Adam(groups, eps=1e-15)
+        self._fit_masks = torch.zeros_like(views.masks)
+        for a in self.fitted:
+            self._fit_masks |= a.masks.to(self.device)
         self._reset_stats()
 
     # --- parameters -------------------------------------------------------------------
@@ -201,6 +225,26 @@ class Reconstruction:
         return GaussianSet(p['means'], p['log_scales'], p['quats'], p['opacity_logits'],
                            torch.cat([p['sh_dc'], p['sh_rest']], 1))
 
+    @staticmethod
+    def _set_of(p: dict[str, torch.Tensor]) -> GaussianSet:
+        return GaussianSet(p['means'], p['log_scales'], p['quats'], p['opacity_logits'],
+                           torch.cat([p['sh_dc'], p['sh_rest']], 1))
+
+    def actor_gaussians(self) -> dict[int, GaussianSet]:
+        """Track id -> the fitted Gaussians (box frame, detached) of every fitted actor."""
+        return {a.track_id: self._set_of(p).detach()
+                for a, p in zip(self.fitted, self.actor_params, strict=True)}
+
+    def _with_actors(self, background: GaussianSet, frame: int, detach: bool = False,
+                     ) -> GaussianSet:
+        """The background plus the fitted actors seen in `frame` of the training views."""
+        parts = [background]
+        for a, p in zip(self.fitted, self.actor_params, strict=True):
+            if bool(a.valid[frame]):
+                g = self._set_of(p)
+                parts.append(place(g.detach() if detach else g, a.T_world_box[frame]))
+        return GaussianSet.cat(parts) if len(parts) > 1 else background
+
     @property
     def num_gaussians(self) -> int:
         return self.params['means'].shape[0]
@@ -226,9 +270,9 @@ class Reconstruction:
         self.optimizer.param_groups[0]['lr'] = math.exp(
             (1 - t) * math.log(lr0) + t * math.log(lr1))
         f = int(torch.randint(views.num_frames, (1,), generator=self.generator))
-        color, out = self.render(views, f)
+        color, out = self.render(views, f, self._with_actors(self._live(), f))
         target = views.images[f]
-        mask = views.masks[f]
+        mask = views.masks[f] | self._fit_masks[f]
         pred = torch.where(mask[..., None], color, target)
         l1 = (pred - target).abs().sum() / (3.0 * mask.sum().clamp_min(1))
         s = ms_ssim(pred.permute(0, 3, 1, 2), target.permute(0, 3, 1, 2), data_range=1.0,
@@ -249,8 +293,8 @@ class Reconstruction:
         self.optimizer.step()
         self.optimizer.zero_grad(set_to_none=True)
         with torch.no_grad():
-            q = self.params['quats']
-            q /= q.norm(dim=1, keepdim=True).clamp_min(1e-12)
+            for q in [self.params['quats']] + [p['quats'] for p in self.actor_params]:
+                q /= q.norm(dim=1, keepdim=True).clamp_min(1e-12)
         n = self.step_count
         if c.densify_from <= n <= c.densify_until and n % c.densify_every == 0:
             self.densify_and_prune(prune_large=n > c.opacity_reset_every > 0)
@@ -280,6 +324,8 @@ class Reconstruction:
         """Keep rows `keep` [N] bool of every parameter and its Adam state, append `new`."""
         for group in self.optimizer.param_groups:
             name = group['name']
+            if name not in _PARAMS:
+                continue  # an actor's: not densified
             old = group['params'][0]
             extra = new[name] if new is not None else old[:0].detach()
             param = torch.nn.Parameter(torch.cat([old.detach()[keep], extra], 0).contiguous())

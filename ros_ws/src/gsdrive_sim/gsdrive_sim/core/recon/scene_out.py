@@ -1,10 +1,10 @@
 """A reconstructed background + actor nodes -> a GaussianScene the simulator drives.
 
 Actors: every tracked object of the episode becomes an actor node in its box frame. Its
-Gaussians are a template asset of its category (the procedural vehicle of the matching
-style, scaled to the track's box), because a few 0.5 s frames at 224x128 rarely see an
-actor from enough sides to fit it; the sim places it by the scenario's poses at render
-time as it does every actor.
+Gaussians are the ones fitted to its views (`actors.ActorTrack`, when the reconstruction
+saw it on enough pixels), else a template asset of its category (the procedural vehicle of
+the matching style, scaled to the track's box); the sim places it by the scenario's poses
+at render time as it does every actor.
 
 The scenario: an episode recorded from a procedural scenario (`EpisodeInfo.scene_id`
 'procedural:<seed>') keeps that seed, so the sim draws the same map, agents and route and
@@ -73,7 +73,8 @@ def procedural_seed(info: EpisodeInfo | None) -> int | None:
 
 def reconstructed_scene(background: GaussianSet, info: EpisodeInfo | None,
                         detections: tuple[Detections, ...] | list[Detections],
-                        metadata: dict | None = None) -> GaussianScene:
+                        metadata: dict | None = None,
+                        fitted: dict[int, GaussianSet] | None = None) -> GaussianScene:
     """The scene of a reconstruction (see the module docstring).
 
     Args:
@@ -82,6 +83,8 @@ def reconstructed_scene(background: GaussianSet, info: EpisodeInfo | None,
         detections: Every frame's detections (the tracks become actors when the episode is
             not procedural).
         metadata: Extra JSON metadata (the reconstruction settings and source).
+        fitted: Track id -> fitted box-frame Gaussians (they replace the templates; in a
+            procedural episode track id k is agent k - 1).
 
     Returns:
         For a procedural episode, the scene with that scenario's agents as template actors,
@@ -100,8 +103,14 @@ def reconstructed_scene(background: GaussianSet, info: EpisodeInfo | None,
                   for i, (aid, cat, size) in enumerate(zip(
                       scenario.agent_ids, scenario.agent_categories,
                       scenario.agent_sizes.tolist(), strict=True))]
+        for tid, g in (fitted or {}).items():
+            if 1 <= tid <= len(actors):
+                a = actors[tid - 1]
+                actors[tid - 1] = ActorNode(a.actor_id, a.category, a.size, g.to('cpu'))
         return GaussianScene(background, tuple(actors), scenario.road_map,
                              {**meta, 'seed': seed})
-    actors = [template_actor(f'track_{tid}', cat, size, degree, tid)
+    fitted = fitted or {}
+    actors = [ActorNode(f'track_{tid}', cat, size, fitted[tid].to('cpu')) if tid in fitted
+              else template_actor(f'track_{tid}', cat, size, degree, tid)
               for tid, cat, size in track_table(detections)]
     return GaussianScene(background, tuple(actors), None, meta)

@@ -66,7 +66,7 @@ def actor_tracks(views: ViewSet, sh_degree: int = 0) -> list[ActorTrack]:
             T_eb = np.eye(4)
             T_eb[:2, :2] = ((c, -s), (s, c))
             T_eb[:3, 3] = det.center_m[i] - np.array([0.0, 0.0, 0.5 * det.size_m[i, 2]])
-            T[f] = views.ego_poses[f].numpy() @ T_eb
+            T[f] = views.ego_poses[f].cpu().numpy() @ T_eb
             valid[f] = True
             one = det.__class__(det.stamp_ns, det.frame_id, det.center_m[i:i + 1],
                                 det.size_m[i:i + 1], det.yaw_rad[i:i + 1],

@@ -22,7 +22,8 @@ def voxel_downsample(points: torch.Tensor,  # [P, 3]
         raise ValueError(f'voxel_m must be > 0, got {voxel_m}')
     keys = torch.floor(points.double() / voxel_m).long()
     _, inverse, counts = torch.unique(keys, dim=0, return_inverse=True, return_counts=True)
-    sums = torch.zeros(counts.shape[0], 3, dtype=torch.float64).index_add_(
+    sums = torch.zeros(counts.shape[0], 3, dtype=torch.float64,
+                       device=points.device).index_add_(
         0, inverse, points.double())
     return (sums / counts[:, None]).to(points.dtype)
 
@@ -36,11 +37,13 @@ def knn_distance(points: torch.Tensor, k: int = 3,  # [N, 3]
 def _knn(points: torch.Tensor, k: int, block: int = 2048,
          ) -> tuple[torch.Tensor, torch.Tensor]:  # [N] rms distance, [N, k] neighbour index
     n = points.shape[0]
+    dev = points.device
     if n <= 1:
-        return torch.ones(n, dtype=points.dtype), torch.zeros(n, 0, dtype=torch.long)
+        return (torch.ones(n, dtype=points.dtype, device=dev),
+                torch.zeros(n, 0, dtype=torch.long, device=dev))
     k = min(k, n - 1)
-    dist = torch.empty(n, dtype=points.dtype)
-    index = torch.empty(n, k, dtype=torch.long)
+    dist = torch.empty(n, dtype=points.dtype, device=dev)
+    index = torch.empty(n, k, dtype=torch.long, device=dev)
     for i in range(0, n, block):
         d2 = torch.cdist(points[i:i + block], points).pow(2)
         near = d2.topk(k + 1, dim=1, largest=False)  # the point itself comes first
@@ -64,11 +67,11 @@ def surface_frames(points: torch.Tensor, neighbours: torch.Tensor,  # [N, 3], [N
 def point_colours(points: torch.Tensor, views: ViewSet,  # [N, 3]
                   ) -> tuple[torch.Tensor, torch.Tensor]:  # [N, 3] rgb, [N] bool seen
     """Colour of each point in the nearest training camera it projects into."""
-    n = points.shape[0]
-    best_z = torch.full((n,), float('inf'))
-    rgb = torch.full((n, 3), 0.5)
+    n, dev = points.shape[0], points.device
+    best_z = torch.full((n,), float('inf'), device=dev)
+    rgb = torch.full((n, 3), 0.5, device=dev)
     width, height = views.size
-    hom = torch.cat([points, torch.ones(n, 1)], 1)  # [N, 4]
+    hom = torch.cat([points, torch.ones(n, 1, device=dev)], 1)  # [N, 4]
     for f in range(views.num_frames):
         for c in range(len(views.camera_names)):
             p = hom @ views.viewmats[f, c].T  # [N, 4] camera frame
@@ -103,7 +106,7 @@ def init_gaussians(views: ViewSet, voxel_m: float = 0.15, max_points: int = 60_0
             nearest points), its normal axis this fraction of the others; None: spheres.
 
     Returns:
-        float32 Gaussians in the world frame, on the CPU.
+        float32 Gaussians in the world frame, on the views' device.
     """
     if views.points_world.shape[0] == 0:
         raise ValueError('the episode has no LiDAR / depth points (topic lidar/points): they '
@@ -111,17 +114,18 @@ def init_gaussians(views: ViewSet, voxel_m: float = 0.15, max_points: int = 60_0
     pts = voxel_downsample(views.points_world.float(), voxel_m)
     if pts.shape[0] > max_points:
         keep = torch.randperm(pts.shape[0], generator=generator)[:max_points]
-        pts = pts[keep.sort().values]
+        pts = pts[keep.sort().values.to(pts.device)]
     rgb, seen = point_colours(pts, views)
     pts, rgb = pts[seen], rgb[seen]
     n = pts.shape[0]
     scale = knn_distance(pts).clamp(0.01, 2.0)
     scales = scale[:, None].expand(n, 3).contiguous()
-    quats = torch.zeros(n, 4)
+    quats = torch.zeros(n, 4, device=pts.device)
     quats[:, 0] = 1.0
     if flatness is not None and n > 3:
         _, nbrs = _knn(pts, 8)
         quats = rotmat_to_quat(surface_frames(pts, nbrs))
-        scales = scales * torch.tensor([1.0, 1.0, float(flatness)])
-    return GaussianSet.from_rgb(pts, scales, quats, torch.full((n,), float(initial_opacity)),
+        scales = scales * torch.tensor([1.0, 1.0, float(flatness)], device=pts.device)
+    return GaussianSet.from_rgb(pts, scales, quats,
+                                torch.full((n,), float(initial_opacity), device=pts.device),
                                 rgb, sh_degree)

@@ -55,7 +55,7 @@ def unexplained_points(gaussians: GaussianSet, views: ViewSet, rel_margin: float
         T_wc = torch.linalg.inv(views.viewmats[f].double())[c]  # [P, 4, 4]
         out.append((torch.einsum('pij,pj->pi', T_wc[:, :3, :3], p_cam)
                     + T_wc[:, :3, 3]).float())
-    return torch.cat(out) if out else torch.zeros(0, 3)
+    return torch.cat(out) if out else torch.zeros(0, 3, device=views.depth.device)
 
 
 def update_init(gaussians: GaussianSet, views: ViewSet, rel_margin: float = 0.1,

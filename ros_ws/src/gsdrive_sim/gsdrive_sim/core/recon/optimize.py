@@ -59,7 +59,8 @@ class ReconConfig:
             above which a Gaussian is densified.
         percent_dense: Clone below, split above this fraction of the extent.
         min_opacity: Prune below this opacity.
-        max_scale_fraction: Prune Gaussians larger than this fraction of the extent.
+        max_scale_fraction: Prune Gaussians larger than this fraction of the extent, once
+            the first opacity reset has passed (3DGS; never when opacity_reset_every is 0).
         opacity_reset_every: Steps between opacity resets (0: never).
         max_gaussians: Densification stops adding beyond this count.
         sh_degree: SH degree fitted (0: view-independent colour).

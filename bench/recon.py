@@ -34,6 +34,7 @@ from gsdrive_sim.ros.record_scenario import record_scenario
 from training.reconstruct import evaluate, heldout_figure, true_background
 
 GOALS = {'psnr_heldout_db': ('>=', 28.0), 'minutes': ('<=', 10.0)}
+EVAL_RESERVE_S = 30.0  # kept for the final held-out evaluation
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -104,8 +105,8 @@ def main() -> None:
             history.append({'step': it, 'minutes': (time.perf_counter() - t_start) / 60, **ev})
             print(history[-1], flush=True)
             next_eval = time.perf_counter() + args.eval_every_s
-        if time.perf_counter() - t_start > args.minutes * 60:
-            break
+        if time.perf_counter() - t_start > args.minutes * 60 - EVAL_RESERVE_S:
+            break  # the final evaluation must fit the budget too
     fit_s = time.perf_counter() - t_fit
     minutes = (time.perf_counter() - t_start) / 60
     final = evaluate(recon.gaussians(), held, recon.raster, args.backend, truth)

@@ -41,9 +41,8 @@ from gsdrive_sim.core.recon.optimize import (
     ReconConfig,
     Reconstruction,
     composite_sky,
-    psnr,
-    ssim,
 )
+from gsdrive_sim.core.recon.optimize import evaluate_views as evaluate
 from gsdrive_sim.core.recon.scene_out import procedural_seed, reconstructed_scene
 from gsdrive_sim.core.recon.update import update_init
 from gsdrive_sim.core.recon.views import ViewSet, load_views, split_frames
@@ -102,30 +101,6 @@ class Update(Common):
     """The existing scene file."""
     rel_margin: float = 0.1
     """A new point is unexplained when it lies this fraction in front of the scene."""
-
-
-@torch.no_grad()
-def evaluate(gaussians: GaussianSet, views: ViewSet, raster: RasterConfig, backend: str,
-             truth: GaussianSet | None = None) -> dict[str, float]:
-    """Held-out PSNR / SSIM against the logged images (actor pixels excluded) and, with
-    `truth` (the true static Gaussians), against their render."""
-    width, height = views.size
-    scores: dict[str, list[float]] = {'psnr_db': [], 'ssim': []}
-    if truth is not None:
-        scores.update(psnr_truth_db=[], ssim_truth=[])
-    for f in range(views.num_frames):
-        vm, K, sky = views.viewmats[f], views.Ks[f], views.sky[f]
-        color = composite_sky(rasterize(gaussians, vm, K, width, height, raster, backend),
-                              sky, raster)
-        target, mask = views.images[f], views.masks[f]
-        scores['psnr_db'].append(psnr(color, target, mask))
-        scores['ssim'].append(ssim(torch.where(mask[..., None], color, target), target))
-        if truth is not None:
-            ref = composite_sky(rasterize(truth, vm, K, width, height, raster, backend), sky,
-                                raster).clamp(0, 1)
-            scores['psnr_truth_db'].append(psnr(color, ref))
-            scores['ssim_truth'].append(ssim(color, ref))
-    return {k: sum(v) / len(v) for k, v in scores.items() if v}
 
 
 @torch.no_grad()

@@ -73,7 +73,7 @@ from gsdrive_msgs_py.core import EGO_FRAME, TRAJECTORY_SPEC
 from gsdrive_msgs_py.core.episode import Frame
 from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.road_map import OBSTACLE_COLUMNS, Lane, RoadMap
-from gsdrive_sim.core.scenario import Scenario, ScenarioConfig
+from gsdrive_sim.core.scenario import Scenario, ScenarioConfig, signed_curvature
 from gsdrive_sim.core.scene import GaussianScene
 
 logger = logging.getLogger(__name__)
@@ -371,21 +371,8 @@ def _initial_steer(frame: Frame, route: np.ndarray, s_m: float, wheelbase_m: flo
     if abs(ego.speed_mps) >= _STEER_MIN_SPEED_MPS:
         kappa = ego.yaw_rate_rps / ego.speed_mps
     else:
-        kappa = _signed_curvature(route, s_m)
+        kappa = signed_curvature(route, s_m)
     return float(np.clip(math.atan(wheelbase_m * kappa), -max_steer_rad, max_steer_rad))
-
-
-def _signed_curvature(route: np.ndarray, s_m: float, window_m: float = 4.0) -> float:
-    """Heading change per metre of a polyline over +-window / 2 around arc length s."""
-    d = np.diff(route, axis=0)
-    seg = np.linalg.norm(d, axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-    mid = 0.5 * (s[1:] + s[:-1])
-    lo, hi = max(s_m - 0.5 * window_m, mid[0]), min(s_m + 0.5 * window_m, mid[-1])
-    if hi <= lo:
-        return 0.0
-    return float((np.interp(hi, mid, yaw) - np.interp(lo, mid, yaw)) / (hi - lo))
 
 
 # --- polylines ----------------------------------------------------------------------------

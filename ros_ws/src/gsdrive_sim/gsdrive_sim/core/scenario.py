@@ -495,7 +495,7 @@ def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMa
         off = off | True
     pose = np.concatenate([boxes[:, :-1, :2], boxes[:, :-1, 4:5]], axis=-1)
     pose[~valid[:, :-1]] = (1e6, 0.0, 0.0)
-    kappa0 = _signed_curvature(np.asarray(route), route_s0)
+    kappa0 = signed_curvature(np.asarray(route), route_s0)
     return {
         'agent_paths': agent_paths, 'agent_v0': np.array(agent_v0), 's': s, 'v': v,
         'valid': valid, 'pose': pose,
@@ -508,7 +508,8 @@ def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMa
     }
 
 
-def _signed_curvature(route: np.ndarray, s_m: float, window_m: float = 4.0) -> float:
+def signed_curvature(route: np.ndarray, s_m: float, window_m: float = 4.0) -> float:
+    """Heading change per metre of a polyline over +-window / 2 around arc length s."""
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
     d = np.diff(route, axis=0)
     yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))

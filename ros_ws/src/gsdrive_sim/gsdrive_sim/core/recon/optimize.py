@@ -388,15 +388,31 @@ class Reconstruction:
             state['exp_avg_sq'].zero_()
 
     # --- evaluation ---------------------------------------------------------------------
-    @torch.no_grad()
     def evaluate(self, views: ViewSet) -> dict[str, float]:
         """Masked PSNR and SSIM of every frame of `views` against its logged images."""
-        g = self.gaussians()
-        ps, ss = [], []
-        for f in range(views.num_frames):
-            color, _ = self.render(views, f, g)
-            target = views.images[f]
-            mask = views.masks[f]
-            ps.append(psnr(color, target, mask))
-            ss.append(ssim(torch.where(mask[..., None], color, target), target))
-        return {'psnr_db': sum(ps) / len(ps), 'ssim': sum(ss) / len(ss)}
+        return evaluate_views(self.gaussians(), views, self.raster, self.backend)
+
+
+@torch.no_grad()
+def evaluate_views(gaussians: GaussianSet, views: ViewSet, raster: RasterConfig,
+                   backend: str = 'auto', truth: GaussianSet | None = None,
+                   ) -> dict[str, float]:
+    """Mean PSNR / SSIM of every frame of `views` against its logged images (actor pixels
+    excluded) and, with `truth` (the true static Gaussians), against their render."""
+    width, height = views.size
+    scores: dict[str, list[float]] = {'psnr_db': [], 'ssim': []}
+    if truth is not None:
+        scores.update(psnr_truth_db=[], ssim_truth=[])
+    for f in range(views.num_frames):
+        vm, K, sky = views.viewmats[f], views.Ks[f], views.sky[f]
+        color = composite_sky(rasterize(gaussians, vm, K, width, height, raster, backend),
+                              sky, raster)
+        target, mask = views.images[f], views.masks[f]
+        scores['psnr_db'].append(psnr(color, target, mask))
+        scores['ssim'].append(ssim(torch.where(mask[..., None], color, target), target))
+        if truth is not None:
+            ref = composite_sky(rasterize(truth, vm, K, width, height, raster, backend), sky,
+                                raster).clamp(0, 1)
+            scores['psnr_truth_db'].append(psnr(color, ref))
+            scores['ssim_truth'].append(ssim(color, ref))
+    return {k: sum(v) / len(v) for k, v in scores.items() if v}

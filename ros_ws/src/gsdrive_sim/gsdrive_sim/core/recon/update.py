@@ -10,6 +10,8 @@ pruning removes what the new views show is gone (its opacity falls).
 
 from __future__ import annotations
 
+import dataclasses
+
 import torch
 
 from gsdrive_sim.core.gaussians import GaussianSet
@@ -69,9 +71,7 @@ def update_init(gaussians: GaussianSet, views: ViewSet, rel_margin: float = 0.1,
     pts = unexplained_points(gaussians, views, rel_margin, backend=backend)
     if pts.shape[0] == 0:
         return gaussians, 0
-    seeded = ViewSet(views.images, views.viewmats, views.Ks, views.masks, views.depth,
-                     views.sky, pts, views.ego_poses, views.detections, views.camera_names,
-                     views.rig, views.info, views.stamps_ns)
+    seeded = dataclasses.replace(views, points_world=pts)
     new = init_gaussians(seeded, voxel_m, max_new, sh_degree=gaussians.sh_degree,
                          generator=generator)
     return GaussianSet.cat([gaussians.to(new.device).detach(), new]), len(new)

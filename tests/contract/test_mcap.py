@@ -319,6 +319,57 @@ def test_republished_images_are_one_frame(tmp_path: Path) -> None:
     assert reader.images_repeated == 2 * len(RIG.cameras) and reader.episodes == 1
 
 
+@pytest.mark.parametrize('late', ['cameras', 'odometry'])
+def test_a_recorder_stall_inside_a_frame_loses_nothing(tmp_path: Path, late: str) -> None:
+    """A loaded recorder logs part of a frame 0.7 s late (log time): the last three
+    cameras, or the odometry (after the policy's action). The frame still has every camera
+    and its odometry: the streams have not moved past its stamp yet."""
+    path = tmp_path / 'stalled.mcap'
+    with RosEpisodeWriter(path, EpisodeInfo(source='test')) as w:
+        log_ns = T0
+        for k in range(4):
+            act = AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 4, k % 9, T0 + k * DT)
+            msgs = episode_tick(w.topics, 0, k) + [(w.topics.action, codecs.action_to_msg(act))]
+            if k in (1, 2):
+                if late == 'cameras':
+                    third = [t for t, _ in msgs].index(w.topics.image(RIG.names[2]))
+                    on_time, delayed = msgs[:third + 1], msgs[third + 1:]
+                else:
+                    on_time = [m for m in msgs if m[0] != w.topics.odometry]
+                    delayed = [on_time.pop(), *[m for m in msgs if m[0] == w.topics.odometry]]
+            else:
+                on_time, delayed = msgs, []
+            for i, (topic, msg) in enumerate(on_time + delayed):
+                if i == len(on_time):
+                    log_ns += 700_000_000
+                w.write_msg(topic, msg, log_ns)
+                log_ns += 1_000_000
+            log_ns += 100_000_000
+    reader = EpisodeReader(path)
+    frames = list(reader)
+    assert [f.stamp_ns for f in frames] == [T0 + k * DT for k in range(4)]
+    assert reader.frames_dropped == 0
+    for k, f in enumerate(frames):
+        assert f.ego is not None and f.ego.stamp_ns == f.stamp_ns, k
+        assert f.action is not None and f.action.index_y == k % 9, k
+        assert len(f.detections) == 1 and set(f.images) == set(RIG.names), k
+
+
+def test_a_stream_that_stops_does_not_lose_later_frames(tmp_path: Path) -> None:
+    """Odometry stops after tick 1 (its node left): the frames after it wait for it at most
+    `window_ns` of log time and then come without it, in order."""
+    path = tmp_path / 'stopped.mcap'
+    with RosEpisodeWriter(path, EpisodeInfo(source='test')) as w:
+        for k in range(6):
+            for topic, msg in episode_tick(w.topics, 0, k):
+                if topic != w.topics.odometry or k <= 1:
+                    w.write_msg(topic, msg, T0 + k * DT)
+    frames = list(EpisodeReader(path, window_ns=600_000_000))
+    assert [f.stamp_ns for f in frames] == [T0 + k * DT for k in range(6)]
+    assert [f.ego is not None for f in frames] == [True, True, False, False, False, False]
+    assert all(len(f.detections) == 1 for f in frames)
+
+
 def test_metadata_written_at_start_and_close_reads_the_last(tmp_path: Path) -> None:
     """`record` writes the episode metadata twice; readers take the last complete one."""
     from rclpy.serialization import serialize_message

@@ -293,6 +293,23 @@ def read_episode_info(path: str | Path) -> EpisodeInfo | None:
     return None if found is None else EpisodeInfo.from_metadata(found)
 
 
+def summary_topics(path: str | Path) -> set[str] | None:
+    """Topics with messages in a complete file's summary (None: the file has no usable
+    summary, e.g. a recording that was killed)."""
+    from mcap.reader import make_reader
+
+    try:
+        with open(path, 'rb') as f:
+            summary = make_reader(f).get_summary()
+    except (OSError, *MCAP_READ_ERRORS):
+        return None
+    if summary is None:
+        return None
+    counts = summary.statistics.channel_message_counts if summary.statistics else None
+    return {c.topic for i, c in summary.channels.items()
+            if counts is None or counts.get(i, 0) > 0}
+
+
 @dataclass
 class _Group:
     """Images of one frame being collected."""
@@ -381,26 +398,34 @@ class EpisodeReader:
     """Iterate an episode MCAP as time-aligned frames.
 
     Images of the rig cameras whose stamps lie within `tolerance_ns` of each other form a
-    frame; detections, odometry and the action are the messages with the nearest stamp
-    within the tolerance; camera rig, intrinsics and route are the latest received. A file
-    holding several episodes (the stamps restart) is split (`EpisodeSplitter`): frames come
-    episode after episode with their `episode_index`, each matched only within its own
-    episode.
+    frame; detections, odometry, the action and the point cloud are the messages with the
+    nearest stamp within the tolerance; camera rig, intrinsics and route are the latest
+    received. A file holding several episodes (the stamps restart) is split
+    (`EpisodeSplitter`): frames come episode after episode with their `episode_index`, each
+    matched only within its own episode.
+
+    A frame is complete once every stream of the file (each camera, detections, odometry,
+    action, points: the topics with messages in the file's summary) has its image or has
+    moved past the frame's stamp (stamps increase per topic), so the log order of a
+    frame's messages does not matter: a recorder that stalls between a frame's images and
+    its odometry loses nothing. A stream that stops (a node left) holds a frame for at most
+    `window_ns` of log time. A file without a summary (a killed recording, before
+    `reindex`) does not say which streams it has: its frames wait the whole window.
 
     Args:
         path: The .mcap file.
         topics: Topic names of the episode.
         cameras: Rig camera names expected in every frame.
         tolerance_ns: Stamp tolerance for aligning streams.
-        window_ns: How long (log time) after a frame's last image to wait for the
-            other streams of that stamp before emitting it.
+        window_ns: The longest (log time) a frame waits after its last image for streams
+            that have not moved past its stamp; then it is emitted with what came.
         require_all_cameras: Drop frames that miss a camera (else keep what came).
         on_error: 'raise' EpisodeReadError at damage, or 'stop' (log it and end).
     """
 
     def __init__(self, path: str | Path, topics: Topics | None = None,
                  cameras: tuple[str, ...] = CAMERA_NAMES, tolerance_ns: int = 50_000_000,
-                 window_ns: int = 250_000_000, require_all_cameras: bool = True,
+                 window_ns: int = 2_000_000_000, require_all_cameras: bool = True,
                  on_error: Literal['raise', 'stop'] = 'raise') -> None:
         self.path = Path(path)
         self.topics = topics or Topics()
@@ -435,8 +460,25 @@ class EpisodeReader:
         stamped: dict[str, dict[int, deque]] = {t.detections: {}, t.odometry: {},
                                                 t.action: {}, t.lidar: {}}
         groups: list[_Group] = []
+        # The streams a frame waits for, and each one's (episode, latest stamp).
+        aligned = set(image_topic) | set(stamped)
+        in_summary = summary_topics(self.path)
+        latest: dict[str, tuple[int, int]] = {}
         self.frames_dropped = self.images_repeated = self.episodes = 0
         self.points_skipped = 0
+
+        def complete(group: _Group) -> bool:
+            if in_summary is None:
+                return False
+            for topic in aligned & in_summary:
+                if image_topic.get(topic) in group.images:
+                    continue
+                e, stamp = latest.get(topic, (-1, 0))
+                if e > group.episode:
+                    continue
+                if e < group.episode or stamp <= group.stamp_ns + self.tolerance_ns:
+                    return False
+            return True
 
         def nearest(topic: str, group: _Group) -> Any:
             return _nearest(stamped[topic].get(group.episode, ()), group.stamp_ns,
@@ -471,8 +513,16 @@ class EpisodeReader:
         # Log time as it advances: a file written in-process across episodes restarts its
         # log time with the stamps; a jump back longer than the window is such a restart
         # (no time passes), a shorter one is write jitter.
+        damage: list[EpisodeReadError] = []
+
+        def messages() -> Iterator[RawMessage]:  # a damaged file's frames come before its error
+            try:
+                yield from iter_messages(self.path, wanted, self.on_error, self.metadata)
+            except EpisodeReadError as err:
+                damage.append(err)
+
         now_ns, last_log_ns = 0, None
-        for raw in iter_messages(self.path, wanted, self.on_error, self.metadata):
+        for raw in messages():
             topic, msg = raw.topic, raw.msg
             if last_log_ns is None or raw.log_time_ns < last_log_ns - self.window_ns:
                 last_log_ns = raw.log_time_ns
@@ -481,6 +531,8 @@ class EpisodeReader:
                 last_log_ns = raw.log_time_ns
             stamp = convert.stamp_to_ns(msg.header.stamp)
             episode, repeated = splitter.episode(topic, stamp)
+            if topic in aligned:
+                latest[topic] = (episode, stamp)
             if topic in image_topic:
                 if repeated:
                     self.images_repeated += 1
@@ -517,7 +569,8 @@ class EpisodeReader:
                          t.action: convert.action_from_msg}[topic](msg)
                 bufs = stamped[topic]
                 bufs.setdefault(episode, deque(maxlen=64)).append((value.stamp_ns, value))
-            while groups and now_ns - groups[0].last_log_ns > self.window_ns:
+            while groups and (complete(groups[0])
+                              or now_ns - groups[0].last_log_ns > self.window_ns):
                 frame = emit(groups.pop(0))
                 if frame is not None:
                     yield frame
@@ -527,3 +580,5 @@ class EpisodeReader:
             frame = emit(g)
             if frame is not None:
                 yield frame
+        if damage:
+            raise damage[0]

@@ -463,14 +463,15 @@ class EpisodeReader:
         # The streams a frame waits for, and each one's (episode, latest stamp).
         aligned = set(image_topic) | set(stamped)
         in_summary = summary_topics(self.path)
+        waited = None if in_summary is None else aligned & in_summary
         latest: dict[str, tuple[int, int]] = {}
         self.frames_dropped = self.images_repeated = self.episodes = 0
         self.points_skipped = 0
 
         def complete(group: _Group) -> bool:
-            if in_summary is None:
+            if waited is None:
                 return False
-            for topic in aligned & in_summary:
+            for topic in waited:
                 if image_topic.get(topic) in group.images:
                     continue
                 e, stamp = latest.get(topic, (-1, 0))

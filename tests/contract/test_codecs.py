@@ -250,6 +250,20 @@ def test_odometry_errors() -> None:
     with pytest.raises(ValueError, match='invalid quaternion'):
         codecs.transform_to_matrix(type('T', (), {
             'rotation': msg.pose.pose.orientation, 'translation': msg.pose.pose.position})())
+    with pytest.raises(ValueError, match='invalid quaternion'):
+        codecs.ego_from_odometry(msg)  # was read as yaw 0
+    msg.pose.pose.orientation.w = float('nan')
+    with pytest.raises(ValueError, match='invalid quaternion'):
+        codecs.ego_from_odometry(msg)
+
+
+@pytest.mark.parametrize('yaw', [0.3, -2.0, 3.1])
+def test_odometry_yaw_of_a_non_unit_quaternion(yaw) -> None:
+    """Another stack's odometry may carry a quaternion that is not normalised."""
+    msg = codecs.ego_to_odometry(EgoState(0, 0, 0, yaw, 1, 0))
+    q = msg.pose.pose.orientation
+    q.w, q.z = 3.0 * q.w, 3.0 * q.z
+    assert codecs.ego_from_odometry(msg).yaw_rad == pytest.approx(yaw, abs=1e-12)
 
 
 @BOTH

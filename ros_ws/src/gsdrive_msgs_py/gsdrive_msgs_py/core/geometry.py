@@ -45,4 +45,12 @@ def yaw_to_quat_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
 
 
 def quat_wxyz_to_yaw(w: float, x: float, y: float, z: float) -> float:
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    """Yaw of a quaternion [rad]; it need not be unit (the form is scale-free).
+
+    Raises:
+        ValueError: A zero or non-finite quaternion (no rotation to read).
+    """
+    n2 = w * w + x * x + y * y + z * z
+    if not math.isfinite(n2) or n2 < 1e-18:
+        raise ValueError(f'invalid quaternion ({w}, {x}, {y}, {z})')
+    return math.atan2(2.0 * (w * z + x * y), w * w + x * x - y * y - z * z)

@@ -160,6 +160,20 @@ def test_detections_errors_and_markers() -> None:
     assert len({(m.ns, m.id) for m in markers}) == len(markers)
 
 
+def test_marker_colours_know_every_policy_category() -> None:
+    from gsdrive_policy.core.agents import AGENT_CATEGORIES
+
+    cats = [c for c in AGENT_CATEGORIES if c != 'other']
+    n = len(cats)
+    dets = Detections(0, center_m=np.zeros((n, 3)), size_m=np.ones((n, 3)), yaw_rad=np.zeros(n),
+                      velocity_mps=np.zeros((n, 3)), category=cats, track_id=np.arange(n),
+                      score=np.ones(n))
+    cubes = [m for m in codecs.detections_to_markers(dets).markers if m.type == m.CUBE]
+    grey = [c for c, m in zip(cats, cubes, strict=True) if (m.color.r, m.color.g, m.color.b)
+            == pytest.approx((0.7, 0.7, 0.7))]
+    assert not grey, f'categories drawn grey: {grey}'
+
+
 @BOTH
 def test_trajectory_round_trip(wire) -> None:
     rng = np.random.default_rng(0)

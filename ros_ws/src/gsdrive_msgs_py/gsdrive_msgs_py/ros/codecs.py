@@ -170,9 +170,13 @@ def detections_to_msg(dets: Detections) -> AgentDetectionArray:
     return AgentDetectionArray(header=header(dets.stamp_ns, dets.frame_id), detections=out)
 
 
-_CATEGORY_RGB = {'car': (0.2, 0.6, 1.0), 'truck': (0.1, 0.3, 0.9), 'bus': (0.5, 0.2, 0.9),
-                 'pedestrian': (1.0, 0.6, 0.1), 'cyclist': (1.0, 0.9, 0.1),
-                 'barrier': (0.8, 0.2, 0.2)}
+# Marker colour per category: the policy's categories and the sim's / nuScenes' aliases of
+# them (gsdrive_policy.core.agents); anything else is grey.
+_CATEGORY_RGB = {'car': (0.2, 0.6, 1.0), 'parked_car': (0.2, 0.6, 1.0), 'van': (0.2, 0.6, 1.0),
+                 'truck': (0.1, 0.3, 0.9), 'bus': (0.5, 0.2, 0.9),
+                 'pedestrian': (1.0, 0.6, 0.1), 'bicycle': (1.0, 0.9, 0.1),
+                 'cyclist': (1.0, 0.9, 0.1), 'motorcycle': (0.9, 0.8, 0.3),
+                 'barrier': (0.8, 0.2, 0.2), 'cone': (1.0, 0.4, 0.4)}
 
 
 def detections_to_markers(dets: Detections, lifetime_s: float = 0.6) -> MarkerArray:

@@ -22,6 +22,7 @@ from gsdrive_sim.core.procedural import (
 )
 from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.procedural.placement import pick_ego_spawn, place_actors
+from gsdrive_sim.core.road_map import Lane, RoadMap
 from gsdrive_sim.core.scene import GaussianScene, load_scene
 
 SMALL = 20_000
@@ -160,6 +161,18 @@ def test_raster_query_matches_polygons_and_takes_tensors() -> None:
     t = m.is_drivable(torch.from_numpy(pts).float().reshape(100, 200, 2))
     assert t.dtype == torch.bool and t.shape == (100, 200)
     assert np.array_equal(t.reshape(-1).numpy(), fast)
+
+
+def test_raster_of_overlapping_polygons_is_their_union() -> None:
+    """Two overlapping squares (as a user's map or a junction may have): the overlap is
+    drivable in the raster as in the exact test."""
+    a = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    m = RoadMap((a, a + 5.0), (Lane(0, 0, np.array([[1.0, 1.0], [9.0, 1.0]]), 3.5),),
+                np.zeros((0, 7)), (), np.zeros((0, 3)), np.zeros(0, dtype=np.int64),
+                np.zeros(0))
+    pts = np.array([[7.5, 7.5], [2.0, 2.0], [13.0, 13.0], [12.0, 2.0], [2.0, 12.0]])
+    assert m.is_drivable_exact(pts).tolist() == [True, True, True, False, False]
+    assert m.is_drivable(pts).tolist() == [True, True, True, False, False]
 
 
 def test_budget_is_met_and_scales() -> None:

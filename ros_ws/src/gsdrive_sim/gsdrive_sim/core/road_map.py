@@ -181,9 +181,10 @@ class RoadMap:
             h = int(math.ceil((y_max - y0) / res)) + 3
             grid = np.zeros((h, w), dtype=np.uint8)
             shift = 4  # sub-pixel bits of cv2.fillPoly
-            polys = [np.round(((p - (x0, y0)) / res - 0.5) * (1 << shift)).astype(np.int32)
-                     for p in self.drivable_polygons]
-            cv2.fillPoly(grid, polys, 1, lineType=cv2.LINE_8, shift=shift)
+            for p in self.drivable_polygons:  # one call per polygon: their union (one call
+                # fills even-odd, leaving holes where polygons overlap)
+                poly = np.round(((p - (x0, y0)) / res - 0.5) * (1 << shift)).astype(np.int32)
+                cv2.fillPoly(grid, [poly], 1, lineType=cv2.LINE_8, shift=shift)
             grid = grid.astype(bool)
             self._raster.update(grid=grid, origin=(x0, y0))
         return self._raster['grid'], self._raster['origin'], self.raster_resolution_m

@@ -48,7 +48,9 @@ class Detections:
         center_m: [N, 3] box centres.
         size_m: [N, 3] length, width, height.
         yaw_rad: [N] heading about +z.
-        velocity_mps: [N, 3] velocity of the centre.
+        velocity_mps: [N, 3] velocity of the centre over the ground [m/s], in the axes
+            of `frame_id` (not relative to the ego: a parked car reads 0 from a moving
+            ego).
         category: N class names.
         track_id: [N] identities, stable within an episode.
         score: [N] confidences in [0, 1].

@@ -20,6 +20,7 @@ from gsdrive_interfaces.msg import StepInfo
 from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
 from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, MultiModeTrajectory, Topics
 from gsdrive_msgs_py.core.episode import EpisodeReader, read_episode_info
+from gsdrive_msgs_py.core.rig import CAMERA_NAMES
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.contract import RELIABLE_QOS
 
@@ -70,8 +71,8 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
                  f'output:={out}', '-p', f'namespace:={ns}', '-p', 'source:=sim',
                  '-p', 'seed:=3'], name='rec')
-    rec.wait_for_output(f'recording {ns}/camera/front/image_raw', 60)
-    rec.wait_for_output(f'recording {ns}/ego/odom', 60)
+    for topic in [Topics(ns).image(c) for c in CAMERA_NAMES] + [Topics(ns).odometry]:
+        rec.wait_for_output(f'recording {topic} ', 60)  # every frame's streams subscribed
     call = Client(rclpy_node, ns)
     odoms = []
     rclpy_node.create_subscription(Odometry, Topics(ns).odometry, odoms.append, RELIABLE_QOS)

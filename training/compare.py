@@ -70,7 +70,7 @@ from training.rl.baselines import (
     method_spec,
     sweep_point,
 )
-from training.rl.ppo_math import PPOConfig
+from training.rl.ppo_math import PPOConfig, ProbeRewardConfig
 
 log = logging.getLogger('training.compare')
 
@@ -136,6 +136,9 @@ class Args:
     """What keeps its IL weights in RL (None: `RLConfig`'s, 'backbone'). Choose on val."""
     alpha_l: float | None = None
     """alpha_L of the logit mix in RL (None: `RLConfig`'s, 0.5; IL: 0.8). Choose on val."""
+    probe_variant: Literal['paper', 'release', 'potential'] = 'paper'
+    """The probing methods' shaped reward (`ProbeRewardConfig.variant`): eq. (16), the
+    release's three terms, or our potential-based form. Choose on val."""
     time_limit_steps: int | None = None
     """Training episodes' time limit (None: each scenario's); evaluation uses the scenario's."""
     compile_probe: bool = False
@@ -207,6 +210,7 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
           if v is not None}
     return ppo.Args(init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg,
                     rl=ppo.RLConfig(**rl),
+                    reward=ProbeRewardConfig(variant=args.probe_variant),
                     backend=BackendConfig(time_limit_steps=args.time_limit_steps,
                                           compile_probe=args.compile_probe,
                                           scene_count=args.scene_count,
@@ -445,6 +449,7 @@ def run(args: Args) -> dict[str, Any]:
                  'kl_coef': PPOConfig().kl_coef if args.kl_coef is None else args.kl_coef,
                  'freeze': args.freeze or ppo.RLConfig().freeze,
                  'alpha_l': ppo.RLConfig().alpha_l if args.alpha_l is None else args.alpha_l,
+                 'probe_variant': args.probe_variant,
                  'num_envs': args.num_envs, 'num_steps': args.num_steps,
                  'eval_split': args.eval_split, 'scenes': scenes,
                  'modes': list(args.modes), 'smoke': args.smoke,

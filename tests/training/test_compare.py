@@ -38,6 +38,17 @@ def test_every_image_policy_is_driven_with_the_il_checkpoints_cameras() -> None:
     assert compare.eval_rig(Args(config='image_free')) is None
 
 
+def test_probe_variant_reaches_the_probing_methods_only() -> None:
+    from training.rl.baselines import method_spec
+
+    base = compare.trainer_args(Args(probe_variant='potential'), 0, None)
+    assert base.reward.variant == 'potential' and base.reward.w_probe > 0
+    ppo = method_spec('ppo', base).args
+    assert not ppo.rl.probe and ppo.reward.w_probe == 0.0
+    assert method_spec('gsdrive', base).args.reward.variant == 'potential'
+    assert compare.trainer_args(Args(), 0, None).reward.variant == 'paper'
+
+
 def test_direct_head_needs_its_own_checkpoint() -> None:
     with pytest.raises(ValueError, match='direct-head-init'):
         compare.make_jobs(Args(methods=('direct_head',), config='small'))

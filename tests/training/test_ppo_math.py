@@ -20,10 +20,12 @@ from training.rl.ppo_math import (
     kl_to_reference,
     pair_entropy,
     pair_log_prob,
+    potential_shaping,
     ppo_policy_loss,
     probe_horizon_mask,
     probe_horizon_scale,
     probe_mean,
+    probe_potential,
     probe_reward,
     probe_term,
     shaped_reward,
@@ -324,6 +326,39 @@ def test_probe_term_mean_and_shaped_rewards_by_hand() -> None:
     torch.testing.assert_close(probe_reward(r_env, returns, release, mask), t64([2.9, 0.5]))
 
 
+def test_potential_shaping_by_hand() -> None:
+    # gamma 0.5: (0.5 * 4 - 2, ended: 0 - 1, 0.5 * 9 - 3) = (0, -1, 1.5).
+    f = potential_shaping(t64([2, 1, 3]), t64([4, 5, 9]), torch.tensor([False, True, False]),
+                          0.5)
+    torch.testing.assert_close(f, t64([0.0, -1.0, 1.5]))
+    # An episode with Phi(s_0..s_2) = 3, 5, 2 that terminates after its third transition,
+    # gamma 0.9: F = (4.5 - 3, 1.8 - 5, 0 - 2) = (1.5, -3.2, -2); discounted sum
+    # 1.5 - 2.88 - 1.62 = -3 = -Phi(s_0), whatever the path.
+    phi, nxt = t64([3, 5, 2]), t64([5, 2, 7])
+    ended = torch.tensor([False, False, True])
+    f = potential_shaping(phi, nxt, ended, 0.9)
+    torch.testing.assert_close(f, t64([1.5, -3.2, -2.0]))
+    torch.testing.assert_close((f * t64([1, 0.9, 0.81])).sum(), torch.tensor(-3.0, dtype=F64))
+    # Phi is the probe term: the max over K (5 and -1) ...
+    returns = t64([[1, 5, 3], [-2, -1, -4]])
+    torch.testing.assert_close(probe_potential(returns, ProbeRewardConfig()), t64([5, -1]))
+    # ... renormalised to the full horizon where asked: steps_left 2 of H = 6, gamma 0.9:
+    # (1 - 0.9^6) / 0.1 / 1.9 = 2.466100; 5 * that = 12.330500.
+    cut = ProbeRewardConfig(renormalise_time_limit=True)
+    torch.testing.assert_close(probe_potential(returns, cut, torch.tensor([2, 6])),
+                               t64([12.3305, -1.0]), atol=1e-4, rtol=0)
+    with pytest.raises(ValueError, match='steps_left < 1'):
+        probe_potential(returns, cut, torch.tensor([0, 6]))
+    with pytest.raises(ValueError, match='same'):
+        potential_shaping(t64([1, 2]), t64([1]), torch.tensor([False, False]), 0.9)
+    with pytest.raises(ValueError, match='bool'):
+        potential_shaping(t64([1]), t64([1]), torch.tensor([0]), 0.9)
+    with pytest.raises(ValueError, match='gamma'):
+        potential_shaping(t64([1]), t64([1]), torch.tensor([False]), 1.5)
+    with pytest.raises(ValueError, match="'potential' needs the previous"):
+        probe_reward(t64([1, 0]), returns, ProbeRewardConfig(variant='potential'))
+
+
 def test_probe_horizon_mask_and_scale_by_hand() -> None:
     # H = 4: step h counts iff h < steps_left.
     assert probe_horizon_mask(2, 4).tolist() == [True, True, False, False]
@@ -376,6 +411,6 @@ def test_ppo_config_release_defaults_and_validation() -> None:
         PPOConfig(clip=1.0)
     with pytest.raises(ValueError, match='value_clip'):
         PPOConfig(value_clip=0.0)
-    with pytest.raises(ValueError, match="'paper' or 'release'"):
+    with pytest.raises(ValueError, match="'paper', 'release' or 'potential'"):
         ProbeRewardConfig(variant='best')  # type: ignore[arg-type]
     assert math.isclose(PPOConfig(value_clip=None, num_envs=2, minibatch_size=16).batch_size, 16)

@@ -37,7 +37,7 @@ from training.rl.ppo import (
     sample_actions,
     train,
 )
-from training.rl.ppo_math import PPOConfig
+from training.rl.ppo_math import PPOConfig, ProbeRewardConfig
 
 
 def tiny_policy(seed: int = 0) -> GSDrivePolicy:
@@ -282,10 +282,13 @@ def test_same_seed_same_parameters(tmp_path: Path) -> None:
     assert not all(torch.equal(runs[0][k], runs[2][k]) for k in runs[0])
 
 
-def test_resume_is_bit_for_bit(tmp_path: Path) -> None:
-    first = train(tiny_args(tmp_path / 'a', updates=2, schedule_updates=4), tiny_policy())
-    resumed = train(tiny_args(tmp_path / 'b', updates=4, resume=first))
-    straight = train(tiny_args(tmp_path / 'c', updates=4), tiny_policy())
+@pytest.mark.parametrize('variant', ['paper', 'potential'])
+def test_resume_is_bit_for_bit(tmp_path: Path, variant: str) -> None:
+    reward = ProbeRewardConfig(variant=variant)
+    first = train(tiny_args(tmp_path / 'a', updates=2, schedule_updates=4, reward=reward),
+                  tiny_policy())
+    resumed = train(tiny_args(tmp_path / 'b', updates=4, resume=first, reward=reward))
+    straight = train(tiny_args(tmp_path / 'c', updates=4, reward=reward), tiny_policy())
     b, c = load_checkpoint(resumed, 'cpu'), load_checkpoint(straight, 'cpu')
     assert b.step == c.step == 4
     pb, pc = params(b.policy), params(c.policy)
@@ -298,10 +301,40 @@ def test_resume_is_bit_for_bit(tmp_path: Path) -> None:
         assert all(torch.equal(sb[k], sc[k]) for k in sc)
 
 
-def test_probe_term_credits_the_action_taken() -> None:
+def test_potential_variant_rewards_are_the_potential_differences(tmp_path: Path) -> None:
+    """r_t = r_env + w_probe (gamma Phi(s_{t+1}) - Phi(s_t)), Phi(s_t) the previous step's
+    probe of the same env; the trainer starts from a probe of the reset states."""
+    args = tiny_args(tmp_path, reward=ProbeRewardConfig(variant='potential'))
+    tr = trainer(args)
+    ro = tr.collect()
+    assert tr.potential is not None and tr.potential.shape == (4,)
+    assert bool(torch.isfinite(tr.potential).all())
+    live = ~(ro.terminated | ro.truncated)  # [T, N]
+    gamma, w = args.ppo.gamma, args.reward.w_probe
+    phi_next = ro.probe_terms.double()  # Phi(s_{t+1}) where live, else 0
+    checked = 0
+    for t in range(1, ro.rewards.shape[0]):
+        for i in range(4):
+            if bool(live[t - 1, i]):  # Phi(s_t) is the probe of step t - 1
+                want = (ro.env_rewards[t, i].double()
+                        + w * (gamma * phi_next[t, i] - phi_next[t - 1, i]))
+                assert float(ro.rewards[t, i]) == pytest.approx(float(want), abs=1e-4)
+                checked += 1
+    assert checked >= 16
+    # A state's own level is out of the reward: the shaped minus the base reward averages
+    # far below the paper variant's w_probe x max_K (about w_probe x Phi per step).
+    paper = trainer(tiny_args(tmp_path)).collect()
+    assert torch.equal(paper.actions, ro.actions)  # the same actions, the same states
+    assert float((ro.rewards - ro.env_rewards).abs().mean()) < float(
+        (paper.rewards - paper.env_rewards).abs().mean())
+
+
+@pytest.mark.parametrize('variant', ['paper', 'potential'])
+def test_probe_term_credits_the_action_taken(variant: str) -> None:
     """From one state, the expert's snapped action earns a higher probe term at s_{t+1}
     than steering hard left off the lane (which does not end the episode at once)."""
-    args = Args(progress=False, ppo=PPOConfig(num_envs=2, minibatch_size=2))
+    args = Args(progress=False, ppo=PPOConfig(num_envs=2, minibatch_size=2),
+                reward=ProbeRewardConfig(variant=variant))
     policy, rig = initial_policy(args)  # the shipped small IL policy, images at 112 x 64
     assert args.init == DEFAULT_INIT
     backend = InProcessBackend(args.backend, 2, policy.cfg, rig, seed=0)
@@ -314,6 +347,7 @@ def test_probe_term_credits_the_action_taken() -> None:
     backend.scene_seeds = [0, 0]
     backend.states = [state, state]
     tr = PPOTrainer(policy, backend, args)
+    tr.potential = torch.full((2,), 3.0, dtype=torch.float64)  # the same s_t for both envs
     good = sim.nearest_action(sim.expert_waypoint(state))[0]
     bad = torch.tensor([int(good[0]), policy.cfg.grid.num_y - 1])  # full left
     res = backend.step(torch.stack([good, bad]))

@@ -18,7 +18,12 @@ decides:
   (`ppo_math.probe_reward`). A transition that ends the episode gets no probe term: a
   terminal s_{t+1} earns nothing more, and a truncated one sits at the time limit, where
   nothing can be probed (and its future is the value bootstrap's). The executed action is
-  always the one sampled from the policy; probe returns never choose it.
+  always the one sampled from the policy; probe returns never choose it. With
+  `ProbeRewardConfig.variant='potential'` (ours) r_t = w_env r_env_t + w_probe (gamma
+  Phi(s_{t+1}) - Phi(s_t)), Phi = that max_K: the trainer keeps Phi of the envs' current
+  states (`potential`, in its checkpoint), from one probe of the first states and then the
+  probe after every step (of s_{t+1}, or of the new episode's first state where the
+  transition ended it, whose own Phi is 0); ppo_math's docstring says why.
 - Probe time limit. This sim's probe rolls on to H past the episode's time limit (the sim
   module docstring), so its returns do not shrink near the limit and `ProbeRewardConfig`'s
   renormalisation stays off (its default); `steps_left` is still passed, so a back end
@@ -130,7 +135,9 @@ from training.rl.ppo_math import (
     kl_to_reference,
     pair_entropy,
     pair_log_prob,
+    potential_shaping,
     ppo_policy_loss,
+    probe_potential,
     probe_reward,
     value_loss,
 )
@@ -376,6 +383,9 @@ class PPOTrainer:
                            for i, name in enumerate(('actions', 'candidates', 'minibatches'))}
         self.update_index = 0
         self.obs: list[Observation] | None = None
+        self.potential: Tensor | None = None
+        """[N] float64 Phi of the envs' current states (`ProbeRewardConfig.variant`
+        'potential'; None before the first probe)."""
         self.timer = SectionTimer()
         """Wall time per part of collection and update (training.rl.timing); the back end
         times its renders into it too."""
@@ -421,6 +431,18 @@ class PPOTrainer:
         rl, rw = self.args.rl, self.args.reward
         n, k = res.reward.shape[0], rw.num_candidates
         live = ~(res.terminated | res.truncated)
+        if rw.variant == 'potential' and rl.probe:
+            if self.potential is None:
+                raise RuntimeError("variant 'potential' needs Phi of the states the actions "
+                                   'were taken in: `collect` probes them first')
+            if batch is None:
+                batch, fused = Observation.collate(res.observations), None
+            # Every env: s_{t+1} where live, the new episode's first state where it ended.
+            phi_next = probe_potential(self._probe_returns(batch, fused), rw, res.steps_left)
+            shaping = potential_shaping(self.potential, phi_next, ~live, self.args.ppo.gamma)
+            self.potential = phi_next
+            return (rw.w_env * res.reward + rw.w_probe * shaping,
+                    torch.where(live, phi_next, torch.zeros_like(phi_next)))
         if rl.probe and bool(live.any()):
             if batch is None:
                 batch, fused = Observation.collate(res.observations), None
@@ -457,7 +479,11 @@ class PPOTrainer:
         with timer('policy_forward'):
             batch = Observation.collate(obs)
             feats = self._image_features(batch)
-            out = self._forward(self.policy, batch, self.policy.encode(batch, feats))
+            fused = self.policy.encode(batch, feats)
+            out = self._forward(self.policy, batch, fused)
+        if self.args.reward.variant == 'potential' and rl.probe and self.potential is None:
+            self.potential = probe_potential(self._probe_returns(batch, fused),
+                                             self.args.reward, self.backend.steps_left())
         for _ in range(cfg.num_steps):
             lx, ly = action_logits(out.logits_x, out.logits_y, rl.logit_scale)
             actions = sample_actions(lx, ly, self.generators['actions'])
@@ -621,7 +647,7 @@ class PPOTrainer:
         return {'kind': CHECKPOINT_KIND, 'update': self.update_index,
                 'kl': self.kl.state_dict(),
                 'generators': {k: g.get_state() for k, g in self.generators.items()},
-                'backend': self.backend.state_dict(),
+                'backend': self.backend.state_dict(), 'potential': self.potential,
                 'reference': {k: v.detach().cpu().clone()
                               for k, v in self.reference.state_dict().items()}}
 
@@ -636,6 +662,7 @@ class PPOTrainer:
         self.backend.load_state_dict(state['backend'])
         self.reference.load_state_dict(state['reference'])
         self.obs = self.backend.observations()
+        self.potential = state.get('potential')
 
     def save(self, path: Path, rig: CameraRig | None, metadata: dict | None = None) -> None:
         """A policy checkpoint (`load_checkpoint` / the policy node read it) that also holds
@@ -663,7 +690,7 @@ class PPOTrainer:
         return {'kind': RANK_STATE_KIND, 'update': self.update_index, 'rank': self.dist.rank,
                 'world_size': self.dist.world_size,
                 'generators': {k: g.get_state() for k, g in self.generators.items()},
-                'backend': self.backend.state_dict()}
+                'backend': self.backend.state_dict(), 'potential': self.potential}
 
     def load_rank_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `rank_state_dict`'s output, after `load_state_dict` of rank 0's state."""
@@ -678,6 +705,7 @@ class PPOTrainer:
             g.set_state(state['generators'][k])
         self.backend.load_state_dict(state['backend'])
         self.obs = self.backend.observations()
+        self.potential = state.get('potential')
 
 
 def handover(policy: GSDrivePolicy, rl: RLConfig) -> GSDrivePolicy:

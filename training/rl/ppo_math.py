@@ -85,6 +85,19 @@ The choices, and where they leave the paper:
   term. The release's three-term reward, env + 0.2 x probe + 0.5 x best-of-K (NOTES.md),
   is `variant='release'`, reading its "probe" as the mean over the K candidates (the notes
   do not define it; it is the only other statistic of the candidate set).
+- Potential variant (ours, a deviation: `variant='potential'`). Eq. (16) adds
+  w_probe Phi(s_{t+1}) to every reward, Phi(s) = max_K of the probe returns from s: a
+  state's level (about 4.5 per step here, against a base reward of about 1) enters every
+  reward and the return, and its noise (K sampled candidates) every advantage. At the
+  release's 32k steps (1,000 updates, image-free, seed 0) that run's value loss stayed
+  about 10x PPO's and its KL to the IL policy about 3x (reports/rl/long). The potential
+  form w_probe (gamma Phi(s_{t+1}) - Phi(s_t)) (`potential_shaping`) keeps what credits
+  a_t (Phi(s_{t+1}) still depends on it) and takes out Phi(s_t), which a_t cannot change;
+  the sum over an episode telescopes, so the best policy is the base reward's. The
+  trainer keeps Phi of the current states: the probe after each step scores s_{t+1} of
+  live envs and the new episode's first state of the others, so it costs one extra probe,
+  at the very start. At a time limit the final state is not probed (the back end has
+  reset): Phi = 0 there, a bias of -gamma Phi(s_T) on truncated transitions only.
 - Time limit inside a probe. `Simulator.probe` ignores the episode's time limit (a
   candidate rolls all H steps unless it terminates), so its returns need nothing here and
   `renormalise_time_limit` is off by default. It is for a back end whose probe stops
@@ -245,7 +258,7 @@ class KLConfig:
                  f'KLConfig.ema_init must be finite and >= 0, got {self.ema_init}')
 
 
-ProbeVariant = Literal['paper', 'release']
+ProbeVariant = Literal['paper', 'release', 'potential']
 
 
 @dataclass(frozen=True)
@@ -257,7 +270,10 @@ class ProbeRewardConfig:
         w_probe: Weight of the max over K of the probe returns (the paper gives no value;
             0.5 is the release's best-of-K weight).
         variant: 'paper': w_env r_env + w_probe max_K (eq. (16), the default); 'release':
-            w_env r_env + w_probe_mean mean_K + w_probe max_K (NOTES.md's three terms).
+            w_env r_env + w_probe_mean mean_K + w_probe max_K (NOTES.md's three terms);
+            'potential' (ours, a deviation): w_env r_env + w_probe (gamma Phi(s_{t+1}) -
+            Phi(s_t)) with Phi(s) = max_K of the probe returns from s (`potential_shaping`,
+            module docstring); gamma is PPO's.
         w_probe_mean: Weight of the mean over K in the 'release' variant (release: 0.2).
         num_candidates: K, candidates per probe (the paper's ablation: 5).
         horizon: H, probe steps (the paper's ablation: 6).
@@ -280,8 +296,9 @@ class ProbeRewardConfig:
             v = getattr(self, name)
             _require(_finite(v) and v >= 0,
                      f'ProbeRewardConfig.{name} must be finite and >= 0, got {v}')
-        _require(self.variant in ('paper', 'release'),
-                 f"ProbeRewardConfig.variant must be 'paper' or 'release', got {self.variant!r}")
+        _require(self.variant in ('paper', 'release', 'potential'),
+                 "ProbeRewardConfig.variant must be 'paper', 'release' or 'potential', got "
+                 f'{self.variant!r}')
         for name in ('num_candidates', 'horizon'):
             v = getattr(self, name)
             _require(isinstance(v, int) and v >= 1,
@@ -732,7 +749,19 @@ def probe_reward(r_env: Tensor,  # [N]
     limit (steps_left < 1) cannot have been probed: it must have no valid candidate (its
     probe term is then 0).
     """
+    if config.variant == 'potential':
+        raise ValueError("ProbeRewardConfig.variant 'potential' needs the previous state's "
+                         'potential: combine probe_potential and potential_shaping')
     valid = _check_candidates(returns_k, mask)
+    returns_k = _renormalised(returns_k, valid, config, steps_left)
+    reward = shaped_reward(r_env, probe_term(returns_k, valid), config.w_env, config.w_probe)
+    if config.variant == 'release':
+        reward = reward + config.w_probe_mean * probe_mean(returns_k, valid)
+    return reward
+
+
+def _renormalised(returns_k: Tensor, valid: Tensor, config: ProbeRewardConfig,
+                  steps_left: Tensor | None) -> Tensor:  # [N, K]
     if steps_left is not None and config.renormalise_time_limit:
         if steps_left.shape != returns_k.shape[:1]:
             raise ValueError(f'steps_left must be [N] = [{returns_k.shape[0]}], got '
@@ -744,7 +773,37 @@ def probe_reward(r_env: Tensor,  # [N]
         scale = probe_horizon_scale(probe_horizon_mask(steps_left.clamp_min(1),
                                                        config.horizon), config.gamma)
         returns_k = returns_k * scale.to(returns_k.dtype)[:, None]
-    reward = shaped_reward(r_env, probe_term(returns_k, valid), config.w_env, config.w_probe)
-    if config.variant == 'release':
-        reward = reward + config.w_probe_mean * probe_mean(returns_k, valid)
-    return reward
+    return returns_k
+
+
+def probe_potential(returns_k: Tensor,  # [N, K] the sim's probe returns from N states
+                    config: ProbeRewardConfig,
+                    steps_left: Tensor | None = None,  # [N] int, as `probe_reward`'s
+                    ) -> Tensor:  # [N]
+    """Phi(s) of the 'potential' variant: the probe term (max over K) of each probed state,
+    after `probe_reward`'s time-limit renormalisation. Every state must be probeable
+    (steps_left >= 1 where given)."""
+    valid = _check_candidates(returns_k, None)
+    return probe_term(_renormalised(returns_k, valid, config, steps_left), valid)
+
+
+def potential_shaping(phi: Tensor,  # [N] Phi(s_t)
+                      phi_next: Tensor,  # [N] Phi(s_{t+1}) (ignored where `ended`)
+                      ended: Tensor,  # [N] bool: the transition ended the episode
+                      gamma: float) -> Tensor:  # [N]
+    """The potential-based shaping term gamma Phi(s_{t+1}) - Phi(s_t), with Phi = 0 after
+    a transition that ended the episode (Ng, Harada and Russell 1999).
+
+    Over an episode that terminates, sum_t gamma^t F_t = -Phi(s_0): the shaped return
+    differs from the base one by a function of the start state, so the best policy is the
+    base reward's, while F_t credits a_t with the change in what the K probed futures
+    can still earn.
+    """
+    if not (phi.shape == phi_next.shape == ended.shape and phi.ndim == 1):
+        raise ValueError(f'phi {tuple(phi.shape)}, phi_next {tuple(phi_next.shape)} and '
+                         f'ended {tuple(ended.shape)} must be the same [N]')
+    if ended.dtype != torch.bool:
+        raise ValueError(f'ended must be bool, got {ended.dtype}')
+    if not (_finite(gamma) and 0 <= gamma <= 1):
+        raise ValueError(f'gamma must be in [0, 1], got {gamma}')
+    return torch.where(ended, torch.zeros_like(phi_next), gamma * phi_next) - phi

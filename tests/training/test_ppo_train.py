@@ -327,6 +327,9 @@ def test_potential_variant_rewards_are_the_potential_differences(tmp_path: Path)
     assert torch.equal(paper.actions, ro.actions)  # the same actions, the same states
     assert float((ro.rewards - ro.env_rewards).abs().mean()) < float(
         (paper.rewards - paper.env_rewards).abs().mean())
+    # Without probing (PPO) the variant changes nothing: the base reward.
+    plain = trainer(tiny_args(tmp_path, reward=args.reward, rl=RLConfig(probe=False))).collect()
+    assert torch.equal(plain.rewards, plain.env_rewards) and tr.potential is not None
 
 
 @pytest.mark.parametrize('variant', ['paper', 'potential'])

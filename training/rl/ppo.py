@@ -449,7 +449,7 @@ class PPOTrainer:
             returns_k = self._probe_returns(batch, fused)
         else:
             returns_k = torch.zeros(n, k, dtype=torch.float64)
-            rw = dataclasses.replace(rw, w_probe=0.0, w_probe_mean=0.0)
+            rw = dataclasses.replace(rw, w_probe=0.0, w_probe_mean=0.0, variant='paper')
         mask = live[:, None].expand(n, k).contiguous()
         reward = probe_reward(res.reward, returns_k, rw, mask,
                               torch.where(live, res.steps_left, 0))

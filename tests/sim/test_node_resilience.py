@@ -139,12 +139,14 @@ def test_realtime_sim_outlives_garbage_and_a_killed_policy(spawn, rclpy_node) ->
     policy = start_policy(spawn, ns)
     # The policy answers the sim's observations (those answers are what the sim steps with).
     wait_until(lambda: len(set(actions) & set(odom.since(0))) >= 3, 60, 'the policy acting')
+    braked = sim.output().count('braking')  # before the kill: the warning may come at once
     kill(policy)
-    mark, braked = len(odom.seen), sim.output().count('braking')
-    # Without actions it keeps ticking and brakes to a stop.
-    wait_until(lambda: len(odom.seen) >= mark + 8 and odom.seen[-1][1] < 0.5, 60,
-               'ticks that brake to a stop')
-    assert sim.output().count('braking') > braked
+    mark = len(odom.seen)
+    # Without actions it keeps ticking, brakes to a stop and says so (the warning is
+    # throttled to one per 2 s, so one from a hiccup just before the kill can hold it back).
+    wait_until(lambda: len(odom.seen) >= mark + 8 and odom.seen[-1][1] < 0.5
+               and sim.output().count('braking') > braked, 60,
+               'ticks that brake to a stop, and the warning')
     # A new policy acts on it again.
     mark = len(odom.seen)
     policy = start_policy(spawn, ns)

@@ -89,8 +89,9 @@ The choices, and where they leave the paper:
   w_probe Phi(s_{t+1}) to every reward, Phi(s) = max_K of the probe returns from s: a
   state's level (about 4.5 per step here, against a base reward of about 1) enters every
   reward and the return, and its noise (K sampled candidates) every advantage. At the
-  release's 32k steps (1,000 updates, image-free, seed 0) that run's value loss stayed
-  about 10x PPO's and its KL to the IL policy about 3x (reports/rl/long). The potential
+  release's 32k steps (1,000 updates, image-free, 3 seeds) its value loss stayed about
+  10x PPO's, its KL to the IL policy about 2x, and it collided more (CR 0.32 against
+  0.18; reports/rl/long). The potential
   form w_probe (gamma Phi(s_{t+1}) - Phi(s_t)) (`potential_shaping`) keeps what credits
   a_t (Phi(s_{t+1}) still depends on it) and takes out Phi(s_t), which a_t cannot change;
   the sum over an episode telescopes, so the best policy is the base reward's. The

@@ -38,6 +38,21 @@ def _frozen_vector(arr: np.ndarray, dtype: type, n: int, name: str) -> np.ndarra
     return out
 
 
+# The agent categories of the stack's detections (the policy's one-hot, log scenarios,
+# markers) and the other spellings met in logs and scenes.
+AGENT_CATEGORIES: tuple[str, ...] = (
+    'car', 'truck', 'bus', 'pedestrian', 'bicycle', 'motorcycle', 'barrier', 'cone', 'other',
+)
+CATEGORY_ALIASES: dict[str, str] = {'parked_car': 'car', 'van': 'car', 'cyclist': 'bicycle',
+                                    'traffic_cone': 'cone'}
+
+
+def canonical_category(name: str) -> str:
+    """A detection category in AGENT_CATEGORIES ('van' -> 'car', 'trailer' -> 'other')."""
+    name = CATEGORY_ALIASES.get(name, name)
+    return name if name in AGENT_CATEGORIES else 'other'
+
+
 @dataclass(frozen=True, eq=False)
 class Detections:
     """Agent boxes at one instant, column-wise.

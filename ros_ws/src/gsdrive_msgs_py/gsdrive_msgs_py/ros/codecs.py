@@ -61,6 +61,7 @@ from gsdrive_msgs_py.core.types import (
     EgoState,
     MultiModeTrajectory,
     Route,
+    canonical_category,
 )
 
 
@@ -170,13 +171,11 @@ def detections_to_msg(dets: Detections) -> AgentDetectionArray:
     return AgentDetectionArray(header=header(dets.stamp_ns, dets.frame_id), detections=out)
 
 
-# Marker colour per category: the policy's categories and the sim's / nuScenes' aliases of
-# them (gsdrive_policy.core.agents); anything else is grey.
-_CATEGORY_RGB = {'car': (0.2, 0.6, 1.0), 'parked_car': (0.2, 0.6, 1.0), 'van': (0.2, 0.6, 1.0),
-                 'truck': (0.1, 0.3, 0.9), 'bus': (0.5, 0.2, 0.9),
+# Marker colour per category (`canonical_category`: aliases take their class's colour).
+_CATEGORY_RGB = {'car': (0.2, 0.6, 1.0), 'truck': (0.1, 0.3, 0.9), 'bus': (0.5, 0.2, 0.9),
                  'pedestrian': (1.0, 0.6, 0.1), 'bicycle': (1.0, 0.9, 0.1),
-                 'cyclist': (1.0, 0.9, 0.1), 'motorcycle': (0.9, 0.8, 0.3),
-                 'barrier': (0.8, 0.2, 0.2), 'cone': (1.0, 0.4, 0.4)}
+                 'motorcycle': (0.9, 0.8, 0.3), 'barrier': (0.8, 0.2, 0.2),
+                 'cone': (1.0, 0.4, 0.4), 'other': (0.7, 0.7, 0.7)}
 
 
 def detections_to_markers(dets: Detections, lifetime_s: float = 0.6) -> MarkerArray:
@@ -190,7 +189,7 @@ def detections_to_markers(dets: Detections, lifetime_s: float = 0.6) -> MarkerAr
     markers = [Marker(header=hdr, ns='gsdrive_agents', id=0, action=Marker.DELETEALL)]
     for i in range(len(dets)):
         c, s = dets.center_m[i], dets.size_m[i]
-        r, g, b = _CATEGORY_RGB.get(dets.category[i], (0.7, 0.7, 0.7))
+        r, g, b = _CATEGORY_RGB[canonical_category(dets.category[i])]
         pose = Pose(position=Point(x=float(c[0]), y=float(c[1]), z=float(c[2])),
                     orientation=yaw_to_quaternion(float(dets.yaw_rad[i])))
         tid = int(dets.track_id[i])

@@ -11,13 +11,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-# Layout of one detection row (ego frame, SI units). Category names not listed map to
-# 'other'; the simulator's 'parked_car' is a car.
-AGENT_CATEGORIES: tuple[str, ...] = (
-    'car', 'truck', 'bus', 'pedestrian', 'bicycle', 'motorcycle', 'barrier', 'cone', 'other',
-)
-_CATEGORY_ALIASES = {'parked_car': 'car', 'van': 'car', 'cyclist': 'bicycle',
-                     'traffic_cone': 'cone'}
+from gsdrive_msgs_py.core.types import AGENT_CATEGORIES, canonical_category
+
+# Layout of one detection row (ego frame, SI units). The categories are the contract's
+# (gsdrive_msgs_py.core.types): names not listed map to 'other', aliases to their class.
 DETECTION_FIELDS: tuple[str, ...] = (
     'x_m', 'y_m', 'z_m', 'length_m', 'width_m', 'height_m', 'cos_yaw', 'sin_yaw',
     'vx_mps', 'vy_mps', 'score',
@@ -27,8 +24,7 @@ DETECTION_DIM = len(DETECTION_FIELDS)
 
 def category_index(name: str) -> int:
     """Index of a category name in AGENT_CATEGORIES (unknown names -> 'other')."""
-    name = _CATEGORY_ALIASES.get(name, name)
-    return AGENT_CATEGORIES.index(name) if name in AGENT_CATEGORIES else len(AGENT_CATEGORIES) - 1
+    return AGENT_CATEGORIES.index(canonical_category(name))
 
 
 def detection_rows(center_m: np.ndarray, size_m: np.ndarray, yaw_rad: np.ndarray,

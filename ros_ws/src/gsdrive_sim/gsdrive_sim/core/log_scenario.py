@@ -24,7 +24,8 @@ converted by `training.import_nuscenes`, a live recording) has no procedural see
   The boxes (ego frame) are put in the world with the frame's ego pose (planar: x, y, yaw;
   z, pitch and roll are dropped); `log_valid` is False, and the pose hidden far away
   (`agents.hidden_pose`), in the frames where a track is not detected. The category is
-  the track's most frequent one mapped by `agent_category` to `AGENT_CATEGORIES`.
+  the track's most frequent one mapped by `agent_category` to the contract's
+  `AGENT_CATEGORIES`.
   Paths: a track that stays within `static_motion_m` of where it was first seen is static,
   its path a straight segment along its mean yaw from 1 m behind its median centre to
   `static_path_ahead_m` ahead; a moving track's path is its centres (thinned to >= 0.5 m
@@ -71,6 +72,7 @@ import numpy as np
 
 from gsdrive_msgs_py.core import EGO_FRAME, TRAJECTORY_SPEC
 from gsdrive_msgs_py.core.episode import Frame
+from gsdrive_msgs_py.core.types import canonical_category
 from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.road_map import OBSTACLE_COLUMNS, Lane, RoadMap
 from gsdrive_sim.core.scenario import Scenario, ScenarioConfig, signed_curvature
@@ -84,17 +86,6 @@ LOG_SCENARIO_VERSION = 1
 LOG_SCENARIO_SEED = -1
 # Key of the scenario in `GaussianScene.metadata`.
 METADATA_KEY = 'log_scenario'
-
-# Agent categories of a log scenario: the procedural vehicles ('car', 'truck', 'bus') and
-# the other classes the contract's detections carry (the policy's AGENT_CATEGORIES).
-# The simulator itself treats every agent as a box; the category only travels on in
-# its detections.
-AGENT_CATEGORIES: tuple[str, ...] = (
-    'car', 'truck', 'bus', 'pedestrian', 'bicycle', 'motorcycle', 'barrier', 'cone', 'other',
-)
-# Other spellings met in logs and scenes (the procedural 'parked_car', an actor's 'van').
-CATEGORY_ALIASES: dict[str, str] = {'parked_car': 'car', 'van': 'car', 'cyclist': 'bicycle',
-                                    'traffic_cone': 'cone'}
 
 _ROUTE_SPACING_M = 1.0  # as procedural routes
 _SPAWN_SPACING_M = 10.0  # as procedural spawn points
@@ -158,9 +149,8 @@ class LogScenarioOptions:
 
 def agent_category(name: str) -> str:
     """The log scenario category of a detection category ('van' -> 'car', 'trailer' ->
-    'other'): `CATEGORY_ALIASES`, then names in `AGENT_CATEGORIES` kept, else 'other'."""
-    name = CATEGORY_ALIASES.get(name, name)
-    return name if name in AGENT_CATEGORIES else 'other'
+    'other'): the contract's `canonical_category`."""
+    return canonical_category(name)
 
 
 # --- frames -> scenario -----------------------------------------------------------------------

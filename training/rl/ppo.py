@@ -431,12 +431,12 @@ class PPOTrainer:
         rl, rw = self.args.rl, self.args.reward
         n, k = res.reward.shape[0], rw.num_candidates
         live = ~(res.terminated | res.truncated)
+        if rl.probe and batch is None:
+            batch, fused = Observation.collate(res.observations), None
         if rw.variant == 'potential' and rl.probe:
             if self.potential is None:
                 raise RuntimeError("variant 'potential' needs Phi of the states the actions "
                                    'were taken in: `collect` probes them first')
-            if batch is None:
-                batch, fused = Observation.collate(res.observations), None
             # Every env: s_{t+1} where live, the new episode's first state where it ended.
             phi_next = probe_potential(self._probe_returns(batch, fused), rw, res.steps_left)
             shaping = potential_shaping(self.potential, phi_next, ~live, self.args.ppo.gamma)
@@ -444,8 +444,6 @@ class PPOTrainer:
             return (rw.w_env * res.reward + rw.w_probe * shaping,
                     torch.where(live, phi_next, torch.zeros_like(phi_next)))
         if rl.probe and bool(live.any()):
-            if batch is None:
-                batch, fused = Observation.collate(res.observations), None
             returns_k = self._probe_returns(batch, fused)
         else:
             returns_k = torch.zeros(n, k, dtype=torch.float64)

@@ -40,13 +40,13 @@ from gsdrive_sim.core.recon.init import init_gaussians
 from gsdrive_sim.core.recon.optimize import (
     ReconConfig,
     Reconstruction,
-    composite_sky,
+    render_frame,
 )
 from gsdrive_sim.core.recon.optimize import evaluate_views as evaluate
 from gsdrive_sim.core.recon.scene_out import procedural_seed, reconstructed_scene
 from gsdrive_sim.core.recon.update import update_init
 from gsdrive_sim.core.recon.views import ViewSet, load_views, split_frames
-from gsdrive_sim.core.render import RasterConfig, rasterize
+from gsdrive_sim.core.render import RasterConfig
 from gsdrive_sim.core.scene import GaussianScene
 
 log = logging.getLogger('training.reconstruct')
@@ -114,9 +114,7 @@ def heldout_figure(gaussians: GaussianSet, views: ViewSet, frame: int, raster: R
     from gsdrive_sim.core.render_rig import to_rgb8
     from training.visualize import camera_grid
 
-    width, height = views.size
-    color = composite_sky(rasterize(gaussians, views.viewmats[frame], views.Ks[frame], width,
-                                    height, raster, backend), views.sky[frame], raster)
+    color, _ = render_frame(gaussians, views, frame, raster, backend)
     logged = to_rgb8(views.images[frame])
     top = camera_grid(logged, views.camera_names, f'logged, {label or f"frame {frame}"}')
     bottom = camera_grid(to_rgb8(color), views.camera_names, f'reconstructed {caption}')

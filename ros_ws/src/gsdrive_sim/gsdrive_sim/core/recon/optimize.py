@@ -255,10 +255,7 @@ class Reconstruction:
                ) -> tuple[torch.Tensor, RenderOutput]:  # [C, H, W, 3] with sky
         """Colour (with the sky) and the raw render of one frame of `views`."""
         g = self._live() if gaussians is None else gaussians
-        width, height = views.size
-        out = rasterize(g, views.viewmats[frame], views.Ks[frame], width, height,
-                        self.raster, self.backend)
-        return composite_sky(out, views.sky[frame], self.raster), out
+        return render_frame(g, views, frame, self.raster, self.backend)
 
     # --- one step -----------------------------------------------------------------------
     def step(self) -> StepLosses:
@@ -393,26 +390,31 @@ class Reconstruction:
         return evaluate_views(self.gaussians(), views, self.raster, self.backend)
 
 
+def render_frame(gaussians: GaussianSet, views: ViewSet, frame: int, raster: RasterConfig,
+                 backend: str = 'auto') -> tuple[torch.Tensor, RenderOutput]:
+    """Colour [C, H, W, 3] (with the views' sky) and the raw render of one frame."""
+    width, height = views.size
+    out = rasterize(gaussians, views.viewmats[frame], views.Ks[frame], width, height, raster,
+                    backend)
+    return composite_sky(out, views.sky[frame], raster), out
+
+
 @torch.no_grad()
 def evaluate_views(gaussians: GaussianSet, views: ViewSet, raster: RasterConfig,
                    backend: str = 'auto', truth: GaussianSet | None = None,
                    ) -> dict[str, float]:
     """Mean PSNR / SSIM of every frame of `views` against its logged images (actor pixels
     excluded) and, with `truth` (the true static Gaussians), against their render."""
-    width, height = views.size
     scores: dict[str, list[float]] = {'psnr_db': [], 'ssim': []}
     if truth is not None:
         scores.update(psnr_truth_db=[], ssim_truth=[])
     for f in range(views.num_frames):
-        vm, K, sky = views.viewmats[f], views.Ks[f], views.sky[f]
-        color = composite_sky(rasterize(gaussians, vm, K, width, height, raster, backend),
-                              sky, raster)
+        color, _ = render_frame(gaussians, views, f, raster, backend)
         target, mask = views.images[f], views.masks[f]
         scores['psnr_db'].append(psnr(color, target, mask))
         scores['ssim'].append(ssim(torch.where(mask[..., None], color, target), target))
         if truth is not None:
-            ref = composite_sky(rasterize(truth, vm, K, width, height, raster, backend), sky,
-                                raster).clamp(0, 1)
+            ref = render_frame(truth, views, f, raster, backend)[0].clamp(0, 1)
             scores['psnr_truth_db'].append(psnr(color, ref))
             scores['ssim_truth'].append(ssim(color, ref))
     return {k: sum(v) / len(v) for k, v in scores.items() if v}

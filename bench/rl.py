@@ -27,10 +27,20 @@ env-steps per second
 (`num_envs x num_steps` over them) and where the loop's time goes (the trainer's
 `SectionTimer`: env step with the renders inside it, policy forward, reference forward,
 candidate sampling, probe, PPO update), as shares of the loop's wall time.
+
+The arithmetic behind them: one more update per arm runs under torch's `FlopCounterMode`
+(attention's fused fast path off, so its matmuls are counted; the rasterizer's C++ and
+the probe's compiled kernels are not torch matmuls and are not), giving the policy's
+GFLOP per env-step in collection and in the update. `matmul_gflop_per_s` is this
+machine's fp32 GEMM rate at the torch thread count, timed on a 1024x256 @ 256x1024
+product; `<arm>.steps_per_s_if_all_flops_at_matmul_rate` is that rate over the arm's
+GFLOP per env-step: what the loop would do if the network were its only cost and ran at
+the GEMM rate, an upper bound to set the goals beside.
 JSON keys: collect_steps_per_s_images, loop_steps_per_s_images, collect_steps_per_s_state,
 loop_steps_per_s_state, collect_steps_per_s_ros, loop_steps_per_s_ros, ros_over_inprocess
-(wall-time ratio of the whole loop, images), `goals.<key>.{goal, value, met}` (issue 11's
-targets) and `arms.<arm>` with the details.
+(wall-time ratio of the whole loop, images), matmul_gflop_per_s,
+`goals.<key>.{goal, value, met}` (issue 11's targets) and `arms.<arm>` with the details
+(`gflop_per_env_step.{collect, update, total}` among them).
 """
 
 from __future__ import annotations
@@ -46,6 +56,7 @@ import time
 from pathlib import Path
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from gsdrive_policy.core.config import get_config
 from gsdrive_policy.core.policy import GSDrivePolicy
@@ -63,8 +74,36 @@ SECTIONS = ('env_step', 'scene_build', 'render', 'policy_forward', 'reference_fo
             'candidates', 'probe', 'ppo_update')
 
 
+def matmul_gflop_per_s(repeats: int = 50) -> float:
+    """fp32 GEMM rate of this machine at torch's thread count (median of `repeats`)."""
+    a, b = torch.randn(1024, 256), torch.randn(256, 1024)
+    for _ in range(5):
+        a @ b
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t0)
+    return 2 * 1024 * 256 * 1024 / statistics.median(times) / 1e9
+
+
+def counted_update(trainer: PPOTrainer) -> tuple[float, float]:
+    """GFLOP of one collection and one update of `trainer`, counted by torch."""
+    fast = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)  # count attention's matmuls
+    try:
+        with FlopCounterMode(display=False) as collect:
+            rollout = trainer.collect()
+        with FlopCounterMode(display=False) as update:
+            trainer.update(rollout)
+    finally:
+        torch.backends.mha.set_fastpath_enabled(fast)
+    return collect.get_total_flops() / 1e9, update.get_total_flops() / 1e9
+
+
 def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -> dict:
-    """`warmup` + `updates` PPO updates of one trainer; medians of the measured ones."""
+    """`warmup` + `updates` PPO updates of one trainer; medians of the measured ones, then
+    one counted update (`counted_update`)."""
     backend = make_backend(args, policy.cfg, rig)
     try:
         trainer = PPOTrainer(policy, backend, args)
@@ -86,6 +125,7 @@ def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -
             seconds = trainer.timer.seconds()
             for name in SECTIONS:
                 shares[name].append(seconds.get(name, 0.0) / (t2 - t0))
+        gflop_collect, gflop_update = counted_update(trainer)
     finally:
         close = getattr(backend, 'close', None)
         if close is not None:
@@ -100,6 +140,9 @@ def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -
             'loop_steps_per_s': round(steps / loop, 3),
             'share_of_loop': {name: round(statistics.median(v), 4)
                               for name, v in shares.items()},
+            'gflop_per_env_step': {'collect': round(gflop_collect / steps, 4),
+                                   'update': round(gflop_update / steps, 4),
+                                   'total': round((gflop_collect + gflop_update) / steps, 4)},
             'gradient_steps': grad_steps,
             'collect_s': [round(x, 4) for x in collect_s],
             'update_s': [round(x, 4) for x in update_s]}
@@ -143,10 +186,15 @@ def main() -> None:
             policy, rig = initial_policy(base)
             arms['ros'] = run_arm(ros_args, policy, rig, opts.updates, opts.ros_warmup)
 
+    gemm = matmul_gflop_per_s()
+    for res in arms.values():
+        res['steps_per_s_if_all_flops_at_matmul_rate'] = round(
+            gemm / res['gflop_per_env_step']['total'], 1)
     out = {'torch_threads': torch.get_num_threads(), 'cpu_count': os.cpu_count(),
            'platform': platform.platform(), 'device': opts.device, 'seed': opts.seed,
            'num_envs': base.ppo.num_envs, 'num_steps': base.ppo.num_steps,
            'num_candidates': base.reward.num_candidates, 'horizon': base.reward.horizon}
+    out['matmul_gflop_per_s'] = round(gemm, 1)
     for arm, res in arms.items():
         out[f'collect_steps_per_s_{arm}'] = res['collect_steps_per_s']
         out[f'loop_steps_per_s_{arm}'] = res['loop_steps_per_s']

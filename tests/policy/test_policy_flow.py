@@ -181,6 +181,25 @@ def test_cfg_scales_zero_one_and_w() -> None:
     torch.testing.assert_close(cfg_combine(v_c, v_u, 1.0), v_c)
 
 
+def test_one_time_per_sample_equals_the_same_time_for_every_mode() -> None:
+    """The ODE passes t as [B, 1] (embedded once per sample); it must mean t for all modes."""
+    net = _velocity_net()
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 3, 6, 2, generator=g)
+    cond = torch.randn(2, 4, 32, generator=g)
+    t = torch.tensor([[0.25], [0.75]])
+    with torch.no_grad():
+        torch.testing.assert_close(net(x, t, cond), net(x, t.expand(2, 3), cond))
+        torch.testing.assert_close(net.guided(x, t, cond, 2.0),
+                                   net.guided(x, t.expand(2, 3), cond, 2.0))
+        assert not torch.allclose(net(x, t, cond), net(x, t.flip(0), cond))
+        with pytest.raises(ValueError, match=r'\[B, M\] or \[B, 1\]'):
+            net(x, torch.zeros(2, 2), cond)
+    seen = []
+    integrate(lambda xx, tt: seen.append(tt.shape) or torch.zeros_like(xx), x, 2, 'euler')
+    assert seen == [torch.Size([2, 1])] * 2
+
+
 def test_condition_dropout_uses_the_generator() -> None:
     cond = torch.ones(64, 4, 8)
     null = torch.zeros(4, 8)

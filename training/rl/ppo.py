@@ -373,11 +373,13 @@ class PPOTrainer:
         (`_image_features`) and reused by the reference and the update."""
         value_ids = {id(p) for p in self.policy.value_head.parameters()}
         lr = args.ppo.learning_rate
+        # fused: one kernel over all parameters (2.0 against 5.2 ms a step for image_free,
+        # 3.5 against 11.1 for small, on this CPU; the same update up to rounding).
         self.optimizer = torch.optim.Adam([
             {'params': [p for p in self.policy.parameters()
                         if id(p) not in value_ids and p.requires_grad], 'lr': lr},
             {'params': list(self.policy.value_head.parameters()),
-             'lr': args.rl.value_learning_rate or lr}])
+             'lr': args.rl.value_learning_rate or lr}], fused=True)
         self.kl = AdaptiveKL(args.kl)
         self.generators = {name: torch.Generator().manual_seed(args.seed * 3 + i)
                            for i, name in enumerate(('actions', 'candidates', 'minibatches'))}

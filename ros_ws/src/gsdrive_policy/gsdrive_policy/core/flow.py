@@ -303,7 +303,8 @@ def integrate(velocity: VelocityFn, x0: Tensor, steps: int, solver: str = 'midpo
     """Integrate dx/dt = velocity(x, t) from t = 0 to 1 with fixed steps.
 
     Args:
-        velocity: (x [B, n, *S], t [B, n]) -> [B, n, *S].
+        velocity: (x [B, n, *S], t [B, 1]) -> [B, n, *S]; t is one time per sample, the
+            same for its n rows (a velocity net then embeds it once, not n times).
         x0: [B, n, *S] start (the cluster centres).
         steps: Number of steps (Euler: `steps` evaluations; midpoint: 2 `steps`).
         solver: 'euler' or 'midpoint'.
@@ -316,7 +317,7 @@ def integrate(velocity: VelocityFn, x0: Tensor, steps: int, solver: str = 'midpo
                          f'{solver!r}')
     h = 1.0 / steps
     x = x0
-    tshape = x0.shape[:2]
+    tshape = (x0.shape[0], 1)
     for k in range(steps):
         t = x0.new_full(tshape, k * h)
         if solver == 'euler':
@@ -368,16 +369,17 @@ class VelocityNet(nn.Module):
 
         Args:
             x_t: [B, M, T, 2] trajectories at time t [m].
-            t: [B, M] times.
+            t: [B, M] times, or [B, 1]: one time for all of a sample's modes (the ODE's),
+                embedded once per sample.
             cond: [B, Q, d] condition (fused queries, or the null condition).
 
         Returns:
             [B, M, T, 2] velocities [m per unit t].
         """
         bsz, m = x_t.shape[:2]
-        if m != self.mode.shape[0] or t.shape != (bsz, m):
+        if m != self.mode.shape[0] or t.shape not in ((bsz, m), (bsz, 1)):
             raise ValueError(f'velocity net expects [B, {self.mode.shape[0]}, T, 2] and t '
-                             f'[B, M]; got {list(x_t.shape)} and {list(t.shape)}')
+                             f'[B, M] or [B, 1]; got {list(x_t.shape)} and {list(t.shape)}')
         h = self.inp(x_t.flatten(2) / self.traj_scale_m)
         h = h + self.time(time_embedding(t, self.d_model)) + self.mode
         for layer in self.layers:
@@ -390,7 +392,7 @@ class VelocityNet(nn.Module):
 
         Args:
             x_t: [B, M, T, 2] trajectories.
-            t: [B, M] times.
+            t: [B, M] or [B, 1] times (as `forward`).
             cond: [B, Q, d] condition.
             scale: Guidance scale (float, or [B]); 1 skips the null branch, 0 the
                 conditional one.

@@ -56,6 +56,7 @@ import time
 from pathlib import Path
 
 import torch
+from torch.utils._python_dispatch import _disable_current_modes
 from torch.utils.flop_counter import FlopCounterMode
 
 from gsdrive_policy.core.config import get_config
@@ -88,15 +89,27 @@ def matmul_gflop_per_s(repeats: int = 50) -> float:
 
 
 def counted_update(trainer: PPOTrainer) -> tuple[float, float]:
-    """GFLOP of one collection and one update of `trainer`, counted by torch."""
+    """GFLOP of one collection and one update of `trainer`, counted by torch.
+
+    The probe runs outside the counter: a compiled graph meeting a dispatch mode falls
+    back to eager for the rest of the process, and its kernels are no matmuls anyway.
+    """
+    probe = trainer.backend.probe
+
+    def uncounted(*args, **kwargs):
+        with _disable_current_modes():
+            return probe(*args, **kwargs)
+
     fast = torch.backends.mha.get_fastpath_enabled()
     torch.backends.mha.set_fastpath_enabled(False)  # count attention's matmuls
+    trainer.backend.probe = uncounted
     try:
         with FlopCounterMode(display=False) as collect:
             rollout = trainer.collect()
         with FlopCounterMode(display=False) as update:
             trainer.update(rollout)
     finally:
+        del trainer.backend.probe  # the class's method again
         torch.backends.mha.set_fastpath_enabled(fast)
     return collect.get_total_flops() / 1e9, update.get_total_flops() / 1e9
 

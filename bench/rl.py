@@ -14,11 +14,14 @@ then six for the images arm too, so that both measure the same updates):
 - ros: the `small` policy against 4 lockstep sim nodes started here (`RosBackend`),
   images rendered by the nodes at 112x64 and decoded from their topics.
 
-Scenes are drawn from the first 32 train seeds, their scenarios built before the clock
-starts and their simulators kept (`BackendConfig.scene_count`, `max_cached_sims`), as in
-a long run where every scene has been met once; the simulators' construction still shows
-as `scene_build`. The sim nodes keep theirs too (`RosBackendConfig.node_cached_scenes`,
-32). Every measured update trains the policy (no value warm-up; the camera backbone keeps
+Scenes are drawn from the first 32 train seeds, their simulators (and, with images, their
+Gaussians) built before the clock starts and kept, as in a long run where every scene has
+been met once: `InProcessBackend.preload` with `BackendConfig.scene_count` and
+`max_cached_sims` 32; the sim nodes build the same 32 before their services come up
+(`RosBackendConfig.preload_scenes`, `node_cached_scenes` 32). Without that, each node met
+most scenes for the first time inside the measured updates (0.5-1.5 s a reset against
+0.1 s), while the in-process arm's four envs share one cache.
+Every measured update trains the policy (no value warm-up; the camera backbone keeps
 its IL weights, `RLConfig.freeze`), and its gradient steps are recorded (the KL early
 stop ends some updates before their 16 minibatches).
 
@@ -119,6 +122,9 @@ def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -
     one counted update (`counted_update`)."""
     backend = make_backend(args, policy.cfg, rig)
     try:
+        preload = getattr(backend, 'preload', None)  # the ROS arm's nodes preloaded theirs
+        if preload is not None:
+            preload()
         trainer = PPOTrainer(policy, backend, args)
         steps = args.ppo.num_envs * args.ppo.num_steps
         collect_s, update_s, grad_steps = [], [], []
@@ -195,6 +201,7 @@ def main() -> None:
             ros_args = dataclasses.replace(base, backend_kind='ros', ros=RosBackendConfig(
                 namespaces=tuple(f'/bench_rl{i}' for i in range(base.ppo.num_envs)),
                 scene_count=SCENES, start_nodes=True, compile_probe=True, device=opts.device,
+                preload_scenes=True, node_cached_scenes=SCENES, discovery_timeout_s=600.0,
                 log_dir=Path(tmp) / 'nodes', call_timeout_s=900.0))  # the nodes' compiles
             policy, rig = initial_policy(base)
             arms['ros'] = run_arm(ros_args, policy, rig, opts.updates, opts.ros_warmup)

@@ -17,6 +17,7 @@ from gsdrive_sim.ros.session import (
     SimSession,
     SimSessionConfig,
     SimSessionError,
+    parse_seed_list,
 )
 
 
@@ -119,3 +120,38 @@ def test_resets_reuse_the_simulators_of_recent_scenes() -> None:
     assert s.sim is not first_sim
     with pytest.raises(ValueError, match='max_cached_scenes'):
         SimSessionConfig(max_cached_scenes=0)
+
+
+def test_seed_lists_parse_and_bad_ones_say_how_to_write_them() -> None:
+    assert parse_seed_list('') == ()
+    assert parse_seed_list('7') == (7,)
+    assert parse_seed_list('3-5, 9,4') == (3, 4, 5, 9)  # order kept, repeats dropped
+    for bad, match in (('a', 'bad scene seed'), ('3-', 'bad scene seed'), ('-2', 'bad scene'),
+                       ('5-3', 'runs backwards'), ('1.5', 'bad scene seed')):
+        with pytest.raises(ValueError, match=match):
+            parse_seed_list(bad)
+
+
+def test_preload_config_is_checked() -> None:
+    with pytest.raises(ValueError, match='more than max_cached_scenes'):
+        SimSessionConfig(max_cached_scenes=2, preload_scenes=(1, 2, 3))
+    with pytest.raises(ValueError, match='procedural seeds'):
+        SimSessionConfig(preload_scenes=(-1,))
+    SimSessionConfig(max_cached_scenes=2, preload_scenes=(1, 2, 1))  # two scenes
+
+
+def test_preloaded_scenes_serve_resets_without_a_build() -> None:
+    """A preloaded scene's reset uses the simulator (and Gaussians) built at start-up."""
+    s = SimSession(SimSessionConfig(preload_scenes=(3, 5), max_cached_scenes=2),
+                   nuscenes_rig(32, 16))
+    assert s.preload() >= 0.0
+    assert not s.ready  # no episode yet
+    built = dict(s._sims)
+    assert sorted(built) == [3, 5]
+    assert all(sim._scene is not None for sim in built.values())
+    s.reset('5', 0)
+    assert s.sim is built[5]
+    s.reset('3', 1)
+    assert s.sim is built[3]
+    s.reset('4', 0)  # not preloaded: built now, and the least recently used (5) evicted
+    assert s.sim is not built[5] and sorted(s._sims) == [3, 4]

@@ -243,6 +243,34 @@ def test_lockstep_republishes_the_sent_messages_without_rendering_again() -> Non
         ctx.try_shutdown()
 
 
+def test_preload_scenes_parameter_builds_them_before_the_services() -> None:
+    """`preload_scenes` takes a list with ranges or one integer; the scenes are cached by
+    the time the node exists (its services with them); a bad list stops it at start-up."""
+    import rclpy
+
+    from gsdrive_sim.ros.sim_node import SimNode
+
+    ctx = rclpy.Context()
+    ctx.init()
+    try:
+        for value, seeds in (('3-4,6', [3, 4, 6]), (7, [7])):
+            node = SimNode(context=ctx, parameter_overrides=[
+                Parameter('namespace', value='/preload'), Parameter('width', value=32),
+                Parameter('height', value=16), Parameter('max_cached_scenes', value=3),
+                Parameter('preload_scenes', value=value)])
+            assert sorted(node.session._sims) == seeds
+            assert not node.session.ready  # the first episode still starts from a timer
+            node.destroy_node()
+        for value, match in (('3,x', 'bad scene seed'), ('0-9', 'more than max_cached')):
+            with pytest.raises(ValueError, match=match):
+                SimNode(context=ctx, parameter_overrides=[
+                    Parameter('namespace', value='/preload_bad'),
+                    Parameter('max_cached_scenes', value=3),
+                    Parameter('preload_scenes', value=value)])
+    finally:
+        ctx.try_shutdown()
+
+
 def test_reward_parameters_set_the_base_reward(spawn, rclpy_node) -> None:
     """RAD's event reward through the node's `reward.<field>` parameters: a clean step earns
     exactly 0 (penalties only), where the default reward pays survival and progress; a bad

@@ -358,3 +358,20 @@ def test_probe_term_credits_the_action_taken(variant: str) -> None:
     reward, probe = tr.shaped_reward(res)
     assert float(probe[0]) > float(probe[1]) + 1.0
     assert float(reward[0]) > float(reward[1])
+
+
+def test_preload_builds_the_pool_it_will_draw_from() -> None:
+    """`InProcessBackend.preload`: the pool's first `max_cached_sims` simulators, with their
+    Gaussians only when the policy renders; later draws reuse them."""
+    pool = list(split_seeds('train')[:3])
+    config = BackendConfig(scene_count=3, max_cached_sims=2)
+    free = InProcessBackend(config, 2, get_config('image_free'), None, seed=0)
+    free.preload()
+    assert list(free._sims) == pool[:2]
+    assert all(sim._scene is None for sim in free._sims.values())  # no images: no Gaussians
+    images = InProcessBackend(config, 2, get_config('small'), nuscenes_rig(48, 32), seed=0)
+    images.preload()
+    built = dict(images._sims)
+    assert list(built) == pool[:2] and all(s._scene is not None for s in built.values())
+    for seed in pool[:2]:
+        assert images._sim(seed) is built[seed]

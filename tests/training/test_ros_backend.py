@@ -37,6 +37,7 @@ TIME_LIMIT = 2  # steps: env 0 truncates before its collision at step 3 (below)
 # Fixed anchor actions (x, y) per env: env 1 ends its first episode at step 1 and env 0 at
 # step 3 (collisions), so the run holds auto-resets.
 ACTIONS = torch.tensor([[120, 60], [60, 0]])
+PRELOAD = 2
 
 
 def tiny_policy() -> GSDrivePolicy:
@@ -50,8 +51,11 @@ def tiny_policy() -> GSDrivePolicy:
 
 @pytest.fixture(scope='module')
 def nodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[list[NodeProcess]]:
+    # preload_scenes: the nodes build the first PRELOAD train scenes before serving (the
+    # back ends below still draw from the whole split).
     config = RosBackendConfig(namespaces=NAMESPACES, time_limit_steps=TIME_LIMIT,
-                              log_dir=tmp_path_factory.mktemp('sim_nodes'))
+                              log_dir=tmp_path_factory.mktemp('sim_nodes'),
+                              preload_scenes=True, scene_count=PRELOAD)
     procs = start_sim_nodes(config)
     yield procs
     for proc in procs:
@@ -74,6 +78,16 @@ def assert_same_observation(a, b, what: str) -> None:
     # poses equal to 1e-15, the route in the ego frame to 1e-15 m (seen: 1.4e-17 m once).
     torch.testing.assert_close(a.T_ego_camera, b.T_ego_camera, rtol=0.0, atol=1e-15)
     torch.testing.assert_close(a.route, b.route, rtol=0.0, atol=1e-15)
+
+
+@pytest.mark.timeout(120)
+def test_started_nodes_preloaded_the_scene_pool(nodes: list[NodeProcess]) -> None:
+    """`preload_scenes` reaches the started nodes: each built the pool before serving."""
+    with RosBackend(backend_config(), tiny_policy().cfg, seed=0, processes=nodes):
+        pass  # their services are up, so their start-up (and its log line) is done
+    for proc in nodes:
+        log = proc.log_path.read_text()
+        assert f'preloaded {PRELOAD} scenes' in log, log[-2000:]
 
 
 @pytest.mark.timeout(240)

@@ -321,6 +321,15 @@ class InProcessBackend(RolloutBackend):
             self._sims.move_to_end(scene_seed)
         return sim
 
+    def preload(self) -> None:
+        """Build the simulators of the scene pool's first `max_cached_sims` seeds, and their
+        Gaussians when the policy reads images, before training draws them (what a long
+        run reaches once every scene has been met; `bench/rl.py` measures from there)."""
+        for seed in self._scene_pool[:self.config.max_cached_sims].tolist():
+            sim = self._sim(int(seed))
+            if self.policy_config.use_images:
+                sim.scene()
+
     def _state(self, i: int) -> SimState:
         state = self.states[i]
         if state is None:

@@ -155,6 +155,11 @@ class RosBackendConfig:
         compile_probe: Started nodes' `compile_probe`.
         node_cached_scenes: Started nodes' `max_cached_scenes` (each keeps the simulators of
             this many scenes it met; the in-process back end's `max_cached_sims`).
+        preload_scenes: Started nodes build the scene pool's first `node_cached_scenes`
+            scenes before their services come up (their `preload_scenes`), so that no reset
+            stalls on a node's first meeting of a scene (0.5-1.5 s here, against 0.1 s for
+            a scene it has met). The same builds, paid at start-up: 20-40 s for 32 scenes
+            with 4 nodes on 2 cores (raise `discovery_timeout_s` for more).
         reward: Started nodes' base reward (their `reward.<field>` parameters). Nodes that
             already run keep the reward they were started with: start them with
             `reward_parameter_args`' words for a changed one.
@@ -177,6 +182,7 @@ class RosBackendConfig:
     time_limit_steps: int | None = None
     compile_probe: bool = False
     node_cached_scenes: int = 32
+    preload_scenes: bool = False
     reward: RewardConfig = field(default_factory=RewardConfig)
     render_backend: str = 'auto'
     device: str = 'cpu'
@@ -214,6 +220,11 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
     env = os.environ.copy()
     if config.node_threads > 0:
         env['OMP_NUM_THREADS'] = str(config.node_threads)
+    preload: list[str] = []
+    if config.preload_scenes:
+        pool = scene_pool(config.split, config.scene_count, 'RosBackendConfig')
+        seeds = ','.join(str(int(s)) for s in pool[:config.node_cached_scenes])
+        preload = ['-p', f'preload_scenes:={seeds}']
     procs: list[NodeProcess] = []
     try:
         for ns in config.namespaces:
@@ -226,7 +237,7 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
                     '-p', f'compile_probe:={str(config.compile_probe).lower()}',
                     '-p', f'backend:={config.render_backend}',
                     '-p', f'device:={config.device}',
-                    '-p', f'max_cached_scenes:={config.node_cached_scenes}',
+                    '-p', f'max_cached_scenes:={config.node_cached_scenes}', *preload,
                     *reward_parameter_args(config.reward)]
             procs.append(NodeProcess(f'sim_node {ns}', argv,
                                      Path(config.log_dir) / f'{name}.log', env))

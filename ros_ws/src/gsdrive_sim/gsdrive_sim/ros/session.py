@@ -9,6 +9,7 @@ file that does not exist).
 from __future__ import annotations
 
 import logging
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,6 +56,10 @@ class SimSessionConfig:
         max_cached_scenes: Procedural scenes whose simulators are kept (least recently used
             evicted): a reset to one of them reuses its Gaussians and renderer instead of
             building them again (0.4-0.9 s here). An RL env draws a new scene every episode.
+        preload_scenes: Procedural scene seeds whose simulators (scenario, Gaussians) are
+            built before the node serves anything (`SimSession.preload`): a fleet that
+            will draw from them pays the builds at start-up, not as a stalled reset in the
+            middle of a rollout. At most `max_cached_scenes` of them.
     """
 
     scenario_seed: int = 0
@@ -66,10 +71,38 @@ class SimSessionConfig:
     time_limit_steps: int = 0
     reward: RewardConfig = field(default_factory=RewardConfig)
     max_cached_scenes: int = 4
+    preload_scenes: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         if self.max_cached_scenes < 1:
             raise ValueError(f'max_cached_scenes must be >= 1, got {self.max_cached_scenes}')
+        bad = [s for s in self.preload_scenes if not 0 <= int(s) < 2 ** 31]
+        if bad:
+            raise ValueError(f'preload_scenes must be procedural seeds in [0, 2^31), got {bad}')
+        if len(set(self.preload_scenes)) > self.max_cached_scenes:
+            raise ValueError(f'preload_scenes names {len(set(self.preload_scenes))} scenes, '
+                             f'more than max_cached_scenes ({self.max_cached_scenes}) keeps')
+
+
+def parse_seed_list(text: str) -> tuple[int, ...]:
+    """'0-31,40,45-47' -> (0, ..., 31, 40, 45, 46, 47); '' -> (). Order kept, repeats dropped.
+
+    Raises:
+        ValueError: A token that is not a seed or an ascending range 'a-b'.
+    """
+    seeds: dict[int, None] = {}
+    for token in (t.strip() for t in text.split(',')):
+        if not token:
+            continue
+        lo, sep, hi = token.partition('-')
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise ValueError(f"bad scene seed {token!r} in {text!r}: write seeds and ranges "
+                             "such as '0-31,40'")
+        first, last = int(lo), int(hi) if sep else int(lo)
+        if last < first:
+            raise ValueError(f'bad scene range {token!r} in {text!r}: it runs backwards')
+        seeds.update(dict.fromkeys(range(first, last + 1)))
+    return tuple(seeds)
 
 
 @dataclass(frozen=True)
@@ -156,13 +189,9 @@ class SimSession:
         if scene is None and scenario.seed in self._sims:
             sim = self._sims[scenario.seed]  # a procedural scene met before: its renderer
         else:
-            config = SimConfig(reactive_agents=self.config.reactive_agents or None,
-                               compile_probe=self.config.compile_probe,
-                               time_limit_steps=self.config.time_limit_steps or None,
-                               reward=self.config.reward)
             # Built aside and swapped in at the end: a failed reset leaves the episode as
             # it was.
-            sim = Simulator(scenario, config, device=self.device)
+            sim = self._simulator(scenario)
             if scene is not None:
                 try:
                     sim.use_scene(scene)
@@ -170,13 +199,35 @@ class SimSession:
                     raise SimSessionError(str(exc)) from exc
         state = sim.reset(seed=int(seed))
         if scene is None:
-            self._sims[scenario.seed] = sim
-            self._sims.move_to_end(scenario.seed)
-            while len(self._sims) > self.config.max_cached_scenes:
-                self._sims.popitem(last=False)
+            self._keep(scenario.seed, sim)
         self._scene_file = None if scene is None else scene_id or self.config.scene_file
         self.sim, self.seed, self.state = sim, int(seed), state
         return f'{what}, seed {self.seed}'
+
+    def preload(self) -> float:
+        """Build the simulators of `config.preload_scenes` (scenario and Gaussians) into
+        the scene cache; returns the seconds it took. No episode starts."""
+        t0 = time.perf_counter()
+        for seed in self.config.preload_scenes:
+            if seed not in self._sims:
+                sim = self._simulator(cached_scenario(int(seed)))
+                sim.scene()  # the Gaussians a first render would build
+                self._keep(int(seed), sim)
+        return time.perf_counter() - t0
+
+    def _simulator(self, scenario: Scenario) -> Simulator:
+        config = SimConfig(reactive_agents=self.config.reactive_agents or None,
+                           compile_probe=self.config.compile_probe,
+                           time_limit_steps=self.config.time_limit_steps or None,
+                           reward=self.config.reward)
+        return Simulator(scenario, config, device=self.device)
+
+    def _keep(self, seed: int, sim: Simulator) -> None:
+        """Cache a procedural scene's simulator (least recently used evicted)."""
+        self._sims[seed] = sim
+        self._sims.move_to_end(seed)
+        while len(self._sims) > self.config.max_cached_scenes:
+            self._sims.popitem(last=False)
 
     def _require(self) -> None:
         if not self.ready:

@@ -52,6 +52,7 @@ from gsdrive_sim.ros.session import (
     SimSessionConfig,
     SimSessionError,
     StepResult,
+    parse_seed_list,
 )
 
 # Realtime: an action answering one of this many latest observations is taken.
@@ -105,6 +106,11 @@ class SimNode(Node):
         p('max_cached_scenes', 4, _desc(
             'Procedural scenes whose simulators are kept for later resets (an RL env draws '
             'a new scene every episode)', 1, 10000, integer=True))
+        preload = _desc("Procedural scene seeds to build before the services come up, e.g. "
+                        "'0-31,40' or 7 (an RL fleet that draws from them then never stalls "
+                        'on a first meeting); at most max_cached_scenes')
+        preload.dynamic_typing = True  # `-p preload_scenes:=7` arrives as an integer
+        p('preload_scenes', '', preload)
         p('time_limit_steps', 0, _desc('Episode time limit [steps] (0: each scenario\'s)', 0,
                                        1_000_000, integer=True))
         default_reward = RewardConfig()
@@ -124,9 +130,14 @@ class SimNode(Node):
             compile_probe=bool(g('compile_probe')),
             time_limit_steps=int(g('time_limit_steps')),
             max_cached_scenes=int(g('max_cached_scenes')),
+            preload_scenes=parse_seed_list(str(g('preload_scenes'))),
             reward=RewardConfig(**{f.name: float(g(REWARD_PARAMETER_PREFIX + f.name))
                                    for f in fields(RewardConfig)}))
         self.session = SimSession(self.config, self.rig)
+        if self.config.preload_scenes:  # before any service exists: not ready until built
+            seconds = self.session.preload()
+            self.get_logger().info(f'preloaded {len(self.config.preload_scenes)} scenes in '
+                                   f'{seconds:.1f} s')
         self.snapshots: SnapshotStore = SnapshotStore(int(g('max_snapshots')))
         self.stale_timeout_s = float(g('stale_action_timeout_s'))
         self.auto_reset = bool(g('auto_reset'))

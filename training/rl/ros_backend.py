@@ -158,8 +158,8 @@ class RosBackendConfig:
         preload_scenes: Started nodes build the scene pool's first `node_cached_scenes`
             scenes before their services come up (their `preload_scenes`), so that no reset
             stalls on a node's first meeting of a scene (0.5-1.5 s here, against 0.1 s for
-            a scene it has met). The same builds, paid at start-up: 20-40 s for 32 scenes
-            with 4 nodes on 2 cores (raise `discovery_timeout_s` for more).
+            a scene it has met). The same builds, paid at start-up, 0.5-1.5 s a scene and
+            node: raise `discovery_timeout_s` for a pool that takes longer.
         reward: Started nodes' base reward (their `reward.<field>` parameters). Nodes that
             already run keep the reward they were started with: start them with
             `reward_parameter_args`' words for a changed one.

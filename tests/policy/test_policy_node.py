@@ -102,17 +102,26 @@ class Inputs:
     def stamps(self) -> list[int]:
         return [codecs.stamp_to_ns(a.header.stamp) for a in self.actions]
 
-    def until_answered(self, k: int, what: str, **kwargs) -> int:
+    def until_answered(self, k: int, what: str, proc=None, **kwargs) -> int:
         """Publish frames k, k + 1, ... until one is answered; returns its stamp (best-effort
-        inputs may be lost while the node's readers are still matching)."""
+        inputs may be lost while the node's readers are still matching). A node that is
+        answering, but slower than a frame a second (a loaded machine), gets 10 s for the
+        frame just sent instead of a new frame it would fall behind on. `proc` (the node's
+        process) puts its output in the error."""
+        sent: list[int] = []
         for attempt in range(30):
             stamp = self.frame(k + attempt, **kwargs)
-            try:
-                wait_until(lambda s=stamp: s in self.stamps(), 1.0, what)
-                return stamp
-            except AssertionError:
-                continue
-        raise AssertionError(f'no action for frames {k}..{k + 29} ({what})')
+            sent.append(stamp)
+            for patience in (1.0, 10.0):
+                try:
+                    wait_until(lambda s=stamp: s in self.stamps(), patience, what)
+                    return stamp
+                except AssertionError:
+                    if not set(sent) & set(self.stamps()):
+                        break  # nothing of these answered: the frame was lost, send another
+        tail = '' if proc is None else f'; node output:\n{proc.output()[-3000:]}'
+        raise AssertionError(f'no action for frames {k}..{k + 29} ({what}); answered stamps '
+                             f'{self.stamps()[-5:]}{tail}')
 
 
 def start(spawn, checkpoint: Path | None, ns: str, *extra: str):
@@ -128,7 +137,7 @@ def test_policy_node_drives_and_survives_bad_inputs(spawn, rclpy_node, checkpoin
     node = start(spawn, checkpoint, '/pn')
     io = Inputs(rclpy_node, '/pn')
     io.wait_matched()
-    s1 = io.until_answered(1, 'first action')
+    s1 = io.until_answered(1, 'first action', proc=node)
     a = io.actions[-1]
     assert a.anchor_grid_hash == DEFAULT_ANCHOR_GRID.hash and a.header.frame_id == 'base_link'
     grid = DEFAULT_ANCHOR_GRID
@@ -142,7 +151,8 @@ def test_policy_node_drives_and_survives_bad_inputs(spawn, rclpy_node, checkpoin
     np.testing.assert_allclose(codecs.plan_from_path(io.plans[-1]),
                                traj.points_xy[traj.chosen_mode], atol=1e-5)
 
-    io.until_answered(100, 'action for a bgr8 camera', encoding={'back': 'bgr8'})
+    io.until_answered(100, 'action for a bgr8 camera', proc=node,
+                      encoding={'back': 'bgr8'})
     s3 = io.frame(200, skip='front_left')  # a missing camera: no action for that stamp
     bad = []
     for k in range(201, 231):  # a wrong encoding: reported and skipped (inputs may be lost)
@@ -153,10 +163,10 @@ def test_policy_node_drives_and_survives_bad_inputs(spawn, rclpy_node, checkpoin
         except AssertionError:
             continue
     assert "encoding 'mono16' not supported" in node.output()
-    io.until_answered(300, 'action after bad inputs')  # and it resumes
+    io.until_answered(300, 'action after bad inputs', proc=node)  # and it resumes
     assert s3 not in io.stamps() and not set(bad) & set(io.stamps())
     # Time jumps back (a sim reset: the next episode starts at 1 s again): it keeps acting.
-    io.until_answered(40, 'action after time jumped back')
+    io.until_answered(40, 'action after time jumped back', proc=node)
     assert 'input time jumped back' in node.output()
     assert node.popen.poll() is None
     assert node.stop() == 0, node.output()
@@ -169,7 +179,7 @@ def test_default_policy_with_compressed_images_without_detections(spawn, rclpy_n
     assert "policy 'small' from " in node.output() and 'models/il_small.pt' in node.output()
     io = Inputs(rclpy_node, '/pc', compressed=True)
     io.wait_matched(detections=False)
-    io.until_answered(7, 'action from jpeg inputs')
+    io.until_answered(7, 'action from jpeg inputs', proc=node)
     assert node.stop() == 0
 
 

@@ -103,6 +103,11 @@ def main() -> None:
         time.sleep(0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # The stop signal shut the context down in the middle of a tick: a publish then
+        # fails on the invalid context (seen once in a full run); that is the stop.
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

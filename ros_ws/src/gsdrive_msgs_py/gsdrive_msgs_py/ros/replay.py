@@ -295,6 +295,11 @@ def main(args: list[str] | None = None) -> None:
     except START_ERRORS as exc:
         rclpy.logging.get_logger('gsdrive_replay').error(str(exc))
         raise SystemExit(2) from exc
+    except Exception:
+        if rclpy.ok():
+            raise
+        # Ctrl-C (SIGINT / SIGTERM) shut the context down between a check and a publish,
+        # whose RCLError then says the context is invalid: that is the stop, not a failure.
     finally:
         if node is not None:
             node.destroy_node()

@@ -75,6 +75,11 @@ class Proc:
         try:
             rc = self.popen.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
+            try:  # the test helpers register faulthandler on SIGUSR1: where it hangs, in its log
+                os.kill(self.popen.pid, signal.SIGUSR1)
+                time.sleep(1.0)
+            except ProcessLookupError:
+                pass
             os.killpg(self.popen.pid, signal.SIGKILL)
             rc = self.popen.wait()
             raise AssertionError(f'process did not exit on {sig}:\n{self.output()}') from None

@@ -12,6 +12,8 @@ publishes one camera's images and CameraInfo at another resolution (a mixed rig)
 from __future__ import annotations
 
 import argparse
+import faulthandler
+import signal
 import time
 
 import numpy as np
@@ -54,6 +56,7 @@ def main() -> None:
     parser.add_argument('--info-size', action='append', default=[], metavar='CAM=WxH',
                         help="this camera's CameraInfo at another resolution (repeatable)")
     args, ros_args = parser.parse_known_args()
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # conftest's Proc.stop on a hang
     rclpy.init(args=ros_args)
     node = rclpy.create_node('sensor_publisher')
     t = Topics(args.namespace)

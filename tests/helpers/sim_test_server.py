@@ -12,7 +12,9 @@ the real implementation into gsdrive_sim's sim node.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import itertools
+import signal
 from collections import OrderedDict
 
 import numpy as np
@@ -133,6 +135,7 @@ def main() -> None:
     parser.add_argument('--namespace', default='/gsdrive')
     parser.add_argument('--max-snapshots', type=int, default=2)
     args, ros_args = parser.parse_known_args()
+    faulthandler.register(signal.SIGUSR1, all_threads=True)  # conftest's Proc.stop on a hang
     rclpy.init(args=ros_args)
     node = TestSimServer(args.namespace, args.max_snapshots)
     try:

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from conftest import wait_until
 from gsdrive_msgs_py.core import nuscenes_rig
 from gsdrive_policy.core.config import FlowConfig, FusionConfig, LogitsConfig, get_config
 from gsdrive_policy.core.policy import GSDrivePolicy
@@ -83,11 +84,9 @@ def assert_same_observation(a, b, what: str) -> None:
 @pytest.mark.timeout(120)
 def test_started_nodes_preloaded_the_scene_pool(nodes: list[NodeProcess]) -> None:
     """`preload_scenes` reaches the started nodes: each built the pool before serving."""
-    with RosBackend(backend_config(), tiny_policy().cfg, seed=0, processes=nodes):
-        pass  # their services are up, so their start-up (and its log line) is done
     for proc in nodes:
-        log = proc.log_path.read_text()
-        assert f'preloaded {PRELOAD} scenes' in log, log[-2000:]
+        wait_until(lambda p=proc: f'preloaded {PRELOAD} scenes' in p.log_path.read_text(),
+                   60.0, f'{proc.name} preloading')
 
 
 @pytest.mark.timeout(240)

@@ -405,3 +405,76 @@ def test_point_clouds_outside_the_ego_frame_are_skipped(tmp_path: Path) -> None:
     frames = list(reader)
     assert [f.points is None for f in frames] == [False, True, False]
     assert reader.points_skipped == 1
+
+
+def write_late_topic(path: Path, ticks: tuple[int, ...], late: str, start_tick: int,
+                     lag: bool) -> None:
+    """A live recording whose `late` camera topic is first recorded at `start_tick` of the
+    first episode (its subscription matched late; `start_tick` = ticks[0] means at the
+    first tick of the second episode, logged before every other topic's restart). `lag`:
+    each of its images is logged after the next tick's other messages."""
+    with RosEpisodeWriter(path, EpisodeInfo(source='live')) as w:
+        t = w.topics
+        seq: list[tuple[str, object]] = []
+        held: list[tuple[str, object]] = []
+        tick_no = 0
+        for e, n in enumerate(ticks):
+            for k in range(n):
+                tick = episode_tick(t, e, k)
+                mine = [m for m in tick if f'/{late}/' in m[0]]
+                others = [m for m in tick if f'/{late}/' not in m[0]]
+                seen = tick_no >= start_tick
+                tick_no += 1
+                if not seen:
+                    seq += others
+                elif lag:
+                    seq += others + held
+                    held = mine
+                else:
+                    seq += mine + others  # its images first, then the others (restart)
+        seq += held
+        for i, (topic, msg) in enumerate(seq):
+            w.write_msg(topic, msg, 100 * 10**9 + i * 10_000_000)  # 10 ms apart
+
+
+@pytest.mark.parametrize('require_all', [True, False], ids=['require_all', 'keep_partial'])
+def test_a_topic_first_recorded_at_an_episode_boundary_joins_the_new_episode(
+        tmp_path: Path, require_all: bool) -> None:
+    """The recorder's 'back' subscription matched while the first episode ran out: its
+    first image is the second episode's, logged before any other topic restarted. Its
+    images belong to the second episode (they were once attached to the first episode's
+    frames of equal stamps, and every frame of the second was dropped for missing them)."""
+    path = tmp_path / 'late.mcap'
+    ticks = (4, 5)
+    write_late_topic(path, ticks, 'back', start_tick=ticks[0], lag=False)
+    reader = EpisodeReader(path, require_all_cameras=require_all)
+    frames = list(reader)
+    first = [(0, k) for k in range(ticks[0])]
+    second = [(1, k) for k in range(ticks[1])]
+    got = [(f.episode_index, (f.stamp_ns - T0) // DT) for f in frames]
+    assert got == (second if require_all else first + second)
+    assert reader.frames_dropped == (ticks[0] if require_all else 0)
+    back = RIG.names.index('back')
+    for f in frames:
+        e, k = f.episode_index, (f.stamp_ns - T0) // DT
+        assert ('back' in f.images) == (e == 1), (e, k)
+        if e == 1:
+            assert np.array_equal(f.images['back'], smooth_image(k + 10, back)), k
+        assert f.ego.y_m == EPISODE_Y_M[e] and f.ego.x_m == 2.0 * k
+
+
+def test_a_topic_that_starts_late_and_lags_stays_in_its_episode(tmp_path: Path) -> None:
+    """A single episode whose 'front' camera is first recorded at tick 2, each image logged
+    after the next tick's other messages: behind every other stream, but no restart comes,
+    so after half the window its images join the frames of their own stamps."""
+    path = tmp_path / 'lagging.mcap'
+    write_late_topic(path, (9,), 'front', start_tick=2, lag=True)
+    reader = EpisodeReader(path)
+    frames = list(reader)
+    assert [(f.episode_index, (f.stamp_ns - T0) // DT) for f in frames] == \
+        [(0, k) for k in range(2, 9)]
+    assert reader.frames_dropped == 2 and reader.episodes == 1
+    front = RIG.names.index('front')
+    for f in frames:
+        k = (f.stamp_ns - T0) // DT
+        assert np.array_equal(f.images['front'], smooth_image(k, front)), k

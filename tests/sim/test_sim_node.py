@@ -159,8 +159,11 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     assert counts[t.image('front')] >= steps and counts[t.odometry] >= steps
     assert abs(counts[t.image('front')] - counts[t.odometry]) <= 1
     assert counts[t.camera_rig] >= 1 and counts[t.route] >= 1
-    frames = list(EpisodeReader(out, topics=t))
-    assert len(frames) >= steps - 2 and frames[-1].images['front'].shape == (32, 64, 3)
+    reader = EpisodeReader(out, topics=t)
+    frames = list(reader)
+    assert len(frames) >= steps - 2, (len(frames), steps, reader.frames_dropped,
+                                      reader.episodes, counts)
+    assert frames[-1].images['front'].shape == (32, 64, 3)
     assert read_episode_info(out).source == 'sim'
 
 

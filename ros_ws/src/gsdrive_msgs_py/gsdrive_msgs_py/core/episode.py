@@ -337,26 +337,87 @@ class EpisodeSplitter:
     observation). A stamp older than the previous one on the same topic starts that
     topic's next episode. Topics restart one by one at a boundary (their messages
     interleave there), so each topic counts for itself; a topic that restarts after
-    another already did joins that episode, and a topic first seen in a later episode
-    starts there. State topics (camera rig, route) are published once per episode with the
-    episode's start stamp, so for them an equal stamp is a new episode too.
+    another already did joins that episode. State topics (camera rig, route) are published
+    once per episode with the episode's start stamp, so for them an equal stamp is a new
+    episode too.
+
+    A topic first seen after others (a recorder subscription that matched late) is
+    ambiguous at a boundary: its first message may be the next episode's, logged before
+    the other topics restart. When every other stream of the current episode has already
+    moved past its stamp (by more than `tolerance_ns`), its messages are held back until
+    that is decided: another topic restarts (they belong to the new episode), or half of
+    `window_ns` of log time passes without one (they belong to the current episode: a
+    stream that merely starts late and lags, like a camera with a slow driver; half, so
+    they still reach the frames that wait `window_ns` for them). `push` returns what it
+    can place, in order; `flush` the rest at the end of the file.
 
     Args:
         state_topics: Topics whose equal stamps mean a new publication.
+        tolerance_ns: Stamps within this of each other belong to one observation.
+        window_ns: The reader's frame window; a late topic's messages are held back at
+            most half of it (log time).
     """
 
-    def __init__(self, state_topics: Iterable[str] = ()) -> None:
+    def __init__(self, state_topics: Iterable[str] = (), tolerance_ns: int = 50_000_000,
+                 window_ns: int = 2_000_000_000) -> None:
         self.state_topics = frozenset(state_topics)
+        self.tolerance_ns, self.window_ns = int(tolerance_ns), int(window_ns)
         self.current = 0  # the latest episode any topic is in
         self._last_ns: dict[str, int] = {}
         self._episode: dict[str, int] = {}
+        # A late topic's held messages: topic -> (episode it would otherwise join, log time
+        # of its first message, [(item, stamp), ...]).
+        self._held: dict[str, tuple[int, int, list[tuple[Any, int]]]] = {}
 
-    def episode(self, topic: str, stamp_ns: int) -> tuple[int, bool]:
-        """Episode of a message on `topic` with header stamp `stamp_ns`.
+    def push(self, item: Any, topic: str, stamp_ns: int, log_ns: int,
+             ) -> list[tuple[Any, int, bool]]:
+        """Place a message (`item` is the caller's, returned as it is).
 
         Returns:
-            (episode index, whether it repeats the previous stamp on a non-state topic).
+            [(item, episode index, whether it repeats the previous stamp on a non-state
+            topic), ...]: this message and held ones whose episode is now known, in order.
         """
+        out: list[tuple[Any, int, bool]] = []
+        for held_topic, (_, first_log, _) in list(self._held.items()):
+            if log_ns - first_log > self.window_ns // 2:  # no restart: the current episode
+                out += self._release(held_topic, restarted=False)
+        if topic in self._held:
+            self._held[topic][2].append((item, stamp_ns))
+            return out
+        if topic not in self._last_ns and self._behind_others(stamp_ns):
+            self._held[topic] = (self.current, log_ns, [(item, stamp_ns)])
+            return out
+        before = self.current
+        out.append((item, *self._place(topic, stamp_ns)))
+        if self.current > before:  # a restart: held topics belong to the new episode
+            for held_topic in [k for k, v in self._held.items() if v[0] < self.current]:
+                out += self._release(held_topic, restarted=True)
+        return out
+
+    def flush(self) -> list[tuple[Any, int, bool]]:
+        """The held messages at the end of the file (no restart came: the current episode)."""
+        out: list[tuple[Any, int, bool]] = []
+        for topic in list(self._held):
+            out += self._release(topic, restarted=False)
+        return out
+
+    def _behind_others(self, stamp_ns: int) -> bool:
+        """Whether every stream of the current episode is past `stamp_ns`."""
+        others = [self._last_ns[k] for k, e in self._episode.items()
+                  if e == self.current and k not in self.state_topics]
+        return bool(others) and min(others) > stamp_ns + self.tolerance_ns
+
+    def _release(self, topic: str, restarted: bool) -> list[tuple[Any, int, bool]]:
+        episode, _, items = self._held.pop(topic)
+        self._episode[topic] = episode + 1 if restarted else episode
+        self._last_ns[topic] = items[0][1]
+        out = [(items[0][0], self._episode[topic], False)]
+        if self._episode[topic] > self.current:
+            self.current = self._episode[topic]
+        out += [(item, *self._place(topic, stamp)) for item, stamp in items[1:]]
+        return out
+
+    def _place(self, topic: str, stamp_ns: int) -> tuple[int, bool]:
         last = self._last_ns.get(topic)
         if last is None:
             self._episode[topic] = self.current
@@ -454,7 +515,8 @@ class EpisodeReader:
         info_topic = {t.camera_info(c): c for c in self.cameras}
         wanted = set(image_topic) | set(info_topic) | {
             t.camera_rig, t.detections, t.odometry, t.route, t.action, t.lidar}
-        splitter = EpisodeSplitter(state_topics=(t.camera_rig, t.route))
+        splitter = EpisodeSplitter((t.camera_rig, t.route), self.tolerance_ns,
+                                   self.window_ns)
         intrinsics = {c: _PerEpisode() for c in self.cameras}
         rig, route = _PerEpisode(), _PerEpisode()
         stamped: dict[str, dict[int, deque]] = {t.detections: {}, t.odometry: {},
@@ -522,22 +584,18 @@ class EpisodeReader:
             except EpisodeReadError as err:
                 damage.append(err)
 
-        now_ns, last_log_ns = 0, None
-        for raw in messages():
+        now_ns = 0
+
+        def place(raw: RawMessage, episode: int, repeated: bool) -> None:
+            """File one message of `episode` into the frames and state streams."""
             topic, msg = raw.topic, raw.msg
-            if last_log_ns is None or raw.log_time_ns < last_log_ns - self.window_ns:
-                last_log_ns = raw.log_time_ns
-            elif raw.log_time_ns > last_log_ns:
-                now_ns += raw.log_time_ns - last_log_ns
-                last_log_ns = raw.log_time_ns
             stamp = convert.stamp_to_ns(msg.header.stamp)
-            episode, repeated = splitter.episode(topic, stamp)
             if topic in aligned:
                 latest[topic] = (episode, stamp)
             if topic in image_topic:
                 if repeated:
                     self.images_repeated += 1
-                    continue
+                    return
                 cam = image_topic[topic]
                 img = convert.image_from_msg(msg)
                 for g in groups:
@@ -560,16 +618,17 @@ class EpisodeReader:
                         log.warning('%s: point clouds on %s are in frame %r, not %r; skipped',
                                     self.path, topic, msg.header.frame_id, EGO_FRAME)
                     self.points_skipped += 1
-                    continue
-                bufs = stamped[topic]
-                bufs.setdefault(episode, deque(maxlen=64)).append(
+                    return
+                stamped[topic].setdefault(episode, deque(maxlen=64)).append(
                     (stamp, convert.points_from_pointcloud2(msg)))
             else:
                 value = {t.detections: convert.detections_from_msg,
                          t.odometry: convert.ego_from_odometry,
                          t.action: convert.action_from_msg}[topic](msg)
-                bufs = stamped[topic]
-                bufs.setdefault(episode, deque(maxlen=64)).append((value.stamp_ns, value))
+                stamped[topic].setdefault(episode, deque(maxlen=64)).append(
+                    (value.stamp_ns, value))
+
+        def ready() -> Iterator[Frame]:
             while groups and (complete(groups[0])
                               or now_ns - groups[0].last_log_ns > self.window_ns):
                 frame = emit(groups.pop(0))
@@ -577,6 +636,20 @@ class EpisodeReader:
                     yield frame
                 if groups:
                     forget_before(min(g.episode for g in groups))
+
+        last_log_ns = None
+        for raw in messages():
+            if last_log_ns is None or raw.log_time_ns < last_log_ns - self.window_ns:
+                last_log_ns = raw.log_time_ns
+            elif raw.log_time_ns > last_log_ns:
+                now_ns += raw.log_time_ns - last_log_ns
+                last_log_ns = raw.log_time_ns
+            stamp = convert.stamp_to_ns(raw.msg.header.stamp)
+            for placed in splitter.push(raw, raw.topic, stamp, now_ns):
+                place(*placed)
+            yield from ready()
+        for placed in splitter.flush():
+            place(*placed)
         for g in groups:
             frame = emit(g)
             if frame is not None:

@@ -63,6 +63,7 @@ from gsdrive_sim.core.sim import SimConfig
 from training.closed_loop import evaluate_methods, json_default, policy_driver, summarise
 from training.rl import ppo
 from training.rl.backend import BackendConfig
+from training.rl.cycle import CycleConfig
 from training.rl.baselines import (
     RAD_GAPS,
     MethodSpec,
@@ -139,6 +140,10 @@ class Args:
     probe_variant: Literal['paper', 'release', 'potential'] = 'paper'
     """The probing methods' shaped reward (`ProbeRewardConfig.variant`): eq. (16), the
     release's three terms, or our potential-based form. Choose on val."""
+    cycle_episodes: Path | None = None
+    """The cyclic IL <-> RL loop for every trained method: IL phases on these training
+    episode MCAPs between PPO updates (`training.rl.cycle`, its default schedule; None: PPO
+    alone)."""
     time_limit_steps: int | None = None
     """Training episodes' time limit (None: each scenario's); evaluation uses the scenario's."""
     compile_probe: bool = False
@@ -211,6 +216,7 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
     return ppo.Args(init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg,
                     rl=ppo.RLConfig(**rl),
                     reward=ProbeRewardConfig(variant=args.probe_variant),
+                    cycle=CycleConfig(episodes=args.cycle_episodes),
                     backend=BackendConfig(time_limit_steps=args.time_limit_steps,
                                           compile_probe=args.compile_probe,
                                           scene_count=args.scene_count,
@@ -450,6 +456,8 @@ def run(args: Args) -> dict[str, Any]:
                  'freeze': args.freeze or ppo.RLConfig().freeze,
                  'alpha_l': ppo.RLConfig().alpha_l if args.alpha_l is None else args.alpha_l,
                  'probe_variant': args.probe_variant,
+                 'cycle': (None if args.cycle_episodes is None else dataclasses.asdict(
+                     CycleConfig(episodes=args.cycle_episodes))),
                  'num_envs': args.num_envs, 'num_steps': args.num_steps,
                  'eval_split': args.eval_split, 'scenes': scenes,
                  'modes': list(args.modes), 'smoke': args.smoke,

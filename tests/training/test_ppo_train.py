@@ -7,6 +7,7 @@ drives the probe-credit test, where the candidates must mean something.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import pytest
@@ -22,11 +23,14 @@ from gsdrive_policy.core.config import (
     LSSConfig,
     get_config,
 )
+from gsdrive_policy.core.losses import il_loss
 from gsdrive_policy.core.observation import Observation, synthetic_observation
 from gsdrive_policy.core.policy import GSDrivePolicy
 from gsdrive_sim.core.scenario import split_seeds
 from training.closed_loop import policy_driver
+from test_il import TRAIN_ARCS, write_arc
 from training.rl.backend import BackendConfig, EpisodeTally, InProcessBackend
+from training.rl.cycle import CycleConfig, ILPhase
 from training.rl.ppo import (
     DEFAULT_INIT,
     Args,
@@ -375,3 +379,94 @@ def test_preload_builds_the_pool_it_will_draw_from() -> None:
     assert list(built) == pool[:2] and all(s._scene is not None for s in built.values())
     for seed in pool[:2]:
         assert images._sim(seed) is built[seed]
+
+
+# --- the cyclic IL <-> RL loop -------------------------------------------------------------
+
+
+@pytest.fixture(scope='module')
+def expert_episodes(tmp_path_factory) -> Path:
+    """Expert arcs as episode MCAPs (test_il's), the IL phases' training split."""
+    root = tmp_path_factory.mktemp('expert')
+    for i, (v, w) in enumerate(TRAIN_ARCS):
+        write_arc(root / f'ep{i}.mcap', v, w)
+    return root
+
+
+@pytest.mark.parametrize('bad', [{'every': 0}, {'steps': 0}, {'batch_size': 0},
+                                 {'learning_rate': 0.0}, {'learning_rate': math.nan},
+                                 {'grad_clip': -1.0}, {'w_action': -0.1},
+                                 {'max_episodes': -1}])
+def test_cycle_config_rejects_bad_values(bad: dict) -> None:
+    with pytest.raises(ValueError, match='CycleConfig'):
+        CycleConfig(**bad)
+
+
+def test_cycle_without_episodes_is_a_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match='no episode .mcap files'):
+        trainer(tiny_args(tmp_path, cycle=CycleConfig(episodes=tmp_path / 'none')))
+
+
+def test_il_phases_follow_the_schedule_and_train_what_il_trains(
+        tmp_path: Path, expert_episodes: Path) -> None:
+    """With every=2 and one warm-up update, phases follow updates 2 and 4 (none after the
+    warm-up alone); a phase moves the flow head and never the value head."""
+    cycle = CycleConfig(episodes=expert_episodes, every=2, steps=2, batch_size=8)
+    tr = trainer(tiny_args(tmp_path, cycle=cycle))
+    assert tr.il_phase is not None and tr.il_phase.episode_count == len(TRAIN_ARCS)
+    ran = []
+    for _ in range(4):
+        tr.update(tr.collect())
+        before = params(tr.policy)
+        losses = tr.imitate()
+        after = params(tr.policy)
+        changed = {k for k in before if not torch.equal(before[k], after[k])}
+        ran.append(losses is not None)
+        if losses is None:
+            assert not changed
+        else:
+            assert set(losses) == {'total', 'mode', 'mse', 'velocity', 'action'}
+            assert any(k.startswith('flow.') for k in changed)
+            assert not any(k.startswith('value_head.') for k in changed)
+    assert ran == [False, True, False, True]
+    assert tr.timer.counts()['il_phase'] == 2
+
+
+def test_an_il_phase_pulls_the_trajectories_towards_the_expert(expert_episodes: Path) -> None:
+    """30 IL steps from a fresh policy lower the IL loss on a fixed expert batch (same
+    flow times and dropout before and after) well below where it started."""
+    policy = tiny_policy().eval()
+    phase = ILPhase(policy, CycleConfig(episodes=expert_episodes, steps=30, batch_size=16,
+                                        learning_rate=1e-3), seed=0)
+    idx = torch.arange(len(phase.data))
+
+    def loss() -> float:
+        obs, gt = phase.data.get(idx)
+        with torch.no_grad():
+            out = policy.forward_train(obs, gt, torch.Generator().manual_seed(7),
+                                       phase.labels)
+        return float(il_loss(out, phase.loss_config).mse)
+
+    first = loss()
+    phase.run()
+    assert loss() < 0.7 * first
+
+
+def test_resume_with_il_phases_is_bit_for_bit(tmp_path: Path, expert_episodes: Path) -> None:
+    cycle = CycleConfig(episodes=expert_episodes, every=1, steps=2, batch_size=8)
+    first = train(tiny_args(tmp_path / 'a', updates=2, schedule_updates=4, cycle=cycle),
+                  tiny_policy())
+    resumed = train(tiny_args(tmp_path / 'b', updates=4, resume=first, cycle=cycle))
+    straight = train(tiny_args(tmp_path / 'c', updates=4, cycle=cycle), tiny_policy())
+    b, c = load_checkpoint(resumed, 'cpu'), load_checkpoint(straight, 'cpu')
+    pb, pc = params(b.policy), params(c.policy)
+    assert all(torch.equal(pb[k], pc[k]) for k in pc)
+    cb, cc = b.metadata['rl']['cycle'], c.metadata['rl']['cycle']
+    assert torch.equal(cb['generator'], cc['generator'])
+    assert cb['optimizer']['state'].keys() == cc['optimizer']['state'].keys()
+    # The cycle is part of the run: a checkpoint resumes only with the same setting.
+    with pytest.raises(ValueError, match='with the cyclic IL phases'):
+        train(tiny_args(tmp_path / 'd', updates=5, resume=straight))
+    plain = train(tiny_args(tmp_path / 'e', updates=1), tiny_policy())
+    with pytest.raises(ValueError, match='without the cyclic IL phases'):
+        train(tiny_args(tmp_path / 'f', updates=2, resume=plain, cycle=cycle))

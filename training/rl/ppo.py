@@ -126,6 +126,7 @@ from gsdrive_policy.core.observation import Observation
 from gsdrive_policy.core.policy import GSDrivePolicy
 from training.rl import distributed
 from training.rl.backend import BackendConfig, InProcessBackend, RolloutBackend, StepResult
+from training.rl.cycle import CycleConfig, ILPhase
 from training.rl.ppo_math import (
     AdaptiveKL,
     KLConfig,
@@ -235,6 +236,9 @@ class Args:
     kl: KLConfig = field(default_factory=KLConfig)
     reward: ProbeRewardConfig = field(default_factory=ProbeRewardConfig)
     rl: RLConfig = field(default_factory=RLConfig)
+    cycle: CycleConfig = field(default_factory=CycleConfig)
+    """The cyclic IL <-> RL loop: IL phases between updates (training.rl.cycle; off unless
+    `cycle.episodes` names the training split's episodes)."""
     backend: BackendConfig = field(default_factory=BackendConfig)
     backend_kind: Literal['inprocess', 'ros'] = 'inprocess'
     """Where rollouts run: 'inprocess' simulators (`backend`) or sim nodes over ROS
@@ -369,6 +373,9 @@ class PPOTrainer:
                 module.requires_grad_(False)
         self.frozen_backbone = self.policy.backbone is not None and 'backbone' in FREEZE[
             args.rl.freeze]
+        self.il_phase = (ILPhase(self.policy, args.cycle, args.seed) if args.cycle.enabled
+                         else None)
+        """The cyclic loop's IL phases (None: PPO alone)."""
         """The backbone keeps its IL weights; its features are computed once per observation
         (`_image_features`) and reused by the reference and the update."""
         value_ids = {id(p) for p in self.policy.value_head.parameters()}
@@ -546,6 +553,19 @@ class PPOTrainer:
         with self.timer('ppo_update'):
             return self._update(ro)
 
+    def imitate(self) -> dict[str, float] | None:
+        """The cyclic loop's IL phase, when one is due after the updates done so far.
+
+        Returns:
+            The phase's mean IL loss terms, or None (no phase now, or no cycle).
+        """
+        phase = self.il_phase
+        if phase is None or not phase.due(self.update_index,
+                                          self.args.ppo.value_warmup_updates):
+            return None
+        with self.timer('il_phase'):
+            return phase.run()
+
     def _update(self, ro: Rollout) -> UpdateStats:
         cfg, rl = self.args.ppo, self.args.rl
         adv, ret = gae(ro.rewards, ro.values, ro.next_values, ro.terminated, ro.truncated,
@@ -648,6 +668,7 @@ class PPOTrainer:
                 'kl': self.kl.state_dict(),
                 'generators': {k: g.get_state() for k, g in self.generators.items()},
                 'backend': self.backend.state_dict(), 'potential': self.potential,
+                'cycle': None if self.il_phase is None else self.il_phase.state_dict(),
                 'reference': {k: v.detach().cpu().clone()
                               for k, v in self.reference.state_dict().items()}}
 
@@ -663,6 +684,17 @@ class PPOTrainer:
         self.reference.load_state_dict(state['reference'])
         self.obs = self.backend.observations()
         self.potential = state.get('potential')
+        self._load_cycle(state.get('cycle'))
+
+    def _load_cycle(self, saved: dict[str, Any] | None) -> None:
+        if saved is None and self.il_phase is not None:
+            raise ValueError('the checkpoint was trained without the cyclic IL phases, and '
+                             'this run sets cycle.episodes')
+        if saved is not None and self.il_phase is None:
+            raise ValueError('the checkpoint was trained with the cyclic IL phases: resume '
+                             'it with the same cycle settings')
+        if self.il_phase is not None:
+            self.il_phase.load_state_dict(saved)
 
     def save(self, path: Path, rig: CameraRig | None, metadata: dict | None = None) -> None:
         """A policy checkpoint (`load_checkpoint` / the policy node read it) that also holds
@@ -690,7 +722,8 @@ class PPOTrainer:
         return {'kind': RANK_STATE_KIND, 'update': self.update_index, 'rank': self.dist.rank,
                 'world_size': self.dist.world_size,
                 'generators': {k: g.get_state() for k, g in self.generators.items()},
-                'backend': self.backend.state_dict(), 'potential': self.potential}
+                'backend': self.backend.state_dict(), 'potential': self.potential,
+                'cycle': None if self.il_phase is None else self.il_phase.state_dict()}
 
     def load_rank_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `rank_state_dict`'s output, after `load_state_dict` of rank 0's state."""
@@ -706,6 +739,7 @@ class PPOTrainer:
         self.backend.load_state_dict(state['backend'])
         self.obs = self.backend.observations()
         self.potential = state.get('potential')
+        self._load_cycle(state.get('cycle'))
 
 
 def handover(policy: GSDrivePolicy, rl: RLConfig) -> GSDrivePolicy:
@@ -843,6 +877,7 @@ def _train(args: Args, policy: GSDrivePolicy | None,
             rollout = trainer.collect()
             t_update = time.monotonic()
             stats = trainer.update(rollout)
+            imitation = trainer.imitate()
             t_end = time.monotonic()
             step = update + 1
             if tb is not None:
@@ -854,6 +889,8 @@ def _train(args: Args, policy: GSDrivePolicy | None,
                 tb.add_scalar('charts/env_reward_mean', float(rollout.env_rewards.mean()), step)
                 tb.add_scalar('charts/collect_s', t_update - t_collect, step)
                 tb.add_scalar('charts/update_s', t_end - t_update, step)
+                for name, value in (imitation or {}).items():
+                    tb.add_scalar(f'il_phase/{name}', value, step)
                 for ret, length in zip(rollout.episode_returns, rollout.episode_lengths,
                                        strict=True):
                     tb.add_scalar('charts/episode_return', ret, step)

@@ -2,7 +2,8 @@
 
 One `torch.multiprocessing.spawn` of 2 ranks (a FileStore rendezvous, no port) runs every
 multi-rank check, so the processes start once: 2 updates of the trainer (a value-head
-warm-up, then a full one) on 2 envs x 4 steps each, then `train` straight and resumed.
+warm-up, then a full one, then an IL phase of the cyclic loop) on 2 envs x 4 steps each,
+then `train` straight and resumed.
 """
 
 from __future__ import annotations
@@ -17,9 +18,11 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from gsdrive_policy.core.checkpoint import load_checkpoint
+from tests.training.test_il import TRAIN_ARCS, write_arc
 from tests.training.test_ppo_train import params, tiny_policy
 from training.rl import distributed
 from training.rl.backend import BackendConfig, InProcessBackend
+from training.rl.cycle import CycleConfig
 from training.rl.ppo import Args, PPOTrainer, rank_args, train
 from training.rl.ppo_math import PPOConfig
 from training.rl.ros_backend import RosBackendConfig
@@ -42,16 +45,19 @@ def _rank(rank: int, init_file: str, out_dir: Path) -> None:
     dist.init_process_group('gloo', init_method=f'file://{init_file}', rank=rank,
                             world_size=WORLD, timeout=datetime.timedelta(seconds=60))
     try:
-        args = rank_args(ddp_args(out_dir), distributed.info())
+        cycle = CycleConfig(episodes=out_dir / 'expert', every=1, steps=2, batch_size=4)
+        args = rank_args(ddp_args(out_dir, cycle=cycle), distributed.info())
         policy = tiny_policy(seed=rank)  # unequal on purpose: the trainer broadcasts rank 0's
         backend = InProcessBackend(args.backend, 2, policy.cfg, None, args.seed)
         tr = PPOTrainer(policy, backend, args)
-        result = {'start': params(tr.policy), 'seed': args.seed, 'rollouts': [], 'stats': []}
+        result = {'start': params(tr.policy), 'seed': args.seed, 'rollouts': [], 'stats': [],
+                  'il': []}
         for _ in range(2):
             ro = tr.collect()
             result['rollouts'].append({'actions': ro.actions, 'env_rewards': ro.env_rewards,
                                        'scene_seeds': list(backend.scene_seeds)})
             result['stats'].append(tr.update(ro))
+            result['il'].append(tr.imitate())
         result.update(end=params(tr.policy), kl=tr.kl.state_dict())
         torch.save(result, out_dir / f'rank{rank}.pt')
         # the launch path: train() on the existing group, straight and resumed
@@ -65,6 +71,9 @@ def _rank(rank: int, init_file: str, out_dir: Path) -> None:
 @pytest.fixture(scope='module')
 def ddp_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out_dir = tmp_path_factory.mktemp('ddp')
+    (out_dir / 'expert').mkdir()
+    for i, (v, w) in enumerate(TRAIN_ARCS):
+        write_arc(out_dir / 'expert' / f'ep{i}.mcap', v, w)
     mp.spawn(_rank, args=(str(out_dir / 'store'), out_dir), nprocs=WORLD, join=True)
     return out_dir
 
@@ -85,6 +94,10 @@ def test_ranks_keep_identical_parameters_on_different_data(ddp_run: Path) -> Non
         assert a['scene_seeds'] != b['scene_seeds']
     assert r0['kl'] == r1['kl'] and r0['kl']['num_updates'] > 0  # one KL controller state
     assert r0['stats'] == r1['stats']  # the same (agreed) stats, early stop included
+    # The IL phase after update 2 (none after the warm-up): each rank its own expert
+    # batch, one averaged gradient, so the parameters above stayed equal through it.
+    assert r0['il'][0] is None and r1['il'][0] is None
+    assert r0['il'][1]['total'] != r1['il'][1]['total']
 
 
 def test_rank_zero_writes_and_every_rank_resumes(ddp_run: Path) -> None:

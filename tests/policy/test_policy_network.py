@@ -9,7 +9,7 @@ import torch
 from policy_testing import random_observation, straight_trajectories
 
 from gsdrive_msgs_py.core import nuscenes_rig
-from gsdrive_policy.core.backbone import ResNetBackbone
+from gsdrive_policy.core.backbone import ChannelsLastMaxPool2d, ResNetBackbone
 from gsdrive_policy.core.config import (
     FlowConfig,
     FusionConfig,
@@ -171,6 +171,19 @@ def test_backbone_output_stride() -> None:
     with torch.no_grad():
         f = bb(torch.rand(1, 3, 64, 112))
     assert f.shape == (1, 128, 4, 7)
+
+
+def test_channels_last_max_pool_is_the_max_pool() -> None:
+    """The stem's pool (a channels-last round trip, for speed) gives nn.MaxPool2d's exact
+    values and gradients, on NCHW inputs, and returns NCHW."""
+    x = torch.randn(3, 8, 17, 30, generator=torch.Generator().manual_seed(0))
+    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
+    ya, yb = ChannelsLastMaxPool2d(3, 2, 1)(a), torch.nn.MaxPool2d(3, 2, 1)(b)
+    assert torch.equal(ya, yb) and ya.is_contiguous()
+    w = torch.randn(ya.shape, generator=torch.Generator().manual_seed(1))
+    (ya * w).sum().backward()
+    (yb * w).sum().backward()
+    assert torch.equal(a.grad, b.grad)
 
 
 def test_frustum_geometry_of_the_front_camera() -> None:

@@ -26,6 +26,21 @@ def conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.
         nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
 
 
+class ChannelsLastMaxPool2d(nn.MaxPool2d):
+    """`nn.MaxPool2d` computed on a channels-last copy, returned contiguous (NCHW).
+
+    The same numbers (a max is exact), forward and backward. On this CPU torch's NCHW
+    max-pool is the slow kernel: the stem's 3x3/2 pool of 24 images of 32 x 32 x 56 took
+    12.9 ms against 2.4 ms with the round trip (one thread; 16.1 against 1.9 ms with two),
+    a fifth of the `small` backbone's forward; forward + backward at batch 8, 4.5 against
+    2.5 ms.
+    """
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = super().forward(x.contiguous(memory_format=torch.channels_last))
+        return y.contiguous()
+
+
 class BasicBlock(nn.Module):
     """Two 3x3 convolutions with an identity (or 1x1 projection) shortcut."""
 
@@ -54,7 +69,7 @@ class ResNetBackbone(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.stem = nn.Sequential(conv_bn_relu(3, cfg.stem_channels, 7, 2),
-                                  nn.MaxPool2d(3, 2, 1))
+                                  ChannelsLastMaxPool2d(3, 2, 1))
         stages = []
         c_in = cfg.stem_channels
         for i, (width, n) in enumerate(zip(cfg.widths, cfg.blocks, strict=True)):

@@ -17,7 +17,9 @@ usable); `EpisodeReader(..., on_error='stop')` logs the same and just ends.
 A file may hold several episodes (a live recording across `sim/reset`: the sim time starts
 again, so the header stamps jump back on every topic). The reader splits it where the
 stamps restart: `Frame.episode_index` counts the episodes, and each frame is matched
-(odometry, detections, action, rig, route) only with messages of its own episode.
+(odometry, detections, action, rig, route) only with messages of its own episode. A topic
+the recorder subscribed to late, whose first message is logged just before the other
+topics restart, is placed in the episode its stamps belong to (`EpisodeSplitter`).
 """
 
 from __future__ import annotations

@@ -71,8 +71,10 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
                  f'output:={out}', '-p', f'namespace:={ns}', '-p', 'source:=sim',
                  '-p', 'seed:=3'], name='rec')
+    # Every frame's streams subscribed and receiving (the lockstep sim republishes its
+    # start-up observation each second), so the recording has no ragged start.
     for topic in [Topics(ns).image(c) for c in CAMERA_NAMES] + [Topics(ns).odometry]:
-        rec.wait_for_output(f'recording {topic} ', 60)  # every frame's streams subscribed
+        rec.wait_for_output(f'first message on {topic}\n', 60)
     call = Client(rclpy_node, ns)
     odoms = []
     rclpy_node.create_subscription(Odometry, Topics(ns).odometry, odoms.append, RELIABLE_QOS)

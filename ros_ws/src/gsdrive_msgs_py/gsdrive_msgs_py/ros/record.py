@@ -131,8 +131,13 @@ class Recorder(Node):
             self.get_logger().info(f'recording {topic} [{typename}]')
 
     def _callback(self, topic: str, typename: str):
+        first = [True]
+
         def on_message(data: bytes) -> None:
             self.writer.write(topic, data, self.get_clock().now().nanoseconds)
+            if first[0]:  # the subscription has matched a publisher and receives
+                first[0] = False
+                self.get_logger().info(f'first message on {topic}')
             if typename == RIG_TYPE:
                 self._rig = rig_from_msg(deserialize_message(data, CameraRigMsg))
             elif typename == ACTION_TYPE and not self._grid_hash:

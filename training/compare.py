@@ -140,6 +140,8 @@ class Args:
     probe_variant: Literal['paper', 'release', 'potential'] = 'paper'
     """The probing methods' shaped reward (`ProbeRewardConfig.variant`): eq. (16), the
     release's three terms, or our potential-based form. Choose on val."""
+    value_norm: bool = False
+    """PopArt value normalisation for every trained method (`RLConfig.value_norm`)."""
     cycle_episodes: Path | None = None
     """The cyclic IL <-> RL loop for every trained method: IL phases on these training
     episode MCAPs between PPO updates (`training.rl.cycle`, its default schedule; None: PPO
@@ -213,6 +215,7 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
                     value_warmup_updates=warmup, **knobs)
     rl = {k: v for k, v in (('freeze', args.freeze), ('alpha_l', args.alpha_l))
           if v is not None}
+    rl['value_norm'] = args.value_norm
     return ppo.Args(init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg,
                     rl=ppo.RLConfig(**rl),
                     reward=ProbeRewardConfig(variant=args.probe_variant),
@@ -455,7 +458,7 @@ def run(args: Args) -> dict[str, Any]:
                  'kl_coef': PPOConfig().kl_coef if args.kl_coef is None else args.kl_coef,
                  'freeze': args.freeze or ppo.RLConfig().freeze,
                  'alpha_l': ppo.RLConfig().alpha_l if args.alpha_l is None else args.alpha_l,
-                 'probe_variant': args.probe_variant,
+                 'probe_variant': args.probe_variant, 'value_norm': args.value_norm,
                  'cycle': (None if args.cycle_episodes is None else dataclasses.asdict(
                      CycleConfig(episodes=args.cycle_episodes))),
                  'num_envs': args.num_envs, 'num_steps': args.num_steps,

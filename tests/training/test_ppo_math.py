@@ -12,6 +12,7 @@ from training.rl.ppo_math import (
     KLConfig,
     PPOConfig,
     ProbeRewardConfig,
+    ReturnNorm,
     adaptive_kappa,
     categorical_pair_kl,
     gae,
@@ -414,3 +415,49 @@ def test_ppo_config_release_defaults_and_validation() -> None:
     with pytest.raises(ValueError, match="'paper', 'release' or 'potential'"):
         ProbeRewardConfig(variant='best')  # type: ignore[arg-type]
     assert math.isclose(PPOConfig(value_clip=None, num_envs=2, minibatch_size=16).batch_size, 16)
+
+
+# --- value normalisation (PopArt) -------------------------------------------------------------
+
+
+def test_return_norm_statistics_by_hand() -> None:
+    """beta 0.5: after batches with (E[x], E[x^2]) = (2, 8) then (4, 20), the debiased
+    moments are (2, 8) and ((0.25 * 2 + 0.5 * 4) / 0.75, (0.25 * 8 + 0.5 * 20) / 0.75)
+    = (10 / 3, 16)."""
+    norm, layer = ReturnNorm(beta=0.5), torch.nn.Linear(3, 1)
+    norm.update(2.0, 8.0, layer)
+    assert (norm.mean, norm.std) == (2.0, 2.0)
+    norm.update(4.0, 20.0, layer)
+    assert norm.mean == pytest.approx(10 / 3)
+    assert norm.std == pytest.approx(math.sqrt(16 - (10 / 3) ** 2))
+    assert torch.equal(norm.normalise(t64([norm.mean + norm.std])), t64([1.0]))
+    norm.update(5.0, 25.0, layer)  # zero variance on its own: the floor holds sigma > 0
+    assert norm.std >= norm.min_std
+    state = norm.state_dict()
+    other = ReturnNorm(beta=0.5)
+    other.load_state_dict(state)
+    assert other.state_dict() == state
+
+
+def test_return_norm_keeps_every_value_when_the_statistics_move() -> None:
+    """PopArt: the denormalised outputs of the rescaled layer equal the old ones."""
+    gen = torch.Generator().manual_seed(0)
+    layer = torch.nn.Linear(8, 1).double()
+    h = torch.randn(64, 8, generator=gen, dtype=F64)
+    norm = ReturnNorm(beta=0.9)
+    for mean, second in ((30.0, 1000.0), (-5.0, 400.0), (80.0, 6500.0)):
+        with torch.no_grad():
+            before = norm.denormalise(layer(h))
+        norm.update(mean, second, layer)
+        with torch.no_grad():
+            after = norm.denormalise(layer(h))
+        torch.testing.assert_close(after, before, rtol=1e-12, atol=1e-10)
+    assert norm.mean > 0 and norm.std > 1.0  # it did move
+
+
+def test_return_norm_rejects_bad_settings() -> None:
+    for kwargs in ({'beta': 1.0}, {'beta': -0.1}, {'min_std': 0.0}):
+        with pytest.raises(ValueError, match='ReturnNorm'):
+            ReturnNorm(**kwargs)
+    with pytest.raises(ValueError, match='finite'):
+        ReturnNorm().update(math.nan, 1.0, torch.nn.Linear(2, 1))

@@ -23,6 +23,7 @@ from gsdrive_policy.core.config import (
     LSSConfig,
     get_config,
 )
+from gsdrive_policy.core.heads import pool_queries
 from gsdrive_policy.core.losses import il_loss
 from gsdrive_policy.core.observation import Observation, synthetic_observation
 from gsdrive_policy.core.policy import GSDrivePolicy
@@ -286,13 +287,16 @@ def test_same_seed_same_parameters(tmp_path: Path) -> None:
     assert not all(torch.equal(runs[0][k], runs[2][k]) for k in runs[0])
 
 
-@pytest.mark.parametrize('variant', ['paper', 'potential'])
-def test_resume_is_bit_for_bit(tmp_path: Path, variant: str) -> None:
+@pytest.mark.parametrize('variant, value_norm', [('paper', False), ('potential', False),
+                                                 ('paper', True)])
+def test_resume_is_bit_for_bit(tmp_path: Path, variant: str, value_norm: bool) -> None:
     reward = ProbeRewardConfig(variant=variant)
-    first = train(tiny_args(tmp_path / 'a', updates=2, schedule_updates=4, reward=reward),
-                  tiny_policy())
-    resumed = train(tiny_args(tmp_path / 'b', updates=4, resume=first, reward=reward))
-    straight = train(tiny_args(tmp_path / 'c', updates=4, reward=reward), tiny_policy())
+    rl = RLConfig(value_norm=value_norm)
+    first = train(tiny_args(tmp_path / 'a', updates=2, schedule_updates=4, reward=reward,
+                            rl=rl), tiny_policy())
+    resumed = train(tiny_args(tmp_path / 'b', updates=4, resume=first, reward=reward, rl=rl))
+    straight = train(tiny_args(tmp_path / 'c', updates=4, reward=reward, rl=rl),
+                     tiny_policy())
     b, c = load_checkpoint(resumed, 'cpu'), load_checkpoint(straight, 'cpu')
     assert b.step == c.step == 4
     pb, pc = params(b.policy), params(c.policy)
@@ -303,6 +307,7 @@ def test_resume_is_bit_for_bit(tmp_path: Path, variant: str) -> None:
         assert torch.equal(rb['generators'][name], rc['generators'][name])
     for sb, sc in zip(rb['backend']['states'], rc['backend']['states'], strict=True):
         assert all(torch.equal(sb[k], sc[k]) for k in sc)
+    assert rb['value_norm'] == rc['value_norm'] and (rc['value_norm'] is not None) == value_norm
 
 
 def test_potential_variant_rewards_are_the_potential_differences(tmp_path: Path) -> None:
@@ -470,3 +475,35 @@ def test_resume_with_il_phases_is_bit_for_bit(tmp_path: Path, expert_episodes: P
     plain = train(tiny_args(tmp_path / 'e', updates=1), tiny_policy())
     with pytest.raises(ValueError, match='without the cyclic IL phases'):
         train(tiny_args(tmp_path / 'f', updates=2, resume=plain, cycle=cycle))
+
+
+# --- value normalisation ---------------------------------------------------------------------
+
+
+def test_value_norm_rescales_the_head_without_changing_a_value(tmp_path: Path) -> None:
+    """With rl.value_norm the rollout's values are the denormalised head outputs, and the
+    statistics' update before each update's epochs (PopArt) changes the head's scale but
+    no value."""
+    tr = trainer(tiny_args(tmp_path, rl=RLConfig(value_norm=True)))
+    tr.update(tr.collect())  # statistics away from (0, 1)
+    norm = tr.value_norm
+    assert norm is not None and norm.updates == 1 and norm.std != 1.0
+    ro = tr.collect()
+    obs = Observation.collate(ro.observations[0])
+
+    def values() -> tuple[torch.Tensor, torch.Tensor]:
+        with torch.no_grad():
+            head = tr.policy.value_head(pool_queries(tr.policy.encode(obs)))
+        return head, norm.denormalise(head)
+
+    head, value = values()
+    torch.testing.assert_close(value, ro.values[0])
+    returns = ro.values.flatten() + 50.0  # far from the statistics: they must move
+    std = norm.std
+    targets, old, clip = tr._value_targets(returns, ro.values.flatten())
+    head_after, value_after = values()
+    assert norm.updates == 2 and norm.std != std
+    assert not torch.allclose(head_after, head)
+    torch.testing.assert_close(value_after, value, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(norm.denormalise(targets), returns)
+    assert clip == pytest.approx(PPOConfig().value_clip / norm.std)

@@ -132,6 +132,7 @@ from training.rl.ppo_math import (
     KLConfig,
     PPOConfig,
     ProbeRewardConfig,
+    ReturnNorm,
     gae,
     kl_to_reference,
     pair_entropy,
@@ -182,6 +183,10 @@ class RLConfig:
             fused queries and the trajectories (backbone, lift-splat, agent and ego/route
             encoders, fusion, flow head), so RL trains only the mode, residual action and
             value heads.
+        value_norm: PopArt value normalisation (`ppo_math.ReturnNorm`; ours, off by
+            default): the value head predicts the returns standardised by running
+            statistics, rescaled so that no value changes when they move; the value loss
+            (and its clip, converted to the same units) is taken on that scale.
     """
 
     logit_scale: float = 16.0
@@ -193,6 +198,7 @@ class RLConfig:
     probe: bool = True
     value_learning_rate: float | None = 1e-3
     freeze: Literal['none', 'backbone', 'encoder'] = 'backbone'
+    value_norm: bool = False
 
     def __post_init__(self) -> None:
         if self.value_learning_rate is not None and not (
@@ -375,6 +381,8 @@ class PPOTrainer:
             args.rl.freeze]
         self.il_phase = (ILPhase(self.policy, args.cycle, args.seed) if args.cycle.enabled
                          else None)
+        self.value_norm = ReturnNorm() if args.rl.value_norm else None
+        """The value targets' running statistics (None: raw returns)."""
         """The cyclic loop's IL phases (None: PPO alone)."""
         """The backbone keeps its IL weights; its features are computed once per observation
         (`_image_features`) and reused by the reference and the update."""
@@ -503,16 +511,17 @@ class PPOTrainer:
                 next_feats = self._image_features(batch)
                 fused = self.policy.encode(batch, next_feats)
                 next_out = self._forward(self.policy, batch, fused)
-                next_values = next_out.value.clone()
+                next_values = self._value(next_out.value)
                 trunc = [i for i in range(n) if bool(res.truncated[i])]
                 if trunc:
                     finals = [res.final_observations[i] for i in trunc]
-                    next_values[trunc] = self._forward(self.policy,
-                                                       Observation.collate(finals)).value
+                    next_values[trunc] = self._value(self._forward(
+                        self.policy, Observation.collate(finals)).value)
                 next_values[res.terminated.to(next_values.device)] = 0.0
             reward, best = self.shaped_reward(res, batch, fused)
             for key, value in (('obs', obs), ('actions', actions), ('logp', logp),
-                               ('values', out.value), ('rewards', reward), ('r_env', res.reward),
+                               ('values', self._value(out.value)), ('rewards', reward),
+                               ('r_env', res.reward),
                                ('probe', best), ('next_values', next_values),
                                ('terminated', res.terminated), ('truncated', res.truncated)):
                 rows[key].append(value)
@@ -540,6 +549,29 @@ class PPOTrainer:
                        stack('probe', torch.float32), stack('next_values'),
                        stack('terminated'), stack('truncated'), ep_returns, ep_lengths,
                        image_features)
+
+    def _value(self, head_output: Tensor) -> Tensor:
+        """V(s) from the value head's output (denormalised with `value_norm`)."""
+        if self.value_norm is None:
+            return head_output.clone()
+        return self.value_norm.denormalise(head_output)
+
+    def _value_targets(self, returns: Tensor, values_old: Tensor,
+                       ) -> tuple[Tensor, Tensor, float | None]:
+        """The value loss's returns, old values and clip, on the value head's scale.
+
+        With `value_norm`, this rollout's returns (every rank's) update the statistics
+        first, which rescales the head (PopArt) without changing any value.
+        """
+        clip = self.args.ppo.value_clip
+        norm = self.value_norm
+        if norm is None:
+            return returns, values_old, clip
+        moments = torch.stack([returns.mean(), (returns ** 2).mean()]).double()
+        first, second = distributed.all_mean(moments).tolist()
+        norm.update(first, second, self.policy.value_head.mlp[-1])
+        return (norm.normalise(returns), norm.normalise(values_old),
+                None if clip is None else clip / norm.std)
 
     # --- the update -----------------------------------------------------------------------
 
@@ -575,6 +607,7 @@ class PPOTrainer:
         adv_n = distributed.normalise(adv, 1e-8)  # over every rank's rollout
         actions = ro.actions.flatten(0, 1)
         logp_old, v_old = ro.log_probs.flatten(), ro.values.flatten()
+        v_target, v_old_t, v_clip = self._value_targets(ret, v_old)
         ref_x, ref_y = ro.ref_logits_x.flatten(0, 1), ro.ref_logits_y.flatten(0, 1)
         feats = None if ro.image_features is None else ro.image_features.flatten(0, 1)
         warmup = self.update_index < cfg.value_warmup_updates
@@ -595,7 +628,7 @@ class PPOTrainer:
                     with torch.no_grad():
                         fused = self.policy.encode(obs, f)
                     v = self.policy.value_head(pool_queries(fused))
-                    loss = cfg.value_coef * value_loss(v, v_old[idx], ret[idx], cfg.value_clip)
+                    loss = cfg.value_coef * value_loss(v, v_old_t[idx], v_target[idx], v_clip)
                     stats['value_loss'] = loss.detach() / max(cfg.value_coef, 1e-12)
                 else:
                     out = self._forward(self.policy, obs, self.policy.encode(obs, f))
@@ -605,7 +638,7 @@ class PPOTrainer:
                     logp = pair_log_prob(lx, ly, ax, ay)
                     loss_pi, pstats = ppo_policy_loss(logp, logp_old[idx], adv_n[idx],
                                                       cfg.clip)
-                    loss_v = value_loss(out.value, v_old[idx], ret[idx], cfg.value_clip)
+                    loss_v = value_loss(out.value, v_old_t[idx], v_target[idx], v_clip)
                     ent = pair_entropy(lx, ly).mean()
                     d_ref = kl_to_reference(lx, ly, rx, ry, ax, ay)
                     term = self.kl.penalty(d_ref)
@@ -669,6 +702,7 @@ class PPOTrainer:
                 'generators': {k: g.get_state() for k, g in self.generators.items()},
                 'backend': self.backend.state_dict(), 'potential': self.potential,
                 'cycle': None if self.il_phase is None else self.il_phase.state_dict(),
+                'value_norm': None if self.value_norm is None else self.value_norm.state_dict(),
                 'reference': {k: v.detach().cpu().clone()
                               for k, v in self.reference.state_dict().items()}}
 
@@ -685,6 +719,12 @@ class PPOTrainer:
         self.obs = self.backend.observations()
         self.potential = state.get('potential')
         self._load_cycle(state.get('cycle'))
+        saved_norm = state.get('value_norm')
+        if (saved_norm is None) != (self.value_norm is None):
+            raise ValueError(f'the checkpoint has rl.value_norm={saved_norm is not None}, this '
+                             f'run {self.value_norm is not None}: resume with its setting')
+        if self.value_norm is not None:
+            self.value_norm.load_state_dict(saved_norm)
 
     def _load_cycle(self, saved: dict[str, Any] | None) -> None:
         if saved is None and self.il_phase is not None:

@@ -532,6 +532,64 @@ def value_loss(values_new: Tensor,  # [B] V_theta(s)
     return 0.5 * torch.max(err, (clipped - target) ** 2).mean()
 
 
+class ReturnNorm:
+    """Value normalisation with PopArt (van Hasselt et al. 2016, "Learning values across
+    many orders of magnitude"): the value head predicts (V - mu) / sigma, with mu and sigma
+    running (EMA, debiased) estimates of the value targets' mean and standard deviation.
+
+    Each `update` moves (mu, sigma) towards a batch of targets and rescales the head's last
+    linear layer, w' = w sigma / sigma', b' = (sigma b + mu - mu') / sigma', so that the
+    denormalised outputs mu' + sigma' (w' h + b') equal the old mu + sigma (w h + b) for
+    every input: changing the statistics changes no value, only the scale the value loss
+    is taken at. Not in the paper (ours, `RLConfig.value_norm`).
+
+    Args:
+        beta: EMA weight of the old moments per update (0.99: about 100 updates).
+        min_std: Floor of sigma.
+    """
+
+    def __init__(self, beta: float = 0.99, min_std: float = 1e-2) -> None:
+        _require(_finite(beta) and 0 <= beta < 1, f'ReturnNorm beta must be in [0, 1), got '
+                 f'{beta}')
+        _require(_finite(min_std) and min_std > 0, f'ReturnNorm min_std must be finite and '
+                 f'> 0, got {min_std}')
+        self.beta, self.min_std = float(beta), float(min_std)
+        self.first, self.second, self.updates = 0.0, 0.0, 0  # biased EMA moments
+        self.mean, self.std = 0.0, 1.0
+
+    def normalise(self, x: Tensor) -> Tensor:
+        return (x - self.mean) / self.std
+
+    def denormalise(self, x: Tensor) -> Tensor:
+        return x * self.std + self.mean
+
+    def update(self, batch_mean: float, batch_second_moment: float,
+               last_layer: torch.nn.Linear) -> None:
+        """Fold one batch's target moments (E[x], E[x^2]) in and rescale `last_layer` (in
+        place, without autograd) so that the denormalised outputs do not change."""
+        _require(_finite(batch_mean) and _finite(batch_second_moment),
+                 f'ReturnNorm moments must be finite, got {batch_mean}, {batch_second_moment}')
+        self.updates += 1
+        self.first = self.beta * self.first + (1 - self.beta) * batch_mean
+        self.second = self.beta * self.second + (1 - self.beta) * batch_second_moment
+        debias = 1 - self.beta ** self.updates
+        mean, second = self.first / debias, self.second / debias
+        std = max(math.sqrt(max(second - mean * mean, 0.0)), self.min_std)
+        with torch.no_grad():
+            last_layer.weight.mul_(self.std / std)
+            last_layer.bias.mul_(self.std).add_(self.mean - mean).div_(std)
+        self.mean, self.std = mean, std
+
+    def state_dict(self) -> dict[str, float | int]:
+        return {'first': self.first, 'second': self.second, 'updates': self.updates,
+                'mean': self.mean, 'std': self.std}
+
+    def load_state_dict(self, state: dict[str, float | int]) -> None:
+        self.first, self.second = float(state['first']), float(state['second'])
+        self.updates = int(state['updates'])
+        self.mean, self.std = float(state['mean']), float(state['std'])
+
+
 # --- KL to the IL reference and the adaptive controller -------------------------------------
 
 

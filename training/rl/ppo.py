@@ -71,6 +71,12 @@ decides:
   The frozen reference's logits and every PPO minibatch start from them, instead of
   running the backbone again (the reference's backbone is the same frozen IL one). The
   image-free config has no backbone, so this changes nothing there.
+- Cyclic IL <-> RL (`Args.cycle`, off by default): after every `cycle.every` updates past
+  the warm-up, `cycle.steps` IL gradient steps on the training split's expert episodes
+  (training.rl.cycle has the schedule and the reasons).
+- Value normalisation (`RLConfig.value_norm`, off by default): PopArt (ppo_math.ReturnNorm).
+  Values in the rollout, GAE and the checkpoint's logs are in return units; the value loss
+  is taken on the standardised scale.
 - Eval mode. The network stays in eval mode in collection and update (BatchNorm uses the IL
   running statistics; nothing in the policy draws from the global RNG).
 - Advantages are normalised over the whole rollout (32 samples), not per minibatch of 4.
@@ -379,13 +385,13 @@ class PPOTrainer:
                 module.requires_grad_(False)
         self.frozen_backbone = self.policy.backbone is not None and 'backbone' in FREEZE[
             args.rl.freeze]
-        self.il_phase = (ILPhase(self.policy, args.cycle, args.seed) if args.cycle.enabled
-                         else None)
-        self.value_norm = ReturnNorm() if args.rl.value_norm else None
-        """The value targets' running statistics (None: raw returns)."""
-        """The cyclic loop's IL phases (None: PPO alone)."""
         """The backbone keeps its IL weights; its features are computed once per observation
         (`_image_features`) and reused by the reference and the update."""
+        self.il_phase = (ILPhase(self.policy, args.cycle, args.seed) if args.cycle.enabled
+                         else None)
+        """The cyclic loop's IL phases (None: PPO alone)."""
+        self.value_norm = ReturnNorm() if args.rl.value_norm else None
+        """The value targets' running statistics (None: raw returns)."""
         value_ids = {id(p) for p in self.policy.value_head.parameters()}
         lr = args.ppo.learning_rate
         # fused: one kernel over all parameters (2.0 against 5.2 ms a step for image_free,

@@ -63,7 +63,6 @@ from gsdrive_sim.core.sim import SimConfig
 from training.closed_loop import evaluate_methods, json_default, policy_driver, summarise
 from training.rl import ppo
 from training.rl.backend import BackendConfig
-from training.rl.cycle import CycleConfig
 from training.rl.baselines import (
     RAD_GAPS,
     MethodSpec,
@@ -71,6 +70,7 @@ from training.rl.baselines import (
     method_spec,
     sweep_point,
 )
+from training.rl.cycle import CycleConfig
 from training.rl.ppo_math import PPOConfig, ProbeRewardConfig
 
 log = logging.getLogger('training.compare')

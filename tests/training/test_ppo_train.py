@@ -28,8 +28,8 @@ from gsdrive_policy.core.losses import il_loss
 from gsdrive_policy.core.observation import Observation, synthetic_observation
 from gsdrive_policy.core.policy import GSDrivePolicy
 from gsdrive_sim.core.scenario import split_seeds
+from tests.training.test_il import TRAIN_ARCS, write_arc
 from training.closed_loop import policy_driver
-from test_il import TRAIN_ARCS, write_arc
 from training.rl.backend import BackendConfig, EpisodeTally, InProcessBackend
 from training.rl.cycle import CycleConfig, ILPhase
 from training.rl.ppo import (

@@ -37,6 +37,7 @@ from typing import Any
 
 import torch
 
+from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_policy.core.clusters import assign_modes
 from gsdrive_policy.core.losses import ILLossConfig, il_loss
 from gsdrive_policy.core.policy import GSDrivePolicy
@@ -77,13 +78,8 @@ class CycleConfig:
             raise ValueError(f'CycleConfig needs every, steps, batch_size >= 1 and '
                              f'max_episodes >= 0, got {self.every}, {self.steps}, '
                              f'{self.batch_size}, {self.max_episodes}')
-        for name in ('learning_rate', 'grad_clip'):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f'CycleConfig.{name} must be finite and > 0, got {value}')
-        if not (math.isfinite(self.w_action) and self.w_action >= 0):
-            raise ValueError(f'CycleConfig.w_action must be finite and >= 0, got '
-                             f'{self.w_action}')
+        require_finite(self, ('learning_rate', 'grad_clip'), positive=True)
+        require_finite(self, ('w_action',), positive=False)
 
     @property
     def enabled(self) -> bool:

@@ -159,6 +159,9 @@ CHECKPOINT_KIND = 'gsdrive-ppo/1'
 RANK_STATE_KIND = 'gsdrive-ppo-rank/1'
 # UpdateStats fields logged under losses/ (the rest go to charts/).
 LOSS_NAMES = ('policy_loss', 'value_loss', 'entropy', 'kl_penalty')
+# The optional trainer parts a checkpoint resumes only with (PPOTrainer._load_optional).
+CYCLE_SETTING = 'the cyclic IL phases (cycle.episodes)'
+VALUE_NORM_SETTING = 'value normalisation (rl.value_norm)'
 # RLConfig.freeze -> the policy's modules that keep their IL weights in RL.
 FREEZE = {'none': (), 'backbone': ('backbone',),
           'encoder': ('backbone', 'lss', 'agents', 'ego_route', 'fusion', 'flow')}
@@ -724,23 +727,19 @@ class PPOTrainer:
         self.reference.load_state_dict(state['reference'])
         self.obs = self.backend.observations()
         self.potential = state.get('potential')
-        self._load_cycle(state.get('cycle'))
-        saved_norm = state.get('value_norm')
-        if (saved_norm is None) != (self.value_norm is None):
-            raise ValueError(f'the checkpoint has rl.value_norm={saved_norm is not None}, this '
-                             f'run {self.value_norm is not None}: resume with its setting')
-        if self.value_norm is not None:
-            self.value_norm.load_state_dict(saved_norm)
+        self._load_optional(CYCLE_SETTING, self.il_phase, state.get('cycle'))
+        self._load_optional(VALUE_NORM_SETTING, self.value_norm, state.get('value_norm'))
 
-    def _load_cycle(self, saved: dict[str, Any] | None) -> None:
-        if saved is None and self.il_phase is not None:
-            raise ValueError('the checkpoint was trained without the cyclic IL phases, and '
-                             'this run sets cycle.episodes')
-        if saved is not None and self.il_phase is None:
-            raise ValueError('the checkpoint was trained with the cyclic IL phases: resume '
-                             'it with the same cycle settings')
-        if self.il_phase is not None:
-            self.il_phase.load_state_dict(saved)
+    @staticmethod
+    def _load_optional(what: str, part: Any, saved: dict[str, Any] | None) -> None:
+        """Load an optional part's state (the cyclic IL phases, the value statistics):
+        the checkpoint and the run must both have it or both not."""
+        if (saved is None) != (part is None):
+            trained, run = ('without', 'with') if saved is None else ('with', 'without')
+            raise ValueError(f'the checkpoint was trained {trained} {what} and this run is '
+                             f'set {run}: resume with the setting it was trained with')
+        if part is not None:
+            part.load_state_dict(saved)
 
     def save(self, path: Path, rig: CameraRig | None, metadata: dict | None = None) -> None:
         """A policy checkpoint (`load_checkpoint` / the policy node read it) that also holds
@@ -785,7 +784,7 @@ class PPOTrainer:
         self.backend.load_state_dict(state['backend'])
         self.obs = self.backend.observations()
         self.potential = state.get('potential')
-        self._load_cycle(state.get('cycle'))
+        self._load_optional(CYCLE_SETTING, self.il_phase, state.get('cycle'))
 
 
 def handover(policy: GSDrivePolicy, rl: RLConfig) -> GSDrivePolicy:

@@ -555,7 +555,19 @@ class ReturnNorm:
                  f'> 0, got {min_std}')
         self.beta, self.min_std = float(beta), float(min_std)
         self.first, self.second, self.updates = 0.0, 0.0, 0  # biased EMA moments
-        self.mean, self.std = 0.0, 1.0
+
+    @property
+    def mean(self) -> float:
+        """The debiased mean (0 before the first update)."""
+        return self.first / (1 - self.beta ** self.updates) if self.updates else 0.0
+
+    @property
+    def std(self) -> float:
+        """The debiased standard deviation, at least `min_std` (1 before the first update)."""
+        if not self.updates:
+            return 1.0
+        second = self.second / (1 - self.beta ** self.updates)
+        return max(math.sqrt(max(second - self.mean ** 2, 0.0)), self.min_std)
 
     def normalise(self, x: Tensor) -> Tensor:
         return (x - self.mean) / self.std
@@ -569,25 +581,21 @@ class ReturnNorm:
         place, without autograd) so that the denormalised outputs do not change."""
         _require(_finite(batch_mean) and _finite(batch_second_moment),
                  f'ReturnNorm moments must be finite, got {batch_mean}, {batch_second_moment}')
+        old_mean, old_std = self.mean, self.std
         self.updates += 1
         self.first = self.beta * self.first + (1 - self.beta) * batch_mean
         self.second = self.beta * self.second + (1 - self.beta) * batch_second_moment
-        debias = 1 - self.beta ** self.updates
-        mean, second = self.first / debias, self.second / debias
-        std = max(math.sqrt(max(second - mean * mean, 0.0)), self.min_std)
+        mean, std = self.mean, self.std
         with torch.no_grad():
-            last_layer.weight.mul_(self.std / std)
-            last_layer.bias.mul_(self.std).add_(self.mean - mean).div_(std)
-        self.mean, self.std = mean, std
+            last_layer.weight.mul_(old_std / std)
+            last_layer.bias.mul_(old_std).add_(old_mean - mean).div_(std)
 
     def state_dict(self) -> dict[str, float | int]:
-        return {'first': self.first, 'second': self.second, 'updates': self.updates,
-                'mean': self.mean, 'std': self.std}
+        return {'first': self.first, 'second': self.second, 'updates': self.updates}
 
     def load_state_dict(self, state: dict[str, float | int]) -> None:
         self.first, self.second = float(state['first']), float(state['second'])
         self.updates = int(state['updates'])
-        self.mean, self.std = float(state['mean']), float(state['std'])
 
 
 # --- KL to the IL reference and the adaptive controller -------------------------------------

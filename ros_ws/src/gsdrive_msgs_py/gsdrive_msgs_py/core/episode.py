@@ -588,10 +588,11 @@ class EpisodeReader:
 
         now_ns = 0
 
-        def place(raw: RawMessage, episode: int, repeated: bool) -> None:
-            """File one message of `episode` into the frames and state streams."""
+        def place(item: tuple[RawMessage, int], episode: int, repeated: bool) -> None:
+            """File one (message, header stamp) of `episode` into the frames and state
+            streams."""
+            raw, stamp = item
             topic, msg = raw.topic, raw.msg
-            stamp = convert.stamp_to_ns(msg.header.stamp)
             if topic in aligned:
                 latest[topic] = (episode, stamp)
             if topic in image_topic:
@@ -647,7 +648,7 @@ class EpisodeReader:
                 now_ns += raw.log_time_ns - last_log_ns
                 last_log_ns = raw.log_time_ns
             stamp = convert.stamp_to_ns(raw.msg.header.stamp)
-            for placed in splitter.push(raw, raw.topic, stamp, now_ns):
+            for placed in splitter.push((raw, stamp), raw.topic, stamp, now_ns):
                 place(*placed)
             yield from ready()
         for placed in splitter.flush():

@@ -21,6 +21,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -34,7 +35,7 @@ from tqdm import tqdm
 from gsdrive_policy.core.checkpoint import load_checkpoint, save_checkpoint
 from gsdrive_policy.core.clusters import assign_modes, kmeans_trajectories
 from gsdrive_policy.core.config import PolicyConfig, get_config
-from gsdrive_policy.core.losses import ILLossConfig, il_loss
+from gsdrive_policy.core.losses import ILLoss, ILLossConfig, il_loss
 from gsdrive_policy.core.observation import Observation, observation_from_core
 from gsdrive_policy.core.policy import GSDrivePolicy
 from training.data import DatasetConfig, Sample, load_samples
@@ -195,14 +196,8 @@ def train(args: Train) -> Path:
     bar = tqdm(range(start_step, args.steps), initial=start_step, total=args.steps,
                desc=f'IL {cfg.name}', dynamic_ncols=True)
     for step in bar:
-        idx = torch.randperm(len(data), generator=gen)[:args.batch_size]
-        obs, gt = data.get(idx)
-        out = policy.forward_train(obs, gt, gen, labels[idx.to(labels.device)])
-        loss = il_loss(out, loss_cfg)
-        opt.zero_grad(set_to_none=True)
-        loss.total.backward()
-        grad = torch.nn.utils.clip_grad_norm_(policy.parameters(), args.grad_clip)
-        opt.step()
+        loss, grad = il_step(policy, data, labels, gen, args.batch_size, loss_cfg, opt,
+                             list(policy.parameters()), args.grad_clip)
         sched.step()
         if not math.isfinite(float(loss.total)):
             raise FloatingPointError(f'IL loss became {float(loss.total)} at step {step}')
@@ -226,6 +221,27 @@ def train(args: Train) -> Path:
     if not last.exists():  # a resume that had nothing left to do
         save_checkpoint(last, policy, start_step, rig, opt.state_dict(), meta)
     return last
+
+
+def il_step(policy: GSDrivePolicy, data: Batches, labels: torch.Tensor,
+            generator: torch.Generator, batch_size: int, loss_config: ILLossConfig,
+            optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter],
+            grad_clip: float, before_clip: Callable[[], None] | None = None,
+            ) -> tuple[ILLoss, torch.Tensor]:
+    """One IL gradient step on a batch drawn from `data` with `generator` (the IL stage's,
+    and the cyclic loop's IL phases'). `before_clip` runs between backward and the clip
+    (data-parallel: the gradient average). Returns the loss terms and the gradient norm."""
+    idx = torch.randperm(len(data), generator=generator)[:batch_size]
+    obs, gt = data.get(idx)
+    out = policy.forward_train(obs, gt, generator, labels[idx.to(labels.device)])
+    loss = il_loss(out, loss_config)
+    optimizer.zero_grad(set_to_none=True)
+    loss.total.backward()
+    if before_clip is not None:
+        before_clip()
+    grad = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    optimizer.step()
+    return loss, grad
 
 
 def lr_factor(step: int, warmup: int, total: int) -> float:

@@ -39,10 +39,10 @@ import torch
 
 from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_policy.core.clusters import assign_modes
-from gsdrive_policy.core.losses import ILLossConfig, il_loss
+from gsdrive_policy.core.losses import ILLossConfig
 from gsdrive_policy.core.policy import GSDrivePolicy
 from training.data import load_samples
-from training.il import Batches, dataset_config, episode_files
+from training.il import Batches, dataset_config, episode_files, il_step
 from training.rl import distributed
 
 # Keeps the IL phase's stream apart from the trainer's three (seeded seed * 3 + 0..2).
@@ -119,19 +119,11 @@ class ILPhase:
         """One phase: `steps` IL gradient steps. Returns the mean of each loss term."""
         sums: dict[str, float] = {}
         world = distributed.info().world_size
+        average = None if world == 1 else (lambda: distributed.average_gradients(self.params))
         for _ in range(self.config.steps):
-            idx = torch.randperm(len(self.data), generator=self.generator)[
-                :self.config.batch_size]
-            obs, gt = self.data.get(idx)
-            out = self.policy.forward_train(obs, gt, self.generator,
-                                            self.labels[idx.to(self.labels.device)])
-            loss = il_loss(out, self.loss_config)
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.total.backward()
-            if world > 1:
-                distributed.average_gradients(self.params)
-            torch.nn.utils.clip_grad_norm_(self.params, self.config.grad_clip)
-            self.optimizer.step()
+            loss, _ = il_step(self.policy, self.data, self.labels, self.generator,
+                              self.config.batch_size, self.loss_config, self.optimizer,
+                              self.params, self.config.grad_clip, average)
             terms = {name: float(value.detach()) for name, value in loss._asdict().items()}
             if not math.isfinite(terms['total']):
                 raise FloatingPointError(f'IL phase loss became {terms["total"]}')

@@ -195,9 +195,10 @@ def train(args: Train) -> Path:
     t0 = time.monotonic()
     bar = tqdm(range(start_step, args.steps), initial=start_step, total=args.steps,
                desc=f'IL {cfg.name}', dynamic_ncols=True)
+    params = list(policy.parameters())
     for step in bar:
-        loss, grad = il_step(policy, data, labels, gen, args.batch_size, loss_cfg, opt,
-                             list(policy.parameters()), args.grad_clip)
+        loss, grad = il_step(policy, data, labels, gen, args.batch_size, loss_cfg, opt, params,
+                             args.grad_clip)
         sched.step()
         if not math.isfinite(float(loss.total)):
             raise FloatingPointError(f'IL loss became {float(loss.total)} at step {step}')

@@ -19,7 +19,16 @@ methods:
   node uses (`observation_from_core` on `Simulator.ego_state / route / detections`).
 
 Settings (ODE steps, CFG scale) are chosen on the validation split; the test split is for
-the final tables.
+the final tables, driven on 200 distinct test scenes (`--split test --count 200`).
+
+A scene's two agent modes nearly always end the same way, so 2 x N episodes are about N
+independent samples. Every method is therefore also compared with a reference (`--reference`,
+default `constant_velocity`) and with `policy`, pair by pair on the same scenes
+(`training.paired_stats`): the report's `paired.against.<reference>.<method>` holds, over
+all episodes (resampling scenes, with `n_scenes` and `n_episodes`), `sr`, `cr` and `er`,
+each `{mean, ref_mean, diff, lo, hi}` (diff = method - reference, [lo, hi] its 95 %
+bootstrap interval) with McNemar's exact `mcnemar_p` for SR and CR, and the same per agent
+mode under `modes.<mode>`.
 """
 
 from __future__ import annotations
@@ -55,6 +64,13 @@ from gsdrive_sim.core.scenario import ScenarioConfig, cached_scenario, split_see
 from gsdrive_sim.core.sim import SimConfig, Simulator
 from gsdrive_sim.core.state import SimState
 from training.driving_metrics import EpisodeLog, EpisodeMetrics, aggregate, episode_metrics
+from training.paired_stats import (
+    BootstrapConfig,
+    Outcomes,
+    format_interval,
+    outcomes_from_rows,
+    paired_comparison,
+)
 
 log = logging.getLogger('training.closed_loop')
 
@@ -179,15 +195,87 @@ def summarise(results: Sequence[EpisodeResult]) -> dict:
     return out
 
 
-def markdown_table(summary: dict, part: str = 'all') -> str:
-    """Methods x metrics, the means over episodes."""
-    head = '| method | ' + ' | '.join(h for _, h, _ in TABLE) + ' |'
-    rows = [head, '|' + '---|' * (len(TABLE) + 1)]
+# aggregate keys with a paired difference -> `paired_stats` metric names.
+PAIRED_KEYS = {'episode_reward': 'er', 'collision_rate': 'cr', 'success_rate': 'sr'}
+
+
+def markdown_table(summary: dict, part: str = 'all', against: dict | None = None,
+                   reference: str | None = None) -> str:
+    """Methods x metrics, the means over episodes.
+
+    Args:
+        summary: `summarise`'s result.
+        part: 'all' or an agent mode.
+        against: `paired['against'][reference]` ({method: comparison}): ER, CR and SR cells
+            then carry the 95 % interval of the difference to `reference` (mean
+            [lo, hi]), the reference's own row is marked.
+        reference: The reference's name (with `against`).
+    """
+    headers = [h + (f' [diff vs {reference}]' if against is not None and k in PAIRED_KEYS
+                    else '') for k, h, _ in TABLE]
+    rows = ['| method | ' + ' | '.join(headers) + ' |', '|' + '---|' * (len(TABLE) + 1)]
     for name, entry in summary.items():
         agg = entry[part]
-        cells = [(fmt.format(agg[k]) if agg.get(k) is not None else '-') for k, _, fmt in TABLE]
+        cells = []
+        for k, _, fmt in TABLE:
+            cell = fmt.format(agg[k]) if agg.get(k) is not None else '-'
+            if against is not None and k in PAIRED_KEYS and cell != '-':
+                if name == reference:
+                    cell += ' (ref)'
+                elif name in against:
+                    cmp = against[name] if part == 'all' else against[name]['modes'].get(part)
+                    if cmp is not None:
+                        cell += ' ' + format_interval(cmp[PAIRED_KEYS[k]])
+            cells.append(cell)
         rows.append(f'| {name} | ' + ' | '.join(cells) + ' |')
     return '\n'.join(rows) + '\n'
+
+
+def paired_table(against: dict, reference: str, part: str = 'all') -> str:
+    """Each method's paired differences to `reference`: diff [95 % interval] and McNemar's p
+    of SR and CR, with the scenes and episodes they cover."""
+    rows = [f'| method - {reference} | scenes | episodes | ER diff | CR diff (p) | '
+            f'SR diff (p) |', '|' + '---|' * 6]
+    for name, cmp in against.items():
+        c = cmp if part == 'all' else cmp['modes'].get(part)
+        if c is None:
+            continue
+        cells = [f'{c[k]["diff"]:+.2f} {format_interval(c[k])}'
+                 + (f' ({c[k]["mcnemar_p"]:.3g})' if c[k].get('mcnemar_p') is not None
+                    else '') for k in ('er', 'cr', 'sr')]
+        rows.append(f'| {name} | {c["n_scenes"]} | {c["n_episodes"]} | '
+                    + ' | '.join(cells) + ' |')
+    return '\n'.join(rows) + '\n'
+
+
+def method_outcomes(results: Sequence[EpisodeResult]) -> dict[str, Outcomes]:
+    """Per method: its episodes' SR, CR and ER by scene seed and agent mode."""
+    out = {}
+    for name in dict.fromkeys(r.method for r in results):
+        out[name] = outcomes_from_rows(
+            {'scene_seed': r.scene_seed, 'reactive': r.reactive, **r.metrics.to_dict()}
+            for r in results if r.method == name)
+    return out
+
+
+def paired_report(results: Sequence[EpisodeResult], reference: str,
+                  config: BootstrapConfig | None = None) -> dict:
+    """Every method against `reference`, and against `policy` when it ran.
+
+    Returns:
+        {'reference': reference, 'bootstrap': config, 'against': {reference or 'policy':
+        {method: `PairedComparison.to_dict()`}}}.
+    """
+    config = config or BootstrapConfig()
+    outcomes = method_outcomes(results)
+    if reference not in outcomes:
+        raise ValueError(f'reference {reference!r} did not run; ran {sorted(outcomes)}')
+    against = {}
+    for ref in dict.fromkeys((reference, 'policy')):
+        if ref in outcomes:
+            against[ref] = {name: paired_comparison(o, outcomes[ref], config).to_dict()
+                            for name, o in outcomes.items() if name != ref}
+    return {'reference': reference, 'bootstrap': config.to_dict(), 'against': against}
 
 
 @dataclass(frozen=True)
@@ -199,7 +287,8 @@ class Args:
     split: str = 'val'
     """Scenes: 'val' to choose settings, 'test' for final tables."""
     count: int = 20
-    """The first `count` seeds of the split."""
+    """The first `count` seeds of the split (final tables: `--split test --count 200`, 200
+    distinct scenes; each is one independent sample, whatever the number of modes)."""
     checkpoint: Path | None = None
     """A policy checkpoint to drive beside the references."""
     cfg_scale: float | None = None
@@ -210,6 +299,11 @@ class Args:
     """Agent modes to run."""
     methods: tuple[str, ...] = ('expert', 'snapped_expert', 'constant_velocity', 'stop')
     """Reference methods to run beside the policy."""
+    reference: str | None = None
+    """The method every other is paired with (None: `constant_velocity` when it runs, else
+    the first method); each is also paired with `policy` when there is one."""
+    bootstrap: BootstrapConfig = BootstrapConfig()
+    """Resamples, confidence and seed of the paired intervals."""
     width: int = 224
     """Camera width for the policy [px] (its training episodes were 224 x 128)."""
     height: int = 128
@@ -230,6 +324,8 @@ def run(args: Args) -> dict:
         raise ValueError(f'unknown methods {sorted(unknown)}; choose from '
                          f'{sorted(REFERENCE_DRIVERS)}')
     drivers = {m: REFERENCE_DRIVERS[m] for m in args.methods}
+    if args.checkpoint is None and not drivers:
+        raise ValueError('nothing to drive: give methods or a checkpoint')
     meta: dict = {'split': args.split, 'seeds': seeds, 'grid': sim_config.anchor_grid.to_dict(),
                   'grid_hash': sim_config.anchor_grid.hash, **args.extra}
     if args.checkpoint is not None:
@@ -243,23 +339,34 @@ def run(args: Args) -> dict:
                     else ck.config.flow.cfg_scale,
                     ode_steps=args.ode_steps if args.ode_steps is not None
                     else ck.config.flow.ode_steps)
+    reference = args.reference
+    if reference is None:
+        reference = 'constant_velocity' if 'constant_velocity' in drivers else next(iter(drivers))
+    if reference not in drivers:
+        raise ValueError(f'reference {reference!r} is not among the methods {list(drivers)}')
     modes = [m == 'reactive' for m in args.modes]
     t0 = time.perf_counter()
     results = evaluate_methods(drivers, seeds, modes, sim_config, device=args.device,
                                progress=True)
     summary = summarise(results)
+    paired = paired_report(results, reference, args.bootstrap)
     report = {'meta': {**meta, 'wall_s': round(time.perf_counter() - t0, 1)},
-              'summary': summary,
+              'summary': summary, 'paired': paired,
               'episodes': [{'method': r.method, 'scene_seed': r.scene_seed,
                             'reactive': r.reactive, 'outcome': r.trace.outcome,
                             'steps': int(r.trace.reward.shape[0]), **r.metrics.to_dict()}
                            for r in results]}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1, default=json_default) + '\n')
-    md = [f'Closed loop, split {args.split}, {len(seeds)} scenes x {len(modes)} agent modes\n']
+    md = [f'Closed loop, split {args.split}, {len(seeds)} scenes x {len(modes)} agent modes; '
+          f'ER, CR, SR with the 95 % bootstrap interval (over scenes, '
+          f'{args.bootstrap.n_resamples} resamples) of the difference to {reference}\n']
     for part in ('all', 'log_replay', 'reactive'):
         if any(part in e for e in summary.values()):
-            md += [f'\n{part}:\n\n', markdown_table(summary, part)]
+            md += [f'\n{part}:\n\n',
+                   markdown_table(summary, part, paired['against'][reference], reference)]
+            for ref, against in paired['against'].items():
+                md += ['\n', paired_table(against, ref, part)]
     args.out.with_suffix('.md').write_text(''.join(md))
     return report
 

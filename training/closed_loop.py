@@ -70,6 +70,7 @@ from training.paired_stats import (
     format_interval,
     outcomes_from_rows,
     paired_comparison,
+    paired_table,
 )
 
 log = logging.getLogger('training.closed_loop')
@@ -228,23 +229,6 @@ def markdown_table(summary: dict, part: str = 'all', against: dict | None = None
                         cell += ' ' + format_interval(cmp[PAIRED_KEYS[k]])
             cells.append(cell)
         rows.append(f'| {name} | ' + ' | '.join(cells) + ' |')
-    return '\n'.join(rows) + '\n'
-
-
-def paired_table(against: dict, reference: str, part: str = 'all') -> str:
-    """Each method's paired differences to `reference`: diff [95 % interval] and McNemar's p
-    of SR and CR, with the scenes and episodes they cover."""
-    rows = [f'| method - {reference} | scenes | episodes | ER diff | CR diff (p) | '
-            f'SR diff (p) |', '|' + '---|' * 6]
-    for name, cmp in against.items():
-        c = cmp if part == 'all' else cmp['modes'].get(part)
-        if c is None:
-            continue
-        cells = [f'{c[k]["diff"]:+.2f} {format_interval(c[k])}'
-                 + (f' ({c[k]["mcnemar_p"]:.3g})' if c[k].get('mcnemar_p') is not None
-                    else '') for k in ('er', 'cr', 'sr')]
-        rows.append(f'| {name} | {c["n_scenes"]} | {c["n_episodes"]} | '
-                    + ' | '.join(cells) + ' |')
     return '\n'.join(rows) + '\n'
 
 

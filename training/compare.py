@@ -25,10 +25,20 @@ Outputs under `out`:
   standard deviation over seeds, ddof = 1, and 0 for one seed; `seeds` lists the per-seed
   values in `runs.<name>.seeds` order), `sweeps.K.<k>` / `sweeps.H.<h>` the same for
   gsdrive at K = k (H = 6) / H = h (K = 5), `runs.<name>` each run's config and wall times,
-  and `meta` (config, updates, scenes, RAD's gaps);
-- `results.md`: the methods x metrics table (mean +- std, seeds, config) and the sweeps'
-  ER / CR / SR;
-- `runs/<name>/seed<s>.json`: one run's result. Resumable: a run whose file exists is
+  and `meta` (config, updates, scenes, RAD's gaps, the bootstrap's settings);
+- beside the metrics, every method and sweep point paired with PPO and with IL on the
+  same scenes (`training.paired_stats`): `methods.<name>.vs_ppo` / `vs_il` hold `sr`, `cr`,
+  `er` as `{mean, ref_mean, diff, lo, hi, mcnemar_p, ...}` (diff = the method's minus
+  ppo's / il's, [lo, hi] its 95 % bootstrap interval resampling scenes) over all episodes,
+  with `n_scenes` and `n_episodes`, and the same per agent mode under `modes.<mode>`. A
+  method of several seeds pairs each scene's outcome averaged over its seeds (its SR then
+  a fraction, so `mcnemar_p` is None): the interval is over scenes given those seeds,
+  the seed spread is `std`. Absent where PPO / IL did not run, and for runs whose result
+  file predates per-episode outcomes (`per_episode`);
+- `results.md`: the methods x metrics table (mean +- std, seeds, config), the paired
+  differences to PPO and to IL, and the sweeps' ER / CR / SR;
+- `runs/<name>/seed<s>.json`: one run's result, with each episode's scene, mode, SR, CR
+  and ER (`per_episode`). Resumable: a run whose file exists is
   skipped; a run whose training checkpoint (`runs_dir/<name>/seed<s>/last.pt`) is complete
   is only evaluated, and an incomplete one resumes (`ppo.Args.resume`).
 
@@ -61,6 +71,14 @@ from gsdrive_sim.core.drive import Driver, expert_driver
 from gsdrive_sim.core.scenario import split_seeds
 from gsdrive_sim.core.sim import SimConfig
 from training.closed_loop import evaluate_methods, json_default, policy_driver, summarise
+from training.paired_stats import (
+    BootstrapConfig,
+    Outcomes,
+    mean_over_seeds,
+    outcomes_from_rows,
+    paired_comparison,
+    paired_table,
+)
 from training.rl import ppo
 from training.rl.backend import BackendConfig
 from training.rl.baselines import (
@@ -83,6 +101,10 @@ HEADERS = {'er': 'ER', 'ds': 'DS [m/s]', 'ma': 'MA [m/s^2]', 'lc': 'LC', 'maj': 
            'msa': 'MSA [rad]', 'cr': 'CR', 'sr': 'SR'}
 ALL_METHODS = ('il', 'ppo', 'rad', 'gsdrive', 'direct_head', 'expert')
 SWEEP_METRICS = ('er', 'cr', 'sr')
+# Paired references: results.json key -> method.
+PAIRED_REFERENCES = {'vs_ppo': 'ppo', 'vs_il': 'il'}
+# `per_episode` fields of a run's result (`paired_stats.outcomes_from_rows` reads them).
+EPISODE_FIELDS = ('success', 'collided', 'episode_reward')
 Method = Literal['il', 'ppo', 'rad', 'gsdrive', 'direct_head', 'expert']
 Mode = Literal['log_replay', 'reactive']
 
@@ -162,6 +184,8 @@ class Args:
     """torch threads (0: torch's default)."""
     progress: bool = False
     """tqdm bars of training."""
+    bootstrap: BootstrapConfig = BootstrapConfig()
+    """Resamples, confidence and seed of the paired intervals against PPO and IL."""
 
     def __post_init__(self) -> None:
         if not self.seeds:
@@ -369,7 +393,10 @@ def run_job(args: Args, job: Job, scenes: Sequence[int]) -> dict[str, Any]:
     return {'name': job.name, 'seed': job.seed,
             'metrics': {k: agg.get(key) for k, key in METRICS.items()},
             'aggregate': agg, 'episodes': len(results),
-            'outcomes': [r.trace.outcome for r in results], **info}
+            'outcomes': [r.trace.outcome for r in results],
+            'per_episode': [{'scene_seed': r.scene_seed, 'reactive': r.reactive,
+                             **{k: getattr(r.metrics, k) for k in EPISODE_FIELDS}}
+                            for r in results], **info}
 
 
 # --- aggregation -----------------------------------------------------------------------------
@@ -389,6 +416,36 @@ def seed_stats(values: Sequence[float | None]) -> dict[str, Any]:
 def aggregate_runs(runs: Sequence[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """metric -> seed_stats over one method's runs."""
     return {k: seed_stats([r['metrics'][k] for r in runs]) for k in METRICS}
+
+
+def run_outcomes(runs: Sequence[dict[str, Any]]) -> Outcomes | None:
+    """One method's per-scene outcomes, averaged over its runs (seeds); None when a run's
+    result file has no `per_episode` (written before they were kept)."""
+    if not all('per_episode' in r for r in runs):
+        return None
+    return mean_over_seeds([outcomes_from_rows(r['per_episode']) for r in runs])
+
+
+def paired_entries(name: str, outcomes: dict[str, Outcomes | None],
+                   config: BootstrapConfig) -> dict[str, Any]:
+    """{'vs_ppo': ..., 'vs_il': ...}: `name` paired with each reference that ran (and is
+    not `name`), as `PairedComparison.to_dict()`."""
+    mine = outcomes.get(name)
+    out: dict[str, Any] = {}
+    if mine is None:
+        return out
+    for key, ref in PAIRED_REFERENCES.items():
+        theirs = outcomes.get(ref)
+        if ref != name and theirs is not None:
+            out[key] = paired_comparison(mine, theirs, config).to_dict()
+    return out
+
+
+def method_stats(name: str, by_name: dict[str, list[dict[str, Any]]],
+                 outcomes: dict[str, Outcomes | None], config: BootstrapConfig
+                 ) -> dict[str, Any]:
+    """metric -> seed_stats over the runs of `name`, and its paired entries."""
+    return {**aggregate_runs(by_name[name]), **paired_entries(name, outcomes, config)}
 
 
 def _cell(stats: dict[str, Any], key: str) -> str:
@@ -415,6 +472,17 @@ def markdown(report: dict[str, Any]) -> str:
         n = len(report['runs'][name]['seeds'])
         lines.append(f'| {name} | {n} | ' + ' | '.join(_cell(stats, k) for k in METRICS)
                      + ' |')
+    for key, ref in PAIRED_REFERENCES.items():
+        against = {name: stats[key] for name, stats in report['methods'].items()
+                   if key in stats}
+        against.update({f'{axis} = {v}': stats[key] for axis, points in
+                        report['sweeps'].items() for v, stats in points.items() if key in stats})
+        if against:
+            lines += [f'\n## Paired with {ref} on the same scenes\n',
+                      f'Differences to {ref} of the per-scene outcomes (means over seeds) '
+                      f'with their 95 % bootstrap interval over scenes (a scene\'s agent modes '
+                      f'resampled together); McNemar\'s exact p where both are single runs.\n',
+                      paired_table(against, ref).rstrip('\n')]
     for axis, points in report['sweeps'].items():
         other = 'H = 6' if axis == 'K' else 'K = 5'
         lines += [f'\n## {axis} sweep (gsdrive, {other})\n',
@@ -452,6 +520,11 @@ def run(args: Args) -> dict[str, Any]:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(json.dumps(result, indent=1, default=json_default) + '\n')
         by_name.setdefault(job.name, []).append(result)
+    outcomes = {name: run_outcomes(runs) for name, runs in by_name.items()}
+    for name, o in outcomes.items():
+        if o is None:
+            log.warning('%s: a result file has no per-episode outcomes; no paired '
+                        'differences (remove runs/%s/*.json to re-evaluate)', name, name)
     report: dict[str, Any] = {
         'meta': {'config': args.config, 'updates': args.updates, 'seeds': list(args.seeds),
                  'learning_rate': args.learning_rate or PPOConfig().learning_rate,
@@ -466,9 +539,12 @@ def run(args: Args) -> dict[str, Any]:
                  'modes': list(args.modes), 'smoke': args.smoke,
                  'init': None if args.init is None else str(args.init),
                  'metrics': METRICS, 'std': 'sample std over seeds (ddof=1); 0 for one seed',
-                 'rad_gaps': list(RAD_GAPS), 'wall_s': round(time.perf_counter() - t0, 1)},
-        'methods': {name: aggregate_runs(by_name[name]) for name in args.methods},
-        'sweeps': {axis: {str(v): aggregate_runs(by_name[name]) for v, name in points.items()}
+                 'rad_gaps': list(RAD_GAPS), 'bootstrap': args.bootstrap.to_dict(),
+                 'wall_s': round(time.perf_counter() - t0, 1)},
+        'methods': {name: method_stats(name, by_name, outcomes, args.bootstrap)
+                    for name in args.methods},
+        'sweeps': {axis: {str(v): method_stats(name, by_name, outcomes, args.bootstrap)
+                          for v, name in points.items()}
                    for axis, points in sweeps.items()},
         'runs': {name: {'seeds': [r['seed'] for r in runs],
                         'config': {k: v for k, v in runs[0].items()

@@ -464,3 +464,28 @@ def format_diff(d: MetricDiff | Mapping[str, Any], digits: int = 2,
     if p_value and p is not None:
         text += f' (p {p:.3g})'
     return text
+
+
+def paired_table(against: Mapping[str, Mapping[str, Any]], reference: str, part: str = 'all',
+                 digits: int = 2) -> str:
+    """A Markdown table of methods' paired differences to `reference`.
+
+    Args:
+        against: {method: `PairedComparison.to_dict()`} against `reference`.
+        reference: Its name (the header).
+        part: 'all' or an agent mode (methods without that mode are left out).
+        digits: Decimals of the differences.
+    Returns:
+        Rows: method, scenes, episodes, then ER, CR and SR as diff [95 % interval], with
+        McNemar's p of CR and SR in parentheses where defined.
+    """
+    rows = [f'| method - {reference} | scenes | episodes | ER diff | CR diff (p) | '
+            f'SR diff (p) |', '|' + '---|' * 6]
+    for name, cmp in against.items():
+        c = cmp if part == 'all' else cmp['modes'].get(part)
+        if c is None:
+            continue
+        cells = [format_diff(c[k], digits) for k in ('er', 'cr', 'sr')]
+        rows.append(f'| {name} | {c["n_scenes"]} | {c["n_episodes"]} | '
+                    + ' | '.join(cells) + ' |')
+    return '\n'.join(rows) + '\n'

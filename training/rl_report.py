@@ -10,7 +10,10 @@ runs under `runs_dir/<name>/seed<s>/tb`) and writes beside results.json:
   probing ablation), Tables IV-V (CR and SR over K and over H), each cell ours as mean ±
   sample std over training seeds (n) with the paper's number beside it. The paper's
   numbers come from its own setting (600 nuScenes-reconstructed scenes, 32k steps, GPU):
-  they show what the method claims, not a target these CPU-sized runs can reach.
+  they show what the method claims, not a target these CPU-sized runs can reach. After
+  Table I, each method's paired differences to PPO and to IL on the same scenes (ER, CR,
+  SR: diff [95 % bootstrap interval over scenes], McNemar's p where defined; compare's
+  `vs_ppo` / `vs_il`), which say whether a gap is more than the scenes' noise.
 - `curves.png`: mean training episode return per update of each trained method (mean over
   seeds, rolling mean with a rolling-std band, as the paper's Fig. 3). Each method's return
   is in its own reward: `rad`'s holds only event penalties.
@@ -31,6 +34,8 @@ from typing import Any
 import cv2
 import numpy as np
 import tyro
+
+from training.paired_stats import paired_table
 
 log = logging.getLogger('training.rl_report')
 
@@ -112,6 +117,24 @@ def table_i(methods: dict[str, Any]) -> list[str]:
             rows.append(f'| {LABELS[name]}, paper | ' + ' | '.join(
                 _paper(PAPER_TABLE_I[name].get(k), k) for k in TABLE_I_METRICS) + ' |')
     return rows
+
+
+def paired_section(methods: dict[str, Any]) -> list[str]:
+    """Each method's paired differences to PPO and to IL (compare's `vs_ppo`, `vs_il`);
+    empty when results.json has none."""
+    lines = []
+    for key, ref in (('vs_ppo', 'ppo'), ('vs_il', 'il')):
+        against = {LABELS.get(n, n): methods[n][key] for n in LABELS
+                   if key in methods.get(n, {})}
+        if against:
+            lines += [f'Against {LABELS[ref]} (method - {ref}):\n',
+                      paired_table(against, ref).rstrip('\n'), '']
+    if lines:
+        lines.insert(0, 'Paired with PPO and IL on the same scenes: each difference of the '
+                        'per-scene outcomes (means over seeds) with its 95 % bootstrap '
+                        'interval over scenes (a scene\'s agent modes resampled together), '
+                        'McNemar\'s exact p where both are single runs.\n')
+    return lines
 
 
 def table_iii(methods: dict[str, Any]) -> list[str]:
@@ -314,6 +337,7 @@ def write_report(args: Args) -> Path:
              f'the method claims, not a target of these CPU-sized runs. Every number is in '
              f'[`results.json`](results.json) (`python -m training.compare` wrote it).\n',
              '## Table I: closed-loop metrics\n', *table_i(methods), '',
+             *paired_section(methods),
              '## Table III: action head and probing rewards\n', *table_iii(methods), '']
     if args.pair_results is not None:
         pair = json.loads(args.pair_results.read_text())
@@ -324,7 +348,7 @@ def write_report(args: Args) -> Path:
                   f'From [`{rel}`]({rel}): {pm["updates"]} updates per run, seeds '
                   f'{pm["seeds"]}, {pm.get("eval_split", "test")} split, the first '
                   f'{len(pm["scenes"])} scenes x {len(pm["modes"])} agent modes.\n',
-                  *table_i(pair['methods']), '']
+                  *table_i(pair['methods']), '', *paired_section(pair['methods'])]
     if sweeps and args.sweeps_results is not None:
         lines += [f'Tables IV-V: from [{args.sweeps_results.parent.name}/'
                   f'{args.sweeps_results.name}]({args.sweeps_results.parent.name}/'

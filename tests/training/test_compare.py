@@ -67,9 +67,10 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
     assert len(report['meta']['scenes']) == 2
     spread = []
     for name, stats in report['methods'].items():
-        assert set(stats) == set(METRICS), name
+        assert set(stats) - {'vs_ppo', 'vs_il'} == set(METRICS), name
         assert report['runs'][name]['seeds'] == [0, 1]
-        for key, s in stats.items():
+        for key in METRICS:
+            s = stats[key]
             assert set(s) == {'mean', 'std', 'seeds'} and len(s['seeds']) == 2
             per_seed = json.loads((out / 'runs' / name / 'seed1.json').read_text())
             assert s['seeds'][1] == per_seed['metrics'][key]
@@ -78,15 +79,29 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
                 assert s['std'] == pytest.approx(float(np.std(s['seeds'], ddof=1)))
                 spread.append(s['std'])
     assert max(spread) > 0  # two seeds, two different fresh policies
+    # Paired with PPO on the same scenes: per-scene outcomes averaged over the two seeds.
+    assert 'vs_ppo' not in report['methods']['ppo'] and 'vs_il' not in report['methods']['ppo']
+    vs = report['methods']['gsdrive']['vs_ppo']
+    assert (vs['n_scenes'], vs['n_episodes']) == (2, 2) and set(vs['modes']) == {'log_replay'}
+    assert vs['n_seeds'] == {'method': 2, 'reference': 2}
+    for key in ('sr', 'cr', 'er'):
+        assert vs[key]['lo'] <= vs[key]['diff'] <= vs[key]['hi']
+        assert vs[key]['diff'] == pytest.approx(report['methods']['gsdrive'][key]['mean']
+                                                - report['methods']['ppo'][key]['mean'])
+    assert vs['sr']['mcnemar_p'] is None  # seed means are not 0 / 1
+    per_seed = json.loads((out / 'runs' / 'ppo' / 'seed0.json').read_text())
+    assert [(e['scene_seed'], e['reactive']) for e in per_seed['per_episode']] == [
+        (s, False) for s in report['meta']['scenes']]
     # The sweep: K = 5 is gsdrive's run (the default point), K = 1 its own.
     assert set(report['sweeps']) == {'K'} and set(report['sweeps']['K']) == {'1', '5'}
     assert report['sweeps']['K']['5'] == report['methods']['gsdrive']
-    assert set(report['sweeps']['K']['1']) == set(METRICS)
+    assert set(report['sweeps']['K']['1']) == set(METRICS) | {'vs_ppo'}
     assert (out / 'runs' / 'gsdrive_K1_H6' / 'seed0.json').exists()
     assert report['runs']['ppo']['config']['trainer']['seed'] == '0'
     assert not list(runs.glob('*/*/update_*.pt'))  # only last.pt is kept
     md = (out / 'results.md').read_text()
     assert '| ppo | 2 |' in md and ' ± ' in md and 'K sweep' in md and 'image_free' in md
+    assert '## Paired with ppo' in md and '| gsdrive | 2 | 2 |' in md and '| K = 1 |' in md
     # Resuming: every run has its result file, so nothing trains or drives again.
     monkeypatch.setattr(compare, 'run_job', lambda *a: pytest.fail('ran a finished job'))
     again = compare.run(Args(out=out, runs_dir=runs, methods=('ppo', 'gsdrive'), seeds=(0, 1),
@@ -101,6 +116,7 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
     assert '52.97' in text and '| 1 | 5 |' in text.replace('| K | ', '| ')
     assert f'| {rl_report.LABELS["gsdrive"]}, ours |' in text and ours in text
     assert 'Table IV' in text and 'Table V:' not in text  # the smoke run swept K only
+    assert f'| {rl_report.LABELS["gsdrive"]} | 2 | 2 |' in text and 'method - ppo' in text
     # Sweeps from another results.json (they may have run at fewer seeds).
     only = {**report, 'sweeps': {'H': report['sweeps']['K']}}
     (tmp_path / 'other').mkdir()

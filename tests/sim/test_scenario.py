@@ -48,7 +48,7 @@ def test_splits_are_disjoint_and_sized_like_the_paper() -> None:
     assert not train & test and not train & val and not val & test
     assert split_of(0) == 'train' and split_of(10_000) == 'test' and split_of(5000) is None
     assert split_of(20_000) == 'val'
-    assert set(SPLITS) == {'train', 'val', 'test'}
+    assert set(SPLITS) == {'train', 'val', 'test', 'hazard_train', 'hazard_val', 'hazard_test'}
     with pytest.raises(ValueError, match='split'):
         split_seeds('dev')
 

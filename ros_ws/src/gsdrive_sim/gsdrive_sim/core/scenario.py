@@ -28,6 +28,7 @@ import functools
 import logging
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -45,8 +46,18 @@ from gsdrive_sim.core.agents import (
 )
 from gsdrive_sim.core.collision import RasterMap, boxes_overlap
 from gsdrive_sim.core.dynamics import VehicleParams
+from gsdrive_sim.core.hazard import (
+    HAZARD_SPLITS,
+    HazardConfig,
+    hazard_kind,
+    hazard_layout,
+    near_any,
+    pick_route,
+    place_hazard,
+    street_seed,
+)
+from gsdrive_sim.core.lane_paths import chain_polyline, lane_chain, lane_change_path
 from gsdrive_sim.core.procedural import StreetConfig, build_street, street_map
-from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.procedural.placement import pick_ego_spawn, place_actors
 from gsdrive_sim.core.road_map import RoadMap
 from gsdrive_sim.core.scene import GaussianScene
@@ -57,11 +68,11 @@ logger = logging.getLogger(__name__)
 _SAFETY_SUBSTEPS = 5
 
 SPLITS: dict[str, tuple[int, int]] = {'train': (0, 600), 'val': (20_000, 20_200),
-                                      'test': (10_000, 10_200)}
+                                      'test': (10_000, 10_200), **HAZARD_SPLITS}
 
 
 def split_seeds(split: str) -> range:
-    """The scenario seeds of a split ('train', 'val' or 'test')."""
+    """The scenario seeds of a split ('train', 'val', 'test' or a hazard split)."""
     if split not in SPLITS:
         raise ValueError(f'unknown split {split!r}; choose one of {sorted(SPLITS)}')
     lo, hi = SPLITS[split]
@@ -168,6 +179,8 @@ class Scenario:
         expert_steps: Steps the expert log takes to the goal.
         time_limit_steps: Step index at which an episode is truncated.
         removed_agents: Agents removed by the safety pass.
+        hazard: The hazard kind of a hazard scene (`gsdrive_sim.core.hazard`), else None.
+        street_seed: Seed of the street when it is not the scenario seed (hazard scenes).
     """
 
     seed: int
@@ -192,6 +205,8 @@ class Scenario:
     expert_steps: int
     time_limit_steps: int
     removed_agents: tuple[int, ...] = ()
+    hazard: str | None = None
+    street_seed: int | None = None
 
     @property
     def num_agents(self) -> int:
@@ -223,7 +238,8 @@ class Scenario:
         street = self.config.street
         if n_gaussians is not None:
             street = dataclasses.replace(street, n_gaussians=int(n_gaussians))
-        scene = build_street(self.seed, street, device)
+        seed = self.seed if self.street_seed is None else self.street_seed
+        scene = build_street(seed, street, device)
         sizes = scene.actor_sizes().numpy()
         if sizes.shape != self.agent_sizes.shape or not np.allclose(sizes, self.agent_sizes):
             raise ValueError(f'scene of seed {self.seed} has actor sizes {sizes.tolist()}, the '
@@ -245,70 +261,20 @@ def street_road_map(seed: int, config: StreetConfig,
     return m.road_map, m.actor_sizes, m.actor_categories
 
 
-# --- paths on lanes ---------------------------------------------------------------------------
-
-
-def _lane_chain(road_map: RoadMap, first: int, min_length_m: float,
-                rng: np.random.Generator) -> list[int]:
-    chain, total = [first], road_map.lanes[first].length_m
-    while total < min_length_m and len(chain) < 12:
-        succ = road_map.lanes[chain[-1]].successors
-        if not succ:
-            break
-        nxt = int(succ[int(rng.integers(len(succ)))])
-        chain.append(nxt)
-        total += road_map.lanes[nxt].length_m
-    return chain
-
-
-def _join(pieces: list[np.ndarray], spacing_m: float = 1.0) -> np.ndarray:
-    pts = [pieces[0]]
-    for p in pieces[1:]:
-        pts.append(p[1:] if np.linalg.norm(p[0] - pts[-1][-1]) < 1e-6 else p)
-    out = resample(np.concatenate(pts), spacing_m)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(out, axis=0), axis=1) > 1e-6])
-    return out[keep]
-
-
-def _chain_polyline(road_map: RoadMap, chain: list[int]) -> np.ndarray:
-    return _join([np.asarray(road_map.lanes[k].centreline) for k in chain])
-
-
-def _lane_change_path(road_map: RoadMap, lane: int, target: int, s_start: float,
-                      s_len: float, rng: np.random.Generator, min_length_m: float,
-                      ) -> np.ndarray:
-    """Lane `lane` until s_start, a smooth blend into `target` over s_len, then target's
-    successors."""
-    src = resample(np.asarray(road_map.lanes[lane].centreline), 1.0)
-    dst = np.asarray(road_map.lanes[target].centreline)
-    ls = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(src, axis=0), axis=1))])
-    ld = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dst, axis=0), axis=1))])
-    scale = ld[-1] / ls[-1]
-    s_end = s_start + s_len
-    part = ls <= s_end
-    w = np.clip((ls[part] - s_start) / s_len, 0.0, 1.0)
-    w = w * w * (3.0 - 2.0 * w)
-    sd = ls[part] * scale
-    pd = np.stack([np.interp(sd, ld, dst[:, 0]), np.interp(sd, ld, dst[:, 1])], axis=1)
-    blend = (1.0 - w)[:, None] * src[part] + w[:, None] * pd
-    rest = ld > s_end * scale
-    tail = [dst[rest]] if rest.any() else []
-    chain = _lane_chain(road_map, target, min_length_m, rng)[1:]
-    pieces = [blend] + tail + [np.asarray(road_map.lanes[k].centreline) for k in chain]
-    return _join(pieces)
-
-
 # --- the joint IDM run ------------------------------------------------------------------------
 
 
 def _simulate(paths: Paths, s0: np.ndarray, v0: np.ndarray, active: np.ndarray, steps: int,
               idm: IdmParams, dt_s: float, ego_decel_mps2: float, ego_jerk_mps3: float,
+              ego_speed_mps: float | None = None,
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Everyone on their paths for `steps` steps: s, speed [steps + 1, N], valid.
 
     The last row is the expert: its IDM acceleration over each step is clamped to
     [-ego_decel, IDM max accel] and to within ego_jerk x dt of its previous step's, and it
-    then moves at that constant acceleration (no reversing).
+    then moves at that constant acceleration (no reversing). With `ego_speed_mps` the last
+    row instead holds that speed whatever is ahead (a constant-velocity driver, which the
+    agents still react to).
     """
     s = torch.as_tensor(s0, dtype=torch.float64)[None]
     v = torch.as_tensor(v0, dtype=torch.float64)[None]
@@ -320,6 +286,14 @@ def _simulate(paths: Paths, s0: np.ndarray, v0: np.ndarray, active: np.ndarray, 
         lead = find_leaders(paths, s, valid, boxes, v, valid, idm)
         s_old, v_old = s, v
         s, v, valid = idm_step(paths, s, v, valid, lead, idm, dt_s)
+        if ego_speed_mps is not None:
+            s, v = s.clone(), v.clone()
+            s[0, -1] = s_old[0, -1] + ego_speed_mps * dt_s
+            v[0, -1] = ego_speed_mps
+            out_s.append(s[0])
+            out_v.append(v[0])
+            out_ok.append(valid[0])
+            continue
         a = float(v[0, -1] - v_old[0, -1]) / dt_s
         lo, hi = -ego_decel_mps2, idm.max_accel_mps2
         if step > 0:
@@ -346,13 +320,18 @@ def _simulate(paths: Paths, s0: np.ndarray, v0: np.ndarray, active: np.ndarray, 
 
 
 def make_scenario(seed: int, config: ScenarioConfig = ScenarioConfig()) -> Scenario:
-    """Draw the scenario of a seed (see the module docstring); no rendering, no Gaussians."""
+    """Draw the scenario of a seed (see the module docstring); no rendering, no Gaussians.
+
+    Seeds of the hazard splits draw hazard scenes (`gsdrive_sim.core.hazard`).
+    """
     if seed < 0:
         raise ValueError(f'seed must be >= 0, got {seed}')
+    kind = hazard_kind(seed)
+    if kind is not None:
+        return _make_hazard_scenario(seed, kind, config, HazardConfig())
     dt = TRAJECTORY_SPEC.dt_s
     road_map, sizes, cats = street_road_map(seed, config.street)
     raster = RasterMap(*road_map.drivable_raster(), device='cpu')
-    n_agents = sizes.shape[0]
     time_limit_cap = config.max_expert_steps + config.time_limit_slack_steps
     total_steps = time_limit_cap + config.log_padding_steps
     best = None
@@ -368,7 +347,13 @@ def make_scenario(seed: int, config: ScenarioConfig = ScenarioConfig()) -> Scena
         logger.warning('scenario %d: the expert leaves the road or turns tighter than it can '
                        'steer (%d steps flagged); kept the best draw',
                        seed, best['off_road_steps'])
-    r = best
+    return _scenario(seed, config, road_map, sizes, cats, best)
+
+
+def _scenario(seed: int, config: ScenarioConfig, road_map: RoadMap, sizes: np.ndarray,
+              cats: tuple[str, ...], r: dict, hazard: str | None = None,
+              street_seed: int | None = None) -> Scenario:
+    n_agents = sizes.shape[0]
     expert_steps = r['expert_steps']
     return Scenario(
         seed=int(seed), config=config, road_map=road_map,
@@ -382,7 +367,118 @@ def make_scenario(seed: int, config: ScenarioConfig = ScenarioConfig()) -> Scena
         route_start_s_m=float(r['s'][0, -1]), goal_s_m=r['goal_s'],
         expert_steps=expert_steps,
         time_limit_steps=expert_steps + config.time_limit_slack_steps,
-        removed_agents=tuple(r['removed']))
+        removed_agents=tuple(r['removed']), hazard=hazard, street_seed=street_seed)
+
+
+def _make_hazard_scenario(seed: int, kind: str, config: ScenarioConfig,
+                          hazard: HazardConfig) -> Scenario:
+    """A hazard scene (see `gsdrive_sim.core.hazard`): streets and draws are tried in a fixed
+    order until one passes every check, else the draw that passed the most is kept."""
+    if config.street.n_actors < 1:
+        raise ValueError(f'hazard seed {seed} needs a street with actors (n_actors >= 1)')
+    dt = TRAJECTORY_SPEC.dt_s
+    total_steps = (config.max_expert_steps + config.time_limit_slack_steps
+                   + config.log_padding_steps)
+    best, best_score = None, -1
+    for attempt in range(hazard.street_attempts):
+        street = dataclasses.replace(config.street, layout=hazard_layout(seed, attempt))
+        cfg = dataclasses.replace(config, street=street)
+        sseed = street_seed(seed, attempt)
+        road_map, sizes, cats = street_road_map(sseed, street)
+        raster = RasterMap(*road_map.drivable_raster(), device='cpu')
+        for draw in range(hazard.draws_per_street):
+            rng = np.random.default_rng([seed, 19, attempt, draw])
+            r = _draw_hazard(kind, cfg, hazard, road_map, raster, sizes, rng, total_steps, dt)
+            if r is None:
+                continue
+            score = r['hazard_score']
+            if score > best_score:
+                best_score = score
+                best = (cfg, road_map, sizes, cats, r, sseed)
+            if score == _HAZARD_FULL_SCORE:
+                break
+        if best_score == _HAZARD_FULL_SCORE:
+            break
+    if best is None:
+        raise RuntimeError(f'hazard seed {seed} ({kind}): no street fits the hazard')
+    if best_score < _HAZARD_FULL_SCORE:
+        logger.warning('hazard scenario %d (%s): no draw passed every check (score %d of %d); '
+                       'kept the best', seed, kind, best_score, _HAZARD_FULL_SCORE)
+    cfg, road_map, sizes, cats, r, sseed = best
+    return _scenario(seed, cfg, road_map, sizes, cats, r, kind, sseed)
+
+
+# A hazard draw's checks: on road, the expert past the hazard, a constant-velocity driver
+# hits the hazard agent against the log and against reactive agents (one point each).
+_HAZARD_FULL_SCORE = 4
+
+
+def _draw_hazard(kind: str, config: ScenarioConfig, hazard: HazardConfig, road_map: RoadMap,
+                 raster: RasterMap, sizes: np.ndarray, rng: np.random.Generator,
+                 total_steps: int, dt: float) -> dict | None:
+    """One hazard draw: route, ordinary agents, the hazard agent (actor 0), the joint run and
+    its checks (`hazard_score`); None when the hazard does not fit or the safety pass would
+    remove the hazard agent."""
+    veh = config.vehicle
+    picked = pick_route(kind, road_map, rng, config.min_route_ahead_m)
+    if picked is None:
+        return None
+    spawn, chain = picked
+    ego_lane = chain[0]
+    route = chain_polyline(road_map, chain)
+    limit = road_map.lanes[ego_lane].speed_limit_mps
+    ego_v0 = limit * rng.uniform(*config.ego_speed_factor)
+    ego_init_v = ego_v0 * rng.uniform(*hazard.initial_speed_factor)
+    agents = _ordinary_agents(config, road_map, spawn, sizes, rng)
+    route_s0 = float(road_map.project_to_lanes(road_map.spawn_points[spawn:spawn + 1, :2],
+                                               [ego_lane])[1][0])
+    front = route_s0 + veh.box_offset_m + 0.5 * veh.length_m
+    h = place_hazard(kind, road_map, chain, route, front, ego_v0, ego_init_v, veh.width_m,
+                     sizes[0], config.idm.comfort_decel_mps2, rng, hazard)
+    if h is None:
+        return None
+    # The hazard agent is actor 0; ordinary agents that would shield it are left out.
+    starts = np.array([_path_point(p, s) for p, s in zip(agents.paths, agents.s0,
+                                                          strict=True)]).reshape(-1, 2)
+    blocked = near_any(starts, h.keep_clear, hazard.corridor_clear_m + 2.0)
+    active = [bool(a and not b) for a, b in zip(agents.active, blocked, strict=True)]
+    agents = _Agents([h.path] + agents.paths[1:], [h.s0_m] + agents.s0[1:],
+                     [h.desired_speed_mps] + agents.desired_speed_mps[1:],
+                     [h.initial_speed_mps] + agents.initial_speed_mps[1:],
+                     [True] + active[1:])
+    r = _settle(config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v,
+                total_steps, dt, protected=(0,))
+    if r is None:
+        return None
+    # A constant-velocity driver (its initial speed, along the route) against the log and
+    # against agents that react to it: does it hit the hazard agent before its goal?
+    horizon = r['expert_steps'] + config.time_limit_slack_steps + 1
+    s_cv = r['s'].copy()
+    s_cv[:, -1] = route_s0 + ego_init_v * dt * np.arange(s_cv.shape[0])
+    cv_log = _hits_before_goal(r['paths'], s_cv, r['valid'], horizon, r['goal_s'])
+    s_re, _, valid_re = _simulate(r['paths'], r['s0'], r['v_init'], r['active'], horizon,
+                                  config.idm, dt, config.expert_max_decel_mps2,
+                                  config.expert_max_jerk_mps3, ego_speed_mps=ego_init_v)
+    cv_reactive = _hits_before_goal(r['paths'], s_re, valid_re, horizon, r['goal_s'])
+    past = r['goal_s'] > h.route_s_m
+    r['hazard_score'] = (int(r['off_road_steps'] == 0) + int(past) + int(cv_log)
+                         + int(cv_reactive))
+    return r
+
+
+def _path_point(path: np.ndarray, s_m: float) -> np.ndarray:  # [2]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    return np.array([np.interp(s_m, s, path[:, 0]), np.interp(s_m, s, path[:, 1])])
+
+
+def _hits_before_goal(paths: Paths, s: np.ndarray,  # [T + 1, N]
+                      valid: np.ndarray,  # [T + 1, N]
+                      horizon: int, goal_s_m: float) -> bool:
+    """Does the ego (last row) touch agent 0 before it reaches the goal, within horizon?"""
+    hits = _contacts(paths, s, valid, horizon, 0.0)[:, 0]  # [horizon]
+    done = np.flatnonzero(s[:horizon, -1] >= goal_s_m)
+    end = int(done[0]) if done.size else horizon
+    return bool(hits[:end + 1].any())
 
 
 @functools.lru_cache(maxsize=64)
@@ -393,19 +489,40 @@ def cached_scenario(seed: int, config: ScenarioConfig = ScenarioConfig()) -> Sce
 
 def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMap,
           sizes: np.ndarray, rng: np.random.Generator, total_steps: int, dt: float) -> dict:
-    veh = config.vehicle
-    n_agents = sizes.shape[0]
     # Ego spawn and route.
     spawn = pick_ego_spawn(road_map, rng, ahead_m=60.0, behind_m=20.0,
                            approach_junction=bool(rng.random() < 0.6))
     ego_lane = int(road_map.spawn_lane_ids[spawn])
     ego_s = float(road_map.spawn_s_m[spawn])
-    chain = _lane_chain(road_map, ego_lane, ego_s + config.min_route_ahead_m, rng)
-    route = _chain_polyline(road_map, chain)
+    chain = lane_chain(road_map, ego_lane, ego_s + config.min_route_ahead_m, rng)
+    route = chain_polyline(road_map, chain)
     limit = road_map.lanes[ego_lane].speed_limit_mps
     ego_v0 = limit * rng.uniform(*config.ego_speed_factor)
     ego_init_v = ego_v0 * rng.uniform(*config.initial_speed_factor)
-    # Agents on other spawn points.
+    agents = _ordinary_agents(config, road_map, spawn, sizes, rng)
+    route_s0 = float(road_map.project_to_lanes(road_map.spawn_points[spawn:spawn + 1, :2],
+                                               [ego_lane])[1][0])
+    # The route starts at the start of the ego lane, so its arc length is the lane's.
+    result = _settle(config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v,
+                     total_steps, dt)
+    assert result is not None  # nothing is protected from the safety pass
+    return result
+
+
+class _Agents(NamedTuple):
+    """The agents of a draw before the joint run (lists of A)."""
+
+    paths: list[np.ndarray]
+    s0: list[float]
+    desired_speed_mps: list[float]
+    initial_speed_mps: list[float]
+    active: list[bool]
+
+
+def _ordinary_agents(config: ScenarioConfig, road_map: RoadMap, spawn: int, sizes: np.ndarray,
+                     rng: np.random.Generator) -> _Agents:
+    """The street's actors on free spawn points, each on its lanes (some change lanes)."""
+    n_agents = sizes.shape[0]
     poses = place_actors(road_map, spawn, sizes, rng, min_gap_m=3.0, ego_clearance_m=9.0)
     plain = np.array([not ln.in_junction for ln in road_map.lanes])
     lane_ids = np.flatnonzero(plain)
@@ -428,27 +545,61 @@ def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMa
         if (neighbours and rng.random() < config.lane_change_prob
                 and s_start + s_len < ln.length_m - 5.0):
             target = neighbours[int(rng.integers(len(neighbours)))]
-            path = _lane_change_path(road_map, lane, target, s_start, s_len, rng,
-                                     s_lane + 250.0)
+            path = lane_change_path(road_map, lane, target, s_start, s_len, rng,
+                                    s_lane + 250.0)
         else:
-            path = _chain_polyline(road_map, _lane_chain(road_map, lane, s_lane + 250.0, rng))
+            path = chain_polyline(road_map, lane_chain(road_map, lane, s_lane + 250.0, rng))
         agent_paths.append(path)
         agent_s0.append(s_lane)
         v_des = ln.speed_limit_mps * rng.uniform(*config.agent_speed_factor)
         agent_v0.append(v_des)
         agent_v_init.append(v_des * rng.uniform(*config.initial_speed_factor))
         active.append(True)
+    return _Agents(agent_paths, agent_s0, agent_v0, agent_v_init, active)
+
+
+def _contacts(paths: Paths, s: np.ndarray,  # [T + 1, N] arc lengths, the ego last
+              valid: np.ndarray,  # [T + 1, N] bool
+              horizon: int, clearance_m: float) -> np.ndarray:  # [horizon, N - 1] bool
+    """Which agents the ego's box (grown by clearance_m on every side) touches at each of
+    the first `horizon` steps.
+
+    Contacts are looked for between the steps too (the simulator tests collisions at every
+    sub-step): positions along the paths at `_SAFETY_SUBSTEPS` per step.
+    """
+    n_agents = s.shape[1] - 1
+    s_h = torch.as_tensor(s[:horizon])
+    frac = torch.arange(_SAFETY_SUBSTEPS, dtype=torch.float64) / _SAFETY_SUBSTEPS
+    s_sub = s_h[:-1, None] + frac[None, :, None] * (s_h[1:] - s_h[:-1])[:, None]
+    s_sub = torch.cat([s_sub.reshape(-1, s.shape[1]), s_h[-1:]])  # [(H - 1) S + 1, N]
+    sub = path_boxes(paths, s_sub)
+    ego_box = sub[:, -1].clone()
+    ego_box[:, 2:4] += 2.0 * clearance_m
+    ok_sub = torch.as_tensor(valid[:horizon, :-1])
+    ok_sub = torch.cat([(ok_sub[:-1] & ok_sub[1:]).repeat_interleave(_SAFETY_SUBSTEPS, 0),
+                        ok_sub[-1:]])
+    hits_sub = (boxes_overlap(ego_box[:, None], sub[:, :-1]) & ok_sub).numpy()
+    hits = np.zeros((horizon, n_agents), dtype=bool)  # [horizon, A]: by step
+    np.logical_or.at(hits, np.arange(hits_sub.shape[0]) // _SAFETY_SUBSTEPS, hits_sub)
+    return hits
+
+
+def _settle(config: ScenarioConfig, raster: RasterMap, sizes: np.ndarray, agents: _Agents,
+            route: np.ndarray, route_s0: float, ego_v0: float, ego_init_v: float,
+            total_steps: int, dt: float, protected: tuple[int, ...] = ()) -> dict | None:
+    """The joint IDM run, the safety pass (None if it would remove a protected agent), the
+    expert log, its goal and the off-road check."""
+    veh = config.vehicle
+    n_agents = sizes.shape[0]
+    agent_paths = agents.paths
     polylines = agent_paths + [route]
     all_sizes = np.concatenate([sizes, [[veh.length_m, veh.width_m, veh.height_m]]])
     offsets = np.concatenate([np.zeros(n_agents), [veh.box_offset_m]])
-    v_des_all = np.array(agent_v0 + [ego_v0])
+    v_des_all = np.array(agents.desired_speed_mps + [ego_v0])
     paths = make_paths(polylines, all_sizes, v_des_all, offsets)
-    route_s0 = float(road_map.project_to_lanes(road_map.spawn_points[spawn:spawn + 1, :2],
-                                               [ego_lane])[1][0])
-    # The route starts at the start of the ego lane, so its arc length is the lane's.
-    s0 = np.array(agent_s0 + [route_s0])
-    v_init = np.array(agent_v_init + [ego_init_v])
-    active = np.array(active + [True])
+    s0 = np.array(agents.s0 + [route_s0])
+    v_init = np.array(agents.initial_speed_mps + [ego_init_v])
+    active = np.array(agents.active + [True])
     removed: list[int] = []
     clear = config.expert_clearance_m
     route_len = float(paths.length_m[-1])
@@ -460,25 +611,13 @@ def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMa
                                       reach[0] if reach.size else 10 ** 9)))
         horizon = expert_steps + config.time_limit_slack_steps + 1
         boxes = path_boxes(paths, torch.as_tensor(s)).numpy()  # [T + 1, N, 5]
-        # Contacts are looked for between the steps too (the simulator tests collisions
-        # at every sub-step): positions along the paths at `_SAFETY_SUBSTEPS` per step.
-        s_h = torch.as_tensor(s[:horizon])
-        frac = torch.arange(_SAFETY_SUBSTEPS, dtype=torch.float64) / _SAFETY_SUBSTEPS
-        s_sub = s_h[:-1, None] + frac[None, :, None] * (s_h[1:] - s_h[:-1])[:, None]
-        s_sub = torch.cat([s_sub.reshape(-1, s.shape[1]), s_h[-1:]])  # [(H - 1) S + 1, N]
-        sub = path_boxes(paths, s_sub)
-        ego_box = sub[:, -1].clone()
-        ego_box[:, 2:4] += 2.0 * clear
-        ok_sub = torch.as_tensor(valid[:horizon, :-1])
-        ok_sub = torch.cat([(ok_sub[:-1] & ok_sub[1:]).repeat_interleave(_SAFETY_SUBSTEPS, 0),
-                            ok_sub[-1:]])
-        hits_sub = (boxes_overlap(ego_box[:, None], sub[:, :-1]) & ok_sub).numpy()
-        hits = np.zeros((horizon, n_agents), dtype=bool)  # [horizon, A]: by step
-        np.logical_or.at(hits, np.arange(hits_sub.shape[0]) // _SAFETY_SUBSTEPS, hits_sub)
+        hits = _contacts(paths, s, valid, horizon, clear)
         if not hits.any():
             break
         first = np.where(hits.any(0), hits.argmax(0), 10 ** 9)  # earliest contact
         worst = int(first.argmin())
+        if worst in protected:
+            return None
         active[worst] = False
         removed.append(worst)
     # Expert log, goal, off-road check.
@@ -497,14 +636,15 @@ def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMa
     pose[~valid[:, :-1]] = (1e6, 0.0, 0.0)
     kappa0 = signed_curvature(np.asarray(route), route_s0)
     return {
-        'agent_paths': agent_paths, 'agent_v0': np.array(agent_v0), 's': s, 'v': v,
-        'valid': valid, 'pose': pose,
+        'agent_paths': agent_paths, 'agent_v0': np.array(agents.desired_speed_mps), 's': s,
+        'v': v, 'valid': valid, 'pose': pose,
         'ego_log': np.concatenate([xy[:, -1], yaw[:, -1:], v[:, -1:]], axis=1),
         'steer0': float(np.clip(math.atan(veh.wheelbase_m * kappa0), -veh.max_steer_rad,
                                 veh.max_steer_rad)),
         'ego_v0': ego_v0, 'route': route, 'goal_s': float(e_s[expert_steps]) - 0.5,
         'expert_steps': expert_steps, 'removed': removed,
         'off_road_steps': int(off.sum()),
+        'paths': paths, 's0': s0, 'v_init': v_init, 'active': active,
     }
 
 

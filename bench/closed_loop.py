@@ -15,7 +15,10 @@ has, over both modes:
   nuPlan's comfort thresholds;
 - `stop_return_ratio`: standing still's mean return over the expert's, averaged over the
   two agent modes (each mode's ratio is there too);
-- per method and mode, every metric of `training.driving_metrics.aggregate`.
+- per method and mode, every metric of `training.driving_metrics.aggregate`;
+- `hazard_expert_sr`, `hazard_cv_sr`: the expert's and constant velocity's success rates on
+  the first `hazard_count` hazard validation scenes (`gsdrive_sim.core.hazard`), both agent
+  modes (the family promises >= 0.98 and <= 0.5), and `hazard_sr_by_kind` per hazard kind.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import numpy as np
 from gsdrive_msgs_py.core import RELEASE_ANCHOR_GRID
 from gsdrive_sim.core.drive import snapped_driver
 from gsdrive_sim.core.dynamics import DynamicsConfig
-from gsdrive_sim.core.scenario import split_seeds
+from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from gsdrive_sim.core.sim import SimConfig
 from training.closed_loop import REFERENCE_DRIVERS, evaluate_methods, markdown_table, summarise
 
@@ -41,6 +44,7 @@ def main() -> None:
     parser.add_argument('--out', type=Path, required=True)
     parser.add_argument('--count', type=int, default=50, help='validation scenes')
     parser.add_argument('--split', default='val')
+    parser.add_argument('--hazard-count', type=int, default=50, help='hazard_val scenes')
     args = parser.parse_args()
     seeds = list(split_seeds(args.split))[:args.count]
     t0 = time.perf_counter()
@@ -52,6 +56,14 @@ def main() -> None:
     results += evaluate_methods({'snapped_expert_release': snapped_driver}, seeds,
                                 (False, True), release, progress=True)
     summary = summarise(results)
+    hazard_seeds = list(split_seeds('hazard_val'))[:args.hazard_count]
+    hazard = evaluate_methods({m: REFERENCE_DRIVERS[m] for m in ('expert', 'constant_velocity')},
+                              hazard_seeds, (False, True), config, progress=True)
+    hazard_summary = summarise(hazard)
+    by_kind: dict = {}
+    for r in hazard:
+        kind = cached_scenario(r.scene_seed).hazard
+        by_kind.setdefault(r.method, {}).setdefault(kind, []).append(bool(r.metrics.success))
 
     def mean_return(method: str, reactive: bool) -> float:
         return float(np.mean([r.trace.episode_return for r in results
@@ -76,13 +88,20 @@ def main() -> None:
         'mean_return': {m: {mode: mean_return(m, mode == 'reactive')
                             for mode in ('log_replay', 'reactive')}
                         for m in summary},
+        'hazard_scenes': len(hazard_seeds),
+        'hazard_expert_sr': hazard_summary['expert']['all']['success_rate'],
+        'hazard_cv_sr': hazard_summary['constant_velocity']['all']['success_rate'],
+        'hazard_sr_by_kind': {m: {k: float(np.mean(v)) for k, v in kinds.items()}
+                              for m, kinds in by_kind.items()},
         'wall_s': round(time.perf_counter() - t0, 1),
         'summary': summary,
+        'hazard_summary': hazard_summary,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1) + '\n')
     print(markdown_table(summary))  # noqa: T201 (benchmark output)
-    print(json.dumps({k: v for k, v in out.items() if k not in ('summary', 'mean_return')},  # noqa: T201
+    print(json.dumps({k: v for k, v in out.items()  # noqa: T201
+                      if k not in ('summary', 'hazard_summary', 'mean_return')},
                      indent=1))
 
 

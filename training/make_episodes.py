@@ -4,7 +4,9 @@
     python -m training.make_episodes --split test --count 30 --out data/episodes/test
 
 Seeds come from the scenario splits (`gsdrive_sim.core.scenario.split_seeds`: train
-[0, 600), val [20000, 20200), test [10000, 10200)), so the splits never share a scene.
+[0, 600), val [20000, 20200), test [10000, 10200), and the hazard scenes' hazard_train
+[30000, 30600), hazard_val [40000, 40200), hazard_test [50000, 50200)), so the splits never
+share a scene.
 Files that already exist are kept (rerunning resumes), and a summary JSON lists every
 episode's steps, outcome and wall time.
 """
@@ -32,7 +34,8 @@ class Args:
 
     out: Path
     """Directory for `seed_<n>.mcap` files and `episodes.json`."""
-    split: Literal['train', 'val', 'test'] = 'train'
+    split: Literal['train', 'val', 'test', 'hazard_train', 'hazard_val', 'hazard_test'] = 'train'
+    """Scenario split (the hazard splits: `gsdrive_sim.core.hazard`)."""
     count: int = 100
     """Number of scenarios, the first seeds of the split."""
     width: int = 224

@@ -19,6 +19,10 @@ leaves the road is replaced by another draw.
 Seeds split like the paper's 600/200 scenes: `SPLITS['train']` = [0, 600),
 `SPLITS['test']` = [10000, 10200), plus `SPLITS['val']` = [20000, 20200), where every
 setting (inference, reward weights, training knobs) is chosen; test is for final tables.
+The hazard family (`gsdrive_sim.core.hazard`: cut-ins, stopped cars past a curve, junction
+crossings, slow leaders) has its own: `SPLITS['hazard_train']` = [30000, 30600),
+`'hazard_val'` = [40000, 40200), `'hazard_test'` = [50000, 50200); `make_scenario` draws a
+hazard scene for those seeds, whose hazard agent (actor 0) the safety pass never removes.
 """
 
 from __future__ import annotations

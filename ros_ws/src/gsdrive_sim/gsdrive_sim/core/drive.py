@@ -5,7 +5,11 @@ end of every element's episode and keeps what the closed-loop metrics read (the 
 speeds, steering, per-step rewards and events). The drivers here are the privileged
 references that need no images:
 
-- `expert_driver`: the rule-based expert (`Simulator.expert_waypoint`), the upper bound;
+- `planner_driver`: the privileged expert that plans from the current state (route
+  following, IDM against the current agents and obstacles: `gsdrive_sim.core.expert`), the
+  upper bound from any state, and the labeller of DAgger;
+- `expert_driver`: the log expert (`Simulator.expert_waypoint`: the scenario's logged speed
+  schedule, right only on the log itself);
 - `snapped_driver`: the expert rounded to its nearest anchor pair of the sim's grid, i.e. the
   best a policy of that action space can do by imitating the expert;
 - `stop_driver`: brake to a stop and stay (what the reward must not pay for);
@@ -23,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from gsdrive_sim.core.expert import expert_for
 from gsdrive_sim.core.sim import EPISODE_EVENTS, Simulator
 from gsdrive_sim.core.state import SimState
 
@@ -119,6 +124,16 @@ def _snapshot(state: SimState) -> dict[str, np.ndarray]:
 def expert_driver(sim: Simulator, state: SimState) -> Tensor:
     """The rule-based expert's waypoint (privileged: it reads the expert log)."""
     return sim.expert_waypoint(state)
+
+
+def planner_driver(sim: Simulator, state: SimState) -> Tensor:
+    """The privileged expert's waypoint from the current state (`expert.Expert`)."""
+    return expert_for(sim).waypoint(state)
+
+
+def snapped_planner_driver(sim: Simulator, state: SimState) -> Tensor:
+    """The privileged expert rounded to the nearest anchor pair of the simulator's grid."""
+    return sim.waypoint_from_action(sim.nearest_action(expert_for(sim).waypoint(state)))
 
 
 def snapped_driver(sim: Simulator, state: SimState) -> Tensor:

@@ -129,7 +129,7 @@ def run_receiver(args: argparse.Namespace) -> dict:
     if not args.no_record:
         recorder = subprocess.Popen(
             [str(ROOT / 'ros_ws/install/gsdrive_msgs_py/lib/gsdrive_msgs_py/record'),
-             '--ros-args', '-p', f'output:={record_out}', '-p', f'namespace:={args.namespace}',
+             '--ros-args', '-p', f'output:={record_out}', '-r', f'__ns:={args.namespace}',
              '-p', 'source:=bench'], env=env, stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL)
     sender = subprocess.Popen(

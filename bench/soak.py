@@ -115,7 +115,7 @@ class _Listener:
 
     def _on_diag(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
-            if status.hardware_id == 'gsdrive_policy':
+            if status.hardware_id.endswith('gsdrive_policy'):
                 for kv in status.values:
                     if kv.key == 'dropped_sets':
                         with self.lock:
@@ -148,12 +148,12 @@ def soak(args: argparse.Namespace) -> dict:
     if args.node_threads > 0:
         env['OMP_NUM_THREADS'] = str(args.node_threads)
     sim = NodeProcess('sim_node', [
-        executable('gsdrive_sim', 'sim_node'), '--ros-args', '-p', f'namespace:={ns}',
+        executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r', f'__ns:={ns}',
         '-p', 'mode:=realtime', '-p', f'rate_hz:={args.rate_hz}', '-p', 'auto_reset:=true',
         '-p', f'width:={args.width}', '-p', f'height:={args.height}',
         '-p', f'scenario_seed:={args.scenario_seed}'], logs / 'sim_node.log', env=env)
     policy = NodeProcess('policy_node', [
-        executable('gsdrive_policy', 'policy_node'), '--ros-args', '-p', f'namespace:={ns}'],
+        executable('gsdrive_policy', 'policy_node'), '--ros-args', '-r', f'__ns:={ns}'],
         logs / 'policy_node.log', env=env)
     procs = {'sim_node': sim, 'policy_node': policy}
     listener = _Listener(Topics(ns))

@@ -127,7 +127,15 @@ def episode_samples(path: str | Path, config: DatasetConfig = DatasetConfig(),
         config: Sample construction.
         on_error: 'raise' on a damaged file, or 'stop' (use its readable part).
     """
-    frames = [f for f in EpisodeReader(path, on_error=on_error) if f.ego is not None]
+    return _episode_samples(path, config, on_error)[0]
+
+
+def _episode_samples(path: str | Path, config: DatasetConfig,
+                     on_error: str) -> tuple[list[Sample], str]:
+    """`episode_samples`, and why there are none ('' when there are some)."""
+    reader = EpisodeReader(path, on_error=on_error)
+    read = list(reader)
+    frames = [f for f in read if f.ego is not None]
     spec = config.spec
     dt_ns = int(round(spec.dt_s * 1e9))
     # Futures are looked up within the frame's own episode (stamps restart in the next).
@@ -162,7 +170,36 @@ def episode_samples(path: str | Path, config: DatasetConfig = DatasetConfig(),
                               f.episode_index))
     log.info('%s: %d episode(s), %d frames, %d samples', path, len(by_stamp), len(frames),
              len(samples))
-    return samples
+    return samples, '' if samples else _why_no_samples(reader, read, frames, config)
+
+
+def _why_no_samples(reader: EpisodeReader, read: list[Frame], frames: list[Frame],
+                    config: DatasetConfig) -> str:
+    """What an episode file without samples lacks, in words."""
+    t = reader.topics
+    if not read:
+        return (f'no frames: no camera images under {t.namespace or "/"} (the topics the '
+                f'file was recorded with; {reader.frames_dropped} frames dropped for '
+                'missing cameras)')
+    if not frames:
+        return f'{len(read)} frames, none with odometry ({t.odometry})'
+    longest = max(sum(1 for f in frames if f.episode_index == e)
+                  for e in {f.episode_index for f in frames})
+    return (f'{len(frames)} frames, but no frame has the {config.spec.num_points} future '
+            f'poses ({config.spec.num_points * config.spec.dt_s:.1f} s) of a sample within '
+            f'its episode (the longest has {longest} frames)')
+
+
+class DamagedEpisodeError(EpisodeReadError):
+    """A damaged episode file stopped loading (an `EpisodeReadError` whose message also
+    names `--skip-damaged`)."""
+
+    def __init__(self, cause: EpisodeReadError) -> None:
+        ValueError.__init__(self, f'{cause} (--skip-damaged skips damaged files, with a '
+                                  'warning naming each)')
+        self.path, self.messages_read = cause.path, cause.messages_read
+        self.readable_until_ns, self.byte_offset, self.file_size = (
+            cause.readable_until_ns, cause.byte_offset, cause.file_size)
 
 
 def load_samples(paths: Sequence[str | Path], config: DatasetConfig = DatasetConfig(),
@@ -173,19 +210,34 @@ def load_samples(paths: Sequence[str | Path], config: DatasetConfig = DatasetCon
         paths: Episode files.
         config: Sample construction.
         skip_damaged: Skip a truncated or corrupt file with a warning that names it (and
-            what was wrong) instead of raising `EpisodeReadError`.
+            what was wrong) instead of raising `DamagedEpisodeError`.
+
+    Raises:
+        DamagedEpisodeError: A damaged file, without `skip_damaged` (its message says how
+            to skip it).
+        ValueError: No file gave a sample; the message says, per file, why.
     """
     out: list[Sample] = []
     skipped = []
+    empty: dict[str, str] = {}  # file -> why it gave no sample
     for p in paths:
         try:
-            out.extend(episode_samples(p, config))
+            samples, why = _episode_samples(p, config, 'raise')
         except EpisodeReadError as exc:
             if not skip_damaged:
-                raise
+                raise DamagedEpisodeError(exc) from None
             skipped.append(str(p))
             log.warning('skipping damaged episode %s: %s', p, exc)
+            continue
+        out.extend(samples)
+        if why:
+            empty[str(p)] = why
+            log.warning('%s gave no samples: %s', p, why)
     if skipped:
         log.warning('skipped %d damaged episode(s) of %d: %s', len(skipped), len(paths),
                     ', '.join(skipped))
+    if not out:
+        reasons = '; '.join(f'{p}: {w}' for p, w in empty.items()) or 'no files'
+        raise ValueError(f'no samples in {len(paths)} episode file(s) '
+                         f'({len(skipped)} damaged): {reasons}')
     return out

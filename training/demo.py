@@ -218,11 +218,11 @@ def drive_over_ros(args: Args, seeds: Sequence[int], out: Path) -> list[RosEpiso
     logs, episodes_dir = out / 'logs', out / 'episodes'
     episodes_dir.mkdir(parents=True, exist_ok=True)
     sim_argv = [executable('gsdrive_sim', 'sim_node'), '--ros-args',
-                '-p', f'namespace:={args.namespace}', '-p', f'scenario_seed:={seeds[0]}',
+                '-r', f'__ns:={args.namespace}', '-p', f'scenario_seed:={seeds[0]}',
                 '-p', 'mode:=lockstep', '-p', f'width:={args.width}',
                 '-p', f'height:={args.height}']
     policy_argv = [executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                   '-p', f'namespace:={args.namespace}']
+                   '-r', f'__ns:={args.namespace}']
     if args.checkpoint is not None:
         policy_argv += ['-p', f'checkpoint:={args.checkpoint.resolve()}']
     sim_config = {'reactive_agents': False, 'width': args.width, 'height': args.height,
@@ -242,7 +242,7 @@ def drive_over_ros(args: Args, seeds: Sequence[int], out: Path) -> list[RosEpiso
             path = episodes_dir / f'{i:02d}_scene_{seed}.mcap'
             rec = NodeProcess(f'record (scene {seed})', [
                 record_exe, '--ros-args', '-p', f'output:={path}', '-p', 'overwrite:=true',
-                '-p', f'namespace:={args.namespace}', '-p', 'source:=sim',
+                '-r', f'__ns:={args.namespace}', '-p', 'source:=sim',
                 '-p', f"scene_id:='{seed}'", '-p', f'seed:={RESET_SEED}',
                 '-p', f"sim_config_json:='{json.dumps(sim_config)}'"],
                 logs / f'record_{i:02d}.log')

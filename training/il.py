@@ -32,6 +32,7 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from gsdrive_msgs_py.core.episode import EpisodeReadError
 from gsdrive_policy.core.checkpoint import load_checkpoint, save_checkpoint
 from gsdrive_policy.core.clusters import assign_modes, kmeans_trajectories
 from gsdrive_policy.core.config import PolicyConfig, get_config
@@ -332,10 +333,14 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format='%(levelname)s %(name)s: %(message)s')
     cmd = tyro.cli(Annotated[Train, tyro.conf.subcommand('train')]
                    | Annotated[Evaluate, tyro.conf.subcommand('evaluate')])
-    if isinstance(cmd, Train):
-        print(train(cmd))
-    else:
-        print(json.dumps(evaluate(cmd)['methods'], indent=2))
+    try:
+        if isinstance(cmd, Train):
+            print(train(cmd))
+        else:
+            print(json.dumps(evaluate(cmd)['methods'], indent=2))
+    except EpisodeReadError as exc:  # a damaged file: its name and the way out, no traceback
+        log.error('%s', exc)
+        raise SystemExit(2) from None
 
 
 if __name__ == '__main__':

@@ -74,7 +74,7 @@ def test_recorder_killed_keeps_everything(spawn, tmp_path: Path, sig) -> None:
                  '--rate', '20'], name='pub')
     pub.wait_for_output('publisher ready')
     rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
-                 f'output:={out}', '-p', f'namespace:={ns}', '-p', 'source:=test',
+                 f'output:={out}', '-r', f'__ns:={ns}', '-p', 'source:=test',
                  '-p', 'seed:=5', '-p', 'sim_config_json:=\'{"rate_hz": 20}\''], name='rec')
     rec.wait_for_output(f'recording {ns}/camera/front/image_raw')
     rec.wait_for_output(f'recording {ns}/camera/back_right/image_raw')
@@ -109,7 +109,7 @@ def test_recorder_killed_keeps_everything(spawn, tmp_path: Path, sig) -> None:
     assert len(frames) >= len(front) - 2 and frames[-1].ego is not None
     if sig == signal.SIGINT:  # what `record` writes, `replay` plays (its offered QoS too)
         rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p',
-                     f'input:={out}', '-p', 'rate:=8.0', '-p', f'namespace:={ns}'],
+                     f'input:={out}', '-p', 'rate:=8.0', '-r', f'__ns:={ns}'],
                     name='replay')
         assert rep.popen.wait(timeout=60) == 0, rep.output()
         assert 'replayed' in rep.output()
@@ -150,7 +150,7 @@ def test_replay_timing_offset_remap_and_clock(spawn, rclpy_node, tmp_path: Path)
     rclpy_node.create_subscription(PathMsg, t.route, routes.append, LATCHED_QOS)
     rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args',
                  '-p', f'input:={path}', '-p', 'rate:=4.0', '-p', 'start_offset_s:=0.5',
-                 '-p', 'namespace:=/rp', '-p', 'delay_s:=0.3',
+                 '-r', '__ns:=/rp', '-p', 'delay_s:=0.3',
                  '-p', f'remap:=["{t.image("front")}:=/remapped/front"]',
                  '-p', 'wait_for_topics:=["/remapped/front", "/rp/clock"]'], name='replay')
     assert rep.popen.wait(timeout=60) == 0, rep.output()
@@ -185,7 +185,7 @@ def test_replay_loop_and_no_clock(spawn, rclpy_node, tmp_path: Path) -> None:
     rclpy_node.create_subscription(Clock, t.clock, clocks.append, CLOCK_QOS)
     rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p', f'input:={path}',
                  '-p', 'loop:=true', '-p', 'rate:=5.0', '-p', 'publish_clock:=false',
-                 '-p', 'namespace:=/lp', '-p', 'delay_s:=0.2',
+                 '-r', '__ns:=/lp', '-p', 'delay_s:=0.2',
                  '-p', f'wait_for_topics:=["{t.image("front")}"]'], name='loop')
     wait_until(lambda: len(got) >= 12, 30, 'two loops')
     assert rep.stop(signal.SIGINT) == 0, rep.output()
@@ -207,7 +207,7 @@ def test_recorder_refuses_an_existing_output(spawn, tmp_path: Path) -> None:
     out = tmp_path / 'taken.mcap'
     out.write_bytes(b'an earlier episode' * 1000)
     rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
-                 f'output:={out}', '-p', 'namespace:=/refuse'], name='rec')
+                 f'output:={out}', '-r', '__ns:=/refuse'], name='rec')
     assert rec.popen.wait(timeout=30) == 2
     assert 'exists' in rec.output() and 'overwrite:=true' in rec.output()
     assert out.read_bytes() == b'an earlier episode' * 1000  # untouched

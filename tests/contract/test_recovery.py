@@ -16,7 +16,7 @@ import pytest
 from rclpy.serialization import serialize_message
 
 from conftest import HELPERS, executable, wait_until
-from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, EgoState, Topics, nuscenes_rig
+from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, EgoState, Route, Topics, nuscenes_rig
 from gsdrive_msgs_py.core.episode import (
     CountingFile,
     EpisodeReader,
@@ -200,9 +200,40 @@ def test_truncated_at_many_offsets_recovers_every_complete_chunk(tmp_path: Path)
         assert recovered == originals[:expected], cut  # the same bytes, in order
         if stages:
             assert read_episode_info(out).seed == 11
-            assert (read_episode_info(out).rig is not None) == (stages[-1] == 'close')
+            rig = read_episode_info(out).rig
+            # The rig: from the closing record, or (a recording killed before it) from the
+            # recovered CameraRig message, as the recorder would have written it.
+            assert (rig is not None) == (stages[-1] == 'close' or expected > 0), cut
+            assert rig is None or rig.digest() == RIG.digest()
     mid = tmp_path / f'fixed_{boundaries[len(boundaries) // 2]}.mcap'
     assert open_with_third_party_readers(mid) == sum(n for _, n in chunks[:len(chunks) // 2 + 1])
+
+
+def test_a_killed_recording_across_a_reset_reindexes_with_its_rig_and_episode_0(
+        tmp_path: Path) -> None:
+    """What `record` leaves when killed beside a lockstep sim that was reset before its
+    first observation reached the recorder: the start metadata (no rig), the latched rig and
+    route twice with the same stamp (the start-up episode and the reset), then frames. The
+    reindexed file's metadata has the rig the recorder would have added, and its frames are
+    episode 0 (the start-up episode has no frame, so no number)."""
+    t = Topics()
+    raw = tmp_path / 'killed.mcap'
+    w = McapEpisodeWriter(raw, chunk_size=4 * 1024)
+    w.add_metadata(EPISODE_METADATA_NAME, {**INFO.to_metadata(), 'stage': 'start'})
+    route = codecs.route_to_path(Route(T0, np.array([[0.0, 0.0], [100.0, 0.0]])))
+    for _ in range(2):  # the start-up episode's latched messages, then the reset's
+        write_msg(w, t, t.camera_rig, codecs.rig_to_msg(RIG, T0), T0)
+        write_msg(w, t, t.route, route, T0)
+    for k in range(12):
+        write_tick(w, t, k)
+    w.flush()  # what the age limit does: the chunks reach the disk; never closed (killed)
+    fixed = reindex(raw, tmp_path / 'fixed.mcap').output
+    info = read_episode_info(fixed)
+    assert info.rig is not None and info.rig.digest() == RIG.digest()
+    assert info.anchor_grid is None  # no action was recorded: nothing to say about it
+    frames = list(EpisodeReader(fixed))
+    assert frames and {f.episode_index for f in frames} == {0}
+    assert frames[0].rig.digest() == RIG.digest()
 
 
 def test_corrupt_chunk_stops_the_copy_there(tmp_path: Path) -> None:
@@ -315,7 +346,7 @@ def test_sigkilled_recorder_loses_only_the_last_chunk(spawn, tmp_path: Path) -> 
     pub.wait_for_output('publisher ready')
     # A huge chunk size: only the chunk age brings data to the disk before the kill.
     rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p', f'output:={raw}',
-                 '-p', f'namespace:={ns}', '-p', 'source:=test', '-p', 'seed:=9',
+                 '-r', f'__ns:={ns}', '-p', 'source:=test', '-p', 'seed:=9',
                  '-p', 'scene_id:=kill_scene', '-p', 'sim_config_json:=\'{"rate_hz": 20}\'',
                  '-p', f'max_chunk_age_s:={max_age_s}', '-p', 'chunk_size_bytes:=268435456'],
                 name='rec')

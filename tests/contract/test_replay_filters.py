@@ -92,7 +92,7 @@ def test_replay_leaves_actions_to_the_live_policy(spawn, rclpy_node, episode: Pa
 
     def replay(*params: str):
         proc = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args',
-                      '-p', f'input:={episode}', '-p', f'namespace:={NS}', '-p', 'rate:=4.0',
+                      '-p', f'input:={episode}', '-r', f'__ns:={NS}', '-p', 'rate:=4.0',
                       '-p', 'delay_s:=0.3', '-p', 'publish_clock:=false',
                       '-p', f'wait_for_topics:=["{T.image("front")}", "{T.odometry}"]',
                       *params], name='replay')
@@ -123,7 +123,7 @@ def test_replay_leaves_actions_to_the_live_policy(spawn, rclpy_node, episode: Pa
 def test_bad_filters_fail_at_start_up(spawn, episode: Path, params: list[str],
                                       message: str) -> None:
     argv = [executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p', f'input:={episode}',
-            '-p', f'namespace:={NS}']
+            '-r', f'__ns:={NS}']
     for p in params:
         argv += ['-p', p]
     rep = spawn(argv, name='bad')

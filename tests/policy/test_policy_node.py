@@ -128,7 +128,7 @@ def start(spawn, checkpoint: Path | None, ns: str, *extra: str):
     """The node with `checkpoint`, or with none given (the shipped default policy)."""
     given = ['-p', f'checkpoint:={checkpoint}'] if checkpoint is not None else []
     proc = spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args', *given,
-                  '-p', f'namespace:={ns}', *extra], name='policy')
+                  '-r', f'__ns:={ns}', *extra], name='policy')
     proc.wait_for_output('ready', 60)
     return proc
 

@@ -59,7 +59,7 @@ def test_a_policy_step_that_raises_is_skipped_logged_once_and_reported(capfd) ->
             return
         raise exc
 
-    rclpy.init(args=['--ros-args', '-p', 'namespace:=/robust_unit'])
+    rclpy.init(args=['--ros-args', '-r', '__ns:=/robust_unit'])
     node = None
     try:
         node = PolicyNode()
@@ -102,7 +102,7 @@ class Outputs:
         node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, RELIABLE_QOS)
 
     def _on_diag(self, msg: DiagnosticArray) -> None:
-        self.statuses += [s for s in msg.status if s.hardware_id == 'gsdrive_policy']
+        self.statuses += [s for s in msg.status if s.hardware_id.endswith('/gsdrive_policy')]
 
     def status(self, level: bytes, text: str = '') -> DiagnosticStatus | None:
         """The latest status at `level` whose message contains `text`."""
@@ -117,7 +117,7 @@ def values(status: DiagnosticStatus) -> dict[str, str]:
 def start(spawn, ns: str, *extra: str):
     """The policy node (the shipped default policy unless extra names a checkpoint)."""
     return spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                  '-p', f'namespace:={ns}', *extra], name='policy')
+                  '-r', f'__ns:={ns}', *extra], name='policy')
 
 
 def sensors(spawn, ns: str, *extra: str):

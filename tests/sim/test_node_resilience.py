@@ -24,7 +24,7 @@ STEP_NS = 500_000_000
 
 
 def start_sim(spawn, ns: str, *extra: str):
-    proc = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-p', f'namespace:={ns}',
+    proc = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r', f'__ns:={ns}',
                   '-p', 'width:=64', '-p', 'height:=32', '-p', 'scenario_seed:=3', *extra],
                  name='sim')
     proc.wait_for_output('reset: procedural scenario 3', 120)
@@ -34,7 +34,7 @@ def start_sim(spawn, ns: str, *extra: str):
 def start_policy(spawn, ns: str):
     """The policy node with the shipped default policy (six cameras)."""
     return spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                  '-p', f'namespace:={ns}'], name='policy')
+                  '-r', f'__ns:={ns}'], name='policy')
 
 
 def kill(proc) -> None:

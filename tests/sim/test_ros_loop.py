@@ -29,18 +29,18 @@ def test_lockstep_starts_by_itself_and_keeps_going_after_a_reset(spawn, rclpy_no
                                                                   tmp_path: Path,
                                                                   sim_first: bool) -> None:
     ns = '/loop_a' if sim_first else '/loop_b'
-    sim_cmd = [executable('gsdrive_sim', 'sim_node'), '--ros-args', '-p', f'namespace:={ns}',
+    sim_cmd = [executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r', f'__ns:={ns}',
                '-p', 'width:=112', '-p', 'height:=64', '-p', 'scenario_seed:=3',
                '-p', 'mode:=lockstep', '-p', 'lockstep_republish_s:=1.0']
     policy_cmd = [executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                  '-p', f'namespace:={ns}']
+                  '-r', f'__ns:={ns}']
     odoms: list[float] = []
     rclpy_node.create_subscription(
         Odometry, Topics(ns).odometry,
         lambda m: odoms.append(codecs.stamp_to_ns(m.header.stamp) / 1e9), RELIABLE_QOS)
     recording = tmp_path / 'loop.mcap'
     recorder = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args',
-                      '-p', f'output:={recording}', '-p', f'namespace:={ns}'], name='record')
+                      '-p', f'output:={recording}', '-r', f'__ns:={ns}'], name='record')
     recorder.wait_for_output('recording to', 60)
     if sim_first:
         sim = spawn(sim_cmd, name='sim')

@@ -190,16 +190,21 @@ def test_truncated_or_foreign_files_raise_naming_the_file(tmp_path: Path) -> Non
         bad.write_bytes(blob[:cut])
         with pytest.raises(ValueError, match=f'cut{cut}.npz'):
             load_scene(bad)
+    # Files that are no scene say so (not numpy's allow_pickle message for a text file).
     text = tmp_path / 'text.npz'
     text.write_text('not a scene')
-    with pytest.raises(ValueError, match='text.npz'):
+    with pytest.raises(ValueError, match='text.npz is not a GSDrive scene file'):
         load_scene(text)
     with pytest.raises(ValueError, match='does not exist'):
         load_scene(tmp_path / 'missing.npz')
     single = tmp_path / 'single.npy'
     np.save(single, np.zeros(3))
-    with pytest.raises(ValueError, match='single array'):
+    with pytest.raises(ValueError, match='single.npy is not a GSDrive scene file'):
         load_scene(single)
+    other = tmp_path / 'other.npz'
+    np.savez(other, weights=np.zeros(3))
+    with pytest.raises(ValueError, match='other.npz is not a GSDrive scene file'):
+        load_scene(other)
 
 
 def test_corrupt_member_raises(tmp_path: Path) -> None:
@@ -220,7 +225,7 @@ def test_corrupt_member_raises(tmp_path: Path) -> None:
     (lambda a: a.pop('background.means'), "missing array 'background.means'"),
     (lambda a: a.pop('actors.offsets'), "missing array 'actors.offsets'"),
     (lambda a: a.pop('map.lane_points'), "missing array 'map.lane_points'"),
-    (lambda a: a.pop('meta'), "missing array 'meta'"),
+    (lambda a: a.pop('meta'), 'is not a GSDrive scene file'),
     (lambda a: a.__setitem__('background.quats', a['background.quats'][:, :3]),
      "'background.quats' has shape"),
     (lambda a: a.__setitem__('background.sh', a['background.sh'][:5]), "'background.sh'"),

@@ -29,8 +29,8 @@ GRID = DEFAULT_ANCHOR_GRID
 
 
 def start_sim(spawn, ns: str, *extra: str):
-    proc = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-p',
-                  f'namespace:={ns}', '-p', 'width:=64', '-p', 'height:=32',
+    proc = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r',
+                  f'__ns:={ns}', '-p', 'width:=64', '-p', 'height:=32',
                   '-p', 'scenario_seed:=3', '-p', 'max_snapshots:=3', *extra], name='sim')
     proc.wait_for_output('reset: procedural scenario 3', 120)
     return proc
@@ -69,7 +69,7 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     sim = start_sim(spawn, ns)
     out = tmp_path / 'episode.mcap'
     rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
-                 f'output:={out}', '-p', f'namespace:={ns}', '-p', 'source:=sim',
+                 f'output:={out}', '-r', f'__ns:={ns}', '-p', 'source:=sim',
                  '-p', 'seed:=3'], name='rec')
     # Every frame's streams subscribed and receiving (the lockstep sim republishes its
     # start-up observation each second), so the recording has no ragged start.
@@ -139,7 +139,7 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     assert 'seed must be in' in call('reset', Reset.Request(scene_id='3', seed=2 ** 63)).message
     assert call('step', Step.Request(action=action(4.0, 0.0))).success
     # Parameters are read at start-up: setting one is refused, not silently ignored.
-    params = AsyncParameterClient(rclpy_node, 'gsdrive_sim')
+    params = AsyncParameterClient(rclpy_node, f'{ns}/gsdrive_sim')  # unique per namespace
     assert params.wait_for_services(10.0)
     future = params.set_parameters([Parameter('mode', value='realtime')])
     wait_until(future.done, 10.0, 'set_parameters response')
@@ -218,13 +218,13 @@ def test_lockstep_republishes_the_sent_messages_without_rendering_again() -> Non
     ctx.init()
     try:
         ns = '/republish_inproc'
-        node = SimNode(context=ctx, parameter_overrides=[
-            Parameter('namespace', value=ns), Parameter('width', value=32),
+        node = SimNode(ns, context=ctx, parameter_overrides=[
+            Parameter('width', value=32),
             Parameter('height', value=16), Parameter('scenario_seed', value=3),
             Parameter('lockstep_republish_s', value=0.2)])
         renders = []
-        render = node.session.render
-        node.session.render = lambda: renders.append(1) or render()
+        render = node.session.render_sensors
+        node.session.render_sensors = lambda stride: renders.append(1) or render(stride)
         listener = rclpy.create_node('republish_listener', context=ctx)
         t = Topics(ns)
         topic = t.image(node.rig.cameras[0].name)
@@ -259,8 +259,8 @@ def test_preload_scenes_parameter_builds_them_before_the_services() -> None:
     ctx.init()
     try:
         for value, seeds in (('3-4,6', [3, 4, 6]), (7, [7])):
-            node = SimNode(context=ctx, parameter_overrides=[
-                Parameter('namespace', value='/preload'), Parameter('width', value=32),
+            node = SimNode('/preload', context=ctx, parameter_overrides=[
+                Parameter('width', value=32),
                 Parameter('height', value=16), Parameter('max_cached_scenes', value=3),
                 Parameter('preload_scenes', value=value)])
             assert sorted(node.session._sims) == seeds
@@ -268,8 +268,7 @@ def test_preload_scenes_parameter_builds_them_before_the_services() -> None:
             node.destroy_node()
         for value, match in (('3,x', 'bad scene seed'), ('0-9', 'more than max_cached')):
             with pytest.raises(ValueError, match=match):
-                SimNode(context=ctx, parameter_overrides=[
-                    Parameter('namespace', value='/preload_bad'),
+                SimNode('/preload_bad', context=ctx, parameter_overrides=[
                     Parameter('max_cached_scenes', value=3),
                     Parameter('preload_scenes', value=value)])
     finally:
@@ -292,8 +291,8 @@ def test_reward_parameters_set_the_base_reward(spawn, rclpy_node) -> None:
     assert res.reward == 0.0 and res.info.route_progress_m > 0
     assert sim.stop() == 0, sim.output()
 
-    bad = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-p',
-                 'namespace:=/simreward_bad', '-p', 'reward.collision_penalty:=-1.0'],
+    bad = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r',
+                 '__ns:=/simreward_bad', '-p', 'reward.collision_penalty:=-1.0'],
                 name='sim_bad')
     assert bad.popen.wait(timeout=120) == 2
     assert 'collision_penalty' in bad.output()

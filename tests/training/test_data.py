@@ -8,7 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, EgoState, Route, nuscenes_rig
+from gsdrive_msgs_py.core import (
+    DEFAULT_ANCHOR_GRID,
+    AnchorAction,
+    EgoState,
+    Route,
+    Topics,
+    nuscenes_rig,
+)
 from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
@@ -24,10 +31,10 @@ def arc_ego(k: int) -> EgoState:
                     W * t, R * W, W)
 
 
-def write_arc(path: Path, ticks: int, skip: set[int] = frozenset(), actions: bool = True
-              ) -> None:
+def write_arc(path: Path, ticks: int, skip: set[int] = frozenset(), actions: bool = True,
+              topics: Topics | None = None, info: EpisodeInfo | None = None) -> None:
     rig = nuscenes_rig(64, 32)
-    with RosEpisodeWriter(path, EpisodeInfo(source='test')) as w:
+    with RosEpisodeWriter(path, info or EpisodeInfo(source='test'), topics) as w:
         w.write_static(rig, Route(T0, np.array([[0.0, 0.0], [100.0, 0.0]])), T0)
         for k in range(ticks):
             if k in skip:
@@ -87,8 +94,10 @@ def test_damaged_files_stop_loading_or_are_skipped_by_name(tmp_path: Path, caplo
     write_arc(bad, 10)
     bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])  # truncated mid-file
     cfg = DatasetConfig(image_width=32, image_height=16)
-    with pytest.raises(EpisodeReadError, match='bad.mcap'):
+    with pytest.raises(EpisodeReadError, match='bad.mcap') as err:
         load_samples([good, bad], cfg)
+    assert '--skip-damaged' in str(err.value)  # the way out, named
+    assert err.value.__cause__ is None and err.value.__suppress_context__  # one traceback
     with caplog.at_level('WARNING', logger='training.data'):
         samples = load_samples([bad, good], cfg, skip_damaged=True)
     assert len(samples) == 10 - 6  # every sample of the good file, none of the bad one
@@ -125,3 +134,52 @@ def test_two_episode_file_gives_samples_of_each_without_crossing(tmp_path: Path)
         assert s.route.points_xy[-1, 1] == 10.0 * s.episode_index
         assert s.ego.x_m == (arc_ego if s.episode_index == 0 else line_ego)(
             (s.stamp_ns - T0) // DT).x_m
+
+
+def test_files_recorded_under_another_namespace_read_and_empty_files_say_why(
+        tmp_path: Path, caplog) -> None:
+    """`make demo` records under /gsdrive_demo: its files give their samples (the reader
+    takes the namespace from the metadata); a file that gives none is named with why."""
+    from gsdrive_msgs_py.core.episode import EpisodeNamespaceError, EpisodeReader
+    from training.data import load_samples
+
+    demo, short = tmp_path / 'demo.mcap', tmp_path / 'short.mcap'
+    write_arc(demo, 10, topics=Topics('/gsdrive_demo'))
+    write_arc(short, 4)
+    cfg = DatasetConfig(image_width=0, image_height=0)
+    assert EpisodeReader(demo).topics == Topics('/gsdrive_demo')
+    assert len(list(EpisodeReader(demo))) == 10
+    with pytest.raises(EpisodeNamespaceError, match=r"recorded under \['/gsdrive_demo'\]"):
+        list(EpisodeReader(demo, topics=Topics()))
+    with caplog.at_level('WARNING', logger='training.data'):
+        assert len(load_samples([demo, short], cfg)) == 10 - 6
+    assert f'{short} gave no samples: 4 frames, but no frame has the 6 future' in caplog.text
+    with pytest.raises(ValueError, match=r'no samples in 1 episode file\(s\).*short.mcap: 4 '
+                                         'frames'):
+        load_samples([short], cfg)
+
+
+def test_a_file_without_namespace_metadata_is_read_under_its_one_namespace(
+        tmp_path: Path) -> None:
+    """Files from before the metadata named the namespace: read under the one their topics
+    are in, or refused with a message naming them when there are several."""
+    from gsdrive_msgs_py.core.episode import EpisodeNamespaceError, EpisodeReader
+
+    rig = nuscenes_rig(64, 32)
+    for name, namespaces in (('old', ('/car',)), ('mixed', ('/a', '/b'))):
+        with RosEpisodeWriter(tmp_path / f'{name}.mcap', EpisodeInfo(source='test')) as w:
+            for ns in namespaces:
+                t = Topics(ns)
+                w.write_msg(t.camera_rig, codecs.rig_to_msg(rig, T0), T0)
+                for k in range(3):
+                    for cam in rig.cameras:
+                        w.write_msg(t.image(cam.name), codecs.image_to_msg(
+                            np.zeros((32, 64, 3), np.uint8), T0 + k * DT, cam.frame_id),
+                            T0 + k * DT)
+                    w.write_msg(t.odometry, codecs.ego_to_odometry(arc_ego(k)), T0 + k * DT)
+            w.info = EpisodeInfo(source='test')  # the closing record without a namespace
+    old = EpisodeReader(tmp_path / 'old.mcap')
+    assert old.info.namespace is None and old.topics == Topics('/car')
+    assert len(list(old)) == 3
+    with pytest.raises(EpisodeNamespaceError, match=r"under 2: \['/a', '/b'\]"):
+        _ = EpisodeReader(tmp_path / 'mixed.mcap').topics

@@ -167,3 +167,26 @@ def test_lr_schedule() -> None:
     assert lr_factor(10, 10, 100) == pytest.approx(1.0)
     assert lr_factor(100, 10, 100) == pytest.approx(0.05)
     assert lr_factor(55, 10, 100) == pytest.approx(0.05 + 0.95 * 0.5)
+
+
+def test_a_damaged_file_stops_training_with_one_line_naming_skip_damaged(
+        tmp_path: Path) -> None:
+    """`python -m training.il train` on a folder with a truncated file: exit code 2 and the
+    file, the damage and `--skip-damaged` in one error line (no traceback)."""
+    import os
+    import subprocess
+    import sys
+
+    folder = tmp_path / 'episodes'
+    folder.mkdir()
+    write_arc(folder / 'a.mcap', 6.0, 0.0)
+    write_arc(folder / 'b.mcap', 6.0, 0.1)
+    bad = folder / 'b.mcap'
+    bad.write_bytes(bad.read_bytes()[:bad.stat().st_size // 2])
+    out = subprocess.run([sys.executable, '-m', 'training.il', 'train', '--train-episodes',
+                          str(folder), '--config', 'image_free', '--steps', '1',
+                          '--out-dir', str(tmp_path / 'run')], capture_output=True, text=True,
+                         timeout=240, env={**os.environ, 'OMP_NUM_THREADS': '1'})
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert 'Traceback' not in out.stderr, out.stderr[-2000:]
+    assert 'b.mcap' in out.stderr and '--skip-damaged' in out.stderr, out.stderr[-2000:]

@@ -507,3 +507,20 @@ def test_value_norm_rescales_the_head_without_changing_a_value(tmp_path: Path) -
     torch.testing.assert_close(value_after, value, rtol=1e-5, atol=1e-4)
     torch.testing.assert_close(norm.denormalise(targets), returns)
     assert clip == pytest.approx(PPOConfig().value_clip / norm.std)
+
+
+def test_default_init_is_found_from_any_directory(tmp_path: Path) -> None:
+    """`python -m training.ppo` outside the repository root: its default `--init` is the
+    installed package share's policy, an absolute path (it was relative to the root)."""
+    import os
+    import subprocess
+    import sys
+
+    assert DEFAULT_INIT.is_absolute() and DEFAULT_INIT.is_file(), DEFAULT_INIT
+    out = subprocess.run([sys.executable, '-c', 'from training.rl.ppo import DEFAULT_INIT; '
+                          'print(DEFAULT_INIT, DEFAULT_INIT.is_file())'],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                         env={**os.environ, 'OMP_NUM_THREADS': '1'})
+    assert out.returncode == 0, out.stderr[-2000:]
+    path, found = out.stdout.split()
+    assert found == 'True' and Path(path) == DEFAULT_INIT, out.stdout

@@ -120,6 +120,7 @@ from pathlib import Path
 from typing import Any, Literal, NamedTuple
 
 import torch
+from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from torch import Tensor
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
@@ -154,7 +155,20 @@ from training.rl.timing import SectionTimer
 
 log = logging.getLogger(__name__)
 
-DEFAULT_INIT = Path('ros_ws/src/gsdrive_policy/models/il_small.pt')
+
+
+def shipped_policy(name: str = 'il_small.pt') -> Path:
+    """A policy that ships with gsdrive_policy, as an absolute path (so `--init` works from
+    any directory): the installed package share's (what policy_node loads), else the
+    checkout's `ros_ws/src/gsdrive_policy/models/`."""
+    try:
+        share = Path(get_package_share_directory('gsdrive_policy'))
+    except (PackageNotFoundError, ValueError):
+        share = Path(__file__).resolve().parents[2] / 'ros_ws' / 'src' / 'gsdrive_policy'
+    return share / 'models' / name
+
+
+DEFAULT_INIT = shipped_policy()
 CHECKPOINT_KIND = 'gsdrive-ppo/1'
 RANK_STATE_KIND = 'gsdrive-ppo-rank/1'
 # UpdateStats fields logged under losses/ (the rest go to charts/).

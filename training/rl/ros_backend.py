@@ -58,7 +58,8 @@ invalidates them.
 Sim nodes on other hosts. Any node of the same DDS domain can be an env: on each sim host
 
     export ROS_DOMAIN_ID=42 ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET
-    ros2 run gsdrive_sim sim_node --ros-args -p namespace:=/rl0 -p width:=112 -p height:=64
+    ros2 run gsdrive_sim sim_node --ros-args -r __ns:=/rl0 -r /tf:=tf -r /tf_static:=tf_static \\
+        -p width:=112 -p height:=64
 
 (one namespace per node, `width`/`height` the policy's input size), and on the trainer's
 host, with the same two variables exported:
@@ -125,6 +126,9 @@ from training.rl.backend import (
 from training.ros_processes import NodeProcess, NodeProcessError, executable
 
 log = logging.getLogger(__name__)
+
+# Remaps that keep each sim node's TF in its namespace (several sims share a domain).
+TF_INTO_NAMESPACE = ('-r', '/tf:=tf', '-r', '/tf_static:=tf_static')
 
 # Seconds between wait_for_service and the first call: a response sent before the server
 # has matched the client's reply reader is lost (tests/conftest.py `wait_for_services`).
@@ -229,8 +233,10 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
     try:
         for ns in config.namespaces:
             name = Topics(ns).namespace.strip('/').replace('/', '_')
-            argv = [exe, '--ros-args', '-r', f'__node:=gsdrive_sim_{name}',
-                    '-p', f'namespace:={ns}', '-p', 'mode:=lockstep',
+            # The standard form: the node (/<ns>/gsdrive_sim), its topics and services move
+            # with the namespace, and so does its TF (nav2's multi-robot remaps).
+            argv = [exe, '--ros-args', '-r', f'__ns:={Topics(ns).namespace}',
+                    *TF_INTO_NAMESPACE, '-p', 'mode:=lockstep',
                     '-p', f'width:={config.width}', '-p', f'height:={config.height}',
                     '-p', f'reactive_agents:={str(config.reactive_agents).lower()}',
                     '-p', f'time_limit_steps:={config.time_limit_steps or 0}',

@@ -1,6 +1,8 @@
 """Record every gsdrive topic of a namespace into an episode MCAP.
 
     ros2 launch gsdrive_msgs_py record.launch.py namespace:=/gsdrive output:=episodes/run.mcap
+
+`namespace` is the recorder's ROS namespace: it records the stack running there.
 """
 
 from launch import LaunchDescription
@@ -15,8 +17,7 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('output', default_value=''),
         DeclareLaunchArgument('source', default_value='live'),
         Node(package='gsdrive_msgs_py', executable='record', name='gsdrive_record',
-             output='screen',
-             parameters=[{'namespace': LaunchConfiguration('namespace'),
-                          'output': LaunchConfiguration('output'),
+             namespace=LaunchConfiguration('namespace'), output='screen',
+             parameters=[{'output': LaunchConfiguration('output'),
                           'source': LaunchConfiguration('source')}]),
     ])

@@ -1,5 +1,6 @@
 """Replay an episode MCAP on its original topics (a recorded drive stands in for the sim).
 
+`namespace` is the replay's ROS namespace: the recorded stack's topics go out under it.
 The recorded policy outputs (<namespace>/policy/...) are not replayed unless
 include_policy_outputs:=true (a live policy node publishes them); topics and exclude take
 YAML lists (exact names; regular expressions matched against whole names).
@@ -28,11 +29,10 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('include_policy_outputs', default_value='false',
                               description='Also replay the recorded <namespace>/policy/...'),
         Node(package='gsdrive_msgs_py', executable='replay', name='gsdrive_replay',
-             output='screen',
+             namespace=LaunchConfiguration('namespace'), output='screen',
              parameters=[{'input': LaunchConfiguration('input'),
                           'rate': LaunchConfiguration('rate'),
                           'loop': LaunchConfiguration('loop'),
-                          'namespace': LaunchConfiguration('namespace'),
                           'topics': LaunchConfiguration('topics'),
                           'exclude': LaunchConfiguration('exclude'),
                           'include_policy_outputs':

@@ -1,6 +1,10 @@
 """Run the policy node on the contract's topics (the sim, a replay or real cameras).
 
-    ros2 launch gsdrive_policy policy.launch.py checkpoint:=runs/il/small.pt
+    ros2 launch gsdrive_policy policy.launch.py                  # the shipped policy
+    ros2 launch gsdrive_policy policy.launch.py checkpoint:=runs/il/small.pt namespace:=/sim1
+
+`checkpoint` empty (the default): the policy that ships with gsdrive_policy
+(`models/il_small.pt` in its share folder). `namespace` is the node's ROS namespace.
 """
 
 from launch import LaunchDescription
@@ -11,12 +15,12 @@ from launch_ros.actions import Node
 
 def generate_launch_description() -> LaunchDescription:
     return LaunchDescription([
-        DeclareLaunchArgument('checkpoint'),
+        DeclareLaunchArgument('checkpoint', default_value='',
+                              description='Policy checkpoint (empty: the shipped policy)'),
         DeclareLaunchArgument('namespace', default_value='/gsdrive'),
         DeclareLaunchArgument('calibration_yaml', default_value=''),
         Node(package='gsdrive_policy', executable='policy_node', name='gsdrive_policy',
-             output='screen',
+             namespace=LaunchConfiguration('namespace'), output='screen',
              parameters=[{'checkpoint': LaunchConfiguration('checkpoint'),
-                          'namespace': LaunchConfiguration('namespace'),
                           'calibration_yaml': LaunchConfiguration('calibration_yaml')}]),
     ])

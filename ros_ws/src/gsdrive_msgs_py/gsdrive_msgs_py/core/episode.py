@@ -96,7 +96,9 @@ class Frame:
         route: The route in force, when any.
         action: The action answering this frame, when the episode recorded one.
         episode_index: Which episode of the file the frame belongs to (0 for the first;
-            a new one starts where the header stamps restart).
+            a new one starts where the header stamps restart; episodes without a frame,
+            such as the latched rig and route of one reset before its first observation,
+            take no number).
         points: [P, 3] float32 LiDAR (or depth) points in the ego frame at the frame stamp,
             when the episode has a point cloud topic (clouds in another frame are skipped).
     """
@@ -295,6 +297,19 @@ def read_episode_info(path: str | Path) -> EpisodeInfo | None:
     return None if found is None else EpisodeInfo.from_metadata(found)
 
 
+class EpisodeNamespaceError(ValueError):
+    """The topics asked for are not the file's: it was recorded under another namespace."""
+
+
+def recorded_namespaces(topics: Iterable[str],
+                        cameras: tuple[str, ...] = CAMERA_NAMES) -> set[str]:
+    """The stack namespaces of a file's topics: those of its camera images or odometry
+    (`<ns>/camera/<cam>/image_raw`, `<ns>/ego/odom`; '' for the root)."""
+    probe = Topics('')
+    suffixes = [probe.image(c) for c in cameras] + [probe.odometry]
+    return {topic[:-len(sfx)] for topic in topics for sfx in suffixes if topic.endswith(sfx)}
+
+
 def summary_topics(path: str | Path) -> set[str] | None:
     """Topics with messages in a complete file's summary (None: the file has no usable
     summary, e.g. a recording that was killed)."""
@@ -475,9 +490,16 @@ class EpisodeReader:
     `window_ns` of log time. A file without a summary (a killed recording, before
     `reindex`) does not say which streams it has: its frames wait the whole window.
 
+    Topics: without `topics`, the reader takes the namespace the episode metadata names
+    (the recorder and the episode writer write it); a file without one (older files) is read
+    under the one namespace its topics are in, and refused (`EpisodeNamespaceError`, naming
+    them) when they are in several. Given `topics` that name none of the file's streams
+    while another namespace has them, iterating raises `EpisodeNamespaceError` instead of
+    yielding no frame.
+
     Args:
         path: The .mcap file.
-        topics: Topic names of the episode.
+        topics: Topic names of the episode (default: the recorded namespace's).
         cameras: Rig camera names expected in every frame.
         tolerance_ns: Stamp tolerance for aligning streams.
         window_ns: The longest (log time) a frame waits after its last image for streams
@@ -491,7 +513,7 @@ class EpisodeReader:
                  window_ns: int = 2_000_000_000, require_all_cameras: bool = True,
                  on_error: Literal['raise', 'stop'] = 'raise') -> None:
         self.path = Path(path)
-        self.topics = topics or Topics()
+        self._topics = topics
         self.cameras = tuple(cameras)
         self.tolerance_ns, self.window_ns = int(tolerance_ns), int(window_ns)
         self.require_all_cameras, self.on_error = require_all_cameras, on_error
@@ -511,6 +533,40 @@ class EpisodeReader:
             self.metadata[EPISODE_METADATA_NAME] = info.to_metadata()
         return EpisodeInfo.from_metadata(self.metadata[EPISODE_METADATA_NAME])
 
+    @property
+    def topics(self) -> Topics:
+        """The episode's topic names: as given, else under the recorded namespace."""
+        if self._topics is None:
+            try:
+                info = self.info
+            except EpisodeReadError:  # damaged before any metadata: iteration says so
+                info = None
+            if info is not None and info.namespace is not None:
+                self._topics = Topics(info.namespace)
+            else:
+                found = recorded_namespaces(summary_topics(self.path) or set(), self.cameras)
+                if len(found) > 1:
+                    raise EpisodeNamespaceError(
+                        f'{self.path} names no namespace in its metadata and holds episode '
+                        f'topics under {len(found)}: {sorted(found)}; pass '
+                        'topics=Topics(<one of them>)')
+                self._topics = Topics(found.pop()) if found else Topics()
+        return self._topics
+
+    def _check_namespace(self, t: Topics, in_summary: set[str] | None) -> None:
+        """Refuse topics that match none of the file's streams when others would."""
+        if in_summary is None:
+            return
+        mine = {t.image(c) for c in self.cameras} | {t.odometry}
+        if mine & in_summary:
+            return
+        found = recorded_namespaces(in_summary, self.cameras)
+        if found:
+            raise EpisodeNamespaceError(
+                f'{self.path} has no episode topics under {t.namespace or "/"}: it was '
+                f'recorded under {sorted(found)} (read it with topics=None, or '
+                f'Topics({sorted(found)[0]!r}))')
+
     def __iter__(self) -> Iterator[Frame]:
         t = self.topics
         image_topic = {t.image(c): c for c in self.cameras}
@@ -527,6 +583,7 @@ class EpisodeReader:
         # The streams a frame waits for, and each one's (episode, latest stamp).
         aligned = set(image_topic) | set(stamped)
         in_summary = summary_topics(self.path)
+        self._check_namespace(t, in_summary)
         waited = None if in_summary is None else aligned & in_summary
         latest: dict[str, tuple[int, int]] = {}
         self.frames_dropped = self.images_repeated = self.episodes = 0
@@ -549,15 +606,21 @@ class EpisodeReader:
             return _nearest(stamped[topic].get(group.episode, ()), group.stamp_ns,
                             self.tolerance_ns)
 
+        # Episodes numbered by their frames: one that has none (a recording that began with
+        # the latched rig and route of an episode reset before its first observation came)
+        # takes no number.
+        numbering: dict[int, int] = {}
+
         def emit(group: _Group) -> Frame | None:
             e = group.episode
-            self.episodes = max(self.episodes, e + 1)
             if self.require_all_cameras and len(group.images) < len(self.cameras):
                 missing = sorted(set(self.cameras) - set(group.images))
                 log.warning('%s: frame at %.3f s (episode %d) misses cameras %s; dropped',
                             self.path, group.stamp_ns / 1e9, e, missing)
                 self.frames_dropped += 1
                 return None
+            index = numbering.setdefault(e, len(numbering))
+            self.episodes = len(numbering)
             det = nearest(t.detections, group)
             intr = {c: i.get(e) for c, i in intrinsics.items()}
             return Frame(
@@ -565,7 +628,7 @@ class EpisodeReader:
                 intrinsics={c: i for c, i in intr.items() if i is not None}, rig=rig.get(e),
                 detections=det if det is not None else Detections(group.stamp_ns),
                 ego=nearest(t.odometry, group), route=route.get(e),
-                action=nearest(t.action, group), episode_index=e,
+                action=nearest(t.action, group), episode_index=index,
                 points=nearest(t.lidar, group))
 
         def forget_before(episode: int) -> None:

@@ -145,6 +145,9 @@ class EpisodeInfo:
         rig: Camera rig of the episode, when known.
         anchor_grid: Anchor grid of the actions in it, when known.
         sim_config: Free-form simulator configuration (plain data).
+        namespace: The stack namespace the topics were recorded under ('/gsdrive'; '' for
+            the root), where `EpisodeReader` looks for them; None: not recorded (files
+            from before it was).
     """
 
     source: str = 'live'
@@ -153,11 +156,13 @@ class EpisodeInfo:
     rig: CameraRig | None = None
     anchor_grid: AnchorGrid | None = None
     sim_config: dict = field(default_factory=dict)
+    namespace: str | None = None
 
     def to_metadata(self) -> dict[str, str]:
         """MCAP metadata record values (strings; structured values as JSON)."""
+        extra = {} if self.namespace is None else {'namespace': self.namespace}
         return {
-            'source': self.source, 'scene_id': self.scene_id, 'seed': str(self.seed),
+            **extra, 'source': self.source, 'scene_id': self.scene_id, 'seed': str(self.seed),
             'rig': json.dumps(self.rig.to_dict()) if self.rig else '',
             'rig_digest': self.rig.digest() if self.rig else '',
             'anchor_grid': json.dumps(self.anchor_grid.to_dict()) if self.anchor_grid else '',
@@ -175,7 +180,8 @@ class EpisodeInfo:
                 rig=CameraRig.from_dict(json.loads(data['rig'])) if data.get('rig') else None,
                 anchor_grid=(AnchorGrid.from_dict(json.loads(data['anchor_grid']))
                              if data.get('anchor_grid') else None),
-                sim_config=json.loads(data.get('sim_config') or '{}'))
+                sim_config=json.loads(data.get('sim_config') or '{}'),
+                namespace=data.get('namespace'))
         except (ValueError, KeyError, TypeError) as exc:
             raise ValueError(f'malformed {EPISODE_METADATA_NAME} metadata: {exc}') from exc
 

@@ -1,9 +1,12 @@
 """Topic, service and frame names of the stack, under one namespace.
 
-`Topics('/gsdrive')` gives every name a sim, policy, recorder or trainer uses. Several
-simulators in one DDS domain each take their own namespace ('/sim0', '/sim1', ...); their
-clocks live at `<ns>/clock` too, and nodes that follow one of them remap `/clock` to it
-(`--ros-args -r /clock:=/sim0/clock -p use_sim_time:=true`).
+`Topics('/gsdrive')` gives every absolute name a sim, policy, recorder or trainer uses
+under `/gsdrive`; `Topics.relative_names()` gives the same names relative (`camera/front/
+image_raw`, `sim/reset`), which is what the nodes create, so that the standard
+`--ros-args -r __ns:=/sim1` moves a node with all its topics and services. Several
+simulators in one DDS domain each run in their own namespace ('/sim0', '/sim1', ...);
+their clocks live at `<ns>/clock` too, and nodes that follow one of them remap `/clock` to
+it (`--ros-args -r /clock:=/sim0/clock -p use_sim_time:=true`).
 """
 
 from __future__ import annotations
@@ -33,15 +36,28 @@ def normalize_namespace(namespace: str) -> str:
 
 @dataclass(frozen=True)
 class Topics:
-    """All names of one stack instance. Camera topics are per rig camera name."""
+    """All names of one stack instance. Camera topics are per rig camera name.
+
+    Attributes:
+        namespace: The stack's namespace ('' for the root); ignored when `relative`.
+        relative: Names relative to the node that uses them (no leading '/'), resolved by
+            rcl in the node's namespace: what the nodes create (`Topics.relative_names()`).
+    """
 
     namespace: str = DEFAULT_NAMESPACE
+    relative: bool = False
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, 'namespace', normalize_namespace(self.namespace))
+        object.__setattr__(self, 'namespace',
+                           '' if self.relative else normalize_namespace(self.namespace))
+
+    @classmethod
+    def relative_names(cls) -> Topics:
+        """The names relative to a node's namespace (`camera/front/image_raw`, ...)."""
+        return cls('', relative=True)
 
     def _n(self, rel: str) -> str:
-        return f'{self.namespace}/{rel}'
+        return rel if self.relative else f'{self.namespace}/{rel}'
 
     # Sensors (published by the sim node, or a replay of a real drive).
     def image(self, camera: str) -> str:
@@ -123,9 +139,10 @@ class Topics:
     def srv_probe(self) -> str:
         return self._n('sim/probe')
 
-    # TF is global, as RViz and Foxglove expect it: written into every episode MCAP (one
-    # episode per file, so namespaces cannot collide there) and published live only where
-    # tf2_msgs imports.
+    # TF is global, as tf2, RViz and Foxglove expect it (absolute even in relative names):
+    # written into every episode MCAP and published live by the sim node. Several sims on
+    # one domain keep theirs apart the way nav2's multi-robot launch does:
+    # `-r /tf:=tf -r /tf_static:=tf_static` puts each under its namespace.
     @property
     def tf(self) -> str:
         return '/tf'
@@ -145,6 +162,8 @@ class Topics:
                                               self.tf, self.tf_static)
 
     def owns(self, topic: str) -> bool:
-        """True when `topic` lies under this namespace."""
+        """True when `topic` lies under this namespace (an absolute name)."""
+        if self.relative:
+            raise ValueError('relative Topics own no absolute names')
         prefix = self.namespace + '/'
         return topic.startswith(prefix)

@@ -5,7 +5,10 @@ without its summary and footer, and possibly a torn last chunk: rosbags, mcap an
 mcap_ros2 refuse it. `reindex` reads it record by record up to the damage and writes a new,
 valid MCAP with every complete message, schema and channel (channel metadata such as
 rosbag2's `offered_qos_profiles` kept), every attachment, and the last metadata record of
-each name (the 'gsdrive_episode' one included):
+each name (the 'gsdrive_episode' one included). A recording killed before its end has only
+the metadata written at its start, without the camera rig and anchor grid the recorder
+adds when it finishes: `reindex` adds them from the recovered messages (the last CameraRig,
+the first action's grid hash), as the recorder would have:
 
     ros2 run gsdrive_msgs_py reindex episodes/killed.mcap              # -> killed.reindexed.mcap
     ros2 run gsdrive_msgs_py reindex killed.mcap fixed.mcap --overwrite
@@ -16,6 +19,7 @@ Or from Python: `report = reindex('killed.mcap', 'fixed.mcap'); print(report.des
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import sys
@@ -37,8 +41,13 @@ from mcap.records import (
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from gsdrive_msgs_py.core.anchors import DEFAULT_ANCHOR_GRID
+from gsdrive_msgs_py.core.convert import rig_from_msg
 from gsdrive_msgs_py.core.episode import MCAP_READ_ERRORS, CountingFile
-from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME
+from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, TypeRegistry
+
+RIG_TYPE = 'gsdrive_interfaces/msg/CameraRig'
+ACTION_TYPE = 'gsdrive_interfaces/msg/AnchorAction'
 
 log = logging.getLogger(__name__)
 
@@ -179,6 +188,9 @@ def _copy(src: Path, dst: Path, out: BinaryIO, chunk_size: int) -> ReindexReport
     schema_ids: dict[int, int] = {0: 0}
     channel_ids: dict[int, int] = {}
     topics: dict[int, str] = {}
+    schema_names: dict[int, str] = {}  # input schema id -> type name
+    channel_types: dict[int, str] = {}  # input channel id -> type name
+    last_of_type: dict[str, bytes] = {}  # the latest rig, the first action (CDR)
     per_topic: Counter = Counter()
     metadata: dict[str, dict[str, str]] = {}
     attachments = dropped = 0
@@ -200,12 +212,14 @@ def _copy(src: Path, dst: Path, out: BinaryIO, chunk_size: int) -> ReindexReport
                     if record.id not in schema_ids:
                         schema_ids[record.id] = writer.register_schema(
                             record.name, record.encoding, record.data)
+                        schema_names[record.id] = record.name
                 elif isinstance(record, Channel):
                     if record.id not in channel_ids and record.schema_id in schema_ids:
                         channel_ids[record.id] = writer.register_channel(
                             record.topic, record.message_encoding,
                             schema_ids[record.schema_id], dict(record.metadata))
                         topics[record.id] = record.topic
+                        channel_types[record.id] = schema_names.get(record.schema_id, '')
                     elif record.schema_id not in schema_ids:
                         log.warning('%s: channel %s refers to unknown schema %d; left out',
                                     src, record.topic, record.schema_id)
@@ -216,6 +230,10 @@ def _copy(src: Path, dst: Path, out: BinaryIO, chunk_size: int) -> ReindexReport
                     writer.add_message(channel_ids[record.channel_id], record.log_time,
                                        record.data, record.publish_time, record.sequence)
                     per_topic[topics[record.channel_id]] += 1
+                    typename = channel_types[record.channel_id]
+                    if typename == RIG_TYPE or (typename == ACTION_TYPE
+                                                and typename not in last_of_type):
+                        last_of_type[typename] = record.data
                     first_ns = record.log_time if first_ns < 0 else min(first_ns,
                                                                          record.log_time)
                     last_ns = max(last_ns, record.log_time)
@@ -244,6 +262,9 @@ def _copy(src: Path, dst: Path, out: BinaryIO, chunk_size: int) -> ReindexReport
                                    f'first record ({damage})') from exc
     if writer is None:
         raise ReindexError(f'{src} has no MCAP records')
+    if EPISODE_METADATA_NAME in metadata:
+        metadata[EPISODE_METADATA_NAME] = _completed(metadata[EPISODE_METADATA_NAME],
+                                                     last_of_type, src)
     for name, values in metadata.items():
         writer.add_metadata(name, values)
     writer.finish()
@@ -259,6 +280,32 @@ def _copy(src: Path, dst: Path, out: BinaryIO, chunk_size: int) -> ReindexReport
         episode_metadata_stage=(episode or {}).get('stage', ''), first_log_ns=first_ns,
         last_log_ns=last_ns, bytes_read=good_bytes, file_size=size, damage=damage,
         messages_dropped=dropped)
+
+
+def _completed(meta: dict[str, str], messages: dict[str, bytes], src: Path) -> dict[str, str]:
+    """The episode metadata with the camera rig and anchor grid the recorder writes when it
+    finishes, taken from the recovered messages where the record lacks them."""
+    meta = dict(meta)
+    registry = TypeRegistry.shared()
+    if not meta.get('rig') and RIG_TYPE in messages:
+        try:
+            rig = rig_from_msg(registry.deserialize(messages[RIG_TYPE], RIG_TYPE))
+        except (ValueError, KeyError, TypeError) as exc:
+            log.warning('%s: the recovered camera rig message is unreadable (%s); the '
+                        'metadata keeps no rig', src, exc)
+        else:
+            meta['rig'], meta['rig_digest'] = json.dumps(rig.to_dict()), rig.digest()
+    if not meta.get('anchor_grid') and ACTION_TYPE in messages:
+        try:
+            grid_hash = registry.deserialize(messages[ACTION_TYPE], ACTION_TYPE).anchor_grid_hash
+        except (ValueError, KeyError, TypeError):
+            grid_hash = ''
+        if grid_hash == DEFAULT_ANCHOR_GRID.hash:
+            meta['anchor_grid'] = json.dumps(DEFAULT_ANCHOR_GRID.to_dict())
+            meta['anchor_grid_hash'] = grid_hash
+        elif grid_hash:
+            meta['anchor_grid_hash'] = grid_hash
+    return meta
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,8 +1,16 @@
 """The wire contract in one import: topic/frame names and QoS presets.
 
     from gsdrive_msgs_py.ros.contract import Topics, CAMERA_PUB_QOS, EGO_FRAME
+
+Every stack node (sim, policy, record, replay) starts in `DEFAULT_NAMESPACE` and creates
+its topics and services with relative names, so the standard `--ros-args -r __ns:=/sim1`
+(or a launch file's `namespace:=`) moves it with everything it offers, and node names are
+unique per namespace. The former `namespace` parameters are gone: a node given one refuses
+to start and names the remap (`refuse_namespace_parameter`).
 """
 
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
 from gsdrive_msgs_py.core.names import (  # noqa: F401
@@ -31,3 +39,21 @@ def publisher_qos(topics: Topics, topic: str) -> QoSProfile:
     if topic == topics.clock or topic == '/clock':
         return CLOCK_QOS
     return RELIABLE_QOS
+
+
+def refuse_namespace_parameter(node: Node) -> None:
+    """Declare the removed `namespace` parameter, and refuse a value for it.
+
+    Left undeclared, `-p namespace:=/sim1` would be ignored without a word and the node
+    would run under the default namespace, beside the other stack it was meant to leave.
+
+    Raises:
+        ValueError: A `namespace` was given; the message names the standard remap.
+    """
+    value = node.declare_parameter('namespace', '', ParameterDescriptor(
+        description='Removed: start the node in a namespace with --ros-args -r __ns:=/NS '
+                    '(a value here is refused)', read_only=True)).value
+    if value:
+        raise ValueError(f'the namespace parameter is gone: start the node with '
+                         f'`--ros-args -r __ns:={value}` instead of `-p namespace:={value}` '
+                         f'(it moves the node with all its topics and services)')

@@ -6,6 +6,7 @@ same format from live topics. Both go through `McapEpisodeWriter`.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -36,11 +37,13 @@ class RosEpisodeWriter:
     def __init__(self, path: str | Path, info: EpisodeInfo, topics: Topics | None = None,
                  chunk_size: int = 1024 * 1024) -> None:
         self.topics = topics or Topics()
-        self.info = info
+        # The namespace goes into the metadata, where readers find the topics.
+        self.info = info if info.namespace is not None else replace(
+            info, namespace=self.topics.namespace)
         self._mcap = McapEpisodeWriter(path, chunk_size=chunk_size)
         # The metadata goes in first too (readers take the last record): a writer that
         # dies before close still leaves a file that says what it holds.
-        self._mcap.add_metadata(EPISODE_METADATA_NAME, info.to_metadata())
+        self._mcap.add_metadata(EPISODE_METADATA_NAME, self.info.to_metadata())
         self._closed = False
 
     @property

@@ -1,6 +1,6 @@
 """`ros2 run gsdrive_msgs_py record`: record live topics into an episode MCAP.
 
-Subscribes to the gsdrive topics (all topics under the namespace, plus /tf and
+Subscribes to the gsdrive topics (all topics under the node's namespace, plus /tf and
 /tf_static, by default; or an explicit list), matching each publisher's offered QoS as
 rosbag2 does, and writes the serialised CDR bytes as they arrive. SIGINT/SIGTERM finish
 the file: everything received before the signal is in it and the MCAP is valid.
@@ -12,7 +12,12 @@ recorder killed outright (SIGKILL, power loss) loses about the last second; `rei
 makes such a file whole again (`ros2 run gsdrive_msgs_py reindex killed.mcap`).
 
     ros2 run gsdrive_msgs_py record --ros-args -p output:=episodes/run1.mcap \
-        -p namespace:=/gsdrive -p source:=sim -p seed:=7
+        -p source:=sim -p seed:=7                      # the stack in /gsdrive
+    ros2 run gsdrive_msgs_py record --ros-args -r __ns:=/sim1 -p output:=sim1.mcap
+
+The recorder records the stack of its own namespace (`/gsdrive` by default, `-r __ns:=`
+moves it), and writes that namespace into the episode metadata (`namespace`), where
+`EpisodeReader` finds it.
 """
 
 from __future__ import annotations
@@ -36,7 +41,8 @@ from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
 from gsdrive_msgs_py.core.anchors import DEFAULT_ANCHOR_GRID
 from gsdrive_msgs_py.core.convert import rig_from_msg
 from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, EpisodeInfo, McapEpisodeWriter
-from gsdrive_msgs_py.core.names import Topics
+from gsdrive_msgs_py.core.names import DEFAULT_NAMESPACE, Topics
+from gsdrive_msgs_py.ros.contract import refuse_namespace_parameter
 from gsdrive_msgs_py.ros.qos import adapt_subscription_qos, offered_qos_yaml
 from gsdrive_msgs_py.ros.spin import START_ERRORS
 from gsdrive_msgs_py.ros.typesupport import import_message_type
@@ -48,18 +54,17 @@ ACTION_TYPE = 'gsdrive_interfaces/msg/AnchorAction'
 class Recorder(Node):
     """Records topics to one MCAP file until shut down."""
 
-    def __init__(self) -> None:
-        super().__init__('gsdrive_record')
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE, **node_kwargs: object) -> None:
+        super().__init__('gsdrive_record', namespace=namespace, **node_kwargs)
+        refuse_namespace_parameter(self)
         p = self.declare_parameter
         p('output', '', ParameterDescriptor(
             description='Output .mcap path (default: episodes/episode_<UTC time>.mcap)'))
         p('overwrite', False, ParameterDescriptor(
             description='Replace an existing output file (default: refuse, like rosbag2)'))
-        p('namespace', '/gsdrive', ParameterDescriptor(
-            description='Stack namespace whose topics are recorded by default'))
         p('topics', [''], ParameterDescriptor(
-            description='Exact topics to record; empty: every topic under the namespace '
-                        'plus /tf and /tf_static'))
+            description="Exact topics to record; empty: every topic under the node's "
+                        'namespace plus /tf and /tf_static'))
         p('discovery_period_s', 0.25, ParameterDescriptor(
             description='How often to look for new topics [s]'))
         p('source', 'live', ParameterDescriptor(description='Episode source for the metadata'))
@@ -76,7 +81,7 @@ class Recorder(Node):
             description='Close a chunk once it holds this many bytes (uncompressed)',
             integer_range=[IntegerRange(from_value=1024, to_value=1 << 30, step=1)]))
         g = self.get_parameter
-        self.topics = Topics(g('namespace').value)
+        self.topics = Topics(self.get_namespace())
         self.explicit = [t for t in g('topics').value if t]
         output = Path(g('output').value or time.strftime(
             'episodes/episode_%Y%m%d_%H%M%S.mcap', time.gmtime()))
@@ -90,7 +95,8 @@ class Recorder(Node):
         if not isinstance(sim_config, dict):
             raise ValueError(f'sim_config_json must be a JSON object, got {sim_config!r}')
         self.info = EpisodeInfo(source=g('source').value, scene_id=g('scene_id').value,
-                                seed=int(g('seed').value), sim_config=sim_config)
+                                seed=int(g('seed').value), sim_config=sim_config,
+                                namespace=self.topics.namespace)
         max_age_s = float(g('max_chunk_age_s').value)
         self.writer = McapEpisodeWriter(output, chunk_size=int(g('chunk_size_bytes').value),
                                         max_chunk_age_s=max_age_s)
@@ -102,7 +108,8 @@ class Recorder(Node):
         self.create_timer(g('discovery_period_s').value, self._discover)
         # Close a chunk on time even when messages stop coming (writes check it too).
         self.create_timer(min(0.25, max_age_s / 2), self.writer.flush_if_stale)
-        self.get_logger().info(f'recording to {self.writer.path}')
+        self.get_logger().info(f'recording to {self.writer.path} (the stack in '
+                               f'{self.topics.namespace or "/"})')
 
     def _wanted(self, topic: str) -> bool:
         if self.explicit:

@@ -6,6 +6,14 @@ episode, optionally looping, each topic with the QoS it was offered with when re
 `publish_clock` is false; recorded clock topics are not re-published (the generated clock
 replaces them). This is how a recorded real drive stands in for the sim node.
 
+Namespaces: the replay node, like every stack node, starts in `/gsdrive` and moves with
+`--ros-args -r __ns:=/sim1`. It publishes the recorded stack's topics (those under the
+namespace the episode was recorded in: its metadata says, or the one namespace its topics
+are in) under its own namespace, as a sim node there would: a drive recorded under
+`/gsdrive_demo` replays on `/gsdrive/...` by default and on `/sim1/...` with
+`-r __ns:=/sim1`. Topics outside the recorded namespace (`/tf`, `/tf_static`) keep their
+names; `remap` entries (recorded names) win over the move.
+
 Which recorded topics go out (`TopicFilter`; names as recorded, before `remap`):
 - `topics`: only these exact names (empty: every topic of the file); a name the file does
   not have is a start-up error.
@@ -19,6 +27,7 @@ Which recorded topics go out (`TopicFilter`; names as recorded, before `remap`):
     ros2 run gsdrive_msgs_py replay --ros-args -p input:=episodes/run1.mcap -p rate:=0.5 \
         -p remap:="['/gsdrive/camera/front/image_raw:=/car/front/image']" \
         -p exclude:="['/gsdrive/perception/.*']"
+    ros2 run gsdrive_msgs_py replay --ros-args -r __ns:=/sim1 -p input:=episodes/run1.mcap
 """
 
 from __future__ import annotations
@@ -37,10 +46,16 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
-from gsdrive_msgs_py.core.episode import ChannelInfo, EpisodeReadError, iter_messages
-from gsdrive_msgs_py.core.names import Topics
+from gsdrive_msgs_py.core.episode import (
+    ChannelInfo,
+    EpisodeReadError,
+    iter_messages,
+    read_episode_info,
+    recorded_namespaces,
+)
+from gsdrive_msgs_py.core.names import DEFAULT_NAMESPACE, Topics
 from gsdrive_msgs_py.ros.codecs import clock_msg
-from gsdrive_msgs_py.ros.contract import CLOCK_QOS, RELIABLE_QOS
+from gsdrive_msgs_py.ros.contract import CLOCK_QOS, RELIABLE_QOS, refuse_namespace_parameter
 from gsdrive_msgs_py.ros.qos import qos_from_yaml
 from gsdrive_msgs_py.ros.spin import START_ERRORS
 from gsdrive_msgs_py.ros.typesupport import import_message_type
@@ -111,8 +126,9 @@ class TopicFilter:
 class Replayer(Node):
     """Publishes one episode file; `play()` returns when it is done (or shut down)."""
 
-    def __init__(self) -> None:
-        super().__init__('gsdrive_replay')
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE, **node_kwargs: object) -> None:
+        super().__init__('gsdrive_replay', namespace=namespace, **node_kwargs)
+        refuse_namespace_parameter(self)
         p = self.declare_parameter
         p('input', '', ParameterDescriptor(description='Episode .mcap to publish'))
         p('rate', 1.0, ParameterDescriptor(description='Playback speed factor (> 0)'))
@@ -123,10 +139,8 @@ class Replayer(Node):
         p('publish_clock', True, ParameterDescriptor(
             description='Publish rosgraph_msgs/Clock from the log times'))
         p('clock_topic', '', ParameterDescriptor(
-            description="Clock topic (default '<namespace>/clock'; remap /clock to it)"))
-        p('namespace', '/gsdrive', ParameterDescriptor(
-            description='Namespace of the default clock topic and of the policy outputs '
-                        'that are not replayed by default'))
+            description="Clock topic (default: 'clock' in the node's namespace; remap "
+                        '/clock to it)'))
         p('delay_s', 1.0, ParameterDescriptor(
             description='Wait before the first message so subscribers discover us [s]'))
         p('wait_for_topics', [''], ParameterDescriptor(
@@ -153,22 +167,26 @@ class Replayer(Node):
         self.delay_s = float(g('delay_s').value)
         self.wait_for = [t for t in g('wait_for_topics').value if t]
         self.wait_timeout_s = float(g('wait_timeout_s').value)
-        topics = Topics(g('namespace').value)
-        policy_prefix = f'{topics.namespace}/policy/'
+        if not self.path.is_file():
+            raise FileNotFoundError(f'no episode file {self.path}')
+        channels = self._channels()
+        self.recorded = Topics(self._recorded_namespace(channels))
+        self.moved_to = Topics(self.get_namespace())
+        policy_prefix = f'{self.recorded.namespace}/policy/'
         self.filter = TopicFilter(
             list(g('topics').value), list(g('exclude').value),
             None if g('include_policy_outputs').value else policy_prefix)
         self._clock_pub = None
         if g('publish_clock').value:
-            clock_topic = g('clock_topic').value or topics.clock
+            clock_topic = g('clock_topic').value or Topics.relative_names().clock
             self._clock_pub = self.create_publisher(import_message_type(CLOCK_TYPE),
                                                     clock_topic, CLOCK_QOS)
         self._pubs: dict[str, object] = {}
         self._skipped: set[str] = set()
         self.published = 0
-        if not self.path.is_file():
-            raise FileNotFoundError(f'no episode file {self.path}')
-        channels = self._channels()
+        if self.recorded != self.moved_to:
+            self.get_logger().info(f'recorded under {self.recorded.namespace or "/"}: '
+                                   f'replaying under {self.moved_to.namespace or "/"}')
         self.filter.check_available(channels)
         for channel in channels.values():
             self._publisher(channel)
@@ -183,6 +201,34 @@ class Replayer(Node):
             self.get_logger().info(f'not replaying {others} (topics / exclude)')
         if all(r is not None for r in reasons.values()):
             self.get_logger().warning('topics / exclude leave nothing to replay')
+
+    def _recorded_namespace(self, channels: dict[str, ChannelInfo]) -> str:
+        """The namespace the episode was recorded in: its metadata's, else the one its
+        topics are in (several, or none: the node's own, so nothing moves)."""
+        try:
+            info = read_episode_info(self.path)
+        except EpisodeReadError:
+            info = None
+        if info is not None and info.namespace is not None:
+            return info.namespace
+        found = recorded_namespaces(channels)
+        if len(found) == 1:
+            return found.pop()
+        if found:
+            self.get_logger().warning(f'{self.path} holds topics under {sorted(found)} and '
+                                      'names none in its metadata: replaying them as recorded')
+        return self.get_namespace().rstrip('/')
+
+    def out_topic(self, topic: str) -> str:
+        """Where a recorded topic goes out: `remap`, else moved from the recorded namespace
+        to the node's."""
+        if topic in self.remaps:
+            return self.remaps[topic]
+        if topic in (self.recorded.tf, self.recorded.tf_static):
+            return topic  # global, whatever the namespaces
+        if self.recorded.owns(topic):
+            return self.moved_to.namespace + topic[len(self.recorded.namespace):]
+        return topic
 
     def _channels(self) -> dict[str, ChannelInfo]:
         """Every channel of the file: from its summary, or by streaming a damaged file."""
@@ -231,8 +277,7 @@ class Replayer(Node):
             return None
         offered = qos_from_yaml(channel.metadata.get('offered_qos_profiles', ''))
         qos: QoSProfile = offered[0] if offered else RELIABLE_QOS
-        out_topic = self.remaps.get(topic, topic)
-        self._pubs[topic] = self.create_publisher(msg_type, out_topic, qos)
+        self._pubs[topic] = self.create_publisher(msg_type, self.out_topic(topic), qos)
         return self._pubs[topic]
 
     def play(self) -> None:

@@ -15,6 +15,11 @@ answered again.
 
     ros2 run gsdrive_policy policy_node                       # the shipped default policy
     ros2 run gsdrive_policy policy_node --ros-args -p checkpoint:=runs/il/small.pt
+    ros2 run gsdrive_policy policy_node --ros-args -r __ns:=/sim1   # beside the sim in /sim1
+
+Names are relative: the node starts in `/gsdrive`, and `-r __ns:=` moves it with all its
+topics. Between episodes (the sim's `sim/step_info` said the episode ended, and no new
+observation came) missing inputs are no problem: /diagnostics says it waits, nothing warns.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
-from gsdrive_interfaces.msg import AgentDetectionArray
+from gsdrive_interfaces.msg import AgentDetectionArray, StepInfo
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
 from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
 from gsdrive_interfaces.msg import MultiModeTrajectory as MultiModeTrajectoryMsg
@@ -48,17 +53,22 @@ from gsdrive_msgs_py.core.sync import StampSynchronizer, SyncedSet
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.contract import (
     CAMERA_SUB_QOS,
+    DEFAULT_NAMESPACE,
     EGO_FRAME,
     LATCHED_QOS,
     RELIABLE_QOS,
     WORLD_FRAME,
     Topics,
+    refuse_namespace_parameter,
 )
 from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.observation import observation_from_core
 
 DEFAULT_CHECKPOINT = 'models/il_small.pt'
+# StepInfo flags that end an episode (gsdrive_sim.core.sim.EPISODE_EVENTS).
+EPISODE_END_FLAGS = ('collided_dynamic', 'collided_static', 'off_road', 'deviated',
+                     'wrong_way', 'route_complete', 'time_limit')
 
 
 def default_checkpoint() -> FilePath:
@@ -80,12 +90,14 @@ def _d(text: str) -> ParameterDescriptor:
 class PolicyNode(Node):
     """A shell around `GSDrivePolicy.act`: subscriptions, synchronisation, publishing."""
 
-    def __init__(self) -> None:
-        super().__init__('gsdrive_policy')
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE, **node_kwargs: object) -> None:
+        """`namespace` is the default one (`-r __ns:=` overrides it); `node_kwargs` go to
+        rclpy's Node."""
+        super().__init__('gsdrive_policy', namespace=namespace, **node_kwargs)
+        refuse_namespace_parameter(self)
         p = self.declare_parameter
         p('checkpoint', '', _d('Policy checkpoint (.pt) to load (default: the shipped '
                                f'{DEFAULT_CHECKPOINT})'))
-        p('namespace', '/gsdrive', _d('Namespace of the default topic names'))
         p('cameras', list(CAMERA_NAMES), _d('Rig camera names, in the policy\'s order'))
         p('image_topics', [''], _d('Image topic per camera (default: the contract\'s)'))
         p('camera_info_topics', [''], _d('CameraInfo topic per camera (default: contract)'))
@@ -101,7 +113,7 @@ class PolicyNode(Node):
         p('ode_steps', 0, _d('Flow ODE steps (0: the checkpoint config\'s)'))
         p('device', 'cpu', _d("Torch device, e.g. 'cpu' or 'cuda:0'"))
         g = lambda name: self.get_parameter(name).value  # noqa: E731
-        t = self.topics = Topics(g('namespace'))
+        t = self.topics = Topics.relative_names()
         self.cameras = list(g('cameras'))
         image_topics = [x for x in g('image_topics') if x] or [
             t.compressed_image(c) if g('image_transport') == 'compressed' else t.image(c)
@@ -152,12 +164,16 @@ class PolicyNode(Node):
             self.create_subscription(AgentDetectionArray, t.detections, self._pusher('dets'),
                                      RELIABLE_QOS)
         self.create_subscription(Path, t.route, self._on_route, LATCHED_QOS)
+        self.create_subscription(StepInfo, t.step_info, self._on_step_info, RELIABLE_QOS)
+        self._episode_over = False  # the sim said the episode ended; no input came since
+        self._episode_end_ns = -1  # the stamp of that episode's last observation
         self.pub_traj = self.create_publisher(MultiModeTrajectoryMsg, t.trajectories,
                                               RELIABLE_QOS)
         self.pub_plan = self.create_publisher(Path, t.plan, RELIABLE_QOS)
         self.pub_action = self.create_publisher(AnchorActionMsg, t.action, RELIABLE_QOS)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
         self._last_output_wall = time.monotonic()
+        self._last_input_wall = time.monotonic()
         self._rig_warned = False
         self.outputs = 0
         # Frames not answered, by reason; the worst problem since the last report.
@@ -172,6 +188,9 @@ class PolicyNode(Node):
     def _pusher(self, stream: str):
         def push(msg) -> None:
             stamp = codecs.stamp_to_ns(msg.header.stamp)
+            self._last_input_wall = time.monotonic()
+            if self._episode_over and stamp != self._episode_end_ns:
+                self._episode_over = False  # an observation of the next episode
             jumps = self.sync.time_jumps
             self.sync.push(stream, stamp, msg, time.monotonic_ns())
             if self.sync.time_jumps != jumps:
@@ -200,6 +219,12 @@ class PolicyNode(Node):
                                       throttle_duration_sec=5.0)
             return
         self.extrinsics = {c.name: c.T_ego_camera for c in rig.cameras}
+
+    def _on_step_info(self, msg: StepInfo) -> None:
+        """The sim's step report: after the one that ends an episode, inputs stop until the
+        next reset (lockstep without auto_reset), which is no missing input."""
+        if any(getattr(msg, flag) for flag in EPISODE_END_FLAGS):
+            self._episode_over, self._episode_end_ns = True, codecs.stamp_to_ns(msg.stamp)
 
     def _on_route(self, msg: Path) -> None:
         try:
@@ -324,6 +349,10 @@ class PolicyNode(Node):
         late = [s for s, t in self.sync.last_arrival_ns.items()
                 if now * 1e9 - t > self.stale_after_ns]
         level, message = DiagnosticStatus.OK, 'ok'
+        # No episode runs: the last one ended and nothing arrived since its last observation.
+        idle = self._episode_over and now - self._last_input_wall > self.stale_after_ns / 1e9
+        if idle:
+            stale, message = False, 'episode ended: waiting for the next one'
         if stale:
             level = DiagnosticStatus.WARN
             message = (f'no output for {now - self._last_output_wall:.1f} s; missing '
@@ -332,7 +361,8 @@ class PolicyNode(Node):
         if problem is not None and problem[0] >= level:
             level, message = problem
         status = DiagnosticStatus(
-            name='gsdrive_policy: inputs', hardware_id='gsdrive_policy', level=level,
+            name=f'{self.get_fully_qualified_name()}: inputs',
+            hardware_id=self.get_fully_qualified_name(), level=level,
             message=message,
             values=[KeyValue(key='outputs', value=str(self.outputs)),
                     KeyValue(key='skipped_frames', value=str(sum(self.skipped.values()))),

@@ -381,6 +381,9 @@ class _Reader:
                              for p in parts))
 
 
+ZIP_MAGIC = b'PK\x03\x04'  # every .npz (a zip archive) starts with it
+
+
 def load_scene(path: str | Path, device: torch.device | str = 'cpu') -> GaussianScene:
     """Read a scene file written by `save_scene`.
 
@@ -389,6 +392,16 @@ def load_scene(path: str | Path, device: torch.device | str = 'cpu') -> Gaussian
             unsupported version, or has missing, misshapen or non-finite arrays.
     """
     path = Path(path)
+    try:
+        with open(path, 'rb') as f:
+            head = f.read(4)
+    except FileNotFoundError as exc:
+        raise ValueError(f'scene file {path} does not exist') from exc
+    except OSError as exc:
+        raise ValueError(f'scene file {path} cannot be read: {exc}') from exc
+    if head != ZIP_MAGIC:  # before numpy, whose message for a text file is about pickles
+        raise ValueError(f'{path} is not a GSDrive scene file (a .npz archive written by '
+                         f'save_scene; it starts with {head!r})')
     try:
         data = np.load(path, allow_pickle=False)
     except FileNotFoundError as exc:
@@ -403,6 +416,9 @@ def load_scene(path: str | Path, device: torch.device | str = 'cpu') -> Gaussian
 
 
 def _read_scene(r: _Reader, device: torch.device | str) -> GaussianScene:
+    if 'meta' not in r.data.files:
+        raise ValueError(f'{r.path} is not a GSDrive scene file (an .npz archive with no '
+                         f"'meta' array; it holds {sorted(r.data.files)[:5]})")
     raw = r.get('meta', (None,), 'u1')
     try:
         meta = json.loads(raw.tobytes().decode('utf-8'))

@@ -7,7 +7,7 @@ another scene), and when the store is full the oldest token is evicted.
 
 from __future__ import annotations
 
-import itertools
+import re
 from collections import OrderedDict
 from typing import Generic, TypeVar
 
@@ -24,6 +24,10 @@ class SnapshotError(KeyError):
 class SnapshotStore(Generic[S]):
     """Keeps at most `capacity` states of the current episode.
 
+    What it keeps does not grow with the episodes or snapshots taken (a node that runs for
+    days takes millions): why a token is refused is read from the token itself, which
+    names its episode and its place in the sequence of tokens.
+
     Args:
         capacity: Largest number of snapshots kept (oldest evicted first).
     """
@@ -34,9 +38,8 @@ class SnapshotStore(Generic[S]):
         self.capacity = capacity
         self._states: OrderedDict[str, S] = OrderedDict()
         self._episode = 0
-        self._counter = itertools.count()
-        self._evicted: set[str] = set()
-        self._stale: set[str] = set()
+        self._issued = 0  # tokens handed out so far, all episodes
+        self._episode_first = 0  # the sequence number of this episode's first token
 
     @property
     def episode(self) -> int:
@@ -47,26 +50,34 @@ class SnapshotStore(Generic[S]):
 
     def new_episode(self) -> None:
         """Invalidate every token taken so far (called on reset)."""
-        self._stale.update(self._states)
         self._states.clear()
         self._episode += 1
+        self._episode_first = self._issued
 
     def put(self, state: S) -> str:
         """Keep `state`; returns its token."""
-        token = f'e{self._episode}-s{next(self._counter)}'
+        token = f'e{self._episode}-s{self._issued}'
+        self._issued += 1
         self._states[token] = state
         while len(self._states) > self.capacity:
-            old, _ = self._states.popitem(last=False)
-            self._evicted.add(old)
+            self._states.popitem(last=False)
         return token
 
     def get(self, token: str) -> S:
         """The state under `token`; SnapshotError says why a token is refused."""
         if token in self._states:
             return self._states[token]
-        if token in self._stale:
-            raise SnapshotError(f'snapshot token {token!r} was taken before the last reset')
-        if token in self._evicted:
-            raise SnapshotError(f'snapshot token {token!r} was evicted (store keeps the '
-                                f'{self.capacity} newest)')
-        raise SnapshotError(f'unknown snapshot token {token!r}')
+        match = _TOKEN.fullmatch(token)
+        if match is not None:
+            episode, sequence = int(match[1]), int(match[2])
+            if episode < self._episode and sequence < self._episode_first:
+                raise SnapshotError(f'snapshot token {token!r} was taken before the last '
+                                    'reset')
+            if episode == self._episode and self._episode_first <= sequence < self._issued:
+                raise SnapshotError(f'snapshot token {token!r} was evicted (store keeps the '
+                                    f'{self.capacity} newest)')
+        shown = token if len(token) <= 80 else token[:80] + f'... ({len(token)} chars)'
+        raise SnapshotError(f'unknown snapshot token {shown!r}')
+
+
+_TOKEN = re.compile(r'e([0-9]{1,18})-s([0-9]{1,18})')

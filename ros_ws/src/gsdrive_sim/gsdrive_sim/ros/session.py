@@ -9,10 +9,12 @@ file that does not exist).
 from __future__ import annotations
 
 import logging
+import re
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -20,6 +22,7 @@ import torch
 from gsdrive_msgs_py.core import CameraRig, Detections, EgoState, Route
 from gsdrive_sim.core.log_scenario import METADATA_KEY as LOG_SCENARIO_KEY
 from gsdrive_sim.core.log_scenario import scenario_from_json
+from gsdrive_sim.core.render_rig import depth_points, to_rgb8
 from gsdrive_sim.core.reward import RewardConfig
 from gsdrive_sim.core.scenario import Scenario, cached_scenario
 from gsdrive_sim.core.scene import GaussianScene
@@ -32,6 +35,8 @@ log = logging.getLogger(__name__)
 # ablation range); these leave room and keep one call to well under a second.
 MAX_PROBE_CANDIDATES = 64
 MAX_PROBE_HORIZON = 64
+# Procedural scenario seeds (the `scenario_seed` parameter's range).
+MAX_SCENARIO_SEED = 2 ** 31 - 1
 
 
 class SimSessionError(RuntimeError):
@@ -84,6 +89,31 @@ class SimSessionConfig:
                              f'more than max_cached_scenes ({self.max_cached_scenes}) keeps')
 
 
+_ASCII_DIGITS = re.compile(r'[0-9]+')
+
+
+def parse_scene_seed(scene_id: str) -> int | None:
+    """A procedural scene id -> its seed; None when `scene_id` is no number (a scene file).
+
+    A seed is ASCII digits only (`str.isdigit` also takes '²' and other digits `int`
+    refuses) within the `scenario_seed` parameter's range [0, 2^31).
+
+    Raises:
+        SimSessionError: ASCII digits out of range.
+    """
+    if not _ASCII_DIGITS.fullmatch(scene_id):
+        return None
+    if len(scene_id) > 10 or int(scene_id) > MAX_SCENARIO_SEED:
+        raise SimSessionError(f'procedural scene id {_shown(scene_id)} is out of range: '
+                              f'seeds are in [0, {MAX_SCENARIO_SEED}]')
+    return int(scene_id)
+
+
+def _shown(text: str, limit: int = 80) -> str:
+    """repr of a request's string, cut to `limit` characters (a fuzzer sends megabytes)."""
+    return repr(text) if len(text) <= limit else repr(text[:limit]) + f'... ({len(text)} chars)'
+
+
 def parse_seed_list(text: str) -> tuple[int, ...]:
     """'0-31,40,45-47' -> (0, ..., 31, 40, 45, 46, 47); '' -> (). Order kept, repeats dropped.
 
@@ -103,6 +133,14 @@ def parse_seed_list(text: str) -> tuple[int, ...]:
             raise ValueError(f'bad scene range {token!r} in {text!r}: it runs backwards')
         seeds.update(dict.fromkeys(range(first, last + 1)))
     return tuple(seeds)
+
+
+class SensorFrame(NamedTuple):
+    """One render of the rig: camera name -> [H, W, 3] uint8 RGB, and [P, 3] float32 depth
+    points in the ego frame (None when not asked for)."""
+
+    images: dict[str, np.ndarray]
+    points: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -153,12 +191,17 @@ class SimSession:
         source = scene_id or self.config.scene_file
         if not source:
             seed = self.config.scenario_seed
-        elif source.isdigit():
-            seed = int(source)
-        else:
+        elif (seed := parse_scene_seed(source)) is None:
             path = Path(source)
-            if not path.is_file():
-                raise SimSessionError(f'scene file {path} not found')
+            try:
+                found = path.is_file()
+            except (OSError, ValueError) as exc:  # a name too long, a NUL byte
+                why = exc.strerror if isinstance(exc, OSError) else str(exc)
+                raise SimSessionError(f'scene id {_shown(source)} is neither a procedural '
+                                      f'seed nor a readable path ({why})') from exc
+            if not found:
+                raise SimSessionError(f'scene file {_shown(source)} not found (a procedural '
+                                      'scene id is ASCII digits, a seed in [0, 2^31))')
             try:
                 scene = GaussianScene.load(path, self.device)
             except ValueError as exc:
@@ -265,9 +308,18 @@ class SimSession:
 
     def render(self) -> dict[str, np.ndarray]:
         """Camera name -> [H, W, 3] uint8 RGB of the current state."""
+        return self.render_sensors(0).images
+
+    def render_sensors(self, lidar_stride: int) -> SensorFrame:
+        """The cameras of the current state and, from the same render, the depth points
+        every `lidar_stride`-th pixel (`render_rig.depth_points`; 0: none), as the
+        scenario recorder writes them."""
         self._require()
-        rgb = self.sim.render_rgb8(self.state, self.rig, 0, self.config.backend)
-        return {cam.name: rgb[i] for i, cam in enumerate(self.rig.cameras)}
+        out = self.sim.render(self.state, self.rig, 0, self.config.backend)
+        rgb = to_rgb8(out.color)
+        images = {cam.name: rgb[i] for i, cam in enumerate(self.rig.cameras)}
+        points = depth_points(out, self.rig, lidar_stride).numpy() if lidar_stride else None
+        return SensorFrame(images, points)
 
     def braking_waypoint(self) -> np.ndarray:
         """The waypoint of a comfortable stop that keeps to the lane: the speed controller

@@ -1,8 +1,16 @@
 """`ros2 run gsdrive_sim sim_node`: the GSDrive simulator as a ROS 2 node.
 
 Publishes the six camera images + CameraInfo, the camera rig (latched), detections (+
-markers), ego odometry, the route (latched) and `<ns>/clock` under the contract's names,
-and serves reset / step / snapshot / restore / probe.
+markers), ego odometry, the route (latched), the rendered depth as points (`lidar/points`,
+every `lidar_stride`-th pixel), `clock`, `/tf` (map -> base_link) and `/tf_static` (the
+camera mounts): the topics the offline episode writer records. Serves reset / step /
+snapshot / restore / probe: a request that fails, for any reason, is answered with
+`success: false` and the reason, and the node keeps serving.
+
+Names are relative: the node starts in `/gsdrive`, and `--ros-args -r __ns:=/sim1` moves it
+(node, topics, services) to `/sim1`. TF stays global, as tf2 wants it; several sims on one
+domain each keep theirs with `-r /tf:=tf -r /tf_static:=tf_static` (nav2's multi-robot
+form).
 
 Modes:
 - lockstep (default): the simulation advances when an action stamped with the latest
@@ -14,6 +22,7 @@ Modes:
   stale peer) is ignored (logged).
 
     ros2 run gsdrive_sim sim_node --ros-args -p scenario_seed:=3 -p mode:=lockstep
+    ros2 run gsdrive_sim sim_node --ros-args -r __ns:=/sim1       # a second one beside it
 
 The base reward's weights and thresholds are the parameters `reward.<field>`, one double
 per `RewardConfig` field (`gsdrive_sim.core.reward`; `reward_parameter_args` writes them
@@ -24,7 +33,9 @@ sim nodes with them.
 from __future__ import annotations
 
 import time
+import traceback
 from collections import deque
+from collections.abc import Callable
 from dataclasses import fields
 
 import numpy as np
@@ -32,7 +43,8 @@ from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import MarkerArray
 
 from gsdrive_interfaces.msg import AgentDetectionArray, StepInfo
@@ -41,7 +53,12 @@ from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
 from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
 from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, nuscenes_rig
 from gsdrive_msgs_py.ros import codecs
-from gsdrive_msgs_py.ros.contract import Topics, publisher_qos
+from gsdrive_msgs_py.ros.contract import (
+    DEFAULT_NAMESPACE,
+    Topics,
+    publisher_qos,
+    refuse_namespace_parameter,
+)
 from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_sim.core.reward import REWARD_PARAMETER_PREFIX, RewardConfig
 from gsdrive_sim.core.sim import EPISODE_EVENTS
@@ -74,12 +91,13 @@ def _desc(text: str, lo: float | None = None, hi: float | None = None,
 class SimNode(Node):
     """A shell around `SimSession`: parameters, publishers, services, timers."""
 
-    def __init__(self, **node_kwargs: object) -> None:
-        """`node_kwargs` go to rclpy's Node (a `context`, `parameter_overrides`: how a test
-        builds one in-process)."""
-        super().__init__('gsdrive_sim', **node_kwargs)
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE, **node_kwargs: object) -> None:
+        """`namespace` is the default one (`-r __ns:=` overrides it); `node_kwargs` go to
+        rclpy's Node (a `context`, `parameter_overrides`: how a test builds one
+        in-process)."""
+        super().__init__('gsdrive_sim', namespace=namespace, **node_kwargs)
+        refuse_namespace_parameter(self)
         p = self.declare_parameter
-        p('namespace', '/gsdrive', _desc('Namespace of every topic and service'))
         p('scenario_seed', 0, _desc('Procedural scenario seed used when reset names none',
                                      0, 2**31 - 1, integer=True))
         p('scene_file', '', _desc('Gaussian scene .npz to drive in (empty: procedural)'))
@@ -113,6 +131,9 @@ class SimNode(Node):
         p('preload_scenes', '', preload)
         p('time_limit_steps', 0, _desc('Episode time limit [steps] (0: each scenario\'s)', 0,
                                        1_000_000, integer=True))
+        p('lidar_stride', 4, _desc(
+            'Pixel step of the rendered depth points published on lidar/points, as the '
+            'scenario recorder writes them (0: no points)', 0, 64, integer=True))
         default_reward = RewardConfig()
         for f in fields(RewardConfig):
             p(REWARD_PARAMETER_PREFIX + f.name, float(getattr(default_reward, f.name)),
@@ -121,7 +142,8 @@ class SimNode(Node):
         self.mode = g('mode')
         if self.mode not in ('lockstep', 'realtime'):
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
-        self.topics = Topics(g('namespace'))
+        self.topics = Topics.relative_names()
+        self.lidar_stride = int(g('lidar_stride'))
         self.rig = nuscenes_rig(int(g('width')), int(g('height')))
         self.config = SimSessionConfig(
             scenario_seed=int(g('scenario_seed')), scene_file=g('scene_file'),
@@ -152,15 +174,21 @@ class SimNode(Node):
                 (t.clock, Clock), (t.camera_rig, CameraRigMsg), (t.route, Path),
                 (t.detections, AgentDetectionArray), (t.detection_markers, MarkerArray),
                 (t.odometry, Odometry), (t.step_info, StepInfo),
+                (t.tf, TFMessage), (t.tf_static, TFMessage),
+                *([(t.lidar, PointCloud2)] if self.lidar_stride else []),
                 *[(t.image(c.name), Image) for c in self.rig.cameras],
                 *[(t.camera_info(c.name), CameraInfo) for c in self.rig.cameras]]}
-        self.create_service(Reset, t.srv_reset, self._on_reset)
-        self.create_service(Step, t.srv_step, self._on_step)
-        self.create_service(Snapshot, t.srv_snapshot, self._on_snapshot)
-        self.create_service(Restore, t.srv_restore, self._on_restore)
-        self.create_service(Probe, t.srv_probe, self._on_probe)
-        self.create_subscription(AnchorActionMsg, t.action, self._on_action,
+        self._errors_logged: set[str] = set()  # exception kinds logged with a traceback
+        for srv, name, handler in ((Reset, t.srv_reset, self._on_reset),
+                                   (Step, t.srv_step, self._on_step),
+                                   (Snapshot, t.srv_snapshot, self._on_snapshot),
+                                   (Restore, t.srv_restore, self._on_restore),
+                                   (Probe, t.srv_probe, self._on_probe)):
+            self.create_service(srv, name, self._guarded_service(srv, name, handler))
+        self.create_subscription(AnchorActionMsg, t.action,
+                                 self._guarded(t.action, self._on_action),
                                  publisher_qos(t, t.action))
+        self._scene_id = ''  # the scene of the last reset (auto_reset repeats it)
         self._latest_action: AnchorAction | None = None
         self._latest_action_wall = 0.0
         self._timeline_wall = time.monotonic()  # when the current episode or restore began
@@ -169,38 +197,84 @@ class SimNode(Node):
         # The first episode starts from a timer: no heavy work in __init__.
         self._start_timer = self.create_timer(0.0, self._start)
         if self.mode == 'realtime':
-            self.create_timer(1.0 / float(g('rate_hz')), self._on_tick)
+            self.create_timer(1.0 / float(g('rate_hz')), self._guarded('tick', self._on_tick))
         self._last_observation_wall = time.monotonic()
         self._sent: tuple[int, list[tuple[str, object]]] | None = None
         """The last observation's stamp and messages (lockstep republishes them as sent)."""
         self.republish_s = float(g('lockstep_republish_s'))
         if self.mode == 'lockstep' and self.republish_s > 0:
-            self.create_timer(min(self.republish_s, 0.25), self._on_idle)
-        self.get_logger().info(f'sim node in {self.mode} mode under {t.namespace}')
+            self.create_timer(min(self.republish_s, 0.25),
+                              self._guarded('republish', self._on_idle))
+        self.get_logger().info(f'sim node in {self.mode} mode under {self.get_namespace()}')
+
+    # ---- errors ----------------------------------------------------------------------------
+    def _unexpected(self, where: str, exc: Exception) -> str:
+        """Log an exception no check foresaw (the first of each kind with its traceback);
+        returns the one-line reason a response carries."""
+        kind = f'{type(exc).__module__}.{type(exc).__qualname__}'
+        reason = f'{where} failed: {type(exc).__name__}: {exc}'
+        if len(reason) > 500:  # a request's megabytes do not go back into its answer
+            reason = reason[:500] + f'... ({len(reason)} chars)'
+        if kind not in self._errors_logged:
+            self._errors_logged.add(kind)
+            self.get_logger().error(f'{reason} (the node keeps serving):\n'
+                                    + ''.join(traceback.format_exception(exc)))
+        else:
+            self.get_logger().error(reason, throttle_duration_sec=2.0)
+        return reason
+
+    def _guarded_service(self, srv: type, name: str, handler: Callable) -> Callable:
+        """A service callback that answers every exception as `success: false` with its
+        reason, instead of letting it end the node (a request is never fatal)."""
+        def serve(req, res):
+            try:
+                return handler(req, res)
+            except Exception as exc:  # noqa: BLE001 (one request must never stop the node)
+                out = srv.Response()
+                out.success, out.message = False, self._unexpected(name, exc)
+                return out
+        return serve
+
+    def _guarded(self, where: str, callback: Callable) -> Callable:
+        """A subscription or timer callback whose unforeseen exceptions are logged, not
+        fatal."""
+        def run(*args):
+            try:
+                callback(*args)
+            except Exception as exc:  # noqa: BLE001 (a message or tick must not stop the node)
+                self._unexpected(where, exc)
+        return run
 
     # ---- publishing ----------------------------------------------------------------------
     def _publish(self, topic: str, msg: object) -> None:
         self._pubs[topic].publish(msg)
 
     def _publish_static(self) -> None:
+        """The episode's latched part, as `RosEpisodeWriter.write_static` writes it."""
         stamp = self.session.stamp_ns()
         self._publish(self.topics.camera_rig, codecs.rig_to_msg(self.rig, stamp))
+        self._publish(self.topics.tf_static,
+                      TFMessage(transforms=codecs.rig_transforms(self.rig, stamp)))
         self._publish(self.topics.route, codecs.route_to_path(self.session.route()))
 
     def _publish_observation(self) -> None:
+        """One tick, as `RosEpisodeWriter.write_observation` (+ `write_points`) writes it."""
         s, t = self.session, self.topics
         stamp = s.stamp_ns()
-        images = s.render()
+        sensors = s.render_sensors(self.lidar_stride)
         msgs: list[tuple[str, object]] = [(t.clock, codecs.clock_msg(stamp))]
         for cam in self.rig.cameras:
             msgs.append((t.image(cam.name),
-                         codecs.image_to_msg(images[cam.name], stamp, cam.frame_id)))
+                         codecs.image_to_msg(sensors.images[cam.name], stamp, cam.frame_id)))
             msgs.append((t.camera_info(cam.name),
                          codecs.camera_info_to_msg(cam.intrinsics, stamp, cam.frame_id)))
-        dets = s.detections()
+        dets, ego = s.detections(), s.ego_state()
         msgs += [(t.detections, codecs.detections_to_msg(dets)),
                  (t.detection_markers, codecs.detections_to_markers(dets)),
-                 (t.odometry, codecs.ego_to_odometry(s.ego_state()))]
+                 (t.odometry, codecs.ego_to_odometry(ego)),
+                 (t.tf, TFMessage(transforms=[codecs.ego_transform(ego)]))]
+        if sensors.points is not None:
+            msgs.append((t.lidar, codecs.points_to_pointcloud2(sensors.points, stamp)))
         self._sent = (stamp, msgs)
         self._send(msgs)
         if not self._observed_ns or self._observed_ns[-1] != stamp:
@@ -221,6 +295,7 @@ class SimNode(Node):
 
     def _reset(self, scene_id: str, seed: int) -> str:
         summary = self.session.reset(scene_id, seed)
+        self._scene_id = scene_id
         self.snapshots.new_episode()
         self._new_timeline()
         self._publish_static()
@@ -245,8 +320,11 @@ class SimNode(Node):
                 f'(route {out.route_progress_m:.1f} m; {self.topics.step_info} has every '
                 f'event); ' + ('starting the next one' if self.auto_reset
                                else f'call {self.topics.srv_reset} for the next one'))
-            if self.auto_reset:
-                self._reset('', self.session.seed + 1)
+            if self.auto_reset:  # the scene of the last reset, with the next seed
+                try:
+                    self._reset(self._scene_id, self.session.seed + 1)
+                except SimSessionError as exc:
+                    self.get_logger().error(f'auto_reset failed: {exc}')
         return out
 
     # ---- services --------------------------------------------------------------------------
@@ -329,6 +407,8 @@ class SimNode(Node):
         if not self.session.ready or self.session.done:
             return  # (the policy answering an episode's last observation is no error)
         if action.stamp_ns != self.session.stamp_ns():
+            if action.stamp_ns in self._previous_ns:
+                return  # a late answer from before the last reset (or auto-reset) or restore
             self.get_logger().warning(
                 f'ignoring action for stamp {action.stamp_ns}, latest observation is '
                 f'{self.session.stamp_ns()}', throttle_duration_sec=2.0)

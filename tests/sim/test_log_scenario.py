@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from gsdrive_msgs_py.core import Detections, EgoState, nuscenes_rig
+from gsdrive_msgs_py.core import STATIC_TRACK_ID_BASE, Detections, EgoState, nuscenes_rig
 from gsdrive_msgs_py.core.episode import EpisodeReader, Frame
 from gsdrive_sim.core.agents import make_paths, path_pose
 from gsdrive_sim.core.log_scenario import (
@@ -105,7 +105,9 @@ def test_the_agents_are_the_tracks_posed_in_the_world(frames: list[Frame],
                                                       log_scenario: Scenario,
                                                       procedural: Scenario) -> None:
     s, p = log_scenario, procedural
-    seen = sorted({int(t) for f in frames for t in f.detections.track_id})
+    tracks = {int(t) for f in frames for t in f.detections.track_id}
+    seen = sorted(t for t in tracks if t < STATIC_TRACK_ID_BASE)
+    assert len(tracks) > len(seen)  # the recording holds static obstacles: not agents
     assert _track_ids(s) == seen and len(seen) >= 3  # ascending track ids
     cols = np.array(seen) - 1  # sim episodes: track id = agent index + 1
     np.testing.assert_array_equal(s.agent_sizes, p.agent_sizes[cols])

@@ -26,6 +26,7 @@ from gsdrive_msgs_py.core.rig import (
     optical_frame_id,
 )
 from gsdrive_msgs_py.core.types import (
+    STATIC_TRACK_ID_BASE,
     AnchorAction,
     Detections,
     EgoState,
@@ -35,8 +36,9 @@ from gsdrive_msgs_py.core.types import (
 
 __all__ = [
     'ANCHOR_GRIDS', 'CAMERA_NAMES', 'DEFAULT_ANCHOR_GRID', 'DEFAULT_NAMESPACE', 'EGO_FRAME',
-    'RELEASE_ANCHOR_GRID', 'TRAJECTORY_SPEC', 'WORLD_FRAME', 'AnchorAction', 'AnchorGrid',
-    'AnchorGridMismatch', 'Camera', 'CameraIntrinsics', 'CameraRig', 'Detections', 'EgoState',
+    'RELEASE_ANCHOR_GRID', 'STATIC_TRACK_ID_BASE', 'TRAJECTORY_SPEC', 'WORLD_FRAME',
+    'AnchorAction', 'AnchorGrid', 'AnchorGridMismatch', 'Camera', 'CameraIntrinsics',
+    'CameraRig', 'Detections', 'EgoState',
     'MultiModeTrajectory', 'Route', 'Topics', 'TrajectorySpec', 'check_grid_hash',
     'normalize_namespace', 'nuscenes_rig', 'optical_frame_id',
 ]

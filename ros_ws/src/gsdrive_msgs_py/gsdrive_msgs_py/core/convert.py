@@ -198,6 +198,26 @@ def route_from_path(msg: Any, expected_frame: str | None = None) -> Route:
                  frame_id=msg.header.frame_id)
 
 
+def route_with_edges(route: Route, left_msg: Any, right_msg: Any) -> Route:
+    """A route with its road edges from the two edge Paths (`Topics.route_left_edge`,
+    `route_right_edge`), which must carry the route's stamp, frame and vertex count.
+
+    Raises:
+        ValueError: an edge Path of another stamp, frame or length than the route.
+    """
+    edges = []
+    for side, msg in (('left', left_msg), ('right', right_msg)):
+        edge = route_from_path(msg, expected_frame=route.frame_id)
+        if edge.stamp_ns != route.stamp_ns:
+            raise ValueError(f'{side} road edge stamped {edge.stamp_ns}, the route '
+                             f'{route.stamp_ns}')
+        if edge.points_xy.shape != route.points_xy.shape:
+            raise ValueError(f'{side} road edge has {edge.points_xy.shape[0]} points, the '
+                             f'route {route.points_xy.shape[0]}')
+        edges.append(edge.points_xy)
+    return Route(route.stamp_ns, route.points_xy, route.frame_id, edges[0], edges[1])
+
+
 def plan_from_path(msg: Any, expected_frame: str | None = None) -> np.ndarray:  # [T, 2]
     """nav_msgs/Path of the chosen plan -> [T, 2] waypoints."""
     check_frame(msg, expected_frame, 'plan')

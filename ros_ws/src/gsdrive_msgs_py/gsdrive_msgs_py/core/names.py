@@ -97,6 +97,18 @@ class Topics:
         return self._n('route')
 
     @property
+    def route_left_edge(self) -> str:
+        """Latched nav_msgs/Path in the world frame: the drivable area's boundary on the
+        route's left, one pose per route vertex (`Route.left_edge_xy`), stamped as the
+        route."""
+        return self._n('route/left_edge')
+
+    @property
+    def route_right_edge(self) -> str:
+        """Latched nav_msgs/Path: the boundary on the route's right (`Route.right_edge_xy`)."""
+        return self._n('route/right_edge')
+
+    @property
     def clock(self) -> str:
         return self._n('clock')
 

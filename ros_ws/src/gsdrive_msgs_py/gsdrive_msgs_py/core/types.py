@@ -47,6 +47,17 @@ CATEGORY_ALIASES: dict[str, str] = {'parked_car': 'car', 'van': 'car', 'cyclist'
                                     'traffic_cone': 'cone'}
 
 
+# Track ids from here up name static map obstacles (parked cars, cones, barriers, ...):
+# the simulator publishes obstacle i of its road map as track STATIC_TRACK_ID_BASE + i,
+# with velocity 0, beside its agents (track ids 1 ... A). No agent id reaches this range.
+STATIC_TRACK_ID_BASE = 100_000
+
+
+def is_static_track(track_id: np.ndarray) -> np.ndarray:  # [N] bool
+    """Which track ids [N] name static map obstacles (see STATIC_TRACK_ID_BASE)."""
+    return np.asarray(track_id, dtype=np.int64) >= STATIC_TRACK_ID_BASE
+
+
 def canonical_category(name: str) -> str:
     """A detection category in AGENT_CATEGORIES ('van' -> 'car', 'trailer' -> 'other')."""
     name = CATEGORY_ALIASES.get(name, name)
@@ -67,7 +78,8 @@ class Detections:
             of `frame_id` (not relative to the ego: a parked car reads 0 from a moving
             ego).
         category: N class names.
-        track_id: [N] identities, stable within an episode.
+        track_id: [N] identities, stable within an episode; ids from STATIC_TRACK_ID_BASE
+            up are static map obstacles.
         score: [N] confidences in [0, 1].
     """
 
@@ -116,6 +128,20 @@ class Detections:
                                   'track_id', 'score')))
 
     __hash__ = None  # type: ignore[assignment]
+
+
+def agent_detections(detections: Detections) -> Detections:
+    """The detections without the static map obstacles (`is_static_track`): what a consumer
+    that models only moving things (actor nodes, log agents) takes; the same object when
+    there are none."""
+    keep = ~is_static_track(detections.track_id)
+    if keep.all():
+        return detections
+    return Detections(detections.stamp_ns, detections.frame_id, detections.center_m[keep],
+                      detections.size_m[keep], detections.yaw_rad[keep],
+                      detections.velocity_mps[keep],
+                      tuple(c for c, k in zip(detections.category, keep, strict=True) if k),
+                      detections.track_id[keep], detections.score[keep])
 
 
 @dataclass(frozen=True, eq=False)
@@ -260,17 +286,24 @@ class EgoState:
 
 @dataclass(frozen=True, eq=False)
 class Route:
-    """The route to follow: a polyline in the world frame.
+    """The route to follow: a polyline in the world frame, optionally with its road edges.
 
     Attributes:
         stamp_ns: Time the route was issued [ns].
         points_xy: [N, 2] polyline vertices [m], N >= 2.
         frame_id: World frame id.
+        left_edge_xy, right_edge_xy: [N, 2] the drivable area's boundary beside each
+            vertex, in the same frame [m]: point i is where the drivable area ends along
+            the route's left (right) normal at vertex i (capped at the searched width,
+            `RoadMap.edge_offsets`). Both or neither (None: not known, e.g. a route
+            received without its edge topics).
     """
 
     stamp_ns: int
     points_xy: np.ndarray
     frame_id: str = WORLD_FRAME
+    left_edge_xy: np.ndarray | None = None
+    right_edge_xy: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         pts = _frozen_array(self.points_xy, np.float64, (2,), 'route points_xy')
@@ -278,11 +311,31 @@ class Route:
             raise ValueError(f'a route needs >= 2 points, got {pts.shape[0]}')
         _finite('route points_xy', pts)
         object.__setattr__(self, 'points_xy', pts)
+        if (self.left_edge_xy is None) != (self.right_edge_xy is None):
+            raise ValueError('a route has both road edges or neither')
+        for name in ('left_edge_xy', 'right_edge_xy'):
+            if getattr(self, name) is None:
+                continue
+            edge = _frozen_array(getattr(self, name), np.float64, (2,), f'route {name}')
+            if edge.shape != pts.shape:
+                raise ValueError(f'route {name} has {edge.shape[0]} points, the route '
+                                 f'{pts.shape[0]}')
+            _finite(f'route {name}', edge)
+            object.__setattr__(self, name, edge)
+
+    @property
+    def has_edges(self) -> bool:
+        return self.left_edge_xy is not None
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Route):
             return NotImplemented
+        if self.has_edges != other.has_edges:
+            return False
+        edges_equal = not self.has_edges or (
+            np.array_equal(self.left_edge_xy, other.left_edge_xy)
+            and np.array_equal(self.right_edge_xy, other.right_edge_xy))
         return (self.stamp_ns == other.stamp_ns and self.frame_id == other.frame_id
-                and np.array_equal(self.points_xy, other.points_xy))
+                and np.array_equal(self.points_xy, other.points_xy) and edges_equal)
 
     __hash__ = None  # type: ignore[assignment]

@@ -46,6 +46,7 @@ from gsdrive_msgs_py.core.convert import (  # noqa: F401  (re-exported decoders)
     points_from_pointcloud2,
     rig_from_msg,
     route_from_path,
+    route_with_edges,
     stamp_to_ns,
     trajectory_from_msg,
     transform_to_matrix,
@@ -264,6 +265,19 @@ def route_to_path(route: Route) -> Path:
                               orientation=yaw_to_quaternion(
                                   math.atan2(n[1] - p[1], n[0] - p[0]))))
         for p, n in zip(pts, nxt, strict=True)])
+
+
+def route_edges_to_paths(route: Route) -> tuple[Path, Path]:
+    """The route's road edges as two nav_msgs/Path (left, right), stamped and framed as
+    the route (`Topics.route_left_edge`, `route_right_edge`; `route_with_edges` decodes).
+
+    Raises:
+        ValueError: the route has no edges.
+    """
+    if not route.has_edges:
+        raise ValueError('the route carries no road edges')
+    return (route_to_path(Route(route.stamp_ns, route.left_edge_xy, route.frame_id)),
+            route_to_path(Route(route.stamp_ns, route.right_edge_xy, route.frame_id)))
 
 
 def clock_msg(stamp_ns: int) -> Clock:

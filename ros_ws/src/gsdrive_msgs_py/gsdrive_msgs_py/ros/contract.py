@@ -34,7 +34,8 @@ def publisher_qos(topics: Topics, topic: str) -> QoSProfile:
     if topic.endswith('/image_raw') or topic.endswith('/camera_info') \
             or topic.endswith('/image_raw/compressed') or topic == topics.lidar:
         return CAMERA_PUB_QOS
-    if topic in (topics.camera_rig, topics.route, topics.tf_static):
+    if topic in (topics.camera_rig, topics.route, topics.route_left_edge,
+                 topics.route_right_edge, topics.tf_static):
         return LATCHED_QOS
     if topic == topics.clock or topic == '/clock':
         return CLOCK_QOS

@@ -1,12 +1,17 @@
 """Frozen, validated configuration of the GSDrive policy network.
 
-Three named configs share one code path (`get_config(name)`):
+Five named configs share one code path (`get_config(name)`):
 
 - `small`: ~4M parameters, six 112x64 images, a 64x64 BEV of +-32 m; fits CPU training.
 - `paper`: ResNet-18 width (64-128-256-512, 2-2-2-2 blocks), the paper's 200x112 policy
   input, the BEV of NOTES.md (128x128 cells, 16 channels, +-50 m).
 - `image_free`: no backbone and no BEV (detections + route + ego state only); every other
   part (agent encoder, fusion, flow head, logits, heads) is that of `small`.
+- `small_map`, `image_free_map`: `small` and `image_free` that also see what they are
+  scored on besides agents: the static map obstacles among the detections (48 kept, as a
+  street holds up to ~30 within 60 m) and the road edges beside the route
+  (`FusionConfig.use_static_detections`, `use_road_edges`). For new trainings on episodes
+  that carry both (the sim's in-process inputs; MCAPs once the edge topics are recorded).
 
 Every reported number names the config (`PolicyConfig.name`) that produced it.
 """
@@ -126,6 +131,15 @@ class FusionConfig:
         route_points: Route points P fed to the network (ego frame, fixed arc spacing).
         route_spacing_m: Arc spacing of those route points [m].
         agent_range_m: Scale that normalises agent positions [m].
+        use_static_detections: See the static map obstacles among the detections (the
+            sim's parked cars, cones and barriers: track ids from the contract's
+            STATIC_TRACK_ID_BASE up, velocity 0, their category in the row's one-hot).
+            False drops them, as every policy trained before the sim published them saw
+            its inputs (a checkpoint without the key loads as False).
+        use_road_edges: Feed the drivable area's edges beside each route point (the
+            route's `left_edge_xy` / `right_edge_xy`) into the route tokens. False: the
+            route tokens see the route points only, the network of checkpoints without
+            the key.
     """
 
     d_model: int = 256
@@ -137,6 +151,8 @@ class FusionConfig:
     route_points: int = 16
     route_spacing_m: float = 4.0
     agent_range_m: float = 50.0
+    use_static_detections: bool = False
+    use_road_edges: bool = False
 
     def __post_init__(self) -> None:
         for name in ('d_model', 'num_heads', 'num_layers', 'num_queries', 'ffn_mult',
@@ -319,11 +335,27 @@ def image_free_config() -> PolicyConfig:
     return replace(small_config(), name='image_free', use_images=False)
 
 
-CONFIGS = {'small': small_config, 'paper': paper_config, 'image_free': image_free_config}
+def _with_map(cfg: PolicyConfig) -> PolicyConfig:
+    return replace(cfg, name=f'{cfg.name}_map', fusion=replace(
+        cfg.fusion, use_static_detections=True, use_road_edges=True, max_agents=48))
+
+
+def small_map_config() -> PolicyConfig:
+    """`small` with static obstacles among its detections and road edges on its route."""
+    return _with_map(small_config())
+
+
+def image_free_map_config() -> PolicyConfig:
+    """`image_free` with static obstacles among its detections and road edges."""
+    return _with_map(image_free_config())
+
+
+CONFIGS = {'small': small_config, 'paper': paper_config, 'image_free': image_free_config,
+           'small_map': small_map_config, 'image_free_map': image_free_map_config}
 
 
 def get_config(name: str) -> PolicyConfig:
-    """The named config ('small', 'paper' or 'image_free').
+    """The named config ('small', 'paper', 'image_free', 'small_map', 'image_free_map').
 
     Args:
         name: Config name.

@@ -1,9 +1,10 @@
 """Cross-attention fusion of BEV, agent, route and ego tokens into learned queries.
 
 Context tokens: BEV tokens (image configs only), agent tokens (masked), route tokens (P
-points in the ego frame, each with an index embedding) and one ego token (speed, yaw
-rate). Each kind gets a learned type embedding. The Q learned queries, offset by the ego
-embedding, pass through pre-norm decoder layers: self-attention among the queries,
+points in the ego frame, each with an index embedding; with `use_road_edges` each point
+also carries the offsets of the left and right road edges from it) and one ego token
+(speed, yaw rate). Each kind gets a learned type embedding. The Q learned queries, offset
+by the ego embedding, pass through pre-norm decoder layers: self-attention among the queries,
 cross-attention to the context (padded agents masked out), FFN. The ego and route tokens
 are always valid, so a sample without detections still has keys to attend to.
 """
@@ -17,6 +18,8 @@ from gsdrive_policy.core.config import FusionConfig
 
 SPEED_SCALE_MPS = 10.0
 YAW_RATE_SCALE_RPS = 0.5
+# Road-edge offsets from their route point are divided by this [m] (a lane is ~3.5 m).
+ROAD_EDGE_SCALE_M = 5.0
 
 
 class DecoderLayer(nn.Module):
@@ -53,24 +56,35 @@ class DecoderLayer(nn.Module):
 
 
 class EgoRouteEncoder(nn.Module):
-    """Ego state [B, 2] and route [B, P, 2] (ego frame) -> an ego token and P route tokens."""
+    """Ego state [B, 2] and route [B, P, 2] (ego frame) -> an ego token and P route tokens.
+
+    With `use_road_edges` a route token reads (point / route extent, (left edge - point) /
+    ROAD_EDGE_SCALE_M, (right edge - point) / ROAD_EDGE_SCALE_M): the edges as offsets
+    from their point, at a lateral scale, so a kerb 0.5 m nearer is not a 1 % change.
+    """
 
     def __init__(self, cfg: FusionConfig) -> None:
         super().__init__()
         d = cfg.d_model
         self.route_scale_m = cfg.route_points * cfg.route_spacing_m
+        self.use_road_edges = cfg.use_road_edges
+        route_in = 6 if cfg.use_road_edges else 2
         self.ego = nn.Sequential(nn.Linear(2, d), nn.ReLU(inplace=True), nn.Linear(d, d))
-        self.route = nn.Sequential(nn.Linear(2, d), nn.ReLU(inplace=True), nn.Linear(d, d))
+        self.route = nn.Sequential(nn.Linear(route_in, d), nn.ReLU(inplace=True),
+                                   nn.Linear(d, d))
         self.route_index = nn.Parameter(0.02 * torch.randn(cfg.route_points, d))
         scale = torch.tensor([SPEED_SCALE_MPS, YAW_RATE_SCALE_RPS])
         self.register_buffer('ego_scale', scale, persistent=False)
 
-    def forward(self, ego: Tensor, route: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(self, ego: Tensor, route: Tensor,
+                road_edges: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Encode.
 
         Args:
             ego: [B, 2] (speed [m/s], yaw rate [rad/s]).
             route: [B, P, 2] route points (x, y) in the ego frame [m].
+            road_edges: [B, P, 2, 2] road edges (left, right) beside the route points,
+                ego frame [m]; required with `use_road_edges`, ignored without.
 
         Returns:
             ([B, d] ego token, [B, P, d] route tokens).
@@ -79,7 +93,15 @@ class EgoRouteEncoder(nn.Module):
             raise ValueError(f'route must have {self.route_index.shape[0]} points, '
                              f'got {route.shape[1]}')
         ego_tok = self.ego(ego / self.ego_scale)
-        route_tok = self.route(route / self.route_scale_m) + self.route_index
+        feats = route / self.route_scale_m  # [B, P, 2]
+        if self.use_road_edges:
+            if road_edges is None or road_edges.shape != (*route.shape[:2], 2, 2):
+                got = None if road_edges is None else list(road_edges.shape)
+                raise ValueError(f'use_road_edges needs road_edges [{route.shape[0]}, '
+                                 f'{route.shape[1]}, 2, 2], got {got}')
+            offsets = (road_edges - route.unsqueeze(2)).flatten(2) / ROAD_EDGE_SCALE_M
+            feats = torch.cat([feats, offsets], dim=-1)  # [B, P, 6]
+        route_tok = self.route(feats) + self.route_index
         return ego_tok, route_tok
 
 

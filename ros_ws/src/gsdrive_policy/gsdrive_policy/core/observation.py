@@ -8,12 +8,19 @@ issue adds. Conversion (`observation_from_core`), documented choices:
   resampled by sx, sy is the pinhole camera with fx, cx scaled by sx and fy, cy by sy).
   E = the rig's T_ego_camera (optical frame -> ego frame).
 - detections: boxes in the ego frame, or in the world frame (then moved into the ego frame
-  with the ego pose, yaw and velocity rotated); any other frame is a ValueError. The
-  `max_agents` nearest (xy distance) are kept. None or an empty set gives N = 0.
+  with the ego pose, yaw and velocity rotated); any other frame is a ValueError. Static
+  map obstacles (track ids from STATIC_TRACK_ID_BASE up: the sim's parked cars, cones,
+  barriers) are kept only with `FusionConfig.use_static_detections` (configs trained
+  before the sim published them never saw any). The `max_agents` nearest (xy distance)
+  are kept. None or an empty set gives N = 0.
 - ego: (speed_mps, yaw_rate_rps).
 - route: the world polyline moved into the ego frame, then resampled at `route_points`
   points spaced `route_spacing_m` along the arc, starting at the polyline point nearest
   to the ego; past the end the last vertex repeats.
+- road edges (`FusionConfig.use_road_edges` only): the route's edge polylines
+  (`Route.left_edge_xy`, `right_edge_xy`, one point per route vertex) interpolated at the
+  same arc lengths as the route points, in the ego frame; a route without edges is a
+  ValueError for such a config.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ from gsdrive_msgs_py.core import (
     Route,
     nuscenes_rig,
 )
+from gsdrive_msgs_py.core.types import agent_detections
 from gsdrive_policy.core.agents import DETECTION_DIM, detection_rows
 from gsdrive_policy.core.config import PolicyConfig
 
@@ -51,6 +59,8 @@ class Observation:
         detection_mask: [B, N] bool, True = a real detection.
         ego: [B, 2] (speed [m/s], yaw rate [rad/s]).
         route: [B, P, 2] route points in the ego frame [m].
+        road_edges: [B, P, 2, 2] the drivable area's edge (left, right) beside each route
+            point, ego frame [m], or None (configs without `use_road_edges`).
     """
 
     images: Tensor | None
@@ -60,6 +70,7 @@ class Observation:
     detection_mask: Tensor
     ego: Tensor
     route: Tensor
+    road_edges: Tensor | None = None
 
     def __post_init__(self) -> None:
         b = self.ego.shape[0]
@@ -74,6 +85,10 @@ class Observation:
         if self.detection_mask.shape != d.shape[:2] or self.detection_mask.dtype != torch.bool:
             raise ValueError(f'detection_mask must be bool {list(d.shape[:2])}, got '
                              f'{self.detection_mask.dtype} {list(self.detection_mask.shape)}')
+        r = self.road_edges
+        if r is not None and tuple(r.shape) != (b, self.route.shape[1], 2, 2):
+            raise ValueError(f'road_edges must be [{b}, {self.route.shape[1]}, 2, 2], got '
+                             f'{list(r.shape)}')
         cams = (self.images, self.K, self.T_ego_camera)
         if any(x is None for x in cams) and not all(x is None for x in cams):
             raise ValueError('images, K and T_ego_camera must be given together')
@@ -97,7 +112,7 @@ class Observation:
             return None if x is None else x.to(device)
         return Observation(mv(self.images), mv(self.K), mv(self.T_ego_camera),
                            self.detections.to(device), self.detection_mask.to(device),
-                           self.ego.to(device), self.route.to(device))
+                           self.ego.to(device), self.route.to(device), mv(self.road_edges))
 
     def repeat_interleave(self, k: int) -> Observation:
         """Each sample repeated k times in a row: batch B -> B k."""
@@ -105,7 +120,7 @@ class Observation:
             return None if x is None else x.repeat_interleave(k, dim=0)
         return Observation(rep(self.images), rep(self.K), rep(self.T_ego_camera),
                            rep(self.detections), rep(self.detection_mask), rep(self.ego),
-                           rep(self.route))
+                           rep(self.route), rep(self.road_edges))
 
     @staticmethod
     def collate(items: Sequence[Observation]) -> Observation:
@@ -127,13 +142,45 @@ class Observation:
                 raise ValueError(f'cannot collate observations with and without {name}')
             return torch.cat(vals)
         return Observation(cat('images'), cat('K'), cat('T_ego_camera'), torch.cat(dets),
-                           torch.cat(masks), cat('ego'), cat('route'))
+                           torch.cat(masks), cat('ego'), cat('route'), cat('road_edges'))
 
 
 def _world_to_ego(ego: EgoState) -> tuple[np.ndarray, np.ndarray]:  # [2, 2], [2]
     c, s = np.cos(ego.yaw_rad), np.sin(ego.yaw_rad)
     R_ego_world = np.array([[c, s], [-s, c]])
     return R_ego_world, np.array([ego.x_m, ego.y_m])
+
+
+def _route_samples(route: Route, ego: EgoState, num_points: int, spacing_m: float,
+                   ) -> tuple[np.ndarray, np.ndarray]:  # s [P], cum [N] route arc [m]
+    """The arc lengths of the P route samples ahead of the ego and of every vertex."""
+    if route.frame_id != WORLD_FRAME:
+        raise ValueError(f'route must be in {WORLD_FRAME!r}, got {route.frame_id!r}')
+    pts = _to_ego(route.points_xy, ego)  # [N, 2] ego frame
+    seg = pts[1:] - pts[:-1]  # [N-1, 2]
+    seg_len = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])  # [N]
+    denom = np.maximum(seg_len ** 2, 1e-12)
+    u = np.clip(-(pts[:-1] * seg).sum(1) / denom, 0.0, 1.0)  # projection of the origin
+    foot = pts[:-1] + u[:, None] * seg
+    k = int(np.argmin(np.linalg.norm(foot, axis=1)))
+    s0 = cum[k] + u[k] * seg_len[k]
+    return np.minimum(s0 + spacing_m * np.arange(num_points), cum[-1]), cum
+
+
+def _to_ego(xy: np.ndarray,  # [N, 2] world [m]
+            ego: EgoState) -> np.ndarray:  # [N, 2] ego frame [m]
+    R, t = _world_to_ego(ego)
+    return (xy - t) @ R.T
+
+
+def _interp_polyline(s: np.ndarray,  # [P] arc lengths [m]
+                     cum: np.ndarray,  # [N] arc length of each vertex [m]
+                     pts: np.ndarray,  # [N, 2]
+                     ) -> np.ndarray:  # [P, 2] float32
+    x = np.interp(s, cum, pts[:, 0])
+    y = np.interp(s, cum, pts[:, 1])
+    return np.stack([x, y], axis=1).astype(np.float32)
 
 
 def route_in_ego_frame(route: Route, ego: EgoState, num_points: int,
@@ -149,36 +196,53 @@ def route_in_ego_frame(route: Route, ego: EgoState, num_points: int,
     Returns:
         [P, 2] float32 points (x fwd, y left) [m], the first nearest to the ego.
     """
-    if route.frame_id != WORLD_FRAME:
-        raise ValueError(f'route must be in {WORLD_FRAME!r}, got {route.frame_id!r}')
-    R, t = _world_to_ego(ego)
-    pts = (route.points_xy - t) @ R.T  # [N, 2] ego frame
-    seg = pts[1:] - pts[:-1]  # [N-1, 2]
-    seg_len = np.linalg.norm(seg, axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg_len)])  # [N]
-    denom = np.maximum(seg_len ** 2, 1e-12)
-    u = np.clip(-(pts[:-1] * seg).sum(1) / denom, 0.0, 1.0)  # projection of the origin
-    foot = pts[:-1] + u[:, None] * seg
-    k = int(np.argmin(np.linalg.norm(foot, axis=1)))
-    s0 = cum[k] + u[k] * seg_len[k]
-    s = np.minimum(s0 + spacing_m * np.arange(num_points), cum[-1])
-    x = np.interp(s, cum, pts[:, 0])
-    y = np.interp(s, cum, pts[:, 1])
-    return np.stack([x, y], axis=1).astype(np.float32)
+    s, cum = _route_samples(route, ego, num_points, spacing_m)
+    return _interp_polyline(s, cum, _to_ego(route.points_xy, ego))
+
+
+def road_edges_in_ego_frame(route: Route, ego: EgoState, num_points: int,
+                            spacing_m: float) -> np.ndarray:
+    """The route's road edges beside the `route_in_ego_frame` points, in the ego frame.
+
+    Edge point i belongs to route vertex i, so each edge is interpolated at the route
+    samples' arc lengths along the route (not along the edge itself).
+
+    Args:
+        route: Polyline in the world frame, with its edges.
+        ego: Ego pose (world frame).
+        num_points: P.
+        spacing_m: Arc spacing [m].
+
+    Returns:
+        [P, 2, 2] float32 (left, right) x (x fwd, y left) [m].
+
+    Raises:
+        ValueError: the route carries no edges.
+    """
+    if not route.has_edges:
+        raise ValueError('the route carries no road edges (a config with use_road_edges '
+                         'needs them: the sim\'s route, or the route with its edge topics)')
+    s, cum = _route_samples(route, ego, num_points, spacing_m)
+    return np.stack([_interp_polyline(s, cum, _to_ego(route.left_edge_xy, ego)),
+                     _interp_polyline(s, cum, _to_ego(route.right_edge_xy, ego))], axis=1)
 
 
 def detections_in_ego_frame(detections: Detections | None, ego: EgoState,
-                            max_agents: int) -> np.ndarray:
+                            max_agents: int, static: bool = True) -> np.ndarray:
     """Detection rows (agents.DETECTION_FIELDS) in the ego frame, nearest first.
 
     Args:
         detections: Boxes in the ego or the world frame, or None.
         ego: Ego pose (used for world-frame boxes).
         max_agents: Rows kept at most.
+        static: Keep the static map obstacles (track ids from STATIC_TRACK_ID_BASE up);
+            False drops them before the nearest are chosen.
 
     Returns:
         [N, DETECTION_DIM] float32, N <= max_agents.
     """
+    if detections is not None and not static:
+        detections = agent_detections(detections)
     if detections is None or len(detections) == 0:
         return np.zeros((0, DETECTION_DIM), dtype=np.float32)
     center, vel, yaw = detections.center_m.copy(), detections.velocity_mps.copy(), \
@@ -244,14 +308,20 @@ def observation_from_core(images: Sequence[np.ndarray] | None, rig: CameraRig | 
         im = torch.stack(frames).unsqueeze(0)  # [1, C, 3, H, W]
         K = torch.tensor(scaled.K, dtype=torch.float32, device=device).unsqueeze(0)
         T = torch.tensor(scaled.T_ego_camera, dtype=torch.float32, device=device).unsqueeze(0)
-    rows = detections_in_ego_frame(detections, ego, cfg.fusion.max_agents)
+    fusion = cfg.fusion
+    rows = detections_in_ego_frame(detections, ego, fusion.max_agents,
+                                   fusion.use_static_detections)
     det = torch.from_numpy(rows).to(device).unsqueeze(0)  # [1, N, D]
     mask = torch.ones(det.shape[:2], dtype=torch.bool, device=device)
     ego_t = torch.tensor([[ego.speed_mps, ego.yaw_rate_rps]], dtype=torch.float32,
                          device=device)
-    r = route_in_ego_frame(route, ego, cfg.fusion.route_points, cfg.fusion.route_spacing_m)
+    r = route_in_ego_frame(route, ego, fusion.route_points, fusion.route_spacing_m)
     route_t = torch.from_numpy(r).to(device).unsqueeze(0)
-    return Observation(im, K, T, det, mask, ego_t, route_t)
+    edges_t = None
+    if fusion.use_road_edges:
+        e = road_edges_in_ego_frame(route, ego, fusion.route_points, fusion.route_spacing_m)
+        edges_t = torch.from_numpy(e).to(device).unsqueeze(0)  # [1, P, 2, 2]
+    return Observation(im, K, T, det, mask, ego_t, route_t, edges_t)
 
 
 def synthetic_observation(cfg: PolicyConfig, batch: int, num_agents: int,
@@ -259,7 +329,9 @@ def synthetic_observation(cfg: PolicyConfig, batch: int, num_agents: int,
     """A random but well-formed observation batch for `cfg` (tests, reference outputs).
 
     Deterministic in the generator's seed: images uniform in [0, 1] on the nuScenes rig at
-    the config's size, detections ~ N(0, 10 m), speed in [0, 10) m/s, a gently bent route.
+    the config's size, detections ~ N(0, 10 m), speed in [0, 10) m/s, a gently bent route
+    (and, for `use_road_edges` configs, edges 3-5 m either side of it, drawn after
+    everything else so the other fields do not depend on the flag).
     """
     g = generator
     im = K = T = None
@@ -276,4 +348,9 @@ def synthetic_observation(cfg: PolicyConfig, batch: int, num_agents: int,
     steps = torch.arange(cfg.fusion.route_points, dtype=torch.float32) * 4.0
     route = torch.stack([steps.expand(batch, -1),
                          torch.randn(batch, 1, generator=g) * steps * 0.05], dim=-1)
-    return Observation(im, K, T, det, mask, ego, route)
+    edges = None
+    if cfg.fusion.use_road_edges:
+        width = 3.0 + 2.0 * torch.rand(batch, 1, 2, generator=g)  # [B, 1, 2] (left, right)
+        edges = torch.stack([route + width[..., :1] * torch.tensor([0.0, 1.0]),
+                             route - width[..., 1:] * torch.tensor([0.0, 1.0])], dim=2)
+    return Observation(im, K, T, det, mask, ego, route, edges)

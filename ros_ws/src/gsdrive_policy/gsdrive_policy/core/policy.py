@@ -235,7 +235,7 @@ class GSDrivePolicy(nn.Module):
                                  f'{self.cfg.num_cameras} cameras')
             bev_tok = self.lss(feats, obs.K, obs.T_ego_camera, (h, w)).tokens
         agent_tok = self.agents(obs.detections, obs.detection_mask)
-        ego_tok, route_tok = self.ego_route(obs.ego, obs.route)
+        ego_tok, route_tok = self.ego_route(obs.ego, obs.route, obs.road_edges)
         return self.fusion(ego_tok, route_tok, agent_tok, obs.detection_mask, bev_tok)
 
     def sample_trajectories(self, fused: Tensor, cfg_scale: float | Tensor,

@@ -11,9 +11,13 @@ Observation space (`Dict`; D = `SimConfig.max_detections`, R = `SimConfig.route_
 - 'intrinsics': float32 [6, 3, 3] K of every camera; 'extrinsics': float32 [6, 4, 4]
   T_ego_camera (both constant, here so a policy needs nothing else);
 - 'detections': float32 [D, 10] rows (x, y, z, length, width, height, yaw, vx, vy,
-  track_id) in the ego frame, nearest first, zero padded; 'detections_mask': int8 [D];
+  track_id) in the ego frame, nearest first, zero padded: agents and static obstacles
+  (track ids from STATIC_TRACK_ID_BASE up, velocity 0); 'detections_mask': int8 [D];
+  'detection_categories': int64 [D] index into the contract's AGENT_CATEGORIES;
 - 'ego': float32 [2] (speed [m/s], yaw rate [rad/s]);
-- 'route': float32 [R, 2] route points ahead in the ego frame [m].
+- 'route': float32 [R, 2] route points ahead in the ego frame [m];
+- 'road_edges': float32 [R, 2, 2] the drivable area's edge (left, right) beside each
+  route point, ego frame [m].
 
 Reward: the base reward (`gsdrive_sim.core.reward`); `info` carries every term
 ('reward/<term>') and the step flags. `terminated`: collision, off-road or route complete;
@@ -36,6 +40,7 @@ import torch
 from gymnasium import spaces
 
 from gsdrive_msgs_py.core import nuscenes_rig
+from gsdrive_msgs_py.core.types import AGENT_CATEGORIES
 from gsdrive_sim.core.scenario import ScenarioConfig, cached_scenario, split_seeds
 from gsdrive_sim.core.sim import SimConfig, Simulator, StepOutput
 from gsdrive_sim.core.state import SimState
@@ -94,8 +99,11 @@ class GSDriveEnv(gym.Env):
             'extrinsics': spaces.Box(-np.inf, np.inf, (n_cam, 4, 4), np.float32),
             'detections': spaces.Box(-np.inf, np.inf, (d, 10), np.float32),
             'detections_mask': spaces.MultiBinary(d),
+            'detection_categories': spaces.MultiDiscrete(
+                np.full(d, len(AGENT_CATEGORIES), dtype=np.int64)),
             'ego': spaces.Box(-np.inf, np.inf, (2,), np.float32),
             'route': spaces.Box(-np.inf, np.inf, (r, 2), np.float32),
+            'road_edges': spaces.Box(-np.inf, np.inf, (r, 2, 2), np.float32),
         }
         if observation_mode == 'camera':
             obs['images'] = spaces.Box(0, 255, (n_cam, h, w, 3), np.uint8)
@@ -127,7 +135,8 @@ class GSDriveEnv(gym.Env):
         o = self.sim.observation(self.state, 0)
         out = {'intrinsics': self._K.copy(), 'extrinsics': self._T.copy(),
                'detections': o.detections, 'detections_mask': o.detections_mask.astype(np.int8),
-               'ego': o.ego, 'route': o.route}
+               'detection_categories': o.detection_categories, 'ego': o.ego,
+               'route': o.route, 'road_edges': o.road_edges}
         self._images = None
         if self.observation_mode == 'camera':
             self._images = self._render_images()

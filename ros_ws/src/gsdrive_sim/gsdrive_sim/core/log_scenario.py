@@ -16,9 +16,10 @@ converted by `training.import_nuscenes`, a live recording) has no procedural see
   extended by those lengths straight along the first and last ego headings. Either is resampled at
   1 m like procedural routes. 40 m ahead covers the observation's route points
   (20 x 2 m) and the expert's pursuit lookahead (<= 20 m).
-- Agents: every track id of the detections is an agent, agent i being the i-th track id
-  in ascending order (in sim episodes agent index + 1, from `import_nuscenes` the order of
-  first appearance), with id 'track_<id>' and as size the median of the track's box sizes
+- Agents: every track id of the detections is an agent (except the sim's static map
+  obstacles, track ids from STATIC_TRACK_ID_BASE up: dropped), agent i being the i-th
+  track id in ascending order (in sim episodes agent index + 1, from `import_nuscenes` the
+  order of first appearance), with id 'track_<id>' and as size the median of the track's box sizes
   (per dimension). A reconstruction builds its actor nodes in this same order and with
   these sizes, so `Simulator.use_scene` accepts its scene (`attach_log_scenario` checks it).
   The boxes (ego frame) are put in the world with the frame's ego pose (planar: x, y, yaw;
@@ -72,7 +73,7 @@ import numpy as np
 
 from gsdrive_msgs_py.core import EGO_FRAME, TRAJECTORY_SPEC
 from gsdrive_msgs_py.core.episode import Frame
-from gsdrive_msgs_py.core.types import canonical_category
+from gsdrive_msgs_py.core.types import agent_detections, canonical_category
 from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.road_map import OBSTACLE_COLUMNS, Lane, RoadMap
 from gsdrive_sim.core.scenario import Scenario, ScenarioConfig, signed_curvature
@@ -176,7 +177,9 @@ def scenario_from_frames(frames: Sequence[Frame], config: ScenarioConfig | None 
     """
     config = ScenarioConfig() if config is None else config
     opt = LogScenarioOptions() if options is None else options
-    frames = list(frames)
+    # The sim's static map obstacles (`agent_detections`) are not agents.
+    frames = [dataclasses.replace(f, detections=agent_detections(f.detections))
+              for f in frames]
     _check_frames(frames, opt)
     ego = np.array([(f.ego.x_m, f.ego.y_m, f.ego.yaw_rad, f.ego.speed_mps) for f in frames],
                    dtype=np.float64)  # [T + 1, 4]

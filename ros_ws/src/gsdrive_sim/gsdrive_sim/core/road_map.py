@@ -213,6 +213,41 @@ class RoadMap:
             inside |= points_in_polygon(flat, poly)
         return inside.reshape(xy.shape[:-1])
 
+    def edge_offsets(self, polyline: np.ndarray,  # [N, 2] world [m]
+                     max_offset_m: float = 12.0,
+                     ) -> np.ndarray:  # [N, 2] (left, right) [m], in [0, max_offset_m]
+        """How far the drivable area reaches beside each vertex of a polyline (a route).
+
+        From each vertex, points are marched outwards along the polyline's left and right
+        unit normals (`polyline_normals`) in steps of the raster resolution; a side's offset
+        is the last step whose points, the vertex included, are all drivable (the raster,
+        as off-road is tested), so the boundary lies within one step beyond it. A vertex
+        off the drivable area reads 0 on both sides; a side drivable all the way reads
+        `max_offset_m` (a junction box, an open square).
+
+        Args:
+            polyline: [N >= 2, 2] vertices (x, y) [m].
+            max_offset_m: Widest offset searched [m].
+
+        Returns:
+            [N, 2] float64 offsets (left, right) [m].
+        """
+        c = np.asarray(polyline, dtype=np.float64)
+        if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 2:
+            raise ValueError(f'polyline must be [N >= 2, 2], got {list(c.shape)}')
+        if not max_offset_m > 0.0:
+            raise ValueError(f'max_offset_m must be > 0, got {max_offset_m}')
+        res = self.raster_resolution_m
+        steps = res * np.arange(int(math.floor(max_offset_m / res)) + 1)  # [K], 0 first
+        n = polyline_normals(c)  # [N, 2]
+        out = np.zeros((c.shape[0], 2))
+        for j, sign in enumerate((1.0, -1.0)):
+            pts = c[:, None, :] + sign * steps[None, :, None] * n[:, None, :]  # [N, K, 2]
+            ok = np.cumprod(self.is_drivable(pts), axis=1).astype(bool)  # drivable so far
+            last = ok.sum(1) - 1  # [N] index of the last all-drivable step (-1: none)
+            out[:, j] = np.where(last >= 0, steps[np.maximum(last, 0)], 0.0)
+        return np.minimum(out, max_offset_m)
+
     # --- lanes --------------------------------------------------------------------------
 
     def project_to_lanes(self, xy: np.ndarray, lane_ids: np.ndarray | None = None,

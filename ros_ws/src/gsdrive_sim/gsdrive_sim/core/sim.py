@@ -23,8 +23,8 @@ API (what the sim node, the gymnasium env and trainers call)::
                           # ProbeOutput: actions [B, K, H, 2] int64 anchor indices (x, y)
     images = sim.render(state, rig, b=0, backend='auto')   # RenderOutput color [C, H, W, 3]
     sim.ego_state(state, b) -> EgoState          # world frame
-    sim.detections(state, b) -> Detections       # ego frame, valid agents only
-    sim.route(state, b) -> Route                 # world frame, the expert route
+    sim.detections(state, b) -> Detections       # ego frame, agents and static obstacles
+    sim.route(state, b) -> Route                 # world frame, the expert route + road edges
     sim.stamp_ns(state, b) -> int                # SIM_EPOCH_NS + step * 0.5 s
     sim.expert_waypoint(state) -> Tensor [B, 2]  # the expert's next waypoint (ego frame)
     sim.waypoint_from_action(index_xy) -> Tensor [B, 2]   # anchor indices -> waypoint
@@ -84,6 +84,7 @@ torch.compile graph of the same `_transition` code (equal to the eager probe to 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -97,6 +98,7 @@ from torch import Tensor
 
 from gsdrive_msgs_py.core import (
     DEFAULT_ANCHOR_GRID,
+    STATIC_TRACK_ID_BASE,
     TRAJECTORY_SPEC,
     AnchorGrid,
     CameraRig,
@@ -105,6 +107,7 @@ from gsdrive_msgs_py.core import (
     Route,
 )
 from gsdrive_msgs_py.core.checks import require_finite
+from gsdrive_msgs_py.core.types import AGENT_CATEGORIES, canonical_category
 from gsdrive_sim.core.agents import find_leaders, idm_step, make_paths, path_pose
 from gsdrive_sim.core.collision import RasterMap, box_features, sat_overlap
 from gsdrive_sim.core.dynamics import (
@@ -125,6 +128,7 @@ from gsdrive_sim.core.reward import (
     base_reward,
     off_route,
 )
+from gsdrive_sim.core.road_map import polyline_normals
 from gsdrive_sim.core.scenario import Scenario
 from gsdrive_sim.core.scene import GaussianScene
 from gsdrive_sim.core.state import (
@@ -144,6 +148,8 @@ _STREAM_ACTION = 2
 # The salt of the probe's RNG key (`probe_rng_key`): a probe draws its own numbers.
 _PROBE_KEY_SALT = 0x5052_4F42_4520_4B31  # 'PROBE K1'
 PROBE_EXECUTIONS = ('anchors', 'continuous')
+# Widest road edge searched beside the route (`RoadMap.edge_offsets`) [m].
+ROAD_EDGE_SEARCH_M = 12.0
 
 
 def probe_rng_key(key: Tensor,  # [N] int64 a state's RNG keys
@@ -169,8 +175,11 @@ class SimConfig:
         action_noise_m: Std of a Gaussian perturbation of every waypoint [m].
         route_points: Route samples ahead of the ego in an observation.
         route_spacing_m: Their spacing [m].
-        max_detections: Rows of the padded detection array of an observation.
-        detection_range_m: Agents farther than this from the ego are not detected [m].
+        max_detections: Rows of the padded detection array of an observation (agents
+            and static obstacles, nearest first; a street holds 5-30 obstacles within
+            the default range, so 48 leaves room for its agents).
+        detection_range_m: Agents and static obstacles whose centre lies farther than
+            this from the ego are not detected [m].
         scene_n_gaussians: Gaussian budget of the scene built for rendering (None: the
             scenario's street config).
         route_window_m: Route projection searches [s - window / 4, s + window] [m].
@@ -194,7 +203,7 @@ class SimConfig:
     action_noise_m: float = 0.0
     route_points: int = 20
     route_spacing_m: float = 2.0
-    max_detections: int = 16
+    max_detections: int = 48
     detection_range_m: float = 60.0
     scene_n_gaussians: int | None = None
     route_window_m: float = 40.0
@@ -293,16 +302,24 @@ class Observation(NamedTuple):
 
     Attributes:
         detections: [D, 10] rows (x, y, z, length, width, height, yaw, vx, vy, track_id)
-            in the ego frame (velocity world-fixed, expressed in ego axes), zero padded.
+            in the ego frame (velocity world-fixed, expressed in ego axes), zero padded:
+            the agents and static obstacles of `Simulator.detections`, nearest first
+            (track ids from STATIC_TRACK_ID_BASE up are static obstacles).
         detections_mask: [D] bool, True for a real row.
         ego: [2] (speed [m/s], yaw rate [rad/s]).
         route: [R, 2] route points ahead of the ego, ego frame [m].
+        detection_categories: [D] int64 index of each row's category in the contract's
+            AGENT_CATEGORIES (0 on padding rows).
+        road_edges: [R, 2, 2] the drivable area's edge (left, right) beside each route
+            point, ego frame [m] (`Simulator.road_edges_ahead`).
     """
 
     detections: np.ndarray
     detections_mask: np.ndarray
     ego: np.ndarray
     route: np.ndarray
+    detection_categories: np.ndarray
+    road_edges: np.ndarray
 
 
 class Simulator:
@@ -789,7 +806,26 @@ class Simulator:
                         float(state.ego_speed_mps[b]), float(state.ego_yaw_rate_rps[b]))
 
     def route(self, state: SimState, b: int = 0) -> Route:
-        return Route(self.stamp_ns(state, b), self.scenario.route_xy)
+        """The scenario's route (world frame) with its road edges (`route_edges_xy`)."""
+        left, right = self.route_edges_xy
+        return Route(self.stamp_ns(state, b), self.scenario.route_xy,
+                     left_edge_xy=left, right_edge_xy=right)
+
+    @functools.cached_property
+    def route_edges_xy(self) -> tuple[np.ndarray, np.ndarray]:  # ([R, 2], [R, 2]) world
+        """The drivable area's boundary left and right of every route vertex (world frame
+        [m]): the vertex moved along the route's normal by `RoadMap.edge_offsets` (at most
+        ROAD_EDGE_SEARCH_M). Computed once per simulator."""
+        route = self.scenario.route_xy
+        offsets = self.scenario.road_map.edge_offsets(route, ROAD_EDGE_SEARCH_M)  # [R, 2]
+        n = polyline_normals(route)
+        return route + offsets[:, :1] * n, route - offsets[:, 1:] * n
+
+    @functools.cached_property
+    def _route_edges(self) -> Tensor:  # [R, 2, 2] world (left, right) x (x, y)
+        left, right = self.route_edges_xy
+        return torch.as_tensor(np.stack([left, right], axis=1), dtype=_DTYPE,
+                               device=self.device)
 
     def _agents_ego_frame(self, state: SimState, b: int) -> tuple[np.ndarray, ...]:
         pose = state.agent_pose[b:b + 1]  # [1, A, 3]
@@ -804,46 +840,93 @@ class Simulator:
                                                    <= self.config.detection_range_m)
         return rel, yaw, vel, ok
 
-    def detections(self, state: SimState, b: int = 0) -> Detections:
-        """Valid agents within range, in the ego frame (track id = agent index + 1)."""
+    def _boxes_ego_frame(self, state: SimState, b: int) -> _EgoFrameBoxes:
+        """Every detected box of element b: the valid agents within range (track id =
+        agent index + 1), then the static obstacles within range (track id =
+        STATIC_TRACK_ID_BASE + obstacle index, velocity 0), in the ego frame."""
         rel, yaw, vel, ok = self._agents_ego_frame(state, b)
-        sizes = self.scenario.agent_sizes
         idx = np.flatnonzero(ok)
-        centre = np.concatenate([rel[idx], 0.5 * sizes[idx, 2:3]], axis=1)
+        sizes = self.scenario.agent_sizes
+        obs = self.scenario.road_map.obstacles  # [O, 7]
+        o_rel = world_to_ego(torch.tensor(obs[None, :, :2], dtype=_DTYPE,
+                                             device=self.device),
+                             state.ego_xy_m[b:b + 1], state.ego_yaw_rad[b:b + 1])[0]
+        o_rel = o_rel.cpu().numpy().reshape(-1, 2)  # [O, 2]
+        o_idx = np.flatnonzero(np.linalg.norm(o_rel, axis=1) <= self.config.detection_range_m)
+        o_yaw = obs[o_idx, 6] - float(state.ego_yaw_rad[b])
+        cats = self.scenario.agent_categories
+        o_cats = self.scenario.road_map.obstacle_categories
+        return _EgoFrameBoxes(
+            center_m=np.concatenate([
+                np.concatenate([rel[idx], 0.5 * sizes[idx, 2:3]], axis=1),
+                np.concatenate([o_rel[o_idx], obs[o_idx, 2:3] + 0.5 * obs[o_idx, 5:6]],
+                               axis=1)]).reshape(-1, 3),
+            size_m=np.concatenate([sizes[idx], obs[o_idx, 3:6]]).reshape(-1, 3),
+            yaw_rad=np.concatenate([yaw[idx], np.arctan2(np.sin(o_yaw), np.cos(o_yaw))]),
+            velocity_xy_mps=np.concatenate([vel[idx], np.zeros((len(o_idx), 2))]),
+            category=tuple(canonical_category(cats[i]) for i in idx)
+            + tuple(canonical_category(o_cats[i]) for i in o_idx),
+            track_id=np.concatenate([idx + 1, STATIC_TRACK_ID_BASE + o_idx]).astype(np.int64))
+
+    def detections(self, state: SimState, b: int = 0) -> Detections:
+        """Valid agents and static obstacles (parked cars, cones, barriers, ...) within
+        `detection_range_m`, in the ego frame, named as nuScenes labels them (the contract's
+        `canonical_category`: a parked car is a 'car' with velocity 0, a bin 'other').
+        Track ids: agent index + 1, and STATIC_TRACK_ID_BASE + obstacle index."""
+        boxes = self._boxes_ego_frame(state, b)
+        n = len(boxes.category)
         return Detections(
-            self.stamp_ns(state, b), center_m=centre, size_m=sizes[idx], yaw_rad=yaw[idx],
-            velocity_mps=np.concatenate([vel[idx], np.zeros((len(idx), 1))], axis=1),
-            category=tuple(self.scenario.agent_categories[i] for i in idx),
-            track_id=(idx + 1).astype(np.uint32), score=np.ones(len(idx), dtype=np.float32))
+            self.stamp_ns(state, b), center_m=boxes.center_m, size_m=boxes.size_m,
+            yaw_rad=boxes.yaw_rad,
+            velocity_mps=np.concatenate([boxes.velocity_xy_mps, np.zeros((n, 1))], axis=1),
+            category=boxes.category, track_id=boxes.track_id.astype(np.uint32),
+            score=np.ones(n, dtype=np.float32))
+
+    def _route_ahead_s(self, state: SimState) -> Tensor:  # [B, R] route arc length [m]
+        cfg = self.config
+        return state.route_s_m[:, None] + cfg.route_spacing_m * torch.arange(
+            1, cfg.route_points + 1, dtype=_DTYPE, device=self.device)
 
     def route_ahead(self, state: SimState) -> Tensor:  # [B, R, 2] ego frame [m]
         """Route points ahead of the ego (spacing and count from the config)."""
-        cfg = self.config
-        s = state.route_s_m[:, None] + cfg.route_spacing_m * torch.arange(
-            1, cfg.route_points + 1, dtype=_DTYPE, device=self.device)  # [B, R]
-        return world_to_ego(self._route_point(s), state.ego_xy_m, state.ego_yaw_rad)
+        return world_to_ego(self._route_point(self._route_ahead_s(state)), state.ego_xy_m,
+                            state.ego_yaw_rad)
+
+    def road_edges_ahead(self, state: SimState) -> Tensor:  # [B, R, 2, 2] ego frame [m]
+        """The road edges (left, right) beside each `route_ahead` point: the edge points of
+        `route_edges_xy` interpolated at the same arc lengths, in the ego frame."""
+        s = self._route_ahead_s(state)  # [B, R]
+        rs = self.route_s
+        k = (torch.searchsorted(rs, s.contiguous(), right=True) - 1).clamp(0, rs.shape[0] - 2)
+        u = ((s - rs[k]) / (rs[k + 1] - rs[k])).clamp(0.0, 1.0)[..., None, None]
+        e = self._route_edges
+        world = e[k] + u * (e[k + 1] - e[k])  # [B, R, 2, 2]
+        b, r = s.shape
+        ego = world_to_ego(world.reshape(b, 2 * r, 2), state.ego_xy_m, state.ego_yaw_rad)
+        return ego.reshape(b, r, 2, 2)
 
     def observation(self, state: SimState, b: int = 0) -> Observation:
         """The render-free observation of element b (see `Observation`)."""
-        rel, yaw, vel, ok = self._agents_ego_frame(state, b)
-        sizes = self.scenario.agent_sizes
+        boxes = self._boxes_ego_frame(state, b)
         d = self.config.max_detections
-        idx = np.flatnonzero(ok)
-        idx = idx[np.argsort(np.linalg.norm(rel[idx], axis=1), kind='stable')][:d]
+        order = np.argsort(np.linalg.norm(boxes.center_m[:, :2], axis=1), kind='stable')[:d]
         rows = np.zeros((d, 10), dtype=np.float32)
-        n = len(idx)
-        rows[:n, 0:2] = rel[idx]
-        rows[:n, 2] = 0.5 * sizes[idx, 2]
-        rows[:n, 3:6] = sizes[idx]
-        rows[:n, 6] = yaw[idx]
-        rows[:n, 7:9] = vel[idx]
-        rows[:n, 9] = idx + 1
+        n = len(order)
+        rows[:n, 0:3] = boxes.center_m[order]
+        rows[:n, 3:6] = boxes.size_m[order]
+        rows[:n, 6] = boxes.yaw_rad[order]
+        rows[:n, 7:9] = boxes.velocity_xy_mps[order]
+        rows[:n, 9] = boxes.track_id[order]
         mask = np.zeros(d, dtype=bool)
         mask[:n] = True
+        cats = np.zeros(d, dtype=np.int64)
+        cats[:n] = [AGENT_CATEGORIES.index(boxes.category[i]) for i in order]
         ego = np.array([float(state.ego_speed_mps[b]), float(state.ego_yaw_rate_rps[b])],
                        dtype=np.float32)
-        route = self.route_ahead(state.select(b))[0].cpu().numpy().astype(np.float32)
-        return Observation(rows, mask, ego, route)
+        one = state.select(b)
+        route = self.route_ahead(one)[0].cpu().numpy().astype(np.float32)
+        edges = self.road_edges_ahead(one)[0].cpu().numpy().astype(np.float32)
+        return Observation(rows, mask, ego, route, cats, edges)
 
     # --- rendering ------------------------------------------------------------------------
 
@@ -883,6 +966,17 @@ class Simulator:
                      float(state.ego_yaw_rad[b]))
         return render_rig(scene, poses if scene.num_actors else None, T, rig, config,
                           backend, self.device, state.agent_valid[b].clone())
+
+
+class _EgoFrameBoxes(NamedTuple):
+    """The detected boxes of one batch element in the ego frame (`_boxes_ego_frame`)."""
+
+    center_m: np.ndarray  # [N, 3]
+    size_m: np.ndarray  # [N, 3]
+    yaw_rad: np.ndarray  # [N]
+    velocity_xy_mps: np.ndarray  # [N, 2] world-fixed, in ego axes
+    category: tuple[str, ...]  # N contract category names
+    track_id: np.ndarray  # [N] int64
 
 
 def _rollout(sim: Simulator, state: SimState,

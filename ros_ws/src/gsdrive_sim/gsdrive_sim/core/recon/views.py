@@ -9,6 +9,7 @@ held-out frames by index (`holdout_every`).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +21,7 @@ import torch
 from gsdrive_msgs_py.core.episode import EpisodeReader, Frame
 from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
 from gsdrive_msgs_py.core.rig import CameraRig
-from gsdrive_msgs_py.core.types import Detections
+from gsdrive_msgs_py.core.types import Detections, agent_detections
 from gsdrive_sim.core.render_rig import rig_viewmats, sky_image
 
 log = logging.getLogger(__name__)
@@ -170,9 +171,15 @@ def views_from_frames(frames: list[Frame], rig: CameraRig | None = None,
         rig: The rig (default: the first frame's, with its intrinsics).
         info: Episode metadata to carry along.
         mask_actors: Exclude pixels inside projected detection boxes from the background.
+
+    Static map obstacles among the detections (the sim's parked cars and cones,
+    `agent_detections`) are background, as they were before the sim published them: only
+    the other tracks are masked out and become actors.
     """
     if not frames:
         raise ValueError('no frames to reconstruct from')
+    frames = [dataclasses.replace(f, detections=agent_detections(f.detections))
+              for f in frames]
     rig = rig or frames[0].rig or (info.rig if info is not None else None)
     if rig is None:
         raise ValueError('the episode has no camera rig (topic camera/rig) and none was given')

@@ -36,7 +36,6 @@ anchor pair of the first waypoint.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import weakref
 from dataclasses import dataclass
@@ -139,7 +138,6 @@ class Expert:
         sc = scen.config
         veh = sim.vehicle
         self.idm = sim.idm
-        self.obstacle_idm = dataclasses.replace(sim.idm, lateral_margin_m=cfg.obstacle_margin_m)
         v0 = scen.ego_desired_speed_mps if cfg.desired_speed_mps is None \
             else cfg.desired_speed_mps
         self.max_accel = self.idm.max_accel_mps2 if cfg.max_accel_mps2 is None \
@@ -151,8 +149,12 @@ class Expert:
         size = [[veh.length_m, veh.width_m, veh.height_m]]
         self.path = make_paths([scen.route_xy], size, [max(float(v0), 0.1)],
                                [veh.box_offset_m], device=sim.device)
-        self._obstacles = sim.obstacle_boxes  # [O, 5] (cx, cy, length, width, yaw)
-        self._no_obstacles = self._obstacles.shape[0] == 0
+        # Static obstacles [1, O, 5] (cx, cy, length, width, yaw), narrowed so that the agents'
+        # corridor margin becomes `obstacle_margin_m` for them (see `_accel`).
+        obs = sim.obstacle_boxes.clone()
+        obs[:, 3] -= 2.0 * (self.idm.lateral_margin_m - cfg.obstacle_margin_m)
+        self._obstacle_boxes = obs[None]
+        self._no_obstacles = obs.shape[0] == 0
 
     # --- longitudinal ---------------------------------------------------------------------
 
@@ -161,56 +163,62 @@ class Expert:
 
         Agents are tested where they are and where they will be at each prediction time t
         (constant velocity along their heading). A predicted leader counts only when the
-        ego, holding its speed, would have reached it by then (gap < v t + s0): a car that
-        crosses the road far ahead and is gone before the ego arrives is no leader.
+        ego, holding its speed, would have reached it by then (gap < v t + s0), and (with
+        `predict_same_direction_only`) when it moves our way: a car that crosses the road
+        far ahead and is gone before the ego arrives, or an oncoming one in its own lane
+        that a straight-line prediction swings into ours, is no leader. Static obstacles are
+        tested with `obstacle_margin_m`, as boxes narrowed by twice the difference to the
+        agents' margin (the corridor's reach is half both widths plus the margin). Every
+        variant (now, each prediction time, the obstacles) is one slice of a single
+        `find_leaders` batch [V * B].
         """
         sim, b = self.sim, state.batch_size
+        dev = sim.device
         s = state.route_s_m[:, None]  # [B, 1] rear-axle arc length on the route
         v = state.ego_speed_mps[:, None]
-        ok = torch.ones(b, 1, dtype=torch.bool, device=sim.device)
         self_box = ego_box(state.ego_xy_m, state.ego_yaw_rad, sim.vehicle)[:, None]  # [B,1,5]
         a_boxes = torch.cat([state.agent_pose[..., :2],
                              sim.agent_sizes[None, :, :2].expand(b, -1, -1),
                              state.agent_pose[..., 2:3]], dim=-1)  # [B, A, 5]
         a_speed = state.agent_speed_mps  # [B, A]
-        speeds = torch.cat([v, a_speed], dim=1)
-        valid = torch.cat([ok, state.agent_valid], dim=1)
         yaw = state.agent_pose[..., 2]
         vel = torch.stack([a_speed * torch.cos(yaw), a_speed * torch.sin(yaw)], dim=-1)
-        accel = None
-        for t in (0.0, *self.config.prediction_times_s):
-            moved = a_boxes.clone()
-            moved[..., :2] = moved[..., :2] + t * vel
-            lead = find_leaders(self.path, s, ok, torch.cat([self_box, moved], dim=1), speeds,
-                                valid, self.idm)
-            if t > 0.0:
-                reached = lead.gap_m < v * t + self.idm.min_gap_m
-                if self.config.predict_same_direction_only:
-                    # The leader's heading against the route's at the corridor hit: only
-                    # cars going our way (a cut-in) are anticipated.
-                    reached = reached & (lead.speed_mps > 0.0)
-                lead = Leaders(torch.where(reached, lead.gap_m, math.inf),
-                               torch.where(reached, lead.speed_mps, 0.0), lead.speed_cap_mps)
-            a = self._idm_accel(state, lead)
-            accel = a if accel is None else torch.minimum(accel, a)
+        times = (0.0, *self.config.prediction_times_s)
+        boxes = [a_boxes + torch.cat([t * vel, vel.new_zeros(b, vel.shape[1], 3)], dim=-1)
+                 for t in times]
+        speeds = [a_speed] * len(times)
+        valid = [state.agent_valid] * len(times)
         if not self._no_obstacles:
-            o = self._obstacles[None].expand(b, -1, -1)
-            o_boxes = torch.cat([self_box, o], dim=1)
-            o_speed = torch.cat([v, torch.zeros(b, o.shape[1], dtype=_DTYPE,
-                                                device=sim.device)], dim=1)
-            o_valid = torch.ones(b, o.shape[1] + 1, dtype=torch.bool, device=sim.device)
-            o_lead = find_leaders(self.path, s, ok, o_boxes, o_speed, o_valid,
-                                  self.obstacle_idm)
-            accel = torch.minimum(accel, self._idm_accel(state, o_lead))
-        return accel
-
-    def _idm_accel(self, state: SimState, lead: Leaders) -> Tensor:  # [B]
-        """The mean acceleration of one IDM step against `lead` (the agents' integrator)."""
-        s = state.route_s_m[:, None]
-        v = state.ego_speed_mps[:, None]
-        ok = torch.ones_like(s, dtype=torch.bool)
-        _, v_new, _ = idm_step(self.path, s, v, ok, lead, self.idm, self.sim.dt_s)
-        return ((v_new - v) / self.sim.dt_s)[:, 0]
+            boxes.append(self._obstacle_boxes.expand(b, -1, -1))
+            speeds.append(torch.zeros(b, self._obstacle_boxes.shape[1], dtype=_DTYPE,
+                                      device=dev))
+            valid.append(torch.ones(b, self._obstacle_boxes.shape[1], dtype=torch.bool,
+                                    device=dev))
+        m = max(x.shape[1] for x in boxes)
+        pad = [m - x.shape[1] for x in boxes]
+        n_var = len(boxes)
+        all_boxes = torch.cat([torch.cat([self_box, torch.nn.functional.pad(x, (0, 0, 0, p))],
+                                         dim=1) for x, p in zip(boxes, pad, strict=True)])
+        all_speeds = torch.cat([torch.cat([v, torch.nn.functional.pad(x, (0, p))], dim=1)
+                                for x, p in zip(speeds, pad, strict=True)])
+        ok = torch.ones(b, 1, dtype=torch.bool, device=dev)
+        all_valid = torch.cat([torch.cat([ok, torch.nn.functional.pad(x, (0, p))], dim=1)
+                               for x, p in zip(valid, pad, strict=True)])
+        s_all, v_all = s.repeat(n_var, 1), v.repeat(n_var, 1)  # [V * B, 1]
+        ok_all = ok.repeat(n_var, 1)
+        lead = find_leaders(self.path, s_all, ok_all, all_boxes, all_speeds, all_valid,
+                            self.idm)
+        # Predicted variants: only leaders the ego would reach by then (and going our way).
+        t_all = torch.tensor([*times] + [0.0] * (n_var - len(times)), dtype=_DTYPE,
+                             device=dev).repeat_interleave(b)[:, None]  # [V * B, 1]
+        reached = (t_all == 0.0) | (lead.gap_m < v_all * t_all + self.idm.min_gap_m)
+        if self.config.predict_same_direction_only:
+            reached = reached & ((t_all == 0.0) | (lead.speed_mps > 0.0))
+        lead = Leaders(torch.where(reached, lead.gap_m, math.inf),
+                       torch.where(reached, lead.speed_mps, 0.0), lead.speed_cap_mps)
+        _, v_new, _ = idm_step(self.path, s_all, v_all, ok_all, lead, self.idm, sim.dt_s)
+        accel = ((v_new - v_all) / sim.dt_s)[:, 0].reshape(n_var, b)
+        return accel.amin(0)
 
     def target_speed(self, state: SimState) -> Tensor:  # [B] speed at the step's end [m/s]
         """The speed the expert wants one step from now (comfort-limited IDM)."""

@@ -60,6 +60,7 @@ from gsdrive_sim.core.expert import Expert
 from gsdrive_sim.core.perturb import DeviationSchedule, Deviator
 from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from gsdrive_sim.core.sim import SimConfig, Simulator
+from gsdrive_sim.core.state import SimState
 from training import closed_loop
 from training.data import Sample
 from training.il import Batches, il_step, lr_factor
@@ -152,10 +153,11 @@ class _Scene:
     name: str
     sim: Simulator
     expert: Expert
-    state: object
+    state: SimState
     deviator: Deviator
     samples: list[list[Sample]]
     live: np.ndarray  # [E] bool
+    visited: list[list[tuple[Simulator, SimState]]]
 
 
 def _scenes(args: Args, iteration: int) -> list[tuple[int, bool]]:
@@ -171,7 +173,7 @@ def _scenes(args: Args, iteration: int) -> list[tuple[int, bool]]:
     return [(s, m == 'reactive') for s in mine for m in args.modes]
 
 
-def _policy_images(sim: Simulator, state: object, b: int, rig: CameraRig, cfg: PolicyConfig,
+def _policy_images(sim: Simulator, state: SimState, b: int, rig: CameraRig, cfg: PolicyConfig,
                    ) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
     """Element b's images (for the policy) and the same resized to the policy input (for
     the sample: as `training.data` resizes recorded ones)."""
@@ -183,9 +185,15 @@ def _policy_images(sim: Simulator, state: object, b: int, rig: CameraRig, cfg: P
 
 
 def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: PolicyConfig,
-            rig: CameraRig | None, progress: bool = True) -> list[Sample]:
+            rig: CameraRig | None, progress: bool = True,
+            visited: list[tuple[Simulator, SimState]] | None = None) -> list[Sample]:
     """Drive the iteration's training scenes in every agent mode with the mixture (E
-    episodes each, batched in the scene's simulator); label every visited state."""
+    episodes each, batched in the scene's simulator); label every visited state.
+
+    Args:
+        visited: When given, (simulator, one-element state) of every sample is appended, in
+            the order of the returned samples (for checking the labels).
+    """
     b_mix = beta(args, iteration, policy is not None)
     rng = np.random.default_rng([args.seed, iteration, 7])
     sim_cfg = SimConfig(reset_lateral_noise_m=args.reset_lateral_noise_m,
@@ -211,7 +219,8 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
             scenes.append(_Scene(f'dagger/iter_{iteration}/{seed}/{mode}', sim, Expert(sim),
                                  sim.reset_batch(resets),
                                  Deviator(schedule, n_ep, np.random.default_rng(resets)),
-                                 [[] for _ in range(n_ep)], np.ones(n_ep, dtype=bool)))
+                                 [[] for _ in range(n_ep)], np.ones(n_ep, dtype=bool),
+                                 [[] for _ in range(n_ep)]))
         while any(sc.live.any() for sc in scenes):
             active = [sc for sc in scenes if sc.live.any()]
             obs, images = [], []
@@ -240,6 +249,8 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
                 for k, e in enumerate(np.flatnonzero(sc.live)):
                     e = int(e)
                     ego = sim.ego_state(st, e)
+                    if visited is not None:
+                        sc.visited[e].append((sim, st.select(e)))
                     sc.samples[e].append(Sample(
                         f'{sc.name}/{e}', ego.stamp_ns, imgs[k], intr, rig,
                         sim.detections(st, e), ego, sim.route(st, e),
@@ -254,6 +265,8 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
                 ended = (res.terminated | res.truncated).cpu().numpy() & sc.live
                 for e in np.flatnonzero(ended):
                     out.extend(sc.samples[int(e)])
+                    if visited is not None:
+                        visited.extend(sc.visited[int(e)])
                 sc.live &= ~ended
                 if not sc.live.any():
                     bar.update(1)

@@ -202,12 +202,34 @@ class DamagedEpisodeError(EpisodeReadError):
             cause.readable_until_ns, cause.byte_offset, cause.file_size)
 
 
+def _sample_file(path: str | Path, config: DatasetConfig) -> list[Sample]:
+    """The samples of a sample file, checked against the dataset config (its labels are
+    stored, its images already at the policy's size)."""
+    from training.sample_file import load_sample_file  # it imports Sample from here
+
+    samples = load_sample_file(path)
+    for s in samples[:1]:
+        if config.with_images:
+            sizes = {img.shape[:2] for img in s.images.values()}
+            want = (config.image_height, config.image_width)
+            if sizes != {want}:
+                raise ValueError(f'{path}: images of {sorted(sizes)} [h, w], the config wants '
+                                 f'{want} (a sample file keeps the size it was made at)')
+        if s.future_xy.shape != (config.spec.num_points, 2):
+            raise ValueError(f'{path}: trajectories of {s.future_xy.shape}, the spec wants '
+                             f'{(config.spec.num_points, 2)}')
+    for s in samples:
+        config.grid.check_indices(*s.action_xy)
+    return samples
+
+
 def load_samples(paths: Sequence[str | Path], config: DatasetConfig = DatasetConfig(),
                  skip_damaged: bool = False) -> list[Sample]:
     """Samples of several episodes (in the order given).
 
     Args:
-        paths: Episode files.
+        paths: Episode files (.mcap), or sample files (.npz, `training.sample_file`: the
+            aggregated datasets DAgger writes, labels included).
         config: Sample construction.
         skip_damaged: Skip a truncated or corrupt file with a warning that names it (and
             what was wrong) instead of raising `DamagedEpisodeError`.
@@ -221,6 +243,9 @@ def load_samples(paths: Sequence[str | Path], config: DatasetConfig = DatasetCon
     skipped = []
     empty: dict[str, str] = {}  # file -> why it gave no sample
     for p in paths:
+        if Path(p).suffix == '.npz':  # an aggregated sample file (training.sample_file)
+            out.extend(_sample_file(p, config))
+            continue
         try:
             samples, why = _episode_samples(p, config, 'raise')
         except EpisodeReadError as exc:

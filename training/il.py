@@ -50,7 +50,7 @@ class Train:
     """Train (or resume) a policy by imitation."""
 
     train_episodes: Path
-    """Directory of training episode .mcap files."""
+    """Directory of training episode .mcap files (and/or sample .npz files: DAgger's)."""
     out_dir: Path = Path('runs/il')
     """Checkpoints (`last.pt`, `step_<n>.pt`) and TensorBoard logs (`tb/`) go here."""
     config: str = 'small'
@@ -105,11 +105,13 @@ class Evaluate:
 
 
 def episode_files(root: Path, limit: int = 0) -> list[Path]:
-    """The .mcap files under `root`, sorted (at most `limit` when > 0)."""
-    files = sorted(root.glob('*.mcap')) if root.is_dir() else [root]
+    """The episode .mcap and sample .npz files under `root`, sorted (at most `limit` when
+    > 0)."""
+    files = (sorted([*root.glob('*.mcap'), *root.glob('*.npz')]) if root.is_dir()
+             else [root])
     files = [f for f in files if f.is_file()]
     if not files:
-        raise FileNotFoundError(f'no episode .mcap files in {root}')
+        raise FileNotFoundError(f'no episode .mcap (or sample .npz) files in {root}')
     return files[:limit] if limit > 0 else files
 
 

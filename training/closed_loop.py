@@ -8,8 +8,13 @@ episode per scene and agent mode, to the episode's end; each episode becomes an 
 and `training.driving_metrics` scores it (ER, DS, MA, LC, MAJ, MSA, CR, SR, comfort). The
 methods:
 
-- `expert`: the rule-based expert (privileged: it reads the expert log), the upper bound;
-- `snapped_expert`: the expert rounded to its nearest anchor pair each step (what the
+- `planner`: the privileged expert that plans from the current state (route following and
+  IDM against the current agents and obstacles, `gsdrive_sim.core.expert`; DAgger's
+  labeller), the upper bound from any state;
+- `snapped_planner`: the planner rounded to its nearest anchor pair each step;
+- `expert`: the log expert (it replays the scenario's logged speed schedule: right on the
+  log only);
+- `snapped_expert`: the log expert rounded to its nearest anchor pair each step (what the
   action space lets a perfect imitator do);
 - `constant_velocity`: keep the current speed and follow the route (pure pursuit; blind to
   agents), the lane-keeping lower bound;
@@ -56,8 +61,10 @@ from gsdrive_sim.core.drive import (
     EpisodeTrace,
     constant_velocity_driver,
     expert_driver,
+    planner_driver,
     run_episodes,
     snapped_driver,
+    snapped_planner_driver,
     stop_driver,
 )
 from gsdrive_sim.core.scenario import ScenarioConfig, cached_scenario, split_seeds
@@ -146,6 +153,7 @@ def as_received(ego: EgoState, route: Route, detections: Detections, rig: Camera
 
 
 REFERENCE_DRIVERS: dict[str, Driver] = {
+    'planner': planner_driver, 'snapped_planner': snapped_planner_driver,
     'expert': expert_driver, 'snapped_expert': snapped_driver,
     'constant_velocity': constant_velocity_driver, 'stop': stop_driver}
 
@@ -269,7 +277,8 @@ class Args:
     out: Path
     """JSON report (a Markdown table is written beside it, same name, .md)."""
     split: str = 'val'
-    """Scenes: 'val' to choose settings, 'test' for final tables."""
+    """Scenes: 'val' to choose settings, 'test' for final tables; 'hazard_val' and
+    'hazard_test' for the hazard family (`gsdrive_sim.core.scenario.SPLITS`)."""
     count: int = 20
     """The first `count` seeds of the split (final tables: `--split test --count 200`, 200
     distinct scenes; each is one independent sample, whatever the number of modes)."""
@@ -281,7 +290,7 @@ class Args:
     """ODE steps (default: the checkpoint's config)."""
     modes: tuple[str, ...] = ('log_replay', 'reactive')
     """Agent modes to run."""
-    methods: tuple[str, ...] = ('expert', 'snapped_expert', 'constant_velocity', 'stop')
+    methods: tuple[str, ...] = ('planner', 'expert', 'constant_velocity', 'stop')
     """Reference methods to run beside the policy."""
     reference: str | None = None
     """The method every other is paired with (None: `constant_velocity` when it runs, else

@@ -28,6 +28,7 @@ import torch
 from torch import Tensor
 
 from gsdrive_sim.core.expert import expert_for
+from gsdrive_sim.core.perturb import StartPerturbation, perturb_start
 from gsdrive_sim.core.sim import EPISODE_EVENTS, Simulator
 from gsdrive_sim.core.state import SimState
 
@@ -71,7 +72,8 @@ class EpisodeTrace:
 
 
 def run_episodes(sim: Simulator, driver: Driver, seeds: Sequence[int] = (0,),
-                 max_steps: int | None = None) -> list[EpisodeTrace]:
+                 max_steps: int | None = None,
+                 start: StartPerturbation | None = None) -> list[EpisodeTrace]:
     """Reset one element per seed and drive each to the end of its episode.
 
     Args:
@@ -79,11 +81,15 @@ def run_episodes(sim: Simulator, driver: Driver, seeds: Sequence[int] = (0,),
         driver: Waypoints of every element from its state.
         seeds: Reset seeds (one batch element each).
         max_steps: Stop after this many steps (default: the time limit + 1).
+        start: Start each element off its logged start (`perturb.perturb_start`; one row
+            per seed), e.g. to test recovery.
 
     Returns:
         One EpisodeTrace per seed.
     """
     state = sim.reset_batch(list(seeds))
+    if start is not None:
+        state = perturb_start(sim, state, start)
     limit = sim.time_limit_steps + 1 if max_steps is None else max_steps
     snaps, rewards, events = [_snapshot(state)], [], {k: [] for k in EVENTS}
     ended = state.done.cpu().clone()

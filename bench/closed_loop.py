@@ -16,9 +16,16 @@ has, over both modes:
 - `stop_return_ratio`: standing still's mean return over the expert's, averaged over the
   two agent modes (each mode's ratio is there too);
 - per method and mode, every metric of `training.driving_metrics.aggregate`;
-- `hazard_expert_sr`, `hazard_cv_sr`: the expert's and constant velocity's success rates on
-  the first `hazard_count` hazard validation scenes (`gsdrive_sim.core.hazard`), both agent
-  modes (the family promises >= 0.98 and <= 0.5), and `hazard_sr_by_kind` per hazard kind.
+- `hazard_expert_sr`, `hazard_cv_sr`: the privileged planner's (`gsdrive_sim.core.expert`,
+  the expert that plans from any state) and constant velocity's success rates on the first
+  `hazard_count` hazard validation scenes (`gsdrive_sim.core.hazard`), both agent modes
+  (the family promises >= 0.98 and <= 0.5), `hazard_log_expert_sr` the log expert's, and
+  `hazard_sr_by_kind` per hazard kind;
+- `perturbed_expert_sr`: the planner's success rate from perturbed starts
+  (`gsdrive_sim.core.perturb.draw_start_perturbations`: lateral up to 2 m, heading up to
+  0.3 rad, speed -50 % to +30 %, up to 3 steps ahead of or behind the log; starts that would
+  overlap something are shrunk), `perturbed_draws` per validation scene and agent mode, and
+  `perturbed_outcomes` (counts per outcome).
 """
 
 from __future__ import annotations
@@ -30,12 +37,14 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from gsdrive_msgs_py.core import RELEASE_ANCHOR_GRID
-from gsdrive_sim.core.drive import snapped_driver
+from gsdrive_sim.core.drive import planner_driver, run_episodes, snapped_driver
 from gsdrive_sim.core.dynamics import DynamicsConfig
+from gsdrive_sim.core.perturb import draw_start_perturbations
 from gsdrive_sim.core.scenario import cached_scenario, split_seeds
-from gsdrive_sim.core.sim import SimConfig
+from gsdrive_sim.core.sim import SimConfig, Simulator
 from training.closed_loop import REFERENCE_DRIVERS, evaluate_methods, markdown_table, summarise
 
 
@@ -45,6 +54,8 @@ def main() -> None:
     parser.add_argument('--count', type=int, default=50, help='validation scenes')
     parser.add_argument('--split', default='val')
     parser.add_argument('--hazard-count', type=int, default=50, help='hazard_val scenes')
+    parser.add_argument('--perturbed-draws', type=int, default=2,
+                        help='perturbed starts per validation scene and agent mode')
     args = parser.parse_args()
     seeds = list(split_seeds(args.split))[:args.count]
     t0 = time.perf_counter()
@@ -57,13 +68,25 @@ def main() -> None:
                                 (False, True), release, progress=True)
     summary = summarise(results)
     hazard_seeds = list(split_seeds('hazard_val'))[:args.hazard_count]
-    hazard = evaluate_methods({m: REFERENCE_DRIVERS[m] for m in ('expert', 'constant_velocity')},
+    hazard = evaluate_methods({m: REFERENCE_DRIVERS[m] for m in
+                               ('planner', 'expert', 'constant_velocity')},
                               hazard_seeds, (False, True), config, progress=True)
     hazard_summary = summarise(hazard)
     by_kind: dict = {}
     for r in hazard:
         kind = cached_scenario(r.scene_seed).hazard
         by_kind.setdefault(r.method, {}).setdefault(kind, []).append(bool(r.metrics.success))
+
+    perturbed: dict[str, int] = {}
+    for seed in tqdm(seeds, desc='perturbed starts'):
+        for reactive in (False, True):
+            sim = Simulator(cached_scenario(seed),
+                            dataclasses.replace(config, reactive_agents=reactive))
+            draws = draw_start_perturbations(args.perturbed_draws,
+                                             np.random.default_rng([seed, int(reactive)]))
+            for trace in run_episodes(sim, planner_driver, range(args.perturbed_draws),
+                                      start=draws):
+                perturbed[trace.outcome] = perturbed.get(trace.outcome, 0) + 1
 
     def mean_return(method: str, reactive: bool) -> float:
         return float(np.mean([r.trace.episode_return for r in results
@@ -89,10 +112,15 @@ def main() -> None:
                             for mode in ('log_replay', 'reactive')}
                         for m in summary},
         'hazard_scenes': len(hazard_seeds),
-        'hazard_expert_sr': hazard_summary['expert']['all']['success_rate'],
+        'hazard_expert_sr': hazard_summary['planner']['all']['success_rate'],
+        'hazard_log_expert_sr': hazard_summary['expert']['all']['success_rate'],
         'hazard_cv_sr': hazard_summary['constant_velocity']['all']['success_rate'],
         'hazard_sr_by_kind': {m: {k: float(np.mean(v)) for k, v in kinds.items()}
                               for m, kinds in by_kind.items()},
+        'perturbed_expert_sr': perturbed.get('route_complete', 0) / sum(perturbed.values()),
+        'perturbed_draws': args.perturbed_draws,
+        'perturbed_outcomes': perturbed,
+        'planner_sr': summary['planner']['all']['success_rate'],
         'wall_s': round(time.perf_counter() - t0, 1),
         'summary': summary,
         'hazard_summary': hazard_summary,

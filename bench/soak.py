@@ -1,6 +1,8 @@
-"""Does a live run hold up? The sim node in realtime at 10 Hz with the policy node, 10 min.
+"""Does a live run hold up? The sim node in realtime at 10 Hz with the policy node, per
+camera resolution, `--minutes` each (10 by default).
 
-    python bench/soak.py --out artifacts/bench/soak.json [--duration-s 600] [--rate-hz 10]
+    python bench/soak.py --out artifacts/bench/soak.json [--minutes 10] [--rate-hz 10] \
+        [--sizes 224x128 448x256]
 
 Both nodes run as their installed executables (the sim with `auto_reset`, so episodes
 follow each other for the whole run; the policy with its shipped checkpoint), each with
@@ -22,7 +24,12 @@ process listens to the sim's odometry and step_info, the policy's actions and
   minute; `rss_growth_fraction`: the worst process's (last - first) / first over the
   samples after the first minute;
 - `crashed`: a node died (its exit code and the end of its log are in `errors`).
-Goal (issue 10): action_rate_ratio within 5 % of 1, rss_growth_fraction < 0.02, no crash.
+
+One such report per size under `runs` ('224x128', ...), and `summary`: per size the sim
+rate, the action rate ratio and each node's RSS slope [MB/min].
+Goals (issues 10, 25): sim_rate_hz within 5 % of rate_hz, action_rate_ratio within 5 % of
+1, rss_growth_fraction < 0.02 and the sim's slope < 0.1 MB a minute (over 30 minutes), no
+crash.
 """
 
 from __future__ import annotations
@@ -141,16 +148,17 @@ def _rss_stats(samples: list[tuple[float, float]], warmup_s: float) -> dict:
             'slope_mb_per_min': float(np.polyfit(t / 60.0, m, 1)[0])}
 
 
-def soak(args: argparse.Namespace) -> dict:
+def soak(args: argparse.Namespace, width: int, height: int) -> dict:
+    """One run at `width` x `height` (the report's fields: the module docstring)."""
     ns = args.namespace
-    logs = args.out.parent / 'soak_logs'
+    logs = args.out.parent / 'soak_logs' / f'{width}x{height}'
     env = os.environ.copy()
     if args.node_threads > 0:
         env['OMP_NUM_THREADS'] = str(args.node_threads)
     sim = NodeProcess('sim_node', [
         executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r', f'__ns:={ns}',
         '-p', 'mode:=realtime', '-p', f'rate_hz:={args.rate_hz}', '-p', 'auto_reset:=true',
-        '-p', f'width:={args.width}', '-p', f'height:={args.height}',
+        '-p', f'width:={width}', '-p', f'height:={height}',
         '-p', f'scenario_seed:={args.scenario_seed}'], logs / 'sim_node.log', env=env)
     policy = NodeProcess('policy_node', [
         executable('gsdrive_policy', 'policy_node'), '--ros-args', '-r', f'__ns:={ns}'],
@@ -173,7 +181,7 @@ def soak(args: argparse.Namespace) -> dict:
             listener.obs_wall.clear()
         t0 = time.monotonic()
         next_sample = t0
-        while (now := time.monotonic()) - t0 < args.duration_s:
+        while (now := time.monotonic()) - t0 < args.minutes * 60.0:
             if now >= next_sample:
                 for name, p in procs.items():
                     mb = rss_mb(p.pid)
@@ -211,7 +219,7 @@ def soak(args: argparse.Namespace) -> dict:
         'rss_growth_fraction': max(growth) if growth else None,
         'warmup_s': args.warmup_s,
         'crashed': bool(errors), 'errors': errors, 'exit_codes': codes,
-        'image_size': [args.width, args.height], 'node_threads': args.node_threads,
+        'image_size': [width, height], 'node_threads': args.node_threads,
         'cpu_count': os.cpu_count(),
         'loadavg_1min_after': round(os.getloadavg()[0], 2),
     }
@@ -220,10 +228,11 @@ def soak(args: argparse.Namespace) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--out', type=Path, required=True, help='JSON report')
-    parser.add_argument('--duration-s', type=float, default=600.0)
+    parser.add_argument('--minutes', type=float, default=10.0,
+                        help='length of each run (one per size) [min]')
     parser.add_argument('--rate-hz', type=float, default=10.0)
-    parser.add_argument('--width', type=int, default=224)
-    parser.add_argument('--height', type=int, default=128)
+    parser.add_argument('--sizes', nargs='+', default=['224x128', '448x256'],
+                        help='camera sizes WIDTHxHEIGHT, one run each')
     parser.add_argument('--rss-period-s', type=float, default=10.0)
     parser.add_argument('--warmup-s', type=float, default=60.0,
                         help='RSS growth is measured after this much of the run')
@@ -233,10 +242,21 @@ def main() -> None:
                         help='OMP_NUM_THREADS of each node (0: torch default, one per core; '
                              'two nodes of 2 threads on 2 cores made 2.6 of 10 Hz)')
     args = parser.parse_args()
-    report = soak(args)
+    runs = {}
+    for size in args.sizes:
+        width, height = (int(v) for v in size.lower().split('x'))
+        runs[size] = soak(args, width, height)
+    summary = {size: {'sim_rate_hz': r['sim_rate_hz'], 'rate_hz_target': r['rate_hz_target'],
+                      'action_rate_ratio': r['action_rate_ratio'],
+                      'latency_ms_p50': r['latency_ms_p50'],
+                      'rss_slope_mb_per_min': r['rss_slope_mb_per_min'],
+                      'rss_growth_fraction': r['rss_growth_fraction'],
+                      'episodes': r['episodes'], 'crashed': r['crashed']}
+               for size, r in runs.items()}
+    report = {'minutes': args.minutes, 'summary': summary, 'runs': runs}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + '\n')
-    print(json.dumps({k: v for k, v in report.items() if k != 'rss_mb'}, indent=1))  # noqa: T201
+    print(json.dumps(summary, indent=1))  # noqa: T201
 
 
 if __name__ == '__main__':

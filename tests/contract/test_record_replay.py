@@ -192,6 +192,41 @@ def test_replay_loop_and_no_clock(spawn, rclpy_node, tmp_path: Path) -> None:
     assert got[:10] == [0, 1, 2, 3, 4] * 2 and not clocks
 
 
+def test_replay_moves_the_recorded_stack_into_its_namespace(spawn, rclpy_node,
+                                                            tmp_path: Path) -> None:
+    """A drive recorded under /rec replays, with the standard `-r __ns:=/moved`, on
+    /moved/... (as a sim there would publish); the removed `namespace` parameter is refused
+    with the remap named."""
+    from sensor_msgs.msg import Image
+
+    from gsdrive_msgs_py.core.episode import read_episode_info
+    from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
+    from gsdrive_msgs_py.ros import codecs
+    from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
+
+    rec, moved = Topics('/rec'), Topics('/moved')
+    path = tmp_path / 'rec.mcap'
+    with RosEpisodeWriter(path, EpisodeInfo(source='test'), topics=rec) as w:
+        for k in range(5):
+            img = np.zeros((2, 2, 3), dtype=np.uint8)
+            img[0, 0, 0] = k
+            w.write_msg(rec.image('front'), codecs.image_to_msg(img, k * 10**8, 'f'), k * 10**8)
+    assert read_episode_info(path).namespace == '/rec'
+    got: list[int] = []
+    rclpy_node.create_subscription(Image, moved.image('front'),
+                                   lambda m: got.append(int(m.data[0])), QoSProfile(depth=100))
+    rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p', f'input:={path}',
+                 '-p', 'rate:=5.0', '-r', '__ns:=/moved', '-p', 'delay_s:=0.2',
+                 '-p', f'wait_for_topics:=["{moved.image("front")}"]'], name='moved')
+    assert rep.popen.wait(timeout=60) == 0, rep.output()
+    wait_until(lambda: len(got) == 5, 10, 'the moved images')
+    assert 'recorded under /rec: replaying under /moved' in rep.output()
+    bad = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p', f'input:={path}',
+                 '-p', 'namespace:=/moved'], name='refused')
+    assert bad.popen.wait(timeout=30) == 2
+    assert '--ros-args -r __ns:=/moved' in bad.output(), bad.output()
+
+
 def test_replay_bad_input_fails_clearly(spawn, tmp_path: Path) -> None:
     rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args',
                  '-p', f'input:={tmp_path / "nope.mcap"}'], name='bad')

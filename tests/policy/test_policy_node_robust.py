@@ -88,6 +88,62 @@ def test_a_policy_step_that_raises_is_skipped_logged_once_and_reported(capfd) ->
     assert 'raised builtins.RuntimeError' in log and 'raised builtins.TypeError' in log
 
 
+@pytest.mark.ros
+def test_missing_inputs_are_no_warning_while_no_episode_runs() -> None:
+    """After the sim's step report says the episode ended (and its last observation came),
+    inputs stop until the next reset: /diagnostics says it waits, nothing warns every 5 s.
+    Inputs that stop mid-episode still warn, and the next episode's first input ends the
+    wait."""
+    import time
+
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from gsdrive_interfaces.msg import StepInfo
+    from gsdrive_msgs_py.ros import codecs
+    from gsdrive_policy.ros.policy_node import PolicyNode
+
+    class Log:
+        def __init__(self) -> None:
+            self.warnings: list[str] = []
+
+        def __getattr__(self, level: str):
+            return lambda text, **_: (self.warnings.append(text)
+                                      if level in ('warning', 'warn') else None)
+
+    ctx = rclpy.Context()
+    ctx.init()
+    try:
+        node = PolicyNode(context=ctx, parameter_overrides=[
+            Parameter('stale_after_s', value=0.05)])
+        log, reports = Log(), []
+        node.get_logger = lambda: log
+        node.pub_diag.publish = reports.append
+        time.sleep(0.1)
+        node._report()  # mid-episode, nothing comes: a warning
+        assert log.warnings and reports[-1].status[0].level == DiagnosticStatus.WARN
+        log.warnings.clear()
+        end = StepInfo(stamp=codecs.ns_to_stamp(5_000_000_000), route_complete=True)
+        node._on_step_info(end)
+        odom = codecs.ego_to_odometry(EgoState(5_000_000_000, 0.0, 0.0, 0.0, 3.0, 0.0))
+        node._pusher('odom')(odom)  # the episode's last observation
+        time.sleep(0.1)
+        for _ in range(3):
+            node._report()
+        assert not log.warnings, log.warnings
+        status = reports[-1].status[0]
+        assert status.level == DiagnosticStatus.OK and 'episode ended' in status.message
+        assert status.hardware_id == '/gsdrive/gsdrive_policy'
+        # The next episode's first observation (time jumps back): inputs are expected again.
+        node._pusher('odom')(codecs.ego_to_odometry(EgoState(1_000_000_000, 0, 0, 0, 0, 0)))
+        time.sleep(0.1)
+        node._report()
+        assert log.warnings and reports[-1].status[0].level == DiagnosticStatus.WARN
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+
+
 class Outputs:
     """The policy node's actions, trajectories and its /diagnostics statuses."""
 

@@ -172,3 +172,90 @@ def test_every_service_survives_fuzzing(tmp_path: Path) -> None:
         if thread is not None:
             thread.join(timeout=10)
         ctx.try_shutdown()
+
+
+class _Log:
+    """Stands in for a node's logger: keeps what was said, by level."""
+
+    def __init__(self) -> None:
+        self.lines: list[tuple[str, str]] = []
+
+    def __getattr__(self, level: str):
+        return lambda text, **_: self.lines.append((level, text))
+
+
+def test_auto_reset_repeats_the_last_reset_scene_and_late_answers_are_silent() -> None:
+    """After `sim/reset` to another scene, an automatic reset returns to that scene (with
+    the next seed), not to `scenario_seed`; a policy's late answer to the ended episode's
+    last observation is no warning, an answer to no observation still is."""
+    import rclpy
+
+    from gsdrive_sim.ros.sim_node import SimNode
+
+    ctx = rclpy.Context()
+    ctx.init()
+    try:
+        node = SimNode('/auto', context=ctx, parameter_overrides=[
+            Parameter('width', value=32), Parameter('height', value=16),
+            Parameter('scenario_seed', value=3), Parameter('auto_reset', value=True),
+            Parameter('time_limit_steps', value=2), Parameter('lidar_stride', value=0)])
+        log = _Log()
+        node.get_logger = lambda: log
+        res = node._on_reset(Reset.Request(scene_id='5', seed=7), Reset.Response())
+        assert res.success, res.message
+        last = None
+        for _ in range(2):
+            last = node.session.stamp_ns()
+            assert node._on_step(Step.Request(action=_action()), Step.Response()).success
+        final = node._previous_ns and max(node._previous_ns)
+        assert node.session.sim.scenario.seed == 5 and node.session.seed == 8
+        assert any('reset: procedural scenario 5, seed 8' in t for _, t in log.lines), log.lines
+        log.lines.clear()
+        for stamp in (final, last):  # answers to the ended episode: silent
+            late = _action()
+            late.header.stamp = codecs.ns_to_stamp(stamp)
+            node._on_action(late)
+        assert not [t for lv, t in log.lines if lv in ('warning', 'warn')], log.lines
+        unknown = _action()
+        unknown.header.stamp = codecs.ns_to_stamp(final + 10_000_000_000)
+        node._on_action(unknown)
+        assert any('ignoring action for stamp' in t for _, t in log.lines), log.lines
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()
+
+
+def test_what_the_node_keeps_does_not_grow_with_episodes(monkeypatch) -> None:
+    """Auto-reset episodes with snapshots taken in each: every per-episode container of the
+    node stays within its bound, and each reset hands freed heap back (malloc_trim)."""
+    import rclpy
+
+    import gsdrive_sim.ros.sim_node as sim_node_module
+    from gsdrive_sim.ros.sim_node import SimNode
+
+    trims = []
+    release = sim_node_module.release_freed_memory
+    monkeypatch.setattr(sim_node_module, 'release_freed_memory',
+                        lambda: trims.append(release()) or True)
+    ctx = rclpy.Context()
+    ctx.init()
+    try:
+        node = SimNode('/bounded', context=ctx, parameter_overrides=[
+            Parameter('width', value=16), Parameter('height', value=16),
+            Parameter('scenario_seed', value=3), Parameter('auto_reset', value=True),
+            Parameter('time_limit_steps', value=1), Parameter('lidar_stride', value=0),
+            Parameter('max_snapshots', value=4)])
+        node._on_reset(Reset.Request(scene_id='3', seed=0), Reset.Response())
+        for _ in range(40):
+            for _ in range(6):
+                node._on_snapshot(Snapshot.Request(), Snapshot.Response())
+            assert node._on_step(Step.Request(action=_action()), Step.Response()).success
+        assert node.session.seed == 40 and len(trims) == 41
+        assert all(isinstance(t, bool) for t in trims)
+        assert len(node.snapshots) <= 4 and len(node._previous_ns) <= 64
+        assert len(node._observed_ns) <= 64 and len(node.session._sims) <= 4
+        kept = [v for v in vars(node.snapshots).values() if isinstance(v, (set, dict, list))]
+        assert max(len(v) for v in kept) <= 4
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()

@@ -139,6 +139,12 @@ def test_trainer_runs_two_updates_over_ros(nodes: list[NodeProcess], tmp_path: P
                 ppo=PPOConfig(value_warmup_updates=1, num_envs=2, num_steps=4))
     before = {k: v.detach().clone() for k, v in policy.named_parameters()}
     with RosBackend(backend_config(), policy.cfg, seed=0, processes=nodes) as backend:
+        # The fleet in the standard form: each node moved by `-r __ns:=`, with its own name
+        # and its TF in its namespace.
+        graph = {(name, ns) for name, ns in backend.node.get_node_names_and_namespaces()}
+        assert {('gsdrive_sim', ns) for ns in NAMESPACES} <= graph, graph
+        topics = {t for t, _ in backend.node.get_topic_names_and_types()}
+        assert {f'{ns}/tf_static' for ns in NAMESPACES} <= topics, topics
         last = train(args, policy, backend)
         assert backend.episodes >= 2
     assert last.is_file()

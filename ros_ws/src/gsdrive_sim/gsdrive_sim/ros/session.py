@@ -8,6 +8,7 @@ file that does not exist).
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import re
 import time
@@ -112,6 +113,30 @@ def parse_scene_seed(scene_id: str) -> int | None:
 def _shown(text: str, limit: int = 80) -> str:
     """repr of a request's string, cut to `limit` characters (a fuzzer sends megabytes)."""
     return repr(text) if len(text) <= limit else repr(text[:limit]) + f'... ({len(text)} chars)'
+
+
+def release_freed_memory() -> bool:
+    """Hand the heap's free pages back to the OS (glibc `malloc_trim`: 6-20 ms); True when
+    pages went back, False when none did or the C library has no such call.
+
+    What an episode allocates (renders, states, messages) is freed when the next one
+    starts, but glibc keeps freed heap pages, and `scripts/env.sh` raises its trim
+    threshold to 1 GB so that the trainers' large tensors are not returned and fetched
+    again every iteration. A node that runs episode after episode for days then shows a
+    resident size that creeps up with every heap high-water mark (0.86 MB a minute over
+    395 auto-reset episodes); trimming at each reset keeps it flat.
+    """
+    global _LIBC
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL('libc.so.6')
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    return bool(_LIBC) and bool(_LIBC.malloc_trim(0))
+
+
+_LIBC: ctypes.CDLL | bool | None = None
 
 
 def parse_seed_list(text: str) -> tuple[int, ...]:

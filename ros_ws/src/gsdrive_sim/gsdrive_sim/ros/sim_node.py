@@ -70,6 +70,7 @@ from gsdrive_sim.ros.session import (
     SimSessionError,
     StepResult,
     parse_seed_list,
+    release_freed_memory,
 )
 
 # Realtime: an action answering one of this many latest observations is taken.
@@ -106,8 +107,10 @@ class SimNode(Node):
         p('rate_hz', 2.0, _desc('Realtime step rate [Hz] (2 Hz = simulated time)', 0.1, 50.0))
         p('stale_action_timeout_s', 1.0, _desc(
             'Realtime: brake to a stop after this long without an action [s]', 0.05, 60.0))
-        p('width', 448, _desc('Image width [px]', 16, 4096, integer=True))
-        p('height', 256, _desc('Image height [px]', 16, 4096, integer=True))
+        # 224 x 128: what the shipped policy trained on, and what holds 10 Hz in realtime
+        # beside it on 2 cores (448 x 256 renders 2.6x longer: README, bench/soak.py).
+        p('width', 224, _desc('Image width [px]', 16, 4096, integer=True))
+        p('height', 128, _desc('Image height [px]', 16, 4096, integer=True))
         p('max_snapshots', 64, _desc('Snapshots kept (oldest evicted)', 1, 100000,
                                      integer=True))
         p('backend', 'auto', _desc("Rasterizer backend: auto, cpp, cpp_avx2, torch, gsplat"))
@@ -296,6 +299,7 @@ class SimNode(Node):
     def _reset(self, scene_id: str, seed: int) -> str:
         summary = self.session.reset(scene_id, seed)
         self._scene_id = scene_id
+        release_freed_memory()  # the last episode's heap: a long run's RSS stays flat
         self.snapshots.new_episode()
         self._new_timeline()
         self._publish_static()

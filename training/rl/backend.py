@@ -26,6 +26,12 @@ Conventions every back end keeps:
   `observation_from_core` on `Simulator.ego_state / route / detections`, and, for configs
   with images, `Simulator.render_rgb8` of the rig (render it at the policy's input size:
   no resize then).
+- `BatchedInProcessBackend` (issue 23, `BackendConfig.batched`): the same envs, stepped
+  and probed one simulator call per scene for all of that scene's envs, and observed as
+  one Observation batch of N built from the states' tensors (`training.rl.batched_obs`,
+  equal to the per-env observations to float tolerance), so the trainer runs one policy
+  forward for all N with no per-env conversion through the wire types. Its `step`
+  returns that batch as `StepResult.observations` (an Observation, not a list).
 """
 
 from __future__ import annotations
@@ -50,6 +56,7 @@ from gsdrive_sim.core.reward import RewardConfig
 from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from gsdrive_sim.core.sim import SimConfig, Simulator
 from gsdrive_sim.core.state import SimState
+from training.rl.batched_obs import SceneInputs, camera_tensors
 from training.rl.timing import SectionTimer
 
 log = logging.getLogger(__name__)
@@ -82,7 +89,7 @@ class StepResult(NamedTuple):
 
     Attributes:
         observations: N observations (B = 1) to act on next: the new episode's first one
-            where the env was reset.
+            where the env was reset; one Observation batch of N from the batched back end.
         reward: [N] float64 base reward r_env of the transition.
         terminated: [N] bool, the transition ended the episode (collision, off-road,
             off-route, route complete).
@@ -95,7 +102,7 @@ class StepResult(NamedTuple):
         episode_length: [N] int64 its number of transitions, 0 where none ended.
     """
 
-    observations: list[Observation]
+    observations: list[Observation] | Observation
     reward: Tensor
     terminated: Tensor
     truncated: Tensor
@@ -148,7 +155,8 @@ class EpisodeTally:
             self.episode_length[i] = int(self._length[i])
         return terminated, trunc
 
-    def result(self, observations: list[Observation], finals: list[Observation | None],
+    def result(self, observations: list[Observation] | Observation,
+               finals: list[Observation | None],
                steps_left: Tensor) -> StepResult:
         """The step's StepResult, from the fields `record` filled since `begin`."""
         return StepResult(observations, self.reward, self.terminated, self.truncated, finals,
@@ -237,6 +245,9 @@ class BackendConfig:
         max_cached_sims: Simulators kept per scene seed (a scene's first render builds its
             Gaussians, 0.4-0.9 s here; later draws of the scene reuse it).
         reward: Base reward of every step and probe (the RAD baseline's event rewards).
+        batched: `BatchedInProcessBackend` (`make_backend`): one simulator call per scene
+            for its envs, observations as one tensor-built batch (issue 23). False: one
+            `Simulator` call and one `observation_from_core` per env, the reference path.
     """
 
     split: str = 'train'
@@ -247,6 +258,7 @@ class BackendConfig:
     compile_probe: bool = False
     max_cached_sims: int = 16
     reward: RewardConfig = field(default_factory=RewardConfig)
+    batched: bool = False
 
     def __post_init__(self) -> None:
         scene_pool(self.split, self.scene_count, 'BackendConfig')
@@ -425,3 +437,120 @@ class InProcessBackend(RolloutBackend):
         self.states = [SimState(**{k: v.to(self.device) for k, v in s.items()})
                        for s in state['states']]
         self.tally.load_state_dict(state)
+
+
+class BatchedInProcessBackend(InProcessBackend):
+    """`InProcessBackend` stepped, probed and observed in batches (module docstring).
+
+    Per call, the envs are grouped by scene seed (each scene is one `Simulator`): a group's
+    states are concatenated, stepped (or probed) in one simulator call, and split back; the
+    N observations are built per group from the states' tensors (`batched_obs.SceneInputs`)
+    and returned as one Observation batch in env order. Episode draws, resets and
+    checkpoints are `InProcessBackend`'s, so both give the same episodes for a seed.
+    """
+
+    def __init__(self, config: BackendConfig, num_envs: int, policy_config: PolicyConfig,
+                 rig: CameraRig | None = None, seed: int = 0,
+                 device: torch.device | str = 'cpu') -> None:
+        super().__init__(config, num_envs, policy_config, rig, seed, device)
+        self._inputs: dict[int, SceneInputs] = {}
+        g = self._sim_config.anchor_grid
+        self._anchors = (torch.as_tensor(g.anchors_x, dtype=torch.float64),
+                         torch.as_tensor(g.anchors_y, dtype=torch.float64))
+
+    def _scene_inputs(self, scene_seed: int) -> SceneInputs:
+        sim = self._sim(scene_seed)
+        inputs = self._inputs.get(scene_seed)
+        if inputs is None or inputs.sim is not sim:
+            inputs = self._inputs[scene_seed] = SceneInputs(sim, self.policy_config)
+            if len(self._inputs) > 2 * self.config.max_cached_sims:
+                self._inputs = {k: v for k, v in self._inputs.items() if k in self._sims}
+        return inputs
+
+    def _groups(self, env_ids: Sequence[int] | None = None) -> dict[int, list[int]]:
+        """Scene seed -> the env ids (of `env_ids`, default all) on that scene, in order."""
+        groups: dict[int, list[int]] = {}
+        for i in range(self.num_envs) if env_ids is None else env_ids:
+            groups.setdefault(self.scene_seeds[i], []).append(i)
+        return groups
+
+    def _group_state(self, ids: Sequence[int]) -> SimState:
+        return self._state(ids[0]) if len(ids) == 1 else SimState.cat(
+            [self._state(i) for i in ids])
+
+    def _observe_batch(self, states: Sequence[SimState], scene_seeds: Sequence[int]
+                       ) -> Observation:
+        """One Observation of len(states) B = 1 states (of their scenes), in that order."""
+        groups: dict[int, list[int]] = {}
+        for j, seed in enumerate(scene_seeds):
+            groups.setdefault(seed, []).append(j)
+        parts, order = [], []
+        for seed, ids in groups.items():
+            inputs = self._scene_inputs(seed)
+            st = states[ids[0]] if len(ids) == 1 else SimState.cat([states[j] for j in ids])
+            cams = None
+            if self.policy_config.use_images:
+                with self._timed('render'):
+                    frames = [inputs.sim.render_rgb8(st, self.rig, b, self.config.render_backend)
+                              for b in range(len(ids))]
+                cams = camera_tensors(frames, self.rig, self.policy_config, self.device)
+            parts.append(inputs.observation(st, cams))
+            order.extend(ids)
+        obs = parts[0] if len(parts) == 1 else Observation.collate(parts)
+        if order == sorted(order):
+            return obs
+        inverse = torch.empty(len(order), dtype=torch.long)
+        inverse[torch.tensor(order)] = torch.arange(len(order))
+        return obs.select(inverse.to(self.device))
+
+    def observation_batch(self) -> Observation:
+        """The N current observations as one batch (B = N)."""
+        return self._observe_batch([self._state(i) for i in range(self.num_envs)],
+                                   self.scene_seeds)
+
+    def observations(self) -> Observation:  # type: ignore[override]
+        """The N current observations as one batch (`observation_batch`): what the trainer
+        acts on (it collates a list and takes a batch as it is)."""
+        return self.observation_batch()
+
+    def step(self, actions: Tensor) -> StepResult:  # actions [N, 2] int64
+        a = torch.as_tensor(actions)
+        if a.shape != (self.num_envs, 2) or a.is_floating_point() or a.dtype == torch.bool:
+            raise ValueError(f'actions must be integer [{self.num_envs}, 2] anchor indices, '
+                             f'got {a.dtype} {tuple(a.shape)}')
+        ax, ay = self._anchors
+        a = a.cpu().long()
+        if bool((a < 0).any()) or int(a[:, 0].max()) >= ax.shape[0] \
+                or int(a[:, 1].max()) >= ay.shape[0]:
+            raise ValueError(f'anchor indices {a.tolist()} outside the {ax.shape[0]}x'
+                             f'{ay.shape[0]} grid')
+        wp = torch.stack([ax[a[:, 0]], ay[a[:, 1]]], dim=1).to(self.device)  # [N, 2]
+        self.tally.begin()
+        finals: list[Observation | None] = [None] * self.num_envs
+        ended: list[int] = []
+        for seed, ids in self._groups().items():
+            sim = self._sim(seed)
+            new, out = sim.step(self._group_state(ids), wp[ids])
+            rewards = out.reward.tolist()
+            terms, truncs = out.terminated.tolist(), out.truncated.tolist()
+            for j, i in enumerate(ids):
+                term, trunc = self.tally.record(i, rewards[j], terms[j], truncs[j])
+                self.states[i] = new if len(ids) == 1 else new.select(j)
+                if trunc:
+                    finals[i] = self._observe_batch([self.states[i]], [seed])
+                if term or trunc:
+                    ended.append(i)
+        for i in sorted(ended):  # in env order: the episode draws of InProcessBackend
+            self._new_episode(i)
+        return self.tally.result(self.observation_batch(), finals, self.steps_left())
+
+    def probe(self, candidates: Tensor,  # [N, K, T, 2]
+              horizon: int, gamma: float) -> Tensor:  # [N, K] float64
+        c = self._check_candidates(candidates)
+        out = torch.empty(c.shape[:2], dtype=torch.float64)
+        for seed, ids in self._groups().items():
+            sim = self._sim(seed)
+            idx = torch.tensor(ids)
+            out[idx] = sim.probe(self._group_state(ids), c[idx].to(sim.device), horizon,
+                                 gamma).cpu()
+        return out

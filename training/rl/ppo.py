@@ -115,6 +115,8 @@ import dataclasses
 import logging
 import math
 import time
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -132,8 +134,15 @@ from gsdrive_policy.core.heads import pool_queries
 from gsdrive_policy.core.observation import Observation
 from gsdrive_policy.core.policy import GSDrivePolicy
 from training.rl import distributed
-from training.rl.backend import BackendConfig, InProcessBackend, RolloutBackend, StepResult
+from training.rl.backend import (
+    BackendConfig,
+    BatchedInProcessBackend,
+    InProcessBackend,
+    RolloutBackend,
+    StepResult,
+)
 from training.rl.cycle import CycleConfig, ILPhase
+from training.rl.diagnostics import ScalarLog, candidate_diversity, rollout_diagnostics
 from training.rl.ppo_math import (
     AdaptiveKL,
     KLConfig,
@@ -210,6 +219,21 @@ class RLConfig:
             default): the value head predicts the returns standardised by running
             statistics, rescaled so that no value changes when they move; the value loss
             (and its clip, converted to the same units) is taken on that scale.
+        critic: 'shared' (the default, the release's): the value loss trains the value
+            head and, through the pooled fused queries, the policy's encoder; 'detached'
+            (the `cpu` preset): the value head reads the fused queries detached, so its
+            loss (13-186 in reports/rl/long) trains only the value head, and the encoder
+            moves only for the policy terms.
+        shuffle_advantages: The control run of issue 23 (`ppo_shuffled`): the normalised
+            advantages are permuted within each rollout before the epochs, so each action
+            is credited with another transition's advantage; a trainer that learns from its
+            advantages beats this one, a trainer that only drifts (KL, entropy, the value
+            loss through a shared encoder) matches it. Value targets stay in place.
+        candidate_scale_min: Candidates' guidance scales are drawn in [this,
+            candidate_scale_max] (0: the unconditional flow at the low end).
+        candidate_start_noise_m: Standard deviation of the noise added to the cluster
+            centres each candidate run starts from [m] (0: the centres,
+            `GSDrivePolicy.sample_candidates`).
     """
 
     logit_scale: float = 16.0
@@ -217,13 +241,27 @@ class RLConfig:
     cfg_scale: float | None = None
     ode_steps: int | None = None
     candidate_scale_max: float | None = None
-    mode_rule: Literal['top', 'sample'] = 'top'
+    mode_rule: Literal['top', 'sample', 'spread'] = 'top'
     probe: bool = True
     value_learning_rate: float | None = 1e-3
     freeze: Literal['none', 'backbone', 'encoder'] = 'backbone'
     value_norm: bool = False
+    critic: Literal['shared', 'detached'] = 'shared'
+    shuffle_advantages: bool = False
+    candidate_scale_min: float = 0.0
+    candidate_start_noise_m: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.critic not in ('shared', 'detached'):
+            raise ValueError(f"RLConfig.critic must be 'shared' or 'detached', got "
+                             f'{self.critic!r}')
+        if not (math.isfinite(self.candidate_start_noise_m)
+                and self.candidate_start_noise_m >= 0):
+            raise ValueError(f'RLConfig.candidate_start_noise_m must be finite and >= 0, got '
+                             f'{self.candidate_start_noise_m}')
+        if not math.isfinite(self.candidate_scale_min):
+            raise ValueError(f'RLConfig.candidate_scale_min must be finite, got '
+                             f'{self.candidate_scale_min}')
         if self.value_learning_rate is not None and not (
                 math.isfinite(self.value_learning_rate) and self.value_learning_rate > 0):
             raise ValueError(f'RLConfig.value_learning_rate must be None or finite and > 0, '
@@ -238,8 +276,8 @@ class RLConfig:
         if self.freeze not in FREEZE:
             raise ValueError(f'RLConfig.freeze must be one of {sorted(FREEZE)}, got '
                              f'{self.freeze!r}')
-        if self.mode_rule not in ('top', 'sample'):
-            raise ValueError(f"RLConfig.mode_rule must be 'top' or 'sample', got "
+        if self.mode_rule not in ('top', 'sample', 'spread'):
+            raise ValueError(f"RLConfig.mode_rule must be 'top', 'sample' or 'spread', got "
                              f'{self.mode_rule!r}')
 
 
@@ -248,11 +286,15 @@ class Args:
     """Train (or resume) the policy with PPO and trajectory probing."""
 
     out_dir: Path = Path('runs/ppo')
-    """Checkpoints (`last.pt`, `update_<n>.pt`) and TensorBoard logs (`tb/`) go here."""
+    """Checkpoints (`last.pt`, `update_<n>.pt`), TensorBoard logs (`tb/`) and the per-update
+    scalars (`scalars.json`) go here."""
+    preset: str = 'paper'
+    """The preset these settings started from (`PRESETS`: 'paper' or 'cpu'; a record, the
+    settings themselves are the fields)."""
     init: Path | None = DEFAULT_INIT
     """IL checkpoint to start from (None: a freshly initialised `config` policy)."""
     config: str = 'small'
-    """Policy config when `init` is None: small, paper or image_free."""
+    """Policy config when `init` is None (`gsdrive_policy.core.config.CONFIGS`)."""
     updates: int = 100
     """PPO updates in total (a resumed run continues up to this)."""
     schedule_updates: int | None = None
@@ -322,14 +364,28 @@ def sample_actions(logits_x: Tensor,  # [B, Ax] (already scaled)
     return torch.stack(out, dim=1)
 
 
+def as_batch(observations: list[Observation] | Observation) -> Observation:
+    """N observations as one batch: a list collated, a batched back end's batch as it is."""
+    if isinstance(observations, Observation):
+        return observations
+    return Observation.collate(observations)
+
+
+def flat_observations(rows: list[list[Observation]] | list[Observation]) -> Observation:
+    """A rollout's T x N observations as one batch of T N, row t N + i = step t, env i."""
+    return Observation.collate([o for row in rows for o in
+                                ([row] if isinstance(row, Observation) else row)])
+
+
 # --- the rollout -----------------------------------------------------------------------------
 
 
 class Rollout(NamedTuple):
     """One update's transitions, row t = step t, column i = env i ([T, N, ...] each)."""
 
-    observations: list[list[Observation]]
-    """T lists of N observations (B = 1), the ones each action was taken from."""
+    observations: list[list[Observation]] | list[Observation]
+    """T lists of N observations (B = 1), the ones each action was taken from; T batches of
+    N from a batched back end."""
     actions: Tensor  # [T, N, 2] int64
     log_probs: Tensor  # [T, N] log pi_old(a) of the scaled distribution
     values: Tensor  # [T, N]
@@ -346,6 +402,10 @@ class Rollout(NamedTuple):
     image_features: Tensor | None = None
     """[T, N, C, F, Hf, Wf] the frozen backbone's features of `observations` (None: the
     backbone trains, or the config has none)."""
+    probe_returns: Tensor | None = None
+    """[T, N, K] the K candidates' probe returns behind `probe_terms` (None: no probing)."""
+    candidate_diversity: Tensor | None = None
+    """[T, N] mean pairwise endpoint distance of each probe's K candidates [m]."""
 
 
 class UpdateStats(NamedTuple):
@@ -426,6 +486,8 @@ class PPOTrainer:
         self.potential: Tensor | None = None
         """[N] float64 Phi of the envs' current states (`ProbeRewardConfig.variant`
         'potential'; None before the first probe)."""
+        self._last_probe: tuple[Tensor, Tensor] | None = None
+        """The last probe's [N, K] returns and [N] candidate diversity (diagnostics)."""
         self.timer = SectionTimer()
         """Wall time per part of collection and update (training.rl.timing); the back end
         times its renders into it too."""
@@ -453,10 +515,14 @@ class PPOTrainer:
             else rl.candidate_scale_max
         with self.timer('candidates'):
             cand = self.policy.sample_candidates(batch, rw.num_candidates,
-                                                 self.generators['candidates'], (0.0, hi),
-                                                 rl.ode_steps, rl.mode_rule, fused)
+                                                 self.generators['candidates'],
+                                                 (rl.candidate_scale_min, hi),
+                                                 rl.ode_steps, rl.mode_rule, fused,
+                                                 rl.candidate_start_noise_m)
         with self.timer('probe'):
-            return self.backend.probe(cand.trajectories, rw.horizon, rw.gamma)
+            returns = self.backend.probe(cand.trajectories, rw.horizon, rw.gamma)
+        self._last_probe = (returns, candidate_diversity(cand.trajectories).cpu())
+        return returns
 
     @torch.no_grad()
     def shaped_reward(self, res: StepResult, batch: Observation | None = None,
@@ -472,7 +538,7 @@ class PPOTrainer:
         n, k = res.reward.shape[0], rw.num_candidates
         live = ~(res.terminated | res.truncated)
         if rl.probe and batch is None:
-            batch, fused = Observation.collate(res.observations), None
+            batch, fused = as_batch(res.observations), None
         if rw.variant == 'potential' and rl.probe:
             if self.potential is None:
                 raise RuntimeError("variant 'potential' needs Phi of the states the actions "
@@ -509,13 +575,13 @@ class PPOTrainer:
         n = cfg.num_envs
         rows: dict[str, list] = {key: [] for key in (
             'obs', 'actions', 'logp', 'values', 'rewards', 'r_env', 'probe', 'next_values',
-            'terminated', 'truncated')}
+            'terminated', 'truncated', 'probe_returns', 'diversity')}
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
         obs = self.obs
         features: list[Tensor | None] = []
         with timer('policy_forward'):
-            batch = Observation.collate(obs)
+            batch = as_batch(obs)
             feats = self._image_features(batch)
             fused = self.policy.encode(batch, feats)
             out = self._forward(self.policy, batch, fused)
@@ -530,18 +596,22 @@ class PPOTrainer:
                 res = self.backend.step(actions.cpu())
             done = res.terminated | res.truncated
             with timer('policy_forward'):
-                batch = Observation.collate(res.observations)
+                batch = as_batch(res.observations)
                 next_feats = self._image_features(batch)
                 fused = self.policy.encode(batch, next_feats)
                 next_out = self._forward(self.policy, batch, fused)
                 next_values = self._value(next_out.value)
-                trunc = [i for i in range(n) if bool(res.truncated[i])]
+                trunc = res.truncated.nonzero()[:, 0].tolist()
                 if trunc:
                     finals = [res.final_observations[i] for i in trunc]
                     next_values[trunc] = self._value(self._forward(
                         self.policy, Observation.collate(finals)).value)
                 next_values[res.terminated.to(next_values.device)] = 0.0
+            self._last_probe = None
             reward, best = self.shaped_reward(res, batch, fused)
+            if self._last_probe is not None:
+                rows['probe_returns'].append(self._last_probe[0])
+                rows['diversity'].append(self._last_probe[1])
             for key, value in (('obs', obs), ('actions', actions), ('logp', logp),
                                ('values', self._value(out.value)), ('rewards', reward),
                                ('r_env', res.reward),
@@ -549,16 +619,15 @@ class PPOTrainer:
                                ('terminated', res.terminated), ('truncated', res.truncated)):
                 rows[key].append(value)
             features.append(feats)
-            for i in range(n):
-                if bool(done[i]):
-                    ep_returns.append(float(res.episode_return[i]))
-                    ep_lengths.append(int(res.episode_length[i]))
+            for i in done.nonzero()[:, 0].tolist():
+                ep_returns.append(float(res.episode_return[i]))
+                ep_lengths.append(int(res.episode_length[i]))
             obs, out, feats = res.observations, next_out, next_feats
         self.obs = obs
         t = cfg.num_steps
         image_features = None if features[0] is None else torch.stack(features)
         with timer('reference_forward'):
-            flat = Observation.collate([o for row in rows['obs'] for o in row])
+            flat = flat_observations(rows['obs'])
             ref = self._forward(self.reference, flat, self.reference.encode(
                 flat, None if image_features is None else image_features.flatten(0, 1)))
 
@@ -571,7 +640,13 @@ class PPOTrainer:
                        stack('rewards', torch.float32), stack('r_env', torch.float32),
                        stack('probe', torch.float32), stack('next_values'),
                        stack('terminated'), stack('truncated'), ep_returns, ep_lengths,
-                       image_features)
+                       image_features, self._stacked(rows['probe_returns'], t),
+                       self._stacked(rows['diversity'], t))
+
+    @staticmethod
+    def _stacked(items: list[Tensor], t: int) -> Tensor | None:
+        """[T, ...] of one tensor a step, or None unless every step has one."""
+        return torch.stack(items) if len(items) == t and t > 0 else None
 
     def _value(self, head_output: Tensor) -> Tensor:
         """V(s) from the value head's output (denormalised with `value_norm`)."""
@@ -625,9 +700,14 @@ class PPOTrainer:
         cfg, rl = self.args.ppo, self.args.rl
         adv, ret = gae(ro.rewards, ro.values, ro.next_values, ro.terminated, ro.truncated,
                        cfg.gamma, cfg.gae_lambda)
-        flat_obs = [o for row in ro.observations for o in row]
+        batched = isinstance(ro.observations[0], Observation)
+        flat_obs = flat_observations(ro.observations) if batched \
+            else [o for row in ro.observations for o in row]
         adv, ret = adv.flatten(), ret.flatten()
         adv_n = distributed.normalise(adv, 1e-8)  # over every rank's rollout
+        if rl.shuffle_advantages:  # the control: each action gets another's advantage
+            perm = torch.randperm(adv_n.shape[0], generator=self.generators['minibatches'])
+            adv_n = adv_n[perm.to(adv_n.device)]
         actions = ro.actions.flatten(0, 1)
         logp_old, v_old = ro.log_probs.flatten(), ro.values.flatten()
         v_target, v_old_t, v_clip = self._value_targets(ret, v_old)
@@ -643,7 +723,8 @@ class PPOTrainer:
             order = torch.randperm(cfg.batch_size, generator=self.generators['minibatches'])
             for start in range(0, cfg.batch_size, cfg.minibatch_size):
                 idx = order[start:start + cfg.minibatch_size]
-                obs = Observation.collate([flat_obs[i] for i in idx.tolist()])
+                obs = flat_obs.select(idx.to(self.device)) if batched \
+                    else Observation.collate([flat_obs[i] for i in idx.tolist()])
                 idx = idx.to(self.device)
                 f = None if feats is None else feats[idx]
                 stats: dict[str, Tensor | float] = {}
@@ -654,14 +735,17 @@ class PPOTrainer:
                     loss = cfg.value_coef * value_loss(v, v_old_t[idx], v_target[idx], v_clip)
                     stats['value_loss'] = loss.detach() / max(cfg.value_coef, 1e-12)
                 else:
-                    out = self._forward(self.policy, obs, self.policy.encode(obs, f))
+                    fused = self.policy.encode(obs, f)
+                    out = self._forward(self.policy, obs, fused)
+                    value = out.value if rl.critic == 'shared' else \
+                        self.policy.value_head(pool_queries(fused.detach()))
                     lx, ly = action_logits(out.logits_x, out.logits_y, rl.logit_scale)
                     rx, ry = action_logits(ref_x[idx], ref_y[idx], rl.logit_scale)
                     ax, ay = actions[idx, 0], actions[idx, 1]
                     logp = pair_log_prob(lx, ly, ax, ay)
                     loss_pi, pstats = ppo_policy_loss(logp, logp_old[idx], adv_n[idx],
                                                       cfg.clip)
-                    loss_v = value_loss(out.value, v_old_t[idx], v_target[idx], v_clip)
+                    loss_v = value_loss(value, v_old_t[idx], v_target[idx], v_clip)
                     ent = pair_entropy(lx, ly).mean()
                     d_ref = kl_to_reference(lx, ly, rx, ry, ax, ay)
                     term = self.kl.penalty(d_ref)
@@ -801,6 +885,111 @@ class PPOTrainer:
         self._load_optional(CYCLE_SETTING, self.il_phase, state.get('cycle'))
 
 
+def update_scalars(trainer: PPOTrainer, rollout: Rollout, stats: UpdateStats
+                   ) -> dict[str, float]:
+    """One update's namespaced scalars: its `UpdateStats` (losses/ and charts/), the
+    rollout's rewards and `diagnostics.rollout_diagnostics` (explained variance, returns,
+    the probe's statistics)."""
+    cfg = trainer.args.ppo
+    values: dict[str, float] = {}
+    for name, value in stats._asdict().items():
+        space = 'losses' if name in LOSS_NAMES else 'charts'
+        values[f'{space}/{name}'] = float(value)
+    values['charts/reward_mean'] = float(rollout.rewards.mean())
+    values['charts/env_reward_mean'] = float(rollout.env_rewards.mean())
+    adv, ret = gae(rollout.rewards, rollout.values, rollout.next_values, rollout.terminated,
+                   rollout.truncated, cfg.gamma, cfg.gae_lambda)
+    values.update(rollout_diagnostics(rollout, adv, ret))
+    if 'probe/term_mean' not in values:
+        values['probe/term_mean'] = float(rollout.probe_terms.mean())
+    return values
+
+
+# --- presets ---------------------------------------------------------------------------------
+
+
+def paper_preset() -> Args:
+    """The paper's rollout (4 envs x 8 steps, minibatches of 4, 2 epochs) and the release's
+    PPO settings (NOTES.md): the defaults of every config, kept for fidelity."""
+    return Args(preset='paper')
+
+
+def cpu_preset() -> Args:
+    """PPO that can learn at CPU scale (issue 23), from the `tiny_state_map` config.
+
+    Why each setting (reports/rl/long: with the paper's 32 samples an update, 22-31 % of
+    samples clip, 60-88 % of updates stop early, and no variant leaves its IL start):
+    - 512 samples an update (32 envs x 16 steps, one batched policy forward for the 32:
+      `BackendConfig.batched`), advantages normalised over those 512, minibatches of 128,
+      4 epochs: 16 Adam steps an update as the paper's rollout takes, each on 32x the data.
+    - The critic does not train the encoder (`RLConfig.critic='detached'`): the value loss
+      (13-186) otherwise dominates the shared encoder's gradient.
+    - Candidates from different modes with noisy starts (`mode_rule='spread'`, 0.3 m) at
+      guidance scales in [0, 2]: the paper's "K diverse trajectory candidates", not one
+      mode at K scales.
+    - Value warm-up 10 updates (5,120 samples; the paper preset's 50 x 32 = 1,600).
+    - Entropy weight 0.01 (constant), KL coefficient 1.0, logit scale 16 (the exploration
+      temperature is 1 / 16): placeholders to be chosen on val (issue 23 item 7); the
+      paper's 0.3 -> 0.1 entropy weight pushed the policy away from IL every step.
+    """
+    return Args(
+        preset='cpu', config='tiny_state_map', init=None,
+        ppo=PPOConfig(num_envs=32, num_steps=16, minibatch_size=128, epochs=4,
+                      ent_coef_start=0.01, ent_coef_end=0.01, value_warmup_updates=10),
+        rl=RLConfig(critic='detached', mode_rule='spread', candidate_start_noise_m=0.3,
+                    candidate_scale_max=2.0, logit_scale=16.0),
+        backend=BackendConfig(batched=True, compile_probe=True, scene_count=200,
+                              max_cached_sims=200))
+
+
+PRESETS = {'paper': paper_preset, 'cpu': cpu_preset}
+
+
+def preset_args(name: str, **changes: Any) -> Args:
+    """The named preset's settings (`PRESETS`), with `changes` replacing fields."""
+    try:
+        base = PRESETS[name]()
+    except KeyError:
+        raise ValueError(f'unknown preset {name!r}; choose from {sorted(PRESETS)}') from None
+    return dataclasses.replace(base, **changes)
+
+
+def args_to_dict(args: Any) -> Any:
+    """Settings (nested dataclasses) as plain data a checkpoint holds (paths as str)."""
+    if dataclasses.is_dataclass(args):
+        return {f.name: args_to_dict(getattr(args, f.name)) for f in dataclasses.fields(args)}
+    if isinstance(args, Path):
+        return str(args)
+    if isinstance(args, tuple | list):
+        return [args_to_dict(v) for v in args]
+    return args
+
+
+def args_from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """`args_to_dict`'s inverse: the dataclass `cls` (e.g. `Args`) rebuilt from its data."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f'{cls.__name__} has no fields {sorted(unknown)}')
+    return cls(**{k: _from_plain(hints[k], v) for k, v in data.items()})
+
+
+def _from_plain(hint: Any, value: Any) -> Any:
+    if value is None:
+        return None
+    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union,
+                                                                  types.UnionType) else (hint,)
+    for option in options:
+        if dataclasses.is_dataclass(option) and isinstance(value, dict):
+            return args_from_dict(option, value)
+        if option is Path:
+            return Path(value)
+        if typing.get_origin(option) is tuple and isinstance(value, list):
+            return tuple(value)
+    return value
+
+
 def handover(policy: GSDrivePolicy, rl: RLConfig) -> GSDrivePolicy:
     """The IL -> RL handover: alpha_L of the logit mix set to the RL value (in place)."""
     cfg = policy.cfg
@@ -845,8 +1034,8 @@ def make_backend(args: Args, policy_config: PolicyConfig, rig: CameraRig | None
     """The back end `args.backend_kind` names."""
     if args.backend_kind == 'ros':
         return RosBackend(args.ros, policy_config, args.seed, args.device)
-    return InProcessBackend(args.backend, args.ppo.num_envs, policy_config, rig, args.seed,
-                            args.device)
+    cls = BatchedInProcessBackend if args.backend.batched else InProcessBackend
+    return cls(args.backend, args.ppo.num_envs, policy_config, rig, args.seed, args.device)
 
 
 def initial_policy(args: Args) -> tuple[GSDrivePolicy, CameraRig | None]:
@@ -924,10 +1113,12 @@ def _train(args: Args, policy: GSDrivePolicy | None,
     try:
         args.out_dir.mkdir(parents=True, exist_ok=True)
         tb = SummaryWriter(str(args.out_dir / 'tb')) if lead else None
-        meta = {'args': {k: str(v) for k, v in dataclasses.asdict(args).items()}}
+        meta = {'args': {k: str(v) for k, v in dataclasses.asdict(args).items()},
+                'settings': args_to_dict(args)}
         last = args.out_dir / 'last.pt'
         t0 = time.monotonic()
         start = trainer.update_index
+        scalars = ScalarLog(args.out_dir / 'scalars.json', start) if lead else None
         bar = tqdm(range(start, args.updates), initial=start, total=args.updates,
                    desc=f'PPO {trainer.policy.cfg.name}', dynamic_ncols=True,
                    disable=not (args.progress and lead))
@@ -940,16 +1131,17 @@ def _train(args: Args, policy: GSDrivePolicy | None,
             t_end = time.monotonic()
             step = update + 1
             if tb is not None:
-                for name, value in stats._asdict().items():
-                    space = 'losses' if name in LOSS_NAMES else 'charts'
-                    tb.add_scalar(f'{space}/{name}', float(value), step)
-                tb.add_scalar('probe/term_mean', float(rollout.probe_terms.mean()), step)
-                tb.add_scalar('charts/reward_mean', float(rollout.rewards.mean()), step)
-                tb.add_scalar('charts/env_reward_mean', float(rollout.env_rewards.mean()), step)
-                tb.add_scalar('charts/collect_s', t_update - t_collect, step)
-                tb.add_scalar('charts/update_s', t_end - t_update, step)
+                values = update_scalars(trainer, rollout, stats)
+                values['charts/collect_s'] = t_update - t_collect
+                values['charts/update_s'] = t_end - t_update
+                values['charts/env_steps_per_s'] = (
+                    args.ppo.batch_size / max(t_end - t_collect, 1e-9))
                 for name, value in (imitation or {}).items():
-                    tb.add_scalar(f'il_phase/{name}', value, step)
+                    values[f'il_phase/{name}'] = value
+                for name, value in values.items():
+                    tb.add_scalar(name, value, step)
+                scalars.add(step, values)
+                scalars.write()
                 for ret, length in zip(rollout.episode_returns, rollout.episode_lengths,
                                        strict=True):
                     tb.add_scalar('charts/episode_return', ret, step)

@@ -1,6 +1,6 @@
 """Frozen, validated configuration of the GSDrive policy network.
 
-Five named configs share one code path (`get_config(name)`):
+Nine named configs share one code path (`get_config(name)`):
 
 - `small`: ~4M parameters, six 112x64 images, a 64x64 BEV of +-32 m; fits CPU training.
 - `paper`: ResNet-18 width (64-128-256-512, 2-2-2-2 blocks), the paper's 200x112 policy
@@ -12,6 +12,15 @@ Five named configs share one code path (`get_config(name)`):
   street holds up to ~30 within 60 m) and the road edges beside the route
   (`FusionConfig.use_static_detections`, `use_road_edges`). For new trainings on episodes
   that carry both (the sim's in-process inputs; MCAPs once the edge topics are recorded).
+- `tiny`, `tiny_state` and their `_map` twins `tiny_map`, `tiny_state_map`: the paper's
+  structure at a size a 2-core CPU can train with RL (issue 23): the BEV from the cameras
+  (`tiny`) or none (`tiny_state`, state only), the cross-attention fusion, the OT
+  flow-matching multi-mode head with CFG, the anchor logits + residual; narrower (d = 64),
+  one layer where `small` has two, 8 modes instead of 16, and the fixed-step Euler solver,
+  whose first step from the cluster centres is the same for every guidance scale, so the
+  probe's K candidates share it (`GSDrivePolicy.sample_candidates`). The map twins are
+  where RL starts from a DAgger policy. FLOPs per env-step beside `small`'s:
+  reports/rl/tiny.md (measured, so not written here).
 
 Every reported number names the config (`PolicyConfig.name`) that produced it.
 """
@@ -350,12 +359,48 @@ def image_free_map_config() -> PolicyConfig:
     return _with_map(image_free_config())
 
 
+def tiny_config() -> PolicyConfig:
+    """The paper's structure, narrow: a 4-stage ResNet of 16-128 channels (one block a
+    stage), a 32x32 BEV of +-32 m with 8 channels and 16 depth bins, a one-layer fusion of
+    d = 64 into 4 queries, a one-layer flow head over 8 modes with 2 Euler steps, 112x64
+    images as `small` (the same renders)."""
+    return PolicyConfig(
+        name='tiny', image_width=112, image_height=64,
+        backbone=BackboneConfig(stem_channels=16, widths=(16, 32, 64, 128),
+                                blocks=(1, 1, 1, 1), neck_channels=64),
+        lss=LSSConfig(bev_cells=32, bev_range_m=32.0, bev_channels=8, depth_min_m=2.0,
+                      depth_max_m=34.0, depth_bins=16, bev_token_cells=8),
+        fusion=FusionConfig(d_model=64, num_heads=4, num_layers=1, num_queries=4,
+                            ffn_mult=2),
+        flow=FlowConfig(num_modes=8, d_model=64, num_layers=1, solver='euler'),
+        logits=LogitsConfig(hidden=64),
+    )
+
+
+def tiny_state_config() -> PolicyConfig:
+    """`tiny` without images: detections + route + ego state only."""
+    return replace(tiny_config(), name='tiny_state', use_images=False)
+
+
+def tiny_map_config() -> PolicyConfig:
+    """`tiny` with static obstacles among its detections and road edges on its route."""
+    return _with_map(tiny_config())
+
+
+def tiny_state_map_config() -> PolicyConfig:
+    """`tiny_state` with static obstacles among its detections and road edges."""
+    return _with_map(tiny_state_config())
+
+
 CONFIGS = {'small': small_config, 'paper': paper_config, 'image_free': image_free_config,
-           'small_map': small_map_config, 'image_free_map': image_free_map_config}
+           'small_map': small_map_config, 'image_free_map': image_free_map_config,
+           'tiny': tiny_config, 'tiny_state': tiny_state_config, 'tiny_map': tiny_map_config,
+           'tiny_state_map': tiny_state_map_config}
 
 
 def get_config(name: str) -> PolicyConfig:
-    """The named config ('small', 'paper', 'image_free', 'small_map', 'image_free_map').
+    """The named config (one of `CONFIGS`: 'small', 'paper', 'image_free', 'small_map',
+    'image_free_map', 'tiny', 'tiny_state', 'tiny_map', 'tiny_state_map').
 
     Args:
         name: Config name.

@@ -122,6 +122,14 @@ class Observation:
                            rep(self.detections), rep(self.detection_mask), rep(self.ego),
                            rep(self.route), rep(self.road_edges))
 
+    def select(self, index: Tensor) -> Observation:
+        """The sub-batch at `index` ([K] long, on the batch's device), in that order."""
+        def take(x: Tensor | None) -> Tensor | None:
+            return None if x is None else x.index_select(0, index)
+        return Observation(take(self.images), take(self.K), take(self.T_ego_camera),
+                           take(self.detections), take(self.detection_mask), take(self.ego),
+                           take(self.route), take(self.road_edges))
+
     @staticmethod
     def collate(items: Sequence[Observation]) -> Observation:
         """Concatenate batches, padding detections to the largest N."""

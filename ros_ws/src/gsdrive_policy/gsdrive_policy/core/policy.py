@@ -14,6 +14,7 @@ of the observation (`model.to(device)`, `obs.to(device)`).
 
 from __future__ import annotations
 
+import math
 from typing import Literal, NamedTuple
 
 import torch
@@ -104,7 +105,7 @@ class TrainOutput(NamedTuple):
 
 
 # How `sample_candidates` reduces each run's M modes to one candidate.
-CandidateModeRule = Literal['top', 'sample']
+CandidateModeRule = Literal['top', 'sample', 'spread']
 
 
 class Candidates(NamedTuple):
@@ -319,7 +320,8 @@ class GSDrivePolicy(nn.Module):
                           scale_range: tuple[float, float] | None = None,
                           ode_steps: int | None = None,
                           mode_rule: CandidateModeRule = 'top',
-                          fused: Tensor | None = None) -> Candidates:
+                          fused: Tensor | None = None,
+                          start_noise_m: float = 0.0) -> Candidates:
         """K candidate futures per observation (the paper's probing samples).
 
         The head is run K times with guidance scales drawn uniformly from `scale_range`
@@ -327,26 +329,39 @@ class GSDrivePolicy(nn.Module):
         contributes one trajectory, chosen by `mode_rule`:
         - 'top' (the default): the mode with the highest weight w_m, the trajectory the
           policy would commit to (the K candidates then differ by their guidance scale);
-        - 'sample': a mode drawn from w_m (with replacement across the K runs).
-        The observation is encoded once.
+        - 'sample': a mode drawn from w_m (with replacement across the K runs);
+        - 'spread': run k takes the mode ranked k by w_m (k mod M), so the K candidates
+          come from K different modes, the most likely first.
+        With `start_noise_m` > 0 each run starts from the cluster centres plus Gaussian
+        noise of that standard deviation [m] per point (drawn from `generator`), the flow's
+        source distribution widened, so runs of one mode differ too. The observation is
+        encoded once. With the Euler solver and no start noise, the first ODE step starts
+        from the same centres at t = 0 in all K runs: its conditional and null velocities
+        are evaluated once per observation and combined at the K scales
+        (`_candidate_trajectories`).
 
         Args:
             obs: Observation batch.
             k: Candidates per observation.
-            generator: Source of the scale (and, for 'sample', the mode) draws.
+            generator: Source of the scale (and, for 'sample', the mode; with start noise,
+                the noise) draws.
             scale_range: (low, high) guidance scales.
             ode_steps: ODE steps (default cfg.flow.ode_steps).
-            mode_rule: 'top' or 'sample', see above.
+            mode_rule: 'top', 'sample' or 'spread', see above.
             fused: `encode(obs)` when the caller already has it (the RL trainer shares it
                 with the policy's forward on the same observation).
+            start_noise_m: Standard deviation of the start-point noise [m] (0: none).
 
         Returns:
             Candidates with [B, K] leading dims.
         """
         if k < 1:
             raise ValueError(f'k must be >= 1, got {k}')
-        if mode_rule not in ('top', 'sample'):
-            raise ValueError(f"mode_rule must be 'top' or 'sample', got {mode_rule!r}")
+        if mode_rule not in ('top', 'sample', 'spread'):
+            raise ValueError(f"mode_rule must be 'top', 'sample' or 'spread', got "
+                             f'{mode_rule!r}')
+        if not (math.isfinite(start_noise_m) and start_noise_m >= 0):
+            raise ValueError(f'start_noise_m must be finite and >= 0, got {start_noise_m}')
         lo, hi = (0.0, self.cfg.flow.cfg_scale) if scale_range is None else scale_range
         steps = self.cfg.flow.ode_steps if ode_steps is None else ode_steps
         if fused is None:
@@ -354,20 +369,65 @@ class GSDrivePolicy(nn.Module):
         b = fused.shape[0]
         u = uniform_times((b, k), generator, fused.device)
         scales = lo + (hi - lo) * u  # [B, K]
-        traj = self.sample_trajectories(fused.repeat_interleave(k, 0), scales.flatten(),
-                                        steps)  # [B K, M, T, 2]
+        noise = None
+        if start_noise_m > 0:
+            noise = start_noise_m * torch.randn(
+                (b, k, *self.centers.shape), generator=generator,
+                device=generator.device).to(fused)  # [B, K, M, T, 2]
+        traj = self._candidate_trajectories(fused, scales, steps, noise)  # [B, K, M, T, 2]
         w = log_mode_weights(self.mode_head(pool_queries(fused))).exp()  # [B, M]
+        m = w.shape[1]
         if mode_rule == 'top':
             modes = w.argmax(-1, keepdim=True).expand(-1, k).contiguous()  # [B, K]
+        elif mode_rule == 'spread':
+            ranked = w.argsort(dim=-1, descending=True, stable=True)  # [B, M]
+            modes = ranked[:, torch.arange(k, device=w.device) % m]  # [B, K]
         else:
             modes = torch.multinomial(w.to(generator.device), k, replacement=True,
                                       generator=generator).to(fused.device)  # [B, K]
-        traj = traj.view(b, k, *traj.shape[1:])
         idx = modes.view(b, k, 1, 1, 1).expand(-1, -1, 1, *traj.shape[-2:])
         cand = traj.gather(2, idx).squeeze(2)  # [B, K, T, 2]
         tgt = self.anchor_logits.targets(cand.flatten(0, 1))
         return Candidates(cand, modes, scales, tgt.x.argmax(-1).view(b, k),
                           tgt.y.argmax(-1).view(b, k))
+
+    def _candidate_trajectories(self, fused: Tensor,  # [B, Q, d]
+                                scales: Tensor,  # [B, K] guidance scales
+                                steps: int,
+                                noise: Tensor | None,  # [B, K, M, T, 2] start noise [m]
+                                ) -> Tensor:  # [B, K, M, T, 2]
+        """Every mode of K guided runs per observation.
+
+        Without start noise and with the Euler solver, run k's first step is
+        x0 + h (v_null + s_k (v_cond - v_null)) with v_cond, v_null evaluated once at the
+        centres x0, t = 0 (the same in every run); the later steps run on the B K batch.
+        Otherwise every step runs on the B K batch (`sample_trajectories`). Both give the
+        same trajectories to float rounding.
+        """
+        b, k = scales.shape
+        cond = fused.repeat_interleave(k, 0)  # [B K, Q, d]
+        x0 = self.centers.unsqueeze(0).expand(b * k, -1, -1, -1).to(fused.dtype)
+        if noise is not None:
+            x0 = x0 + noise.flatten(0, 1)
+        flat_scales = scales.flatten()
+        if noise is not None or self.cfg.flow.solver != 'euler':
+            traj = integrate(lambda x, t: self.flow.guided(x, t, cond, flat_scales), x0,
+                             steps, self.cfg.flow.solver)
+            return traj.view(b, k, *traj.shape[1:])
+        h = 1.0 / steps
+        c0 = self.centers.unsqueeze(0).expand(b, -1, -1, -1).to(fused.dtype)  # [B, M, T, 2]
+        null = self.flow.null_cond.unsqueeze(0).expand_as(fused)
+        t0 = c0.new_zeros(b, 1)
+        v = self.flow(torch.cat([c0, c0]), torch.cat([t0, t0]), torch.cat([fused, null]))
+        v_cond, v_null = v.chunk(2)  # [B, M, T, 2] each
+        s = scales.to(fused.dtype).view(b, k, 1, 1, 1)
+        x = c0.unsqueeze(1) + h * (v_null.unsqueeze(1) + s * (v_cond - v_null).unsqueeze(1))
+        x = x.flatten(0, 1)  # [B K, M, T, 2]
+        tshape = (b * k, 1)
+        for i in range(1, steps):
+            t = x.new_full(tshape, i * h)
+            x = x + h * self.flow.guided(x, t, cond, flat_scales)
+        return x.view(b, k, *x.shape[1:])
 
     def forward_train(self, obs: Observation, ground_truth: Tensor,
                       generator: torch.Generator,

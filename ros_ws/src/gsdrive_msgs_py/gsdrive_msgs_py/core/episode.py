@@ -608,19 +608,19 @@ class EpisodeReader:
 
         # Episodes numbered by their frames: one that has none (a recording that began with
         # the latched rig and route of an episode reset before its first observation came)
-        # takes no number.
+        # takes no number; one whose frames were all dropped (missing cameras) keeps its.
         numbering: dict[int, int] = {}
 
         def emit(group: _Group) -> Frame | None:
             e = group.episode
+            index = numbering.setdefault(e, len(numbering))  # dropped frames count too
+            self.episodes = len(numbering)
             if self.require_all_cameras and len(group.images) < len(self.cameras):
                 missing = sorted(set(self.cameras) - set(group.images))
                 log.warning('%s: frame at %.3f s (episode %d) misses cameras %s; dropped',
                             self.path, group.stamp_ns / 1e9, e, missing)
                 self.frames_dropped += 1
                 return None
-            index = numbering.setdefault(e, len(numbering))
-            self.episodes = len(numbering)
             det = nearest(t.detections, group)
             intr = {c: i.get(e) for c, i in intrinsics.items()}
             return Frame(

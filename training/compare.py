@@ -5,7 +5,8 @@
     python -m training.compare --methods --sweep K H                           # sweeps only
     python -m training.compare --smoke --out /tmp/rl --methods ppo gsdrive     # seconds
 
-For each trained method (`training.rl.baselines`: `ppo`, `rad`, `gsdrive`, `direct_head`)
+For each trained method (`training.rl.baselines`: `ppo`, `ppo_shuffled` (the shuffled-
+advantage control), `rad`, `gsdrive`, `direct_head`)
 and seed: train with `training.rl.ppo.train` (on the train split's first `scene_count`
 scenes), then drive the first `test_count` scenes of the test split (`--eval-split val`
 drives the validation split instead, where settings are chosen; both agent modes by
@@ -99,13 +100,13 @@ METRICS = {'er': 'episode_reward', 'ds': 'mean_speed_mps', 'ma': 'max_abs_accel_
            'cr': 'collision_rate', 'sr': 'success_rate'}
 HEADERS = {'er': 'ER', 'ds': 'DS [m/s]', 'ma': 'MA [m/s^2]', 'lc': 'LC', 'maj': 'MAJ [m/s^3]',
            'msa': 'MSA [rad]', 'cr': 'CR', 'sr': 'SR'}
-ALL_METHODS = ('il', 'ppo', 'rad', 'gsdrive', 'direct_head', 'expert')
+ALL_METHODS = ('il', 'ppo', 'ppo_shuffled', 'rad', 'gsdrive', 'direct_head', 'expert')
 SWEEP_METRICS = ('er', 'cr', 'sr')
 # Paired references: results.json key -> method.
 PAIRED_REFERENCES = {'vs_ppo': 'ppo', 'vs_il': 'il'}
 # `per_episode` fields of a run's result (`paired_stats.outcomes_from_rows` reads them).
 EPISODE_FIELDS = ('success', 'collided', 'episode_reward')
-Method = Literal['il', 'ppo', 'rad', 'gsdrive', 'direct_head', 'expert']
+Method = Literal['il', 'ppo', 'ppo_shuffled', 'rad', 'gsdrive', 'direct_head', 'expert']
 Mode = Literal['log_replay', 'reactive']
 
 

@@ -62,6 +62,7 @@ def test_each_method_differs_from_gsdrive_exactly_where_it_should() -> None:
     rad_reward = {f'{where}.reward.{k}' for where in ('backend', 'ros')
                   for k in diff(rad_reward_config(), RewardConfig())}
     expected_args = {'ppo': {'rl.probe', 'reward.w_probe'},
+                     'ppo_shuffled': {'rl.probe', 'reward.w_probe', 'rl.shuffle_advantages'},
                      'rad': {'rl.probe', 'reward.w_probe'} | rad_reward, 'direct_head': set(),
                      'gsdrive': set()}
     assert set(expected_args) == set(TRAINED_METHODS)

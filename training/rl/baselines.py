@@ -13,6 +13,10 @@ measures the one thing each changes:
 - `ppo` (PPO without probing, issue 11: "w_probe = 0"): `RLConfig.probe = False` (no
   candidates are drawn, no probe runs) and `ProbeRewardConfig.w_probe = 0` (the config
   says what the reward is). Everything else, the base reward included, is gsdrive's.
+- `ppo_shuffled` (the control of issue 23, beside every PPO comparison): `ppo` with its
+  normalised advantages permuted within each rollout (`RLConfig.shuffle_advantages`), so
+  what it learns comes from everything but the credit of the advantages (the KL and
+  entropy terms, the critic); PPO that learns from its advantages beats it.
 - `rad` (a RAD-style baseline; NOTES.md "Other anchors": "its rewards are dynamic
   collision, static collision, position deviation and heading deviation, and any of these
   events ends the episode"): no probing (as `ppo`) and the sim's base reward reduced to
@@ -55,7 +59,7 @@ from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_sim.core.reward import RewardConfig
 from training.rl.ppo import Args
 
-TRAINED_METHODS = ('ppo', 'rad', 'gsdrive', 'direct_head')
+TRAINED_METHODS = ('ppo', 'ppo_shuffled', 'rad', 'gsdrive', 'direct_head')
 ActionHead = Literal['residual', 'direct']
 
 # What RAD's reward needs that the sim's RewardConfig cannot express (module docstring).
@@ -139,6 +143,13 @@ def ppo(base: Args) -> MethodSpec:
     return MethodSpec('ppo', _no_probe(base))
 
 
+def ppo_shuffled(base: Args) -> MethodSpec:
+    """The control: `ppo` with its advantages permuted within each rollout."""
+    args = _no_probe(base)
+    return MethodSpec('ppo_shuffled', dataclasses.replace(
+        args, rl=dataclasses.replace(args.rl, shuffle_advantages=True)))
+
+
 def rad(base: Args, reward: RewardConfig | None = None) -> MethodSpec:
     """RAD-style: no probing, the base reward reduced to RAD's four events (NOTES.md).
 
@@ -158,7 +169,8 @@ def direct_head(base: Args) -> MethodSpec:
     return MethodSpec('direct_head', base, action_head='direct')
 
 
-METHODS = {'gsdrive': gsdrive, 'ppo': ppo, 'rad': rad, 'direct_head': direct_head}
+METHODS = {'gsdrive': gsdrive, 'ppo': ppo, 'ppo_shuffled': ppo_shuffled, 'rad': rad,
+           'direct_head': direct_head}
 
 
 def method_spec(name: str, base: Args) -> MethodSpec:

@@ -1,0 +1,107 @@
+"""Batched acting (issue 23): one policy forward for all in-process envs, the same as per env.
+
+`BatchedInProcessBackend` steps and probes each scene's envs in one simulator call and builds
+the N observations as one tensor batch (`training.rl.batched_obs`); these tests hold it to
+`InProcessBackend` (one `Simulator` call and one `observation_from_core` per env): the same
+observations to float tolerance, the same rewards, flags and probe returns, and the same
+trainer rollouts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+
+from gsdrive_msgs_py.core import nuscenes_rig
+from gsdrive_policy.core.config import get_config
+from gsdrive_policy.core.observation import Observation
+from gsdrive_policy.core.policy import GSDrivePolicy
+from training.rl.backend import BackendConfig, BatchedInProcessBackend, InProcessBackend
+from training.rl.ppo import Args, PPOTrainer, as_batch, make_backend
+from training.rl.ppo_math import PPOConfig
+
+N = 6
+
+
+def assert_same_observation(a: Observation, b: Observation) -> None:
+    """Equal to float tolerance; detections compared on their real (unmasked) rows."""
+    for name in ('ego', 'route', 'road_edges', 'images', 'K', 'T_ego_camera'):
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5, msg=name)
+    assert a.detection_mask.sum(1).tolist() == b.detection_mask.sum(1).tolist()
+    for i in range(a.batch_size):
+        torch.testing.assert_close(a.detections[i][a.detection_mask[i]],
+                                   b.detections[i][b.detection_mask[i]], atol=2e-5, rtol=1e-5)
+
+
+def pair(config: str, scene_count: int = 3, rig: object = None,
+         ) -> tuple[InProcessBackend, BatchedInProcessBackend]:
+    cfg = BackendConfig(scene_count=scene_count, time_limit_steps=5)
+    pc = get_config(config)
+    return (InProcessBackend(cfg, N, pc, rig, seed=3),
+            BatchedInProcessBackend(cfg, N, pc, rig, seed=3))
+
+
+@pytest.mark.parametrize('config', ['tiny_state', 'tiny_state_map', 'image_free_map'])
+def test_batched_acting_equals_per_env_acting(config: str) -> None:
+    per_env, batched = pair(config)
+    policy = GSDrivePolicy(get_config(config), seed=0).eval()
+    oa, ob = as_batch(per_env.reset()), batched.reset()
+    assert isinstance(ob, Observation) and ob.batch_size == N
+    g = torch.Generator().manual_seed(0)
+    resets = 0
+    for _ in range(8):
+        assert_same_observation(oa, ob)
+        pa, pb = policy.act(oa), policy.act(ob)  # one forward for all N envs
+        torch.testing.assert_close(pa.logits_x, pb.logits_x, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(pa.value, pb.value, atol=1e-4, rtol=1e-4)
+        actions = torch.stack([torch.randint(40, 80, (N,), generator=g),
+                               torch.randint(20, 40, (N,), generator=g)], dim=1)
+        ra, rb = per_env.step(actions), batched.step(actions)
+        torch.testing.assert_close(ra.reward, rb.reward)
+        for key in ('terminated', 'truncated', 'steps_left', 'episode_length'):
+            assert torch.equal(getattr(ra, key), getattr(rb, key)), key
+        for fa, fb in zip(ra.final_observations, rb.final_observations, strict=True):
+            assert (fa is None) == (fb is None)
+            if fa is not None:
+                assert_same_observation(fa, fb)
+        resets += int((ra.terminated | ra.truncated).sum())
+        oa, ob = as_batch(ra.observations), rb.observations
+    assert resets > 0  # the auto-resets were compared too
+    assert per_env.scene_seeds == batched.scene_seeds
+    assert len(set(batched.scene_seeds)) < N  # some envs share a scene: one batched call
+    cand = torch.randn(N, 4, 6, 2, generator=g) + torch.tensor([4.0, 0.0])
+    torch.testing.assert_close(per_env.probe(cand, 4, 0.9), batched.probe(cand, 4, 0.9))
+
+
+def test_batched_observations_with_cameras() -> None:
+    cfg = dataclasses.replace(get_config('tiny'), image_width=48, image_height=32)
+    rig = nuscenes_rig(48, 32)
+    a = InProcessBackend(BackendConfig(scene_count=2), 3, cfg, rig, seed=1)
+    b = BatchedInProcessBackend(BackendConfig(scene_count=2), 3, cfg, rig, seed=1)
+    assert_same_observation(as_batch(a.reset()), b.reset())
+
+
+def test_trainer_rollouts_match(tmp_path: Path) -> None:
+    args = Args(out_dir=tmp_path, init=None, progress=False, config='tiny_state',
+                ppo=PPOConfig(num_envs=4, num_steps=4, value_warmup_updates=0),
+                backend=BackendConfig(scene_count=2, time_limit_steps=5))
+    rollouts = []
+    for batched in (False, True):
+        run = dataclasses.replace(args, backend=dataclasses.replace(args.backend,
+                                                                    batched=batched))
+        policy = GSDrivePolicy(get_config('tiny_state'), seed=0)
+        backend = make_backend(run, policy.cfg, None)
+        assert isinstance(backend, BatchedInProcessBackend) == batched
+        trainer = PPOTrainer(policy, backend, run)
+        rollouts.append(trainer.collect())
+        trainer.update(rollouts[-1])  # minibatches from the batched rows too
+    a, b = rollouts
+    assert torch.equal(a.actions, b.actions)
+    for key in ('log_probs', 'values', 'rewards', 'probe_terms', 'next_values'):
+        torch.testing.assert_close(getattr(a, key), getattr(b, key), atol=1e-4, rtol=1e-4)

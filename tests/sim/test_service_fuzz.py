@@ -259,3 +259,25 @@ def test_what_the_node_keeps_does_not_grow_with_episodes(monkeypatch) -> None:
         node.destroy_node()
     finally:
         ctx.try_shutdown()
+
+
+def test_default_cameras_are_what_the_shipped_policy_trained_on() -> None:
+    """Realtime holds 10 Hz at the defaults: the sim renders 224x128 unless told otherwise
+    (the shipped policy's training rig; a 448x256 render alone outlasts a 10 Hz tick on 2
+    cores: README, bench/soak.py)."""
+    import rclpy
+
+    from gsdrive_policy.core.checkpoint import load_checkpoint
+    from gsdrive_policy.ros.policy_node import default_checkpoint
+    from gsdrive_sim.ros.sim_node import SimNode
+
+    trained = load_checkpoint(default_checkpoint()).rig.cameras[0].intrinsics
+    ctx = rclpy.Context()
+    ctx.init()
+    try:
+        node = SimNode('/defaults', context=ctx)
+        intr = node.rig.cameras[0].intrinsics
+        assert (intr.width, intr.height) == (trained.width, trained.height) == (224, 128)
+        node.destroy_node()
+    finally:
+        ctx.try_shutdown()

@@ -39,8 +39,18 @@ machine's fp32 GEMM rate at the torch thread count, timed on a 1024x256 @ 256x10
 product; `<arm>.steps_per_s_if_all_flops_at_matmul_rate` is that rate over the arm's
 GFLOP per env-step: what the loop would do if the network were its only cost and ran at
 the GEMM rate, an upper bound to set the goals beside.
+Two more arms (issue 23), at the `cpu` preset's shape with `--tiny-envs` (16) envs x
+`--tiny-steps` (16) steps, minibatches of 64, 4 epochs, the batched in-process back end
+(`BackendConfig.batched`: one policy forward for all envs, one sim call per scene) and
+the `cpu` preset's candidates (K = 5 spread over modes, noisy starts, H = 6):
+- tiny_state: a fresh `tiny_state` policy (no cameras);
+- tiny_images: a fresh `tiny` policy, six cameras rendered at 112x64.
+Their scenes are the first `--tiny-scenes` train seeds (default 32, as the other arms), so
+how many envs share a scene (one batched sim call) depends on the draw.
 JSON keys: collect_steps_per_s_images, loop_steps_per_s_images, collect_steps_per_s_state,
-loop_steps_per_s_state, collect_steps_per_s_ros, loop_steps_per_s_ros, ros_over_inprocess
+loop_steps_per_s_state, collect_steps_per_s_tiny_state, loop_steps_per_s_tiny_state,
+collect_steps_per_s_tiny_images, loop_steps_per_s_tiny_images,
+collect_steps_per_s_ros, loop_steps_per_s_ros, ros_over_inprocess
 (wall-time ratio of the whole loop, images), matmul_gflop_per_s,
 `goals.<key>.{goal, value, met}` (issue 11's targets) and `arms.<arm>` with the details
 (`gflop_per_env_step.{collect, update, total}` among them).
@@ -62,18 +72,22 @@ import torch
 from torch.utils._python_dispatch import _disable_current_modes
 from torch.utils.flop_counter import FlopCounterMode
 
+from gsdrive_msgs_py.core import nuscenes_rig
 from gsdrive_policy.core.config import get_config
 from gsdrive_policy.core.policy import GSDrivePolicy
 from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from training.rl.backend import BackendConfig
-from training.rl.ppo import Args, PPOTrainer, initial_policy, make_backend
+from training.rl.ppo import Args, PPOTrainer, initial_policy, make_backend, preset_args
 from training.rl.ppo_math import PPOConfig
 from training.rl.ros_backend import RosBackendConfig
 
 SCENES = 32
 # Issue 11's goals on this 2-core CPU: key -> (goal, 'min' = at least / 'max' = at most).
 GOALS = {'collect_steps_per_s_images': (30.0, 'min'), 'loop_steps_per_s_images': (10.0, 'min'),
-         'loop_steps_per_s_state': (300.0, 'min'), 'ros_over_inprocess': (1.5, 'max')}
+         'loop_steps_per_s_state': (300.0, 'min'), 'ros_over_inprocess': (1.5, 'max'),
+         'loop_steps_per_s_tiny_state': (300.0, 'min'),  # issue 23's goals
+         'collect_steps_per_s_tiny_images': (30.0, 'min')}
+ARMS = ('images', 'state', 'tiny_state', 'tiny_images', 'ros')
 SECTIONS = ('env_step', 'scene_build', 'render', 'policy_forward', 'reference_forward',
             'candidates', 'probe', 'ppo_update')
 
@@ -178,6 +192,11 @@ def main() -> None:
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--skip-ros', action='store_true', help='no ROS arm (no sim nodes)')
     parser.add_argument('--device', default='cpu')
+    parser.add_argument('--arms', nargs='+', choices=ARMS, default=list(ARMS),
+                        help='arms to run (ros also needs no --skip-ros)')
+    parser.add_argument('--tiny-envs', type=int, default=16)
+    parser.add_argument('--tiny-steps', type=int, default=16)
+    parser.add_argument('--tiny-scenes', type=int, default=SCENES)
     opts = parser.parse_args()
 
     for seed in split_seeds('train')[:SCENES]:
@@ -188,16 +207,36 @@ def main() -> None:
                     backend=BackendConfig(compile_probe=True, scene_count=SCENES,
                                           max_cached_sims=SCENES))
         arms: dict[str, dict] = {}
-        policy, rig = initial_policy(base)
-        # With the ROS arm, the images arm warms up as long: both back ends give the same
-        # trajectories for a seed, so both then measure the same updates (the same KL early
-        # stops, the same gradient steps) and their ratio is the back ends' alone.
-        arms['images'] = run_arm(base, policy, rig, opts.updates,
-                                 opts.warmup if opts.skip_ros else opts.ros_warmup)
-        state_args = dataclasses.replace(base, init=None, config='image_free')
-        state_policy = GSDrivePolicy(get_config('image_free'), seed=opts.seed).to(opts.device)
-        arms['state'] = run_arm(state_args, state_policy, None, opts.updates, opts.warmup)
-        if not opts.skip_ros:
+        ros = not opts.skip_ros and 'ros' in opts.arms
+        if 'images' in opts.arms:
+            policy, rig = initial_policy(base)
+            # With the ROS arm, the images arm warms up as long: both back ends give the
+            # same trajectories for a seed, so both then measure the same updates (the same
+            # KL early stops, the same gradient steps) and their ratio is the back ends'.
+            arms['images'] = run_arm(base, policy, rig, opts.updates,
+                                     opts.ros_warmup if ros else opts.warmup)
+        if 'state' in opts.arms:
+            state_args = dataclasses.replace(base, init=None, config='image_free')
+            state_policy = GSDrivePolicy(get_config('image_free'),
+                                         seed=opts.seed).to(opts.device)
+            arms['state'] = run_arm(state_args, state_policy, None, opts.updates, opts.warmup)
+        for arm, config in (('tiny_state', 'tiny_state'), ('tiny_images', 'tiny')):
+            if arm not in opts.arms:
+                continue
+            cpu = preset_args('cpu')
+            tiny_args = dataclasses.replace(
+                cpu, out_dir=Path(tmp), seed=opts.seed, device=opts.device, progress=False,
+                init=None, config=config,
+                ppo=dataclasses.replace(cpu.ppo, num_envs=opts.tiny_envs,
+                                        num_steps=opts.tiny_steps, minibatch_size=64,
+                                        value_warmup_updates=0),
+                backend=dataclasses.replace(cpu.backend, scene_count=opts.tiny_scenes,
+                                            max_cached_sims=opts.tiny_scenes))
+            tiny = GSDrivePolicy(get_config(config), seed=opts.seed).to(opts.device)
+            tiny_rig = nuscenes_rig(tiny.cfg.image_width, tiny.cfg.image_height) \
+                if tiny.cfg.use_images else None
+            arms[arm] = run_arm(tiny_args, tiny, tiny_rig, opts.updates, opts.warmup)
+        if ros:
             ros_args = dataclasses.replace(base, backend_kind='ros', ros=RosBackendConfig(
                 namespaces=tuple(f'/bench_rl{i}' for i in range(base.ppo.num_envs)),
                 scene_count=SCENES, start_nodes=True, compile_probe=True, device=opts.device,
@@ -211,6 +250,7 @@ def main() -> None:
         res['steps_per_s_if_all_flops_at_matmul_rate'] = round(
             gemm / res['gflop_per_env_step']['total'], 1)
     out = {'torch_threads': torch.get_num_threads(), 'cpu_count': os.cpu_count(),
+           'load_avg_1min': round(os.getloadavg()[0], 2),
            'platform': platform.platform(), 'device': opts.device, 'seed': opts.seed,
            'num_envs': base.ppo.num_envs, 'num_steps': base.ppo.num_steps,
            'num_candidates': base.reward.num_candidates, 'horizon': base.reward.horizon}

@@ -139,9 +139,12 @@ def as_received(ego: EgoState, route: Route, detections: Detections, rig: Camera
                 ) -> tuple[EgoState, Route, Detections, CameraRig]:
     """The inputs as the policy node decodes them from the sim node's messages (Odometry,
     Path, AgentDetectionArray, CameraInfo + CameraRig), in memory (float64 fields survive
-    CDR unchanged, so no serialisation is needed)."""
+    CDR unchanged, so no serialisation is needed). A route with road edges keeps them, as
+    the two edge Paths a road-edge policy's node joins to the route (`route_with_edges`)."""
     ego = codecs.ego_from_odometry(codecs.ego_to_odometry(ego))
-    route = codecs.route_from_path(codecs.route_to_path(route))
+    plain = codecs.route_from_path(codecs.route_to_path(route))
+    route = (codecs.route_with_edges(plain, *codecs.route_edges_to_paths(route))
+             if route.has_edges else plain)
     detections = codecs.detections_from_msg(codecs.detections_to_msg(detections))
     extrinsics = codecs.rig_from_msg(codecs.rig_to_msg(rig, ego.stamp_ns))
     cams = []

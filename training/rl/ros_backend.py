@@ -22,9 +22,11 @@ How an env is driven (the design card's path):
   truncated and StepInfo (its stamp is the new observation's).
 - After either, the node has published the observation: odometry, detections, the six
   images + CameraInfo (only subscribed when the policy reads images) and, after a reset,
-  the latched route and camera rig. The back end waits until every stream holds a message
-  with the response's stamp, then decodes them exactly as the policy node's `_act` does
-  (`ego_from_odometry`, `detections_from_msg`, `route_from_path`, `image_from_msg` +
+  the latched route (with its road edges, `route/left_edge` and `route/right_edge`, for a
+  policy that reads them: `FusionConfig.use_road_edges`) and camera rig. The back end waits
+  until every stream holds a message with the response's stamp, then decodes them exactly
+  as the policy node does (`ego_from_odometry`, `detections_from_msg`, `route_from_path`
+  (+ `route_with_edges`), `image_from_msg` +
   `undistort_image`, the rig from CameraInfo + the CameraRig message) and calls
   `observation_from_core` with the policy's config.
 - probe: `<ns>/sim/probe` with the K candidates as a MultiModeTrajectory in `base_link`
@@ -257,7 +259,8 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
 class _Env:
     """One sim node: its clients, and the latest message of each stream it publishes."""
 
-    def __init__(self, node: Node, namespace: str, use_images: bool) -> None:
+    def __init__(self, node: Node, namespace: str, use_images: bool,
+                 use_road_edges: bool = False) -> None:
         t = self.topics = Topics(namespace)
         self.namespace = t.namespace
         self.lock = threading.Lock()
@@ -270,13 +273,18 @@ class _Env:
             (Odometry, t.odometry, 'odom', RELIABLE_QOS),
             (AgentDetectionArray, t.detections, 'dets', RELIABLE_QOS),
             (PathMsg, t.route, 'route', LATCHED_QOS)]
+        self.episode_streams = ['route']
+        if use_road_edges:
+            subs += [(PathMsg, t.route_left_edge, 'left_edge', LATCHED_QOS),
+                     (PathMsg, t.route_right_edge, 'right_edge', LATCHED_QOS)]
+            self.episode_streams += ['left_edge', 'right_edge']
         if use_images:
             subs.append((CameraRigMsg, t.camera_rig, 'rig', LATCHED_QOS))
             for cam in CAMERA_NAMES:
                 subs += [(Image, t.image(cam), f'cam:{cam}', CAMERA_SUB_QOS),
                          (CameraInfo, t.camera_info(cam), f'info:{cam}', CAMERA_SUB_QOS)]
                 self.frame_streams += [f'cam:{cam}', f'info:{cam}']
-        self.episode_streams = ['route'] + (['rig'] if use_images else [])
+            self.episode_streams.append('rig')
         for msg_type, topic, stream, qos in subs:
             node.create_subscription(msg_type, topic, self._keeper(stream), qos)
         # Decoded per episode (latched topics published by reset).
@@ -353,7 +361,8 @@ class RosBackend(RolloutBackend):
         self.context.init()
         try:
             self.node = rclpy.create_node('gsdrive_rl_backend', context=self.context)
-            self.envs = [_Env(self.node, ns, policy_config.use_images)
+            self.envs = [_Env(self.node, ns, policy_config.use_images,
+                              policy_config.fusion.use_road_edges)
                          for ns in config.namespaces]
             self.executor = SingleThreadedExecutor(context=self.context)
             self.executor.add_node(self.node)
@@ -448,6 +457,9 @@ class RosBackend(RolloutBackend):
         try:
             if episode:
                 env.route = codecs.route_from_path(msgs['route'], expected_frame=WORLD_FRAME)
+                if cfg.fusion.use_road_edges:
+                    env.route = codecs.route_with_edges(env.route, msgs['left_edge'],
+                                                        msgs['right_edge'])
                 if cfg.use_images:
                     rig = codecs.rig_from_msg(msgs['rig'], expected_frame=EGO_FRAME)
                     env.extrinsics = {c.name: c.T_ego_camera for c in rig.cameras}

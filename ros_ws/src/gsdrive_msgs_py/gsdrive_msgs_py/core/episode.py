@@ -93,7 +93,9 @@ class Frame:
         rig: The camera rig (extrinsics) in force, when the episode has one.
         detections: Agents at the frame stamp (empty when the episode has none).
         ego: Ego state at the frame stamp, when the episode has odometry.
-        route: The route in force, when any.
+        route: The route in force, when any, with its road edges (`Route.left_edge_xy`,
+            `right_edge_xy`) when the episode recorded them (`route/left_edge` and
+            `route/right_edge` of the route's stamp and length; else None).
         action: The action answering this frame, when the episode recorded one.
         episode_index: Which episode of the file the frame belongs to (0 for the first;
             a new one starts where the header stamps restart; episodes without a frame,
@@ -472,13 +474,28 @@ class _PerEpisode:
                 del self._values[k]
 
 
+def _route_with_edges(parts: dict[str, Any], path: Path) -> Route:
+    """An episode's route from its latest route message, joined with its edge messages
+    ('left', 'right') when both came and fit (stamp, frame and length; else without them,
+    logged)."""
+    plain = convert.route_from_path(parts['route'])
+    if 'left' not in parts or 'right' not in parts:
+        return plain
+    try:
+        return convert.route_with_edges(plain, parts['left'], parts['right'])
+    except ValueError as exc:
+        log.warning('%s: road edges left off the route: %s', path, exc)
+        return plain
+
+
 class EpisodeReader:
     """Iterate an episode MCAP as time-aligned frames.
 
     Images of the rig cameras whose stamps lie within `tolerance_ns` of each other form a
     frame; detections, odometry, the action and the point cloud are the messages with the
     nearest stamp within the tolerance; camera rig, intrinsics and route are the latest
-    received. A file holding several episodes (the stamps restart) is split
+    received (the route with its road edges when the file has the two edge topics of the
+    route's stamp). A file holding several episodes (the stamps restart) is split
     (`EpisodeSplitter`): frames come episode after episode with their `episode_index`, each
     matched only within its own episode.
 
@@ -572,11 +589,15 @@ class EpisodeReader:
         image_topic = {t.image(c): c for c in self.cameras}
         info_topic = {t.camera_info(c): c for c in self.cameras}
         wanted = set(image_topic) | set(info_topic) | {
-            t.camera_rig, t.detections, t.odometry, t.route, t.action, t.lidar}
-        splitter = EpisodeSplitter((t.camera_rig, t.route), self.tolerance_ns,
+            t.camera_rig, t.detections, t.odometry, t.route, t.route_left_edge,
+            t.route_right_edge, t.action, t.lidar}
+        route_part = {t.route: 'route', t.route_left_edge: 'left', t.route_right_edge: 'right'}
+        splitter = EpisodeSplitter((t.camera_rig, *route_part), self.tolerance_ns,
                                    self.window_ns)
         intrinsics = {c: _PerEpisode() for c in self.cameras}
         rig, route = _PerEpisode(), _PerEpisode()
+        # Each episode's latest route and edge messages: 'route', 'left', 'right'.
+        route_msgs: dict[int, dict[str, Any]] = {}
         stamped: dict[str, dict[int, deque]] = {t.detections: {}, t.odometry: {},
                                                 t.action: {}, t.lidar: {}}
         groups: list[_Group] = []
@@ -634,6 +655,8 @@ class EpisodeReader:
         def forget_before(episode: int) -> None:
             for state in (rig, route, *intrinsics.values()):
                 state.prune(episode)
+            for old in [k for k in route_msgs if k < episode]:
+                del route_msgs[old]
             for bufs in stamped.values():
                 for old in [k for k in bufs if k < episode]:
                     del bufs[old]
@@ -676,8 +699,11 @@ class EpisodeReader:
                     episode, convert.intrinsics_from_camera_info(msg)[0])
             elif topic == t.camera_rig:
                 rig.set(episode, convert.rig_from_msg(msg))
-            elif topic == t.route:
-                route.set(episode, convert.route_from_path(msg))
+            elif topic in route_part:
+                parts = route_msgs.setdefault(episode, {})
+                parts[route_part[topic]] = msg
+                if 'route' in parts:
+                    route.set(episode, _route_with_edges(parts, self.path))
             elif topic == t.lidar:
                 if msg.header.frame_id != EGO_FRAME:
                     if not self.points_skipped:

@@ -167,7 +167,8 @@ class Topics:
         """Every topic a sim publishes for an episode (what `record` takes by default)."""
         per_cam = tuple(t for cam in cameras for t in (self.image(cam), self.camera_info(cam)))
         return per_cam + (self.camera_rig, self.detections, self.detection_markers,
-                          self.odometry, self.route, self.clock, self.step_info)
+                          self.odometry, self.route, self.route_left_edge,
+                          self.route_right_edge, self.clock, self.step_info)
 
     def all_topics(self, cameras: tuple[str, ...] = CAMERA_NAMES) -> tuple[str, ...]:
         return self.sensor_topics(cameras) + (self.trajectories, self.plan, self.action,

@@ -59,13 +59,18 @@ class RosEpisodeWriter:
         self._mcap.write(topic, serialize_message(msg), log_time_ns)
 
     def write_static(self, rig: CameraRig, route: Route | None, stamp_ns: int) -> None:
-        """The latched part of an episode: camera rig, /tf_static, route."""
+        """The latched part of an episode: camera rig, /tf_static, route and, when the route
+        has them, its road edges (`route/left_edge`, `route/right_edge`)."""
         self.write_msg(self.topics.camera_rig, codecs.rig_to_msg(rig, stamp_ns), stamp_ns)
         self._mcap.write_tf(self.topics.tf_static,
                             [(stamp_ns, EGO_FRAME, c.frame_id, c.T_ego_camera)
                              for c in rig.cameras], stamp_ns, offered_qos_yaml([LATCHED_QOS]))
         if route is not None:
             self.write_msg(self.topics.route, codecs.route_to_path(route), stamp_ns)
+            if route.has_edges:
+                left, right = codecs.route_edges_to_paths(route)
+                self.write_msg(self.topics.route_left_edge, left, stamp_ns)
+                self.write_msg(self.topics.route_right_edge, right, stamp_ns)
 
     def write_observation(self, stamp_ns: int, rig: CameraRig,
                           images: dict[str, np.ndarray], ego: EgoState,

@@ -2,7 +2,9 @@
 
 Subscribes to six camera image topics (rgb8/bgr8 `Image`, or jpeg/png `CompressedImage`
 with `image_transport:=compressed`) + their CameraInfo, the camera rig (or a calibration
-YAML), detections (optional), ego odometry and the route; synchronises them by stamp;
+YAML), detections (optional), ego odometry and the route (and, for a policy that reads road
+edges, `FusionConfig.use_road_edges`, the route's `route/left_edge` and `route/right_edge`,
+joined to the route of the same stamp); synchronises them by stamp;
 runs the policy; publishes the multi-mode trajectories, the chosen plan (nav_msgs/Path)
 and the anchor action, all stamped with the input stamp. Cameras may differ in resolution
 (each is resized to the policy's input size, its intrinsics scaled to match).
@@ -16,6 +18,11 @@ answered again.
     ros2 run gsdrive_policy policy_node                       # the shipped default policy
     ros2 run gsdrive_policy policy_node --ros-args -p checkpoint:=runs/il/small.pt
     ros2 run gsdrive_policy policy_node --ros-args -r __ns:=/sim1   # beside the sim in /sim1
+
+A road-edge policy acts only with a route whose edges came (the three Paths of one
+publication): until they do it holds the latest input set, answers it when they come, and
+/diagnostics lists `route` or `route_edges` among the missing inputs. Other policies
+neither subscribe to the edges nor wait for them.
 
 Names are relative: the node starts in `/gsdrive`, and `-r __ns:=` moves it with all its
 topics. Between episodes (the sim's `sim/step_info` said the episode ended, and no new
@@ -143,7 +150,11 @@ class PolicyNode(Node):
         else:
             self.create_subscription(CameraRigMsg, t.camera_rig, self._on_rig, LATCHED_QOS)
         self.infos: dict[str, tuple] = {}
-        self.route: Route | None = None
+        self.route: Route | None = None  # the latest route; with its edges once they came
+        self.needs_edges = self.cfg.fusion.use_road_edges
+        # The route messages of the publication being joined: 'route', 'left', 'right'.
+        self._route_msgs: dict[str, Path] = {}
+        self._held: SyncedSet | None = None  # an input set waiting for the route's edges
         streams = [f'cam:{c}' for c in self.cameras] + ['odom']
         # Detections are required when used: as an optional stream they joined a set only
         # when their callback happened to run before the odometry's, so the policy acted
@@ -163,7 +174,12 @@ class PolicyNode(Node):
         if g('use_detections'):
             self.create_subscription(AgentDetectionArray, t.detections, self._pusher('dets'),
                                      RELIABLE_QOS)
-        self.create_subscription(Path, t.route, self._on_route, LATCHED_QOS)
+        self.create_subscription(Path, t.route, self._on_route_part('route'), LATCHED_QOS)
+        if self.needs_edges:
+            self.create_subscription(Path, t.route_left_edge, self._on_route_part('left'),
+                                     LATCHED_QOS)
+            self.create_subscription(Path, t.route_right_edge, self._on_route_part('right'),
+                                     LATCHED_QOS)
         self.create_subscription(StepInfo, t.step_info, self._on_step_info, RELIABLE_QOS)
         self._episode_over = False  # the sim said the episode ended; no input came since
         self._episode_end_ns = -1  # the stamp of that episode's last observation
@@ -226,11 +242,54 @@ class PolicyNode(Node):
         if any(getattr(msg, flag) for flag in EPISODE_END_FLAGS):
             self._episode_over, self._episode_end_ns = True, codecs.stamp_to_ns(msg.stamp)
 
-    def _on_route(self, msg: Path) -> None:
+    def _on_route_part(self, part: str):
+        """The route ('route') or one of its edges ('left', 'right'). Each publication
+        (a reset) sends all three with one stamp, and every episode starts at the same sim
+        time: so a part that comes drops the edges in force (they may be the last
+        episode's), and the three parts of one stamp are joined once, then forgotten."""
+        def on_part(msg: Path) -> None:
+            if part == 'route':
+                try:
+                    route = codecs.route_from_path(msg, expected_frame=WORLD_FRAME)
+                except ValueError as exc:
+                    self.get_logger().warning(f'bad route: {exc}', throttle_duration_sec=5.0)
+                    return
+            elif self.route is not None:
+                route = Route(self.route.stamp_ns, self.route.points_xy, self.route.frame_id)
+            else:
+                route = None
+            self.route = route
+            if self.needs_edges:
+                self._route_msgs[part] = msg
+                self._join_route()
+        return on_part
+
+    def _join_route(self) -> None:
+        """The route with its edges once all three parts of one stamp came; then the input
+        set held for them, if any, is answered."""
+        parts = self._route_msgs
+        if len(parts) < 3 or len({codecs.stamp_to_ns(m.header.stamp)
+                                  for m in parts.values()}) > 1:
+            return
         try:
-            self.route = codecs.route_from_path(msg, expected_frame=WORLD_FRAME)
+            route = codecs.route_from_path(parts['route'], expected_frame=WORLD_FRAME)
+            self.route = codecs.route_with_edges(route, parts['left'], parts['right'])
         except ValueError as exc:
-            self.get_logger().warning(f'bad route: {exc}', throttle_duration_sec=5.0)
+            self.get_logger().warning(f'bad route edges: {exc}', throttle_duration_sec=5.0)
+            return
+        finally:
+            parts.clear()
+        held, self._held = self._held, None
+        if held is not None:
+            self._run(held)
+
+    def _route_missing(self) -> list[str]:
+        """What a road-edge policy still waits for ('route', 'route_edges'), else []."""
+        if not self.needs_edges:
+            return []
+        if self.route is None:
+            return ['route']
+        return [] if self.route.has_edges else ['route_edges']
 
     # ---- one policy step ------------------------------------------------------------------
     def _decode(self, cam: str, msg) -> np.ndarray:
@@ -274,6 +333,9 @@ class PolicyNode(Node):
     def _act(self, synced: SyncedSet) -> None:
         """Inputs -> policy -> the three outputs; a frame that fails publishes nothing."""
         stamp = synced.stamp_ns
+        if self._route_missing():  # a road-edge policy: answered once the edges came
+            self._held = synced
+            return
         try:
             ego = codecs.ego_from_odometry(synced.items['odom'], expected_frame=WORLD_FRAME)
             dets = synced.items.get('dets')
@@ -345,7 +407,7 @@ class PolicyNode(Node):
     def _report(self) -> None:
         now = time.monotonic()
         stale = now - self._last_output_wall > self.stale_after_ns / 1e9
-        missing = self.sync.missing()
+        missing = self.sync.missing() + self._route_missing()
         late = [s for s, t in self.sync.last_arrival_ns.items()
                 if now * 1e9 - t > self.stale_after_ns]
         level, message = DiagnosticStatus.OK, 'ok'

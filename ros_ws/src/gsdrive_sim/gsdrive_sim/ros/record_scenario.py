@@ -7,7 +7,8 @@ Every step writes the six rendered cameras + CameraInfo, detections (+ markers),
 in the ego frame (a pseudo-LiDAR, `render_rig.depth_points`, every `lidar_stride`-th pixel;
 0 writes none), the expert's action on the anchor
 grid and the step's `StepInfo` (reward terms and events, on `sim/step_info`, stamped with
-the state it led to); the camera rig, /tf_static and the route are written once. The
+the state it led to); the camera rig, /tf_static and the route with its road edges
+(`route/left_edge`, `route/right_edge`) are written once. The
 simulator is driven with the expert's continuous waypoint (`Simulator.expert_waypoint`);
 the recorded `AnchorAction` is the grid anchor nearest to it (the label an imitation
 learner sees).

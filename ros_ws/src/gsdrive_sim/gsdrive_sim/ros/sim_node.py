@@ -1,8 +1,9 @@
 """`ros2 run gsdrive_sim sim_node`: the GSDrive simulator as a ROS 2 node.
 
 Publishes the six camera images + CameraInfo, the camera rig (latched), detections (+
-markers), ego odometry, the route (latched), the rendered depth as points (`lidar/points`,
-every `lidar_stride`-th pixel), `clock`, `/tf` (map -> base_link) and `/tf_static` (the
+markers), ego odometry, the route and its road edges (latched: `route`, `route/left_edge`,
+`route/right_edge`), the rendered depth as points (`lidar/points`, every
+`lidar_stride`-th pixel), `clock`, `/tf` (map -> base_link) and `/tf_static` (the
 camera mounts): the topics the offline episode writer records. Serves reset / step /
 snapshot / restore / probe: a request that fails, for any reason, is answered with
 `success: false` and the reason, and the node keeps serving.
@@ -175,6 +176,7 @@ class SimNode(Node):
             topic: self.create_publisher(msg_type, topic, publisher_qos(t, topic))
             for topic, msg_type in [
                 (t.clock, Clock), (t.camera_rig, CameraRigMsg), (t.route, Path),
+                (t.route_left_edge, Path), (t.route_right_edge, Path),
                 (t.detections, AgentDetectionArray), (t.detection_markers, MarkerArray),
                 (t.odometry, Odometry), (t.step_info, StepInfo),
                 (t.tf, TFMessage), (t.tf_static, TFMessage),
@@ -258,7 +260,12 @@ class SimNode(Node):
         self._publish(self.topics.camera_rig, codecs.rig_to_msg(self.rig, stamp))
         self._publish(self.topics.tf_static,
                       TFMessage(transforms=codecs.rig_transforms(self.rig, stamp)))
-        self._publish(self.topics.route, codecs.route_to_path(self.session.route()))
+        route = self.session.route()
+        self._publish(self.topics.route, codecs.route_to_path(route))
+        if route.has_edges:  # the sim's routes always have them
+            left, right = codecs.route_edges_to_paths(route)
+            self._publish(self.topics.route_left_edge, left)
+            self._publish(self.topics.route_right_edge, right)
 
     def _publish_observation(self) -> None:
         """One tick, as `RosEpisodeWriter.write_observation` (+ `write_points`) writes it."""

@@ -54,7 +54,9 @@ class Train:
     out_dir: Path = Path('runs/il')
     """Checkpoints (`last.pt`, `step_<n>.pt`) and TensorBoard logs (`tb/`) go here."""
     config: str = 'small'
-    """Policy config: small, paper or image_free."""
+    """Policy config: small, paper, image_free, or small_map / image_free_map (static
+    obstacles and road edges: episodes that recorded `route/left_edge` and
+    `route/right_edge`)."""
     action_head: Literal['residual', 'direct'] = 'residual'
     """The config's action head: 'residual' (the method) or 'direct' (the paper's ablation:
     logits from an MLP alone; RL's `direct_head` method starts from such a checkpoint)."""

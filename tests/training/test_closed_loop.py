@@ -22,6 +22,7 @@ from gsdrive_sim.core.sim import SimConfig, Simulator
 from training.closed_loop import (
     REFERENCE_DRIVERS,
     Args,
+    as_received,
     evaluate_methods,
     markdown_table,
     policy_driver,
@@ -81,6 +82,24 @@ def _tiny_policy() -> GSDrivePolicy:
         fusion=FusionConfig(d_model=32, num_heads=4, num_layers=1, num_queries=2),
         flow=FlowConfig(num_modes=4, d_model=32, num_layers=1), logits=LogitsConfig(hidden=32))
     return GSDrivePolicy(cfg, seed=0).eval()
+
+
+def test_wire_gives_the_route_with_its_edges_as_the_policy_node_joins_them() -> None:
+    from gsdrive_msgs_py.core import nuscenes_rig
+    from gsdrive_msgs_py.ros import codecs
+
+    sim = Simulator(cached_scenario(SEEDS[1], SMALL), SimConfig())
+    state = sim.reset(0)
+    route = sim.route(state)
+    _, wired, _, _ = as_received(sim.ego_state(state), route, sim.detections(state),
+                                 nuscenes_rig(64, 32))
+    left, right = codecs.route_edges_to_paths(route)
+    joined = codecs.route_with_edges(codecs.route_from_path(codecs.route_to_path(route)),
+                                     left, right)
+    assert wired == route == joined and wired.has_edges  # to the bit, edges included
+    plain = dataclasses.replace(route, left_edge_xy=None, right_edge_xy=None)
+    assert not as_received(sim.ego_state(state), plain, sim.detections(state),
+                           nuscenes_rig(64, 32))[1].has_edges
 
 
 def test_a_policy_drives_through_the_node_observation(tmp_path: Path) -> None:

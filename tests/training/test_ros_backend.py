@@ -133,6 +133,30 @@ def test_same_trajectories_as_in_process(nodes: list[NodeProcess]) -> None:
 
 
 @pytest.mark.timeout(240)
+def test_a_road_edge_policy_gets_the_edges_as_in_process(nodes: list[NodeProcess]) -> None:
+    """A `_map` config's observations carry the road edges from the nodes' edge topics,
+    episode after episode (auto-resets included), as the in-process back end's."""
+    cfg = get_config('image_free_map')
+    local = InProcessBackend(BackendConfig(time_limit_steps=TIME_LIMIT), 2, cfg, None, seed=0)
+    with RosBackend(backend_config(), cfg, seed=0, processes=nodes) as ros:
+        assert all({'left_edge', 'right_edge'} <= set(env.episode_streams) for env in ros.envs)
+        pairs = [(ros.reset(), local.reset())]
+        resets = 0
+        for _ in range(3):
+            a, b = ros.step(ACTIONS), local.step(ACTIONS)
+            pairs.append((a.observations, b.observations))
+            resets += int((a.terminated | a.truncated).sum())
+        assert resets >= 1
+        for k, (obs_ros, obs_local) in enumerate(pairs):
+            for i in range(2):
+                a, b = obs_ros[i], obs_local[i]
+                assert_same_observation(a, b, f'step {k} env {i}')
+                assert a.road_edges is not None and b.road_edges is not None
+                # The ego yaw travels as a quaternion (as for the route points).
+                torch.testing.assert_close(a.road_edges, b.road_edges, rtol=0.0, atol=1e-15)
+
+
+@pytest.mark.timeout(240)
 def test_trainer_runs_two_updates_over_ros(nodes: list[NodeProcess], tmp_path: Path) -> None:
     policy = tiny_policy()
     args = Args(out_dir=tmp_path, init=None, updates=2, progress=False, checkpoint_every=100,

@@ -408,7 +408,7 @@ def test_cycle_config_rejects_bad_values(bad: dict) -> None:
 
 
 def test_cycle_without_episodes_is_a_clear_error(tmp_path: Path) -> None:
-    with pytest.raises(FileNotFoundError, match='no episode .mcap files'):
+    with pytest.raises(FileNotFoundError, match=r'no episode \.mcap \(or sample \.npz\) files'):
         trainer(tiny_args(tmp_path, cycle=CycleConfig(episodes=tmp_path / 'none')))
 
 

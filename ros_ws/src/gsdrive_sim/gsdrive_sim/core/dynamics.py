@@ -43,6 +43,9 @@ from torch import Tensor
 
 from gsdrive_msgs_py.core.checks import require_finite
 
+# The frame changes live in the contract's geometry (re-exported here for old callers).
+from gsdrive_msgs_py.core.geometry_torch import ego_to_world, world_to_ego  # noqa: F401
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -238,28 +241,3 @@ def ego_box(xy: Tensor,  # [..., 2] rear axle [m]
     return torch.stack([cx, cy, torch.full_like(cx, params.length_m),
                         torch.full_like(cx, params.width_m), yaw], dim=-1)
 
-
-def world_to_ego(points_xy: Tensor,  # [B, ..., 2] world [m]
-                 ego_xy: Tensor,  # [B, 2]
-                 ego_yaw: Tensor,  # [B]
-                 ) -> Tensor:  # [B, ..., 2] ego frame
-    """Express world points in the ego frame of each batch element."""
-    extra = points_xy.ndim - 2
-    shape = (ego_xy.shape[0],) + (1,) * extra
-    c, s = torch.cos(ego_yaw).reshape(shape), torch.sin(ego_yaw).reshape(shape)
-    dx = points_xy[..., 0] - ego_xy[:, 0].reshape(shape)
-    dy = points_xy[..., 1] - ego_xy[:, 1].reshape(shape)
-    return torch.stack([c * dx + s * dy, -s * dx + c * dy], dim=-1)
-
-
-def ego_to_world(points_xy: Tensor,  # [B, ..., 2] ego frame [m]
-                 ego_xy: Tensor,  # [B, 2]
-                 ego_yaw: Tensor,  # [B]
-                 ) -> Tensor:  # [B, ..., 2] world
-    """Express ego-frame points in the world frame."""
-    extra = points_xy.ndim - 2
-    shape = (ego_xy.shape[0],) + (1,) * extra
-    c, s = torch.cos(ego_yaw).reshape(shape), torch.sin(ego_yaw).reshape(shape)
-    px, py = points_xy[..., 0], points_xy[..., 1]
-    return torch.stack([ego_xy[:, 0].reshape(shape) + c * px - s * py,
-                        ego_xy[:, 1].reshape(shape) + s * px + c * py], dim=-1)

@@ -34,6 +34,7 @@ from gsdrive_msgs_py.core import (
     EgoState,
     Route,
     TrajectorySpec,
+    geometry,
 )
 from gsdrive_msgs_py.core.episode import EpisodeReader, EpisodeReadError, Frame
 
@@ -102,9 +103,7 @@ class Sample:
 
 def world_to_ego(points_xy: np.ndarray, ego: EgoState) -> np.ndarray:  # [N, 2]
     """World-frame points [N, 2] -> the ego frame of `ego`."""
-    c, s = np.cos(ego.yaw_rad), np.sin(ego.yaw_rad)
-    d = np.asarray(points_xy, dtype=np.float64) - (ego.x_m, ego.y_m)
-    return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]], axis=-1)
+    return geometry.world_to_ego(points_xy, (ego.x_m, ego.y_m), ego.yaw_rad)
 
 
 def _resize(frame: Frame, config: DatasetConfig) -> tuple[dict, dict]:

@@ -64,6 +64,7 @@ import numpy as np
 
 from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_msgs_py.core.episode import EpisodeReader, iter_messages
+from gsdrive_msgs_py.core.geometry import wrap_angle
 from gsdrive_msgs_py.core.names import Topics
 
 log = logging.getLogger(__name__)
@@ -323,11 +324,6 @@ def jerks(t_s: np.ndarray,  # [T]
     """
     dt = np.diff(t_s)  # [T-1]
     return np.diff(accel_mps2) / (0.5 * (dt[:-1] + dt[1:]))
-
-
-def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:  # [...] -> [...] in [-pi, pi)
-    """Angles wrapped to [-pi, pi)."""
-    return (angle_rad + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def motion_steering_angles(x_m: np.ndarray,  # [T]

@@ -51,6 +51,7 @@ import cv2
 import numpy as np
 
 from gsdrive_msgs_py.core import CAMERA_NAMES, nuscenes_rig
+from gsdrive_msgs_py.core.geometry import arc_length
 from gsdrive_sim.core.drive import EpisodeTrace, expert_driver, run_episodes
 from gsdrive_sim.core.dynamics import VehicleParams
 from gsdrive_sim.core.road_map import RoadMap, box_corners
@@ -391,7 +392,7 @@ def _boxes(img: np.ndarray, view: BevView, boxes: np.ndarray,  # [N, 5]
 def _dashes(c: np.ndarray,  # [P, 2] px
             dash_px: float, gap_px: float) -> list[np.ndarray]:  # pieces [k, 2]
     """Cut a polyline into dashes of `dash_px` with `gap_px` between."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
+    s = arc_length(c)
     pieces = []
     for start in np.arange(0.0, s[-1], dash_px + gap_px):
         inner = (s > start) & (s < start + dash_px)

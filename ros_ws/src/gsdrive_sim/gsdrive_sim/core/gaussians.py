@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import torch
 
+from gsdrive_msgs_py.core.geometry_torch import quat_to_rotmat  # noqa: F401 (re-exported)
+
 SH_C0 = 0.28209479177387814  # Y_0^0: colour = SH_C0 * sh[:, 0] + 0.5
 SH_C1 = 0.4886025119029199
 SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
@@ -137,13 +139,3 @@ class GaussianSet:
         op = opacities.clamp(1e-6, 1 - 1e-6)
         return GaussianSet(means, scales.log(), quats, torch.log(op / (1 - op)), sh)
 
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:  # [N, 4] -> [N, 3, 3]
-    """Rotation matrices of (w, x, y, z) quaternions (normalised here)."""
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(*q.shape[:-1], 3, 3)

@@ -34,6 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from gsdrive_msgs_py.core.geometry import arc_length
 from gsdrive_sim.core.lane_paths import chain_polyline, lane_chain, lane_change_path
 from gsdrive_sim.core.procedural.layout import LAYOUTS
 from gsdrive_sim.core.procedural.placement import pick_ego_spawn
@@ -248,7 +249,7 @@ def polyline_crossing(a: np.ndarray,  # [P, 2]
 
 
 def _arc(p: np.ndarray) -> np.ndarray:  # [P]
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    return arc_length(p)
 
 
 def _point_at(p: np.ndarray, s_m: float) -> np.ndarray:  # [2]

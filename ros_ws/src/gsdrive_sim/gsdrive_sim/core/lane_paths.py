@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gsdrive_msgs_py.core.geometry import arc_length
 from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.road_map import RoadMap
 
@@ -49,8 +50,8 @@ def lane_change_path(road_map: RoadMap, lane: int, target: int, s_start: float,
     successors (random, until min_length_m)."""
     src = resample(np.asarray(road_map.lanes[lane].centreline), 1.0)
     dst = np.asarray(road_map.lanes[target].centreline)
-    ls = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(src, axis=0), axis=1))])
-    ld = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dst, axis=0), axis=1))])
+    ls = arc_length(src)
+    ld = arc_length(dst)
     scale = ld[-1] / ls[-1]
     s_end = s_start + s_len
     part = ls <= s_end

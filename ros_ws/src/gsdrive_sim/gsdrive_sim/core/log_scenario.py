@@ -73,6 +73,7 @@ import numpy as np
 
 from gsdrive_msgs_py.core import EGO_FRAME, TRAJECTORY_SPEC
 from gsdrive_msgs_py.core.episode import Frame
+from gsdrive_msgs_py.core.geometry import arc_length, project_to_polyline, wrap_angle
 from gsdrive_msgs_py.core.types import agent_detections, canonical_category
 from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.road_map import OBSTACLE_COLUMNS, Lane, RoadMap
@@ -188,7 +189,7 @@ def scenario_from_frames(frames: Sequence[Frame], config: ScenarioConfig | None 
     if route_src is None:
         path = _thin(ego_xy, _EGO_PATH_MIN_STEP_M)
         yaw_end = ego[-1, 2]
-        if len(path) < 2 or _arc(path)[-1] < _EGO_PATH_MIN_STEP_M:
+        if len(path) < 2 or arc_length(path)[-1] < _EGO_PATH_MIN_STEP_M:
             path, yaw_end = ego_xy[:1], ego[0, 2]  # (nearly) standing: its first heading
         base = _dedupe(np.concatenate([path[:1] - opt.route_behind_m * _heading(ego[0, 2]),
                                        path, path[-1:] + opt.route_ahead_m
@@ -286,7 +287,7 @@ def _agents(frames: list[Frame], opt: LogScenarioOptions) -> _Agents:
         cols = np.array([index[int(tid)] for tid in det.track_id])
         pose[t, cols, 0] = f.ego.x_m + c * cx - s * cy
         pose[t, cols, 1] = f.ego.y_m + s * cx + c * cy
-        pose[t, cols, 2] = _wrap(f.ego.yaw_rad + det.yaw_rad)
+        pose[t, cols, 2] = wrap_angle(f.ego.yaw_rad + det.yaw_rad)
         valid[t, cols] = True
         for j, col in enumerate(cols):
             sizes[col].append(det.size_m[j])
@@ -375,14 +376,6 @@ def _heading(yaw_rad: float) -> np.ndarray:  # [1, 2]
     return np.array([[math.cos(yaw_rad), math.sin(yaw_rad)]])
 
 
-def _wrap(a: np.ndarray | float) -> np.ndarray:
-    return np.arctan2(np.sin(a), np.cos(a))
-
-
-def _arc(poly: np.ndarray) -> np.ndarray:  # [P, 2] -> [P]
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(poly, axis=0), axis=1))])
-
-
 def _dedupe(poly: np.ndarray, eps_m: float = 1e-6) -> np.ndarray:  # [P, 2] -> [Q, 2]
     """Drop points within eps of the previous kept one."""
     return _thin(poly, eps_m)
@@ -417,26 +410,20 @@ def _project_sequence(poly: np.ndarray,  # [P, 2], P >= 2
     make the arc length jump."""
     a, d = poly[:-1], np.diff(poly, axis=0)  # [S, 2]
     len2 = np.maximum((d * d).sum(1), 1e-12)
-    seg_s = _arc(poly)[:-1]
-    rel = xy[:, None, :] - a[None]  # [N, S, 2]
-    u = np.clip((rel * d[None]).sum(-1) / len2, 0.0, 1.0)  # [N, S]
-    dist2 = ((rel - u[..., None] * d[None]) ** 2).sum(-1)
+    seg_len, seg_s = np.sqrt(len2), arc_length(poly)[:-1]
     out = np.zeros(len(xy))
     prev = None
     for k in range(len(xy)):
-        cost = dist2[k]
-        if prev is not None:
-            outside = (seg_s < prev - back_m - 1.0) | (seg_s > prev + ahead_m)
-            cost = np.where(outside, np.inf, cost)
-        j = int(np.argmin(cost))
-        out[k] = prev = seg_s[j] + u[k, j] * math.sqrt(len2[j])
+        s, _ = project_to_polyline(xy[k:k + 1], a, d, len2, seg_len, seg_s,
+                                   None if prev is None else np.array([prev]), back_m, ahead_m)
+        out[k] = prev = float(s[0])
     return out
 
 
 def _cut_route(base: np.ndarray, s_lo: float, s_hi: float) -> np.ndarray:  # [R, 2]
     """The part [s_lo, s_hi] of a polyline, extended straight along its end segments where
     it is shorter, resampled at ~1 m (both ends kept)."""
-    s = _arc(base)
+    s = arc_length(base)
     inner = base[(s > s_lo) & (s < s_hi)]
     start, end = _point_at(base, s, s_lo), _point_at(base, s, s_hi)
     pts = _dedupe(np.concatenate([start[None], inner, end[None]]))
@@ -479,7 +466,7 @@ def log_road_map(route: np.ndarray,  # [R, 2] world [m]
                                  opt.corridor_half_width_m, opt.corridor_resolution_m)
     spawn, spawn_s = [], []
     c = lane.centreline
-    s_all = _arc(c)
+    s_all = arc_length(c)
     heads = lane.headings()
     for s in np.arange(_SPAWN_END_MARGIN_M, s_all[-1] - _SPAWN_END_MARGIN_M, _SPAWN_SPACING_M):
         k = int(np.clip(np.searchsorted(s_all, s, side='right') - 1, 0, len(c) - 2))

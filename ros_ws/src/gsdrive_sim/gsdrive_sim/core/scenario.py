@@ -38,6 +38,7 @@ import numpy as np
 import torch
 
 from gsdrive_msgs_py.core import TRAJECTORY_SPEC
+from gsdrive_msgs_py.core.geometry import arc_length
 from gsdrive_sim.core.agents import (
     IdmParams,
     Paths,
@@ -223,8 +224,7 @@ class Scenario:
 
     @property
     def route_s_m(self) -> np.ndarray:  # [R]
-        return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(self.route_xy, axis=0),
-                                                               axis=1))])
+        return arc_length(self.route_xy)
 
     @property
     def split(self) -> str | None:
@@ -471,7 +471,7 @@ def _draw_hazard(kind: str, config: ScenarioConfig, hazard: HazardConfig, road_m
 
 
 def _path_point(path: np.ndarray, s_m: float) -> np.ndarray:  # [2]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    s = arc_length(path)
     return np.array([np.interp(s_m, s, path[:, 0]), np.interp(s_m, s, path[:, 1])])
 
 
@@ -654,7 +654,7 @@ def _settle(config: ScenarioConfig, raster: RasterMap, sizes: np.ndarray, agents
 
 def signed_curvature(route: np.ndarray, s_m: float, window_m: float = 4.0) -> float:
     """Heading change per metre of a polyline over +-window / 2 around arc length s."""
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    s = arc_length(route)
     d = np.diff(route, axis=0)
     yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     mid = 0.5 * (s[1:] + s[:-1])

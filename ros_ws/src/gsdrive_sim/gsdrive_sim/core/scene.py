@@ -48,6 +48,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gsdrive_msgs_py.core.geometry_torch import (  # noqa: F401 (re-exported)
+    quat_multiply,
+    rotmat_to_quat,
+)
 from gsdrive_sim.core.gaussians import GaussianSet, num_sh_coeffs, sh_basis, sh_degree_of
 from gsdrive_sim.core.road_map import OBSTACLE_COLUMNS, Lane, RoadMap
 
@@ -226,38 +230,6 @@ def poses_to_matrices(poses: torch.Tensor, n: int | None = None) -> torch.Tensor
                             zero, zero, zero, one], dim=-1).reshape(-1, 4, 4)
     raise ValueError(f'actor_poses must be [A, 4, 4] or [A, 4] (x, y, z, yaw), got '
                      f'{list(poses.shape)}')
-
-
-def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:  # [N, 4] x [N, 4]
-    """Hamilton product a * b of (w, x, y, z) quaternions."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
-                        aw * bx + ax * bw + ay * bz - az * by,
-                        aw * by - ax * bz + ay * bw + az * bx,
-                        aw * bz + ax * by - ay * bx + az * bw], dim=-1)
-
-
-def rotmat_to_quat(R: torch.Tensor) -> torch.Tensor:  # [N, 3, 3] -> [N, 4]
-    """Rotation matrices -> unit (w, x, y, z) quaternions (the best-conditioned branch)."""
-    m = R
-    m00, m11, m22 = m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]
-    cand = torch.stack([
-        torch.stack([1 + m00 + m11 + m22, m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0],
-                     m[:, 1, 0] - m[:, 0, 1]], -1),
-        torch.stack([m[:, 2, 1] - m[:, 1, 2], 1 + m00 - m11 - m22, m[:, 0, 1] + m[:, 1, 0],
-                     m[:, 0, 2] + m[:, 2, 0]], -1),
-        torch.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], 1 - m00 + m11 - m22,
-                     m[:, 1, 2] + m[:, 2, 1]], -1),
-        torch.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1],
-                     1 - m00 - m11 + m22], -1),
-    ], dim=1)  # [N, 4 branches, 4]
-    diag = torch.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22,
-                        1 - m00 - m11 + m22], -1)  # [N, 4]
-    best = diag.argmax(-1)
-    q = cand[torch.arange(R.shape[0], device=R.device), best]
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    return torch.where(q[:, :1] < 0, -q, q)
 
 
 def _fibonacci_dirs(m: int) -> torch.Tensor:  # [m, 3] float64

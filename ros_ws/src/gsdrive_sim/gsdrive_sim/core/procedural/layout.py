@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gsdrive_msgs_py.core.geometry import arc_length
 from gsdrive_sim.core.road_map import Lane, polyline_normals
 
 LAYOUTS: tuple[str, ...] = ('straight', 'curve', 'junction', 't_junction')
@@ -107,10 +108,6 @@ class Layout:
 
 
 # --- polyline helpers ----------------------------------------------------------------------
-
-
-def arc_length(c: np.ndarray) -> np.ndarray:  # [P, 2] -> [P]
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
 
 
 def resample(c: np.ndarray, spacing_m: float) -> np.ndarray:  # [P, 2] -> [Q, 2]

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from gsdrive_msgs_py.core.geometry import quat_multiply, rotmat_to_quat
 from gsdrive_sim.core.gaussians import GaussianSet
 from gsdrive_sim.core.procedural.layout import arc_length, sample_at
 
@@ -61,7 +62,7 @@ class GaussianBuffer:
         """A copy moved by the rigid transform p -> R @ p + t (R [3, 3], t [3])."""
         m, s, q, o, c = self.arrays()
         out = GaussianBuffer()
-        out.add(m @ R.T + t, s, quat_mul(rotmat_to_quat(R[None])[0], q), o, c)
+        out.add(m @ R.T + t, s, quat_multiply(rotmat_to_quat(R[None])[0], q), o, c)
         return out
 
     def to_gaussian_set(self, sh_degree: int = 0, device: torch.device | str = 'cpu',
@@ -78,35 +79,6 @@ class GaussianBuffer:
 
 
 # --- quaternions (numpy, w x y z) ----------------------------------------------------------
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # [..., 4] x [..., 4]
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
-
-
-def rotmat_to_quat(R: np.ndarray) -> np.ndarray:  # [N, 3, 3] -> [N, 4]
-    """Rotation matrices to unit quaternions (best-conditioned branch per row)."""
-    m = R
-    diag = np.stack([1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2],
-                     1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-                     1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-                     1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
-    cand = np.stack([
-        np.stack([diag[:, 0], m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0],
-                  m[:, 1, 0] - m[:, 0, 1]], -1),
-        np.stack([m[:, 2, 1] - m[:, 1, 2], diag[:, 1], m[:, 0, 1] + m[:, 1, 0],
-                  m[:, 0, 2] + m[:, 2, 0]], -1),
-        np.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], diag[:, 2],
-                  m[:, 1, 2] + m[:, 2, 1]], -1),
-        np.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1],
-                  diag[:, 3]], -1)], axis=1)
-    q = cand[np.arange(R.shape[0]), diag.argmax(-1)]
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def frame_quats(u: np.ndarray, v: np.ndarray) -> np.ndarray:  # [N, 3] x [N, 3] -> [N, 4]

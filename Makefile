@@ -11,7 +11,7 @@ PKG_SOURCES := $(shell find ros_ws/src -name package.xml -o -name setup.py -o -n
 PYTEST_ARGS ?=
 DEMO_SCENES ?= 5
 
-.PHONY: all venv build test demo bench clean distclean
+.PHONY: all venv build test unit lint demo bench clean distclean
 
 all: build
 
@@ -31,6 +31,14 @@ $(BUILD_STAMP): $(VENV_STAMP) $(PKG_SOURCES)
 
 test: build
 	scripts/run_tests.sh $(PYTEST_ARGS)
+
+# The fast tier: everything but what needs DDS (`ros`) or compiles / trains (`slow`).
+unit: build
+	scripts/run_tests.sh -m 'not ros and not slow' -q $(PYTEST_ARGS)
+
+# ruff with the rules in pyproject.toml (formatting is not checked yet).
+lint: venv
+	$(VENV)/bin/ruff check ros_ws/src training tests bench scripts
 
 # The two nodes drive DEMO_SCENES held-out scenes over ROS (and in-process beside the expert
 # and constant velocity); the report, episodes and pictures go to artifacts/demo/.

@@ -1,5 +1,12 @@
-"""Test-wide settings: the project's ROS environment, a DDS domain of the suite's own, and
-cleanup of leaked FastDDS shared-memory segments."""
+"""Test-wide settings: the project's ROS environment, a DDS domain of the suite's own, the
+test tiers, and cleanup of leaked FastDDS shared-memory segments.
+
+Tiers (markers registered in pyproject.toml): `ros` marks what starts ROS 2 processes or
+nodes (DDS on localhost), `slow` what compiles or trains. A test that uses the `spawn` or
+`rclpy_node` fixture is `ros` by that alone; the slow tests are listed in SLOW_TESTS (by
+file or test id), so the tier is one list to read. `make unit` runs
+`-m 'not ros and not slow'`; only a selection that holds a `ros` test needs the ROS
+environment (`source scripts/env.sh` after `make build`)."""
 
 from __future__ import annotations
 
@@ -19,17 +26,68 @@ SRC_DIR = ROOT / 'ros_ws' / 'src'
 HELPERS = Path(__file__).resolve().parent / 'helpers'
 
 
-def pytest_configure(config: pytest.Config) -> None:
+# What compiles or trains (the `slow` tier): test files, or test ids without parameters.
+SLOW_TESTS = frozenset({
+    'tests/sim/test_state_probe.py::test_one_compiled_probe_graph_serves_every_scenario_and_batch',
+    'tests/sim/test_recon.py',
+    'tests/policy/test_policy_training.py',
+    'tests/training/test_il.py::test_train_resume_evaluate',
+    'tests/training/test_il.py::test_a_damaged_file_stops_training_with_one_line_naming_skip_damaged',
+    'tests/training/test_ppo_ddp.py',
+    'tests/training/test_ppo_train.py',
+    'tests/training/test_ppo_diagnostics.py',
+    'tests/training/test_batched_acting.py::test_trainer_rollouts_match',
+    'tests/training/test_dagger.py',
+    'tests/training/test_compare.py::test_smoke_two_methods_two_seeds_and_a_sweep',
+    'tests/training/test_demo.py',
+})
+# Fixtures that start DDS participants or ROS processes: their tests are `ros`.
+ROS_FIXTURES = frozenset({'spawn', 'rclpy_node'})
+
+
+def _ros_environment_missing() -> str | None:
     missing = [v for v in ('AMENT_PREFIX_PATH', 'FASTRTPS_DEFAULT_PROFILES_FILE')
                if not os.environ.get(v)]
     if missing or not INSTALL.is_dir():
-        pytest.exit(f'ROS environment missing ({", ".join(missing) or "no ros_ws/install"}): '
-                    'run the suite with `make test` (or `source scripts/env.sh` after '
-                    '`make build`)', returncode=4)
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    os.environ['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'  # child logs reach us at once
-    os.environ['PYTHONUNBUFFERED'] = '1'
-    os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+        return ', '.join(missing) or 'no ros_ws/install'
+    return None
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if _ros_environment_missing() is None:
+        return
+    # Without the ROS environment the pure cores import from the source tree (no message
+    # packages: a test that needs them is `ros` or fails at import).
+    for pkg in sorted(SRC_DIR.iterdir()):
+        if (pkg / pkg.name / '__init__.py').is_file() and str(pkg) not in sys.path:
+            sys.path.insert(0, str(pkg))
+
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ['RCUTILS_LOGGING_BUFFERED_STREAM'] = '0'  # child logs reach us at once
+os.environ['PYTHONUNBUFFERED'] = '1'
+os.environ.setdefault('ROS_DOMAIN_ID', str(100 + os.getpid() % 100))
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark the tiers before `-m` selects (see the module docstring)."""
+    for item in items:
+        path = item.nodeid.split('::')[0]
+        name = item.nodeid.split('[')[0]
+        if path in SLOW_TESTS or name in SLOW_TESTS:
+            item.add_marker(pytest.mark.slow)
+        if ROS_FIXTURES & set(getattr(item, 'fixturenames', ())):
+            item.add_marker(pytest.mark.ros)
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """A selection that holds a `ros` test needs the project's ROS environment."""
+    missing = _ros_environment_missing()
+    if missing and any(item.get_closest_marker('ros') for item in session.items):
+        pytest.exit(f'ROS environment missing ({missing}) for the `ros` tests: run the suite '
+                    'with `make test` (or `source scripts/env.sh` after `make build`), or '
+                    'the fast tier with `make unit`', returncode=4)
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

@@ -339,9 +339,9 @@ def main() -> None:
                    | Annotated[Evaluate, tyro.conf.subcommand('evaluate')])
     try:
         if isinstance(cmd, Train):
-            print(train(cmd))
+            print(train(cmd))  # noqa: T201 (CLI output)
         else:
-            print(json.dumps(evaluate(cmd)['methods'], indent=2))
+            print(json.dumps(evaluate(cmd)['methods'], indent=2))  # noqa: T201 (CLI output)
     except EpisodeReadError as exc:  # a damaged file: its name and the way out, no traceback
         log.error('%s', exc)
         raise SystemExit(2) from None

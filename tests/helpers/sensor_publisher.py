@@ -77,7 +77,7 @@ def main() -> None:
         pubs[t.image(cam.name)] = node.create_publisher(
             import_message_type('sensor_msgs/msg/Image'), t.image(cam.name),
             publisher_qos(t, t.image(cam.name)))
-    print('publisher ready', flush=True)
+    print('publisher ready', flush=True)  # noqa: T201 (the test reads it)
     period = 1.0 / args.rate
     k = 0
     next_t = time.monotonic()
@@ -99,7 +99,7 @@ def main() -> None:
             pub(t.detection_markers, codecs.detections_to_markers(dets))
             pub(t.odometry, codecs.ego_to_odometry(EgoState(stamp, 0.5 * k, 0, 0, 5.0, 0)))
             pub(t.clock, codecs.clock_msg(stamp))
-            print(f'tick {k}', flush=True)
+            print(f'tick {k}', flush=True)  # noqa: T201 (the test reads it)
             k += 1
             next_t += period
             time.sleep(max(0.0, next_t - time.monotonic()))

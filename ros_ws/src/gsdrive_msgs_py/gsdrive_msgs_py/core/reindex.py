@@ -335,9 +335,9 @@ def main(argv: list[str] | None = None) -> int:
         report = reindex(args.input, args.output, overwrite=args.overwrite,
                          chunk_size=args.chunk_size)
     except (FileNotFoundError, ReindexError) as exc:
-        print(f'reindex: error: {exc}', file=sys.stderr)
+        print(f'reindex: error: {exc}', file=sys.stderr)  # noqa: T201 (CLI output)
         return 2
-    print(report.describe())
+    print(report.describe())  # noqa: T201 (CLI output)
     return 0
 
 

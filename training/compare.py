@@ -124,8 +124,10 @@ class Args:
     """Training seeds (each trains its own policy; the test scenes are the same)."""
     updates: int = 200
     """PPO updates per run."""
-    config: Literal['image_free', 'small'] = 'image_free'
-    """Policy config."""
+    config: Literal['image_free', 'small', 'image_free_map', 'small_map', 'tiny', 'tiny_state',
+                    'tiny_map', 'tiny_state_map'] = 'image_free'
+    """Policy config (without --init, every config but `small` starts from a fresh policy;
+    `small` from the shipped IL checkpoint)."""
     init: Path | None = None
     """Initial (IL) checkpoint of the residual-head methods (None: a fresh policy for
     image_free, `ppo.DEFAULT_INIT` for small)."""
@@ -138,9 +140,9 @@ class Args:
     sweep_h: tuple[int, ...] = (1, 3, 6, 10, 15)
     test_count: int = 20
     """The first this many scenes of the evaluation split."""
-    eval_split: Literal['val', 'test'] = 'test'
-    """Where the runs are driven: 'val' to choose settings (reports elsewhere), 'test' only
-    for the final tables."""
+    eval_split: Literal['val', 'test', 'hazard_val', 'hazard_test'] = 'test'
+    """Where the runs are driven: 'val' (or 'hazard_val') to choose settings (reports
+    elsewhere), 'test' (or 'hazard_test': the hazard family) only for the final tables."""
     scene_count: int | None = 200
     """Training scenes: the train split's first this many seeds (None: all 600; the IL
     checkpoints saw 0-199). Every scene's simulator is kept (`max_cached_sims`)."""
@@ -256,7 +258,7 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
 
 def init_for(args: Args, spec: MethodSpec) -> Path | None:
     """The checkpoint `spec` starts from (None: a fresh policy)."""
-    fresh = args.init is None and args.config == 'image_free'
+    fresh = args.init is None and args.config != 'small'
     if spec.action_head == 'direct':
         if args.direct_head_init is None and not fresh:
             raise ValueError('direct_head starts from an IL checkpoint with the direct head: '
@@ -280,7 +282,7 @@ def make_jobs(args: Args) -> tuple[list[Job], dict[str, dict[int, str]]]:
         for seed in args.seeds if per_seed else (None,):
             jobs.append(Job(name, seed, build))
 
-    fresh = args.init is None and args.config == 'image_free'
+    fresh = args.init is None and args.config != 'small'
     base = trainer_args(args, args.seeds[0], None)
     for name in args.methods:
         if name == 'expert':

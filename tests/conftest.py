@@ -54,8 +54,11 @@ def _ros_environment_missing() -> str | None:
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    if _ros_environment_missing() is None:
+    missing = _ros_environment_missing()
+    if missing is None:
         return
+    if 'not ros' not in (config.option.markexpr or ''):  # the ros tests' modules import rclpy
+        pytest.exit(_missing_message(missing), returncode=4)
     # Without the ROS environment the pure cores import from the source tree (no message
     # packages: a test that needs them is `ros` or fails at import).
     for pkg in sorted(SRC_DIR.iterdir()):
@@ -85,9 +88,13 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     """A selection that holds a `ros` test needs the project's ROS environment."""
     missing = _ros_environment_missing()
     if missing and any(item.get_closest_marker('ros') for item in session.items):
-        pytest.exit(f'ROS environment missing ({missing}) for the `ros` tests: run the suite '
-                    'with `make test` (or `source scripts/env.sh` after `make build`), or '
-                    'the fast tier with `make unit`', returncode=4)
+        pytest.exit(_missing_message(missing), returncode=4)
+
+
+def _missing_message(missing: str) -> str:
+    return (f'ROS environment missing ({missing}) for the `ros` tests: run the suite with '
+            '`make test` (or `source scripts/env.sh` after `make build`), or only the pure '
+            "tier with `-m 'not ros'`")
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:

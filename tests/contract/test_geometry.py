@@ -4,8 +4,10 @@ numpy module stays free of torch (the codecs and the MCAP reader import it)."""
 from __future__ import annotations
 
 import math
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -79,4 +81,5 @@ def test_quaternion_twins_agree() -> None:
 def test_the_numpy_geometry_imports_no_torch() -> None:
     code = ('import sys; import gsdrive_msgs_py.core.geometry; '
             'sys.exit(int("torch" in sys.modules))')
-    assert subprocess.run([sys.executable, '-c', code], timeout=60).returncode == 0
+    env = {**os.environ, 'PYTHONPATH': str(Path(g.__file__).parents[2])}
+    assert subprocess.run([sys.executable, '-c', code], env=env, timeout=60).returncode == 0

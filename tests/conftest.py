@@ -36,7 +36,6 @@ SLOW_TESTS = frozenset({
     'tests/training/test_ppo_ddp.py',
     'tests/training/test_ppo_train.py',
     'tests/training/test_ppo_diagnostics.py',
-    'tests/training/test_batched_acting.py::test_trainer_rollouts_match',
     'tests/training/test_dagger.py',
     'tests/training/test_compare.py::test_smoke_two_methods_two_seeds_and_a_sweep',
     'tests/training/test_demo.py',

@@ -46,6 +46,7 @@ from torch import Tensor
 
 from gsdrive_msgs_py.core import TRAJECTORY_SPEC
 from gsdrive_msgs_py.core.checks import require_finite
+from gsdrive_msgs_py.core.geometry_torch import wrap_angle
 from gsdrive_sim.core.agents import Leaders, find_leaders, idm_step, make_paths
 from gsdrive_sim.core.dynamics import ego_box, world_to_ego
 from gsdrive_sim.core.sim import Simulator
@@ -251,7 +252,7 @@ class Expert:
         # The route's own curvature over the lookahead: heading change per metre.
         h0 = self._route_heading(state.route_s_m)
         h1 = self._route_heading(state.route_s_m + look)
-        dh = torch.remainder(h1 - h0 + math.pi, 2.0 * math.pi) - math.pi
+        dh = wrap_angle(h1 - h0)
         kappa_route = dh / look
         vv = torch.maximum(v_end, state.ego_speed_mps).clamp_min(1.0)
         dk = cfg.max_correction_accel_mps2 / (vv * vv)

@@ -9,7 +9,8 @@ Per update: collect `num_envs x num_steps` transitions from a `RolloutBackend` (
 does not know which: in-process simulators, or sim nodes over ROS, here or on other hosts of
 the DDS domain, as training.rl.ros_backend's docstring shows), compute the shaped reward,
 GAE, and run the PPO epochs. The maths is `training.rl.ppo_math`'s; what this module
-decides:
+decides follows, and the measurements behind these choices are in
+reports/rl/design_notes.md:
 
 - Probe credit. The probe term of transition t is computed at s_{t+1}, after a_t was
   executed: K candidates are drawn from obs_{t+1} (the observation the next action is
@@ -31,19 +32,13 @@ decides:
 - Candidates. `GSDrivePolicy.sample_candidates` at K guidance scales drawn in
   [0, cfg_scale], each run reduced to its top mode (`RLConfig.mode_rule`), from the
   candidate generator: probes draw their own random stream, apart from the action draws.
-- Sampling sharpness (a deviation). The paper's anchor logits at tau_s are nearly flat
-  (on the shipped `small` IL policy and 24 real observations, the argmax pair holds 0.3 %
-  of the mass on the 121 x 61 grid). The action distribution is softmax(logit_scale x
-  logits) on both heads, in sampling and in every log-probability, entropy and KL of the
-  update (`action_logits`, the one place it is applied); greedy inference (the policy node)
-  is unchanged by it. Measured there, mass on the argmax pair / within one anchor of it on
-  each axis / entropy: scale 4: 0.16 / 0.51 / 3.7 nats; 8: 0.40 / 0.82 / 1.9;
-  16: 0.64 / 0.97 / 1.0; 32: 0.84 / 1.00 / 0.45. Default 16: the sampled IL policy stays
-  within one anchor (0.1 m on each axis) of greedy 97 % of the time, and keeps about a nat
-  of entropy to explore with. Closed loop on the first 10 val scenes (log replay; the val
-  split chooses settings), SR / CR / ER: greedy 0.7 / 0.2 / 27.6; sampled at 8: 0.4 / 0.1
-  / 11.6; at 16: 0.8 / 0.2 / 28.9; at 32: 0.7 / 0.3 / 26.2; greedy after the handover
-  (alpha_L 0.5): 0.7 / 0.1 / 26.0, sampled at 16: 0.7 / 0.2 / 27.2.
+- Sampling sharpness (a deviation). The paper's anchor logits at tau_s are nearly flat,
+  so sampling from them would act almost at random. The action distribution is
+  softmax(logit_scale x logits) on both heads, in sampling and in every log-probability,
+  entropy and KL of the update (`action_logits`, the one place it is applied); greedy
+  inference (the policy node) is unchanged by it. The default scale (16) keeps the sampled
+  IL policy close to greedy while leaving entropy to explore with (design_notes.md: the
+  sweep over scales, open and closed loop).
 - IL -> RL handover. The paper raises the residual ratio (1 - alpha_L) for RL and gives no
   number; NOTES gives alpha_L = 0.8 in IL. Ours: alpha_L = 0.5 in RL (`RLConfig.alpha_l`),
   written into the policy's config (so checkpoints and the policy node use it). The RL
@@ -55,19 +50,17 @@ decides:
   head has its own learning rate (`RLConfig.value_learning_rate`, ours: 1e-3): the IL
   checkpoint's value head is untrained, the returns are tens, and at the release's 1e-5
   Adam's ~lr-sized steps could move its output by about one unit in the warm-up's 800.
-- Logit scale and learning rate. The logit scale multiplies every logit change by 16 too,
-  so the release's 1e-5 moves the sampled policy faster than it would unscaled: on the
-  `small` IL policy the first five PPO updates clip 14-39 % of the samples and the old ->
-  new KL early stop ends some of them after 5-15 of their 16 steps.
+- Logit scale and learning rate. The logit scale multiplies every logit change too, so the
+  release's 1e-5 moves the sampled policy faster than it would unscaled: the first updates
+  clip many samples and the old -> new KL early stop ends some of them early
+  (design_notes.md has how many).
 - Frozen backbone (a deviation; `RLConfig.freeze`: 'none' trains it too). RL trains
   everything after the camera backbone (the lift-splat BEV, the fusion, the flow head, the
   action, mode and value heads); the ResNet keeps its IL weights. The paper does not say
   which parts RL updates. Ours, because: its BatchNorm already stays in eval mode (below);
   a 4M-parameter perception net is the part least served by 32-sample policy gradients;
-  and the backbone is most of the cost. On the `small` policy here (one torch thread,
-  beside other runs), forward + backward of a minibatch of 4 took 284 ms; 142 ms with the
-  backbone frozen, of which its no-grad forward was 85 ms, so about 57 ms from kept
-  features. Each step's features are computed once in collection and kept in the rollout.
+  and the backbone is most of the cost (design_notes.md: the timings). Each step's
+  features are computed once in collection and kept in the rollout.
   The frozen reference's logits and every PPO minibatch start from them, instead of
   running the backbone again (the reference's backbone is the same frozen IL one). The
   image-free config has no backbone, so this changes nothing there.
@@ -196,7 +189,7 @@ class RLConfig:
 
     Attributes:
         logit_scale: The action distribution is softmax(logit_scale x logits) (a deviation;
-            16 keeps the sampled IL policy within one anchor of greedy 97 % of the time).
+            reports/rl/design_notes.md has the sweep behind the default 16).
         alpha_l: alpha_L of the logit mix in RL (IL: 0.8); the residual ratio is 1 - alpha_L.
         cfg_scale: Guidance scale of the policy's forward pass in rollouts and updates
             (None: the config's, 1.0; NOTES: 1.0 in rollouts).
@@ -471,8 +464,8 @@ class PPOTrainer:
         """The value targets' running statistics (None: raw returns)."""
         value_ids = {id(p) for p in self.policy.value_head.parameters()}
         lr = args.ppo.learning_rate
-        # fused: one kernel over all parameters (2.0 against 5.2 ms a step for image_free,
-        # 3.5 against 11.1 for small, on this CPU; the same update up to rounding).
+        # fused: one kernel over all parameters, the same update up to rounding and faster
+        # (reports/rl/design_notes.md).
         self.optimizer = torch.optim.Adam([
             {'params': [p for p in self.policy.parameters()
                         if id(p) not in value_ids and p.requires_grad], 'lr': lr},
@@ -917,13 +910,14 @@ def paper_preset() -> Args:
 def cpu_preset() -> Args:
     """PPO that can learn at CPU scale (issue 23), from the `tiny_state_map` config.
 
-    Why each setting (reports/rl/long: with the paper's 32 samples an update, 22-31 % of
-    samples clip, 60-88 % of updates stop early, and no variant leaves its IL start):
+    Why each setting (reports/rl/val/README.md and reports/rl/long/README.md: with the
+    paper's 32 samples an update, many samples clip, most updates stop early, and no variant
+    leaves its IL start):
     - 512 samples an update (32 envs x 16 steps, one batched policy forward for the 32:
       `BackendConfig.batched`), advantages normalised over those 512, minibatches of 128,
       4 epochs: 16 Adam steps an update as the paper's rollout takes, each on 32x the data.
     - The critic does not train the encoder (`RLConfig.critic='detached'`): the value loss
-      (13-186) otherwise dominates the shared encoder's gradient.
+      (reports/rl/long/README.md) otherwise dominates the shared encoder's gradient.
     - Candidates from different modes with noisy starts (`mode_rule='spread'`, 0.3 m) at
       guidance scales in [0, 2]: the paper's "K diverse trajectory candidates", not one
       mode at K scales.

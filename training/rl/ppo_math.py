@@ -87,11 +87,9 @@ The choices, and where they leave the paper:
   do not define it; it is the only other statistic of the candidate set).
 - Potential variant (ours, a deviation: `variant='potential'`). Eq. (16) adds
   w_probe Phi(s_{t+1}) to every reward, Phi(s) = max_K of the probe returns from s: a
-  state's level (about 4.5 per step here, against a base reward of about 1) enters every
-  reward and the return, and its noise (K sampled candidates) every advantage. At the
-  release's 32k steps (1,000 updates, image-free, 3 seeds) its value loss stayed about
-  10x PPO's, its KL to the IL policy about 2x, and it collided more (test CR 0.248
-  against 0.193 over 200 episodes a run; reports/rl/long). The potential
+  state's level (several times the base reward here) enters every reward and the return,
+  and its noise (K sampled candidates) every advantage; measured, its value loss and its
+  KL to the IL policy stay well above PPO's and it collides more. The potential
   form w_probe (gamma Phi(s_{t+1}) - Phi(s_t)) (`potential_shaping`) keeps what credits
   a_t (Phi(s_{t+1}) still depends on it) and takes out Phi(s_t), which a_t cannot change;
   the sum over an episode telescopes, so the best policy is the base reward's. The
@@ -99,8 +97,8 @@ The choices, and where they leave the paper:
   live envs and the new episode's first state of the others, so it costs one extra probe,
   at the very start. At a time limit the final state is not probed (the back end has
   reset): Phi = 0 there, a bias of -gamma Phi(s_T) on truncated transitions only.
-  Measured (3 seeds, 200 test episodes a run): CR 0.180 against eq. (16)'s 0.248 and
-  PPO's 0.193, so it beats eq. (16) and is level with PPO; not the default.
+  Measured, it beats eq. (16) and is level with PPO without probing; it is not the default.
+  The numbers: reports/rl/design_notes.md and reports/rl/long/README.md.
 - Time limit inside a probe. `Simulator.probe` ignores the episode's time limit (a
   candidate rolls all H steps unless it terminates), so its returns need nothing here and
   `renormalise_time_limit` is off by default. It is for a back end whose probe stops

@@ -31,9 +31,9 @@ from gsdrive_sim.core.log_scenario import (
 from gsdrive_sim.core.road_map import Lane, RoadMap
 from gsdrive_sim.core.scenario import Scenario, cached_scenario
 from gsdrive_sim.core.scene import GaussianScene
+from gsdrive_sim.core.session import SimSession, SimSessionConfig, SimSessionError
 from gsdrive_sim.core.sim import SimConfig, Simulator
 from gsdrive_sim.ros.record_scenario import record_scenario
-from gsdrive_sim.ros.session import SimSession, SimSessionConfig, SimSessionError
 
 # Scenario 4: a turn at a junction within the first 12 steps, three tracks (one seen
 # throughout, one that leaves and comes back in range, one seen in two frames only).

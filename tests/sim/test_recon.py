@@ -221,7 +221,7 @@ def test_update_renders_an_obstacle_added_in_the_new_drive(episode: Path, tmp_pa
 
 def test_cli_fit_and_update_write_scenes_the_sim_session_drives(episode: Path,
                                                                 tmp_path: Path) -> None:
-    from gsdrive_sim.ros.session import SimSession, SimSessionConfig
+    from gsdrive_sim.core.session import SimSession, SimSessionConfig
     from training.reconstruct import main
 
     out = tmp_path / 'scene_a.npz'
@@ -253,7 +253,7 @@ def test_cli_fit_and_update_write_scenes_the_sim_session_drives(episode: Path,
 
 
 def test_a_nuscenes_scene_reconstructs_and_drives_the_sim_session(tmp_path: Path) -> None:
-    from gsdrive_sim.ros.session import SimSession, SimSessionConfig
+    from gsdrive_sim.core.session import SimSession, SimSessionConfig
     from tests.helpers import nuscenes_fixture as nf
     from training.import_nuscenes import Args, import_scene
     from training.reconstruct import main

@@ -11,7 +11,7 @@ import pytest
 
 from gsdrive_msgs_py.core import nuscenes_rig
 from gsdrive_sim.core.scenario import make_scenario
-from gsdrive_sim.ros.session import (
+from gsdrive_sim.core.session import (
     MAX_PROBE_CANDIDATES,
     MAX_PROBE_HORIZON,
     SimSession,

@@ -247,7 +247,7 @@ def test_bad_inputs_raise_value_errors() -> None:
 
 
 def test_the_node_session_passes_compile_probe_to_the_simulator() -> None:
-    from gsdrive_sim.ros.session import SimSession, SimSessionConfig
+    from gsdrive_sim.core.session import SimSession, SimSessionConfig
     for flag in (False, True):
         session = SimSession(SimSessionConfig(compile_probe=flag), nuscenes_rig(64, 32))
         session.reset('', 0)

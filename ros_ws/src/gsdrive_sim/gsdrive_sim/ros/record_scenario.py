@@ -34,8 +34,8 @@ from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
 from gsdrive_sim.core.render_rig import depth_points, to_rgb8
 from gsdrive_sim.core.scenario import ScenarioConfig, make_scenario
 from gsdrive_sim.core.scene import GaussianScene
+from gsdrive_sim.core.session import step_result
 from gsdrive_sim.core.sim import EPISODE_EVENTS, SimConfig, Simulator
-from gsdrive_sim.ros.session import step_result
 from gsdrive_sim.ros.sim_node import step_info_msg
 
 logger = logging.getLogger(__name__)

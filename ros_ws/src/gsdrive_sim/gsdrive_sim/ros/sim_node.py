@@ -62,9 +62,7 @@ from gsdrive_msgs_py.ros.contract import (
 )
 from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_sim.core.reward import REWARD_PARAMETER_PREFIX, RewardConfig
-from gsdrive_sim.core.sim import EPISODE_EVENTS
-from gsdrive_sim.core.snapshots import SnapshotError, SnapshotStore
-from gsdrive_sim.ros.session import (
+from gsdrive_sim.core.session import (
     MAX_PROBE_CANDIDATES,
     SimSession,
     SimSessionConfig,
@@ -73,6 +71,8 @@ from gsdrive_sim.ros.session import (
     parse_seed_list,
     release_freed_memory,
 )
+from gsdrive_sim.core.sim import EPISODE_EVENTS
+from gsdrive_sim.core.snapshots import SnapshotError, SnapshotStore
 
 # Realtime: an action answering one of this many latest observations is taken.
 ANSWERABLE_OBSERVATIONS = 64

@@ -76,7 +76,7 @@ reports/rl/design_notes.md:
 - Randomness: three torch Generators (actions, candidates, minibatch order) and the back
   end's numpy Generator, all seeded from `Args.seed` and saved in every checkpoint with the
   optimiser, the KL controller, the reference policy and the back end's states: `--resume`
-  continues bit-for-bit.
+  continues bit-for-bit (training.rl.checkpointing writes and reads them).
 - Data-parallel learners (`--distributed`, under torchrun; training.rl.distributed has the
   helpers). Each rank collects `num_envs x num_steps` of its own: its back end and
   generators are seeded `rank_seed(seed, rank)` (rank 0 keeps `seed`), and each rank has
@@ -108,8 +108,6 @@ import dataclasses
 import logging
 import math
 import time
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, NamedTuple
@@ -121,12 +119,12 @@ from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
 from gsdrive_msgs_py.core import CameraRig, nuscenes_rig
-from gsdrive_policy.core.checkpoint import load_checkpoint, save_checkpoint
+from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.config import PolicyConfig, get_config
 from gsdrive_policy.core.heads import pool_queries
 from gsdrive_policy.core.observation import Observation
 from gsdrive_policy.core.policy import GSDrivePolicy
-from training.rl import distributed
+from training.rl import checkpointing, distributed
 from training.rl.backend import (
     BackendConfig,
     BatchedInProcessBackend,
@@ -171,13 +169,13 @@ def shipped_policy(name: str = 'il_small.pt') -> Path:
 
 
 DEFAULT_INIT = shipped_policy()
-CHECKPOINT_KIND = 'gsdrive-ppo/1'
-RANK_STATE_KIND = 'gsdrive-ppo-rank/1'
+# The checkpoint's names, where callers have always imported them (training.rl.checkpointing).
+CHECKPOINT_KIND = checkpointing.CHECKPOINT_KIND
+RANK_STATE_KIND = checkpointing.RANK_STATE_KIND
+args_to_dict = checkpointing.args_to_dict
+args_from_dict = checkpointing.args_from_dict
 # UpdateStats fields logged under losses/ (the rest go to charts/).
 LOSS_NAMES = ('policy_loss', 'value_loss', 'entropy', 'kl_penalty')
-# The optional trainer parts a checkpoint resumes only with (PPOTrainer._load_optional).
-CYCLE_SETTING = 'the cyclic IL phases (cycle.episodes)'
-VALUE_NORM_SETTING = 'value normalisation (rl.value_norm)'
 # RLConfig.freeze -> the policy's modules that keep their IL weights in RL.
 FREEZE = {'none': (), 'backbone': ('backbone',),
           'encoder': ('backbone', 'lss', 'agents', 'ego_route', 'fusion', 'flow')}
@@ -793,44 +791,15 @@ class PPOTrainer:
         agreed = distributed.all_mean(local.to(self.device))
         return dict(zip(['loss', *names], agreed.unbind(), strict=True))
 
-    # --- checkpoints ----------------------------------------------------------------------
+    # --- checkpoints (training.rl.checkpointing) -----------------------------------------
 
     def state_dict(self) -> dict[str, Any]:
         """Everything but the policy's weights (those are the checkpoint's own)."""
-        return {'kind': CHECKPOINT_KIND, 'update': self.update_index,
-                'kl': self.kl.state_dict(),
-                'generators': {k: g.get_state() for k, g in self.generators.items()},
-                'backend': self.backend.state_dict(), 'potential': self.potential,
-                'cycle': None if self.il_phase is None else self.il_phase.state_dict(),
-                'value_norm': None if self.value_norm is None else self.value_norm.state_dict(),
-                'reference': {k: v.detach().cpu().clone()
-                              for k, v in self.reference.state_dict().items()}}
+        return checkpointing.trainer_state(self)
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `state_dict`'s output (the policy and optimiser are loaded apart)."""
-        if state.get('kind') != CHECKPOINT_KIND:
-            raise ValueError(f'not a {CHECKPOINT_KIND} trainer state: {state.get("kind")!r}')
-        self.update_index = int(state['update'])
-        self.kl.load_state_dict(state['kl'])
-        for k, g in self.generators.items():
-            g.set_state(state['generators'][k])
-        self.backend.load_state_dict(state['backend'])
-        self.reference.load_state_dict(state['reference'])
-        self.obs = self.backend.observations()
-        self.potential = state.get('potential')
-        self._load_optional(CYCLE_SETTING, self.il_phase, state.get('cycle'))
-        self._load_optional(VALUE_NORM_SETTING, self.value_norm, state.get('value_norm'))
-
-    @staticmethod
-    def _load_optional(what: str, part: Any, saved: dict[str, Any] | None) -> None:
-        """Load an optional part's state (the cyclic IL phases, the value statistics):
-        the checkpoint and the run must both have it or both not."""
-        if (saved is None) != (part is None):
-            trained, run = ('without', 'with') if saved is None else ('with', 'without')
-            raise ValueError(f'the checkpoint was trained {trained} {what} and this run is '
-                             f'set {run}: resume with the setting it was trained with')
-        if part is not None:
-            part.load_state_dict(saved)
+        checkpointing.load_trainer_state(self, state)
 
     def save(self, path: Path, rig: CameraRig | None, metadata: dict | None = None) -> None:
         """A policy checkpoint (`load_checkpoint` / the policy node read it) that also holds
@@ -839,43 +808,15 @@ class PPOTrainer:
         Data-parallel: rank 0 writes it, rank r > 0 its `rank_state_dict` to
         `distributed.rank_path(path, r)`; every rank returns once all are written.
         """
-        if self.dist.rank > 0:
-            own = distributed.rank_path(path, self.dist.rank)
-            tmp = own.with_name(own.name + '.tmp')
-            torch.save(self.rank_state_dict(), tmp)
-            tmp.replace(own)  # as save_checkpoint: never a half-written file
-        else:
-            meta = dict(metadata or {})
-            meta['rl'] = self.state_dict()
-            save_checkpoint(path, self.policy, self.update_index, rig,
-                            self.optimizer.state_dict(), meta)
-        distributed.barrier()
-
-    # --- data-parallel: each rank's own state ---------------------------------------------
+        checkpointing.save(self, path, rig, metadata)
 
     def rank_state_dict(self) -> dict[str, Any]:
         """What only this rank has: its generators and back end (the rest is rank 0's)."""
-        return {'kind': RANK_STATE_KIND, 'update': self.update_index, 'rank': self.dist.rank,
-                'world_size': self.dist.world_size,
-                'generators': {k: g.get_state() for k, g in self.generators.items()},
-                'backend': self.backend.state_dict(), 'potential': self.potential,
-                'cycle': None if self.il_phase is None else self.il_phase.state_dict()}
+        return checkpointing.rank_state(self)
 
     def load_rank_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `rank_state_dict`'s output, after `load_state_dict` of rank 0's state."""
-        if state.get('kind') != RANK_STATE_KIND:
-            raise ValueError(f'not a {RANK_STATE_KIND} rank state: {state.get("kind")!r}')
-        mine = (self.update_index, self.dist.rank, self.dist.world_size)
-        saved = (int(state['update']), int(state['rank']), int(state['world_size']))
-        if saved != mine:
-            raise ValueError(f'rank state is of (update, rank, world size) {saved}, this '
-                             f'trainer is at {mine}')
-        for k, g in self.generators.items():
-            g.set_state(state['generators'][k])
-        self.backend.load_state_dict(state['backend'])
-        self.obs = self.backend.observations()
-        self.potential = state.get('potential')
-        self._load_optional(CYCLE_SETTING, self.il_phase, state.get('cycle'))
+        checkpointing.load_rank_state(self, state)
 
 
 def update_scalars(trainer: PPOTrainer, rollout: Rollout, stats: UpdateStats
@@ -948,42 +889,6 @@ def preset_args(name: str, **changes: Any) -> Args:
     return dataclasses.replace(base, **changes)
 
 
-def args_to_dict(args: Any) -> Any:
-    """Settings (nested dataclasses) as plain data a checkpoint holds (paths as str)."""
-    if dataclasses.is_dataclass(args):
-        return {f.name: args_to_dict(getattr(args, f.name)) for f in dataclasses.fields(args)}
-    if isinstance(args, Path):
-        return str(args)
-    if isinstance(args, tuple | list):
-        return [args_to_dict(v) for v in args]
-    return args
-
-
-def args_from_dict(cls: type, data: dict[str, Any]) -> Any:
-    """`args_to_dict`'s inverse: the dataclass `cls` (e.g. `Args`) rebuilt from its data."""
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = set(data) - names
-    if unknown:
-        raise ValueError(f'{cls.__name__} has no fields {sorted(unknown)}')
-    return cls(**{k: _from_plain(hints[k], v) for k, v in data.items()})
-
-
-def _from_plain(hint: Any, value: Any) -> Any:
-    if value is None:
-        return None
-    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union,
-                                                                  types.UnionType) else (hint,)
-    for option in options:
-        if dataclasses.is_dataclass(option) and isinstance(value, dict):
-            return args_from_dict(option, value)
-        if option is Path:
-            return Path(value)
-        if typing.get_origin(option) is tuple and isinstance(value, list):
-            return tuple(value)
-    return value
-
-
 def handover(policy: GSDrivePolicy, rl: RLConfig) -> GSDrivePolicy:
     """The IL -> RL handover: alpha_L of the logit mix set to the RL value (in place)."""
     cfg = policy.cfg
@@ -1002,21 +907,11 @@ def resume_trainer(path: Path, args: Args, backend: RolloutBackend | None = None
         backend: The environments (default: an `InProcessBackend` of `args.backend`); their
             states are replaced by the checkpoint's.
     """
-    ck = load_checkpoint(path, args.device)
-    state = ck.metadata.get('rl')
-    if state is None or ck.optimizer is None:
-        raise ValueError(f'{path}: not a PPO checkpoint (no trainer or optimiser state)')
+    ck = checkpointing.read_checkpoint(path, args.device)
     if backend is None:
         backend = make_backend(args, ck.config, ck.rig)
     trainer = PPOTrainer(ck.policy, backend, args, copy.deepcopy(ck.policy))
-    trainer.optimizer.load_state_dict(ck.optimizer)
-    trainer.load_state_dict(state)
-    if trainer.dist.rank > 0:  # data-parallel: this rank's generators and back end
-        own = distributed.rank_path(path, trainer.dist.rank)
-        if not own.exists():
-            raise ValueError(f'{own}: no state of rank {trainer.dist.rank} beside {path} '
-                             f'(resume on the world size that wrote it)')
-        trainer.load_rank_state_dict(torch.load(own, map_location='cpu', weights_only=True))
+    checkpointing.restore(trainer, ck, path)
     return trainer, ck.rig
 
 

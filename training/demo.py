@@ -329,7 +329,7 @@ def drive_in_process(args: Args, seeds: Sequence[int]) -> list[EpisodeResult]:
 
 
 def _default_checkpoint() -> Path:
-    from gsdrive_policy.ros.policy_node import default_checkpoint
+    from gsdrive_policy.ros.share import default_checkpoint
     return default_checkpoint()
 
 

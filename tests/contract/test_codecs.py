@@ -14,6 +14,7 @@ from rclpy.serialization import serialize_message
 
 from gsdrive_msgs_py.core import (
     DEFAULT_ANCHOR_GRID,
+    STEP_REWARD_TERMS,
     AnchorAction,
     AnchorGrid,
     AnchorGridMismatch,
@@ -22,6 +23,7 @@ from gsdrive_msgs_py.core import (
     EgoState,
     MultiModeTrajectory,
     Route,
+    StepReport,
     nuscenes_rig,
 )
 from gsdrive_msgs_py.core.mcap_io import TypeRegistry
@@ -289,6 +291,38 @@ def test_route_round_trip(wire) -> None:
         Route(0, np.zeros((1, 2)))
     with pytest.raises(codecs.FrameMismatch):
         codecs.route_from_path(codecs.route_to_path(route), 'base_link')
+
+
+def _step_report(**changes: object) -> StepReport:
+    terms = {name: 0.125 * (i + 1) for i, name in enumerate(STEP_REWARD_TERMS)}
+    fields = dict(reward=sum(terms.values()), terminated=True, truncated=False, terms=terms,
+                  collided_dynamic=False, collided_static=True, off_road=False, deviated=True,
+                  wrong_way=False, route_complete=True, time_limit=False, progress_m=1.5,
+                  route_progress_m=42.25, lateral_offset_m=-0.75, heading_error_rad=0.0625,
+                  step_index=17)
+    return StepReport(**(fields | changes))
+
+
+@BOTH
+def test_step_report_to_msg(wire) -> None:
+    report = _step_report()
+    msg = wire(codecs.step_report_to_msg(report, 8_500_000_000))
+    assert codecs.stamp_to_ns(msg.stamp) == 8_500_000_000
+    assert {name: getattr(msg, f'reward_{name}') for name in STEP_REWARD_TERMS} == report.terms
+    for name in ('collided_dynamic', 'collided_static', 'off_road', 'deviated', 'wrong_way',
+                 'route_complete', 'time_limit', 'progress_m', 'route_progress_m',
+                 'lateral_offset_m', 'heading_error_rad', 'step_index'):
+        assert getattr(msg, name) == getattr(report, name), name
+    # Every reward field of the message is a term of the report.
+    from gsdrive_interfaces.msg import StepInfo
+    rewards = {f.removeprefix('reward_') for f in StepInfo.get_fields_and_field_types()
+               if f.startswith('reward_')}
+    assert rewards == set(STEP_REWARD_TERMS)
+
+
+def test_step_report_refuses_other_terms() -> None:
+    with pytest.raises(ValueError, match='terms'):
+        _step_report(terms={'survival': 1.0})
 
 
 @BOTH

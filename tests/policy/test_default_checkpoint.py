@@ -27,7 +27,7 @@ def _sha256(path: Path) -> str:
 
 
 def test_the_default_policy_is_installed_and_intact() -> None:
-    from gsdrive_policy.ros.policy_node import default_checkpoint
+    from gsdrive_policy.ros.share import default_checkpoint
 
     path = default_checkpoint()
     assert path.is_file(), path
@@ -45,7 +45,7 @@ def test_the_default_policy_is_installed_and_intact() -> None:
 def test_the_gsdrive_rl_policy_ships_beside_it() -> None:
     """`make demo` drives the GSDrive (PPO + probing) checkpoint beside the IL default: it
     is installed, intact, a PPO run from the default IL policy, and infers as exported."""
-    from gsdrive_policy.ros.policy_node import default_checkpoint
+    from gsdrive_policy.ros.share import default_checkpoint
 
     source = SOURCE.with_name('gsdrive_small.pt')
     path = default_checkpoint().with_name(source.name)

@@ -211,7 +211,7 @@ def test_bad_camera_info_is_reported_then_a_mixed_rig_is_answered(spawn, rclpy_n
 def test_nan_checkpoint_publishes_nothing_and_keeps_running(spawn, rclpy_node,
                                                              tmp_path: Path) -> None:
     from gsdrive_policy.core.checkpoint import load_checkpoint, save_checkpoint
-    from gsdrive_policy.ros.policy_node import default_checkpoint
+    from gsdrive_policy.ros.share import default_checkpoint
 
     shipped = load_checkpoint(default_checkpoint())
     with torch.no_grad():

@@ -268,7 +268,7 @@ def test_default_cameras_are_what_the_shipped_policy_trained_on() -> None:
     import rclpy
 
     from gsdrive_policy.core.checkpoint import load_checkpoint
-    from gsdrive_policy.ros.policy_node import default_checkpoint
+    from gsdrive_policy.ros.share import default_checkpoint
     from gsdrive_sim.ros.sim_node import SimNode
 
     trained = load_checkpoint(default_checkpoint()).rig.cameras[0].intrinsics

@@ -27,18 +27,21 @@ from gsdrive_msgs_py.core.rig import (
 )
 from gsdrive_msgs_py.core.types import (
     STATIC_TRACK_ID_BASE,
+    STEP_REWARD_TERMS,
     AnchorAction,
     Detections,
     EgoState,
     MultiModeTrajectory,
     Route,
+    StepReport,
 )
 
 __all__ = [
     'ANCHOR_GRIDS', 'CAMERA_NAMES', 'DEFAULT_ANCHOR_GRID', 'DEFAULT_NAMESPACE', 'EGO_FRAME',
-    'RELEASE_ANCHOR_GRID', 'STATIC_TRACK_ID_BASE', 'TRAJECTORY_SPEC', 'WORLD_FRAME',
+    'RELEASE_ANCHOR_GRID', 'STATIC_TRACK_ID_BASE', 'STEP_REWARD_TERMS', 'TRAJECTORY_SPEC',
+    'WORLD_FRAME',
     'AnchorAction', 'AnchorGrid', 'AnchorGridMismatch', 'Camera', 'CameraIntrinsics',
     'CameraRig', 'Detections', 'EgoState',
-    'MultiModeTrajectory', 'Route', 'Topics', 'TrajectorySpec', 'check_grid_hash',
+    'MultiModeTrajectory', 'Route', 'StepReport', 'Topics', 'TrajectorySpec', 'check_grid_hash',
     'normalize_namespace', 'nuscenes_rig', 'optical_frame_id',
 ]

@@ -284,6 +284,57 @@ class EgoState:
         return T
 
 
+# The weighted reward terms of a step, as `StepReport.terms` keys and, prefixed `reward_`,
+# as gsdrive_interfaces/StepInfo fields (comfort is the sum of the simulator's
+# acceleration and jerk terms).
+STEP_REWARD_TERMS: tuple[str, ...] = (
+    'survival', 'progress', 'collision_dynamic', 'collision_static', 'off_road', 'comfort',
+    'completion', 'off_route', 'deviation', 'heading',
+)
+
+
+@dataclass(frozen=True)
+class StepReport:
+    """One simulator step of one episode as plain values: what the sim's step service
+    answers and what `sim/step_info` carries (`codecs.step_report_to_msg`).
+
+    Attributes:
+        reward: The step's reward (the sum of `terms`).
+        terminated, truncated: The episode ended at this step (by an event / at the time
+            limit).
+        terms: STEP_REWARD_TERMS name -> weighted reward term.
+        collided_dynamic, collided_static, off_road, deviated, wrong_way, route_complete,
+            time_limit: The step's events (the simulator's `StepInfo` flags).
+        progress_m: Metres gained along the route this step.
+        route_progress_m: Route arc length of the ego.
+        lateral_offset_m: Signed offset from the route (left positive).
+        heading_error_rad: Ego heading minus the route's.
+        step_index: Step index of the new state.
+    """
+
+    reward: float
+    terminated: bool
+    truncated: bool
+    terms: dict[str, float]
+    collided_dynamic: bool
+    collided_static: bool
+    off_road: bool
+    deviated: bool
+    wrong_way: bool
+    route_complete: bool
+    time_limit: bool
+    progress_m: float
+    route_progress_m: float
+    lateral_offset_m: float
+    heading_error_rad: float
+    step_index: int
+
+    def __post_init__(self) -> None:
+        if set(self.terms) != set(STEP_REWARD_TERMS):
+            raise ValueError(f'step report terms must be {sorted(STEP_REWARD_TERMS)}, got '
+                             f'{sorted(self.terms)}')
+
+
 @dataclass(frozen=True, eq=False)
 class Route:
     """The route to follow: a polyline in the world frame, optionally with its road edges.

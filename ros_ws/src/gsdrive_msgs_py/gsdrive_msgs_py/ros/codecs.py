@@ -28,7 +28,7 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, Poi
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from gsdrive_interfaces.msg import AgentDetection, AgentDetectionArray, CameraExtrinsic
+from gsdrive_interfaces.msg import AgentDetection, AgentDetectionArray, CameraExtrinsic, StepInfo
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
 from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
 from gsdrive_interfaces.msg import MultiModeTrajectory as MultiModeTrajectoryMsg
@@ -57,11 +57,13 @@ from gsdrive_msgs_py.core.geometry import rotmat_to_quat_wxyz, yaw_to_quat_wxyz
 from gsdrive_msgs_py.core.names import EGO_FRAME, WORLD_FRAME
 from gsdrive_msgs_py.core.rig import CameraIntrinsics, CameraRig
 from gsdrive_msgs_py.core.types import (
+    STEP_REWARD_TERMS,
     AnchorAction,
     Detections,
     EgoState,
     MultiModeTrajectory,
     Route,
+    StepReport,
     canonical_category,
 )
 
@@ -244,6 +246,20 @@ def action_to_msg(action: AnchorAction) -> AnchorActionMsg:
                            waypoint_x_m=float(action.waypoint_x_m),
                            waypoint_y_m=float(action.waypoint_y_m),
                            anchor_grid_hash=action.grid_hash)
+
+
+def step_report_to_msg(report: StepReport, stamp_ns: int) -> StepInfo:
+    """A step's report as gsdrive_interfaces/StepInfo, stamped with the state it led to
+    (its reward, terminated and truncated travel beside it, in the step service's answer).
+    """
+    return StepInfo(
+        stamp=ns_to_stamp(stamp_ns), step_index=report.step_index,
+        **{f'reward_{name}': report.terms[name] for name in STEP_REWARD_TERMS},
+        collided_dynamic=report.collided_dynamic, collided_static=report.collided_static,
+        off_road=report.off_road, deviated=report.deviated, wrong_way=report.wrong_way,
+        route_complete=report.route_complete, time_limit=report.time_limit,
+        progress_m=report.progress_m, route_progress_m=report.route_progress_m,
+        lateral_offset_m=report.lateral_offset_m, heading_error_rad=report.heading_error_rad)
 
 
 def ego_to_odometry(ego: EgoState, child_frame_id: str = EGO_FRAME) -> Odometry:

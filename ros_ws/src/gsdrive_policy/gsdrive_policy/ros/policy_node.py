@@ -33,11 +33,9 @@ from __future__ import annotations
 
 import time
 import traceback
-from pathlib import Path as FilePath
 
 import numpy as np
 import torch
-from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry, Path
 from rcl_interfaces.msg import ParameterDescriptor
@@ -71,22 +69,11 @@ from gsdrive_msgs_py.ros.contract import (
 from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.observation import observation_from_core
+from gsdrive_policy.ros.share import DEFAULT_CHECKPOINT, default_checkpoint
 
-DEFAULT_CHECKPOINT = 'models/il_small.pt'
 # StepInfo flags that end an episode (gsdrive_sim.core.sim.EPISODE_EVENTS).
 EPISODE_END_FLAGS = ('collided_dynamic', 'collided_static', 'off_road', 'deviated',
                      'wrong_way', 'route_complete', 'time_limit')
-
-
-def default_checkpoint() -> FilePath:
-    """The shipped default policy in the installed package's share (raises if missing)."""
-    try:
-        share = FilePath(get_package_share_directory('gsdrive_policy'))
-    except PackageNotFoundError as exc:
-        raise FileNotFoundError('gsdrive_policy is not installed (colcon build, then source '
-                                'the install), so its default policy cannot be found; pass '
-                                '-p checkpoint:=FILE') from exc
-    return share / DEFAULT_CHECKPOINT
 
 
 def _d(text: str) -> ParameterDescriptor:

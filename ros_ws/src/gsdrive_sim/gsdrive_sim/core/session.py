@@ -20,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from gsdrive_msgs_py.core import CameraRig, Detections, EgoState, Route
+from gsdrive_msgs_py.core import CameraRig, Detections, EgoState, Route, StepReport
 from gsdrive_sim.core.log_scenario import METADATA_KEY as LOG_SCENARIO_KEY
 from gsdrive_sim.core.log_scenario import scenario_from_json
 from gsdrive_sim.core.render_rig import depth_points, to_rgb8
@@ -168,28 +168,6 @@ class SensorFrame(NamedTuple):
     points: np.ndarray | None
 
 
-@dataclass(frozen=True)
-class StepResult:
-    """One step of the episode, as plain Python values."""
-
-    reward: float
-    terminated: bool
-    truncated: bool
-    terms: dict[str, float]
-    collided_dynamic: bool
-    collided_static: bool
-    off_road: bool
-    deviated: bool
-    wrong_way: bool
-    route_complete: bool
-    time_limit: bool
-    progress_m: float
-    route_progress_m: float
-    lateral_offset_m: float
-    heading_error_rad: float
-    step_index: int
-
-
 class SimSession:
     """The node's episode: reset, step, probe, render, restore."""
 
@@ -301,7 +279,7 @@ class SimSession:
         if not self.ready:
             raise SimSessionError('no episode: call reset first')
 
-    def step(self, waypoint_xy: np.ndarray) -> StepResult:
+    def step(self, waypoint_xy: np.ndarray) -> StepReport:
         """Advance 0.5 s towards a waypoint [2] in the ego frame [m]."""
         self._require()
         if self.done:
@@ -311,7 +289,7 @@ class SimSession:
             raise SimSessionError(f'waypoint has NaN/inf: {wp.tolist()}')
         self.state, out = self.sim.step(self.state,
                                         torch.tensor(wp[None], device=self.device))
-        return step_result(out)
+        return step_report(out)
 
     def probe(self, trajectories_xy: np.ndarray, horizon: int, gamma: float) -> np.ndarray:
         """Discounted returns [K] of K candidate trajectories [K, T, 2] (ego frame)."""
@@ -378,12 +356,13 @@ class SimSession:
         return self.sim.route(self.state, 0)
 
 
-def step_result(out: StepOutput, b: int = 0) -> StepResult:
-    """Batch element b of a simulator step as plain Python values (comfort terms summed)."""
+def step_report(out: StepOutput, b: int = 0) -> StepReport:
+    """Batch element b of a simulator step as the contract's StepReport (comfort terms
+    summed)."""
     info = out.info
     terms = {name: float(getattr(out.terms, name)[b]) for name in out.terms._fields}
     terms['comfort'] = terms.pop('comfort_accel') + terms.pop('comfort_jerk')
-    return StepResult(
+    return StepReport(
         reward=float(out.reward[b]), terminated=bool(out.terminated[b]),
         truncated=bool(out.truncated[b]), terms=terms,
         collided_dynamic=bool(info.collided_dynamic[b]),

@@ -34,9 +34,8 @@ from gsdrive_msgs_py.ros.episode_writer import RosEpisodeWriter
 from gsdrive_sim.core.render_rig import depth_points, to_rgb8
 from gsdrive_sim.core.scenario import ScenarioConfig, make_scenario
 from gsdrive_sim.core.scene import GaussianScene
-from gsdrive_sim.core.session import step_result
+from gsdrive_sim.core.session import step_report
 from gsdrive_sim.core.sim import EPISODE_EVENTS, SimConfig, Simulator
-from gsdrive_sim.ros.sim_node import step_info_msg
 
 logger = logging.getLogger(__name__)
 
@@ -115,7 +114,8 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
             state, step_out = sim.step(state, wp)
             steps += 1
             writer.write_msg(topics.step_info,
-                             step_info_msg(step_result(step_out), sim.stamp_ns(state)),
+                             codecs.step_report_to_msg(step_report(step_out),
+                                                       sim.stamp_ns(state)),
                              sim.stamp_ns(state))
             flags = step_out.info
             for name in EPISODE_EVENTS:

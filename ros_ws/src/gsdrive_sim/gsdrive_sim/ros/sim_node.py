@@ -52,7 +52,7 @@ from gsdrive_interfaces.msg import AgentDetectionArray, StepInfo
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
 from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
 from gsdrive_interfaces.srv import Probe, Reset, Restore, Snapshot, Step
-from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, nuscenes_rig
+from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, AnchorAction, StepReport, nuscenes_rig
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_msgs_py.ros.contract import (
     DEFAULT_NAMESPACE,
@@ -67,7 +67,6 @@ from gsdrive_sim.core.session import (
     SimSession,
     SimSessionConfig,
     SimSessionError,
-    StepResult,
     parse_seed_list,
     release_freed_memory,
 )
@@ -323,7 +322,8 @@ class SimNode(Node):
 
     def _advance(self, waypoint_xy: np.ndarray):
         out = self.session.step(waypoint_xy)
-        self._publish(self.topics.step_info, step_info_msg(out, self.session.stamp_ns()))
+        self._publish(self.topics.step_info,
+                      codecs.step_report_to_msg(out, self.session.stamp_ns()))
         self._publish_observation()
         if out.terminated or out.truncated:
             self.get_logger().info(
@@ -358,7 +358,7 @@ class SimNode(Node):
             return res
         res.success = True
         res.reward, res.terminated, res.truncated = out.reward, out.terminated, out.truncated
-        res.info = step_info_msg(out, self.session.stamp_ns())
+        res.info = codecs.step_report_to_msg(out, self.session.stamp_ns())
         return res
 
     def _on_snapshot(self, req: Snapshot.Request, res: Snapshot.Response
@@ -468,30 +468,12 @@ class SimNode(Node):
         self._advance(waypoint)
 
 
-def episode_outcome(out: StepResult) -> str:
+def episode_outcome(out: StepReport) -> str:
     """Why an episode ended: the first event set of the step that ended it."""
     for name in EPISODE_EVENTS:
         if getattr(out, name):
             return name
     return 'unknown'
-
-
-def step_info_msg(out: StepResult, stamp_ns: int) -> StepInfo:
-    """A StepResult as gsdrive_interfaces/StepInfo."""
-    return StepInfo(
-        stamp=codecs.ns_to_stamp(stamp_ns), step_index=out.step_index,
-        reward_survival=out.terms['survival'], reward_progress=out.terms['progress'],
-        reward_collision_dynamic=out.terms['collision_dynamic'],
-        reward_collision_static=out.terms['collision_static'],
-        reward_off_road=out.terms['off_road'],
-        reward_comfort=out.terms['comfort'], reward_completion=out.terms['completion'],
-        reward_off_route=out.terms['off_route'], reward_deviation=out.terms['deviation'],
-        reward_heading=out.terms['heading'], collided_dynamic=out.collided_dynamic,
-        collided_static=out.collided_static, off_road=out.off_road, deviated=out.deviated,
-        wrong_way=out.wrong_way, route_complete=out.route_complete,
-        time_limit=out.time_limit, progress_m=out.progress_m,
-        route_progress_m=out.route_progress_m, lateral_offset_m=out.lateral_offset_m,
-        heading_error_rad=out.heading_error_rad)
 
 
 def main(args: list[str] | None = None) -> None:

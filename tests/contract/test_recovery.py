@@ -252,6 +252,46 @@ def test_corrupt_chunk_stops_the_copy_there(tmp_path: Path) -> None:
     assert open_with_third_party_readers(report.output) == report.messages
 
 
+def test_reader_and_reindex_accept_and_refuse_the_same_damage(tmp_path: Path) -> None:
+    """One record scan (`mcap_scan.scan_records`) under both: a damaged data section stops
+    the episode reader and the recovery at the same record, for the same reason, with the
+    same messages read before it; an intact file passes both."""
+    import struct
+
+    from gsdrive_msgs_py.core.mcap_scan import RECORD_SIZE_LIMIT
+
+    full = tmp_path / 'full.mcap'
+    write_recording(full)
+    chunks, _, _ = layout(full)
+    data = full.read_bytes()
+    at = chunks[1][0]  # the record after the second chunk: opcode, then its length
+    oversized = bytearray(data)
+    oversized[at + 1:at + 9] = struct.pack('<Q', 2 * RECORD_SIZE_LIMIT)
+    corrupt = bytearray(data)
+    corrupt[chunks[2][0] - 100:chunks[2][0] - 84] = b'\xa5' * 16
+    cases = {'intact': data, 'oversized_record': bytes(oversized),
+             'corrupt_chunk': bytes(corrupt), 'not_mcap': b'not an MCAP at all' * 10,
+             **{f'cut_{cut}': data[:cut] for cut in (chunks[2][0], chunks[2][0] - 5, 20)}}
+    for name, content in cases.items():
+        src = tmp_path / f'{name}.mcap'
+        src.write_bytes(content)
+        try:
+            read, reader_error = len(list(iter_messages(src, decode=False))), ''
+        except EpisodeReadError as exc:
+            read, reader_error = exc.messages_read, str(exc)
+        try:
+            report = reindex(src, tmp_path / f'{name}.out.mcap')
+            recovered, damage = report.messages, report.damage
+        except ReindexError as exc:
+            recovered, damage = 0, str(exc)
+        assert bool(reader_error) == bool(damage), (name, reader_error, damage)
+        assert read == recovered, name
+        if name == 'oversized_record':  # both refuse the length, neither tries to read it
+            assert 'RecordLengthLimitExceeded' in reader_error, reader_error
+            assert damage.startswith('corrupt record (RecordLengthLimitExceeded'), damage
+            assert recovered == sum(n for _, n in chunks[:2])
+
+
 def test_reindex_keeps_channels_and_metadata(tmp_path: Path) -> None:
     from mcap.reader import make_reader
 

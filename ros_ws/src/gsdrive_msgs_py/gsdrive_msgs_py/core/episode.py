@@ -25,7 +25,6 @@ topics restart, is placed in the episode its stamps belong to (`EpisodeSplitter`
 from __future__ import annotations
 
 import logging
-import struct
 from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -33,15 +32,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-import zstandard
-from mcap.exceptions import McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import TypesysError
 
 from gsdrive_msgs_py.core import convert
 from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, MSGDEF_SEPARATOR, EpisodeInfo
+from gsdrive_msgs_py.core.mcap_scan import MCAP_READ_ERRORS, CountingFile, scan_records
 from gsdrive_msgs_py.core.names import EGO_FRAME, Topics
 from gsdrive_msgs_py.core.rig import CAMERA_NAMES, CameraIntrinsics, CameraRig
 from gsdrive_msgs_py.core.types import AnchorAction, Detections, EgoState, Route
@@ -162,23 +159,6 @@ class _Decoder:
         return self.store.deserialize_cdr(data, typename)
 
 
-class CountingFile:
-    """File wrapper that remembers how many bytes were consumed."""
-
-    def __init__(self, f: Any) -> None:
-        self._f, self.count = f, 0
-
-    def read(self, n: int = -1) -> bytes:
-        data = self._f.read(n)
-        self.count += len(data)
-        return data
-
-
-# What the mcap StreamReader raises at a truncated or corrupt record.
-MCAP_READ_ERRORS = (McapError, EOFError, struct.error, zstandard.ZstdError, ValueError,
-                    UnicodeDecodeError, KeyError, IndexError, AssertionError)
-
-
 @dataclass(frozen=True)
 class ChannelInfo:
     """A recorded topic: its type, full definition text and rosbag2 channel metadata."""
@@ -217,8 +197,7 @@ def iter_messages(path: str | Path, topics: set[str] | None = None,
     with open(path, 'rb') as f:
         counted = CountingFile(f)
         try:
-            for record in StreamReader(counted, validate_crcs=True,
-                                       record_size_limit=1 << 30).records:
+            for record in scan_records(counted):
                 if isinstance(record, Schema):
                     schemas[record.id] = record
                 elif isinstance(record, Channel):

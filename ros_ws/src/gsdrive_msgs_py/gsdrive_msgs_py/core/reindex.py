@@ -38,13 +38,12 @@ from mcap.records import (
     Metadata,
     Schema,
 )
-from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from gsdrive_msgs_py.core.anchors import DEFAULT_ANCHOR_GRID
 from gsdrive_msgs_py.core.convert import rig_from_msg
-from gsdrive_msgs_py.core.episode import MCAP_READ_ERRORS, CountingFile
 from gsdrive_msgs_py.core.mcap_io import EPISODE_METADATA_NAME, TypeRegistry
+from gsdrive_msgs_py.core.mcap_scan import MCAP_READ_ERRORS, CountingFile, scan_records
 
 RIG_TYPE = 'gsdrive_interfaces/msg/CameraRig'
 ACTION_TYPE = 'gsdrive_interfaces/msg/AnchorAction'
@@ -199,8 +198,7 @@ def _copy(src: Path, dst: Path, out: BinaryIO, chunk_size: int) -> ReindexReport
     with open(src, 'rb') as f:
         counted = CountingFile(f)
         try:
-            for record in StreamReader(counted, validate_crcs=True,
-                                       record_size_limit=1 << 32).records:
+            for record in scan_records(counted):
                 if isinstance(record, Header):
                     writer = Writer(out, chunk_size=chunk_size,
                                     compression=CompressionType.ZSTD)

@@ -88,7 +88,14 @@ def test_two_sims_and_two_policies_side_by_side() -> None:
                     assert topic in services, sorted(services)
                 else:
                     assert topic in topics, sorted(topics)
-        assert listener.count_publishers('/tf') == 0  # remapped into the namespaces
+        # Remapped into the namespaces: none of these sims publishes the global /tf (another
+        # ROS process on the machine may: only ours are asked about).
+        global_tf = {(i.node_namespace, i.node_name)
+                     for i in listener.get_publishers_info_by_topic('/tf')}
+        for ns in NAMESPACES:
+            assert (ns, 'gsdrive_sim') not in global_tf, global_tf
+            assert (ns, 'gsdrive_sim') in {(i.node_namespace, i.node_name) for i in
+                                           listener.get_publishers_info_by_topic(f'{ns}/tf')}
 
         # The removed parameter is refused, naming the standard form.
         with pytest.raises(ValueError, match='__ns:=/elsewhere'):

@@ -85,9 +85,9 @@ class Args:
     beta_decay: float = 0.5
     """beta_i = beta0 * beta_decay^i."""
     train_scenes: int = 600
-    """The first seeds of the 'train' split driven every iteration."""
+    """The first seeds of the 'train' split (the pool the iterations drive)."""
     hazard_scenes: int = 0
-    """The first seeds of the 'hazard_train' split driven every iteration, too."""
+    """The first seeds of the 'hazard_train' split, added to the pool."""
     modes: tuple[str, ...] = ('log_replay', 'reactive')
     """Agent modes: every scene is driven in each."""
     scenes_per_iteration: int = 0
@@ -307,15 +307,16 @@ def train_stage(args: Args, iteration: int, data: Batches, policy: GSDrivePolicy
             group['lr'] = args.lr * lr_factor(step, args.warmup_steps, total)
         loss, grad = il_step(policy, data, labels, gen, args.batch_size, loss_cfg, opt, params,
                              args.grad_clip)
-        if not math.isfinite(float(loss.total)):
-            raise FloatingPointError(f'IL loss became {float(loss.total)} at iteration '
+        total_loss = float(loss.total.detach())
+        if not math.isfinite(total_loss):
+            raise FloatingPointError(f'IL loss became {total_loss} at iteration '
                                      f'{iteration} step {step}')
         if step % 20 == 0 or step == total - 1:
             for name, value in loss._asdict().items():
                 tb.add_scalar(f'losses/{name}', float(value), global_step + step)
             tb.add_scalar('charts/grad_norm', float(grad), global_step + step)
             tb.add_scalar('charts/lr', opt.param_groups[0]['lr'], global_step + step)
-            bar.set_postfix(loss=f'{float(loss.total):.3f}', mse=f'{float(loss.mse):.3f}')
+            bar.set_postfix(loss=f'{total_loss:.3f}', mse=f'{float(loss.mse):.3f}')
         if (step + 1) % args.checkpoint_every == 0 and step + 1 < total:
             save_checkpoint(partial, policy, step + 1, rig, opt.state_dict(),
                             {'iteration': iteration, 'stage_step': step + 1})

@@ -14,11 +14,13 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import signal
+import threading
 import time
 
 import numpy as np
 import rclpy
 from rclpy.executors import ExternalShutdownException
+from rclpy.signals import SignalHandlerOptions
 
 from gsdrive_msgs_py.core import (
     Camera,
@@ -57,7 +59,13 @@ def main() -> None:
                         help="this camera's CameraInfo at another resolution (repeatable)")
     args, ros_args = parser.parse_known_args()
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # conftest's Proc.stop on a hang
-    rclpy.init(args=ros_args)
+    # The stop signal only ends the loop: rclpy's own handler shuts the context down from
+    # the signal, which can land inside a publish and crash it in C (exit -11, seen once in
+    # a full run); here the loop ends first and the node then shuts down in order.
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    rclpy.init(args=ros_args, signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node('sensor_publisher')
     t = Topics(args.namespace)
     sizes, info_sizes = _sizes(args.camera_size), _sizes(args.info_size)
@@ -82,7 +90,7 @@ def main() -> None:
     k = 0
     next_t = time.monotonic()
     try:
-        while rclpy.ok() and (args.ticks == 0 or k < args.ticks):
+        while not stop.is_set() and rclpy.ok() and (args.ticks == 0 or k < args.ticks):
             stamp = 1_000_000_000 + k * int(period * 1e9)
             for i, cam in enumerate(rig.cameras):
                 size = (cam.intrinsics.height, cam.intrinsics.width)
@@ -102,8 +110,8 @@ def main() -> None:
             print(f'tick {k}', flush=True)  # noqa: T201 (the test reads it)
             k += 1
             next_t += period
-            time.sleep(max(0.0, next_t - time.monotonic()))
-        time.sleep(0.5)
+            stop.wait(max(0.0, next_t - time.monotonic()))
+        stop.wait(0.5)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:

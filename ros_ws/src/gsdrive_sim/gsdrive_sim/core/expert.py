@@ -10,9 +10,11 @@ perturbed starts:
 - Longitudinal: the scenario's IDM (`IdmParams`, the one the agents and the log use) along
   the route, with the desired speed the scenario gave its expert and the route's curve
   speeds. Leaders are found with the same corridor test as the agents (`find_leaders`):
-  agents where they are now and where they will be at constant velocity 1, 2 and 3 s from
-  now (so a cut-in or a crossing car is braked for before it is in the lane), and the
-  static obstacles (parked cars, cones, barriers) with a narrower margin. The step's
+  agents where they are now and, for cars going its way, where they will be at constant
+  velocity 0.5 and 1 s from now (a cut-in is braked for before it is in the lane; longer
+  or all-direction predictions braked for oncoming and crossing cars that were gone in
+  time, and timed out: reports/dagger), and the static obstacles (parked cars, cones,
+  barriers) with a narrower margin. The step's
   acceleration is the smallest IDM answer, held inside comfort limits (max acceleration,
   comfortable deceleration, a jerk limit) unless the IDM asks for harder braking, which is
   then allowed up to `max_decel_mps2`.

@@ -226,34 +226,35 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
             obs, images = [], []
             for sc in active:
                 sim, st = sc.sim, sc.state
-                imgs = []
+                seen = []  # per live episode: its small images and its wire-type inputs
                 for e in np.flatnonzero(sc.live):
                     full, small = (_policy_images(sim, st, int(e), rig, cfg)
                                    if cfg.use_images else (None, {}))
-                    imgs.append(small)
+                    inputs = (sim.ego_state(st, int(e)), sim.route(st, int(e)),
+                              sim.detections(st, int(e)))
+                    seen.append((small, inputs))
                     if policy is not None and b_mix < 1.0:
-                        obs.append(observation_from_core(
-                            full, rig, sim.ego_state(st, int(e)), sim.route(st, int(e)),
-                            sim.detections(st, int(e)), cfg, device))
-                images.append(imgs)
+                        ego, route, dets = inputs
+                        obs.append(observation_from_core(full, rig, ego, route, dets, cfg,
+                                                         device))
+                images.append(seen)
             actions = None
             if obs:
                 with torch.no_grad():
                     o = policy.act(Observation.collate(obs))
                 actions = torch.stack([o.action_x, o.action_y], dim=1).cpu().numpy()
             row = 0
-            for sc, imgs in zip(active, images, strict=True):
+            for sc, seen in zip(active, images, strict=True):
                 sim, st = sc.sim, sc.state
                 plan = sc.expert.plan(st)
                 wp = plan.waypoint_xy.clone()
                 for k, e in enumerate(np.flatnonzero(sc.live)):
                     e = int(e)
-                    ego = sim.ego_state(st, e)
+                    small, (ego, route, dets) = seen[k]
                     if visited is not None:
                         sc.visited[e].append((sim, st.select(e)))
                     sc.samples[e].append(Sample(
-                        f'{sc.name}/{e}', ego.stamp_ns, imgs[k], intr, rig,
-                        sim.detections(st, e), ego, sim.route(st, e),
+                        f'{sc.name}/{e}', ego.stamp_ns, small, intr, rig, dets, ego, route,
                         plan.trajectory_xy[e].cpu().numpy().astype(np.float32),
                         (int(plan.action_xy[e, 0]), int(plan.action_xy[e, 1]))))
                     if actions is not None:

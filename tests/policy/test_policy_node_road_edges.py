@@ -1,4 +1,4 @@
-"""The policy node and the route's road edges (`route/left_edge`, `route/right_edge`).
+"""The policy node, its route and the road edges (`route/left_edge`, `route/right_edge`).
 
 A road-edge policy (`FusionConfig.use_road_edges`: the `_map` configs) joins the three
 Paths of one publication into its route and, until all three came, holds its input set and
@@ -59,13 +59,14 @@ def context() -> Iterator[object]:
 class Node:
     """A policy node whose actions and /diagnostics are collected, not published."""
 
-    def __init__(self, context: object, checkpoint: Path, ns: str) -> None:
+    def __init__(self, context: object, checkpoint: Path, ns: str, **params: object) -> None:
         from rclpy.parameter import Parameter
 
         from gsdrive_policy.ros.policy_node import PolicyNode
 
         self.node = PolicyNode(ns, context=context, parameter_overrides=[
-            Parameter('checkpoint', value=str(checkpoint))])
+            Parameter('checkpoint', value=str(checkpoint)),
+            *(Parameter(k, value=v) for k, v in params.items())])
         self.actions: list = []
         self.reports: list[DiagnosticArray] = []
         self.node.pub_action.publish = self.actions.append
@@ -171,5 +172,35 @@ def test_an_old_policy_neither_subscribes_to_the_edges_nor_waits(context, checkp
         assert _indices(node.actions[-1]) == _expected(path, ego, plain, dets)
         with torch.no_grad():  # and the edges would change nothing for it
             assert _expected(path, ego, route, dets) == _expected(path, ego, plain, dets)
+    finally:
+        node.destroy()
+
+
+def test_a_policy_holds_its_first_input_set_until_the_route_came(context, checkpoints
+                                                                  ) -> None:
+    """A node that joins late can get the sim's images and odometry before the latched
+    route: it answers them with the route once it came, never with a made-up road (a
+    race `make demo` once showed as a different first action)."""
+    path = checkpoints['image_free']
+    node = Node(context, path, '/route_wait')
+    try:
+        node.frame(0)
+        stamp, ego, dets = node.frame(1)  # replaces the held set of frame 0
+        assert not node.actions and 'route' in node.missing()
+        node.publish(_route(4.0, 3.0), ('route',))
+        assert [codecs.stamp_to_ns(a.header.stamp) for a in node.actions] == [stamp]
+        assert _indices(node.actions[-1]) == _expected(path, ego, Route(T0, PTS), dets)
+        assert 'route' not in node.missing()
+    finally:
+        node.destroy()
+    # Opted out (camera topics with no route source): it acts at once on 50 m straight ahead.
+    node = Node(context, path, '/route_free', require_route=False)
+    try:
+        stamp, ego, dets = node.frame(1)
+        assert [codecs.stamp_to_ns(a.header.stamp) for a in node.actions] == [stamp]
+        assert 'route' not in node.missing()
+        ahead = Route(stamp, np.array([[ego.x_m, ego.y_m], [
+            ego.x_m + 50 * np.cos(ego.yaw_rad), ego.y_m + 50 * np.sin(ego.yaw_rad)]]))
+        assert _indices(node.actions[-1]) == _expected(path, ego, ahead, dets)
     finally:
         node.destroy()

@@ -19,10 +19,14 @@ answered again.
     ros2 run gsdrive_policy policy_node --ros-args -p checkpoint:=runs/il/small.pt
     ros2 run gsdrive_policy policy_node --ros-args -r __ns:=/sim1   # beside the sim in /sim1
 
-A road-edge policy acts only with a route whose edges came (the three Paths of one
-publication): until they do it holds the latest input set, answers it when they come, and
-/diagnostics lists `route` or `route_edges` among the missing inputs. Other policies
-neither subscribe to the edges nor wait for them.
+The policy acts only with a route: until the (latched) route came it holds the latest
+input set and answers it when the route comes, and /diagnostics lists `route` among the
+missing inputs. A node that joined late used to answer its first camera frames with a
+made-up straight road, as the route's transient-local delivery can trail the first images;
+`-p require_route:=false` keeps that fallback (50 m straight ahead) for camera topics with
+no route source. A road-edge policy acts only with a route whose edges came (the three
+Paths of one publication) and lists `route_edges` until they do; other policies neither
+subscribe to the edges nor wait for them.
 
 Names are relative: the node starts in `/gsdrive`, and `-r __ns:=` moves it with all its
 topics. Between episodes (the sim's `sim/step_info` said the episode ended, and no new
@@ -103,6 +107,8 @@ class PolicyNode(Node):
                                  'them (false: act without detections)'))
         p('sync_tolerance_s', 0.03, _d('Largest stamp difference within one input set [s]'))
         p('stale_after_s', 2.0, _d('Report inputs missing for this long [s]'))
+        p('require_route', True, _d('Hold input sets until a route came (false: act on 50 m '
+                                    'straight ahead until one comes)'))
         p('cfg_scale', 0.0, _d('Classifier-free guidance scale (0: the checkpoint config\'s)'))
         p('ode_steps', 0, _d('Flow ODE steps (0: the checkpoint config\'s)'))
         p('device', 'cpu', _d("Torch device, e.g. 'cpu' or 'cuda:0'"))
@@ -139,6 +145,7 @@ class PolicyNode(Node):
         self.infos: dict[str, tuple] = {}
         self.route: Route | None = None  # the latest route; with its edges once they came
         self.needs_edges = self.cfg.fusion.use_road_edges
+        self.require_route = bool(g('require_route')) or self.needs_edges
         # The route messages of the publication being joined: 'route', 'left', 'right'.
         self._route_msgs: dict[str, Path] = {}
         self._held: SyncedSet | None = None  # an input set waiting for the route's edges
@@ -150,6 +157,14 @@ class PolicyNode(Node):
             streams.append('dets')
         self.sync = StampSynchronizer(
             streams, tolerance_ns=int(float(g('sync_tolerance_s')) * 1e9))
+        # The route's subscriptions first: when a new episode's route and first observation
+        # are ready in one wait, the executor takes them in this order.
+        self.create_subscription(Path, t.route, self._on_route_part('route'), LATCHED_QOS)
+        if self.needs_edges:
+            self.create_subscription(Path, t.route_left_edge, self._on_route_part('left'),
+                                     LATCHED_QOS)
+            self.create_subscription(Path, t.route_right_edge, self._on_route_part('right'),
+                                     LATCHED_QOS)
         msg_type = CompressedImage if g('image_transport') == 'compressed' else Image
         for cam, img_topic, info_topic in zip(self.cameras, image_topics, info_topics,
                                               strict=True):
@@ -161,12 +176,6 @@ class PolicyNode(Node):
         if g('use_detections'):
             self.create_subscription(AgentDetectionArray, t.detections, self._pusher('dets'),
                                      RELIABLE_QOS)
-        self.create_subscription(Path, t.route, self._on_route_part('route'), LATCHED_QOS)
-        if self.needs_edges:
-            self.create_subscription(Path, t.route_left_edge, self._on_route_part('left'),
-                                     LATCHED_QOS)
-            self.create_subscription(Path, t.route_right_edge, self._on_route_part('right'),
-                                     LATCHED_QOS)
         self.create_subscription(StepInfo, t.step_info, self._on_step_info, RELIABLE_QOS)
         self._episode_over = False  # the sim said the episode ended; no input came since
         self._episode_end_ns = -1  # the stamp of that episode's last observation
@@ -249,7 +258,15 @@ class PolicyNode(Node):
             if self.needs_edges:
                 self._route_msgs[part] = msg
                 self._join_route()
+            elif route is not None:
+                self._answer_held()
         return on_part
+
+    def _answer_held(self) -> None:
+        """The input set held for the route (or its edges), if any, is answered now."""
+        held, self._held = self._held, None
+        if held is not None:
+            self._run(held)
 
     def _join_route(self) -> None:
         """The route with its edges once all three parts of one stamp came; then the input
@@ -266,17 +283,13 @@ class PolicyNode(Node):
             return
         finally:
             parts.clear()
-        held, self._held = self._held, None
-        if held is not None:
-            self._run(held)
+        self._answer_held()
 
     def _route_missing(self) -> list[str]:
-        """What a road-edge policy still waits for ('route', 'route_edges'), else []."""
-        if not self.needs_edges:
-            return []
+        """What the policy still waits for ('route', 'route_edges'), else []."""
         if self.route is None:
-            return ['route']
-        return [] if self.route.has_edges else ['route_edges']
+            return ['route'] if self.require_route else []
+        return ['route_edges'] if self.needs_edges and not self.route.has_edges else []
 
     # ---- one policy step ------------------------------------------------------------------
     def _decode(self, cam: str, msg) -> np.ndarray:
@@ -320,7 +333,7 @@ class PolicyNode(Node):
     def _act(self, synced: SyncedSet) -> None:
         """Inputs -> policy -> the three outputs; a frame that fails publishes nothing."""
         stamp = synced.stamp_ns
-        if self._route_missing():  # a road-edge policy: answered once the edges came
+        if self._route_missing():  # answered once the route (and its edges) came
             self._held = synced
             return
         try:

@@ -137,21 +137,38 @@ def observation(sample: Sample, cfg: PolicyConfig, device: torch.device) -> Obse
 
 
 class Batches:
-    """Observations and targets of a sample list, built once and batched on demand."""
+    """Observations and targets of a sample list, batched on demand.
 
-    def __init__(self, samples: list[Sample], cfg: PolicyConfig, device: torch.device) -> None:
+    A state policy's observations are built once. A camera policy's are built per batch
+    from the samples' uint8 images: held as float tensors they took ~0.5 MB a sample (26 GB
+    for a 50k-sample DAgger dataset), as uint8 a quarter of that at the recorded size and
+    ~130 kB at the policy's; building them costs a few ms a sample beside a step's
+    forward and backward pass."""
+
+    def __init__(self, samples: list[Sample], cfg: PolicyConfig, device: torch.device,
+                 lazy: bool | None = None) -> None:
+        """`lazy`: build observations per batch (None: for camera configs)."""
         if not samples:
             raise ValueError('no samples (episodes too short for the trajectory horizon?)')
-        self.obs = [observation(s, cfg, device) for s in samples]
+        self.cfg, self.device = cfg, device
+        self.lazy = cfg.use_images if lazy is None else lazy
+        self.samples = samples if self.lazy else None
+        self.obs = None if self.lazy else [observation(s, cfg, device) for s in samples]
         self.gt = torch.from_numpy(np.stack([s.future_xy for s in samples])).to(device)
         self.speed = torch.tensor([s.ego.speed_mps for s in samples], dtype=torch.float32,
                                   device=device)
 
     def __len__(self) -> int:
-        return len(self.obs)
+        return self.gt.shape[0]
+
+    def item(self, i: int) -> Observation:
+        """Sample i's observation (B = 1)."""
+        if self.lazy:
+            return observation(self.samples[i], self.cfg, self.device)
+        return self.obs[i]
 
     def get(self, idx: torch.Tensor) -> tuple[Observation, torch.Tensor]:
-        return Observation.collate([self.obs[i] for i in idx.tolist()]), self.gt[idx]
+        return Observation.collate([self.item(i) for i in idx.tolist()]), self.gt[idx]
 
 
 def train(args: Train) -> Path:
@@ -266,7 +283,7 @@ def fit_mlp(data: Batches, steps: int, seed: int, max_agents: int = 8) -> MLPReg
     on the stopping step and the CPU's matrix kernels).
     """
     feats = torch.cat([mlp_features(o.ego, o.route, o.detections, o.detection_mask,
-                                    max_agents) for o in data.obs])
+                                    max_agents) for o in map(data.item, range(len(data)))])
     gen = torch.Generator().manual_seed(seed)
     with torch.random.fork_rng():
         torch.manual_seed(seed)

@@ -190,3 +190,27 @@ def test_a_damaged_file_stops_training_with_one_line_naming_skip_damaged(
     assert out.returncode == 2, out.stderr[-2000:]
     assert 'Traceback' not in out.stderr, out.stderr[-2000:]
     assert 'b.mcap' in out.stderr and '--skip-damaged' in out.stderr, out.stderr[-2000:]
+
+
+def test_camera_batches_are_built_per_batch_as_the_eager_ones(episodes) -> None:
+    """A camera config keeps the samples' uint8 images and builds each batch's observations
+    when asked (a DAgger dataset held as float tensors did not fit in memory); the batches
+    are the eager ones, tensor for tensor."""
+    from gsdrive_policy.core.config import get_config
+    from training.data import load_samples
+    from training.il import Batches, dataset_config, episode_files
+
+    cfg = get_config('tiny')
+    samples = load_samples(episode_files(episodes[0]), dataset_config(cfg))
+    lazy = Batches(samples, cfg, torch.device('cpu'))
+    eager = Batches(samples, cfg, torch.device('cpu'), lazy=False)
+    assert lazy.lazy and lazy.obs is None and not eager.lazy and len(lazy) == len(eager)
+    assert all(img.dtype == np.uint8 for s in lazy.samples for img in s.images.values())
+    idx = torch.tensor([3, 0, len(samples) - 1, 3])
+    (a, gt_a), (b, gt_b) = lazy.get(idx), eager.get(idx)
+    torch.testing.assert_close(gt_a, gt_b, rtol=0, atol=0)
+    for name in ('images', 'K', 'T_ego_camera', 'ego', 'route', 'detections', 'detection_mask'):
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            torch.testing.assert_close(x, y, rtol=0, atol=0, msg=name)

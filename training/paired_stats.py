@@ -36,13 +36,23 @@ Methods trained at several seeds pair their per-scene outcomes averaged over the
 (`mean_over_seeds`: a scene's SR is then a fraction). The interval is then over scenes
 given those training seeds (the spread between seeds is a separate number), and McNemar,
 defined on 0/1 outcomes, is None.
+
+Two saved `training.closed_loop` reports (e.g. two checkpoints on the same val scenes):
+
+    python -m training.paired_stats --method runs/a.json --reference runs/b.json \
+        [--method-name policy] [--reference-name policy] [--common] [--out diff.json]
+
+prints the paired table (all, then each mode); `--common` keeps the (scene, mode) pairs
+both drove (else they must have driven the same ones).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -489,3 +499,68 @@ def paired_table(against: Mapping[str, Mapping[str, Any]], reference: str, part:
         rows.append(f'| {name} | {c["n_scenes"]} | {c["n_episodes"]} | '
                     + ' | '.join(cells) + ' |')
     return '\n'.join(rows) + '\n'
+
+
+# ---- two saved reports ------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CompareReports:
+    """Pair one method of a closed-loop report with one of another, scene by scene."""
+
+    method: Path
+    """The `training.closed_loop` JSON of the method."""
+    reference: Path
+    """The JSON of the reference (may be the same file, with another name)."""
+    method_name: str = 'policy'
+    """The method's rows in `method` (its `episodes[].method`)."""
+    reference_name: str = 'policy'
+    """The reference's rows in `reference`."""
+    common: bool = False
+    """Keep only the (scene seed, mode) pairs both drove."""
+    out: Path | None = None
+    """Also write the comparison (`PairedComparison.to_dict()`) here."""
+    bootstrap: BootstrapConfig = BootstrapConfig()
+
+
+def report_outcomes(path: Path, method: str) -> Outcomes:
+    """One method's episodes of a saved `training.closed_loop` report."""
+    report = json.loads(Path(path).read_text())
+    rows = [r for r in report.get('episodes', []) if r.get('method') == method]
+    if not rows:
+        names = sorted({r.get('method') for r in report.get('episodes', [])})
+        raise ValueError(f'{path}: no episodes of method {method!r} (it has {names})')
+    return outcomes_from_rows(rows)
+
+
+def _keep(o: Outcomes, keys: set[tuple[int, str]]) -> Outcomes:
+    rows = [{'scene_seed': int(s), 'mode': m, 'success': o.sr[i], 'collided': o.cr[i],
+             'episode_reward': o.er[i]} for i, (s, m) in enumerate(o.keys) if (s, m) in keys]
+    if not rows:
+        raise ValueError('the two reports share no (scene, mode) pair')
+    return outcomes_from_rows(rows)
+
+
+def compare_reports(args: CompareReports) -> dict[str, Any]:
+    a = report_outcomes(args.method, args.method_name)
+    b = report_outcomes(args.reference, args.reference_name)
+    if args.common:
+        keys = set(a.keys) & set(b.keys)
+        a, b = _keep(a, keys), _keep(b, keys)
+    return paired_comparison(a, b, args.bootstrap).to_dict()
+
+
+def main() -> None:
+    import tyro
+
+    args = tyro.cli(CompareReports)
+    cmp = compare_reports(args)
+    name = f'{args.method.stem}:{args.method_name}'
+    ref = f'{args.reference.stem}:{args.reference_name}'
+    for part in ('all', *cmp['modes']):
+        print(f'{part}:\n\n' + paired_table({name: cmp}, ref, part))  # noqa: T201 (CLI)
+    if args.out is not None:
+        args.out.write_text(json.dumps(cmp, indent=1) + '\n')
+
+
+if __name__ == '__main__':
+    main()

@@ -216,3 +216,29 @@ def test_closed_loop_writes_paired(tmp_path: Path) -> None:
     assert set(again['paired']['against']['stop']['expert']['modes']) == {'log_replay'}
     with pytest.raises(ValueError, match='reference'):
         run(Args(out=out, count=1, methods=('stop',), reference='constant_velocity'))
+
+
+def _report(path: Path, method: str, rows: list[tuple[int, bool, bool]]) -> Path:
+    """A closed_loop-style report: (scene seed, reactive, success) per episode."""
+    eps = [{'method': method, 'scene_seed': s, 'reactive': r, 'success': ok,
+            'collided': not ok, 'episode_reward': 10.0 * ok} for s, r, ok in rows]
+    path.write_text(json.dumps({'episodes': eps}))
+    return path
+
+
+def test_two_saved_reports_pair_on_their_common_scenes(tmp_path: Path) -> None:
+    from training.paired_stats import CompareReports, compare_reports
+
+    # The method drove scenes 1-8, the reference 1-6 (one mode): 6 common pairs, the method
+    # wins 3 (scenes 1-3), loses none; scenes 7 and 8 are the method's alone.
+    a = _report(tmp_path / 'a.json', 'policy', [(s, False, True) for s in range(1, 9)])
+    b = _report(tmp_path / 'b.json', 'policy',
+                [(s, False, s > 3) for s in range(1, 7)])
+    with pytest.raises(ValueError, match='different scenes'):
+        compare_reports(CompareReports(a, b, bootstrap=FAST))
+    cmp = compare_reports(CompareReports(a, b, common=True, bootstrap=FAST))
+    assert (cmp['n_scenes'], cmp['n_episodes']) == (6, 6)
+    assert cmp['sr']['diff'] == pytest.approx(0.5) and cmp['cr']['diff'] == pytest.approx(-0.5)
+    assert cmp['sr']['mcnemar_p'] == pytest.approx(0.25)  # b = 3, c = 0: 2 / 8
+    with pytest.raises(ValueError, match=r"no episodes of method 'planner' \(it has \['policy'\]"):
+        compare_reports(CompareReports(a, b, method_name='planner'))

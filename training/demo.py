@@ -13,9 +13,11 @@ What it does:
    from `sim/step_info`.
 2. **In-process**, on the same scenes and reset seeds: the batched simulator core drives
    the same policy (its observation built by `observation_from_core`, the function the
-   policy node uses, from the same renders), the shipped GSDrive RL policy
-   (`gsdrive_small.pt`, or `--rl-checkpoint`; `--no-rl` skips it), the rule-based expert
-   (privileged: the upper bound) and the constant-velocity lane keeper (the lower bound).
+   policy node uses, from the same renders), the camera policies that ship beside it
+   (the IL policy `il_small.pt`, the default before DAgger, and the GSDrive RL policy
+   `gsdrive_small.pt` trained from it, or `--rl-checkpoint`; `--no-rl` skips both), the
+   rule-based expert (privileged: the upper bound) and the constant-velocity lane keeper
+   (the lower bound).
    Lockstep is
    deterministic, so the ROS and the in-process policy rows must agree; the report says by
    how much they differ.
@@ -83,9 +85,11 @@ RECORDER_NODE = 'gsdrive_record'
 SIM_NODE = 'gsdrive_sim'
 RESET_SEED = 0  # every episode's reset seed (the sim's start-up episode uses 0)
 RL_CHECKPOINT = 'gsdrive_small.pt'  # beside the default policy in gsdrive_policy's models/
+IL_CHECKPOINT = 'il_small.pt'  # the IL camera policy (the default before DAgger), beside it
 
 # Method keys of the report, in table order, and their row names.
-METHODS = {'policy_ros': 'IL policy, over ROS', 'policy': 'IL policy, in-process',
+METHODS = {'policy_ros': 'default policy, over ROS', 'policy': 'default policy, in-process',
+           'il_policy': 'IL camera policy, in-process',
            'rl_policy': 'GSDrive RL policy, in-process', 'expert': 'expert (privileged)',
            'constant_velocity': 'constant velocity'}
 
@@ -118,10 +122,10 @@ class Args:
     in_process: bool = True
     """Also drive the scenes in-process (policy, RL policy, expert, constant velocity)."""
     rl_checkpoint: Path | None = None
-    """The RL policy driven beside the IL one in-process (default: the GSDrive checkpoint
-    that ships with gsdrive_policy, `models/gsdrive_small.pt`)."""
+    """The RL policy driven beside the default one in-process (default: the GSDrive
+    checkpoint that ships with gsdrive_policy, `models/gsdrive_small.pt`)."""
     rl: bool = True
-    """Drive the RL policy in-process too (`--no-rl`: IL only)."""
+    """Drive the shipped camera policies (IL and RL) in-process too (`--no-rl`: neither)."""
     video: bool = True
     """Write the MP4 of one episode."""
 
@@ -322,6 +326,8 @@ def drive_in_process(args: Args, seeds: Sequence[int]) -> list[EpisodeResult]:
     rig = nuscenes_rig(args.width, args.height)  # the sim node's rig
     drivers = {'policy': policy_driver(ckpt.policy, rig, wire=True)}
     if args.rl:
+        il = load_checkpoint(_default_checkpoint().with_name(IL_CHECKPOINT), 'cpu')
+        drivers['il_policy'] = policy_driver(il.policy, rig, wire=True)
         rl = load_checkpoint(args.rl_checkpoint or rl_checkpoint(), 'cpu')
         drivers['rl_policy'] = policy_driver(rl.policy, rig, wire=True)
     drivers.update(expert=expert_driver, constant_velocity=constant_velocity_driver)
@@ -445,7 +451,7 @@ def episode_pictures(ep: RosEpisode, ros_log: EpisodeLog, topics: Topics, out: P
     episode = dataclasses.replace(episode, event=vis.failure_event(
         ep.outcome, episode, last, map_, scenario.road_map))
     failed = episode.event is not None
-    title = (f'scene {ep.scene_seed}  |  IL policy over ROS  |  {ep.outcome}  |  {ep.steps} '
+    title = (f'scene {ep.scene_seed}  |  default policy over ROS  |  {ep.outcome}  |  {ep.steps} '
              f'steps  |  mean speed {ros_log.speed_mps.mean():.1f} m/s')
     stem = f'scene_{ep.scene_seed}'
     paths = {'bev': out / 'bev' / f'{stem}.png', 'cameras': out / 'cameras' / f'{stem}.png'}

@@ -67,6 +67,8 @@ def export(args: Args) -> dict:
     meta = {'source_checkpoint': str(args.checkpoint), 'source_step': ck.step,
             'source_sha256': sha256_of(args.checkpoint),
             'train_args': ck.metadata.get('args', {}), 'notes': args.notes,
+            # what else the trainer stored (a DAgger iteration, its samples and beta)
+            'source_metadata': {k: v for k, v in ck.metadata.items() if k != 'args'},
             'weights_dtype': 'float16', 'reference_seed': REFERENCE_SEED,
             'reference_batch': REFERENCE_BATCH, 'reference_agents': REFERENCE_AGENTS,
             'reference_outputs': reference_outputs(ck.policy)}

@@ -1,5 +1,6 @@
-"""The default policy that ships with gsdrive_policy: installed, intact, and float16 storage
-that infers what the float32 network did."""
+"""The policies that ship with gsdrive_policy (the DAgger default, the IL camera policy and
+the RL one): installed, intact, and float16 storage that infers what the float32 network
+did."""
 
 from __future__ import annotations
 
@@ -19,7 +20,9 @@ from gsdrive_policy.core.config import FlowConfig, FusionConfig, LogitsConfig, g
 from gsdrive_policy.core.policy import GSDrivePolicy
 from training.export_policy import reference_outputs
 
-SOURCE = ROOT / 'ros_ws/src/gsdrive_policy/models/il_small.pt'
+MODELS = ROOT / 'ros_ws/src/gsdrive_policy/models'
+SOURCE = MODELS / 'dagger_image_free_map.pt'  # the default
+IL_SOURCE = MODELS / 'il_small.pt'
 
 
 def _sha256(path: Path) -> str:
@@ -35,11 +38,25 @@ def test_the_default_policy_is_installed_and_intact() -> None:
     recorded = (SOURCE.parent / (SOURCE.name + '.sha256')).read_text().split()[0]
     assert _sha256(path) == recorded == _sha256(SOURCE)
     ck = load_checkpoint(path)
-    assert ck.config.name == 'small' and ck.config.grid == DEFAULT_ANCHOR_GRID
-    assert ck.rig is not None and ck.optimizer is None
-    assert (ck.config.flow.ode_steps, ck.config.flow.cfg_scale) == (2, 1.0)  # chosen on val
+    assert ck.config.name == 'image_free_map' and ck.config.grid == DEFAULT_ANCHOR_GRID
+    assert ck.config.fusion.use_static_detections and ck.config.fusion.use_road_edges
+    assert ck.optimizer is None and path.stat().st_size <= 16e6
+    assert (ck.config.flow.ode_steps, ck.config.flow.cfg_scale) == (2, 1.0)
     meta = ck.metadata
-    assert meta['weights_dtype'] == 'float16' and meta['train_args']['seed'] == '0'
+    assert meta['weights_dtype'] == 'float16' and meta['source_metadata']['iteration'] >= 1
+
+
+def test_the_il_camera_policy_ships_beside_it() -> None:
+    from gsdrive_policy.ros.share import default_checkpoint
+
+    path = default_checkpoint().with_name(IL_SOURCE.name)
+    recorded = (MODELS / (IL_SOURCE.name + '.sha256')).read_text().split()[0]
+    assert _sha256(path) == recorded == _sha256(IL_SOURCE)
+    ck = load_checkpoint(path)
+    assert ck.config.name == 'small' and ck.rig is not None and ck.optimizer is None
+    assert (ck.config.flow.ode_steps, ck.config.flow.cfg_scale) == (2, 1.0)  # chosen on val
+    assert ck.metadata['weights_dtype'] == 'float16'
+    assert ck.metadata['train_args']['seed'] == '0'
 
 
 def test_the_gsdrive_rl_policy_ships_beside_it() -> None:
@@ -47,7 +64,7 @@ def test_the_gsdrive_rl_policy_ships_beside_it() -> None:
     is installed, intact, a PPO run from the default IL policy, and infers as exported."""
     from gsdrive_policy.ros.share import default_checkpoint
 
-    source = SOURCE.with_name('gsdrive_small.pt')
+    source = MODELS / 'gsdrive_small.pt'
     path = default_checkpoint().with_name(source.name)
     assert path.is_file() and path.stat().st_size <= 16e6, path
     recorded = (source.parent / (source.name + '.sha256')).read_text().split()[0]
@@ -63,8 +80,9 @@ def test_the_gsdrive_rl_policy_ships_beside_it() -> None:
     assert diff['waypoint'] <= DEFAULT_ANCHOR_GRID.spacing_x_m + 1e-6, diff
 
 
-def test_float16_weights_infer_like_the_float32_network() -> None:
-    ck = load_checkpoint(SOURCE)
+@pytest.mark.parametrize('source', [SOURCE, IL_SOURCE], ids=lambda p: p.stem)
+def test_float16_weights_infer_like_the_float32_network(source: Path) -> None:
+    ck = load_checkpoint(source)
     assert all(p.dtype == torch.float32 for p in ck.policy.parameters())
     ref = ck.metadata['reference_outputs']
     got = reference_outputs(ck.policy)

@@ -172,9 +172,12 @@ def test_policy_node_drives_and_survives_bad_inputs(spawn, rclpy_node, checkpoin
     assert node.stop() == 0, node.output()
 
 
-def test_default_policy_with_compressed_images_without_detections(spawn, rclpy_node) -> None:
-    # No checkpoint parameter: the policy that ships with the package drives.
-    node = start(spawn, None, '/pc', '-p', 'image_transport:=compressed',
+def test_shipped_camera_policy_with_compressed_images_without_detections(spawn, rclpy_node
+                                                                          ) -> None:
+    from gsdrive_policy.ros.share import default_checkpoint
+
+    camera_policy = default_checkpoint().with_name('il_small.pt')  # it decodes the images
+    node = start(spawn, camera_policy, '/pc', '-p', 'image_transport:=compressed',
                  '-p', 'use_detections:=false')
     assert "policy 'small' from " in node.output() and 'models/il_small.pt' in node.output()
     io = Inputs(rclpy_node, '/pc', compressed=True)

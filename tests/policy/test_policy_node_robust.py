@@ -171,9 +171,14 @@ def values(status: DiagnosticStatus) -> dict[str, str]:
 
 
 def start(spawn, ns: str, *extra: str):
-    """The policy node (the shipped default policy unless extra names a checkpoint)."""
+    """The policy node with the shipped camera policy (`il_small.pt`: these tests are about
+    its images) unless extra names a checkpoint."""
+    from gsdrive_policy.ros.share import default_checkpoint
+
+    given = [] if any(x.startswith('checkpoint:=') for x in extra) else [
+        '-p', f"checkpoint:={default_checkpoint().with_name('il_small.pt')}"]
     return spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                  '-r', f'__ns:={ns}', *extra], name='policy')
+                  '-r', f'__ns:={ns}', *given, *extra], name='policy')
 
 
 def sensors(spawn, ns: str, *extra: str):
@@ -213,7 +218,7 @@ def test_nan_checkpoint_publishes_nothing_and_keeps_running(spawn, rclpy_node,
     from gsdrive_policy.core.checkpoint import load_checkpoint, save_checkpoint
     from gsdrive_policy.ros.share import default_checkpoint
 
-    shipped = load_checkpoint(default_checkpoint())
+    shipped = load_checkpoint(default_checkpoint().with_name('il_small.pt'))
     with torch.no_grad():
         next(shipped.policy.parameters()).fill_(float('nan'))
     path = tmp_path / 'nan.pt'

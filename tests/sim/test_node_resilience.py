@@ -32,7 +32,7 @@ def start_sim(spawn, ns: str, *extra: str):
 
 
 def start_policy(spawn, ns: str):
-    """The policy node with the shipped default policy (six cameras)."""
+    """The policy node with the shipped default policy (`image_free_map`)."""
     return spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args',
                   '-r', f'__ns:={ns}'], name='policy')
 
@@ -170,6 +170,10 @@ def test_policy_outlives_a_sim_restart(spawn, rclpy_node) -> None:
         lambda m: answered.append(codecs.stamp_to_ns(m.header.stamp)), RELIABLE_QOS)
     policy = start_policy(spawn, ns)
     policy.wait_for_output('ready', 60)
+    # No checkpoint given: the default that ships with the package (its route edges come
+    # from the sim).
+    assert "policy 'image_free_map' from " in policy.output()
+    assert 'models/dagger_image_free_map.pt' in policy.output()
     wait_until(lambda: rclpy_node.count_publishers(t.action) > 0, 30, 'the policy node')
     first_steps = {EPOCH_NS + k * STEP_NS for k in range(3)}
     sim_args = ('-p', 'mode:=lockstep', '-p', 'lockstep_republish_s:=0.5')

@@ -261,9 +261,9 @@ def test_what_the_node_keeps_does_not_grow_with_episodes(monkeypatch) -> None:
         ctx.try_shutdown()
 
 
-def test_default_cameras_are_what_the_shipped_policy_trained_on() -> None:
+def test_default_cameras_are_what_the_shipped_camera_policy_trained_on() -> None:
     """Realtime holds 10 Hz at the defaults: the sim renders 224x128 unless told otherwise
-    (the shipped policy's training rig; a 448x256 render alone outlasts a 10 Hz tick on 2
+    (the shipped camera policies' training rig; a 448x256 render alone outlasts a 10 Hz tick on 2
     cores: README, bench/soak.py)."""
     import rclpy
 
@@ -271,7 +271,8 @@ def test_default_cameras_are_what_the_shipped_policy_trained_on() -> None:
     from gsdrive_policy.ros.share import default_checkpoint
     from gsdrive_sim.ros.sim_node import SimNode
 
-    trained = load_checkpoint(default_checkpoint()).rig.cameras[0].intrinsics
+    camera_policy = default_checkpoint().with_name('il_small.pt')  # the shipped camera policy
+    trained = load_checkpoint(camera_policy).rig.cameras[0].intrinsics
     ctx = rclpy.Context()
     ctx.init()
     try:

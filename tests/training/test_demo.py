@@ -25,7 +25,8 @@ def test_ros_and_in_process_episodes_agree_on_test_scenes(tmp_path: Path) -> Non
     assert report['meta']['seeds'] == list(SCENES)
     rows = {(e['method'], e['scene_seed']): e for e in report['episodes']}
     assert set(rows) == {(m, s) for s in SCENES for m in
-                         ('policy_ros', 'policy', 'rl_policy', 'expert', 'constant_velocity')}
+                         ('policy_ros', 'policy', 'il_policy', 'rl_policy', 'expert',
+                          'constant_velocity')}
     for scene in SCENES:
         ros, local = rows['policy_ros', scene], rows['policy', scene]
         # The same episode: same steps, outcome and metrics, the same path to the bit.
@@ -49,7 +50,7 @@ def test_ros_and_in_process_episodes_agree_on_test_scenes(tmp_path: Path) -> Non
     assert saved['summary']['policy_ros']['success_rate'] == pytest.approx(
         np.mean([rows['policy_ros', s]['success'] for s in SCENES]))
     md = (out / 'report.md').read_text()
-    assert '| IL policy, over ROS |' in md and '| expert (privileged) |' in md
+    assert '| default policy, over ROS |' in md and '| expert (privileged) |' in md
     assert '| GSDrive RL policy, in-process |' in md
     assert Path(report['meta']['rl_checkpoint']).name == 'gsdrive_small.pt'
     assert (out / 'logs' / 'sim_node.log').is_file()

@@ -4,7 +4,8 @@
     ros2 launch gsdrive_policy policy.launch.py checkpoint:=runs/il/small.pt namespace:=/sim1
 
 `checkpoint` empty (the default): the policy that ships with gsdrive_policy
-(`models/il_small.pt` in its share folder). `namespace` is the node's ROS namespace.
+(`models/dagger_image_free_map.pt` in its share folder; the IL camera policy is
+`models/il_small.pt` beside it). `namespace` is the node's ROS namespace.
 """
 
 from launch import LaunchDescription

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 
-DEFAULT_CHECKPOINT = 'models/il_small.pt'
+DEFAULT_CHECKPOINT = 'models/dagger_image_free_map.pt'
 
 
 def default_checkpoint() -> Path:

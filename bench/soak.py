@@ -1,8 +1,8 @@
 """Does a live run hold up? The sim node in realtime at 10 Hz with the policy node, per
 camera resolution, `--minutes` each (10 by default).
 
-    python bench/soak.py --out artifacts/bench/soak.json [--minutes 10] [--rate-hz 10] \
-        [--sizes 224x128 448x256]
+    python bench/soak.py --out artifacts/bench/soak.json [--minutes 10 | --minutes 30 10] \
+        [--rate-hz 10] [--sizes 224x128 448x256]
 
 Both nodes run as their installed executables (the sim with `auto_reset`, so episodes
 follow each other for the whole run; the policy with its shipped checkpoint), each with
@@ -228,8 +228,9 @@ def soak(args: argparse.Namespace, width: int, height: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--out', type=Path, required=True, help='JSON report')
-    parser.add_argument('--minutes', type=float, default=10.0,
-                        help='length of each run (one per size) [min]')
+    parser.add_argument('--minutes', type=float, nargs='+', default=[10.0],
+                        help='length of each run [min]: one value for every size, or one '
+                             'per size (e.g. --minutes 30 10)')
     parser.add_argument('--rate-hz', type=float, default=10.0)
     parser.add_argument('--sizes', nargs='+', default=['224x128', '448x256'],
                         help='camera sizes WIDTHxHEIGHT, one run each')
@@ -242,18 +243,25 @@ def main() -> None:
                         help='OMP_NUM_THREADS of each node (0: torch default, one per core; '
                              'two nodes of 2 threads on 2 cores made 2.6 of 10 Hz)')
     args = parser.parse_args()
+    if len(args.minutes) not in (1, len(args.sizes)):
+        parser.error(f'--minutes takes one value or one per size ({len(args.sizes)}), got '
+                     f'{len(args.minutes)}')
+    minutes = dict(zip(args.sizes, args.minutes * len(args.sizes)
+                       if len(args.minutes) == 1 else args.minutes, strict=True))
     runs = {}
     for size in args.sizes:
         width, height = (int(v) for v in size.lower().split('x'))
-        runs[size] = soak(args, width, height)
-    summary = {size: {'sim_rate_hz': r['sim_rate_hz'], 'rate_hz_target': r['rate_hz_target'],
+        runs[size] = soak(argparse.Namespace(**{**vars(args), 'minutes': minutes[size]}),
+                          width, height)
+    summary = {size: {'minutes': minutes[size], 'sim_rate_hz': r['sim_rate_hz'],
+                      'rate_hz_target': r['rate_hz_target'],
                       'action_rate_ratio': r['action_rate_ratio'],
                       'latency_ms_p50': r['latency_ms_p50'],
                       'rss_slope_mb_per_min': r['rss_slope_mb_per_min'],
                       'rss_growth_fraction': r['rss_growth_fraction'],
                       'episodes': r['episodes'], 'crashed': r['crashed']}
                for size, r in runs.items()}
-    report = {'minutes': args.minutes, 'summary': summary, 'runs': runs}
+    report = {'minutes': minutes, 'summary': summary, 'runs': runs}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + '\n')
     print(json.dumps(summary, indent=1))  # noqa: T201

@@ -27,8 +27,9 @@ Outputs under `out`:
   values in `runs.<name>.seeds` order), `sweeps.K.<k>` / `sweeps.H.<h>` the same for
   gsdrive at K = k (H = 6) / H = h (K = 5), `runs.<name>` each run's config and wall times,
   and `meta` (config, updates, scenes, RAD's gaps, the bootstrap's settings);
-- beside the metrics, every method and sweep point paired with PPO and with IL on the
-  same scenes (`training.paired_stats`): `methods.<name>.vs_ppo` / `vs_il` hold `sr`, `cr`,
+- beside the metrics, every method and sweep point paired with PPO, its shuffled-advantage
+  control and IL on the same scenes (`training.paired_stats`): `methods.<name>.vs_ppo` /
+  `vs_ppo_shuffled` / `vs_il` hold `sr`, `cr`,
   `er` as `{mean, ref_mean, diff, lo, hi, mcnemar_p, ...}` (diff = the method's minus
   ppo's / il's, [lo, hi] its 95 % bootstrap interval resampling scenes) over all episodes,
   with `n_scenes` and `n_episodes`, and the same per agent mode under `modes.<mode>`. A
@@ -103,7 +104,9 @@ HEADERS = {'er': 'ER', 'ds': 'DS [m/s]', 'ma': 'MA [m/s^2]', 'lc': 'LC', 'maj': 
 ALL_METHODS = ('il', 'ppo', 'ppo_shuffled', 'rad', 'gsdrive', 'direct_head', 'expert')
 SWEEP_METRICS = ('er', 'cr', 'sr')
 # Paired references: results.json key -> method.
-PAIRED_REFERENCES = {'vs_ppo': 'ppo', 'vs_il': 'il'}
+# The controls a method must beat: PPO, its shuffled-advantage control (the same updates
+# with the advantages permuted: what moves without the learning signal) and the IL start.
+PAIRED_REFERENCES = {'vs_ppo': 'ppo', 'vs_ppo_shuffled': 'ppo_shuffled', 'vs_il': 'il'}
 # `per_episode` fields of a run's result (`paired_stats.outcomes_from_rows` reads them).
 EPISODE_FIELDS = ('success', 'collided', 'episode_reward')
 Method = Literal['il', 'ppo', 'ppo_shuffled', 'rad', 'gsdrive', 'direct_head', 'expert']
@@ -431,7 +434,8 @@ def run_outcomes(runs: Sequence[dict[str, Any]]) -> Outcomes | None:
 
 def paired_entries(name: str, outcomes: dict[str, Outcomes | None],
                    config: BootstrapConfig) -> dict[str, Any]:
-    """{'vs_ppo': ..., 'vs_il': ...}: `name` paired with each reference that ran (and is
+    """{'vs_ppo': ..., 'vs_ppo_shuffled': ..., 'vs_il': ...}: `name` paired with each
+    reference that ran (and is
     not `name`), as `PairedComparison.to_dict()`."""
     mine = outcomes.get(name)
     out: dict[str, Any] = {}

@@ -62,10 +62,11 @@ TABLE_I_METRICS = ('er', 'ds', 'ma', 'lc', 'maj', 'msa', 'cr', 'sr')
 TABLE_III_METRICS = ('er', 'ds', 'ma', 'maj', 'msa', 'cr')
 HEADERS = {'er': 'ER ↑', 'ds': 'DS ↑', 'ma': 'MA ↓', 'lc': 'LC ↑', 'maj': 'MAJ ↓',
            'msa': 'MSA ↓', 'cr': 'CR ↓', 'sr': 'SR ↑'}
-LABELS = {'il': 'IL only (no RL)', 'ppo': 'PPO (no probing)', 'rad': 'RAD-style (events)',
+LABELS = {'il': 'IL only (no RL)', 'ppo': 'PPO (no probing)',
+          'ppo_shuffled': 'PPO, shuffled advantages (control)', 'rad': 'RAD-style (events)',
           'gsdrive': 'GSDrive (PPO + probing)', 'direct_head': 'direct action head + probing',
           'expert': 'expert (privileged, upper bound)'}
-TRAINED = ('ppo', 'rad', 'gsdrive', 'direct_head')
+TRAINED = ('ppo', 'ppo_shuffled', 'rad', 'gsdrive', 'direct_head')
 
 
 @dataclass(frozen=True)
@@ -109,7 +110,7 @@ def _paper(value: float | None, key: str) -> str:
 def table_i(methods: dict[str, Any]) -> list[str]:
     rows = ['| method | ' + ' | '.join(HEADERS[k] for k in TABLE_I_METRICS) + ' |',
             '|' + '---|' * (len(TABLE_I_METRICS) + 1)]
-    for name in ('il', 'ppo', 'rad', 'gsdrive', 'direct_head', 'expert'):
+    for name in ('il', 'ppo', 'ppo_shuffled', 'rad', 'gsdrive', 'direct_head', 'expert'):
         if name in methods:
             rows.append(f'| {LABELS[name]}, ours | ' + ' | '.join(
                 fmt(methods[name].get(k), k) for k in TABLE_I_METRICS) + ' |')
@@ -120,10 +121,10 @@ def table_i(methods: dict[str, Any]) -> list[str]:
 
 
 def paired_section(methods: dict[str, Any]) -> list[str]:
-    """Each method's paired differences to PPO and to IL (compare's `vs_ppo`, `vs_il`);
-    empty when results.json has none."""
+    """Each method's paired differences to PPO, to its shuffled-advantage control and to IL
+    (compare's `vs_ppo`, `vs_ppo_shuffled`, `vs_il`); empty when results.json has none."""
     lines = []
-    for key, ref in (('vs_ppo', 'ppo'), ('vs_il', 'il')):
+    for key, ref in (('vs_ppo', 'ppo'), ('vs_ppo_shuffled', 'ppo_shuffled'), ('vs_il', 'il')):
         against = {LABELS.get(n, n): methods[n][key] for n in LABELS
                    if key in methods.get(n, {})}
         if against:

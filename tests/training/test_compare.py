@@ -150,3 +150,23 @@ def test_report_curves_from_tensorboard_logs(tmp_path: Path) -> None:
     assert rl_report.method_curve(tmp_path, 'ppo', [0]) is None
     rl_report.plot_curves({'gsdrive': (steps, values)}, 2, tmp_path / 'c.png', 'title')
     assert cv2.imread(str(tmp_path / 'c.png')) is not None
+
+
+def test_every_method_is_paired_with_the_shuffled_advantage_control() -> None:
+    """The control a method must beat: PPO with its advantages shuffled (and PPO, and IL)."""
+    from training.paired_stats import BootstrapConfig, Outcomes
+
+    seeds = np.arange(6)
+    modes = ('log_replay',) * 6
+
+    def runs(sr: list[int]) -> Outcomes:
+        return Outcomes(seeds, modes, np.asarray(sr, float), np.zeros(6), np.zeros(6))
+
+    outcomes = {'gsdrive': runs([1, 1, 1, 1, 0, 1]), 'ppo': runs([1, 1, 0, 1, 0, 1]),
+                'ppo_shuffled': runs([1, 0, 0, 1, 0, 0]), 'il': None}
+    cfg = BootstrapConfig(n_resamples=500)
+    mine = compare.paired_entries('gsdrive', outcomes, cfg)
+    assert set(mine) == {'vs_ppo', 'vs_ppo_shuffled'}  # IL did not run
+    assert mine['vs_ppo_shuffled']['sr']['diff'] == pytest.approx(3 / 6)
+    assert mine['vs_ppo']['sr']['diff'] == pytest.approx(1 / 6)
+    assert set(compare.paired_entries('ppo_shuffled', outcomes, cfg)) == {'vs_ppo'}

@@ -2,8 +2,9 @@
 
 The node decodes messages into the shared core types and logs; these classes decide.
 `PolicyInputs` joins the route with its road edges, holds an input set until the route
-came, assembles the camera rig and one input set's `Observation`; `InputHealth` counts
-answered and skipped frames and decides what /diagnostics says.
+came, assembles the camera rig and one input set's `Observation`; `answer_of` turns the
+policy's output into the three outputs the node publishes; `InputHealth` counts answered
+and skipped frames and decides what /diagnostics says.
 
 The policy acts only with a route: until the (latched) route came it holds the latest
 input set and answers it when the route comes, and /diagnostics lists `route` among the
@@ -28,10 +29,20 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from gsdrive_msgs_py.core import Camera, CameraIntrinsics, CameraRig, Detections, EgoState, Route
+from gsdrive_msgs_py.core import (
+    AnchorAction,
+    Camera,
+    CameraIntrinsics,
+    CameraRig,
+    Detections,
+    EgoState,
+    MultiModeTrajectory,
+    Route,
+)
 from gsdrive_msgs_py.core.convert import FrameMismatch
 from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_policy.core.observation import Observation, observation_from_core
+from gsdrive_policy.core.policy import PolicyOutput
 
 logger = logging.getLogger(__name__)
 
@@ -187,6 +198,11 @@ class PolicyInputs:
         return RouteUpdate(held=held)
 
     # ---- cameras and the observation ------------------------------------------------------
+    def camera_info_came(self, cam: str, intrinsics: CameraIntrinsics, D: np.ndarray,
+                         distortion_model: str, frame_id: str) -> None:
+        """Camera `cam`'s CameraInfo, decoded (D: [K] distortion coefficients)."""
+        self.calibration[cam] = CameraCalibration(intrinsics, D, distortion_model, frame_id)
+
     def camera(self, cam: str) -> CameraCalibration:
         """The calibration of camera `cam`; ValueError before its CameraInfo came."""
         if cam not in self.calibration:
@@ -228,6 +244,40 @@ class PolicyInputs:
         rig = self.rig() if self.cfg.use_images else None
         return observation_from_core(images, rig, ego, route, detections, self.cfg,
                                      self.device)
+
+
+class PolicyAnswer(NamedTuple):
+    """What the node publishes for one input set."""
+
+    trajectories: MultiModeTrajectory
+    plan_xy: np.ndarray  # [T, 2] the chosen mode's waypoints, ego frame [m]
+    action: AnchorAction
+
+
+class NonFiniteOutputs(ValueError):
+    """The policy's output has NaN/inf; the message says which and that nothing goes out."""
+
+
+def answer_of(out: PolicyOutput, stamp_ns: int, cfg: PolicyConfig) -> PolicyAnswer:
+    """The outputs of one policy step (batch 1), stamped with its input set's stamp; the
+    chosen mode is the most probable one.
+
+    Raises:
+        NonFiniteOutputs: trajectories or mode probabilities with NaN/inf.
+        ValueError: outputs that make no valid trajectory or action.
+    """
+    traj = out.trajectories[0].float().cpu().numpy()  # [M, T, 2]
+    probs = out.mode_probs[0].float().cpu().numpy()  # [M]
+    bad = [name for name, v in (('trajectories', traj), ('mode probabilities', probs))
+           if not np.isfinite(v).all()]
+    if bad:
+        raise NonFiniteOutputs(f'policy output at {stamp_ns} has NaN/inf {" and ".join(bad)} '
+                               '(is the checkpoint broken?): nothing published')
+    best = int(probs.argmax())
+    return PolicyAnswer(
+        MultiModeTrajectory(stamp_ns, traj, probs, cfg.spec.dt_s, best), traj[best],
+        AnchorAction.from_indices(cfg.grid, int(out.action_x[0]), int(out.action_y[0]),
+                                  stamp_ns))
 
 
 class HealthReport(NamedTuple):

@@ -18,12 +18,15 @@ from gsdrive_policy.core.inputs import (
     WARN,
     CameraCalibration,
     InputHealth,
+    NonFiniteOutputs,
     PolicyInputs,
     RouteUpdate,
+    answer_of,
     straight_ahead,
 )
 from gsdrive_policy.core.node_config import PolicyNodeConfig
 from gsdrive_policy.core.observation import Observation, observation_from_core
+from gsdrive_policy.core.policy import PolicyOutput
 
 T0 = 1_000_000_000  # every episode's route stamp (the sim epoch)
 PTS = np.stack([np.arange(0.0, 60.0, 2.0), 0.02 * np.arange(0.0, 60.0, 2.0)], axis=1)
@@ -221,6 +224,30 @@ def test_the_observation_of_a_camera_set_uses_the_assembled_rig() -> None:
     inputs.extrinsics = {}
     with pytest.raises(ValueError, match='no extrinsics'):
         inputs.observation(T0, EGO, None, images)
+
+
+# ---- the outputs ---------------------------------------------------------------------------
+def _output(trajectories: torch.Tensor, probs: list[float], ix: int, iy: int) -> PolicyOutput:
+    z = torch.zeros(1)
+    return PolicyOutput(trajectories, torch.tensor([probs]), z, z, z, z, z, z,
+                        torch.tensor([ix]), torch.tensor([iy]), z)
+
+
+def test_the_answer_is_the_most_probable_mode_and_the_anchor_action() -> None:
+    cfg = get_config('image_free')
+    traj = torch.arange(3 * 6 * 2, dtype=torch.float64).reshape(1, 3, 6, 2) / 10
+    answer = answer_of(_output(traj, [0.2, 0.5, 0.3], 4, 2), T0, cfg)
+    assert answer.trajectories.chosen_mode == 1 and answer.trajectories.stamp_ns == T0
+    np.testing.assert_allclose(answer.plan_xy, traj[0, 1].numpy(), rtol=1e-6)
+    assert (answer.action.index_x, answer.action.index_y) == (4, 2)
+    assert (answer.action.waypoint_x_m, answer.action.waypoint_y_m) == cfg.grid.waypoint(4, 2)
+    with pytest.raises(ValueError):  # an anchor index off the grid
+        answer_of(_output(traj, [0.2, 0.5, 0.3], 10_000, 2), T0, cfg)
+    traj[0, 2, 3, 0] = float('nan')
+    with pytest.raises(NonFiniteOutputs, match=f'policy output at {T0} has NaN/inf '
+                       r'trajectories and mode probabilities \(is the checkpoint broken\?\): '
+                       'nothing published'):
+        answer_of(_output(traj, [0.2, float('inf'), 0.3], 4, 2), T0, cfg)
 
 
 # ---- /diagnostics ---------------------------------------------------------------------------

@@ -82,7 +82,6 @@ class PolicyNode(Node):
         self.ode_steps = int(conf.ode_steps) or None
         self.inputs = core.PolicyInputs(self.cameras, self.cfg, conf.require_route, ckpt.rig,
                                         self.device, self._rig_differs)
-        self.health = core.InputHealth(conf.stale_after_ns, time.monotonic())
         if conf.calibration_yaml:
             calib = CameraRig.load_yaml(conf.calibration_yaml)
             self.inputs.extrinsics = {c.name: c.T_ego_camera for c in calib.cameras}
@@ -91,9 +90,9 @@ class PolicyNode(Node):
         # Detections are required when used: as an optional stream they joined a set only
         # when their callback happened to run before the odometry's, so the policy acted
         # on some frames without the agents it was given (measured in `make demo`).
-        self.sync = StampSynchronizer(
-            [f'cam:{c}' for c in self.cameras] + ['odom'] + ['dets'] * conf.use_detections,
-            tolerance_ns=conf.sync_tolerance_ns)
+        streams = [f'cam:{c}' for c in self.cameras] + ['odom']
+        self.sync = StampSynchronizer(streams + (['dets'] if conf.use_detections else []),
+                                      tolerance_ns=conf.sync_tolerance_ns)
         # The route's subscriptions first: when a new episode's route and first observation
         # are ready in one wait, the executor takes them in this order.
         sub = self.create_subscription
@@ -115,6 +114,7 @@ class PolicyNode(Node):
         self.pub_plan = pub(Path, t.plan, RELIABLE_QOS)
         self.pub_action = pub(AnchorActionMsg, t.action, RELIABLE_QOS)
         self.pub_diag = pub(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
+        self.health = core.InputHealth(conf.stale_after_ns, time.monotonic())
         self._tracebacks_logged: set[str] = set()
         self.create_timer(1.0, self._report)
         self.get_logger().info(f'policy {self.cfg.name!r} from {ckpt_path} '

@@ -21,8 +21,9 @@ process listens to the sim's odometry and step_info, the policy's actions and
 - `dropped_frames`: input sets the policy's synchroniser dropped (its diagnostics);
 - `episodes`: episodes ended during the run;
 - `rss_mb`: per process, the samples [t_s, MB]; `rss_slope_mb_per_min` after the first
-  minute; `rss_growth_fraction`: the worst process's (last - first) / first over the
-  samples after the first minute;
+  minute; `rss_growth_fraction`: the worst process's growth after the first minute, the
+  median of the last tenth of its samples over that of the first tenth, minus 1
+  (`--rescore` recomputes both from a saved report's samples);
 - `crashed`: a node died (its exit code and the end of its log are in `errors`).
 
 One such report per size under `runs` ('224x128', ...), and `summary`: per size the sim
@@ -139,12 +140,23 @@ class _Listener:
         self.context.try_shutdown()
 
 
+GROWTH_WINDOW = 0.1  # growth compares the medians of the first and last tenth of samples
+
+
 def _rss_stats(samples: list[tuple[float, float]], warmup_s: float) -> dict:
+    """Slope (least squares) and growth of one process's RSS after the warm-up.
+
+    Growth is (median of the last window - median of the first) / the first, each window a
+    tenth of the samples (at least 3): the sim's RSS swings by +-30 MB around a flat mean as
+    each reset hands freed heap back to the OS, so two single samples measured the swing
+    (a 30-minute run at 0.03 MB a minute read 7 % from one low first sample)."""
     late = [(t, m) for t, m in samples if t >= warmup_s]
     if len(late) < 2:
         return {'growth_fraction': None, 'slope_mb_per_min': None}
     t, m = np.array(late).T
-    return {'growth_fraction': float((m[-1] - m[0]) / m[0]),
+    w = max(3, int(round(GROWTH_WINDOW * m.size)))
+    first, last = float(np.median(m[:w])), float(np.median(m[-w:]))
+    return {'growth_fraction': (last - first) / first,
             'slope_mb_per_min': float(np.polyfit(t / 60.0, m, 1)[0])}
 
 
@@ -242,7 +254,24 @@ def main() -> None:
     parser.add_argument('--node-threads', type=int, default=1,
                         help='OMP_NUM_THREADS of each node (0: torch default, one per core; '
                              'two nodes of 2 threads on 2 cores made 2.6 of 10 Hz)')
+    parser.add_argument('--rescore', action='store_true',
+                        help='recompute the RSS statistics and summary of the report at '
+                             '--out from its samples, and rewrite it (no run)')
     args = parser.parse_args()
+    if args.rescore:
+        report = json.loads(args.out.read_text())
+        for r in report['runs'].values():
+            stats = {n: _rss_stats(s, r['warmup_s']) for n, s in r['rss_mb'].items()}
+            r['rss_slope_mb_per_min'] = {n: x['slope_mb_per_min'] for n, x in stats.items()}
+            growth = [x['growth_fraction'] for x in stats.values()
+                      if x['growth_fraction'] is not None]
+            r['rss_growth_fraction'] = max(growth) if growth else None
+        for size, row in report['summary'].items():
+            row['rss_growth_fraction'] = report['runs'][size]['rss_growth_fraction']
+            row['rss_slope_mb_per_min'] = report['runs'][size]['rss_slope_mb_per_min']
+        args.out.write_text(json.dumps(report, indent=1) + '\n')
+        print(json.dumps(report['summary'], indent=1))  # noqa: T201
+        return
     if len(args.minutes) not in (1, len(args.sizes)):
         parser.error(f'--minutes takes one value or one per size ({len(args.sizes)}), got '
                      f'{len(args.minutes)}')

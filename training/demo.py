@@ -120,7 +120,8 @@ class Args:
     stall_timeout_s: float = 90.0
     """An episode fails when no step happens for this long [s]."""
     in_process: bool = True
-    """Also drive the scenes in-process (policy, RL policy, expert, constant velocity)."""
+    """Also drive the scenes in-process (the policy, the camera IL and RL policies, the
+    expert, constant velocity)."""
     rl_checkpoint: Path | None = None
     """The RL policy driven beside the default one in-process (default: the GSDrive
     checkpoint that ships with gsdrive_policy, `models/gsdrive_small.pt`)."""

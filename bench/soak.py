@@ -160,6 +160,14 @@ def _rss_stats(samples: list[tuple[float, float]], warmup_s: float) -> dict:
             'slope_mb_per_min': float(np.polyfit(t / 60.0, m, 1)[0])}
 
 
+def rss_summary(rss: dict[str, list], warmup_s: float) -> dict:
+    """`rss_slope_mb_per_min` per process and the worst `rss_growth_fraction`."""
+    stats = {n: _rss_stats(s, warmup_s) for n, s in rss.items()}
+    growth = [s['growth_fraction'] for s in stats.values() if s['growth_fraction'] is not None]
+    return {'rss_slope_mb_per_min': {n: s['slope_mb_per_min'] for n, s in stats.items()},
+            'rss_growth_fraction': max(growth) if growth else None}
+
+
 def soak(args: argparse.Namespace, width: int, height: int) -> dict:
     """One run at `width` x `height` (the report's fields: the module docstring)."""
     ns = args.namespace
@@ -215,8 +223,6 @@ def soak(args: argparse.Namespace, width: int, height: int) -> dict:
     steps, actions = steps1 - steps0, actions1 - actions0
     observations, answered = obs1 - obs0, answered1 - answered0
     lat = np.array(listener.latencies_ms) if listener.latencies_ms else np.array([np.nan])
-    stats = {n: _rss_stats(s, args.warmup_s) for n, s in rss.items()}
-    growth = [s['growth_fraction'] for s in stats.values() if s['growth_fraction'] is not None]
     return {
         'duration_s': round(wall, 1), 'rate_hz_target': args.rate_hz,
         'sim_rate_hz': round(steps / wall, 3) if wall > 0 else None,
@@ -226,9 +232,7 @@ def soak(args: argparse.Namespace, width: int, height: int) -> dict:
         'latency_ms_p95': round(float(np.nanpercentile(lat, 95)), 2),
         'stale_action_brakes': brakes, 'dropped_frames': listener.dropped,
         'episodes': listener.episodes,
-        'rss_mb': rss, 'rss_slope_mb_per_min': {n: s['slope_mb_per_min']
-                                                for n, s in stats.items()},
-        'rss_growth_fraction': max(growth) if growth else None,
+        'rss_mb': rss, **rss_summary(rss, args.warmup_s),
         'warmup_s': args.warmup_s,
         'crashed': bool(errors), 'errors': errors, 'exit_codes': codes,
         'image_size': [width, height], 'node_threads': args.node_threads,
@@ -260,15 +264,10 @@ def main() -> None:
     args = parser.parse_args()
     if args.rescore:
         report = json.loads(args.out.read_text())
-        for r in report['runs'].values():
-            stats = {n: _rss_stats(s, r['warmup_s']) for n, s in r['rss_mb'].items()}
-            r['rss_slope_mb_per_min'] = {n: x['slope_mb_per_min'] for n, x in stats.items()}
-            growth = [x['growth_fraction'] for x in stats.values()
-                      if x['growth_fraction'] is not None]
-            r['rss_growth_fraction'] = max(growth) if growth else None
-        for size, row in report['summary'].items():
-            row['rss_growth_fraction'] = report['runs'][size]['rss_growth_fraction']
-            row['rss_slope_mb_per_min'] = report['runs'][size]['rss_slope_mb_per_min']
+        for size, r in report['runs'].items():
+            summary = rss_summary(r['rss_mb'], r['warmup_s'])
+            r.update(summary)
+            report['summary'][size].update(summary)
         args.out.write_text(json.dumps(report, indent=1) + '\n')
         print(json.dumps(report['summary'], indent=1))  # noqa: T201
         return

@@ -153,21 +153,23 @@ class Outcomes:
         """(scene seed, mode) of each episode, in order."""
         return list(zip(self.scene_seed.tolist(), self.mode, strict=True))
 
-    def sorted(self) -> Outcomes:
-        """The same episodes ordered by (mode, scene seed)."""
-        order = sorted(range(self.num_episodes),
-                       key=lambda i: (self.mode[i], int(self.scene_seed[i])))
+    def take(self, order: Sequence[int]) -> Outcomes:
+        """The episodes at indices `order`, in that order."""
         idx = np.asarray(order, dtype=np.int64)
         return Outcomes(self.scene_seed[idx], tuple(self.mode[i] for i in order),
                         self.sr[idx], self.cr[idx], self.er[idx], self.n_seeds)
 
+    def sorted(self) -> Outcomes:
+        """The same episodes ordered by (mode, scene seed)."""
+        return self.take(sorted(range(self.num_episodes),
+                                key=lambda i: (self.mode[i], int(self.scene_seed[i]))))
+
     def subset(self, mode: str) -> Outcomes:
         """The episodes of one agent mode (ValueError when there are none)."""
-        idx = np.asarray([i for i, m in enumerate(self.mode) if m == mode], dtype=np.int64)
-        if idx.size == 0:
+        idx = [i for i, m in enumerate(self.mode) if m == mode]
+        if not idx:
             raise ValueError(f'no {mode} episodes')
-        return Outcomes(self.scene_seed[idx], (mode,) * idx.size, self.sr[idx], self.cr[idx],
-                        self.er[idx], self.n_seeds)
+        return self.take(idx)
 
 
 def _read_only(arr: np.ndarray) -> np.ndarray:
@@ -533,11 +535,10 @@ def report_outcomes(path: Path, method: str) -> Outcomes:
 
 
 def _keep(o: Outcomes, keys: set[tuple[int, str]]) -> Outcomes:
-    rows = [{'scene_seed': int(s), 'mode': m, 'success': o.sr[i], 'collided': o.cr[i],
-             'episode_reward': o.er[i]} for i, (s, m) in enumerate(o.keys) if (s, m) in keys]
-    if not rows:
+    idx = [i for i, key in enumerate(o.keys) if key in keys]
+    if not idx:
         raise ValueError('the two reports share no (scene, mode) pair')
-    return outcomes_from_rows(rows)
+    return o.take(idx)
 
 
 def compare_reports(args: CompareReports) -> dict[str, Any]:

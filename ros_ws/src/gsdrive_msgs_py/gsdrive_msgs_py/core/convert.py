@@ -205,9 +205,22 @@ def route_with_edges(route: Route, left_msg: Any, right_msg: Any) -> Route:
     Raises:
         ValueError: an edge Path of another stamp, frame or length than the route.
     """
+    return join_edges(route, route_from_path(left_msg, expected_frame=route.frame_id),
+                      route_from_path(right_msg, expected_frame=route.frame_id))
+
+
+def join_edges(route: Route, left: Route, right: Route) -> Route:
+    """A route with its road edges, each already decoded as a polyline (`route_from_path`);
+    they must carry the route's frame, stamp and vertex count.
+
+    Raises:
+        FrameMismatch: an edge in another frame; ValueError: of another stamp or length.
+    """
     edges = []
-    for side, msg in (('left', left_msg), ('right', right_msg)):
-        edge = route_from_path(msg, expected_frame=route.frame_id)
+    for side, edge in (('left', left), ('right', right)):
+        if edge.frame_id != route.frame_id:
+            raise FrameMismatch(f'route is in frame {edge.frame_id!r}, expected '
+                                f'{route.frame_id!r}')
         if edge.stamp_ns != route.stamp_ns:
             raise ValueError(f'{side} road edge stamped {edge.stamp_ns}, the route '
                              f'{route.stamp_ns}')

@@ -39,7 +39,7 @@ from gsdrive_msgs_py.core import (
     MultiModeTrajectory,
     Route,
 )
-from gsdrive_msgs_py.core.convert import FrameMismatch
+from gsdrive_msgs_py.core.convert import join_edges
 from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_policy.core.observation import Observation, observation_from_core
 from gsdrive_policy.core.policy import PolicyOutput
@@ -89,26 +89,15 @@ def straight_ahead(ego: EgoState, stamp_ns: int, length_m: float = STRAIGHT_AHEA
 def join_route_edges(route: Route, left: Route | ValueError, right: Route | ValueError
                      ) -> Route:
     """The route with its road edges, each decoded as a polyline of its own (or the error
-    that decoding it raised), as `gsdrive_msgs_py.core.convert.route_with_edges` joins them.
+    that decoding it raised), joined by `gsdrive_msgs_py.core.convert.join_edges`.
 
     Raises:
         ValueError: an edge that did not decode, or of another frame, stamp or length.
     """
-    edges = []
-    for side, edge in (('left', left), ('right', right)):
+    for edge in (left, right):
         if isinstance(edge, ValueError):
             raise edge
-        if edge.frame_id != route.frame_id:
-            raise FrameMismatch(f'route is in frame {edge.frame_id!r}, expected '
-                                f'{route.frame_id!r}')
-        if edge.stamp_ns != route.stamp_ns:
-            raise ValueError(f'{side} road edge stamped {edge.stamp_ns}, the route '
-                             f'{route.stamp_ns}')
-        if edge.points_xy.shape != route.points_xy.shape:
-            raise ValueError(f'{side} road edge has {edge.points_xy.shape[0]} points, the '
-                             f'route {route.points_xy.shape[0]}')
-        edges.append(edge.points_xy)
-    return Route(route.stamp_ns, route.points_xy, route.frame_id, edges[0], edges[1])
+    return join_edges(route, left, right)
 
 
 class PolicyInputs:

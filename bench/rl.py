@@ -197,6 +197,9 @@ def main() -> None:
     parser.add_argument('--tiny-envs', type=int, default=16)
     parser.add_argument('--tiny-steps', type=int, default=16)
     parser.add_argument('--tiny-scenes', type=int, default=SCENES)
+    parser.add_argument('--tiny-envs-per-scene', type=int, default=None,
+                        help="envs sharing a scene (BackendConfig.envs_per_scene; default: "
+                             "the cpu preset's)")
     opts = parser.parse_args()
 
     for seed in split_seeds('train')[:SCENES]:
@@ -230,12 +233,15 @@ def main() -> None:
                 ppo=dataclasses.replace(cpu.ppo, num_envs=opts.tiny_envs,
                                         num_steps=opts.tiny_steps, minibatch_size=64,
                                         value_warmup_updates=0),
-                backend=dataclasses.replace(cpu.backend, scene_count=opts.tiny_scenes,
-                                            max_cached_sims=opts.tiny_scenes))
+                backend=dataclasses.replace(
+                    cpu.backend, scene_count=opts.tiny_scenes, max_cached_sims=opts.tiny_scenes,
+                    envs_per_scene=opts.tiny_envs_per_scene or cpu.backend.envs_per_scene))
             tiny = GSDrivePolicy(get_config(config), seed=opts.seed).to(opts.device)
             tiny_rig = nuscenes_rig(tiny.cfg.image_width, tiny.cfg.image_height) \
                 if tiny.cfg.use_images else None
             arms[arm] = run_arm(tiny_args, tiny, tiny_rig, opts.updates, opts.warmup)
+            arms[arm].update(num_envs=opts.tiny_envs, num_steps=opts.tiny_steps,
+                             envs_per_scene=tiny_args.backend.envs_per_scene)
         if ros:
             ros_args = dataclasses.replace(base, backend_kind='ros', ros=RosBackendConfig(
                 namespaces=tuple(f'/bench_rl{i}' for i in range(base.ppo.num_envs)),

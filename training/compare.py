@@ -82,7 +82,6 @@ from training.paired_stats import (
     paired_table,
 )
 from training.rl import ppo
-from training.rl.backend import BackendConfig
 from training.rl.baselines import (
     RAD_GAPS,
     MethodSpec,
@@ -91,7 +90,6 @@ from training.rl.baselines import (
     sweep_point,
 )
 from training.rl.cycle import CycleConfig
-from training.rl.ppo_math import PPOConfig, ProbeRewardConfig
 
 log = logging.getLogger('training.compare')
 
@@ -149,22 +147,40 @@ class Args:
     scene_count: int | None = 200
     """Training scenes: the train split's first this many seeds (None: all 600; the IL
     checkpoints saw 0-199). Every scene's simulator is kept (`max_cached_sims`)."""
+    hazard_count: int = 0
+    """The 'hazard_train' split's first this many seeds join the training scenes
+    (`BackendConfig.hazard_count`)."""
     modes: tuple[Mode, ...] = ('log_replay', 'reactive')
     """Agent modes of the evaluation (one episode per scene and mode)."""
-    num_envs: int = 4
-    """Rollout envs per update (the paper: 4)."""
-    num_steps: int = 8
-    """Steps per env per update (the paper: 8)."""
+    preset: Literal['paper', 'cpu'] = 'paper'
+    """The trainer settings every method starts from (`training.rl.ppo.PRESETS`): 'paper'
+    (4 envs x 8 steps, the release's knobs) or 'cpu' (issue 23: 32 x 16, minibatches of
+    128, 4 epochs, a detached critic, candidates spread over modes, the batched back end).
+    The options below that are None keep the preset's value."""
+    num_envs: int | None = None
+    """Rollout envs per update (None: the preset's; the paper: 4)."""
+    num_steps: int | None = None
+    """Steps per env per update (None: the preset's; the paper: 8)."""
     value_warmup_updates: int | None = None
-    """Value-only updates first (None: `PPOConfig`'s, 50)."""
+    """Value-only updates first (None: the preset's; paper 50, cpu 10)."""
     learning_rate: float | None = None
-    """PPO learning rate (None: `PPOConfig`'s, the release's 1e-5). Choose on val."""
+    """PPO learning rate (None: the preset's, the release's 1e-5). Choose on val."""
     kl_coef: float | None = None
-    """Coefficient of the adaptive KL penalty (None: `PPOConfig`'s, 1.0). Choose on val."""
+    """Coefficient of the adaptive KL penalty (None: the preset's, 1.0). Choose on val."""
+    ent_coef: float | None = None
+    """A constant entropy weight (None: the preset's schedule). Choose on val."""
+    logit_scale: float | None = None
+    """Anchor-logit scale of the sampled actions (None: the preset's 16; the exploration
+    temperature is its inverse). Choose on val."""
     freeze: Literal['none', 'backbone', 'encoder'] | None = None
-    """What keeps its IL weights in RL (None: `RLConfig`'s, 'backbone'). Choose on val."""
+    """What keeps its IL weights in RL (None: the preset's, 'backbone'). Choose on val."""
     alpha_l: float | None = None
-    """alpha_L of the logit mix in RL (None: `RLConfig`'s, 0.5; IL: 0.8). Choose on val."""
+    """alpha_L of the logit mix in RL (None: the preset's, 0.5; IL: 0.8). Choose on val."""
+    envs_per_scene: int | None = None
+    """Envs that share a scene (`BackendConfig.envs_per_scene`; None: the preset's)."""
+    reset_noise: tuple[float, float, float] | None = None
+    """Training resets' (lateral m, heading rad, speed m/s) noise stds (None: the
+    preset's; evaluation always starts on the log)."""
     probe_variant: Literal['paper', 'release', 'potential'] = 'paper'
     """The probing methods' shaped reward (`ProbeRewardConfig.variant`): eq. (16), the
     release's three terms, or our potential-based form. Choose on val."""
@@ -177,7 +193,8 @@ class Args:
     time_limit_steps: int | None = None
     """Training episodes' time limit (None: each scenario's); evaluation uses the scenario's."""
     compile_probe: bool = False
-    """Compile the probe (30-90 s once per process and horizon, then ~3x faster)."""
+    """Compile the probe (30-90 s once per process and horizon, then ~3x faster). The 'cpu'
+    preset compiles it anyway (except in `smoke`)."""
     checkpoint_every: int = 50
     """Write the trainer's `last.pt` every this many updates (the resume point)."""
     keep_checkpoints: bool = False
@@ -234,29 +251,41 @@ class Job:
 
 
 def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
-    """gsdrive's trainer settings at `seed` (the methods change them: `baselines`)."""
-    warmup = PPOConfig().value_warmup_updates if args.value_warmup_updates is None \
-        else args.value_warmup_updates
-    batch = args.num_envs * args.num_steps
-    knobs = {k: v for k, v in (('learning_rate', args.learning_rate),
-                               ('kl_coef', args.kl_coef)) if v is not None}
-    cfg = PPOConfig(num_envs=args.num_envs, num_steps=args.num_steps,
-                    minibatch_size=math.gcd(PPOConfig().minibatch_size, batch),
-                    value_warmup_updates=warmup, **knobs)
-    rl = {k: v for k, v in (('freeze', args.freeze), ('alpha_l', args.alpha_l))
-          if v is not None}
-    rl['value_norm'] = args.value_norm
-    return ppo.Args(init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg,
-                    rl=ppo.RLConfig(**rl),
-                    reward=ProbeRewardConfig(variant=args.probe_variant),
-                    cycle=CycleConfig(episodes=args.cycle_episodes),
-                    backend=BackendConfig(time_limit_steps=args.time_limit_steps,
-                                          compile_probe=args.compile_probe,
-                                          scene_count=args.scene_count,
-                                          max_cached_sims=(args.scene_count
-                                                           or len(split_seeds('train')))),
-                    checkpoint_every=args.checkpoint_every, device=args.device,
-                    threads=args.threads, progress=args.progress)
+    """gsdrive's trainer settings at `seed`: the preset with `args`' options (the methods
+    change them: `baselines`)."""
+    base = ppo.preset_args(args.preset)
+
+    def given(**opts: Any) -> dict[str, Any]:
+        return {k: v for k, v in opts.items() if v is not None}
+
+    num_envs = args.num_envs or base.ppo.num_envs
+    num_steps = args.num_steps or base.ppo.num_steps
+    ent = {} if args.ent_coef is None else {'ent_coef_start': args.ent_coef,
+                                            'ent_coef_end': args.ent_coef}
+    cfg = dataclasses.replace(
+        base.ppo, num_envs=num_envs, num_steps=num_steps,
+        minibatch_size=math.gcd(base.ppo.minibatch_size, num_envs * num_steps),
+        **given(value_warmup_updates=args.value_warmup_updates,
+                learning_rate=args.learning_rate, kl_coef=args.kl_coef), **ent)
+    rl = dataclasses.replace(base.rl, value_norm=args.value_norm,
+                             **given(freeze=args.freeze, alpha_l=args.alpha_l,
+                                     logit_scale=args.logit_scale))
+    noise = {} if args.reset_noise is None else dict(zip(
+        ('reset_lateral_noise_m', 'reset_yaw_noise_rad', 'reset_speed_noise_mps'),
+        args.reset_noise, strict=True))
+    count = args.scene_count or len(split_seeds('train'))
+    backend = dataclasses.replace(
+        base.backend, time_limit_steps=args.time_limit_steps,
+        compile_probe=args.compile_probe or (base.backend.compile_probe and not args.smoke),
+        scene_count=args.scene_count, hazard_count=args.hazard_count,
+        max_cached_sims=count + args.hazard_count,
+        **given(envs_per_scene=args.envs_per_scene), **noise)
+    return dataclasses.replace(
+        base, init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg, rl=rl,
+        reward=dataclasses.replace(base.reward, variant=args.probe_variant),
+        cycle=CycleConfig(episodes=args.cycle_episodes), backend=backend,
+        checkpoint_every=args.checkpoint_every, device=args.device, threads=args.threads,
+        progress=args.progress)
 
 
 def init_for(args: Args, spec: MethodSpec) -> Path | None:
@@ -528,20 +557,24 @@ def run(args: Args) -> dict[str, Any]:
             path.write_text(json.dumps(result, indent=1, default=json_default) + '\n')
         by_name.setdefault(job.name, []).append(result)
     outcomes = {name: run_outcomes(runs) for name, runs in by_name.items()}
+    trainer = trainer_args(args, args.seeds[0], args.init)
     for name, o in outcomes.items():
         if o is None:
             log.warning('%s: a result file has no per-episode outcomes; no paired '
                         'differences (remove runs/%s/*.json to re-evaluate)', name, name)
     report: dict[str, Any] = {
         'meta': {'config': args.config, 'updates': args.updates, 'seeds': list(args.seeds),
-                 'learning_rate': args.learning_rate or PPOConfig().learning_rate,
-                 'kl_coef': PPOConfig().kl_coef if args.kl_coef is None else args.kl_coef,
-                 'freeze': args.freeze or ppo.RLConfig().freeze,
-                 'alpha_l': ppo.RLConfig().alpha_l if args.alpha_l is None else args.alpha_l,
+                 'preset': args.preset,
+                 'learning_rate': trainer.ppo.learning_rate, 'kl_coef': trainer.ppo.kl_coef,
+                 'ent_coef': [trainer.ppo.ent_coef_start, trainer.ppo.ent_coef_end],
+                 'logit_scale': trainer.rl.logit_scale, 'freeze': trainer.rl.freeze,
+                 'alpha_l': trainer.rl.alpha_l, 'critic': trainer.rl.critic,
                  'probe_variant': args.probe_variant, 'value_norm': args.value_norm,
                  'cycle': (None if args.cycle_episodes is None else dataclasses.asdict(
                      CycleConfig(episodes=args.cycle_episodes))),
-                 'num_envs': args.num_envs, 'num_steps': args.num_steps,
+                 'num_envs': trainer.ppo.num_envs, 'num_steps': trainer.ppo.num_steps,
+                 'training_scenes': {'train': args.scene_count, 'hazard_train':
+                                     args.hazard_count},
                  'eval_split': args.eval_split, 'scenes': scenes,
                  'modes': list(args.modes), 'smoke': args.smoke,
                  'init': None if args.init is None else str(args.init),

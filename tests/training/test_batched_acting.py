@@ -105,3 +105,80 @@ def test_trainer_rollouts_match(tmp_path: Path) -> None:
     assert torch.equal(a.actions, b.actions)
     for key in ('log_probs', 'values', 'rewards', 'probe_terms', 'next_values'):
         torch.testing.assert_close(getattr(a, key), getattr(b, key), atol=1e-4, rtol=1e-4)
+
+
+def test_scene_groups_share_a_scene_and_draw_uniformly() -> None:
+    """envs_per_scene G: a group's G episode starts go to one scene (own reset seeds), and
+    both back ends give the same groups for a seed; an env id outside a group of G fails."""
+    cfg = BackendConfig(scene_count=4, time_limit_steps=3, envs_per_scene=3)
+    pc = get_config('tiny_state')
+    per_env, batched = (InProcessBackend(cfg, N, pc, seed=5),
+                        BatchedInProcessBackend(cfg, N, pc, seed=5))
+    for be in (per_env, batched):
+        be.reset()
+        assert be.scene_seeds[0] == be.scene_seeds[1] == be.scene_seeds[2]
+        assert be.scene_seeds[3] == be.scene_seeds[4] == be.scene_seeds[5]
+        assert len(set(be.reset_seeds)) == N
+    starts: dict[int, int] = {}
+    for _ in range(9):  # time limit 3: every env restarts every 3 steps
+        actions = torch.tensor([[60, 30]] * N)
+        ra, rb = per_env.step(actions), batched.step(actions)
+        torch.testing.assert_close(ra.reward, rb.reward)
+        assert per_env.scene_seeds == batched.scene_seeds
+        for s in per_env.scene_seeds:
+            starts[s] = starts.get(s, 0) + 1
+    assert len(starts) > 2  # groups moved on to other scenes
+    assert len(set(batched.scene_seeds)) <= 2 * 2  # at most two scenes a group at once
+    with pytest.raises(ValueError, match='envs_per_scene'):
+        BackendConfig(envs_per_scene=0)
+
+
+def test_reset_noise_starts_a_scenes_episodes_apart() -> None:
+    cfg = BackendConfig(scene_count=1, envs_per_scene=N, reset_lateral_noise_m=0.5)
+    be = BatchedInProcessBackend(cfg, N, get_config('tiny_state'), seed=0)
+    obs = be.reset()
+    assert len(set(be.scene_seeds)) == 1
+    xy = torch.stack([be.states[i].ego_xy_m[0] for i in range(N)])
+    assert float(xy[:, 0].std() + xy[:, 1].std()) > 0.05  # apart, on one scene
+    quiet = BatchedInProcessBackend(dataclasses.replace(cfg, reset_lateral_noise_m=0.0), N,
+                                    get_config('tiny_state'), seed=0)
+    quiet.reset()
+    q = torch.stack([quiet.states[i].ego_xy_m[0] for i in range(N)])
+    assert torch.equal(q, q[:1].expand_as(q))
+    assert obs.batch_size == N
+
+
+def test_hazard_scenes_join_the_pool() -> None:
+    from gsdrive_sim.core.scenario import split_seeds
+    from training.rl.backend import scene_pool
+    pool = scene_pool('train', 3, 'X', hazard_count=2).tolist()
+    assert pool == list(split_seeds('train')[:3]) + list(split_seeds('hazard_train')[:2])
+    assert scene_pool('train', 3, 'X').tolist() == list(split_seeds('train')[:3])
+    with pytest.raises(ValueError, match='hazard_count'):
+        scene_pool('train', 3, 'X', hazard_count=-1)
+    with pytest.raises(ValueError, match='hazard_count'):
+        scene_pool('hazard_train', 3, 'X', hazard_count=1)
+
+
+def test_group_state_round_trips_a_checkpoint() -> None:
+    cfg = BackendConfig(scene_count=5, time_limit_steps=2, envs_per_scene=2)
+    pc = get_config('tiny_state')
+    a = BatchedInProcessBackend(cfg, 4, pc, seed=1)
+    a.reset()
+    a.step(torch.tensor([[60, 30]] * 4))
+    saved = a.state_dict()
+    b = BatchedInProcessBackend(cfg, 4, pc, seed=99)
+    b.load_state_dict(saved)
+    for _ in range(4):
+        act = torch.tensor([[60, 30]] * 4)
+        a.step(act), b.step(act)
+        assert a.scene_seeds == b.scene_seeds and a.reset_seeds == b.reset_seeds
+    old = dict(saved, config={k: v for k, v in saved['config'].items()
+                              if k not in ('envs_per_scene', 'hazard_count')})
+    # A state saved before these fields existed is a G = 1 back end's: it loads there, and
+    # a G = 2 back end refuses it.
+    c = BatchedInProcessBackend(dataclasses.replace(cfg, envs_per_scene=1), 4, pc, seed=1)
+    c.load_state_dict(old)
+    assert c.scene_seeds == saved['scene_seeds']
+    with pytest.raises(ValueError, match='saved with'):
+        BatchedInProcessBackend(cfg, 4, pc, seed=1).load_state_dict(old)

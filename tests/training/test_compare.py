@@ -49,6 +49,33 @@ def test_probe_variant_reaches_the_probing_methods_only() -> None:
     assert compare.trainer_args(Args(), 0, None).reward.variant == 'paper'
 
 
+def test_trainer_settings_start_from_the_preset() -> None:
+    """'paper' keeps the release's rollout; 'cpu' the issue-23 preset, with the options
+    given replacing its fields and the rest left as the preset has them."""
+    from training.rl.ppo import preset_args
+
+    paper = compare.trainer_args(Args(), 0, None)
+    assert (paper.ppo.num_envs, paper.ppo.num_steps, paper.ppo.minibatch_size) == (4, 8, 4)
+    assert paper.ppo.value_warmup_updates == 50 and not paper.backend.batched
+    cpu_args = Args(preset='cpu', config='tiny_state_map', learning_rate=3e-5, ent_coef=0.0,
+                    logit_scale=8.0, hazard_count=50, envs_per_scene=8,
+                    reset_noise=(0.3, 0.05, 0.5))
+    cpu = compare.trainer_args(cpu_args, 1, None)
+    ref = preset_args('cpu')
+    assert (cpu.ppo.num_envs, cpu.ppo.num_steps, cpu.ppo.minibatch_size) == (32, 16, 128)
+    assert cpu.ppo.epochs == ref.ppo.epochs == 4 and cpu.ppo.learning_rate == 3e-5
+    assert cpu.ppo.ent_coef_start == cpu.ppo.ent_coef_end == 0.0
+    assert cpu.rl.critic == 'detached' and cpu.rl.mode_rule == 'spread'
+    assert cpu.rl.logit_scale == 8.0 and cpu.seed == 1 and cpu.preset == 'cpu'
+    b = cpu.backend
+    assert b.batched and b.compile_probe and (b.hazard_count, b.envs_per_scene) == (50, 8)
+    assert (b.reset_lateral_noise_m, b.reset_yaw_noise_rad, b.reset_speed_noise_mps) \
+        == (0.3, 0.05, 0.5)
+    assert b.max_cached_sims == 200 + 50
+    assert compare.trainer_args(Args(preset='cpu'), 0, None).ppo.learning_rate \
+        == ref.ppo.learning_rate
+
+
 def test_direct_head_needs_its_own_checkpoint() -> None:
     with pytest.raises(ValueError, match='direct-head-init'):
         compare.make_jobs(Args(methods=('direct_head',), config='small'))
@@ -170,3 +197,23 @@ def test_every_method_is_paired_with_the_shuffled_advantage_control() -> None:
     assert mine['vs_ppo_shuffled']['sr']['diff'] == pytest.approx(3 / 6)
     assert mine['vs_ppo']['sr']['diff'] == pytest.approx(1 / 6)
     assert set(compare.paired_entries('ppo_shuffled', outcomes, cfg)) == {'vs_ppo'}
+
+
+def test_smoke_at_the_cpu_preset_trains_on_hazard_scenes(tmp_path: Path) -> None:
+    """The cpu preset's batched back end, hazard_train scenes in the pool, scene groups,
+    and the hazard_val evaluation: one smoke run end to end, its settings in the report."""
+    report = compare.run(Args(out=tmp_path / 'rl', runs_dir=tmp_path / 'runs', smoke=True,
+                              preset='cpu', config='tiny_state', methods=('ppo_shuffled',),
+                              seeds=(0,), scene_count=2, hazard_count=2, envs_per_scene=2,
+                              eval_split='hazard_val', learning_rate=3e-5))
+    meta = report['meta']
+    assert meta['preset'] == 'cpu' and meta['learning_rate'] == 3e-5
+    assert meta['training_scenes'] == {'train': 2, 'hazard_train': 2}
+    assert meta['critic'] == 'detached' and meta['eval_split'] == 'hazard_val'
+    assert meta['scenes'] == [40000, 40001]
+    trainer = report['runs']['ppo_shuffled']['config']['trainer']
+    for field in ("'batched': True", "'hazard_count': 2", "'envs_per_scene': 2",
+                  "'compile_probe': False"):
+        assert field in trainer['backend'], field
+    assert "'shuffle_advantages': True" in trainer['rl']
+    assert set(report['methods']['ppo_shuffled']) == set(METRICS)

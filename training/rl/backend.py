@@ -68,12 +68,24 @@ def draw_episode(rng: np.random.Generator, scene_pool: np.ndarray) -> tuple[int,
     Every back end draws through this, env by env in env order, so the same seed gives the
     same scenes and reset seeds whichever back end runs them.
     """
-    scene_seed = int(rng.choice(scene_pool))
-    return scene_seed, int(rng.integers(0, 2 ** 31 - 1))
+    scene_seed = draw_scene(rng, scene_pool)
+    return scene_seed, draw_reset_seed(rng)
 
 
-def scene_pool(split: str, scene_count: int | None, owner: str) -> np.ndarray:  # [S] int64
-    """The scene seeds a back end draws from: `split`'s first `scene_count` (None: all).
+def draw_scene(rng: np.random.Generator, scene_pool: np.ndarray) -> int:
+    """A scene seed of the pool (`draw_episode`'s first draw)."""
+    return int(rng.choice(scene_pool))
+
+
+def draw_reset_seed(rng: np.random.Generator) -> int:
+    """An episode's reset seed (`draw_episode`'s second draw)."""
+    return int(rng.integers(0, 2 ** 31 - 1))
+
+
+def scene_pool(split: str, scene_count: int | None, owner: str,
+               hazard_count: int = 0) -> np.ndarray:  # [S] int64
+    """The scene seeds a back end draws from: `split`'s first `scene_count` (None: all),
+    then the 'hazard_train' split's first `hazard_count`.
 
     `owner` names the config in the error of a bad count (or split).
     """
@@ -81,7 +93,15 @@ def scene_pool(split: str, scene_count: int | None, owner: str) -> np.ndarray:  
     if scene_count is not None and not 1 <= scene_count <= len(seeds):
         raise ValueError(f'{owner}.scene_count must be in [1, {len(seeds)}] (the {split!r} '
                          f'split), got {scene_count}')
-    return np.asarray(seeds[:scene_count], dtype=np.int64)
+    hazard = split_seeds('hazard_train')
+    if not 0 <= hazard_count <= len(hazard):
+        raise ValueError(f'{owner}.hazard_count must be in [0, {len(hazard)}] (the '
+                         f"'hazard_train' split), got {hazard_count}")
+    if hazard_count and split.startswith('hazard'):
+        raise ValueError(f'{owner}: hazard_count adds hazard_train scenes to an ordinary '
+                         f'split, not to {split!r}')
+    return np.asarray(list(seeds[:scene_count]) + list(hazard[:hazard_count]),
+                      dtype=np.int64)
 
 
 class StepResult(NamedTuple):
@@ -248,6 +268,20 @@ class BackendConfig:
         batched: `BatchedInProcessBackend` (`make_backend`): one simulator call per scene
             for its envs, observations as one tensor-built batch (issue 23). False: one
             `Simulator` call and one `observation_from_core` per env, the reference path.
+        hazard_count: The 'hazard_train' split's first this many seeds join the pool
+            (`scene_pool`): the hazard family's scenes among the ordinary ones.
+        envs_per_scene: Envs that share a scene (in-process back ends): env i is in group
+            i // envs_per_scene, and a group draws a scene for `envs_per_scene` episode
+            starts before it draws the next, each start with its own reset seed. The batched
+            back end steps and probes a scene's envs in one simulator call, so with N envs
+            in groups of G about N / G calls a step instead of up to N (the per-call cost,
+            not the per-env one, is what the tiny config's loop pays). Over a run every
+            scene is still drawn uniformly. 1: every episode draws its own scene.
+        reset_lateral_noise_m: Std of the ego's lateral offset at a training episode's
+            reset [m] (`SimConfig`'s; evaluation starts on the log: 0). Episodes that share
+            a scene then start apart.
+        reset_yaw_noise_rad: The same for the heading [rad].
+        reset_speed_noise_mps: The same for the speed [m/s].
     """
 
     split: str = 'train'
@@ -259,9 +293,17 @@ class BackendConfig:
     max_cached_sims: int = 16
     reward: RewardConfig = field(default_factory=RewardConfig)
     batched: bool = False
+    hazard_count: int = 0
+    envs_per_scene: int = 1
+    reset_lateral_noise_m: float = 0.0
+    reset_yaw_noise_rad: float = 0.0
+    reset_speed_noise_mps: float = 0.0
 
     def __post_init__(self) -> None:
-        scene_pool(self.split, self.scene_count, 'BackendConfig')
+        scene_pool(self.split, self.scene_count, 'BackendConfig', self.hazard_count)
+        if not (isinstance(self.envs_per_scene, int) and self.envs_per_scene >= 1):
+            raise ValueError(f'BackendConfig.envs_per_scene must be an int >= 1, got '
+                             f'{self.envs_per_scene}')
         if self.time_limit_steps is not None and self.time_limit_steps < 1:
             raise ValueError(f'BackendConfig.time_limit_steps must be >= 1, got '
                              f'{self.time_limit_steps}')
@@ -272,7 +314,18 @@ class BackendConfig:
     def sim_config(self) -> SimConfig:
         return SimConfig(reactive_agents=self.reactive_agents,
                          time_limit_steps=self.time_limit_steps,
-                         compile_probe=self.compile_probe, reward=self.reward)
+                         compile_probe=self.compile_probe, reward=self.reward,
+                         reset_lateral_noise_m=self.reset_lateral_noise_m,
+                         reset_yaw_noise_rad=self.reset_yaw_noise_rad,
+                         reset_speed_noise_mps=self.reset_speed_noise_mps)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> BackendConfig:
+        """The config of `dataclasses.asdict(config)` (fields added since default)."""
+        d = dict(d)
+        d['reward'] = RewardConfig(**d['reward']) if isinstance(d.get('reward'), dict) \
+            else d.get('reward', RewardConfig())
+        return cls(**d)
 
 
 class InProcessBackend(RolloutBackend):
@@ -310,8 +363,12 @@ class InProcessBackend(RolloutBackend):
         self.device = torch.device(device)
         self.num_envs = num_envs
         self._sim_config = config.sim_config()
-        self._scene_pool = scene_pool(config.split, config.scene_count, 'BackendConfig')
+        self._scene_pool = scene_pool(config.split, config.scene_count, 'BackendConfig',
+                                      config.hazard_count)
         self._rng = np.random.default_rng(seed)
+        groups = -(-num_envs // config.envs_per_scene)
+        self._group_scene = [-1] * groups  # each group's current scene (envs_per_scene > 1)
+        self._group_left = [0] * groups  # episode starts it has left on that scene
         self._sims: OrderedDict[int, Simulator] = OrderedDict()
         n = self.num_envs
         self.scene_seeds = [-1] * n
@@ -349,7 +406,18 @@ class InProcessBackend(RolloutBackend):
         return state
 
     def _new_episode(self, i: int) -> None:
-        self.scene_seeds[i], self.reset_seeds[i] = draw_episode(self._rng, self._scene_pool)
+        per = self.config.envs_per_scene
+        if per == 1:
+            self.scene_seeds[i], self.reset_seeds[i] = draw_episode(self._rng,
+                                                                    self._scene_pool)
+        else:
+            g = i // per
+            if self._group_left[g] == 0:
+                self._group_scene[g] = draw_scene(self._rng, self._scene_pool)
+                self._group_left[g] = per
+            self._group_left[g] -= 1
+            self.scene_seeds[i] = self._group_scene[g]
+            self.reset_seeds[i] = draw_reset_seed(self._rng)
         self.states[i] = self._sim(self.scene_seeds[i]).reset(self.reset_seeds[i])
         self.tally.start(i)
 
@@ -420,6 +488,7 @@ class InProcessBackend(RolloutBackend):
         return {'config': dataclasses.asdict(self.config),
                 'rng': self._rng.bit_generator.state,
                 'scene_seeds': list(self.scene_seeds), 'reset_seeds': list(self.reset_seeds),
+                'group_scene': list(self._group_scene), 'group_left': list(self._group_left),
                 'states': [{k: v.detach().cpu().clone() for k, v in
                             self._state(i).tensors().items()} for i in range(self.num_envs)],
                 **self.tally.state_dict()}
@@ -428,10 +497,13 @@ class InProcessBackend(RolloutBackend):
         if len(state['states']) != self.num_envs:
             raise ValueError(f'state holds {len(state["states"])} envs, this back end has '
                              f'{self.num_envs}')
-        if state['config'] != dataclasses.asdict(self.config):
-            raise ValueError(f'state was saved with {state["config"]}, this back end has '
-                             f'{dataclasses.asdict(self.config)}')
+        saved = BackendConfig.from_dict(state['config'])
+        if saved != self.config:
+            raise ValueError(f'state was saved with {saved}, this back end has {self.config}')
         self._rng.bit_generator.state = state['rng']
+        if 'group_scene' in state:
+            self._group_scene = [int(s) for s in state['group_scene']]
+            self._group_left = [int(s) for s in state['group_left']]
         self.scene_seeds = [int(s) for s in state['scene_seeds']]
         self.reset_seeds = [int(s) for s in state['reset_seeds']]
         self.states = [SimState(**{k: v.to(self.device) for k, v in s.items()})

@@ -81,6 +81,17 @@ def test_probe_requests_are_bounded(session: SimSession) -> None:
         session.probe(traj, 6, 0.9)
 
 
+def test_running_stamp_is_the_observation_an_action_may_answer(session: SimSession) -> None:
+    """What the sim node's action gate is given: the current stamp while an episode runs,
+    None before the first reset and after the episode's end."""
+    fresh = SimSession(SimSessionConfig(scenario_seed=3), nuscenes_rig(32, 16))
+    assert fresh.running_stamp_ns() is None
+    assert session.running_stamp_ns() == session.stamp_ns() > 0
+    while not session.done:
+        session.step(np.array([1.0, 3.0]))
+    assert session.running_stamp_ns() is None
+
+
 @pytest.mark.parametrize('seed', [10000, 10003])
 def test_braking_for_stale_actions_keeps_to_the_lane(seed: int) -> None:
     """Realtime's stop for lack of actions follows the lane: on 10000 (a curve) and 10003

@@ -9,7 +9,7 @@ unique per namespace. The former `namespace` parameters are gone: a node given o
 to start and names the remap (`refuse_namespace_parameter`).
 """
 
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
@@ -40,6 +40,24 @@ def publisher_qos(topics: Topics, topic: str) -> QoSProfile:
     if topic == topics.clock or topic == '/clock':
         return CLOCK_QOS
     return RELIABLE_QOS
+
+
+def declare_startup_parameter(node: Node, name: str, default: object, description: str,
+                              lo: float | None = None, hi: float | None = None,
+                              dynamic_typing: bool = False) -> object:
+    """Declare a parameter that the node reads once, at start-up, and return its value.
+
+    Read-only, so `ros2 param set` says so instead of reporting success and changing
+    nothing. `lo`..`hi` (inclusive) is an integer range for an integer default, a
+    floating-point one otherwise; `dynamic_typing` takes a value of any type.
+    """
+    d = ParameterDescriptor(description=description + ' (read at start-up)',
+                            read_only=True, dynamic_typing=dynamic_typing)
+    if lo is not None and isinstance(default, int) and not isinstance(default, bool):
+        d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    elif lo is not None:
+        d.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+    return node.declare_parameter(name, default, d).value
 
 
 def refuse_namespace_parameter(node: Node) -> None:

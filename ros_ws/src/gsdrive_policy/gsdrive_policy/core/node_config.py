@@ -85,6 +85,22 @@ class PolicyNodeConfig:
         return [x for x in self.camera_info_topics if x] or [
             t.camera_info(c) for c in self.cameras]
 
+    def sync_streams(self) -> list[str]:
+        """The streams one input set joins by stamp: each camera, the odometry and, when
+        used, the detections.
+
+        Detections are required when used: as an optional stream they joined a set only
+        when their callback happened to run before the odometry's, so the policy acted on
+        some frames without the agents it was given (measured in `make demo`).
+        """
+        return [f'cam:{c}' for c in self.cameras] + ['odom'] + (
+            ['dets'] if self.use_detections else [])
+
+    def act_options(self) -> dict[str, float | int | None]:
+        """`GSDrivePolicy.act`'s keyword arguments (None: the checkpoint config's)."""
+        return {'cfg_scale': float(self.cfg_scale) or None,
+                'ode_steps': int(self.ode_steps) or None}
+
     @property
     def compressed(self) -> bool:
         """Images come as sensor_msgs/CompressedImage."""

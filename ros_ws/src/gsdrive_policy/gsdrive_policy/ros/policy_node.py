@@ -1,37 +1,26 @@
 """`ros2 run gsdrive_policy policy_node`: the GSDrive policy as a ROS 2 node.
 
 Subscribes to the cameras (rgb8/bgr8 `Image`, or jpeg/png `CompressedImage` with
-`image_transport:=compressed`) and their CameraInfo, the camera rig (or a calibration YAML),
-detections (optional), ego odometry and the route (and, for a road-edge policy, the route's
-`route/left_edge` and `route/right_edge`); synchronises them by stamp; runs the policy;
-publishes the multi-mode trajectories, the chosen plan (nav_msgs/Path) and the anchor
-action, stamped with the input stamp. Cameras may differ in resolution (each is resized to
-the policy's input, its intrinsics scaled to match). A frame that cannot be answered (bad
-inputs: WARN; NaN/inf outputs or a network error: ERROR, each kind logged once with its
-traceback) publishes nothing, is counted on /diagnostics (`skipped_frames`, ...) and never
-stops the node.
+`image_transport:=compressed`; each resized to the policy's input) and their CameraInfo,
+the camera rig (or a calibration YAML), detections, odometry and the route (with its road
+edges, for a road-edge policy); synchronises them by stamp; publishes the multi-mode
+trajectories, the chosen plan (nav_msgs/Path) and the anchor action, stamped with the input
+stamp. A frame that cannot be answered publishes nothing, is counted on /diagnostics and
+logged (`gsdrive_policy.ros.frames.SkipLog`), and never stops the node. What to act on, and
+when missing inputs matter, `gsdrive_policy.core.inputs` decides (its docstring says why).
 
     ros2 run gsdrive_policy policy_node                       # the shipped default policy
     ros2 run gsdrive_policy policy_node --ros-args -p checkpoint:=runs/il/small.pt
     ros2 run gsdrive_policy policy_node --ros-args -r __ns:=/sim1   # beside the sim in /sim1
-
-The policy acts only with a route (`-p require_route:=false`: 50 m straight ahead until
-one comes), a road-edge policy only with its edges too; between episodes missing inputs
-are no problem: `gsdrive_policy.core.inputs` decides all that (its docstring says why),
-this shell decodes messages, calls it and publishes. Names are relative (`-r __ns:=` moves
-the node, which starts in `/gsdrive`, with all its topics).
 """
 
 from __future__ import annotations
 
 import time
-import traceback
 
-import numpy as np
 import torch
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from nav_msgs.msg import Odometry, Path
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 
@@ -41,19 +30,14 @@ from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
 from gsdrive_interfaces.msg import MultiModeTrajectory as MultiModeTrajectoryMsg
 from gsdrive_msgs_py.core import EGO_FRAME, WORLD_FRAME, CameraRig, Topics
 from gsdrive_msgs_py.core.sync import StampSynchronizer, SyncedSet
-from gsdrive_msgs_py.ros import codecs
-from gsdrive_msgs_py.ros.contract import DEFAULT_NAMESPACE, refuse_namespace_parameter
+from gsdrive_msgs_py.ros import codecs, contract
 from gsdrive_msgs_py.ros.qos import CAMERA_SUB_QOS, LATCHED_QOS, RELIABLE_QOS
 from gsdrive_msgs_py.ros.spin import run_node
 from gsdrive_policy.core import inputs as core
 from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.node_config import PolicyNodeConfig
+from gsdrive_policy.ros import frames
 from gsdrive_policy.ros.share import DEFAULT_CHECKPOINT, default_checkpoint
-
-
-def _d(text: str) -> ParameterDescriptor:
-    """Every parameter is read once at start-up: read-only (`ros2 param set` refuses)."""
-    return ParameterDescriptor(description=text + ' (read at start-up)', read_only=True)
 
 
 class PolicyNode(Node):
@@ -62,37 +46,26 @@ class PolicyNode(Node):
     route = property(lambda self: self.inputs.route)  # the route in force (with its edges)
     skipped = property(lambda self: self.health.skipped)  # frames not answered, by reason
 
-    def __init__(self, namespace: str = DEFAULT_NAMESPACE, **node_kwargs: object) -> None:
-        """`namespace` is the default one (`-r __ns:=` overrides it); `node_kwargs` go to
-        rclpy's Node."""
+    def __init__(self, namespace: str = contract.DEFAULT_NAMESPACE, **node_kwargs: object) -> None:
+        """`namespace`: the default one (`-r __ns:=` overrides it); `node_kwargs`: rclpy's."""
         super().__init__('gsdrive_policy', namespace=namespace, **node_kwargs)
-        refuse_namespace_parameter(self)
-        params = PolicyNodeConfig.parameters()
-        for name, default, text in params:
-            self.declare_parameter(name, default, _d(text.format(
-                default_checkpoint=DEFAULT_CHECKPOINT)))
-        conf = self.config = PolicyNodeConfig(**{
-            name: self.get_parameter(name).value for name, _, _ in params})
+        contract.refuse_namespace_parameter(self)
+        conf = self.config = PolicyNodeConfig(**{name: contract.declare_startup_parameter(
+            self, name, default, text.format(default_checkpoint=DEFAULT_CHECKPOINT))
+            for name, default, text in PolicyNodeConfig.parameters()})
         t = self.topics = Topics.relative_names()
         self.cameras, self.device = list(conf.cameras), torch.device(conf.device)
-        ckpt_path = conf.checkpoint or default_checkpoint()
-        ckpt = load_checkpoint(ckpt_path, self.device)
-        self.policy, self.cfg = ckpt.policy, ckpt.config
-        self.cfg_scale = float(conf.cfg_scale) or None
-        self.ode_steps = int(conf.ode_steps) or None
-        self.inputs = core.PolicyInputs(self.cameras, self.cfg, conf.require_route, ckpt.rig,
-                                        self.device, self._rig_differs)
+        ckpt = load_checkpoint(ckpt_path := conf.checkpoint or default_checkpoint(), self.device)
+        self.policy, self.cfg, self.act_options = ckpt.policy, ckpt.config, conf.act_options()
+        self.inputs = core.PolicyInputs(
+            self.cameras, self.cfg, conf.require_route, ckpt.rig, self.device,
+            lambda: self.get_logger().warning(core.RIG_MISMATCH))
         if conf.calibration_yaml:
             calib = CameraRig.load_yaml(conf.calibration_yaml)
             self.inputs.extrinsics = {c.name: c.T_ego_camera for c in calib.cameras}
         else:
             self.create_subscription(CameraRigMsg, t.camera_rig, self._on_rig, LATCHED_QOS)
-        # Detections are required when used: as an optional stream they joined a set only
-        # when their callback happened to run before the odometry's, so the policy acted
-        # on some frames without the agents it was given (measured in `make demo`).
-        streams = [f'cam:{c}' for c in self.cameras] + ['odom']
-        self.sync = StampSynchronizer(streams + (['dets'] if conf.use_detections else []),
-                                      tolerance_ns=conf.sync_tolerance_ns)
+        self.sync = StampSynchronizer(conf.sync_streams(), tolerance_ns=conf.sync_tolerance_ns)
         # The route's subscriptions first: when a new episode's route and first observation
         # are ready in one wait, the executor takes them in this order.
         sub = self.create_subscription
@@ -115,7 +88,7 @@ class PolicyNode(Node):
         self.pub_action = pub(AnchorActionMsg, t.action, RELIABLE_QOS)
         self.pub_diag = pub(DiagnosticArray, '/diagnostics', RELIABLE_QOS)
         self.health = core.InputHealth(conf.stale_after_ns, time.monotonic())
-        self._tracebacks_logged: set[str] = set()
+        self.skips = frames.SkipLog(self, self.health)
         self.create_timer(1.0, self._report)
         self.get_logger().info(f'policy {self.cfg.name!r} from {ckpt_path} '
                                f'({self.policy.num_parameters()} parameters) ready')
@@ -130,8 +103,7 @@ class PolicyNode(Node):
             if self.sync.time_jumps != jumps:
                 self.get_logger().info(f'input time jumped back to {stamp / 1e9:.3f} s (a reset '
                                        'or a replay loop): synchronizer buffers cleared')
-            synced = self.sync.pop()
-            if synced is not None:
+            if (synced := self.sync.pop()) is not None:
                 self._run(synced)
         return push
 
@@ -149,13 +121,9 @@ class PolicyNode(Node):
         try:
             rig = codecs.rig_from_msg(msg, expected_frame=EGO_FRAME)
         except ValueError as exc:
-            self.get_logger().warning(f'bad camera rig message: {exc}',
-                                      throttle_duration_sec=5.0)
+            self.get_logger().warning(f'bad camera rig message: {exc}', throttle_duration_sec=5.0)
             return
         self.inputs.extrinsics = {c.name: c.T_ego_camera for c in rig.cameras}
-
-    def _rig_differs(self) -> None:
-        self.get_logger().warning(core.RIG_MISMATCH)
 
     def _on_step_info(self, msg: StepInfo) -> None:
         """The sim's step report: after one that ends an episode, inputs may stop."""
@@ -183,87 +151,43 @@ class PolicyNode(Node):
         return on_part
 
     # ---- one policy step ------------------------------------------------------------------
-    def _decode(self, cam: str, msg) -> np.ndarray:
-        intr, D, model, _ = self.inputs.camera(cam)
-        try:
-            decode = codecs.compressed_image_from_msg if isinstance(msg, CompressedImage) \
-                else codecs.image_from_msg
-            img = decode(msg, expected_size=(intr.width, intr.height))
-        except ValueError as exc:
-            raise ValueError(f'camera {cam}: {exc}') from exc
-        return codecs.undistort_image(img, intr, D, model)
-
     def _run(self, synced: SyncedSet) -> None:
         try:
             self._act(synced)
         except Exception as exc:  # noqa: BLE001 (one frame must never stop the node)
             if not self.context.ok():
                 return  # shutting down (SIGINT mid-frame): publishing fails, nothing is wrong
-            self._step_error(synced.stamp_ns, exc)
+            self.skips.step_error(synced.stamp_ns, exc)
 
     def _act(self, synced: SyncedSet) -> None:
         """Inputs -> policy -> the three outputs; a frame that fails publishes nothing."""
-        stamp, items = synced.stamp_ns, synced.items
+        stamp = synced.stamp_ns
         if self.inputs.hold(synced):  # answered once the route (and its edges) came
             return
         try:
-            ego = codecs.ego_from_odometry(items['odom'], expected_frame=WORLD_FRAME)
-            dets = items.get('dets')
-            dets = codecs.detections_from_msg(dets) if dets is not None else None
-            images = [self._decode(c, items[f'cam:{c}']) for c in self.cameras] \
-                if self.cfg.use_images else None
-            obs = self.inputs.observation(stamp, ego, dets, images)
+            obs = self.inputs.observation(stamp, *frames.decode_input_set(
+                synced.items, self.cameras, self.inputs, self.cfg.use_images))
         except ValueError as exc:
             self._skip('bad_inputs', DiagnosticStatus.WARN, f'bad inputs at {stamp}: {exc}')
             return
-        out = self.policy.act(obs, cfg_scale=self.cfg_scale, ode_steps=self.ode_steps)
-        try:  # every message built before any goes out: all of a frame or nothing
-            answer = core.answer_of(out, stamp, self.cfg)
-            msgs = [(self.pub_traj, codecs.trajectory_to_msg(answer.trajectories)),
-                    (self.pub_plan, codecs.plan_to_path(answer.plan_xy, stamp,
-                                                        dt_s=self.cfg.spec.dt_s)),
-                    (self.pub_action, codecs.action_to_msg(answer.action))]
+        out = self.policy.act(obs, **self.act_options)
+        try:
+            msgs = frames.answer_messages(out, stamp, self.cfg)
         except ValueError as exc:
-            self._skip('nonfinite_outputs', DiagnosticStatus.ERROR,
-                       str(exc) if isinstance(exc, core.NonFiniteOutputs) else
-                       f'policy output at {stamp} is invalid: {exc}: nothing published')
+            self._skip('nonfinite_outputs', DiagnosticStatus.ERROR, str(exc))
             return
-        for pub, msg in msgs:
+        for pub, msg in zip((self.pub_traj, self.pub_plan, self.pub_action), msgs, strict=True):
             pub.publish(msg)
         self.health.answered(time.monotonic())
 
-    def _skip(self, reason: str, level: bytes, message: str) -> None:
-        """Count, log (throttled) and remember for /diagnostics a frame left unanswered."""
-        text = self.health.skip(reason, level, message)
-        # One call site per severity: rclpy refuses to change a call site's severity.
-        if level == DiagnosticStatus.ERROR:
-            self.get_logger().error(text, throttle_duration_sec=2.0)
-        else:
-            self.get_logger().warning(text, throttle_duration_sec=2.0)
-
-    def _step_error(self, stamp: int, exc: Exception) -> None:
-        """An exception out of a policy step (torch's RuntimeError, or a bug): skipped and
-        reported; the first of each kind is logged with its traceback, so a programming error
-        is not swallowed."""
-        kind = f'{type(exc).__module__}.{type(exc).__qualname__}'
-        if kind not in self._tracebacks_logged:
-            self._tracebacks_logged.add(kind)
-            self.get_logger().error(
-                f'policy step at {stamp} raised {kind} (frame skipped; later ones are only '
-                'counted):\n' + ''.join(traceback.format_exception(exc)))
-        self._skip('step_errors', DiagnosticStatus.ERROR,
-                   f'policy step at {stamp} failed: {kind}: {exc}')
+    _skip = property(lambda self: self.skips.skip)  # count and log a frame not answered
 
     # ---- health ---------------------------------------------------------------------------
     def _report(self) -> None:
         sync, name = self.sync, self.get_fully_qualified_name()
         rep = self.health.report(time.monotonic(), sync.missing() + self.inputs.missing(),
                                  sync.last_arrival_ns, sync.dropped, sync.time_jumps)
-        status = DiagnosticStatus(name=f'{name}: inputs', hardware_id=name, level=rep.level,
-                                  message=rep.message,
-                                  values=[KeyValue(key=k, value=v) for k, v in rep.values])
-        self.pub_diag.publish(DiagnosticArray(header=codecs.header(time.time_ns(), ''),
-                                              status=[status]))
+        self.pub_diag.publish(frames.diagnostics_message(rep, name))
         if rep.warn:
             self.get_logger().warning(rep.message, throttle_duration_sec=5.0)
 

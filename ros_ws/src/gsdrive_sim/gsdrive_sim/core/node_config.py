@@ -17,7 +17,8 @@ from gsdrive_sim.core.session import SimSessionConfig, parse_seed_list
 
 
 class ParameterSpec(NamedTuple):
-    """One node parameter: every one is read once, at start-up."""
+    """One node parameter: every one is read once, at start-up. The fields are the
+    arguments of `gsdrive_msgs_py.ros.contract.declare_startup_parameter`, in its order."""
 
     name: str
     default: object

@@ -189,6 +189,11 @@ class SimSession:
     def done(self) -> bool:
         return bool(self.sim.done(self.state)[0]) if self.ready else False
 
+    def running_stamp_ns(self) -> int | None:
+        """The current observation's stamp [ns] while an episode runs; None before the
+        first reset and after the episode's end (what an action may still answer)."""
+        return self.stamp_ns() if self.ready and not self.done else None
+
     def _scenario(self, scene_id: str) -> tuple[Scenario, GaussianScene | None, str]:
         """(scenario, scene loaded from a file or None, description) of a reset request."""
         source = scene_id or self.config.scene_file

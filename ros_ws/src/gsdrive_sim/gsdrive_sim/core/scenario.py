@@ -14,15 +14,14 @@ expert never needs an emergency stop; an agent that would then force one ends up
 contact with the expert's clearance box and is removed by the safety pass. A safety pass then
 checks the expert's boxes against every agent (with a clearance) and the drivable area:
 an agent the expert would touch is removed and everything re-simulated; a route that
-leaves the road is replaced by another draw.
+leaves the road is replaced by another draw. The joint run and the safety pass are
+`gsdrive_sim.core.scenario_run`'s.
 
-Seeds split like the paper's 600/200 scenes: `SPLITS['train']` = [0, 600),
-`SPLITS['test']` = [10000, 10200), plus `SPLITS['val']` = [20000, 20200), where every
-setting (inference, reward weights, training knobs) is chosen; test is for final tables.
-The hazard family (`gsdrive_sim.core.hazard`: cut-ins, stopped cars past a curve, junction
-crossings, slow leaders) has its own: `SPLITS['hazard_train']` = [30000, 30600),
-`'hazard_val'` = [40000, 40200), `'hazard_test'` = [50000, 50200); `make_scenario` draws a
-hazard scene for those seeds, whose hazard agent (actor 0) the safety pass never removes.
+Seeds split like the paper's 600/200 scenes (`gsdrive_sim.core.scenario_config`, with
+`ScenarioConfig`; both re-exported here). The hazard family (`gsdrive_sim.core.hazard`:
+cut-ins, stopped cars past a curve, junction crossings, slow leaders) has its own splits;
+`make_scenario` draws a hazard scene for those seeds, whose hazard agent (actor 0) the
+safety pass never removes.
 """
 
 from __future__ import annotations
@@ -30,29 +29,16 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-import math
-from dataclasses import dataclass, field
-from typing import NamedTuple
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from gsdrive_msgs_py.core import TRAJECTORY_SPEC
 from gsdrive_msgs_py.core.geometry import arc_length
-from gsdrive_sim.core.agents import (
-    IdmParams,
-    Paths,
-    find_leaders,
-    idm_step,
-    make_paths,
-    path_boxes,
-    path_pose,
-    polyline_curvature,
-)
-from gsdrive_sim.core.collision import RasterMap, boxes_overlap
-from gsdrive_sim.core.dynamics import VehicleParams
+from gsdrive_sim.core.agents import Paths
+from gsdrive_sim.core.collision import RasterMap
 from gsdrive_sim.core.hazard import (
-    HAZARD_SPLITS,
     HazardConfig,
     hazard_kind,
     hazard_layout,
@@ -61,97 +47,27 @@ from gsdrive_sim.core.hazard import (
     place_hazard,
     street_seed,
 )
-from gsdrive_sim.core.lane_paths import chain_polyline, lane_chain, lane_change_path
+from gsdrive_sim.core.lane_paths import chain_polyline, lane_chain
 from gsdrive_sim.core.procedural import StreetConfig, build_street, street_map
-from gsdrive_sim.core.procedural.placement import pick_ego_spawn, place_actors
+from gsdrive_sim.core.procedural.placement import pick_ego_spawn
 from gsdrive_sim.core.road_map import RoadMap
+from gsdrive_sim.core.scenario_config import SPLITS, ScenarioConfig, split_of, split_seeds
+from gsdrive_sim.core.scenario_run import (
+    DrawnAgents,
+    contacts,
+    ordinary_agents,
+    settle,
+    signed_curvature,
+    simulate_joint,
+)
 from gsdrive_sim.core.scene import GaussianScene
 
+# The names callers import from here (the config, splits and curvature live beside).
+__all__ = ['SPLITS', 'Scenario', 'ScenarioConfig', 'cached_scenario', 'make_scenario',
+           'signed_curvature', 'split_of', 'split_seeds', 'street_road_map']
+
 logger = logging.getLogger(__name__)
-
-# Positions per step at which the safety pass looks for contacts with the expert.
-_SAFETY_SUBSTEPS = 5
-
-SPLITS: dict[str, tuple[int, int]] = {'train': (0, 600), 'val': (20_000, 20_200),
-                                      'test': (10_000, 10_200), **HAZARD_SPLITS}
-
-
-def split_seeds(split: str) -> range:
-    """The scenario seeds of a split ('train', 'val', 'test' or a hazard split)."""
-    if split not in SPLITS:
-        raise ValueError(f'unknown split {split!r}; choose one of {sorted(SPLITS)}')
-    lo, hi = SPLITS[split]
-    return range(lo, hi)
-
-
-def split_of(seed: int) -> str | None:
-    """The split a seed belongs to, or None."""
-    for name, (lo, hi) in SPLITS.items():
-        if lo <= seed < hi:
-            return name
-    return None
-
-
-@dataclass(frozen=True)
-class ScenarioConfig:
-    """How scenarios are drawn.
-
-    Attributes:
-        street: Procedural street options (its `n_actors` vehicles become the agents; its
-            `n_gaussians` only matters for `Scenario.build_scene`).
-        max_expert_steps: Longest expert log [steps of TRAJECTORY_SPEC.dt_s].
-        time_limit_slack_steps: Steps the ego gets beyond the expert's log.
-        log_padding_steps: Extra logged steps past the time limit, so probes near the end
-            still see agents move (covers probe horizons up to this).
-        lane_change_prob: Probability that an agent with a neighbour lane changes lanes.
-        reactive_agents: Agents follow IDM reacting to the ego instead of replaying the log
-            (a `SimConfig` may override it).
-        ego_speed_factor: Range of the expert's desired speed as a fraction of the limit.
-        agent_speed_factor: Same for the agents.
-        initial_speed_factor: Range of initial speeds as a fraction of the desired speed.
-        expert_clearance_m: Clearance the expert keeps to every agent box [m].
-        expert_max_decel_mps2: Hardest braking of the expert (positive) [m/s^2]; nuPlan's
-            comfort bound is 4.05, the margin is for the anchor rounding of a policy.
-        expert_max_jerk_mps3: Largest change of the expert's acceleration per second at the
-            step rate [m/s^3] (nuPlan's bound: 4.13).
-        route_attempts: Draws of ego spawn and route before giving up on staying on road.
-        min_route_ahead_m: Route length wanted ahead of the ego [m].
-        idm: IDM settings shared by the expert and the agents.
-        vehicle: The ego vehicle.
-    """
-
-    street: StreetConfig = field(default_factory=lambda: StreetConfig(n_gaussians=50_000))
-    max_expert_steps: int = 40
-    time_limit_slack_steps: int = 10
-    log_padding_steps: int = 16
-    lane_change_prob: float = 0.35
-    reactive_agents: bool = False
-    ego_speed_factor: tuple[float, float] = (0.7, 0.95)
-    agent_speed_factor: tuple[float, float] = (0.5, 0.95)
-    initial_speed_factor: tuple[float, float] = (0.4, 0.9)
-    expert_clearance_m: float = 0.35
-    expert_max_decel_mps2: float = 3.0
-    expert_max_jerk_mps3: float = 2.0
-    route_attempts: int = 6
-    min_route_ahead_m: float = 150.0
-    idm: IdmParams = field(default_factory=IdmParams)
-    vehicle: VehicleParams = field(default_factory=VehicleParams)
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.max_expert_steps <= 10_000:
-            raise ValueError(f'max_expert_steps must be in 1..10000, got {self.max_expert_steps}')
-        if self.time_limit_slack_steps < 0 or self.log_padding_steps < 0:
-            raise ValueError('time_limit_slack_steps and log_padding_steps must be >= 0')
-        if not 0.0 <= self.lane_change_prob <= 1.0:
-            raise ValueError(f'lane_change_prob must be in [0, 1], got {self.lane_change_prob}')
-        for name in ('ego_speed_factor', 'agent_speed_factor', 'initial_speed_factor'):
-            lo, hi = getattr(self, name)
-            if not 0.0 <= lo <= hi <= 1.5:
-                raise ValueError(f'{name} must be 0 <= lo <= hi <= 1.5, got {(lo, hi)}')
-        if not (self.expert_max_decel_mps2 > 0 and self.expert_max_jerk_mps3 > 0):
-            raise ValueError('expert_max_decel_mps2 and expert_max_jerk_mps3 must be > 0')
-        if self.expert_clearance_m < 0 or self.route_attempts < 1:
-            raise ValueError('expert_clearance_m must be >= 0 and route_attempts >= 1')
+_DEFAULT_CONFIG = ScenarioConfig()  # the default draw (a frozen config: shared, never changed)
 
 
 @dataclass(frozen=True, eq=False)
@@ -265,65 +181,7 @@ def street_road_map(seed: int, config: StreetConfig,
     return m.road_map, m.actor_sizes, m.actor_categories
 
 
-# --- the joint IDM run ------------------------------------------------------------------------
-
-
-def _simulate(paths: Paths, s0: np.ndarray, v0: np.ndarray, active: np.ndarray, steps: int,
-              idm: IdmParams, dt_s: float, ego_decel_mps2: float, ego_jerk_mps3: float,
-              ego_speed_mps: float | None = None,
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Everyone on their paths for `steps` steps: s, speed [steps + 1, N], valid.
-
-    The last row is the expert: its IDM acceleration over each step is clamped to
-    [-ego_decel, IDM max accel] and to within ego_jerk x dt of its previous step's, and it
-    then moves at that constant acceleration (no reversing). With `ego_speed_mps` the last
-    row instead holds that speed whatever is ahead (a constant-velocity driver, which the
-    agents still react to).
-    """
-    s = torch.as_tensor(s0, dtype=torch.float64)[None]
-    v = torch.as_tensor(v0, dtype=torch.float64)[None]
-    valid = torch.as_tensor(active, dtype=torch.bool)[None]
-    out_s, out_v, out_ok = [s[0]], [v[0]], [valid[0]]
-    a_prev = 0.0
-    for step in range(steps):
-        boxes = path_boxes(paths, s)
-        lead = find_leaders(paths, s, valid, boxes, v, valid, idm)
-        s_old, v_old = s, v
-        s, v, valid = idm_step(paths, s, v, valid, lead, idm, dt_s)
-        if ego_speed_mps is not None:
-            s, v = s.clone(), v.clone()
-            s[0, -1] = s_old[0, -1] + ego_speed_mps * dt_s
-            v[0, -1] = ego_speed_mps
-            out_s.append(s[0])
-            out_v.append(v[0])
-            out_ok.append(valid[0])
-            continue
-        a = float(v[0, -1] - v_old[0, -1]) / dt_s
-        lo, hi = -ego_decel_mps2, idm.max_accel_mps2
-        if step > 0:
-            jump = ego_jerk_mps3 * dt_s
-            lo, hi = max(lo, a_prev - jump), min(hi, a_prev + jump)
-        a = min(max(a, lo), hi)
-        ve0 = float(v_old[0, -1])
-        ve1 = ve0 + a * dt_s
-        if ve1 < 0.0:  # stops within the step: no reversing
-            ds_e = 0.5 * ve0 * ve0 / max(-a, 1e-9)
-            ve1 = 0.0
-        else:
-            ds_e = 0.5 * (ve0 + ve1) * dt_s
-        a_prev = (ve1 - ve0) / dt_s
-        s = s.clone()
-        v = v.clone()
-        s[0, -1] = s_old[0, -1] + ds_e
-        v[0, -1] = ve1
-        out_s.append(s[0])
-        out_v.append(v[0])
-        out_ok.append(valid[0])
-    return (torch.stack(out_s).numpy(), torch.stack(out_v).numpy(),
-            torch.stack(out_ok).numpy())
-
-
-def make_scenario(seed: int, config: ScenarioConfig = ScenarioConfig()) -> Scenario:
+def make_scenario(seed: int, config: ScenarioConfig = _DEFAULT_CONFIG) -> Scenario:
     """Draw the scenario of a seed (see the module docstring); no rendering, no Gaussians.
 
     Seeds of the hazard splits draw hazard scenes (`gsdrive_sim.core.hazard`).
@@ -433,7 +291,7 @@ def _draw_hazard(kind: str, config: ScenarioConfig, hazard: HazardConfig, road_m
     limit = road_map.lanes[ego_lane].speed_limit_mps
     ego_v0 = limit * rng.uniform(*config.ego_speed_factor)
     ego_init_v = ego_v0 * rng.uniform(*hazard.initial_speed_factor)
-    agents = _ordinary_agents(config, road_map, spawn, sizes, rng)
+    agents = ordinary_agents(config, road_map, spawn, sizes, rng)
     route_s0 = float(road_map.project_to_lanes(road_map.spawn_points[spawn:spawn + 1, :2],
                                                [ego_lane])[1][0])
     front = route_s0 + veh.box_offset_m + 0.5 * veh.length_m
@@ -446,12 +304,12 @@ def _draw_hazard(kind: str, config: ScenarioConfig, hazard: HazardConfig, road_m
                                                           strict=True)]).reshape(-1, 2)
     blocked = near_any(starts, h.keep_clear, hazard.corridor_clear_m + 2.0)
     active = [bool(a and not b) for a, b in zip(agents.active, blocked, strict=True)]
-    agents = _Agents([h.path] + agents.paths[1:], [h.s0_m] + agents.s0[1:],
-                     [h.desired_speed_mps] + agents.desired_speed_mps[1:],
-                     [h.initial_speed_mps] + agents.initial_speed_mps[1:],
-                     [True] + active[1:])
-    r = _settle(config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v,
-                total_steps, dt, protected=(0,))
+    agents = DrawnAgents([h.path] + agents.paths[1:], [h.s0_m] + agents.s0[1:],
+                          [h.desired_speed_mps] + agents.desired_speed_mps[1:],
+                          [h.initial_speed_mps] + agents.initial_speed_mps[1:],
+                          [True] + active[1:])
+    r = settle(config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v,
+               total_steps, dt, protected=(0,))
     if r is None:
         return None
     # A constant-velocity driver (its initial speed, along the route) against the log and
@@ -460,9 +318,9 @@ def _draw_hazard(kind: str, config: ScenarioConfig, hazard: HazardConfig, road_m
     s_cv = r['s'].copy()
     s_cv[:, -1] = route_s0 + ego_init_v * dt * np.arange(s_cv.shape[0])
     cv_log = _hits_before_goal(r['paths'], s_cv, r['valid'], horizon, r['goal_s'])
-    s_re, _, valid_re = _simulate(r['paths'], r['s0'], r['v_init'], r['active'], horizon,
-                                  config.idm, dt, config.expert_max_decel_mps2,
-                                  config.expert_max_jerk_mps3, ego_speed_mps=ego_init_v)
+    s_re, _, valid_re = simulate_joint(r['paths'], r['s0'], r['v_init'], r['active'], horizon,
+                                       config.idm, dt, config.expert_max_decel_mps2,
+                                       config.expert_max_jerk_mps3, ego_speed_mps=ego_init_v)
     cv_reactive = _hits_before_goal(r['paths'], s_re, valid_re, horizon, r['goal_s'])
     past = r['goal_s'] > h.route_s_m
     r['hazard_score'] = (int(r['off_road_steps'] == 0) + int(past) + int(cv_log)
@@ -479,14 +337,14 @@ def _hits_before_goal(paths: Paths, s: np.ndarray,  # [T + 1, N]
                       valid: np.ndarray,  # [T + 1, N]
                       horizon: int, goal_s_m: float) -> bool:
     """Does the ego (last row) touch agent 0 before it reaches the goal, within horizon?"""
-    hits = _contacts(paths, s, valid, horizon, 0.0)[:, 0]  # [horizon]
+    hits = contacts(paths, s, valid, horizon, 0.0)[:, 0]  # [horizon]
     done = np.flatnonzero(s[:horizon, -1] >= goal_s_m)
     end = int(done[0]) if done.size else horizon
     return bool(hits[:end + 1].any())
 
 
 @functools.lru_cache(maxsize=64)
-def cached_scenario(seed: int, config: ScenarioConfig = ScenarioConfig()) -> Scenario:
+def cached_scenario(seed: int, config: ScenarioConfig = _DEFAULT_CONFIG) -> Scenario:
     """`make_scenario`, memoised per process (scenarios are immutable)."""
     return make_scenario(seed, config)
 
@@ -503,162 +361,13 @@ def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMa
     limit = road_map.lanes[ego_lane].speed_limit_mps
     ego_v0 = limit * rng.uniform(*config.ego_speed_factor)
     ego_init_v = ego_v0 * rng.uniform(*config.initial_speed_factor)
-    agents = _ordinary_agents(config, road_map, spawn, sizes, rng)
+    agents = ordinary_agents(config, road_map, spawn, sizes, rng)
     route_s0 = float(road_map.project_to_lanes(road_map.spawn_points[spawn:spawn + 1, :2],
                                                [ego_lane])[1][0])
     # The route starts at the start of the ego lane, so its arc length is the lane's.
-    result = _settle(config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v,
-                     total_steps, dt)
+    result = settle(config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v,
+                    total_steps, dt)
     assert result is not None  # nothing is protected from the safety pass
     return result
 
 
-class _Agents(NamedTuple):
-    """The agents of a draw before the joint run (lists of A)."""
-
-    paths: list[np.ndarray]
-    s0: list[float]
-    desired_speed_mps: list[float]
-    initial_speed_mps: list[float]
-    active: list[bool]
-
-
-def _ordinary_agents(config: ScenarioConfig, road_map: RoadMap, spawn: int, sizes: np.ndarray,
-                     rng: np.random.Generator) -> _Agents:
-    """The street's actors on free spawn points, each on its lanes (some change lanes)."""
-    n_agents = sizes.shape[0]
-    poses = place_actors(road_map, spawn, sizes, rng, min_gap_m=3.0, ego_clearance_m=9.0)
-    plain = np.array([not ln.in_junction for ln in road_map.lanes])
-    lane_ids = np.flatnonzero(plain)
-    agent_paths, agent_s0, agent_v0, agent_v_init, active = [], [], [], [], []
-    for i in range(n_agents):
-        x, y, z, yaw = poses[i]
-        if z < -50.0:
-            agent_paths.append(np.array([[1e6 + 100.0 * i, 0.0], [1e6 + 100.0 * i + 1.0, 0.0]]))
-            agent_s0.append(0.0)
-            agent_v0.append(1.0)
-            agent_v_init.append(0.0)
-            active.append(False)
-            continue
-        lid, s_lane, _, _ = road_map.project_to_lanes(np.array([[x, y]]), lane_ids)
-        lane, s_lane = int(lid[0]), float(s_lane[0])
-        ln = road_map.lanes[lane]
-        neighbours = [k for k in (ln.left_id, ln.right_id) if k >= 0]
-        s_start = s_lane + float(rng.uniform(8.0, 40.0))
-        s_len = float(rng.uniform(30.0, 45.0))
-        if (neighbours and rng.random() < config.lane_change_prob
-                and s_start + s_len < ln.length_m - 5.0):
-            target = neighbours[int(rng.integers(len(neighbours)))]
-            path = lane_change_path(road_map, lane, target, s_start, s_len, rng,
-                                    s_lane + 250.0)
-        else:
-            path = chain_polyline(road_map, lane_chain(road_map, lane, s_lane + 250.0, rng))
-        agent_paths.append(path)
-        agent_s0.append(s_lane)
-        v_des = ln.speed_limit_mps * rng.uniform(*config.agent_speed_factor)
-        agent_v0.append(v_des)
-        agent_v_init.append(v_des * rng.uniform(*config.initial_speed_factor))
-        active.append(True)
-    return _Agents(agent_paths, agent_s0, agent_v0, agent_v_init, active)
-
-
-def _contacts(paths: Paths, s: np.ndarray,  # [T + 1, N] arc lengths, the ego last
-              valid: np.ndarray,  # [T + 1, N] bool
-              horizon: int, clearance_m: float) -> np.ndarray:  # [horizon, N - 1] bool
-    """Which agents the ego's box (grown by clearance_m on every side) touches at each of
-    the first `horizon` steps.
-
-    Contacts are looked for between the steps too (the simulator tests collisions at every
-    sub-step): positions along the paths at `_SAFETY_SUBSTEPS` per step.
-    """
-    n_agents = s.shape[1] - 1
-    s_h = torch.as_tensor(s[:horizon])
-    frac = torch.arange(_SAFETY_SUBSTEPS, dtype=torch.float64) / _SAFETY_SUBSTEPS
-    s_sub = s_h[:-1, None] + frac[None, :, None] * (s_h[1:] - s_h[:-1])[:, None]
-    s_sub = torch.cat([s_sub.reshape(-1, s.shape[1]), s_h[-1:]])  # [(H - 1) S + 1, N]
-    sub = path_boxes(paths, s_sub)
-    ego_box = sub[:, -1].clone()
-    ego_box[:, 2:4] += 2.0 * clearance_m
-    ok_sub = torch.as_tensor(valid[:horizon, :-1])
-    ok_sub = torch.cat([(ok_sub[:-1] & ok_sub[1:]).repeat_interleave(_SAFETY_SUBSTEPS, 0),
-                        ok_sub[-1:]])
-    hits_sub = (boxes_overlap(ego_box[:, None], sub[:, :-1]) & ok_sub).numpy()
-    hits = np.zeros((horizon, n_agents), dtype=bool)  # [horizon, A]: by step
-    np.logical_or.at(hits, np.arange(hits_sub.shape[0]) // _SAFETY_SUBSTEPS, hits_sub)
-    return hits
-
-
-def _settle(config: ScenarioConfig, raster: RasterMap, sizes: np.ndarray, agents: _Agents,
-            route: np.ndarray, route_s0: float, ego_v0: float, ego_init_v: float,
-            total_steps: int, dt: float, protected: tuple[int, ...] = ()) -> dict | None:
-    """The joint IDM run, the safety pass (None if it would remove a protected agent), the
-    expert log, its goal and the off-road check."""
-    veh = config.vehicle
-    n_agents = sizes.shape[0]
-    agent_paths = agents.paths
-    polylines = agent_paths + [route]
-    all_sizes = np.concatenate([sizes, [[veh.length_m, veh.width_m, veh.height_m]]])
-    offsets = np.concatenate([np.zeros(n_agents), [veh.box_offset_m]])
-    v_des_all = np.array(agents.desired_speed_mps + [ego_v0])
-    paths = make_paths(polylines, all_sizes, v_des_all, offsets)
-    s0 = np.array(agents.s0 + [route_s0])
-    v_init = np.array(agents.initial_speed_mps + [ego_init_v])
-    active = np.array(agents.active + [True])
-    removed: list[int] = []
-    clear = config.expert_clearance_m
-    route_len = float(paths.length_m[-1])
-    while True:
-        s, v, valid = _simulate(paths, s0, v_init, active, total_steps, config.idm, dt,
-                                config.expert_max_decel_mps2, config.expert_max_jerk_mps3)
-        reach = np.flatnonzero(s[:, -1] >= route_len - 15.0 - veh.box_offset_m)
-        expert_steps = max(1, int(min(config.max_expert_steps,
-                                      reach[0] if reach.size else 10 ** 9)))
-        horizon = expert_steps + config.time_limit_slack_steps + 1
-        boxes = path_boxes(paths, torch.as_tensor(s)).numpy()  # [T + 1, N, 5]
-        hits = _contacts(paths, s, valid, horizon, clear)
-        if not hits.any():
-            break
-        first = np.where(hits.any(0), hits.argmax(0), 10 ** 9)  # earliest contact
-        worst = int(first.argmin())
-        if worst in protected:
-            return None
-        active[worst] = False
-        removed.append(worst)
-    # Expert log, goal, off-road check.
-    e_s = s[:, -1]
-    xy, yaw = path_pose(paths, torch.as_tensor(s).T[None])  # [1, N, T + 1, ...]
-    xy, yaw = xy[0].transpose(0, 1).numpy(), yaw[0].T.numpy()  # [T + 1, N, 2], [T + 1, N]
-    off = raster.off_road(torch.as_tensor(boxes[:expert_steps + 1, -1])).numpy()
-    # Curves tighter than the steering allows (with a margin) count as leaving the road.
-    kappa_max = 0.8 * math.tan(veh.max_steer_rad) / veh.wheelbase_m
-    route_kappa = polyline_curvature(np.asarray(route))
-    driven = np.arange(len(route)) <= e_s[min(expert_steps + 1, len(e_s) - 1)] + 5.0
-    off = off.astype(bool)
-    if (route_kappa[driven] > kappa_max).any():
-        off = off | True
-    pose = np.concatenate([boxes[:, :-1, :2], boxes[:, :-1, 4:5]], axis=-1)
-    pose[~valid[:, :-1]] = (1e6, 0.0, 0.0)
-    kappa0 = signed_curvature(np.asarray(route), route_s0)
-    return {
-        'agent_paths': agent_paths, 'agent_v0': np.array(agents.desired_speed_mps), 's': s,
-        'v': v, 'valid': valid, 'pose': pose,
-        'ego_log': np.concatenate([xy[:, -1], yaw[:, -1:], v[:, -1:]], axis=1),
-        'steer0': float(np.clip(math.atan(veh.wheelbase_m * kappa0), -veh.max_steer_rad,
-                                veh.max_steer_rad)),
-        'ego_v0': ego_v0, 'route': route, 'goal_s': float(e_s[expert_steps]) - 0.5,
-        'expert_steps': expert_steps, 'removed': removed,
-        'off_road_steps': int(off.sum()),
-        'paths': paths, 's0': s0, 'v_init': v_init, 'active': active,
-    }
-
-
-def signed_curvature(route: np.ndarray, s_m: float, window_m: float = 4.0) -> float:
-    """Heading change per metre of a polyline over +-window / 2 around arc length s."""
-    s = arc_length(route)
-    d = np.diff(route, axis=0)
-    yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-    mid = 0.5 * (s[1:] + s[:-1])
-    lo, hi = max(s_m - 0.5 * window_m, mid[0]), min(s_m + 0.5 * window_m, mid[-1])
-    if hi <= lo:
-        return 0.0
-    return float((np.interp(hi, mid, yaw) - np.interp(lo, mid, yaw)) / (hi - lo))

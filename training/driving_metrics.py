@@ -366,6 +366,12 @@ def project_on_route(x_m: np.ndarray,  # [T]
                      search_ahead_m: float = 5.0) -> RouteProjection:
     """Project a trajectory on a route, following it in arc length.
 
+    Not the simulator's projector (`gsdrive_msgs_py.core.geometry.project_to_polyline`), on
+    purpose: a metric of any recorded trajectory (a real car's too) needs the end segments
+    extended (arc < 0 or > length, offset perpendicular), a side at vertices from the mean
+    of the two segment directions, and a search window that grows with each step's length;
+    the simulator clamps to its route and searches a fixed window.
+
     The first sample takes the nearest point of the whole route; each later one the
     nearest point on the segments whose arc lengths overlap [s_prev - search_back_m,
     s_prev + step length + search_ahead_m], so a route that comes back near itself does

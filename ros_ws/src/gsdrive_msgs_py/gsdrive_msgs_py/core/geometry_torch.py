@@ -76,13 +76,21 @@ def project_to_polyline(xy: Tensor,  # [B, 2]
     return seg_s[best] + u_b * seg_len[best], best
 
 
+def segment_at(s: Tensor,  # [...] arc length [m]
+               knots_s: Tensor,  # [P] arc length of each vertex (increasing)
+               ) -> Tensor:  # [...] int64 in [0, P - 2]
+    """The index of the polyline segment each arc length lies on (the first or last one
+    beyond the ends)."""
+    return (torch.searchsorted(knots_s, s.contiguous(), right=True) - 1).clamp(
+        0, knots_s.shape[0] - 2)
+
+
 def polyline_point(s: Tensor,  # [...] arc length [m]
                    knots_s: Tensor,  # [P] arc length of each vertex (increasing)
                    values: Tensor,  # [P, ...] what to interpolate (points, edge pairs)
                    ) -> Tensor:  # [..., ...] values at s (clamped to the ends)
     """Linear interpolation of per-vertex values at arc lengths s."""
-    k = (torch.searchsorted(knots_s, s.contiguous(), right=True) - 1).clamp(
-        0, knots_s.shape[0] - 2)
+    k = segment_at(s, knots_s)
     u = ((s - knots_s[k]) / (knots_s[k + 1] - knots_s[k])).clamp(0.0, 1.0)
     u = u.reshape(*u.shape, *([1] * (values.ndim - 1)))
     return values[k] + u * (values[k + 1] - values[k])

@@ -42,6 +42,7 @@ from gsdrive_msgs_py.core import (
     Route,
     nuscenes_rig,
 )
+from gsdrive_msgs_py.core.geometry import polyline_feet
 from gsdrive_msgs_py.core.types import agent_detections
 from gsdrive_policy.core.agents import DETECTION_DIM, detection_rows
 from gsdrive_policy.core.config import PolicyConfig
@@ -153,6 +154,9 @@ class Observation:
                            torch.cat(masks), cat('ego'), cat('route'), cat('road_edges'))
 
 
+# Not `geometry.world_to_ego`: the same frame change, but as a matrix product, which rounds
+# differently in the last bit; the shipped checkpoints trained on, and recorded episodes
+# replay, these observations bit for bit.
 def _world_to_ego(ego: EgoState) -> tuple[np.ndarray, np.ndarray]:  # [2, 2], [2]
     c, s = np.cos(ego.yaw_rad), np.sin(ego.yaw_rad)
     R_ego_world = np.array([[c, s], [-s, c]])
@@ -168,11 +172,11 @@ def _route_samples(route: Route, ego: EgoState, num_points: int, spacing_m: floa
     seg = pts[1:] - pts[:-1]  # [N-1, 2]
     seg_len = np.linalg.norm(seg, axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg_len)])  # [N]
-    denom = np.maximum(seg_len ** 2, 1e-12)
-    u = np.clip(-(pts[:-1] * seg).sum(1) / denom, 0.0, 1.0)  # projection of the origin
-    foot = pts[:-1] + u[:, None] * seg
-    k = int(np.argmin(np.linalg.norm(foot, axis=1)))
-    s0 = cum[k] + u[k] * seg_len[k]
+    # The ego (the origin) on its nearest segment, searched over the whole route: the
+    # policy sees one observation, with no previous arc length to follow.
+    u, dist2 = polyline_feet(np.zeros((1, 2)), pts[:-1], seg, np.maximum(seg_len ** 2, 1e-12))
+    k = int(np.argmin(dist2[0]))
+    s0 = cum[k] + u[0, k] * seg_len[k]
     return np.minimum(s0 + spacing_m * np.arange(num_points), cum[-1]), cum
 
 

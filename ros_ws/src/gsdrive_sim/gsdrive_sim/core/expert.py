@@ -51,6 +51,7 @@ from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_msgs_py.core.geometry_torch import wrap_angle
 from gsdrive_sim.core.agents import Leaders, find_leaders, idm_step, make_paths
 from gsdrive_sim.core.dynamics import ego_box, world_to_ego
+from gsdrive_sim.core.route import route_heading
 from gsdrive_sim.core.sim import Simulator
 from gsdrive_sim.core.state import SimState
 
@@ -252,8 +253,8 @@ class Expert:
         d2 = (target * target).sum(-1).clamp_min(1e-9)
         kappa = 2.0 * target[:, 1] / d2
         # The route's own curvature over the lookahead: heading change per metre.
-        h0 = self._route_heading(state.route_s_m)
-        h1 = self._route_heading(state.route_s_m + look)
+        line = self.sim.world.route_line
+        h0, h1 = route_heading(line, state.route_s_m), route_heading(line, state.route_s_m + look)
         dh = wrap_angle(h1 - h0)
         kappa_route = dh / look
         vv = torch.maximum(v_end, state.ego_speed_mps).clamp_min(1.0)
@@ -265,13 +266,6 @@ class Expert:
         x = torch.where(small, ds, torch.sin(phi) / safe)
         y = torch.where(small, 0.5 * kappa * ds * ds, (1.0 - torch.cos(phi)) / safe)
         return torch.stack([x, y], dim=1)
-
-    def _route_heading(self, s: Tensor) -> Tensor:  # [B] -> [B] [rad]
-        sim = self.sim
-        rs = sim.route_s
-        k = (torch.searchsorted(rs, s.contiguous(), right=True) - 1).clamp(0, rs.shape[0] - 2)
-        d = sim.route_d[k]
-        return torch.atan2(d[:, 1], d[:, 0])
 
     # --- the plan -------------------------------------------------------------------------
 

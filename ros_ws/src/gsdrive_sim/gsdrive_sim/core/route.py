@@ -1,5 +1,6 @@
 """Route geometry of the simulator: the route polyline as tensors, the ego's projection on it
-(arc length, segment), its lateral and heading offsets, and points at arc lengths.
+(arc length, segment), its lateral and heading offsets, and points and headings at arc
+lengths.
 
 The projection follows the ego along the route: it searches only the segments near the
 previous arc length ([s - window / 4, s + window], `SimConfig.route_window_m`), so a route
@@ -15,7 +16,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gsdrive_msgs_py.core.geometry_torch import polyline_point, project_to_polyline, wrap_angle
+from gsdrive_msgs_py.core.geometry_torch import (
+    polyline_point,
+    project_to_polyline,
+    segment_at,
+    wrap_angle,
+)
 
 _DTYPE = torch.float64
 
@@ -86,3 +92,11 @@ def route_point(line: RouteLine,
                 ) -> Tensor:  # [..., 2] world [m]
     """The route point at arc length s (clamped to the route's ends)."""
     return polyline_point(s, line.s, line.xy)
+
+
+def route_heading(line: RouteLine,
+                  s: Tensor,  # [B] route arc length [m]
+                  ) -> Tensor:  # [B] [rad]
+    """The heading of the route segment at arc length s (the end segments beyond the ends)."""
+    d = line.d[segment_at(s, line.s)]  # [B, 2]
+    return torch.atan2(d[:, 1], d[:, 0])

@@ -327,6 +327,8 @@ def _corner_kerb(corner: np.ndarray, dir_in: np.ndarray, dir_out: np.ndarray,
     a0 = corner - dir_in * radius_m - centre
     a1 = corner + dir_out * radius_m - centre
     t0, t1 = math.atan2(a0[1], a0[0]), math.atan2(a1[1], a1[0])
+    # A Python float wrap, not `geometry.wrap_angle` (atan2, which rounds differently in the
+    # last bit): every street, so every scenario seed, stays as it was drawn.
     dt = (t1 - t0 + math.pi) % (2 * math.pi) - math.pi
     th = t0 + dt * np.linspace(0.0, 1.0, 12)
     arc = centre + radius_m * np.stack([np.cos(th), np.sin(th)], axis=1)

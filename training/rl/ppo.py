@@ -862,6 +862,10 @@ def cpu_preset() -> Args:
     - Candidates from different modes with noisy starts (`mode_rule='spread'`, 0.3 m) at
       guidance scales in [0, 2]: the paper's "K diverse trajectory candidates", not one
       mode at K scales.
+    - Envs in groups of 8 sharing a scene (`BackendConfig.envs_per_scene`: 4 simulator
+      calls a step for the 32 instead of up to 32; +14 % env-steps/s with the tiny state
+      policy, measured here), their episodes started apart by the DAgger collection's reset
+      noise (0.5 m, 0.1 rad, 1 m/s; evaluation starts on the log).
     - Value warm-up 10 updates (5,120 samples; the paper preset's 50 x 32 = 1,600).
     - Entropy weight 0.01 (constant), KL coefficient 1.0, logit scale 16 (the exploration
       temperature is 1 / 16): placeholders to be chosen on val (issue 23 item 7); the
@@ -874,7 +878,9 @@ def cpu_preset() -> Args:
         rl=RLConfig(critic='detached', mode_rule='spread', candidate_start_noise_m=0.3,
                     candidate_scale_max=2.0, logit_scale=16.0),
         backend=BackendConfig(batched=True, compile_probe=True, scene_count=200,
-                              max_cached_sims=200))
+                              max_cached_sims=200, envs_per_scene=8,
+                              reset_lateral_noise_m=0.5, reset_yaw_noise_rad=0.1,
+                              reset_speed_noise_mps=1.0))
 
 
 PRESETS = {'paper': paper_preset, 'cpu': cpu_preset}

@@ -51,7 +51,15 @@ import torch
 import tyro
 from tqdm import tqdm
 
-from gsdrive_msgs_py.core import Camera, CameraRig, Detections, EgoState, Route, nuscenes_rig
+from gsdrive_msgs_py.core import (
+    Camera,
+    CameraRig,
+    Detections,
+    EgoState,
+    Route,
+    check_grid_hash,
+    nuscenes_rig,
+)
 from gsdrive_msgs_py.ros import codecs
 from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.observation import observation_from_core
@@ -115,10 +123,15 @@ def policy_driver(policy: GSDrivePolicy, rig: CameraRig, cfg_scale: float | None
     messages and back (`as_received`), so the observation is the policy node's to the bit
     (quaternions round the yaw and the camera rotations): the ROS loop and this driver
     then take the same actions, which `make demo` checks.
+
+    Raises (when driving):
+        AnchorGridMismatch: The policy's anchor grid is not the simulator's.
     """
     device = next(policy.parameters()).device
+    grid_hash = policy.cfg.grid.hash
 
     def drive(sim: Simulator, state: SimState) -> torch.Tensor:
+        check_grid_hash(grid_hash, sim.config.anchor_grid, f'policy {policy.cfg.name!r}')
         actions = []
         for b in range(state.batch_size):
             images = None

@@ -48,7 +48,7 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
-from gsdrive_msgs_py.core import CameraRig, nuscenes_rig
+from gsdrive_msgs_py.core import CameraRig, check_grid_hash, nuscenes_rig
 from gsdrive_policy.core.checkpoint import load_checkpoint, save_checkpoint
 from gsdrive_policy.core.clusters import assign_modes, kmeans_trajectories
 from gsdrive_policy.core.config import PolicyConfig, get_config
@@ -189,16 +189,18 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
             visited: list[tuple[Simulator, SimState]] | None = None) -> list[Sample]:
     """Drive the iteration's training scenes in every agent mode with the mixture (E
     episodes each, batched in the scene's simulator); label every visited state.
+    AnchorGridMismatch when `cfg`'s anchor grid is not the simulator's.
 
     Args:
         visited: When given, (simulator, one-element state) of every sample is appended, in
             the order of the returned samples (for checking the labels).
     """
     b_mix = beta(args, iteration, policy is not None)
-    rng = np.random.default_rng([args.seed, iteration, 7])
     sim_cfg = SimConfig(reset_lateral_noise_m=args.reset_lateral_noise_m,
                         reset_yaw_noise_rad=args.reset_yaw_noise_rad,
                         reset_speed_noise_mps=args.reset_speed_noise_mps)
+    check_grid_hash(cfg.grid.hash, sim_cfg.anchor_grid, f'policy config {cfg.name!r}')
+    rng = np.random.default_rng([args.seed, iteration, 7])
     schedule = DeviationSchedule(args.deviation_probability, 1, args.deviation_max_steps,
                                  args.deviation_lateral_m)
     device = torch.device(args.device)

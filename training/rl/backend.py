@@ -49,7 +49,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from gsdrive_msgs_py.core import CameraRig
+from gsdrive_msgs_py.core import CameraRig, check_grid_hash
+from gsdrive_msgs_py.core.anchors_torch import (
+    anchor_tensors,
+    anchor_waypoints,
+    check_anchor_indices,
+)
 from gsdrive_policy.core.config import PolicyConfig
 from gsdrive_policy.core.observation import Observation, observation_from_core
 from gsdrive_sim.core.reward import RewardConfig
@@ -341,6 +346,9 @@ class InProcessBackend(RolloutBackend):
         rig: Camera rig at the policy's input size (required when the policy uses images).
         seed: Seed of the scene and reset-seed draws.
         device: Device of the simulators and of the observations' tensors.
+
+    Raises:
+        AnchorGridMismatch: `policy_config`'s anchor grid is not the simulators'.
     """
 
     def __init__(self, config: BackendConfig, num_envs: int, policy_config: PolicyConfig,
@@ -363,6 +371,8 @@ class InProcessBackend(RolloutBackend):
         self.device = torch.device(device)
         self.num_envs = num_envs
         self._sim_config = config.sim_config()
+        check_grid_hash(policy_config.grid.hash, self._sim_config.anchor_grid,
+                        f'policy config {policy_config.name!r}')
         self._scene_pool = scene_pool(config.split, config.scene_count, 'BackendConfig',
                                       config.hazard_count)
         self._rng = np.random.default_rng(seed)
@@ -526,9 +536,7 @@ class BatchedInProcessBackend(InProcessBackend):
                  device: torch.device | str = 'cpu') -> None:
         super().__init__(config, num_envs, policy_config, rig, seed, device)
         self._inputs: dict[int, SceneInputs] = {}
-        g = self._sim_config.anchor_grid
-        self._anchors = (torch.as_tensor(g.anchors_x, dtype=torch.float64),
-                         torch.as_tensor(g.anchors_y, dtype=torch.float64))
+        self._anchors = anchor_tensors(self._sim_config.anchor_grid)
 
     def _scene_inputs(self, scene_seed: int) -> SceneInputs:
         sim = self._sim(scene_seed)
@@ -590,13 +598,8 @@ class BatchedInProcessBackend(InProcessBackend):
         if a.shape != (self.num_envs, 2) or a.is_floating_point() or a.dtype == torch.bool:
             raise ValueError(f'actions must be integer [{self.num_envs}, 2] anchor indices, '
                              f'got {a.dtype} {tuple(a.shape)}')
-        ax, ay = self._anchors
-        a = a.cpu().long()
-        if bool((a < 0).any()) or int(a[:, 0].max()) >= ax.shape[0] \
-                or int(a[:, 1].max()) >= ay.shape[0]:
-            raise ValueError(f'anchor indices {a.tolist()} outside the {ax.shape[0]}x'
-                             f'{ay.shape[0]} grid')
-        wp = torch.stack([ax[a[:, 0]], ay[a[:, 1]]], dim=1).to(self.device)  # [N, 2]
+        a = check_anchor_indices(a.cpu(), self._sim_config.anchor_grid)
+        wp = anchor_waypoints(*self._anchors, a).to(self.device)  # [N, 2]
         self.tally.begin()
         finals: list[Observation | None] = [None] * self.num_envs
         ended: list[int] = []

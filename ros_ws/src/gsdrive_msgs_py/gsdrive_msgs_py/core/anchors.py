@@ -109,16 +109,32 @@ class AnchorGrid:
 
     def waypoint(self, index_x: int, index_y: int) -> tuple[float, float]:
         """The waypoint (x, y) [m] that a pair of anchor indices names."""
-        self.check_indices(index_x, index_y)
-        return float(self.anchors_x[index_x]), float(self.anchors_y[index_y])
+        wp = self.waypoints(np.array([[index_x, index_y]]))
+        return float(wp[0, 0]), float(wp[0, 1])
 
     def check_indices(self, index_x: int, index_y: int) -> None:
-        if not (0 <= index_x < self.num_x and 0 <= index_y < self.num_y):
-            raise ValueError(f'anchor indices ({index_x}, {index_y}) outside the '
-                             f'{self.num_x}x{self.num_y} grid')
+        self.check_index_array(np.array([[index_x, index_y]]))
+
+    def check_index_array(self, index_xy: np.ndarray) -> None:  # [..., 2] int
+        """Raise ValueError unless every pair (x, y) of `index_xy` is on the grid."""
+        idx = np.asarray(index_xy)
+        if idx.size and (idx.shape[-1] != 2 or idx.dtype.kind not in 'iu'
+                         or idx[..., 0].min() < 0 or idx[..., 0].max() >= self.num_x
+                         or idx[..., 1].min() < 0 or idx[..., 1].max() >= self.num_y):
+            raise ValueError(f'anchor indices {idx.tolist()} outside the {self.num_x}x'
+                             f'{self.num_y} grid')
+
+    def waypoints(self, index_xy: np.ndarray) -> np.ndarray:  # [..., 2] int -> [..., 2] m
+        """The waypoints (x, y) [m] that anchor index pairs name (checked): the one index ->
+        metre mapping (`anchors_torch.anchor_waypoints` is its torch twin)."""
+        idx = np.asarray(index_xy)
+        self.check_index_array(idx)
+        return np.stack([self.anchors_x[idx[..., 0]], self.anchors_y[idx[..., 1]]], axis=-1)
 
     def nearest(self, x_m: np.ndarray, y_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Indices of the anchors nearest to waypoints (any matching shapes)."""
+        """Indices of the anchors nearest to waypoints (any matching shapes; the edge anchor
+        outside the grid's box): the one metre -> index mapping
+        (`anchors_torch.nearest_anchors` is its torch twin)."""
         x_m, y_m = np.asarray(x_m, dtype=np.float64), np.asarray(y_m, dtype=np.float64)
         if not (np.isfinite(x_m).all() and np.isfinite(y_m).all()):
             raise ValueError('waypoints contain NaN/inf')

@@ -39,6 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from gsdrive_msgs_py.core import AnchorGrid
+from gsdrive_msgs_py.core.anchors_torch import anchor_tensors
 from gsdrive_policy.core.config import LogitsConfig
 
 
@@ -102,10 +103,9 @@ class AnchorLogits(nn.Module):
         self.tau_y = axis_tau_s(cfg.tau_s, grid.num_y)
         self.range_x = (grid.x_min_m, grid.x_max_m)
         self.range_y = (grid.y_min_m, grid.y_max_m)
-        self.register_buffer('anchors_x', torch.tensor(grid.anchors_x, dtype=torch.float32),
-                             persistent=False)
-        self.register_buffer('anchors_y', torch.tensor(grid.anchors_y, dtype=torch.float32),
-                             persistent=False)
+        anchors_x, anchors_y = anchor_tensors(grid, torch.float32)
+        self.register_buffer('anchors_x', anchors_x, persistent=False)
+        self.register_buffer('anchors_y', anchors_y, persistent=False)
 
     def forward(self, trajectories: Tensor, log_mode_weights: Tensor) -> AxisLogits:
         """Logit(a_n) = logsumexp_m(log P(n | m) + log w_m) on each axis.

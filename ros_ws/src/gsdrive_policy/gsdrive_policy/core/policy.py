@@ -20,6 +20,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import Tensor, nn
 
+from gsdrive_msgs_py.core.anchors_torch import anchor_waypoints
 from gsdrive_policy.core.agents import AgentEncoder
 from gsdrive_policy.core.backbone import ResNetBackbone
 from gsdrive_policy.core.clusters import assign_modes, default_centers
@@ -294,8 +295,8 @@ class GSDrivePolicy(nn.Module):
         else:
             ax = _sample(h.logits.x, generator)
             ay = _sample(h.logits.y, generator)
-        wp = torch.stack([self.anchor_logits.anchors_x[ax], self.anchor_logits.anchors_y[ay]],
-                         dim=-1)
+        wp = anchor_waypoints(self.anchor_logits.anchors_x, self.anchor_logits.anchors_y,
+                              torch.stack([ax, ay], dim=-1))
         return PolicyOutput(traj, h.log_w.exp(), h.mode_logits, h.logits.x, h.logits.y,
                             h.traj_logits.x, h.traj_logits.y, h.value, ax, ay, wp)
 

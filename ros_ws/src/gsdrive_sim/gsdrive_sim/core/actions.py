@@ -1,5 +1,7 @@
 """The action grid in the simulator: anchor indices (x, y) <-> ego-frame waypoints on the
-config's `AnchorGrid` (the policy's action space), as tensors."""
+config's `AnchorGrid` (the policy's action space), as tensors: thin wrappers of the one
+mapping (`AnchorGrid.waypoints` / `nearest` and their torch twins in
+`gsdrive_msgs_py.core.anchors_torch`) on the world's anchors."""
 
 from __future__ import annotations
 
@@ -8,6 +10,12 @@ import torch
 from torch import Tensor
 
 from gsdrive_msgs_py.core import AnchorGrid
+from gsdrive_msgs_py.core.anchors_torch import (
+    anchor_tensors,
+    anchor_waypoints,
+    check_anchor_indices,
+    nearest_anchors,
+)
 from gsdrive_sim.core.world import DTYPE, World
 
 
@@ -17,9 +25,7 @@ def nearest_action(world: World,
     """The anchor pair nearest to waypoints on each axis (the edge anchor for a waypoint
     outside the grid's box), as `AnchorGrid.nearest`: what a probe executes for a target,
     and `waypoint_from_action`'s inverse on anchors."""
-    ix = (waypoint_xy[:, 0:1] - world.anchors_x).abs().argmin(1)
-    iy = (waypoint_xy[:, 1:2] - world.anchors_y).abs().argmin(1)
-    return torch.stack([ix, iy], dim=1)
+    return nearest_anchors(world.anchors_x, world.anchors_y, waypoint_xy)
 
 
 def anchor_waypoint(world: World,
@@ -27,8 +33,7 @@ def anchor_waypoint(world: World,
                     ) -> Tensor:  # [N, 2] ego frame [m]
     """The waypoints of in-grid anchor indices, on the world's device (no checks: the
     probe's hot path)."""
-    return torch.stack([world.anchors_x[index_xy[:, 0]], world.anchors_y[index_xy[:, 1]]],
-                       dim=1)
+    return anchor_waypoints(world.anchors_x, world.anchors_y, index_xy)
 
 
 def waypoint_from_action(grid: AnchorGrid,
@@ -37,13 +42,8 @@ def waypoint_from_action(grid: AnchorGrid,
     """Anchor indices (x, y) -> waypoints on `grid`.
 
     Raises:
-        ValueError: An index outside the grid.
+        ValueError: An index outside the grid, or not an integer.
     """
-    idx = torch.as_tensor(np.asarray(index_xy), dtype=torch.long).reshape(-1, 2)
-    if (idx[:, 0].min() < 0 or idx[:, 0].max() >= grid.num_x or idx[:, 1].min() < 0
-            or idx[:, 1].max() >= grid.num_y):
-        raise ValueError(f'anchor indices {idx.tolist()} outside the {grid.num_x}x'
-                         f'{grid.num_y} grid')
-    ax = torch.as_tensor(grid.anchors_x, dtype=DTYPE)
-    ay = torch.as_tensor(grid.anchors_y, dtype=DTYPE)
-    return torch.stack([ax[idx[:, 0]], ay[idx[:, 1]]], dim=1).to(device)
+    idx = check_anchor_indices(torch.as_tensor(np.asarray(index_xy)).reshape(-1, 2), grid)
+    ax, ay = anchor_tensors(grid, DTYPE)
+    return anchor_waypoints(ax, ay, idx).to(device)

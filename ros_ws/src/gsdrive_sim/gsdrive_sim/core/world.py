@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID, TRAJECTORY_SPEC, AnchorGrid
+from gsdrive_msgs_py.core.anchors_torch import anchor_tensors
 from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_sim.core.agents import IdmParams, Paths, make_paths
 from gsdrive_sim.core.collision import RasterMap, box_features
@@ -200,7 +201,7 @@ def build_world(scenario: Scenario, config: SimConfig,
                                 axis=1).reshape(-1, 5))  # [O, 5]
     agent_sizes = t(scenario.agent_sizes).reshape(-1, 3)  # [A, 3]
     hl, hw = 0.5 * vehicle.length_m, 0.5 * vehicle.width_m
-    grid = config.anchor_grid
+    anchors = anchor_tensors(config.anchor_grid, DTYPE, dev)
     return World(
         scenario=scenario, config=config, device=dev, vehicle=vehicle,
         idm=scenario.config.idm, reactive=reactive, time_limit_steps=time_limit,
@@ -219,5 +220,4 @@ def build_world(scenario: Scenario, config: SimConfig,
         ego_corner_y=torch.tensor([hw, hw, -hw, -hw], dtype=DTYPE, device=dev),
         goal_s=torch.tensor(float(scenario.goal_s_m), dtype=DTYPE, device=dev),
         time_limit=torch.tensor(time_limit, dtype=torch.int64, device=dev),
-        anchors_x=torch.as_tensor(grid.anchors_x, dtype=DTYPE, device=dev),
-        anchors_y=torch.as_tensor(grid.anchors_y, dtype=DTYPE, device=dev))
+        anchors_x=anchors[0], anchors_y=anchors[1])

@@ -57,7 +57,7 @@ import numpy as np
 import tyro
 
 from gsdrive_msgs_py.core import DEFAULT_ANCHOR_GRID
-from gsdrive_msgs_py.core.geometry import quat_wxyz_to_rotmat
+from gsdrive_msgs_py.core.geometry import quat_wxyz_to_rotmat, wrap_angle
 from gsdrive_msgs_py.core.mcap_io import EpisodeInfo
 from gsdrive_msgs_py.core.rig import (
     CAMERA_NAMES,
@@ -247,7 +247,7 @@ def ego_motion(stamps_ns: np.ndarray,  # [N]
         d = xy_m[b] - xy_m[a]
         speed[i] = (d[0] * math.cos(yaw_rad[i]) + d[1] * math.sin(yaw_rad[i])) / dt_s
         dyaw = yaw_rad[b] - yaw_rad[a]
-        yaw_rate[i] = math.atan2(math.sin(dyaw), math.cos(dyaw)) / dt_s
+        yaw_rate[i] = float(wrap_angle(dyaw)) / dt_s
     return speed, yaw_rate
 
 

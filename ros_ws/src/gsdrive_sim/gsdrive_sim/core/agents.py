@@ -26,6 +26,7 @@ import torch
 from torch import Tensor
 
 from gsdrive_msgs_py.core.checks import require_finite
+from gsdrive_msgs_py.core.geometry import arc_length
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,7 @@ def polyline_curvature(p: np.ndarray, window_m: float = 4.0) -> np.ndarray:  # [
     d = np.diff(p, axis=0)
     yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     yaw = np.concatenate([yaw, yaw[-1:]])
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(d, axis=1))])
+    s = arc_length(p)
     lo = np.interp(s - 0.5 * window_m, s, yaw)
     hi = np.interp(s + 0.5 * window_m, s, yaw)
     span = np.clip(s + 0.5 * window_m, 0, s[-1]) - np.clip(s - 0.5 * window_m, 0, s[-1])

@@ -239,8 +239,7 @@ def polyline_crossing(a: np.ndarray,  # [P, 2]
     if not hit.any():
         return None
     i, j = np.argwhere(hit)[0]
-    sa = np.concatenate([[0.0], np.cumsum(np.linalg.norm(r, axis=1))])
-    sb = np.concatenate([[0.0], np.cumsum(np.linalg.norm(t, axis=1))])
+    sa, sb = arc_length(a), arc_length(b)
     return (float(sa[i] + u[i, j] * np.linalg.norm(r[i])),
             float(sb[j] + w[i, j] * np.linalg.norm(t[j])))
 
@@ -248,17 +247,13 @@ def polyline_crossing(a: np.ndarray,  # [P, 2]
 # --- hazard agents ----------------------------------------------------------------------------
 
 
-def _arc(p: np.ndarray) -> np.ndarray:  # [P]
-    return arc_length(p)
-
-
 def _point_at(p: np.ndarray, s_m: float) -> np.ndarray:  # [2]
-    s = _arc(p)
+    s = arc_length(p)
     return np.array([np.interp(s_m, s, p[:, 0]), np.interp(s_m, s, p[:, 1])])
 
 
 def _stretch(p: np.ndarray, s_lo: float, s_hi: float) -> np.ndarray:  # [K, 2]
-    s = _arc(p)
+    s = arc_length(p)
     keep = (s >= s_lo) & (s <= s_hi)
     return p[keep] if keep.any() else p[:1]
 
@@ -285,7 +280,7 @@ def place_hazard(kind: str, road_map: RoadMap, route_chain: list[int], route: np
         config: Ranges.
     """
     length_a = float(agent_size[0])
-    route_len = float(_arc(route)[-1])
+    route_len = float(arc_length(route)[-1])
     if kind in ('slow_leader', 'stopped_vehicle'):
         if kind == 'slow_leader':
             centre = ego_front_s_m + rng.uniform(*config.slow_gap_m) + 0.5 * length_a
@@ -353,7 +348,7 @@ def _past_curve(route: np.ndarray, ego_front_s_m: float, rng: np.random.Generato
                 config: HazardConfig) -> float:
     """Route arc length of the stopped car's rear: past the first curve that hides it, or
     `stopped_ahead_m` ahead on a street without one."""
-    s = _arc(route)
+    s = arc_length(route)
     d = np.diff(route, axis=0)
     yaw = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     mid = 0.5 * (s[1:] + s[:-1])

@@ -304,7 +304,7 @@ class StepReport:
             limit).
         terms: STEP_REWARD_TERMS name -> weighted reward term.
         collided_dynamic, collided_static, off_road, deviated, wrong_way, route_complete,
-            time_limit: The step's events (the simulator's `StepInfo` flags).
+            time_limit: The step's events (the simulator's `StepEvents` flags).
         progress_m: Metres gained along the route this step.
         route_progress_m: Route arc length of the ego.
         lateral_offset_m: Signed offset from the route (left positive).

@@ -23,7 +23,7 @@ API (what the sim node, the gymnasium env and trainers call)::
                           #   comfort_accel, comfort_jerk ([B] each; see reward.py)
     out.terminated        # [B] bool: collision, off-road, off-route or route complete
     out.truncated         # [B] bool: time limit only (and not terminated)
-    out.info              # StepInfo: collided_dynamic, collided_static, off_road, deviated,
+    out.info              # StepEvents: collided_dynamic, collided_static, off_road, deviated,
                           #   wrong_way, route_complete, time_limit ([B] bool), progress_m,
                           #   route_progress_m, lateral_offset_m, heading_error_rad,
                           #   speed_mps, accel_mps2, jerk_mps3 ([B] float),
@@ -79,7 +79,7 @@ from gsdrive_sim.core.render_rig import to_rgb8
 from gsdrive_sim.core.scenario import Scenario
 from gsdrive_sim.core.scene import GaussianScene
 from gsdrive_sim.core.state import SimState
-from gsdrive_sim.core.step import EPISODE_EVENTS, StepInfo, StepOutput
+from gsdrive_sim.core.step import EPISODE_EVENTS, StepEvents, StepOutput
 from gsdrive_sim.core.world import (
     PROBE_EXECUTIONS,
     ROAD_EDGE_SEARCH_M,
@@ -89,7 +89,7 @@ from gsdrive_sim.core.world import (
 )
 
 __all__ = ['EPISODE_EVENTS', 'PROBE_EXECUTIONS', 'ROAD_EDGE_SEARCH_M', 'ProbeOutput',
-           'SimConfig', 'SimObservation', 'Simulator', 'StepInfo', 'StepOutput',
+           'SimConfig', 'SimObservation', 'Simulator', 'StepEvents', 'StepOutput',
            'probe_rng_key']
 
 SimObservation = _observe.SimObservation

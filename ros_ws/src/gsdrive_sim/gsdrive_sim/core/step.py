@@ -37,7 +37,7 @@ EPISODE_EVENTS = ('collided_dynamic', 'collided_static', 'off_road', 'deviated',
                   'route_complete', 'time_limit')
 
 
-class StepInfo(NamedTuple):
+class StepEvents(NamedTuple):
     """What happened in a step, each [B].
 
     Attributes:
@@ -85,7 +85,7 @@ class StepOutput(NamedTuple):
     terms: RewardTerms
     terminated: Tensor
     truncated: Tensor
-    info: StepInfo
+    info: StepEvents
 
 
 def reset(world: World, seeds: Sequence[int]) -> SimState:
@@ -193,7 +193,7 @@ def transition(world: World, state: SimState, wp: Tensor,  # [B, 2] ego frame [m
                    truncated=truncated, rng_key=state.rng_key,
                    rng_counter=state.rng_counter + 1)
     accel = dyn.accel_mps2.unbind(1)
-    info = StepInfo(hit_dyn, hit_static, off_road, deviated, wrong_way, complete,
+    info = StepEvents(hit_dyn, hit_static, off_road, deviated, wrong_way, complete,
                     time_limit, progress, route_s, lateral, heading_err,
                     dyn.state.speed_mps, accel[0], accel[1], jerk, step_index)
     done = state.done
@@ -207,7 +207,7 @@ def transition(world: World, state: SimState, wp: Tensor,  # [B, 2] ego frame [m
         new = SimState(**{k: torch.where(masks[o.ndim], o, n) for (k, o), n in
                           zip(old.items(), new.tensors().values(), strict=True)})
         terms = terms.masked(keep)
-        info = StepInfo(*(torch.where(done, 0, v) if v.dtype != torch.bool else v & keep
+        info = StepEvents(*(torch.where(done, 0, v) if v.dtype != torch.bool else v & keep
                           for v in info))
         info = info._replace(step_index=new.step, route_progress_m=new.route_s_m)
         terminated, truncated = new.terminated, new.truncated

@@ -36,9 +36,10 @@ test: build
 unit: build
 	scripts/run_tests.sh -m 'not ros and not slow' -q $(PYTEST_ARGS)
 
-# ruff with the rules in pyproject.toml (formatting is not checked yet).
+# ruff with the rules and the format in pyproject.toml (`ruff format` fixes the format).
 lint: venv
 	$(VENV)/bin/ruff check ros_ws/src training tests bench scripts
+	$(VENV)/bin/ruff format --check ros_ws/src training tests bench scripts
 
 # The two nodes drive DEMO_SCENES held-out scenes over ROS (and in-process beside the expert
 # and constant velocity); the report, episodes and pictures go to artifacts/demo/.

@@ -54,23 +54,32 @@ def main() -> None:
     parser.add_argument('--count', type=int, default=50, help='validation scenes')
     parser.add_argument('--split', default='val')
     parser.add_argument('--hazard-count', type=int, default=50, help='hazard_val scenes')
-    parser.add_argument('--perturbed-draws', type=int, default=2,
-                        help='perturbed starts per validation scene and agent mode')
+    parser.add_argument(
+        '--perturbed-draws',
+        type=int,
+        default=2,
+        help='perturbed starts per validation scene and agent mode',
+    )
     args = parser.parse_args()
-    seeds = list(split_seeds(args.split))[:args.count]
+    seeds = list(split_seeds(args.split))[: args.count]
     t0 = time.perf_counter()
     config = SimConfig()
-    results = evaluate_methods(REFERENCE_DRIVERS, seeds, (False, True), config,
-                               progress=True)
-    release = dataclasses.replace(config, anchor_grid=RELEASE_ANCHOR_GRID,
-                                  dynamics=DynamicsConfig(controller='position'))
-    results += evaluate_methods({'snapped_expert_release': snapped_driver}, seeds,
-                                (False, True), release, progress=True)
+    results = evaluate_methods(REFERENCE_DRIVERS, seeds, (False, True), config, progress=True)
+    release = dataclasses.replace(
+        config, anchor_grid=RELEASE_ANCHOR_GRID, dynamics=DynamicsConfig(controller='position')
+    )
+    results += evaluate_methods(
+        {'snapped_expert_release': snapped_driver}, seeds, (False, True), release, progress=True
+    )
     summary = summarise(results)
-    hazard_seeds = list(split_seeds('hazard_val'))[:args.hazard_count]
-    hazard = evaluate_methods({m: REFERENCE_DRIVERS[m] for m in
-                               ('planner', 'expert', 'constant_velocity')},
-                              hazard_seeds, (False, True), config, progress=True)
+    hazard_seeds = list(split_seeds('hazard_val'))[: args.hazard_count]
+    hazard = evaluate_methods(
+        {m: REFERENCE_DRIVERS[m] for m in ('planner', 'expert', 'constant_velocity')},
+        hazard_seeds,
+        (False, True),
+        config,
+        progress=True,
+    )
     hazard_summary = summarise(hazard)
     by_kind: dict = {}
     for r in hazard:
@@ -80,43 +89,60 @@ def main() -> None:
     perturbed: dict[str, int] = {}
     for seed in tqdm(seeds, desc='perturbed starts'):
         for reactive in (False, True):
-            sim = Simulator(cached_scenario(seed),
-                            dataclasses.replace(config, reactive_agents=reactive))
-            draws = draw_start_perturbations(args.perturbed_draws,
-                                             np.random.default_rng([seed, int(reactive)]))
-            for trace in run_episodes(sim, planner_driver, range(args.perturbed_draws),
-                                      start=draws):
+            sim = Simulator(
+                cached_scenario(seed), dataclasses.replace(config, reactive_agents=reactive)
+            )
+            draws = draw_start_perturbations(
+                args.perturbed_draws, np.random.default_rng([seed, int(reactive)])
+            )
+            for trace in run_episodes(
+                sim, planner_driver, range(args.perturbed_draws), start=draws
+            ):
                 perturbed[trace.outcome] = perturbed.get(trace.outcome, 0) + 1
 
     def mean_return(method: str, reactive: bool) -> float:
-        return float(np.mean([r.trace.episode_return for r in results
-                              if r.method == method and r.reactive == reactive]))
+        return float(
+            np.mean(
+                [
+                    r.trace.episode_return
+                    for r in results
+                    if r.method == method and r.reactive == reactive
+                ]
+            )
+        )
 
-    ratios = {('reactive' if r else 'log_replay'): mean_return('stop', r)
-              / mean_return('expert', r) for r in (False, True)}
+    ratios = {
+        ('reactive' if r else 'log_replay'): mean_return('stop', r) / mean_return('expert', r)
+        for r in (False, True)
+    }
     out = {
-        'split': args.split, 'scenes': len(seeds), 'modes': ['log_replay', 'reactive'],
+        'split': args.split,
+        'scenes': len(seeds),
+        'modes': ['log_replay', 'reactive'],
         'grid_hash': config.anchor_grid.hash,
         'expert_sr': summary['expert']['all']['success_rate'],
         'snapped_expert_sr': summary['snapped_expert']['all']['success_rate'],
         'expert_comfortable_fraction': summary['expert']['all']['comfortable_fraction'],
-        'snapped_expert_comfortable_fraction':
-            summary['snapped_expert']['all']['comfortable_fraction'],
+        'snapped_expert_comfortable_fraction': summary['snapped_expert']['all'][
+            'comfortable_fraction'
+        ],
         'stop_return_ratio': float(np.mean(list(ratios.values()))),
         'stop_return_ratio_by_mode': ratios,
-        'release_grid_snapped_expert_sr':
-            summary['snapped_expert_release']['all']['success_rate'],
-        'release_grid_snapped_expert_comfortable_fraction':
-            summary['snapped_expert_release']['all']['comfortable_fraction'],
-        'mean_return': {m: {mode: mean_return(m, mode == 'reactive')
-                            for mode in ('log_replay', 'reactive')}
-                        for m in summary},
+        'release_grid_snapped_expert_sr': summary['snapped_expert_release']['all']['success_rate'],
+        'release_grid_snapped_expert_comfortable_fraction': summary['snapped_expert_release'][
+            'all'
+        ]['comfortable_fraction'],
+        'mean_return': {
+            m: {mode: mean_return(m, mode == 'reactive') for mode in ('log_replay', 'reactive')}
+            for m in summary
+        },
         'hazard_scenes': len(hazard_seeds),
         'hazard_expert_sr': hazard_summary['planner']['all']['success_rate'],
         'hazard_log_expert_sr': hazard_summary['expert']['all']['success_rate'],
         'hazard_cv_sr': hazard_summary['constant_velocity']['all']['success_rate'],
-        'hazard_sr_by_kind': {m: {k: float(np.mean(v)) for k, v in kinds.items()}
-                              for m, kinds in by_kind.items()},
+        'hazard_sr_by_kind': {
+            m: {k: float(np.mean(v)) for k, v in kinds.items()} for m, kinds in by_kind.items()
+        },
         'perturbed_expert_sr': perturbed.get('route_complete', 0) / sum(perturbed.values()),
         'perturbed_draws': args.perturbed_draws,
         'perturbed_outcomes': perturbed,
@@ -128,9 +154,16 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1) + '\n')
     print(markdown_table(summary))  # noqa: T201 (benchmark output)
-    print(json.dumps({k: v for k, v in out.items()  # noqa: T201
-                      if k not in ('summary', 'hazard_summary', 'mean_return')},
-                     indent=1))
+    print(
+        json.dumps(
+            {
+                k: v
+                for k, v in out.items()  # noqa: T201
+                if k not in ('summary', 'hazard_summary', 'mean_return')
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == '__main__':

@@ -40,10 +40,16 @@ def _inputs(seed: int) -> tuple[list[np.ndarray], object, EgoState, Route, Detec
     ego = EgoState(0, x_m=0.0, y_m=0.0, yaw_rad=0.0, speed_mps=8.0, yaw_rate_rps=0.02)
     route = Route(0, np.array([[-10.0, 0.0], [200.0, 5.0]]))
     n = 12
-    det = Detections(0, center_m=np.c_[rng.uniform(-40, 40, (n, 2)), np.full(n, 0.8)],
-                     size_m=np.tile([4.5, 1.9, 1.6], (n, 1)), yaw_rad=rng.uniform(-3, 3, n),
-                     velocity_mps=np.c_[rng.normal(0, 4, (n, 2)), np.zeros(n)],
-                     category=('car',) * n, track_id=np.arange(n), score=np.ones(n))
+    det = Detections(
+        0,
+        center_m=np.c_[rng.uniform(-40, 40, (n, 2)), np.full(n, 0.8)],
+        size_m=np.tile([4.5, 1.9, 1.6], (n, 1)),
+        yaw_rad=rng.uniform(-3, 3, n),
+        velocity_mps=np.c_[rng.normal(0, 4, (n, 2)), np.zeros(n)],
+        category=('car',) * n,
+        track_id=np.arange(n),
+        score=np.ones(n),
+    )
     return images, rig, ego, route, det
 
 
@@ -53,8 +59,14 @@ def _percentile(values: list[float], q: float) -> float:
     return s[k]
 
 
-def bench_config(name: str, repeats: int, warmup: int, device: str,
-                 cfg_scale: float | None, ode_steps: int | None) -> dict:
+def bench_config(
+    name: str,
+    repeats: int,
+    warmup: int,
+    device: str,
+    cfg_scale: float | None,
+    ode_steps: int | None,
+) -> dict:
     """Time one config; returns its JSON record."""
     cfg = get_config(name)
     model = GSDrivePolicy(cfg, seed=0).to(device).eval()
@@ -63,15 +75,27 @@ def bench_config(name: str, repeats: int, warmup: int, device: str,
     steps = cfg.flow.ode_steps if ode_steps is None else ode_steps
 
     def full() -> None:
-        obs = observation_from_core(images if cfg.use_images else None,
-                                    rig if cfg.use_images else None, ego, route, det, cfg,
-                                    device)
+        obs = observation_from_core(
+            images if cfg.use_images else None,
+            rig if cfg.use_images else None,
+            ego,
+            route,
+            det,
+            cfg,
+            device,
+        )
         out = model.act(obs, cfg_scale=scale, ode_steps=steps)
         int(out.action_x[0])  # forces the result (and a device sync)
 
-    obs_fixed = observation_from_core(images if cfg.use_images else None,
-                                      rig if cfg.use_images else None, ego, route, det, cfg,
-                                      device)
+    obs_fixed = observation_from_core(
+        images if cfg.use_images else None,
+        rig if cfg.use_images else None,
+        ego,
+        route,
+        det,
+        cfg,
+        device,
+    )
 
     def network() -> None:
         int(model.act(obs_fixed, cfg_scale=scale, ode_steps=steps).action_x[0])
@@ -88,16 +112,26 @@ def bench_config(name: str, repeats: int, warmup: int, device: str,
         net_ms.append(1e3 * (time.perf_counter() - t0))
     per_step = 2 if cfg.flow.solver == 'midpoint' else 1
     return {
-        'config': name, 'ms_median': round(statistics.median(full_ms), 2),
-        'ms_p95': round(_percentile(full_ms, 95), 2), 'ms_min': round(min(full_ms), 2),
+        'config': name,
+        'ms_median': round(statistics.median(full_ms), 2),
+        'ms_p95': round(_percentile(full_ms, 95), 2),
+        'ms_min': round(min(full_ms), 2),
         'network_ms_median': round(statistics.median(net_ms), 2),
         'network_ms_p95': round(_percentile(net_ms, 95), 2),
-        'params': model.num_parameters(), 'ode_steps': steps, 'solver': cfg.flow.solver,
-        'velocity_evals': steps * per_step, 'cfg_scale': scale,
+        'params': model.num_parameters(),
+        'ode_steps': steps,
+        'solver': cfg.flow.solver,
+        'velocity_evals': steps * per_step,
+        'cfg_scale': scale,
         'cfg_batched_branches': 1 if scale in (0.0, 1.0) else 2,
-        'num_modes': cfg.flow.num_modes, 'image_size': [cfg.image_width, cfg.image_height],
-        'input_image_size': [448, 256], 'num_detections': len(det), 'batch': 1,
-        'threads': torch.get_num_threads(), 'device': device, 'repeats': repeats,
+        'num_modes': cfg.flow.num_modes,
+        'image_size': [cfg.image_width, cfg.image_height],
+        'input_image_size': [448, 256],
+        'num_detections': len(det),
+        'batch': 1,
+        'threads': torch.get_num_threads(),
+        'device': device,
+        'repeats': repeats,
         'torch': torch.__version__,
     }
 
@@ -110,9 +144,13 @@ def main() -> None:
     parser.add_argument('--warmup', type=int, default=5)
     parser.add_argument('--threads', type=int, default=None, help='torch intra-op threads')
     parser.add_argument('--device', default='cpu')
-    parser.add_argument('--cfg-scales', type=float, nargs='+', default=[2.0, 1.0],
-                        help='guidance scales, one record each (NOTES: 2.0 inference, '
-                             '1.0 rollouts)')
+    parser.add_argument(
+        '--cfg-scales',
+        type=float,
+        nargs='+',
+        default=[2.0, 1.0],
+        help='guidance scales, one record each (NOTES: 2.0 inference, 1.0 rollouts)',
+    )
     parser.add_argument('--ode-steps', type=int, default=None)
     args = parser.parse_args()
     if args.threads is not None:
@@ -121,8 +159,7 @@ def main() -> None:
     for name in args.configs:
         for scale in args.cfg_scales:
             load_before = os.getloadavg()[0]
-            rec = bench_config(name, args.repeats, args.warmup, args.device, scale,
-                               args.ode_steps)
+            rec = bench_config(name, args.repeats, args.warmup, args.device, scale, args.ode_steps)
             rec['loadavg_1min_before'] = round(load_before, 2)
             rec['loadavg_1min_after'] = round(os.getloadavg()[0], 2)
             rec['cpu_count'] = os.cpu_count()

@@ -49,23 +49,35 @@ def config_flops(name: str) -> dict:
 
     def train_step() -> None:
         out = policy(obs, None, 1.0)
-        loss = out.logits_x.logsumexp(-1).sum() + out.logits_y.logsumexp(-1).sum() \
+        loss = (
+            out.logits_x.logsumexp(-1).sum()
+            + out.logits_y.logsumexp(-1).sum()
             + out.value.square().sum()
+        )
         loss.backward()
+
     train = count(train_step)
-    return {'config': name, 'parameters': policy.num_parameters(),
-            'gflop': {'act': round(act, 4), 'candidates': round(cand, 4),
-                      'reference': round(act, 4), 'train_sample': round(train, 4)},
-            'per_env_step_gflop': {str(e): round(2 * act + cand + e * train, 4)
-                                   for e in (2, 4)}}
+    return {
+        'config': name,
+        'parameters': policy.num_parameters(),
+        'gflop': {
+            'act': round(act, 4),
+            'candidates': round(cand, 4),
+            'reference': round(act, 4),
+            'train_sample': round(train, 4),
+        },
+        'per_env_step_gflop': {str(e): round(2 * act + cand + e * train, 4) for e in (2, 4)},
+    }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--out', type=Path, required=True)
-    parser.add_argument('--configs', nargs='+',
-                        default=['small', 'image_free', 'tiny', 'tiny_state', 'tiny_map',
-                                 'tiny_state_map'])
+    parser.add_argument(
+        '--configs',
+        nargs='+',
+        default=['small', 'image_free', 'tiny', 'tiny_state', 'tiny_map', 'tiny_state_map'],
+    )
     opts = parser.parse_args()
     torch.backends.mha.set_fastpath_enabled(False)
     out = {'batch': B, 'num_candidates': K, 'configs': {n: config_flops(n) for n in opts.configs}}

@@ -51,7 +51,8 @@ def main() -> None:
     offsets = torch.linspace(-1.0, 1.0, args.k, dtype=wp.dtype, device=device)
     traj = traj.repeat(1, args.k, 1, 1)
     traj[..., 1] = traj[..., 1] + offsets[None, :, None] * torch.linspace(
-        0.1, 0.6, 6, dtype=wp.dtype, device=device)
+        0.1, 0.6, 6, dtype=wp.dtype, device=device
+    )
 
     compiled = Simulator(scenario, dataclasses.replace(sim.config, compile_probe=True), device)
     t0 = time.perf_counter()
@@ -81,7 +82,7 @@ def main() -> None:
     state_s: list[float] = []
     for i in range(args.repeats):
         # Rotate which arm goes first, so drift on a shared CPU hits all alike.
-        for arm in arms[i % 3:] + arms[:i % 3]:
+        for arm in arms[i % 3 :] + arms[: i % 3]:
             t, st, pr = env_step(arm)
             total[arm].append(t)
             probe_s[arm].append(pr)
@@ -93,7 +94,8 @@ def main() -> None:
 
     step_no = ms(total['none'])
     record = {
-        'step_ms_no_probe': step_no, 'step_ms_probe': ms(total['compiled']),
+        'step_ms_no_probe': step_no,
+        'step_ms_probe': ms(total['compiled']),
         'ratio': round(ms(total['compiled']) / step_no, 4),
         'probe_ms_median': ms(probe_s['compiled']),
         'step_ms_probe_eager': ms(total['eager']),
@@ -102,10 +104,16 @@ def main() -> None:
         'compile_s': round(compile_s, 1),
         'state_step_ms_median': ms(state_s),
         'render_ms_median': round(step_no - ms(state_s), 3),
-        'k': args.k, 'horizon': args.horizon, 'repeats': args.repeats,
-        'backend': args.backend, 'n_gaussians': scene.num_gaussians(),
-        'image_size': [224, 128], 'cameras': len(rig.cameras), 'device': str(device),
-        'torch_threads': torch.get_num_threads(), 'scenario_seed': args.seed,
+        'k': args.k,
+        'horizon': args.horizon,
+        'repeats': args.repeats,
+        'backend': args.backend,
+        'n_gaussians': scene.num_gaussians(),
+        'image_size': [224, 128],
+        'cameras': len(rig.cameras),
+        'device': str(device),
+        'torch_threads': torch.get_num_threads(),
+        'scenario_seed': args.seed,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=2) + '\n')

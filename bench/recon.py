@@ -60,10 +60,15 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=15)
     parser.add_argument('--backend', default='auto')
     parser.add_argument('--device', default='cpu')
-    parser.add_argument('--png', type=Path, default=None,
-                        help='write a held-out frame, logged above reconstructed, here')
-    parser.add_argument('--episode', type=Path, default=None,
-                        help='fit this episode instead of recording one')
+    parser.add_argument(
+        '--png',
+        type=Path,
+        default=None,
+        help='write a held-out frame, logged above reconstructed, here',
+    )
+    parser.add_argument(
+        '--episode', type=Path, default=None, help='fit this episode instead of recording one'
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -71,8 +76,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         episode = args.episode or Path(tmp) / 'episode.mcap'
         if args.episode is None:
-            record_scenario(args.seed, episode, args.width, args.height, device=device,
-                            backend=args.backend)
+            record_scenario(
+                args.seed, episode, args.width, args.height, device=device, backend=args.backend
+            )
         views = load_views(episode)
     train_idx, held_idx = split_frames(views.num_frames, args.holdout_every)
     train, held = views.subset(train_idx).to(device), views.subset(held_idx).to(device)
@@ -83,8 +89,13 @@ def main() -> None:
     # the Gaussian count expected after densification (2.5x: measured on train seeds).
     t_start = time.perf_counter()
     init = init_gaussians(train, generator=gen).to(device)
-    probe = Reconstruction(train, init, ReconConfig(iterations=25, densify_from=10 ** 6),
-                           torch.Generator().manual_seed(1), args.backend)
+    probe = Reconstruction(
+        train,
+        init,
+        ReconConfig(iterations=25, densify_from=10**6),
+        torch.Generator().manual_seed(1),
+        args.backend,
+    )
     for _ in range(5):
         probe.step()
     t0 = time.perf_counter()
@@ -114,9 +125,16 @@ def main() -> None:
 
     if args.png is not None:
         k = held.num_frames // 2
-        heldout_figure(recon.gaussians(), held, k, recon.raster, args.backend, args.png,
-                       f"after {minutes:.1f} min (PSNR {final['psnr_db']:.2f} dB)",
-                       f'held-out frame {held_idx[k]} of scenario {args.seed}')
+        heldout_figure(
+            recon.gaussians(),
+            held,
+            k,
+            recon.raster,
+            args.backend,
+            args.png,
+            f'after {minutes:.1f} min (PSNR {final["psnr_db"]:.2f} dB)',
+            f'held-out frame {held_idx[k]} of scenario {args.seed}',
+        )
 
     # One iteration, by stage (the trained state: its Gaussian count).
     width, height = train.size
@@ -124,8 +142,9 @@ def main() -> None:
     g = recon._live()
 
     def raster_fb() -> None:
-        out = rasterize(g, train.viewmats[f], train.Ks[f], width, height, recon.raster,
-                        args.backend)
+        out = rasterize(
+            g, train.viewmats[f], train.Ks[f], width, height, recon.raster, args.backend
+        )
         (out.color.sum() + out.depth.sum() * 1e-3).backward()
         recon.optimizer.zero_grad(set_to_none=True)
 
@@ -134,8 +153,9 @@ def main() -> None:
 
     def loss_fb() -> None:
         p = pred.permute(0, 3, 1, 2)
-        loss = 0.8 * (pred - target).abs().mean() + 0.2 * (1 - ms_ssim(
-            p, target.permute(0, 3, 1, 2), data_range=1.0, size_average=True))
+        loss = 0.8 * (pred - target).abs().mean() + 0.2 * (
+            1 - ms_ssim(p, target.permute(0, 3, 1, 2), data_range=1.0, size_average=True)
+        )
         loss.backward()
         pred.grad = None
 
@@ -145,33 +165,66 @@ def main() -> None:
         recon.optimizer.step()
         recon.optimizer.zero_grad(set_to_none=True)
 
-    stages = {'rasterizer': median_ms(raster_fb, args.repeats),
-              'loss': median_ms(loss_fb, args.repeats),
-              'optimizer': median_ms(adam, args.repeats)}
+    stages = {
+        'rasterizer': median_ms(raster_fb, args.repeats),
+        'loss': median_ms(loss_fb, args.repeats),
+        'optimizer': median_ms(adam, args.repeats),
+    }
     densify_call_ms = median_ms(lambda: recon.densify_and_prune(prune_large=False), 1)
     stages['densify'] = densify_call_ms / config.densify_every  # one call per densify_every
     total = sum(stages.values())
     result = {
-        'seed': args.seed, 'image_size': [width, height], 'frames': views.num_frames,
-        'train_frames': train_idx, 'heldout_frames': held_idx,
-        'psnr_heldout_db': final['psnr_db'], 'ssim_heldout': final['ssim'],
-        'psnr_truth_db': final.get('psnr_truth_db'), 'ssim_truth': final.get('ssim_truth'),
-        'minutes': minutes, 'fit_minutes': fit_s / 60, 'iterations': recon.step_count,
+        'seed': args.seed,
+        'image_size': [width, height],
+        'frames': views.num_frames,
+        'train_frames': train_idx,
+        'heldout_frames': held_idx,
+        'psnr_heldout_db': final['psnr_db'],
+        'ssim_heldout': final['ssim'],
+        'psnr_truth_db': final.get('psnr_truth_db'),
+        'ssim_truth': final.get('ssim_truth'),
+        'minutes': minutes,
+        'fit_minutes': fit_s / 60,
+        'iterations': recon.step_count,
         'ms_per_iteration': fit_s * 1000 / recon.step_count,
-        'n_gaussians': recon.num_gaussians, 'init_gaussians': len(init),
-        'stage_ms': stages, 'stage_share': {k: v / total for k, v in stages.items()},
+        'n_gaussians': recon.num_gaussians,
+        'init_gaussians': len(init),
+        'stage_ms': stages,
+        'stage_share': {k: v / total for k, v in stages.items()},
         'densify_call_ms': densify_call_ms,
-        'history': history, 'config': dataclasses.asdict(config),
-        'threads': args.threads, 'backend': args.backend, 'device': str(device),
+        'history': history,
+        'config': dataclasses.asdict(config),
+        'threads': args.threads,
+        'backend': args.backend,
+        'device': str(device),
     }
-    result['goals'] = {k: {'goal': f'{op} {v}', 'value': result[k],
-                           'met': result[k] >= v if op == '>=' else result[k] <= v}
-                       for k, (op, v) in GOALS.items()}
+    result['goals'] = {
+        k: {
+            'goal': f'{op} {v}',
+            'value': result[k],
+            'met': result[k] >= v if op == '>=' else result[k] <= v,
+        }
+        for k, (op, v) in GOALS.items()
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1))
-    print(json.dumps({k: result[k] for k in ('psnr_heldout_db', 'ssim_heldout',
-                                             'psnr_truth_db', 'minutes', 'iterations',
-                                             'n_gaussians', 'stage_share')}, indent=1))
+    print(
+        json.dumps(
+            {
+                k: result[k]
+                for k in (
+                    'psnr_heldout_db',
+                    'ssim_heldout',
+                    'psnr_truth_db',
+                    'minutes',
+                    'iterations',
+                    'n_gaussians',
+                    'stage_share',
+                )
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == '__main__':

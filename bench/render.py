@@ -30,8 +30,15 @@ from gsdrive_sim.core.render import cpp as render_cpp
 CASES = ((50_000, 224, 128), (50_000, 448, 256), (200_000, 224, 128))
 
 
-def _surface(rng: np.random.Generator, n: int, origin: np.ndarray, u: np.ndarray,
-             v: np.ndarray, rgb: np.ndarray, jitter: float) -> tuple[np.ndarray, ...]:
+def _surface(
+    rng: np.random.Generator,
+    n: int,
+    origin: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    rgb: np.ndarray,
+    jitter: float,
+) -> tuple[np.ndarray, ...]:
     """n flat Gaussians tiling the parallelogram origin + [0,1] u + [0,1] v."""
     area = np.linalg.norm(np.cross(u, v))
     step = math.sqrt(area / max(n, 1))
@@ -42,8 +49,14 @@ def _surface(rng: np.random.Generator, n: int, origin: np.ndarray, u: np.ndarray
     R = np.stack([e1, np.cross(normal, e1), normal], axis=1)  # columns
     w = math.sqrt(max(0.0, 1.0 + R[0, 0] + R[1, 1] + R[2, 2])) / 2.0
     if w > 1e-6:
-        q = np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
-                      (R[1, 0] - R[0, 1]) / (4 * w)])
+        q = np.array(
+            [
+                w,
+                (R[2, 1] - R[1, 2]) / (4 * w),
+                (R[0, 2] - R[2, 0]) / (4 * w),
+                (R[1, 0] - R[0, 1]) / (4 * w),
+            ]
+        )
     else:
         q = np.array([0.0, 1.0, 0.0, 0.0])
     scales = np.array([0.7 * step, 0.7 * step, 0.02])[None] * rng.uniform(0.8, 1.2, (n, 1))
@@ -60,28 +73,50 @@ def synthetic_street(n: int, seed: int) -> GaussianSet:
     x0 = -length / 2
 
     def add(m: int, origin: list, u: list, v: list, rgb: list, jitter: float = 0.04) -> None:
-        parts.append(_surface(rng, m, np.array(origin, float), np.array(u, float),
-                              np.array(v, float), np.array(rgb, float), jitter))
+        parts.append(
+            _surface(
+                rng,
+                m,
+                np.array(origin, float),
+                np.array(u, float),
+                np.array(v, float),
+                np.array(rgb, float),
+                jitter,
+            )
+        )
 
     add(int(n * share['road']), [x0, -7.0, 0.0], [length, 0, 0], [0, 14.0, 0], [0.3] * 3)
     for side in (-1.0, 1.0):
         y = 7.0 if side > 0 else -11.0
-        add(int(n * share['walk'] / 2), [x0, y, 0.12], [length, 0, 0], [0, 4.0, 0],
-            [0.62, 0.6, 0.57])
+        add(
+            int(n * share['walk'] / 2),
+            [x0, y, 0.12],
+            [length, 0, 0],
+            [0, 4.0, 0],
+            [0.62, 0.6, 0.57],
+        )
         yf = 11.0 * side
-        add(int(n * share['facade'] / 2), [x0, yf, 0.0], [length, 0, 0], [0, 0, 12.0],
-            rng.uniform(0.3, 0.8, 3), 0.08)
+        add(
+            int(n * share['facade'] / 2),
+            [x0, yf, 0.0],
+            [length, 0, 0],
+            [0, 0, 12.0],
+            rng.uniform(0.3, 0.8, 3),
+            0.08,
+        )
     n_cars = 24
     per_car = int(n * share['cars'] / n_cars)
     for i in range(n_cars):
         cx = x0 + 5.0 + i * (length - 10.0) / n_cars
         cy = 5.2 if i % 2 else -5.2
         body = rng.uniform(0.1, 0.9, 3)
-        faces = [([cx - 2.2, cy - 0.9, 1.5], [4.4, 0, 0], [0, 1.8, 0]),
-                 ([cx - 2.2, cy - 0.9, 0.0], [4.4, 0, 0], [0, 0, 1.5]),
-                 ([cx - 2.2, cy + 0.9, 0.0], [4.4, 0, 0], [0, 0, 1.5]),
-                 ([cx - 2.2, cy - 0.9, 0.0], [0, 1.8, 0], [0, 0, 1.5]),
-                 ([cx + 2.2, cy - 0.9, 0.0], [0, 1.8, 0], [0, 0, 1.5])]
+        faces = [
+            ([cx - 2.2, cy - 0.9, 1.5], [4.4, 0, 0], [0, 1.8, 0]),
+            ([cx - 2.2, cy - 0.9, 0.0], [4.4, 0, 0], [0, 0, 1.5]),
+            ([cx - 2.2, cy + 0.9, 0.0], [4.4, 0, 0], [0, 0, 1.5]),
+            ([cx - 2.2, cy - 0.9, 0.0], [0, 1.8, 0], [0, 0, 1.5]),
+            ([cx + 2.2, cy - 0.9, 0.0], [0, 1.8, 0], [0, 0, 1.5]),
+        ]
         for origin, u, v in faces:
             add(per_car // len(faces), origin, u, v, body)
     n_tree = 30
@@ -89,25 +124,41 @@ def synthetic_street(n: int, seed: int) -> GaussianSet:
     for i in range(n_tree):
         centre = np.array([x0 + 2.0 + i * 4.0, 8.5 if i % 2 else -8.5, 4.0])
         means = centre + rng.normal(0.0, 1.2, (per_tree, 3))
-        parts.append((means, rng.uniform(0.15, 0.35, (per_tree, 3)),
-                      rng.normal(size=(per_tree, 4)), rng.uniform(0.5, 0.95, per_tree),
-                      np.clip(np.array([0.2, 0.45, 0.15]) + rng.normal(0, 0.06, (per_tree, 3)),
-                              0, 1)))
+        parts.append(
+            (
+                means,
+                rng.uniform(0.15, 0.35, (per_tree, 3)),
+                rng.normal(size=(per_tree, 4)),
+                rng.uniform(0.5, 0.95, per_tree),
+                np.clip(np.array([0.2, 0.45, 0.15]) + rng.normal(0, 0.06, (per_tree, 3)), 0, 1),
+            )
+        )
     means, scales, quats, opac, rgb = (np.concatenate(x) for x in zip(*parts, strict=True))
     missing = n - means.shape[0]  # pad with more road so the count is exact
     if missing > 0:
-        extra = _surface(rng, missing, np.array([x0, -7.0, 0.0]), np.array([length, 0, 0]),
-                         np.array([0, 14.0, 0]), np.array([0.3] * 3), 0.04)
+        extra = _surface(
+            rng,
+            missing,
+            np.array([x0, -7.0, 0.0]),
+            np.array([length, 0, 0]),
+            np.array([0, 14.0, 0]),
+            np.array([0.3] * 3),
+            0.04,
+        )
         base = (means, scales, quats, opac, rgb)
-        means, scales, quats, opac, rgb = (np.concatenate([a, b])
-                                           for a, b in zip(base, extra, strict=True))
-    t = [torch.tensor(np.ascontiguousarray(a[:n]), dtype=torch.float32)
-         for a in (means, scales, quats, opac, rgb)]
+        means, scales, quats, opac, rgb = (
+            np.concatenate([a, b]) for a, b in zip(base, extra, strict=True)
+        )
+    t = [
+        torch.tensor(np.ascontiguousarray(a[:n]), dtype=torch.float32)
+        for a in (means, scales, quats, opac, rgb)
+    ]
     return GaussianSet.from_rgb(*t)
 
 
-def street_scene(n: int, seed: int, width: int, height: int,
-                 kind: str = 'auto') -> tuple[GaussianSet, torch.Tensor, torch.Tensor, str]:
+def street_scene(
+    n: int, seed: int, width: int, height: int, kind: str = 'auto'
+) -> tuple[GaussianSet, torch.Tensor, torch.Tensor, str]:
     """(Gaussians, viewmats [6, 4, 4], Ks [6, 3, 3], source) of a street seen from the ego.
 
     The procedural builder (gsdrive_sim.core.procedural.build_street, ego on a spawn point,
@@ -166,8 +217,9 @@ def _load_1min() -> float:
         return float('nan')
 
 
-def run_case(n: int, width: int, height: int, backend: str, repeats: int,
-             seed: int, scene: str = 'auto') -> dict:
+def run_case(
+    n: int, width: int, height: int, backend: str, repeats: int, seed: int, scene: str = 'auto'
+) -> dict:
     gs, viewmats, Ks, source = street_scene(n, seed, width, height, scene)
     load_before = _load_1min()
     cfg = RasterConfig(background=(0.55, 0.7, 0.9))
@@ -177,17 +229,36 @@ def run_case(n: int, width: int, height: int, backend: str, repeats: int,
         fast = rasterize(gs, viewmats, Ks, width, height, cfg, backend)
         ref = rasterize(gs, viewmats, Ks, width, height, cfg, 'torch')
         # Stage breakdown of the compiled forward (project -> bin -> composite).
-        args = (*gs.tensors(), viewmats, Ks, width, height, cfg.near_m, cfg.far_m, cfg.eps2d,
-                cfg.alpha_min, cfg.sigma_cutoff, cfg.clamp_jacobian, 0, True)
+        args = (
+            *gs.tensors(),
+            viewmats,
+            Ks,
+            width,
+            height,
+            cfg.near_m,
+            cfg.far_m,
+            cfg.eps2d,
+            cfg.alpha_min,
+            cfg.sigma_cutoff,
+            cfg.clamp_jacobian,
+            0,
+            True,
+        )
         packed, cam_rows, _ = ext.project_compact(*args)
         offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
-        cut = (list(cfg.background), cfg.alpha_max, cfg.alpha_min,
-               -0.5 * cfg.sigma_cutoff ** 2, cfg.transmittance_min)
+        cut = (
+            list(cfg.background),
+            cfg.alpha_max,
+            cfg.alpha_min,
+            -0.5 * cfg.sigma_cutoff**2,
+            cfg.transmittance_min,
+        )
         simd = 512 if ext.has_avx512() and backend == 'cpp' else 256
         t_project = _time(lambda: ext.project_compact(*args), repeats)
         t_bin = _time(lambda: ext.bin_splats(packed, cam_rows, width, height), repeats)
-        t_comp = _time(lambda: ext.render_fwd(packed, offsets, ids, 6, width, height, *cut,
-                                              simd), repeats)
+        t_comp = _time(
+            lambda: ext.render_fwd(packed, offsets, ids, 6, width, height, *cut, simd), repeats
+        )
     params = GaussianSet(*(t.clone().requires_grad_() for t in gs.tensors()))
     w = torch.rand(6, height, width, 3, generator=torch.Generator().manual_seed(seed))
 
@@ -201,10 +272,16 @@ def run_case(n: int, width: int, height: int, backend: str, repeats: int,
     pairs = int(ids.shape[0])
     med = statistics.median(fwd)
     return {
-        'n_gaussians': len(gs), 'n_requested': n, 'width': width, 'height': height, 'cameras': 6,
-        'backend': backend, 'scene': source,
+        'n_gaussians': len(gs),
+        'n_requested': n,
+        'width': width,
+        'height': height,
+        'cameras': 6,
+        'backend': backend,
+        'scene': source,
         'ms_per_frame_median': round(med, 2),
-        'ms_per_frame_min': round(min(fwd), 2), 'ms_per_frame_max': round(max(fwd), 2),
+        'ms_per_frame_min': round(min(fwd), 2),
+        'ms_per_frame_max': round(max(fwd), 2),
         'ms_fwd_bwd_median': round(statistics.median(fb), 2),
         'ms_fwd_bwd_min': round(min(fb), 2),
         'ms_stage_project_median': round(statistics.median(t_project), 2),
@@ -212,9 +289,12 @@ def run_case(n: int, width: int, height: int, backend: str, repeats: int,
         'ms_stage_composite_median': round(statistics.median(t_comp), 2),
         'psnr_vs_reference_db': round(psnr_db(fast.color, ref.color), 2),
         'max_abs_diff_vs_reference': float((fast.color - ref.color).abs().max()),
-        'pairs': pairs, 'pairs_per_s': round(pairs / (med * 1e-3)),
-        'repeats': repeats, 'threads': torch.get_num_threads(),
-        'loadavg_1min_before': load_before, 'loadavg_1min_after': _load_1min(),
+        'pairs': pairs,
+        'pairs_per_s': round(pairs / (med * 1e-3)),
+        'repeats': repeats,
+        'threads': torch.get_num_threads(),
+        'loadavg_1min_before': load_before,
+        'loadavg_1min_after': _load_1min(),
     }
 
 
@@ -224,10 +304,17 @@ def main() -> None:
     parser.add_argument('--backend', default='cpp', help='backend to time (default cpp)')
     parser.add_argument('--repeats', type=int, default=15, help='timed runs per case')
     parser.add_argument('--seed', type=int, default=0, help='scene seed')
-    parser.add_argument('--scene', choices=('auto', 'synthetic'), default='auto',
-                        help='auto: the procedural builder if importable, else synthetic')
-    parser.add_argument('--cases', default='all',
-                        help='comma-separated case indices (0: 50k@224, 1: 50k@448, 2: 200k)')
+    parser.add_argument(
+        '--scene',
+        choices=('auto', 'synthetic'),
+        default='auto',
+        help='auto: the procedural builder if importable, else synthetic',
+    )
+    parser.add_argument(
+        '--cases',
+        default='all',
+        help='comma-separated case indices (0: 50k@224, 1: 50k@448, 2: 200k)',
+    )
     args = parser.parse_args()
     picks = range(len(CASES)) if args.cases == 'all' else [int(c) for c in args.cases.split(',')]
     records = []

@@ -83,13 +83,25 @@ from training.rl.ros_backend import RosBackendConfig
 
 SCENES = 32
 # Issue 11's goals on this 2-core CPU: key -> (goal, 'min' = at least / 'max' = at most).
-GOALS = {'collect_steps_per_s_images': (30.0, 'min'), 'loop_steps_per_s_images': (10.0, 'min'),
-         'loop_steps_per_s_state': (300.0, 'min'), 'ros_over_inprocess': (1.5, 'max'),
-         'loop_steps_per_s_tiny_state': (300.0, 'min'),  # issue 23's goals
-         'collect_steps_per_s_tiny_images': (30.0, 'min')}
+GOALS = {
+    'collect_steps_per_s_images': (30.0, 'min'),
+    'loop_steps_per_s_images': (10.0, 'min'),
+    'loop_steps_per_s_state': (300.0, 'min'),
+    'ros_over_inprocess': (1.5, 'max'),
+    'loop_steps_per_s_tiny_state': (300.0, 'min'),  # issue 23's goals
+    'collect_steps_per_s_tiny_images': (30.0, 'min'),
+}
 ARMS = ('images', 'state', 'tiny_state', 'tiny_images', 'ros')
-SECTIONS = ('env_step', 'scene_build', 'render', 'policy_forward', 'reference_forward',
-            'candidates', 'probe', 'ppo_update')
+SECTIONS = (
+    'env_step',
+    'scene_build',
+    'render',
+    'policy_forward',
+    'reference_forward',
+    'candidates',
+    'probe',
+    'ppo_update',
+)
 
 
 def matmul_gflop_per_s(repeats: int = 50) -> float:
@@ -165,20 +177,26 @@ def run_arm(args: Args, policy: GSDrivePolicy, rig, updates: int, warmup: int) -
             close()
     collect, update = statistics.median(collect_s), statistics.median(update_s)
     loop = statistics.median([c + u for c, u in zip(collect_s, update_s, strict=True)])
-    return {'config': policy.cfg.name, 'backend': args.backend_kind,
-            'env_steps_per_update': steps, 'updates_measured': updates,
-            'collect_s_median': round(collect, 4), 'update_s_median': round(update, 4),
-            'loop_s_median': round(loop, 4),
-            'collect_steps_per_s': round(steps / collect, 3),
-            'loop_steps_per_s': round(steps / loop, 3),
-            'share_of_loop': {name: round(statistics.median(v), 4)
-                              for name, v in shares.items()},
-            'gflop_per_env_step': {'collect': round(gflop_collect / steps, 4),
-                                   'update': round(gflop_update / steps, 4),
-                                   'total': round((gflop_collect + gflop_update) / steps, 4)},
-            'gradient_steps': grad_steps,
-            'collect_s': [round(x, 4) for x in collect_s],
-            'update_s': [round(x, 4) for x in update_s]}
+    return {
+        'config': policy.cfg.name,
+        'backend': args.backend_kind,
+        'env_steps_per_update': steps,
+        'updates_measured': updates,
+        'collect_s_median': round(collect, 4),
+        'update_s_median': round(update, 4),
+        'loop_s_median': round(loop, 4),
+        'collect_steps_per_s': round(steps / collect, 3),
+        'loop_steps_per_s': round(steps / loop, 3),
+        'share_of_loop': {name: round(statistics.median(v), 4) for name, v in shares.items()},
+        'gflop_per_env_step': {
+            'collect': round(gflop_collect / steps, 4),
+            'update': round(gflop_update / steps, 4),
+            'total': round((gflop_collect + gflop_update) / steps, 4),
+        },
+        'gradient_steps': grad_steps,
+        'collect_s': [round(x, 4) for x in collect_s],
+        'update_s': [round(x, 4) for x in update_s],
+    }
 
 
 def main() -> None:
@@ -186,29 +204,45 @@ def main() -> None:
     parser.add_argument('--out', type=Path, required=True)
     parser.add_argument('--updates', type=int, default=3, help='measured updates per arm')
     parser.add_argument('--warmup', type=int, default=2, help='unmeasured first updates')
-    parser.add_argument('--ros-warmup', type=int, default=6,
-                        help='unmeasured first updates of the ROS arm: each of its 4 nodes '
-                             'compiles its probe on its first probe in each agent mode')
+    parser.add_argument(
+        '--ros-warmup',
+        type=int,
+        default=6,
+        help='unmeasured first updates of the ROS arm: each of its 4 nodes '
+        'compiles its probe on its first probe in each agent mode',
+    )
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--skip-ros', action='store_true', help='no ROS arm (no sim nodes)')
     parser.add_argument('--device', default='cpu')
-    parser.add_argument('--arms', nargs='+', choices=ARMS, default=list(ARMS),
-                        help='arms to run (ros also needs no --skip-ros)')
+    parser.add_argument(
+        '--arms',
+        nargs='+',
+        choices=ARMS,
+        default=list(ARMS),
+        help='arms to run (ros also needs no --skip-ros)',
+    )
     parser.add_argument('--tiny-envs', type=int, default=16)
     parser.add_argument('--tiny-steps', type=int, default=16)
     parser.add_argument('--tiny-scenes', type=int, default=SCENES)
-    parser.add_argument('--tiny-envs-per-scene', type=int, default=None,
-                        help="envs sharing a scene (BackendConfig.envs_per_scene; default: "
-                             "the cpu preset's)")
+    parser.add_argument(
+        '--tiny-envs-per-scene',
+        type=int,
+        default=None,
+        help="envs sharing a scene (BackendConfig.envs_per_scene; default: the cpu preset's)",
+    )
     opts = parser.parse_args()
 
     for seed in split_seeds('train')[:SCENES]:
         cached_scenario(seed)
     with tempfile.TemporaryDirectory() as tmp:
-        base = Args(out_dir=Path(tmp), seed=opts.seed, device=opts.device, progress=False,
-                    ppo=PPOConfig(value_warmup_updates=0),
-                    backend=BackendConfig(compile_probe=True, scene_count=SCENES,
-                                          max_cached_sims=SCENES))
+        base = Args(
+            out_dir=Path(tmp),
+            seed=opts.seed,
+            device=opts.device,
+            progress=False,
+            ppo=PPOConfig(value_warmup_updates=0),
+            backend=BackendConfig(compile_probe=True, scene_count=SCENES, max_cached_sims=SCENES),
+        )
         arms: dict[str, dict] = {}
         ros = not opts.skip_ros and 'ros' in opts.arms
         if 'images' in opts.arms:
@@ -216,60 +250,105 @@ def main() -> None:
             # With the ROS arm, the images arm warms up as long: both back ends give the
             # same trajectories for a seed, so both then measure the same updates (the same
             # KL early stops, the same gradient steps) and their ratio is the back ends'.
-            arms['images'] = run_arm(base, policy, rig, opts.updates,
-                                     opts.ros_warmup if ros else opts.warmup)
+            arms['images'] = run_arm(
+                base, policy, rig, opts.updates, opts.ros_warmup if ros else opts.warmup
+            )
         if 'state' in opts.arms:
             state_args = dataclasses.replace(base, init=None, config='image_free')
-            state_policy = GSDrivePolicy(get_config('image_free'),
-                                         seed=opts.seed).to(opts.device)
+            state_policy = GSDrivePolicy(get_config('image_free'), seed=opts.seed).to(opts.device)
             arms['state'] = run_arm(state_args, state_policy, None, opts.updates, opts.warmup)
         for arm, config in (('tiny_state', 'tiny_state'), ('tiny_images', 'tiny')):
             if arm not in opts.arms:
                 continue
             cpu = preset_args('cpu')
             tiny_args = dataclasses.replace(
-                cpu, out_dir=Path(tmp), seed=opts.seed, device=opts.device, progress=False,
-                init=None, config=config,
-                ppo=dataclasses.replace(cpu.ppo, num_envs=opts.tiny_envs,
-                                        num_steps=opts.tiny_steps, minibatch_size=64,
-                                        value_warmup_updates=0),
+                cpu,
+                out_dir=Path(tmp),
+                seed=opts.seed,
+                device=opts.device,
+                progress=False,
+                init=None,
+                config=config,
+                ppo=dataclasses.replace(
+                    cpu.ppo,
+                    num_envs=opts.tiny_envs,
+                    num_steps=opts.tiny_steps,
+                    minibatch_size=64,
+                    value_warmup_updates=0,
+                ),
                 backend=dataclasses.replace(
-                    cpu.backend, scene_count=opts.tiny_scenes, max_cached_sims=opts.tiny_scenes,
-                    envs_per_scene=opts.tiny_envs_per_scene or cpu.backend.envs_per_scene))
+                    cpu.backend,
+                    scene_count=opts.tiny_scenes,
+                    max_cached_sims=opts.tiny_scenes,
+                    envs_per_scene=opts.tiny_envs_per_scene or cpu.backend.envs_per_scene,
+                ),
+            )
             tiny = GSDrivePolicy(get_config(config), seed=opts.seed).to(opts.device)
-            tiny_rig = nuscenes_rig(tiny.cfg.image_width, tiny.cfg.image_height) \
-                if tiny.cfg.use_images else None
+            tiny_rig = (
+                nuscenes_rig(tiny.cfg.image_width, tiny.cfg.image_height)
+                if tiny.cfg.use_images
+                else None
+            )
             arms[arm] = run_arm(tiny_args, tiny, tiny_rig, opts.updates, opts.warmup)
-            arms[arm].update(num_envs=opts.tiny_envs, num_steps=opts.tiny_steps,
-                             envs_per_scene=tiny_args.backend.envs_per_scene)
+            arms[arm].update(
+                num_envs=opts.tiny_envs,
+                num_steps=opts.tiny_steps,
+                envs_per_scene=tiny_args.backend.envs_per_scene,
+            )
         if ros:
-            ros_args = dataclasses.replace(base, backend_kind='ros', ros=RosBackendConfig(
-                namespaces=tuple(f'/bench_rl{i}' for i in range(base.ppo.num_envs)),
-                scene_count=SCENES, start_nodes=True, compile_probe=True, device=opts.device,
-                preload_scenes=True, node_cached_scenes=SCENES, discovery_timeout_s=600.0,
-                log_dir=Path(tmp) / 'nodes', call_timeout_s=900.0))  # the nodes' compiles
+            ros_args = dataclasses.replace(
+                base,
+                backend_kind='ros',
+                ros=RosBackendConfig(
+                    namespaces=tuple(f'/bench_rl{i}' for i in range(base.ppo.num_envs)),
+                    scene_count=SCENES,
+                    start_nodes=True,
+                    compile_probe=True,
+                    device=opts.device,
+                    preload_scenes=True,
+                    node_cached_scenes=SCENES,
+                    discovery_timeout_s=600.0,
+                    log_dir=Path(tmp) / 'nodes',
+                    call_timeout_s=900.0,
+                ),
+            )  # the nodes' compiles
             policy, rig = initial_policy(base)
             arms['ros'] = run_arm(ros_args, policy, rig, opts.updates, opts.ros_warmup)
 
     gemm = matmul_gflop_per_s()
     for res in arms.values():
         res['steps_per_s_if_all_flops_at_matmul_rate'] = round(
-            gemm / res['gflop_per_env_step']['total'], 1)
-    out = {'torch_threads': torch.get_num_threads(), 'cpu_count': os.cpu_count(),
-           'load_avg_1min': round(os.getloadavg()[0], 2),
-           'platform': platform.platform(), 'device': opts.device, 'seed': opts.seed,
-           'num_envs': base.ppo.num_envs, 'num_steps': base.ppo.num_steps,
-           'num_candidates': base.reward.num_candidates, 'horizon': base.reward.horizon}
+            gemm / res['gflop_per_env_step']['total'], 1
+        )
+    out = {
+        'torch_threads': torch.get_num_threads(),
+        'cpu_count': os.cpu_count(),
+        'load_avg_1min': round(os.getloadavg()[0], 2),
+        'platform': platform.platform(),
+        'device': opts.device,
+        'seed': opts.seed,
+        'num_envs': base.ppo.num_envs,
+        'num_steps': base.ppo.num_steps,
+        'num_candidates': base.reward.num_candidates,
+        'horizon': base.reward.horizon,
+    }
     out['matmul_gflop_per_s'] = round(gemm, 1)
     for arm, res in arms.items():
         out[f'collect_steps_per_s_{arm}'] = res['collect_steps_per_s']
         out[f'loop_steps_per_s_{arm}'] = res['loop_steps_per_s']
     if 'ros' in arms:
-        out['ros_over_inprocess'] = round(arms['ros']['loop_s_median']
-                                          / arms['images']['loop_s_median'], 3)
-    out['goals'] = {key: {'goal': goal, 'value': out[key],
-                          'met': out[key] >= goal if kind == 'min' else out[key] <= goal}
-                    for key, (goal, kind) in GOALS.items() if key in out}
+        out['ros_over_inprocess'] = round(
+            arms['ros']['loop_s_median'] / arms['images']['loop_s_median'], 3
+        )
+    out['goals'] = {
+        key: {
+            'goal': goal,
+            'value': out[key],
+            'met': out[key] >= goal if kind == 'min' else out[key] <= goal,
+        }
+        for key, (goal, kind) in GOALS.items()
+        if key in out
+    }
     out['arms'] = arms
     opts.out.parent.mkdir(parents=True, exist_ok=True)
     opts.out.write_text(json.dumps(out, indent=2) + '\n')

@@ -48,19 +48,25 @@ def run_sender(args: argparse.Namespace) -> None:
     node = rclpy.create_node('bench_sender')
     t = Topics(args.namespace)
     rig = nuscenes_rig(args.width, args.height)
-    img_pubs = {c.name: node.create_publisher(Image, t.image(c.name), CAMERA_PUB_QOS)
-                for c in rig.cameras}
-    info_pubs = {c.name: node.create_publisher(CameraInfo, t.camera_info(c.name),
-                                               CAMERA_PUB_QOS) for c in rig.cameras}
+    img_pubs = {
+        c.name: node.create_publisher(Image, t.image(c.name), CAMERA_PUB_QOS) for c in rig.cameras
+    }
+    info_pubs = {
+        c.name: node.create_publisher(CameraInfo, t.camera_info(c.name), CAMERA_PUB_QOS)
+        for c in rig.cameras
+    }
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and any(
-            p.get_subscription_count() < args.subscribers
-            for p in (*img_pubs.values(), *info_pubs.values())):
+        p.get_subscription_count() < args.subscribers
+        for p in (*img_pubs.values(), *info_pubs.values())
+    ):
         time.sleep(0.05)
     time.sleep(1.0)  # let the other side finish matching in both directions
     rng = np.random.default_rng(0)
-    images = {c.name: rng.integers(0, 256, (args.height, args.width, 3), dtype=np.uint8)
-              for c in rig.cameras}
+    images = {
+        c.name: rng.integers(0, 256, (args.height, args.width, 3), dtype=np.uint8)
+        for c in rig.cameras
+    }
     period = 1.0 / args.rate_hz
     n_ticks = int(round(args.duration_s * args.rate_hz))
     print(f'sending {n_ticks}', flush=True)
@@ -128,15 +134,43 @@ def run_receiver(args: argparse.Namespace) -> dict:
     recorder = None
     if not args.no_record:
         recorder = subprocess.Popen(
-            [str(ROOT / 'ros_ws/install/gsdrive_msgs_py/lib/gsdrive_msgs_py/record'),
-             '--ros-args', '-p', f'output:={record_out}', '-r', f'__ns:={args.namespace}',
-             '-p', 'source:=bench'], env=env, stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL)
+            [
+                str(ROOT / 'ros_ws/install/gsdrive_msgs_py/lib/gsdrive_msgs_py/record'),
+                '--ros-args',
+                '-p',
+                f'output:={record_out}',
+                '-r',
+                f'__ns:={args.namespace}',
+                '-p',
+                'source:=bench',
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
     sender = subprocess.Popen(
-        [sys.executable, __file__, '--role', 'send', '--namespace', args.namespace,
-         '--width', str(args.width), '--height', str(args.height), '--rate-hz',
-         str(args.rate_hz), '--duration-s', str(args.duration_s), '--subscribers',
-         str(1 if args.no_record else 2)], env=env, stdout=subprocess.PIPE, text=True)
+        [
+            sys.executable,
+            __file__,
+            '--role',
+            'send',
+            '--namespace',
+            args.namespace,
+            '--width',
+            str(args.width),
+            '--height',
+            str(args.height),
+            '--rate-hz',
+            str(args.rate_hz),
+            '--duration-s',
+            str(args.duration_s),
+            '--subscribers',
+            str(1 if args.no_record else 2),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     line = sender.stdout.readline()
     n_ticks = int(line.split()[1])
     rec_cpu0 = _cpu_seconds(recorder.pid) if recorder else 0.0
@@ -169,9 +203,13 @@ def run_receiver(args: argparse.Namespace) -> dict:
     span_s = ((first_last[1] - first_last[0]) / 1e9) if complete > 1 else float('nan')
     return {
         'benchmark': 'ros_transport',
-        'width': args.width, 'height': args.height, 'cameras': len(CAMERA_NAMES),
-        'rate_hz_target': args.rate_hz, 'duration_s': round(wall, 3),
-        'messages_sent': sent, 'messages_received': int(lat.size),
+        'width': args.width,
+        'height': args.height,
+        'cameras': len(CAMERA_NAMES),
+        'rate_hz_target': args.rate_hz,
+        'duration_s': round(wall, 3),
+        'messages_sent': sent,
+        'messages_received': int(lat.size),
         'delivered_fraction': round(lat.size / sent, 6),
         'frames_complete': complete,
         'frames_incomplete_at': incomplete_at[:20],
@@ -184,8 +222,9 @@ def run_receiver(args: argparse.Namespace) -> dict:
         'receiver_cpu_fraction': round(own_cpu / wall, 4),
         'record_cpu_fraction': round(rec_cpu / wall, 4) if recorder else None,
         'record_messages': record_messages,
-        'record_delivered_fraction': (round(record_messages / sent, 6)
-                                      if record_messages is not None else None),
+        'record_delivered_fraction': (
+            round(record_messages / sent, 6) if record_messages is not None else None
+        ),
         'executor': args.executor,
         'qos': 'publisher RELIABLE keep_last(2); subscriber BEST_EFFORT keep_last(2)',
         'rmw': os.environ.get('RMW_IMPLEMENTATION', ''),
@@ -204,8 +243,12 @@ def main() -> None:
     parser.add_argument('--rate-hz', type=float, default=10.0)
     parser.add_argument('--duration-s', type=float, default=30.0)
     parser.add_argument('--subscribers', type=int, default=1, help=argparse.SUPPRESS)
-    parser.add_argument('--executor', choices=('events', 'single'), default='single',
-                        help='receiver executor (EventsExecutor hung at shutdown here)')
+    parser.add_argument(
+        '--executor',
+        choices=('events', 'single'),
+        default='single',
+        help='receiver executor (EventsExecutor hung at shutdown here)',
+    )
     parser.add_argument('--no-record', action='store_true', help='skip the recorder')
     args = parser.parse_args()
     if args.role == 'send':

@@ -156,16 +156,20 @@ def _rss_stats(samples: list[tuple[float, float]], warmup_s: float) -> dict:
     t, m = np.array(late).T
     w = max(3, int(round(GROWTH_WINDOW * m.size)))
     first, last = float(np.median(m[:w])), float(np.median(m[-w:]))
-    return {'growth_fraction': (last - first) / first,
-            'slope_mb_per_min': float(np.polyfit(t / 60.0, m, 1)[0])}
+    return {
+        'growth_fraction': (last - first) / first,
+        'slope_mb_per_min': float(np.polyfit(t / 60.0, m, 1)[0]),
+    }
 
 
 def rss_summary(rss: dict[str, list], warmup_s: float) -> dict:
     """`rss_slope_mb_per_min` per process and the worst `rss_growth_fraction`."""
     stats = {n: _rss_stats(s, warmup_s) for n, s in rss.items()}
     growth = [s['growth_fraction'] for s in stats.values() if s['growth_fraction'] is not None]
-    return {'rss_slope_mb_per_min': {n: s['slope_mb_per_min'] for n, s in stats.items()},
-            'rss_growth_fraction': max(growth) if growth else None}
+    return {
+        'rss_slope_mb_per_min': {n: s['slope_mb_per_min'] for n, s in stats.items()},
+        'rss_growth_fraction': max(growth) if growth else None,
+    }
 
 
 def soak(args: argparse.Namespace, width: int, height: int) -> dict:
@@ -175,14 +179,35 @@ def soak(args: argparse.Namespace, width: int, height: int) -> dict:
     env = os.environ.copy()
     if args.node_threads > 0:
         env['OMP_NUM_THREADS'] = str(args.node_threads)
-    sim = NodeProcess('sim_node', [
-        executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r', f'__ns:={ns}',
-        '-p', 'mode:=realtime', '-p', f'rate_hz:={args.rate_hz}', '-p', 'auto_reset:=true',
-        '-p', f'width:={width}', '-p', f'height:={height}',
-        '-p', f'scenario_seed:={args.scenario_seed}'], logs / 'sim_node.log', env=env)
-    policy = NodeProcess('policy_node', [
-        executable('gsdrive_policy', 'policy_node'), '--ros-args', '-r', f'__ns:={ns}'],
-        logs / 'policy_node.log', env=env)
+    sim = NodeProcess(
+        'sim_node',
+        [
+            executable('gsdrive_sim', 'sim_node'),
+            '--ros-args',
+            '-r',
+            f'__ns:={ns}',
+            '-p',
+            'mode:=realtime',
+            '-p',
+            f'rate_hz:={args.rate_hz}',
+            '-p',
+            'auto_reset:=true',
+            '-p',
+            f'width:={width}',
+            '-p',
+            f'height:={height}',
+            '-p',
+            f'scenario_seed:={args.scenario_seed}',
+        ],
+        logs / 'sim_node.log',
+        env=env,
+    )
+    policy = NodeProcess(
+        'policy_node',
+        [executable('gsdrive_policy', 'policy_node'), '--ros-args', '-r', f'__ns:={ns}'],
+        logs / 'policy_node.log',
+        env=env,
+    )
     procs = {'sim_node': sim, 'policy_node': policy}
     listener = _Listener(Topics(ns))
     errors: list[str] = []
@@ -210,8 +235,9 @@ def soak(args: argparse.Namespace, width: int, height: int) -> dict:
                 next_sample += args.rss_period_s
             dead = [n for n, p in procs.items() if not p.alive()]
             if dead:
-                errors += [f'{n} exited with {procs[n].popen.poll()}:\n{procs[n].tail()}'
-                           for n in dead]
+                errors += [
+                    f'{n} exited with {procs[n].popen.poll()}:\n{procs[n].tail()}' for n in dead
+                ]
                 break
             time.sleep(0.2)
         wall = time.monotonic() - t0
@@ -224,18 +250,26 @@ def soak(args: argparse.Namespace, width: int, height: int) -> dict:
     observations, answered = obs1 - obs0, answered1 - answered0
     lat = np.array(listener.latencies_ms) if listener.latencies_ms else np.array([np.nan])
     return {
-        'duration_s': round(wall, 1), 'rate_hz_target': args.rate_hz,
+        'duration_s': round(wall, 1),
+        'rate_hz_target': args.rate_hz,
         'sim_rate_hz': round(steps / wall, 3) if wall > 0 else None,
-        'sim_steps': steps, 'actions': actions, 'observations': observations,
+        'sim_steps': steps,
+        'actions': actions,
+        'observations': observations,
         'action_rate_ratio': round(answered / observations, 4) if observations else None,
         'latency_ms_p50': round(float(np.nanpercentile(lat, 50)), 2),
         'latency_ms_p95': round(float(np.nanpercentile(lat, 95)), 2),
-        'stale_action_brakes': brakes, 'dropped_frames': listener.dropped,
+        'stale_action_brakes': brakes,
+        'dropped_frames': listener.dropped,
         'episodes': listener.episodes,
-        'rss_mb': rss, **rss_summary(rss, args.warmup_s),
+        'rss_mb': rss,
+        **rss_summary(rss, args.warmup_s),
         'warmup_s': args.warmup_s,
-        'crashed': bool(errors), 'errors': errors, 'exit_codes': codes,
-        'image_size': [width, height], 'node_threads': args.node_threads,
+        'crashed': bool(errors),
+        'errors': errors,
+        'exit_codes': codes,
+        'image_size': [width, height],
+        'node_threads': args.node_threads,
         'cpu_count': os.cpu_count(),
         'loadavg_1min_after': round(os.getloadavg()[0], 2),
     }
@@ -244,23 +278,43 @@ def soak(args: argparse.Namespace, width: int, height: int) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--out', type=Path, required=True, help='JSON report')
-    parser.add_argument('--minutes', type=float, nargs='+', default=[10.0],
-                        help='length of each run [min]: one value for every size, or one '
-                             'per size (e.g. --minutes 30 10)')
+    parser.add_argument(
+        '--minutes',
+        type=float,
+        nargs='+',
+        default=[10.0],
+        help='length of each run [min]: one value for every size, or one '
+        'per size (e.g. --minutes 30 10)',
+    )
     parser.add_argument('--rate-hz', type=float, default=10.0)
-    parser.add_argument('--sizes', nargs='+', default=['224x128', '448x256'],
-                        help='camera sizes WIDTHxHEIGHT, one run each')
+    parser.add_argument(
+        '--sizes',
+        nargs='+',
+        default=['224x128', '448x256'],
+        help='camera sizes WIDTHxHEIGHT, one run each',
+    )
     parser.add_argument('--rss-period-s', type=float, default=10.0)
-    parser.add_argument('--warmup-s', type=float, default=60.0,
-                        help='RSS growth is measured after this much of the run')
+    parser.add_argument(
+        '--warmup-s',
+        type=float,
+        default=60.0,
+        help='RSS growth is measured after this much of the run',
+    )
     parser.add_argument('--scenario-seed', type=int, default=10000)
     parser.add_argument('--namespace', default='/gsdrive_soak')
-    parser.add_argument('--node-threads', type=int, default=1,
-                        help='OMP_NUM_THREADS of each node (0: torch default, one per core; '
-                             'two nodes of 2 threads on 2 cores made 2.6 of 10 Hz)')
-    parser.add_argument('--rescore', action='store_true',
-                        help='recompute the RSS statistics and summary of the report at '
-                             '--out from its samples, and rewrite it (no run)')
+    parser.add_argument(
+        '--node-threads',
+        type=int,
+        default=1,
+        help='OMP_NUM_THREADS of each node (0: torch default, one per core; '
+        'two nodes of 2 threads on 2 cores made 2.6 of 10 Hz)',
+    )
+    parser.add_argument(
+        '--rescore',
+        action='store_true',
+        help='recompute the RSS statistics and summary of the report at '
+        '--out from its samples, and rewrite it (no run)',
+    )
     args = parser.parse_args()
     if args.rescore:
         report = json.loads(args.out.read_text())
@@ -272,23 +326,37 @@ def main() -> None:
         print(json.dumps(report['summary'], indent=1))  # noqa: T201
         return
     if len(args.minutes) not in (1, len(args.sizes)):
-        parser.error(f'--minutes takes one value or one per size ({len(args.sizes)}), got '
-                     f'{len(args.minutes)}')
-    minutes = dict(zip(args.sizes, args.minutes * len(args.sizes)
-                       if len(args.minutes) == 1 else args.minutes, strict=True))
+        parser.error(
+            f'--minutes takes one value or one per size ({len(args.sizes)}), got '
+            f'{len(args.minutes)}'
+        )
+    minutes = dict(
+        zip(
+            args.sizes,
+            args.minutes * len(args.sizes) if len(args.minutes) == 1 else args.minutes,
+            strict=True,
+        )
+    )
     runs = {}
     for size in args.sizes:
         width, height = (int(v) for v in size.lower().split('x'))
-        runs[size] = soak(argparse.Namespace(**{**vars(args), 'minutes': minutes[size]}),
-                          width, height)
-    summary = {size: {'minutes': minutes[size], 'sim_rate_hz': r['sim_rate_hz'],
-                      'rate_hz_target': r['rate_hz_target'],
-                      'action_rate_ratio': r['action_rate_ratio'],
-                      'latency_ms_p50': r['latency_ms_p50'],
-                      'rss_slope_mb_per_min': r['rss_slope_mb_per_min'],
-                      'rss_growth_fraction': r['rss_growth_fraction'],
-                      'episodes': r['episodes'], 'crashed': r['crashed']}
-               for size, r in runs.items()}
+        runs[size] = soak(
+            argparse.Namespace(**{**vars(args), 'minutes': minutes[size]}), width, height
+        )
+    summary = {
+        size: {
+            'minutes': minutes[size],
+            'sim_rate_hz': r['sim_rate_hz'],
+            'rate_hz_target': r['rate_hz_target'],
+            'action_rate_ratio': r['action_rate_ratio'],
+            'latency_ms_p50': r['latency_ms_p50'],
+            'rss_slope_mb_per_min': r['rss_slope_mb_per_min'],
+            'rss_growth_fraction': r['rss_growth_fraction'],
+            'episodes': r['episodes'],
+            'crashed': r['crashed'],
+        }
+        for size, r in runs.items()
+    }
     report = {'minutes': minutes, 'summary': summary, 'runs': runs}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + '\n')

@@ -37,8 +37,7 @@ def main() -> None:
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format='%(message)s')
     t0 = time.perf_counter()
-    scene = build_street(args.seed, StreetConfig(n_gaussians=args.n_gaussians,
-                                                 layout=args.layout))
+    scene = build_street(args.seed, StreetConfig(n_gaussians=args.n_gaussians, layout=args.layout))
     t_build = time.perf_counter() - t0
     road_map = scene.road_map
     rng = np.random.default_rng([args.seed, 99])
@@ -47,12 +46,15 @@ def main() -> None:
     poses = place_actors(road_map, ego_k, scene.actor_sizes().numpy(), rng)
     rig = nuscenes_rig(args.width, args.height)
     t1 = time.perf_counter()
-    out = render_rig(scene, torch.from_numpy(poses).float(), ego_pose(x, y, yaw), rig,
-                     backend=args.backend)
+    out = render_rig(
+        scene, torch.from_numpy(poses).float(), ego_pose(x, y, yaw), rig, backend=args.backend
+    )
     t_render = time.perf_counter() - t1
     images = (out.color.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
-    caption = (f'seed {args.seed}  {scene.metadata["layout"]}  {scene.num_gaussians()} '
-               f'Gaussians  {args.width}x{args.height}')
+    caption = (
+        f'seed {args.seed}  {scene.metadata["layout"]}  {scene.num_gaussians()} '
+        f'Gaussians  {args.width}x{args.height}'
+    )
     grid = camera_grid(images, rig.names, caption)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(args.out), grid)  # camera_grid returns BGR

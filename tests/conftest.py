@@ -27,26 +27,29 @@ HELPERS = Path(__file__).resolve().parent / 'helpers'
 
 
 # What compiles or trains (the `slow` tier): test files, or test ids without parameters.
-SLOW_TESTS = frozenset({
-    'tests/sim/test_state_probe.py::test_one_compiled_probe_graph_serves_every_scenario_and_batch',
-    'tests/sim/test_recon.py',
-    'tests/policy/test_policy_training.py',
-    'tests/training/test_il.py::test_train_resume_evaluate',
-    'tests/training/test_il.py::test_a_damaged_file_stops_training_with_one_line_naming_skip_damaged',
-    'tests/training/test_ppo_ddp.py',
-    'tests/training/test_ppo_train.py',
-    'tests/training/test_ppo_diagnostics.py',
-    'tests/training/test_dagger.py',
-    'tests/training/test_compare.py::test_smoke_two_methods_two_seeds_and_a_sweep',
-    'tests/training/test_demo.py',
-})
+SLOW_TESTS = frozenset(
+    {
+        'tests/sim/test_state_probe.py::test_one_compiled_probe_graph_serves_every_scenario_and_batch',
+        'tests/sim/test_recon.py',
+        'tests/policy/test_policy_training.py',
+        'tests/training/test_il.py::test_train_resume_evaluate',
+        'tests/training/test_il.py::test_a_damaged_file_stops_training_with_one_line_naming_skip_damaged',
+        'tests/training/test_ppo_ddp.py',
+        'tests/training/test_ppo_train.py',
+        'tests/training/test_ppo_diagnostics.py',
+        'tests/training/test_dagger.py',
+        'tests/training/test_compare.py::test_smoke_two_methods_two_seeds_and_a_sweep',
+        'tests/training/test_demo.py',
+    }
+)
 # Fixtures that start DDS participants or ROS processes: their tests are `ros`.
 ROS_FIXTURES = frozenset({'spawn', 'rclpy_node'})
 
 
 def _ros_environment_missing() -> str | None:
-    missing = [v for v in ('AMENT_PREFIX_PATH', 'FASTRTPS_DEFAULT_PROFILES_FILE')
-               if not os.environ.get(v)]
+    missing = [
+        v for v in ('AMENT_PREFIX_PATH', 'FASTRTPS_DEFAULT_PROFILES_FILE') if not os.environ.get(v)
+    ]
     if missing or not INSTALL.is_dir():
         return ', '.join(missing) or 'no ros_ws/install'
     return None
@@ -91,16 +94,19 @@ def pytest_collection_finish(session: pytest.Session) -> None:
 
 
 def _missing_message(missing: str) -> str:
-    return (f'ROS environment missing ({missing}) for the `ros` tests: run the suite with '
-            '`make test` (or `source scripts/env.sh` after `make build`), or only the pure '
-            "tier with `-m 'not ros'`")
+    return (
+        f'ROS environment missing ({missing}) for the `ros` tests: run the suite with '
+        '`make test` (or `source scripts/env.sh` after `make build`), or only the pure '
+        "tier with `-m 'not ros'`"
+    )
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     fastdds = Path(sys.executable).parent / 'fastdds'
     if fastdds.exists():
-        subprocess.run([str(fastdds), 'shm', 'clean'], capture_output=True, timeout=60,
-                       check=False)
+        subprocess.run(
+            [str(fastdds), 'shm', 'clean'], capture_output=True, timeout=60, check=False
+        )
 
 
 def executable(pkg: str, exe: str) -> Path:
@@ -114,8 +120,13 @@ class Proc:
     def __init__(self, argv: list[str], log_path: Path, env: dict | None = None) -> None:
         self.log_path = log_path
         self._log = open(log_path, 'wb')
-        self.popen = subprocess.Popen(argv, stdout=self._log, stderr=subprocess.STDOUT,
-                                      env=env or os.environ.copy(), start_new_session=True)
+        self.popen = subprocess.Popen(
+            argv,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=env or os.environ.copy(),
+            start_new_session=True,
+        )
 
     def output(self) -> str:
         if not self._log.closed:
@@ -130,8 +141,10 @@ class Proc:
             if self.popen.poll() is not None:
                 break
             time.sleep(0.05)
-        raise AssertionError(f'{text!r} not printed within {timeout_s} s '
-                             f'(exit {self.popen.poll()}):\n{self.output()}')
+        raise AssertionError(
+            f'{text!r} not printed within {timeout_s} s '
+            f'(exit {self.popen.poll()}):\n{self.output()}'
+        )
 
     def stop(self, sig: int = signal.SIGINT, timeout_s: float = 60.0) -> int:
         if self.popen.poll() is None:
@@ -179,8 +192,10 @@ def rclpy_node(request: pytest.FixtureRequest) -> Iterator:
 
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
-    node = rclpy.create_node(f'test_{request.node.name[:40]}'.replace('[', '_')
-                             .replace(']', '_').replace('-', '_'), context=ctx)
+    node = rclpy.create_node(
+        f'test_{request.node.name[:40]}'.replace('[', '_').replace(']', '_').replace('-', '_'),
+        context=ctx,
+    )
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
     thread = threading.Thread(target=executor.spin, daemon=True)

@@ -9,7 +9,7 @@ from pathlib import Path
 SRC = Path(__file__).resolve().parents[1] / 'ros_ws' / 'src'
 PACKAGES = ('gsdrive_msgs_py', 'gsdrive_sim', 'gsdrive_policy')
 
-_BLOCKER = r'''
+_BLOCKER = r"""
 import importlib, importlib.abc, sys
 class Block(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
@@ -23,7 +23,7 @@ sys.meta_path.insert(0, Block())
 for mod in MODULES:
     importlib.import_module(mod)
 print('imported', len(MODULES))
-'''
+"""
 
 
 def core_modules() -> list[str]:
@@ -43,14 +43,12 @@ def test_core_modules_import_without_ros() -> None:
     mods = core_modules()
     assert 'gsdrive_msgs_py.core.episode' in mods and 'gsdrive_sim.core' in mods
     code = f'MODULES = {mods!r}\n' + _BLOCKER
-    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert f'imported {len(mods)}' in out.stdout
 
 
 def test_blocker_catches_a_ros_import() -> None:
     code = "MODULES = ['gsdrive_msgs_py.ros.codecs']\n" + _BLOCKER
-    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, timeout=120)
     assert out.returncode != 0 and 'core imported ROS module' in out.stderr

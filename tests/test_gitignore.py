@@ -8,8 +8,10 @@ import subprocess
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-OUTPUT = re.compile(r'(?:--out|--out-dir|--runs-dir|--logdir)\s+([A-Za-z_][\w./-]*)'
-                    r'|output:=([A-Za-z_][\w./-]*)')
+OUTPUT = re.compile(
+    r'(?:--out|--out-dir|--runs-dir|--logdir)\s+([A-Za-z_][\w./-]*)'
+    r'|output:=([A-Za-z_][\w./-]*)'
+)
 
 
 def test_the_readme_output_folders_are_ignored() -> None:
@@ -18,7 +20,12 @@ def test_the_readme_output_folders_are_ignored() -> None:
     outputs = [p for p in outputs if not p.startswith('reports/')]
     assert {'episodes/run1.mcap', 'runs/il_small', 'scenes/a.npz'} <= set(outputs), outputs
     inside = [p if '.' in p.rsplit('/', 1)[-1] else f'{p}/x' for p in outputs]
-    out = subprocess.run(['git', 'check-ignore', '--no-index', '-v', *inside], cwd=ROOT,
-                         capture_output=True, text=True, timeout=30)
+    out = subprocess.run(
+        ['git', 'check-ignore', '--no-index', '-v', *inside],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     ignored = {line.split('\t')[-1] for line in out.stdout.splitlines()}
     assert not set(inside) - ignored, f'not ignored: {sorted(set(inside) - ignored)}'

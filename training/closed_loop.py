@@ -91,30 +91,48 @@ from training.paired_stats import (
 log = logging.getLogger('training.closed_loop')
 
 # Columns of the report: (aggregate key, header, format).
-TABLE = (('episode_reward', 'ER', '{:.2f}'), ('mean_speed_mps', 'DS [m/s]', '{:.2f}'),
-         ('max_abs_accel_mps2', 'MA [m/s^2]', '{:.2f}'), ('lane_changes', 'LC', '{:.2f}'),
-         ('max_abs_jerk_mps3', 'MAJ [m/s^3]', '{:.2f}'),
-         ('msa_motion_rad', 'MSA [rad]', '{:.3f}'), ('max_steer_rad', 'max steer [rad]',
-                                                     '{:.3f}'),
-         ('collision_rate', 'CR', '{:.2f}'), ('success_rate', 'SR', '{:.2f}'),
-         ('comfortable_fraction', 'comfortable', '{:.2f}'))
+TABLE = (
+    ('episode_reward', 'ER', '{:.2f}'),
+    ('mean_speed_mps', 'DS [m/s]', '{:.2f}'),
+    ('max_abs_accel_mps2', 'MA [m/s^2]', '{:.2f}'),
+    ('lane_changes', 'LC', '{:.2f}'),
+    ('max_abs_jerk_mps3', 'MAJ [m/s^3]', '{:.2f}'),
+    ('msa_motion_rad', 'MSA [rad]', '{:.3f}'),
+    ('max_steer_rad', 'max steer [rad]', '{:.3f}'),
+    ('collision_rate', 'CR', '{:.2f}'),
+    ('success_rate', 'SR', '{:.2f}'),
+    ('comfortable_fraction', 'comfortable', '{:.2f}'),
+)
 
 
 def trace_to_log(trace: EpisodeTrace) -> EpisodeLog:
     """The simulator's episode as the metrics' input (events per transition)."""
     ev = trace.events
     return EpisodeLog(
-        t_s=trace.t_s, x_m=trace.x_m, y_m=trace.y_m, yaw_rad=trace.yaw_rad,
-        speed_mps=trace.speed_mps, yaw_rate_rps=trace.yaw_rate_rps, steer_rad=trace.steer_rad,
-        reward=trace.reward, collided=ev['collided_dynamic'] | ev['collided_static'],
+        t_s=trace.t_s,
+        x_m=trace.x_m,
+        y_m=trace.y_m,
+        yaw_rad=trace.yaw_rad,
+        speed_mps=trace.speed_mps,
+        yaw_rate_rps=trace.yaw_rate_rps,
+        steer_rad=trace.steer_rad,
+        reward=trace.reward,
+        collided=ev['collided_dynamic'] | ev['collided_static'],
         off_road=ev['off_road'] | ev['deviated'] | ev['wrong_way'],
-        route_complete=ev['route_complete'], time_limit=ev['time_limit'],
-        route_xy=trace.route_xy)
+        route_complete=ev['route_complete'],
+        time_limit=ev['time_limit'],
+        route_xy=trace.route_xy,
+    )
 
 
-def policy_driver(policy: GSDrivePolicy, rig: CameraRig, cfg_scale: float | None = None,
-                  ode_steps: int | None = None, backend: str = 'auto',
-                  wire: bool = False) -> Driver:
+def policy_driver(
+    policy: GSDrivePolicy,
+    rig: CameraRig,
+    cfg_scale: float | None = None,
+    ode_steps: int | None = None,
+    backend: str = 'auto',
+    wire: bool = False,
+) -> Driver:
     """The learned policy: render the rig, build the node's observation, act greedily.
 
     The chosen anchor pair is executed as the sim node executes an `AnchorAction`: its
@@ -137,8 +155,7 @@ def policy_driver(policy: GSDrivePolicy, rig: CameraRig, cfg_scale: float | None
             images = None
             if policy.cfg.use_images:
                 images = list(sim.render_rgb8(state, rig, b, backend))
-            inputs = (sim.ego_state(state, b), sim.route(state, b), sim.detections(state, b),
-                      rig)
+            inputs = (sim.ego_state(state, b), sim.route(state, b), sim.detections(state, b), rig)
             ego, route, dets, cam_rig = as_received(*inputs) if wire else inputs
             obs = observation_from_core(images, cam_rig, ego, route, dets, policy.cfg, device)
             out = policy.act(obs, cfg_scale=cfg_scale, ode_steps=ode_steps)
@@ -148,30 +165,39 @@ def policy_driver(policy: GSDrivePolicy, rig: CameraRig, cfg_scale: float | None
     return drive
 
 
-def as_received(ego: EgoState, route: Route, detections: Detections, rig: CameraRig
-                ) -> tuple[EgoState, Route, Detections, CameraRig]:
+def as_received(
+    ego: EgoState, route: Route, detections: Detections, rig: CameraRig
+) -> tuple[EgoState, Route, Detections, CameraRig]:
     """The inputs as the policy node decodes them from the sim node's messages (Odometry,
     Path, AgentDetectionArray, CameraInfo + CameraRig), in memory (float64 fields survive
     CDR unchanged, so no serialisation is needed). A route with road edges keeps them, as
     the two edge Paths a road-edge policy's node joins to the route (`route_with_edges`)."""
     ego = codecs.ego_from_odometry(codecs.ego_to_odometry(ego))
     plain = codecs.route_from_path(codecs.route_to_path(route))
-    route = (codecs.route_with_edges(plain, *codecs.route_edges_to_paths(route))
-             if route.has_edges else plain)
+    route = (
+        codecs.route_with_edges(plain, *codecs.route_edges_to_paths(route))
+        if route.has_edges
+        else plain
+    )
     detections = codecs.detections_from_msg(codecs.detections_to_msg(detections))
     extrinsics = codecs.rig_from_msg(codecs.rig_to_msg(rig, ego.stamp_ns))
     cams = []
     for cam, ext in zip(rig.cameras, extrinsics.cameras, strict=True):
         intr, _ = codecs.intrinsics_from_camera_info(
-            codecs.camera_info_to_msg(cam.intrinsics, ego.stamp_ns, cam.frame_id))
+            codecs.camera_info_to_msg(cam.intrinsics, ego.stamp_ns, cam.frame_id)
+        )
         cams.append(Camera(cam.name, cam.frame_id, intr, ext.T_ego_camera))
     return ego, route, detections, CameraRig(tuple(cams))
 
 
 REFERENCE_DRIVERS: dict[str, Driver] = {
-    'planner': planner_driver, 'snapped_planner': snapped_planner_driver,
-    'expert': expert_driver, 'snapped_expert': snapped_driver,
-    'constant_velocity': constant_velocity_driver, 'stop': stop_driver}
+    'planner': planner_driver,
+    'snapped_planner': snapped_planner_driver,
+    'expert': expert_driver,
+    'snapped_expert': snapped_driver,
+    'constant_velocity': constant_velocity_driver,
+    'stop': stop_driver,
+}
 
 
 @dataclass(frozen=True)
@@ -185,11 +211,15 @@ class EpisodeResult:
     metrics: EpisodeMetrics
 
 
-def evaluate_methods(drivers: dict[str, Driver], seeds: Sequence[int],
-                     reactive_modes: Sequence[bool] = (False, True),
-                     sim_config: SimConfig | None = None,
-                     scenario_config: ScenarioConfig | None = None, device: str = 'cpu',
-                     progress: bool = False) -> list[EpisodeResult]:
+def evaluate_methods(
+    drivers: dict[str, Driver],
+    seeds: Sequence[int],
+    reactive_modes: Sequence[bool] = (False, True),
+    sim_config: SimConfig | None = None,
+    scenario_config: ScenarioConfig | None = None,
+    device: str = 'cpu',
+    progress: bool = False,
+) -> list[EpisodeResult]:
     """Every driver on every scene and agent mode, one episode each (reset seed 0)."""
     sim_config = sim_config or SimConfig()
     scenario_config = scenario_config or ScenarioConfig()
@@ -197,12 +227,16 @@ def evaluate_methods(drivers: dict[str, Driver], seeds: Sequence[int],
     jobs = [(s, r) for r in reactive_modes for s in seeds]
     for seed, reactive in tqdm(jobs, desc='scenes', disable=not progress):
         scenario = cached_scenario(int(seed), scenario_config)
-        sim = Simulator(scenario, dataclasses.replace(sim_config, reactive_agents=reactive),
-                        device)
+        sim = Simulator(
+            scenario, dataclasses.replace(sim_config, reactive_agents=reactive), device
+        )
         for name, driver in drivers.items():
             trace = run_episodes(sim, driver)[0]
-            results.append(EpisodeResult(name, int(seed), reactive, trace,
-                                         episode_metrics(trace_to_log(trace))))
+            results.append(
+                EpisodeResult(
+                    name, int(seed), reactive, trace, episode_metrics(trace_to_log(trace))
+                )
+            )
     return results
 
 
@@ -224,8 +258,9 @@ def summarise(results: Sequence[EpisodeResult]) -> dict:
 PAIRED_KEYS = {'episode_reward': 'er', 'collision_rate': 'cr', 'success_rate': 'sr'}
 
 
-def markdown_table(summary: dict, part: str = 'all', against: dict | None = None,
-                   reference: str | None = None) -> str:
+def markdown_table(
+    summary: dict, part: str = 'all', against: dict | None = None, reference: str | None = None
+) -> str:
     """Methods x metrics, the means over episodes.
 
     Args:
@@ -236,8 +271,10 @@ def markdown_table(summary: dict, part: str = 'all', against: dict | None = None
             [lo, hi]), the reference's own row is marked.
         reference: The reference's name (with `against`).
     """
-    headers = [h + (f' [diff vs {reference}]' if against is not None and k in PAIRED_KEYS
-                    else '') for k, h, _ in TABLE]
+    headers = [
+        h + (f' [diff vs {reference}]' if against is not None and k in PAIRED_KEYS else '')
+        for k, h, _ in TABLE
+    ]
     rows = ['| method | ' + ' | '.join(headers) + ' |', '|' + '---|' * (len(TABLE) + 1)]
     for name, entry in summary.items():
         agg = entry[part]
@@ -262,12 +299,15 @@ def method_outcomes(results: Sequence[EpisodeResult]) -> dict[str, Outcomes]:
     for name in dict.fromkeys(r.method for r in results):
         out[name] = outcomes_from_rows(
             {'scene_seed': r.scene_seed, 'reactive': r.reactive, **r.metrics.to_dict()}
-            for r in results if r.method == name)
+            for r in results
+            if r.method == name
+        )
     return out
 
 
-def paired_report(results: Sequence[EpisodeResult], reference: str,
-                  config: BootstrapConfig | None = None) -> dict:
+def paired_report(
+    results: Sequence[EpisodeResult], reference: str, config: BootstrapConfig | None = None
+) -> dict:
     """Every method against `reference`, and against `policy` when it ran.
 
     Returns:
@@ -281,8 +321,11 @@ def paired_report(results: Sequence[EpisodeResult], reference: str,
     against = {}
     for ref in dict.fromkeys((reference, 'policy')):
         if ref in outcomes:
-            against[ref] = {name: paired_comparison(o, outcomes[ref], config).to_dict()
-                            for name, o in outcomes.items() if name != ref}
+            against[ref] = {
+                name: paired_comparison(o, outcomes[ref], config).to_dict()
+                for name, o in outcomes.items()
+                if name != ref
+            }
     return {'reference': reference, 'bootstrap': config.to_dict(), 'against': against}
 
 
@@ -326,28 +369,39 @@ class Args:
 
 def run(args: Args) -> dict:
     torch.manual_seed(args.seed)
-    seeds = list(split_seeds(args.split))[:args.count]
+    seeds = list(split_seeds(args.split))[: args.count]
     sim_config = SimConfig()
     unknown = set(args.methods) - set(REFERENCE_DRIVERS)
     if unknown:
-        raise ValueError(f'unknown methods {sorted(unknown)}; choose from '
-                         f'{sorted(REFERENCE_DRIVERS)}')
+        raise ValueError(
+            f'unknown methods {sorted(unknown)}; choose from {sorted(REFERENCE_DRIVERS)}'
+        )
     drivers = {m: REFERENCE_DRIVERS[m] for m in args.methods}
     if args.checkpoint is None and not drivers:
         raise ValueError('nothing to drive: give methods or a checkpoint')
-    meta: dict = {'split': args.split, 'seeds': seeds, 'grid': sim_config.anchor_grid.to_dict(),
-                  'grid_hash': sim_config.anchor_grid.hash, **args.extra}
+    meta: dict = {
+        'split': args.split,
+        'seeds': seeds,
+        'grid': sim_config.anchor_grid.to_dict(),
+        'grid_hash': sim_config.anchor_grid.hash,
+        **args.extra,
+    }
     if args.checkpoint is not None:
         ck = load_checkpoint(args.checkpoint, args.device)
-        rig = ck.rig.scaled(args.width, args.height) if ck.rig is not None else \
-            nuscenes_rig(args.width, args.height)
-        drivers['policy'] = policy_driver(ck.policy, rig, args.cfg_scale, args.ode_steps,
-                                          args.backend)
-        meta.update(checkpoint=str(args.checkpoint), step=ck.step,
-                    cfg_scale=args.cfg_scale if args.cfg_scale is not None
-                    else ck.config.flow.cfg_scale,
-                    ode_steps=args.ode_steps if args.ode_steps is not None
-                    else ck.config.flow.ode_steps)
+        rig = (
+            ck.rig.scaled(args.width, args.height)
+            if ck.rig is not None
+            else nuscenes_rig(args.width, args.height)
+        )
+        drivers['policy'] = policy_driver(
+            ck.policy, rig, args.cfg_scale, args.ode_steps, args.backend
+        )
+        meta.update(
+            checkpoint=str(args.checkpoint),
+            step=ck.step,
+            cfg_scale=args.cfg_scale if args.cfg_scale is not None else ck.config.flow.cfg_scale,
+            ode_steps=args.ode_steps if args.ode_steps is not None else ck.config.flow.ode_steps,
+        )
     reference = args.reference
     if reference is None:
         reference = 'constant_velocity' if 'constant_velocity' in drivers else next(iter(drivers))
@@ -355,25 +409,40 @@ def run(args: Args) -> dict:
         raise ValueError(f'reference {reference!r} is not among the methods {list(drivers)}')
     modes = [m == 'reactive' for m in args.modes]
     t0 = time.perf_counter()
-    results = evaluate_methods(drivers, seeds, modes, sim_config, device=args.device,
-                               progress=True)
+    results = evaluate_methods(
+        drivers, seeds, modes, sim_config, device=args.device, progress=True
+    )
     summary = summarise(results)
     paired = paired_report(results, reference, args.bootstrap)
-    report = {'meta': {**meta, 'wall_s': round(time.perf_counter() - t0, 1)},
-              'summary': summary, 'paired': paired,
-              'episodes': [{'method': r.method, 'scene_seed': r.scene_seed,
-                            'reactive': r.reactive, 'outcome': r.trace.outcome,
-                            'steps': int(r.trace.reward.shape[0]), **r.metrics.to_dict()}
-                           for r in results]}
+    report = {
+        'meta': {**meta, 'wall_s': round(time.perf_counter() - t0, 1)},
+        'summary': summary,
+        'paired': paired,
+        'episodes': [
+            {
+                'method': r.method,
+                'scene_seed': r.scene_seed,
+                'reactive': r.reactive,
+                'outcome': r.trace.outcome,
+                'steps': int(r.trace.reward.shape[0]),
+                **r.metrics.to_dict(),
+            }
+            for r in results
+        ],
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1, default=json_default) + '\n')
-    md = [f'Closed loop, split {args.split}, {len(seeds)} scenes x {len(modes)} agent modes; '
-          f'ER, CR, SR with the 95 % bootstrap interval (over scenes, '
-          f'{args.bootstrap.n_resamples} resamples) of the difference to {reference}\n']
+    md = [
+        f'Closed loop, split {args.split}, {len(seeds)} scenes x {len(modes)} agent modes; '
+        f'ER, CR, SR with the 95 % bootstrap interval (over scenes, '
+        f'{args.bootstrap.n_resamples} resamples) of the difference to {reference}\n'
+    ]
     for part in ('all', 'log_replay', 'reactive'):
         if any(part in e for e in summary.values()):
-            md += [f'\n{part}:\n\n',
-                   markdown_table(summary, part, paired['against'][reference], reference)]
+            md += [
+                f'\n{part}:\n\n',
+                markdown_table(summary, part, paired['against'][reference], reference),
+            ]
             for ref, against in paired['against'].items():
                 md += ['\n', paired_table(against, ref, part)]
     args.out.with_suffix('.md').write_text(''.join(md))

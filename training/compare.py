@@ -94,11 +94,26 @@ from training.rl.cycle import CycleConfig
 log = logging.getLogger('training.compare')
 
 # results.json metric names -> `driving_metrics.aggregate` keys, in the table's order.
-METRICS = {'er': 'episode_reward', 'ds': 'mean_speed_mps', 'ma': 'max_abs_accel_mps2',
-           'lc': 'lane_changes', 'maj': 'max_abs_jerk_mps3', 'msa': 'msa_motion_rad',
-           'cr': 'collision_rate', 'sr': 'success_rate'}
-HEADERS = {'er': 'ER', 'ds': 'DS [m/s]', 'ma': 'MA [m/s^2]', 'lc': 'LC', 'maj': 'MAJ [m/s^3]',
-           'msa': 'MSA [rad]', 'cr': 'CR', 'sr': 'SR'}
+METRICS = {
+    'er': 'episode_reward',
+    'ds': 'mean_speed_mps',
+    'ma': 'max_abs_accel_mps2',
+    'lc': 'lane_changes',
+    'maj': 'max_abs_jerk_mps3',
+    'msa': 'msa_motion_rad',
+    'cr': 'collision_rate',
+    'sr': 'success_rate',
+}
+HEADERS = {
+    'er': 'ER',
+    'ds': 'DS [m/s]',
+    'ma': 'MA [m/s^2]',
+    'lc': 'LC',
+    'maj': 'MAJ [m/s^3]',
+    'msa': 'MSA [rad]',
+    'cr': 'CR',
+    'sr': 'SR',
+}
 ALL_METHODS = ('il', 'ppo', 'ppo_shuffled', 'rad', 'gsdrive', 'direct_head', 'expert')
 SWEEP_METRICS = ('er', 'cr', 'sr')
 # Paired references: results.json key -> method.
@@ -125,8 +140,16 @@ class Args:
     """Training seeds (each trains its own policy; the test scenes are the same)."""
     updates: int = 200
     """PPO updates per run."""
-    config: Literal['image_free', 'small', 'image_free_map', 'small_map', 'tiny', 'tiny_state',
-                    'tiny_map', 'tiny_state_map'] = 'image_free'
+    config: Literal[
+        'image_free',
+        'small',
+        'image_free_map',
+        'small_map',
+        'tiny',
+        'tiny_state',
+        'tiny_map',
+        'tiny_state_map',
+    ] = 'image_free'
     """Policy config (without --init, every config but `small` starts from a fresh policy;
     `small` from the shipped IL checkpoint)."""
     init: Path | None = None
@@ -214,8 +237,9 @@ class Args:
         if not self.seeds:
             raise ValueError('give at least one seed')
         if self.updates < 1 or self.test_count < 1:
-            raise ValueError(f'updates ({self.updates}) and test_count ({self.test_count}) '
-                             f'must be >= 1')
+            raise ValueError(
+                f'updates ({self.updates}) and test_count ({self.test_count}) must be >= 1'
+            )
         if not self.methods and not self.sweep:
             raise ValueError('nothing to run: give methods or a sweep')
 
@@ -223,9 +247,16 @@ class Args:
         """These settings with `smoke`'s overrides applied."""
         if not self.smoke:
             return self
-        return dataclasses.replace(self, updates=1, num_envs=2, num_steps=2,
-                                   value_warmup_updates=0, test_count=min(self.test_count, 2),
-                                   modes=('log_replay',), checkpoint_every=2)
+        return dataclasses.replace(
+            self,
+            updates=1,
+            num_envs=2,
+            num_steps=2,
+            value_warmup_updates=0,
+            test_count=min(self.test_count, 2),
+            modes=('log_replay',),
+            checkpoint_every=2,
+        )
 
 
 @dataclass(frozen=True)
@@ -260,32 +291,66 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
 
     num_envs = args.num_envs or base.ppo.num_envs
     num_steps = args.num_steps or base.ppo.num_steps
-    ent = {} if args.ent_coef is None else {'ent_coef_start': args.ent_coef,
-                                            'ent_coef_end': args.ent_coef}
+    ent = (
+        {}
+        if args.ent_coef is None
+        else {'ent_coef_start': args.ent_coef, 'ent_coef_end': args.ent_coef}
+    )
     cfg = dataclasses.replace(
-        base.ppo, num_envs=num_envs, num_steps=num_steps,
+        base.ppo,
+        num_envs=num_envs,
+        num_steps=num_steps,
         minibatch_size=math.gcd(base.ppo.minibatch_size, num_envs * num_steps),
-        **given(value_warmup_updates=args.value_warmup_updates,
-                learning_rate=args.learning_rate, kl_coef=args.kl_coef), **ent)
-    rl = dataclasses.replace(base.rl, value_norm=args.value_norm,
-                             **given(freeze=args.freeze, alpha_l=args.alpha_l,
-                                     logit_scale=args.logit_scale))
-    noise = {} if args.reset_noise is None else dict(zip(
-        ('reset_lateral_noise_m', 'reset_yaw_noise_rad', 'reset_speed_noise_mps'),
-        args.reset_noise, strict=True))
+        **given(
+            value_warmup_updates=args.value_warmup_updates,
+            learning_rate=args.learning_rate,
+            kl_coef=args.kl_coef,
+        ),
+        **ent,
+    )
+    rl = dataclasses.replace(
+        base.rl,
+        value_norm=args.value_norm,
+        **given(freeze=args.freeze, alpha_l=args.alpha_l, logit_scale=args.logit_scale),
+    )
+    noise = (
+        {}
+        if args.reset_noise is None
+        else dict(
+            zip(
+                ('reset_lateral_noise_m', 'reset_yaw_noise_rad', 'reset_speed_noise_mps'),
+                args.reset_noise,
+                strict=True,
+            )
+        )
+    )
     count = args.scene_count or len(split_seeds('train'))
     backend = dataclasses.replace(
-        base.backend, time_limit_steps=args.time_limit_steps,
+        base.backend,
+        time_limit_steps=args.time_limit_steps,
         compile_probe=args.compile_probe or (base.backend.compile_probe and not args.smoke),
-        scene_count=args.scene_count, hazard_count=args.hazard_count,
+        scene_count=args.scene_count,
+        hazard_count=args.hazard_count,
         max_cached_sims=count + args.hazard_count,
-        **given(envs_per_scene=args.envs_per_scene), **noise)
+        **given(envs_per_scene=args.envs_per_scene),
+        **noise,
+    )
     return dataclasses.replace(
-        base, init=init, config=args.config, updates=args.updates, seed=seed, ppo=cfg, rl=rl,
+        base,
+        init=init,
+        config=args.config,
+        updates=args.updates,
+        seed=seed,
+        ppo=cfg,
+        rl=rl,
         reward=dataclasses.replace(base.reward, variant=args.probe_variant),
-        cycle=CycleConfig(episodes=args.cycle_episodes), backend=backend,
-        checkpoint_every=args.checkpoint_every, device=args.device, threads=args.threads,
-        progress=args.progress)
+        cycle=CycleConfig(episodes=args.cycle_episodes),
+        backend=backend,
+        checkpoint_every=args.checkpoint_every,
+        device=args.device,
+        threads=args.threads,
+        progress=args.progress,
+    )
 
 
 def init_for(args: Args, spec: MethodSpec) -> Path | None:
@@ -293,8 +358,10 @@ def init_for(args: Args, spec: MethodSpec) -> Path | None:
     fresh = args.init is None and args.config != 'small'
     if spec.action_head == 'direct':
         if args.direct_head_init is None and not fresh:
-            raise ValueError('direct_head starts from an IL checkpoint with the direct head: '
-                             'give --direct-head-init (a residual checkpoint is no ablation)')
+            raise ValueError(
+                'direct_head starts from an IL checkpoint with the direct head: '
+                'give --direct-head-init (a residual checkpoint is no ablation)'
+            )
         return args.direct_head_init
     if args.init is None and not fresh:
         return ppo.DEFAULT_INIT
@@ -306,8 +373,7 @@ def make_jobs(args: Args) -> tuple[list[Job], dict[str, dict[int, str]]]:
     jobs: list[Job] = []
     seen: set[str] = set()
 
-    def add(name: str, build: Callable[[ppo.Args], MethodSpec] | None,
-            per_seed: bool) -> None:
+    def add(name: str, build: Callable[[ppo.Args], MethodSpec] | None, per_seed: bool) -> None:
         if name in seen:
             return
         seen.add(name)
@@ -328,9 +394,12 @@ def make_jobs(args: Args) -> tuple[list[Job], dict[str, dict[int, str]]]:
     sweeps: dict[str, dict[int, str]] = {}
     for axis in args.sweep:
         points = {}
-        for v in (args.sweep_k if axis == 'K' else args.sweep_h):
-            build = functools.partial(sweep_point, num_candidates=v) if axis == 'K' \
+        for v in args.sweep_k if axis == 'K' else args.sweep_h:
+            build = (
+                functools.partial(sweep_point, num_candidates=v)
+                if axis == 'K'
                 else functools.partial(sweep_point, horizon=v)
+            )
             points[v] = name = build(base).name
             add(name, build, True)
         sweeps[axis] = points
@@ -368,12 +437,12 @@ def train_run(args: Args, job: Job) -> tuple[Path, dict[str, Any]]:
     out_dir = args.runs_dir / job.name / job.tag
     spec = job.build(dataclasses.replace(trainer_args(args, job.seed, init), out_dir=out_dir))
     last = out_dir / 'last.pt'
-    info: dict[str, Any] = {'init': None if init is None else str(init),
-                            'action_head': spec.action_head,
-                            'sim_reward': None if spec.sim_reward is None
-                            else dataclasses.asdict(spec.sim_reward),
-                            'trainer': {k: str(v) for k, v in dataclasses.asdict(
-                                spec.args).items()}}
+    info: dict[str, Any] = {
+        'init': None if init is None else str(init),
+        'action_head': spec.action_head,
+        'sim_reward': None if spec.sim_reward is None else dataclasses.asdict(spec.sim_reward),
+        'trainer': {k: str(v) for k, v in dataclasses.asdict(spec.args).items()},
+    }
     done = last.exists() and load_checkpoint(last).step >= args.updates
     t0 = time.perf_counter()
     if not done:
@@ -420,18 +489,32 @@ def run_job(args: Args, job: Job, scenes: Sequence[int]) -> dict[str, Any]:
         info['checkpoint'] = str(last)
         info['updates'] = ck.step
     t0 = time.perf_counter()
-    results = evaluate_methods({job.name: driver}, scenes,
-                               [m == 'reactive' for m in args.modes], SimConfig(),
-                               device=args.device)
+    results = evaluate_methods(
+        {job.name: driver},
+        scenes,
+        [m == 'reactive' for m in args.modes],
+        SimConfig(),
+        device=args.device,
+    )
     agg = summarise(results)[job.name]['all']
     info['eval_wall_s'] = round(time.perf_counter() - t0, 2)
-    return {'name': job.name, 'seed': job.seed,
-            'metrics': {k: agg.get(key) for k, key in METRICS.items()},
-            'aggregate': agg, 'episodes': len(results),
-            'outcomes': [r.trace.outcome for r in results],
-            'per_episode': [{'scene_seed': r.scene_seed, 'reactive': r.reactive,
-                             **{k: getattr(r.metrics, k) for k in EPISODE_FIELDS}}
-                            for r in results], **info}
+    return {
+        'name': job.name,
+        'seed': job.seed,
+        'metrics': {k: agg.get(key) for k, key in METRICS.items()},
+        'aggregate': agg,
+        'episodes': len(results),
+        'outcomes': [r.trace.outcome for r in results],
+        'per_episode': [
+            {
+                'scene_seed': r.scene_seed,
+                'reactive': r.reactive,
+                **{k: getattr(r.metrics, k) for k in EPISODE_FIELDS},
+            }
+            for r in results
+        ],
+        **info,
+    }
 
 
 # --- aggregation -----------------------------------------------------------------------------
@@ -461,8 +544,9 @@ def run_outcomes(runs: Sequence[dict[str, Any]]) -> Outcomes | None:
     return mean_over_seeds([outcomes_from_rows(r['per_episode']) for r in runs])
 
 
-def paired_entries(name: str, outcomes: dict[str, Outcomes | None],
-                   config: BootstrapConfig) -> dict[str, Any]:
+def paired_entries(
+    name: str, outcomes: dict[str, Outcomes | None], config: BootstrapConfig
+) -> dict[str, Any]:
     """{'vs_ppo': ..., 'vs_ppo_shuffled': ..., 'vs_il': ...}: `name` paired with each
     reference that ran (and is
     not `name`), as `PairedComparison.to_dict()`."""
@@ -477,9 +561,12 @@ def paired_entries(name: str, outcomes: dict[str, Outcomes | None],
     return out
 
 
-def method_stats(name: str, by_name: dict[str, list[dict[str, Any]]],
-                 outcomes: dict[str, Outcomes | None], config: BootstrapConfig
-                 ) -> dict[str, Any]:
+def method_stats(
+    name: str,
+    by_name: dict[str, list[dict[str, Any]]],
+    outcomes: dict[str, Outcomes | None],
+    config: BootstrapConfig,
+) -> dict[str, Any]:
     """metric -> seed_stats over the runs of `name`, and its paired entries."""
     return {**aggregate_runs(by_name[name]), **paired_entries(name, outcomes, config)}
 
@@ -495,39 +582,51 @@ def _cell(stats: dict[str, Any], key: str) -> str:
 def markdown(report: dict[str, Any]) -> str:
     """The methods x metrics table and the sweeps' tables."""
     meta = report['meta']
-    lines = [f'# RL comparison ({meta["config"]} config)\n',
-             f'{meta.get("eval_split", "test").capitalize()} split, first '
-             f'{len(meta["scenes"])} scenes x {len(meta["modes"])} agent '
-             f'mode(s) ({", ".join(meta["modes"])}), one greedy episode each; '
-             f'{meta["updates"]} PPO updates of {meta["num_envs"]} envs x {meta["num_steps"]} '
-             f'steps per run; mean ± sample std over training seeds (n).'
-             + (' SMOKE RUN: numbers mean nothing.' if meta['smoke'] else '') + '\n',
-             '| method | n | ' + ' | '.join(HEADERS[k] for k in METRICS) + ' |',
-             '|' + '---|' * (len(METRICS) + 2)]
+    lines = [
+        f'# RL comparison ({meta["config"]} config)\n',
+        f'{meta.get("eval_split", "test").capitalize()} split, first '
+        f'{len(meta["scenes"])} scenes x {len(meta["modes"])} agent '
+        f'mode(s) ({", ".join(meta["modes"])}), one greedy episode each; '
+        f'{meta["updates"]} PPO updates of {meta["num_envs"]} envs x {meta["num_steps"]} '
+        f'steps per run; mean ± sample std over training seeds (n).'
+        + (' SMOKE RUN: numbers mean nothing.' if meta['smoke'] else '')
+        + '\n',
+        '| method | n | ' + ' | '.join(HEADERS[k] for k in METRICS) + ' |',
+        '|' + '---|' * (len(METRICS) + 2),
+    ]
     for name, stats in report['methods'].items():
         n = len(report['runs'][name]['seeds'])
-        lines.append(f'| {name} | {n} | ' + ' | '.join(_cell(stats, k) for k in METRICS)
-                     + ' |')
+        lines.append(f'| {name} | {n} | ' + ' | '.join(_cell(stats, k) for k in METRICS) + ' |')
     for key, ref in PAIRED_REFERENCES.items():
-        against = {name: stats[key] for name, stats in report['methods'].items()
-                   if key in stats}
-        against.update({f'{axis} = {v}': stats[key] for axis, points in
-                        report['sweeps'].items() for v, stats in points.items() if key in stats})
+        against = {name: stats[key] for name, stats in report['methods'].items() if key in stats}
+        against.update(
+            {
+                f'{axis} = {v}': stats[key]
+                for axis, points in report['sweeps'].items()
+                for v, stats in points.items()
+                if key in stats
+            }
+        )
         if against:
-            lines += [f'\n## Paired with {ref} on the same scenes\n',
-                      f'Differences to {ref} of the per-scene outcomes (means over seeds) '
-                      f'with their 95 % bootstrap interval over scenes (a scene\'s agent modes '
-                      f'resampled together); McNemar\'s exact p where both are single runs.\n',
-                      paired_table(against, ref).rstrip('\n')]
+            lines += [
+                f'\n## Paired with {ref} on the same scenes\n',
+                f'Differences to {ref} of the per-scene outcomes (means over seeds) '
+                f"with their 95 % bootstrap interval over scenes (a scene's agent modes "
+                f"resampled together); McNemar's exact p where both are single runs.\n",
+                paired_table(against, ref).rstrip('\n'),
+            ]
     for axis, points in report['sweeps'].items():
         other = 'H = 6' if axis == 'K' else 'K = 5'
-        lines += [f'\n## {axis} sweep (gsdrive, {other})\n',
-                  f'| {axis} | n | ' + ' | '.join(HEADERS[k] for k in SWEEP_METRICS) + ' |',
-                  '|' + '---|' * (len(SWEEP_METRICS) + 2)]
+        lines += [
+            f'\n## {axis} sweep (gsdrive, {other})\n',
+            f'| {axis} | n | ' + ' | '.join(HEADERS[k] for k in SWEEP_METRICS) + ' |',
+            '|' + '---|' * (len(SWEEP_METRICS) + 2),
+        ]
         for v, stats in points.items():
             n = len(stats['er']['seeds'])
-            lines.append(f'| {v} | {n} | ' + ' | '.join(_cell(stats, k) for k in SWEEP_METRICS)
-                         + ' |')
+            lines.append(
+                f'| {v} | {n} | ' + ' | '.join(_cell(stats, k) for k in SWEEP_METRICS) + ' |'
+            )
     lines += ['\nRAD-style baseline: what the sim cannot express (`baselines.RAD_GAPS`):\n']
     lines += [f'- {gap}' for gap in meta['rad_gaps']]
     return '\n'.join(lines) + '\n'
@@ -541,7 +640,7 @@ def run(args: Args) -> dict[str, Any]:
     args = args.resolved()
     if args.threads:
         torch.set_num_threads(args.threads)
-    scenes = list(split_seeds(args.eval_split))[:args.test_count]
+    scenes = list(split_seeds(args.eval_split))[: args.test_count]
     jobs, sweeps = make_jobs(args)
     t0 = time.perf_counter()
     by_name: dict[str, list[dict[str, Any]]] = {}
@@ -560,45 +659,76 @@ def run(args: Args) -> dict[str, Any]:
     trainer = trainer_args(args, args.seeds[0], args.init)
     for name, o in outcomes.items():
         if o is None:
-            log.warning('%s: a result file has no per-episode outcomes; no paired '
-                        'differences (remove runs/%s/*.json to re-evaluate)', name, name)
+            log.warning(
+                '%s: a result file has no per-episode outcomes; no paired '
+                'differences (remove runs/%s/*.json to re-evaluate)',
+                name,
+                name,
+            )
     report: dict[str, Any] = {
-        'meta': {'config': args.config, 'updates': args.updates, 'seeds': list(args.seeds),
-                 'preset': args.preset,
-                 'learning_rate': trainer.ppo.learning_rate, 'kl_coef': trainer.ppo.kl_coef,
-                 'ent_coef': [trainer.ppo.ent_coef_start, trainer.ppo.ent_coef_end],
-                 'logit_scale': trainer.rl.logit_scale, 'freeze': trainer.rl.freeze,
-                 'alpha_l': trainer.rl.alpha_l, 'critic': trainer.rl.critic,
-                 'probe_variant': args.probe_variant, 'value_norm': args.value_norm,
-                 'cycle': (None if args.cycle_episodes is None else dataclasses.asdict(
-                     CycleConfig(episodes=args.cycle_episodes))),
-                 'num_envs': trainer.ppo.num_envs, 'num_steps': trainer.ppo.num_steps,
-                 'training_scenes': {'train': args.scene_count, 'hazard_train':
-                                     args.hazard_count},
-                 'eval_split': args.eval_split, 'scenes': scenes,
-                 'modes': list(args.modes), 'smoke': args.smoke,
-                 'init': None if args.init is None else str(args.init),
-                 'metrics': METRICS, 'std': 'sample std over seeds (ddof=1); 0 for one seed',
-                 'rad_gaps': list(RAD_GAPS), 'bootstrap': args.bootstrap.to_dict(),
-                 'wall_s': round(time.perf_counter() - t0, 1)},
-        'methods': {name: method_stats(name, by_name, outcomes, args.bootstrap)
-                    for name in args.methods},
-        'sweeps': {axis: {str(v): method_stats(name, by_name, outcomes, args.bootstrap)
-                          for v, name in points.items()}
-                   for axis, points in sweeps.items()},
-        'runs': {name: {'seeds': [r['seed'] for r in runs],
-                        'config': {k: v for k, v in runs[0].items()
-                                   if k in ('init', 'action_head', 'sim_reward', 'trainer')},
-                        'train_wall_s': [r.get('train_wall_s') for r in runs],
-                        'eval_wall_s': [r['eval_wall_s'] for r in runs]}
-                 for name, runs in by_name.items()},
+        'meta': {
+            'config': args.config,
+            'updates': args.updates,
+            'seeds': list(args.seeds),
+            'preset': args.preset,
+            'learning_rate': trainer.ppo.learning_rate,
+            'kl_coef': trainer.ppo.kl_coef,
+            'ent_coef': [trainer.ppo.ent_coef_start, trainer.ppo.ent_coef_end],
+            'logit_scale': trainer.rl.logit_scale,
+            'freeze': trainer.rl.freeze,
+            'alpha_l': trainer.rl.alpha_l,
+            'critic': trainer.rl.critic,
+            'probe_variant': args.probe_variant,
+            'value_norm': args.value_norm,
+            'cycle': (
+                None
+                if args.cycle_episodes is None
+                else dataclasses.asdict(CycleConfig(episodes=args.cycle_episodes))
+            ),
+            'num_envs': trainer.ppo.num_envs,
+            'num_steps': trainer.ppo.num_steps,
+            'training_scenes': {'train': args.scene_count, 'hazard_train': args.hazard_count},
+            'eval_split': args.eval_split,
+            'scenes': scenes,
+            'modes': list(args.modes),
+            'smoke': args.smoke,
+            'init': None if args.init is None else str(args.init),
+            'metrics': METRICS,
+            'std': 'sample std over seeds (ddof=1); 0 for one seed',
+            'rad_gaps': list(RAD_GAPS),
+            'bootstrap': args.bootstrap.to_dict(),
+            'wall_s': round(time.perf_counter() - t0, 1),
+        },
+        'methods': {
+            name: method_stats(name, by_name, outcomes, args.bootstrap) for name in args.methods
+        },
+        'sweeps': {
+            axis: {
+                str(v): method_stats(name, by_name, outcomes, args.bootstrap)
+                for v, name in points.items()
+            }
+            for axis, points in sweeps.items()
+        },
+        'runs': {
+            name: {
+                'seeds': [r['seed'] for r in runs],
+                'config': {
+                    k: v
+                    for k, v in runs[0].items()
+                    if k in ('init', 'action_head', 'sim_reward', 'trainer')
+                },
+                'train_wall_s': [r.get('train_wall_s') for r in runs],
+                'eval_wall_s': [r['eval_wall_s'] for r in runs],
+            }
+            for name, runs in by_name.items()
+        },
     }
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / 'results.json').write_text(
-        json.dumps(report, indent=1, default=json_default) + '\n')
+        json.dumps(report, indent=1, default=json_default) + '\n'
+    )
     (args.out / 'results.md').write_text(markdown(report))
     return report
-
 
 
 def main() -> None:

@@ -127,14 +127,21 @@ class Args:
     """torch threads (0: torch's default)."""
 
     def __post_init__(self) -> None:
-        if min(self.iterations, self.steps_per_iteration, self.wave,
-               self.episodes_per_scene) < 1 or self.scenes_per_iteration < 0:
-            raise ValueError('iterations, steps_per_iteration, wave and episodes_per_scene '
-                             'must be >= 1, scenes_per_iteration >= 0')
+        if (
+            min(self.iterations, self.steps_per_iteration, self.wave, self.episodes_per_scene) < 1
+            or self.scenes_per_iteration < 0
+        ):
+            raise ValueError(
+                'iterations, steps_per_iteration, wave and episodes_per_scene '
+                'must be >= 1, scenes_per_iteration >= 0'
+            )
         if not (0.0 <= self.beta0 <= 1.0 and 0.0 <= self.beta_decay <= 1.0):
             raise ValueError('beta0 and beta_decay must be in [0, 1]')
-        if self.train_scenes < 0 or self.hazard_scenes < 0 or \
-                self.train_scenes + self.hazard_scenes < 1:
+        if (
+            self.train_scenes < 0
+            or self.hazard_scenes < 0
+            or self.train_scenes + self.hazard_scenes < 1
+        ):
             raise ValueError('drive at least one training scene')
         bad = set(self.modes) - {'log_replay', 'reactive'}
         if bad or not self.modes:
@@ -143,7 +150,7 @@ class Args:
 
 def beta(args: Args, iteration: int, has_policy: bool) -> float:
     """The expert's share of the executed actions in an iteration."""
-    return args.beta0 * args.beta_decay ** iteration if has_policy else 1.0
+    return args.beta0 * args.beta_decay**iteration if has_policy else 1.0
 
 
 @dataclass
@@ -164,29 +171,42 @@ def _scenes(args: Args, iteration: int) -> list[tuple[int, bool]]:
     """The (scene seed, reactive) pairs an iteration drives: its share of the training
     scenes (`scenes_per_iteration` of them, rotating, so that successive iterations cover
     all), in every agent mode."""
-    seeds = list(split_seeds('train'))[:args.train_scenes]
+    seeds = list(split_seeds('train'))[: args.train_scenes]
     if args.hazard_scenes:
-        seeds += list(split_seeds('hazard_train'))[:args.hazard_scenes]
+        seeds += list(split_seeds('hazard_train'))[: args.hazard_scenes]
     k = args.scenes_per_iteration or len(seeds)
     start = (iteration * k) % len(seeds)
     mine = [seeds[(start + i) % len(seeds)] for i in range(min(k, len(seeds)))]
     return [(s, m == 'reactive') for s in mine for m in args.modes]
 
 
-def _policy_images(sim: Simulator, state: SimState, b: int, rig: CameraRig, cfg: PolicyConfig,
-                   ) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
+def _policy_images(
+    sim: Simulator,
+    state: SimState,
+    b: int,
+    rig: CameraRig,
+    cfg: PolicyConfig,
+) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
     """Element b's images (for the policy) and the same resized to the policy input (for
     the sample: as `training.data` resizes recorded ones)."""
     full = list(sim.render_rgb8(state, rig, b))
     size = (cfg.image_width, cfg.image_height)
-    small = {c.name: cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-             for c, img in zip(rig.cameras, full, strict=True)}
+    small = {
+        c.name: cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        for c, img in zip(rig.cameras, full, strict=True)
+    }
     return full, small
 
 
-def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: PolicyConfig,
-            rig: CameraRig | None, progress: bool = True,
-            visited: list[tuple[Simulator, SimState]] | None = None) -> list[Sample]:
+def collect(
+    args: Args,
+    iteration: int,
+    policy: GSDrivePolicy | None,
+    cfg: PolicyConfig,
+    rig: CameraRig | None,
+    progress: bool = True,
+    visited: list[tuple[Simulator, SimState]] | None = None,
+) -> list[Sample]:
     """Drive the iteration's training scenes in every agent mode with the mixture (E
     episodes each, batched in the scene's simulator); label every visited state.
     AnchorGridMismatch when `cfg`'s anchor grid is not the simulator's.
@@ -196,33 +216,53 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
             the order of the returned samples (for checking the labels).
     """
     b_mix = beta(args, iteration, policy is not None)
-    sim_cfg = SimConfig(reset_lateral_noise_m=args.reset_lateral_noise_m,
-                        reset_yaw_noise_rad=args.reset_yaw_noise_rad,
-                        reset_speed_noise_mps=args.reset_speed_noise_mps)
+    sim_cfg = SimConfig(
+        reset_lateral_noise_m=args.reset_lateral_noise_m,
+        reset_yaw_noise_rad=args.reset_yaw_noise_rad,
+        reset_speed_noise_mps=args.reset_speed_noise_mps,
+    )
     check_grid_hash(cfg.grid.hash, sim_cfg.anchor_grid, f'policy config {cfg.name!r}')
     rng = np.random.default_rng([args.seed, iteration, 7])
-    schedule = DeviationSchedule(args.deviation_probability, 1, args.deviation_max_steps,
-                                 args.deviation_lateral_m)
+    schedule = DeviationSchedule(
+        args.deviation_probability, 1, args.deviation_max_steps, args.deviation_lateral_m
+    )
     device = torch.device(args.device)
     n_ep = args.episodes_per_scene
     jobs = _scenes(args, iteration)
-    intr = ({c.name: c.intrinsics.scaled(cfg.image_width, cfg.image_height)
-             for c in rig.cameras} if cfg.use_images and rig is not None else {})
+    intr = (
+        {c.name: c.intrinsics.scaled(cfg.image_width, cfg.image_height) for c in rig.cameras}
+        if cfg.use_images and rig is not None
+        else {}
+    )
     out: list[Sample] = []
-    bar = tqdm(total=len(jobs), desc=f'collect {iteration} (beta {b_mix:.2f})',
-               disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        total=len(jobs),
+        desc=f'collect {iteration} (beta {b_mix:.2f})',
+        disable=not progress,
+        dynamic_ncols=True,
+    )
     for w0 in range(0, len(jobs), args.wave):
         scenes = []
-        for seed, reactive in jobs[w0:w0 + args.wave]:
-            sim = Simulator(cached_scenario(seed),
-                            dataclasses.replace(sim_cfg, reactive_agents=reactive), device)
+        for seed, reactive in jobs[w0 : w0 + args.wave]:
+            sim = Simulator(
+                cached_scenario(seed),
+                dataclasses.replace(sim_cfg, reactive_agents=reactive),
+                device,
+            )
             mode = 'reactive' if reactive else 'log_replay'
-            resets = [int(x) for x in rng.integers(2 ** 31, size=n_ep)]
-            scenes.append(_Scene(f'dagger/iter_{iteration}/{seed}/{mode}', sim, Expert(sim),
-                                 sim.reset_batch(resets),
-                                 Deviator(schedule, n_ep, np.random.default_rng(resets)),
-                                 [[] for _ in range(n_ep)], np.ones(n_ep, dtype=bool),
-                                 [[] for _ in range(n_ep)]))
+            resets = [int(x) for x in rng.integers(2**31, size=n_ep)]
+            scenes.append(
+                _Scene(
+                    f'dagger/iter_{iteration}/{seed}/{mode}',
+                    sim,
+                    Expert(sim),
+                    sim.reset_batch(resets),
+                    Deviator(schedule, n_ep, np.random.default_rng(resets)),
+                    [[] for _ in range(n_ep)],
+                    np.ones(n_ep, dtype=bool),
+                    [[] for _ in range(n_ep)],
+                )
+            )
         while any(sc.live.any() for sc in scenes):
             active = [sc for sc in scenes if sc.live.any()]
             obs, images = [], []
@@ -230,15 +270,18 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
                 sim, st = sc.sim, sc.state
                 seen = []  # per live episode: its small images and its wire-type inputs
                 for e in np.flatnonzero(sc.live):
-                    full, small = (_policy_images(sim, st, int(e), rig, cfg)
-                                   if cfg.use_images else (None, {}))
-                    inputs = (sim.ego_state(st, int(e)), sim.route(st, int(e)),
-                              sim.detections(st, int(e)))
+                    full, small = (
+                        _policy_images(sim, st, int(e), rig, cfg) if cfg.use_images else (None, {})
+                    )
+                    inputs = (
+                        sim.ego_state(st, int(e)),
+                        sim.route(st, int(e)),
+                        sim.detections(st, int(e)),
+                    )
                     seen.append((small, inputs))
                     if policy is not None and b_mix < 1.0:
                         ego, route, dets = inputs
-                        obs.append(observation_from_core(full, rig, ego, route, dets, cfg,
-                                                         device))
+                        obs.append(observation_from_core(full, rig, ego, route, dets, cfg, device))
                 images.append(seen)
             actions = None
             if obs:
@@ -255,13 +298,23 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
                     small, (ego, route, dets) = seen[k]
                     if visited is not None:
                         sc.visited[e].append((sim, st.select(e)))
-                    sc.samples[e].append(Sample(
-                        f'{sc.name}/{e}', ego.stamp_ns, small, intr, rig, dets, ego, route,
-                        plan.trajectory_xy[e].cpu().numpy().astype(np.float32),
-                        (int(plan.action_xy[e, 0]), int(plan.action_xy[e, 1]))))
+                    sc.samples[e].append(
+                        Sample(
+                            f'{sc.name}/{e}',
+                            ego.stamp_ns,
+                            small,
+                            intr,
+                            rig,
+                            dets,
+                            ego,
+                            route,
+                            plan.trajectory_xy[e].cpu().numpy().astype(np.float32),
+                            (int(plan.action_xy[e, 0]), int(plan.action_xy[e, 1])),
+                        )
+                    )
                     if actions is not None:
                         if rng.random() >= b_mix:
-                            wp[e] = sim.waypoint_from_action(actions[row:row + 1])[0]
+                            wp[e] = sim.waypoint_from_action(actions[row : row + 1])[0]
                         row += 1
                 wp, _ = sc.deviator(wp)
                 sc.state, res = sim.step(st, wp)
@@ -277,16 +330,24 @@ def collect(args: Args, iteration: int, policy: GSDrivePolicy | None, cfg: Polic
     return out
 
 
-def _new_policy(cfg: PolicyConfig, samples: Sequence[Sample], gen: torch.Generator,
-                device: torch.device) -> GSDrivePolicy:
+def _new_policy(
+    cfg: PolicyConfig, samples: Sequence[Sample], gen: torch.Generator, device: torch.device
+) -> GSDrivePolicy:
     gt = torch.from_numpy(np.stack([s.future_xy for s in samples]))
     clusters = kmeans_trajectories(gt, cfg.flow.num_modes, gen)
     return GSDrivePolicy(cfg, clusters.centers).to(device)
 
 
-def train_stage(args: Args, iteration: int, data: Batches, policy: GSDrivePolicy,
-                optimizer_state: dict | None, rig: CameraRig | None, tb: SummaryWriter,
-                start_step: int = 0) -> tuple[GSDrivePolicy, dict]:
+def train_stage(
+    args: Args,
+    iteration: int,
+    data: Batches,
+    policy: GSDrivePolicy,
+    optimizer_state: dict | None,
+    rig: CameraRig | None,
+    tb: SummaryWriter,
+    start_step: int = 0,
+) -> tuple[GSDrivePolicy, dict]:
     """`steps_per_iteration` IL steps on the aggregate (resuming at `start_step`)."""
     # Deterministic in (seed, iteration, start step): a resumed stage draws anew from where
     # it stopped (the same run uninterrupted draws other batches from there on).
@@ -303,17 +364,24 @@ def train_stage(args: Args, iteration: int, data: Batches, policy: GSDrivePolicy
     policy.train()
     partial = args.out_dir / 'ckpt' / f'iter_{iteration}.partial.pt'
     global_step = iteration * total
-    bar = tqdm(range(start_step, total), initial=start_step, total=total,
-               desc=f'train {iteration}', dynamic_ncols=True)
+    bar = tqdm(
+        range(start_step, total),
+        initial=start_step,
+        total=total,
+        desc=f'train {iteration}',
+        dynamic_ncols=True,
+    )
     for step in bar:
         for group in opt.param_groups:
             group['lr'] = args.lr * lr_factor(step, args.warmup_steps, total)
-        loss, grad = il_step(policy, data, labels, gen, args.batch_size, loss_cfg, opt, params,
-                             args.grad_clip)
+        loss, grad = il_step(
+            policy, data, labels, gen, args.batch_size, loss_cfg, opt, params, args.grad_clip
+        )
         total_loss = float(loss.total.detach())
         if not math.isfinite(total_loss):
-            raise FloatingPointError(f'IL loss became {total_loss} at iteration '
-                                     f'{iteration} step {step}')
+            raise FloatingPointError(
+                f'IL loss became {total_loss} at iteration {iteration} step {step}'
+            )
         if step % 20 == 0 or step == total - 1:
             for name, value in loss._asdict().items():
                 tb.add_scalar(f'losses/{name}', float(value), global_step + step)
@@ -321,8 +389,14 @@ def train_stage(args: Args, iteration: int, data: Batches, policy: GSDrivePolicy
             tb.add_scalar('charts/lr', opt.param_groups[0]['lr'], global_step + step)
             bar.set_postfix(loss=f'{total_loss:.3f}', mse=f'{float(loss.mse):.3f}')
         if (step + 1) % args.checkpoint_every == 0 and step + 1 < total:
-            save_checkpoint(partial, policy, step + 1, rig, opt.state_dict(),
-                            {'iteration': iteration, 'stage_step': step + 1})
+            save_checkpoint(
+                partial,
+                policy,
+                step + 1,
+                rig,
+                opt.state_dict(),
+                {'iteration': iteration, 'stage_step': step + 1},
+            )
     policy.eval()
     partial.unlink(missing_ok=True)
     return policy, opt.state_dict()
@@ -331,34 +405,51 @@ def train_stage(args: Args, iteration: int, data: Batches, policy: GSDrivePolicy
 def validate(args: Args, policy: GSDrivePolicy, rig: CameraRig | None) -> dict:
     """Greedy closed loop on the first `val_scenes` val seeds, both agent modes, beside
     constant velocity (paired)."""
-    seeds = list(split_seeds('val'))[:args.val_scenes]
-    drivers = {'policy': closed_loop.policy_driver(policy, rig), 'constant_velocity':
-               constant_velocity_driver}
-    results = closed_loop.evaluate_methods(drivers, seeds, (False, True), SimConfig(),
-                                           device=args.device, progress=True)
+    seeds = list(split_seeds('val'))[: args.val_scenes]
+    drivers = {
+        'policy': closed_loop.policy_driver(policy, rig),
+        'constant_velocity': constant_velocity_driver,
+    }
+    results = closed_loop.evaluate_methods(
+        drivers, seeds, (False, True), SimConfig(), device=args.device, progress=True
+    )
     summary = closed_loop.summarise(results)
     paired = closed_loop.paired_report(results, 'constant_velocity')
     outcomes: dict[str, int] = {}
     for r in results:
         if r.method == 'policy':
             outcomes[r.trace.outcome] = outcomes.get(r.trace.outcome, 0) + 1
-    return {'summary': summary, 'paired': paired, 'policy_outcomes': outcomes,
-            'episodes': [{'method': r.method, 'scene_seed': r.scene_seed,
-                          'reactive': r.reactive, 'outcome': r.trace.outcome}
-                         for r in results]}
+    return {
+        'summary': summary,
+        'paired': paired,
+        'policy_outcomes': outcomes,
+        'episodes': [
+            {
+                'method': r.method,
+                'scene_seed': r.scene_seed,
+                'reactive': r.reactive,
+                'outcome': r.trace.outcome,
+            }
+            for r in results
+        ],
+    }
 
 
 def _val_row(iteration: int, val: dict, wall: dict) -> dict:
     agg = val['summary']['policy']['all']
     n = sum(val['policy_outcomes'].values())
     o = val['policy_outcomes']
-    return {'iteration': iteration, 'sr': agg['success_rate'], 'cr': agg['collision_rate'],
-            'er': agg['episode_reward'],
-            'off_road': (o.get('off_road', 0) + o.get('deviated', 0)
-                         + o.get('wrong_way', 0)) / max(n, 1),
-            'static_collision': o.get('collided_static', 0) / max(n, 1),
-            'cv_sr': val['summary']['constant_velocity']['all']['success_rate'],
-            **{f'wall_{k}_s': round(v, 1) for k, v in wall.items()}}
+    return {
+        'iteration': iteration,
+        'sr': agg['success_rate'],
+        'cr': agg['collision_rate'],
+        'er': agg['episode_reward'],
+        'off_road': (o.get('off_road', 0) + o.get('deviated', 0) + o.get('wrong_way', 0))
+        / max(n, 1),
+        'static_collision': o.get('collided_static', 0) / max(n, 1),
+        'cv_sr': val['summary']['constant_velocity']['all']['success_rate'],
+        **{f'wall_{k}_s': round(v, 1) for k, v in wall.items()},
+    }
 
 
 def run(args: Args) -> dict:
@@ -373,11 +464,15 @@ def run(args: Args) -> dict:
     mine = {k: str(v) for k, v in asdict(args).items()}
     if args_json.exists():
         old = json.loads(args_json.read_text())
-        diff = {k for k in mine if k not in ('iterations', 'threads', 'device')
-                and old.get(k) != mine[k]}
+        diff = {
+            k
+            for k in mine
+            if k not in ('iterations', 'threads', 'device') and old.get(k) != mine[k]
+        }
         if diff:
-            raise ValueError(f'{out} holds a run with other settings ({sorted(diff)}); use '
-                             'another --out-dir')
+            raise ValueError(
+                f'{out} holds a run with other settings ({sorted(diff)}); use another --out-dir'
+            )
     args_json.write_text(json.dumps(mine, indent=1) + '\n')
     tb = SummaryWriter(str(out / 'tb'))
     policy: GSDrivePolicy | None = None
@@ -405,8 +500,7 @@ def run(args: Args) -> dict:
             new = collect(args, it, policy, cfg, rig)
             save_samples(data_path, new)
             wall['collect'] = time.monotonic() - t0
-            log.info('iteration %d: %d samples collected in %.0f s', it, len(new),
-                     wall['collect'])
+            log.info('iteration %d: %d samples collected in %.0f s', it, len(new), wall['collect'])
         data.extend(new)
         tb.add_scalar('data/samples', len(data), it)
         if ck_path.exists():
@@ -424,29 +518,35 @@ def run(args: Args) -> dict:
             elif policy is None:
                 gen = torch.Generator().manual_seed(args.seed)
                 policy = _new_policy(cfg, data, gen, device)
-            policy, opt_state = train_stage(args, it, batches, policy, opt_state, rig, tb,
-                                            start)
+            policy, opt_state = train_stage(args, it, batches, policy, opt_state, rig, tb, start)
             meta = {'iteration': it, 'samples': len(data), 'beta': beta(args, it, True)}
-            save_checkpoint(ck_path, policy, (it + 1) * args.steps_per_iteration, rig,
-                            opt_state, meta)
-            save_checkpoint(out / 'last.pt', policy, (it + 1) * args.steps_per_iteration, rig,
-                            opt_state, meta)
+            save_checkpoint(
+                ck_path, policy, (it + 1) * args.steps_per_iteration, rig, opt_state, meta
+            )
+            save_checkpoint(
+                out / 'last.pt', policy, (it + 1) * args.steps_per_iteration, rig, opt_state, meta
+            )
             wall['train'] = time.monotonic() - t0
         val_path = out / 'val' / f'iter_{it}.json'
         if not val_path.exists():
             t0 = time.monotonic()
             val = validate(args, policy, rig)
             wall['val'] = time.monotonic() - t0
-            val_path.write_text(json.dumps(val, indent=1, default=closed_loop.json_default)
-                                + '\n')
+            val_path.write_text(json.dumps(val, indent=1, default=closed_loop.json_default) + '\n')
             row = _val_row(it, val, wall)
             row['samples'] = len(data)
             scores = [r for r in scores if r['iteration'] != it] + [row]
             scores_path.write_text(json.dumps(scores, indent=1) + '\n')
             for key in ('sr', 'cr', 'er', 'off_road'):
                 tb.add_scalar(f'val/{key}', row[key], it)
-            log.info('iteration %d val: SR %.3f CR %.3f off-road %.3f (CV SR %.3f)', it,
-                     row['sr'], row['cr'], row['off_road'], row['cv_sr'])
+            log.info(
+                'iteration %d val: SR %.3f CR %.3f off-road %.3f (CV SR %.3f)',
+                it,
+                row['sr'],
+                row['cr'],
+                row['off_road'],
+                row['cv_sr'],
+            )
     tb.close()
     return {'scores': scores, 'last': str(out / 'last.pt')}
 

@@ -60,10 +60,15 @@ class DatasetConfig:
     stamp_tolerance_ns: int = 50_000_000
 
     def __post_init__(self) -> None:
-        if (self.image_width == 0) != (self.image_height == 0) or self.image_width < 0 \
-                or self.image_height < 0:
-            raise ValueError(f'image size must be positive (or 0x0 for none), got '
-                             f'{self.image_width}x{self.image_height}')
+        if (
+            (self.image_width == 0) != (self.image_height == 0)
+            or self.image_width < 0
+            or self.image_height < 0
+        ):
+            raise ValueError(
+                f'image size must be positive (or 0x0 for none), got '
+                f'{self.image_width}x{self.image_height}'
+            )
 
     @property
     def with_images(self) -> bool:
@@ -110,14 +115,17 @@ def _resize(frame: Frame, config: DatasetConfig) -> tuple[dict, dict]:
     if not config.with_images:
         return {}, {}
     size = (config.image_width, config.image_height)
-    images = {name: cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-              for name, img in frame.images.items()}
+    images = {
+        name: cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        for name, img in frame.images.items()
+    }
     intr = {name: i.scaled(*size) for name, i in frame.intrinsics.items()}
     return images, intr
 
 
-def episode_samples(path: str | Path, config: DatasetConfig = DatasetConfig(),
-                    on_error: str = 'raise') -> list[Sample]:
+def episode_samples(
+    path: str | Path, config: DatasetConfig = DatasetConfig(), on_error: str = 'raise'
+) -> list[Sample]:
     """Every complete sample of an episode MCAP, in file order (episode by episode when
     it holds several).
 
@@ -129,8 +137,9 @@ def episode_samples(path: str | Path, config: DatasetConfig = DatasetConfig(),
     return _episode_samples(path, config, on_error)[0]
 
 
-def _episode_samples(path: str | Path, config: DatasetConfig,
-                     on_error: str) -> tuple[list[Sample], str]:
+def _episode_samples(
+    path: str | Path, config: DatasetConfig, on_error: str
+) -> tuple[list[Sample], str]:
     """`episode_samples`, and why there are none ('' when there are some)."""
     reader = EpisodeReader(path, on_error=on_error)
     read = list(reader)
@@ -149,8 +158,11 @@ def _episode_samples(path: str | Path, config: DatasetConfig,
         for j in range(1, spec.num_points + 1):
             target = f.stamp_ns + j * dt_ns
             k = int(np.searchsorted(own_stamps, target))
-            near = [s for s in own_stamps[max(k - 1, 0):k + 1] if abs(s - target)
-                    <= config.stamp_tolerance_ns]
+            near = [
+                s
+                for s in own_stamps[max(k - 1, 0) : k + 1]
+                if abs(s - target) <= config.stamp_tolerance_ns
+            ]
             if not near:
                 break
             future.append(own[int(near[0])].ego)
@@ -164,29 +176,48 @@ def _episode_samples(path: str | Path, config: DatasetConfig,
             ix, iy = config.grid.nearest(fut[0, 0], fut[0, 1])
             action = (int(ix), int(iy))
         images, intr = _resize(f, config)
-        samples.append(Sample(str(path), f.stamp_ns, images, intr, f.rig, f.detections,
-                              f.ego, f.route, fut.astype(np.float32), action,
-                              f.episode_index))
-    log.info('%s: %d episode(s), %d frames, %d samples', path, len(by_stamp), len(frames),
-             len(samples))
+        samples.append(
+            Sample(
+                str(path),
+                f.stamp_ns,
+                images,
+                intr,
+                f.rig,
+                f.detections,
+                f.ego,
+                f.route,
+                fut.astype(np.float32),
+                action,
+                f.episode_index,
+            )
+        )
+    log.info(
+        '%s: %d episode(s), %d frames, %d samples', path, len(by_stamp), len(frames), len(samples)
+    )
     return samples, '' if samples else _why_no_samples(reader, read, frames, config)
 
 
-def _why_no_samples(reader: EpisodeReader, read: list[Frame], frames: list[Frame],
-                    config: DatasetConfig) -> str:
+def _why_no_samples(
+    reader: EpisodeReader, read: list[Frame], frames: list[Frame], config: DatasetConfig
+) -> str:
     """What an episode file without samples lacks, in words."""
     t = reader.topics
     if not read:
-        return (f'no frames: no camera images under {t.namespace or "/"} (the topics the '
-                f'file was recorded with; {reader.frames_dropped} frames dropped for '
-                'missing cameras)')
+        return (
+            f'no frames: no camera images under {t.namespace or "/"} (the topics the '
+            f'file was recorded with; {reader.frames_dropped} frames dropped for '
+            'missing cameras)'
+        )
     if not frames:
         return f'{len(read)} frames, none with odometry ({t.odometry})'
-    longest = max(sum(1 for f in frames if f.episode_index == e)
-                  for e in {f.episode_index for f in frames})
-    return (f'{len(frames)} frames, but no frame has the {config.spec.num_points} future '
-            f'poses ({config.spec.num_points * config.spec.dt_s:.1f} s) of a sample within '
-            f'its episode (the longest has {longest} frames)')
+    longest = max(
+        sum(1 for f in frames if f.episode_index == e) for e in {f.episode_index for f in frames}
+    )
+    return (
+        f'{len(frames)} frames, but no frame has the {config.spec.num_points} future '
+        f'poses ({config.spec.num_points * config.spec.dt_s:.1f} s) of a sample within '
+        f'its episode (the longest has {longest} frames)'
+    )
 
 
 class DamagedEpisodeError(EpisodeReadError):
@@ -194,11 +225,15 @@ class DamagedEpisodeError(EpisodeReadError):
     names `--skip-damaged`)."""
 
     def __init__(self, cause: EpisodeReadError) -> None:
-        ValueError.__init__(self, f'{cause} (--skip-damaged skips damaged files, with a '
-                                  'warning naming each)')
+        ValueError.__init__(
+            self, f'{cause} (--skip-damaged skips damaged files, with a warning naming each)'
+        )
         self.path, self.messages_read = cause.path, cause.messages_read
         self.readable_until_ns, self.byte_offset, self.file_size = (
-            cause.readable_until_ns, cause.byte_offset, cause.file_size)
+            cause.readable_until_ns,
+            cause.byte_offset,
+            cause.file_size,
+        )
 
 
 def _sample_file(path: str | Path, config: DatasetConfig) -> list[Sample]:
@@ -212,18 +247,25 @@ def _sample_file(path: str | Path, config: DatasetConfig) -> list[Sample]:
             sizes = {img.shape[:2] for img in s.images.values()}
             want = (config.image_height, config.image_width)
             if sizes != {want}:
-                raise ValueError(f'{path}: images of {sorted(sizes)} [h, w], the config wants '
-                                 f'{want} (a sample file keeps the size it was made at)')
+                raise ValueError(
+                    f'{path}: images of {sorted(sizes)} [h, w], the config wants '
+                    f'{want} (a sample file keeps the size it was made at)'
+                )
         if s.future_xy.shape != (config.spec.num_points, 2):
-            raise ValueError(f'{path}: trajectories of {s.future_xy.shape}, the spec wants '
-                             f'{(config.spec.num_points, 2)}')
+            raise ValueError(
+                f'{path}: trajectories of {s.future_xy.shape}, the spec wants '
+                f'{(config.spec.num_points, 2)}'
+            )
     for s in samples:
         config.grid.check_indices(*s.action_xy)
     return samples
 
 
-def load_samples(paths: Sequence[str | Path], config: DatasetConfig = DatasetConfig(),
-                 skip_damaged: bool = False) -> list[Sample]:
+def load_samples(
+    paths: Sequence[str | Path],
+    config: DatasetConfig = DatasetConfig(),
+    skip_damaged: bool = False,
+) -> list[Sample]:
     """Samples of several episodes (in the order given).
 
     Args:
@@ -258,10 +300,12 @@ def load_samples(paths: Sequence[str | Path], config: DatasetConfig = DatasetCon
             empty[str(p)] = why
             log.warning('%s gave no samples: %s', p, why)
     if skipped:
-        log.warning('skipped %d damaged episode(s) of %d: %s', len(skipped), len(paths),
-                    ', '.join(skipped))
+        log.warning(
+            'skipped %d damaged episode(s) of %d: %s', len(skipped), len(paths), ', '.join(skipped)
+        )
     if not out:
         reasons = '; '.join(f'{p}: {w}' for p, w in empty.items()) or 'no files'
-        raise ValueError(f'no samples in {len(paths)} episode file(s) '
-                         f'({len(skipped)} damaged): {reasons}')
+        raise ValueError(
+            f'no samples in {len(paths)} episode file(s) ({len(skipped)} damaged): {reasons}'
+        )
     return out

@@ -88,10 +88,14 @@ RL_CHECKPOINT = 'gsdrive_small.pt'  # beside the default policy in gsdrive_polic
 IL_CHECKPOINT = 'il_small.pt'  # the IL camera policy (the default before DAgger), beside it
 
 # Method keys of the report, in table order, and their row names.
-METHODS = {'policy_ros': 'default policy, over ROS', 'policy': 'default policy, in-process',
-           'il_policy': 'IL camera policy, in-process',
-           'rl_policy': 'GSDrive RL policy, in-process', 'expert': 'expert (privileged)',
-           'constant_velocity': 'constant velocity'}
+METHODS = {
+    'policy_ros': 'default policy, over ROS',
+    'policy': 'default policy, in-process',
+    'il_policy': 'IL camera policy, in-process',
+    'rl_policy': 'GSDrive RL policy, in-process',
+    'expert': 'expert (privileged)',
+    'constant_velocity': 'constant velocity',
+}
 
 
 class DemoError(RuntimeError):
@@ -132,6 +136,7 @@ class Args:
 
 
 # ---- over ROS --------------------------------------------------------------------------
+
 
 class _Monitor:
     """The demo's own node: step_info and odometry of the sim, and the reset client."""
@@ -175,13 +180,16 @@ class _Monitor:
 
     def recording_everything(self) -> bool:
         """Does the recorder subscribe to every topic the sim publishes?"""
-        sim_topics = [t for t, _ in self.node.get_topic_names_and_types()
-                      if self.topics.owns(t) and any(
-                          i.node_name == SIM_NODE
-                          for i in self.node.get_publishers_info_by_topic(t))]
+        sim_topics = [
+            t
+            for t, _ in self.node.get_topic_names_and_types()
+            if self.topics.owns(t)
+            and any(i.node_name == SIM_NODE for i in self.node.get_publishers_info_by_topic(t))
+        ]
         return bool(sim_topics) and all(
-            any(i.node_name == RECORDER_NODE
-                for i in self.node.get_subscriptions_info_by_topic(t)) for t in sim_topics)
+            any(i.node_name == RECORDER_NODE for i in self.node.get_subscriptions_info_by_topic(t))
+            for t in sim_topics
+        )
 
     def close(self) -> None:
         self.executor.shutdown(timeout_sec=1.0)
@@ -222,16 +230,34 @@ def drive_over_ros(args: Args, seeds: Sequence[int], out: Path) -> list[RosEpiso
     topics = Topics(args.namespace)
     logs, episodes_dir = out / 'logs', out / 'episodes'
     episodes_dir.mkdir(parents=True, exist_ok=True)
-    sim_argv = [executable('gsdrive_sim', 'sim_node'), '--ros-args',
-                '-r', f'__ns:={args.namespace}', '-p', f'scenario_seed:={seeds[0]}',
-                '-p', 'mode:=lockstep', '-p', f'width:={args.width}',
-                '-p', f'height:={args.height}']
-    policy_argv = [executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                   '-r', f'__ns:={args.namespace}']
+    sim_argv = [
+        executable('gsdrive_sim', 'sim_node'),
+        '--ros-args',
+        '-r',
+        f'__ns:={args.namespace}',
+        '-p',
+        f'scenario_seed:={seeds[0]}',
+        '-p',
+        'mode:=lockstep',
+        '-p',
+        f'width:={args.width}',
+        '-p',
+        f'height:={args.height}',
+    ]
+    policy_argv = [
+        executable('gsdrive_policy', 'policy_node'),
+        '--ros-args',
+        '-r',
+        f'__ns:={args.namespace}',
+    ]
     if args.checkpoint is not None:
         policy_argv += ['-p', f'checkpoint:={args.checkpoint.resolve()}']
-    sim_config = {'reactive_agents': False, 'width': args.width, 'height': args.height,
-                  'mode': 'lockstep'}
+    sim_config = {
+        'reactive_agents': False,
+        'width': args.width,
+        'height': args.height,
+        'mode': 'lockstep',
+    }
     record_exe = executable('gsdrive_msgs_py', 'record')
 
     monitor = _Monitor(topics)
@@ -245,15 +271,35 @@ def drive_over_ros(args: Args, seeds: Sequence[int], out: Path) -> list[RosEpiso
         for i, seed in enumerate(seeds):
             t0 = time.monotonic()
             path = episodes_dir / f'{i:02d}_scene_{seed}.mcap'
-            rec = NodeProcess(f'record (scene {seed})', [
-                record_exe, '--ros-args', '-p', f'output:={path}', '-p', 'overwrite:=true',
-                '-r', f'__ns:={args.namespace}', '-p', 'source:=sim',
-                '-p', f"scene_id:='{seed}'", '-p', f'seed:={RESET_SEED}',
-                '-p', f"sim_config_json:='{json.dumps(sim_config)}'"],
-                logs / f'record_{i:02d}.log')
+            rec = NodeProcess(
+                f'record (scene {seed})',
+                [
+                    record_exe,
+                    '--ros-args',
+                    '-p',
+                    f'output:={path}',
+                    '-p',
+                    'overwrite:=true',
+                    '-r',
+                    f'__ns:={args.namespace}',
+                    '-p',
+                    'source:=sim',
+                    '-p',
+                    f"scene_id:='{seed}'",
+                    '-p',
+                    f'seed:={RESET_SEED}',
+                    '-p',
+                    f"sim_config_json:='{json.dumps(sim_config)}'",
+                ],
+                logs / f'record_{i:02d}.log',
+            )
             procs.append(rec)
-            _wait(monitor.recording_everything, args.start_timeout_s,
-                  f'the recorder of scene {seed} to subscribe', procs)
+            _wait(
+                monitor.recording_everything,
+                args.start_timeout_s,
+                f'the recorder of scene {seed} to subscribe',
+                procs,
+            )
             time.sleep(0.5)  # graph seen; let DDS match the endpoints too
             mark = len(monitor.steps_since(0))
             if policy is None:  # the sim's start-up episode is the first scene
@@ -264,15 +310,19 @@ def drive_over_ros(args: Args, seeds: Sequence[int], out: Path) -> list[RosEpiso
             steps = _drive_episode(monitor, mark, seed, procs, args.stall_timeout_s)
             last = steps[-1]
             final_ns = codecs.stamp_to_ns(last.stamp)
-            _wait(lambda fn=final_ns: monitor.last_odom_ns >= fn, 10.0,
-                  'the last observation', procs)
+            _wait(
+                lambda fn=final_ns: monitor.last_odom_ns >= fn, 10.0, 'the last observation', procs
+            )
             time.sleep(0.3)  # the recorder gets what the monitor got
             rc = rec.stop()
             procs.remove(rec)
             if rc != 0:
                 raise DemoError(f'the recorder of scene {seed} exited with {rc}:\n{rec.tail()}')
-            results.append(RosEpisode(seed, path, _outcome(last) or 'unknown', len(steps),
-                                      time.monotonic() - t0))
+            results.append(
+                RosEpisode(
+                    seed, path, _outcome(last) or 'unknown', len(steps), time.monotonic() - t0
+                )
+            )
         codes = {p.name: p.stop() for p in reversed(procs)}
         procs.clear()
         bad = {n: c for n, c in codes.items() if c != 0}
@@ -287,8 +337,7 @@ def drive_over_ros(args: Args, seeds: Sequence[int], out: Path) -> list[RosEpiso
     return results
 
 
-def _reset(monitor: _Monitor, seed: int, procs: Sequence[NodeProcess],
-           timeout_s: float) -> None:
+def _reset(monitor: _Monitor, seed: int, procs: Sequence[NodeProcess], timeout_s: float) -> None:
     client = monitor.reset_client
     _wait(lambda: client.service_is_ready(), timeout_s, 'the sim/reset service', procs)
     future = client.call_async(Reset.Request(scene_id=str(seed), seed=RESET_SEED))
@@ -298,8 +347,9 @@ def _reset(monitor: _Monitor, seed: int, procs: Sequence[NodeProcess],
         raise DemoError(f'reset to scene {seed} failed: {res.message}')
 
 
-def _drive_episode(monitor: _Monitor, mark: int, seed: int, procs: Sequence[NodeProcess],
-                   stall_timeout_s: float) -> list[StepInfo]:
+def _drive_episode(
+    monitor: _Monitor, mark: int, seed: int, procs: Sequence[NodeProcess], stall_timeout_s: float
+) -> list[StepInfo]:
     """Wait (with a progress bar) until the episode's step_info says it ended."""
     limit = cached_scenario(seed).time_limit_steps
     monitor.last_step_wall = time.monotonic()
@@ -313,12 +363,15 @@ def _drive_episode(monitor: _Monitor, mark: int, seed: int, procs: Sequence[Node
             for p in procs:
                 p.check_alive()
             if time.monotonic() - monitor.last_step_wall > stall_timeout_s:
-                raise DemoError(f'scene {seed}: no step for {stall_timeout_s:.0f} s after '
-                                f'step {len(steps)} (logs beside the episodes)')
+                raise DemoError(
+                    f'scene {seed}: no step for {stall_timeout_s:.0f} s after '
+                    f'step {len(steps)} (logs beside the episodes)'
+                )
             time.sleep(0.05)
 
 
 # ---- in-process ------------------------------------------------------------------------
+
 
 def drive_in_process(args: Args, seeds: Sequence[int]) -> list[EpisodeResult]:
     """The policy, the RL policy, the expert and constant velocity on the same scenes,
@@ -337,6 +390,7 @@ def drive_in_process(args: Args, seeds: Sequence[int]) -> list[EpisodeResult]:
 
 def _default_checkpoint() -> Path:
     from gsdrive_policy.ros.share import default_checkpoint
+
     return default_checkpoint()
 
 
@@ -347,13 +401,16 @@ def rl_checkpoint() -> Path:
 
 # ---- report ----------------------------------------------------------------------------
 
+
 def agreement(ros_log: EpisodeLog, trace_log: EpisodeLog) -> dict:
     """How far the ROS episode's ego path is from the in-process one's."""
     n = min(ros_log.t_s.shape[0], trace_log.t_s.shape[0])
     d = np.hypot(ros_log.x_m[:n] - trace_log.x_m[:n], ros_log.y_m[:n] - trace_log.y_m[:n])
-    return {'samples_ros': int(ros_log.t_s.shape[0]),
-            'samples_in_process': int(trace_log.t_s.shape[0]),
-            'max_position_diff_m': float(d.max()) if n else None}
+    return {
+        'samples_ros': int(ros_log.t_s.shape[0]),
+        'samples_in_process': int(trace_log.t_s.shape[0]),
+        'max_position_diff_m': float(d.max()) if n else None,
+    }
 
 
 def _table(rows: dict[str, dict]) -> str:
@@ -366,7 +423,7 @@ def _table(rows: dict[str, dict]) -> str:
 
 
 def run(args: Args) -> dict:
-    seeds = list(split_seeds(args.split))[:args.scenes]
+    seeds = list(split_seeds(args.split))[: args.scenes]
     if not seeds:
         raise ValueError(f'--scenes must be >= 1, got {args.scenes}')
     out = args.out
@@ -383,32 +440,54 @@ def run(args: Args) -> dict:
         ros_logs[ep.scene_seed] = ros_log
         m = episode_metrics(ros_log)
         per_method['policy_ros'].append(m)
-        scenes.append({'scene_seed': ep.scene_seed, 'method': 'policy_ros',
-                       'outcome': ep.outcome, 'steps': ep.steps, 'mcap': str(ep.mcap),
-                       'wall_s': round(ep.wall_s, 1), **m.to_dict()})
+        scenes.append(
+            {
+                'scene_seed': ep.scene_seed,
+                'method': 'policy_ros',
+                'outcome': ep.outcome,
+                'steps': ep.steps,
+                'mcap': str(ep.mcap),
+                'wall_s': round(ep.wall_s, 1),
+                **m.to_dict(),
+            }
+        )
     results: list[EpisodeResult] = []
     t1 = time.perf_counter()
     if args.in_process:
         results = drive_in_process(args, seeds)
         for r in results:
             per_method.setdefault(r.method, []).append(r.metrics)
-            row = {'scene_seed': r.scene_seed, 'method': r.method,
-                   'outcome': r.trace.outcome, 'steps': int(r.trace.reward.shape[0]),
-                   **r.metrics.to_dict()}
+            row = {
+                'scene_seed': r.scene_seed,
+                'method': r.method,
+                'outcome': r.trace.outcome,
+                'steps': int(r.trace.reward.shape[0]),
+                **r.metrics.to_dict(),
+            }
             if r.method == 'policy':
-                row['agreement_with_ros'] = agreement(ros_logs[r.scene_seed],
-                                                      trace_to_log(r.trace))
+                row['agreement_with_ros'] = agreement(
+                    ros_logs[r.scene_seed], trace_to_log(r.trace)
+                )
             scenes.append(row)
     wall_in_process = time.perf_counter() - t1
     summary = {k: aggregate(v) for k, v in per_method.items()}
-    report = {'meta': {'split': args.split, 'seeds': seeds, 'reset_seed': RESET_SEED,
-                       'width': args.width, 'height': args.height,
-                       'checkpoint': str(args.checkpoint or _default_checkpoint()),
-                       'rl_checkpoint': (str(args.rl_checkpoint or rl_checkpoint())
-                                         if args.in_process and args.rl else None),
-                       'wall_s_ros': round(wall_ros, 1),
-                       'wall_s_in_process': round(wall_in_process, 1)},
-              'summary': summary, 'episodes': scenes}
+    report = {
+        'meta': {
+            'split': args.split,
+            'seeds': seeds,
+            'reset_seed': RESET_SEED,
+            'width': args.width,
+            'height': args.height,
+            'checkpoint': str(args.checkpoint or _default_checkpoint()),
+            'rl_checkpoint': (
+                str(args.rl_checkpoint or rl_checkpoint()) if args.in_process and args.rl else None
+            ),
+            'wall_s_ros': round(wall_ros, 1),
+            'wall_s_in_process': round(wall_in_process, 1),
+        },
+        'summary': summary,
+        'episodes': scenes,
+    }
     pictures = _pictures(args, ros, ros_logs, out)
     report['meta']['pictures'] = pictures
     report['meta']['wall_s'] = round(time.perf_counter() - t0, 1)
@@ -427,8 +506,9 @@ def _frames(mcap: Path, topics: Topics) -> list[Frame]:
     return frames
 
 
-def episode_pictures(ep: RosEpisode, ros_log: EpisodeLog, topics: Topics, out: Path,
-                     video: bool) -> dict[str, str]:
+def episode_pictures(
+    ep: RosEpisode, ros_log: EpisodeLog, topics: Topics, out: Path, video: bool
+) -> dict[str, str]:
     """A ROS episode's pictures, all from its MCAP: the bird's-eye view (route, lanes, ego
     path by speed, the detected agents, the failure marker), the six cameras before the
     failure (or at the midpoint) and, with `video`, the MP4 of cameras and bird's-eye view.
@@ -437,23 +517,41 @@ def episode_pictures(ep: RosEpisode, ros_log: EpisodeLog, topics: Topics, out: P
     scenario = cached_scenario(ep.scene_seed)
     boxes = valid = None
     if len(frames) == ros_log.t_s.shape[0]:
-        boxes, valid = vis.track_boxes([
-            (f.detections.track_id, vis.boxes_ego_to_world(
-                f.detections.center_m[:, :2], f.detections.size_m[:, :2],
-                f.detections.yaw_rad, np.array([f.ego.x_m, f.ego.y_m]), f.ego.yaw_rad))
-            for f in frames])
+        boxes, valid = vis.track_boxes(
+            [
+                (
+                    f.detections.track_id,
+                    vis.boxes_ego_to_world(
+                        f.detections.center_m[:, :2],
+                        f.detections.size_m[:, :2],
+                        f.detections.yaw_rad,
+                        np.array([f.ego.x_m, f.ego.y_m]),
+                        f.ego.yaw_rad,
+                    ),
+                )
+                for f in frames
+            ]
+        )
     else:
-        log.warning('%s: %d frames for %d odometry samples; no agents drawn', ep.mcap,
-                    len(frames), ros_log.t_s.shape[0])
-    episode = vis.episode_arrays_from_log(ros_log, agent_boxes=boxes, agent_valid=valid,
-                                          vehicle=scenario.config.vehicle)
+        log.warning(
+            '%s: %d frames for %d odometry samples; no agents drawn',
+            ep.mcap,
+            len(frames),
+            ros_log.t_s.shape[0],
+        )
+    episode = vis.episode_arrays_from_log(
+        ros_log, agent_boxes=boxes, agent_valid=valid, vehicle=scenario.config.vehicle
+    )
     map_ = vis.map_arrays(scenario.road_map)
     last = episode.num_steps - 1
-    episode = dataclasses.replace(episode, event=vis.failure_event(
-        ep.outcome, episode, last, map_, scenario.road_map))
+    episode = dataclasses.replace(
+        episode, event=vis.failure_event(ep.outcome, episode, last, map_, scenario.road_map)
+    )
     failed = episode.event is not None
-    title = (f'scene {ep.scene_seed}  |  default policy over ROS  |  {ep.outcome}  |  {ep.steps} '
-             f'steps  |  mean speed {ros_log.speed_mps.mean():.1f} m/s')
+    title = (
+        f'scene {ep.scene_seed}  |  default policy over ROS  |  {ep.outcome}  |  {ep.steps} '
+        f'steps  |  mean speed {ros_log.speed_mps.mean():.1f} m/s'
+    )
     stem = f'scene_{ep.scene_seed}'
     paths = {'bev': out / 'bev' / f'{stem}.png', 'cameras': out / 'cameras' / f'{stem}.png'}
     for path in paths.values():
@@ -464,8 +562,12 @@ def episode_pictures(ep: RosEpisode, ros_log: EpisodeLog, topics: Topics, out: P
         what = f'before {ep.outcome}' if failed else 'midpoint'
         f = frames[moment]
         t_s = (f.stamp_ns - frames[0].stamp_ns) / 1e9
-        cv2.imwrite(str(paths['cameras']), vis.camera_grid(
-            f.images, caption=f'scene {ep.scene_seed}, t = {t_s:.1f} s (step {moment}, {what})'))
+        cv2.imwrite(
+            str(paths['cameras']),
+            vis.camera_grid(
+                f.images, caption=f'scene {ep.scene_seed}, t = {t_s:.1f} s (step {moment}, {what})'
+            ),
+        )
     if video and len(frames) == episode.num_steps:
         paths['video'] = out / f'{stem}.mp4'
         with vis.EpisodeVideo(paths['video'], episode, map_, title) as writer:
@@ -474,39 +576,46 @@ def episode_pictures(ep: RosEpisode, ros_log: EpisodeLog, topics: Topics, out: P
     return {k: str(v) for k, v in paths.items() if v.is_file()}
 
 
-def _pictures(args: Args, ros: Sequence[RosEpisode], ros_logs: dict[int, EpisodeLog],
-              out: Path) -> dict[str, dict[str, str]]:
+def _pictures(
+    args: Args, ros: Sequence[RosEpisode], ros_logs: dict[int, EpisodeLog], out: Path
+) -> dict[str, dict[str, str]]:
     """Pictures of every ROS episode; the video of the first failed one (else the first)."""
     failed = [ep for ep in ros if ep.outcome not in ('route_complete', 'time_limit')]
     video_of = (failed or list(ros))[0].scene_seed if ros else None
     topics = Topics(args.namespace)
-    return {str(ep.scene_seed): episode_pictures(
-        ep, ros_logs[ep.scene_seed], topics, out,
-        args.video and ep.scene_seed == video_of)
-        for ep in tqdm(ros, desc='pictures', unit='episode')}
+    return {
+        str(ep.scene_seed): episode_pictures(
+            ep, ros_logs[ep.scene_seed], topics, out, args.video and ep.scene_seed == video_of
+        )
+        for ep in tqdm(ros, desc='pictures', unit='episode')
+    }
 
 
 def _markdown(report: dict) -> str:
     meta, summary = report['meta'], report['summary']
     rows = {METHODS.get(k, k): v for k, v in summary.items()}
-    md = [f"# `make demo`: {len(meta['seeds'])} {meta['split']} scenes\n\n",
-          f"Scenes {meta['seeds']} (reset seed {meta['reset_seed']}, log-replay agents), "
-          f"cameras {meta['width']} x {meta['height']}, policy `{meta['checkpoint']}`. "
-          f"Over ROS {meta['wall_s_ros']} s, in-process {meta['wall_s_in_process']} s.\n\n",
-          _table(rows), '\n',
-          'Over ROS, the steering angle is not in the recording, so MSA and max steer are '
-          'blank there; everything else comes from the episode MCAP (odometry and '
-          '`sim/step_info`).\n\n## Per scene\n\n',
-          '| scene | method | outcome | steps | ER | SR | ROS vs in-process [m] |\n',
-          '|---|---|---|---|---|---|---|\n']
+    md = [
+        f'# `make demo`: {len(meta["seeds"])} {meta["split"]} scenes\n\n',
+        f'Scenes {meta["seeds"]} (reset seed {meta["reset_seed"]}, log-replay agents), '
+        f'cameras {meta["width"]} x {meta["height"]}, policy `{meta["checkpoint"]}`. '
+        f'Over ROS {meta["wall_s_ros"]} s, in-process {meta["wall_s_in_process"]} s.\n\n',
+        _table(rows),
+        '\n',
+        'Over ROS, the steering angle is not in the recording, so MSA and max steer are '
+        'blank there; everything else comes from the episode MCAP (odometry and '
+        '`sim/step_info`).\n\n## Per scene\n\n',
+        '| scene | method | outcome | steps | ER | SR | ROS vs in-process [m] |\n',
+        '|---|---|---|---|---|---|---|\n',
+    ]
     for e in sorted(report['episodes'], key=lambda e: (e['scene_seed'], e['method'])):
         agree = e.get('agreement_with_ros', {}).get('max_position_diff_m')
-        md.append(f"| {e['scene_seed']} | {METHODS.get(e['method'], e['method'])} | "
-                  f"{e['outcome']} | {e['steps']} | {e['episode_reward']:.2f} | "
-                  f"{'yes' if e['success'] else 'no'} | "
-                  f"{'' if agree is None else f'{agree:.2e}'} |\n")
+        md.append(
+            f'| {e["scene_seed"]} | {METHODS.get(e["method"], e["method"])} | '
+            f'{e["outcome"]} | {e["steps"]} | {e["episode_reward"]:.2f} | '
+            f'{"yes" if e["success"] else "no"} | '
+            f'{"" if agree is None else f"{agree:.2e}"} |\n'
+        )
     return ''.join(md)
-
 
 
 def main() -> None:
@@ -519,7 +628,7 @@ def main() -> None:
         sys.exit(1)
     rows = {METHODS.get(k, k): v for k, v in report['summary'].items()}
     print(_table(rows))  # noqa: T201 (CLI output)
-    print(f"report: {args.out / 'report.md'} (wall {report['meta']['wall_s']} s)")  # noqa: T201
+    print(f'report: {args.out / "report.md"} (wall {report["meta"]["wall_s"]} s)')  # noqa: T201
 
 
 if __name__ == '__main__':

@@ -74,15 +74,23 @@ STEP_INFO_TYPE = 'gsdrive_interfaces/msg/StepInfo'
 
 # Paper abbreviation -> key of `aggregate`'s result (and, but for CR/SR, of EpisodeMetrics).
 PAPER_METRICS: dict[str, str] = {
-    'ER': 'episode_reward', 'DS': 'mean_speed_mps', 'MA': 'max_abs_accel_mps2',
-    'LC': 'lane_changes', 'MAJ': 'max_abs_jerk_mps3', 'MSA': 'msa_motion_rad',
-    'CR': 'collision_rate', 'SR': 'success_rate',
+    'ER': 'episode_reward',
+    'DS': 'mean_speed_mps',
+    'MA': 'max_abs_accel_mps2',
+    'LC': 'lane_changes',
+    'MAJ': 'max_abs_jerk_mps3',
+    'MSA': 'msa_motion_rad',
+    'CR': 'collision_rate',
+    'SR': 'success_rate',
 }
 
 # EpisodeMetrics boolean field -> its key in `aggregate` (the fraction of episodes).
 _RATE_KEYS: dict[str, str] = {
-    'collided': 'collision_rate', 'success': 'success_rate', 'off_road': 'off_road_rate',
-    'time_limit': 'time_limit_rate', 'route_complete': 'route_complete_rate',
+    'collided': 'collision_rate',
+    'success': 'success_rate',
+    'off_road': 'off_road_rate',
+    'time_limit': 'time_limit_rate',
+    'route_complete': 'route_complete_rate',
     'comfortable': 'comfortable_fraction',
 }
 _EVENTS = ('collided', 'off_road', 'route_complete', 'time_limit')
@@ -107,12 +115,20 @@ class ComfortThresholds:
     max_abs_yaw_rate_rps: float = 0.95
 
     def __post_init__(self) -> None:
-        require_finite(self, ('max_abs_jerk_mps3', 'max_abs_lat_accel_mps2',
-                              'max_abs_yaw_rate_rps'), positive=True)
-        if not (math.isfinite(self.min_lon_accel_mps2) and math.isfinite(
-                self.max_lon_accel_mps2) and self.min_lon_accel_mps2 < self.max_lon_accel_mps2):
-            raise ValueError(f'min_lon_accel_mps2 ({self.min_lon_accel_mps2}) must be finite '
-                             f'and below max_lon_accel_mps2 ({self.max_lon_accel_mps2})')
+        require_finite(
+            self,
+            ('max_abs_jerk_mps3', 'max_abs_lat_accel_mps2', 'max_abs_yaw_rate_rps'),
+            positive=True,
+        )
+        if not (
+            math.isfinite(self.min_lon_accel_mps2)
+            and math.isfinite(self.max_lon_accel_mps2)
+            and self.min_lon_accel_mps2 < self.max_lon_accel_mps2
+        ):
+            raise ValueError(
+                f'min_lon_accel_mps2 ({self.min_lon_accel_mps2}) must be finite '
+                f'and below max_lon_accel_mps2 ({self.max_lon_accel_mps2})'
+            )
 
 
 @dataclass(frozen=True)
@@ -138,9 +154,17 @@ class MetricsConfig:
     comfort: ComfortThresholds = field(default_factory=ComfortThresholds)
 
     def __post_init__(self) -> None:
-        require_finite(self, ('lane_change_threshold_m', 'reversal_deadband_m',
-                              'route_search_back_m', 'route_search_ahead_m', 'min_motion_m'),
-                       positive=False)
+        require_finite(
+            self,
+            (
+                'lane_change_threshold_m',
+                'reversal_deadband_m',
+                'route_search_back_m',
+                'route_search_ahead_m',
+                'min_motion_m',
+            ),
+            positive=False,
+        )
 
 
 def _read_only(arr: np.ndarray) -> np.ndarray:
@@ -158,15 +182,18 @@ def _series(name: str, value: Any, length: int) -> np.ndarray:  # [length] float
     return _read_only(arr)
 
 
-def _per_step(name: str, value: Any, steps: int, kind: Literal['float', 'bool']
-              ) -> np.ndarray | None:  # [] or [steps]
+def _per_step(
+    name: str, value: Any, steps: int, kind: Literal['float', 'bool']
+) -> np.ndarray | None:  # [] or [steps]
     """A per-transition [steps] or per-episode [] series, validated."""
     if value is None:
         return None
     arr = np.array(value)
     if arr.shape not in ((), (steps,)):
-        raise ValueError(f'{name}: expected shape [{steps}] (per transition) or [] (per '
-                         f'episode), got {list(arr.shape)}')
+        raise ValueError(
+            f'{name}: expected shape [{steps}] (per transition) or [] (per '
+            f'episode), got {list(arr.shape)}'
+        )
     if arr.dtype.kind not in 'biuf':
         raise ValueError(f'{name}: expected numbers, got dtype {arr.dtype}')
     bad = np.flatnonzero(~np.isfinite(arr.astype(np.float64).reshape(-1)))
@@ -220,8 +247,10 @@ class EpisodeLog:
         steps = np.flatnonzero(np.diff(t) <= 0.0)
         if steps.size:
             i = int(steps[0])
-            raise ValueError(f't_s: must be strictly increasing, but t_s[{i + 1}] = '
-                             f'{t[i + 1]} <= t_s[{i}] = {t[i]}')
+            raise ValueError(
+                f't_s: must be strictly increasing, but t_s[{i + 1}] = '
+                f'{t[i + 1]} <= t_s[{i}] = {t[i]}'
+            )
         set_ = object.__setattr__
         set_(self, 't_s', t)
         for name in ('x_m', 'y_m', 'yaw_rad', 'speed_mps'):
@@ -235,8 +264,9 @@ class EpisodeLog:
         if self.route_xy is not None:
             route = np.array(self.route_xy, dtype=np.float64)
             if route.ndim != 2 or route.shape[1] != 2 or route.shape[0] < 2:
-                raise ValueError(f'route_xy: expected shape [R, 2] with R >= 2, got '
-                                 f'{list(route.shape)}')
+                raise ValueError(
+                    f'route_xy: expected shape [R, 2] with R >= 2, got {list(route.shape)}'
+                )
             if not np.isfinite(route).all():
                 raise ValueError('route_xy: has NaN/inf')
             if not (np.linalg.norm(np.diff(route, axis=0), axis=1) > 0.0).any():
@@ -304,16 +334,18 @@ class EpisodeMetrics:
         return out
 
 
-def accelerations(t_s: np.ndarray,  # [T]
-                  speed_mps: np.ndarray,  # [T]
-                  ) -> np.ndarray:  # [T-1]
+def accelerations(
+    t_s: np.ndarray,  # [T]
+    speed_mps: np.ndarray,  # [T]
+) -> np.ndarray:  # [T-1]
     """a_t = (v_{t+1} - v_t) / dt_t [m/s^2], one per transition."""
     return np.diff(speed_mps) / np.diff(t_s)
 
 
-def jerks(t_s: np.ndarray,  # [T]
-          accel_mps2: np.ndarray,  # [T-1] from `accelerations`
-          ) -> np.ndarray:  # [T-2]
+def jerks(
+    t_s: np.ndarray,  # [T]
+    accel_mps2: np.ndarray,  # [T-1] from `accelerations`
+) -> np.ndarray:  # [T-2]
     """j_t = (a_{t+1} - a_t) / dtm_t [m/s^3], dtm_t the spacing of the two accelerations.
 
     Args:
@@ -326,12 +358,13 @@ def jerks(t_s: np.ndarray,  # [T]
     return np.diff(accel_mps2) / (0.5 * (dt[:-1] + dt[1:]))
 
 
-def motion_steering_angles(x_m: np.ndarray,  # [T]
-                           y_m: np.ndarray,  # [T]
-                           yaw_rad: np.ndarray,  # [T]
-                           speed_mps: np.ndarray,  # [T]
-                           min_motion_m: float = 1e-3,
-                           ) -> np.ndarray:  # [T-1]
+def motion_steering_angles(
+    x_m: np.ndarray,  # [T]
+    y_m: np.ndarray,  # [T]
+    yaw_rad: np.ndarray,  # [T]
+    speed_mps: np.ndarray,  # [T]
+    min_motion_m: float = 1e-3,
+) -> np.ndarray:  # [T-1]
     """The paper's steering angle delta_t = atan2(dy_t, dx_t) of each step's motion.
 
     Args:
@@ -359,11 +392,13 @@ class RouteProjection(NamedTuple):
     arc_m: np.ndarray  # [T] arc length of the projection (< 0 / > length past the ends) [m]
 
 
-def project_on_route(x_m: np.ndarray,  # [T]
-                     y_m: np.ndarray,  # [T]
-                     route_xy: np.ndarray,  # [R, 2]
-                     search_back_m: float = 2.0,
-                     search_ahead_m: float = 5.0) -> RouteProjection:
+def project_on_route(
+    x_m: np.ndarray,  # [T]
+    y_m: np.ndarray,  # [T]
+    route_xy: np.ndarray,  # [R, 2]
+    search_back_m: float = 2.0,
+    search_ahead_m: float = 5.0,
+) -> RouteProjection:
     """Project a trajectory on a route, following it in arc length.
 
     Not the simulator's projector (`gsdrive_msgs_py.core.geometry.project_to_polyline`), on
@@ -421,8 +456,9 @@ def project_on_route(x_m: np.ndarray,  # [T]
             mask[min(max(here, 0), n_seg - 1)] = True
             cand = np.flatnonzero(mask)
         rel = p - start[cand]  # [C, 2]
-        u = np.clip(np.einsum('cd,cd->c', rel, seg_dir[cand]) / seg_len[cand],
-                    u_lo[cand], u_hi[cand])  # [C]
+        u = np.clip(
+            np.einsum('cd,cd->c', rel, seg_dir[cand]) / seg_len[cand], u_lo[cand], u_hi[cand]
+        )  # [C]
         foot = start[cand] + u[:, None] * seg[cand]  # [C, 2]
         dist = np.linalg.norm(p - foot, axis=1)  # [C]
         k = int(np.argmin(dist))
@@ -440,9 +476,10 @@ def project_on_route(x_m: np.ndarray,  # [T]
     return RouteProjection(offset, arc)
 
 
-def lateral_runs(offset_m: np.ndarray,  # [T]
-                 reversal_deadband_m: float = 0.05,
-                 ) -> np.ndarray:  # [K]
+def lateral_runs(
+    offset_m: np.ndarray,  # [T]
+    reversal_deadband_m: float = 0.05,
+) -> np.ndarray:  # [K]
     """Signed displacements of the maximal one-way stretches of a lateral offset.
 
     A run ends when the offset has come back more than `reversal_deadband_m` from the
@@ -479,9 +516,11 @@ def lateral_runs(offset_m: np.ndarray,  # [T]
     return np.array(runs)
 
 
-def count_lane_changes(offset_m: np.ndarray,  # [T]
-                       threshold_m: float = 0.6,
-                       reversal_deadband_m: float = 0.05) -> int:
+def count_lane_changes(
+    offset_m: np.ndarray,  # [T]
+    threshold_m: float = 0.6,
+    reversal_deadband_m: float = 0.05,
+) -> int:
     """The number of lateral runs longer than `threshold_m` (see `lateral_runs`)."""
     runs = lateral_runs(offset_m, reversal_deadband_m)
     return int((np.abs(runs) > threshold_m).sum())
@@ -511,15 +550,15 @@ def _any_event(value: np.ndarray | None) -> bool | None:
 def _success(events: dict[str, bool | None]) -> bool | None:
     """Three-valued: False once a known event rules success out, None while unknown."""
     if events['route_complete'] is False or any(
-            events[k] is True for k in ('collided', 'off_road', 'time_limit')):
+        events[k] is True for k in ('collided', 'off_road', 'time_limit')
+    ):
         return False
     if any(v is None for v in events.values()):
         return None
     return True
 
 
-def episode_metrics(episode: EpisodeLog, config: MetricsConfig | None = None
-                    ) -> EpisodeMetrics:
+def episode_metrics(episode: EpisodeLog, config: MetricsConfig | None = None) -> EpisodeMetrics:
     """Every metric of one episode (see the module docstring for the definitions).
 
     Args:
@@ -551,8 +590,9 @@ def episode_metrics(episode: EpisodeLog, config: MetricsConfig | None = None
         max_jerk = None
         missing.append('max_abs_jerk_mps3: needs >= 3 samples')
 
-    angles = motion_steering_angles(episode.x_m, episode.y_m, episode.yaw_rad,
-                                    episode.speed_mps, config.min_motion_m)
+    angles = motion_steering_angles(
+        episode.x_m, episode.y_m, episode.yaw_rad, episode.speed_mps, config.min_motion_m
+    )
     if np.isfinite(angles).any():
         msa = float(np.nanmax(np.abs(angles)))
     else:
@@ -569,10 +609,16 @@ def episode_metrics(episode: EpisodeLog, config: MetricsConfig | None = None
         lane_changes = None
         missing.append('lane_changes: no route')
     else:
-        proj = project_on_route(episode.x_m, episode.y_m, episode.route_xy,
-                                config.route_search_back_m, config.route_search_ahead_m)
-        lane_changes = count_lane_changes(proj.offset_m, config.lane_change_threshold_m,
-                                          config.reversal_deadband_m)
+        proj = project_on_route(
+            episode.x_m,
+            episode.y_m,
+            episode.route_xy,
+            config.route_search_back_m,
+            config.route_search_ahead_m,
+        )
+        lane_changes = count_lane_changes(
+            proj.offset_m, config.lane_change_threshold_m, config.reversal_deadband_m
+        )
 
     events = {k: _any_event(getattr(episode, k)) for k in _EVENTS}
     for k in _EVENTS:
@@ -589,23 +635,35 @@ def episode_metrics(episode: EpisodeLog, config: MetricsConfig | None = None
             and accel.max() <= comfort.max_lon_accel_mps2
             and np.abs(jerk).max() <= comfort.max_abs_jerk_mps3
             and np.abs(lat).max() <= comfort.max_abs_lat_accel_mps2
-            and np.abs(rate).max() <= comfort.max_abs_yaw_rate_rps)
+            and np.abs(rate).max() <= comfort.max_abs_yaw_rate_rps
+        )
     else:
         comfortable = None
         missing.append('comfortable: needs >= 3 samples (for the jerk)')
 
     return EpisodeMetrics(
-        num_samples=n, duration_s=float(episode.t_s[-1] - episode.t_s[0]),
-        episode_reward=reward, mean_speed_mps=float(episode.speed_mps.mean()),
-        max_abs_accel_mps2=float(np.abs(accel).max()), lane_changes=lane_changes,
-        max_abs_jerk_mps3=max_jerk, msa_motion_rad=msa,
-        max_yaw_rate_rps=float(np.abs(rate).max()), max_steer_rad=max_steer,
-        collided=events['collided'], off_road=events['off_road'],
-        route_complete=events['route_complete'], time_limit=events['time_limit'],
-        success=success, comfortable=comfortable,
-        max_lon_accel_mps2=float(accel.max()), min_lon_accel_mps2=float(accel.min()),
-        max_abs_lat_accel_mps2=float(np.abs(lat).max()), yaw_rate_source=rate_source,
-        unavailable=tuple(missing))
+        num_samples=n,
+        duration_s=float(episode.t_s[-1] - episode.t_s[0]),
+        episode_reward=reward,
+        mean_speed_mps=float(episode.speed_mps.mean()),
+        max_abs_accel_mps2=float(np.abs(accel).max()),
+        lane_changes=lane_changes,
+        max_abs_jerk_mps3=max_jerk,
+        msa_motion_rad=msa,
+        max_yaw_rate_rps=float(np.abs(rate).max()),
+        max_steer_rad=max_steer,
+        collided=events['collided'],
+        off_road=events['off_road'],
+        route_complete=events['route_complete'],
+        time_limit=events['time_limit'],
+        success=success,
+        comfortable=comfortable,
+        max_lon_accel_mps2=float(accel.max()),
+        min_lon_accel_mps2=float(accel.min()),
+        max_abs_lat_accel_mps2=float(np.abs(lat).max()),
+        yaw_rate_source=rate_source,
+        unavailable=tuple(missing),
+    )
 
 
 def aggregate(metrics: Sequence[EpisodeMetrics]) -> dict[str, float | int | None]:
@@ -634,14 +692,18 @@ def aggregate(metrics: Sequence[EpisodeMetrics]) -> dict[str, float | int | None
 
 
 def _step_info_topic(channels: dict[str, Any], topics: Topics) -> str | None:
-    found = sorted(t for t, c in channels.items()
-                   if t.endswith(STEP_INFO_SUFFIX) and c.typename == STEP_INFO_TYPE)
+    found = sorted(
+        t
+        for t, c in channels.items()
+        if t.endswith(STEP_INFO_SUFFIX) and c.typename == STEP_INFO_TYPE
+    )
     own = f'{topics.namespace}/{STEP_INFO_SUFFIX}'
     if own in found:
         return own
     if len(found) > 1:
-        raise ValueError(f'several StepInfo topics {found}, none is {own!r}: pass the '
-                         'Topics of the episode')
+        raise ValueError(
+            f'several StepInfo topics {found}, none is {own!r}: pass the Topics of the episode'
+        )
     return found[0] if found else None
 
 
@@ -649,8 +711,7 @@ def _step_reward(msg: Any) -> float:
     """A StepInfo's reward: its `reward` field, else the sum of its `reward_*` terms."""
     if hasattr(msg, 'reward'):
         return float(msg.reward)
-    names = [n for n in getattr(msg, '__dataclass_fields__', vars(msg))
-             if n.startswith('reward_')]
+    names = [n for n in getattr(msg, '__dataclass_fields__', vars(msg)) if n.startswith('reward_')]
     return float(sum(getattr(msg, n) for n in names))
 
 
@@ -667,9 +728,12 @@ def _episode_split(infos: list[Any], episode: int) -> list[Any]:
     return out[episode] if episode < len(out) else []
 
 
-def episode_log_from_mcap(path: str | Path, topics: Topics | None = None,
-                          on_error: Literal['raise', 'stop'] = 'raise',
-                          episode: int | None = None) -> EpisodeLog:
+def episode_log_from_mcap(
+    path: str | Path,
+    topics: Topics | None = None,
+    on_error: Literal['raise', 'stop'] = 'raise',
+    episode: int | None = None,
+) -> EpisodeLog:
     """An episode MCAP as an EpisodeLog at its frame rate.
 
     A file recorded across resets holds several episodes (stamps start again at each);
@@ -701,8 +765,10 @@ def episode_log_from_mcap(path: str | Path, topics: Topics | None = None,
     # without frames, not an episode).
     driven = sorted({f.episode_index for f in frames})
     if episode is None and len(driven) > 1:
-        raise ValueError(f'{path} holds {len(driven)} episodes (stamps start again); '
-                         'pass episode=k for one of them')
+        raise ValueError(
+            f'{path} holds {len(driven)} episodes (stamps start again); '
+            'pass episode=k for one of them'
+        )
     wanted = episode or 0
     if driven and not 0 <= wanted < len(driven):
         raise ValueError(f'{path} holds {len(driven)} episodes; no episode {wanted}')
@@ -718,8 +784,9 @@ def episode_log_from_mcap(path: str | Path, topics: Topics | None = None,
     if no_ego:
         log.warning('%s: %d frames without odometry skipped', path, no_ego)
     if len(egos) < 2:
-        raise ValueError(f'{path}: {len(egos)} frames with odometry on {topics.odometry}; '
-                         'an episode needs >= 2')
+        raise ValueError(
+            f'{path}: {len(egos)} frames with odometry on {topics.odometry}; an episode needs >= 2'
+        )
 
     channels: dict[str, Any] = {}
     for _ in iter_messages(path, set(), on_error, decode=False, channels_out=channels):
@@ -729,7 +796,8 @@ def episode_log_from_mcap(path: str | Path, topics: Topics | None = None,
     events: dict[str, bool | None] = dict.fromkeys(_EVENTS)
     if step_topic is not None:
         infos = _episode_split(
-            [raw.msg for raw in iter_messages(path, {step_topic}, on_error)], wanted)
+            [raw.msg for raw in iter_messages(path, {step_topic}, on_error)], wanted
+        )
         if infos:
             reward = sum(_step_reward(m) for m in infos)
             events = {
@@ -738,16 +806,20 @@ def episode_log_from_mcap(path: str | Path, topics: Topics | None = None,
                 # its direction (wrong_way) all end the episode off road.
                 'off_road': any(m.off_road or m.deviated or m.wrong_way for m in infos),
                 'route_complete': any(m.route_complete for m in infos),
-                'time_limit': any(m.time_limit for m in infos)}
+                'time_limit': any(m.time_limit for m in infos),
+            }
         else:
             log.warning('%s: no messages on %s; events and rewards unknown', path, step_topic)
 
     t0 = egos[0].stamp_ns
     return EpisodeLog(
         t_s=np.array([(e.stamp_ns - t0) * 1e-9 for e in egos]),
-        x_m=np.array([e.x_m for e in egos]), y_m=np.array([e.y_m for e in egos]),
+        x_m=np.array([e.x_m for e in egos]),
+        y_m=np.array([e.y_m for e in egos]),
         yaw_rad=np.array([e.yaw_rad for e in egos]),
         speed_mps=np.array([e.speed_mps for e in egos]),
         yaw_rate_rps=np.array([e.yaw_rate_rps for e in egos]),
         reward=None if reward is None else np.float64(reward),
-        route_xy=None if route is None else route.points_xy, **events)
+        route_xy=None if route is None else route.points_xy,
+        **events,
+    )

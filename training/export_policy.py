@@ -45,9 +45,13 @@ def reference_outputs(policy: GSDrivePolicy) -> dict[str, list]:
     g = torch.Generator().manual_seed(REFERENCE_SEED)
     obs = synthetic_observation(policy.cfg, REFERENCE_BATCH, REFERENCE_AGENTS, g)
     out = policy.eval().act(obs)
-    return {'trajectories': out.trajectories.tolist(), 'mode_probs': out.mode_probs.tolist(),
-            'logits_x': out.logits_x.tolist(), 'logits_y': out.logits_y.tolist(),
-            'waypoint': out.waypoint.tolist()}
+    return {
+        'trajectories': out.trajectories.tolist(),
+        'mode_probs': out.mode_probs.tolist(),
+        'logits_x': out.logits_x.tolist(),
+        'logits_y': out.logits_y.tolist(),
+        'waypoint': out.waypoint.tolist(),
+    }
 
 
 @dataclass(frozen=True)
@@ -64,16 +68,21 @@ class Args:
 
 def export(args: Args) -> dict:
     ck = load_checkpoint(args.checkpoint)
-    meta = {'source_checkpoint': str(args.checkpoint), 'source_step': ck.step,
-            'source_sha256': sha256_of(args.checkpoint),
-            'train_args': ck.metadata.get('args', {}), 'notes': args.notes,
-            # what else the trainer stored (a DAgger iteration, its samples and beta)
-            'source_metadata': {k: v for k, v in ck.metadata.items() if k != 'args'},
-            'weights_dtype': 'float16', 'reference_seed': REFERENCE_SEED,
-            'reference_batch': REFERENCE_BATCH, 'reference_agents': REFERENCE_AGENTS,
-            'reference_outputs': reference_outputs(ck.policy)}
-    save_checkpoint(args.out, ck.policy, ck.step, ck.rig, None, meta,
-                    weights_dtype=torch.float16)
+    meta = {
+        'source_checkpoint': str(args.checkpoint),
+        'source_step': ck.step,
+        'source_sha256': sha256_of(args.checkpoint),
+        'train_args': ck.metadata.get('args', {}),
+        'notes': args.notes,
+        # what else the trainer stored (a DAgger iteration, its samples and beta)
+        'source_metadata': {k: v for k, v in ck.metadata.items() if k != 'args'},
+        'weights_dtype': 'float16',
+        'reference_seed': REFERENCE_SEED,
+        'reference_batch': REFERENCE_BATCH,
+        'reference_agents': REFERENCE_AGENTS,
+        'reference_outputs': reference_outputs(ck.policy),
+    }
+    save_checkpoint(args.out, ck.policy, ck.step, ck.rig, None, meta, weights_dtype=torch.float16)
     digest = sha256_of(args.out)
     args.out.with_name(args.out.name + '.sha256').write_text(f'{digest}  {args.out.name}\n')
     size_mb = args.out.stat().st_size / 1e6

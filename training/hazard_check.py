@@ -30,17 +30,23 @@ from gsdrive_sim.core.scenario import ScenarioConfig, cached_scenario, split_see
 from gsdrive_sim.core.sim import SimConfig, Simulator
 
 # The drivers the check runs by default (the planner when drive.py has one).
-DEFAULT_DRIVERS: dict[str, Driver] = {'expert': expert_driver,
-                                      'constant_velocity': constant_velocity_driver}
+DEFAULT_DRIVERS: dict[str, Driver] = {
+    'expert': expert_driver,
+    'constant_velocity': constant_velocity_driver,
+}
 if hasattr(drive, 'planner_driver'):
     DEFAULT_DRIVERS['planner'] = drive.planner_driver
 
 MODES = ('log_replay', 'reactive')
 
 
-def hazard_check(seeds: Sequence[int], drivers: dict[str, Driver] | None = None,
-                 modes: Sequence[str] = MODES, sim_config: SimConfig | None = None,
-                 scenario_config: ScenarioConfig | None = None) -> dict:
+def hazard_check(
+    seeds: Sequence[int],
+    drivers: dict[str, Driver] | None = None,
+    modes: Sequence[str] = MODES,
+    sim_config: SimConfig | None = None,
+    scenario_config: ScenarioConfig | None = None,
+) -> dict:
     """Success rates of drivers on hazard scenes, per agent mode and hazard kind.
 
     Args:
@@ -76,8 +82,9 @@ def hazard_check(seeds: Sequence[int], drivers: dict[str, Driver] | None = None,
         kind = scenario.hazard or 'none'
         kinds[int(seed)] = kind
         for mode in modes:
-            sim = Simulator(scenario, dataclasses.replace(
-                sim_config, reactive_agents=mode == 'reactive'))
+            sim = Simulator(
+                scenario, dataclasses.replace(sim_config, reactive_agents=mode == 'reactive')
+            )
             for name, driver in drivers.items():
                 trace = run_episodes(sim, driver)[0]
                 ok = trace.outcome == 'route_complete'
@@ -98,29 +105,34 @@ def hazard_check(seeds: Sequence[int], drivers: dict[str, Driver] | None = None,
                 w = {k: sum(counter_of[name][m][k] for m in ms) for k in present}
                 n_all, w_all = sum(n.values()), sum(w.values())
                 if rate:
-                    per[mode] = {**{k: w[k] / n[k] for k in present if n[k]},
-                                 'all': w_all / n_all if n_all else None}
+                    per[mode] = {
+                        **{k: w[k] / n[k] for k in present if n[k]},
+                        'all': w_all / n_all if n_all else None,
+                    }
                 else:
                     per[mode] = {**n, 'all': n_all}
             out[name] = per
         return out
 
-    return {'sr': table(wins, True), 'n': table(runs, False),
-            'outcomes': {d: {m: dict(c) for m, c in v.items()} for d, v in outcomes.items()},
-            'failures': failures, 'kinds': kinds,
-            'generation_s': gen_s / max(len(seeds), 1),
-            'wall_s': time.perf_counter() - t0}
+    return {
+        'sr': table(wins, True),
+        'n': table(runs, False),
+        'outcomes': {d: {m: dict(c) for m, c in v.items()} for d, v in outcomes.items()},
+        'failures': failures,
+        'kinds': kinds,
+        'generation_s': gen_s / max(len(seeds), 1),
+        'wall_s': time.perf_counter() - t0,
+    }
 
 
 def markdown(report: dict) -> str:
     """Driver x mode rows, SR per hazard kind."""
     kinds = [k for k in (*HAZARD_KINDS, 'none') if k in set(report['kinds'].values())]
-    rows = ['| driver | mode | ' + ' | '.join(kinds) + ' | all |',
-            '|' + '---|' * (len(kinds) + 3)]
+    rows = ['| driver | mode | ' + ' | '.join(kinds) + ' | all |', '|' + '---|' * (len(kinds) + 3)]
     for name, per in report['sr'].items():
         for mode, sr in per.items():
             cells = [f'{sr[k]:.2f}' if k in sr else '-' for k in kinds]
-            rows.append(f'| {name} | {mode} | ' + ' | '.join(cells) + f" | {sr['all']:.2f} |")
+            rows.append(f'| {name} | {mode} | ' + ' | '.join(cells) + f' | {sr["all"]:.2f} |')
     return '\n'.join(rows) + '\n'
 
 
@@ -144,16 +156,18 @@ def main() -> None:
     args = tyro.cli(Args)
     unknown = set(args.drivers) - set(DEFAULT_DRIVERS)
     if unknown:
-        raise ValueError(f'unknown drivers {sorted(unknown)}; choose from '
-                         f'{sorted(DEFAULT_DRIVERS)}')
-    seeds = list(split_seeds(args.split))[:args.count]
+        raise ValueError(
+            f'unknown drivers {sorted(unknown)}; choose from {sorted(DEFAULT_DRIVERS)}'
+        )
+    seeds = list(split_seeds(args.split))[: args.count]
     report = hazard_check(seeds, {d: DEFAULT_DRIVERS[d] for d in args.drivers}, args.modes)
     report = {'split': args.split, 'scenes': len(seeds), **report}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1) + '\n')
     md = markdown(report)
     args.out.with_suffix('.md').write_text(
-        f"Hazard check, {args.split}, {len(seeds)} scenes, {report['wall_s']:.0f} s\n\n" + md)
+        f'Hazard check, {args.split}, {len(seeds)} scenes, {report["wall_s"]:.0f} s\n\n' + md
+    )
     print(md)  # noqa: T201 (command-line output)
 
 

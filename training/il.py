@@ -109,8 +109,7 @@ class Evaluate:
 def episode_files(root: Path, limit: int = 0) -> list[Path]:
     """The episode .mcap and sample .npz files under `root`, sorted (at most `limit` when
     > 0)."""
-    files = (sorted([*root.glob('*.mcap'), *root.glob('*.npz')]) if root.is_dir()
-             else [root])
+    files = sorted([*root.glob('*.mcap'), *root.glob('*.npz')]) if root.is_dir() else [root]
     files = [f for f in files if f.is_file()]
     if not files:
         raise FileNotFoundError(f'no episode .mcap (or sample .npz) files in {root}')
@@ -120,8 +119,9 @@ def episode_files(root: Path, limit: int = 0) -> list[Path]:
 def dataset_config(cfg: PolicyConfig) -> DatasetConfig:
     if not cfg.use_images:
         return DatasetConfig(image_width=0, image_height=0, spec=cfg.spec, grid=cfg.grid)
-    return DatasetConfig(image_width=cfg.image_width, image_height=cfg.image_height,
-                         spec=cfg.spec, grid=cfg.grid)
+    return DatasetConfig(
+        image_width=cfg.image_width, image_height=cfg.image_height, spec=cfg.spec, grid=cfg.grid
+    )
 
 
 def observation(sample: Sample, cfg: PolicyConfig, device: torch.device) -> Observation:
@@ -132,8 +132,9 @@ def observation(sample: Sample, cfg: PolicyConfig, device: torch.device) -> Obse
             raise ValueError(f'{sample.episode}: no camera rig recorded; cannot use images')
         rig = sample.rig.scaled(cfg.image_width, cfg.image_height)
         images = [sample.images[c.name] for c in rig.cameras]
-    return observation_from_core(images, rig, sample.ego, sample.route, sample.detections,
-                                 cfg, device)
+    return observation_from_core(
+        images, rig, sample.ego, sample.route, sample.detections, cfg, device
+    )
 
 
 class Batches:
@@ -145,8 +146,13 @@ class Batches:
     ~130 kB at the policy's; building them costs a few ms a sample beside a step's
     forward and backward pass."""
 
-    def __init__(self, samples: list[Sample], cfg: PolicyConfig, device: torch.device,
-                 lazy: bool | None = None) -> None:
+    def __init__(
+        self,
+        samples: list[Sample],
+        cfg: PolicyConfig,
+        device: torch.device,
+        lazy: bool | None = None,
+    ) -> None:
         """`lazy`: build observations per batch (None: for camera configs)."""
         if not samples:
             raise ValueError('no samples (episodes too short for the trajectory horizon?)')
@@ -155,8 +161,9 @@ class Batches:
         self.samples = samples if self.lazy else None
         self.obs = None if self.lazy else [observation(s, cfg, device) for s in samples]
         self.gt = torch.from_numpy(np.stack([s.future_xy for s in samples])).to(device)
-        self.speed = torch.tensor([s.ego.speed_mps for s in samples], dtype=torch.float32,
-                                  device=device)
+        self.speed = torch.tensor(
+            [s.ego.speed_mps for s in samples], dtype=torch.float32, device=device
+        )
 
     def __len__(self) -> int:
         return self.gt.shape[0]
@@ -182,14 +189,17 @@ def train(args: Train) -> Path:
         ck = load_checkpoint(args.resume, device)
         policy, cfg, start_step, optimizer_state = ck.policy, ck.config, ck.step, ck.optimizer
         if cfg.name != args.config or cfg.logits.action_head != args.action_head:
-            raise ValueError(f'{args.resume} holds config {cfg.name!r} with the '
-                             f'{cfg.logits.action_head} head, not {args.config!r} with the '
-                             f'{args.action_head} head')
+            raise ValueError(
+                f'{args.resume} holds config {cfg.name!r} with the '
+                f'{cfg.logits.action_head} head, not {args.config!r} with the '
+                f'{args.action_head} head'
+            )
         policy.train()
     else:
         cfg = get_config(args.config)
-        cfg = dataclasses.replace(cfg, logits=dataclasses.replace(
-            cfg.logits, action_head=args.action_head))
+        cfg = dataclasses.replace(
+            cfg, logits=dataclasses.replace(cfg.logits, action_head=args.action_head)
+        )
     files = episode_files(args.train_episodes, args.max_episodes)
     samples = load_samples(files, dataset_config(cfg), args.skip_damaged)
     data = Batches(samples, cfg, device)
@@ -197,13 +207,17 @@ def train(args: Train) -> Path:
     if args.resume is None:
         clusters = kmeans_trajectories(data.gt.cpu(), cfg.flow.num_modes, gen)
         policy = GSDrivePolicy(cfg, clusters.centers).to(device)
-        log.info('clusters: %s trajectories per mode, inertia %.3f m^2',
-                 clusters.counts.tolist(), float(clusters.inertia))
+        log.info(
+            'clusters: %s trajectories per mode, inertia %.3f m^2',
+            clusters.counts.tolist(),
+            float(clusters.inertia),
+        )
     opt = torch.optim.AdamW(policy.parameters(), lr=args.lr, weight_decay=args.weight_decay)
     if optimizer_state is not None:
         opt.load_state_dict(optimizer_state)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: lr_factor(s, args.warmup_steps, args.steps), last_epoch=-1)
+        opt, lambda s: lr_factor(s, args.warmup_steps, args.steps), last_epoch=-1
+    )
     for group in opt.param_groups:  # resume at the right point of the schedule
         group['lr'] = args.lr * lr_factor(start_step, args.warmup_steps, args.steps)
     sched.last_epoch = start_step
@@ -211,16 +225,25 @@ def train(args: Train) -> Path:
     loss_cfg = ILLossConfig()
     args.out_dir.mkdir(parents=True, exist_ok=True)
     tb = SummaryWriter(str(args.out_dir / 'tb'))
-    meta = {'args': {k: str(v) for k, v in asdict(args).items()}, 'episodes': len(files),
-            'samples': len(data)}
+    meta = {
+        'args': {k: str(v) for k, v in asdict(args).items()},
+        'episodes': len(files),
+        'samples': len(data),
+    }
     last = args.out_dir / 'last.pt'
     t0 = time.monotonic()
-    bar = tqdm(range(start_step, args.steps), initial=start_step, total=args.steps,
-               desc=f'IL {cfg.name}', dynamic_ncols=True)
+    bar = tqdm(
+        range(start_step, args.steps),
+        initial=start_step,
+        total=args.steps,
+        desc=f'IL {cfg.name}',
+        dynamic_ncols=True,
+    )
     params = list(policy.parameters())
     for step in bar:
-        loss, grad = il_step(policy, data, labels, gen, args.batch_size, loss_cfg, opt, params,
-                             args.grad_clip)
+        loss, grad = il_step(
+            policy, data, labels, gen, args.batch_size, loss_cfg, opt, params, args.grad_clip
+        )
         sched.step()
         if not math.isfinite(float(loss.total)):
             raise FloatingPointError(f'IL loss became {float(loss.total)} at step {step}')
@@ -229,28 +252,38 @@ def train(args: Train) -> Path:
                 tb.add_scalar(f'losses/{name}', float(value), step)
             tb.add_scalar('charts/grad_norm', float(grad), step)
             tb.add_scalar('charts/lr', opt.param_groups[0]['lr'], step)
-            tb.add_scalar('charts/samples_per_s',
-                          (step - start_step + 1) * args.batch_size / (time.monotonic() - t0),
-                          step)
+            tb.add_scalar(
+                'charts/samples_per_s',
+                (step - start_step + 1) * args.batch_size / (time.monotonic() - t0),
+                step,
+            )
             bar.set_postfix(loss=f'{float(loss.total):.3f}', mse=f'{float(loss.mse):.3f}')
         if (step + 1) % args.checkpoint_every == 0 or step == args.steps - 1:
             meta['loss'] = {k: float(v) for k, v in loss._asdict().items()}
             meta['wall_s'] = time.monotonic() - t0
             save_checkpoint(last, policy, step + 1, rig, opt.state_dict(), meta)
             if (step + 1) % args.checkpoint_every == 0:
-                save_checkpoint(args.out_dir / f'step_{step + 1}.pt', policy, step + 1, rig,
-                                None, meta)
+                save_checkpoint(
+                    args.out_dir / f'step_{step + 1}.pt', policy, step + 1, rig, None, meta
+                )
     tb.close()
     if not last.exists():  # a resume that had nothing left to do
         save_checkpoint(last, policy, start_step, rig, opt.state_dict(), meta)
     return last
 
 
-def il_step(policy: GSDrivePolicy, data: Batches, labels: torch.Tensor,
-            generator: torch.Generator, batch_size: int, loss_config: ILLossConfig,
-            optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter],
-            grad_clip: float, before_clip: Callable[[], None] | None = None,
-            ) -> tuple[ILLoss, torch.Tensor]:
+def il_step(
+    policy: GSDrivePolicy,
+    data: Batches,
+    labels: torch.Tensor,
+    generator: torch.Generator,
+    batch_size: int,
+    loss_config: ILLossConfig,
+    optimizer: torch.optim.Optimizer,
+    params: list[torch.nn.Parameter],
+    grad_clip: float,
+    before_clip: Callable[[], None] | None = None,
+) -> tuple[ILLoss, torch.Tensor]:
     """One IL gradient step on a batch drawn from `data` with `generator` (the IL stage's,
     and the cyclic loop's IL phases'). `before_clip` runs between backward and the clip
     (data-parallel: the gradient average). Returns the loss terms and the gradient norm."""
@@ -282,8 +315,12 @@ def fit_mlp(data: Batches, steps: int, seed: int, max_agents: int = 8) -> MLPReg
     one step of a fixed-rate wobble (which side of a close call it lands on would depend
     on the stopping step and the CPU's matrix kernels).
     """
-    feats = torch.cat([mlp_features(o.ego, o.route, o.detections, o.detection_mask,
-                                    max_agents) for o in map(data.item, range(len(data)))])
+    feats = torch.cat(
+        [
+            mlp_features(o.ego, o.route, o.detections, o.detection_mask, max_agents)
+            for o in map(data.item, range(len(data)))
+        ]
+    )
     gen = torch.Generator().manual_seed(seed)
     with torch.random.fork_rng():
         torch.manual_seed(seed)
@@ -306,10 +343,12 @@ def evaluate(args: Evaluate) -> dict:
     ck = load_checkpoint(args.checkpoint, device)
     cfg = ck.config
     dcfg = dataset_config(cfg)
-    test = Batches(load_samples(episode_files(args.test_episodes, args.max_episodes), dcfg),
-                   cfg, device)
-    train_data = Batches(load_samples(episode_files(args.train_episodes, args.max_episodes),
-                                      dcfg), cfg, device)
+    test = Batches(
+        load_samples(episode_files(args.test_episodes, args.max_episodes), dcfg), cfg, device
+    )
+    train_data = Batches(
+        load_samples(episode_files(args.train_episodes, args.max_episodes), dcfg), cfg, device
+    )
     mlp = fit_mlp(train_data, args.mlp_steps, args.seed)
     preds: dict[str, list] = {'model': [], 'constant_velocity': [], 'mlp_regressor': []}
     probs: dict[str, list] = {k: [] for k in preds}
@@ -317,17 +356,25 @@ def evaluate(args: Evaluate) -> dict:
         for start in range(0, len(test), args.batch_size):
             idx = torch.arange(start, min(start + args.batch_size, len(test)))
             obs, _ = test.get(idx)
-            out = ck.policy.act(obs, cfg_scale=args.cfg_scale or None,
-                                ode_steps=args.ode_steps or None)
+            out = ck.policy.act(
+                obs, cfg_scale=args.cfg_scale or None, ode_steps=args.ode_steps or None
+            )
             preds['model'].append(out.trajectories.float())
             probs['model'].append(out.mode_probs.float())
             preds['constant_velocity'].append(constant_velocity(test.speed[idx]))
-            preds['mlp_regressor'].append(mlp(mlp_features(obs.ego, obs.route, obs.detections,
-                                                           obs.detection_mask)))
-    result = {'config': cfg.name, 'checkpoint': str(args.checkpoint),
-              'checkpoint_step': ck.step, 'cfg_scale': args.cfg_scale or cfg.flow.cfg_scale,
-              'ode_steps': args.ode_steps or cfg.flow.ode_steps, 'seed': args.seed,
-              'test_episodes': str(args.test_episodes), 'methods': {}}
+            preds['mlp_regressor'].append(
+                mlp(mlp_features(obs.ego, obs.route, obs.detections, obs.detection_mask))
+            )
+    result = {
+        'config': cfg.name,
+        'checkpoint': str(args.checkpoint),
+        'checkpoint_step': ck.step,
+        'cfg_scale': args.cfg_scale or cfg.flow.cfg_scale,
+        'ode_steps': args.ode_steps or cfg.flow.ode_steps,
+        'seed': args.seed,
+        'test_episodes': str(args.test_episodes),
+        'methods': {},
+    }
     for name, chunks in preds.items():
         pred = torch.cat(chunks)
         p = torch.cat(probs[name]) if probs[name] else torch.ones(pred.shape[:2])
@@ -339,21 +386,28 @@ def evaluate(args: Evaluate) -> dict:
 
 
 def markdown_table(result: dict) -> str:
-    rows = [f'Open-loop, held-out episodes ({result["test_episodes"]}), config '
-            f'`{result["config"]}`, checkpoint step {result["checkpoint_step"]}, CFG scale '
-            f'{result["cfg_scale"]}, {result["ode_steps"]} ODE steps.', '',
-            '| method | minADE [m] | minFDE [m] | top-mode ADE [m] | top-mode FDE [m] | samples |',
-            '|---|---|---|---|---|---|']
+    rows = [
+        f'Open-loop, held-out episodes ({result["test_episodes"]}), config '
+        f'`{result["config"]}`, checkpoint step {result["checkpoint_step"]}, CFG scale '
+        f'{result["cfg_scale"]}, {result["ode_steps"]} ODE steps.',
+        '',
+        '| method | minADE [m] | minFDE [m] | top-mode ADE [m] | top-mode FDE [m] | samples |',
+        '|---|---|---|---|---|---|',
+    ]
     for name, m in result['methods'].items():
-        rows.append(f'| {name} | {m["min_ade_m"]:.3f} | {m["min_fde_m"]:.3f} | '
-                    f'{m["top_ade_m"]:.3f} | {m["top_fde_m"]:.3f} | {m["samples"]} |')
+        rows.append(
+            f'| {name} | {m["min_ade_m"]:.3f} | {m["min_fde_m"]:.3f} | '
+            f'{m["top_ade_m"]:.3f} | {m["top_fde_m"]:.3f} | {m["samples"]} |'
+        )
     return '\n'.join(rows) + '\n'
 
 
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format='%(levelname)s %(name)s: %(message)s')
-    cmd = tyro.cli(Annotated[Train, tyro.conf.subcommand('train')]
-                   | Annotated[Evaluate, tyro.conf.subcommand('evaluate')])
+    cmd = tyro.cli(
+        Annotated[Train, tyro.conf.subcommand('train')]
+        | Annotated[Evaluate, tyro.conf.subcommand('evaluate')]
+    )
     try:
         if isinstance(cmd, Train):
             print(train(cmd))  # noqa: T201 (CLI output)

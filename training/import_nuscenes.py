@@ -74,8 +74,12 @@ log = logging.getLogger('training.import_nuscenes')
 
 # nuScenes camera channel -> rig camera name (CAMERA_NAMES order).
 CAMERA_CHANNELS: dict[str, str] = {
-    'CAM_FRONT': 'front', 'CAM_FRONT_LEFT': 'front_left', 'CAM_FRONT_RIGHT': 'front_right',
-    'CAM_BACK': 'back', 'CAM_BACK_LEFT': 'back_left', 'CAM_BACK_RIGHT': 'back_right',
+    'CAM_FRONT': 'front',
+    'CAM_FRONT_LEFT': 'front_left',
+    'CAM_FRONT_RIGHT': 'front_right',
+    'CAM_BACK': 'back',
+    'CAM_BACK_LEFT': 'back_left',
+    'CAM_BACK_RIGHT': 'back_right',
 }
 LIDAR_CHANNEL = 'LIDAR_TOP'
 LIDAR_FLOATS_PER_POINT = 5  # x, y, z, intensity, ring
@@ -85,14 +89,19 @@ LIDAR_FLOATS_PER_POINT = 5  # x, y, z, intensity, ring
 # then prefixes; anything else keeps its last dotted token ('vehicle.trailer' -> 'trailer',
 # 'animal' -> 'animal'), which the policy counts as 'other'.
 CATEGORY_MAP: dict[str, str] = {
-    'vehicle.car': 'car', 'vehicle.emergency.police': 'car',
-    'vehicle.truck': 'truck', 'vehicle.construction': 'truck',
+    'vehicle.car': 'car',
+    'vehicle.emergency.police': 'car',
+    'vehicle.truck': 'truck',
+    'vehicle.construction': 'truck',
     'vehicle.emergency.ambulance': 'truck',
-    'vehicle.bicycle': 'bicycle', 'vehicle.motorcycle': 'motorcycle',
-    'movable_object.barrier': 'barrier', 'movable_object.trafficcone': 'cone',
+    'vehicle.bicycle': 'bicycle',
+    'vehicle.motorcycle': 'motorcycle',
+    'movable_object.barrier': 'barrier',
+    'movable_object.trafficcone': 'cone',
 }
 CATEGORY_PREFIXES: tuple[tuple[str, str], ...] = (
-    ('vehicle.bus.', 'bus'), ('human.pedestrian.', 'pedestrian'),
+    ('vehicle.bus.', 'bus'),
+    ('human.pedestrian.', 'pedestrian'),
 )
 # The devkit's box_velocity limits: a one-sided difference over more than this is
 # unknown; a centred one may span twice as much.
@@ -118,8 +127,9 @@ class Args:
 
     def __post_init__(self) -> None:
         if (self.width is None) != (self.height is None):
-            raise ValueError(f'give both --width and --height or neither, got '
-                             f'{self.width} x {self.height}')
+            raise ValueError(
+                f'give both --width and --height or neither, got {self.width} x {self.height}'
+            )
         if self.width is not None and (self.width <= 0 or self.height <= 0):
             raise ValueError(f'image size must be positive, got {self.width} x {self.height}')
 
@@ -212,21 +222,26 @@ def pose_matrix(table: str, row: dict[str, Any]) -> np.ndarray:  # [4, 4]
     t = np.asarray(row['translation'], dtype=np.float64)
     q = np.asarray(row['rotation'], dtype=np.float64)
     if t.shape != (3,) or not np.isfinite(t).all():
-        raise NuScenesError(f'{table}.translation = {row["translation"]!r} (in {table} '
-                            f'{row["token"]!r}) is not 3 finite numbers')
+        raise NuScenesError(
+            f'{table}.translation = {row["translation"]!r} (in {table} '
+            f'{row["token"]!r}) is not 3 finite numbers'
+        )
     if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-6:
-        raise NuScenesError(f'{table}.rotation = {row["rotation"]!r} (in {table} '
-                            f'{row["token"]!r}) is not a w, x, y, z quaternion')
+        raise NuScenesError(
+            f'{table}.rotation = {row["rotation"]!r} (in {table} '
+            f'{row["token"]!r}) is not a w, x, y, z quaternion'
+        )
     T = np.eye(4)
     T[:3, :3] = quat_wxyz_to_rotmat(*q)
     T[:3, 3] = t
     return T
 
 
-def ego_motion(stamps_ns: np.ndarray,  # [N]
-               xy_m: np.ndarray,  # [N, 2]
-               yaw_rad: np.ndarray,  # [N]
-               ) -> tuple[np.ndarray, np.ndarray]:
+def ego_motion(
+    stamps_ns: np.ndarray,  # [N]
+    xy_m: np.ndarray,  # [N, 2]
+    yaw_rad: np.ndarray,  # [N]
+) -> tuple[np.ndarray, np.ndarray]:
     """Speed and yaw rate of a pose sequence by finite differences.
 
     Central differences (i-1, i+1) inside, one-sided at the ends; zeros for one pose.
@@ -251,8 +266,7 @@ def ego_motion(stamps_ns: np.ndarray,  # [N]
     return speed, yaw_rate
 
 
-def box_velocity_global(tables: NuScenesTables,
-                        annotation: dict[str, Any]) -> np.ndarray:  # [3]
+def box_velocity_global(tables: NuScenesTables, annotation: dict[str, Any]) -> np.ndarray:  # [3]
     """Velocity of an annotated box in the global frame, as the devkit's box_velocity.
 
     Args:
@@ -273,13 +287,19 @@ def box_velocity_global(tables: NuScenesTables,
     max_gap_s = MAX_VELOCITY_GAP_S * (2 if prev is not None and nxt is not None else 1)
     if not 0 < dt_s <= max_gap_s:
         return np.zeros(3)
-    return (pose_matrix('sample_annotation', last)[:3, 3]
-            - pose_matrix('sample_annotation', first)[:3, 3]) / dt_s
+    return (
+        pose_matrix('sample_annotation', last)[:3, 3]
+        - pose_matrix('sample_annotation', first)[:3, 3]
+    ) / dt_s
 
 
-def detections_in_ego(tables: NuScenesTables, annotations: list[dict[str, Any]],
-                      T_global_ego: np.ndarray,  # [4, 4]
-                      stamp_ns: int, track_ids: dict[str, int]) -> Detections:
+def detections_in_ego(
+    tables: NuScenesTables,
+    annotations: list[dict[str, Any]],
+    T_global_ego: np.ndarray,  # [4, 4]
+    stamp_ns: int,
+    track_ids: dict[str, int],
+) -> Detections:
     """The annotations of one sample as Detections in that sample's ego frame.
 
     Args:
@@ -302,50 +322,66 @@ def detections_in_ego(tables: NuScenesTables, annotations: list[dict[str, Any]],
         T_box = pose_matrix('sample_annotation', ann)
         size = np.asarray(ann['size'], dtype=np.float64)
         if size.shape != (3,) or not np.isfinite(size).all() or (size < 0).any():
-            raise NuScenesError(f'sample_annotation.size = {ann["size"]!r} (in '
-                                f'sample_annotation {ann["token"]!r}) is not 3 sizes >= 0')
+            raise NuScenesError(
+                f'sample_annotation.size = {ann["size"]!r} (in '
+                f'sample_annotation {ann["token"]!r}) is not 3 sizes >= 0'
+            )
         R_rel = R_ego_global @ T_box[:3, :3]
         track = track_ids.setdefault(instance['token'], len(track_ids) + 1)
-        rows.append((R_ego_global @ (T_box[:3, 3] - t_global_ego),
-                     (size[1], size[0], size[2]),  # (w, l, h) -> (l, w, h)
-                     math.atan2(R_rel[1, 0], R_rel[0, 0]),
-                     R_ego_global @ box_velocity_global(tables, ann), category, track))
+        rows.append(
+            (
+                R_ego_global @ (T_box[:3, 3] - t_global_ego),
+                (size[1], size[0], size[2]),  # (w, l, h) -> (l, w, h)
+                math.atan2(R_rel[1, 0], R_rel[0, 0]),
+                R_ego_global @ box_velocity_global(tables, ann),
+                category,
+                track,
+            )
+        )
     n = len(rows)
     return Detections(
-        stamp_ns, center_m=np.array([r[0] for r in rows]).reshape(n, 3),
+        stamp_ns,
+        center_m=np.array([r[0] for r in rows]).reshape(n, 3),
         size_m=np.array([r[1] for r in rows]).reshape(n, 3),
         yaw_rad=np.array([r[2] for r in rows]),
         velocity_mps=np.array([r[3] for r in rows]).reshape(n, 3),
         category=tuple(r[4] for r in rows),
         track_id=np.array([r[5] for r in rows], dtype=np.uint32),
-        score=np.ones(n, dtype=np.float32))
+        score=np.ones(n, dtype=np.float32),
+    )
 
 
 def _camera(tables: NuScenesTables, name: str, sample_data: dict[str, Any]) -> Camera:
     calib = tables.calibrated_sensor(sample_data)
     try:
-        intr = CameraIntrinsics.from_K(np.asarray(calib['camera_intrinsic'], dtype=np.float64),
-                                       int(sample_data['width']), int(sample_data['height']))
+        intr = CameraIntrinsics.from_K(
+            np.asarray(calib['camera_intrinsic'], dtype=np.float64),
+            int(sample_data['width']),
+            int(sample_data['height']),
+        )
     except (ValueError, TypeError) as exc:
-        raise NuScenesError(f'calibrated_sensor.camera_intrinsic (in calibrated_sensor '
-                            f'{calib["token"]!r}, for sample_data {sample_data["token"]!r} '
-                            f'{sample_data["width"]}x{sample_data["height"]}) is not a '
-                            f'pinhole K: {exc}') from exc
+        raise NuScenesError(
+            f'calibrated_sensor.camera_intrinsic (in calibrated_sensor '
+            f'{calib["token"]!r}, for sample_data {sample_data["token"]!r} '
+            f'{sample_data["width"]}x{sample_data["height"]}) is not a '
+            f'pinhole K: {exc}'
+        ) from exc
     return Camera(name, optical_frame_id(name), intr, pose_matrix('calibrated_sensor', calib))
 
 
-def _same_calibration(channel: str, first: dict[str, Any],
-                      row: dict[str, Any]) -> None:
+def _same_calibration(channel: str, first: dict[str, Any], row: dict[str, Any]) -> None:
     keys = ('calibrated_sensor_token', 'width', 'height')
     if any(first[k] != row[k] for k in keys):
         raise NuScenesError(
             f'sample_data.calibrated_sensor_token/width/height of {channel} change within '
             f'the scene: {[first[k] for k in keys]} (sample_data {first["token"]!r}) vs '
-            f'{[row[k] for k in keys]} (sample_data {row["token"]!r})')
+            f'{[row[k] for k in keys]} (sample_data {row["token"]!r})'
+        )
 
 
-def plan_scene(tables: NuScenesTables, scene_name: str,
-               image_size: tuple[int, int] | None = None) -> ScenePlan:
+def plan_scene(
+    tables: NuScenesTables, scene_name: str, image_size: tuple[int, int] | None = None
+) -> ScenePlan:
     """Resolve and check everything one scene needs, reading no data file.
 
     Args:
@@ -370,30 +406,38 @@ def plan_scene(tables: NuScenesTables, scene_name: str,
         data = tables.keyframe_data(sample)
         for channel in (*CAMERA_CHANNELS, LIDAR_CHANNEL):
             if channel not in data:
-                raise NuScenesError(f'sample_data.sample_token = {sample["token"]!r}: the '
-                                    f'sample has no {channel} keyframe')
+                raise NuScenesError(
+                    f'sample_data.sample_token = {sample["token"]!r}: the '
+                    f'sample has no {channel} keyframe'
+                )
             row = data[channel]
             _same_calibration(channel, first_data.setdefault(channel, row), row)
-        max_cam_offset_us = max(max_cam_offset_us, *(
-            abs(data[c]['timestamp'] - sample['timestamp']) for c in CAMERA_CHANNELS))
+        max_cam_offset_us = max(
+            max_cam_offset_us,
+            *(abs(data[c]['timestamp'] - sample['timestamp']) for c in CAMERA_CHANNELS),
+        )
         per_sample.append((sample, data))
     stamps_ns = np.array([int(s['timestamp']) * 1000 for s in samples], dtype=np.int64)
     if (np.diff(stamps_ns) <= 0).any():
         k = int(np.flatnonzero(np.diff(stamps_ns) <= 0)[0])
-        raise NuScenesError(f'sample.timestamp does not increase along scene {scene_name!r}: '
-                            f'sample {samples[k]["token"]!r} {samples[k]["timestamp"]} then '
-                            f'{samples[k + 1]["token"]!r} {samples[k + 1]["timestamp"]}')
+        raise NuScenesError(
+            f'sample.timestamp does not increase along scene {scene_name!r}: '
+            f'sample {samples[k]["token"]!r} {samples[k]["timestamp"]} then '
+            f'{samples[k + 1]["token"]!r} {samples[k + 1]["timestamp"]}'
+        )
 
-    poses = [pose_matrix('ego_pose', tables.ego_pose(data[LIDAR_CHANNEL]))
-             for _, data in per_sample]
+    poses = [
+        pose_matrix('ego_pose', tables.ego_pose(data[LIDAR_CHANNEL])) for _, data in per_sample
+    ]
     offset = np.array([poses[0][0, 3], poses[0][1, 3], 0.0])
     xy = np.array([T[:2, 3] - offset[:2] for T in poses])
     yaw = np.array([math.atan2(T[1, 0], T[0, 0]) for T in poses])
     speed, yaw_rate = ego_motion(stamps_ns, xy, yaw)
 
     channel_of = {name: channel for channel, name in CAMERA_CHANNELS.items()}
-    source_rig = CameraRig(tuple(_camera(tables, name, first_data[channel_of[name]])
-                                 for name in CAMERA_NAMES))
+    source_rig = CameraRig(
+        tuple(_camera(tables, name, first_data[channel_of[name]]) for name in CAMERA_NAMES)
+    )
     rig = source_rig.scaled(*image_size) if image_size is not None else source_rig
     lidar_calib = tables.calibrated_sensor(first_data[LIDAR_CHANNEL])
 
@@ -401,33 +445,57 @@ def plan_scene(tables: NuScenesTables, scene_name: str,
     frames = []
     for i, (sample, data) in enumerate(per_sample):
         stamp = int(stamps_ns[i])
-        ego = EgoState(stamp, float(xy[i, 0]), float(xy[i, 1]), float(yaw[i]),
-                       float(speed[i]), float(yaw_rate[i]), z_m=float(poses[i][2, 3]))
-        frames.append(KeyFrame(
-            sample['token'], stamp, ego,
-            detections_in_ego(tables, tables.annotations(sample), poses[i], stamp, track_ids),
-            {n: (tables.file_path(data[c]), data[c]['token'])
-             for c, n in CAMERA_CHANNELS.items()},
-            (tables.file_path(data[LIDAR_CHANNEL]), data[LIDAR_CHANNEL]['token'])))
+        ego = EgoState(
+            stamp,
+            float(xy[i, 0]),
+            float(xy[i, 1]),
+            float(yaw[i]),
+            float(speed[i]),
+            float(yaw_rate[i]),
+            z_m=float(poses[i][2, 3]),
+        )
+        frames.append(
+            KeyFrame(
+                sample['token'],
+                stamp,
+                ego,
+                detections_in_ego(tables, tables.annotations(sample), poses[i], stamp, track_ids),
+                {
+                    n: (tables.file_path(data[c]), data[c]['token'])
+                    for c, n in CAMERA_CHANNELS.items()
+                },
+                (tables.file_path(data[LIDAR_CHANNEL]), data[LIDAR_CHANNEL]['token']),
+            )
+        )
     route = Route(int(stamps_ns[0]), xy) if len(xy) >= 2 else None
     sim_config = {
-        'nuscenes_version': tables.version, 'scene_token': scene['token'],
-        'scene_name': scene['name'], 'log_token': log_row['token'],
+        'nuscenes_version': tables.version,
+        'scene_token': scene['token'],
+        'scene_name': scene['name'],
+        'log_token': log_row['token'],
         'location': log_row['location'],
         'world_offset_global_m': [float(v) for v in offset],
         'world_frame': 'nuScenes global minus world_offset_global_m (x, y; z kept)',
-        'frames': 'keyframes', 'image_stamp': 'sample timestamp',
+        'frames': 'keyframes',
+        'image_stamp': 'sample timestamp',
         'max_camera_offset_s': max_cam_offset_us * 1e-6,
         'tracks': len(track_ids),
     }
-    return ScenePlan(scene, tuple(frames), rig,
-                     {c.name: (c.intrinsics.width, c.intrinsics.height)
-                      for c in source_rig.cameras},
-                     pose_matrix('calibrated_sensor', lidar_calib), offset, route, sim_config)
+    return ScenePlan(
+        scene,
+        tuple(frames),
+        rig,
+        {c.name: (c.intrinsics.width, c.intrinsics.height) for c in source_rig.cameras},
+        pose_matrix('calibrated_sensor', lidar_calib),
+        offset,
+        route,
+        sim_config,
+    )
 
 
-def load_image(path: Path, token: str, size: tuple[int, int],
-               out_size: tuple[int, int]) -> np.ndarray:  # [H, W, 3] uint8 RGB
+def load_image(
+    path: Path, token: str, size: tuple[int, int], out_size: tuple[int, int]
+) -> np.ndarray:  # [H, W, 3] uint8 RGB
     """Decode a camera file to RGB, checked against its sample_data size, resized.
 
     Args:
@@ -444,19 +512,24 @@ def load_image(path: Path, token: str, size: tuple[int, int],
     """
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise NuScenesError(f'sample_data.filename of sample_data {token!r}: cannot decode '
-                            f'image {path}')
+        raise NuScenesError(
+            f'sample_data.filename of sample_data {token!r}: cannot decode image {path}'
+        )
     if (bgr.shape[1], bgr.shape[0]) != tuple(size):
-        raise NuScenesError(f'sample_data.width/height = {size[0]}x{size[1]} (in sample_data '
-                            f'{token!r}) but {path} is {bgr.shape[1]}x{bgr.shape[0]}')
+        raise NuScenesError(
+            f'sample_data.width/height = {size[0]}x{size[1]} (in sample_data '
+            f'{token!r}) but {path} is {bgr.shape[1]}x{bgr.shape[0]}'
+        )
     if tuple(out_size) != tuple(size):
         bgr = cv2.resize(bgr, tuple(out_size), interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def load_lidar_ego(path: Path, token: str,
-                   T_ego_lidar: np.ndarray,  # [4, 4]
-                   ) -> np.ndarray:  # [P, 3] float32
+def load_lidar_ego(
+    path: Path,
+    token: str,
+    T_ego_lidar: np.ndarray,  # [4, 4]
+) -> np.ndarray:  # [P, 3] float32
     """Read a .pcd.bin sweep and move its points into the ego frame.
 
     Args:
@@ -472,9 +545,11 @@ def load_lidar_ego(path: Path, token: str,
     """
     raw = np.fromfile(path, dtype='<f4')
     if raw.size % LIDAR_FLOATS_PER_POINT:
-        raise NuScenesError(f'sample_data.filename of sample_data {token!r}: {path} holds '
-                            f'{raw.size} float32, not whole {LIDAR_FLOATS_PER_POINT}-float '
-                            f'points')
+        raise NuScenesError(
+            f'sample_data.filename of sample_data {token!r}: {path} holds '
+            f'{raw.size} float32, not whole {LIDAR_FLOATS_PER_POINT}-float '
+            f'points'
+        )
     xyz = raw.reshape(-1, LIDAR_FLOATS_PER_POINT)[:, :3].astype(np.float64)
     ok = np.isfinite(xyz).all(axis=1)
     if not ok.all():
@@ -506,11 +581,15 @@ def write_episode(plan: ScenePlan, out: Path, info: EpisodeInfo) -> ImportResult
                 for cam in plan.rig.cameras:
                     path, token = frame.images[cam.name]
                     images[cam.name] = load_image(
-                        path, token, plan.source_sizes[cam.name],
-                        (cam.intrinsics.width, cam.intrinsics.height))
+                        path,
+                        token,
+                        plan.source_sizes[cam.name],
+                        (cam.intrinsics.width, cam.intrinsics.height),
+                    )
                 points = load_lidar_ego(*frame.lidar, plan.T_ego_lidar)
-                writer.write_observation(frame.stamp_ns, plan.rig, images, frame.ego,
-                                         frame.detections)
+                writer.write_observation(
+                    frame.stamp_ns, plan.rig, images, frame.ego, frame.detections
+                )
                 writer.write_points(frame.stamp_ns, points)
                 n_det += len(frame.detections)
                 n_pts += len(points)
@@ -537,13 +616,25 @@ def import_scene(args: Args) -> ImportResult:
     tables = NuScenesTables(args.dataroot, args.version)
     size = (args.width, args.height) if args.width is not None else None
     plan = plan_scene(tables, args.scene, size)
-    info = EpisodeInfo(source='nuscenes', scene_id=f'nuscenes:{plan.scene["name"]}', seed=-1,
-                       rig=plan.rig, anchor_grid=DEFAULT_ANCHOR_GRID,
-                       sim_config=plan.sim_config)
+    info = EpisodeInfo(
+        source='nuscenes',
+        scene_id=f'nuscenes:{plan.scene["name"]}',
+        seed=-1,
+        rig=plan.rig,
+        anchor_grid=DEFAULT_ANCHOR_GRID,
+        sim_config=plan.sim_config,
+    )
     result = write_episode(plan, args.out, info)
-    log.info('%s: %s (%s) -> %s: %d frames, %d boxes, %d points', args.version, args.scene,
-             plan.scene['token'], result.path, result.frames, result.detections,
-             result.points)
+    log.info(
+        '%s: %s (%s) -> %s: %d frames, %d boxes, %d points',
+        args.version,
+        args.scene,
+        plan.scene['token'],
+        result.path,
+        result.frames,
+        result.detections,
+        result.points,
+    )
     return result
 
 

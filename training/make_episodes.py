@@ -48,7 +48,7 @@ class Args:
 
 
 def make_episodes(args: Args) -> list[dict]:
-    seeds = list(split_seeds(args.split))[:args.count]
+    seeds = list(split_seeds(args.split))[: args.count]
     if len(seeds) < args.count:
         raise ValueError(f'split {args.split!r} has only {len(seeds)} seeds')
     args.out.mkdir(parents=True, exist_ok=True)
@@ -58,11 +58,21 @@ def make_episodes(args: Args) -> list[dict]:
         path = args.out / f'seed_{seed}.mcap'
         if path.exists() and str(seed) in summary:
             continue
-        res = record_scenario(seed, path, args.width, args.height,
-                              sim_config=SimConfig(scene_n_gaussians=args.n_gaussians),
-                              device=args.device, backend=args.backend)
-        summary[str(seed)] = {'file': path.name, 'steps': res.steps, 'outcome': res.outcome,
-                              'wall_s': round(res.wall_s, 2)}
+        res = record_scenario(
+            seed,
+            path,
+            args.width,
+            args.height,
+            sim_config=SimConfig(scene_n_gaussians=args.n_gaussians),
+            device=args.device,
+            backend=args.backend,
+        )
+        summary[str(seed)] = {
+            'file': path.name,
+            'steps': res.steps,
+            'outcome': res.outcome,
+            'wall_s': round(res.wall_s, 2),
+        }
         summary_path.write_text(json.dumps(summary, indent=1) + '\n')
         log.info('seed %d: %d steps, %s, %.1f s', seed, res.steps, res.outcome, res.wall_s)
     return [summary[str(s)] for s in seeds]
@@ -72,8 +82,12 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format='%(message)s')
     episodes = make_episodes(tyro.cli(Args))
     total = sum(e['wall_s'] for e in episodes)
-    log.info('%d episodes, %d steps, %.0f s of recording', len(episodes),
-             sum(e['steps'] for e in episodes), total)
+    log.info(
+        '%d episodes, %d steps, %.0f s of recording',
+        len(episodes),
+        sum(e['steps'] for e in episodes),
+        total,
+    )
 
 
 if __name__ == '__main__':

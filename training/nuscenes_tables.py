@@ -43,17 +43,39 @@ log = logging.getLogger(__name__)
 
 # The tables the importer reads, and the fields it reads of each (checked on every row).
 REQUIRED_FIELDS: dict[str, tuple[str, ...]] = {
-    'scene': ('token', 'log_token', 'nbr_samples', 'first_sample_token', 'last_sample_token',
-              'name'),
+    'scene': (
+        'token',
+        'log_token',
+        'nbr_samples',
+        'first_sample_token',
+        'last_sample_token',
+        'name',
+    ),
     'sample': ('token', 'timestamp', 'scene_token', 'prev', 'next'),
-    'sample_data': ('token', 'sample_token', 'ego_pose_token', 'calibrated_sensor_token',
-                    'timestamp', 'is_key_frame', 'filename', 'width', 'height'),
-    'calibrated_sensor': ('token', 'sensor_token', 'translation', 'rotation',
-                          'camera_intrinsic'),
+    'sample_data': (
+        'token',
+        'sample_token',
+        'ego_pose_token',
+        'calibrated_sensor_token',
+        'timestamp',
+        'is_key_frame',
+        'filename',
+        'width',
+        'height',
+    ),
+    'calibrated_sensor': ('token', 'sensor_token', 'translation', 'rotation', 'camera_intrinsic'),
     'sensor': ('token', 'channel', 'modality'),
     'ego_pose': ('token', 'timestamp', 'translation', 'rotation'),
-    'sample_annotation': ('token', 'sample_token', 'instance_token', 'translation', 'size',
-                          'rotation', 'prev', 'next'),
+    'sample_annotation': (
+        'token',
+        'sample_token',
+        'instance_token',
+        'translation',
+        'size',
+        'rotation',
+        'prev',
+        'next',
+    ),
     'instance': ('token', 'category_token'),
     'category': ('token', 'name'),
     'log': ('token', 'location'),
@@ -82,10 +104,13 @@ class NuScenesTables:
         self.version = version
         table_dir = self.dataroot / version
         if not table_dir.is_dir():
-            raise NuScenesError(f'no nuScenes version folder {table_dir} (dataroot '
-                                f'{self.dataroot}, version {version!r})')
+            raise NuScenesError(
+                f'no nuScenes version folder {table_dir} (dataroot '
+                f'{self.dataroot}, version {version!r})'
+            )
         self._rows: dict[str, dict[str, dict[str, Any]]] = {
-            name: self._load(name, table_dir / f'{name}.json') for name in TABLE_NAMES}
+            name: self._load(name, table_dir / f'{name}.json') for name in TABLE_NAMES
+        }
         self._by_sample: dict[str, dict[str, list[dict[str, Any]]]] = {}
         for table in ('sample_data', 'sample_annotation'):
             index: dict[str, list[dict[str, Any]]] = {}
@@ -100,25 +125,27 @@ class NuScenesTables:
         try:
             data = json.loads(path.read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise NuScenesError(f'nuScenes table {table!r} is unreadable ({path}): '
-                                f'{exc}') from exc
+            raise NuScenesError(f'nuScenes table {table!r} is unreadable ({path}): {exc}') from exc
         if not isinstance(data, list):
-            raise NuScenesError(f'nuScenes table {table!r} ({path}) is not a JSON list of '
-                                f'records but a {type(data).__name__}')
+            raise NuScenesError(
+                f'nuScenes table {table!r} ({path}) is not a JSON list of '
+                f'records but a {type(data).__name__}'
+            )
         rows: dict[str, dict[str, Any]] = {}
         fields = REQUIRED_FIELDS[table]
         for i, row in enumerate(data):
             if not isinstance(row, dict):
-                raise NuScenesError(f'nuScenes table {table!r} ({path}): record {i} is not '
-                                    f'an object')
+                raise NuScenesError(
+                    f'nuScenes table {table!r} ({path}): record {i} is not an object'
+                )
             token = row.get('token')
             if not isinstance(token, str) or not token:
-                raise NuScenesError(f'nuScenes table {table!r} ({path}): record {i} has no '
-                                    f'token')
+                raise NuScenesError(f'nuScenes table {table!r} ({path}): record {i} has no token')
             missing = [f for f in fields if f not in row]
             if missing:
-                raise NuScenesError(f'{table} token {token!r} has no field(s) '
-                                    f'{", ".join(missing)} ({path})')
+                raise NuScenesError(
+                    f'{table} token {token!r} has no field(s) {", ".join(missing)} ({path})'
+                )
             if token in rows:
                 raise NuScenesError(f'{table}.token {token!r} appears twice ({path})')
             rows[token] = row
@@ -142,8 +169,7 @@ class NuScenesTables:
             raise NuScenesError(f'{table}.token {token!r}: no such {table} record')
         return row
 
-    def ref(self, table: str, row: dict[str, Any], field: str,
-            target: str) -> dict[str, Any]:
+    def ref(self, table: str, row: dict[str, Any], field: str, target: str) -> dict[str, Any]:
         """Follow the reference `row[field]` of a `table` row into table `target`.
 
         Args:
@@ -161,12 +187,15 @@ class NuScenesTables:
         token = row.get(field)
         found = self._rows[target].get(token) if isinstance(token, str) else None
         if found is None:
-            raise NuScenesError(f'{table}.{field} = {token!r} (in {table} {row["token"]!r}) '
-                                f'names no {target} record')
+            raise NuScenesError(
+                f'{table}.{field} = {token!r} (in {table} {row["token"]!r}) '
+                f'names no {target} record'
+            )
         return found
 
-    def optional_ref(self, table: str, row: dict[str, Any], field: str,
-                     target: str) -> dict[str, Any] | None:
+    def optional_ref(
+        self, table: str, row: dict[str, Any], field: str, target: str
+    ) -> dict[str, Any] | None:
         """Like `ref`, but '' (the schema's 'none', as in prev/next) gives None."""
         if row.get(field) == '':
             return None
@@ -183,8 +212,9 @@ class NuScenesTables:
                 return row
         names = sorted(r['name'] for r in self._rows['scene'].values())
         shown = ', '.join(names[:10]) + (', ...' if len(names) > 10 else '')
-        raise NuScenesError(f'scene.name {name!r}: no such scene in {self.version} '
-                            f'({len(names)} scenes: {shown})')
+        raise NuScenesError(
+            f'scene.name {name!r}: no such scene in {self.version} ({len(names)} scenes: {shown})'
+        )
 
     def scene_samples(self, scene: dict[str, Any]) -> list[dict[str, Any]]:
         """The samples of a scene in time order (its first_sample_token / next chain).
@@ -202,27 +232,35 @@ class NuScenesTables:
             sample = samples[-1]
             owner = self.ref('sample', sample, 'scene_token', 'scene')
             if owner['token'] != scene['token']:
-                raise NuScenesError(f'sample.scene_token = {sample["scene_token"]!r} (in '
-                                    f'sample {sample["token"]!r}) is not scene '
-                                    f'{scene["name"]!r} ({scene["token"]!r}) whose chain '
-                                    f'it is in')
+                raise NuScenesError(
+                    f'sample.scene_token = {sample["scene_token"]!r} (in '
+                    f'sample {sample["token"]!r}) is not scene '
+                    f'{scene["name"]!r} ({scene["token"]!r}) whose chain '
+                    f'it is in'
+                )
             nxt = self.optional_ref('sample', sample, 'next', 'sample')
             if nxt is None:
                 break
             if nxt['token'] in seen:
-                raise NuScenesError(f'sample.next = {nxt["token"]!r} (in sample '
-                                    f'{sample["token"]!r}) loops back in scene '
-                                    f'{scene["name"]!r}')
+                raise NuScenesError(
+                    f'sample.next = {nxt["token"]!r} (in sample '
+                    f'{sample["token"]!r}) loops back in scene '
+                    f'{scene["name"]!r}'
+                )
             seen.add(nxt['token'])
             samples.append(nxt)
         if samples[-1]['token'] != scene['last_sample_token']:
-            raise NuScenesError(f'scene.last_sample_token = {scene["last_sample_token"]!r} '
-                                f'(in scene {scene["token"]!r}) is not the end of its '
-                                f'sample chain ({samples[-1]["token"]!r})')
+            raise NuScenesError(
+                f'scene.last_sample_token = {scene["last_sample_token"]!r} '
+                f'(in scene {scene["token"]!r}) is not the end of its '
+                f'sample chain ({samples[-1]["token"]!r})'
+            )
         if len(samples) != scene['nbr_samples']:
-            raise NuScenesError(f'scene.nbr_samples = {scene["nbr_samples"]!r} (in scene '
-                                f'{scene["token"]!r}) but its sample chain has '
-                                f'{len(samples)} samples')
+            raise NuScenesError(
+                f'scene.nbr_samples = {scene["nbr_samples"]!r} (in scene '
+                f'{scene["token"]!r}) but its sample chain has '
+                f'{len(samples)} samples'
+            )
         return samples
 
     def channel(self, sample_data: dict[str, Any]) -> str:
@@ -232,8 +270,7 @@ class NuScenesTables:
 
     def calibrated_sensor(self, sample_data: dict[str, Any]) -> dict[str, Any]:
         """The calibrated_sensor record of a sample_data record."""
-        return self.ref('sample_data', sample_data, 'calibrated_sensor_token',
-                        'calibrated_sensor')
+        return self.ref('sample_data', sample_data, 'calibrated_sensor_token', 'calibrated_sensor')
 
     def ego_pose(self, sample_data: dict[str, Any]) -> dict[str, Any]:
         """The ego_pose record of a sample_data record."""
@@ -255,9 +292,11 @@ class NuScenesTables:
                 continue
             channel = self.channel(row)
             if channel in out:
-                raise NuScenesError(f'sample_data.sample_token = {sample["token"]!r}: two '
-                                    f'{channel} keyframes ({out[channel]["token"]!r}, '
-                                    f'{row["token"]!r})')
+                raise NuScenesError(
+                    f'sample_data.sample_token = {sample["token"]!r}: two '
+                    f'{channel} keyframes ({out[channel]["token"]!r}, '
+                    f'{row["token"]!r})'
+                )
             out[channel] = row
         return out
 
@@ -278,6 +317,8 @@ class NuScenesTables:
         """
         path = self.dataroot / sample_data['filename']
         if not path.is_file():
-            raise NuScenesError(f'sample_data.filename = {sample_data["filename"]!r} (in '
-                                f'sample_data {sample_data["token"]!r}): no file {path}')
+            raise NuScenesError(
+                f'sample_data.filename = {sample_data["filename"]!r} (in '
+                f'sample_data {sample_data["token"]!r}): no file {path}'
+            )
         return path

@@ -80,8 +80,7 @@ class BootstrapConfig:
             raise ValueError(f'confidence must be in (0, 1), got {self.confidence}')
 
     def to_dict(self) -> dict[str, Any]:
-        return {'n_resamples': self.n_resamples, 'confidence': self.confidence,
-                'seed': self.seed}
+        return {'n_resamples': self.n_resamples, 'confidence': self.confidence, 'seed': self.seed}
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,8 +106,7 @@ class Outcomes:
     def __post_init__(self) -> None:
         seeds = np.asarray(self.scene_seed)
         if seeds.ndim != 1 or seeds.size == 0:
-            raise ValueError(f'scene_seed must be a non-empty [E] array, got shape '
-                             f'{seeds.shape}')
+            raise ValueError(f'scene_seed must be a non-empty [E] array, got shape {seeds.shape}')
         if not np.issubdtype(seeds.dtype, np.integer):
             raise ValueError(f'scene_seed must be integers, got {seeds.dtype}')
         n = seeds.shape[0]
@@ -156,13 +154,20 @@ class Outcomes:
     def take(self, order: Sequence[int]) -> Outcomes:
         """The episodes at indices `order`, in that order."""
         idx = np.asarray(order, dtype=np.int64)
-        return Outcomes(self.scene_seed[idx], tuple(self.mode[i] for i in order),
-                        self.sr[idx], self.cr[idx], self.er[idx], self.n_seeds)
+        return Outcomes(
+            self.scene_seed[idx],
+            tuple(self.mode[i] for i in order),
+            self.sr[idx],
+            self.cr[idx],
+            self.er[idx],
+            self.n_seeds,
+        )
 
     def sorted(self) -> Outcomes:
         """The same episodes ordered by (mode, scene seed)."""
-        return self.take(sorted(range(self.num_episodes),
-                                key=lambda i: (self.mode[i], int(self.scene_seed[i]))))
+        return self.take(
+            sorted(range(self.num_episodes), key=lambda i: (self.mode[i], int(self.scene_seed[i])))
+        )
 
     def subset(self, mode: str) -> Outcomes:
         """The episodes of one agent mode (ValueError when there are none)."""
@@ -199,8 +204,11 @@ def outcomes_from_rows(rows: Iterable[Mapping[str, Any]]) -> Outcomes:
             if v is None:
                 raise ValueError(f'scene {row["scene_seed"]} ({mode}): {field} is unknown')
             values[key].append(float(v))
-    return Outcomes(np.asarray([int(r['scene_seed']) for r in rows], dtype=np.int64),
-                    tuple(modes), *(np.asarray(values[k]) for k in METRICS))
+    return Outcomes(
+        np.asarray([int(r['scene_seed']) for r in rows], dtype=np.int64),
+        tuple(modes),
+        *(np.asarray(values[k]) for k in METRICS),
+    )
 
 
 def align(method: Outcomes, reference: Outcomes) -> tuple[Outcomes, Outcomes]:
@@ -211,9 +219,11 @@ def align(method: Outcomes, reference: Outcomes) -> tuple[Outcomes, Outcomes]:
     a, b = set(method.keys), set(reference.keys)
     if a != b:
         only_a, only_b = sorted(a - b)[:3], sorted(b - a)[:3]
-        raise ValueError(f'the methods drove different scenes: {len(a - b)} (scene, mode) '
-                         f'pairs only in the method (e.g. {only_a}), {len(b - a)} only in '
-                         f'the reference (e.g. {only_b})')
+        raise ValueError(
+            f'the methods drove different scenes: {len(a - b)} (scene, mode) '
+            f'pairs only in the method (e.g. {only_a}), {len(b - a)} only in '
+            f'the reference (e.g. {only_b})'
+        )
     return method.sorted(), reference.sorted()
 
 
@@ -231,8 +241,10 @@ def mean_over_seeds(runs: Sequence[Outcomes]) -> Outcomes:
     aligned = [first] + [align(r, first)[0] for r in runs[1:]]
     weights = np.asarray([r.n_seeds for r in aligned], dtype=np.float64)
     total = float(weights.sum())
-    means = [sum(w * getattr(r, k) for w, r in zip(weights, aligned, strict=True)) / total
-             for k in METRICS]
+    means = [
+        sum(w * getattr(r, k) for w, r in zip(weights, aligned, strict=True)) / total
+        for k in METRICS
+    ]
     means[:2] = [np.clip(m, 0.0, 1.0) for m in means[:2]]  # SR, CR: no rounding out of [0, 1]
     return Outcomes(first.scene_seed, first.mode, *means, n_seeds=int(total))
 
@@ -259,7 +271,7 @@ def binomial_two_sided(b: int, c: int) -> float:
     if n == 0:
         return 1.0
     tail = sum(math.comb(n, k) for k in range(min(b, c) + 1))
-    return min(1.0, 2 * tail / 2 ** n)  # exact integers, one rounding
+    return min(1.0, 2 * tail / 2**n)  # exact integers, one rounding
 
 
 def sign_test(diff: np.ndarray) -> McNemar:  # diff: [N]
@@ -269,9 +281,10 @@ def sign_test(diff: np.ndarray) -> McNemar:  # diff: [N]
     return McNemar(binomial_two_sided(b, c), b, c)
 
 
-def mcnemar_exact(method: np.ndarray,  # [N] 0 / 1
-                  reference: np.ndarray,  # [N] 0 / 1
-                  ) -> McNemar:
+def mcnemar_exact(
+    method: np.ndarray,  # [N] 0 / 1
+    reference: np.ndarray,  # [N] 0 / 1
+) -> McNemar:
     """McNemar's exact test of two paired binary outcomes (one pair per index)."""
     a, r = np.asarray(method, dtype=np.float64), np.asarray(reference, dtype=np.float64)
     if a.shape != r.shape or a.ndim != 1:
@@ -280,8 +293,9 @@ def mcnemar_exact(method: np.ndarray,  # [N] 0 / 1
         raise ValueError('no pairs')
     for name, v in (('method', a), ('reference', r)):
         if not np.isin(v, (0.0, 1.0)).all():
-            raise ValueError(f'McNemar needs binary outcomes; {name} has values other '
-                             f'than 0 and 1')
+            raise ValueError(
+                f'McNemar needs binary outcomes; {name} has values other than 0 and 1'
+            )
     return sign_test(a - r)
 
 
@@ -293,8 +307,9 @@ class Interval(NamedTuple):
     hi: float
 
 
-def _cluster_sums(diff: np.ndarray, clusters: np.ndarray | None
-                  ) -> tuple[np.ndarray, np.ndarray]:  # [C], [C]
+def _cluster_sums(
+    diff: np.ndarray, clusters: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:  # [C], [C]
     """Per cluster: the sum of its differences and its number of elements."""
     if clusters is None:
         return diff, np.ones_like(diff)
@@ -303,29 +318,36 @@ def _cluster_sums(diff: np.ndarray, clusters: np.ndarray | None
         raise ValueError(f'clusters has shape {clusters.shape}, diff {diff.shape}')
     _, inverse = np.unique(clusters, return_inverse=True)
     c = int(inverse.max()) + 1
-    return (np.bincount(inverse, weights=diff, minlength=c),
-            np.bincount(inverse, minlength=c).astype(np.float64))
+    return (
+        np.bincount(inverse, weights=diff, minlength=c),
+        np.bincount(inverse, minlength=c).astype(np.float64),
+    )
 
 
-def _resample(num_clusters: int, config: BootstrapConfig,
-              rng: np.random.Generator) -> np.ndarray:  # [R, C] int64
+def _resample(
+    num_clusters: int, config: BootstrapConfig, rng: np.random.Generator
+) -> np.ndarray:  # [R, C] int64
     return rng.integers(0, num_clusters, size=(config.n_resamples, num_clusters))
 
 
-def _interval(sums: np.ndarray,  # [C]
-              counts: np.ndarray,  # [C]
-              idx: np.ndarray,  # [R, C]
-              confidence: float) -> Interval:
+def _interval(
+    sums: np.ndarray,  # [C]
+    counts: np.ndarray,  # [C]
+    idx: np.ndarray,  # [R, C]
+    confidence: float,
+) -> Interval:
     stats = sums[idx].sum(axis=1) / counts[idx].sum(axis=1)  # [R]
     alpha = 1.0 - confidence
     lo, hi = np.quantile(stats, [alpha / 2, 1 - alpha / 2])
     return Interval(float(sums.sum() / counts.sum()), float(lo), float(hi))
 
 
-def bootstrap_interval(diff: np.ndarray,  # [N]
-                       clusters: np.ndarray | None = None,  # [N]
-                       config: BootstrapConfig | None = None,
-                       rng: np.random.Generator | None = None) -> Interval:
+def bootstrap_interval(
+    diff: np.ndarray,  # [N]
+    clusters: np.ndarray | None = None,  # [N]
+    config: BootstrapConfig | None = None,
+    rng: np.random.Generator | None = None,
+) -> Interval:
     """The mean of `diff` and its percentile bootstrap interval, resampling clusters.
 
     Args:
@@ -384,8 +406,11 @@ class PartComparison(NamedTuple):
     er: MetricDiff
 
     def to_dict(self) -> dict[str, Any]:
-        return {'n_scenes': self.n_scenes, 'n_episodes': self.n_episodes,
-                **{k: getattr(self, k).to_dict() for k in METRICS}}
+        return {
+            'n_scenes': self.n_scenes,
+            'n_episodes': self.n_episodes,
+            **{k: getattr(self, k).to_dict() for k in METRICS},
+        }
 
 
 class PairedComparison(NamedTuple):
@@ -415,12 +440,16 @@ class PairedComparison(NamedTuple):
     def to_dict(self) -> dict[str, Any]:
         """{'n_scenes', 'n_episodes', 'sr', 'cr', 'er' (over all), 'modes': {mode: the same},
         'n_seeds': {'method', 'reference'}}."""
-        return {**self.all.to_dict(), 'modes': {p.part: p.to_dict() for p in self.modes},
-                'n_seeds': {'method': self.n_seeds[0], 'reference': self.n_seeds[1]}}
+        return {
+            **self.all.to_dict(),
+            'modes': {p.part: p.to_dict() for p in self.modes},
+            'n_seeds': {'method': self.n_seeds[0], 'reference': self.n_seeds[1]},
+        }
 
 
-def _compare_part(part: str, a: Outcomes, b: Outcomes, config: BootstrapConfig,
-                  rng: np.random.Generator) -> PartComparison:
+def _compare_part(
+    part: str, a: Outcomes, b: Outcomes, config: BootstrapConfig, rng: np.random.Generator
+) -> PartComparison:
     """One part of aligned outcomes (same order): intervals on shared resamples."""
     scene = a.scene_seed
     n_scenes = int(np.unique(scene).size)
@@ -436,13 +465,20 @@ def _compare_part(part: str, a: Outcomes, b: Outcomes, config: BootstrapConfig,
         test = None
         if binary and name in BINARY_METRICS:
             test = sign_test(sums) if part == 'all' else mcnemar_exact(x, y)
-        metrics[name] = MetricDiff(float(x.mean()), float(y.mean()), iv.diff, iv.lo, iv.hi,
-                                   *(test if test is not None else (None, None, None)))
+        metrics[name] = MetricDiff(
+            float(x.mean()),
+            float(y.mean()),
+            iv.diff,
+            iv.lo,
+            iv.hi,
+            *(test if test is not None else (None, None, None)),
+        )
     return PartComparison(part, n_scenes, a.num_episodes, **metrics)
 
 
-def paired_comparison(method: Outcomes, reference: Outcomes,
-                      config: BootstrapConfig | None = None) -> PairedComparison:
+def paired_comparison(
+    method: Outcomes, reference: Outcomes, config: BootstrapConfig | None = None
+) -> PairedComparison:
     """A method against a reference on the same (scene seed, mode) episodes.
 
     Args:
@@ -454,9 +490,11 @@ def paired_comparison(method: Outcomes, reference: Outcomes,
     config = config or BootstrapConfig()
     a, b = align(method, reference)
     children = np.random.SeedSequence(config.seed).spawn(len(MODES) + 1)
-    modes = tuple(_compare_part(m, a.subset(m), b.subset(m), config,
-                                np.random.default_rng(children[i]))
-                  for i, m in enumerate(MODES) if m in a.mode)
+    modes = tuple(
+        _compare_part(m, a.subset(m), b.subset(m), config, np.random.default_rng(children[i]))
+        for i, m in enumerate(MODES)
+        if m in a.mode
+    )
     everything = _compare_part('all', a, b, config, np.random.default_rng(children[-1]))
     return PairedComparison(everything, modes, (a.n_seeds, b.n_seeds), config)
 
@@ -467,8 +505,7 @@ def format_interval(d: MetricDiff | Mapping[str, Any], digits: int = 2) -> str:
     return f'[{lo:+.{digits}f}, {hi:+.{digits}f}]'
 
 
-def format_diff(d: MetricDiff | Mapping[str, Any], digits: int = 2,
-                p_value: bool = True) -> str:
+def format_diff(d: MetricDiff | Mapping[str, Any], digits: int = 2, p_value: bool = True) -> str:
     """'+0.18 [+0.12, +0.25] (p 0.003)': the difference, its interval and McNemar's p."""
     diff = d.diff if isinstance(d, MetricDiff) else d['diff']
     p = d.mcnemar_p if isinstance(d, MetricDiff) else d.get('mcnemar_p')
@@ -478,8 +515,9 @@ def format_diff(d: MetricDiff | Mapping[str, Any], digits: int = 2,
     return text
 
 
-def paired_table(against: Mapping[str, Mapping[str, Any]], reference: str, part: str = 'all',
-                 digits: int = 2) -> str:
+def paired_table(
+    against: Mapping[str, Mapping[str, Any]], reference: str, part: str = 'all', digits: int = 2
+) -> str:
     """A Markdown table of methods' paired differences to `reference`.
 
     Args:
@@ -491,19 +529,23 @@ def paired_table(against: Mapping[str, Mapping[str, Any]], reference: str, part:
         Rows: method, scenes, episodes, then ER, CR and SR as diff [95 % interval], with
         McNemar's p of CR and SR in parentheses where defined.
     """
-    rows = [f'| method - {reference} | scenes | episodes | ER diff | CR diff (p) | '
-            f'SR diff (p) |', '|' + '---|' * 6]
+    rows = [
+        f'| method - {reference} | scenes | episodes | ER diff | CR diff (p) | SR diff (p) |',
+        '|' + '---|' * 6,
+    ]
     for name, cmp in against.items():
         c = cmp if part == 'all' else cmp['modes'].get(part)
         if c is None:
             continue
         cells = [format_diff(c[k], digits) for k in ('er', 'cr', 'sr')]
-        rows.append(f'| {name} | {c["n_scenes"]} | {c["n_episodes"]} | '
-                    + ' | '.join(cells) + ' |')
+        rows.append(
+            f'| {name} | {c["n_scenes"]} | {c["n_episodes"]} | ' + ' | '.join(cells) + ' |'
+        )
     return '\n'.join(rows) + '\n'
 
 
 # ---- two saved reports ------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class CompareReports:

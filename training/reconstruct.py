@@ -104,8 +104,16 @@ class Update(Common):
 
 
 @torch.no_grad()
-def heldout_figure(gaussians: GaussianSet, views: ViewSet, frame: int, raster: RasterConfig,
-                   backend: str, path: Path, caption: str = '', label: str = '') -> None:
+def heldout_figure(
+    gaussians: GaussianSet,
+    views: ViewSet,
+    frame: int,
+    raster: RasterConfig,
+    backend: str,
+    path: Path,
+    caption: str = '',
+    label: str = '',
+) -> None:
     """A PNG of one frame of `views`: the logged cameras above, the reconstruction below
     (`label` names the frame, `caption` the reconstruction)."""
     import cv2
@@ -148,23 +156,37 @@ def run(args: Fit | Update) -> dict:
     train_idx, held_idx = split_frames(views.num_frames, args.holdout_every)
     train = views.subset(train_idx).to(device)
     held = views.subset(held_idx).to(device) if held_idx else None
-    report: dict = {'command': type(args).__name__.lower(), 'episode': str(args.episode),
-                    'frames': views.num_frames, 'train_frames': train_idx,
-                    'heldout_frames': held_idx, 'image_size': list(views.size),
-                    'config': json.loads(json.dumps(asdict(args), default=str))}
+    report: dict = {
+        'command': type(args).__name__.lower(),
+        'episode': str(args.episode),
+        'frames': views.num_frames,
+        'train_frames': train_idx,
+        'heldout_frames': held_idx,
+        'image_size': list(views.size),
+        'config': json.loads(json.dumps(asdict(args), default=str)),
+    }
     existing: GaussianScene | None = None
     if isinstance(args, Update):
         existing = GaussianScene.load(args.scene, device)
-        init, added = update_init(existing.background, train, args.rel_margin, args.voxel_m,
-                                  args.max_points, args.backend, gen)
+        init, added = update_init(
+            existing.background,
+            train,
+            args.rel_margin,
+            args.voxel_m,
+            args.max_points,
+            args.backend,
+            gen,
+        )
         report['gaussians_added'] = added
         report['scene'] = str(args.scene)
     else:
-        init = init_gaussians(train, args.voxel_m, args.max_points,
-                              sh_degree=args.recon.sh_degree, generator=gen).to(device)
+        init = init_gaussians(
+            train, args.voxel_m, args.max_points, sh_degree=args.recon.sh_degree, generator=gen
+        ).to(device)
     report['init_gaussians'] = len(init)
-    tracks = (actor_tracks(train, args.recon.sh_degree)
-              if args.fit_actors and existing is None else None)
+    tracks = (
+        actor_tracks(train, args.recon.sh_degree) if args.fit_actors and existing is None else None
+    )
     recon = Reconstruction(train, init, args.recon, gen, args.backend, actors=tracks)
     report['fitted_actors'] = [a.track_id for a in recon.fitted]
     truth = true_background(views, device) if held is not None else None
@@ -172,13 +194,19 @@ def run(args: Fit | Update) -> dict:
     writer = SummaryWriter(str(logdir))
     before = None
     if held is not None:
-        before = evaluate(init if existing is None else existing.background, held,
-                          recon.raster, args.backend, truth)
+        before = evaluate(
+            init if existing is None else existing.background,
+            held,
+            recon.raster,
+            args.backend,
+            truth,
+        )
         report['heldout_before'] = before
     history = []
     t_opt = time.perf_counter()
-    bar = tqdm(range(1, args.recon.iterations + 1), desc=report['command'], unit='it',
-               mininterval=2.0)
+    bar = tqdm(
+        range(1, args.recon.iterations + 1), desc=report['command'], unit='it', mininterval=2.0
+    )
     for it in bar:
         s = recon.step()
         bar.set_postfix(loss=f'{s.loss:.4f}', n=s.num_gaussians)
@@ -187,8 +215,12 @@ def run(args: Fit | Update) -> dict:
         writer.add_scalar('losses/ssim', s.ssim, it)
         writer.add_scalar('losses/depth', s.depth, it)
         writer.add_scalar('charts/num_gaussians', s.num_gaussians, it)
-        if held is not None and args.eval_every and it % args.eval_every == 0 \
-                and it < args.recon.iterations:
+        if (
+            held is not None
+            and args.eval_every
+            and it % args.eval_every == 0
+            and it < args.recon.iterations
+        ):
             ev = evaluate(recon.gaussians(), held, recon.raster, args.backend, truth)
             history.append({'step': it, 'minutes': (time.perf_counter() - t_opt) / 60, **ev})
             for k, v in ev.items():
@@ -203,34 +235,56 @@ def run(args: Fit | Update) -> dict:
         report['heldout'] = final
         figure = args.out.with_name(args.out.stem + '_heldout.png')
         k = held.num_frames // 2
-        heldout_figure(g, held, k, recon.raster, args.backend, figure,
-                       f"(PSNR {final['psnr_db']:.2f} dB)", f'held-out frame {held_idx[k]}')
+        heldout_figure(
+            g,
+            held,
+            k,
+            recon.raster,
+            args.backend,
+            figure,
+            f'(PSNR {final["psnr_db"]:.2f} dB)',
+            f'held-out frame {held_idx[k]}',
+        )
         report['figure'] = str(figure)
     writer.close()
-    report.update(history=history, n_gaussians=len(g), optimise_minutes=optimise_s / 60,
-                  minutes=(time.perf_counter() - t0) / 60)
+    report.update(
+        history=history,
+        n_gaussians=len(g),
+        optimise_minutes=optimise_s / 60,
+        minutes=(time.perf_counter() - t0) / 60,
+    )
     meta = {'source_episode': str(args.episode), 'iterations': args.recon.iterations}
     if existing is not None:
-        scene = GaussianScene(g.to('cpu'), existing.actors, existing.road_map,
-                              {**existing.metadata, 'updated_with': str(args.episode)})
+        scene = GaussianScene(
+            g.to('cpu'),
+            existing.actors,
+            existing.road_map,
+            {**existing.metadata, 'updated_with': str(args.episode)},
+        )
     else:
-        scene = reconstructed_scene(g, views.info, views.detections, meta,
-                                    recon.actor_gaussians())
+        scene = reconstructed_scene(g, views.info, views.detections, meta, recon.actor_gaussians())
         if log_scenario is not None:
             scene = attach_log_scenario(scene, log_scenario)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     scene.save(args.out)
     args.out.with_suffix('.json').write_text(json.dumps(report, indent=1))
-    log.info('%s: %d Gaussians, %.1f min%s', args.out, len(g), report['minutes'],
-             '' if held is None else f", held-out PSNR {report['heldout']['psnr_db']:.2f} dB")
+    log.info(
+        '%s: %d Gaussians, %.1f min%s',
+        args.out,
+        len(g),
+        report['minutes'],
+        '' if held is None else f', held-out PSNR {report["heldout"]["psnr_db"]:.2f} dB',
+    )
     return report
 
 
 def main(argv: list[str] | None = None) -> None:
     logging.basicConfig(level=logging.INFO, format='%(message)s')
     args = tyro.extras.subcommand_cli_from_dict(
-        {'fit': Fit, 'update': Update}, args=argv,
-        description='Reconstruct Gaussian scenes from episode MCAPs.')
+        {'fit': Fit, 'update': Update},
+        args=argv,
+        description='Reconstruct Gaussian scenes from episode MCAPs.',
+    )
     run(args)
 
 

@@ -23,8 +23,9 @@ def executable(package: str, name: str) -> Path:
     try:
         prefix = Path(get_package_prefix(package))
     except PackageNotFoundError as exc:
-        raise FileNotFoundError(f'package {package} is not installed: run `make build` and '
-                                '`source scripts/env.sh`') from exc
+        raise FileNotFoundError(
+            f'package {package} is not installed: run `make build` and `source scripts/env.sh`'
+        ) from exc
     path = prefix / 'lib' / package / name
     if not path.is_file():
         raise FileNotFoundError(f'{path} does not exist (rebuild with `make build`)')
@@ -45,16 +46,25 @@ class NodeProcess:
         env: Environment (default: this process's).
     """
 
-    def __init__(self, name: str, argv: Sequence[str | Path], log_path: Path,
-                 env: dict[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        name: str,
+        argv: Sequence[str | Path],
+        log_path: Path,
+        env: dict[str, str] | None = None,
+    ) -> None:
         self.name = name
         self.argv = [str(a) for a in argv]
         self.log_path = Path(log_path)
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = open(self.log_path, 'wb')  # noqa: SIM115 (closed in stop)
-        self.popen = subprocess.Popen(self.argv, stdout=self._log, stderr=subprocess.STDOUT,
-                                      env=env if env is not None else os.environ.copy(),
-                                      start_new_session=True)
+        self.popen = subprocess.Popen(
+            self.argv,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=env if env is not None else os.environ.copy(),
+            start_new_session=True,
+        )
 
     @property
     def pid(self) -> int:
@@ -75,8 +85,9 @@ class NodeProcess:
         """Raise NodeProcessError (with the end of its log) if it has exited."""
         rc = self.popen.poll()
         if rc is not None:
-            raise NodeProcessError(f'{self.name} exited with code {rc}; the end of '
-                                   f'{self.log_path}:\n{self.tail()}')
+            raise NodeProcessError(
+                f'{self.name} exited with code {rc}; the end of {self.log_path}:\n{self.tail()}'
+            )
 
     def wait_for_output(self, text: str, timeout_s: float) -> None:
         """Wait until the process prints `text` (raise if it exits or time runs out)."""
@@ -86,8 +97,10 @@ class NodeProcess:
                 return
             self.check_alive()
             time.sleep(0.05)
-        raise NodeProcessError(f'{self.name} did not print {text!r} within {timeout_s:.0f} s; '
-                               f'the end of {self.log_path}:\n{self.tail()}')
+        raise NodeProcessError(
+            f'{self.name} did not print {text!r} within {timeout_s:.0f} s; '
+            f'the end of {self.log_path}:\n{self.tail()}'
+        )
 
     def stop(self, sig: int = signal.SIGINT, timeout_s: float = 30.0) -> int:
         """Send `sig`, wait for the exit and return its code (SIGKILL after `timeout_s`:

@@ -58,8 +58,9 @@ def _pack(prefix: str, items: Sequence[Any], out: dict[str, np.ndarray]) -> None
                 out[f'{key}.present'] = present
                 continue
             lengths = [a.shape[0] if a.ndim else 1 for a in arrays]
-            flat = np.concatenate([a.reshape(-1, *a.shape[1:]) if a.ndim else a[None]
-                                   for a in arrays])
+            flat = np.concatenate(
+                [a.reshape(-1, *a.shape[1:]) if a.ndim else a[None] for a in arrays]
+            )
             all_lengths = np.zeros(len(values), dtype=np.int64)
             all_lengths[present] = lengths
             out[key] = flat
@@ -82,15 +83,16 @@ def _unpack(cls: type, prefix: str, data: Any, n: int) -> list[Any]:
         key = f'{prefix}.{f.name}'
         if f'{key}.tuple' in data:
             flat, off = data[key], data[f'{key}.offsets']
-            cols[f.name] = [tuple(str(s) for s in flat[off[i]:off[i + 1]]) for i in range(n)]
+            cols[f.name] = [tuple(str(s) for s in flat[off[i] : off[i + 1]]) for i in range(n)]
         elif f'{key}.present' in data:
             present = data[f'{key}.present']
             if key not in data:
                 cols[f.name] = [None] * n
                 continue
             flat, off = data[key], data[f'{key}.offsets']
-            cols[f.name] = [np.array(flat[off[i]:off[i + 1]]) if present[i] else None
-                            for i in range(n)]
+            cols[f.name] = [
+                np.array(flat[off[i] : off[i + 1]]) if present[i] else None for i in range(n)
+            ]
         elif key in data:
             arr = data[key]
             cols[f.name] = [arr[i].item() if arr[i].ndim == 0 else arr[i] for i in range(n)]
@@ -112,7 +114,8 @@ def save_samples(path: str | Path, samples: Sequence[Sample]) -> Path:
         first_of.setdefault(s.episode, s)
     episodes = [first_of[n] for n in names]
     out: dict[str, np.ndarray] = {
-        'format': np.array(FORMAT), 'episode_names': np.array(names, dtype=np.str_),
+        'format': np.array(FORMAT),
+        'episode_names': np.array(names, dtype=np.str_),
         'episode': np.array([index[s.episode] for s in samples], dtype=np.int64),
         'stamp_ns': np.array([s.stamp_ns for s in samples], dtype=np.int64),
         'episode_index': np.array([s.episode_index for s in samples], dtype=np.int64),
@@ -125,8 +128,9 @@ def save_samples(path: str | Path, samples: Sequence[Sample]) -> Path:
     if any(r is None for r in routes):
         raise ValueError(f'{path}: every episode needs a route')
     _pack('route', routes, out)
-    out['rig'] = np.array([json.dumps(e.rig.to_dict()) if e.rig is not None else ''
-                           for e in episodes], dtype=np.str_)
+    out['rig'] = np.array(
+        [json.dumps(e.rig.to_dict()) if e.rig is not None else '' for e in episodes], dtype=np.str_
+    )
     cams = list(samples[0].images)
     if cams:
         if any(list(s.images) != cams for s in samples):
@@ -172,10 +176,21 @@ def load_sample_file(path: str | Path) -> list[Sample]:
     out = []
     for i in range(n):
         k = int(data['episode'][i])
-        images = ({c: data['images'][i, j] for j, c in enumerate(cams)} if cams else {})
-        out.append(Sample(names[k], int(data['stamp_ns'][i]), images, intr[k], rigs[k],
-                          dets[i], egos[i], routes[k], data['future_xy'][i],
-                          (int(data['action_xy'][i, 0]), int(data['action_xy'][i, 1])),
-                          int(data['episode_index'][i])))
+        images = {c: data['images'][i, j] for j, c in enumerate(cams)} if cams else {}
+        out.append(
+            Sample(
+                names[k],
+                int(data['stamp_ns'][i]),
+                images,
+                intr[k],
+                rigs[k],
+                dets[i],
+                egos[i],
+                routes[k],
+                data['future_xy'][i],
+                (int(data['action_xy'][i, 0]), int(data['action_xy'][i, 1])),
+                int(data['episode_index'][i]),
+            )
+        )
     log.info('%s: %d samples of %d episodes', path, n, e)
     return out

@@ -42,10 +42,12 @@ BOTH = pytest.mark.parametrize('wire', [lambda m: m, via_cdr], ids=['rclpy', 'cd
 
 def rigs_close(a: CameraRig, b: CameraRig) -> bool:
     """Equal but for the rotation, which travels as a quaternion (1e-12)."""
-    return (a.names == b.names and [c.frame_id for c in a.cameras] ==
-            [c.frame_id for c in b.cameras]
-            and [c.intrinsics for c in a.cameras] == [c.intrinsics for c in b.cameras]
-            and np.allclose(a.T_ego_camera, b.T_ego_camera, atol=1e-12, rtol=0))
+    return (
+        a.names == b.names
+        and [c.frame_id for c in a.cameras] == [c.frame_id for c in b.cameras]
+        and [c.intrinsics for c in a.cameras] == [c.intrinsics for c in b.cameras]
+        and np.allclose(a.T_ego_camera, b.T_ego_camera, atol=1e-12, rtol=0)
+    )
 
 
 @BOTH
@@ -128,10 +130,15 @@ def test_rig_round_trip(wire) -> None:
 def _dets(n: int) -> Detections:
     rng = np.random.default_rng(n)
     return Detections(
-        stamp_ns=3_000_000_001, center_m=rng.normal(size=(n, 3)),
-        size_m=rng.uniform(0.5, 5, size=(n, 3)), yaw_rad=rng.uniform(-3, 3, n),
-        velocity_mps=rng.normal(size=(n, 3)), category=tuple(['car', 'pedestrian'] * n)[:n],
-        track_id=np.arange(n) + 10, score=rng.uniform(0, 1, n).astype(np.float32))
+        stamp_ns=3_000_000_001,
+        center_m=rng.normal(size=(n, 3)),
+        size_m=rng.uniform(0.5, 5, size=(n, 3)),
+        yaw_rad=rng.uniform(-3, 3, n),
+        velocity_mps=rng.normal(size=(n, 3)),
+        category=tuple(['car', 'pedestrian'] * n)[:n],
+        track_id=np.arange(n) + 10,
+        score=rng.uniform(0, 1, n).astype(np.float32),
+    )
 
 
 @BOTH
@@ -151,9 +158,16 @@ def test_detections_errors_and_markers() -> None:
     with pytest.raises(codecs.FrameMismatch):
         codecs.detections_from_msg(codecs.detections_to_msg(dets), expected_frame='map')
     with pytest.raises(ValueError, match='category has 1 entries, expected 2'):
-        Detections(0, center_m=np.zeros((2, 3)), size_m=np.ones((2, 3)), yaw_rad=[0, 0],
-                   velocity_mps=np.zeros((2, 3)), category=['car'], track_id=[1, 2],
-                   score=[1, 1])
+        Detections(
+            0,
+            center_m=np.zeros((2, 3)),
+            size_m=np.ones((2, 3)),
+            yaw_rad=[0, 0],
+            velocity_mps=np.zeros((2, 3)),
+            category=['car'],
+            track_id=[1, 2],
+            score=[1, 1],
+        )
     markers = codecs.detections_to_markers(dets).markers
     assert markers[0].action == markers[0].DELETEALL
     cubes = [m for m in markers if m.type == m.CUBE]
@@ -167,20 +181,35 @@ def test_marker_colours_know_every_policy_category() -> None:
 
     cats = [c for c in AGENT_CATEGORIES if c != 'other']
     n = len(cats)
-    dets = Detections(0, center_m=np.zeros((n, 3)), size_m=np.ones((n, 3)), yaw_rad=np.zeros(n),
-                      velocity_mps=np.zeros((n, 3)), category=cats, track_id=np.arange(n),
-                      score=np.ones(n))
+    dets = Detections(
+        0,
+        center_m=np.zeros((n, 3)),
+        size_m=np.ones((n, 3)),
+        yaw_rad=np.zeros(n),
+        velocity_mps=np.zeros((n, 3)),
+        category=cats,
+        track_id=np.arange(n),
+        score=np.ones(n),
+    )
     cubes = [m for m in codecs.detections_to_markers(dets).markers if m.type == m.CUBE]
-    grey = [c for c, m in zip(cats, cubes, strict=True) if (m.color.r, m.color.g, m.color.b)
-            == pytest.approx((0.7, 0.7, 0.7))]
+    grey = [
+        c
+        for c, m in zip(cats, cubes, strict=True)
+        if (m.color.r, m.color.g, m.color.b) == pytest.approx((0.7, 0.7, 0.7))
+    ]
     assert not grey, f'categories drawn grey: {grey}'
 
 
 @BOTH
 def test_trajectory_round_trip(wire) -> None:
     rng = np.random.default_rng(0)
-    traj = MultiModeTrajectory(7, rng.normal(size=(5, 6, 2)).astype(np.float32),
-                               rng.dirichlet(np.ones(5)).astype(np.float32), 0.5, 2)
+    traj = MultiModeTrajectory(
+        7,
+        rng.normal(size=(5, 6, 2)).astype(np.float32),
+        rng.dirichlet(np.ones(5)).astype(np.float32),
+        0.5,
+        2,
+    )
     back = codecs.trajectory_from_msg(wire(codecs.trajectory_to_msg(traj)), 'base_link')
     assert back == traj and back.best_mode() == 2
 
@@ -249,8 +278,9 @@ def test_odometry_round_trip(wire, yaw) -> None:
     assert msg.child_frame_id == 'base_link' and msg.header.frame_id == 'map'
     back = codecs.ego_from_odometry(wire(msg), 'map', 'base_link')
     assert back.yaw_rad == pytest.approx(yaw, abs=1e-12)  # travels as a quaternion
-    assert back == EgoState(ego.stamp_ns, ego.x_m, ego.y_m, back.yaw_rad, ego.speed_mps,
-                            ego.yaw_rate_rps, ego.z_m)
+    assert back == EgoState(
+        ego.stamp_ns, ego.x_m, ego.y_m, back.yaw_rad, ego.speed_mps, ego.yaw_rate_rps, ego.z_m
+    )
     with pytest.raises(codecs.FrameMismatch, match='child frame'):
         codecs.ego_from_odometry(msg, expected_child_frame='odom')
 
@@ -264,8 +294,13 @@ def test_odometry_errors() -> None:
     msg.pose.pose.orientation.w = 0.0
     msg.pose.pose.orientation.z = 0.0
     with pytest.raises(ValueError, match='invalid quaternion'):
-        codecs.transform_to_matrix(type('T', (), {
-            'rotation': msg.pose.pose.orientation, 'translation': msg.pose.pose.position})())
+        codecs.transform_to_matrix(
+            type(
+                'T',
+                (),
+                {'rotation': msg.pose.pose.orientation, 'translation': msg.pose.pose.position},
+            )()
+        )
     with pytest.raises(ValueError, match='invalid quaternion'):
         codecs.ego_from_odometry(msg)  # was read as yaw 0
     msg.pose.pose.orientation.w = float('nan')
@@ -295,11 +330,24 @@ def test_route_round_trip(wire) -> None:
 
 def _step_report(**changes: object) -> StepReport:
     terms = {name: 0.125 * (i + 1) for i, name in enumerate(STEP_REWARD_TERMS)}
-    fields = dict(reward=sum(terms.values()), terminated=True, truncated=False, terms=terms,
-                  collided_dynamic=False, collided_static=True, off_road=False, deviated=True,
-                  wrong_way=False, route_complete=True, time_limit=False, progress_m=1.5,
-                  route_progress_m=42.25, lateral_offset_m=-0.75, heading_error_rad=0.0625,
-                  step_index=17)
+    fields = dict(
+        reward=sum(terms.values()),
+        terminated=True,
+        truncated=False,
+        terms=terms,
+        collided_dynamic=False,
+        collided_static=True,
+        off_road=False,
+        deviated=True,
+        wrong_way=False,
+        route_complete=True,
+        time_limit=False,
+        progress_m=1.5,
+        route_progress_m=42.25,
+        lateral_offset_m=-0.75,
+        heading_error_rad=0.0625,
+        step_index=17,
+    )
     return StepReport(**(fields | changes))
 
 
@@ -309,14 +357,29 @@ def test_step_report_to_msg(wire) -> None:
     msg = wire(codecs.step_report_to_msg(report, 8_500_000_000))
     assert codecs.stamp_to_ns(msg.stamp) == 8_500_000_000
     assert {name: getattr(msg, f'reward_{name}') for name in STEP_REWARD_TERMS} == report.terms
-    for name in ('collided_dynamic', 'collided_static', 'off_road', 'deviated', 'wrong_way',
-                 'route_complete', 'time_limit', 'progress_m', 'route_progress_m',
-                 'lateral_offset_m', 'heading_error_rad', 'step_index'):
+    for name in (
+        'collided_dynamic',
+        'collided_static',
+        'off_road',
+        'deviated',
+        'wrong_way',
+        'route_complete',
+        'time_limit',
+        'progress_m',
+        'route_progress_m',
+        'lateral_offset_m',
+        'heading_error_rad',
+        'step_index',
+    ):
         assert getattr(msg, name) == getattr(report, name), name
     # Every reward field of the message is a term of the report.
     from gsdrive_interfaces.msg import StepInfo
-    rewards = {f.removeprefix('reward_') for f in StepInfo.get_fields_and_field_types()
-               if f.startswith('reward_')}
+
+    rewards = {
+        f.removeprefix('reward_')
+        for f in StepInfo.get_fields_and_field_types()
+        if f.startswith('reward_')
+    }
     assert rewards == set(STEP_REWARD_TERMS)
 
 
@@ -340,8 +403,9 @@ def test_tf_messages_decode_with_rosbags() -> None:
     tf = reg.deserialize(data, 'tf2_msgs/msg/TFMessage')
     assert [t.child_frame_id for t in tf.transforms] == [c.frame_id for c in rig.cameras]
     for t, cam in zip(tf.transforms, rig.cameras, strict=True):
-        np.testing.assert_allclose(codecs.transform_to_matrix(t.transform), cam.T_ego_camera,
-                                   atol=1e-12)
+        np.testing.assert_allclose(
+            codecs.transform_to_matrix(t.transform), cam.T_ego_camera, atol=1e-12
+        )
     # The rclpy TransformStamped list and the rosbags one agree.
     live = codecs.rig_transforms(rig, 5)
     assert [t.child_frame_id for t in live] == [t.child_frame_id for t in tf.transforms]
@@ -362,8 +426,10 @@ def test_type_hashes_agree_with_rclpy() -> None:
     else:
         pytest.fail('AgentDetectionArray.json not installed')
     assert reg.type_hash('gsdrive_interfaces/msg/AgentDetectionArray') == generated
-    assert import_message_type('gsdrive_interfaces/msg/AgentDetectionArray').__name__ == \
-        'AgentDetectionArray'
+    assert (
+        import_message_type('gsdrive_interfaces/msg/AgentDetectionArray').__name__
+        == 'AgentDetectionArray'
+    )
     with pytest.raises(ImportError, match='not installed'):
         import_message_type('tf2_msgs_missing/msg/TFMessage')
     with pytest.raises(ValueError, match='pkg/msg/Type'):
@@ -398,8 +464,7 @@ def test_undistort_matches_opencv_projection() -> None:
     intr = nuscenes_rig(160, 96)['front'].intrinsics
     D = np.array([-0.25, 0.08, 0.001, -0.001, 0.0])
     y, x = np.mgrid[0:96, 0:160]
-    ideal = np.stack([127 + 100 * np.sin(x / 6.0) * np.cos(y / 6.0)] * 3,
-                     axis=-1).astype(np.uint8)
+    ideal = np.stack([127 + 100 * np.sin(x / 6.0) * np.cos(y / 6.0)] * 3, axis=-1).astype(np.uint8)
     # Synthesize the distorted view: for each distorted pixel, sample the ideal image.
     pts = np.stack([x.ravel(), y.ravel()], axis=-1).astype(np.float64)[:, None, :]
     und = cv2.undistortPoints(pts, intr.K, D, P=intr.K).reshape(96, 160, 2).astype(np.float32)
@@ -430,19 +495,30 @@ def test_point_cloud_other_layouts_and_errors() -> None:
     from sensor_msgs.msg import PointCloud2, PointField
 
     # A LiDAR layout: float64 z before x, y, an intensity, padded rows; a NaN is a no-return.
-    rec = np.zeros((2, 3), dtype=[('z', '<f8'), ('i', '<f4'), ('x', '<f8'), ('y', '<f8'),
-                                  ('pad', 'u1', (4,))])
+    rec = np.zeros(
+        (2, 3), dtype=[('z', '<f8'), ('i', '<f4'), ('x', '<f8'), ('y', '<f8'), ('pad', 'u1', (4,))]
+    )
     rec['x'], rec['y'], rec['z'] = np.arange(6).reshape(2, 3), 7.0, -1.0
     rec['x'][1, 2] = np.nan
     step = rec.dtype.itemsize
     rows = np.zeros((2, 3 * step + 5), np.uint8)
-    rows[:, :3 * step] = rec.view(np.uint8).reshape(2, -1)
-    fields = [PointField(name='z', offset=0, datatype=PointField.FLOAT64, count=1),
-              PointField(name='i', offset=8, datatype=PointField.FLOAT32, count=1),
-              PointField(name='x', offset=12, datatype=PointField.FLOAT64, count=1),
-              PointField(name='y', offset=20, datatype=PointField.FLOAT64, count=1)]
-    msg = PointCloud2(height=2, width=3, fields=fields, is_bigendian=False, point_step=step,
-                      row_step=3 * step + 5, data=rows.tobytes(), is_dense=False)
+    rows[:, : 3 * step] = rec.view(np.uint8).reshape(2, -1)
+    fields = [
+        PointField(name='z', offset=0, datatype=PointField.FLOAT64, count=1),
+        PointField(name='i', offset=8, datatype=PointField.FLOAT32, count=1),
+        PointField(name='x', offset=12, datatype=PointField.FLOAT64, count=1),
+        PointField(name='y', offset=20, datatype=PointField.FLOAT64, count=1),
+    ]
+    msg = PointCloud2(
+        height=2,
+        width=3,
+        fields=fields,
+        is_bigendian=False,
+        point_step=step,
+        row_step=3 * step + 5,
+        data=rows.tobytes(),
+        is_dense=False,
+    )
     msg.header.frame_id = 'lidar'
     pts = codecs.points_from_pointcloud2(via_cdr(msg))
     assert pts.shape == (5, 3) and np.array_equal(pts[:, 0], [0, 1, 2, 3, 4])

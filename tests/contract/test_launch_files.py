@@ -34,12 +34,17 @@ class Node(_Recorded):
 
 @pytest.fixture
 def launch_stub(monkeypatch) -> None:
-    modules = {'launch': {'LaunchDescription': list},
-               'launch.actions': {'DeclareLaunchArgument': DeclareLaunchArgument},
-               'launch.substitutions': {'LaunchConfiguration': LaunchConfiguration,
-                                        'PythonExpression': _Recorded},
-               'launch.conditions': {'IfCondition': _Recorded, 'UnlessCondition': _Recorded},
-               'launch_ros': {}, 'launch_ros.actions': {'Node': Node}}
+    modules = {
+        'launch': {'LaunchDescription': list},
+        'launch.actions': {'DeclareLaunchArgument': DeclareLaunchArgument},
+        'launch.substitutions': {
+            'LaunchConfiguration': LaunchConfiguration,
+            'PythonExpression': _Recorded,
+        },
+        'launch.conditions': {'IfCondition': _Recorded, 'UnlessCondition': _Recorded},
+        'launch_ros': {},
+        'launch_ros.actions': {'Node': Node},
+    }
     for name, attrs in modules.items():
         monkeypatch.setitem(sys.modules, name, types.SimpleNamespace(**attrs))
 
@@ -54,9 +59,15 @@ def _describe(pkg: str, name: str) -> tuple[dict[str, _Recorded], list[Node]]:
     return args, [e for e in entities if isinstance(e, Node)]
 
 
-@pytest.mark.parametrize('pkg, name', [
-    ('gsdrive_sim', 'sim.launch.py'), ('gsdrive_policy', 'policy.launch.py'),
-    ('gsdrive_msgs_py', 'record.launch.py'), ('gsdrive_msgs_py', 'replay.launch.py')])
+@pytest.mark.parametrize(
+    'pkg, name',
+    [
+        ('gsdrive_sim', 'sim.launch.py'),
+        ('gsdrive_policy', 'policy.launch.py'),
+        ('gsdrive_msgs_py', 'record.launch.py'),
+        ('gsdrive_msgs_py', 'replay.launch.py'),
+    ],
+)
 def test_namespace_is_the_nodes_ros_namespace(launch_stub, pkg: str, name: str) -> None:
     args, nodes = _describe(pkg, name)
     assert args['namespace'].kwargs['default_value'] == '/gsdrive'

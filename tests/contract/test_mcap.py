@@ -39,26 +39,41 @@ RIG = nuscenes_rig(64, 32)
 def smooth_image(k: int, cam: int) -> np.ndarray:
     """A compressible but unique image per (tick, camera)."""
     y, x = np.mgrid[0:32, 0:64]
-    return np.stack([(x * 4 + k) % 256, (y * 8 + cam * 40) % 256, (x + y + 7 * k) % 256],
-                    axis=-1).astype(np.uint8)
+    return np.stack(
+        [(x * 4 + k) % 256, (y * 8 + cam * 40) % 256, (x + y + 7 * k) % 256], axis=-1
+    ).astype(np.uint8)
 
 
 def lidar_points(k: int) -> np.ndarray:  # [k + 2, 3]
     return np.column_stack([np.arange(k + 2), np.full(k + 2, k), np.ones(k + 2)]).astype(
-        np.float32)
+        np.float32
+    )
 
 
 def write_episode(path: Path, ticks: int = 8, with_actions: bool = True) -> EpisodeInfo:
-    info = EpisodeInfo(source='sim', scene_id='straight_3lane', seed=42, rig=RIG,
-                       anchor_grid=DEFAULT_ANCHOR_GRID, sim_config={'dt_s': 0.5})
+    info = EpisodeInfo(
+        source='sim',
+        scene_id='straight_3lane',
+        seed=42,
+        rig=RIG,
+        anchor_grid=DEFAULT_ANCHOR_GRID,
+        sim_config={'dt_s': 0.5},
+    )
     with RosEpisodeWriter(path, info, chunk_size=32 * 1024) as w:
         w.write_static(RIG, Route(T0, np.array([[0.0, 0.0], [50.0, 0.0], [80.0, 10.0]])), T0)
         for k in range(ticks):
             s = T0 + k * DT
             imgs = {c: smooth_image(k, i) for i, c in enumerate(RIG.names)}
-            dets = Detections(s, center_m=[[10.0 - k, 3.5, 0.8]], size_m=[[4.5, 1.9, 1.6]],
-                              yaw_rad=[0.0], velocity_mps=[[2.0, 0, 0]], category=['car'],
-                              track_id=[3], score=[1.0])
+            dets = Detections(
+                s,
+                center_m=[[10.0 - k, 3.5, 0.8]],
+                size_m=[[4.5, 1.9, 1.6]],
+                yaw_rad=[0.0],
+                velocity_mps=[[2.0, 0, 0]],
+                category=['car'],
+                track_id=[3],
+                score=[1.0],
+            )
             w.write_observation(s, RIG, imgs, EgoState(s, 2.0 * k, 0.0, 0.0, 4.0, 0.0), dets)
             w.write_points(s, lidar_points(k))
             if with_actions:
@@ -174,7 +189,7 @@ def test_truncated_file_error_keeps_readable_part(episode: Path, tmp_path: Path)
 def test_corrupt_bytes_and_garbage(episode: Path, tmp_path: Path) -> None:
     data = bytearray(episode.read_bytes())
     mid = len(data) // 2
-    data[mid:mid + 64] = b'\xff' * 64
+    data[mid : mid + 64] = b'\xff' * 64
     bad = tmp_path / 'corrupt.mcap'
     bad.write_bytes(bytes(data))
     with pytest.raises(EpisodeReadError, match='corrupt.mcap'):
@@ -197,8 +212,11 @@ def test_missing_camera_frames_are_dropped(tmp_path: Path) -> None:
             for i, cam in enumerate(RIG.cameras):
                 if k == 1 and cam.name == 'back':
                     continue
-                w.write_msg(w.topics.image(cam.name),
-                            codecs.image_to_msg(smooth_image(k, i), s, cam.frame_id), s)
+                w.write_msg(
+                    w.topics.image(cam.name),
+                    codecs.image_to_msg(smooth_image(k, i), s, cam.frame_id),
+                    s,
+                )
     reader = EpisodeReader(path)
     assert [f.stamp_ns for f in reader] == [T0, T0 + 2 * DT] and reader.frames_dropped == 1
     frames = list(EpisodeReader(path, require_all_cameras=False))
@@ -213,12 +231,16 @@ def test_stamps_within_tolerance_group_into_one_frame(tmp_path: Path) -> None:
         for k in range(4):
             for i, cam in enumerate(RIG.cameras):
                 s = T0 + k * 100_000_000 + i * 3_000_000
-                w.write_msg(w.topics.image(cam.name),
-                            codecs.image_to_msg(smooth_image(k, i), s, cam.frame_id), s)
+                w.write_msg(
+                    w.topics.image(cam.name),
+                    codecs.image_to_msg(smooth_image(k, i), s, cam.frame_id),
+                    s,
+                )
     frames = list(EpisodeReader(path, tolerance_ns=20_000_000, window_ns=50_000_000))
     assert len(frames) == 4
-    assert all(np.array_equal(f.images['back_right'], smooth_image(k, 5))
-               for k, f in enumerate(frames))
+    assert all(
+        np.array_equal(f.images['back_right'], smooth_image(k, 5)) for k, f in enumerate(frames)
+    )
 
 
 EPISODE_Y_M = (0.0, 50.0)  # ego y of each episode of a two-episode file
@@ -229,16 +251,35 @@ def episode_tick(topics, e: int, k: int) -> list[tuple[str, object]]:
     s = T0 + k * DT
     out: list[tuple[str, object]] = []
     for i, cam in enumerate(RIG.cameras):
-        out.append((topics.image(cam.name),
-                    codecs.image_to_msg(smooth_image(k + 10 * e, i), s, cam.frame_id)))
-        out.append((topics.camera_info(cam.name),
-                    codecs.camera_info_to_msg(cam.intrinsics, s, cam.frame_id)))
-    dets = Detections(s, center_m=[[10.0 + 100 * e - k, 3.5, 0.8]], size_m=[[4.5, 1.9, 1.6]],
-                      yaw_rad=[0.0], velocity_mps=[[2.0, 0, 0]], category=['car'],
-                      track_id=[3], score=[1.0])
+        out.append(
+            (
+                topics.image(cam.name),
+                codecs.image_to_msg(smooth_image(k + 10 * e, i), s, cam.frame_id),
+            )
+        )
+        out.append(
+            (
+                topics.camera_info(cam.name),
+                codecs.camera_info_to_msg(cam.intrinsics, s, cam.frame_id),
+            )
+        )
+    dets = Detections(
+        s,
+        center_m=[[10.0 + 100 * e - k, 3.5, 0.8]],
+        size_m=[[4.5, 1.9, 1.6]],
+        yaw_rad=[0.0],
+        velocity_mps=[[2.0, 0, 0]],
+        category=['car'],
+        track_id=[3],
+        score=[1.0],
+    )
     out.append((topics.detections, codecs.detections_to_msg(dets)))
-    out.append((topics.odometry,
-                codecs.ego_to_odometry(EgoState(s, 2.0 * k, EPISODE_Y_M[e], 0.0, 4.0, 0.0))))
+    out.append(
+        (
+            topics.odometry,
+            codecs.ego_to_odometry(EgoState(s, 2.0 * k, EPISODE_Y_M[e], 0.0, 4.0, 0.0)),
+        )
+    )
     act = AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 4 + e, k % 9, s)
     out.append((topics.action, codecs.action_to_msg(act)))
     return out
@@ -267,12 +308,14 @@ def write_two_episodes(path: Path, ticks: tuple[int, int], live: bool) -> None:
             return
         seq: list[tuple[str, object]] = []
         for e, n in enumerate(ticks):
-            static = [(t.camera_rig, codecs.rig_to_msg(RIG, T0)),
-                      (t.route, codecs.route_to_path(episode_route(e)))]
+            static = [
+                (t.camera_rig, codecs.rig_to_msg(RIG, T0)),
+                (t.route, codecs.route_to_path(episode_route(e))),
+            ]
             for k in range(n):
                 tick = episode_tick(t, e, k)
                 if e == 1 and k == 0:  # the reset overtakes the last image of episode 0
-                    late = [m for m in seq[-len(tick):] if '/back/' in m[0]]
+                    late = [m for m in seq[-len(tick) :] if '/back/' in m[0]]
                     seq = [m for m in seq if all(m is not x for x in late)]
                     seq += static + tick[:2] + [m for m in tick if m[0] == t.odometry]
                     seq += late + [m for m in tick[2:] if m[0] != t.odometry]
@@ -290,8 +333,9 @@ def test_two_episode_file_is_split_where_the_stamps_restart(tmp_path: Path, live
     reader = EpisodeReader(path)
     frames = list(reader)
     assert reader.episodes == 2 and reader.frames_dropped == 0
-    assert [(f.episode_index, (f.stamp_ns - T0) // DT) for f in frames] == \
-        [(e, k) for e, n in enumerate(ticks) for k in range(n)]
+    assert [(f.episode_index, (f.stamp_ns - T0) // DT) for f in frames] == [
+        (e, k) for e, n in enumerate(ticks) for k in range(n)
+    ]
     for f in frames:
         e, k = f.episode_index, (f.stamp_ns - T0) // DT
         assert f.ego.y_m == EPISODE_Y_M[e] and f.ego.x_m == 2.0 * k, (e, k)
@@ -333,7 +377,7 @@ def test_a_recorder_stall_inside_a_frame_loses_nothing(tmp_path: Path, late: str
             if k in (1, 2):
                 if late == 'cameras':
                     third = [t for t, _ in msgs].index(w.topics.image(RIG.names[2]))
-                    on_time, delayed = msgs[:third + 1], msgs[third + 1:]
+                    on_time, delayed = msgs[: third + 1], msgs[third + 1 :]
                 else:
                     on_time = [m for m in msgs if m[0] != w.topics.odometry]
                     delayed = [on_time.pop(), *[m for m in msgs if m[0] == w.topics.odometry]]
@@ -392,14 +436,20 @@ def test_metadata_written_at_start_and_close_reads_the_last(tmp_path: Path) -> N
 
 def test_point_clouds_outside_the_ego_frame_are_skipped(tmp_path: Path) -> None:
     path = tmp_path / 'lidar_frame.mcap'
-    info = EpisodeInfo(source='sim', scene_id='x', seed=0, rig=RIG,
-                       anchor_grid=DEFAULT_ANCHOR_GRID, sim_config={})
+    info = EpisodeInfo(
+        source='sim', scene_id='x', seed=0, rig=RIG, anchor_grid=DEFAULT_ANCHOR_GRID, sim_config={}
+    )
     with RosEpisodeWriter(path, info) as w:
         w.write_static(RIG, None, T0)
         for k in range(3):
             s = T0 + k * DT
-            w.write_observation(s, RIG, {c: smooth_image(k, i) for i, c in enumerate(RIG.names)},
-                                EgoState(s, 0.0, 0.0, 0.0, 0.0, 0.0), None)
+            w.write_observation(
+                s,
+                RIG,
+                {c: smooth_image(k, i) for i, c in enumerate(RIG.names)},
+                EgoState(s, 0.0, 0.0, 0.0, 0.0, 0.0),
+                None,
+            )
             w.write_points(s, lidar_points(k), frame_id='lidar_top' if k == 1 else 'base_link')
     reader = EpisodeReader(path)
     frames = list(reader)
@@ -407,8 +457,9 @@ def test_point_clouds_outside_the_ego_frame_are_skipped(tmp_path: Path) -> None:
     assert reader.points_skipped == 1
 
 
-def write_late_topic(path: Path, ticks: tuple[int, ...], late: str, start_tick: int,
-                     lag: bool) -> None:
+def write_late_topic(
+    path: Path, ticks: tuple[int, ...], late: str, start_tick: int, lag: bool
+) -> None:
     """A live recording whose `late` camera topic is first recorded at `start_tick` of the
     first episode (its subscription matched late; `start_tick` = ticks[0] means at the
     first tick of the second episode, logged before every other topic's restart). `lag`:
@@ -439,7 +490,8 @@ def write_late_topic(path: Path, ticks: tuple[int, ...], late: str, start_tick: 
 
 @pytest.mark.parametrize('require_all', [True, False], ids=['require_all', 'keep_partial'])
 def test_a_topic_first_recorded_at_an_episode_boundary_joins_the_new_episode(
-        tmp_path: Path, require_all: bool) -> None:
+    tmp_path: Path, require_all: bool
+) -> None:
     """The recorder's 'back' subscription matched while the first episode ran out: its
     first image is the second episode's, logged before any other topic restarted. Its
     images belong to the second episode (they were once attached to the first episode's
@@ -471,8 +523,9 @@ def test_a_topic_that_starts_late_and_lags_stays_in_its_episode(tmp_path: Path) 
     write_late_topic(path, (9,), 'front', start_tick=2, lag=True)
     reader = EpisodeReader(path)
     frames = list(reader)
-    assert [(f.episode_index, (f.stamp_ns - T0) // DT) for f in frames] == \
-        [(0, k) for k in range(2, 9)]
+    assert [(f.episode_index, (f.stamp_ns - T0) // DT) for f in frames] == [
+        (0, k) for k in range(2, 9)
+    ]
     assert reader.frames_dropped == 2 and reader.episodes == 1
     front = RIG.names.index('front')
     for f in frames:

@@ -30,9 +30,13 @@ def declared_executables() -> list[tuple[str, str]]:
 
 # Every executable needs a test here that runs it (checked below).
 # (reindex: tests/contract/test_recovery.py runs the installed executable)
-SMOKE_TESTED = {('gsdrive_msgs_py', 'record'), ('gsdrive_msgs_py', 'replay'),
-                ('gsdrive_msgs_py', 'reindex'), ('gsdrive_policy', 'policy_node'),
-                ('gsdrive_sim', 'sim_node')}
+SMOKE_TESTED = {
+    ('gsdrive_msgs_py', 'record'),
+    ('gsdrive_msgs_py', 'replay'),
+    ('gsdrive_msgs_py', 'reindex'),
+    ('gsdrive_policy', 'policy_node'),
+    ('gsdrive_sim', 'sim_node'),
+}
 
 
 def test_every_executable_is_installed_and_smoke_tested() -> None:
@@ -70,12 +74,28 @@ def _ticks_in(path: Path, topic: str) -> list[int]:
 def test_recorder_killed_keeps_everything(spawn, tmp_path: Path, sig) -> None:
     ns = '/rec'
     out = tmp_path / 'live.mcap'
-    pub = spawn([sys.executable, HELPERS / 'sensor_publisher.py', '--namespace', ns,
-                 '--rate', '20'], name='pub')
+    pub = spawn(
+        [sys.executable, HELPERS / 'sensor_publisher.py', '--namespace', ns, '--rate', '20'],
+        name='pub',
+    )
     pub.wait_for_output('publisher ready')
-    rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
-                 f'output:={out}', '-r', f'__ns:={ns}', '-p', 'source:=test',
-                 '-p', 'seed:=5', '-p', 'sim_config_json:=\'{"rate_hz": 20}\''], name='rec')
+    rec = spawn(
+        [
+            executable('gsdrive_msgs_py', 'record'),
+            '--ros-args',
+            '-p',
+            f'output:={out}',
+            '-r',
+            f'__ns:={ns}',
+            '-p',
+            'source:=test',
+            '-p',
+            'seed:=5',
+            '-p',
+            'sim_config_json:=\'{"rate_hz": 20}\'',
+        ],
+        name='rec',
+    )
     rec.wait_for_output(f'recording {ns}/camera/front/image_raw')
     rec.wait_for_output(f'recording {ns}/camera/back_right/image_raw')
     start = len(re.findall(r'tick (\d+)', pub.output()))
@@ -108,9 +128,19 @@ def test_recorder_killed_keeps_everything(spawn, tmp_path: Path, sig) -> None:
     frames = list(EpisodeReader(out, topics=t))
     assert len(frames) >= len(front) - 2 and frames[-1].ego is not None
     if sig == signal.SIGINT:  # what `record` writes, `replay` plays (its offered QoS too)
-        rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p',
-                     f'input:={out}', '-p', 'rate:=8.0', '-r', f'__ns:={ns}'],
-                    name='replay')
+        rep = spawn(
+            [
+                executable('gsdrive_msgs_py', 'replay'),
+                '--ros-args',
+                '-p',
+                f'input:={out}',
+                '-p',
+                'rate:=8.0',
+                '-r',
+                f'__ns:={ns}',
+            ],
+            name='replay',
+        )
         assert rep.popen.wait(timeout=60) == 0, rep.output()
         assert 'replayed' in rep.output()
 
@@ -134,25 +164,40 @@ def test_replay_timing_offset_remap_and_clock(spawn, rclpy_node, tmp_path: Path)
         for k in range(20):
             img = np.zeros((8, 16, 3), dtype=np.uint8)
             img[0, 0, 0] = k
-            w.write_msg(t.image('front'), codecs.image_to_msg(img, t0 + k * dt, 'f'),
-                        t0 + k * dt)
+            w.write_msg(t.image('front'), codecs.image_to_msg(img, t0 + k * dt, 'f'), t0 + k * dt)
             w.write_msg(t.clock, codecs.clock_msg(t0 + k * dt), t0 + k * dt)
 
     got, clocks, routes = [], [], []
     best_effort = QoSProfile(depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
-    rclpy_node.create_subscription(Image, '/remapped/front',
-                                   lambda m: got.append(int(m.data[0])), QoSProfile(depth=100))
-    rclpy_node.create_subscription(Image, t.image('front'), lambda m: got.append(-1),
-                                   best_effort)
-    rclpy_node.create_subscription(Clock, t.clock,
-                                   lambda m: clocks.append(m.clock.sec * 10**9 +
-                                                           m.clock.nanosec), CLOCK_QOS)
+    rclpy_node.create_subscription(
+        Image, '/remapped/front', lambda m: got.append(int(m.data[0])), QoSProfile(depth=100)
+    )
+    rclpy_node.create_subscription(Image, t.image('front'), lambda m: got.append(-1), best_effort)
+    rclpy_node.create_subscription(
+        Clock, t.clock, lambda m: clocks.append(m.clock.sec * 10**9 + m.clock.nanosec), CLOCK_QOS
+    )
     rclpy_node.create_subscription(PathMsg, t.route, routes.append, LATCHED_QOS)
-    rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args',
-                 '-p', f'input:={path}', '-p', 'rate:=4.0', '-p', 'start_offset_s:=0.5',
-                 '-r', '__ns:=/rp', '-p', 'delay_s:=0.3',
-                 '-p', f'remap:=["{t.image("front")}:=/remapped/front"]',
-                 '-p', 'wait_for_topics:=["/remapped/front", "/rp/clock"]'], name='replay')
+    rep = spawn(
+        [
+            executable('gsdrive_msgs_py', 'replay'),
+            '--ros-args',
+            '-p',
+            f'input:={path}',
+            '-p',
+            'rate:=4.0',
+            '-p',
+            'start_offset_s:=0.5',
+            '-r',
+            '__ns:=/rp',
+            '-p',
+            'delay_s:=0.3',
+            '-p',
+            f'remap:=["{t.image("front")}:=/remapped/front"]',
+            '-p',
+            'wait_for_topics:=["/remapped/front", "/rp/clock"]',
+        ],
+        name='replay',
+    )
     assert rep.popen.wait(timeout=60) == 0, rep.output()
     wait_until(lambda: got and got[-1] == 19, 5, 'replayed images')
     # The offset of 0.5 s skips ticks 0-4, the remap moves the topic, order is kept (the
@@ -180,20 +225,39 @@ def test_replay_loop_and_no_clock(spawn, rclpy_node, tmp_path: Path) -> None:
             img[0, 0, 0] = k
             w.write_msg(t.image('front'), codecs.image_to_msg(img, k * 10**8, 'f'), k * 10**8)
     got, clocks = [], []
-    rclpy_node.create_subscription(Image, t.image('front'), lambda m: got.append(int(m.data[0])),
-                                   QoSProfile(depth=100))
+    rclpy_node.create_subscription(
+        Image, t.image('front'), lambda m: got.append(int(m.data[0])), QoSProfile(depth=100)
+    )
     rclpy_node.create_subscription(Clock, t.clock, clocks.append, CLOCK_QOS)
-    rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p', f'input:={path}',
-                 '-p', 'loop:=true', '-p', 'rate:=5.0', '-p', 'publish_clock:=false',
-                 '-r', '__ns:=/lp', '-p', 'delay_s:=0.2',
-                 '-p', f'wait_for_topics:=["{t.image("front")}"]'], name='loop')
+    rep = spawn(
+        [
+            executable('gsdrive_msgs_py', 'replay'),
+            '--ros-args',
+            '-p',
+            f'input:={path}',
+            '-p',
+            'loop:=true',
+            '-p',
+            'rate:=5.0',
+            '-p',
+            'publish_clock:=false',
+            '-r',
+            '__ns:=/lp',
+            '-p',
+            'delay_s:=0.2',
+            '-p',
+            f'wait_for_topics:=["{t.image("front")}"]',
+        ],
+        name='loop',
+    )
     wait_until(lambda: len(got) >= 12, 30, 'two loops')
     assert rep.stop(signal.SIGINT) == 0, rep.output()
     assert got[:10] == [0, 1, 2, 3, 4] * 2 and not clocks
 
 
-def test_replay_moves_the_recorded_stack_into_its_namespace(spawn, rclpy_node,
-                                                            tmp_path: Path) -> None:
+def test_replay_moves_the_recorded_stack_into_its_namespace(
+    spawn, rclpy_node, tmp_path: Path
+) -> None:
     """A drive recorded under /rec replays, with the standard `-r __ns:=/moved`, on
     /moved/... (as a sim there would publish); the removed `namespace` parameter is refused
     with the remap named."""
@@ -213,27 +277,67 @@ def test_replay_moves_the_recorded_stack_into_its_namespace(spawn, rclpy_node,
             w.write_msg(rec.image('front'), codecs.image_to_msg(img, k * 10**8, 'f'), k * 10**8)
     assert read_episode_info(path).namespace == '/rec'
     got: list[int] = []
-    rclpy_node.create_subscription(Image, moved.image('front'),
-                                   lambda m: got.append(int(m.data[0])), QoSProfile(depth=100))
-    rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p', f'input:={path}',
-                 '-p', 'rate:=5.0', '-r', '__ns:=/moved', '-p', 'delay_s:=0.2',
-                 '-p', f'wait_for_topics:=["{moved.image("front")}"]'], name='moved')
+    rclpy_node.create_subscription(
+        Image, moved.image('front'), lambda m: got.append(int(m.data[0])), QoSProfile(depth=100)
+    )
+    rep = spawn(
+        [
+            executable('gsdrive_msgs_py', 'replay'),
+            '--ros-args',
+            '-p',
+            f'input:={path}',
+            '-p',
+            'rate:=5.0',
+            '-r',
+            '__ns:=/moved',
+            '-p',
+            'delay_s:=0.2',
+            '-p',
+            f'wait_for_topics:=["{moved.image("front")}"]',
+        ],
+        name='moved',
+    )
     assert rep.popen.wait(timeout=60) == 0, rep.output()
     wait_until(lambda: len(got) == 5, 10, 'the moved images')
     assert 'recorded under /rec: replaying under /moved' in rep.output()
-    bad = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p', f'input:={path}',
-                 '-p', 'namespace:=/moved'], name='refused')
+    bad = spawn(
+        [
+            executable('gsdrive_msgs_py', 'replay'),
+            '--ros-args',
+            '-p',
+            f'input:={path}',
+            '-p',
+            'namespace:=/moved',
+        ],
+        name='refused',
+    )
     assert bad.popen.wait(timeout=30) == 2
     assert '--ros-args -r __ns:=/moved' in bad.output(), bad.output()
 
 
 def test_replay_bad_input_fails_clearly(spawn, tmp_path: Path) -> None:
-    rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args',
-                 '-p', f'input:={tmp_path / "nope.mcap"}'], name='bad')
+    rep = spawn(
+        [
+            executable('gsdrive_msgs_py', 'replay'),
+            '--ros-args',
+            '-p',
+            f'input:={tmp_path / "nope.mcap"}',
+        ],
+        name='bad',
+    )
     assert rep.popen.wait(timeout=30) == 2
     assert 'no episode file' in rep.output()
-    rep = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p',
-                 f'input:={tmp_path / "nope.mcap"}', '-p', 'remap:=["broken"]'], name='bad2')
+    rep = spawn(
+        [
+            executable('gsdrive_msgs_py', 'replay'),
+            '--ros-args',
+            '-p',
+            f'input:={tmp_path / "nope.mcap"}',
+            '-p',
+            'remap:=["broken"]',
+        ],
+        name='bad2',
+    )
     assert rep.popen.wait(timeout=30) == 2
     assert 'must look like /from/topic:=/to/topic' in rep.output()
 
@@ -241,8 +345,17 @@ def test_replay_bad_input_fails_clearly(spawn, tmp_path: Path) -> None:
 def test_recorder_refuses_an_existing_output(spawn, tmp_path: Path) -> None:
     out = tmp_path / 'taken.mcap'
     out.write_bytes(b'an earlier episode' * 1000)
-    rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
-                 f'output:={out}', '-r', '__ns:=/refuse'], name='rec')
+    rec = spawn(
+        [
+            executable('gsdrive_msgs_py', 'record'),
+            '--ros-args',
+            '-p',
+            f'output:={out}',
+            '-r',
+            '__ns:=/refuse',
+        ],
+        name='rec',
+    )
     assert rec.popen.wait(timeout=30) == 2
     assert 'exists' in rec.output() and 'overwrite:=true' in rec.output()
     assert out.read_bytes() == b'an earlier episode' * 1000  # untouched

@@ -51,11 +51,11 @@ class FakeClock:
         return self.now_s
 
 
-def write_msg(w: McapEpisodeWriter, topics: Topics, topic: str, msg: object,
-              log_ns: int) -> None:
+def write_msg(w: McapEpisodeWriter, topics: Topics, topic: str, msg: object, log_ns: int) -> None:
     if not w.has_channel(topic):
-        w.add_channel(topic, typename_of(type(msg)),
-                      offered_qos_yaml([publisher_qos(topics, topic)]))
+        w.add_channel(
+            topic, typename_of(type(msg)), offered_qos_yaml([publisher_qos(topics, topic)])
+        )
     w.write(topic, serialize_message(msg), log_ns)
 
 
@@ -65,10 +65,10 @@ def write_tick(w: McapEpisodeWriter, topics: Topics, k: int) -> None:
     for cam in RIG.cameras:
         img = np.full((16, 32, 3), 40, dtype=np.uint8)
         img[0, 0, 0] = k
-        write_msg(w, topics, topics.image(cam.name), codecs.image_to_msg(img, s, cam.frame_id),
-                  s)
-    write_msg(w, topics, topics.odometry,
-              codecs.ego_to_odometry(EgoState(s, 0.5 * k, 0, 0, 5, 0)), s)
+        write_msg(w, topics, topics.image(cam.name), codecs.image_to_msg(img, s, cam.frame_id), s)
+    write_msg(
+        w, topics, topics.odometry, codecs.ego_to_odometry(EgoState(s, 0.5 * k, 0, 0, 5, 0)), s
+    )
     write_msg(w, topics, topics.clock, codecs.clock_msg(s), s)
 
 
@@ -80,8 +80,14 @@ def write_recording(path: Path, ticks: int = 24, chunk_size: int = 8 * 1024) -> 
     write_msg(w, t, t.camera_rig, codecs.rig_to_msg(RIG, T0), T0)
     for k in range(ticks):
         write_tick(w, t, k)
-    closing = EpisodeInfo(source=INFO.source, scene_id=INFO.scene_id, seed=INFO.seed, rig=RIG,
-                          anchor_grid=DEFAULT_ANCHOR_GRID, sim_config=INFO.sim_config)
+    closing = EpisodeInfo(
+        source=INFO.source,
+        scene_id=INFO.scene_id,
+        seed=INFO.seed,
+        rig=RIG,
+        anchor_grid=DEFAULT_ANCHOR_GRID,
+        sim_config=INFO.sim_config,
+    )
     w.add_metadata(EPISODE_METADATA_NAME, {**closing.to_metadata(), 'stage': 'close'})
     w.close()
 
@@ -154,8 +160,9 @@ def test_chunks_close_by_age_and_by_size(tmp_path: Path) -> None:
 
     img = codecs.image_to_msg(np.zeros((10, 20, 3), np.uint8), T0, 'f')
     record_bytes = len(serialize_message(img)) + MESSAGE_RECORD_OVERHEAD
-    sized = McapEpisodeWriter(tmp_path / 'sized.mcap', chunk_size=4 * record_bytes - 1,
-                              max_chunk_age_s=None, clock=clock)
+    sized = McapEpisodeWriter(
+        tmp_path / 'sized.mcap', chunk_size=4 * record_bytes - 1, max_chunk_age_s=None, clock=clock
+    )
     for k in range(6):  # a chunk closes at its 4th message
         write_msg(sized, t, t.image('front'), img, T0 + k)
     assert sized.chunk_count == 1
@@ -174,9 +181,19 @@ def test_truncated_at_many_offsets_recovers_every_complete_chunk(tmp_path: Path)
     originals = [raw.msg for raw in iter_messages(full, decode=False)]
     rng = np.random.default_rng(3)
     boundaries = [end for end, _ in chunks]
-    cuts = sorted({*boundaries, *(b - 1 for b in boundaries), *(b + 7 for b in boundaries),
-                   metas[0][0], metas[0][0] - 1, data_end - 1, data_end, len(data) - 1,
-                   *rng.integers(metas[0][0], len(data), 12).tolist()})
+    cuts = sorted(
+        {
+            *boundaries,
+            *(b - 1 for b in boundaries),
+            *(b + 7 for b in boundaries),
+            metas[0][0],
+            metas[0][0] - 1,
+            data_end - 1,
+            data_end,
+            len(data) - 1,
+            *rng.integers(metas[0][0], len(data), 12).tolist(),
+        }
+    )
     for cut in cuts:
         src = tmp_path / f'cut_{cut}.mcap'
         src.write_bytes(data[:cut])
@@ -187,7 +204,11 @@ def test_truncated_at_many_offsets_recovers_every_complete_chunk(tmp_path: Path)
         else:
             info = read_episode_info(src)
             assert (info.source, info.scene_id, info.seed, info.sim_config) == (
-                'test', 'straight_3lane', 11, {'dt_s': 0.1})
+                'test',
+                'straight_3lane',
+                11,
+                {'dt_s': 0.1},
+            )
         report = reindex(src, out)
         expected = sum(n for end, n in chunks if end <= cut)
         stages = [s for end, s in metas if end <= cut]
@@ -206,11 +227,12 @@ def test_truncated_at_many_offsets_recovers_every_complete_chunk(tmp_path: Path)
             assert (rig is not None) == (stages[-1] == 'close' or expected > 0), cut
             assert rig is None or rig.digest() == RIG.digest()
     mid = tmp_path / f'fixed_{boundaries[len(boundaries) // 2]}.mcap'
-    assert open_with_third_party_readers(mid) == sum(n for _, n in chunks[:len(chunks) // 2 + 1])
+    assert open_with_third_party_readers(mid) == sum(n for _, n in chunks[: len(chunks) // 2 + 1])
 
 
 def test_a_killed_recording_across_a_reset_reindexes_with_its_rig_and_episode_0(
-        tmp_path: Path) -> None:
+    tmp_path: Path,
+) -> None:
     """What `record` leaves when killed beside a lockstep sim that was reset before its
     first observation reached the recorder: the start metadata (no rig), the latched rig and
     route twice with the same stamp (the start-up episode and the reset), then frames. The
@@ -242,7 +264,7 @@ def test_corrupt_chunk_stops_the_copy_there(tmp_path: Path) -> None:
     chunks, _, _ = layout(full)
     data = bytearray(full.read_bytes())
     at = chunks[2][0] - 100  # inside the third chunk's compressed data
-    data[at:at + 16] = b'\xa5' * 16
+    data[at : at + 16] = b'\xa5' * 16
     bad = tmp_path / 'bad.mcap'
     bad.write_bytes(bytes(data))
     report = reindex(bad)
@@ -266,12 +288,16 @@ def test_reader_and_reindex_accept_and_refuse_the_same_damage(tmp_path: Path) ->
     data = full.read_bytes()
     at = chunks[1][0]  # the record after the second chunk: opcode, then its length
     oversized = bytearray(data)
-    oversized[at + 1:at + 9] = struct.pack('<Q', 2 * RECORD_SIZE_LIMIT)
+    oversized[at + 1 : at + 9] = struct.pack('<Q', 2 * RECORD_SIZE_LIMIT)
     corrupt = bytearray(data)
-    corrupt[chunks[2][0] - 100:chunks[2][0] - 84] = b'\xa5' * 16
-    cases = {'intact': data, 'oversized_record': bytes(oversized),
-             'corrupt_chunk': bytes(corrupt), 'not_mcap': b'not an MCAP at all' * 10,
-             **{f'cut_{cut}': data[:cut] for cut in (chunks[2][0], chunks[2][0] - 5, 20)}}
+    corrupt[chunks[2][0] - 100 : chunks[2][0] - 84] = b'\xa5' * 16
+    cases = {
+        'intact': data,
+        'oversized_record': bytes(oversized),
+        'corrupt_chunk': bytes(corrupt),
+        'not_mcap': b'not an MCAP at all' * 10,
+        **{f'cut_{cut}': data[:cut] for cut in (chunks[2][0], chunks[2][0] - 5, 20)},
+    }
     for name, content in cases.items():
         src = tmp_path / f'{name}.mcap'
         src.write_bytes(content)
@@ -302,10 +328,14 @@ def test_reindex_keeps_channels_and_metadata(tmp_path: Path) -> None:
     with open(full, 'rb') as a, open(report.output, 'rb') as b:
         sa, sb = make_reader(a).get_summary(), make_reader(b).get_summary()
         metas_b = [dict(m.metadata) for m in make_reader(b).iter_metadata()]
-    key = {c.topic: (c.message_encoding, c.metadata, sa.schemas[c.schema_id].data)
-           for c in sa.channels.values()}
-    assert key == {c.topic: (c.message_encoding, c.metadata, sb.schemas[c.schema_id].data)
-                   for c in sb.channels.values()}
+    key = {
+        c.topic: (c.message_encoding, c.metadata, sa.schemas[c.schema_id].data)
+        for c in sa.channels.values()
+    }
+    assert key == {
+        c.topic: (c.message_encoding, c.metadata, sb.schemas[c.schema_id].data)
+        for c in sb.channels.values()
+    }
     assert all('offered_qos_profiles' in c.metadata for c in sb.channels.values())
     assert [m['stage'] for m in metas_b] == ['close']  # the last record of the name
     assert report.messages == sa.statistics.message_count == sb.statistics.message_count
@@ -340,8 +370,7 @@ def test_reindex_command_line(tmp_path: Path) -> None:
     exe = str(executable('gsdrive_msgs_py', 'reindex'))
 
     def run(*args: object) -> subprocess.CompletedProcess:
-        return subprocess.run([exe, *map(str, args)], capture_output=True, text=True,
-                              timeout=60)
+        return subprocess.run([exe, *map(str, args)], capture_output=True, text=True, timeout=60)
 
     usage = run('--help')
     assert usage.returncode == 0 and '--overwrite' in usage.stdout and 'usage' in usage.stdout
@@ -381,15 +410,42 @@ def test_sigkilled_recorder_loses_only_the_last_chunk(spawn, tmp_path: Path) -> 
     ns, rate_hz, max_age_s = '/killed', 20.0, 0.5
     slack_s = 1.0  # scheduling on a loaded machine, the timer period, a tick in flight
     raw = tmp_path / 'killed.mcap'
-    pub = spawn([sys.executable, HELPERS / 'sensor_publisher.py', '--namespace', ns,
-                 '--rate', str(rate_hz)], name='pub')
+    pub = spawn(
+        [
+            sys.executable,
+            HELPERS / 'sensor_publisher.py',
+            '--namespace',
+            ns,
+            '--rate',
+            str(rate_hz),
+        ],
+        name='pub',
+    )
     pub.wait_for_output('publisher ready')
     # A huge chunk size: only the chunk age brings data to the disk before the kill.
-    rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p', f'output:={raw}',
-                 '-r', f'__ns:={ns}', '-p', 'source:=test', '-p', 'seed:=9',
-                 '-p', 'scene_id:=kill_scene', '-p', 'sim_config_json:=\'{"rate_hz": 20}\'',
-                 '-p', f'max_chunk_age_s:={max_age_s}', '-p', 'chunk_size_bytes:=268435456'],
-                name='rec')
+    rec = spawn(
+        [
+            executable('gsdrive_msgs_py', 'record'),
+            '--ros-args',
+            '-p',
+            f'output:={raw}',
+            '-r',
+            f'__ns:={ns}',
+            '-p',
+            'source:=test',
+            '-p',
+            'seed:=9',
+            '-p',
+            'scene_id:=kill_scene',
+            '-p',
+            'sim_config_json:=\'{"rate_hz": 20}\'',
+            '-p',
+            f'max_chunk_age_s:={max_age_s}',
+            '-p',
+            'chunk_size_bytes:=268435456',
+        ],
+        name='rec',
+    )
     rec.wait_for_output(f'recording {ns}/camera/front/image_raw')
     rec.wait_for_output(f'recording {ns}/camera/back_right/image_raw')
     rec.wait_for_output(f'recording {ns}/ego/odom')
@@ -404,7 +460,11 @@ def test_sigkilled_recorder_loses_only_the_last_chunk(spawn, tmp_path: Path) -> 
     # The raw file: no summary, but its metadata (written at start) is readable.
     info = read_episode_info(raw)
     assert (info.source, info.scene_id, info.seed, info.sim_config) == (
-        'test', 'kill_scene', 9, {'rate_hz': 20})
+        'test',
+        'kill_scene',
+        9,
+        {'rate_hz': 20},
+    )
 
     fixed = tmp_path / 'fixed.mcap'
     report = reindex(raw, fixed)

@@ -21,7 +21,11 @@ FILE_TOPICS = [T.image('front'), T.odometry, T.detections, T.action, T.plan, T.c
 def test_everything_but_the_policy_outputs_by_default() -> None:
     f = TopicFilter(policy_prefix=f'{NS}/policy/')
     assert [t for t in FILE_TOPICS if f.skip_reason(t) is None] == [
-        T.image('front'), T.odometry, T.detections, T.clock]
+        T.image('front'),
+        T.odometry,
+        T.detections,
+        T.clock,
+    ]
     assert f.skip_reason(T.action) == POLICY_OUTPUT
     assert f.skip_reason('/other/policy/action') is None  # another namespace's
     assert all(TopicFilter(policy_prefix=None).skip_reason(t) is None for t in FILE_TOPICS)
@@ -71,10 +75,12 @@ def episode(tmp_path: Path) -> Path:
             img = np.zeros((8, 16, 3), dtype=np.uint8)
             img[0, 0, 0] = k
             w.write_msg(T.image('front'), codecs.image_to_msg(img, stamp, 'f'), stamp)
-            w.write_msg(T.odometry, codecs.ego_to_odometry(EgoState(stamp, k, 0, 0, 5, 0)),
-                        stamp)
-            w.write_msg(T.action, codecs.action_to_msg(
-                AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 3, 2, stamp)), stamp)
+            w.write_msg(T.odometry, codecs.ego_to_odometry(EgoState(stamp, k, 0, 0, 5, 0)), stamp)
+            w.write_msg(
+                T.action,
+                codecs.action_to_msg(AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 3, 2, stamp)),
+                stamp,
+            )
     return path
 
 
@@ -91,11 +97,26 @@ def test_replay_leaves_actions_to_the_live_policy(spawn, rclpy_node, episode: Pa
     rclpy_node.create_subscription(AnchorActionMsg, T.action, got['action'].append, qos)
 
     def replay(*params: str):
-        proc = spawn([executable('gsdrive_msgs_py', 'replay'), '--ros-args',
-                      '-p', f'input:={episode}', '-r', f'__ns:={NS}', '-p', 'rate:=4.0',
-                      '-p', 'delay_s:=0.3', '-p', 'publish_clock:=false',
-                      '-p', f'wait_for_topics:=["{T.image("front")}", "{T.odometry}"]',
-                      *params], name='replay')
+        proc = spawn(
+            [
+                executable('gsdrive_msgs_py', 'replay'),
+                '--ros-args',
+                '-p',
+                f'input:={episode}',
+                '-r',
+                f'__ns:={NS}',
+                '-p',
+                'rate:=4.0',
+                '-p',
+                'delay_s:=0.3',
+                '-p',
+                'publish_clock:=false',
+                '-p',
+                f'wait_for_topics:=["{T.image("front")}", "{T.odometry}"]',
+                *params,
+            ],
+            name='replay',
+        )
         assert proc.popen.wait(timeout=60) == 0, proc.output()
         return proc
 
@@ -109,21 +130,38 @@ def test_replay_leaves_actions_to_the_live_policy(spawn, rclpy_node, episode: Pa
     # Policy outputs back on, the camera excluded by a regex: actions and odometry only.
     for v in got.values():
         v.clear()
-    rep = replay('-p', 'include_policy_outputs:=true', '-p', 'exclude:=[".*/camera/.*"]',
-                 '-p', f'wait_for_topics:=["{T.odometry}", "{T.action}"]')
+    rep = replay(
+        '-p',
+        'include_policy_outputs:=true',
+        '-p',
+        'exclude:=[".*/camera/.*"]',
+        '-p',
+        f'wait_for_topics:=["{T.odometry}", "{T.action}"]',
+    )
     wait_until(lambda: len(got['action']) == 10 and len(got['odom']) == 10, 10, 'actions')
     assert not got['image']
     assert f"not replaying ['{T.image('front')}'] (topics / exclude)" in rep.output()
 
 
-@pytest.mark.parametrize('params, message', [
-    (['topics:=["/rf/ego/odom", "/rf/no/such"]'], "['/rf/no/such'] are not in the episode"),
-    (['exclude:=["[bad"]'], "exclude pattern '[bad' is not a valid regular expression"),
-], ids=['unknown-topic', 'bad-regex'])
-def test_bad_filters_fail_at_start_up(spawn, episode: Path, params: list[str],
-                                      message: str) -> None:
-    argv = [executable('gsdrive_msgs_py', 'replay'), '--ros-args', '-p', f'input:={episode}',
-            '-r', f'__ns:={NS}']
+@pytest.mark.parametrize(
+    'params, message',
+    [
+        (['topics:=["/rf/ego/odom", "/rf/no/such"]'], "['/rf/no/such'] are not in the episode"),
+        (['exclude:=["[bad"]'], "exclude pattern '[bad' is not a valid regular expression"),
+    ],
+    ids=['unknown-topic', 'bad-regex'],
+)
+def test_bad_filters_fail_at_start_up(
+    spawn, episode: Path, params: list[str], message: str
+) -> None:
+    argv = [
+        executable('gsdrive_msgs_py', 'replay'),
+        '--ros-args',
+        '-p',
+        f'input:={episode}',
+        '-r',
+        f'__ns:={NS}',
+    ]
     for p in params:
         argv += ['-p', p]
     rep = spawn(argv, name='bad')

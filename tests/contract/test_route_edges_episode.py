@@ -30,9 +30,13 @@ def _write(path: Path, route: Route, extra: list[tuple[str, object]] = ()) -> No
             w.write_msg(topic, msg, T0)
         for k in range(3):
             stamp = T0 + k * DT
-            w.write_observation(stamp, RIG, {c: np.zeros((16, 32, 3), np.uint8)
-                                             for c in RIG.names},
-                                EgoState(stamp, 2.0 * k, 0.0, 0.0, 4.0, 0.0), None)
+            w.write_observation(
+                stamp,
+                RIG,
+                {c: np.zeros((16, 32, 3), np.uint8) for c in RIG.names},
+                EgoState(stamp, 2.0 * k, 0.0, 0.0, 4.0, 0.0),
+                None,
+            )
 
 
 def test_written_edges_read_back_on_the_route(tmp_path: Path) -> None:
@@ -56,11 +60,13 @@ def test_a_route_without_edges_reads_as_before(tmp_path: Path) -> None:
     assert all(f.route == plain and not f.route.has_edges for f in EpisodeReader(path))
 
 
-def test_edges_that_do_not_fit_the_route_are_left_off(tmp_path: Path,
-                                                      caplog: pytest.LogCaptureFixture) -> None:
+def test_edges_that_do_not_fit_the_route_are_left_off(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     path = tmp_path / 'short.mcap'
-    short = Route(T0, PTS[:-1], left_edge_xy=PTS[:-1] + (0.0, 4.0),
-                  right_edge_xy=PTS[:-1] - (0.0, 3.0))
+    short = Route(
+        T0, PTS[:-1], left_edge_xy=PTS[:-1] + (0.0, 4.0), right_edge_xy=PTS[:-1] - (0.0, 3.0)
+    )
     t = Topics()
     left, right = codecs.route_edges_to_paths(short)
     _write(path, Route(T0, PTS), [(t.route_left_edge, left), (t.route_right_edge, right)])

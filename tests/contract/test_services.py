@@ -24,13 +24,21 @@ NS = '/testsim'
 
 @pytest.fixture
 def sim(spawn, rclpy_node):
-    proc = spawn([sys.executable, HELPERS / 'sim_test_server.py', '--namespace', NS],
-                 name='server')
+    proc = spawn(
+        [sys.executable, HELPERS / 'sim_test_server.py', '--namespace', NS], name='server'
+    )
     proc.wait_for_output('test sim server ready')
     t = Topics(NS)
-    clients = {name: rclpy_node.create_client(srv, getattr(t, f'srv_{name}'))
-               for name, srv in (('reset', Reset), ('step', Step), ('snapshot', Snapshot),
-                                 ('restore', Restore), ('probe', Probe))}
+    clients = {
+        name: rclpy_node.create_client(srv, getattr(t, f'srv_{name}'))
+        for name, srv in (
+            ('reset', Reset),
+            ('step', Step),
+            ('snapshot', Snapshot),
+            ('restore', Restore),
+            ('probe', Probe),
+        )
+    }
     wait_for_services(clients.values())
 
     def call(name, request):
@@ -44,8 +52,11 @@ def sim(spawn, rclpy_node):
 
 def action(ix: int, iy: int = 30, stamp_ns: int = 0) -> Step.Request:
     """The anchor pair (ix, iy); iy = 30 is y = 0 (straight ahead)."""
-    return Step.Request(action=codecs.action_to_msg(
-        AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, ix, iy, stamp_ns)))
+    return Step.Request(
+        action=codecs.action_to_msg(
+            AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, ix, iy, stamp_ns)
+        )
+    )
 
 
 def test_episode_through_services(sim) -> None:
@@ -105,16 +116,19 @@ def test_probe_returns_per_candidate(sim) -> None:
     xs = np.array([np.arange(1, 7) * v for v in (1.0, 2.0, 0.5)], dtype=np.float32)
     pts = np.stack([xs, np.zeros_like(xs)], axis=-1)
     traj = MultiModeTrajectory(0, pts, np.full(3, 1 / 3))
-    res = sim('probe', Probe.Request(candidates=codecs.trajectory_to_msg(traj),
-                                     horizon_steps=8, gamma=0.9))
+    res = sim(
+        'probe',
+        Probe.Request(candidates=codecs.trajectory_to_msg(traj), horizon_steps=8, gamma=0.9),
+    )
     assert res.success, res.message
     disc = 0.9 ** np.arange(8)
-    np.testing.assert_allclose(res.returns, [v * disc.sum() for v in (1.0, 2.0, 0.5)],
-                               rtol=1e-6)
+    np.testing.assert_allclose(res.returns, [v * disc.sum() for v in (1.0, 2.0, 0.5)], rtol=1e-6)
     msg = codecs.trajectory_to_msg(traj)
     msg.points_xy[3] = float('nan')
     bad = sim('probe', Probe.Request(candidates=msg, horizon_steps=6, gamma=0.9))
     assert not bad.success and 'NaN' in bad.message
-    bad = sim('probe', Probe.Request(candidates=codecs.trajectory_to_msg(traj),
-                                     horizon_steps=6, gamma=1.5))
+    bad = sim(
+        'probe',
+        Probe.Request(candidates=codecs.trajectory_to_msg(traj), horizon_steps=6, gamma=1.5),
+    )
     assert not bad.success and 'gamma' in bad.message

@@ -15,8 +15,7 @@ def test_exact_and_jittered_stamps_form_sets() -> None:
     assert sync.pop() is None and sync.missing() == ['back']
     sync.push('back', 104 * MS, 'b104')
     s = sync.pop()
-    assert s.stamp_ns == 100 * MS and s.items == {'front': 'f100', 'back': 'b104',
-                                                  'dets': None}
+    assert s.stamp_ns == 100 * MS and s.items == {'front': 'f100', 'back': 'b104', 'dets': None}
     assert s.stamps_ns['back'] == 104 * MS and s.stamps_ns['dets'] is None
     assert sync.pop() is None, 'a set is emitted once'
 

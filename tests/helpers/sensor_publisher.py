@@ -53,10 +53,20 @@ def main() -> None:
     parser.add_argument('--ticks', type=int, default=0)
     parser.add_argument('--width', type=int, default=64)
     parser.add_argument('--height', type=int, default=32)
-    parser.add_argument('--camera-size', action='append', default=[], metavar='CAM=WxH',
-                        help='this camera at another resolution (repeatable)')
-    parser.add_argument('--info-size', action='append', default=[], metavar='CAM=WxH',
-                        help="this camera's CameraInfo at another resolution (repeatable)")
+    parser.add_argument(
+        '--camera-size',
+        action='append',
+        default=[],
+        metavar='CAM=WxH',
+        help='this camera at another resolution (repeatable)',
+    )
+    parser.add_argument(
+        '--info-size',
+        action='append',
+        default=[],
+        metavar='CAM=WxH',
+        help="this camera's CameraInfo at another resolution (repeatable)",
+    )
     args, ros_args = parser.parse_known_args()
     faulthandler.register(signal.SIGUSR1, all_threads=True)  # conftest's Proc.stop on a hang
     # The stop signal only ends the loop: rclpy's own handler shuts the context down from
@@ -69,9 +79,14 @@ def main() -> None:
     node = rclpy.create_node('sensor_publisher')
     t = Topics(args.namespace)
     sizes, info_sizes = _sizes(args.camera_size), _sizes(args.info_size)
-    rig = CameraRig(tuple(
-        Camera(c.name, c.frame_id, c.intrinsics.scaled(*sizes[c.name]), c.T_ego_camera)
-        if c.name in sizes else c for c in nuscenes_rig(args.width, args.height).cameras))
+    rig = CameraRig(
+        tuple(
+            Camera(c.name, c.frame_id, c.intrinsics.scaled(*sizes[c.name]), c.T_ego_camera)
+            if c.name in sizes
+            else c
+            for c in nuscenes_rig(args.width, args.height).cameras
+        )
+    )
     pubs = {}
 
     def pub(topic: str, msg) -> None:
@@ -83,8 +98,10 @@ def main() -> None:
     pub(t.route, codecs.route_to_path(Route(1_000_000_000, np.array([[0.0, 0], [100.0, 0]]))))
     for cam in rig.cameras:  # create the per-tick publishers before announcing readiness
         pubs[t.image(cam.name)] = node.create_publisher(
-            import_message_type('sensor_msgs/msg/Image'), t.image(cam.name),
-            publisher_qos(t, t.image(cam.name)))
+            import_message_type('sensor_msgs/msg/Image'),
+            t.image(cam.name),
+            publisher_qos(t, t.image(cam.name)),
+        )
     print('publisher ready', flush=True)  # noqa: T201 (the test reads it)
     period = 1.0 / args.rate
     k = 0
@@ -97,12 +114,22 @@ def main() -> None:
                 img = np.full((*size, 3), 80, dtype=np.uint8)
                 img[0, 0] = (k % 256, k // 256, i)
                 pub(t.image(cam.name), codecs.image_to_msg(img, stamp, cam.frame_id))
-                info = cam.intrinsics.scaled(*info_sizes[cam.name]) \
-                    if cam.name in info_sizes else cam.intrinsics
+                info = (
+                    cam.intrinsics.scaled(*info_sizes[cam.name])
+                    if cam.name in info_sizes
+                    else cam.intrinsics
+                )
                 pub(t.camera_info(cam.name), codecs.camera_info_to_msg(info, stamp, cam.frame_id))
-            dets = Detections(stamp, center_m=[[8.0, 2.0, 0.8]], size_m=[[4.5, 1.9, 1.6]],
-                              yaw_rad=[0.0], velocity_mps=[[1.0, 0, 0]], category=['car'],
-                              track_id=[1], score=[1.0])
+            dets = Detections(
+                stamp,
+                center_m=[[8.0, 2.0, 0.8]],
+                size_m=[[4.5, 1.9, 1.6]],
+                yaw_rad=[0.0],
+                velocity_mps=[[1.0, 0, 0]],
+                category=['car'],
+                track_id=[1],
+                score=[1.0],
+            )
             pub(t.detections, codecs.detections_to_msg(dets))
             pub(t.detection_markers, codecs.detections_to_markers(dets))
             pub(t.odometry, codecs.ego_to_odometry(EgoState(stamp, 0.5 * k, 0, 0, 5.0, 0)))

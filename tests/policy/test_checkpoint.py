@@ -40,8 +40,9 @@ def test_round_trip_is_exact(policy: GSDrivePolicy, tmp_path: Path) -> None:
     loaded = load_checkpoint(path)
     assert loaded.step == 42 and loaded.metadata == {'seed': 3} and loaded.rig == rig
     assert loaded.config == policy.cfg and not loaded.policy.training
-    for (k, a), (k2, b) in zip(policy.state_dict().items(),
-                               loaded.policy.state_dict().items(), strict=True):
+    for (k, a), (k2, b) in zip(
+        policy.state_dict().items(), loaded.policy.state_dict().items(), strict=True
+    ):
         assert k == k2 and torch.equal(a, b)
 
 

@@ -97,9 +97,12 @@ def test_float16_weights_infer_like_the_float32_network(source: Path) -> None:
 
 def test_float16_storage_round_trip(tmp_path: Path) -> None:
     cfg = dataclasses.replace(
-        get_config('image_free'), name='tiny',
+        get_config('image_free'),
+        name='tiny',
         fusion=FusionConfig(d_model=32, num_heads=4, num_layers=1, num_queries=2),
-        flow=FlowConfig(num_modes=4, d_model=32, num_layers=1), logits=LogitsConfig(hidden=32))
+        flow=FlowConfig(num_modes=4, d_model=32, num_layers=1),
+        logits=LogitsConfig(hidden=32),
+    )
     policy = GSDrivePolicy(cfg, seed=0).eval()
     full, half = tmp_path / 'full.pt', tmp_path / 'half.pt'
     save_checkpoint(full, policy, 1)

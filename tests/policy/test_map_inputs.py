@@ -74,22 +74,40 @@ def test_road_edges_feed_the_route_tokens() -> None:
     policy = GSDrivePolicy(cfg, seed=0).eval()
     obs = _obs(cfg)
     base = policy.act(obs)
-    moved = Observation(obs.images, obs.K, obs.T_ego_camera, obs.detections,
-                        obs.detection_mask, obs.ego, obs.route, obs.road_edges + 1.0)
+    moved = Observation(
+        obs.images,
+        obs.K,
+        obs.T_ego_camera,
+        obs.detections,
+        obs.detection_mask,
+        obs.ego,
+        obs.route,
+        obs.road_edges + 1.0,
+    )
     assert not torch.equal(policy.act(moved).logits_x, base.logits_x)
-    blind = Observation(obs.images, obs.K, obs.T_ego_camera, obs.detections,
-                        obs.detection_mask, obs.ego, obs.route)
+    blind = Observation(
+        obs.images, obs.K, obs.T_ego_camera, obs.detections, obs.detection_mask, obs.ego, obs.route
+    )
     with pytest.raises(ValueError, match='road_edges'):
         policy.act(blind)
     with pytest.raises(ValueError, match='road_edges'):
-        Observation(obs.images, obs.K, obs.T_ego_camera, obs.detections, obs.detection_mask,
-                    obs.ego, obs.route, obs.road_edges[:, :-1])
+        Observation(
+            obs.images,
+            obs.K,
+            obs.T_ego_camera,
+            obs.detections,
+            obs.detection_mask,
+            obs.ego,
+            obs.route,
+            obs.road_edges[:, :-1],
+        )
     both = Observation.collate([obs, obs.repeat_interleave(2)])
     assert both.road_edges.shape == (6, cfg.fusion.route_points, 2, 2)
     # An old config ignores edges it is given.
     old = GSDrivePolicy(get_config('image_free'), seed=0).eval()
-    plain = Observation(obs.images, obs.K, obs.T_ego_camera, obs.detections,
-                        obs.detection_mask, obs.ego, obs.route)
+    plain = Observation(
+        obs.images, obs.K, obs.T_ego_camera, obs.detections, obs.detection_mask, obs.ego, obs.route
+    )
     assert torch.equal(old.act(plain).logits_x, old.act(obs).logits_x)
 
 
@@ -97,12 +115,16 @@ def test_static_rows_follow_the_flag_and_edges_need_them_on_the_route() -> None:
     ego = EgoState(0, 0.0, 0.0, 0.0, 5.0, 0.0)
     pts = np.stack([np.arange(0.0, 80.0), np.zeros(80)], axis=1)
     route = Route(0, pts, left_edge_xy=pts + (0.0, 4.0), right_edge_xy=pts - (0.0, 3.0))
-    dets = Detections(0, center_m=[[5.0, 3.0, 0.7], [9.0, -2.5, 0.3], [20.0, 0.0, 0.8]],
-                      size_m=[[4.5, 1.9, 1.5], [0.4, 0.4, 0.7], [4.4, 1.8, 1.5]],
-                      yaw_rad=[0.0, 0.0, 0.0], velocity_mps=np.zeros((3, 3)),
-                      category=('car', 'cone', 'car'),
-                      track_id=[STATIC_TRACK_ID_BASE, STATIC_TRACK_ID_BASE + 1, 2],
-                      score=[1.0, 1.0, 1.0])
+    dets = Detections(
+        0,
+        center_m=[[5.0, 3.0, 0.7], [9.0, -2.5, 0.3], [20.0, 0.0, 0.8]],
+        size_m=[[4.5, 1.9, 1.5], [0.4, 0.4, 0.7], [4.4, 1.8, 1.5]],
+        yaw_rad=[0.0, 0.0, 0.0],
+        velocity_mps=np.zeros((3, 3)),
+        category=('car', 'cone', 'car'),
+        track_id=[STATIC_TRACK_ID_BASE, STATIC_TRACK_ID_BASE + 1, 2],
+        score=[1.0, 1.0, 1.0],
+    )
     old = observation_from_core(None, None, ego, route, dets, get_config('image_free'))
     assert old.detections.shape[1] == 1 and old.detections[0, 0, 0] == 20.0
     new = observation_from_core(None, None, ego, route, dets, get_config('image_free_map'))
@@ -110,5 +132,4 @@ def test_static_rows_follow_the_flag_and_edges_need_them_on_the_route() -> None:
     np.testing.assert_allclose(new.road_edges[0, :, 0, 1], 4.0)
     np.testing.assert_allclose(new.road_edges[0, :, 1, 1], -3.0)
     with pytest.raises(ValueError, match='no road edges'):
-        observation_from_core(None, None, ego, Route(0, pts), dets,
-                              get_config('image_free_map'))
+        observation_from_core(None, None, ego, Route(0, pts), dets, get_config('image_free_map'))

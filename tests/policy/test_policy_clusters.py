@@ -18,8 +18,9 @@ from gsdrive_policy.core.clusters import (
 
 
 def _blobs(generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-    means = torch.stack([arc_trajectory(3.0, 0.0), arc_trajectory(10.0, 0.0),
-                         arc_trajectory(6.0, 0.1)])  # [3, 6, 2]
+    means = torch.stack(
+        [arc_trajectory(3.0, 0.0), arc_trajectory(10.0, 0.0), arc_trajectory(6.0, 0.1)]
+    )  # [3, 6, 2]
     labels = torch.arange(3).repeat_interleave(40)
     x = means[labels] + 0.1 * torch.randn(120, 6, 2, generator=generator)
     return x, means

@@ -35,8 +35,9 @@ def test_balanced_sinkhorn_matches_pot() -> None:
     cost, a, b = _random_problem(0, 3, 5, 4)
     res = sinkhorn_log(cost, a, b, eps=0.05, iters=2000)
     for k in range(3):
-        ref = ot.sinkhorn(a[k].numpy(), b[k].numpy(), cost[k].numpy(), 0.05,
-                          numItermax=100_000, stopThr=1e-13)
+        ref = ot.sinkhorn(
+            a[k].numpy(), b[k].numpy(), cost[k].numpy(), 0.05, numItermax=100_000, stopThr=1e-13
+        )
         np.testing.assert_allclose(res.plan[k].numpy(), ref, atol=1e-10)
     np.testing.assert_allclose(res.plan.sum(1).numpy(), b.numpy(), atol=1e-10)
     np.testing.assert_allclose(res.plan.sum(2).numpy(), a.numpy(), atol=1e-10)
@@ -48,8 +49,15 @@ def test_unbalanced_sinkhorn_matches_pot(rho_a: float, rho_b: float | None) -> N
     res = sinkhorn_log(cost, a, b, eps=0.1, iters=1000, rho_a=rho_a, rho_b=rho_b)
     reg_m = (rho_a, math.inf if rho_b is None else rho_b)
     for k in range(2):
-        ref = ot.unbalanced.sinkhorn_unbalanced(a[k].numpy(), b[k].numpy(), cost[k].numpy(),
-                                                0.1, reg_m, numItermax=100_000, stopThr=1e-13)
+        ref = ot.unbalanced.sinkhorn_unbalanced(
+            a[k].numpy(),
+            b[k].numpy(),
+            cost[k].numpy(),
+            0.1,
+            reg_m,
+            numItermax=100_000,
+            stopThr=1e-13,
+        )
         np.testing.assert_allclose(res.plan[k].numpy(), ref, atol=1e-10)
     if rho_b is None:  # semi-relaxed: the target marginal stays hard
         np.testing.assert_allclose(res.plan.sum(1).numpy(), b.numpy(), atol=1e-10)
@@ -140,12 +148,13 @@ def test_solvers_on_known_fields() -> None:
     const = integrate(lambda x, t: torch.full_like(x, 3.0), x0, steps=1, solver='euler')
     assert float(const) == pytest.approx(4.0)
     # dx/dt = x: Euler gives (1 + h)^n, midpoint (1 + h + h^2 / 2)^n.
-    assert float(integrate(lambda x, t: x, x0, 4, 'euler')) == pytest.approx(1.25 ** 4)
-    mid = 1 + 0.25 + 0.25 ** 2 / 2
-    assert float(integrate(lambda x, t: x, x0, 4, 'midpoint')) == pytest.approx(mid ** 4)
+    assert float(integrate(lambda x, t: x, x0, 4, 'euler')) == pytest.approx(1.25**4)
+    mid = 1 + 0.25 + 0.25**2 / 2
+    assert float(integrate(lambda x, t: x, x0, 4, 'midpoint')) == pytest.approx(mid**4)
     # dx/dt = 2 t: midpoint is exact.
-    assert float(integrate(lambda x, t: 2 * t.view(-1, 1, 1, 1), x0, 3, 'midpoint')) \
-        == pytest.approx(2.0)
+    assert float(
+        integrate(lambda x, t: 2 * t.view(-1, 1, 1, 1), x0, 3, 'midpoint')
+    ) == pytest.approx(2.0)
     with pytest.raises(ValueError):
         integrate(lambda x, t: x, x0, 0, 'euler')
 
@@ -153,8 +162,15 @@ def test_solvers_on_known_fields() -> None:
 def _velocity_net() -> VelocityNet:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
-        net = VelocityNet(num_modes=3, num_points=6, d_model=32, num_layers=1, num_heads=4,
-                          num_queries=4, traj_scale_m=10.0)
+        net = VelocityNet(
+            num_modes=3,
+            num_points=6,
+            d_model=32,
+            num_layers=1,
+            num_heads=4,
+            num_queries=4,
+            traj_scale_m=10.0,
+        )
         torch.nn.init.normal_(net.out.weight, std=0.1)
     return net.eval()
 
@@ -190,8 +206,9 @@ def test_one_time_per_sample_equals_the_same_time_for_every_mode() -> None:
     t = torch.tensor([[0.25], [0.75]])
     with torch.no_grad():
         torch.testing.assert_close(net(x, t, cond), net(x, t.expand(2, 3), cond))
-        torch.testing.assert_close(net.guided(x, t, cond, 2.0),
-                                   net.guided(x, t.expand(2, 3), cond, 2.0))
+        torch.testing.assert_close(
+            net.guided(x, t, cond, 2.0), net.guided(x, t.expand(2, 3), cond, 2.0)
+        )
         assert not torch.allclose(net(x, t, cond), net(x, t.flip(0), cond))
         with pytest.raises(ValueError, match=r'\[B, M\] or \[B, 1\]'):
             net(x, torch.zeros(2, 2), cond)

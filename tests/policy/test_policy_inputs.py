@@ -43,8 +43,16 @@ def _edge(offset_m: float, stamp_ns: int = T0) -> Route:
 
 
 def _assert_same(a: Observation, b: Observation) -> None:
-    for name in ('images', 'K', 'T_ego_camera', 'detections', 'detection_mask', 'ego',
-                 'route', 'road_edges'):
+    for name in (
+        'images',
+        'K',
+        'T_ego_camera',
+        'detections',
+        'detection_mask',
+        'ego',
+        'route',
+        'road_edges',
+    ):
         x, y = getattr(a, name), getattr(b, name)
         assert (x is None) == (y is None), name
         if x is not None:
@@ -75,7 +83,8 @@ def test_a_road_edge_policy_joins_the_three_parts_of_one_stamp() -> None:
     assert inputs.missing() == ['route_edges']
     assert inputs.edge_came('left', T0, _edge(4.0)) == RouteUpdate(held='set 1')
     assert inputs.missing() == [] and inputs.route == Route(
-        T0, PTS, left_edge_xy=PTS + (0.0, 4.0), right_edge_xy=PTS - (0.0, 3.0))
+        T0, PTS, left_edge_xy=PTS + (0.0, 4.0), right_edge_xy=PTS - (0.0, 3.0)
+    )
 
 
 def test_edges_of_another_stamp_are_not_joined_to_the_route() -> None:
@@ -123,7 +132,8 @@ def test_edges_that_cannot_be_joined_are_reported_and_forgotten() -> None:
     inputs.route_came(_route())
     inputs.edge_came('left', T0, Route(T0, PTS[:5]))
     assert 'left road edge has 5 points, the route 30' in str(
-        inputs.edge_came('right', T0, _edge(-3.0)).error)
+        inputs.edge_came('right', T0, _edge(-3.0)).error
+    )
     inputs.route_came(_route())
     inputs.edge_came('left', T0, _edge(4.0))
     error = inputs.edge_came('right', T0, Route(T0, PTS, frame_id='odom')).error
@@ -142,8 +152,9 @@ def test_the_straight_ahead_fallback_is_only_taken_without_require_route() -> No
     stamp = T0 + 7
     ahead = straight_ahead(EGO, stamp)
     yaw = EGO.yaw_rad
-    np.testing.assert_allclose(ahead.points_xy, [
-        [2.0, 0.5], [2.0 + 50 * np.cos(yaw), 0.5 + 50 * np.sin(yaw)]])
+    np.testing.assert_allclose(
+        ahead.points_xy, [[2.0, 0.5], [2.0 + 50 * np.cos(yaw), 0.5 + 50 * np.sin(yaw)]]
+    )
     assert ahead.stamp_ns == stamp and not ahead.has_edges
     fallback = free.observation(stamp, EGO, None, None)
     _assert_same(fallback, observation_from_core(None, None, EGO, ahead, None, cfg))
@@ -155,14 +166,19 @@ def test_the_straight_ahead_fallback_is_only_taken_without_require_route() -> No
 
 
 def _camera_inputs(trained: CameraRig | None, calls: list[str]) -> PolicyInputs:
-    return PolicyInputs(CAMERA_NAMES, small_config(), trained_rig=trained,
-                        on_rig_mismatch=lambda: calls.append('differs'))
+    return PolicyInputs(
+        CAMERA_NAMES,
+        small_config(),
+        trained_rig=trained,
+        on_rig_mismatch=lambda: calls.append('differs'),
+    )
 
 
 def _calibrate(inputs: PolicyInputs, rig: CameraRig) -> None:
     for c in rig.cameras:
-        inputs.calibration[c.name] = CameraCalibration(c.intrinsics, np.zeros(5), 'plumb_bob',
-                                                       c.frame_id)
+        inputs.calibration[c.name] = CameraCalibration(
+            c.intrinsics, np.zeros(5), 'plumb_bob', c.frame_id
+        )
     inputs.extrinsics = {c.name: c.T_ego_camera for c in rig.cameras}
 
 
@@ -187,9 +203,12 @@ def test_a_rig_unlike_the_trained_one_is_warned_about_once() -> None:
     _calibrate(same, nuscenes_rig(448, 256))  # the trained rig at another image size
     same.rig()
     assert calls == []
-    moved = CameraRig(tuple(  # the front camera 0.5 m further forward
-        Camera(c.name, c.frame_id, c.intrinsics, c.T_ego_camera + _shift(i == 0))
-        for i, c in enumerate(nuscenes_rig(448, 256).cameras)))
+    moved = CameraRig(
+        tuple(  # the front camera 0.5 m further forward
+            Camera(c.name, c.frame_id, c.intrinsics, c.T_ego_camera + _shift(i == 0))
+            for i, c in enumerate(nuscenes_rig(448, 256).cameras)
+        )
+    )
     other = _camera_inputs(trained, calls)
     _calibrate(other, moved)
     for _ in range(3):
@@ -219,8 +238,10 @@ def test_the_observation_of_a_camera_set_uses_the_assembled_rig() -> None:
     inputs.route_came(_route())
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 256, (256, 448, 3), dtype=np.uint8) for _ in rig.cameras]
-    _assert_same(inputs.observation(T0, EGO, None, images),
-                 observation_from_core(images, rig, EGO, _route(), None, cfg))
+    _assert_same(
+        inputs.observation(T0, EGO, None, images),
+        observation_from_core(images, rig, EGO, _route(), None, cfg),
+    )
     inputs.extrinsics = {}
     with pytest.raises(ValueError, match='no extrinsics'):
         inputs.observation(T0, EGO, None, images)
@@ -229,8 +250,19 @@ def test_the_observation_of_a_camera_set_uses_the_assembled_rig() -> None:
 # ---- the outputs ---------------------------------------------------------------------------
 def _output(trajectories: torch.Tensor, probs: list[float], ix: int, iy: int) -> PolicyOutput:
     z = torch.zeros(1)
-    return PolicyOutput(trajectories, torch.tensor([probs]), z, z, z, z, z, z,
-                        torch.tensor([ix]), torch.tensor([iy]), z)
+    return PolicyOutput(
+        trajectories,
+        torch.tensor([probs]),
+        z,
+        z,
+        z,
+        z,
+        z,
+        z,
+        torch.tensor([ix]),
+        torch.tensor([iy]),
+        z,
+    )
 
 
 def test_the_answer_is_the_most_probable_mode_and_the_anchor_action() -> None:
@@ -244,9 +276,12 @@ def test_the_answer_is_the_most_probable_mode_and_the_anchor_action() -> None:
     with pytest.raises(ValueError):  # an anchor index off the grid
         answer_of(_output(traj, [0.2, 0.5, 0.3], 10_000, 2), T0, cfg)
     traj[0, 2, 3, 0] = float('nan')
-    with pytest.raises(NonFiniteOutputs, match=f'policy output at {T0} has NaN/inf '
-                       r'trajectories and mode probabilities \(is the checkpoint broken\?\): '
-                       'nothing published'):
+    with pytest.raises(
+        NonFiniteOutputs,
+        match=f'policy output at {T0} has NaN/inf '
+        r'trajectories and mode probabilities \(is the checkpoint broken\?\): '
+        'nothing published',
+    ):
         answer_of(_output(traj, [0.2, float('inf'), 0.3], 4, 2), T0, cfg)
 
 
@@ -263,10 +298,17 @@ def test_health_is_ok_then_stale_when_outputs_stop() -> None:
     rep = health.report(103.5, ['cam:front'], {'odom': int(101.0 * S)}, 2, 1)
     assert rep.level == WARN and rep.warn
     assert rep.message == "no output for 2.5 s; missing ['cam:front']"
-    assert _values(rep) == {'outputs': '1', 'skipped_frames': '0', 'bad_inputs': '0',
-                            'nonfinite_outputs': '0', 'step_errors': '0',
-                            'dropped_sets': '2', 'time_jumps': '1', 'missing': 'cam:front',
-                            'late': 'odom'}
+    assert _values(rep) == {
+        'outputs': '1',
+        'skipped_frames': '0',
+        'bad_inputs': '0',
+        'nonfinite_outputs': '0',
+        'step_errors': '0',
+        'dropped_sets': '2',
+        'time_jumps': '1',
+        'missing': 'cam:front',
+        'late': 'odom',
+    }
     rep = health.report(103.5, [], {'odom': int(101.0 * S), 'dets': int(103 * S)}, 0, 0)
     assert rep.message == "no output for 2.5 s; missing ['odom']"  # none missing: the late
 
@@ -279,7 +321,10 @@ def test_health_waits_quietly_between_episodes() -> None:
     assert rep.level == WARN and rep.warn
     rep = health.report(3.5, ['route'], {}, 0, 0)
     assert (rep.level, rep.message, rep.warn) == (
-        OK, 'episode ended: waiting for the next one', False)
+        OK,
+        'episode ended: waiting for the next one',
+        False,
+    )
     assert _values(rep)['missing'] == 'route'
     health.input_came(T0, now_s=4.0)  # the next episode's first observation
     rep = health.report(6.5, [], {}, 0, 0)
@@ -305,17 +350,22 @@ def test_the_node_config_names_its_topics_and_refuses_bad_ones() -> None:
     cfg = PolicyNodeConfig()
     assert cfg.image_topic_names()[0] == 'camera/front/image_raw'
     assert cfg.info_topic_names()[-1] == 'camera/back_right/camera_info'
-    assert PolicyNodeConfig(image_transport='compressed').image_topic_names()[0] == \
-        'camera/front/image_raw/compressed'
-    assert PolicyNodeConfig(cameras=['a'], image_topics=['x'],
-                            camera_info_topics=['y']).image_topic_names() == ['x']
+    assert (
+        PolicyNodeConfig(image_transport='compressed').image_topic_names()[0]
+        == 'camera/front/image_raw/compressed'
+    )
+    assert PolicyNodeConfig(
+        cameras=['a'], image_topics=['x'], camera_info_topics=['y']
+    ).image_topic_names() == ['x']
     assert (cfg.sync_tolerance_ns, cfg.stale_after_ns) == (30_000_000, 2 * S)
     names = [name for name, _, _ in PolicyNodeConfig.parameters()]
     assert names[:3] == ['checkpoint', 'cameras', 'image_topics'] and 'require_route' in names
     assert dict((n, d) for n, d, _ in PolicyNodeConfig.parameters())['cameras'] == list(
-        CAMERA_NAMES)
+        CAMERA_NAMES
+    )
     with pytest.raises(ValueError, match=r'per camera \(6\); got 2 and 6'):
         PolicyNodeConfig(image_topics=['a', 'b'])
-    with pytest.raises(ValueError, match="image_transport must be 'raw' or 'compressed', "
-                                         "got 'foo'"):
+    with pytest.raises(
+        ValueError, match="image_transport must be 'raw' or 'compressed', got 'foo'"
+    ):
         PolicyNodeConfig(image_transport='foo')

@@ -51,24 +51,29 @@ def test_construction_on_a_hand_case() -> None:
     assert int(out.x.argmax()) == 60 and int(out.y.argmax()) == 10
 
 
-@pytest.mark.parametrize('grid', [DEFAULT_ANCHOR_GRID, RELEASE_ANCHOR_GRID],
-                         ids=['default', 'release'])
+@pytest.mark.parametrize(
+    'grid', [DEFAULT_ANCHOR_GRID, RELEASE_ANCHOR_GRID], ids=['default', 'release']
+)
 def test_targets_are_sharp_on_the_nearest_anchor(grid: AnchorGrid) -> None:
     # Half a spacing (tau_s None; the default 1 / 16 on the release's 9 anchors).
     mod = AnchorLogits(grid, LogitsConfig(tau_s=None)).double()
     g = torch.Generator().manual_seed(0)
     n = 400
-    x = grid.x_min_m + (grid.x_max_m - grid.x_min_m) * torch.rand(n, generator=g,
-                                                                  dtype=torch.float64)
-    y = grid.y_min_m + (grid.y_max_m - grid.y_min_m) * torch.rand(n, generator=g,
-                                                                  dtype=torch.float64)
+    x = grid.x_min_m + (grid.x_max_m - grid.x_min_m) * torch.rand(
+        n, generator=g, dtype=torch.float64
+    )
+    y = grid.y_min_m + (grid.y_max_m - grid.y_min_m) * torch.rand(
+        n, generator=g, dtype=torch.float64
+    )
     traj = torch.stack([x, y], -1).view(n, 1, 2).expand(-1, 6, -1)
     tgt = mod.targets(traj)
     ix, iy = grid.nearest(x.numpy(), y.numpy())
     np.testing.assert_array_equal(tgt.x.argmax(-1).numpy(), ix)  # the argmax is the nearest
     np.testing.assert_array_equal(tgt.y.argmax(-1).numpy(), iy)
-    for logits, coord, anchors, h in ((tgt.x, x, grid.anchors_x, grid.spacing_x_m),
-                                      (tgt.y, y, grid.anchors_y, grid.spacing_y_m)):
+    for logits, coord, anchors, h in (
+        (tgt.x, x, grid.anchors_x, grid.spacing_x_m),
+        (tgt.y, y, grid.anchors_y, grid.spacing_y_m),
+    ):
         top2 = logits.topk(2, dim=-1).values
         margin = (top2[:, 0] - top2[:, 1]).numpy()
         offset = np.abs(coord.numpy()[:, None] - anchors).min(1) / h  # in spacings
@@ -81,7 +86,7 @@ def test_targets_are_sharp_on_the_nearest_anchor(grid: AnchorGrid) -> None:
         assert float(top2[0] - top2[1]) == pytest.approx(2 * (1 - math.exp(-2)), abs=1e-5)
         # The formula's ceiling: s <= 1 at temperature 0.5 caps the top probability.
         n = logits.shape[-1]
-        bound = math.e ** 2 / (math.e ** 2 + n - 1)
+        bound = math.e**2 / (math.e**2 + n - 1)
         assert 0.9 * bound < float(logits.exp().max()) < bound
 
 
@@ -100,8 +105,9 @@ def test_default_kernel_targets_the_nearest_anchor_and_credits_its_neighbours() 
     rows = torch.arange(200)
     near = torch.as_tensor(ix)
     assert bool((p[rows, (near + 3).clamp(max=GRID.num_x - 1)] < p[rows, near]).all())
-    share = torch.stack([p[rows, (near + d).clamp(0, GRID.num_x - 1)]
-                         for d in range(-5, 6)]).sum(0)
+    share = torch.stack([p[rows, (near + d).clamp(0, GRID.num_x - 1)] for d in range(-5, 6)]).sum(
+        0
+    )
     assert float(share.min()) > 2.5 * 11 / GRID.num_x  # ~0.27: 3x what uniform gives
 
 

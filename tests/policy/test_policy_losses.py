@@ -19,14 +19,16 @@ def test_focal_loss_by_hand() -> None:
     logits = torch.tensor([[math.log(3.0), -math.log(3.0)]], dtype=torch.float64)
     zeta, mu = 0.25, 2.0
     pos = -zeta * (1 - 0.75) ** mu * math.log(0.75)
-    neg = -(1 - zeta) * 0.25 ** mu * math.log(1 - 0.25)
+    neg = -(1 - zeta) * 0.25**mu * math.log(1 - 0.25)
     got = focal_mode_loss(logits, torch.tensor([0]), zeta, mu)
     assert float(got) == pytest.approx((pos + neg) / 2, rel=1e-12)
     # mu = 0, zeta = 0.5: half the binary cross-entropy.
     bce = torch.nn.functional.binary_cross_entropy_with_logits(
-        logits, torch.tensor([[1.0, 0.0]], dtype=torch.float64))
-    assert float(focal_mode_loss(logits, torch.tensor([0]), 0.5, 0.0)) \
-        == pytest.approx(0.5 * float(bce), rel=1e-12)
+        logits, torch.tensor([[1.0, 0.0]], dtype=torch.float64)
+    )
+    assert float(focal_mode_loss(logits, torch.tensor([0]), 0.5, 0.0)) == pytest.approx(
+        0.5 * float(bce), rel=1e-12
+    )
     with pytest.raises(ValueError):
         focal_mode_loss(logits, torch.tensor([0, 1]), zeta, mu)
 

@@ -53,9 +53,11 @@ def test_parameter_counts() -> None:
     free = GSDrivePolicy(get_config('image_free'))
     assert free.backbone is None and free.lss is None
     # The image-free variant shares every other part with small.
-    n_small_rest = n_small - sum(p.numel() for mod in ('backbone', 'lss')
-                                 for p in getattr(GSDrivePolicy(small_config()),
-                                                  mod).parameters())
+    n_small_rest = n_small - sum(
+        p.numel()
+        for mod in ('backbone', 'lss')
+        for p in getattr(GSDrivePolicy(small_config()), mod).parameters()
+    )
     assert free.num_parameters() == n_small_rest
 
 
@@ -87,8 +89,9 @@ def test_shapes_and_seeded_determinism(small: GSDrivePolicy) -> None:
 def test_runs_without_detections(small: GSDrivePolicy) -> None:
     obs = random_observation(small.cfg, 2, 4, torch.Generator().manual_seed(1))
     masked = dataclasses.replace(obs, detection_mask=torch.zeros(2, 4, dtype=torch.bool))
-    empty = dataclasses.replace(obs, detections=obs.detections[:, :0],
-                                detection_mask=obs.detection_mask[:, :0])
+    empty = dataclasses.replace(
+        obs, detections=obs.detections[:, :0], detection_mask=obs.detection_mask[:, :0]
+    )
     out_masked, out_empty = small.act(masked), small.act(empty)
     for a, b in zip(out_masked, out_empty, strict=True):
         assert torch.isfinite(a.float()).all()
@@ -124,8 +127,9 @@ def test_logits_mix_and_direct_head(small: GSDrivePolicy) -> None:
     alpha = small.cfg.logits.alpha_l
     torch.testing.assert_close(out.logits_x, alpha * out.traj_logits_x + (1 - alpha) * res.x)
     torch.testing.assert_close(out.logits_y, alpha * out.traj_logits_y + (1 - alpha) * res.y)
-    cfg = dataclasses.replace(get_config('image_free'),
-                              logits=LogitsConfig(hidden=128, action_head='direct'))
+    cfg = dataclasses.replace(
+        get_config('image_free'), logits=LogitsConfig(hidden=128, action_head='direct')
+    )
     direct = GSDrivePolicy(cfg).eval()
     obs_free = random_observation(cfg, 2, 1, torch.Generator().manual_seed(3))
     d = direct.act(obs_free)
@@ -143,8 +147,9 @@ def test_sample_candidates(small: GSDrivePolicy) -> None:
     for a, b in zip(c1, c2, strict=True):
         assert torch.equal(a, b)
     assert (c1.cfg_scales >= 0).all() and (c1.cfg_scales <= small.cfg.flow.cfg_scale).all()
-    ix, iy = small.cfg.grid.nearest(c1.trajectories[..., 0, 0].numpy(),
-                                    c1.trajectories[..., 0, 1].numpy())
+    ix, iy = small.cfg.grid.nearest(
+        c1.trajectories[..., 0, 0].numpy(), c1.trajectories[..., 0, 1].numpy()
+    )
     assert (c1.action_x.numpy() == ix).all() and (c1.action_y.numpy() == iy).all()
 
 
@@ -159,8 +164,14 @@ def test_train_step_on_small() -> None:
     parts = loss.mode + loss.mse + loss.velocity + 0.3 * loss.action
     assert float(loss.total.detach()) == pytest.approx(float(parts.detach()), rel=1e-6)
     loss.total.backward()
-    for name in ('backbone.stem.0.0.weight', 'lss.head.weight', 'fusion.queries',
-                 'flow.out.weight', 'mode_head.mlp.0.weight', 'action_mlp.mlp.0.weight'):
+    for name in (
+        'backbone.stem.0.0.weight',
+        'lss.head.weight',
+        'fusion.queries',
+        'flow.out.weight',
+        'mode_head.mlp.0.weight',
+        'action_mlp.mlp.0.weight',
+    ):
         grad = dict(model.named_parameters())[name].grad
         assert grad is not None and grad.abs().sum() > 0, name  # (flow.out starts at zero)
     torch.testing.assert_close(out.ot_weights.sum(1), torch.ones(2))
@@ -196,15 +207,17 @@ def test_frustum_geometry_of_the_front_camera() -> None:
     # The centre cell looks through the principal point: straight ahead of the camera.
     x, y, z = rig['front'].T_ego_camera[:3, 3]
     for k, d in enumerate((2.0, 10.0)):
-        torch.testing.assert_close(pts[0, front, k, 1, 3],
-                                   torch.tensor([x + d, y, z], dtype=torch.float64))
+        torch.testing.assert_close(
+            pts[0, front, k, 1, 3], torch.tensor([x + d, y, z], dtype=torch.float64)
+        )
     back = rig.names.index('back')
     assert float(pts[0, back, 1, 1, 3, 0]) < -9.0  # the back camera looks backwards
 
 
 def test_splat_matches_a_loop() -> None:
-    cfg = LSSConfig(bev_cells=8, bev_range_m=4.0, bev_channels=3, bev_token_cells=1,
-                    z_min_m=-1.0, z_max_m=1.0)
+    cfg = LSSConfig(
+        bev_cells=8, bev_range_m=4.0, bev_channels=3, bev_token_cells=1, z_min_m=-1.0, z_max_m=1.0
+    )
     g = torch.Generator().manual_seed(6)
     pts = (torch.rand(2, 50, 3, generator=g) - 0.5) * torch.tensor([10.0, 10.0, 3.0])
     feats = torch.rand(2, 50, 3, generator=g)
@@ -231,8 +244,9 @@ def test_observation_validation() -> None:
     with pytest.raises(ValueError, match='needs images'):
         GSDrivePolicy(small_config()).encode(obs)
     assert isinstance(small.act(obs).value, torch.Tensor)
-    two = Observation.collate([obs, random_observation(small.cfg, 1, 3,
-                                                       torch.Generator().manual_seed(8))])
+    two = Observation.collate(
+        [obs, random_observation(small.cfg, 1, 3, torch.Generator().manual_seed(8))]
+    )
     assert two.detections.shape[:2] == (2, 3) and two.detection_mask.sum() == 3
 
 

@@ -10,10 +10,14 @@ def test_sync_streams_are_the_cameras_the_odometry_and_the_detections_when_used(
     cfg = PolicyNodeConfig(cameras=['front', 'back'])
     assert cfg.sync_streams() == ['cam:front', 'cam:back', 'odom', 'dets']
     assert PolicyNodeConfig(cameras=['front'], use_detections=False).sync_streams() == [
-        'cam:front', 'odom']
+        'cam:front',
+        'odom',
+    ]
 
 
 def test_act_options_zero_means_the_checkpoint_config() -> None:
     assert PolicyNodeConfig().act_options() == {'cfg_scale': None, 'ode_steps': None}
     assert PolicyNodeConfig(cfg_scale=1.5, ode_steps=4).act_options() == {
-        'cfg_scale': 1.5, 'ode_steps': 4}
+        'cfg_scale': 1.5,
+        'ode_steps': 4,
+    }

@@ -30,8 +30,9 @@ PTS = np.stack([np.arange(0.0, 120.0, 2.0), 0.02 * np.arange(0.0, 120.0, 2.0)], 
 
 
 def _route(left_m: float, right_m: float, stamp_ns: int = T0) -> Route:
-    return Route(stamp_ns, PTS, left_edge_xy=PTS + (0.0, left_m),
-                 right_edge_xy=PTS - (0.0, right_m))
+    return Route(
+        stamp_ns, PTS, left_edge_xy=PTS + (0.0, left_m), right_edge_xy=PTS - (0.0, right_m)
+    )
 
 
 @pytest.fixture(scope='module')
@@ -64,16 +65,25 @@ class Node:
 
         from gsdrive_policy.ros.policy_node import PolicyNode
 
-        self.node = PolicyNode(ns, context=context, parameter_overrides=[
-            Parameter('checkpoint', value=str(checkpoint)),
-            *(Parameter(k, value=v) for k, v in params.items())])
+        self.node = PolicyNode(
+            ns,
+            context=context,
+            parameter_overrides=[
+                Parameter('checkpoint', value=str(checkpoint)),
+                *(Parameter(k, value=v) for k, v in params.items()),
+            ],
+        )
         self.actions: list = []
         self.reports: list[DiagnosticArray] = []
         self.node.pub_action.publish = self.actions.append
         self.node.pub_diag.publish = self.reports.append
 
-    def publish(self, route: Route, parts: tuple[str, ...] = ('route', 'left', 'right'),
-                edge_stamp_ns: int | None = None) -> None:
+    def publish(
+        self,
+        route: Route,
+        parts: tuple[str, ...] = ('route', 'left', 'right'),
+        edge_stamp_ns: int | None = None,
+    ) -> None:
         """The route's messages, in the order given."""
         left, right = codecs.route_edges_to_paths(route)
         msgs = {'route': codecs.route_to_path(route), 'left': left, 'right': right}
@@ -81,18 +91,30 @@ class Node:
             for side in ('left', 'right'):
                 msgs[side].header.stamp = codecs.ns_to_stamp(edge_stamp_ns)
         for part in parts:
-            self.node._on_route_part(part)(msgs[part])
+            self.node.slow_inputs.route_part(part)(msgs[part])
 
     def frame(self, k: int) -> tuple[int, EgoState, Detections]:
         """Input set k (odometry and detections): handed to the node as the synchroniser
         would."""
         stamp = T0 + k * 500_000_000
         ego = EgoState(stamp, 2.0 * k, 0.04 * k, 0.02, 4.0, 0.01)
-        dets = Detections(stamp, center_m=[[12.0, 2.5, 0.8]], size_m=[[4.5, 1.9, 1.6]],
-                          yaw_rad=[0.1], velocity_mps=[[3.0, 0.0, 0.0]], category=['car'],
-                          track_id=[1], score=[1.0])
-        self.node._run(SyncedSet(stamp, {'odom': codecs.ego_to_odometry(ego),
-                                         'dets': codecs.detections_to_msg(dets)}, {}))
+        dets = Detections(
+            stamp,
+            center_m=[[12.0, 2.5, 0.8]],
+            size_m=[[4.5, 1.9, 1.6]],
+            yaw_rad=[0.1],
+            velocity_mps=[[3.0, 0.0, 0.0]],
+            category=['car'],
+            track_id=[1],
+            score=[1.0],
+        )
+        self.node._run(
+            SyncedSet(
+                stamp,
+                {'odom': codecs.ego_to_odometry(ego), 'dets': codecs.detections_to_msg(dets)},
+                {},
+            )
+        )
         return stamp, ego, dets
 
     def missing(self) -> list[str]:
@@ -107,8 +129,7 @@ class Node:
         self.node.destroy_node()
 
 
-def _expected(checkpoint: Path, ego: EgoState, route: Route, dets: Detections
-              ) -> tuple[int, int]:
+def _expected(checkpoint: Path, ego: EgoState, route: Route, dets: Detections) -> tuple[int, int]:
     """The anchor indices the policy takes in-process on these inputs (as received)."""
     ck = load_checkpoint(checkpoint)
     ego = codecs.ego_from_odometry(codecs.ego_to_odometry(ego))
@@ -138,7 +159,8 @@ def test_a_road_edge_policy_waits_for_the_edges_of_its_route(context, checkpoint
         assert _indices(node.actions[-1]) == _expected(path, ego, first, dets)
         stamp, ego, dets = node.frame(2)
         assert len(node.actions) == 2 and _indices(node.actions[-1]) == _expected(
-            path, ego, first, dets)
+            path, ego, first, dets
+        )
         # The next episode's route, stamped as the last one (the sim epoch): its first
         # part to come drops the old edges, so nothing acts on the old road.
         wider = _route(6.5, 5.0)
@@ -157,8 +179,7 @@ def test_a_road_edge_policy_waits_for_the_edges_of_its_route(context, checkpoint
         node.destroy()
 
 
-def test_an_old_policy_neither_subscribes_to_the_edges_nor_waits(context, checkpoints
-                                                                  ) -> None:
+def test_an_old_policy_neither_subscribes_to_the_edges_nor_waits(context, checkpoints) -> None:
     path = checkpoints['image_free']
     node = Node(context, path, '/edges_old')
     try:
@@ -176,8 +197,7 @@ def test_an_old_policy_neither_subscribes_to_the_edges_nor_waits(context, checkp
         node.destroy()
 
 
-def test_a_policy_holds_its_first_input_set_until_the_route_came(context, checkpoints
-                                                                  ) -> None:
+def test_a_policy_holds_its_first_input_set_until_the_route_came(context, checkpoints) -> None:
     """A node that joins late can get the sim's images and odometry before the latched
     route: it answers them with the route once it came, never with a made-up road (a
     race `make demo` once showed as a different first action)."""
@@ -199,8 +219,15 @@ def test_a_policy_holds_its_first_input_set_until_the_route_came(context, checkp
         stamp, ego, dets = node.frame(1)
         assert [codecs.stamp_to_ns(a.header.stamp) for a in node.actions] == [stamp]
         assert 'route' not in node.missing()
-        ahead = Route(stamp, np.array([[ego.x_m, ego.y_m], [
-            ego.x_m + 50 * np.cos(ego.yaw_rad), ego.y_m + 50 * np.sin(ego.yaw_rad)]]))
+        ahead = Route(
+            stamp,
+            np.array(
+                [
+                    [ego.x_m, ego.y_m],
+                    [ego.x_m + 50 * np.cos(ego.yaw_rad), ego.y_m + 50 * np.sin(ego.yaw_rad)],
+                ]
+            ),
+        )
         assert _indices(node.actions[-1]) == _expected(path, ego, ahead, dets)
     finally:
         node.destroy()

@@ -24,11 +24,17 @@ def test_observation_resizes_each_camera_with_its_own_intrinsics() -> None:
     cfg = small_config()
     base = nuscenes_rig(448, 256)
     odd = base.cameras[3].intrinsics.scaled(320, 180)
-    rig = CameraRig(tuple(Camera(c.name, c.frame_id, odd, c.T_ego_camera) if i == 3 else c
-                          for i, c in enumerate(base.cameras)))
+    rig = CameraRig(
+        tuple(
+            Camera(c.name, c.frame_id, odd, c.T_ego_camera) if i == 3 else c
+            for i, c in enumerate(base.cameras)
+        )
+    )
     rng = np.random.default_rng(0)
-    images = [rng.integers(0, 256, (c.intrinsics.height, c.intrinsics.width, 3),
-                           dtype=np.uint8) for c in rig.cameras]
+    images = [
+        rng.integers(0, 256, (c.intrinsics.height, c.intrinsics.width, 3), dtype=np.uint8)
+        for c in rig.cameras
+    ]
     images[3][:] = 200  # a flat image stays flat through the resize
     ego = EgoState(0, 0.0, 0.0, 0.0, 4.0, 0.0)
     route = Route(0, np.array([[0.0, 0.0], [80.0, 0.0]]))
@@ -49,8 +55,12 @@ def test_a_policy_step_that_raises_is_skipped_logged_once_and_reported(capfd) ->
     from gsdrive_msgs_py.core.sync import SyncedSet
     from gsdrive_policy.ros.policy_node import PolicyNode
 
-    errors = [RuntimeError('CUDA error: an illegal memory access'), TypeError('a bug'),
-              RuntimeError('again'), ValueError('camera back: bad image')]
+    errors = [
+        RuntimeError('CUDA error: an illegal memory access'),
+        TypeError('a bug'),
+        RuntimeError('again'),
+        ValueError('camera back: bad image'),
+    ]
 
     def act(synced: SyncedSet) -> None:
         exc = errors.pop(0)
@@ -108,14 +118,16 @@ def test_missing_inputs_are_no_warning_while_no_episode_runs() -> None:
             self.warnings: list[str] = []
 
         def __getattr__(self, level: str):
-            return lambda text, **_: (self.warnings.append(text)
-                                      if level in ('warning', 'warn') else None)
+            return lambda text, **_: (
+                self.warnings.append(text) if level in ('warning', 'warn') else None
+            )
 
     ctx = rclpy.Context()
     ctx.init()
     try:
-        node = PolicyNode(context=ctx, parameter_overrides=[
-            Parameter('stale_after_s', value=0.05)])
+        node = PolicyNode(
+            context=ctx, parameter_overrides=[Parameter('stale_after_s', value=0.05)]
+        )
         log, reports = Log(), []
         node.get_logger = lambda: log
         node.pub_diag.publish = reports.append
@@ -153,8 +165,9 @@ class Outputs:
         self.trajs: list[MultiModeTrajectory] = []
         self.statuses: list[DiagnosticStatus] = []
         node.create_subscription(AnchorAction, t.action, self.actions.append, RELIABLE_QOS)
-        node.create_subscription(MultiModeTrajectory, t.trajectories, self.trajs.append,
-                                 RELIABLE_QOS)
+        node.create_subscription(
+            MultiModeTrajectory, t.trajectories, self.trajs.append, RELIABLE_QOS
+        )
         node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diag, RELIABLE_QOS)
 
     def _on_diag(self, msg: DiagnosticArray) -> None:
@@ -175,16 +188,38 @@ def start(spawn, ns: str, *extra: str):
     its images) unless extra names a checkpoint."""
     from gsdrive_policy.ros.share import default_checkpoint
 
-    given = [] if any(x.startswith('checkpoint:=') for x in extra) else [
-        '-p', f"checkpoint:={default_checkpoint().with_name('il_small.pt')}"]
-    return spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                  '-r', f'__ns:={ns}', *given, *extra], name='policy')
+    given = (
+        []
+        if any(x.startswith('checkpoint:=') for x in extra)
+        else ['-p', f'checkpoint:={default_checkpoint().with_name("il_small.pt")}']
+    )
+    return spawn(
+        [
+            executable('gsdrive_policy', 'policy_node'),
+            '--ros-args',
+            '-r',
+            f'__ns:={ns}',
+            *given,
+            *extra,
+        ],
+        name='policy',
+    )
 
 
 def sensors(spawn, ns: str, *extra: str):
     """Six 64x32 cameras at 4 Hz, forever (`extra`: sensor_publisher size options)."""
-    return spawn([sys.executable, HELPERS / 'sensor_publisher.py', '--namespace', ns,
-                  '--rate', '4', *extra], name='sensors')
+    return spawn(
+        [
+            sys.executable,
+            HELPERS / 'sensor_publisher.py',
+            '--namespace',
+            ns,
+            '--rate',
+            '4',
+            *extra,
+        ],
+        name='sensors',
+    )
 
 
 @pytest.mark.ros
@@ -195,8 +230,11 @@ def test_bad_camera_info_is_reported_then_a_mixed_rig_is_answered(spawn, rclpy_n
     # The back camera's CameraInfo says 48x24 while its images are 64x32: skipped, reported.
     pub = sensors(spawn, ns, '--info-size', 'back=48x24')
     node.wait_for_output('ready', 60)
-    wait_until(lambda: out.status(DiagnosticStatus.WARN, 'camera back'), 60,
-               'a WARN diagnostic naming the camera')
+    wait_until(
+        lambda: out.status(DiagnosticStatus.WARN, 'camera back'),
+        60,
+        'a WARN diagnostic naming the camera',
+    )
     bad = out.status(DiagnosticStatus.WARN, 'camera back')
     assert 'image is 64x32, expected 48x24' in bad.message, bad.message
     assert int(values(bad)['skipped_frames']) >= 1 and int(values(bad)['bad_inputs']) >= 1
@@ -206,15 +244,22 @@ def test_bad_camera_info_is_reported_then_a_mixed_rig_is_answered(spawn, rclpy_n
     sensors(spawn, ns, '--camera-size', 'back=48x24')
     wait_until(lambda: len(out.actions) >= 3, 60, 'actions from a mixed-resolution rig')
     mark = len(out.statuses)
-    wait_until(lambda: any(s.level == DiagnosticStatus.OK and int(values(s)['outputs']) > 0
-                           for s in out.statuses[mark:]), 30, 'an OK diagnostic')
+    wait_until(
+        lambda: any(
+            s.level == DiagnosticStatus.OK and int(values(s)['outputs']) > 0
+            for s in out.statuses[mark:]
+        ),
+        30,
+        'an OK diagnostic',
+    )
     assert 'stack expects' not in node.output() and 'Traceback' not in node.output()
     assert node.stop() == 0, node.output()
 
 
 @pytest.mark.ros
-def test_nan_checkpoint_publishes_nothing_and_keeps_running(spawn, rclpy_node,
-                                                             tmp_path: Path) -> None:
+def test_nan_checkpoint_publishes_nothing_and_keeps_running(
+    spawn, rclpy_node, tmp_path: Path
+) -> None:
     from gsdrive_policy.core.checkpoint import load_checkpoint, save_checkpoint
     from gsdrive_policy.ros.share import default_checkpoint
 
@@ -229,10 +274,18 @@ def test_nan_checkpoint_publishes_nothing_and_keeps_running(spawn, rclpy_node,
     node = start(spawn, ns, '-p', f'checkpoint:={path}')
     sensors(spawn, ns)
     node.wait_for_output('ready', 60)
-    wait_until(lambda: out.status(DiagnosticStatus.ERROR, 'NaN/inf'), 60,
-               'an ERROR diagnostic about NaN outputs')
-    wait_until(lambda: int(values(out.status(DiagnosticStatus.ERROR, 'NaN/inf'))
-                           ['nonfinite_outputs']) >= 3, 30, 'three skipped frames')
+    wait_until(
+        lambda: out.status(DiagnosticStatus.ERROR, 'NaN/inf'),
+        60,
+        'an ERROR diagnostic about NaN outputs',
+    )
+    wait_until(
+        lambda: (
+            int(values(out.status(DiagnosticStatus.ERROR, 'NaN/inf'))['nonfinite_outputs']) >= 3
+        ),
+        30,
+        'three skipped frames',
+    )
     status = out.status(DiagnosticStatus.ERROR, 'NaN/inf')
     assert 'nothing published' in status.message and int(values(status)['outputs']) == 0
     assert not out.actions and not out.trajs

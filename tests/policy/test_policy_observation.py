@@ -31,17 +31,23 @@ def test_route_in_ego_frame() -> None:
     short = route_in_ego_frame(Route(0, np.array([[10.0, 0.0], [10.0, 8.0]])), _ego(), 4, 4.0)
     np.testing.assert_allclose(short[:, 0], [0.0, 4.0, 6.0, 6.0], atol=1e-9)  # ends repeat
     with pytest.raises(ValueError, match='route must be in'):
-        route_in_ego_frame(Route(0, np.zeros((2, 2)) + [[0, 0], [1, 0]], frame_id=EGO_FRAME),
-                           _ego(), 4, 4.0)
+        route_in_ego_frame(
+            Route(0, np.zeros((2, 2)) + [[0, 0], [1, 0]], frame_id=EGO_FRAME), _ego(), 4, 4.0
+        )
 
 
 def test_detections_world_to_ego_and_nearest_first() -> None:
-    det = Detections(0, frame_id=WORLD_FRAME,
-                     center_m=np.array([[10.0, 30.0, 0.5], [10.0, 7.0, 0.5]]),
-                     size_m=np.array([[4.5, 1.9, 1.6]] * 2), yaw_rad=np.array([math.pi / 2, 0]),
-                     velocity_mps=np.array([[0.0, 5.0, 0.0], [1.0, 0.0, 0.0]]),
-                     category=('car', 'parked_car'), track_id=np.array([1, 2]),
-                     score=np.array([1.0, 0.5]))
+    det = Detections(
+        0,
+        frame_id=WORLD_FRAME,
+        center_m=np.array([[10.0, 30.0, 0.5], [10.0, 7.0, 0.5]]),
+        size_m=np.array([[4.5, 1.9, 1.6]] * 2),
+        yaw_rad=np.array([math.pi / 2, 0]),
+        velocity_mps=np.array([[0.0, 5.0, 0.0], [1.0, 0.0, 0.0]]),
+        category=('car', 'parked_car'),
+        track_id=np.array([1, 2]),
+        score=np.array([1.0, 0.5]),
+    )
     rows = detections_in_ego_frame(det, _ego(), max_agents=8)
     f = {name: i for i, name in enumerate(DETECTION_FIELDS)}
     np.testing.assert_allclose(rows[:, f['x_m']], [5.0, 28.0], atol=1e-5)  # nearest first
@@ -54,10 +60,21 @@ def test_detections_world_to_ego_and_nearest_first() -> None:
     assert detections_in_ego_frame(det, _ego(), max_agents=1).shape[0] == 1
     assert detections_in_ego_frame(None, _ego(), 8).shape == (0, len(DETECTION_FIELDS))
     with pytest.raises(ValueError, match='detections must be in'):
-        detections_in_ego_frame(Detections(0, frame_id='odom', center_m=np.zeros((1, 3)),
-                                           size_m=np.ones((1, 3)), yaw_rad=[0.0],
-                                           velocity_mps=np.zeros((1, 3)), category=('car',),
-                                           track_id=[0], score=[1.0]), _ego(), 8)
+        detections_in_ego_frame(
+            Detections(
+                0,
+                frame_id='odom',
+                center_m=np.zeros((1, 3)),
+                size_m=np.ones((1, 3)),
+                yaw_rad=[0.0],
+                velocity_mps=np.zeros((1, 3)),
+                category=('car',),
+                track_id=[0],
+                score=[1.0],
+            ),
+            _ego(),
+            8,
+        )
 
 
 def test_observation_from_core_resizes_and_scales_k() -> None:
@@ -76,7 +93,8 @@ def test_observation_from_core_resizes_and_scales_k() -> None:
     out = GSDrivePolicy(cfg).act(obs)  # runs end to end with no detections
     assert out.trajectories.shape == (1, cfg.flow.num_modes, 6, 2)
     with pytest.raises(ValueError, match='uint8'):
-        observation_from_core([im.astype(np.float32) for im in images], rig, _ego(), route,
-                              None, cfg)
+        observation_from_core(
+            [im.astype(np.float32) for im in images], rig, _ego(), route, None, cfg
+        )
     free = observation_from_core(None, None, _ego(), route, None, get_config('image_free'))
     assert free.images is None

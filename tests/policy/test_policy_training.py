@@ -15,14 +15,23 @@ from gsdrive_policy.core.policy import GSDrivePolicy
 
 def test_tiny_policy_overfits_four_scenes() -> None:
     cfg = dataclasses.replace(
-        get_config('image_free'), name='tiny',
+        get_config('image_free'),
+        name='tiny',
         fusion=FusionConfig(d_model=64, num_heads=4, num_layers=1, num_queries=4),
-        flow=FlowConfig(num_modes=8, d_model=64, num_layers=1), logits=LogitsConfig(hidden=64))
+        flow=FlowConfig(num_modes=8, d_model=64, num_layers=1),
+        logits=LogitsConfig(hidden=64),
+    )
     model = GSDrivePolicy(cfg, seed=0)
     g = torch.Generator().manual_seed(0)
     obs = random_observation(cfg, 4, 3, g)
-    gt = torch.stack([arc_trajectory(3.0, 0.0), arc_trajectory(9.0, 0.0),
-                      arc_trajectory(6.0, 0.08), arc_trajectory(6.0, -0.08)])  # [4, 6, 2]
+    gt = torch.stack(
+        [
+            arc_trajectory(3.0, 0.0),
+            arc_trajectory(9.0, 0.0),
+            arc_trajectory(6.0, 0.08),
+            arc_trajectory(6.0, -0.08),
+        ]
+    )  # [4, 6, 2]
 
     def top_mode_ade() -> torch.Tensor:  # [4] ADE of the most probable mode [m]
         out = model.eval().act(obs, cfg_scale=1.0)

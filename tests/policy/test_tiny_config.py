@@ -42,8 +42,9 @@ def test_shared_first_euler_step_equals_separate_runs(name: str) -> None:
         fused = policy.encode(obs)
         scales = torch.rand(3, 5, generator=torch.Generator().manual_seed(2)) * 2.0
         got = policy._candidate_trajectories(fused, scales, cfg.flow.ode_steps, None)
-        ref = policy.sample_trajectories(fused.repeat_interleave(5, 0), scales.flatten(),
-                                         cfg.flow.ode_steps).view(3, 5, *got.shape[2:])
+        ref = policy.sample_trajectories(
+            fused.repeat_interleave(5, 0), scales.flatten(), cfg.flow.ode_steps
+        ).view(3, 5, *got.shape[2:])
     torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
 
 

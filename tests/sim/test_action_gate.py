@@ -25,8 +25,9 @@ def _action(stamp_ns: int, ix: int = 5, iy: int = 3) -> AnchorAction:
     return AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, ix, iy, stamp_ns)
 
 
-def _gate(mode: str = 'lockstep', stale_s: float = 1.0, republish_s: float = 1.0,
-          now_s: float = 100.0) -> ActionGate:
+def _gate(
+    mode: str = 'lockstep', stale_s: float = 1.0, republish_s: float = 1.0, now_s: float = 100.0
+) -> ActionGate:
     return ActionGate(ActionGateConfig(mode, stale_s, republish_s), now_s)
 
 
@@ -53,8 +54,7 @@ def test_lockstep_ignores_another_stamp_and_says_why() -> None:
         _observe(gate, [0, DT_NS])
         d = gate.on_action(_action(stamp), DT_NS, 100.0)
         assert d.do is Do.NOTHING and d.waypoint_xy is None
-        assert d.warning == (f'ignoring action for stamp {stamp}, latest observation is '
-                             f'{DT_NS}')
+        assert d.warning == (f'ignoring action for stamp {stamp}, latest observation is {DT_NS}')
 
 
 def test_lockstep_takes_nothing_without_a_running_episode() -> None:
@@ -88,8 +88,10 @@ def test_lockstep_late_answers_after_a_reset_are_silent_others_still_warn() -> N
 def test_lockstep_warnings_are_throttled_per_kind() -> None:
     gate = _gate()
     _observe(gate, [DT_NS])
-    warned = [gate.on_action(_action(7), DT_NS, t).warning is not None
-              for t in (100.0, 100.5, 101.99, 102.0, 103.0, 104.0)]
+    warned = [
+        gate.on_action(_action(7), DT_NS, t).warning is not None
+        for t in (100.0, 100.5, 101.99, 102.0, 103.0, 104.0)
+    ]
     assert warned == [True, False, False, True, False, True]  # at most one per 2 s
     assert gate.on_action(_action(DT_NS), DT_NS, 104.1).do is Do.STEP  # throttled != ignored
 
@@ -118,8 +120,10 @@ def test_realtime_ignores_answers_to_no_recent_observation() -> None:
     for i, stamp in enumerate((stamps[5], stamps[-1] + DT_NS, stamps[3] + 1)):
         d = gate.on_action(_action(stamp), stamps[-1], 103.0 + 3 * i)
         assert d.do is Do.NOTHING
-        assert d.warning == (f'ignoring action for stamp {stamp}: it answers none of the '
-                             f'last {ANSWERABLE_OBSERVATIONS} observations')
+        assert d.warning == (
+            f'ignoring action for stamp {stamp}: it answers none of the '
+            f'last {ANSWERABLE_OBSERVATIONS} observations'
+        )
     assert gate.latest_action.stamp_ns == stamps[6]  # the ignored ones replaced nothing
 
 
@@ -194,8 +198,11 @@ def test_lockstep_republishes_the_sent_messages_when_nobody_answers() -> None:
     gate.observed(DT_NS, 'the messages')
     assert gate.on_idle(DT_NS, 100.99) == NOTHING
     d = gate.on_idle(DT_NS, 101.0)
-    assert d == Decision(Do.RESEND, messages='the messages', info=(
-        'no action for the observation at 0.5 s after 1.0 s: publishing it again'))
+    assert d == Decision(
+        Do.RESEND,
+        messages='the messages',
+        info=('no action for the observation at 0.5 s after 1.0 s: publishing it again'),
+    )
     gate.sent(101.0)  # the node resent them: the wait restarts
     assert gate.on_idle(DT_NS, 101.5) == NOTHING
     again = [gate.on_idle(DT_NS, t) for t in (102.0, 110.9, 111.0)]

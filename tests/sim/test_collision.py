@@ -15,8 +15,16 @@ from gsdrive_sim.core.road_map import box_corners
 
 
 def _random_boxes(rng: np.random.Generator, n: int) -> np.ndarray:
-    return np.stack([rng.uniform(-4, 4, n), rng.uniform(-4, 4, n), rng.uniform(0.5, 6, n),
-                     rng.uniform(0.3, 3, n), rng.uniform(-np.pi, np.pi, n)], axis=1)
+    return np.stack(
+        [
+            rng.uniform(-4, 4, n),
+            rng.uniform(-4, 4, n),
+            rng.uniform(0.5, 6, n),
+            rng.uniform(0.3, 3, n),
+            rng.uniform(-np.pi, np.pi, n),
+        ],
+        axis=1,
+    )
 
 
 def test_sat_matches_polygon_intersection() -> None:
@@ -30,11 +38,15 @@ def test_sat_matches_polygon_intersection() -> None:
 
 def test_sat_broadcasts_and_handles_contact_cases() -> None:
     ego = torch.tensor([[0.0, 0.0, 4.0, 2.0, 0.0]], dtype=torch.float64)
-    others = torch.tensor([[3.9, 0.0, 4.0, 2.0, 0.0],  # overlapping tail
-                           [4.1, 0.0, 4.0, 2.0, 0.0],  # 0.1 m gap
-                           [0.0, 0.0, 1.0, 1.0, 0.7],  # contained
-                           [2.9, 1.9, 2.0, 2.0, np.pi / 4]],  # corner to corner, apart
-                          dtype=torch.float64)
+    others = torch.tensor(
+        [
+            [3.9, 0.0, 4.0, 2.0, 0.0],  # overlapping tail
+            [4.1, 0.0, 4.0, 2.0, 0.0],  # 0.1 m gap
+            [0.0, 0.0, 1.0, 1.0, 0.7],  # contained
+            [2.9, 1.9, 2.0, 2.0, np.pi / 4],
+        ],  # corner to corner, apart
+        dtype=torch.float64,
+    )
     got = boxes_overlap(ego[:, None], others[None])[0].tolist()
     assert got == [True, False, True, False]
 
@@ -50,9 +62,13 @@ def test_off_road_when_a_corner_leaves_the_raster_area() -> None:
     grid = np.zeros((100, 200), dtype=bool)  # 20 m x 10 m at 0.1 m, origin (0, 0)
     grid[20:80, :] = True  # drivable y in [2, 8)
     raster = RasterMap(grid, (0.0, 0.0), 0.1, 'cpu')
-    boxes = torch.tensor([[10.0, 5.0, 4.0, 2.0, 0.0],  # inside
-                          [10.0, 2.5, 4.0, 2.0, 0.0],  # right side below y = 2
-                          [10.0, 5.0, 7.0, 2.0, np.pi / 2],  # turned across the band
-                          [19.5, 5.0, 4.0, 2.0, 0.0]],  # front past the raster edge
-                         dtype=torch.float64)
+    boxes = torch.tensor(
+        [
+            [10.0, 5.0, 4.0, 2.0, 0.0],  # inside
+            [10.0, 2.5, 4.0, 2.0, 0.0],  # right side below y = 2
+            [10.0, 5.0, 7.0, 2.0, np.pi / 2],  # turned across the band
+            [19.5, 5.0, 4.0, 2.0, 0.0],
+        ],  # front past the raster edge
+        dtype=torch.float64,
+    )
     assert raster.off_road(boxes).tolist() == [False, True, True, True]

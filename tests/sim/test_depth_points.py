@@ -26,7 +26,7 @@ def test_constant_depth_plane_back_projects_onto_each_cameras_ray() -> None:
     per_cam = (8 // 4) * (32 // 4)
     assert pts.shape == (c * per_cam, 3)
     for i, cam in enumerate(rig.cameras):
-        p = pts[i * per_cam:(i + 1) * per_cam]
+        p = pts[i * per_cam : (i + 1) * per_cam]
         T_ce = np.linalg.inv(cam.T_ego_camera)
         p_cam = p @ T_ce[:3, :3].T + T_ce[:3, 3]
         assert np.allclose(p_cam[:, 2], 10.0, atol=1e-5)
@@ -47,8 +47,9 @@ def test_recorded_scenario_points_lie_on_the_scene(tmp_path: Path) -> None:
     from gsdrive_sim.ros.record_scenario import record_scenario
 
     path = tmp_path / 'sim.mcap'
-    record_scenario(0, path, 64, 32, sim_config=SimConfig(scene_n_gaussians=5_000),
-                    max_steps=2, lidar_stride=2)
+    record_scenario(
+        0, path, 64, 32, sim_config=SimConfig(scene_n_gaussians=5_000), max_steps=2, lidar_stride=2
+    )
     frames = list(EpisodeReader(path))
     assert len(frames) == 3
     for f in frames:
@@ -60,6 +61,7 @@ def test_recorded_scenario_points_lie_on_the_scene(tmp_path: Path) -> None:
         assert z.min() > -0.3 and (np.abs(z) < 0.5).mean() > 0.08, (z.min(), z)
         assert np.linalg.norm(f.points[:, :2], axis=1).max() <= 80.0 + 3.0
     none = tmp_path / 'none.mcap'
-    record_scenario(0, none, 64, 32, sim_config=SimConfig(scene_n_gaussians=5_000),
-                    max_steps=1, lidar_stride=0)
+    record_scenario(
+        0, none, 64, 32, sim_config=SimConfig(scene_n_gaussians=5_000), max_steps=1, lidar_stride=0
+    )
     assert all(f.points is None for f in EpisodeReader(none))

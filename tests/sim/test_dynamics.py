@@ -69,8 +69,9 @@ def test_holding_speed_with_a_rounded_waypoint_does_not_oscillate() -> None:
         speeds = []
         for _ in range(10):
             out = bicycle_step(ego, _wp(5.05, 0.0), P, cfg)
-            ego = EgoKinematics(ego.x_m * 0, ego.y_m * 0, ego.yaw_rad, out.state.speed_mps,
-                                out.state.steer_rad)
+            ego = EgoKinematics(
+                ego.x_m * 0, ego.y_m * 0, ego.yaw_rad, out.state.speed_mps, out.state.steer_rad
+            )
             speeds.append(float(out.state.speed_mps))
         swing = max(speeds[-4:]) - min(speeds[-4:])
         if settles:
@@ -150,9 +151,9 @@ def test_batched_and_frames_round_trip() -> None:
     wps = torch.tensor([[4.0, 0.0], [4.0, 0.5], [3.0, -0.5]], dtype=torch.float64)
     out = bicycle_step(ego, wps, P, C)
     for i in range(3):
-        one = bicycle_step(EgoKinematics(*(t[i:i + 1] for t in ego)), wps[i:i + 1], P, C)
-        torch.testing.assert_close(one.state.x_m, out.state.x_m[i:i + 1])
-        torch.testing.assert_close(one.state.y_m, out.state.y_m[i:i + 1])
+        one = bicycle_step(EgoKinematics(*(t[i : i + 1] for t in ego)), wps[i : i + 1], P, C)
+        torch.testing.assert_close(one.state.x_m, out.state.x_m[i : i + 1])
+        torch.testing.assert_close(one.state.y_m, out.state.y_m[i : i + 1])
 
 
 def test_params_validate() -> None:

@@ -55,8 +55,13 @@ def _feed(h: hashlib._Hash, value: object) -> None:
 
 def episode_hash(reactive: bool) -> str:
     """sha256 of a 40-step episode of two copies (fixed seeds, lockstep) and its views."""
-    config = SimConfig(time_limit_steps=60, reset_lateral_noise_m=0.3, reset_yaw_noise_rad=0.02,
-                       reset_speed_noise_mps=0.5, action_noise_m=0.05)
+    config = SimConfig(
+        time_limit_steps=60,
+        reset_lateral_noise_m=0.3,
+        reset_yaw_noise_rad=0.02,
+        reset_speed_noise_mps=0.5,
+        action_noise_m=0.05,
+    )
     sim = Simulator(scenario(21, reactive), config)
     h = hashlib.sha256()
     state = sim.reset_batch([SEED, SEED + 1])
@@ -65,14 +70,22 @@ def episode_hash(reactive: bool) -> str:
     for i in range(STEPS):
         _feed(h, state.tensors())
         b = i % 2
-        _feed(h, [sim.ego_state(state, b), sim.route(state, b), sim.detections(state, b),
-                  sim.observation(state, b), sim.route_ahead(state),
-                  sim.road_edges_ahead(state), sim.stamp_ns(state, b)])
+        _feed(
+            h,
+            [
+                sim.ego_state(state, b),
+                sim.route(state, b),
+                sim.detections(state, b),
+                sim.observation(state, b),
+                sim.route_ahead(state),
+                sim.road_edges_ahead(state),
+                sim.stamp_ns(state, b),
+            ],
+        )
         wp = sim.expert_waypoint(state)  # [2, 2]
         _feed(h, [wp, sim.nearest_action(wp), sim.lane_keeping_waypoint(state, ds)])
         if i % PROBE_EVERY == 0:
-            traj = torch.stack([wp * (j + 1) for j in range(6)], dim=1)[:, None].repeat(
-                1, k, 1, 1)
+            traj = torch.stack([wp * (j + 1) for j in range(6)], dim=1)[:, None].repeat(1, k, 1, 1)
             traj[..., 1] += torch.linspace(-1.0, 1.0, k, dtype=torch.float64)[None, :, None]
             _feed(h, sim.probe(state, traj, 8, 0.9, return_actions=True))
         action = sim.nearest_action(wp)

@@ -16,6 +16,7 @@ from gsdrive_sim.core.perturb import (
     draw_start_perturbations,
     perturb_start,
 )
+from gsdrive_sim.core.route import project_route_segment, route_offsets, route_point
 from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from gsdrive_sim.core.sim import EPISODE_EVENTS, SimConfig, Simulator
 from gsdrive_sim.core.state import SimState
@@ -46,11 +47,26 @@ def test_recovers_from_a_perturbed_start() -> None:
     runs = []
     for _ in range(2):
         state = perturb_start(sim, sim.reset(), p)
-        assert abs(float(sim._route_offsets(state.ego_xy_m, state.ego_yaw_rad,
-                                            state.route_s_m,
-                                            sim._project_route_segment(
-                                                state.ego_xy_m, state.route_s_m)[1])[0])
-                   - 1.5) < 0.05
+        assert (
+            abs(
+                float(
+                    route_offsets(
+                        sim.world.route_line,
+                        state.ego_xy_m,
+                        state.ego_yaw_rad,
+                        state.route_s_m,
+                        project_route_segment(
+                            sim.world.route_line,
+                            state.ego_xy_m,
+                            state.route_s_m,
+                            sim.config.route_window_m,
+                        )[1],
+                    )[0]
+                )
+                - 1.5
+            )
+            < 0.05
+        )
         runs.append(_drive(sim, state, Expert(sim)))
     (outcome, lateral), again = runs
     assert outcome == 'route_complete'
@@ -62,8 +78,10 @@ def test_log_replay_and_reactive_complete_from_the_log_start() -> None:
     for seed in VAL[:3]:
         for reactive in (False, True):
             sim = Simulator(cached_scenario(seed), SimConfig(reactive_agents=reactive))
-            assert run_episodes(sim, planner_driver)[0].outcome == 'route_complete', \
-                (seed, reactive)
+            assert run_episodes(sim, planner_driver)[0].outcome == 'route_complete', (
+                seed,
+                reactive,
+            )
 
 
 def test_plan_is_what_the_expert_drives() -> None:
@@ -77,6 +95,7 @@ def test_plan_is_what_the_expert_drives() -> None:
     assert plan.trajectory_xy.shape == (2, 6, 2) and plan.speed_mps.shape == (2, 6)
     nxt, _ = sim.step(state, plan.waypoint_xy)
     from gsdrive_sim.core.dynamics import world_to_ego
+
     first = world_to_ego(nxt.ego_xy_m[:, None], state.ego_xy_m, state.ego_yaw_rad)[:, 0]
     torch.testing.assert_close(plan.trajectory_xy[:, 0], first)
     assert torch.equal(plan.action_xy, sim.nearest_action(plan.waypoint_xy))
@@ -92,7 +111,7 @@ def test_brakes_for_a_stopped_car_ahead() -> None:
     sim = Simulator(cached_scenario(VAL[0]), SimConfig(reactive_agents=True))
     state = sim.reset()
     ahead = float(state.route_s_m[0]) + 25.0 + sim.vehicle.box_offset_m
-    xy = sim._route_point(torch.tensor([ahead, ahead + 1.0], dtype=torch.float64))
+    xy = route_point(sim.world.route_line, torch.tensor([ahead, ahead + 1.0], dtype=torch.float64))
     yaw = torch.atan2(xy[1, 1] - xy[0, 1], xy[1, 0] - xy[0, 0])
     pose = state.agent_pose.clone()
     pose[0, 0] = torch.stack([xy[0, 0], xy[0, 1], yaw])
@@ -123,6 +142,7 @@ def test_perturbed_start_never_starts_inside_something() -> None:
     assert 0.5 <= float(p.speed_scale.min()) and float(p.speed_scale.max()) <= 1.3
     assert int(p.time_shift_steps.abs().max()) <= 3
     from gsdrive_sim.core.perturb import _start_blocked
+
     for seed in VAL[:6]:
         sim = Simulator(cached_scenario(seed))
         state = perturb_start(sim, sim.reset_batch(list(range(64))), p)
@@ -136,8 +156,9 @@ def test_perturb_start_refuses_bad_input() -> None:
     sim = Simulator(cached_scenario(VAL[0]))
     state = sim.reset_batch([0, 1])
     with pytest.raises(ValueError, match='elements for a batch of 2'):
-        perturb_start(sim, state, StartPerturbation(_one(0.0), _one(0.0), _one(1.0),
-                                                    _one(0, torch.int64)))
+        perturb_start(
+            sim, state, StartPerturbation(_one(0.0), _one(0.0), _one(1.0), _one(0, torch.int64))
+        )
     moved, _ = sim.step(state, planner_driver(sim, state))
     p = draw_start_perturbations(2, np.random.default_rng(0))
     with pytest.raises(ValueError, match='fresh states'):
@@ -155,9 +176,13 @@ def test_deviator_pushes_within_its_schedule() -> None:
     off = Deviator(DeviationSchedule(probability=0.0), 8, np.random.default_rng(0))
     same, active = off(wp)
     assert torch.equal(same, wp) and not active.any()
-    dev = Deviator(DeviationSchedule(probability=1.0, min_steps=2, max_steps=2,
-                                     lateral_m=0.5, speed_scale=(0.8, 0.9)),
-                   8, np.random.default_rng(1))
+    dev = Deviator(
+        DeviationSchedule(
+            probability=1.0, min_steps=2, max_steps=2, lateral_m=0.5, speed_scale=(0.8, 0.9)
+        ),
+        8,
+        np.random.default_rng(1),
+    )
     first, a1 = dev(wp)
     second, a2 = dev(wp)
     assert a1.all() and a2.all()

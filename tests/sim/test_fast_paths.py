@@ -23,8 +23,9 @@ from gsdrive_sim.core.sim import SimConfig, Simulator
 
 @pytest.mark.parametrize('seed', [3, 10_001])
 def test_street_map_equals_the_built_scene(seed: int) -> None:
-    config = StreetConfig(n_gaussians=5_000, length_m=140.0, parked_car_density=0.6,
-                          obstacle_density=0.3)
+    config = StreetConfig(
+        n_gaussians=5_000, length_m=140.0, parked_car_density=0.6, obstacle_density=0.3
+    )
     m = street_map(seed, config)
     scene = build_street(seed, config)
     np.testing.assert_array_equal(m.actor_sizes, scene.actor_sizes().numpy())
@@ -32,15 +33,15 @@ def test_street_map_equals_the_built_scene(seed: int) -> None:
     np.testing.assert_array_equal(m.road_map.obstacles, scene.road_map.obstacles)
     assert m.road_map.obstacle_categories == scene.road_map.obstacle_categories
     np.testing.assert_array_equal(m.road_map.spawn_points, scene.road_map.spawn_points)
-    np.testing.assert_array_equal(m.road_map.drivable_raster()[0],
-                                  scene.road_map.drivable_raster()[0])
+    np.testing.assert_array_equal(
+        m.road_map.drivable_raster()[0], scene.road_map.drivable_raster()[0]
+    )
 
 
 def test_asset_size_matches_the_built_asset() -> None:
     builders = {'cone': cone_asset, 'barrier': barrier_asset, 'bin': bin_asset}
     for i in range(20):
-        for kind in ('sedan', 'hatchback', 'suv', 'van', 'truck', 'bus', 'cone', 'barrier',
-                     'bin'):
+        for kind in ('sedan', 'hatchback', 'suv', 'van', 'truck', 'bus', 'cone', 'barrier', 'bin'):
             size, cat = asset_size(kind, np.random.default_rng([i, 7]))
             rng = np.random.default_rng([i, 7])
             asset = builders[kind](rng) if kind in builders else vehicle_asset(rng, kind, 200)
@@ -52,9 +53,11 @@ def test_asset_size_matches_the_built_asset() -> None:
 def test_sat_overlap_on_features_equals_boxes_overlap() -> None:
     g = torch.Generator().manual_seed(3)
     a = torch.rand(400, 5, generator=g, dtype=torch.float64) * torch.tensor(
-        [8.0, 8.0, 5.0, 2.5, 6.3], dtype=torch.float64)
+        [8.0, 8.0, 5.0, 2.5, 6.3], dtype=torch.float64
+    )
     b = torch.rand(400, 5, generator=g, dtype=torch.float64) * torch.tensor(
-        [8.0, 8.0, 5.0, 2.5, 6.3], dtype=torch.float64)
+        [8.0, 8.0, 5.0, 2.5, 6.3], dtype=torch.float64
+    )
     fa, fb = box_features(a).unbind(-1), box_features(b).unbind(-1)
     got = sat_overlap(*fa, *fb)
     want = boxes_overlap(a, b)
@@ -79,8 +82,9 @@ def test_probe_returns_are_ordinary_tensors() -> None:
     sim = Simulator(scenario(3), SimConfig())
     state = sim.reset(0)
     traj = torch.stack([sim.expert_waypoint(state) * (i + 1) for i in range(6)], dim=1)
-    returns, actions = sim.probe(state, traj[:, None].repeat(1, 3, 1, 1), 6, 0.9,
-                                 return_actions=True)
+    returns, actions = sim.probe(
+        state, traj[:, None].repeat(1, 3, 1, 1), 6, 0.9, return_actions=True
+    )
     assert not returns.is_inference() and not actions.is_inference()
     returns += 1.0  # in-place use outside inference mode is allowed
     actions += 0
@@ -89,5 +93,4 @@ def test_probe_returns_are_ordinary_tensors() -> None:
     cont = Simulator(scenario(3), SimConfig(probe_execution='continuous'))
     wp = traj[:, None].repeat(1, 2, 1, 1).clone().requires_grad_()
     assert cont.probe(state, wp, 6, 0.9).requires_grad
-    torch.testing.assert_close(sim.probe(state, wp, 6, 0.9),
-                               sim.probe(state, wp.detach(), 6, 0.9))
+    torch.testing.assert_close(sim.probe(state, wp, 6, 0.9), sim.probe(state, wp.detach(), 6, 0.9))

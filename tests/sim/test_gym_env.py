@@ -17,8 +17,13 @@ def test_check_env_state_mode() -> None:
 
 
 def test_check_env_camera_mode_and_render() -> None:
-    env = GSDriveEnv(seeds=[3], scenario_config=CFG, image_size=(64, 32),
-                     sim_config=SimConfig(scene_n_gaussians=5_000), render_mode='rgb_array')
+    env = GSDriveEnv(
+        seeds=[3],
+        scenario_config=CFG,
+        image_size=(64, 32),
+        sim_config=SimConfig(scene_n_gaussians=5_000),
+        render_mode='rgb_array',
+    )
     check_env(env, skip_render_check=True)
     obs, info = env.reset(seed=0)
     assert obs['images'].shape == (6, 32, 64, 3) and obs['images'].dtype == np.uint8
@@ -47,8 +52,9 @@ def test_episode_runs_to_an_end_and_reports_terms() -> None:
 
 
 def test_vector_env_steps_a_batch_of_scenes() -> None:
-    envs = make_vector_env(2, seeds=[3, 4], scenario_config=CFG, observation_mode='state',
-                           cache_size=2)
+    envs = make_vector_env(
+        2, seeds=[3, 4], scenario_config=CFG, observation_mode='state', cache_size=2
+    )
     obs, infos = envs.reset(seed=5)
     assert obs['ego'].shape == (2, 2)
     obs, rewards, term, trunc, infos = envs.step(np.array([[6, 4], [6, 4]]))

@@ -46,18 +46,31 @@ def test_hazard_splits_are_their_own() -> None:
     assert [hazard_kind(s) for s in VAL] == list(HAZARD_KINDS)
     assert hazard_kind(0) is None and hazard_kind(20_000) is None
     # The sim node's scenario_seed parameter is an int in [0, 2^31 - 1].
-    assert max(hi for _, hi in HAZARD_SPLITS.values()) < 2 ** 31 - 1
+    assert max(hi for _, hi in HAZARD_SPLITS.values()) < 2**31 - 1
 
 
 def test_hazard_scene_is_deterministic_in_its_seed() -> None:
     a = make_scenario(VAL[0], SMALL)
     b = make_scenario(VAL[0], SMALL)
-    for name in ('log_pose', 'log_speed_mps', 'log_valid', 'log_s_m', 'ego_log', 'route_xy',
-                 'agent_sizes', 'agent_desired_speed_mps'):
+    for name in (
+        'log_pose',
+        'log_speed_mps',
+        'log_valid',
+        'log_s_m',
+        'ego_log',
+        'route_xy',
+        'agent_sizes',
+        'agent_desired_speed_mps',
+    ):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert all(np.array_equal(p, q) for p, q in zip(a.agent_paths, b.agent_paths, strict=True))
-    assert (a.goal_s_m, a.time_limit_steps, a.hazard, a.street_seed, a.config) == \
-        (b.goal_s_m, b.time_limit_steps, b.hazard, b.street_seed, b.config)
+    assert (a.goal_s_m, a.time_limit_steps, a.hazard, a.street_seed, a.config) == (
+        b.goal_s_m,
+        b.time_limit_steps,
+        b.hazard,
+        b.street_seed,
+        b.config,
+    )
     c = make_scenario(VAL[0] + 4, SMALL)  # the same kind, another scene
     assert c.hazard == a.hazard and not np.array_equal(a.ego_log[:3], c.ego_log[:3])
 
@@ -74,7 +87,7 @@ def test_every_kind_has_its_hazard_agent(seed: int) -> None:
     if kind in ('stopped_vehicle', 'slow_leader'):
         np.testing.assert_allclose(path, sc.route_xy)
         assert sc.log_s_m[0, 0] > sc.route_start_s_m
-        assert sc.log_speed_mps[:sc.time_limit_steps, 0].max() < sc.ego_desired_speed_mps
+        assert sc.log_speed_mps[: sc.time_limit_steps, 0].max() < sc.ego_desired_speed_mps
     elif kind == 'cut_in':
         last = int(np.flatnonzero(sc.log_valid[:, 0])[-1])
         d0 = np.linalg.norm(sc.route_xy - sc.log_pose[0, 0, :2], axis=1).min()
@@ -102,8 +115,10 @@ def test_hazard_config_validates() -> None:
     with pytest.raises(ValueError, match='slow_gap_m'):
         HazardConfig(slow_gap_m=(5.0, 1.0))
     with pytest.raises(ValueError, match='n_actors'):
-        make_scenario(VAL[0], dataclasses.replace(
-            SMALL, street=dataclasses.replace(SMALL_STREET, n_actors=0)))
+        make_scenario(
+            VAL[0],
+            dataclasses.replace(SMALL, street=dataclasses.replace(SMALL_STREET, n_actors=0)),
+        )
 
 
 def test_hazards_are_solvable_and_hard_for_constant_velocity() -> None:

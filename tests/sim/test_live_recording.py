@@ -48,20 +48,37 @@ def record_live(out: Path, ns: str) -> None:
     stop = threading.Event()
     thread = None
     try:
-        sim = SimNode(ns, context=ctx, parameter_overrides=[
-            Parameter('width', value=W), Parameter('height', value=H),
-            Parameter('scenario_seed', value=SEED), Parameter('lidar_stride', value=2),
-            Parameter('time_limit_steps', value=STEPS)])
-        rec = Recorder(ns, context=ctx, parameter_overrides=[
-            Parameter('output', value=str(out)), Parameter('source', value='sim'),
-            Parameter('seed', value=SEED), Parameter('scene_id', value='')])
+        sim = SimNode(
+            ns,
+            context=ctx,
+            parameter_overrides=[
+                Parameter('width', value=W),
+                Parameter('height', value=H),
+                Parameter('scenario_seed', value=SEED),
+                Parameter('lidar_stride', value=2),
+                Parameter('time_limit_steps', value=STEPS),
+            ],
+        )
+        rec = Recorder(
+            ns,
+            context=ctx,
+            parameter_overrides=[
+                Parameter('output', value=str(out)),
+                Parameter('source', value='sim'),
+                Parameter('seed', value=SEED),
+                Parameter('scene_id', value=''),
+            ],
+        )
         policy = rclpy.create_node('stand_in_policy', context=ctx)
         t = Topics(ns)
         pub = policy.create_publisher(AnchorActionMsg, t.action, RELIABLE_QOS)
         stamps: list[int] = []
         policy.create_subscription(
-            Odometry, t.odometry, lambda m: stamps.append(codecs.stamp_to_ns(m.header.stamp)),
-            RELIABLE_QOS)
+            Odometry,
+            t.odometry,
+            lambda m: stamps.append(codecs.stamp_to_ns(m.header.stamp)),
+            RELIABLE_QOS,
+        )
         executor = SingleThreadedExecutor(context=ctx)
         for n in (sim, rec, policy):
             executor.add_node(n)
@@ -72,8 +89,11 @@ def record_live(out: Path, ns: str) -> None:
 
         thread = threading.Thread(target=spin, daemon=True)
         thread.start()
-        wanted = {topic for topic, _ in sim.get_topic_names_and_types()
-                  if t.owns(topic) or topic in (t.tf, t.tf_static)} - {t.action}
+        wanted = {
+            topic
+            for topic, _ in sim.get_topic_names_and_types()
+            if t.owns(topic) or topic in (t.tf, t.tf_static)
+        } - {t.action}
         deadline = time.monotonic() + 120
         # Every stream subscribed before the drive, so the recording has no ragged start.
         while not wanted <= set(rec._subs) or not stamps:
@@ -87,8 +107,11 @@ def record_live(out: Path, ns: str) -> None:
             stamp = stamps[-1]
             if stamp not in answered and stamp == sim.session.stamp_ns():
                 answered.add(stamp)
-                pub.publish(codecs.action_to_msg(AnchorAction.from_indices(
-                    DEFAULT_ANCHOR_GRID, int(ix), int(iy), stamp)))
+                pub.publish(
+                    codecs.action_to_msg(
+                        AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, int(ix), int(iy), stamp)
+                    )
+                )
             time.sleep(0.02)
         time.sleep(1.0)  # the last observation reaches the recorder
         stop.set()
@@ -104,8 +127,9 @@ def test_a_live_recording_has_the_offline_topics_and_reconstructs(tmp_path: Path
 
     live, offline = tmp_path / 'live.mcap', tmp_path / 'offline.mcap'
     record_live(live, '/live')
-    record_scenario(SEED, offline, W, H, sim_config=SimConfig(time_limit_steps=STEPS),
-                    lidar_stride=2)
+    record_scenario(
+        SEED, offline, W, H, sim_config=SimConfig(time_limit_steps=STEPS), lidar_stride=2
+    )
 
     def relative(types: dict[str, str], ns: str) -> dict[str, str]:
         return {topic.removeprefix(ns): name for topic, name in types.items()}
@@ -116,6 +140,21 @@ def test_a_live_recording_has_the_offline_topics_and_reconstructs(tmp_path: Path
     assert len(frames) >= STEPS and all(f.points is not None for f in frames)
     assert {f.episode_index for f in frames} == {0}
     out = tmp_path / 'live_scene.npz'
-    main(['fit', '--episode', str(live), '--out', str(out), '--recon.iterations', '4',
-          '--max-points', '1000', '--eval-every', '0', '--threads', '1'])
+    main(
+        [
+            'fit',
+            '--episode',
+            str(live),
+            '--out',
+            str(out),
+            '--recon.iterations',
+            '4',
+            '--max-points',
+            '1000',
+            '--eval-every',
+            '0',
+            '--threads',
+            '1',
+        ]
+    )
     assert out.is_file()

@@ -36,11 +36,27 @@ def test_two_sims_and_two_policies_side_by_side() -> None:
     try:
         nodes = []
         for i, ns in enumerate(NAMESPACES):
-            remaps = ['--ros-args', '-r', f'__ns:={ns}', '-r', '/tf:=tf',
-                      '-r', '/tf_static:=tf_static']
-            nodes.append(SimNode(context=ctx, cli_args=remaps, parameter_overrides=[
-                Parameter('width', value=64), Parameter('height', value=32),
-                Parameter('scenario_seed', value=3 + i), Parameter('lidar_stride', value=8)]))
+            remaps = [
+                '--ros-args',
+                '-r',
+                f'__ns:={ns}',
+                '-r',
+                '/tf:=tf',
+                '-r',
+                '/tf_static:=tf_static',
+            ]
+            nodes.append(
+                SimNode(
+                    context=ctx,
+                    cli_args=remaps,
+                    parameter_overrides=[
+                        Parameter('width', value=64),
+                        Parameter('height', value=32),
+                        Parameter('scenario_seed', value=3 + i),
+                        Parameter('lidar_stride', value=8),
+                    ],
+                )
+            )
             nodes.append(PolicyNode(context=ctx, cli_args=['--ros-args', '-r', f'__ns:={ns}']))
         listener = rclpy.create_node('side_by_side', context=ctx)
         odoms: dict[str, list[int]] = {ns: [] for ns in NAMESPACES}
@@ -48,13 +64,17 @@ def test_two_sims_and_two_policies_side_by_side() -> None:
         for ns in NAMESPACES:
             t = Topics(ns)
             listener.create_subscription(
-                Odometry, t.odometry,
+                Odometry,
+                t.odometry,
                 lambda m, ns=ns: odoms[ns].append(codecs.stamp_to_ns(m.header.stamp)),
-                RELIABLE_QOS)
+                RELIABLE_QOS,
+            )
             listener.create_subscription(
-                AnchorActionMsg, t.action,
+                AnchorActionMsg,
+                t.action,
                 lambda m, ns=ns: actions[ns].append(codecs.stamp_to_ns(m.header.stamp)),
-                RELIABLE_QOS)
+                RELIABLE_QOS,
+            )
         executor = SingleThreadedExecutor(context=ctx)
         for n in [*nodes, listener]:
             executor.add_node(n)
@@ -90,17 +110,21 @@ def test_two_sims_and_two_policies_side_by_side() -> None:
                     assert topic in topics, sorted(topics)
         # Remapped into the namespaces: none of these sims publishes the global /tf (another
         # ROS process on the machine may: only ours are asked about).
-        global_tf = {(i.node_namespace, i.node_name)
-                     for i in listener.get_publishers_info_by_topic('/tf')}
+        global_tf = {
+            (i.node_namespace, i.node_name) for i in listener.get_publishers_info_by_topic('/tf')
+        }
         for ns in NAMESPACES:
             assert (ns, 'gsdrive_sim') not in global_tf, global_tf
-            assert (ns, 'gsdrive_sim') in {(i.node_namespace, i.node_name) for i in
-                                           listener.get_publishers_info_by_topic(f'{ns}/tf')}
+            assert (ns, 'gsdrive_sim') in {
+                (i.node_namespace, i.node_name)
+                for i in listener.get_publishers_info_by_topic(f'{ns}/tf')
+            }
 
         # The removed parameter is refused, naming the standard form.
         with pytest.raises(ValueError, match='__ns:=/elsewhere'):
-            PolicyNode(context=ctx, parameter_overrides=[
-                Parameter('namespace', value='/elsewhere')])
+            PolicyNode(
+                context=ctx, parameter_overrides=[Parameter('namespace', value='/elsewhere')]
+            )
     finally:
         stop.set()
         if thread is not None:

@@ -24,17 +24,32 @@ STEP_NS = 500_000_000
 
 
 def start_sim(spawn, ns: str, *extra: str):
-    proc = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r', f'__ns:={ns}',
-                  '-p', 'width:=64', '-p', 'height:=32', '-p', 'scenario_seed:=3', *extra],
-                 name='sim')
+    proc = spawn(
+        [
+            executable('gsdrive_sim', 'sim_node'),
+            '--ros-args',
+            '-r',
+            f'__ns:={ns}',
+            '-p',
+            'width:=64',
+            '-p',
+            'height:=32',
+            '-p',
+            'scenario_seed:=3',
+            *extra,
+        ],
+        name='sim',
+    )
     proc.wait_for_output('reset: procedural scenario 3', 120)
     return proc
 
 
 def start_policy(spawn, ns: str):
     """The policy node with the shipped default policy (`image_free_map`)."""
-    return spawn([executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                  '-r', f'__ns:={ns}'], name='policy')
+    return spawn(
+        [executable('gsdrive_policy', 'policy_node'), '--ros-args', '-r', f'__ns:={ns}'],
+        name='policy',
+    )
 
 
 def kill(proc) -> None:
@@ -87,8 +102,11 @@ def send_garbage(node, ns: str, sim, stamp_ns: int) -> None:
     for msg in garbage(stamp_ns):
         pub.publish(msg)
     wait_until(lambda: 'rejected action' in sim.output(), 30, 'the sim rejecting garbage')
-    wait_until(lambda: 'ignoring action for stamp' in sim.output(), 30,
-               'the sim ignoring actions that answer no observation')
+    wait_until(
+        lambda: 'ignoring action for stamp' in sim.output(),
+        30,
+        'the sim ignoring actions that answer no observation',
+    )
     node.destroy_publisher(pub)
 
 
@@ -112,8 +130,11 @@ def test_lockstep_sim_outlives_garbage_and_a_killed_policy(spawn, rclpy_node) ->
     # A new policy drives on: the sim republishes the observation nobody answered.
     mark = len(odom.seen)
     policy = start_policy(spawn, ns)
-    wait_until(lambda: any(s >= EPOCH_NS + 3 * STEP_NS for s in odom.since(mark)), 60,
-               'the new policy driving')
+    wait_until(
+        lambda: any(s >= EPOCH_NS + 3 * STEP_NS for s in odom.since(mark)),
+        60,
+        'the new policy driving',
+    )
     assert sim.popen.poll() is None
     assert policy.stop() == 0, policy.output()
     assert sim.stop() == 0, sim.output()
@@ -126,13 +147,27 @@ def test_realtime_sim_outlives_garbage_and_a_killed_policy(spawn, rclpy_node) ->
     odom = Stamps(rclpy_node, ns)
     actions: list[int] = []
     rclpy_node.create_subscription(
-        AnchorActionMsg, t.action,
-        lambda m: actions.append(codecs.stamp_to_ns(m.header.stamp)), RELIABLE_QOS)
+        AnchorActionMsg,
+        t.action,
+        lambda m: actions.append(codecs.stamp_to_ns(m.header.stamp)),
+        RELIABLE_QOS,
+    )
     # Reactive agents yield to a stopping ego (logged ones could rear-end it); auto_reset
     # keeps it ticking whatever the policy does to the episode.
-    sim = start_sim(spawn, ns, '-p', 'mode:=realtime', '-p', 'rate_hz:=4.0',
-                    '-p', 'stale_action_timeout_s:=0.5', '-p', 'reactive_agents:=true',
-                    '-p', 'auto_reset:=true')
+    sim = start_sim(
+        spawn,
+        ns,
+        '-p',
+        'mode:=realtime',
+        '-p',
+        'rate_hz:=4.0',
+        '-p',
+        'stale_action_timeout_s:=0.5',
+        '-p',
+        'reactive_agents:=true',
+        '-p',
+        'auto_reset:=true',
+    )
     wait_until(lambda: odom.seen, 30, 'the first observation')
     send_garbage(rclpy_node, ns, sim, odom.seen[-1][0])
 
@@ -144,14 +179,19 @@ def test_realtime_sim_outlives_garbage_and_a_killed_policy(spawn, rclpy_node) ->
     mark = len(odom.seen)
     # Without actions it keeps ticking, brakes to a stop and says so (the warning is
     # throttled to one per 2 s, so one from a hiccup just before the kill can hold it back).
-    wait_until(lambda: len(odom.seen) >= mark + 8 and odom.seen[-1][1] < 0.5
-               and sim.output().count('braking') > braked, 60,
-               'ticks that brake to a stop, and the warning')
+    wait_until(
+        lambda: (
+            len(odom.seen) >= mark + 8
+            and odom.seen[-1][1] < 0.5
+            and sim.output().count('braking') > braked
+        ),
+        60,
+        'ticks that brake to a stop, and the warning',
+    )
     # A new policy acts on it again.
     mark = len(odom.seen)
     policy = start_policy(spawn, ns)
-    wait_until(lambda: len(set(actions) & set(odom.since(mark))) >= 3, 60,
-               'the new policy acting')
+    wait_until(lambda: len(set(actions) & set(odom.since(mark))) >= 3, 60, 'the new policy acting')
     assert sim.popen.poll() is None
     assert policy.stop() == 0, policy.output()
     assert sim.stop() == 0, sim.output()
@@ -166,8 +206,11 @@ def test_policy_outlives_a_sim_restart(spawn, rclpy_node) -> None:
     # before this test's odometry subscription matches a new sim).
     answered: list[int] = []
     rclpy_node.create_subscription(
-        AnchorActionMsg, t.action,
-        lambda m: answered.append(codecs.stamp_to_ns(m.header.stamp)), RELIABLE_QOS)
+        AnchorActionMsg,
+        t.action,
+        lambda m: answered.append(codecs.stamp_to_ns(m.header.stamp)),
+        RELIABLE_QOS,
+    )
     policy = start_policy(spawn, ns)
     policy.wait_for_output('ready', 60)
     # No checkpoint given: the default that ships with the package (its route edges come
@@ -183,8 +226,9 @@ def test_policy_outlives_a_sim_restart(spawn, rclpy_node) -> None:
     mark = len(answered)
     sim = start_sim(spawn, ns, *sim_args)
     # The new sim's time starts at 1 s again: the policy notices and drives it.
-    wait_until(lambda: first_steps <= set(answered[mark:]), 60,
-               'the policy driving the restarted sim')
+    wait_until(
+        lambda: first_steps <= set(answered[mark:]), 60, 'the policy driving the restarted sim'
+    )
     assert 'input time jumped back' in policy.output()
     assert policy.popen.poll() is None
     assert policy.stop() == 0, policy.output()

@@ -12,6 +12,7 @@ from _sim_helpers import scenario
 from gsdrive_msgs_py.core.anchors import RELEASE_ANCHOR_GRID
 from gsdrive_sim.core.sim import SimConfig, Simulator, probe_rng_key
 from gsdrive_sim.core.state import SimState
+from gsdrive_sim.core.step import action_noise
 
 GAMMA = 0.9
 
@@ -23,40 +24,50 @@ def _mid_episode(sim: Simulator, steps: int = 3, seed: int = 0) -> SimState:
     return state
 
 
-def _replay(sim: Simulator, state: SimState,
-            waypoints: list[torch.Tensor],  # H x [1, 2] ego frame [m]
-            ) -> tuple[float, list[SimState]]:
+def _replay(
+    sim: Simulator,
+    state: SimState,
+    waypoints: list[torch.Tensor],  # H x [1, 2] ego frame [m]
+) -> tuple[float, list[SimState]]:
     """The discounted return of real `step`s to the waypoints, and the states they visit."""
     total, states = 0.0, [state]
     for h, wp in enumerate(waypoints):
         state, out = sim.step(state, wp)
-        total += GAMMA ** h * float(out.reward[0])
+        total += GAMMA**h * float(out.reward[0])
         states.append(state)
     return total, states
 
 
-def _anchor_replay(sim: Simulator, state: SimState,
-                   actions: torch.Tensor,  # [H, 2] anchor indices
-                   ) -> tuple[float, list[SimState]]:
+def _anchor_replay(
+    sim: Simulator,
+    state: SimState,
+    actions: torch.Tensor,  # [H, 2] anchor indices
+) -> tuple[float, list[SimState]]:
     return _replay(sim, state, [sim.waypoint_from_action(a[None]) for a in actions])
 
 
-def _in_ego_frame(point_xy: np.ndarray,  # [2] world [m]
-                  state: SimState) -> np.ndarray:  # [2] ego frame of state
+def _in_ego_frame(
+    point_xy: np.ndarray,  # [2] world [m]
+    state: SimState,
+) -> np.ndarray:  # [2] ego frame of state
     x, y = state.ego_xy_m[0].tolist()
     yaw = float(state.ego_yaw_rad[0])
     d = point_xy - np.array([x, y])
-    return np.array([np.cos(yaw) * d[0] + np.sin(yaw) * d[1],
-                     -np.sin(yaw) * d[0] + np.cos(yaw) * d[1]])
+    return np.array(
+        [np.cos(yaw) * d[0] + np.sin(yaw) * d[1], -np.sin(yaw) * d[0] + np.cos(yaw) * d[1]]
+    )
 
 
-def _in_world(traj: np.ndarray,  # [T, 2] ego frame of state
-              state: SimState) -> np.ndarray:  # [T, 2] world
+def _in_world(
+    traj: np.ndarray,  # [T, 2] ego frame of state
+    state: SimState,
+) -> np.ndarray:  # [T, 2] world
     x, y = state.ego_xy_m[0].tolist()
     yaw = float(state.ego_yaw_rad[0])
     c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([x + c * traj[:, 0] - s * traj[:, 1], y + s * traj[:, 0] + c * traj[:, 1]],
-                    axis=1)
+    return np.stack(
+        [x + c * traj[:, 0] - s * traj[:, 1], y + s * traj[:, 0] + c * traj[:, 1]], axis=1
+    )
 
 
 def test_targets_outside_the_grid_are_clamped_and_executed() -> None:
@@ -86,7 +97,7 @@ def test_targets_outside_the_grid_are_clamped_and_executed() -> None:
             if hi == 0:
                 assert abs(float(wp[0, 1])) > grid.y_max_m
             s, out = cont.step(s, wp)
-            total += GAMMA ** hi * float(out.reward[0])
+            total += GAMMA**hi * float(out.reward[0])
         assert float(cont_return[0, 0]) == pytest.approx(total, abs=1e-9)
         assert abs(float(cont_return[0, 0]) - anchor_return) > 1e-3
 
@@ -122,13 +133,13 @@ def test_the_probe_draws_its_own_noise_and_repeats_it() -> None:
     h = 4
     ctr = state.rng_counter + torch.arange(h)
     key = state.rng_key.expand(h)
-    real_noise = sim._action_noise(key, ctr)  # [H, 2] the next H real steps' noise
-    probe_noise = sim._action_noise(probe_rng_key(key), ctr)
+    real_noise = action_noise(sim.world, key, ctr)  # [H, 2] the next H real steps' noise
+    probe_noise = action_noise(sim.world, probe_rng_key(key), ctr)
     assert (real_noise - probe_noise).abs().min() > 1e-6
     # Uncorrelated over many counters.
     many = torch.arange(4096) + 7
-    a = sim._action_noise(state.rng_key.expand(4096), many).flatten()
-    b = sim._action_noise(probe_rng_key(state.rng_key.expand(4096)), many).flatten()
+    a = action_noise(sim.world, state.rng_key.expand(4096), many).flatten()
+    b = action_noise(sim.world, probe_rng_key(state.rng_key.expand(4096)), many).flatten()
     assert abs(float(torch.corrcoef(torch.stack([a, b]))[0, 1])) < 0.05
     traj = torch.stack([sim.expert_waypoint(state) * (i + 1) for i in range(6)], dim=1)
     traj = traj[:, None].repeat(1, 3, 1, 1)
@@ -176,8 +187,7 @@ def test_the_time_limit_does_not_end_a_probe(where: str) -> None:
         truncated, states = _anchor_replay(near, state, actions[0, k])
         assert bool(states[2].truncated[0]) and abs(truncated - float(r_near[0, k])) > 1e-6
         replayed, states = _anchor_replay(far, state, actions[0, k])
-        done = any(bool(s.terminated[0]) and float(s.route_s_m[0]) >= sc.goal_s_m
-                   for s in states)
+        done = any(bool(s.terminated[0]) and float(s.route_s_m[0]) >= sc.goal_s_m for s in states)
         completed.append(done)
         if not done:  # a completion pays the survival of the episode's steps left instead
             assert float(r_far[0, k]) == pytest.approx(replayed, abs=1e-9)

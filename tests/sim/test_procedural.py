@@ -29,16 +29,18 @@ SMALL = 20_000
 
 
 @cache
-def _street(seed: int, layout: str | None, n: int = SMALL,
-            length_m: float = 140.0) -> GaussianScene:
+def _street(
+    seed: int, layout: str | None, n: int = SMALL, length_m: float = 140.0
+) -> GaussianScene:
     return build_street(seed, StreetConfig(n_gaussians=n, layout=layout, length_m=length_m))
 
 
 def _lane_samples(lane, lateral: float) -> np.ndarray:
     c = resample(np.asarray(lane.centreline), 0.5)[1:-1]  # ends may sit on the map's edge
     d = np.diff(c, axis=0)
-    t = np.concatenate([d, d[-1:]]) / np.linalg.norm(np.concatenate([d, d[-1:]]), axis=1,
-                                                    keepdims=True)
+    t = np.concatenate([d, d[-1:]]) / np.linalg.norm(
+        np.concatenate([d, d[-1:]]), axis=1, keepdims=True
+    )
     n = np.stack([-t[:, 1], t[:, 0]], 1)
     return np.concatenate([c, c + lateral * n, c - lateral * n])
 
@@ -52,8 +54,9 @@ def test_same_seed_same_scene_and_different_seeds_differ() -> None:
         assert na.size == nb.size and torch.equal(na.gaussians.means, nb.gaussians.means)
     assert np.array_equal(a.road_map.obstacles, b.road_map.obstacles)
     c = build_street(12, StreetConfig(n_gaussians=SMALL, length_m=140.0))
-    assert len(c.background) != len(a.background) or \
-        not torch.equal(c.background.means, a.background.means)
+    assert len(c.background) != len(a.background) or not torch.equal(
+        c.background.means, a.background.means
+    )
 
 
 def test_global_rng_is_untouched() -> None:
@@ -98,8 +101,7 @@ def test_obstacles_are_outside_lanes_and_on_the_carriageway(layout: str) -> None
     corners = m.obstacle_corners()  # [O, 4, 2]
     # Sample each footprint densely (corners, edges, centre).
     t = np.linspace(0, 1, 6)[:, None]
-    edges = [corners[:, k, None] * (1 - t) + corners[:, (k + 1) % 4, None] * t
-             for k in range(4)]
+    edges = [corners[:, k, None] * (1 - t) + corners[:, (k + 1) % 4, None] * t for k in range(4)]
     pts = np.concatenate(edges + [m.obstacles[:, None, :2]], axis=1)  # [O, K, 2]
     lid, _, lateral, _ = m.project_to_lanes(pts.reshape(-1, 2), lanes)
     widths = np.array([m.lanes[i].width_m for i in lid])
@@ -125,8 +127,9 @@ def test_junction_connectivity(layout: str) -> None:
         turns.add(int(round(d / (math.pi / 2))))
     assert turns == {-1, 0, 1}  # right, straight and left turns
     # Every lane entering the junction continues; lanes of one road have neighbours.
-    incoming = [ln for ln in m.lanes if not ln.in_junction and not ln.predecessors
-                and ln.successors]
+    incoming = [
+        ln for ln in m.lanes if not ln.in_junction and not ln.predecessors and ln.successors
+    ]
     assert incoming
     for lane in m.lanes:
         for nb in (lane.left_id, lane.right_id):
@@ -167,9 +170,15 @@ def test_raster_of_overlapping_polygons_is_their_union() -> None:
     """Two overlapping squares (as a user's map or a junction may have): the overlap is
     drivable in the raster as in the exact test."""
     a = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
-    m = RoadMap((a, a + 5.0), (Lane(0, 0, np.array([[1.0, 1.0], [9.0, 1.0]]), 3.5),),
-                np.zeros((0, 7)), (), np.zeros((0, 3)), np.zeros(0, dtype=np.int64),
-                np.zeros(0))
+    m = RoadMap(
+        (a, a + 5.0),
+        (Lane(0, 0, np.array([[1.0, 1.0], [9.0, 1.0]]), 3.5),),
+        np.zeros((0, 7)),
+        (),
+        np.zeros((0, 3)),
+        np.zeros(0, dtype=np.int64),
+        np.zeros(0),
+    )
     pts = np.array([[7.5, 7.5], [2.0, 2.0], [13.0, 13.0], [12.0, 2.0], [2.0, 12.0]])
     assert m.is_drivable_exact(pts).tolist() == [True, True, True, False, False]
     assert m.is_drivable(pts).tolist() == [True, True, True, False, False]
@@ -226,13 +235,15 @@ def test_procedural_scene_round_trips_through_a_file(tmp_path) -> None:
         assert torch.equal(x, y)
     assert back.metadata == scene.metadata
     assert np.array_equal(back.road_map.obstacles, scene.road_map.obstacles)
-    assert [ln.successors for ln in back.road_map.lanes] == \
-        [ln.successors for ln in scene.road_map.lanes]
+    assert [ln.successors for ln in back.road_map.lanes] == [
+        ln.successors for ln in scene.road_map.lanes
+    ]
 
 
 def test_front_camera_sees_road_ahead() -> None:
     """Rendered sanity: asphalt below the horizon straight ahead, sky above, a street."""
     from gsdrive_sim.core.render_rig import ego_pose, render_rig
+
     scene = _street(3, 'straight')
     m = scene.road_map
     rng = np.random.default_rng(0)
@@ -240,8 +251,9 @@ def test_front_camera_sees_road_ahead() -> None:
     poses = place_actors(m, k, scene.actor_sizes().numpy(), rng)
     x, y, yaw = m.spawn_points[k]
     rig = nuscenes_rig(112, 64)
-    out = render_rig(scene, torch.from_numpy(poses).float(), ego_pose(x, y, yaw), rig,
-                     backend='torch')
+    out = render_rig(
+        scene, torch.from_numpy(poses).float(), ego_pose(x, y, yaw), rig, backend='torch'
+    )
     front = out.color[rig.names.index('front')]
     road = front[56:64, 40:72]
     assert out.alpha[rig.names.index('front'), 40:].min() > 0.9  # ground everywhere below

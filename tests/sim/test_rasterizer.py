@@ -29,8 +29,14 @@ CPU_BACKENDS = ['torch', 'cpp', 'cpp_avx2']
 def cameras(dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
     """Two cameras: one at the origin, one shifted and yawed (viewmats [2, 4, 4], Ks)."""
     yaw = 0.25
-    R = torch.tensor([[math.cos(yaw), 0.0, -math.sin(yaw)], [0.0, 1.0, 0.0],
-                      [math.sin(yaw), 0.0, math.cos(yaw)]], dtype=dtype)
+    R = torch.tensor(
+        [
+            [math.cos(yaw), 0.0, -math.sin(yaw)],
+            [0.0, 1.0, 0.0],
+            [math.sin(yaw), 0.0, math.cos(yaw)],
+        ],
+        dtype=dtype,
+    )
     v1 = torch.eye(4, dtype=dtype)
     v1[:3, :3] = R
     v1[:3, 3] = torch.tensor([0.4, -0.1, 0.3], dtype=dtype)
@@ -39,13 +45,19 @@ def cameras(dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Ten
     return viewmats, torch.stack([K, K * torch.tensor([[1.1], [1.1], [1.0]], dtype=dtype)])
 
 
-def random_scene(n: int, seed: int, sh_degree: int = 0,
-                 dtype: torch.dtype = torch.float64) -> GaussianSet:
+def random_scene(
+    n: int, seed: int, sh_degree: int = 0, dtype: torch.dtype = torch.float64
+) -> GaussianSet:
     """n Gaussians in front of the cameras plus a few edge cases at the end."""
     g = torch.Generator().manual_seed(seed)
-    means = torch.stack([torch.rand(n, generator=g, dtype=dtype) * 3.0 - 1.5,
-                         torch.rand(n, generator=g, dtype=dtype) * 2.0 - 1.0,
-                         torch.rand(n, generator=g, dtype=dtype) * 3.0 + 2.5], -1)
+    means = torch.stack(
+        [
+            torch.rand(n, generator=g, dtype=dtype) * 3.0 - 1.5,
+            torch.rand(n, generator=g, dtype=dtype) * 2.0 - 1.0,
+            torch.rand(n, generator=g, dtype=dtype) * 3.0 + 2.5,
+        ],
+        -1,
+    )
     log_scales = torch.rand(n, 3, generator=g, dtype=dtype) * 2.0 - 3.0
     quats = torch.randn(n, 4, generator=g, dtype=dtype)
     logits = torch.rand(n, generator=g, dtype=dtype) * 5.0 - 1.0
@@ -58,13 +70,35 @@ def edge_cases(dtype: torch.dtype = torch.float64) -> GaussianSet:
     """Behind the camera, almost transparent, clamped opaque stack, big, off screen."""
     # The opaque stack (rows 2-4) sits on a pixel centre of camera 0: alpha clamps at 0.99,
     # then 0.97 leaves T = 3e-4 (no tie with the 1e-4 stop), then the third stops the pixel.
-    means = torch.tensor([[0.0, 0.0, -2.0], [0.1, 0.1, 3.0], [2.5, 0.5, 28.0], [2.5, 0.5, 28.0],
-                          [2.5, 0.5, 28.0], [0.2, 0.02, 2.3], [0.0, 0.0, 6.0], [9.0, 0.0, 3.0],
-                          [-0.3, -0.2, 0.02]], dtype=dtype)
+    means = torch.tensor(
+        [
+            [0.0, 0.0, -2.0],
+            [0.1, 0.1, 3.0],
+            [2.5, 0.5, 28.0],
+            [2.5, 0.5, 28.0],
+            [2.5, 0.5, 28.0],
+            [0.2, 0.02, 2.3],
+            [0.0, 0.0, 6.0],
+            [9.0, 0.0, 3.0],
+            [-0.3, -0.2, 0.02],
+        ],
+        dtype=dtype,
+    )
     means[2:5] *= torch.tensor([2.0, 2.1, 2.2], dtype=dtype)[:, None] / 28.0
-    log_scales = torch.tensor([[-1.0] * 3, [-1.5] * 3, [-1.6] * 3, [-1.6] * 3, [-1.6] * 3,
-                               [-1.7] * 3, [0.3, -0.5, 0.0], [-1.0] * 3, [-2.0] * 3],
-                              dtype=dtype)
+    log_scales = torch.tensor(
+        [
+            [-1.0] * 3,
+            [-1.5] * 3,
+            [-1.6] * 3,
+            [-1.6] * 3,
+            [-1.6] * 3,
+            [-1.7] * 3,
+            [0.3, -0.5, 0.0],
+            [-1.0] * 3,
+            [-2.0] * 3,
+        ],
+        dtype=dtype,
+    )
     quats = torch.tensor([[1.0, 0.0, 0.0, 0.0]] * 9, dtype=dtype)
     logits = torch.tensor([3.0, -6.5, 8.0, 3.476, 8.0, 8.0, -2.2, 2.0, 2.0], dtype=dtype)
     sh = torch.linspace(-1.5, 1.5, 27, dtype=dtype).reshape(9, 1, 3)
@@ -82,15 +116,20 @@ def with_grad(gs: GaussianSet, dtype: torch.dtype) -> GaussianSet:
 
 def loss_weights(seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(2, H, W, 3, generator=g, dtype=torch.float64),
-            torch.randn(2, H, W, generator=g, dtype=torch.float64) * 0.1,
-            torch.randn(2, H, W, generator=g, dtype=torch.float64))
+    return (
+        torch.randn(2, H, W, 3, generator=g, dtype=torch.float64),
+        torch.randn(2, H, W, generator=g, dtype=torch.float64) * 0.1,
+        torch.randn(2, H, W, generator=g, dtype=torch.float64),
+    )
 
 
 def loss_of(out, weights) -> torch.Tensor:  # noqa: ANN001
     wc, wd, wa = weights
-    return ((out.color.double() * wc).sum() + (out.depth.double() * wd).sum()
-            + (out.alpha.double() * wa).sum())
+    return (
+        (out.color.double() * wc).sum()
+        + (out.depth.double() * wd).sum()
+        + (out.alpha.double() * wa).sum()
+    )
 
 
 def test_compiled_path_exists_on_this_machine() -> None:
@@ -143,8 +182,15 @@ def test_every_backend_matches_the_twin(scene: str) -> None:
             assert err < 1e-4, f'{backend} {name} differs from the twin by {err}'
 
 
-@pytest.mark.parametrize('changed', [{'transmittance_min': 5e-4}, {'alpha_max': 0.999},
-                                     {'alpha_min': 1.2 / 255}, {'sigma_cutoff': 3.1}])
+@pytest.mark.parametrize(
+    'changed',
+    [
+        {'transmittance_min': 5e-4},
+        {'alpha_max': 0.999},
+        {'alpha_min': 1.2 / 255},
+        {'sigma_cutoff': 3.1},
+    ],
+)
 def test_edge_scene_exercises_every_cutoff(changed: dict) -> None:
     # A backend with a different cutoff would miss the twin by far more than 1e-4.
     gs = edge_cases()
@@ -168,9 +214,13 @@ def test_cutoffs_are_exercised() -> None:
 
 
 def test_depth_is_alpha_weighted_not_normalised() -> None:
-    gs = GaussianSet.from_rgb(torch.tensor([[0.0, 0.0, 4.0]]), torch.full((1, 3), 0.3),
-                              torch.tensor([[1.0, 0.0, 0.0, 0.0]]), torch.tensor([0.5]),
-                              torch.tensor([[0.2, 0.4, 0.6]]))
+    gs = GaussianSet.from_rgb(
+        torch.tensor([[0.0, 0.0, 4.0]]),
+        torch.full((1, 3), 0.3),
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]]),
+        torch.tensor([0.5]),
+        torch.tensor([[0.2, 0.4, 0.6]]),
+    )
     viewmats, Ks = cameras(torch.float32)
     for backend in backends():
         out = rasterize(gs, viewmats[:1], Ks[:1], W, H, backend=backend)
@@ -197,16 +247,23 @@ def test_no_per_tile_cap() -> None:
     # 300 faint Gaussians in one 16x16 tile: every one must be composited.
     g = torch.Generator().manual_seed(4)
     n = 300
-    means = torch.stack([torch.rand(n, generator=g) * 0.2 - 0.1,
-                         torch.rand(n, generator=g) * 0.2 - 0.1,
-                         torch.linspace(2.0, 8.0, n)], -1).double()
-    gs = GaussianSet.from_rgb(means, torch.full((n, 3), 0.05).double(),
-                              torch.tensor([[1.0, 0.0, 0.0, 0.0]]).double().expand(n, 4),
-                              torch.full((n,), 0.02).double(),
-                              torch.rand(n, 3, generator=g).double())
+    means = torch.stack(
+        [
+            torch.rand(n, generator=g) * 0.2 - 0.1,
+            torch.rand(n, generator=g) * 0.2 - 0.1,
+            torch.linspace(2.0, 8.0, n),
+        ],
+        -1,
+    ).double()
+    gs = GaussianSet.from_rgb(
+        means,
+        torch.full((n, 3), 0.05).double(),
+        torch.tensor([[1.0, 0.0, 0.0, 0.0]]).double().expand(n, 4),
+        torch.full((n,), 0.02).double(),
+        torch.rand(n, 3, generator=g).double(),
+    )
     viewmats = torch.eye(4, dtype=torch.float64)[None]
-    Ks = torch.tensor([[[20.0, 0.0, 8.0], [0.0, 20.0, 8.0], [0.0, 0.0, 1.0]]],
-                      dtype=torch.float64)
+    Ks = torch.tensor([[[20.0, 0.0, 8.0], [0.0, 20.0, 8.0], [0.0, 0.0, 1.0]]], dtype=torch.float64)
     ref = rasterize_reference(gs, viewmats, Ks, 16, 16)
     bins = bin_tiles(project(gs, viewmats, Ks, 16, 16, RasterConfig()), 16, 16)
     assert bins.flat_ids.shape[0] == n
@@ -223,11 +280,12 @@ def test_tile_lists_are_front_to_back_and_agree() -> None:
     bins = bin_tiles(proj, W, H)
     depth = proj.depths.reshape(-1)
     for t in range(bins.tile_offsets.shape[0] - 1):
-        ids = bins.flat_ids[bins.tile_offsets[t]:bins.tile_offsets[t + 1]]
+        ids = bins.flat_ids[bins.tile_offsets[t] : bins.tile_offsets[t + 1]]
         assert torch.all(depth[ids][1:] >= depth[ids][:-1])
     cam_rows = torch.tensor([0, len(gs), 2 * len(gs)])
-    offsets, ids = render_cpp.load_extension().bin_splats(render_cpp.pack_splats(proj),
-                                                          cam_rows, W, H)
+    offsets, ids = render_cpp.load_extension().bin_splats(
+        render_cpp.pack_splats(proj), cam_rows, W, H
+    )
     assert torch.equal(offsets, bins.tile_offsets)
     assert torch.equal(ids.long(), bins.flat_ids)
 
@@ -241,8 +299,11 @@ def test_torch_gradients_match_finite_differences() -> None:
     loss_of(rasterize(params, viewmats, Ks, W, H, cfg, backend='torch'), weights).backward()
     g = torch.Generator().manual_seed(8)
     eps = 1e-6
-    for i, (name, p) in enumerate(zip(('means', 'log_scales', 'quats', 'opacity_logits', 'sh'),
-                                      params.tensors(), strict=True)):
+    for i, (name, p) in enumerate(
+        zip(
+            ('means', 'log_scales', 'quats', 'opacity_logits', 'sh'), params.tensors(), strict=True
+        )
+    ):
         direction = torch.randn(p.shape, generator=g, dtype=torch.float64)
         values = []
         for sign in (1.0, -1.0):
@@ -268,8 +329,12 @@ def test_every_backend_gradient_matches_the_twin() -> None:
         params = with_grad(gs, dtype)
         loss_of(rasterize(params, viewmats, Ks, W, H, cfg, backend=backend), weights).backward()
         tol = 1e-9 if backend == 'torch' else 2e-5
-        for name, p, ref in zip(('means', 'log_scales', 'quats', 'opacity_logits', 'sh'),
-                                params.tensors(), ref_grads, strict=True):
+        for name, p, ref in zip(
+            ('means', 'log_scales', 'quats', 'opacity_logits', 'sh'),
+            params.tensors(),
+            ref_grads,
+            strict=True,
+        ):
             err = (p.grad.double() - ref).abs().max().item()
             scale = ref.abs().max().item()
             assert scale > 0.0, name
@@ -287,8 +352,9 @@ def test_compiled_simd_paths_agree_bitwise_in_forward() -> None:
         assert torch.equal(x, y)
 
 
-def test_auto_falls_back_to_torch_without_compiler(monkeypatch: pytest.MonkeyPatch,
-                                                   caplog: pytest.LogCaptureFixture) -> None:
+def test_auto_falls_back_to_torch_without_compiler(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
     from gsdrive_sim.core.render import api  # noqa: PLC0415
 
     monkeypatch.setattr(render_cpp, '_module', None)
@@ -311,8 +377,20 @@ def test_compiled_projection_matches_torch_projection(sh_degree: int) -> None:
     expected = render_cpp.pack_splats(project(gs, viewmats, Ks, W, H, cfg))  # [C, N, 16]
     valid = expected[..., 10] > 0
     got, cam_rows, flat = render_cpp.load_extension().project_compact(
-        *gs.tensors(), viewmats, Ks, W, H, cfg.near_m, cfg.far_m, cfg.eps2d, cfg.alpha_min,
-        cfg.sigma_cutoff, cfg.clamp_jacobian, sh_degree, True)
+        *gs.tensors(),
+        viewmats,
+        Ks,
+        W,
+        H,
+        cfg.near_m,
+        cfg.far_m,
+        cfg.eps2d,
+        cfg.alpha_min,
+        cfg.sigma_cutoff,
+        cfg.clamp_jacobian,
+        sh_degree,
+        True,
+    )
     assert valid.sum() > 20
     assert cam_rows.tolist() == [0, int(valid[0].sum()), int(valid.sum())]
     assert torch.equal(flat.long(), torch.nonzero(valid.reshape(-1)).reshape(-1))
@@ -328,8 +406,9 @@ def test_torch_projection_with_compiled_compositing_matches() -> None:
         params = with_grad(gs, torch.float32)
         if mixed:
             cfg = RasterConfig()
-            out = render_cpp.rasterize_projected(project(params, viewmats, Ks, W, H, cfg),
-                                                 W, H, cfg)
+            out = render_cpp.rasterize_projected(
+                project(params, viewmats, Ks, W, H, cfg), W, H, cfg
+            )
         else:
             out = rasterize(params, viewmats, Ks, W, H, backend='torch')
         loss_of(out, weights).backward()
@@ -353,16 +432,22 @@ def test_compiled_path_psnr_against_torch_on_a_street_rig() -> None:
     g = torch.Generator().manual_seed(17)
     n = 4000
     ground = torch.rand(n, 3, generator=g) * torch.tensor([60.0, 20.0, 0.0]) - torch.tensor(
-        [30.0, 10.0, 0.0])
+        [30.0, 10.0, 0.0]
+    )
     walls = torch.rand(n // 2, 3, generator=g) * torch.tensor([60.0, 0.3, 6.0]) - torch.tensor(
-        [30.0, -9.0, 0.0])
+        [30.0, -9.0, 0.0]
+    )
     means = torch.cat([ground, walls])
     m = means.shape[0]
     scales = torch.rand(m, 3, generator=g) * 0.4 + 0.05
     scales[:n, 2] = 0.02
-    gs = GaussianSet.from_rgb(means, scales, torch.randn(m, 4, generator=g),
-                              torch.rand(m, generator=g) * 0.6 + 0.35,
-                              torch.rand(m, 3, generator=g))
+    gs = GaussianSet.from_rgb(
+        means,
+        scales,
+        torch.randn(m, 4, generator=g),
+        torch.rand(m, generator=g) * 0.6 + 0.35,
+        torch.rand(m, 3, generator=g),
+    )
     rig = nuscenes_rig(112, 64)
     viewmats = torch.tensor(np.linalg.inv(rig.T_ego_camera), dtype=torch.float32)
     Ks = torch.tensor(rig.K, dtype=torch.float32)

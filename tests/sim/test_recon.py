@@ -50,8 +50,9 @@ def test_split_frames() -> None:
 def test_voxel_downsample_and_knn_distance() -> None:
     pts = torch.tensor([[0.1, 0.1, 0.1], [0.3, 0.3, 0.3], [1.5, 0.2, 0.2]])
     out = voxel_downsample(pts, 1.0)
-    assert torch.allclose(out.sort(0).values, torch.tensor([[0.2, 0.2, 0.2],
-                                                           [1.5, 0.2, 0.2]]).sort(0).values)
+    assert torch.allclose(
+        out.sort(0).values, torch.tensor([[0.2, 0.2, 0.2], [1.5, 0.2, 0.2]]).sort(0).values
+    )
     grid = torch.stack(torch.meshgrid(*[torch.arange(4.0)] * 3, indexing='ij'), -1)
     d = knn_distance(grid.reshape(-1, 3), k=3, block=7)
     assert torch.allclose(d, torch.ones_like(d))  # every point has 3 neighbours at 1 m
@@ -69,9 +70,16 @@ def test_sparse_depth_and_actor_mask_by_hand() -> None:
     depth = sparse_depth(pts, T_ce, K, 32, 16)
     assert depth[0, 8, 16] == pytest.approx(10.0) and (depth[0] > 0).sum() == 1
     assert (depth[3] == 0).all()  # the back camera sees neither
-    det = Detections(0, center_m=[[x0 + 10.0, 0.0, 1.51]], size_m=[[4.0, 2.0, 1.6]],
-                     yaw_rad=[0.0], velocity_mps=[[0, 0, 0]], category=['car'],
-                     track_id=[1], score=[1.0])
+    det = Detections(
+        0,
+        center_m=[[x0 + 10.0, 0.0, 1.51]],
+        size_m=[[4.0, 2.0, 1.6]],
+        yaw_rad=[0.0],
+        velocity_mps=[[0, 0, 0]],
+        category=['car'],
+        track_id=[1],
+        score=[1.0],
+    )
     mask = actor_mask(det, T_ce, K, 32, 16, dilate_px=0)
     # The box spans +-1 m laterally at 8-12 m: about f * 1 / 10 = 2 px either side.
     f = K[0, 0, 0]
@@ -97,11 +105,13 @@ def test_views_of_a_recorded_episode(episode: Path) -> None:
 def test_fit_improves_and_densification_keeps_the_optimiser_aligned(episode: Path) -> None:
     views = load_views(episode)
     train = views.subset(split_frames(views.num_frames, 4)[0])
-    init = init_gaussians(train, voxel_m=0.2, max_points=4000,
-                          generator=torch.Generator().manual_seed(0))
+    init = init_gaussians(
+        train, voxel_m=0.2, max_points=4000, generator=torch.Generator().manual_seed(0)
+    )
     assert 1000 < len(init) <= 4000
-    cfg = ReconConfig(iterations=60, densify_from=20, densify_every=20, densify_until=40,
-                      grad_threshold=0.0)  # every seen Gaussian densifies
+    cfg = ReconConfig(
+        iterations=60, densify_from=20, densify_every=20, densify_until=40, grad_threshold=0.0
+    )  # every seen Gaussian densifies
     rec = Reconstruction(train, init, cfg, torch.Generator().manual_seed(0))
     before = rec.evaluate(train)['psnr_db']
     counts = []
@@ -121,12 +131,16 @@ def test_fit_improves_and_densification_keeps_the_optimiser_aligned(episode: Pat
 def _one_gaussian_recon(episode: Path, scales_m: list[float]) -> Reconstruction:
     views = load_views(episode, max_frames=2)
     n = len(scales_m)
-    g = GaussianSet.from_rgb(torch.tensor([[5.0, 0.0, 1.0]] * n),
-                             torch.tensor(scales_m)[:, None].expand(n, 3).contiguous(),
-                             torch.tensor([[1.0, 0, 0, 0]] * n), torch.full((n,), 0.5),
-                             torch.full((n, 3), 0.5))
-    return Reconstruction(views, g, ReconConfig(iterations=10, percent_dense=0.01),
-                          torch.Generator().manual_seed(0))
+    g = GaussianSet.from_rgb(
+        torch.tensor([[5.0, 0.0, 1.0]] * n),
+        torch.tensor(scales_m)[:, None].expand(n, 3).contiguous(),
+        torch.tensor([[1.0, 0, 0, 0]] * n),
+        torch.full((n,), 0.5),
+        torch.full((n, 3), 0.5),
+    )
+    return Reconstruction(
+        views, g, ReconConfig(iterations=10, percent_dense=0.01), torch.Generator().manual_seed(0)
+    )
 
 
 def test_clone_small_split_large_prune_transparent(episode: Path) -> None:
@@ -154,42 +168,71 @@ def test_config_errors() -> None:
         ReconConfig(lr_means=float('nan'))
 
 
-def red_box(centre: tuple[float, float], size_m: float = 2.0, step_m: float = 0.2,
-            ) -> GaussianSet:
+def red_box(
+    centre: tuple[float, float],
+    size_m: float = 2.0,
+    step_m: float = 0.2,
+) -> GaussianSet:
     """A red cube's surface, standing on the ground at `centre` (world)."""
     g = torch.arange(0.0, size_m + 1e-6, step_m) - size_m / 2
     pts = []
     for a in g:
         for b in g:
-            for face in ((a, b, -size_m / 2), (a, b, size_m / 2), (a, -size_m / 2, b),
-                         (a, size_m / 2, b), (-size_m / 2, a, b), (size_m / 2, a, b)):
+            for face in (
+                (a, b, -size_m / 2),
+                (a, b, size_m / 2),
+                (a, -size_m / 2, b),
+                (a, size_m / 2, b),
+                (-size_m / 2, a, b),
+                (size_m / 2, a, b),
+            ):
                 pts.append(face)
     p = torch.tensor(pts) + torch.tensor([centre[0], centre[1], size_m / 2])
     n = p.shape[0]
-    return GaussianSet.from_rgb(p, torch.full((n, 3), 0.6 * step_m),
-                                torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-                                torch.full((n,), 0.95), torch.tensor([[0.9, 0.05, 0.05]] * n))
+    return GaussianSet.from_rgb(
+        p,
+        torch.full((n, 3), 0.6 * step_m),
+        torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        torch.full((n,), 0.95),
+        torch.tensor([[0.9, 0.05, 0.05]] * n),
+    )
 
 
-def test_update_renders_an_obstacle_added_in_the_new_drive(episode: Path, tmp_path: Path,
-                                                           ) -> None:
+def test_update_renders_an_obstacle_added_in_the_new_drive(
+    episode: Path,
+    tmp_path: Path,
+) -> None:
     from training.reconstruct import evaluate
 
     scenario = cached_scenario(SEED)
     truth = scenario.build_scene(n_gaussians=5_000)
     x, y, yaw = scenario.ego_log[0, :3]
-    ahead = (x + 14.0 * math.cos(yaw) - 2.0 * math.sin(yaw),
-             y + 14.0 * math.sin(yaw) + 2.0 * math.cos(yaw))
-    edited = GaussianScene(GaussianSet.cat([truth.background, red_box(ahead)]),
-                           truth.actors, truth.road_map, truth.metadata)
+    ahead = (
+        x + 14.0 * math.cos(yaw) - 2.0 * math.sin(yaw),
+        y + 14.0 * math.sin(yaw) + 2.0 * math.cos(yaw),
+    )
+    edited = GaussianScene(
+        GaussianSet.cat([truth.background, red_box(ahead)]),
+        truth.actors,
+        truth.road_map,
+        truth.metadata,
+    )
     drive_b = tmp_path / 'drive_b.mcap'
-    record_scenario(SEED, drive_b, 64, 32, sim_config=SIM, max_steps=8, lidar_stride=2,
-                    scene=edited, reset_seed=1)
+    record_scenario(
+        SEED,
+        drive_b,
+        64,
+        32,
+        sim_config=SIM,
+        max_steps=8,
+        lidar_stride=2,
+        scene=edited,
+        reset_seed=1,
+    )
     views_a, views_b = load_views(episode), load_views(drive_b)
     gen = torch.Generator().manual_seed(0)
     cfg = ReconConfig(iterations=150, densify_until=100)
-    rec_a = Reconstruction(views_a, init_gaussians(views_a, 0.2, 4000, generator=gen), cfg,
-                           gen)
+    rec_a = Reconstruction(views_a, init_gaussians(views_a, 0.2, 4000, generator=gen), cfg, gen)
     for _ in range(cfg.iterations):
         rec_a.step()
     scene_a = rec_a.gaussians()
@@ -219,14 +262,30 @@ def test_update_renders_an_obstacle_added_in_the_new_drive(episode: Path, tmp_pa
     assert updated > stale + 1.0, (stale, updated)
 
 
-def test_cli_fit_and_update_write_scenes_the_sim_session_drives(episode: Path,
-                                                                tmp_path: Path) -> None:
+def test_cli_fit_and_update_write_scenes_the_sim_session_drives(
+    episode: Path, tmp_path: Path
+) -> None:
     from gsdrive_sim.core.session import SimSession, SimSessionConfig
     from training.reconstruct import main
 
     out = tmp_path / 'scene_a.npz'
-    main(['fit', '--episode', str(episode), '--out', str(out), '--recon.iterations', '20',
-          '--max-points', '2000', '--eval-every', '10', '--threads', '1'])
+    main(
+        [
+            'fit',
+            '--episode',
+            str(episode),
+            '--out',
+            str(out),
+            '--recon.iterations',
+            '20',
+            '--max-points',
+            '2000',
+            '--eval-every',
+            '10',
+            '--threads',
+            '1',
+        ]
+    )
     report = json.loads(out.with_suffix('.json').read_text())
     assert report['heldout_frames'] == [2, 6] and report['n_gaussians'] > 1000
     assert isinstance(report['fitted_actors'], list)
@@ -242,14 +301,41 @@ def test_cli_fit_and_update_write_scenes_the_sim_session_drives(episode: Path,
     result = session.step(np.array([4.0, 0.0]))
     assert np.isfinite(result.reward)
     updated = tmp_path / 'scene_b.npz'
-    main(['update', '--scene', str(out), '--episode', str(episode), '--out', str(updated),
-          '--recon.iterations', '5', '--eval-every', '0', '--threads', '1'])
+    main(
+        [
+            'update',
+            '--scene',
+            str(out),
+            '--episode',
+            str(episode),
+            '--out',
+            str(updated),
+            '--recon.iterations',
+            '5',
+            '--eval-every',
+            '0',
+            '--threads',
+            '1',
+        ]
+    )
     scene_b = GaussianScene.load(updated)
-    assert scene_b.metadata['updated_with'] == str(episode) and scene_b.num_actors == \
-        scene.num_actors
+    assert (
+        scene_b.metadata['updated_with'] == str(episode) and scene_b.num_actors == scene.num_actors
+    )
     with pytest.raises(ValueError, match='missing.npz does not exist'):
-        main(['update', '--scene', str(tmp_path / 'missing.npz'), '--episode', str(episode),
-              '--out', str(updated), '--recon.iterations', '1'])
+        main(
+            [
+                'update',
+                '--scene',
+                str(tmp_path / 'missing.npz'),
+                '--episode',
+                str(episode),
+                '--out',
+                str(updated),
+                '--recon.iterations',
+                '1',
+            ]
+        )
 
 
 def test_a_nuscenes_scene_reconstructs_and_drives_the_sim_session(tmp_path: Path) -> None:
@@ -262,8 +348,23 @@ def test_a_nuscenes_scene_reconstructs_and_drives_the_sim_session(tmp_path: Path
     ep = tmp_path / 'nusc.mcap'
     import_scene(Args(dataroot=fx.dataroot, out=ep, version=fx.version, scene=fx.scene_name))
     out = tmp_path / 'nusc_scene.npz'
-    main(['fit', '--episode', str(ep), '--out', str(out), '--recon.iterations', '10',
-          '--holdout-every', '0', '--voxel-m', '0.5', '--threads', '1'])
+    main(
+        [
+            'fit',
+            '--episode',
+            str(ep),
+            '--out',
+            str(out),
+            '--recon.iterations',
+            '10',
+            '--holdout-every',
+            '0',
+            '--voxel-m',
+            '0.5',
+            '--threads',
+            '1',
+        ]
+    )
     scene = GaussianScene.load(out)
     assert 'log_scenario' in scene.metadata and scene.road_map is not None
     assert scene.num_actors == 3  # the fixture's pedestrian, car and bus
@@ -292,8 +393,13 @@ def test_actor_tracks_follow_the_agents_and_fitting_beats_the_template(episode: 
     assert big.pixels > 100
     gen = torch.Generator().manual_seed(0)
     init = init_gaussians(views, 0.2, 4000, generator=gen)
-    rec = Reconstruction(views, init, ReconConfig(iterations=120, min_actor_pixels=100,
-                                                  densify_until=0), gen, actors=[big])
+    rec = Reconstruction(
+        views,
+        init,
+        ReconConfig(iterations=120, min_actor_pixels=100, densify_until=0),
+        gen,
+        actors=[big],
+    )
     assert [a.track_id for a in rec.fitted] == [big.track_id]
 
     def actor_psnr() -> float:

@@ -29,30 +29,56 @@ def _b(*v: bool) -> torch.Tensor:
     return torch.tensor(v, dtype=torch.bool)
 
 
-def _route(lateral: list[float], heading: list[float], complete: list[bool],
-           left: list[float]) -> RouteEvents:
+def _route(
+    lateral: list[float], heading: list[float], complete: list[bool], left: list[float]
+) -> RouteEvents:
     return RouteEvents(_t(*lateral), _t(*heading), _b(*complete), _t(*left))
 
 
 def test_terms_by_hand() -> None:
-    cfg = RewardConfig(survival_bonus=1.0, progress_per_m=0.1, completion_bonus=2.0,
-                       collision_penalty=5.0, off_road_penalty=3.0, off_route_penalty=4.0,
-                       max_deviation_m=5.0, wrong_way_rad=1.5, deviation_penalty_per_m=0.5,
-                       deviation_free_m=1.0, heading_penalty_per_rad=2.0,
-                       heading_free_rad=0.25, accel_penalty_per_mps2=0.5,
-                       comfortable_accel_mps2=2.0, jerk_penalty_per_mps3=0.25,
-                       comfortable_jerk_mps3=4.0)
-    accel = torch.tensor([[0.0, 0.0], [3.0, 4.0], [0.0, 0.0], [1.0, 0.0], [0.0, 0.0],
-                          [0.0, 0.0]], dtype=torch.float64)
-    prev = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [-2.0, 0.0], [0.0, 0.0],
-                         [0.0, 0.0]], dtype=torch.float64)
-    route = _route([0.5, 0.0, -2.0, 0.0, 6.0, 0.0], [0.0, 0.0, 0.75, 0.0, 0.0, 3.0],
-                   [True, True, False, False, False, False], [4.0, 4.0, 3.0, 0.0, 1.0, 1.0])
-    terms, jerk = base_reward(_t(5.0, 2.0, -1.0, 0.0, 1.0, 1.0),
-                              _b(False, True, False, False, False, False),
-                              _b(False, False, True, False, False, False),
-                              _b(False, False, False, True, False, False),
-                              route, accel, prev, 0.5, cfg)
+    cfg = RewardConfig(
+        survival_bonus=1.0,
+        progress_per_m=0.1,
+        completion_bonus=2.0,
+        collision_penalty=5.0,
+        off_road_penalty=3.0,
+        off_route_penalty=4.0,
+        max_deviation_m=5.0,
+        wrong_way_rad=1.5,
+        deviation_penalty_per_m=0.5,
+        deviation_free_m=1.0,
+        heading_penalty_per_rad=2.0,
+        heading_free_rad=0.25,
+        accel_penalty_per_mps2=0.5,
+        comfortable_accel_mps2=2.0,
+        jerk_penalty_per_mps3=0.25,
+        comfortable_jerk_mps3=4.0,
+    )
+    accel = torch.tensor(
+        [[0.0, 0.0], [3.0, 4.0], [0.0, 0.0], [1.0, 0.0], [0.0, 0.0], [0.0, 0.0]],
+        dtype=torch.float64,
+    )
+    prev = torch.tensor(
+        [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [-2.0, 0.0], [0.0, 0.0], [0.0, 0.0]],
+        dtype=torch.float64,
+    )
+    route = _route(
+        [0.5, 0.0, -2.0, 0.0, 6.0, 0.0],
+        [0.0, 0.0, 0.75, 0.0, 0.0, 3.0],
+        [True, True, False, False, False, False],
+        [4.0, 4.0, 3.0, 0.0, 1.0, 1.0],
+    )
+    terms, jerk = base_reward(
+        _t(5.0, 2.0, -1.0, 0.0, 1.0, 1.0),
+        _b(False, True, False, False, False, False),
+        _b(False, False, True, False, False, False),
+        _b(False, False, False, True, False, False),
+        route,
+        accel,
+        prev,
+        0.5,
+        cfg,
+    )
     # Element 4 is 6 m off the route (> 5: off_route), element 5 faces backwards (> 1.5).
     assert terms.survival.tolist() == [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]
     assert terms.progress.tolist() == pytest.approx([0.5, 0.2, -0.1, 0.0, 0.1, 0.1])
@@ -119,10 +145,15 @@ def test_completing_the_route_is_never_worth_less_than_dawdling() -> None:
     # earns at least what surviving to the limit would have.
     cfg = RewardConfig()
     left = torch.arange(0, 30, dtype=torch.float64)
-    finish, _ = base_reward(torch.zeros(30), *([torch.zeros(30, dtype=torch.bool)] * 3),
-                            RouteEvents(torch.zeros(30), torch.zeros(30),
-                                        torch.ones(30, dtype=torch.bool), left),
-                            torch.zeros(30, 2), torch.zeros(30, 2), 0.5, cfg)
+    finish, _ = base_reward(
+        torch.zeros(30),
+        *([torch.zeros(30, dtype=torch.bool)] * 3),
+        RouteEvents(torch.zeros(30), torch.zeros(30), torch.ones(30, dtype=torch.bool), left),
+        torch.zeros(30, 2),
+        torch.zeros(30, 2),
+        0.5,
+        cfg,
+    )
     assert bool((finish.total() >= cfg.survival_bonus * (left + 1)).all())
 
 

@@ -59,23 +59,47 @@ def drive_over_ros(checkpoint: Path, recording: Path) -> list[Episode]:
     stop = threading.Event()
     thread = None
     try:
-        sim = SimNode(NS, context=ctx, parameter_overrides=[
-            Parameter('width', value=W), Parameter('height', value=H),
-            Parameter('scenario_seed', value=SEED), Parameter('lidar_stride', value=0),
-            Parameter('time_limit_steps', value=STEPS),
-            Parameter('lockstep_republish_s', value=0.3)])
-        rec = Recorder(NS, context=ctx, parameter_overrides=[
-            Parameter('output', value=str(recording)), Parameter('source', value='sim'),
-            Parameter('seed', value=SEED)])
+        sim = SimNode(
+            NS,
+            context=ctx,
+            parameter_overrides=[
+                Parameter('width', value=W),
+                Parameter('height', value=H),
+                Parameter('scenario_seed', value=SEED),
+                Parameter('lidar_stride', value=0),
+                Parameter('time_limit_steps', value=STEPS),
+                Parameter('lockstep_republish_s', value=0.3),
+            ],
+        )
+        rec = Recorder(
+            NS,
+            context=ctx,
+            parameter_overrides=[
+                Parameter('output', value=str(recording)),
+                Parameter('source', value='sim'),
+                Parameter('seed', value=SEED),
+            ],
+        )
         watch = rclpy.create_node('edges_watch', context=ctx)
         t = Topics(NS)
         episodes: list[Episode] = [({}, {})]
-        watch.create_subscription(AnchorActionMsg, t.action, lambda m: episodes[-1][0].setdefault(
-            codecs.stamp_to_ns(m.header.stamp), (m.anchor_x_index, m.anchor_y_index)),
-            RELIABLE_QOS)
-        watch.create_subscription(Odometry, t.odometry, lambda m: episodes[-1][1].setdefault(
-            codecs.stamp_to_ns(m.header.stamp), (m.pose.pose.position.x,
-                                                 m.pose.pose.position.y)), RELIABLE_QOS)
+        watch.create_subscription(
+            AnchorActionMsg,
+            t.action,
+            lambda m: episodes[-1][0].setdefault(
+                codecs.stamp_to_ns(m.header.stamp), (m.anchor_x_index, m.anchor_y_index)
+            ),
+            RELIABLE_QOS,
+        )
+        watch.create_subscription(
+            Odometry,
+            t.odometry,
+            lambda m: episodes[-1][1].setdefault(
+                codecs.stamp_to_ns(m.header.stamp),
+                (m.pose.pose.position.x, m.pose.pose.position.y),
+            ),
+            RELIABLE_QOS,
+        )
         reset = watch.create_client(Reset, t.srv_reset)
         executor = SingleThreadedExecutor(context=ctx)
         for n in (sim, rec, watch):
@@ -87,8 +111,11 @@ def drive_over_ros(checkpoint: Path, recording: Path) -> list[Episode]:
 
         thread = threading.Thread(target=spin, daemon=True)
         thread.start()
-        wanted = {topic for topic, _ in sim.get_topic_names_and_types()
-                  if t.owns(topic) or topic in (t.tf, t.tf_static)} - {t.action}
+        wanted = {
+            topic
+            for topic, _ in sim.get_topic_names_and_types()
+            if t.owns(topic) or topic in (t.tf, t.tf_static)
+        } - {t.action}
         assert {t.route_left_edge, t.route_right_edge} <= wanted
         deadline = time.monotonic() + 120
         while not wanted <= set(rec._subs) or not episodes[0][1]:  # the recording is whole
@@ -96,8 +123,9 @@ def drive_over_ros(checkpoint: Path, recording: Path) -> list[Episode]:
             time.sleep(0.05)
         time.sleep(0.5)
         # The policy comes late: the edges reach it latched, the observation republished.
-        policy = PolicyNode(NS, context=ctx, parameter_overrides=[
-            Parameter('checkpoint', value=str(checkpoint))])
+        policy = PolicyNode(
+            NS, context=ctx, parameter_overrides=[Parameter('checkpoint', value=str(checkpoint))]
+        )
         executor.add_node(policy)
         for k, (scene, seed) in enumerate(EPISODES):
             if k:
@@ -125,7 +153,8 @@ def drive_over_ros(checkpoint: Path, recording: Path) -> list[Episode]:
 
 
 def test_a_map_policy_drives_over_ros_as_in_process_and_the_recording_has_the_edges(
-        tmp_path: Path) -> None:
+    tmp_path: Path,
+) -> None:
     checkpoint, recording = tmp_path / 'map.pt', tmp_path / 'live.mcap'
     save_checkpoint(checkpoint, GSDrivePolicy(get_config('image_free_map'), seed=0), step=0)
     episodes = drive_over_ros(checkpoint, recording)
@@ -164,7 +193,8 @@ def test_a_map_policy_drives_over_ros_as_in_process_and_the_recording_has_the_ed
     assert {t.route, t.route_left_edge, t.route_right_edge} <= summary_topics(recording)
     frames = list(EpisodeReader(recording))
     assert [sum(f.episode_index == e for f in frames) for e in range(len(episodes))] == [
-        len(odom) for _, odom in episodes]
+        len(odom) for _, odom in episodes
+    ]
     for f in frames:
         route = routes[f.episode_index]
         assert f.route == route  # points, stamp and both edges

@@ -25,22 +25,46 @@ EPOCH_S = 1.0  # sim time of every episode's first observation
 
 @pytest.mark.timeout(600)
 @pytest.mark.parametrize('sim_first', [True, False], ids=['sim-first', 'policy-first'])
-def test_lockstep_starts_by_itself_and_keeps_going_after_a_reset(spawn, rclpy_node,
-                                                                  tmp_path: Path,
-                                                                  sim_first: bool) -> None:
+def test_lockstep_starts_by_itself_and_keeps_going_after_a_reset(
+    spawn, rclpy_node, tmp_path: Path, sim_first: bool
+) -> None:
     ns = '/loop_a' if sim_first else '/loop_b'
-    sim_cmd = [executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r', f'__ns:={ns}',
-               '-p', 'width:=112', '-p', 'height:=64', '-p', 'scenario_seed:=3',
-               '-p', 'mode:=lockstep', '-p', 'lockstep_republish_s:=1.0']
-    policy_cmd = [executable('gsdrive_policy', 'policy_node'), '--ros-args',
-                  '-r', f'__ns:={ns}']
+    sim_cmd = [
+        executable('gsdrive_sim', 'sim_node'),
+        '--ros-args',
+        '-r',
+        f'__ns:={ns}',
+        '-p',
+        'width:=112',
+        '-p',
+        'height:=64',
+        '-p',
+        'scenario_seed:=3',
+        '-p',
+        'mode:=lockstep',
+        '-p',
+        'lockstep_republish_s:=1.0',
+    ]
+    policy_cmd = [executable('gsdrive_policy', 'policy_node'), '--ros-args', '-r', f'__ns:={ns}']
     odoms: list[float] = []
     rclpy_node.create_subscription(
-        Odometry, Topics(ns).odometry,
-        lambda m: odoms.append(codecs.stamp_to_ns(m.header.stamp) / 1e9), RELIABLE_QOS)
+        Odometry,
+        Topics(ns).odometry,
+        lambda m: odoms.append(codecs.stamp_to_ns(m.header.stamp) / 1e9),
+        RELIABLE_QOS,
+    )
     recording = tmp_path / 'loop.mcap'
-    recorder = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args',
-                      '-p', f'output:={recording}', '-r', f'__ns:={ns}'], name='record')
+    recorder = spawn(
+        [
+            executable('gsdrive_msgs_py', 'record'),
+            '--ros-args',
+            '-p',
+            f'output:={recording}',
+            '-r',
+            f'__ns:={ns}',
+        ],
+        name='record',
+    )
     recorder.wait_for_output('recording to', 60)
     if sim_first:
         sim = spawn(sim_cmd, name='sim')
@@ -67,8 +91,11 @@ def test_lockstep_starts_by_itself_and_keeps_going_after_a_reset(spawn, rclpy_no
     assert future.result().success, future.result().message
     token = future.result().token
     # The next episode starts at 1 s again; the policy notices and keeps acting.
-    wait_until(lambda: any(t >= EPOCH_S + 2.0 for t in odoms[mark + 1:]), 120,
-               'four steps of the second episode')
+    wait_until(
+        lambda: any(t >= EPOCH_S + 2.0 for t in odoms[mark + 1 :]),
+        120,
+        'four steps of the second episode',
+    )
     assert min(odoms[mark:]) == pytest.approx(EPOCH_S)
     assert 'input time jumped back' in policy.output()
     # The restore sends time back to the snapshot; the policy keeps acting from there.

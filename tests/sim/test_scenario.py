@@ -32,8 +32,7 @@ def test_deterministic_from_the_seed_and_cheap(monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setattr(scenario_module, 'build_street', no_gaussians)
     a = make_scenario(21, ScenarioConfig(street=SMALL_STREET))
     b = make_scenario(21, ScenarioConfig(street=SMALL_STREET))
-    for name in ('log_pose', 'log_speed_mps', 'log_valid', 'ego_log', 'route_xy',
-                 'agent_sizes'):
+    for name in ('log_pose', 'log_speed_mps', 'log_valid', 'ego_log', 'route_xy', 'agent_sizes'):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
     assert a.goal_s_m == b.goal_s_m and a.time_limit_steps == b.time_limit_steps
     c = make_scenario(22, ScenarioConfig(street=SMALL_STREET))

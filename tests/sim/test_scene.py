@@ -31,25 +31,40 @@ from gsdrive_sim.core.scene import (
 def _random_set(n: int, degree: int = 0, seed: int = 0) -> GaussianSet:
     g = torch.Generator().manual_seed(seed)
     s = (degree + 1) ** 2
-    return GaussianSet(torch.randn(n, 3, generator=g), torch.randn(n, 3, generator=g) - 2,
-                       torch.randn(n, 4, generator=g), torch.randn(n, generator=g),
-                       torch.randn(n, s, 3, generator=g))
+    return GaussianSet(
+        torch.randn(n, 3, generator=g),
+        torch.randn(n, 3, generator=g) - 2,
+        torch.randn(n, 4, generator=g),
+        torch.randn(n, generator=g),
+        torch.randn(n, s, 3, generator=g),
+    )
 
 
 def _small_map() -> RoadMap:
     lane0 = Lane(0, 0, np.array([[0.0, -1.5], [50.0, -1.5]]), 3.0, successors=(1,))
     lane1 = Lane(1, 0, np.array([[50.0, -1.5], [80.0, -1.5]]), 3.0, predecessors=(0,))
-    return RoadMap((np.array([[0.0, -4.0], [80.0, -4.0], [80.0, 4.0], [0.0, 4.0]]),),
-                   (lane0, lane1), np.array([[20.0, -3.5, 0.0, 4.5, 1.8, 1.5, 0.0]]),
-                   ('parked_car',), np.array([[5.0, -1.5, 0.0]]), np.array([0]),
-                   np.array([5.0]))
+    return RoadMap(
+        (np.array([[0.0, -4.0], [80.0, -4.0], [80.0, 4.0], [0.0, 4.0]]),),
+        (lane0, lane1),
+        np.array([[20.0, -3.5, 0.0, 4.5, 1.8, 1.5, 0.0]]),
+        ('parked_car',),
+        np.array([[5.0, -1.5, 0.0]]),
+        np.array([0]),
+        np.array([5.0]),
+    )
 
 
 def _scene(degree: int = 0, with_map: bool = True) -> GaussianScene:
-    actors = (ActorNode('a', 'car', (4.5, 1.8, 1.5), _random_set(7, degree, 1)),
-              ActorNode('b', 'truck', (7.0, 2.4, 3.2), _random_set(5, degree, 2)))
-    return GaussianScene(_random_set(20, degree, 0), actors,
-                         _small_map() if with_map else None, {'seed': 3, 'note': 'test'})
+    actors = (
+        ActorNode('a', 'car', (4.5, 1.8, 1.5), _random_set(7, degree, 1)),
+        ActorNode('b', 'truck', (7.0, 2.4, 3.2), _random_set(5, degree, 2)),
+    )
+    return GaussianScene(
+        _random_set(20, degree, 0),
+        actors,
+        _small_map() if with_map else None,
+        {'seed': 3, 'note': 'test'},
+    )
 
 
 # --- compose -----------------------------------------------------------------------------------
@@ -66,8 +81,9 @@ def test_compose_places_actors_by_pose() -> None:
     expect = torch.stack([-a.means[:, 1] + 10, a.means[:, 0] + 5, a.means[:, 2]], 1)
     torch.testing.assert_close(out.means[20:27], expect, atol=1e-5, rtol=0)
     R_pose = poses_to_matrices(poses)[:, :3, :3]
-    torch.testing.assert_close(quat_to_rotmat(out.quats[20:27]),
-                               R_pose[0] @ quat_to_rotmat(a.quats), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        quat_to_rotmat(out.quats[20:27]), R_pose[0] @ quat_to_rotmat(a.quats), atol=1e-5, rtol=0
+    )
     torch.testing.assert_close(out.log_scales[20:27], a.log_scales)
     # [A, 4] and [A, 4, 4] poses agree.
     out_m = scene.compose(poses_to_matrices(poses))
@@ -108,31 +124,36 @@ def test_sh_rotates_with_the_actor(degree: int) -> None:
     out = scene.compose(T)
     sh_box = scene.actors[1].gaussians.sh  # [5, S, 3]
     sh_world = out.sh[27:]
-    d = torch.nn.functional.normalize(torch.randn(16, 3, generator=torch.Generator()
-                                                  .manual_seed(5)), dim=1)
+    d = torch.nn.functional.normalize(
+        torch.randn(16, 3, generator=torch.Generator().manual_seed(5)), dim=1
+    )
     col_world = torch.einsum('ms,nsc->nmc', sh_basis(d, degree), sh_world)
     col_box = torch.einsum('ms,nsc->nmc', sh_basis(d @ R, degree), sh_box)  # R^T d
     torch.testing.assert_close(col_world, col_box, atol=2e-4, rtol=0)
     # Identity rotation leaves the coefficients alone.
     D = sh_rotation_matrices(torch.eye(3)[None].double(), degree)
-    torch.testing.assert_close(D[0], torch.eye((degree + 1) ** 2).double(), atol=1e-9,
-                               rtol=0)
+    torch.testing.assert_close(D[0], torch.eye((degree + 1) ** 2).double(), atol=1e-9, rtol=0)
 
 
 def test_rotmat_to_quat_round_trips() -> None:
-    q = torch.nn.functional.normalize(torch.randn(64, 4, generator=torch.Generator()
-                                                  .manual_seed(1)), dim=1).double()
+    q = torch.nn.functional.normalize(
+        torch.randn(64, 4, generator=torch.Generator().manual_seed(1)), dim=1
+    ).double()
     q2 = rotmat_to_quat(quat_to_rotmat(q))
     torch.testing.assert_close(quat_to_rotmat(q2), quat_to_rotmat(q), atol=1e-9, rtol=0)
 
 
 def test_scene_rejects_mixed_sh_and_duplicate_ids() -> None:
     with pytest.raises(ValueError, match='SH degree'):
-        GaussianScene(_random_set(3, 0), (ActorNode('a', 'car', (1, 1, 1),
-                                                    _random_set(3, 1)),))
+        GaussianScene(_random_set(3, 0), (ActorNode('a', 'car', (1, 1, 1), _random_set(3, 1)),))
     with pytest.raises(ValueError, match='unique'):
-        GaussianScene(_random_set(3), (ActorNode('a', 'car', (1, 1, 1), _random_set(2)),
-                                       ActorNode('a', 'car', (1, 1, 1), _random_set(2))))
+        GaussianScene(
+            _random_set(3),
+            (
+                ActorNode('a', 'car', (1, 1, 1), _random_set(2)),
+                ActorNode('a', 'car', (1, 1, 1), _random_set(2)),
+            ),
+        )
     with pytest.raises(ValueError, match='size'):
         ActorNode('a', 'car', (1.0, -1.0, 1.0), _random_set(2))
 
@@ -143,8 +164,9 @@ def test_scene_rejects_mixed_sh_and_duplicate_ids() -> None:
 def _assert_same_scene(a: GaussianScene, b: GaussianScene) -> None:
     for x, y in zip(a.background.tensors(), b.background.tensors(), strict=True):
         assert torch.equal(x, y)
-    assert [(n.actor_id, n.category, n.size) for n in a.actors] == \
-        [(n.actor_id, n.category, n.size) for n in b.actors]
+    assert [(n.actor_id, n.category, n.size) for n in a.actors] == [
+        (n.actor_id, n.category, n.size) for n in b.actors
+    ]
     for na, nb in zip(a.actors, b.actors, strict=True):
         for x, y in zip(na.gaussians.tensors(), nb.gaussians.tensors(), strict=True):
             assert torch.equal(x, y)
@@ -221,21 +243,28 @@ def test_corrupt_member_raises(tmp_path: Path) -> None:
         load_scene(bad)
 
 
-@pytest.mark.parametrize('edit, message', [
-    (lambda a: a.pop('background.means'), "missing array 'background.means'"),
-    (lambda a: a.pop('actors.offsets'), "missing array 'actors.offsets'"),
-    (lambda a: a.pop('map.lane_points'), "missing array 'map.lane_points'"),
-    (lambda a: a.pop('meta'), 'is not a GSDrive scene file'),
-    (lambda a: a.__setitem__('background.quats', a['background.quats'][:, :3]),
-     "'background.quats' has shape"),
-    (lambda a: a.__setitem__('background.sh', a['background.sh'][:5]), "'background.sh'"),
-    (lambda a: a.__setitem__('actors.sizes', a['actors.sizes'][:1]), "'actors.sizes'"),
-    (lambda a: a.__setitem__('actors.offsets', np.array([0, 9, 13])), 'offsets'),
-    (lambda a: a.__setitem__('map.obstacles', np.zeros((1, 5))), "'map.obstacles'"),
-    (lambda a: a.__setitem__('background.means', a['background.means'] * np.nan), 'NaN'),
-    (lambda a: a.__setitem__('background.means', a['background.means'].astype(np.int32)),
-     'dtype'),
-])
+@pytest.mark.parametrize(
+    'edit, message',
+    [
+        (lambda a: a.pop('background.means'), "missing array 'background.means'"),
+        (lambda a: a.pop('actors.offsets'), "missing array 'actors.offsets'"),
+        (lambda a: a.pop('map.lane_points'), "missing array 'map.lane_points'"),
+        (lambda a: a.pop('meta'), 'is not a GSDrive scene file'),
+        (
+            lambda a: a.__setitem__('background.quats', a['background.quats'][:, :3]),
+            "'background.quats' has shape",
+        ),
+        (lambda a: a.__setitem__('background.sh', a['background.sh'][:5]), "'background.sh'"),
+        (lambda a: a.__setitem__('actors.sizes', a['actors.sizes'][:1]), "'actors.sizes'"),
+        (lambda a: a.__setitem__('actors.offsets', np.array([0, 9, 13])), 'offsets'),
+        (lambda a: a.__setitem__('map.obstacles', np.zeros((1, 5))), "'map.obstacles'"),
+        (lambda a: a.__setitem__('background.means', a['background.means'] * np.nan), 'NaN'),
+        (
+            lambda a: a.__setitem__('background.means', a['background.means'].astype(np.int32)),
+            'dtype',
+        ),
+    ],
+)
 def test_wrong_keys_and_shapes_raise(tmp_path: Path, edit, message: str) -> None:
     good = tmp_path / 'good.npz'
     save_scene(good, _scene())
@@ -246,13 +275,16 @@ def test_wrong_keys_and_shapes_raise(tmp_path: Path, edit, message: str) -> None
     assert message in str(err.value)
 
 
-@pytest.mark.parametrize('change, message', [
-    ({'version': 99}, 'unsupported version 99'),
-    ({'version': '1'}, 'unsupported version'),
-    ({'format': 'something.else'}, 'meta.format'),
-    ({'sh_degree': 7}, 'malformed meta'),
-    ({'actors': [{'id': 'a'}]}, 'malformed meta'),
-])
+@pytest.mark.parametrize(
+    'change, message',
+    [
+        ({'version': 99}, 'unsupported version 99'),
+        ({'version': '1'}, 'unsupported version'),
+        ({'format': 'something.else'}, 'meta.format'),
+        ({'sh_degree': 7}, 'malformed meta'),
+        ({'actors': [{'id': 'a'}]}, 'malformed meta'),
+    ],
+)
 def test_bad_meta_raises(tmp_path: Path, change: dict, message: str) -> None:
     good = tmp_path / 'good.npz'
     save_scene(good, _scene())
@@ -309,6 +341,7 @@ def test_ply_round_trip_and_errors(tmp_path: Path, degree: int) -> None:
 
 def test_rig_viewmats_put_the_cameras_on_the_ego() -> None:
     from gsdrive_sim.core.render_rig import ego_pose, rig_viewmats
+
     rig = nuscenes_rig(448, 256)
     T = ego_pose(100.0, -20.0, math.pi / 2)  # facing +y
     V = rig_viewmats(T, rig)
@@ -327,20 +360,29 @@ def test_rig_viewmats_put_the_cameras_on_the_ego() -> None:
 
 def test_render_rig_renders_actors_and_sky() -> None:
     from gsdrive_sim.core.render_rig import SKY_ZENITH_RGB, ego_pose, render_rig
+
     rig = nuscenes_rig(64, 32)
     n = 60
     g = torch.Generator().manual_seed(0)
-    box = GaussianSet.from_rgb(torch.rand(n, 3, generator=g) * torch.tensor([4.0, 1.8, 1.4])
-                               - torch.tensor([2.0, 0.9, 0.0]), torch.full((n, 3), 0.4),
-                               torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
-                               torch.full((n,), 0.95),
-                               torch.tensor([[0.9, 0.1, 0.1]]).repeat(n, 1))
-    far = GaussianSet.from_rgb(torch.tensor([[0.0, 0.0, -50.0]]), torch.ones(1, 3),
-                               torch.tensor([[1.0, 0, 0, 0]]), torch.full((1,), 0.5),
-                               torch.ones(1, 3) * 0.5)
+    box = GaussianSet.from_rgb(
+        torch.rand(n, 3, generator=g) * torch.tensor([4.0, 1.8, 1.4])
+        - torch.tensor([2.0, 0.9, 0.0]),
+        torch.full((n, 3), 0.4),
+        torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        torch.full((n,), 0.95),
+        torch.tensor([[0.9, 0.1, 0.1]]).repeat(n, 1),
+    )
+    far = GaussianSet.from_rgb(
+        torch.tensor([[0.0, 0.0, -50.0]]),
+        torch.ones(1, 3),
+        torch.tensor([[1.0, 0, 0, 0]]),
+        torch.full((1,), 0.5),
+        torch.ones(1, 3) * 0.5,
+    )
     scene = GaussianScene(far, (ActorNode('car', 'car', (4, 1.8, 1.4), box),))
-    out = render_rig(scene, torch.tensor([[12.0, 0.0, 0.0, 0.0]]), ego_pose(0.0, 0.0, 0.0),
-                     rig, backend='torch')
+    out = render_rig(
+        scene, torch.tensor([[12.0, 0.0, 0.0, 0.0]]), ego_pose(0.0, 0.0, 0.0), rig, backend='torch'
+    )
     assert out.color.shape == (6, 32, 64, 3) and out.alpha.shape == (6, 32, 64)
     front, back = rig.names.index('front'), rig.names.index('back')
     centre = out.color[front, 16:22, 28:36]
@@ -349,10 +391,17 @@ def test_render_rig_renders_actors_and_sky() -> None:
     top = out.color[back, 0, 32]
     assert top[2] > top[0]  # blue sky up there
     from gsdrive_sim.core.render_rig import GROUND_HAZE_RGB
-    torch.testing.assert_close(out.color[back, -1, 32], torch.tensor(GROUND_HAZE_RGB),
-                               atol=1e-3, rtol=0)  # below the horizon
-    hidden = render_rig(scene, torch.tensor([[12.0, 0.0, 0.0, 0.0]]),
-                        ego_pose(0.0, 0.0, 0.0), rig, backend='torch',
-                        visible=torch.tensor([False]))
+
+    torch.testing.assert_close(
+        out.color[back, -1, 32], torch.tensor(GROUND_HAZE_RGB), atol=1e-3, rtol=0
+    )  # below the horizon
+    hidden = render_rig(
+        scene,
+        torch.tensor([[12.0, 0.0, 0.0, 0.0]]),
+        ego_pose(0.0, 0.0, 0.0),
+        rig,
+        backend='torch',
+        visible=torch.tensor([False]),
+    )
     assert hidden.alpha[front].max() < 1e-3
     assert SKY_ZENITH_RGB[2] > SKY_ZENITH_RGB[0]

@@ -27,12 +27,39 @@ def _strings(rng: np.random.Generator, tmp_path: Path) -> list[str]:
     npz = tmp_path / 'weights.npz'
     np.savez(npz, w=np.zeros(3))
     unicode_digits = ['\u00b2', '\u0663', '\u0e51\u0e52', '\uff13', '\u2467', '\u00b9\u00b2']
-    numbers = ['99999999999999999999999', str(2 ** 31), str(2 ** 31 - 1) + '0', '-1', '+3',
-               '3.0', ' 3', '3 ', '0x10', '1e3', 'nan', 'inf', '0' * 400 + '1']
-    paths = ['/', '.', '..', '/dev/null', '/proc/self/status', str(text), str(npz),
-             str(tmp_path), 'a' * 5000, '/' + 'b/' * 3000, 'x\ty', '\u00e9\u00e8.npz']
-    rand = [''.join(chr(int(c)) for c in rng.integers(1, 0xD7FF, int(n)))
-            for n in rng.integers(1, 40, 12)]
+    numbers = [
+        '99999999999999999999999',
+        str(2**31),
+        str(2**31 - 1) + '0',
+        '-1',
+        '+3',
+        '3.0',
+        ' 3',
+        '3 ',
+        '0x10',
+        '1e3',
+        'nan',
+        'inf',
+        '0' * 400 + '1',
+    ]
+    paths = [
+        '/',
+        '.',
+        '..',
+        '/dev/null',
+        '/proc/self/status',
+        str(text),
+        str(npz),
+        str(tmp_path),
+        'a' * 5000,
+        '/' + 'b/' * 3000,
+        'x\ty',
+        '\u00e9\u00e8.npz',
+    ]
+    rand = [
+        ''.join(chr(int(c)) for c in rng.integers(1, 0xD7FF, int(n)))
+        for n in rng.integers(1, 40, 12)
+    ]
     return unicode_digits + numbers + paths + rand
 
 
@@ -43,10 +70,16 @@ def _action(x: float = 4.0, y: float = 0.0) -> object:
 
 def _bad_actions() -> list[object]:
     out = []
-    for field, value in (('waypoint_x_m', math.nan), ('waypoint_y_m', math.inf),
-                         ('waypoint_x_m', -math.inf), ('waypoint_x_m', 1e308),
-                         ('anchor_x_index', 2 ** 32 - 1), ('anchor_y_index', 2 ** 31),
-                         ('anchor_grid_hash', 'x' * 1000), ('anchor_grid_hash', '\u00b2')):
+    for field, value in (
+        ('waypoint_x_m', math.nan),
+        ('waypoint_y_m', math.inf),
+        ('waypoint_x_m', -math.inf),
+        ('waypoint_x_m', 1e308),
+        ('anchor_x_index', 2**32 - 1),
+        ('anchor_y_index', 2**31),
+        ('anchor_grid_hash', 'x' * 1000),
+        ('anchor_grid_hash', '\u00b2'),
+    ):
         a = _action()
         setattr(a, field, value)
         out.append(a)
@@ -57,13 +90,22 @@ def _bad_actions() -> list[object]:
 
 def _probes() -> list[Probe.Request]:
     t = np.arange(1, 7) * 0.5
-    good = MultiModeTrajectory(0, np.stack([np.stack([4 * t, 0 * t], -1)] * 3),
-                               np.full(3, 1 / 3))
+    good = MultiModeTrajectory(0, np.stack([np.stack([4 * t, 0 * t], -1)] * 3), np.full(3, 1 / 3))
     out = []
-    for horizon, gamma in ((0, 0.9), (2 ** 32 - 1, 0.9), (6, math.nan), (6, math.inf),
-                           (6, 0.0), (6, -1.0), (6, 1.0000001)):
-        out.append(Probe.Request(candidates=codecs.trajectory_to_msg(good),
-                                 horizon_steps=horizon, gamma=gamma))
+    for horizon, gamma in (
+        (0, 0.9),
+        (2**32 - 1, 0.9),
+        (6, math.nan),
+        (6, math.inf),
+        (6, 0.0),
+        (6, -1.0),
+        (6, 1.0000001),
+    ):
+        out.append(
+            Probe.Request(
+                candidates=codecs.trajectory_to_msg(good), horizon_steps=horizon, gamma=gamma
+            )
+        )
     for bad in (math.nan, math.inf):
         msg = codecs.trajectory_to_msg(good)
         msg.points_xy[3] = bad
@@ -93,14 +135,28 @@ def test_every_service_survives_fuzzing(tmp_path: Path) -> None:
     stop = threading.Event()
     thread = None
     try:
-        node = SimNode('/fuzz', context=ctx, parameter_overrides=[
-            Parameter('width', value=32), Parameter('height', value=16),
-            Parameter('scenario_seed', value=3), Parameter('lidar_stride', value=8),
-            Parameter('lockstep_republish_s', value=0.0)])
+        node = SimNode(
+            '/fuzz',
+            context=ctx,
+            parameter_overrides=[
+                Parameter('width', value=32),
+                Parameter('height', value=16),
+                Parameter('scenario_seed', value=3),
+                Parameter('lidar_stride', value=8),
+                Parameter('lockstep_republish_s', value=0.0),
+            ],
+        )
         client_node = rclpy.create_node('fuzzer', context=ctx)
-        clients = {name: client_node.create_client(srv, f'/fuzz/sim/{name}') for name, srv in (
-            ('reset', Reset), ('step', Step), ('snapshot', Snapshot), ('restore', Restore),
-            ('probe', Probe))}
+        clients = {
+            name: client_node.create_client(srv, f'/fuzz/sim/{name}')
+            for name, srv in (
+                ('reset', Reset),
+                ('step', Step),
+                ('snapshot', Snapshot),
+                ('restore', Restore),
+                ('probe', Probe),
+            )
+        }
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
         executor.add_node(client_node)
@@ -136,14 +192,14 @@ def test_every_service_survives_fuzzing(tmp_path: Path) -> None:
 
         for scene in _strings(rng, tmp_path):
             alive_after('reset', Reset.Request(scene_id=scene, seed=0), 'of scene')
-        alive_after('reset', Reset.Request(scene_id='3', seed=2 ** 64 - 1), 'of seed')
+        alive_after('reset', Reset.Request(scene_id='3', seed=2**64 - 1), 'of seed')
         res = call('reset', Reset.Request(scene_id='\u00b2', seed=0))
         assert 'not found' in res.message, res.message[:300]
         res = call('reset', Reset.Request(scene_id='99999999999999999999999', seed=0))
         assert 'out of range' in res.message and '2147483647' in res.message, res.message[:300]
         res = call('reset', Reset.Request(scene_id=str(tmp_path / 'notes.txt'), seed=0))
         assert 'not a GSDrive scene file' in res.message, res.message[:300]
-        assert call('reset', Reset.Request(scene_id=str(2 ** 31 - 1), seed=0)).success
+        assert call('reset', Reset.Request(scene_id=str(2**31 - 1), seed=0)).success
 
         assert call('reset', Reset.Request(scene_id='3', seed=1)).success
         for action in _bad_actions():
@@ -152,8 +208,9 @@ def test_every_service_survives_fuzzing(tmp_path: Path) -> None:
             alive_after('restore', Restore.Request(token=token), 'of token')
         for probe in _probes():
             alive_after('probe', probe, 'of')
-        far = codecs.trajectory_to_msg(MultiModeTrajectory(
-            0, np.full((2, 6, 2), 3e38), np.full(2, 0.5)))  # finite: snapped to an anchor
+        far = codecs.trajectory_to_msg(
+            MultiModeTrajectory(0, np.full((2, 6, 2), 3e38), np.full(2, 0.5))
+        )  # finite: snapped to an anchor
         call('probe', Probe.Request(candidates=far, horizon_steps=6, gamma=0.9))
         assert call('snapshot', Snapshot.Request()).success
         # An unforeseen failure inside a handler: an error answer, a logged traceback.
@@ -195,10 +252,18 @@ def test_auto_reset_repeats_the_last_reset_scene_and_late_answers_are_silent() -
     ctx = rclpy.Context()
     ctx.init()
     try:
-        node = SimNode('/auto', context=ctx, parameter_overrides=[
-            Parameter('width', value=32), Parameter('height', value=16),
-            Parameter('scenario_seed', value=3), Parameter('auto_reset', value=True),
-            Parameter('time_limit_steps', value=2), Parameter('lidar_stride', value=0)])
+        node = SimNode(
+            '/auto',
+            context=ctx,
+            parameter_overrides=[
+                Parameter('width', value=32),
+                Parameter('height', value=16),
+                Parameter('scenario_seed', value=3),
+                Parameter('auto_reset', value=True),
+                Parameter('time_limit_steps', value=2),
+                Parameter('lidar_stride', value=0),
+            ],
+        )
         log = _Log()
         node.get_logger = lambda: log
         res = node._on_reset(Reset.Request(scene_id='5', seed=7), Reset.Response())
@@ -235,16 +300,25 @@ def test_what_the_node_keeps_does_not_grow_with_episodes(monkeypatch) -> None:
 
     trims = []
     release = sim_node_module.release_freed_memory
-    monkeypatch.setattr(sim_node_module, 'release_freed_memory',
-                        lambda: trims.append(release()) or True)
+    monkeypatch.setattr(
+        sim_node_module, 'release_freed_memory', lambda: trims.append(release()) or True
+    )
     ctx = rclpy.Context()
     ctx.init()
     try:
-        node = SimNode('/bounded', context=ctx, parameter_overrides=[
-            Parameter('width', value=16), Parameter('height', value=16),
-            Parameter('scenario_seed', value=3), Parameter('auto_reset', value=True),
-            Parameter('time_limit_steps', value=1), Parameter('lidar_stride', value=0),
-            Parameter('max_snapshots', value=4)])
+        node = SimNode(
+            '/bounded',
+            context=ctx,
+            parameter_overrides=[
+                Parameter('width', value=16),
+                Parameter('height', value=16),
+                Parameter('scenario_seed', value=3),
+                Parameter('auto_reset', value=True),
+                Parameter('time_limit_steps', value=1),
+                Parameter('lidar_stride', value=0),
+                Parameter('max_snapshots', value=4),
+            ],
+        )
         node._on_reset(Reset.Request(scene_id='3', seed=0), Reset.Response())
         for _ in range(40):
             for _ in range(6):

@@ -33,16 +33,18 @@ def _mismatched_scene_file(tmp_path: Path) -> Path:
     """A scene whose metadata names scenario 4 but whose actors are scenario 3's."""
     scene = make_scenario(3).build_scene('cpu', 5_000)
     other = make_scenario(4)
-    assert other.agent_sizes.shape != make_scenario(3).agent_sizes.shape or \
-        not np.allclose(other.agent_sizes, make_scenario(3).agent_sizes)
+    assert other.agent_sizes.shape != make_scenario(3).agent_sizes.shape or not np.allclose(
+        other.agent_sizes, make_scenario(3).agent_sizes
+    )
     scene = dataclasses.replace(scene, metadata={**scene.metadata, 'seed': 4})
     path = tmp_path / 'mismatch.gsscene'
     scene.save(path)
     return path
 
 
-def test_a_failed_reset_leaves_the_episode_exactly_as_it_was(session: SimSession,
-                                                              tmp_path: Path) -> None:
+def test_a_failed_reset_leaves_the_episode_exactly_as_it_was(
+    session: SimSession, tmp_path: Path
+) -> None:
     before = (session.sim, session.seed, session.state)
     snap = session.state.map(lambda t: t.clone())
     path = _mismatched_scene_file(tmp_path)
@@ -58,10 +60,10 @@ def test_a_failed_reset_leaves_the_episode_exactly_as_it_was(session: SimSession
 
 def test_seeds_outside_the_state_rng_are_refused(session: SimSession) -> None:
     with pytest.raises(SimSessionError, match=r'seed must be in \[0, 2\^63\)'):
-        session.reset('', 2 ** 63)
+        session.reset('', 2**63)
     with pytest.raises(SimSessionError, match='seed'):
         session.reset('', -1)
-    assert session.reset('', 2 ** 63 - 1).endswith(f'seed {2 ** 63 - 1}')
+    assert session.reset('', 2**63 - 1).endswith(f'seed {2**63 - 1}')
 
 
 def test_probe_requests_are_bounded(session: SimSession) -> None:
@@ -104,6 +106,7 @@ def test_braking_for_stale_actions_keeps_to_the_lane(seed: int) -> None:
     # The speed controller ends the step at the arc's mean speed: 1.5 m/s slower.
     assert np.hypot(*wp) == pytest.approx((v0 - 1.5) * 0.5, rel=0.02)
     import torch
+
     lane = s.sim.lane_keeping_waypoint(s.state, torch.tensor([5.0], dtype=torch.float64))
     assert np.sign(wp[1]) == np.sign(float(lane[0, 1])) or abs(float(lane[0, 1])) < 1e-3
     for _ in range(int(v0 / 1.5) + 2):
@@ -137,8 +140,13 @@ def test_seed_lists_parse_and_bad_ones_say_how_to_write_them() -> None:
     assert parse_seed_list('') == ()
     assert parse_seed_list('7') == (7,)
     assert parse_seed_list('3-5, 9,4') == (3, 4, 5, 9)  # order kept, repeats dropped
-    for bad, match in (('a', 'bad scene seed'), ('3-', 'bad scene seed'), ('-2', 'bad scene'),
-                       ('5-3', 'runs backwards'), ('1.5', 'bad scene seed')):
+    for bad, match in (
+        ('a', 'bad scene seed'),
+        ('3-', 'bad scene seed'),
+        ('-2', 'bad scene'),
+        ('5-3', 'runs backwards'),
+        ('1.5', 'bad scene seed'),
+    ):
         with pytest.raises(ValueError, match=match):
             parse_seed_list(bad)
 
@@ -153,8 +161,9 @@ def test_preload_config_is_checked() -> None:
 
 def test_preloaded_scenes_serve_resets_without_a_build() -> None:
     """A preloaded scene's reset uses the simulator (and Gaussians) built at start-up."""
-    s = SimSession(SimSessionConfig(preload_scenes=(3, 5), max_cached_scenes=2),
-                   nuscenes_rig(32, 16))
+    s = SimSession(
+        SimSessionConfig(preload_scenes=(3, 5), max_cached_scenes=2), nuscenes_rig(32, 16)
+    )
     assert s.preload() >= 0.0
     assert not s.ready  # no episode yet
     built = dict(s._sims)

@@ -29,9 +29,24 @@ GRID = DEFAULT_ANCHOR_GRID
 
 
 def start_sim(spawn, ns: str, *extra: str):
-    proc = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r',
-                  f'__ns:={ns}', '-p', 'width:=64', '-p', 'height:=32',
-                  '-p', 'scenario_seed:=3', '-p', 'max_snapshots:=3', *extra], name='sim')
+    proc = spawn(
+        [
+            executable('gsdrive_sim', 'sim_node'),
+            '--ros-args',
+            '-r',
+            f'__ns:={ns}',
+            '-p',
+            'width:=64',
+            '-p',
+            'height:=32',
+            '-p',
+            'scenario_seed:=3',
+            '-p',
+            'max_snapshots:=3',
+            *extra,
+        ],
+        name='sim',
+    )
     proc.wait_for_output('reset: procedural scenario 3', 120)
     return proc
 
@@ -39,9 +54,16 @@ def start_sim(spawn, ns: str, *extra: str):
 class Client:
     def __init__(self, node, ns: str) -> None:
         t = Topics(ns)
-        self.clients = {n: node.create_client(s, getattr(t, f'srv_{n}')) for n, s in (
-            ('reset', Reset), ('step', Step), ('snapshot', Snapshot), ('restore', Restore),
-            ('probe', Probe))}
+        self.clients = {
+            n: node.create_client(s, getattr(t, f'srv_{n}'))
+            for n, s in (
+                ('reset', Reset),
+                ('step', Step),
+                ('snapshot', Snapshot),
+                ('restore', Restore),
+                ('probe', Probe),
+            )
+        }
         wait_for_services(self.clients.values())
 
     def __call__(self, name: str, request):
@@ -58,9 +80,16 @@ def action(x: float, y: float, stamp_ns: int = 0) -> AnchorActionMsg:
 def candidates(speed: float) -> MultiModeTrajectory:
     """Straight ahead at three speeds, and gentle left / right drifts."""
     t = np.arange(1, 7) * 0.5
-    modes = [np.stack([v * t, d * t], -1) for v, d in
-             ((speed, 0.0), (speed + 2, 0.0), (max(speed - 2, 1), 0.0), (speed, 0.6),
-              (speed, -0.6))]
+    modes = [
+        np.stack([v * t, d * t], -1)
+        for v, d in (
+            (speed, 0.0),
+            (speed + 2, 0.0),
+            (max(speed - 2, 1), 0.0),
+            (speed, 0.6),
+            (speed, -0.6),
+        )
+    ]
     return MultiModeTrajectory(0, np.stack(modes), np.full(len(modes), 0.2))
 
 
@@ -68,9 +97,21 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     ns = '/simsrv'
     sim = start_sim(spawn, ns)
     out = tmp_path / 'episode.mcap'
-    rec = spawn([executable('gsdrive_msgs_py', 'record'), '--ros-args', '-p',
-                 f'output:={out}', '-r', f'__ns:={ns}', '-p', 'source:=sim',
-                 '-p', 'seed:=3'], name='rec')
+    rec = spawn(
+        [
+            executable('gsdrive_msgs_py', 'record'),
+            '--ros-args',
+            '-p',
+            f'output:={out}',
+            '-r',
+            f'__ns:={ns}',
+            '-p',
+            'source:=sim',
+            '-p',
+            'seed:=3',
+        ],
+        name='rec',
+    )
     # Every frame's streams subscribed and receiving (the lockstep sim republishes its
     # start-up observation each second), so the recording has no ragged start.
     for topic in [Topics(ns).image(c) for c in CAMERA_NAMES] + [Topics(ns).odometry]:
@@ -87,8 +128,9 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
 
     def three() -> list:
         out = [call('step', Step.Request(action=action(4.0, 0.3))) for _ in range(3)]
-        return [(r.success, r.reward, r.terminated, r.truncated, r.info.route_progress_m)
-                for r in out]
+        return [
+            (r.success, r.reward, r.terminated, r.truncated, r.info.route_progress_m) for r in out
+        ]
 
     first = three()
     # Every step is published on sim/step_info too, as the service answered it.
@@ -100,8 +142,12 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     assert call('restore', Restore.Request(token=token)).success
     steps, speed, res = 0, 4.0, None
     for _ in range(120):
-        probe = call('probe', Probe.Request(candidates=codecs.trajectory_to_msg(
-            candidates(speed)), horizon_steps=6, gamma=0.9))
+        probe = call(
+            'probe',
+            Probe.Request(
+                candidates=codecs.trajectory_to_msg(candidates(speed)), horizon_steps=6, gamma=0.9
+            ),
+        )
         assert probe.success and len(probe.returns) == 5, probe.message
         best = candidates(speed).points_xy[int(np.argmax(probe.returns))]
         res = call('step', Step.Request(action=action(float(best[0, 0]), float(best[0, 1]))))
@@ -114,9 +160,13 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     # The end of an episode is said, with its outcome (realtime users see it too).
     wait_until(lambda: 'episode ended at step' in sim.output(), 10.0, 'the end-of-episode log')
     info = res.info
-    assert info.step_index == steps and (info.route_complete or info.time_limit
-                                             or info.off_road or info.collided_dynamic
-                                             or info.collided_static)
+    assert info.step_index == steps and (
+        info.route_complete
+        or info.time_limit
+        or info.off_road
+        or info.collided_dynamic
+        or info.collided_static
+    )
     # Bad requests answer errors; the node keeps running.
     after = call('step', Step.Request(action=action(4.0, 0.0)))
     assert not after.success and 'reset' in after.message
@@ -131,12 +181,16 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     assert 'evicted' in call('restore', Restore.Request(token=tokens[0])).message
     bad = codecs.trajectory_to_msg(candidates(4.0))
     bad.points_xy[0] = math.inf
-    assert 'NaN/inf' in call('probe', Probe.Request(candidates=bad, horizon_steps=6,
-                                                    gamma=0.9)).message
+    assert (
+        'NaN/inf'
+        in call('probe', Probe.Request(candidates=bad, horizon_steps=6, gamma=0.9)).message
+    )
     huge = codecs.trajectory_to_msg(candidates(4.0))
-    assert 'horizon in [1, 64]' in call('probe', Probe.Request(
-        candidates=huge, horizon_steps=100_000, gamma=0.9)).message
-    assert 'seed must be in' in call('reset', Reset.Request(scene_id='3', seed=2 ** 63)).message
+    assert (
+        'horizon in [1, 64]'
+        in call('probe', Probe.Request(candidates=huge, horizon_steps=100_000, gamma=0.9)).message
+    )
+    assert 'seed must be in' in call('reset', Reset.Request(scene_id='3', seed=2**63)).message
     assert call('step', Step.Request(action=action(4.0, 0.0))).success
     # Parameters are read at start-up: setting one is refused, not silently ignored.
     params = AsyncParameterClient(rclpy_node, f'{ns}/gsdrive_sim')  # unique per namespace
@@ -163,8 +217,13 @@ def test_episode_through_services_recorded(spawn, rclpy_node, tmp_path: Path) ->
     assert counts[t.camera_rig] >= 1 and counts[t.route] >= 1
     reader = EpisodeReader(out, topics=t)
     frames = list(reader)
-    assert len(frames) >= steps - 2, (len(frames), steps, reader.frames_dropped,
-                                      reader.episodes, counts)
+    assert len(frames) >= steps - 2, (
+        len(frames),
+        steps,
+        reader.frames_dropped,
+        reader.episodes,
+        counts,
+    )
     assert frames[-1].images['front'].shape == (32, 64, 3)
     assert read_episode_info(out).source == 'sim'
 
@@ -182,8 +241,11 @@ def test_lockstep_follows_stamped_actions(spawn, rclpy_node) -> None:
     stamp = codecs.stamp_to_ns(odoms[-1].header.stamp)
     pub.publish(action(4.0, 0.0, stamp - 500_000_000))  # stale: ignored
     pub.publish(action(4.0, 0.0, stamp))
-    wait_until(lambda: codecs.stamp_to_ns(odoms[-1].header.stamp) == stamp + 500_000_000, 30,
-               'the step the action asked for')
+    wait_until(
+        lambda: codecs.stamp_to_ns(odoms[-1].header.stamp) == stamp + 500_000_000,
+        30,
+        'the step the action asked for',
+    )
     wait_until(lambda: 'ignoring action for stamp' in sim.output(), 10, 'stale action log')
     assert sim.stop(signal.SIGTERM) == 0, sim.output()
 
@@ -192,12 +254,25 @@ def test_realtime_brakes_without_actions(spawn, rclpy_node) -> None:
     ns = '/simrt'
     # Reactive agents yield to the stopping ego (replayed ones could rear-end it and end
     # the episode early).
-    sim = start_sim(spawn, ns, '-p', 'mode:=realtime', '-p', 'rate_hz:=8.0',
-                    '-p', 'stale_action_timeout_s:=0.2', '-p', 'reactive_agents:=true')
+    sim = start_sim(
+        spawn,
+        ns,
+        '-p',
+        'mode:=realtime',
+        '-p',
+        'rate_hz:=8.0',
+        '-p',
+        'stale_action_timeout_s:=0.2',
+        '-p',
+        'reactive_agents:=true',
+    )
     odoms: list[Odometry] = []
     rclpy_node.create_subscription(Odometry, Topics(ns).odometry, odoms.append, RELIABLE_QOS)
-    wait_until(lambda: len(odoms) >= 8 and odoms[-1].twist.twist.linear.x < 0.5, 60,
-               'realtime steps that brake to a stop')
+    wait_until(
+        lambda: len(odoms) >= 8 and odoms[-1].twist.twist.linear.x < 0.5,
+        60,
+        'realtime steps that brake to a stop',
+    )
     speeds = [o.twist.twist.linear.x for o in odoms]
     assert speeds[-1] < 0.5 and speeds[-1] <= speeds[0]
     assert 'braking' in sim.output()
@@ -218,10 +293,16 @@ def test_lockstep_republishes_the_sent_messages_without_rendering_again() -> Non
     ctx.init()
     try:
         ns = '/republish_inproc'
-        node = SimNode(ns, context=ctx, parameter_overrides=[
-            Parameter('width', value=32),
-            Parameter('height', value=16), Parameter('scenario_seed', value=3),
-            Parameter('lockstep_republish_s', value=0.2)])
+        node = SimNode(
+            ns,
+            context=ctx,
+            parameter_overrides=[
+                Parameter('width', value=32),
+                Parameter('height', value=16),
+                Parameter('scenario_seed', value=3),
+                Parameter('lockstep_republish_s', value=0.2),
+            ],
+        )
         renders = []
         render = node.session.render_sensors
         node.session.render_sensors = lambda stride: renders.append(1) or render(stride)
@@ -230,8 +311,11 @@ def test_lockstep_republishes_the_sent_messages_without_rendering_again() -> Non
         topic = t.image(node.rig.cameras[0].name)
         got: list[tuple[int, bytes]] = []
         listener.create_subscription(
-            Image, topic, lambda m: got.append((codecs.stamp_to_ns(m.header.stamp),
-                                                bytes(m.data))), publisher_qos(t, topic))
+            Image,
+            topic,
+            lambda m: got.append((codecs.stamp_to_ns(m.header.stamp), bytes(m.data))),
+            publisher_qos(t, topic),
+        )
         executor = SingleThreadedExecutor(context=ctx)
         executor.add_node(node)
         executor.add_node(listener)
@@ -259,18 +343,29 @@ def test_preload_scenes_parameter_builds_them_before_the_services() -> None:
     ctx.init()
     try:
         for value, seeds in (('3-4,6', [3, 4, 6]), (7, [7])):
-            node = SimNode('/preload', context=ctx, parameter_overrides=[
-                Parameter('width', value=32),
-                Parameter('height', value=16), Parameter('max_cached_scenes', value=3),
-                Parameter('preload_scenes', value=value)])
+            node = SimNode(
+                '/preload',
+                context=ctx,
+                parameter_overrides=[
+                    Parameter('width', value=32),
+                    Parameter('height', value=16),
+                    Parameter('max_cached_scenes', value=3),
+                    Parameter('preload_scenes', value=value),
+                ],
+            )
             assert sorted(node.session._sims) == seeds
             assert not node.session.ready  # the first episode still starts from a timer
             node.destroy_node()
         for value, match in (('3,x', 'bad scene seed'), ('0-9', 'more than max_cached')):
             with pytest.raises(ValueError, match=match):
-                SimNode('/preload_bad', context=ctx, parameter_overrides=[
-                    Parameter('max_cached_scenes', value=3),
-                    Parameter('preload_scenes', value=value)])
+                SimNode(
+                    '/preload_bad',
+                    context=ctx,
+                    parameter_overrides=[
+                        Parameter('max_cached_scenes', value=3),
+                        Parameter('preload_scenes', value=value),
+                    ],
+                )
     finally:
         ctx.try_shutdown()
 
@@ -291,8 +386,16 @@ def test_reward_parameters_set_the_base_reward(spawn, rclpy_node) -> None:
     assert res.reward == 0.0 and res.info.route_progress_m > 0
     assert sim.stop() == 0, sim.output()
 
-    bad = spawn([executable('gsdrive_sim', 'sim_node'), '--ros-args', '-r',
-                 '__ns:=/simreward_bad', '-p', 'reward.collision_penalty:=-1.0'],
-                name='sim_bad')
+    bad = spawn(
+        [
+            executable('gsdrive_sim', 'sim_node'),
+            '--ros-args',
+            '-r',
+            '__ns:=/simreward_bad',
+            '-p',
+            'reward.collision_penalty:=-1.0',
+        ],
+        name='sim_bad',
+    )
     assert bad.popen.wait(timeout=120) == 2
     assert 'collision_penalty' in bad.output()

@@ -41,8 +41,9 @@ def test_what_it_keeps_does_not_grow_with_episodes() -> None:
         store.new_episode()
         tokens = [store.put(i) for i in range(3)]
     assert len(store) == 2 and store.episode == 2000
-    sizes = [len(v) for v in vars(store).values() if hasattr(v, '__len__')
-             and not isinstance(v, str)]
+    sizes = [
+        len(v) for v in vars(store).values() if hasattr(v, '__len__') and not isinstance(v, str)
+    ]
     assert max(sizes) <= 2, vars(store).keys()
     with pytest.raises(SnapshotError, match='evicted'):
         store.get(tokens[0])

@@ -16,8 +16,12 @@ from gsdrive_msgs_py.core import TRAJECTORY_SPEC, nuscenes_rig
 from gsdrive_sim.core.sim import SimConfig, Simulator, probe_rng_key
 from gsdrive_sim.core.state import SIM_EPOCH_NS, SimState, rng_key_from_seed, rng_uniform
 
-NOISY = SimConfig(action_noise_m=0.05, reset_lateral_noise_m=0.1, reset_speed_noise_mps=0.2,
-                  scene_n_gaussians=8_000)
+NOISY = SimConfig(
+    action_noise_m=0.05,
+    reset_lateral_noise_m=0.1,
+    reset_speed_noise_mps=0.2,
+    scene_n_gaussians=8_000,
+)
 
 
 def _actions(sim: Simulator, state: SimState, n: int) -> list[torch.Tensor]:
@@ -79,24 +83,35 @@ COMPILED = dataclasses.replace(NOISY, compile_probe=True)
 COMPILED_H = 3
 
 
-def _in_ego_frame(points_xy: np.ndarray,  # [N, 2] world [m]
-                  state: SimState) -> np.ndarray:  # [N, 2] ego frame of element 0
+def _in_ego_frame(
+    points_xy: np.ndarray,  # [N, 2] world [m]
+    state: SimState,
+) -> np.ndarray:  # [N, 2] ego frame of element 0
     x, y = state.ego_xy_m[0].tolist()
     yaw = float(state.ego_yaw_rad[0])
     d = points_xy - np.array([x, y])
-    return np.stack([np.cos(yaw) * d[:, 0] + np.sin(yaw) * d[:, 1],
-                     -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1]], axis=1)
+    return np.stack(
+        [
+            np.cos(yaw) * d[:, 0] + np.sin(yaw) * d[:, 1],
+            -np.sin(yaw) * d[:, 0] + np.cos(yaw) * d[:, 1],
+        ],
+        axis=1,
+    )
 
 
-def _world_targets(traj: np.ndarray,  # [T, 2] ego frame of state
-                   state: SimState, horizon: int) -> np.ndarray:  # [H, 2] world [m]
+def _world_targets(
+    traj: np.ndarray,  # [T, 2] ego frame of state
+    state: SimState,
+    horizon: int,
+) -> np.ndarray:  # [H, 2] world [m]
     """Each probe step's target, by hand: the trajectory in the world frame, then on at the
     velocity of its last segment."""
     x, y = state.ego_xy_m[0].tolist()
     yaw = float(state.ego_yaw_rad[0])
     c, s = np.cos(yaw), np.sin(yaw)
-    world = np.stack([x + c * traj[:, 0] - s * traj[:, 1],
-                      y + s * traj[:, 0] + c * traj[:, 1]], axis=1)
+    world = np.stack(
+        [x + c * traj[:, 0] - s * traj[:, 1], y + s * traj[:, 0] + c * traj[:, 1]], axis=1
+    )
     step = world[-1] - world[-2]
     extra = [world[-1] + j * step for j in range(1, horizon - len(world) + 1)]
     return np.concatenate([world, np.array(extra).reshape(-1, 2)])[:horizon]
@@ -117,8 +132,10 @@ def test_probe_equals_k_real_rollouts_of_the_anchors_it_reports(reactive: bool) 
     lateral = torch.linspace(-0.8, 0.8, k, dtype=torch.float64)
     traj = base[:, None].repeat(1, k, 1, 1)  # [B, K, T, 2]
     traj[..., 1] += lateral[None, :, None] * torch.arange(1, t + 1, dtype=torch.float64)
-    traj[1, 3] = torch.tensor([0.5, 6.0], dtype=torch.float64) * torch.arange(
-        1, t + 1, dtype=torch.float64)[:, None]  # sharp left: leaves the road
+    traj[1, 3] = (
+        torch.tensor([0.5, 6.0], dtype=torch.float64)
+        * torch.arange(1, t + 1, dtype=torch.float64)[:, None]
+    )  # sharp left: leaves the road
     gamma = 0.9
     returns, actions = sim.probe(state, traj, h, gamma, return_actions=True)
     assert returns.shape == (b, k) and actions.shape == (b, k, h, 2)
@@ -138,7 +155,7 @@ def test_probe_equals_k_real_rollouts_of_the_anchors_it_reports(reactive: bool) 
             for hi in range(h):
                 # The anchors are the nearest to the candidate's target in the ego frame of
                 # the state they are executed from.
-                ix, iy = grid.nearest(*_in_ego_frame(targets[hi:hi + 1], s).T)
+                ix, iy = grid.nearest(*_in_ego_frame(targets[hi : hi + 1], s).T)
                 assert actions[bi, ki, hi].tolist() == [int(ix[0]), int(iy[0])]
                 s, out = sim.step(s, sim.waypoint_from_action(actions[bi, ki, hi][None]))
                 assert not bool(out.info.route_complete[0]) and not bool(s.truncated[0])
@@ -166,8 +183,8 @@ def test_continuous_probe_equals_k_real_rollouts_of_its_targets() -> None:
             targets = _world_targets(traj[bi, ki].numpy(), s, h)
             total = 0.0
             for hi in range(h):
-                s, out = sim.step(s, torch.as_tensor(_in_ego_frame(targets[hi:hi + 1], s)))
-                total += 0.9 ** hi * float(out.reward[0])
+                s, out = sim.step(s, torch.as_tensor(_in_ego_frame(targets[hi : hi + 1], s)))
+                total += 0.9**hi * float(out.reward[0])
             assert float(returns[bi, ki]) == pytest.approx(total, abs=1e-9)
     targets = sim.probe_waypoints_world(state, traj, h)  # beyond T: the last segment's pace
     torch.testing.assert_close(targets[:, :, t], 2 * targets[:, :, t - 1] - targets[:, :, t - 2])
@@ -188,21 +205,25 @@ def test_one_compiled_probe_graph_serves_every_scenario_and_batch(reactive: bool
     # continuous execution is the same `_rollout` code behind one branch; its eager
     # probe is tested against real rollouts above.
     from torch._dynamo.utils import counters
+
     compiled = COMPILED
     assert compiled.probe_execution == 'anchors'
     first = Simulator(scenario(4, reactive), compiled)
     first.probe(*_probe_inputs(first, [1, 2], 4), COMPILED_H, 0.9)  # compiles unless done
     graphs = counters['stats']['unique_graphs']
     other = Simulator(scenario(11, reactive), compiled)
-    sizes = [(s.agent_sizes.shape[0], s.obstacle_boxes.shape[0], s.route_xy.shape[0])
-             for s in (first, other)]
+    sizes = [
+        (s.agent_sizes.shape[0], s.obstacle_boxes.shape[0], s.route_xy.shape[0])
+        for s in (first, other)
+    ]
     assert sizes[0] != sizes[1]  # other agents, obstacles and route: other tensor shapes
     state, traj = _probe_inputs(other, [5, 6, 7], 3)
     got = other.probe(state, traj, COMPILED_H, 0.5)
     assert counters['stats']['unique_graphs'] == graphs  # no recompilation
     eager = Simulator(scenario(11, reactive), dataclasses.replace(compiled, compile_probe=False))
-    torch.testing.assert_close(got, eager.probe(state, traj, COMPILED_H, 0.5), rtol=1e-12,
-                               atol=1e-12)
+    torch.testing.assert_close(
+        got, eager.probe(state, traj, COMPILED_H, 0.5), rtol=1e-12, atol=1e-12
+    )
     got_actions = other.probe(state, traj, COMPILED_H, 0.5, return_actions=True).actions
     assert counters['stats']['unique_graphs'] == graphs
     want = eager.probe(state, traj, COMPILED_H, 0.5, return_actions=True).actions
@@ -248,6 +269,7 @@ def test_bad_inputs_raise_value_errors() -> None:
 
 def test_the_node_session_passes_compile_probe_to_the_simulator() -> None:
     from gsdrive_sim.core.session import SimSession, SimSessionConfig
+
     for flag in (False, True):
         session = SimSession(SimSessionConfig(compile_probe=flag), nuscenes_rig(64, 32))
         session.reset('', 0)
@@ -295,11 +317,14 @@ def test_fast_crossing_cars_collide_between_step_ends() -> None:
     def agent_box(pose: torch.Tensor) -> torch.Tensor:
         return torch.stack([pose[0], pose[1], size[0], size[1], pose[2]])
 
-    start_hit = boxes_overlap(ego_box(state.ego_xy_m[0], state.ego_yaw_rad[0], sim.vehicle),
-                              agent_box(state.agent_pose[0, 0]))
+    start_hit = boxes_overlap(
+        ego_box(state.ego_xy_m[0], state.ego_yaw_rad[0], sim.vehicle),
+        agent_box(state.agent_pose[0, 0]),
+    )
     new, out = sim.step(state, wp)
-    end_hit = boxes_overlap(ego_box(new.ego_xy_m[0], new.ego_yaw_rad[0], sim.vehicle),
-                            agent_box(new.agent_pose[0, 0]))
+    end_hit = boxes_overlap(
+        ego_box(new.ego_xy_m[0], new.ego_yaw_rad[0], sim.vehicle), agent_box(new.agent_pose[0, 0])
+    )
     # Both ends apart (an end-of-step test would let them pass through each other) ...
     assert not bool(start_hit) and not bool(end_hit)
     assert float(new.ego_speed_mps[0]) == pytest.approx(20.0)

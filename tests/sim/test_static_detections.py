@@ -53,7 +53,7 @@ def test_parked_cars_and_cones_are_detections_at_rest(sim: Simulator) -> None:
     np.testing.assert_array_equal(dets.track_id[static], STATIC_TRACK_ID_BASE + near)
     # Agents keep their ids (agent index + 1) and come first.
     assert (dets.track_id[~static] < STATIC_TRACK_ID_BASE).all() and (~static).sum() >= 1
-    assert not static[:(~static).sum()].any()
+    assert not static[: (~static).sum()].any()
     names = {'parked_car': 'car', 'cone': 'cone', 'barrier': 'barrier', 'bin': 'other'}
     yaw0 = float(state.ego_yaw_rad[0])
     c, s = math.cos(yaw0), math.sin(yaw0)
@@ -64,11 +64,13 @@ def test_parked_cars_and_cones_are_detections_at_rest(sim: Simulator) -> None:
         assert dets.category[k] in AGENT_CATEGORIES
         np.testing.assert_array_equal(dets.velocity_mps[k], 0.0)
         dx, dy = o[0] - x0, o[1] - y0
-        np.testing.assert_allclose(dets.center_m[k], [c * dx + s * dy, -s * dx + c * dy,
-                                                      o[2] + 0.5 * o[5]], atol=1e-9)
+        np.testing.assert_allclose(
+            dets.center_m[k], [c * dx + s * dy, -s * dx + c * dy, o[2] + 0.5 * o[5]], atol=1e-9
+        )
         np.testing.assert_allclose(dets.size_m[k], o[3:6])
-        assert math.isclose(math.remainder(dets.yaw_rad[k] - (o[6] - yaw0), math.tau), 0.0,
-                            abs_tol=1e-9)
+        assert math.isclose(
+            math.remainder(dets.yaw_rad[k] - (o[6] - yaw0), math.tau), 0.0, abs_tol=1e-9
+        )
     assert dets.score.tolist() == [1.0] * len(dets)
     # Without the static rows the detections are the agents alone, as before.
     agents = agent_detections(dets)
@@ -103,8 +105,9 @@ def test_static_rows_reach_the_policy_only_with_the_flag(sim: Simulator) -> None
     n_agents = int((dets.track_id < STATIC_TRACK_ID_BASE).sum())
     old = observation_from_core(None, None, ego, route, dets, get_config('image_free'))
     assert old.detections.shape[1] == n_agents and old.road_edges is None
-    agents_only = observation_from_core(None, None, ego, route, agent_detections(dets),
-                                        get_config('image_free'))
+    agents_only = observation_from_core(
+        None, None, ego, route, agent_detections(dets), get_config('image_free')
+    )
     np.testing.assert_array_equal(old.detections.numpy(), agents_only.detections.numpy())
     new = observation_from_core(None, None, ego, route, dets, get_config('image_free_map'))
     assert new.detections.shape[1] == len(dets)
@@ -132,9 +135,14 @@ def test_route_edges_codec_round_trip(sim: Simulator) -> None:
     assert codecs.route_with_edges(plain, left, right) == route
     with pytest.raises(ValueError, match='points'):
         codecs.route_with_edges(Route(route.stamp_ns, route.points_xy[:-1]), left, right)
-    late = codecs.route_edges_to_paths(Route(route.stamp_ns + 1, route.points_xy,
-                                             left_edge_xy=route.left_edge_xy,
-                                             right_edge_xy=route.right_edge_xy))
+    late = codecs.route_edges_to_paths(
+        Route(
+            route.stamp_ns + 1,
+            route.points_xy,
+            left_edge_xy=route.left_edge_xy,
+            right_edge_xy=route.right_edge_xy,
+        )
+    )
     with pytest.raises(ValueError, match='stamped'):
         codecs.route_with_edges(plain, *late)
     with pytest.raises(ValueError, match='no road edges'):
@@ -143,8 +151,15 @@ def test_route_edges_codec_round_trip(sim: Simulator) -> None:
 
 def test_recorded_episode_holds_the_static_detections(tmp_path: Path, sim: Simulator) -> None:
     path = tmp_path / 'ep.mcap'
-    record_scenario(SEED, path, 64, 32, sim_config=SimConfig(scene_n_gaussians=5_000),
-                    max_steps=2, lidar_stride=0)
+    record_scenario(
+        SEED,
+        path,
+        64,
+        32,
+        sim_config=SimConfig(scene_n_gaussians=5_000),
+        max_steps=2,
+        lidar_stride=0,
+    )
     frames = list(EpisodeReader(path))
     assert len(frames) == 3
     state = sim.reset(0)
@@ -160,8 +175,15 @@ def test_recorded_episode_holds_the_static_detections(tmp_path: Path, sim: Simul
 def _straight_road() -> RoadMap:
     """A straight road along +x: drivable y in [-3.5, 7.0] for x in [-20, 200]."""
     poly = np.array([[-20.0, -3.5], [200.0, -3.5], [200.0, 7.0], [-20.0, 7.0]])
-    return RoadMap((poly,), (), np.zeros((0, 7)), (), np.zeros((0, 3)),
-                   np.zeros(0, dtype=np.int64), np.zeros(0))
+    return RoadMap(
+        (poly,),
+        (),
+        np.zeros((0, 7)),
+        (),
+        np.zeros((0, 3)),
+        np.zeros(0, dtype=np.int64),
+        np.zeros(0),
+    )
 
 
 def test_edge_offsets_on_a_hand_made_straight_road() -> None:
@@ -205,13 +227,18 @@ def test_sim_observation_road_edges_on_a_hand_made_corridor() -> None:
     c = base.route_xy
     n = polyline_normals(c)
     corridor = np.concatenate([c + 6.0 * n, (c - 3.0 * n)[::-1]])
-    road = dataclasses.replace(base.road_map, drivable_polygons=(corridor,),
-                               obstacles=np.zeros((0, 7)), obstacle_categories=())
+    road = dataclasses.replace(
+        base.road_map,
+        drivable_polygons=(corridor,),
+        obstacles=np.zeros((0, 7)),
+        obstacle_categories=(),
+    )
     sim = Simulator(dataclasses.replace(base, road_map=road))
     state = sim.reset(0)
     obs = sim.observation(state)
-    assert obs.detections_mask.sum() == (sim.detections(state).track_id
-                                         < STATIC_TRACK_ID_BASE).sum()
+    assert (
+        obs.detections_mask.sum() == (sim.detections(state).track_id < STATIC_TRACK_ID_BASE).sum()
+    )
     width = np.linalg.norm(obs.road_edges - obs.route[:, None, :], axis=-1)  # [R, 2]
     np.testing.assert_allclose(width[:, 0], 6.0, atol=2 * RES_M)
     np.testing.assert_allclose(width[:, 1], 3.0, atol=2 * RES_M)
@@ -221,8 +248,9 @@ def test_sim_observation_road_edges_on_a_hand_made_corridor() -> None:
     assert (cross(obs.road_edges[:, 0] - obs.route) > 0).all()
     assert (cross(obs.road_edges[:, 1] - obs.route) < 0).all()
     # The policy's edges from the same route agree with the corridor too.
-    pol = observation_from_core(None, None, sim.ego_state(state), sim.route(state), None,
-                                get_config('image_free_map'))
+    pol = observation_from_core(
+        None, None, sim.ego_state(state), sim.route(state), None, get_config('image_free_map')
+    )
     pw = np.linalg.norm((pol.road_edges[0] - pol.route[0][:, None, :]).numpy(), axis=-1)
     np.testing.assert_allclose(pw[:, 0], 6.0, atol=2 * RES_M)
     np.testing.assert_allclose(pw[:, 1], 3.0, atol=2 * RES_M)

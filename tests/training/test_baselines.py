@@ -59,12 +59,18 @@ def test_gsdrive_is_the_trainer_defaults() -> None:
 
 def test_each_method_differs_from_gsdrive_exactly_where_it_should() -> None:
     gs = method_spec('gsdrive', BASE)
-    rad_reward = {f'{where}.reward.{k}' for where in ('backend', 'ros')
-                  for k in diff(rad_reward_config(), RewardConfig())}
-    expected_args = {'ppo': {'rl.probe', 'reward.w_probe'},
-                     'ppo_shuffled': {'rl.probe', 'reward.w_probe', 'rl.shuffle_advantages'},
-                     'rad': {'rl.probe', 'reward.w_probe'} | rad_reward, 'direct_head': set(),
-                     'gsdrive': set()}
+    rad_reward = {
+        f'{where}.reward.{k}'
+        for where in ('backend', 'ros')
+        for k in diff(rad_reward_config(), RewardConfig())
+    }
+    expected_args = {
+        'ppo': {'rl.probe', 'reward.w_probe'},
+        'ppo_shuffled': {'rl.probe', 'reward.w_probe', 'rl.shuffle_advantages'},
+        'rad': {'rl.probe', 'reward.w_probe'} | rad_reward,
+        'direct_head': set(),
+        'gsdrive': set(),
+    }
     assert set(expected_args) == set(TRAINED_METHODS)
     for name, fields in expected_args.items():
         spec = method_spec(name, BASE)
@@ -85,14 +91,27 @@ def test_each_method_differs_from_gsdrive_exactly_where_it_should() -> None:
 def test_rad_reward_keeps_only_the_four_events() -> None:
     rad, default = rad_reward_config(), RewardConfig()
     assert diff(rad, default) == {
-        'survival_bonus', 'progress_per_m', 'completion_bonus', 'collision_penalty',
-        'off_road_penalty', 'off_route_penalty', 'deviation_penalty_per_m',
-        'heading_penalty_per_rad', 'accel_penalty_per_mps2', 'jerk_penalty_per_mps3'}
+        'survival_bonus',
+        'progress_per_m',
+        'completion_bonus',
+        'collision_penalty',
+        'off_road_penalty',
+        'off_route_penalty',
+        'deviation_penalty_per_m',
+        'heading_penalty_per_rad',
+        'accel_penalty_per_mps2',
+        'jerk_penalty_per_mps3',
+    }
     assert rad.max_deviation_m == default.max_deviation_m  # the evaluation's threshold
     assert rad.wrong_way_rad == default.wrong_way_rad
     assert rad_reward_config(2.0, 3.0, 0.7) == dataclasses.replace(
-        rad, collision_penalty=2.0, off_road_penalty=2.0, off_route_penalty=2.0,
-        max_deviation_m=3.0, wrong_way_rad=0.7)
+        rad,
+        collision_penalty=2.0,
+        off_road_penalty=2.0,
+        off_route_penalty=2.0,
+        max_deviation_m=3.0,
+        wrong_way_rad=0.7,
+    )
     with pytest.raises(ValueError, match='penalty'):
         rad_reward_config(0.0)
 
@@ -113,24 +132,28 @@ def test_rad_reward_on_hand_built_steps() -> None:
     route = RouteEvents(lateral, heading, complete, torch.full((9,), 10.0, dtype=torch.float64))
     accel = torch.tensor([[4.0, 3.0]], dtype=torch.float64).expand(9, 2)  # past comfortable
     cfg = rad_reward_config(penalty=1.0)
-    terms, _ = base_reward(progress, dyn, static, road, route, accel, torch.zeros(9, 2), 0.5,
-                           cfg)
+    terms, _ = base_reward(progress, dyn, static, road, route, accel, torch.zeros(9, 2), 0.5, cfg)
     expected = torch.tensor([0.0, -1, -1, 0, -1, -1, -2, -1, 0], dtype=torch.float64)
     assert torch.equal(terms.total(), expected)
-    # Every event ends the episode (the sim terminates on these flags, `Simulator._transition`).
+    # Every event ends the episode (the sim terminates on these flags, `step.transition`).
     deviated, wrong_way = off_route(route, cfg)
     ends = dyn | static | road | deviated | wrong_way
     assert ends.tolist() == [f, t, t, f, t, t, t, t, f]
     # The default reward pays the same clean step (the comparison changes only the reward).
-    default, _ = base_reward(progress, dyn, static, road, route, accel, torch.zeros(9, 2), 0.5,
-                             RewardConfig())
+    default, _ = base_reward(
+        progress, dyn, static, road, route, accel, torch.zeros(9, 2), 0.5, RewardConfig()
+    )
     # survival + progress - accel (|a| 5 past 2) - jerk (|a - 0| / 0.5 s = 10 past 4).
     assert math.isclose(float(default.total()[0]), 0.2 + 0.2 * 5 - 0.05 * 3 - 0.02 * 6)
 
 
 def test_rad_backend_trains_on_the_event_reward() -> None:
-    spec = method_spec('rad', dataclasses.replace(BASE, ppo=dataclasses.replace(
-        BASE.ppo, num_envs=2, num_steps=2, minibatch_size=2)))
+    spec = method_spec(
+        'rad',
+        dataclasses.replace(
+            BASE, ppo=dataclasses.replace(BASE.ppo, num_envs=2, num_steps=2, minibatch_size=2)
+        ),
+    )
     assert spec.args.backend.reward == spec.args.ros.reward == rad_reward_config()
     policy = GSDrivePolicy(get_config('image_free'), seed=0)
     backend = InProcessBackend(spec.args.backend, 2, policy.cfg, None, 0)
@@ -153,8 +176,9 @@ def test_reward_parameter_words_are_doubles_of_every_field() -> None:
     assert dict(w.split(':=') for w in tiny[1::2])['reward.jerk_penalty_per_mps3'] == '1.0e-05'
     for text in values.values():
         assert '.' in text.partition('e')[0], text
-    assert {k.removeprefix('reward.'): float(v) for k, v in values.items()} == \
-        dataclasses.asdict(rad_reward_config(penalty=2.0))
+    assert {k.removeprefix('reward.'): float(v) for k, v in values.items()} == dataclasses.asdict(
+        rad_reward_config(penalty=2.0)
+    )
 
 
 def test_direct_head_policy_has_no_trajectory_logits() -> None:

@@ -35,16 +35,25 @@ def assert_same_observation(a: Observation, b: Observation) -> None:
             torch.testing.assert_close(x, y, atol=2e-5, rtol=1e-5, msg=name)
     assert a.detection_mask.sum(1).tolist() == b.detection_mask.sum(1).tolist()
     for i in range(a.batch_size):
-        torch.testing.assert_close(a.detections[i][a.detection_mask[i]],
-                                   b.detections[i][b.detection_mask[i]], atol=2e-5, rtol=1e-5)
+        torch.testing.assert_close(
+            a.detections[i][a.detection_mask[i]],
+            b.detections[i][b.detection_mask[i]],
+            atol=2e-5,
+            rtol=1e-5,
+        )
 
 
-def pair(config: str, scene_count: int = 3, rig: object = None,
-         ) -> tuple[InProcessBackend, BatchedInProcessBackend]:
+def pair(
+    config: str,
+    scene_count: int = 3,
+    rig: object = None,
+) -> tuple[InProcessBackend, BatchedInProcessBackend]:
     cfg = BackendConfig(scene_count=scene_count, time_limit_steps=5)
     pc = get_config(config)
-    return (InProcessBackend(cfg, N, pc, rig, seed=3),
-            BatchedInProcessBackend(cfg, N, pc, rig, seed=3))
+    return (
+        InProcessBackend(cfg, N, pc, rig, seed=3),
+        BatchedInProcessBackend(cfg, N, pc, rig, seed=3),
+    )
 
 
 @pytest.mark.parametrize('config', ['tiny_state', 'tiny_state_map', 'image_free_map'])
@@ -60,8 +69,10 @@ def test_batched_acting_equals_per_env_acting(config: str) -> None:
         pa, pb = policy.act(oa), policy.act(ob)  # one forward for all N envs
         torch.testing.assert_close(pa.logits_x, pb.logits_x, atol=1e-4, rtol=1e-4)
         torch.testing.assert_close(pa.value, pb.value, atol=1e-4, rtol=1e-4)
-        actions = torch.stack([torch.randint(40, 80, (N,), generator=g),
-                               torch.randint(20, 40, (N,), generator=g)], dim=1)
+        actions = torch.stack(
+            [torch.randint(40, 80, (N,), generator=g), torch.randint(20, 40, (N,), generator=g)],
+            dim=1,
+        )
         ra, rb = per_env.step(actions), batched.step(actions)
         torch.testing.assert_close(ra.reward, rb.reward)
         for key in ('terminated', 'truncated', 'steps_left', 'episode_length'):
@@ -88,13 +99,17 @@ def test_batched_observations_with_cameras() -> None:
 
 
 def test_trainer_rollouts_match(tmp_path: Path) -> None:
-    args = Args(out_dir=tmp_path, init=None, progress=False, config='tiny_state',
-                ppo=PPOConfig(num_envs=4, num_steps=4, value_warmup_updates=0),
-                backend=BackendConfig(scene_count=2, time_limit_steps=5))
+    args = Args(
+        out_dir=tmp_path,
+        init=None,
+        progress=False,
+        config='tiny_state',
+        ppo=PPOConfig(num_envs=4, num_steps=4, value_warmup_updates=0),
+        backend=BackendConfig(scene_count=2, time_limit_steps=5),
+    )
     rollouts = []
     for batched in (False, True):
-        run = dataclasses.replace(args, backend=dataclasses.replace(args.backend,
-                                                                    batched=batched))
+        run = dataclasses.replace(args, backend=dataclasses.replace(args.backend, batched=batched))
         policy = GSDrivePolicy(get_config('tiny_state'), seed=0)
         backend = make_backend(run, policy.cfg, None)
         assert isinstance(backend, BatchedInProcessBackend) == batched
@@ -112,8 +127,10 @@ def test_scene_groups_share_a_scene_and_draw_uniformly() -> None:
     both back ends give the same groups for a seed; an env id outside a group of G fails."""
     cfg = BackendConfig(scene_count=4, time_limit_steps=3, envs_per_scene=3)
     pc = get_config('tiny_state')
-    per_env, batched = (InProcessBackend(cfg, N, pc, seed=5),
-                        BatchedInProcessBackend(cfg, N, pc, seed=5))
+    per_env, batched = (
+        InProcessBackend(cfg, N, pc, seed=5),
+        BatchedInProcessBackend(cfg, N, pc, seed=5),
+    )
     for be in (per_env, batched):
         be.reset()
         assert be.scene_seeds[0] == be.scene_seeds[1] == be.scene_seeds[2]
@@ -140,8 +157,9 @@ def test_reset_noise_starts_a_scenes_episodes_apart() -> None:
     assert len(set(be.scene_seeds)) == 1
     xy = torch.stack([be.states[i].ego_xy_m[0] for i in range(N)])
     assert float(xy[:, 0].std() + xy[:, 1].std()) > 0.05  # apart, on one scene
-    quiet = BatchedInProcessBackend(dataclasses.replace(cfg, reset_lateral_noise_m=0.0), N,
-                                    get_config('tiny_state'), seed=0)
+    quiet = BatchedInProcessBackend(
+        dataclasses.replace(cfg, reset_lateral_noise_m=0.0), N, get_config('tiny_state'), seed=0
+    )
     quiet.reset()
     q = torch.stack([quiet.states[i].ego_xy_m[0] for i in range(N)])
     assert torch.equal(q, q[:1].expand_as(q))
@@ -151,6 +169,7 @@ def test_reset_noise_starts_a_scenes_episodes_apart() -> None:
 def test_hazard_scenes_join_the_pool() -> None:
     from gsdrive_sim.core.scenario import split_seeds
     from training.rl.backend import scene_pool
+
     pool = scene_pool('train', 3, 'X', hazard_count=2).tolist()
     assert pool == list(split_seeds('train')[:3]) + list(split_seeds('hazard_train')[:2])
     assert scene_pool('train', 3, 'X').tolist() == list(split_seeds('train')[:3])
@@ -173,8 +192,12 @@ def test_group_state_round_trips_a_checkpoint() -> None:
         act = torch.tensor([[60, 30]] * 4)
         a.step(act), b.step(act)
         assert a.scene_seeds == b.scene_seeds and a.reset_seeds == b.reset_seeds
-    old = dict(saved, config={k: v for k, v in saved['config'].items()
-                              if k not in ('envs_per_scene', 'hazard_count')})
+    old = dict(
+        saved,
+        config={
+            k: v for k, v in saved['config'].items() if k not in ('envs_per_scene', 'hazard_count')
+        },
+    )
     # A state saved before these fields existed is a G = 1 back end's: it loads there, and
     # a G = 2 back end refuses it.
     c = BatchedInProcessBackend(dataclasses.replace(cfg, envs_per_scene=1), 4, pc, seed=1)

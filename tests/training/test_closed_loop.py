@@ -37,8 +37,7 @@ SEEDS = (20_000, 20_001, 20_002)
 
 
 def test_reference_drivers_rank_as_they_should() -> None:
-    results = evaluate_methods(REFERENCE_DRIVERS, SEEDS, (False, True),
-                               scenario_config=SMALL)
+    results = evaluate_methods(REFERENCE_DRIVERS, SEEDS, (False, True), scenario_config=SMALL)
     summary = summarise(results)
     expert, snapped = summary['expert']['all'], summary['snapped_expert']['all']
     assert expert['n_episodes'] == 6 and expert['success_rate'] == 1.0
@@ -53,8 +52,9 @@ def test_reference_drivers_rank_as_they_should() -> None:
 def test_snapped_expert_on_the_release_grid_is_what_the_review_measured() -> None:
     # The first release's 9 x 9 grid and dead-beat controller: the snapped expert spikes
     # its acceleration and jerk (8 m/s^2 and 20+ m/s^3 in the review) and fails scenes.
-    config = SimConfig(anchor_grid=RELEASE_ANCHOR_GRID,
-                       dynamics=DynamicsConfig(controller='position'))
+    config = SimConfig(
+        anchor_grid=RELEASE_ANCHOR_GRID, dynamics=DynamicsConfig(controller='position')
+    )
     metrics = []
     for seed in SEEDS:
         sim = Simulator(cached_scenario(seed, SMALL), config)
@@ -78,9 +78,12 @@ def test_trace_metrics_match_the_trace() -> None:
 
 def _tiny_policy() -> GSDrivePolicy:
     cfg = dataclasses.replace(
-        get_config('image_free'), name='tiny',
+        get_config('image_free'),
+        name='tiny',
         fusion=FusionConfig(d_model=32, num_heads=4, num_layers=1, num_queries=2),
-        flow=FlowConfig(num_modes=4, d_model=32, num_layers=1), logits=LogitsConfig(hidden=32))
+        flow=FlowConfig(num_modes=4, d_model=32, num_layers=1),
+        logits=LogitsConfig(hidden=32),
+    )
     return GSDrivePolicy(cfg, seed=0).eval()
 
 
@@ -91,15 +94,18 @@ def test_wire_gives_the_route_with_its_edges_as_the_policy_node_joins_them() -> 
     sim = Simulator(cached_scenario(SEEDS[1], SMALL), SimConfig())
     state = sim.reset(0)
     route = sim.route(state)
-    _, wired, _, _ = as_received(sim.ego_state(state), route, sim.detections(state),
-                                 nuscenes_rig(64, 32))
+    _, wired, _, _ = as_received(
+        sim.ego_state(state), route, sim.detections(state), nuscenes_rig(64, 32)
+    )
     left, right = codecs.route_edges_to_paths(route)
-    joined = codecs.route_with_edges(codecs.route_from_path(codecs.route_to_path(route)),
-                                     left, right)
+    joined = codecs.route_with_edges(
+        codecs.route_from_path(codecs.route_to_path(route)), left, right
+    )
     assert wired == route == joined and wired.has_edges  # to the bit, edges included
     plain = dataclasses.replace(route, left_edge_xy=None, right_edge_xy=None)
-    assert not as_received(sim.ego_state(state), plain, sim.detections(state),
-                           nuscenes_rig(64, 32))[1].has_edges
+    assert not as_received(
+        sim.ego_state(state), plain, sim.detections(state), nuscenes_rig(64, 32)
+    )[1].has_edges
 
 
 def test_a_policy_drives_through_the_node_observation(tmp_path: Path) -> None:
@@ -118,14 +124,21 @@ def test_a_policy_drives_through_the_node_observation(tmp_path: Path) -> None:
     grid = sim.config.anchor_grid
     for wp in seen:  # every action is an anchor pair of the grid
         ix, iy = grid.nearest(wp[:, 0].numpy(), wp[:, 1].numpy())
-        np.testing.assert_allclose(wp[0].numpy(), grid.waypoint(int(ix[0]), int(iy[0])),
-                                   atol=1e-6)
+        np.testing.assert_allclose(wp[0].numpy(), grid.waypoint(int(ix[0]), int(iy[0])), atol=1e-6)
     # The CLI: a checkpoint beside the references, a JSON and a Markdown table.
     ck = tmp_path / 'tiny.pt'
     save_checkpoint(ck, policy, step=3)
     out = tmp_path / 'cl.json'
-    report = run(Args(out=out, split='val', count=1, checkpoint=ck, modes=('log_replay',),
-                      methods=('expert',)))
+    report = run(
+        Args(
+            out=out,
+            split='val',
+            count=1,
+            checkpoint=ck,
+            modes=('log_replay',),
+            methods=('expert',),
+        )
+    )
     assert set(report['summary']) == {'expert', 'policy'}
     assert json.loads(out.read_text())['meta']['step'] == 3
     assert '| policy |' in out.with_suffix('.md').read_text()

@@ -57,9 +57,16 @@ def test_trainer_settings_start_from_the_preset() -> None:
     paper = compare.trainer_args(Args(), 0, None)
     assert (paper.ppo.num_envs, paper.ppo.num_steps, paper.ppo.minibatch_size) == (4, 8, 4)
     assert paper.ppo.value_warmup_updates == 50 and not paper.backend.batched
-    cpu_args = Args(preset='cpu', config='tiny_state_map', learning_rate=3e-5, ent_coef=0.0,
-                    logit_scale=8.0, hazard_count=50, envs_per_scene=8,
-                    reset_noise=(0.3, 0.05, 0.5))
+    cpu_args = Args(
+        preset='cpu',
+        config='tiny_state_map',
+        learning_rate=3e-5,
+        ent_coef=0.0,
+        logit_scale=8.0,
+        hazard_count=50,
+        envs_per_scene=8,
+        reset_noise=(0.3, 0.05, 0.5),
+    )
     cpu = compare.trainer_args(cpu_args, 1, None)
     ref = preset_args('cpu')
     assert (cpu.ppo.num_envs, cpu.ppo.num_steps, cpu.ppo.minibatch_size) == (32, 16, 128)
@@ -69,11 +76,16 @@ def test_trainer_settings_start_from_the_preset() -> None:
     assert cpu.rl.logit_scale == 8.0 and cpu.seed == 1 and cpu.preset == 'cpu'
     b = cpu.backend
     assert b.batched and b.compile_probe and (b.hazard_count, b.envs_per_scene) == (50, 8)
-    assert (b.reset_lateral_noise_m, b.reset_yaw_noise_rad, b.reset_speed_noise_mps) \
-        == (0.3, 0.05, 0.5)
+    assert (b.reset_lateral_noise_m, b.reset_yaw_noise_rad, b.reset_speed_noise_mps) == (
+        0.3,
+        0.05,
+        0.5,
+    )
     assert b.max_cached_sims == 200 + 50
-    assert compare.trainer_args(Args(preset='cpu'), 0, None).ppo.learning_rate \
+    assert (
+        compare.trainer_args(Args(preset='cpu'), 0, None).ppo.learning_rate
         == ref.ppo.learning_rate
+    )
 
 
 def test_direct_head_needs_its_own_checkpoint() -> None:
@@ -81,12 +93,31 @@ def test_direct_head_needs_its_own_checkpoint() -> None:
         compare.make_jobs(Args(methods=('direct_head',), config='small'))
 
 
-def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
-                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+def test_smoke_two_methods_two_seeds_and_a_sweep(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     out, runs = tmp_path / 'rl', tmp_path / 'runs'
-    cmd = [sys.executable, '-m', 'training.compare', '--smoke', '--out', str(out),
-           '--runs-dir', str(runs), '--methods', 'ppo', 'gsdrive', '--seeds', '0', '1',
-           '--sweep', 'K', '--sweep-k', '1', '5']
+    cmd = [
+        sys.executable,
+        '-m',
+        'training.compare',
+        '--smoke',
+        '--out',
+        str(out),
+        '--runs-dir',
+        str(runs),
+        '--methods',
+        'ppo',
+        'gsdrive',
+        '--seeds',
+        '0',
+        '1',
+        '--sweep',
+        'K',
+        '--sweep-k',
+        '1',
+        '5',
+    ]
     subprocess.run(cmd, check=True, capture_output=True, timeout=120)
     report = json.loads((out / 'results.json').read_text())
     assert set(report['methods']) == {'ppo', 'gsdrive'}
@@ -113,12 +144,14 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
     assert vs['n_seeds'] == {'method': 2, 'reference': 2}
     for key in ('sr', 'cr', 'er'):
         assert vs[key]['lo'] <= vs[key]['diff'] <= vs[key]['hi']
-        assert vs[key]['diff'] == pytest.approx(report['methods']['gsdrive'][key]['mean']
-                                                - report['methods']['ppo'][key]['mean'])
+        assert vs[key]['diff'] == pytest.approx(
+            report['methods']['gsdrive'][key]['mean'] - report['methods']['ppo'][key]['mean']
+        )
     assert vs['sr']['mcnemar_p'] is None  # seed means are not 0 / 1
     per_seed = json.loads((out / 'runs' / 'ppo' / 'seed0.json').read_text())
     assert [(e['scene_seed'], e['reactive']) for e in per_seed['per_episode']] == [
-        (s, False) for s in report['meta']['scenes']]
+        (s, False) for s in report['meta']['scenes']
+    ]
     # The sweep: K = 5 is gsdrive's run (the default point), K = 1 its own.
     assert set(report['sweeps']) == {'K'} and set(report['sweeps']['K']) == {'1', '5'}
     assert report['sweeps']['K']['5'] == report['methods']['gsdrive']
@@ -131,13 +164,23 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
     assert '## Paired with ppo' in md and '| gsdrive | 2 | 2 |' in md and '| K = 1 |' in md
     # Resuming: every run has its result file, so nothing trains or drives again.
     monkeypatch.setattr(compare, 'run_job', lambda *a: pytest.fail('ran a finished job'))
-    again = compare.run(Args(out=out, runs_dir=runs, methods=('ppo', 'gsdrive'), seeds=(0, 1),
-                             sweep=('K',), sweep_k=(1, 5), smoke=True))
+    again = compare.run(
+        Args(
+            out=out,
+            runs_dir=runs,
+            methods=('ppo', 'gsdrive'),
+            seeds=(0, 1),
+            sweep=('K',),
+            sweep_k=(1, 5),
+            smoke=True,
+        )
+    )
     assert again['methods'] == report['methods'] and again['sweeps'] == report['sweeps']
     assert math.isfinite(again['meta']['wall_s'])
     # The report: the paper's tables with ours beside, and a re-driven scene.
-    md_path = rl_report.write_report(rl_report.Args(results=out / 'results.json',
-                                                    runs_dir=runs, scene=False))
+    md_path = rl_report.write_report(
+        rl_report.Args(results=out / 'results.json', runs_dir=runs, scene=False)
+    )
     text = md_path.read_text()
     ours = rl_report.fmt(report['methods']['gsdrive']['cr'], 'cr')
     assert '52.97' in text and '| 1 | 5 |' in text.replace('| K | ', '| ')
@@ -148,12 +191,18 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
     only = {**report, 'sweeps': {'H': report['sweeps']['K']}}
     (tmp_path / 'other').mkdir()
     (tmp_path / 'other' / 'results.json').write_text(json.dumps(only))
-    text = rl_report.write_report(rl_report.Args(
-        results=out / 'results.json', runs_dir=runs, scene=False,
-        sweeps_results=tmp_path / 'other' / 'results.json')).read_text()
+    text = rl_report.write_report(
+        rl_report.Args(
+            results=out / 'results.json',
+            runs_dir=runs,
+            scene=False,
+            sweeps_results=tmp_path / 'other' / 'results.json',
+        )
+    ).read_text()
     assert 'Table V:' in text and 'Table IV' not in text and 'other/results.json' in text
-    info = rl_report.scene_figure(runs, report['meta']['scenes'][0], 'log_replay', 0,
-                                  tmp_path / 'scene.png')
+    info = rl_report.scene_figure(
+        runs, report['meta']['scenes'][0], 'log_replay', 0, tmp_path / 'scene.png'
+    )
     assert set(info['outcomes']) == {'gsdrive', 'ppo'}
     img = cv2.imread(str(tmp_path / 'scene.png'))
     assert img is not None and img.shape[1] > 2 * 224 and img.std() > 10
@@ -161,6 +210,7 @@ def test_smoke_two_methods_two_seeds_and_a_sweep(tmp_path: Path,
 
 def test_report_curves_from_tensorboard_logs(tmp_path: Path) -> None:
     from torch.utils.tensorboard import SummaryWriter
+
     for seed, offset in ((0, 0.0), (1, 2.0)):
         tb = SummaryWriter(str(tmp_path / 'gsdrive' / f'seed{seed}' / 'tb'))
         for step in range(1, 6):
@@ -189,8 +239,12 @@ def test_every_method_is_paired_with_the_shuffled_advantage_control() -> None:
     def runs(sr: list[int]) -> Outcomes:
         return Outcomes(seeds, modes, np.asarray(sr, float), np.zeros(6), np.zeros(6))
 
-    outcomes = {'gsdrive': runs([1, 1, 1, 1, 0, 1]), 'ppo': runs([1, 1, 0, 1, 0, 1]),
-                'ppo_shuffled': runs([1, 0, 0, 1, 0, 0]), 'il': None}
+    outcomes = {
+        'gsdrive': runs([1, 1, 1, 1, 0, 1]),
+        'ppo': runs([1, 1, 0, 1, 0, 1]),
+        'ppo_shuffled': runs([1, 0, 0, 1, 0, 0]),
+        'il': None,
+    }
     cfg = BootstrapConfig(n_resamples=500)
     mine = compare.paired_entries('gsdrive', outcomes, cfg)
     assert set(mine) == {'vs_ppo', 'vs_ppo_shuffled'}  # IL did not run
@@ -202,18 +256,34 @@ def test_every_method_is_paired_with_the_shuffled_advantage_control() -> None:
 def test_smoke_at_the_cpu_preset_trains_on_hazard_scenes(tmp_path: Path) -> None:
     """The cpu preset's batched back end, hazard_train scenes in the pool, scene groups,
     and the hazard_val evaluation: one smoke run end to end, its settings in the report."""
-    report = compare.run(Args(out=tmp_path / 'rl', runs_dir=tmp_path / 'runs', smoke=True,
-                              preset='cpu', config='tiny_state', methods=('ppo_shuffled',),
-                              seeds=(0,), scene_count=2, hazard_count=2, envs_per_scene=2,
-                              eval_split='hazard_val', learning_rate=3e-5))
+    report = compare.run(
+        Args(
+            out=tmp_path / 'rl',
+            runs_dir=tmp_path / 'runs',
+            smoke=True,
+            preset='cpu',
+            config='tiny_state',
+            methods=('ppo_shuffled',),
+            seeds=(0,),
+            scene_count=2,
+            hazard_count=2,
+            envs_per_scene=2,
+            eval_split='hazard_val',
+            learning_rate=3e-5,
+        )
+    )
     meta = report['meta']
     assert meta['preset'] == 'cpu' and meta['learning_rate'] == 3e-5
     assert meta['training_scenes'] == {'train': 2, 'hazard_train': 2}
     assert meta['critic'] == 'detached' and meta['eval_split'] == 'hazard_val'
     assert meta['scenes'] == [40000, 40001]
     trainer = report['runs']['ppo_shuffled']['config']['trainer']
-    for field in ("'batched': True", "'hazard_count': 2", "'envs_per_scene': 2",
-                  "'compile_probe': False"):
+    for field in (
+        "'batched': True",
+        "'hazard_count': 2",
+        "'envs_per_scene': 2",
+        "'compile_probe': False",
+    ):
         assert field in trainer['backend'], field
     assert "'shuffle_advantages': True" in trainer['rl']
     assert set(report['methods']['ppo_shuffled']) == set(METRICS)

@@ -18,10 +18,20 @@ from training.sample_file import SampleFileError, load_sample_file, save_samples
 
 
 def _args(out: Path, **kw: object) -> dagger.Args:
-    base = dict(out_dir=out, config='image_free_map', train_scenes=2, iterations=2,
-                steps_per_iteration=3, checkpoint_every=2, val_scenes=1,
-                episodes_per_scene=2, batch_size=4, wave=4, deviation_probability=0.3,
-                threads=1)
+    base = dict(
+        out_dir=out,
+        config='image_free_map',
+        train_scenes=2,
+        iterations=2,
+        steps_per_iteration=3,
+        checkpoint_every=2,
+        val_scenes=1,
+        episodes_per_scene=2,
+        batch_size=4,
+        wave=4,
+        deviation_probability=0.3,
+        threads=1,
+    )
     base.update(kw)
     return dagger.Args(**base)
 
@@ -34,8 +44,16 @@ def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_an_iteration_runs_end_to_end(run_dir: Path) -> None:
-    for rel in ('data/iter_0.npz', 'data/iter_1.npz', 'ckpt/iter_0.pt', 'ckpt/iter_1.pt',
-                'last.pt', 'val/iter_0.json', 'val/iter_1.json', 'args.json'):
+    for rel in (
+        'data/iter_0.npz',
+        'data/iter_1.npz',
+        'ckpt/iter_0.pt',
+        'ckpt/iter_1.pt',
+        'last.pt',
+        'val/iter_0.json',
+        'val/iter_1.json',
+        'args.json',
+    ):
         assert (run_dir / rel).is_file(), rel
     assert any((run_dir / 'tb').iterdir())
     scores = json.loads((run_dir / 'scores.json').read_text())
@@ -66,19 +84,19 @@ def test_labels_are_the_experts_on_the_visited_states(run_dir: Path) -> None:
     ck = load_checkpoint(run_dir / 'ckpt/iter_0.pt')
     ck.policy.eval()
     visited: list = []
-    samples = dagger.collect(args, 1, ck.policy, ck.config, None, progress=False,
-                             visited=visited)
+    samples = dagger.collect(args, 1, ck.policy, ck.config, None, progress=False, visited=visited)
     assert len(samples) == len(visited) > 10
     for sample, (sim, state) in zip(samples, visited, strict=True):
         plan = Expert(sim).plan(state)
-        np.testing.assert_allclose(sample.future_xy, plan.trajectory_xy[0].numpy(),
-                                   atol=1e-5)
+        np.testing.assert_allclose(sample.future_xy, plan.trajectory_xy[0].numpy(), atol=1e-5)
         assert sample.action_xy == tuple(int(v) for v in plan.action_xy[0])
         assert sample.ego.x_m == float(state.ego_xy_m[0, 0])
     # The mixture did not just replay the expert: the executed waypoints (the next visited
     # state) differ from the expert's first planned point somewhere.
-    moved = [abs(nxt[1].ego_xy_m - st.ego_xy_m).sum() for (_, st), nxt in
-             zip(visited, visited[1:], strict=False)]
+    moved = [
+        abs(nxt[1].ego_xy_m - st.ego_xy_m).sum()
+        for (_, st), nxt in zip(visited, visited[1:], strict=False)
+    ]
     assert moved
 
 

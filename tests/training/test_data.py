@@ -27,12 +27,19 @@ R, W = 40.0, 0.1  # arc radius [m], yaw rate [rad/s]
 
 def arc_ego(k: int) -> EgoState:
     t = k * 0.5
-    return EgoState(T0 + k * DT, R * math.sin(W * t) + 3.0, R * (1 - math.cos(W * t)) - 2.0,
-                    W * t, R * W, W)
+    return EgoState(
+        T0 + k * DT, R * math.sin(W * t) + 3.0, R * (1 - math.cos(W * t)) - 2.0, W * t, R * W, W
+    )
 
 
-def write_arc(path: Path, ticks: int, skip: set[int] = frozenset(), actions: bool = True,
-              topics: Topics | None = None, info: EpisodeInfo | None = None) -> None:
+def write_arc(
+    path: Path,
+    ticks: int,
+    skip: set[int] = frozenset(),
+    actions: bool = True,
+    topics: Topics | None = None,
+    info: EpisodeInfo | None = None,
+) -> None:
     rig = nuscenes_rig(64, 32)
     with RosEpisodeWriter(path, info or EpisodeInfo(source='test'), topics) as w:
         w.write_static(rig, Route(T0, np.array([[0.0, 0.0], [100.0, 0.0]])), T0)
@@ -40,12 +47,19 @@ def write_arc(path: Path, ticks: int, skip: set[int] = frozenset(), actions: boo
             if k in skip:
                 continue
             s = T0 + k * DT
-            imgs = {c: np.full((32, 64, 3), 10 * i + k, dtype=np.uint8)
-                    for i, c in enumerate(rig.names)}
+            imgs = {
+                c: np.full((32, 64, 3), 10 * i + k, dtype=np.uint8)
+                for i, c in enumerate(rig.names)
+            }
             w.write_observation(s, rig, imgs, arc_ego(k), None)
             if actions:
-                w.write_msg(w.topics.action, codecs.action_to_msg(
-                    AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 5, k % 9, s)), s)
+                w.write_msg(
+                    w.topics.action,
+                    codecs.action_to_msg(
+                        AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, 5, k % 9, s)
+                    ),
+                    s,
+                )
 
 
 def test_future_trajectory_is_the_ego_frame_arc(tmp_path: Path) -> None:
@@ -60,8 +74,9 @@ def test_future_trajectory_is_the_ego_frame_arc(tmp_path: Path) -> None:
         expected = np.stack([R * np.sin(W * t), R * (1 - np.cos(W * t))], axis=-1)
         np.testing.assert_allclose(s.future_xy, expected, atol=1e-4)
         assert s.images['front'].shape == (16, 32, 3) and s.images['back'][0, 0, 0] == 30 + k
-        assert s.intrinsics['front'].width == 32 and s.intrinsics['front'].fx == \
-            pytest.approx(nuscenes_rig(64, 32)['front'].intrinsics.fx / 2)
+        assert s.intrinsics['front'].width == 32 and s.intrinsics['front'].fx == pytest.approx(
+            nuscenes_rig(64, 32)['front'].intrinsics.fx / 2
+        )
         assert s.rig is not None and len(s.detections) == 0
 
 
@@ -79,8 +94,11 @@ def test_gaps_drop_the_samples_that_need_them_and_actions_derive(tmp_path: Path)
 
 def test_world_to_ego_and_config_errors() -> None:
     ego = EgoState(0, 10.0, 5.0, math.pi / 2, 0.0, 0.0)
-    np.testing.assert_allclose(world_to_ego(np.array([[10.0, 7.0], [9.0, 5.0]]), ego),
-                               [[2.0, 0.0], [0.0, 1.0]], atol=1e-12)
+    np.testing.assert_allclose(
+        world_to_ego(np.array([[10.0, 7.0], [9.0, 5.0]]), ego),
+        [[2.0, 0.0], [0.0, 1.0]],
+        atol=1e-12,
+    )
     with pytest.raises(ValueError, match='0x0 for none'):
         DatasetConfig(image_width=10, image_height=0)
 
@@ -119,25 +137,34 @@ def test_two_episode_file_gives_samples_of_each_without_crossing(tmp_path: Path)
         for e, (n, ego) in enumerate(zip(ticks, (arc_ego, line_ego), strict=True)):
             w.write_static(rig, Route(T0, np.array([[0.0, 0.0], [100.0, 10.0 * e]])), T0)
             for k in range(n):
-                imgs = {c: np.full((32, 64, 3), 10 * i + k + 100 * e, dtype=np.uint8)
-                        for i, c in enumerate(rig.names)}
+                imgs = {
+                    c: np.full((32, 64, 3), 10 * i + k + 100 * e, dtype=np.uint8)
+                    for i, c in enumerate(rig.names)
+                }
                 w.write_observation(T0 + k * DT, rig, imgs, ego(k), None)
     samples = episode_samples(path, DatasetConfig(image_width=0, image_height=0))
-    assert [(s.episode_index, (s.stamp_ns - T0) // DT) for s in samples] == \
-        [(0, 0), (0, 1), (1, 0), (1, 1), (1, 2)]
+    assert [(s.episode_index, (s.stamp_ns - T0) // DT) for s in samples] == [
+        (0, 0),
+        (0, 1),
+        (1, 0),
+        (1, 1),
+        (1, 2),
+    ]
     t = np.arange(1, 7) * 0.5
     arc = np.stack([R * np.sin(W * t), R * (1 - np.cos(W * t))], axis=-1)
     line = np.stack([6.0 * t, np.zeros_like(t)], axis=-1)
     for s in samples:
-        np.testing.assert_allclose(s.future_xy, arc if s.episode_index == 0 else line,
-                                   atol=1e-4)
+        np.testing.assert_allclose(s.future_xy, arc if s.episode_index == 0 else line, atol=1e-4)
         assert s.route.points_xy[-1, 1] == 10.0 * s.episode_index
-        assert s.ego.x_m == (arc_ego if s.episode_index == 0 else line_ego)(
-            (s.stamp_ns - T0) // DT).x_m
+        assert (
+            s.ego.x_m
+            == (arc_ego if s.episode_index == 0 else line_ego)((s.stamp_ns - T0) // DT).x_m
+        )
 
 
 def test_files_recorded_under_another_namespace_read_and_empty_files_say_why(
-        tmp_path: Path, caplog) -> None:
+    tmp_path: Path, caplog
+) -> None:
     """`make demo` records under /gsdrive_demo: its files give their samples (the reader
     takes the namespace from the metadata); a file that gives none is named with why."""
     from gsdrive_msgs_py.core.episode import EpisodeNamespaceError, EpisodeReader
@@ -154,13 +181,15 @@ def test_files_recorded_under_another_namespace_read_and_empty_files_say_why(
     with caplog.at_level('WARNING', logger='training.data'):
         assert len(load_samples([demo, short], cfg)) == 10 - 6
     assert f'{short} gave no samples: 4 frames, but no frame has the 6 future' in caplog.text
-    with pytest.raises(ValueError, match=r'no samples in 1 episode file\(s\).*short.mcap: 4 '
-                                         'frames'):
+    with pytest.raises(
+        ValueError,
+        match=r'no samples in 1 episode file\(s\).*short.mcap: 4 '
+        'frames',
+    ):
         load_samples([short], cfg)
 
 
-def test_a_file_without_namespace_metadata_is_read_under_its_one_namespace(
-        tmp_path: Path) -> None:
+def test_a_file_without_namespace_metadata_is_read_under_its_one_namespace(tmp_path: Path) -> None:
     """Files from before the metadata named the namespace: read under the one their topics
     are in, or refused with a message naming them when there are several."""
     from gsdrive_msgs_py.core.episode import EpisodeNamespaceError, EpisodeReader
@@ -173,9 +202,13 @@ def test_a_file_without_namespace_metadata_is_read_under_its_one_namespace(
                 w.write_msg(t.camera_rig, codecs.rig_to_msg(rig, T0), T0)
                 for k in range(3):
                     for cam in rig.cameras:
-                        w.write_msg(t.image(cam.name), codecs.image_to_msg(
-                            np.zeros((32, 64, 3), np.uint8), T0 + k * DT, cam.frame_id),
-                            T0 + k * DT)
+                        w.write_msg(
+                            t.image(cam.name),
+                            codecs.image_to_msg(
+                                np.zeros((32, 64, 3), np.uint8), T0 + k * DT, cam.frame_id
+                            ),
+                            T0 + k * DT,
+                        )
                     w.write_msg(t.odometry, codecs.ego_to_odometry(arc_ego(k)), T0 + k * DT)
             w.info = EpisodeInfo(source='test')  # the closing record without a namespace
     old = EpisodeReader(tmp_path / 'old.mcap')

@@ -27,10 +27,15 @@ from training.driving_metrics import (
 )
 
 
-def rollout(speed_mps: np.ndarray,  # [T]
-            yaw_rate_rps: np.ndarray | float,  # [T] or scalar
-            dt_s: float, x0: float = 0.0, y0: float = 0.0, yaw0: float = 0.0,
-            **kwargs) -> EpisodeLog:
+def rollout(
+    speed_mps: np.ndarray,  # [T]
+    yaw_rate_rps: np.ndarray | float,  # [T] or scalar
+    dt_s: float,
+    x0: float = 0.0,
+    y0: float = 0.0,
+    yaw0: float = 0.0,
+    **kwargs,
+) -> EpisodeLog:
     """Integrate speed and yaw rate (mid-point rule) into a logged episode."""
     v = np.asarray(speed_mps, dtype=np.float64)
     w = np.broadcast_to(np.asarray(yaw_rate_rps, dtype=np.float64), v.shape)
@@ -42,23 +47,29 @@ def rollout(speed_mps: np.ndarray,  # [T]
         x[k] = x[k - 1] + vm * dt_s * math.cos(mid)
         y[k] = y[k - 1] + vm * dt_s * math.sin(mid)
         yaw[k] = yaw[k - 1] + wm * dt_s
-    return EpisodeLog(t_s=np.arange(n) * dt_s, x_m=x, y_m=y, yaw_rad=yaw, speed_mps=v,
-                      yaw_rate_rps=w, **kwargs)
+    return EpisodeLog(
+        t_s=np.arange(n) * dt_s, x_m=x, y_m=y, yaw_rad=yaw, speed_mps=v, yaw_rate_rps=w, **kwargs
+    )
 
 
-def lateral_log(offset_m: np.ndarray, speed_mps: float = 10.0, dt_s: float = 0.1
-                ) -> EpisodeLog:
+def lateral_log(offset_m: np.ndarray, speed_mps: float = 10.0, dt_s: float = 0.1) -> EpisodeLog:
     """Driving along +x at `speed_mps` with lateral offset `offset_m` [T] from the x axis."""
     n = offset_m.shape[0]
     x = np.arange(n) * speed_mps * dt_s
     yaw = np.arctan2(np.gradient(offset_m), np.gradient(x))
-    return EpisodeLog(t_s=np.arange(n) * dt_s, x_m=x, y_m=offset_m, yaw_rad=yaw,
-                      speed_mps=np.full(n, speed_mps),
-                      route_xy=np.array([[-10.0, 0.0], [x[-1] + 10.0, 0.0]]))
+    return EpisodeLog(
+        t_s=np.arange(n) * dt_s,
+        x_m=x,
+        y_m=offset_m,
+        yaw_rad=yaw,
+        speed_mps=np.full(n, speed_mps),
+        route_xy=np.array([[-10.0, 0.0], [x[-1] + 10.0, 0.0]]),
+    )
 
 
-def lane_change(amplitude_m: float, n: int = 80, there_and_back: bool = False
-                ) -> np.ndarray:  # [n]
+def lane_change(
+    amplitude_m: float, n: int = 80, there_and_back: bool = False
+) -> np.ndarray:  # [n]
     """A smooth (cosine) lateral move of `amplitude_m`, and back again if asked."""
     u = np.linspace(0.0, 1.0, n)
     if there_and_back:
@@ -71,10 +82,17 @@ def test_constant_speed_straight_line_off_axis() -> None:
     v, dt, n, yaw = 10.0, 0.1, 21, 0.7
     d = np.arange(n) * v * dt
     route = np.array([[-5.0, 0.0], [300.0, 0.0]]) @ np.array(
-        [[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]])
-    ep = EpisodeLog(t_s=np.arange(n) * dt, x_m=d * math.cos(yaw), y_m=d * math.sin(yaw),
-                    yaw_rad=np.full(n, yaw), speed_mps=np.full(n, v),
-                    yaw_rate_rps=np.zeros(n), route_xy=route)
+        [[math.cos(yaw), math.sin(yaw)], [-math.sin(yaw), math.cos(yaw)]]
+    )
+    ep = EpisodeLog(
+        t_s=np.arange(n) * dt,
+        x_m=d * math.cos(yaw),
+        y_m=d * math.sin(yaw),
+        yaw_rad=np.full(n, yaw),
+        speed_mps=np.full(n, v),
+        yaw_rate_rps=np.zeros(n),
+        route_xy=route,
+    )
     m = episode_metrics(ep)
     assert m.num_samples == n and m.duration_s == pytest.approx(2.0)
     assert m.mean_speed_mps == pytest.approx(v)
@@ -88,15 +106,28 @@ def test_constant_speed_straight_line_off_axis() -> None:
     assert m.episode_reward is None and m.max_steer_rad is None
     assert m.collided is m.off_road is m.route_complete is m.time_limit is m.success is None
     names = {u.split(':')[0] for u in m.unavailable}
-    assert names == {'episode_reward', 'max_steer_rad', 'collided', 'off_road',
-                     'route_complete', 'time_limit', 'success'}
+    assert names == {
+        'episode_reward',
+        'max_steer_rad',
+        'collided',
+        'off_road',
+        'route_complete',
+        'time_limit',
+        'success',
+    }
 
 
 def test_constant_acceleration() -> None:
     a, v0, dt, n = 2.0, 5.0, 0.5, 9
     t = np.arange(n) * dt
-    ep = EpisodeLog(t_s=t, x_m=v0 * t + 0.5 * a * t**2, y_m=np.zeros(n),
-                    yaw_rad=np.zeros(n), speed_mps=v0 + a * t, yaw_rate_rps=np.zeros(n))
+    ep = EpisodeLog(
+        t_s=t,
+        x_m=v0 * t + 0.5 * a * t**2,
+        y_m=np.zeros(n),
+        yaw_rad=np.zeros(n),
+        speed_mps=v0 + a * t,
+        yaw_rate_rps=np.zeros(n),
+    )
     m = episode_metrics(ep)
     assert m.max_abs_accel_mps2 == pytest.approx(a)
     assert m.max_lon_accel_mps2 == pytest.approx(a) and m.min_lon_accel_mps2 == pytest.approx(a)
@@ -105,18 +136,21 @@ def test_constant_acceleration() -> None:
     assert m.msa_motion_rad == pytest.approx(0.0, abs=1e-12)
     assert m.comfortable is True  # 2.0 <= 2.40
     assert m.lane_changes is None and 'lane_changes: no route' in m.unavailable
-    braking = EpisodeLog(t_s=t, x_m=ep.x_m, y_m=ep.y_m, yaw_rad=ep.yaw_rad,
-                         speed_mps=20.0 - 3.0 * t)
+    braking = EpisodeLog(
+        t_s=t, x_m=ep.x_m, y_m=ep.y_m, yaw_rad=ep.yaw_rad, speed_mps=20.0 - 3.0 * t
+    )
     mb = episode_metrics(braking)
-    assert mb.min_lon_accel_mps2 == pytest.approx(-3.0) and mb.max_abs_accel_mps2 == \
-        pytest.approx(3.0)
+    assert mb.min_lon_accel_mps2 == pytest.approx(-3.0) and mb.max_abs_accel_mps2 == pytest.approx(
+        3.0
+    )
 
 
 def test_known_jerk_uniform_and_uneven_steps() -> None:
     j = 3.0
     t = np.array([0.0, 0.5, 1.0, 1.5])
-    ep = EpisodeLog(t_s=t, x_m=j * t**3 / 6, y_m=np.zeros(4), yaw_rad=np.zeros(4),
-                    speed_mps=0.5 * j * t**2)
+    ep = EpisodeLog(
+        t_s=t, x_m=j * t**3 / 6, y_m=np.zeros(4), yaw_rad=np.zeros(4), speed_mps=0.5 * j * t**2
+    )
     m = episode_metrics(ep)
     # a_t = j (t_t + t_{t+1}) / 2 = 0.75, 2.25, 3.75; every jerk is j.
     assert m.max_abs_jerk_mps3 == pytest.approx(j)
@@ -126,12 +160,20 @@ def test_known_jerk_uniform_and_uneven_steps() -> None:
     assert m.comfortable is False  # 3.75 > 2.40
     # Uneven steps: the jerk divides by the spacing of the accelerations' midpoints.
     t = np.array([0.0, 0.5, 1.5, 1.75, 2.75])
-    uneven = EpisodeLog(t_s=t, x_m=t, y_m=np.zeros(5), yaw_rad=np.zeros(5),
-                        speed_mps=0.5 * j * t**2)
+    uneven = EpisodeLog(
+        t_s=t, x_m=t, y_m=np.zeros(5), yaw_rad=np.zeros(5), speed_mps=0.5 * j * t**2
+    )
     assert episode_metrics(uneven).max_abs_jerk_mps3 == pytest.approx(j)
     # Two samples: no jerk, so no comfort verdict either.
-    short = episode_metrics(EpisodeLog(t_s=[0.0, 1.0], x_m=[0.0, 1.0], y_m=[0.0, 0.0],
-                                       yaw_rad=[0.0, 0.0], speed_mps=[1.0, 1.0]))
+    short = episode_metrics(
+        EpisodeLog(
+            t_s=[0.0, 1.0],
+            x_m=[0.0, 1.0],
+            y_m=[0.0, 0.0],
+            yaw_rad=[0.0, 0.0],
+            speed_mps=[1.0, 1.0],
+        )
+    )
     assert short.max_abs_jerk_mps3 is None and short.comfortable is None
     assert any(u.startswith('max_abs_jerk_mps3:') for u in short.unavailable)
 
@@ -143,10 +185,15 @@ def test_circular_arc(logged_yaw_rate: bool) -> None:
     t = np.arange(n) * dt
     yaw = w * t
     arc = np.linspace(0.0, 3.5, 400)  # the route: the same circle, finely sampled
-    ep = EpisodeLog(t_s=t, x_m=radius * np.sin(yaw), y_m=radius * (1.0 - np.cos(yaw)),
-                    yaw_rad=yaw, speed_mps=np.full(n, v),
-                    yaw_rate_rps=np.full(n, w) if logged_yaw_rate else None,
-                    route_xy=np.stack([radius * np.sin(arc), radius * (1 - np.cos(arc))], -1))
+    ep = EpisodeLog(
+        t_s=t,
+        x_m=radius * np.sin(yaw),
+        y_m=radius * (1.0 - np.cos(yaw)),
+        yaw_rad=yaw,
+        speed_mps=np.full(n, v),
+        yaw_rate_rps=np.full(n, w) if logged_yaw_rate else None,
+        route_xy=np.stack([radius * np.sin(arc), radius * (1 - np.cos(arc))], -1),
+    )
     m = episode_metrics(ep)
     assert m.yaw_rate_source == ('logged' if logged_yaw_rate else 'yaw')
     assert m.max_yaw_rate_rps == pytest.approx(w)
@@ -163,27 +210,44 @@ def test_msa_skips_standstill_and_folds_reversing_and_reads_true_steer() -> None
     # Still, then backing straight up along -x while facing +x, with a steering log.
     t = np.arange(5) * 0.5
     x = np.array([0.0, 0.0, -0.5, -1.0, -1.5])
-    ep = EpisodeLog(t_s=t, x_m=x, y_m=np.zeros(5), yaw_rad=np.zeros(5),
-                    speed_mps=np.array([0.0, 0.0, -1.0, -1.0, -1.0]),
-                    steer_rad=np.array([0.0, -0.3, 0.1, 0.2, 0.0]))
+    ep = EpisodeLog(
+        t_s=t,
+        x_m=x,
+        y_m=np.zeros(5),
+        yaw_rad=np.zeros(5),
+        speed_mps=np.array([0.0, 0.0, -1.0, -1.0, -1.0]),
+        steer_rad=np.array([0.0, -0.3, 0.1, 0.2, 0.0]),
+    )
     m = episode_metrics(ep)
     assert m.msa_motion_rad == pytest.approx(0.0, abs=1e-12)  # not pi
     assert m.max_steer_rad == pytest.approx(0.3)
     assert m.mean_speed_mps == pytest.approx(-0.6)  # signed
-    still = EpisodeLog(t_s=t, x_m=np.zeros(5), y_m=np.zeros(5), yaw_rad=np.zeros(5),
-                       speed_mps=np.zeros(5))
+    still = EpisodeLog(
+        t_s=t, x_m=np.zeros(5), y_m=np.zeros(5), yaw_rad=np.zeros(5), speed_mps=np.zeros(5)
+    )
     ms = episode_metrics(still)
-    assert ms.msa_motion_rad is None and any(u.startswith('msa_motion_rad:')
-                                             for u in ms.unavailable)
+    assert ms.msa_motion_rad is None and any(
+        u.startswith('msa_motion_rad:') for u in ms.unavailable
+    )
     # A sideways slip of 1 m per 1 m forward reads 45 degrees.
-    slip = EpisodeLog(t_s=[0.0, 1.0], x_m=[0.0, 1.0], y_m=[0.0, 1.0], yaw_rad=[0.0, 0.0],
-                      speed_mps=[1.0, 1.0])
+    slip = EpisodeLog(
+        t_s=[0.0, 1.0], x_m=[0.0, 1.0], y_m=[0.0, 1.0], yaw_rad=[0.0, 0.0], speed_mps=[1.0, 1.0]
+    )
     assert episode_metrics(slip).msa_motion_rad == pytest.approx(math.pi / 4)
 
 
-@pytest.mark.parametrize(('amplitude', 'there_and_back', 'expected'), [
-    (0.55, False, 0), (0.65, False, 1), (3.5, False, 1), (3.5, True, 2), (0.65, True, 2),
-    (0.55, True, 0), (-3.5, False, 1)])
+@pytest.mark.parametrize(
+    ('amplitude', 'there_and_back', 'expected'),
+    [
+        (0.55, False, 0),
+        (0.65, False, 1),
+        (3.5, False, 1),
+        (3.5, True, 2),
+        (0.65, True, 2),
+        (0.55, True, 0),
+        (-3.5, False, 1),
+    ],
+)
 def test_lane_changes(amplitude: float, there_and_back: bool, expected: int) -> None:
     offset = lane_change(amplitude, there_and_back=there_and_back)
     m = episode_metrics(lateral_log(offset))
@@ -207,8 +271,9 @@ def test_lateral_runs_hysteresis() -> None:
 
 def test_route_projection_signs_ends_and_hairpin() -> None:
     route = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])  # right, then a left turn
-    proj = project_on_route(np.array([2.0, 5.0, 12.0, 9.0]), np.array([1.0, -2.0, 5.0, 5.0]),
-                            route)
+    proj = project_on_route(
+        np.array([2.0, 5.0, 12.0, 9.0]), np.array([1.0, -2.0, 5.0, 5.0]), route
+    )
     np.testing.assert_allclose(proj.offset_m, [1.0, -2.0, -2.0, 1.0])
     np.testing.assert_allclose(proj.arc_m, [2.0, 5.0, 15.0, 15.0])
     # Past the ends the offset stays perpendicular to the end segments.
@@ -226,25 +291,35 @@ def test_route_projection_signs_ends_and_hairpin() -> None:
     np.testing.assert_allclose(proj.offset_m, y, atol=1e-9)
     assert (np.diff(proj.arc_m) > 0).all()
     yaw = np.arctan2(np.gradient(y), np.gradient(x))
-    ep = EpisodeLog(t_s=np.arange(81) * 0.1, x_m=x, y_m=y, yaw_rad=yaw,
-                    speed_mps=np.full(81, 5.0), route_xy=hairpin)
+    ep = EpisodeLog(
+        t_s=np.arange(81) * 0.1,
+        x_m=x,
+        y_m=y,
+        yaw_rad=yaw,
+        speed_mps=np.full(81, 5.0),
+        route_xy=hairpin,
+    )
     assert episode_metrics(ep).lane_changes == 1
 
 
-@pytest.mark.parametrize(('speeds', 'yaw_rate', 'dt', 'comfortable'), [
-    ([0.0, 1.2, 2.4], 0.0, 0.5, True),  # a = 2.40: the upper boundary
-    ([0.0, 1.21, 2.42], 0.0, 0.5, False),  # a = 2.42
-    ([8.1, 4.05, 0.0], 0.0, 1.0, True),  # a = -4.05: the lower boundary
-    ([8.2, 4.1, 0.0], 0.0, 1.0, False),  # a = -4.10
-    ([2.065, 0.0, 2.065], 0.0, 1.0, True),  # a = -2.065, 2.065: jerk 4.13
-    ([2.07, 0.0, 2.07], 0.0, 1.0, False),  # jerk 4.14
-    ([9.78, 9.78, 9.78], 0.5, 0.5, True),  # lateral 9.78 x 0.5 = 4.89
-    ([9.78, 9.78, 9.78], 0.51, 0.5, False),  # lateral 4.99
-    ([1.0, 1.0, 1.0], 0.95, 0.5, True),  # yaw rate 0.95
-    ([1.0, 1.0, 1.0], 0.96, 0.5, False),  # yaw rate 0.96
-])
-def test_comfort_boundaries(speeds: list[float], yaw_rate: float, dt: float,
-                            comfortable: bool) -> None:
+@pytest.mark.parametrize(
+    ('speeds', 'yaw_rate', 'dt', 'comfortable'),
+    [
+        ([0.0, 1.2, 2.4], 0.0, 0.5, True),  # a = 2.40: the upper boundary
+        ([0.0, 1.21, 2.42], 0.0, 0.5, False),  # a = 2.42
+        ([8.1, 4.05, 0.0], 0.0, 1.0, True),  # a = -4.05: the lower boundary
+        ([8.2, 4.1, 0.0], 0.0, 1.0, False),  # a = -4.10
+        ([2.065, 0.0, 2.065], 0.0, 1.0, True),  # a = -2.065, 2.065: jerk 4.13
+        ([2.07, 0.0, 2.07], 0.0, 1.0, False),  # jerk 4.14
+        ([9.78, 9.78, 9.78], 0.5, 0.5, True),  # lateral 9.78 x 0.5 = 4.89
+        ([9.78, 9.78, 9.78], 0.51, 0.5, False),  # lateral 4.99
+        ([1.0, 1.0, 1.0], 0.95, 0.5, True),  # yaw rate 0.95
+        ([1.0, 1.0, 1.0], 0.96, 0.5, False),  # yaw rate 0.96
+    ],
+)
+def test_comfort_boundaries(
+    speeds: list[float], yaw_rate: float, dt: float, comfortable: bool
+) -> None:
     m = episode_metrics(rollout(np.array(speeds), yaw_rate, dt))
     assert m.comfortable is comfortable
 
@@ -263,8 +338,7 @@ def test_comfort_thresholds_are_configurable_and_validated() -> None:
 
 
 def events_log(**events) -> EpisodeLog:
-    return rollout(np.full(5, 3.0), 0.0, 0.5, reward=np.array([1.0, 1.0, 0.5, -5.0]),
-                   **events)
+    return rollout(np.full(5, 3.0), 0.0, 0.5, reward=np.array([1.0, 1.0, 0.5, -5.0]), **events)
 
 
 F4 = np.zeros(4, dtype=bool)
@@ -276,21 +350,26 @@ def last(value: bool = True) -> np.ndarray:  # [4] the event in the last transit
     return out
 
 
-@pytest.mark.parametrize(('events', 'success', 'collided'), [
-    (dict(collided=F4, off_road=F4, route_complete=last(), time_limit=F4), True, False),
-    (dict(collided=last(), off_road=F4, route_complete=last(), time_limit=F4), False, True),
-    (dict(collided=F4, off_road=last(), route_complete=F4, time_limit=F4), False, False),
-    (dict(collided=F4, off_road=F4, route_complete=F4, time_limit=last()), False, False),
-    (dict(collided=False, off_road=False, route_complete=True, time_limit=False), True, False),
-    (dict(collided=np.array([0, 1, 0, 0]), off_road=0, route_complete=1, time_limit=0), False,
-     True),
-    # Partly logged: decided where a known event settles it, else None.
-    (dict(route_complete=F4), False, None),
-    (dict(collided=last()), False, True),
-    (dict(route_complete=last(), collided=F4), None, False),
-])
-def test_success_and_collision(events: dict, success: bool | None, collided: bool | None
-                               ) -> None:
+@pytest.mark.parametrize(
+    ('events', 'success', 'collided'),
+    [
+        (dict(collided=F4, off_road=F4, route_complete=last(), time_limit=F4), True, False),
+        (dict(collided=last(), off_road=F4, route_complete=last(), time_limit=F4), False, True),
+        (dict(collided=F4, off_road=last(), route_complete=F4, time_limit=F4), False, False),
+        (dict(collided=F4, off_road=F4, route_complete=F4, time_limit=last()), False, False),
+        (dict(collided=False, off_road=False, route_complete=True, time_limit=False), True, False),
+        (
+            dict(collided=np.array([0, 1, 0, 0]), off_road=0, route_complete=1, time_limit=0),
+            False,
+            True,
+        ),
+        # Partly logged: decided where a known event settles it, else None.
+        (dict(route_complete=F4), False, None),
+        (dict(collided=last()), False, True),
+        (dict(route_complete=last(), collided=F4), None, False),
+    ],
+)
+def test_success_and_collision(events: dict, success: bool | None, collided: bool | None) -> None:
     m = episode_metrics(events_log(**events))
     assert m.success is success and m.collided is collided
     assert m.episode_reward == pytest.approx(-2.5)
@@ -302,8 +381,9 @@ def test_success_and_collision(events: dict, success: bool | None, collided: boo
 def test_aggregate_skips_none_and_counts() -> None:
     full = dict(collided=F4, off_road=F4, time_limit=F4)
     ok = episode_metrics(events_log(route_complete=last(), **full))
-    crash = episode_metrics(events_log(route_complete=F4, collided=last(), off_road=F4,
-                                       time_limit=F4))
+    crash = episode_metrics(
+        events_log(route_complete=F4, collided=last(), off_road=F4, time_limit=F4)
+    )
     real = episode_metrics(rollout(np.full(5, 6.0), 0.0, 0.5))  # a real drive: no events
     agg = aggregate([ok, crash, real])
     assert agg['n_episodes'] == 3
@@ -323,28 +403,38 @@ def test_aggregate_skips_none_and_counts() -> None:
 
 
 def good_fields(n: int = 4) -> dict:
-    return dict(t_s=np.arange(n) * 0.1, x_m=np.arange(n, dtype=float), y_m=np.zeros(n),
-                yaw_rad=np.zeros(n), speed_mps=np.full(n, 10.0))
+    return dict(
+        t_s=np.arange(n) * 0.1,
+        x_m=np.arange(n, dtype=float),
+        y_m=np.zeros(n),
+        yaw_rad=np.zeros(n),
+        speed_mps=np.full(n, 10.0),
+    )
 
 
-@pytest.mark.parametrize(('change', 'match'), [
-    (dict(x_m=np.zeros(3)), r'x_m: expected shape \[4\]'),
-    (dict(speed_mps=np.array([1.0, np.nan, 1.0, 1.0])), 'speed_mps: NaN/inf at index 1'),
-    (dict(yaw_rate_rps=np.zeros(5)), 'yaw_rate_rps'),
-    (dict(steer_rad=np.array([0.0, 0.0, np.inf, 0.0])), 'steer_rad'),
-    (dict(t_s=np.array([0.0, 0.1, 0.1, 0.2])), 't_s: must be strictly increasing'),
-    (dict(t_s=np.array([0.0]), x_m=[0.0], y_m=[0.0], yaw_rad=[0.0], speed_mps=[0.0]),
-     't_s: expected shape'),
-    (dict(reward=np.zeros(4)), r'reward: expected shape \[3\]'),
-    (dict(reward=np.array([0.0, np.nan, 0.0])), 'reward: NaN'),
-    (dict(collided=np.array([0, 2, 0])), 'collided: expected booleans'),
-    (dict(off_road=np.array([0.0, np.nan, 0.0])), 'off_road: NaN'),
-    (dict(time_limit=np.zeros(2, dtype=bool)), 'time_limit: expected shape'),
-    (dict(route_complete=np.array(['yes', 'no', 'no'])), 'route_complete: expected numbers'),
-    (dict(route_xy=np.zeros((3, 3))), r'route_xy: expected shape \[R, 2\]'),
-    (dict(route_xy=np.ones((3, 2))), 'route_xy: all points coincide'),
-    (dict(route_xy=np.array([[0.0, 0.0], [np.nan, 1.0]])), 'route_xy: has NaN'),
-])
+@pytest.mark.parametrize(
+    ('change', 'match'),
+    [
+        (dict(x_m=np.zeros(3)), r'x_m: expected shape \[4\]'),
+        (dict(speed_mps=np.array([1.0, np.nan, 1.0, 1.0])), 'speed_mps: NaN/inf at index 1'),
+        (dict(yaw_rate_rps=np.zeros(5)), 'yaw_rate_rps'),
+        (dict(steer_rad=np.array([0.0, 0.0, np.inf, 0.0])), 'steer_rad'),
+        (dict(t_s=np.array([0.0, 0.1, 0.1, 0.2])), 't_s: must be strictly increasing'),
+        (
+            dict(t_s=np.array([0.0]), x_m=[0.0], y_m=[0.0], yaw_rad=[0.0], speed_mps=[0.0]),
+            't_s: expected shape',
+        ),
+        (dict(reward=np.zeros(4)), r'reward: expected shape \[3\]'),
+        (dict(reward=np.array([0.0, np.nan, 0.0])), 'reward: NaN'),
+        (dict(collided=np.array([0, 2, 0])), 'collided: expected booleans'),
+        (dict(off_road=np.array([0.0, np.nan, 0.0])), 'off_road: NaN'),
+        (dict(time_limit=np.zeros(2, dtype=bool)), 'time_limit: expected shape'),
+        (dict(route_complete=np.array(['yes', 'no', 'no'])), 'route_complete: expected numbers'),
+        (dict(route_xy=np.zeros((3, 3))), r'route_xy: expected shape \[R, 2\]'),
+        (dict(route_xy=np.ones((3, 2))), 'route_xy: all points coincide'),
+        (dict(route_xy=np.array([[0.0, 0.0], [np.nan, 1.0]])), 'route_xy: has NaN'),
+    ],
+)
 def test_bad_inputs_name_the_field(change: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         EpisodeLog(**{**good_fields(), **change})
@@ -362,8 +452,9 @@ def test_log_is_read_only_copy() -> None:
 T0, DT = 1_000_000_000, 500_000_000
 
 
-def write_arc(path: Path, speed: float, yaw_rate: float, ticks: int,
-              step_infos: list | None = None) -> None:
+def write_arc(
+    path: Path, speed: float, yaw_rate: float, ticks: int, step_infos: list | None = None
+) -> None:
     rig = nuscenes_rig(32, 16)
     with RosEpisodeWriter(path, EpisodeInfo(source='test')) as w:
         w.write_static(rig, Route(T0, np.array([[-10.0, 0.0], [200.0, 0.0]])), T0)
@@ -372,8 +463,13 @@ def write_arc(path: Path, speed: float, yaw_rate: float, ticks: int,
             r = speed / yaw_rate
             yaw = yaw_rate * t
             imgs = {c: np.zeros((16, 32, 3), dtype=np.uint8) for c in rig.names}
-            w.write_observation(stamp, rig, imgs, EgoState(
-                stamp, r * math.sin(yaw), r * (1 - math.cos(yaw)), yaw, speed, yaw_rate), None)
+            w.write_observation(
+                stamp,
+                rig,
+                imgs,
+                EgoState(stamp, r * math.sin(yaw), r * (1 - math.cos(yaw)), yaw, speed, yaw_rate),
+                None,
+            )
             if step_infos is not None and k > 0:
                 w.write_msg('/gsdrive/sim/step_info', step_infos[k - 1], stamp)
 
@@ -399,8 +495,10 @@ def test_mcap_with_step_info(tmp_path: Path) -> None:
     from gsdrive_interfaces.msg import StepInfo
 
     n = 8
-    infos = [StepInfo(step_index=k, reward_survival=1.0, reward_progress=0.25,
-                      reward_comfort=-0.05) for k in range(n - 1)]
+    infos = [
+        StepInfo(step_index=k, reward_survival=1.0, reward_progress=0.25, reward_comfort=-0.05)
+        for k in range(n - 1)
+    ]
     infos[-1].collided_static = True
     infos[-1].reward_collision_static = -5.0
     path = tmp_path / 'steps.mcap'
@@ -409,8 +507,9 @@ def test_mcap_with_step_info(tmp_path: Path) -> None:
     assert m.episode_reward == pytest.approx(7 * 1.2 - 5.0)
     assert m.collided is True and m.off_road is False and m.time_limit is False
     assert m.route_complete is False and m.success is False
-    assert not any(u.split(':')[0] in ('collided', 'success', 'episode_reward')
-                   for u in m.unavailable)
+    assert not any(
+        u.split(':')[0] in ('collided', 'success', 'episode_reward') for u in m.unavailable
+    )
 
 
 def test_mcap_of_two_episodes(tmp_path: Path) -> None:
@@ -428,11 +527,17 @@ def test_mcap_of_two_episodes(tmp_path: Path) -> None:
             w.write_static(rig, Route(T0, np.array([[-10.0, 0.0], [200.0, 0.0]])), log_ns)
             for k in range(n):
                 stamp, log_ns = T0 + k * DT, log_ns + DT  # sim time restarts, log time not
-                w.write_observation(stamp, rig, imgs, EgoState(
-                    stamp, 100.0 * e + v * 0.5 * k, 0.0, 0.0, v, 0.0), None)
+                w.write_observation(
+                    stamp,
+                    rig,
+                    imgs,
+                    EgoState(stamp, 100.0 * e + v * 0.5 * k, 0.0, 0.0, v, 0.0),
+                    None,
+                )
                 if k > 0:
-                    info = StepInfo(step_index=k, stamp=codecs.ns_to_stamp(stamp),
-                                    reward_survival=1.0 + e)
+                    info = StepInfo(
+                        step_index=k, stamp=codecs.ns_to_stamp(stamp), reward_survival=1.0 + e
+                    )
                     w.write_msg('/gsdrive/sim/step_info', info, log_ns)
     with pytest.raises(ValueError, match='holds 2 episodes'):
         episode_log_from_mcap(path)
@@ -458,8 +563,9 @@ def test_mcap_that_starts_with_the_last_episodes_latched_topics(tmp_path: Path) 
         w.write_static(rig, route, DT)  # the reset's
         for k in range(5):
             stamp = T0 + k * DT
-            w.write_observation(stamp, rig, imgs, EgoState(stamp, 2.0 * k, 0.0, 0.0, 4.0, 0.0),
-                                None)
+            w.write_observation(
+                stamp, rig, imgs, EgoState(stamp, 2.0 * k, 0.0, 0.0, 4.0, 0.0), None
+            )
     ep = episode_log_from_mcap(path)
     assert ep.num_samples == 5 and ep.x_m[-1] == pytest.approx(8.0)
 
@@ -469,13 +575,20 @@ def test_mcap_of_a_recorded_scenario(tmp_path: Path) -> None:
     from gsdrive_sim.ros.record_scenario import record_scenario
 
     path = tmp_path / 'sim.mcap'
-    res = record_scenario(0, path, 64, 32, sim_config=SimConfig(scene_n_gaussians=5_000),
-                          max_steps=12)
+    res = record_scenario(
+        0, path, 64, 32, sim_config=SimConfig(scene_n_gaussians=5_000), max_steps=12
+    )
     ep = episode_log_from_mcap(path)
     assert ep.num_samples == res.steps + 1 and ep.route_xy is not None
     m = episode_metrics(ep)
-    for name in ('mean_speed_mps', 'max_abs_accel_mps2', 'max_abs_jerk_mps3',
-                 'msa_motion_rad', 'max_yaw_rate_rps', 'max_abs_lat_accel_mps2'):
+    for name in (
+        'mean_speed_mps',
+        'max_abs_accel_mps2',
+        'max_abs_jerk_mps3',
+        'msa_motion_rad',
+        'max_yaw_rate_rps',
+        'max_abs_lat_accel_mps2',
+    ):
         value = getattr(m, name)
         assert value is not None and math.isfinite(value), name
     assert m.mean_speed_mps > 0.0 and m.lane_changes is not None

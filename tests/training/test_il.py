@@ -25,8 +25,17 @@ T0, DT = 1_000_000_000, 500_000_000
 # hard, so their futures bend far from straight ahead, and lie inside the training arcs' range
 # of speed and yaw rate, both of which the MLP baseline is given. Every curved training arc
 # has its mirror image, so only a fit that uses the turn direction can predict the bend.
-TRAIN_ARCS = [(6, 0.0), (9, 0.4), (9, -0.4), (4, 0.4), (4, -0.4), (7, 0.2), (7, -0.2), (5, 0.2),
-              (5, -0.2)]
+TRAIN_ARCS = [
+    (6, 0.0),
+    (9, 0.4),
+    (9, -0.4),
+    (4, 0.4),
+    (4, -0.4),
+    (7, 0.2),
+    (7, -0.2),
+    (5, 0.2),
+    (5, -0.2),
+]
 TEST_ARCS = [(7, 0.3), (6, -0.3)]
 
 
@@ -47,9 +56,13 @@ def write_arc(path: Path, speed: float, yaw_rate: float, ticks: int = 16) -> Non
             x, y = arc_xy(speed, yaw_rate, np.array([t]))[0]
             yaw = yaw_rate * t
             imgs = {c: np.zeros((16, 32, 3), dtype=np.uint8) for c in rig.names}
-            w.write_observation(T0 + k * DT, rig, imgs,
-                                EgoState(T0 + k * DT, float(x), float(y), yaw, speed,
-                                         yaw_rate), None)
+            w.write_observation(
+                T0 + k * DT,
+                rig,
+                imgs,
+                EgoState(T0 + k * DT, float(x), float(y), yaw, speed, yaw_rate),
+                None,
+            )
 
 
 @pytest.fixture(scope='module')
@@ -89,9 +102,18 @@ def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch, one_thread
         return loss
 
     monkeypatch.setattr(il, 'il_loss', spy)
-    args = Train(train_episodes=train_dir, out_dir=tmp_path / 'run', config='image_free',
-                 steps=36, batch_size=8, lr=2e-3, warmup_steps=2, log_every=6,
-                 checkpoint_every=18, seed=1)
+    args = Train(
+        train_episodes=train_dir,
+        out_dir=tmp_path / 'run',
+        config='image_free',
+        steps=36,
+        batch_size=8,
+        lr=2e-3,
+        warmup_steps=2,
+        log_every=6,
+        checkpoint_every=18,
+        seed=1,
+    )
     last = train(args)
     # The pipeline learns: the trajectory loss (MSE + OT velocity) drops well below its start
     # (to 0.09-0.17 of it over seeds 1-8, with AVX-512 and AVX2 kernels; 0.16 for seed 1).
@@ -102,6 +124,7 @@ def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch, one_thread
     assert any((tmp_path / 'run' / 'tb').iterdir())
     # Clusters come from the training futures, not the default fan.
     from gsdrive_policy.core.clusters import default_centers
+
     assert not torch.allclose(ck.policy.centers, default_centers(ck.config.flow.num_modes))
     n_before = len(mse)
     resumed = train(Train(**{**args.__dict__, 'steps': 40, 'resume': last}))
@@ -112,12 +135,27 @@ def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch, one_thread
         train(Train(**{**args.__dict__, 'config': 'small', 'resume': last}))
     with pytest.raises(ValueError, match='residual head, not .* direct head'):
         train(Train(**{**args.__dict__, 'action_head': 'direct', 'resume': last}))
-    direct = train(Train(**{**args.__dict__, 'action_head': 'direct', 'steps': 2,
-                            'out_dir': tmp_path / 'direct'}))
+    direct = train(
+        Train(
+            **{
+                **args.__dict__,
+                'action_head': 'direct',
+                'steps': 2,
+                'out_dir': tmp_path / 'direct',
+            }
+        )
+    )
     assert load_checkpoint(direct).config.logits.action_head == 'direct'
     out = tmp_path / 'report' / 'il.json'
-    result = evaluate(Evaluate(checkpoint=resumed, train_episodes=train_dir,
-                               test_episodes=test_dir, out=out, mlp_steps=300))
+    result = evaluate(
+        Evaluate(
+            checkpoint=resumed,
+            train_episodes=train_dir,
+            test_episodes=test_dir,
+            out=out,
+            mlp_steps=300,
+        )
+    )
     assert set(result['methods']) == {'model', 'constant_velocity', 'mlp_regressor'}
     saved = json.loads(out.read_text())
     assert saved['config'] == 'image_free' and saved['checkpoint_step'] == 40
@@ -127,11 +165,16 @@ def test_train_resume_evaluate(episodes, tmp_path: Path, monkeypatch, one_thread
     # (v t, 0) to the arc, the same for every frame, so its ADE is known in closed form
     # (3.64 m on TEST_ARCS).
     t_s = TRAJECTORY_SPEC.times_s()
-    cv_ade = np.mean([np.linalg.norm(arc_xy(v, w, t_s) - arc_xy(v, 0.0, t_s), axis=-1).mean()
-                      for v, w in TEST_ARCS])
+    cv_ade = np.mean(
+        [
+            np.linalg.norm(arc_xy(v, w, t_s) - arc_xy(v, 0.0, t_s), axis=-1).mean()
+            for v, w in TEST_ARCS
+        ]
+    )
     cv = saved['methods']['constant_velocity']
-    assert cv['top_ade_m'] == pytest.approx(cv_ade, rel=1e-4) and cv['min_ade_m'] == \
-        cv['top_ade_m']
+    assert (
+        cv['top_ade_m'] == pytest.approx(cv_ade, rel=1e-4) and cv['min_ade_m'] == cv['top_ade_m']
+    )
     # The MLP can learn the bend that constant velocity cannot represent; a fit blind to the
     # turn direction would predict no lateral offset and score >= 3.5 m. At a fixed lr on 90
     # samples its held-out ADE swings from step to step (by up to 0.47 m) and with the CPU's
@@ -169,8 +212,7 @@ def test_lr_schedule() -> None:
     assert lr_factor(55, 10, 100) == pytest.approx(0.05 + 0.95 * 0.5)
 
 
-def test_a_damaged_file_stops_training_with_one_line_naming_skip_damaged(
-        tmp_path: Path) -> None:
+def test_a_damaged_file_stops_training_with_one_line_naming_skip_damaged(tmp_path: Path) -> None:
     """`python -m training.il train` on a folder with a truncated file: exit code 2 and the
     file, the damage and `--skip-damaged` in one error line (no traceback)."""
     import os
@@ -182,11 +224,27 @@ def test_a_damaged_file_stops_training_with_one_line_naming_skip_damaged(
     write_arc(folder / 'a.mcap', 6.0, 0.0)
     write_arc(folder / 'b.mcap', 6.0, 0.1)
     bad = folder / 'b.mcap'
-    bad.write_bytes(bad.read_bytes()[:bad.stat().st_size // 2])
-    out = subprocess.run([sys.executable, '-m', 'training.il', 'train', '--train-episodes',
-                          str(folder), '--config', 'image_free', '--steps', '1',
-                          '--out-dir', str(tmp_path / 'run')], capture_output=True, text=True,
-                         timeout=240, env={**os.environ, 'OMP_NUM_THREADS': '1'})
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    out = subprocess.run(
+        [
+            sys.executable,
+            '-m',
+            'training.il',
+            'train',
+            '--train-episodes',
+            str(folder),
+            '--config',
+            'image_free',
+            '--steps',
+            '1',
+            '--out-dir',
+            str(tmp_path / 'run'),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env={**os.environ, 'OMP_NUM_THREADS': '1'},
+    )
     assert out.returncode == 2, out.stderr[-2000:]
     assert 'Traceback' not in out.stderr, out.stderr[-2000:]
     assert 'b.mcap' in out.stderr and '--skip-damaged' in out.stderr, out.stderr[-2000:]

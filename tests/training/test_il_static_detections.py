@@ -29,16 +29,25 @@ STREET = ScenarioConfig(street=StreetConfig(n_gaussians=8_000))
 
 def _static_only(cfg: PolicyConfig) -> PolicyConfig:
     """`cfg` seeing static detections but no road edges."""
-    return dataclasses.replace(cfg, fusion=dataclasses.replace(
-        cfg.fusion, use_static_detections=True, use_road_edges=False))
+    return dataclasses.replace(
+        cfg,
+        fusion=dataclasses.replace(cfg.fusion, use_static_detections=True, use_road_edges=False),
+    )
 
 
 @pytest.fixture(scope='module')
 def episode(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp('episodes') / 'ep.mcap'
-    record_scenario(SEED, path, 64, 32, scenario_config=STREET,
-                    sim_config=SimConfig(scene_n_gaussians=5_000), max_steps=STEPS,
-                    lidar_stride=0)
+    record_scenario(
+        SEED,
+        path,
+        64,
+        32,
+        scenario_config=STREET,
+        sim_config=SimConfig(scene_n_gaussians=5_000),
+        max_steps=STEPS,
+        lidar_stride=0,
+    )
     return path
 
 
@@ -55,14 +64,17 @@ def test_il_samples_see_the_static_detections_and_edges_as_in_process(episode: P
     np.testing.assert_array_equal(sample.route.left_edge_xy, sim.route(state).left_edge_xy)
     old = get_config('image_free')
     for cfg in (old, _static_only(old), get_config('image_free_map')):
-        recorded = observation_from_core(None, None, sample.ego, sample.route,
-                                         sample.detections, cfg)
-        live = observation_from_core(None, None, sim.ego_state(state), sim.route(state),
-                                     sim.detections(state), cfg)
+        recorded = observation_from_core(
+            None, None, sample.ego, sample.route, sample.detections, cfg
+        )
+        live = observation_from_core(
+            None, None, sim.ego_state(state), sim.route(state), sim.detections(state), cfg
+        )
         assert torch.equal(recorded.detections, live.detections)
         assert torch.equal(recorded.route, live.route)
         assert recorded.detections.shape[1] == len(sample.detections) - (
-            0 if cfg.fusion.use_static_detections else n_static)
+            0 if cfg.fusion.use_static_detections else n_static
+        )
         if cfg.fusion.use_road_edges:
             assert torch.equal(recorded.road_edges, live.road_edges)
         else:
@@ -70,9 +82,14 @@ def test_il_samples_see_the_static_detections_and_edges_as_in_process(episode: P
     # A route without edges (an episode recorded before the edge topics): a road-edge
     # config says so instead of training blind.
     with pytest.raises(ValueError, match='no road edges'):
-        observation_from_core(None, None, sample.ego,
-                              Route(sample.route.stamp_ns, sample.route.points_xy),
-                              sample.detections, get_config('image_free_map'))
+        observation_from_core(
+            None,
+            None,
+            sample.ego,
+            Route(sample.route.stamp_ns, sample.route.points_xy),
+            sample.detections,
+            get_config('image_free_map'),
+        )
 
 
 def test_a_map_policy_trains_on_recorded_episodes(episode: Path, tmp_path: Path) -> None:
@@ -81,15 +98,32 @@ def test_a_map_policy_trains_on_recorded_episodes(episode: Path, tmp_path: Path)
     root = tmp_path / 'episodes'
     root.mkdir()
     (root / 'ep0.mcap').symlink_to(episode)
-    record_scenario(SEED, root / 'ep1.mcap', 64, 32, scenario_config=STREET,
-                    sim_config=SimConfig(scene_n_gaussians=5_000), max_steps=None,
-                    lidar_stride=0, reset_seed=1)
+    record_scenario(
+        SEED,
+        root / 'ep1.mcap',
+        64,
+        32,
+        scenario_config=STREET,
+        sim_config=SimConfig(scene_n_gaussians=5_000),
+        max_steps=None,
+        lidar_stride=0,
+        reset_seed=1,
+    )
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        last = train(Train(train_episodes=root, out_dir=tmp_path / 'run',
-                           config='image_free_map', steps=2, batch_size=4, warmup_steps=1,
-                           log_every=1, checkpoint_every=100))
+        last = train(
+            Train(
+                train_episodes=root,
+                out_dir=tmp_path / 'run',
+                config='image_free_map',
+                steps=2,
+                batch_size=4,
+                warmup_steps=1,
+                log_every=1,
+                checkpoint_every=100,
+            )
+        )
     finally:
         torch.set_num_threads(torch_threads)
     ck = load_checkpoint(last)

@@ -41,32 +41,39 @@ def _keyframe(root: Path, sample: int, channel: str) -> dict:
     calib = {c['token']: c for c in nf.load_table(root, 'calibrated_sensor')}
     sensor = _by_token(nf.load_table(root, 'sensor'))
     sample_token = nf.token('sample', sample)
-    rows = [r for r in nf.load_table(root, 'sample_data')
-            if r['sample_token'] == sample_token and r['is_key_frame']
-            and sensor[calib[r['calibrated_sensor_token']]['sensor_token']]['channel']
-            == channel]
+    rows = [
+        r
+        for r in nf.load_table(root, 'sample_data')
+        if r['sample_token'] == sample_token
+        and r['is_key_frame']
+        and sensor[calib[r['calibrated_sensor_token']]['sensor_token']]['channel'] == channel
+    ]
     assert len(rows) == 1
     return rows[0]
 
 
 def _lidar_ego_pose(root: Path, sample: int) -> dict:
     return _by_token(nf.load_table(root, 'ego_pose'))[
-        _keyframe(root, sample, 'LIDAR_TOP')['ego_pose_token']]
+        _keyframe(root, sample, 'LIDAR_TOP')['ego_pose_token']
+    ]
 
 
 def _calib(root: Path, channel: str) -> dict:
-    return next(c for c in nf.load_table(root, 'calibrated_sensor')
-                if c['sensor_token'] == nf.token('sensor', channel))
+    return next(
+        c
+        for c in nf.load_table(root, 'calibrated_sensor')
+        if c['sensor_token'] == nf.token('sensor', channel)
+    )
 
 
 @pytest.fixture(scope='module')
-def converted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Frame],
-                                                                 EpisodeReader]:
+def converted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Frame], EpisodeReader]:
     root = tmp_path_factory.mktemp('nuscenes')
     fx = nf.write_nuscenes_fixture(root / 'data')
     out = root / 'out' / 'ep.mcap'
-    result = import_scene(Args(dataroot=fx.dataroot, out=out, version=fx.version,
-                               scene=fx.scene_name))
+    result = import_scene(
+        Args(dataroot=fx.dataroot, out=out, version=fx.version, scene=fx.scene_name)
+    )
     assert result.path == out and result.frames == nf.NUM_SAMPLES
     reader = EpisodeReader(out)
     return fx.dataroot, list(reader), reader
@@ -74,8 +81,9 @@ def converted(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[Fram
 
 def test_one_frame_per_sample_with_every_camera_image(converted) -> None:
     root, frames, reader = converted
-    assert [f.stamp_ns for f in frames] == [nf.sample_stamp_us(i) * 1000
-                                            for i in range(nf.NUM_SAMPLES)]
+    assert [f.stamp_ns for f in frames] == [
+        nf.sample_stamp_us(i) * 1000 for i in range(nf.NUM_SAMPLES)
+    ]
     assert reader.frames_dropped == 0 and {f.episode_index for f in frames} == {0}
     half = nf.IMAGE_WIDTH // 2
     for i, frame in enumerate(frames):
@@ -95,8 +103,7 @@ def test_rig_and_intrinsics_equal_the_calibration(converted) -> None:
     for cam, meta in zip(rig.cameras, reader.info.rig.cameras, strict=True):
         assert cam.intrinsics == meta.intrinsics  # the latched topic and the metadata agree
         np.testing.assert_allclose(cam.T_ego_camera, meta.T_ego_camera, atol=1e-12)
-    assert rig.names == ('front', 'front_left', 'front_right', 'back', 'back_left',
-                         'back_right')
+    assert rig.names == ('front', 'front_left', 'front_right', 'back', 'back_left', 'back_right')
     for channel, name in CAMERA_CHANNELS.items():
         calib, cam = _calib(root, channel), rig[name]
         assert cam.frame_id == optical_frame_id(name)
@@ -105,8 +112,7 @@ def test_rig_and_intrinsics_equal_the_calibration(converted) -> None:
         T[:3, 3] = calib['translation']
         np.testing.assert_allclose(cam.T_ego_camera, T, atol=1e-9)
         np.testing.assert_allclose(cam.intrinsics.K, calib['camera_intrinsic'], atol=1e-9)
-        assert (cam.intrinsics.width, cam.intrinsics.height) == (nf.IMAGE_WIDTH,
-                                                                 nf.IMAGE_HEIGHT)
+        assert (cam.intrinsics.width, cam.intrinsics.height) == (nf.IMAGE_WIDTH, nf.IMAGE_HEIGHT)
         for frame in frames:
             np.testing.assert_allclose(frame.intrinsics[name].K, calib['camera_intrinsic'])
     # nuScenes' optical frames are ours: CAM_FRONT looks along ego +x.
@@ -126,23 +132,24 @@ def test_ego_poses_in_the_offset_world_frame(converted) -> None:
         assert ego.x_m == pytest.approx(pose['translation'][0] - first[0], abs=1e-9)
         assert ego.y_m == pytest.approx(pose['translation'][1] - first[1], abs=1e-9)
         assert ego.z_m == pytest.approx(pose['translation'][2], abs=1e-9)
-        assert ego.yaw_rad == pytest.approx(_rot(pose['rotation']).as_euler('ZYX')[0],
-                                            abs=1e-9)
+        assert ego.yaw_rad == pytest.approx(_rot(pose['rotation']).as_euler('ZYX')[0], abs=1e-9)
         xy.append((ego.x_m, ego.y_m))
     np.testing.assert_allclose(frames[0].route.points_xy, xy, atol=1e-9)
     # Central difference at sample 1, one-sided at sample 0, along the heading.
     t = [nf.SAMPLE_OFFSETS_US[i] * 1e-6 for i in range(3)]  # (epoch seconds lose us)
     p = np.array(xy)
+
     def heading(i: int) -> np.ndarray:
         return np.array([math.cos(frames[i].ego.yaw_rad), math.sin(frames[i].ego.yaw_rad)])
 
-    assert frames[1].ego.speed_mps == pytest.approx((p[2] - p[0]) @ heading(1) / (t[2] - t[0]),
-                                                    abs=1e-9)
-    assert frames[0].ego.speed_mps == pytest.approx((p[1] - p[0]) @ heading(0) / (t[1] - t[0]),
-                                                    abs=1e-9)
+    assert frames[1].ego.speed_mps == pytest.approx(
+        (p[2] - p[0]) @ heading(1) / (t[2] - t[0]), abs=1e-9
+    )
+    assert frames[0].ego.speed_mps == pytest.approx(
+        (p[1] - p[0]) @ heading(0) / (t[1] - t[0]), abs=1e-9
+    )
     yaw = [frames[i].ego.yaw_rad for i in range(3)]
-    assert frames[1].ego.yaw_rate_rps == pytest.approx((yaw[2] - yaw[0]) / (t[2] - t[0]),
-                                                       abs=1e-9)
+    assert frames[1].ego.yaw_rate_rps == pytest.approx((yaw[2] - yaw[0]) / (t[2] - t[0]), abs=1e-9)
     for frame in frames:  # the fixture's arc: 8 m/s, 0.1 rad/s
         assert frame.ego.speed_mps == pytest.approx(nf.EGO_SPEED_MPS, abs=0.01)
         assert frame.ego.yaw_rate_rps == pytest.approx(nf.EGO_YAW_RATE_RPS, abs=1e-6)
@@ -157,13 +164,15 @@ def test_detections_in_the_ego_frame_with_stable_track_ids(converted) -> None:
     det = frames[2].detections
     assert det.frame_id == 'base_link' and det.stamp_ns == frames[2].stamp_ns
     k = det.category.index('car')
-    np.testing.assert_allclose(det.center_m[k], R_e.inv().apply(np.array(car['translation'])
-                                                                - t_e), atol=1e-9)
+    np.testing.assert_allclose(
+        det.center_m[k], R_e.inv().apply(np.array(car['translation']) - t_e), atol=1e-9
+    )
     np.testing.assert_allclose(det.size_m[k], [4.6, 1.9, 1.7])  # (w, l, h) -> (l, w, h)
     yaw = (R_e.inv() * _rot(car['rotation'])).as_euler('ZYX')[0]
     assert det.yaw_rad[k] == pytest.approx(yaw, abs=1e-9)
-    np.testing.assert_allclose(det.velocity_mps[k],
-                               R_e.inv().apply(nf.INSTANCES['car']['v']), atol=1e-6)
+    np.testing.assert_allclose(
+        det.velocity_mps[k], R_e.inv().apply(nf.INSTANCES['car']['v']), atol=1e-6
+    )
     assert det.score[k] == 1.0
     # Track ids by first appearance: the pedestrian (sample 0) before the car (sample 1)
     # though the car's rows come first in the table; the bus last.
@@ -172,16 +181,16 @@ def test_detections_in_the_ego_frame_with_stable_track_ids(converted) -> None:
         present = [name for name in nf.TABLE_ORDER if i in nf.INSTANCES[name]['samples']]
         cats = {'car': 'car', 'ped': 'pedestrian', 'bus': 'bus'}
         assert sorted(frame.detections.category) == sorted(cats[n] for n in present)
-        for cat, tid in zip(frame.detections.category, frame.detections.track_id,
-                            strict=True):
+        for cat, tid in zip(frame.detections.category, frame.detections.track_id, strict=True):
             assert tid == ids[cat]
     last = frames[3].detections
     np.testing.assert_allclose(last.velocity_mps[last.category.index('bus')], 0.0)  # unknown
     np.testing.assert_allclose(last.size_m[last.category.index('pedestrian')], [0.7, 0.6, 1.8])
     ped0 = frames[0].detections  # no prev annotation: one-sided difference
     R0 = _rot(_lidar_ego_pose(root, 0)['rotation'])
-    np.testing.assert_allclose(ped0.velocity_mps[0], R0.inv().apply(nf.INSTANCES['ped']['v']),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        ped0.velocity_mps[0], R0.inv().apply(nf.INSTANCES['ped']['v']), atol=1e-6
+    )
 
 
 def test_lidar_points_in_the_ego_frame(converted) -> None:
@@ -204,12 +213,22 @@ def test_episode_metadata(converted) -> None:
     assert info.sim_config['max_camera_offset_s'] == pytest.approx(0.035)
 
 
-@pytest.mark.parametrize(('name', 'expected'), [
-    ('vehicle.car', 'car'), ('vehicle.truck', 'truck'), ('vehicle.bus.bendy', 'bus'),
-    ('vehicle.bus.rigid', 'bus'), ('human.pedestrian.adult', 'pedestrian'),
-    ('human.pedestrian.police_officer', 'pedestrian'), ('vehicle.bicycle', 'bicycle'),
-    ('vehicle.motorcycle', 'motorcycle'), ('movable_object.trafficcone', 'cone'),
-    ('vehicle.trailer', 'trailer'), ('animal', 'animal')])
+@pytest.mark.parametrize(
+    ('name', 'expected'),
+    [
+        ('vehicle.car', 'car'),
+        ('vehicle.truck', 'truck'),
+        ('vehicle.bus.bendy', 'bus'),
+        ('vehicle.bus.rigid', 'bus'),
+        ('human.pedestrian.adult', 'pedestrian'),
+        ('human.pedestrian.police_officer', 'pedestrian'),
+        ('vehicle.bicycle', 'bicycle'),
+        ('vehicle.motorcycle', 'motorcycle'),
+        ('movable_object.trafficcone', 'cone'),
+        ('vehicle.trailer', 'trailer'),
+        ('animal', 'animal'),
+    ],
+)
 def test_category_map(name: str, expected: str) -> None:
     assert nuscenes_category(name) == expected
 
@@ -230,14 +249,14 @@ def test_ego_motion_by_hand() -> None:
 
 # Errors: each names table, field, token (and path), and nothing is written.
 
+
 @pytest.fixture
 def dataset(tmp_path: Path) -> nf.NuScenesFixture:
     return nf.write_nuscenes_fixture(tmp_path / 'data')
 
 
 def _convert(fx: nf.NuScenesFixture, out: Path) -> None:
-    import_scene(Args(dataroot=fx.dataroot, out=out, version=fx.version,
-                      scene=fx.scene_name))
+    import_scene(Args(dataroot=fx.dataroot, out=out, version=fx.version, scene=fx.scene_name))
 
 
 def _out_dir_listing(out: Path) -> list[str]:
@@ -266,16 +285,23 @@ def test_missing_image_file(dataset: nf.NuScenesFixture, tmp_path: Path) -> None
     assert _out_dir_listing(out) == []
 
 
-@pytest.mark.parametrize(('table', 'field', 'pick'), [
-    ('sample', 'scene_token', lambda r: r['token'] == nf.token('sample', 1)),
-    ('sample_data', 'calibrated_sensor_token',
-     lambda r: r['token'] == nf.token('sample_data', 'LIDAR_TOP', 2, True)),
-    ('sample_annotation', 'instance_token', lambda r: r['token'] == nf.token('ann', 'car', 3)),
-    ('instance', 'category_token', lambda r: r['token'] == nf.token('instance', 'ped')),
-    ('sample_annotation', 'next', lambda r: r['token'] == nf.token('ann', 'ped', 1)),
-])
-def test_broken_token(dataset: nf.NuScenesFixture, tmp_path: Path, table: str, field: str,
-                      pick) -> None:
+@pytest.mark.parametrize(
+    ('table', 'field', 'pick'),
+    [
+        ('sample', 'scene_token', lambda r: r['token'] == nf.token('sample', 1)),
+        (
+            'sample_data',
+            'calibrated_sensor_token',
+            lambda r: r['token'] == nf.token('sample_data', 'LIDAR_TOP', 2, True),
+        ),
+        ('sample_annotation', 'instance_token', lambda r: r['token'] == nf.token('ann', 'car', 3)),
+        ('instance', 'category_token', lambda r: r['token'] == nf.token('instance', 'ped')),
+        ('sample_annotation', 'next', lambda r: r['token'] == nf.token('ann', 'ped', 1)),
+    ],
+)
+def test_broken_token(
+    dataset: nf.NuScenesFixture, tmp_path: Path, table: str, field: str, pick
+) -> None:
     rows = nf.load_table(dataset.dataroot, table)
     hits = [r for r in rows if pick(r)]
     assert len(hits) == 1
@@ -293,14 +319,16 @@ def test_row_without_a_field_is_named(dataset: nf.NuScenesFixture) -> None:
     rows = nf.load_table(dataset.dataroot, 'ego_pose')
     del rows[3]['rotation']
     nf.save_table(dataset.dataroot, 'ego_pose', rows)
-    with pytest.raises(NuScenesError, match=f"ego_pose token '{rows[3]['token']}' has no "
-                                            'field.s. rotation'):
+    with pytest.raises(
+        NuScenesError, match=f"ego_pose token '{rows[3]['token']}' has no field.s. rotation"
+    ):
         NuScenesTables(dataset.dataroot, dataset.version)
 
 
 @pytest.mark.parametrize('damage', ['jpeg', 'lidar'])
-def test_failure_while_writing_leaves_no_partial_file(dataset: nf.NuScenesFixture,
-                                                      tmp_path: Path, damage: str) -> None:
+def test_failure_while_writing_leaves_no_partial_file(
+    dataset: nf.NuScenesFixture, tmp_path: Path, damage: str
+) -> None:
     """The last sample's file is damaged (found only when read, frames already written)."""
     channel = 'CAM_FRONT' if damage == 'jpeg' else 'LIDAR_TOP'
     row = _keyframe(dataset.dataroot, nf.NUM_SAMPLES - 1, channel)
@@ -318,14 +346,37 @@ def test_failure_while_writing_leaves_no_partial_file(dataset: nf.NuScenesFixtur
 
 def test_cli_main_with_resize(dataset: nf.NuScenesFixture, tmp_path: Path) -> None:
     out = tmp_path / 'ep.mcap'
-    main(['--dataroot', str(dataset.dataroot), '--version', dataset.version, '--scene',
-          dataset.scene_name, '--out', str(out), '--width', '16', '--height', '8'])
+    main(
+        [
+            '--dataroot',
+            str(dataset.dataroot),
+            '--version',
+            dataset.version,
+            '--scene',
+            dataset.scene_name,
+            '--out',
+            str(out),
+            '--width',
+            '16',
+            '--height',
+            '8',
+        ]
+    )
     frames = list(EpisodeReader(out))
     assert len(frames) == nf.NUM_SAMPLES
     assert frames[0].images['back'].shape == (8, 16, 3)
     K = np.asarray(_calib(dataset.dataroot, 'CAM_BACK')['camera_intrinsic'])
-    np.testing.assert_allclose(frames[0].rig['back'].intrinsics.K,
-                               np.diag([0.5, 0.5, 1.0]) @ K, atol=1e-9)
+    np.testing.assert_allclose(
+        frames[0].rig['back'].intrinsics.K, np.diag([0.5, 0.5, 1.0]) @ K, atol=1e-9
+    )
     with pytest.raises(SystemExit, match="scene.name 'scene-9999'"):
-        main(['--dataroot', str(dataset.dataroot), '--scene', 'scene-9999', '--out',
-              str(tmp_path / 'x.mcap')])
+        main(
+            [
+                '--dataroot',
+                str(dataset.dataroot),
+                '--scene',
+                'scene-9999',
+                '--out',
+                str(tmp_path / 'x.mcap'),
+            ]
+        )

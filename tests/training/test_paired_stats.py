@@ -25,12 +25,23 @@ from training.paired_stats import (
 FAST = BootstrapConfig(n_resamples=2_000)
 
 
-def _outcomes(seeds: list[int], modes: list[str], sr: list[float], cr: list[float] | None = None,
-              er: list[float] | None = None, n_seeds: int = 1) -> Outcomes:
+def _outcomes(
+    seeds: list[int],
+    modes: list[str],
+    sr: list[float],
+    cr: list[float] | None = None,
+    er: list[float] | None = None,
+    n_seeds: int = 1,
+) -> Outcomes:
     n = len(seeds)
-    return Outcomes(np.asarray(seeds), tuple(modes), np.asarray(sr, dtype=float),
-                    np.zeros(n) if cr is None else np.asarray(cr, dtype=float),
-                    np.zeros(n) if er is None else np.asarray(er, dtype=float), n_seeds)
+    return Outcomes(
+        np.asarray(seeds),
+        tuple(modes),
+        np.asarray(sr, dtype=float),
+        np.zeros(n) if cr is None else np.asarray(cr, dtype=float),
+        np.zeros(n) if er is None else np.asarray(er, dtype=float),
+        n_seeds,
+    )
 
 
 def test_mcnemar_by_hand() -> None:
@@ -79,7 +90,9 @@ def test_a_scenes_two_modes_are_resampled_as_one() -> None:
     cmp = paired_comparison(a, b)
     assert (cmp.all.n_scenes, cmp.all.n_episodes) == (n, 2 * n)
     assert [(p.part, p.n_scenes, p.n_episodes) for p in cmp.modes] == [
-        ('log_replay', n, n), ('reactive', n, n)]
+        ('log_replay', n, n),
+        ('reactive', n, n),
+    ]
     diff_2n = np.tile(per_scene, 2)
     scenes_2n = np.asarray(seeds)
     clustered = bootstrap_interval(diff_2n, scenes_2n)
@@ -149,8 +162,17 @@ def test_errors() -> None:
     with pytest.raises(ValueError, match='non-finite'):
         _outcomes([1], ['reactive'], [1], er=[math.nan])
     with pytest.raises(ValueError, match='unknown'):
-        outcomes_from_rows([{'scene_seed': 1, 'reactive': False, 'success': None,
-                             'collided': False, 'episode_reward': 1.0}])
+        outcomes_from_rows(
+            [
+                {
+                    'scene_seed': 1,
+                    'reactive': False,
+                    'success': None,
+                    'collided': False,
+                    'episode_reward': 1.0,
+                }
+            ]
+        )
     with pytest.raises(ValueError, match='n_resamples'):
         BootstrapConfig(n_resamples=0)
     with pytest.raises(ValueError, match='confidence'):
@@ -159,8 +181,10 @@ def test_errors() -> None:
 
 def test_seed_means_pair_without_mcnemar() -> None:
     seeds, modes = [1, 2, 3], ['log_replay'] * 3
-    runs = [_outcomes(seeds, modes, [1, 0, 1], er=[1.0, 2.0, 3.0]),
-            _outcomes([3, 1, 2], modes, [0, 1, 1], er=[5.0, 3.0, 2.0])]
+    runs = [
+        _outcomes(seeds, modes, [1, 0, 1], er=[1.0, 2.0, 3.0]),
+        _outcomes([3, 1, 2], modes, [0, 1, 1], er=[5.0, 3.0, 2.0]),
+    ]
     mean = mean_over_seeds(runs)
     assert mean.n_seeds == 2 and mean.scene_seed.tolist() == [1, 2, 3]
     np.testing.assert_allclose(mean.sr, [1.0, 0.5, 0.5])
@@ -174,8 +198,10 @@ def test_seed_means_pair_without_mcnemar() -> None:
 
 
 def test_rows_as_closed_loop_reports_them() -> None:
-    rows = [{'scene_seed': 9, 'reactive': r, 'success': s, 'collided': not s,
-             'episode_reward': 2.0} for r, s in ((False, True), (True, False))]
+    rows = [
+        {'scene_seed': 9, 'reactive': r, 'success': s, 'collided': not s, 'episode_reward': 2.0}
+        for r, s in ((False, True), (True, False))
+    ]
     o = outcomes_from_rows(rows)
     assert o.keys == [(9, 'log_replay'), (9, 'reactive')]
     assert o.sr.tolist() == [1.0, 0.0] and o.cr.tolist() == [0.0, 1.0]
@@ -185,9 +211,15 @@ def test_closed_loop_writes_paired(tmp_path: Path) -> None:
     from training.closed_loop import Args, run
 
     out = tmp_path / 'cl.json'
-    report = run(Args(out=out, split='val', count=2, methods=('expert', 'constant_velocity',
-                                                                   'stop'),
-                      bootstrap=BootstrapConfig(n_resamples=500)))
+    report = run(
+        Args(
+            out=out,
+            split='val',
+            count=2,
+            methods=('expert', 'constant_velocity', 'stop'),
+            bootstrap=BootstrapConfig(n_resamples=500),
+        )
+    )
     saved = json.loads(out.read_text())
     assert {'meta', 'summary', 'episodes', 'paired'} <= set(saved)
     paired = saved['paired']
@@ -205,13 +237,22 @@ def test_closed_loop_writes_paired(tmp_path: Path) -> None:
     summary = report['summary']
     assert vs['expert']['sr']['diff'] == pytest.approx(
         summary['expert']['all']['success_rate']
-        - summary['constant_velocity']['all']['success_rate'])
+        - summary['constant_velocity']['all']['success_rate']
+    )
     md = out.with_suffix('.md').read_text()
     assert 'SR [diff vs constant_velocity]' in md and '(ref)' in md
     assert '| method - constant_velocity | scenes |' in md
     # Another reference; one that did not run is refused.
-    again = run(Args(out=out, split='val', count=1, methods=('stop', 'expert'),
-                     modes=('log_replay',), bootstrap=BootstrapConfig(n_resamples=100)))
+    again = run(
+        Args(
+            out=out,
+            split='val',
+            count=1,
+            methods=('stop', 'expert'),
+            modes=('log_replay',),
+            bootstrap=BootstrapConfig(n_resamples=100),
+        )
+    )
     assert again['paired']['reference'] == 'stop'
     assert set(again['paired']['against']['stop']['expert']['modes']) == {'log_replay'}
     with pytest.raises(ValueError, match='reference'):
@@ -220,8 +261,17 @@ def test_closed_loop_writes_paired(tmp_path: Path) -> None:
 
 def _report(path: Path, method: str, rows: list[tuple[int, bool, bool]]) -> Path:
     """A closed_loop-style report: (scene seed, reactive, success) per episode."""
-    eps = [{'method': method, 'scene_seed': s, 'reactive': r, 'success': ok,
-            'collided': not ok, 'episode_reward': 10.0 * ok} for s, r, ok in rows]
+    eps = [
+        {
+            'method': method,
+            'scene_seed': s,
+            'reactive': r,
+            'success': ok,
+            'collided': not ok,
+            'episode_reward': 10.0 * ok,
+        }
+        for s, r, ok in rows
+    ]
     path.write_text(json.dumps({'episodes': eps}))
     return path
 
@@ -232,8 +282,7 @@ def test_two_saved_reports_pair_on_their_common_scenes(tmp_path: Path) -> None:
     # The method drove scenes 1-8, the reference 1-6 (one mode): 6 common pairs, the method
     # wins 3 (scenes 1-3), loses none; scenes 7 and 8 are the method's alone.
     a = _report(tmp_path / 'a.json', 'policy', [(s, False, True) for s in range(1, 9)])
-    b = _report(tmp_path / 'b.json', 'policy',
-                [(s, False, s > 3) for s in range(1, 7)])
+    b = _report(tmp_path / 'b.json', 'policy', [(s, False, s > 3) for s in range(1, 7)])
     with pytest.raises(ValueError, match='different scenes'):
         compare_reports(CompareReports(a, b, bootstrap=FAST))
     cmp = compare_reports(CompareReports(a, b, common=True, bootstrap=FAST))

@@ -32,30 +32,50 @@ WORLD = 2
 
 def ddp_args(out_dir: Path, updates: int = 2, **changes: object) -> Args:
     """2 envs x 4 steps per rank, minibatches of 4, a 3-step time limit, warm-up of 1."""
-    base = Args(out_dir=out_dir, init=None, updates=updates, distributed=True,
-                ppo=PPOConfig(num_envs=2, num_steps=4, minibatch_size=4, epochs=2,
-                              value_warmup_updates=1),
-                backend=BackendConfig(time_limit_steps=3), progress=False,
-                checkpoint_every=100)
+    base = Args(
+        out_dir=out_dir,
+        init=None,
+        updates=updates,
+        distributed=True,
+        ppo=PPOConfig(num_envs=2, num_steps=4, minibatch_size=4, epochs=2, value_warmup_updates=1),
+        backend=BackendConfig(time_limit_steps=3),
+        progress=False,
+        checkpoint_every=100,
+    )
     return dataclasses.replace(base, **changes)
 
 
 def _rank(rank: int, init_file: str, out_dir: Path) -> None:
     torch.set_num_threads(1)
-    dist.init_process_group('gloo', init_method=f'file://{init_file}', rank=rank,
-                            world_size=WORLD, timeout=datetime.timedelta(seconds=60))
+    dist.init_process_group(
+        'gloo',
+        init_method=f'file://{init_file}',
+        rank=rank,
+        world_size=WORLD,
+        timeout=datetime.timedelta(seconds=60),
+    )
     try:
         cycle = CycleConfig(episodes=out_dir / 'expert', every=1, steps=2, batch_size=4)
         args = rank_args(ddp_args(out_dir, cycle=cycle), distributed.info())
         policy = tiny_policy(seed=rank)  # unequal on purpose: the trainer broadcasts rank 0's
         backend = InProcessBackend(args.backend, 2, policy.cfg, None, args.seed)
         tr = PPOTrainer(policy, backend, args)
-        result = {'start': params(tr.policy), 'seed': args.seed, 'rollouts': [], 'stats': [],
-                  'il': []}
+        result = {
+            'start': params(tr.policy),
+            'seed': args.seed,
+            'rollouts': [],
+            'stats': [],
+            'il': [],
+        }
         for _ in range(2):
             ro = tr.collect()
-            result['rollouts'].append({'actions': ro.actions, 'env_rewards': ro.env_rewards,
-                                       'scene_seeds': list(backend.scene_seeds)})
+            result['rollouts'].append(
+                {
+                    'actions': ro.actions,
+                    'env_rewards': ro.env_rewards,
+                    'scene_seeds': list(backend.scene_seeds),
+                }
+            )
             result['stats'].append(tr.update(ro))
             result['il'].append(tr.imitate())
         result.update(end=params(tr.policy), kl=tr.kl.state_dict())
@@ -110,8 +130,7 @@ def test_rank_zero_writes_and_every_rank_resumes(ddp_run: Path) -> None:
     pb, pc = params(b.policy), params(c.policy)
     assert all(torch.equal(pb[k], pc[k]) for k in pc)  # resumed = straight, bit for bit
     assert b.metadata['rl']['kl'] == c.metadata['rl']['kl']
-    sb, sc = (torch.load(ddp_run / run / 'last.rank1.pt', weights_only=True)
-              for run in ('b', 'c'))
+    sb, sc = (torch.load(ddp_run / run / 'last.rank1.pt', weights_only=True) for run in ('b', 'c'))
     assert sb['update'] == sc['update'] == 2 and sb['world_size'] == WORLD
     for name in sc['generators']:
         assert torch.equal(sb['generators'][name], sc['generators'][name])
@@ -135,8 +154,9 @@ def test_rank_settings() -> None:
         rank_args(args, distributed.DistInfo(0, 3, 0))
 
 
-def test_single_process_helpers_and_guards(monkeypatch: pytest.MonkeyPatch,
-                                           tmp_path: Path) -> None:
+def test_single_process_helpers_and_guards(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     x = torch.tensor([1.0, 2.0, 4.0, 9.0])
     assert torch.equal(distributed.normalise(x), (x - x.mean()) / (x.std() + 1e-8))
     assert distributed.all_mean(x) is x

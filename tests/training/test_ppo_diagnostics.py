@@ -53,10 +53,15 @@ def test_diagnostics_on_a_hand_made_rollout() -> None:
     terminated = torch.tensor([[False, True], [False, False]])
     truncated = torch.zeros(2, 2, dtype=torch.bool)
     next_values = t64([1.0, 0.0], [2.0, 3.0])
-    ro = SimpleNamespace(values=t64([1.0, 2.0], [3.0, 4.0]), probe_returns=returns_k,
-                         terminated=terminated, truncated=truncated, next_values=next_values,
-                         episode_returns=[4.0, 6.0],
-                         candidate_diversity=t64([2.0, 0.0], [4.0, 6.0]))
+    ro = SimpleNamespace(
+        values=t64([1.0, 2.0], [3.0, 4.0]),
+        probe_returns=returns_k,
+        terminated=terminated,
+        truncated=truncated,
+        next_values=next_values,
+        episode_returns=[4.0, 6.0],
+        candidate_diversity=t64([2.0, 0.0], [4.0, 6.0]),
+    )
     ret = t64([2.0, 2.0], [3.0, 6.0])
     adv = ret - ro.values
     d = rollout_diagnostics(ro, adv, ret)
@@ -78,8 +83,11 @@ def test_diagnostics_on_a_hand_made_rollout() -> None:
 def test_diagnostics_edge_cases() -> None:
     assert math.isnan(explained_variance(t64(1.0, 2.0), t64(3.0, 3.0)))
     assert explained_variance(t64(1.0, 2.0), t64(1.0, 2.0)) == 1.0
-    none_live = probe_stats(torch.zeros(1, 2, 3, dtype=torch.float64),
-                            torch.zeros(1, 2, dtype=torch.bool), torch.zeros(1, 2))
+    none_live = probe_stats(
+        torch.zeros(1, 2, 3, dtype=torch.float64),
+        torch.zeros(1, 2, dtype=torch.bool),
+        torch.zeros(1, 2),
+    )
     assert all(math.isnan(v) for v in none_live.values())
     with pytest.raises(ValueError, match='probe_stats'):
         probe_stats(torch.zeros(2, 3), torch.zeros(2, dtype=torch.bool), torch.zeros(2))
@@ -93,15 +101,17 @@ def test_candidate_diversity_by_hand() -> None:
     assert candidate_diversity(traj[:, :1]).tolist() == [0.0]
 
 
-@pytest.mark.parametrize('rule, noise', [('top', 0.0), ('spread', 0.0), ('spread', 0.3),
-                                         ('top', 0.3)])
+@pytest.mark.parametrize(
+    'rule, noise', [('top', 0.0), ('spread', 0.0), ('spread', 0.3), ('top', 0.3)]
+)
 def test_candidates_differ_for_k_above_one(rule: str, noise: float) -> None:
     cfg = get_config('tiny_state')
     policy = GSDrivePolicy(cfg, seed=0).eval()
     torch.nn.init.normal_(policy.flow.out.weight, std=0.05)  # a flow that moves the modes
     obs = synthetic_observation(cfg, 3, 4, torch.Generator().manual_seed(0))
-    cand = policy.sample_candidates(obs, 5, torch.Generator().manual_seed(1), (0.0, 2.0),
-                                    mode_rule=rule, start_noise_m=noise)
+    cand = policy.sample_candidates(
+        obs, 5, torch.Generator().manual_seed(1), (0.0, 2.0), mode_rule=rule, start_noise_m=noise
+    )
     div = candidate_diversity(cand.trajectories)
     assert div.shape == (3,) and bool((div > 0).all())
     if rule == 'spread':  # K different modes
@@ -116,9 +126,16 @@ def test_spread_candidates_are_more_diverse_than_top() -> None:
     obs = synthetic_observation(cfg, 4, 4, torch.Generator().manual_seed(0))
 
     def div(rule: str, noise: float = 0.0) -> float:
-        c = policy.sample_candidates(obs, 5, torch.Generator().manual_seed(1), (0.0, 2.0),
-                                     mode_rule=rule, start_noise_m=noise)
+        c = policy.sample_candidates(
+            obs,
+            5,
+            torch.Generator().manual_seed(1),
+            (0.0, 2.0),
+            mode_rule=rule,
+            start_noise_m=noise,
+        )
         return float(candidate_diversity(c.trajectories).mean())
+
     # An untrained flow leaves every run at its centre: 'top' K times one centre.
     assert div('top') == pytest.approx(0.0, abs=1e-5)
     assert div('spread') > 1.0 and div('top', 0.3) > 0.1
@@ -140,25 +157,47 @@ def test_scalar_log_resumes(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize('name', sorted(PRESETS))
 def test_presets_round_trip_through_a_checkpoint(tmp_path: Path, name: str) -> None:
-    args = preset_args(name, out_dir=tmp_path / name, updates=1, progress=False, init=None,
-                       config='tiny_state', checkpoint_every=1)
+    args = preset_args(
+        name,
+        out_dir=tmp_path / name,
+        updates=1,
+        progress=False,
+        init=None,
+        config='tiny_state',
+        checkpoint_every=1,
+    )
     assert args.preset == name
     assert args_from_dict(Args, json.loads(json.dumps(args_to_dict(args)))) == args
     small = dataclasses.replace(
-        args, ppo=dataclasses.replace(args.ppo, num_envs=2, num_steps=4, minibatch_size=4,
-                                      value_warmup_updates=0),
-        backend=dataclasses.replace(args.backend, compile_probe=False, scene_count=2,
-                                    max_cached_sims=2, time_limit_steps=5))
+        args,
+        ppo=dataclasses.replace(
+            args.ppo, num_envs=2, num_steps=4, minibatch_size=4, value_warmup_updates=0
+        ),
+        backend=dataclasses.replace(
+            args.backend, compile_probe=False, scene_count=2, max_cached_sims=2, time_limit_steps=5
+        ),
+    )
     last = train(small)
     saved = load_checkpoint(last).metadata['settings']
     assert args_from_dict(Args, saved) == small
     scalars = json.loads((small.out_dir / 'scalars.json').read_text())['scalars']
-    for key in ('losses/entropy', 'charts/kl_ref',
-                'charts/kappa', 'charts/clip_fraction', 'charts/approx_kl',
-                'charts/explained_variance', 'losses/value_loss', 'charts/grad_norm',
-                'charts/return_mean', 'probe/term_mean', 'probe/term_std',
-                'probe/var_across_actions', 'probe/var_across_candidates',
-                'probe/corr_next_value', 'probe/candidate_diversity_m'):
+    for key in (
+        'losses/entropy',
+        'charts/kl_ref',
+        'charts/kappa',
+        'charts/clip_fraction',
+        'charts/approx_kl',
+        'charts/explained_variance',
+        'losses/value_loss',
+        'charts/grad_norm',
+        'charts/return_mean',
+        'probe/term_mean',
+        'probe/term_std',
+        'probe/var_across_actions',
+        'probe/var_across_candidates',
+        'probe/corr_next_value',
+        'probe/candidate_diversity_m',
+    ):
         assert [e[0] for e in scalars[key]] == [1], key
 
 
@@ -173,9 +212,14 @@ def test_cpu_preset_settings() -> None:
 
 
 def _trainer(tmp_path: Path, **rl: object) -> PPOTrainer:
-    args = Args(out_dir=tmp_path, init=None, progress=False, config='tiny_state',
-                ppo=PPOConfig(num_envs=2, num_steps=4, value_warmup_updates=0),
-                backend=BackendConfig(scene_count=2, time_limit_steps=5, batched=True))
+    args = Args(
+        out_dir=tmp_path,
+        init=None,
+        progress=False,
+        config='tiny_state',
+        ppo=PPOConfig(num_envs=2, num_steps=4, value_warmup_updates=0),
+        backend=BackendConfig(scene_count=2, time_limit_steps=5, batched=True),
+    )
     args = dataclasses.replace(args, rl=dataclasses.replace(args.rl, **rl))
     policy = GSDrivePolicy(get_config('tiny_state'), seed=0)
     return PPOTrainer(policy, make_backend(args, policy.cfg, None), args)
@@ -187,6 +231,7 @@ def test_detached_critic_leaves_the_encoder_to_the_policy_terms(tmp_path: Path) 
     obs = ro.observations[0]
     fused = tr.policy.encode(obs)
     from gsdrive_policy.core.heads import pool_queries
+
     v = tr.policy.value_head(pool_queries(fused.detach())).sum()
     v.backward()
     assert tr.policy.fusion.layers[0].ffn[0].weight.grad is None
@@ -208,7 +253,6 @@ def test_gradient_cosine_of_a_rollout_with_itself_is_one(tmp_path: Path) -> None
     assert g.ndim == 1 and float(g.norm()) > 0
     assert cosine(g, g) == pytest.approx(1.0)
     other = _trainer(tmp_path / 'o', probe=False)
-    other.backend = make_backend(dataclasses.replace(other.args, seed=5), other.policy.cfg,
-                                 None)
+    other.backend = make_backend(dataclasses.replace(other.args, seed=5), other.policy.cfg, None)
     c = cosine(g, policy_gradient(other, other.collect()))
     assert -1.0 <= c <= 1.0

@@ -128,8 +128,9 @@ def test_clipped_surrogate_by_hand() -> None:
     loss, stats = ppo_policy_loss(logp_new, logp_old, adv, clip=0.2)
     assert float(loss.detach()) == pytest.approx(0.0333333, abs=1e-7)
     loss.backward()
-    torch.testing.assert_close(logp_new.grad, t64([-0.3666667, 0, -0.0833333, 0.25, 0, 0.3]),
-                               atol=1e-7, rtol=0)
+    torch.testing.assert_close(
+        logp_new.grad, t64([-0.3666667, 0, -0.0833333, 0.25, 0, 0.3]), atol=1e-7, rtol=0
+    )
     assert float(stats.clip_fraction) == pytest.approx(4 / 6)
     assert float(stats.approx_kl) == pytest.approx(0.0975691, abs=1e-7)
     assert not stats.approx_kl.requires_grad
@@ -200,8 +201,9 @@ def test_kl_to_reference_by_hand() -> None:
     exact = categorical_pair_kl(logits_x.detach(), logits_y.detach(), ref_x, ref_y)
     torch.testing.assert_close(exact, t64([0.1438410, 0.1438410]), atol=1e-7, rtol=0)
     # k3 itself, with the sampler in the denominator: the same numbers.
-    assert float(k3_kl(t64([0.5, 1.5]).log(), t64([0.0, 0.0]))) == pytest.approx(0.1438410,
-                                                                               abs=1e-7)
+    assert float(k3_kl(t64([0.5, 1.5]).log(), t64([0.0, 0.0]))) == pytest.approx(
+        0.1438410, abs=1e-7
+    )
 
 
 def test_kl_to_reference_estimates_the_exact_kl_on_policy() -> None:
@@ -212,8 +214,9 @@ def test_kl_to_reference_estimates_the_exact_kl_on_policy() -> None:
     rx, ry = t64([[0.0, 0.4, 0.1, -0.6]]), t64([[-0.5, 0.2, 0.6]])
     ax = torch.multinomial(lx.softmax(-1)[0], n, replacement=True, generator=g)
     ay = torch.multinomial(ly.softmax(-1)[0], n, replacement=True, generator=g)
-    est = kl_to_reference(lx.expand(n, -1), ly.expand(n, -1), rx.expand(n, -1),
-                          ry.expand(n, -1), ax, ay)
+    est = kl_to_reference(
+        lx.expand(n, -1), ly.expand(n, -1), rx.expand(n, -1), ry.expand(n, -1), ax, ay
+    )
     exact = float(categorical_pair_kl(lx, ly, rx, ry)[0])
     assert exact > 0.1
     assert float(est) == pytest.approx(exact, rel=0.03)
@@ -224,8 +227,7 @@ def test_adaptive_kappa_three_cases_and_cap() -> None:
     # above: 0.5 (1 + 2 delta), delta = (D - 0.04) / 0.04: D 0.06 -> delta 0.5 -> 1.0;
     # D 0.2 -> delta 4 -> 4.5; D 0.3 -> delta 6.5 -> 7.0, capped at 10 * 0.5 = 5.0.
     cfg = KLConfig()
-    cases = {0.0: 0.4, 0.01: 0.4, 0.02: 0.5, 0.03: 0.5, 0.04: 0.5, 0.06: 1.0, 0.2: 4.5,
-             0.3: 5.0}
+    cases = {0.0: 0.4, 0.01: 0.4, 0.02: 0.5, 0.03: 0.5, 0.04: 0.5, 0.06: 1.0, 0.2: 4.5, 0.3: 5.0}
     for d_ema, kappa in cases.items():
         assert adaptive_kappa(d_ema, cfg) == pytest.approx(kappa), d_ema
     assert adaptive_kappa(0.3, KLConfig(max_factor=20.0)) == pytest.approx(7.0)
@@ -246,25 +248,29 @@ def test_adaptive_kl_ema_updates_by_hand() -> None:
     assert (fresh.d_ema, fresh.num_updates, fresh.kappa) == (ctl.d_ema, 3, ctl.kappa)
 
 
-@pytest.mark.parametrize(('d_ema_prev', 'd_batch', 'loss', 'grad', 'kappa'), [
-    # D_EMA = 0.9 * 0.02 + 0.1 * 0.2 = 0.038 (between half and the target: kappa 0.5);
-    # Delta = 0.038 - 0.02 = 0.018; L = 0.5 (0.036 + 0.5 * 0.000324) = 0.018081;
-    # dL/dd = 0.1 * 0.5 * (2 + 0.018) = 0.1009.
-    (0.02, 0.2, 0.018081, 0.1009, 0.5),
-    # D_EMA = 0.045 + 0.014 = 0.059 > target: delta 0.475, kappa 0.5 * 1.95 = 0.975;
-    # Delta 0.039; L = 0.975 (0.078 + 0.5 * 0.001521) = 0.0767914875;
-    # dL/dd = 0.1 * 0.975 * 2.039 = 0.1988025.
-    (0.05, 0.14, 0.0767914875, 0.1988025, 0.975),
-    # D_EMA = 0.3, kappa capped at 5; Delta 0.28; L = 5 (0.56 + 0.0392) = 2.996;
-    # dL/dd = 0.1 * 5 * 2.28 = 1.14.
-    (0.3, 0.3, 2.996, 1.14, 5.0),
-    # D_EMA = 0.015: above 0.25 D_target (0.01) but below 0.5 D_target, Delta = 0: L = 0.
-    (0.0, 0.15, 0.0, 0.0, 0.4),
-    # D_EMA = 0.005 < 0.25 D_target: L = 0.
-    (0.0, 0.05, 0.0, 0.0, 0.4),
-])
-def test_kl_penalty_value_and_gradient_by_hand(d_ema_prev: float, d_batch: float, loss: float,
-                                               grad: float, kappa: float) -> None:
+@pytest.mark.parametrize(
+    ('d_ema_prev', 'd_batch', 'loss', 'grad', 'kappa'),
+    [
+        # D_EMA = 0.9 * 0.02 + 0.1 * 0.2 = 0.038 (between half and the target: kappa 0.5);
+        # Delta = 0.038 - 0.02 = 0.018; L = 0.5 (0.036 + 0.5 * 0.000324) = 0.018081;
+        # dL/dd = 0.1 * 0.5 * (2 + 0.018) = 0.1009.
+        (0.02, 0.2, 0.018081, 0.1009, 0.5),
+        # D_EMA = 0.045 + 0.014 = 0.059 > target: delta 0.475, kappa 0.5 * 1.95 = 0.975;
+        # Delta 0.039; L = 0.975 (0.078 + 0.5 * 0.001521) = 0.0767914875;
+        # dL/dd = 0.1 * 0.975 * 2.039 = 0.1988025.
+        (0.05, 0.14, 0.0767914875, 0.1988025, 0.975),
+        # D_EMA = 0.3, kappa capped at 5; Delta 0.28; L = 5 (0.56 + 0.0392) = 2.996;
+        # dL/dd = 0.1 * 5 * 2.28 = 1.14.
+        (0.3, 0.3, 2.996, 1.14, 5.0),
+        # D_EMA = 0.015: above 0.25 D_target (0.01) but below 0.5 D_target, Delta = 0: L = 0.
+        (0.0, 0.15, 0.0, 0.0, 0.4),
+        # D_EMA = 0.005 < 0.25 D_target: L = 0.
+        (0.0, 0.05, 0.0, 0.0, 0.4),
+    ],
+)
+def test_kl_penalty_value_and_gradient_by_hand(
+    d_ema_prev: float, d_batch: float, loss: float, grad: float, kappa: float
+) -> None:
     ctl = AdaptiveKL()
     ctl.load_state_dict({'d_ema': d_ema_prev, 'num_updates': 0})
     d = torch.tensor(d_batch, dtype=F64, requires_grad=True)
@@ -329,8 +335,7 @@ def test_probe_term_mean_and_shaped_rewards_by_hand() -> None:
 
 def test_potential_shaping_by_hand() -> None:
     # gamma 0.5: (0.5 * 4 - 2, ended: 0 - 1, 0.5 * 9 - 3) = (0, -1, 1.5).
-    f = potential_shaping(t64([2, 1, 3]), t64([4, 5, 9]), torch.tensor([False, True, False]),
-                          0.5)
+    f = potential_shaping(t64([2, 1, 3]), t64([4, 5, 9]), torch.tensor([False, True, False]), 0.5)
     torch.testing.assert_close(f, t64([0.0, -1.0, 1.5]))
     # An episode with Phi(s_0..s_2) = 3, 5, 2 that terminates after its third transition,
     # gamma 0.9: F = (4.5 - 3, 1.8 - 5, 0 - 2) = (1.5, -3.2, -2); discounted sum
@@ -346,8 +351,12 @@ def test_potential_shaping_by_hand() -> None:
     # ... renormalised to the full horizon where asked: steps_left 2 of H = 6, gamma 0.9:
     # (1 - 0.9^6) / 0.1 / 1.9 = 2.466100; 5 * that = 12.330500.
     cut = ProbeRewardConfig(renormalise_time_limit=True)
-    torch.testing.assert_close(probe_potential(returns, cut, torch.tensor([2, 6])),
-                               t64([12.3305, -1.0]), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        probe_potential(returns, cut, torch.tensor([2, 6])),
+        t64([12.3305, -1.0]),
+        atol=1e-4,
+        rtol=0,
+    )
     with pytest.raises(ValueError, match='steps_left < 1'):
         probe_potential(returns, cut, torch.tensor([0, 6]))
     with pytest.raises(ValueError, match='same'):
@@ -364,12 +373,17 @@ def test_probe_horizon_mask_and_scale_by_hand() -> None:
     # H = 4: step h counts iff h < steps_left.
     assert probe_horizon_mask(2, 4).tolist() == [True, True, False, False]
     mask = probe_horizon_mask(torch.tensor([6, 3, 1, 4]), 4)
-    assert mask.tolist() == [[True] * 4, [True, True, True, False], [True, False, False, False],
-                             [True] * 4]
+    assert mask.tolist() == [
+        [True] * 4,
+        [True, True, True, False],
+        [True, False, False, False],
+        [True] * 4,
+    ]
     # gamma 0.5: full mass 1 + 0.5 + 0.25 + 0.125 = 1.875; L = 3: 1.75 -> 1.0714286;
     # L = 1: 1 -> 1.875; L >= 4: 1.
-    torch.testing.assert_close(probe_horizon_scale(mask, 0.5),
-                               t64([1.0, 1.875 / 1.75, 1.875, 1.0]))
+    torch.testing.assert_close(
+        probe_horizon_scale(mask, 0.5), t64([1.0, 1.875 / 1.75, 1.875, 1.0])
+    )
     with pytest.raises(ValueError, match='steps_left >= 1'):
         probe_horizon_scale(probe_horizon_mask(torch.tensor([2, 0]), 4), 0.5)
 
@@ -399,8 +413,14 @@ def test_probe_near_the_time_limit_does_not_shrink() -> None:
 
 def test_ppo_config_release_defaults_and_validation() -> None:
     cfg = PPOConfig()
-    assert (cfg.learning_rate, cfg.clip, cfg.gamma, cfg.gae_lambda, cfg.epochs,
-            cfg.minibatch_size) == (1e-5, 0.15, 0.99, 0.95, 2, 4)
+    assert (
+        cfg.learning_rate,
+        cfg.clip,
+        cfg.gamma,
+        cfg.gae_lambda,
+        cfg.epochs,
+        cfg.minibatch_size,
+    ) == (1e-5, 0.15, 0.99, 0.95, 2, 4)
     assert (cfg.batch_size, cfg.num_minibatches) == (32, 8)
     # Entropy coefficient 0.3 -> 0.1 linearly: 0.2 half way.
     assert cfg.ent_coef(0.0) == pytest.approx(0.3)

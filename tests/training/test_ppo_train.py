@@ -48,29 +48,48 @@ from training.rl.ppo_math import PPOConfig, ProbeRewardConfig
 def tiny_policy(seed: int = 0) -> GSDrivePolicy:
     base = get_config('image_free')
     cfg = dataclasses.replace(
-        base, fusion=FusionConfig(d_model=32, num_heads=2, num_layers=1, num_queries=4),
-        flow=FlowConfig(d_model=32, num_layers=1, num_modes=8), logits=LogitsConfig(hidden=32))
+        base,
+        fusion=FusionConfig(d_model=32, num_heads=2, num_layers=1, num_queries=4),
+        flow=FlowConfig(d_model=32, num_layers=1, num_modes=8),
+        logits=LogitsConfig(hidden=32),
+    )
     return GSDrivePolicy(cfg, seed=seed)
 
 
 def tiny_image_policy(seed: int = 0) -> GSDrivePolicy:
     """`tiny_policy` with six 48x32 cameras through a tiny backbone and BEV."""
     cfg = dataclasses.replace(
-        tiny_policy(seed).cfg, name='tiny_images', use_images=True, image_width=48,
+        tiny_policy(seed).cfg,
+        name='tiny_images',
+        use_images=True,
+        image_width=48,
         image_height=32,
-        backbone=BackboneConfig(stem_channels=8, widths=(8, 8, 16, 16), blocks=(1, 1, 1, 1),
-                                neck_channels=16),
-        lss=LSSConfig(bev_cells=16, bev_range_m=32.0, bev_channels=4, depth_bins=8,
-                      depth_max_m=34.0, bev_token_cells=4))
+        backbone=BackboneConfig(
+            stem_channels=8, widths=(8, 8, 16, 16), blocks=(1, 1, 1, 1), neck_channels=16
+        ),
+        lss=LSSConfig(
+            bev_cells=16,
+            bev_range_m=32.0,
+            bev_channels=4,
+            depth_bins=8,
+            depth_max_m=34.0,
+            bev_token_cells=4,
+        ),
+    )
     return GSDrivePolicy(cfg, seed=seed)
 
 
 def tiny_args(out_dir: Path, updates: int = 2, **changes: object) -> Args:
     """4 envs x 8 steps, a 6-step time limit (so episodes truncate and reset in a rollout)."""
-    base = Args(out_dir=out_dir, init=None, updates=updates,
-                ppo=PPOConfig(value_warmup_updates=1),
-                backend=BackendConfig(time_limit_steps=6), progress=False,
-                checkpoint_every=100)
+    base = Args(
+        out_dir=out_dir,
+        init=None,
+        updates=updates,
+        ppo=PPOConfig(value_warmup_updates=1),
+        backend=BackendConfig(time_limit_steps=6),
+        progress=False,
+        checkpoint_every=100,
+    )
     return dataclasses.replace(base, **changes)
 
 
@@ -90,8 +109,9 @@ def test_sample_candidates_mode_rule() -> None:
     top = policy.sample_candidates(obs, 4, torch.Generator().manual_seed(0))
     w = policy.act(obs).mode_probs
     assert torch.equal(top.modes, w.argmax(-1, keepdim=True).expand(-1, 4))
-    sampled = policy.sample_candidates(obs, 4, torch.Generator().manual_seed(0),
-                                       mode_rule='sample')
+    sampled = policy.sample_candidates(
+        obs, 4, torch.Generator().manual_seed(0), mode_rule='sample'
+    )
     assert torch.equal(sampled.cfg_scales, top.cfg_scales)  # the same scale draws
     assert sampled.trajectories.shape == top.trajectories.shape == (3, 4, 6, 2)
     with pytest.raises(ValueError, match='mode_rule'):
@@ -142,8 +162,11 @@ def test_episode_tally_by_hand() -> None:
     saved = t.state_dict()
     other = EpisodeTally(3)
     other.load_state_dict(saved)
-    assert other.state_dict() == saved == {'episode_return': [1.5, 1.0, 1.0],
-                                           'episode_length': [2, 1, 1], 'episodes': 5}
+    assert (
+        other.state_dict()
+        == saved
+        == {'episode_return': [1.5, 1.0, 1.0], 'episode_length': [2, 1, 1], 'episodes': 5}
+    )
 
 
 def test_backend_observes_as_the_closed_loop_driver() -> None:
@@ -196,8 +219,14 @@ def test_reference_logits_scene_pool_and_timed_sections(tmp_path: Path) -> None:
     assert tr.backend.episodes > 4 and set(tr.backend._sims) <= {0, 1, 2}
     tr.update(ro)
     seconds, counts = tr.timer.seconds(), tr.timer.counts()
-    for name in ('env_step', 'policy_forward', 'reference_forward', 'candidates', 'probe',
-                 'ppo_update'):
+    for name in (
+        'env_step',
+        'policy_forward',
+        'reference_forward',
+        'candidates',
+        'probe',
+        'ppo_update',
+    ):
         assert seconds[name] > 0, name
     live_steps = int((~(ro.terminated | ro.truncated)).any(1).sum())  # probed steps
     assert counts['reference_forward'] == 1 and counts['probe'] == live_steps > 0
@@ -212,8 +241,7 @@ def test_frozen_parts_keep_their_weights(tmp_path: Path, freeze: str) -> None:
     """By default RL keeps the camera backbone's IL weights and reuses each observation's
     features from collection in the reference and the update; 'none' trains it, 'encoder'
     trains only the heads."""
-    args = tiny_args(tmp_path, ppo=PPOConfig(value_warmup_updates=0),
-                     rl=RLConfig(freeze=freeze))
+    args = tiny_args(tmp_path, ppo=PPOConfig(value_warmup_updates=0), rl=RLConfig(freeze=freeze))
     train_backbone = freeze == 'none'
     policy = tiny_image_policy()
     backend = InProcessBackend(args.backend, 4, policy.cfg, nuscenes_rig(48, 32), args.seed)
@@ -226,8 +254,9 @@ def test_frozen_parts_keep_their_weights(tmp_path: Path, freeze: str) -> None:
         assert ro.image_features.shape[:3] == (8, 4, 6)
         for t in (0, 7):  # the features of the observations the actions were taken from
             batch = Observation.collate(ro.observations[t])
-            torch.testing.assert_close(ro.image_features[t], tr.policy.image_features(batch),
-                                       rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(
+                ro.image_features[t], tr.policy.image_features(batch), rtol=1e-5, atol=1e-6
+            )
     for t in (0, 7):  # with or without them, the reference's logits of each row
         ref = tr._forward(tr.reference, Observation.collate(ro.observations[t]))
         torch.testing.assert_close(ro.ref_logits_x[t], ref.logits_x, rtol=1e-5, atol=1e-5)
@@ -287,16 +316,18 @@ def test_same_seed_same_parameters(tmp_path: Path) -> None:
     assert not all(torch.equal(runs[0][k], runs[2][k]) for k in runs[0])
 
 
-@pytest.mark.parametrize('variant, value_norm', [('paper', False), ('potential', False),
-                                                 ('paper', True)])
+@pytest.mark.parametrize(
+    'variant, value_norm', [('paper', False), ('potential', False), ('paper', True)]
+)
 def test_resume_is_bit_for_bit(tmp_path: Path, variant: str, value_norm: bool) -> None:
     reward = ProbeRewardConfig(variant=variant)
     rl = RLConfig(value_norm=value_norm)
-    first = train(tiny_args(tmp_path / 'a', updates=2, schedule_updates=4, reward=reward,
-                            rl=rl), tiny_policy())
+    first = train(
+        tiny_args(tmp_path / 'a', updates=2, schedule_updates=4, reward=reward, rl=rl),
+        tiny_policy(),
+    )
     resumed = train(tiny_args(tmp_path / 'b', updates=4, resume=first, reward=reward, rl=rl))
-    straight = train(tiny_args(tmp_path / 'c', updates=4, reward=reward, rl=rl),
-                     tiny_policy())
+    straight = train(tiny_args(tmp_path / 'c', updates=4, reward=reward, rl=rl), tiny_policy())
     b, c = load_checkpoint(resumed, 'cpu'), load_checkpoint(straight, 'cpu')
     assert b.step == c.step == 4
     pb, pc = params(b.policy), params(c.policy)
@@ -325,8 +356,9 @@ def test_potential_variant_rewards_are_the_potential_differences(tmp_path: Path)
     for t in range(1, ro.rewards.shape[0]):
         for i in range(4):
             if bool(live[t - 1, i]):  # Phi(s_t) is the probe of step t - 1
-                want = (ro.env_rewards[t, i].double()
-                        + w * (gamma * phi_next[t, i] - phi_next[t - 1, i]))
+                want = ro.env_rewards[t, i].double() + w * (
+                    gamma * phi_next[t, i] - phi_next[t - 1, i]
+                )
                 assert float(ro.rewards[t, i]) == pytest.approx(float(want), abs=1e-4)
                 checked += 1
     assert checked >= 16
@@ -335,7 +367,8 @@ def test_potential_variant_rewards_are_the_potential_differences(tmp_path: Path)
     paper = trainer(tiny_args(tmp_path)).collect()
     assert torch.equal(paper.actions, ro.actions)  # the same actions, the same states
     assert float((ro.rewards - ro.env_rewards).abs().mean()) < float(
-        (paper.rewards - paper.env_rewards).abs().mean())
+        (paper.rewards - paper.env_rewards).abs().mean()
+    )
     # Without probing (PPO) the variant changes nothing: the base reward.
     plain = trainer(tiny_args(tmp_path, reward=args.reward, rl=RLConfig(probe=False))).collect()
     assert torch.equal(plain.rewards, plain.env_rewards) and tr.potential is not None
@@ -345,8 +378,11 @@ def test_potential_variant_rewards_are_the_potential_differences(tmp_path: Path)
 def test_probe_term_credits_the_action_taken(variant: str) -> None:
     """From one state, the expert's snapped action earns a higher probe term at s_{t+1}
     than steering hard left off the lane (which does not end the episode at once)."""
-    args = Args(progress=False, ppo=PPOConfig(num_envs=2, minibatch_size=2),
-                reward=ProbeRewardConfig(variant=variant))
+    args = Args(
+        progress=False,
+        ppo=PPOConfig(num_envs=2, minibatch_size=2),
+        reward=ProbeRewardConfig(variant=variant),
+    )
     policy, rig = initial_policy(args)  # the shipped small IL policy, images at 112 x 64
     assert args.init == DEFAULT_INIT
     backend = InProcessBackend(args.backend, 2, policy.cfg, rig, seed=0)
@@ -354,8 +390,9 @@ def test_probe_term_credits_the_action_taken(variant: str) -> None:
     sim = backend._sim(0)
     state = sim.reset(0)
     for _ in range(3):
-        state, _ = sim.step(state, sim.waypoint_from_action(
-            sim.nearest_action(sim.expert_waypoint(state))))
+        state, _ = sim.step(
+            state, sim.waypoint_from_action(sim.nearest_action(sim.expert_waypoint(state)))
+        )
     backend.scene_seeds = [0, 0]
     backend.states = [state, state]
     tr = PPOTrainer(policy, backend, args)
@@ -398,10 +435,19 @@ def expert_episodes(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.mark.parametrize('bad', [{'every': 0}, {'steps': 0}, {'batch_size': 0},
-                                 {'learning_rate': 0.0}, {'learning_rate': math.nan},
-                                 {'grad_clip': -1.0}, {'w_action': -0.1},
-                                 {'max_episodes': -1}])
+@pytest.mark.parametrize(
+    'bad',
+    [
+        {'every': 0},
+        {'steps': 0},
+        {'batch_size': 0},
+        {'learning_rate': 0.0},
+        {'learning_rate': math.nan},
+        {'grad_clip': -1.0},
+        {'w_action': -0.1},
+        {'max_episodes': -1},
+    ],
+)
 def test_cycle_config_rejects_bad_values(bad: dict) -> None:
     with pytest.raises(ValueError, match='CycleConfig'):
         CycleConfig(**bad)
@@ -413,7 +459,8 @@ def test_cycle_without_episodes_is_a_clear_error(tmp_path: Path) -> None:
 
 
 def test_il_phases_follow_the_schedule_and_train_what_il_trains(
-        tmp_path: Path, expert_episodes: Path) -> None:
+    tmp_path: Path, expert_episodes: Path
+) -> None:
     """With every=2 and one warm-up update, phases follow updates 2 and 4 (none after the
     warm-up alone); a phase moves the flow head and never the value head."""
     cycle = CycleConfig(episodes=expert_episodes, every=2, steps=2, batch_size=8)
@@ -441,15 +488,17 @@ def test_an_il_phase_pulls_the_trajectories_towards_the_expert(expert_episodes: 
     """30 IL steps from a fresh policy lower the IL loss on a fixed expert batch (same
     flow times and dropout before and after) well below where it started."""
     policy = tiny_policy().eval()
-    phase = ILPhase(policy, CycleConfig(episodes=expert_episodes, steps=30, batch_size=16,
-                                        learning_rate=1e-3), seed=0)
+    phase = ILPhase(
+        policy,
+        CycleConfig(episodes=expert_episodes, steps=30, batch_size=16, learning_rate=1e-3),
+        seed=0,
+    )
     idx = torch.arange(len(phase.data))
 
     def loss() -> float:
         obs, gt = phase.data.get(idx)
         with torch.no_grad():
-            out = policy.forward_train(obs, gt, torch.Generator().manual_seed(7),
-                                       phase.labels)
+            out = policy.forward_train(obs, gt, torch.Generator().manual_seed(7), phase.labels)
         return float(il_loss(out, phase.loss_config).mse)
 
     first = loss()
@@ -459,8 +508,9 @@ def test_an_il_phase_pulls_the_trajectories_towards_the_expert(expert_episodes: 
 
 def test_resume_with_il_phases_is_bit_for_bit(tmp_path: Path, expert_episodes: Path) -> None:
     cycle = CycleConfig(episodes=expert_episodes, every=1, steps=2, batch_size=8)
-    first = train(tiny_args(tmp_path / 'a', updates=2, schedule_updates=4, cycle=cycle),
-                  tiny_policy())
+    first = train(
+        tiny_args(tmp_path / 'a', updates=2, schedule_updates=4, cycle=cycle), tiny_policy()
+    )
     resumed = train(tiny_args(tmp_path / 'b', updates=4, resume=first, cycle=cycle))
     straight = train(tiny_args(tmp_path / 'c', updates=4, cycle=cycle), tiny_policy())
     b, c = load_checkpoint(resumed, 'cpu'), load_checkpoint(straight, 'cpu')
@@ -517,10 +567,19 @@ def test_default_init_is_found_from_any_directory(tmp_path: Path) -> None:
     import sys
 
     assert DEFAULT_INIT.is_absolute() and DEFAULT_INIT.is_file(), DEFAULT_INIT
-    out = subprocess.run([sys.executable, '-c', 'from training.rl.ppo import DEFAULT_INIT; '
-                          'print(DEFAULT_INIT, DEFAULT_INIT.is_file())'],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=120,
-                         env={**os.environ, 'OMP_NUM_THREADS': '1'})
+    out = subprocess.run(
+        [
+            sys.executable,
+            '-c',
+            'from training.rl.ppo import DEFAULT_INIT; '
+            'print(DEFAULT_INIT, DEFAULT_INIT.is_file())',
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, 'OMP_NUM_THREADS': '1'},
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     path, found = out.stdout.split()
     assert found == 'True' and Path(path) == DEFAULT_INIT, out.stdout

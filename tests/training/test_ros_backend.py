@@ -45,8 +45,11 @@ def tiny_policy() -> GSDrivePolicy:
     """test_ppo_train's tiny image-free policy."""
     base = get_config('image_free')
     cfg = dataclasses.replace(
-        base, fusion=FusionConfig(d_model=32, num_heads=2, num_layers=1, num_queries=4),
-        flow=FlowConfig(d_model=32, num_layers=1, num_modes=8), logits=LogitsConfig(hidden=32))
+        base,
+        fusion=FusionConfig(d_model=32, num_heads=2, num_layers=1, num_queries=4),
+        flow=FlowConfig(d_model=32, num_layers=1, num_modes=8),
+        logits=LogitsConfig(hidden=32),
+    )
     return GSDrivePolicy(cfg, seed=0)
 
 
@@ -54,9 +57,13 @@ def tiny_policy() -> GSDrivePolicy:
 def nodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[list[NodeProcess]]:
     # preload_scenes: the nodes build the first PRELOAD train scenes before serving (the
     # back ends below still draw from the whole split).
-    config = RosBackendConfig(namespaces=NAMESPACES, time_limit_steps=TIME_LIMIT,
-                              log_dir=tmp_path_factory.mktemp('sim_nodes'),
-                              preload_scenes=True, scene_count=PRELOAD)
+    config = RosBackendConfig(
+        namespaces=NAMESPACES,
+        time_limit_steps=TIME_LIMIT,
+        log_dir=tmp_path_factory.mktemp('sim_nodes'),
+        preload_scenes=True,
+        scene_count=PRELOAD,
+    )
     procs = start_sim_nodes(config)
     yield procs
     for proc in procs:
@@ -64,8 +71,10 @@ def nodes(tmp_path_factory: pytest.TempPathFactory) -> Iterator[list[NodeProcess
 
 
 def backend_config(**changes: object) -> RosBackendConfig:
-    return dataclasses.replace(RosBackendConfig(namespaces=NAMESPACES, call_timeout_s=60.0,
-                                                time_limit_steps=TIME_LIMIT), **changes)
+    return dataclasses.replace(
+        RosBackendConfig(namespaces=NAMESPACES, call_timeout_s=60.0, time_limit_steps=TIME_LIMIT),
+        **changes,
+    )
 
 
 def assert_same_observation(a, b, what: str) -> None:
@@ -85,8 +94,11 @@ def assert_same_observation(a, b, what: str) -> None:
 def test_started_nodes_preloaded_the_scene_pool(nodes: list[NodeProcess]) -> None:
     """`preload_scenes` reaches the started nodes: each built the pool before serving."""
     for proc in nodes:
-        wait_until(lambda p=proc: f'preloaded {PRELOAD} scenes' in p.log_path.read_text(),
-                   60.0, f'{proc.name} preloading')
+        wait_until(
+            lambda p=proc: f'preloaded {PRELOAD} scenes' in p.log_path.read_text(),
+            60.0,
+            f'{proc.name} preloading',
+        )
 
 
 @pytest.mark.timeout(240)
@@ -101,25 +113,33 @@ def test_same_trajectories_as_in_process(nodes: list[NodeProcess]) -> None:
         for i in range(2):
             assert_same_observation(obs_ros[i], obs_local[i], f'reset env {i}')
         assert torch.equal(ros.steps_left(), local.steps_left())
-        candidates = torch.linspace(0.5, 6.0, 6)[None, None, :, None].expand(2, 3, 6, 2) \
-            * torch.tensor([1.0, 0.05]) * torch.tensor([1.0, 2.0, 3.0])[None, :, None, None]
+        candidates = (
+            torch.linspace(0.5, 6.0, 6)[None, None, :, None].expand(2, 3, 6, 2)
+            * torch.tensor([1.0, 0.05])
+            * torch.tensor([1.0, 2.0, 3.0])[None, :, None, None]
+        )
         resets = truncations = 0
         for t in range(6):
             a, b = ros.step(ACTIONS), local.step(ACTIONS)
             for field in ('reward', 'terminated', 'truncated', 'steps_left', 'episode_length'):
                 assert torch.equal(getattr(a, field), getattr(b, field)), f'step {t}: {field}'
-            torch.testing.assert_close(a.episode_return, b.episode_return, equal_nan=True,
-                                       rtol=0.0, atol=0.0)
+            torch.testing.assert_close(
+                a.episode_return, b.episode_return, equal_nan=True, rtol=0.0, atol=0.0
+            )
             for i in range(2):
                 assert_same_observation(a.observations[i], b.observations[i], f'step {t} {i}')
             resets += int((a.terminated | a.truncated).sum())
             truncations += int(a.truncated.sum())
             for i in range(2):  # the true last observation of a truncated episode
                 if bool(a.truncated[i]):
-                    assert_same_observation(a.final_observations[i], b.final_observations[i],
-                                            f'final observation, step {t} {i}')
-            assert torch.equal(ros.probe(candidates.float(), 4, 0.9),
-                               local.probe(candidates.float(), 4, 0.9)), f'probe at step {t}'
+                    assert_same_observation(
+                        a.final_observations[i],
+                        b.final_observations[i],
+                        f'final observation, step {t} {i}',
+                    )
+            assert torch.equal(
+                ros.probe(candidates.float(), 4, 0.9), local.probe(candidates.float(), 4, 0.9)
+            ), f'probe at step {t}'
         assert resets >= 2 and truncations >= 1  # the nodes' time limit (TIME_LIMIT)
         assert [e.scene_seed for e in ros.envs] == local.scene_seeds
 
@@ -159,8 +179,14 @@ def test_a_road_edge_policy_gets_the_edges_as_in_process(nodes: list[NodeProcess
 @pytest.mark.timeout(240)
 def test_trainer_runs_two_updates_over_ros(nodes: list[NodeProcess], tmp_path: Path) -> None:
     policy = tiny_policy()
-    args = Args(out_dir=tmp_path, init=None, updates=2, progress=False, checkpoint_every=100,
-                ppo=PPOConfig(value_warmup_updates=1, num_envs=2, num_steps=4))
+    args = Args(
+        out_dir=tmp_path,
+        init=None,
+        updates=2,
+        progress=False,
+        checkpoint_every=100,
+        ppo=PPOConfig(value_warmup_updates=1, num_envs=2, num_steps=4),
+    )
     before = {k: v.detach().clone() for k, v in policy.named_parameters()}
     with RosBackend(backend_config(), policy.cfg, seed=0, processes=nodes) as backend:
         # The fleet in the standard form: each node moved by `-r __ns:=`, with its own name

@@ -65,8 +65,9 @@ def episode(scenario: Scenario, trace: EpisodeTrace) -> EpisodeArrays:
 
 def bare(episode: EpisodeArrays, **changes: object) -> EpisodeArrays:
     """The episode without agents or goal flag (nothing drawn over route and path)."""
-    return dataclasses.replace(episode, agent_boxes=None, agent_valid=None, goal_xy_m=None,
-                               **changes)
+    return dataclasses.replace(
+        episode, agent_boxes=None, agent_valid=None, goal_xy_m=None, **changes
+    )
 
 
 def pixel(img: np.ndarray, top: int, px: np.ndarray) -> np.ndarray:  # [3] BGR
@@ -74,8 +75,9 @@ def pixel(img: np.ndarray, top: int, px: np.ndarray) -> np.ndarray:  # [3] BGR
     return img[top + r, c]
 
 
-def test_trace_becomes_arrays(scenario: Scenario, trace: EpisodeTrace,
-                              episode: EpisodeArrays) -> None:
+def test_trace_becomes_arrays(
+    scenario: Scenario, trace: EpisodeTrace, episode: EpisodeArrays
+) -> None:
     n = trace.t_s.shape[0]
     assert trace.outcome == 'max_steps' and n == STEPS + 1
     assert episode.num_steps == n and episode.event is None
@@ -85,8 +87,9 @@ def test_trace_becomes_arrays(scenario: Scenario, trace: EpisodeTrace,
     np.testing.assert_allclose(episode.ego_xy_m[:, 0], trace.x_m)
 
 
-def test_bev_image_shape_and_dtype(scenario: Scenario, trace: EpisodeTrace,
-                                   episode: EpisodeArrays) -> None:
+def test_bev_image_shape_and_dtype(
+    scenario: Scenario, trace: EpisodeTrace, episode: EpisodeArrays
+) -> None:
     img = bev_from_trace(scenario, trace, 'seed 3  expert')
     view, top = bev_layout(episode, 'seed 3  expert')
     assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3
@@ -98,8 +101,9 @@ def test_bev_image_shape_and_dtype(scenario: Scenario, trace: EpisodeTrace,
     assert ok and png.size > 1000
     # Every ego sample lies inside the map area.
     px = view.to_px(episode.ego_xy_m)
-    assert (px >= 0).all() and (px[:, 0] < view.width_px).all() and \
-        (px[:, 1] < view.height_px).all()
+    assert (
+        (px >= 0).all() and (px[:, 0] < view.width_px).all() and (px[:, 1] < view.height_px).all()
+    )
 
 
 def test_fit_view_keeps_points_inside_with_margin() -> None:
@@ -119,8 +123,12 @@ def test_route_pixels_carry_the_route_colour(episode: EpisodeArrays) -> None:
     # Route points well ahead of (and behind) the ego's path, inside the view.
     d = np.linalg.norm(ep.route_xy[:, None] - ep.ego_xy_m[None], axis=2).min(1)
     px = view.to_px(ep.route_xy)
-    inside = (px[:, 0] > 2) & (px[:, 0] < view.width_px - 3) & (px[:, 1] > 2) & \
-        (px[:, 1] < view.height_px - 3)
+    inside = (
+        (px[:, 0] > 2)
+        & (px[:, 0] < view.width_px - 3)
+        & (px[:, 1] > 2)
+        & (px[:, 1] < view.height_px - 3)
+    )
     far = np.flatnonzero((d > 8.0) & inside)
     assert far.size > 10
     for k in far:
@@ -169,8 +177,7 @@ def test_failed_episode_marks_the_collision(scenario: Scenario) -> None:
     assert np.linalg.norm(np.subtract(ep.event.xy_m, ep.ego_box(-1)[:2])) < 5.0
     img = bev_image(ep, map_arrays(sc.road_map), 'collision')
     view, top = bev_layout(ep, 'collision')
-    np.testing.assert_array_equal(pixel(img, top, view.to_px(np.array(ep.event.xy_m))),
-                                  FAILURE)
+    np.testing.assert_array_equal(pixel(img, top, view.to_px(np.array(ep.event.xy_m))), FAILURE)
     assert failure_event('route_complete', ep, 0) is None
     assert failure_event('time_limit', ep, 0) is None
 
@@ -179,18 +186,32 @@ def test_event_from_an_episode_log(episode: EpisodeArrays) -> None:
     n = episode.num_steps
     collided = np.zeros(n - 1, dtype=bool)
     collided[4] = True
-    log = EpisodeLog(t_s=0.5 * np.arange(n), x_m=episode.ego_xy_m[:, 0],
-                     y_m=episode.ego_xy_m[:, 1], yaw_rad=episode.ego_yaw_rad,
-                     speed_mps=episode.speed_mps, collided=collided,
-                     route_xy=episode.route_xy)
+    log = EpisodeLog(
+        t_s=0.5 * np.arange(n),
+        x_m=episode.ego_xy_m[:, 0],
+        y_m=episode.ego_xy_m[:, 1],
+        yaw_rad=episode.ego_yaw_rad,
+        speed_mps=episode.speed_mps,
+        collided=collided,
+        route_xy=episode.route_xy,
+    )
     ep = episode_arrays_from_log(log)
     assert ep.event is not None and ep.event.t_index == 5 and ep.event.label == 'collision'
     assert episode_arrays_from_log(dataclasses.replace(log, collided=None)).event is None
 
 
 def solid_images(h: int, w: int) -> np.ndarray:  # [6, h, w, 3] RGB, camera i colour i
-    colours = np.array([[200, 30, 30], [30, 200, 30], [30, 30, 200], [200, 200, 30],
-                        [30, 200, 200], [200, 30, 200]], dtype=np.uint8)
+    colours = np.array(
+        [
+            [200, 30, 30],
+            [30, 200, 30],
+            [30, 30, 200],
+            [200, 200, 30],
+            [30, 200, 200],
+            [200, 30, 200],
+        ],
+        dtype=np.uint8,
+    )
     return np.broadcast_to(colours[:, None, None], (6, h, w, 3)).copy()
 
 
@@ -225,8 +246,9 @@ def test_camera_grid_from_a_dict_with_a_missing_camera() -> None:
         camera_grid(images[:5], CAMERA_NAMES)
 
 
-def test_video_reads_back_with_the_right_frames_and_size(tmp_path: Path,
-                                                         episode: EpisodeArrays) -> None:
+def test_video_reads_back_with_the_right_frames_and_size(
+    tmp_path: Path, episode: EpisodeArrays
+) -> None:
     images = solid_images(35, 61)  # odd tiles: the frame is padded to even sizes
     path = tmp_path / 'episode.mp4'
     config = VideoConfig(frames_per_step=2)
@@ -249,11 +271,11 @@ def test_video_reads_back_with_the_right_frames_and_size(tmp_path: Path,
     assert cap.get(cv2.CAP_PROP_FPS) == pytest.approx(4.0)
 
 
-def test_video_with_a_fixed_view_and_no_cameras(tmp_path: Path,
-                                                episode: EpisodeArrays) -> None:
+def test_video_with_a_fixed_view_and_no_cameras(tmp_path: Path, episode: EpisodeArrays) -> None:
     path = tmp_path / 'bev.mp4'
-    with EpisodeVideo(path, episode, None, 'bev only',
-                      VideoConfig(follow_m=None, frames_per_step=1)) as video:
+    with EpisodeVideo(
+        path, episode, None, 'bev only', VideoConfig(follow_m=None, frames_per_step=1)
+    ) as video:
         for t in range(3):
             video.add_frame(None, t)
         with pytest.raises(ValueError, match='outside'):
@@ -264,8 +286,13 @@ def test_video_with_a_fixed_view_and_no_cameras(tmp_path: Path,
 
 
 def test_detections_to_world_tracks() -> None:
-    boxes = boxes_ego_to_world(np.array([[10.0, 0.0]]), np.array([[4.0, 2.0]]),
-                               np.array([0.1]), np.array([1.0, 2.0]), np.pi / 2)
+    boxes = boxes_ego_to_world(
+        np.array([[10.0, 0.0]]),
+        np.array([[4.0, 2.0]]),
+        np.array([0.1]),
+        np.array([1.0, 2.0]),
+        np.pi / 2,
+    )
     np.testing.assert_allclose(boxes, [[1.0, 12.0, 4.0, 2.0, np.pi / 2 + 0.1]], atol=1e-12)
     b = np.arange(10.0).reshape(2, 5)
     stacked, valid = track_boxes([(np.array([7, 3]), b), (np.array([3]), b[1:] + 1)])

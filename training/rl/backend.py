@@ -84,11 +84,12 @@ def draw_scene(rng: np.random.Generator, scene_pool: np.ndarray) -> int:
 
 def draw_reset_seed(rng: np.random.Generator) -> int:
     """An episode's reset seed (`draw_episode`'s second draw)."""
-    return int(rng.integers(0, 2 ** 31 - 1))
+    return int(rng.integers(0, 2**31 - 1))
 
 
-def scene_pool(split: str, scene_count: int | None, owner: str,
-               hazard_count: int = 0) -> np.ndarray:  # [S] int64
+def scene_pool(
+    split: str, scene_count: int | None, owner: str, hazard_count: int = 0
+) -> np.ndarray:  # [S] int64
     """The scene seeds a back end draws from: `split`'s first `scene_count` (None: all),
     then the 'hazard_train' split's first `hazard_count`.
 
@@ -96,17 +97,22 @@ def scene_pool(split: str, scene_count: int | None, owner: str,
     """
     seeds = split_seeds(split)  # raises on an unknown split
     if scene_count is not None and not 1 <= scene_count <= len(seeds):
-        raise ValueError(f'{owner}.scene_count must be in [1, {len(seeds)}] (the {split!r} '
-                         f'split), got {scene_count}')
+        raise ValueError(
+            f'{owner}.scene_count must be in [1, {len(seeds)}] (the {split!r} '
+            f'split), got {scene_count}'
+        )
     hazard = split_seeds('hazard_train')
     if not 0 <= hazard_count <= len(hazard):
-        raise ValueError(f'{owner}.hazard_count must be in [0, {len(hazard)}] (the '
-                         f"'hazard_train' split), got {hazard_count}")
+        raise ValueError(
+            f'{owner}.hazard_count must be in [0, {len(hazard)}] (the '
+            f"'hazard_train' split), got {hazard_count}"
+        )
     if hazard_count and split.startswith('hazard'):
-        raise ValueError(f'{owner}: hazard_count adds hazard_train scenes to an ordinary '
-                         f'split, not to {split!r}')
-    return np.asarray(list(seeds[:scene_count]) + list(hazard[:hazard_count]),
-                      dtype=np.int64)
+        raise ValueError(
+            f'{owner}: hazard_count adds hazard_train scenes to an ordinary '
+            f'split, not to {split!r}'
+        )
+    return np.asarray(list(seeds[:scene_count]) + list(hazard[:hazard_count]), dtype=np.int64)
 
 
 class StepResult(NamedTuple):
@@ -166,8 +172,9 @@ class EpisodeTally:
         self._length[i] = 0
         self.episodes += 1
 
-    def record(self, i: int, reward: float, terminated: bool, truncated: bool
-               ) -> tuple[bool, bool]:
+    def record(
+        self, i: int, reward: float, terminated: bool, truncated: bool
+    ) -> tuple[bool, bool]:
         """Env i's transition of this step; (terminated, truncated), truncated only where
         the episode did not also terminate. An ended episode's return and length are kept
         for the StepResult (the env is then `start`ed by the caller)."""
@@ -180,16 +187,30 @@ class EpisodeTally:
             self.episode_length[i] = int(self._length[i])
         return terminated, trunc
 
-    def result(self, observations: list[Observation] | Observation,
-               finals: list[Observation | None],
-               steps_left: Tensor) -> StepResult:
+    def result(
+        self,
+        observations: list[Observation] | Observation,
+        finals: list[Observation | None],
+        steps_left: Tensor,
+    ) -> StepResult:
         """The step's StepResult, from the fields `record` filled since `begin`."""
-        return StepResult(observations, self.reward, self.terminated, self.truncated, finals,
-                          steps_left, self.episode_return, self.episode_length)
+        return StepResult(
+            observations,
+            self.reward,
+            self.terminated,
+            self.truncated,
+            finals,
+            steps_left,
+            self.episode_return,
+            self.episode_length,
+        )
 
     def state_dict(self) -> dict[str, Any]:
-        return {'episode_return': self._return.tolist(),
-                'episode_length': self._length.tolist(), 'episodes': self.episodes}
+        return {
+            'episode_return': self._return.tolist(),
+            'episode_length': self._length.tolist(),
+            'episodes': self.episodes,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self._return = np.asarray(state['episode_return'], dtype=np.float64)
@@ -219,8 +240,9 @@ class RolloutBackend(abc.ABC):
         """`probe`'s input as a tensor, or a ValueError naming the shape it must have."""
         c = torch.as_tensor(candidates)
         if c.ndim != 4 or c.shape[0] != self.num_envs or c.shape[-1] != 2:
-            raise ValueError(f'candidates must be [{self.num_envs}, K, T, 2], got '
-                             f'{tuple(c.shape)}')
+            raise ValueError(
+                f'candidates must be [{self.num_envs}, K, T, 2], got {tuple(c.shape)}'
+            )
         return c
 
     @abc.abstractmethod
@@ -236,8 +258,12 @@ class RolloutBackend(abc.ABC):
         """Execute one action per env, auto-resetting the envs whose episode ended."""
 
     @abc.abstractmethod
-    def probe(self, candidates: Tensor,  # [N, K, T, 2] ego frame of the current states [m]
-              horizon: int, gamma: float) -> Tensor:  # [N, K] float64
+    def probe(
+        self,
+        candidates: Tensor,  # [N, K, T, 2] ego frame of the current states [m]
+        horizon: int,
+        gamma: float,
+    ) -> Tensor:  # [N, K] float64
         """Discounted H-step base returns of K candidate trajectories per env (render-free)."""
 
     @abc.abstractmethod
@@ -307,29 +333,38 @@ class BackendConfig:
     def __post_init__(self) -> None:
         scene_pool(self.split, self.scene_count, 'BackendConfig', self.hazard_count)
         if not (isinstance(self.envs_per_scene, int) and self.envs_per_scene >= 1):
-            raise ValueError(f'BackendConfig.envs_per_scene must be an int >= 1, got '
-                             f'{self.envs_per_scene}')
+            raise ValueError(
+                f'BackendConfig.envs_per_scene must be an int >= 1, got {self.envs_per_scene}'
+            )
         if self.time_limit_steps is not None and self.time_limit_steps < 1:
-            raise ValueError(f'BackendConfig.time_limit_steps must be >= 1, got '
-                             f'{self.time_limit_steps}')
+            raise ValueError(
+                f'BackendConfig.time_limit_steps must be >= 1, got {self.time_limit_steps}'
+            )
         if self.max_cached_sims < 1:
-            raise ValueError(f'BackendConfig.max_cached_sims must be >= 1, got '
-                             f'{self.max_cached_sims}')
+            raise ValueError(
+                f'BackendConfig.max_cached_sims must be >= 1, got {self.max_cached_sims}'
+            )
 
     def sim_config(self) -> SimConfig:
-        return SimConfig(reactive_agents=self.reactive_agents,
-                         time_limit_steps=self.time_limit_steps,
-                         compile_probe=self.compile_probe, reward=self.reward,
-                         reset_lateral_noise_m=self.reset_lateral_noise_m,
-                         reset_yaw_noise_rad=self.reset_yaw_noise_rad,
-                         reset_speed_noise_mps=self.reset_speed_noise_mps)
+        return SimConfig(
+            reactive_agents=self.reactive_agents,
+            time_limit_steps=self.time_limit_steps,
+            compile_probe=self.compile_probe,
+            reward=self.reward,
+            reset_lateral_noise_m=self.reset_lateral_noise_m,
+            reset_yaw_noise_rad=self.reset_yaw_noise_rad,
+            reset_speed_noise_mps=self.reset_speed_noise_mps,
+        )
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BackendConfig:
         """The config of `dataclasses.asdict(config)` (fields added since default)."""
         d = dict(d)
-        d['reward'] = RewardConfig(**d['reward']) if isinstance(d.get('reward'), dict) \
+        d['reward'] = (
+            RewardConfig(**d['reward'])
+            if isinstance(d.get('reward'), dict)
             else d.get('reward', RewardConfig())
+        )
         return cls(**d)
 
 
@@ -351,30 +386,43 @@ class InProcessBackend(RolloutBackend):
         AnchorGridMismatch: `policy_config`'s anchor grid is not the simulators'.
     """
 
-    def __init__(self, config: BackendConfig, num_envs: int, policy_config: PolicyConfig,
-                 rig: CameraRig | None = None, seed: int = 0,
-                 device: torch.device | str = 'cpu') -> None:
+    def __init__(
+        self,
+        config: BackendConfig,
+        num_envs: int,
+        policy_config: PolicyConfig,
+        rig: CameraRig | None = None,
+        seed: int = 0,
+        device: torch.device | str = 'cpu',
+    ) -> None:
         if not (isinstance(num_envs, int) and num_envs >= 1):
             raise ValueError(f'num_envs must be an int >= 1, got {num_envs}')
         if policy_config.use_images:
             if rig is None:
                 raise ValueError(f'policy config {policy_config.name!r} uses images: give a rig')
             cam = rig.cameras[0].intrinsics
-            if (cam.width, cam.height) != (policy_config.image_width,
-                                           policy_config.image_height):
-                log.warning('rig renders %dx%d, the policy reads %dx%d: every frame is resized',
-                            cam.width, cam.height, policy_config.image_width,
-                            policy_config.image_height)
+            if (cam.width, cam.height) != (policy_config.image_width, policy_config.image_height):
+                log.warning(
+                    'rig renders %dx%d, the policy reads %dx%d: every frame is resized',
+                    cam.width,
+                    cam.height,
+                    policy_config.image_width,
+                    policy_config.image_height,
+                )
         self.config = config
         self.policy_config = policy_config
         self.rig = rig
         self.device = torch.device(device)
         self.num_envs = num_envs
         self._sim_config = config.sim_config()
-        check_grid_hash(policy_config.grid.hash, self._sim_config.anchor_grid,
-                        f'policy config {policy_config.name!r}')
-        self._scene_pool = scene_pool(config.split, config.scene_count, 'BackendConfig',
-                                      config.hazard_count)
+        check_grid_hash(
+            policy_config.grid.hash,
+            self._sim_config.anchor_grid,
+            f'policy config {policy_config.name!r}',
+        )
+        self._scene_pool = scene_pool(
+            config.split, config.scene_count, 'BackendConfig', config.hazard_count
+        )
         self._rng = np.random.default_rng(seed)
         groups = -(-num_envs // config.envs_per_scene)
         self._group_scene = [-1] * groups  # each group's current scene (envs_per_scene > 1)
@@ -404,7 +452,7 @@ class InProcessBackend(RolloutBackend):
         """Build the simulators of the scene pool's first `max_cached_sims` seeds, and their
         Gaussians when the policy reads images, before training draws them (what a long
         run reaches once every scene has been met; `bench/rl.py` measures from there)."""
-        for seed in self._scene_pool[:self.config.max_cached_sims].tolist():
+        for seed in self._scene_pool[: self.config.max_cached_sims].tolist():
             sim = self._sim(int(seed))
             if self.policy_config.use_images:
                 sim.scene()
@@ -418,8 +466,7 @@ class InProcessBackend(RolloutBackend):
     def _new_episode(self, i: int) -> None:
         per = self.config.envs_per_scene
         if per == 1:
-            self.scene_seeds[i], self.reset_seeds[i] = draw_episode(self._rng,
-                                                                    self._scene_pool)
+            self.scene_seeds[i], self.reset_seeds[i] = draw_episode(self._rng, self._scene_pool)
         else:
             g = i // per
             if self._group_left[g] == 0:
@@ -438,8 +485,15 @@ class InProcessBackend(RolloutBackend):
         if cfg.use_images:
             with self._timed('render'):
                 images = list(sim.render_rgb8(state, self.rig, 0, self.config.render_backend))
-        return observation_from_core(images, self.rig, sim.ego_state(state), sim.route(state),
-                                     sim.detections(state), cfg, self.device)
+        return observation_from_core(
+            images,
+            self.rig,
+            sim.ego_state(state),
+            sim.route(state),
+            sim.detections(state),
+            cfg,
+            self.device,
+        )
 
     # --- RolloutBackend -------------------------------------------------------------------
 
@@ -456,16 +510,19 @@ class InProcessBackend(RolloutBackend):
     def step(self, actions: Tensor) -> StepResult:  # actions [N, 2] int64
         a = torch.as_tensor(actions)
         if a.shape != (self.num_envs, 2) or a.is_floating_point() or a.dtype == torch.bool:
-            raise ValueError(f'actions must be integer [{self.num_envs}, 2] anchor indices, '
-                             f'got {a.dtype} {tuple(a.shape)}')
+            raise ValueError(
+                f'actions must be integer [{self.num_envs}, 2] anchor indices, '
+                f'got {a.dtype} {tuple(a.shape)}'
+            )
         self.tally.begin()
         observations: list[Observation] = []
         finals: list[Observation | None] = []
         for i in range(self.num_envs):
             sim = self._sim(self.scene_seeds[i])
-            state, out = sim.step(self._state(i), sim.waypoint_from_action(a[i:i + 1].cpu()))
-            term, trunc = self.tally.record(i, float(out.reward[0]), bool(out.terminated[0]),
-                                            bool(out.truncated[0]))
+            state, out = sim.step(self._state(i), sim.waypoint_from_action(a[i : i + 1].cpu()))
+            term, trunc = self.tally.record(
+                i, float(out.reward[0]), bool(out.terminated[0]), bool(out.truncated[0])
+            )
             final = None
             if term or trunc:
                 if trunc:
@@ -477,14 +534,19 @@ class InProcessBackend(RolloutBackend):
             observations.append(self._observe(i))
         return self.tally.result(observations, finals, self.steps_left())
 
-    def probe(self, candidates: Tensor,  # [N, K, T, 2]
-              horizon: int, gamma: float) -> Tensor:  # [N, K] float64
+    def probe(
+        self,
+        candidates: Tensor,  # [N, K, T, 2]
+        horizon: int,
+        gamma: float,
+    ) -> Tensor:  # [N, K] float64
         c = self._check_candidates(candidates)
         rows = []
         for i in range(self.num_envs):
             sim = self._sim(self.scene_seeds[i])
-            rows.append(sim.probe(self._state(i), c[i:i + 1].to(sim.device), horizon,
-                                  gamma).cpu())
+            rows.append(
+                sim.probe(self._state(i), c[i : i + 1].to(sim.device), horizon, gamma).cpu()
+            )
         return torch.cat(rows)
 
     def steps_left(self) -> Tensor:  # [N] int64
@@ -495,18 +557,25 @@ class InProcessBackend(RolloutBackend):
         return torch.tensor(left, dtype=torch.int64)
 
     def state_dict(self) -> dict[str, Any]:
-        return {'config': dataclasses.asdict(self.config),
-                'rng': self._rng.bit_generator.state,
-                'scene_seeds': list(self.scene_seeds), 'reset_seeds': list(self.reset_seeds),
-                'group_scene': list(self._group_scene), 'group_left': list(self._group_left),
-                'states': [{k: v.detach().cpu().clone() for k, v in
-                            self._state(i).tensors().items()} for i in range(self.num_envs)],
-                **self.tally.state_dict()}
+        return {
+            'config': dataclasses.asdict(self.config),
+            'rng': self._rng.bit_generator.state,
+            'scene_seeds': list(self.scene_seeds),
+            'reset_seeds': list(self.reset_seeds),
+            'group_scene': list(self._group_scene),
+            'group_left': list(self._group_left),
+            'states': [
+                {k: v.detach().cpu().clone() for k, v in self._state(i).tensors().items()}
+                for i in range(self.num_envs)
+            ],
+            **self.tally.state_dict(),
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if len(state['states']) != self.num_envs:
-            raise ValueError(f'state holds {len(state["states"])} envs, this back end has '
-                             f'{self.num_envs}')
+            raise ValueError(
+                f'state holds {len(state["states"])} envs, this back end has {self.num_envs}'
+            )
         saved = BackendConfig.from_dict(state['config'])
         if saved != self.config:
             raise ValueError(f'state was saved with {saved}, this back end has {self.config}')
@@ -516,8 +585,9 @@ class InProcessBackend(RolloutBackend):
             self._group_left = [int(s) for s in state['group_left']]
         self.scene_seeds = [int(s) for s in state['scene_seeds']]
         self.reset_seeds = [int(s) for s in state['reset_seeds']]
-        self.states = [SimState(**{k: v.to(self.device) for k, v in s.items()})
-                       for s in state['states']]
+        self.states = [
+            SimState(**{k: v.to(self.device) for k, v in s.items()}) for s in state['states']
+        ]
         self.tally.load_state_dict(state)
 
 
@@ -531,9 +601,15 @@ class BatchedInProcessBackend(InProcessBackend):
     checkpoints are `InProcessBackend`'s, so both give the same episodes for a seed.
     """
 
-    def __init__(self, config: BackendConfig, num_envs: int, policy_config: PolicyConfig,
-                 rig: CameraRig | None = None, seed: int = 0,
-                 device: torch.device | str = 'cpu') -> None:
+    def __init__(
+        self,
+        config: BackendConfig,
+        num_envs: int,
+        policy_config: PolicyConfig,
+        rig: CameraRig | None = None,
+        seed: int = 0,
+        device: torch.device | str = 'cpu',
+    ) -> None:
         super().__init__(config, num_envs, policy_config, rig, seed, device)
         self._inputs: dict[int, SceneInputs] = {}
         self._anchors = anchor_tensors(self._sim_config.anchor_grid)
@@ -555,11 +631,13 @@ class BatchedInProcessBackend(InProcessBackend):
         return groups
 
     def _group_state(self, ids: Sequence[int]) -> SimState:
-        return self._state(ids[0]) if len(ids) == 1 else SimState.cat(
-            [self._state(i) for i in ids])
+        return (
+            self._state(ids[0]) if len(ids) == 1 else SimState.cat([self._state(i) for i in ids])
+        )
 
-    def _observe_batch(self, states: Sequence[SimState], scene_seeds: Sequence[int]
-                       ) -> Observation:
+    def _observe_batch(
+        self, states: Sequence[SimState], scene_seeds: Sequence[int]
+    ) -> Observation:
         """One Observation of len(states) B = 1 states (of their scenes), in that order."""
         groups: dict[int, list[int]] = {}
         for j, seed in enumerate(scene_seeds):
@@ -571,8 +649,10 @@ class BatchedInProcessBackend(InProcessBackend):
             cams = None
             if self.policy_config.use_images:
                 with self._timed('render'):
-                    frames = [inputs.sim.render_rgb8(st, self.rig, b, self.config.render_backend)
-                              for b in range(len(ids))]
+                    frames = [
+                        inputs.sim.render_rgb8(st, self.rig, b, self.config.render_backend)
+                        for b in range(len(ids))
+                    ]
                 cams = camera_tensors(frames, self.rig, self.policy_config, self.device)
             parts.append(inputs.observation(st, cams))
             order.extend(ids)
@@ -585,8 +665,9 @@ class BatchedInProcessBackend(InProcessBackend):
 
     def observation_batch(self) -> Observation:
         """The N current observations as one batch (B = N)."""
-        return self._observe_batch([self._state(i) for i in range(self.num_envs)],
-                                   self.scene_seeds)
+        return self._observe_batch(
+            [self._state(i) for i in range(self.num_envs)], self.scene_seeds
+        )
 
     def observations(self) -> Observation:  # type: ignore[override]
         """The N current observations as one batch (`observation_batch`): what the trainer
@@ -596,8 +677,10 @@ class BatchedInProcessBackend(InProcessBackend):
     def step(self, actions: Tensor) -> StepResult:  # actions [N, 2] int64
         a = torch.as_tensor(actions)
         if a.shape != (self.num_envs, 2) or a.is_floating_point() or a.dtype == torch.bool:
-            raise ValueError(f'actions must be integer [{self.num_envs}, 2] anchor indices, '
-                             f'got {a.dtype} {tuple(a.shape)}')
+            raise ValueError(
+                f'actions must be integer [{self.num_envs}, 2] anchor indices, '
+                f'got {a.dtype} {tuple(a.shape)}'
+            )
         a = check_anchor_indices(a.cpu(), self._sim_config.anchor_grid)
         wp = anchor_waypoints(*self._anchors, a).to(self.device)  # [N, 2]
         self.tally.begin()
@@ -619,13 +702,18 @@ class BatchedInProcessBackend(InProcessBackend):
             self._new_episode(i)
         return self.tally.result(self.observation_batch(), finals, self.steps_left())
 
-    def probe(self, candidates: Tensor,  # [N, K, T, 2]
-              horizon: int, gamma: float) -> Tensor:  # [N, K] float64
+    def probe(
+        self,
+        candidates: Tensor,  # [N, K, T, 2]
+        horizon: int,
+        gamma: float,
+    ) -> Tensor:  # [N, K] float64
         c = self._check_candidates(candidates)
         out = torch.empty(c.shape[:2], dtype=torch.float64)
         for seed, ids in self._groups().items():
             sim = self._sim(seed)
             idx = torch.tensor(ids)
-            out[idx] = sim.probe(self._group_state(ids), c[idx].to(sim.device), horizon,
-                                 gamma).cpu()
+            out[idx] = sim.probe(
+                self._group_state(ids), c[idx].to(sim.device), horizon, gamma
+            ).cpu()
         return out

@@ -92,8 +92,9 @@ class MethodSpec(NamedTuple):
         """`cfg` with this method's action head."""
         if cfg.logits.action_head == self.action_head:
             return cfg
-        return dataclasses.replace(cfg, logits=dataclasses.replace(
-            cfg.logits, action_head=self.action_head))
+        return dataclasses.replace(
+            cfg, logits=dataclasses.replace(cfg.logits, action_head=self.action_head)
+        )
 
     @property
     def sim_reward(self) -> RewardConfig | None:
@@ -102,8 +103,9 @@ class MethodSpec(NamedTuple):
         return None if reward == RewardConfig() else reward
 
 
-def rad_reward_config(penalty: float = 1.0, max_deviation_m: float | None = None,
-                      wrong_way_rad: float | None = None) -> RewardConfig:
+def rad_reward_config(
+    penalty: float = 1.0, max_deviation_m: float | None = None, wrong_way_rad: float | None = None
+) -> RewardConfig:
     """RAD's four event rewards as the sim's base reward (module docstring).
 
     Args:
@@ -120,17 +122,27 @@ def rad_reward_config(penalty: float = 1.0, max_deviation_m: float | None = None
         raise ValueError(f'penalty must be finite and > 0, got {penalty}')
     base = RewardConfig()
     return RewardConfig(
-        survival_bonus=0.0, progress_per_m=0.0, completion_bonus=0.0,
-        collision_penalty=penalty, off_road_penalty=penalty, off_route_penalty=penalty,
+        survival_bonus=0.0,
+        progress_per_m=0.0,
+        completion_bonus=0.0,
+        collision_penalty=penalty,
+        off_road_penalty=penalty,
+        off_route_penalty=penalty,
         max_deviation_m=base.max_deviation_m if max_deviation_m is None else max_deviation_m,
         wrong_way_rad=base.wrong_way_rad if wrong_way_rad is None else wrong_way_rad,
-        deviation_penalty_per_m=0.0, heading_penalty_per_rad=0.0,
-        accel_penalty_per_mps2=0.0, jerk_penalty_per_mps3=0.0)
+        deviation_penalty_per_m=0.0,
+        heading_penalty_per_rad=0.0,
+        accel_penalty_per_mps2=0.0,
+        jerk_penalty_per_mps3=0.0,
+    )
 
 
 def _no_probe(args: Args) -> Args:
-    return dataclasses.replace(args, rl=dataclasses.replace(args.rl, probe=False),
-                               reward=dataclasses.replace(args.reward, w_probe=0.0))
+    return dataclasses.replace(
+        args,
+        rl=dataclasses.replace(args.rl, probe=False),
+        reward=dataclasses.replace(args.reward, w_probe=0.0),
+    )
 
 
 def gsdrive(base: Args) -> MethodSpec:
@@ -146,8 +158,10 @@ def ppo(base: Args) -> MethodSpec:
 def ppo_shuffled(base: Args) -> MethodSpec:
     """The control: `ppo` with its advantages permuted within each rollout."""
     args = _no_probe(base)
-    return MethodSpec('ppo_shuffled', dataclasses.replace(
-        args, rl=dataclasses.replace(args.rl, shuffle_advantages=True)))
+    return MethodSpec(
+        'ppo_shuffled',
+        dataclasses.replace(args, rl=dataclasses.replace(args.rl, shuffle_advantages=True)),
+    )
 
 
 def rad(base: Args, reward: RewardConfig | None = None) -> MethodSpec:
@@ -159,9 +173,14 @@ def rad(base: Args, reward: RewardConfig | None = None) -> MethodSpec:
     """
     reward = rad_reward_config() if reward is None else reward
     args = _no_probe(base)
-    return MethodSpec('rad', dataclasses.replace(
-        args, backend=dataclasses.replace(args.backend, reward=reward),
-        ros=dataclasses.replace(args.ros, reward=reward)))
+    return MethodSpec(
+        'rad',
+        dataclasses.replace(
+            args,
+            backend=dataclasses.replace(args.backend, reward=reward),
+            ros=dataclasses.replace(args.ros, reward=reward),
+        ),
+    )
 
 
 def direct_head(base: Args) -> MethodSpec:
@@ -169,8 +188,13 @@ def direct_head(base: Args) -> MethodSpec:
     return MethodSpec('direct_head', base, action_head='direct')
 
 
-METHODS = {'gsdrive': gsdrive, 'ppo': ppo, 'ppo_shuffled': ppo_shuffled, 'rad': rad,
-           'direct_head': direct_head}
+METHODS = {
+    'gsdrive': gsdrive,
+    'ppo': ppo,
+    'ppo_shuffled': ppo_shuffled,
+    'rad': rad,
+    'direct_head': direct_head,
+}
 
 
 def method_spec(name: str, base: Args) -> MethodSpec:
@@ -178,12 +202,14 @@ def method_spec(name: str, base: Args) -> MethodSpec:
     try:
         return METHODS[name](base)
     except KeyError:
-        raise ValueError(f'unknown trained method {name!r}; choose from '
-                         f'{list(TRAINED_METHODS)}') from None
+        raise ValueError(
+            f'unknown trained method {name!r}; choose from {list(TRAINED_METHODS)}'
+        ) from None
 
 
-def sweep_point(base: Args, num_candidates: int | None = None,
-                horizon: int | None = None) -> MethodSpec:
+def sweep_point(
+    base: Args, num_candidates: int | None = None, horizon: int | None = None
+) -> MethodSpec:
     """gsdrive with K and / or H changed (Tables III-IV); named `gsdrive` at `base`'s K, H.
 
     Args:
@@ -196,8 +222,7 @@ def sweep_point(base: Args, num_candidates: int | None = None,
     h = rw.horizon if horizon is None else horizon
     if (k, h) == (rw.num_candidates, rw.horizon):
         return gsdrive(base)
-    args = dataclasses.replace(base, reward=dataclasses.replace(rw, num_candidates=k,
-                                                                horizon=h))
+    args = dataclasses.replace(base, reward=dataclasses.replace(rw, num_candidates=k, horizon=h))
     return MethodSpec(f'gsdrive_K{k}_H{h}', args)
 
 
@@ -210,7 +235,8 @@ def check_init(spec: MethodSpec, init_action_head: str | None) -> None:
             policy, built with the method's head).
     """
     if init_action_head is not None and init_action_head != spec.action_head:
-        raise ValueError(f'{spec.name} needs an initial policy with the {spec.action_head!r} '
-                         f'action head, the checkpoint has {init_action_head!r} (train one '
-                         f"with the IL CLI and logits.action_head='{spec.action_head}')")
-
+        raise ValueError(
+            f'{spec.name} needs an initial policy with the {spec.action_head!r} '
+            f'action head, the checkpoint has {init_action_head!r} (train one '
+            f"with the IL CLI and logits.action_head='{spec.action_head}')"
+        )

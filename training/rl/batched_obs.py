@@ -49,15 +49,17 @@ _F64 = torch.float64
 
 
 def _one_hot(names: tuple[str, ...] | list[str], device: torch.device) -> Tensor:  # [N, C]
-    idx = torch.tensor([category_index(canonical_category(n)) for n in names],
-                       dtype=torch.long, device=device)
+    idx = torch.tensor(
+        [category_index(canonical_category(n)) for n in names], dtype=torch.long, device=device
+    )
     return F.one_hot(idx, DETECTION_DIM - 11).to(_F64).reshape(len(names), DETECTION_DIM - 11)
 
 
-def _interp(s: Tensor,  # [B, P] arc lengths [m]
-            cum: Tensor,  # [R] arc length of each vertex [m]
-            pts: Tensor,  # [R, ...] values at the vertices
-            ) -> Tensor:  # [B, P, ...] (np.interp on each trailing coordinate)
+def _interp(
+    s: Tensor,  # [B, P] arc lengths [m]
+    cum: Tensor,  # [R] arc length of each vertex [m]
+    pts: Tensor,  # [R, ...] values at the vertices
+) -> Tensor:  # [B, P, ...] (np.interp on each trailing coordinate)
     k = (torch.searchsorted(cum, s.contiguous(), right=True) - 1).clamp(0, cum.shape[0] - 2)
     span = (cum[k + 1] - cum[k]).clamp_min(1e-12)
     u = ((s - cum[k]) / span).clamp(0.0, 1.0)
@@ -79,8 +81,9 @@ class SceneInputs:
         dev = sim.device
         scen = sim.scenario
         self.range_m = float(sim.config.detection_range_m)
-        sizes = torch.as_tensor(np.asarray(scen.agent_sizes, dtype=np.float64),
-                                device=dev).reshape(-1, 3)  # [A, 3]
+        sizes = torch.as_tensor(
+            np.asarray(scen.agent_sizes, dtype=np.float64), device=dev
+        ).reshape(-1, 3)  # [A, 3]
         self.agent_size = sizes
         self.agent_cat = _one_hot(list(scen.agent_categories), dev)  # [A, C]
         obs = np.array(scen.road_map.obstacles, dtype=np.float64).reshape(-1, 7)  # [O, 7]
@@ -100,17 +103,20 @@ class SceneInputs:
         self.route_d = torch.as_tensor(seg, device=dev)  # [R - 1, 2]
         seg_len = np.linalg.norm(seg, axis=1)
         self.route_len = torch.as_tensor(seg_len, device=dev)
-        self.route_len2 = torch.as_tensor(np.maximum(seg_len ** 2, 1e-12), device=dev)
-        self.route_cum = torch.as_tensor(np.concatenate([[0.0], np.cumsum(seg_len)]),
-                                         device=dev)  # [R]
+        self.route_len2 = torch.as_tensor(np.maximum(seg_len**2, 1e-12), device=dev)
+        self.route_cum = torch.as_tensor(
+            np.concatenate([[0.0], np.cumsum(seg_len)]), device=dev
+        )  # [R]
         self.edges = None
         if config.fusion.use_road_edges:
             left, right = sim.route_edges_xy
-            self.edges = torch.as_tensor(np.stack([left, right], axis=1), dtype=_F64,
-                                         device=dev)  # [R, 2, 2] (left, right) x (x, y)
+            self.edges = torch.as_tensor(
+                np.stack([left, right], axis=1), dtype=_F64, device=dev
+            )  # [R, 2, 2] (left, right) x (x, y)
         f = config.fusion
-        self.offsets = f.route_spacing_m * torch.arange(f.route_points, dtype=_F64,
-                                                        device=dev)  # [P]
+        self.offsets = f.route_spacing_m * torch.arange(
+            f.route_points, dtype=_F64, device=dev
+        )  # [P]
 
     def _detections(self, state: SimState) -> tuple[Tensor, Tensor]:  # [B, N, D], [B, N]
         b = state.batch_size
@@ -178,8 +184,9 @@ class SceneInputs:
             edges = edges.reshape(b, p, 2, 2).float()
         return route.float(), edges
 
-    def observation(self, state: SimState,
-                    cameras: tuple[Tensor, Tensor, Tensor] | None = None) -> Observation:
+    def observation(
+        self, state: SimState, cameras: tuple[Tensor, Tensor, Tensor] | None = None
+    ) -> Observation:
         """The policy's Observation of every element of `state` ([B]).
 
         Args:
@@ -196,9 +203,12 @@ class SceneInputs:
         return Observation(im, K, T, det, mask, ego, route, edges)
 
 
-def camera_tensors(frames: list[np.ndarray],  # B arrays [C, H, W, 3] uint8
-                   rig: CameraRig, config: PolicyConfig,
-                   device: torch.device | str = 'cpu') -> tuple[Tensor, Tensor, Tensor]:
+def camera_tensors(
+    frames: list[np.ndarray],  # B arrays [C, H, W, 3] uint8
+    rig: CameraRig,
+    config: PolicyConfig,
+    device: torch.device | str = 'cpu',
+) -> tuple[Tensor, Tensor, Tensor]:
     """The image fields of B observations from B rig renders (`Simulator.render_rgb8`).
 
     Returns:
@@ -211,11 +221,15 @@ def camera_tensors(frames: list[np.ndarray],  # B arrays [C, H, W, 3] uint8
     x = x.to(device=device).permute(0, 1, 4, 2, 3).float() / 255.0  # [B, C, 3, H, W]
     if tuple(x.shape[-2:]) != size:
         b, c = x.shape[:2]
-        x = F.interpolate(x.flatten(0, 1), size=size, mode='bilinear', antialias=True,
-                          align_corners=False).clamp(0.0, 1.0).view(b, c, 3, *size)
+        x = (
+            F.interpolate(
+                x.flatten(0, 1), size=size, mode='bilinear', antialias=True, align_corners=False
+            )
+            .clamp(0.0, 1.0)
+            .view(b, c, 3, *size)
+        )
     scaled = rig.scaled(config.image_width, config.image_height)
     b = x.shape[0]
     K = torch.tensor(scaled.K, dtype=torch.float32, device=device).expand(b, -1, -1, -1)
-    T = torch.tensor(scaled.T_ego_camera, dtype=torch.float32,
-                     device=device).expand(b, -1, -1, -1)
+    T = torch.tensor(scaled.T_ego_camera, dtype=torch.float32, device=device).expand(b, -1, -1, -1)
     return x, K.contiguous(), T.contiguous()

@@ -45,15 +45,19 @@ VALUE_NORM_SETTING = 'value normalisation (rl.value_norm)'
 def trainer_state(trainer: PPOTrainer) -> dict[str, Any]:
     """Everything of `trainer` but the policy's weights and the optimiser (those are the
     checkpoint's own)."""
-    return {'kind': CHECKPOINT_KIND, 'update': trainer.update_index,
-            'kl': trainer.kl.state_dict(),
-            'generators': {k: g.get_state() for k, g in trainer.generators.items()},
-            'backend': trainer.backend.state_dict(), 'potential': trainer.potential,
-            'cycle': None if trainer.il_phase is None else trainer.il_phase.state_dict(),
-            'value_norm': (None if trainer.value_norm is None
-                           else trainer.value_norm.state_dict()),
-            'reference': {k: v.detach().cpu().clone()
-                          for k, v in trainer.reference.state_dict().items()}}
+    return {
+        'kind': CHECKPOINT_KIND,
+        'update': trainer.update_index,
+        'kl': trainer.kl.state_dict(),
+        'generators': {k: g.get_state() for k, g in trainer.generators.items()},
+        'backend': trainer.backend.state_dict(),
+        'potential': trainer.potential,
+        'cycle': None if trainer.il_phase is None else trainer.il_phase.state_dict(),
+        'value_norm': (None if trainer.value_norm is None else trainer.value_norm.state_dict()),
+        'reference': {
+            k: v.detach().cpu().clone() for k, v in trainer.reference.state_dict().items()
+        },
+    }
 
 
 def load_trainer_state(trainer: PPOTrainer, state: dict[str, Any]) -> None:
@@ -82,19 +86,26 @@ def load_optional(what: str, part: Any, saved: dict[str, Any] | None) -> None:
     """
     if (saved is None) != (part is None):
         trained, run = ('without', 'with') if saved is None else ('with', 'without')
-        raise ValueError(f'the checkpoint was trained {trained} {what} and this run is '
-                         f'set {run}: resume with the setting it was trained with')
+        raise ValueError(
+            f'the checkpoint was trained {trained} {what} and this run is '
+            f'set {run}: resume with the setting it was trained with'
+        )
     if part is not None:
         part.load_state_dict(saved)
 
 
 def rank_state(trainer: PPOTrainer) -> dict[str, Any]:
     """What only this rank has: its generators and back end (the rest is rank 0's)."""
-    return {'kind': RANK_STATE_KIND, 'update': trainer.update_index,
-            'rank': trainer.dist.rank, 'world_size': trainer.dist.world_size,
-            'generators': {k: g.get_state() for k, g in trainer.generators.items()},
-            'backend': trainer.backend.state_dict(), 'potential': trainer.potential,
-            'cycle': None if trainer.il_phase is None else trainer.il_phase.state_dict()}
+    return {
+        'kind': RANK_STATE_KIND,
+        'update': trainer.update_index,
+        'rank': trainer.dist.rank,
+        'world_size': trainer.dist.world_size,
+        'generators': {k: g.get_state() for k, g in trainer.generators.items()},
+        'backend': trainer.backend.state_dict(),
+        'potential': trainer.potential,
+        'cycle': None if trainer.il_phase is None else trainer.il_phase.state_dict(),
+    }
 
 
 def load_rank_state(trainer: PPOTrainer, state: dict[str, Any]) -> None:
@@ -104,8 +115,9 @@ def load_rank_state(trainer: PPOTrainer, state: dict[str, Any]) -> None:
     mine = (trainer.update_index, trainer.dist.rank, trainer.dist.world_size)
     saved = (int(state['update']), int(state['rank']), int(state['world_size']))
     if saved != mine:
-        raise ValueError(f'rank state is of (update, rank, world size) {saved}, this '
-                         f'trainer is at {mine}')
+        raise ValueError(
+            f'rank state is of (update, rank, world size) {saved}, this trainer is at {mine}'
+        )
     for k, g in trainer.generators.items():
         g.set_state(state['generators'][k])
     trainer.backend.load_state_dict(state['backend'])
@@ -114,8 +126,9 @@ def load_rank_state(trainer: PPOTrainer, state: dict[str, Any]) -> None:
     load_optional(CYCLE_SETTING, trainer.il_phase, state.get('cycle'))
 
 
-def save(trainer: PPOTrainer, path: Path, rig: CameraRig | None,
-         metadata: dict | None = None) -> None:
+def save(
+    trainer: PPOTrainer, path: Path, rig: CameraRig | None, metadata: dict | None = None
+) -> None:
     """Write `trainer`'s checkpoint to `path`: the policy checkpoint with the optimiser and,
     in `metadata['rl']`, `trainer_state`.
 
@@ -130,8 +143,9 @@ def save(trainer: PPOTrainer, path: Path, rig: CameraRig | None,
     else:
         meta = dict(metadata or {})
         meta['rl'] = trainer_state(trainer)
-        save_checkpoint(path, trainer.policy, trainer.update_index, rig,
-                        trainer.optimizer.state_dict(), meta)
+        save_checkpoint(
+            path, trainer.policy, trainer.update_index, rig, trainer.optimizer.state_dict(), meta
+        )
     distributed.barrier()
 
 
@@ -159,8 +173,10 @@ def restore(trainer: PPOTrainer, ck: LoadedCheckpoint, path: Path) -> None:
     if trainer.dist.rank > 0:  # data-parallel: this rank's generators and back end
         own = distributed.rank_path(path, trainer.dist.rank)
         if not own.exists():
-            raise ValueError(f'{own}: no state of rank {trainer.dist.rank} beside {path} '
-                             f'(resume on the world size that wrote it)')
+            raise ValueError(
+                f'{own}: no state of rank {trainer.dist.rank} beside {path} '
+                f'(resume on the world size that wrote it)'
+            )
         load_rank_state(trainer, torch.load(own, map_location='cpu', weights_only=True))
 
 
@@ -188,8 +204,11 @@ def args_from_dict(cls: type, data: dict[str, Any]) -> Any:
 def _from_plain(hint: Any, value: Any) -> Any:
     if value is None:
         return None
-    options = typing.get_args(hint) if typing.get_origin(hint) in (typing.Union,
-                                                                  types.UnionType) else (hint,)
+    options = (
+        typing.get_args(hint)
+        if typing.get_origin(hint) in (typing.Union, types.UnionType)
+        else (hint,)
+    )
     for option in options:
         if dataclasses.is_dataclass(option) and isinstance(value, dict):
             return args_from_dict(option, value)

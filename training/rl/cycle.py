@@ -75,9 +75,11 @@ class CycleConfig:
 
     def __post_init__(self) -> None:
         if self.every < 1 or self.steps < 1 or self.batch_size < 1 or self.max_episodes < 0:
-            raise ValueError(f'CycleConfig needs every, steps, batch_size >= 1 and '
-                             f'max_episodes >= 0, got {self.every}, {self.steps}, '
-                             f'{self.batch_size}, {self.max_episodes}')
+            raise ValueError(
+                f'CycleConfig needs every, steps, batch_size >= 1 and '
+                f'max_episodes >= 0, got {self.every}, {self.steps}, '
+                f'{self.batch_size}, {self.max_episodes}'
+            )
         require_finite(self, ('learning_rate', 'grad_clip'), positive=True)
         require_finite(self, ('w_action',), positive=False)
 
@@ -101,11 +103,13 @@ class ILPhase:
         self.policy, self.config = policy, config
         device = next(policy.parameters()).device
         files = episode_files(Path(config.episodes), config.max_episodes)
-        self.data = Batches(load_samples(files, dataset_config(policy.cfg)), policy.cfg,
-                            device)
+        self.data = Batches(load_samples(files, dataset_config(policy.cfg)), policy.cfg, device)
         self.labels = assign_modes(self.data.gt, policy.centers)
-        self.params = [p for name, p in policy.named_parameters()
-                       if p.requires_grad and not name.startswith('value_head.')]
+        self.params = [
+            p
+            for name, p in policy.named_parameters()
+            if p.requires_grad and not name.startswith('value_head.')
+        ]
         self.optimizer = torch.optim.Adam(self.params, lr=config.learning_rate, fused=True)
         self.loss_config = ILLossConfig(w_action=config.w_action)
         self.generator = torch.Generator().manual_seed(seed * 3 + SEED_OFFSET)
@@ -121,9 +125,18 @@ class ILPhase:
         world = distributed.info().world_size
         average = None if world == 1 else (lambda: distributed.average_gradients(self.params))
         for _ in range(self.config.steps):
-            loss, _ = il_step(self.policy, self.data, self.labels, self.generator,
-                              self.config.batch_size, self.loss_config, self.optimizer,
-                              self.params, self.config.grad_clip, average)
+            loss, _ = il_step(
+                self.policy,
+                self.data,
+                self.labels,
+                self.generator,
+                self.config.batch_size,
+                self.loss_config,
+                self.optimizer,
+                self.params,
+                self.config.grad_clip,
+                average,
+            )
             terms = {name: float(value.detach()) for name, value in loss._asdict().items()}
             if not math.isfinite(terms['total']):
                 raise FloatingPointError(f'IL phase loss became {terms["total"]}')
@@ -132,8 +145,7 @@ class ILPhase:
         return {name: value / self.config.steps for name, value in sums.items()}
 
     def state_dict(self) -> dict[str, Any]:
-        return {'optimizer': self.optimizer.state_dict(),
-                'generator': self.generator.get_state()}
+        return {'optimizer': self.optimizer.state_dict(), 'generator': self.generator.get_state()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.optimizer.load_state_dict(state['optimizer'])

@@ -36,8 +36,9 @@ import torch
 from torch import Tensor
 
 
-def candidate_diversity(trajectories: Tensor,  # [B, K, T, 2] candidates [m]
-                        ) -> Tensor:  # [B] mean pairwise endpoint distance [m]
+def candidate_diversity(
+    trajectories: Tensor,  # [B, K, T, 2] candidates [m]
+) -> Tensor:  # [B] mean pairwise endpoint distance [m]
     """Mean distance between the endpoints of every pair of a probe's K candidates (0 for
     K = 1)."""
     if trajectories.ndim != 4 or trajectories.shape[-1] != 2:
@@ -69,32 +70,44 @@ def pearson(x: Tensor, y: Tensor) -> float:
     return math.nan if den == 0.0 else float((a * b).sum()) / den
 
 
-def probe_stats(returns_k: Tensor,  # [T, N, K] probe returns of each transition
-                live: Tensor,  # [T, N] bool, transitions that got a probe term
-                next_values: Tensor,  # [T, N] V(s_{t+1})
-                ) -> dict[str, float]:
+def probe_stats(
+    returns_k: Tensor,  # [T, N, K] probe returns of each transition
+    live: Tensor,  # [T, N] bool, transitions that got a probe term
+    next_values: Tensor,  # [T, N] V(s_{t+1})
+) -> dict[str, float]:
     """The probe's diagnostics (module docstring) over the live transitions."""
-    if returns_k.ndim != 3 or live.shape != returns_k.shape[:2] \
-            or next_values.shape != live.shape:
-        raise ValueError(f'probe_stats needs [T, N, K], [T, N], [T, N]; got '
-                         f'{list(returns_k.shape)}, {list(live.shape)}, '
-                         f'{list(next_values.shape)}')
+    if returns_k.ndim != 3 or live.shape != returns_k.shape[:2] or next_values.shape != live.shape:
+        raise ValueError(
+            f'probe_stats needs [T, N, K], [T, N], [T, N]; got '
+            f'{list(returns_k.shape)}, {list(live.shape)}, '
+            f'{list(next_values.shape)}'
+        )
     nan = math.nan
     r = returns_k.double()[live]  # [L, K]
     if r.shape[0] == 0:
-        return {'term_mean': nan, 'term_std': nan, 'var_across_actions': nan,
-                'var_across_candidates': nan, 'corr_next_value': nan}
+        return {
+            'term_mean': nan,
+            'term_std': nan,
+            'var_across_actions': nan,
+            'var_across_candidates': nan,
+            'corr_next_value': nan,
+        }
     term = r.amax(1)  # [L]
     k = r.shape[1]
-    return {'term_mean': float(term.mean()),
-            'term_std': float(term.std(unbiased=False)),
-            'var_across_actions': float(term.var(unbiased=False)),
-            'var_across_candidates': float(r.var(1, unbiased=False).mean()) if k > 1 else 0.0,
-            'corr_next_value': pearson(term, next_values.double()[live])}
+    return {
+        'term_mean': float(term.mean()),
+        'term_std': float(term.std(unbiased=False)),
+        'var_across_actions': float(term.var(unbiased=False)),
+        'var_across_candidates': float(r.var(1, unbiased=False).mean()) if k > 1 else 0.0,
+        'corr_next_value': pearson(term, next_values.double()[live]),
+    }
 
 
-def rollout_diagnostics(rollout: Any, advantages: Tensor, returns: Tensor,
-                        ) -> dict[str, float]:
+def rollout_diagnostics(
+    rollout: Any,
+    advantages: Tensor,
+    returns: Tensor,
+) -> dict[str, float]:
     """Namespaced scalars of one rollout (module docstring).
 
     Args:
@@ -102,16 +115,22 @@ def rollout_diagnostics(rollout: Any, advantages: Tensor, returns: Tensor,
         advantages: [T, N] GAE advantages of it.
         returns: [T, N] GAE returns (advantages + values).
     """
-    out = {'charts/explained_variance': explained_variance(rollout.values, returns),
-           'charts/gae_return_mean': float(returns.double().mean()),
-           'charts/advantage_std': float(advantages.double().std(unbiased=False)),
-           'charts/return_mean': (sum(rollout.episode_returns) / len(rollout.episode_returns)
-                                  if rollout.episode_returns else math.nan),
-           'charts/episodes': float(len(rollout.episode_returns))}
+    out = {
+        'charts/explained_variance': explained_variance(rollout.values, returns),
+        'charts/gae_return_mean': float(returns.double().mean()),
+        'charts/advantage_std': float(advantages.double().std(unbiased=False)),
+        'charts/return_mean': (
+            sum(rollout.episode_returns) / len(rollout.episode_returns)
+            if rollout.episode_returns
+            else math.nan
+        ),
+        'charts/episodes': float(len(rollout.episode_returns)),
+    }
     if rollout.probe_returns is not None:
         live = ~(rollout.terminated | rollout.truncated)
-        for key, value in probe_stats(rollout.probe_returns, live.cpu(),
-                                      rollout.next_values.cpu()).items():
+        for key, value in probe_stats(
+            rollout.probe_returns, live.cpu(), rollout.next_values.cpu()
+        ).items():
             out[f'probe/{key}'] = value
     if rollout.candidate_diversity is not None:
         out['probe/candidate_diversity_m'] = float(rollout.candidate_diversity.double().mean())

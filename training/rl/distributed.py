@@ -69,19 +69,23 @@ def env_info() -> DistInfo:
     """
     missing = [name for name in TORCHRUN_VARS if name not in os.environ]
     if missing:
-        raise ValueError(f'distributed training needs the variables torchrun sets; missing '
-                         f'{missing} (launch with `torchrun --nproc_per_node N -m '
-                         f'training.ppo --distributed ...`)')
-    return DistInfo(int(os.environ['RANK']), int(os.environ['WORLD_SIZE']),
-                    int(os.environ['LOCAL_RANK']))
+        raise ValueError(
+            f'distributed training needs the variables torchrun sets; missing '
+            f'{missing} (launch with `torchrun --nproc_per_node N -m '
+            f'training.ppo --distributed ...`)'
+        )
+    return DistInfo(
+        int(os.environ['RANK']), int(os.environ['WORLD_SIZE']), int(os.environ['LOCAL_RANK'])
+    )
 
 
 def info() -> DistInfo:
     """The current process group's rank and size (`SINGLE` when there is none)."""
     if not (dist.is_available() and dist.is_initialized()):
         return SINGLE
-    return DistInfo(dist.get_rank(), dist.get_world_size(),
-                    int(os.environ.get('LOCAL_RANK', dist.get_rank())))
+    return DistInfo(
+        dist.get_rank(), dist.get_world_size(), int(os.environ.get('LOCAL_RANK', dist.get_rank()))
+    )
 
 
 def rank_seed(seed: int, rank: int) -> int:
@@ -122,11 +126,21 @@ def process_group(device: str) -> Iterator[DistInfo]:
     device = rank_device(device, env.local_rank)
     backend = collective_backend(device)
     d = torch.device(device)
-    dist.init_process_group(backend, init_method='env://', rank=env.rank,
-                            world_size=env.world_size,
-                            device_id=d if d.type == 'cuda' else None)
-    log.info('rank %d of %d (local %d) joined with %s on %s', env.rank, env.world_size,
-             env.local_rank, backend, device)
+    dist.init_process_group(
+        backend,
+        init_method='env://',
+        rank=env.rank,
+        world_size=env.world_size,
+        device_id=d if d.type == 'cuda' else None,
+    )
+    log.info(
+        'rank %d of %d (local %d) joined with %s on %s',
+        env.rank,
+        env.world_size,
+        env.local_rank,
+        backend,
+        device,
+    )
     try:
         yield env
     finally:
@@ -165,14 +179,15 @@ def average_gradients(params: Sequence[Tensor]) -> None:
     live = [p for p, h in zip(params, has.tolist(), strict=True) if h]
     if not live:
         return
-    flat = torch.cat([(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1)
-                      for p in live])
+    flat = torch.cat(
+        [(p.grad if p.grad is not None else torch.zeros_like(p)).reshape(-1) for p in live]
+    )
     dist.all_reduce(flat, dist.ReduceOp.SUM)
     flat /= world
     offset = 0
     for p in live:
         n = p.numel()
-        p.grad = flat[offset:offset + n].view_as(p).clone()
+        p.grad = flat[offset : offset + n].view_as(p).clone()
         offset += n
 
 
@@ -186,8 +201,10 @@ def all_mean(values: Tensor) -> Tensor:  # same shape, equal bits on every rank
     return out / world
 
 
-def normalise(x: Tensor,  # [M] this rank's samples
-              eps: float = 1e-8) -> Tensor:  # [M]
+def normalise(
+    x: Tensor,  # [M] this rank's samples
+    eps: float = 1e-8,
+) -> Tensor:  # [M]
     """(x - mean) / (std + eps) with the mean and unbiased std of every rank's samples.
 
     Without a group: exactly `(x - x.mean()) / (x.std() + eps)`.
@@ -196,8 +213,9 @@ def normalise(x: Tensor,  # [M] this rank's samples
         raise ValueError(f'normalise expects a flat [M] tensor, got {tuple(x.shape)}')
     if info().world_size == 1:
         return (x - x.mean()) / (x.std() + eps)
-    moments = torch.stack([x.sum(), torch.tensor(float(x.numel()), dtype=x.dtype,
-                                                 device=x.device)])
+    moments = torch.stack(
+        [x.sum(), torch.tensor(float(x.numel()), dtype=x.dtype, device=x.device)]
+    )
     dist.all_reduce(moments, dist.ReduceOp.SUM)
     total, count = moments[0], moments[1]
     mean = total / count
@@ -207,8 +225,9 @@ def normalise(x: Tensor,  # [M] this rank's samples
     return (x - mean) / (std + eps)
 
 
-def check_same(names: Sequence[str], values: Sequence[int],
-               device: torch.device | str = 'cpu') -> None:
+def check_same(
+    names: Sequence[str], values: Sequence[int], device: torch.device | str = 'cpu'
+) -> None:
     """Raise ValueError (on every rank) unless every rank passes the same `values`."""
     if info().world_size == 1:
         return
@@ -218,8 +237,10 @@ def check_same(names: Sequence[str], values: Sequence[int],
     dist.all_reduce(hi, dist.ReduceOp.MAX)
     bad = [name for name, a, b in zip(names, lo.tolist(), hi.tolist(), strict=True) if a != b]
     if bad:
-        raise ValueError(f'ranks disagree on {bad} (min {lo.tolist()}, max {hi.tolist()}): '
-                         f'every rank must run the same settings')
+        raise ValueError(
+            f'ranks disagree on {bad} (min {lo.tolist()}, max {hi.tolist()}): '
+            f'every rank must run the same settings'
+        )
 
 
 # --- per-rank checkpoint files ---------------------------------------------------------------

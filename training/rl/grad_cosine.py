@@ -46,8 +46,15 @@ def policy_gradient(trainer: PPOTrainer, rollout: Rollout) -> Tensor:  # [P] fla
     stepped and the gradients are cleared again.
     """
     cfg, rl, policy = trainer.args.ppo, trainer.args.rl, trainer.policy
-    adv, _ = gae(rollout.rewards, rollout.values, rollout.next_values, rollout.terminated,
-                 rollout.truncated, cfg.gamma, cfg.gae_lambda)
+    adv, _ = gae(
+        rollout.rewards,
+        rollout.values,
+        rollout.next_values,
+        rollout.terminated,
+        rollout.truncated,
+        cfg.gamma,
+        cfg.gae_lambda,
+    )
     adv = adv.flatten()
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
     value_ids = {id(p) for p in policy.value_head.parameters()}
@@ -60,12 +67,17 @@ def policy_gradient(trainer: PPOTrainer, rollout: Rollout) -> Tensor:  # [P] fla
     logp = pair_log_prob(lx, ly, actions[:, 0], actions[:, 1])
     loss, _ = ppo_policy_loss(logp, rollout.log_probs.flatten(), adv.to(logp.device), cfg.clip)
     grads = torch.autograd.grad(loss, params, allow_unused=True)
-    return torch.cat([(torch.zeros_like(p) if g is None else g).flatten()
-                      for p, g in zip(params, grads, strict=True)])
+    return torch.cat(
+        [
+            (torch.zeros_like(p) if g is None else g).flatten()
+            for p, g in zip(params, grads, strict=True)
+        ]
+    )
 
 
-def rollout_gradient(args: Args, policy: GSDrivePolicy, rig: CameraRig | None,
-                     seed: int) -> Tensor:  # [P]
+def rollout_gradient(
+    args: Args, policy: GSDrivePolicy, rig: CameraRig | None, seed: int
+) -> Tensor:  # [P]
     """Collect one rollout at `seed` from a copy of `policy` and return its policy gradient."""
     run = dataclasses.replace(args, seed=seed)
     pol = copy.deepcopy(policy)
@@ -103,8 +115,13 @@ def main() -> None:
     base = dataclasses.replace(base, ppo=dataclasses.replace(base.ppo, **opts.ppo_overrides))
     policy, rig = initial_policy(base)
     g = [rollout_gradient(base, policy, rig, s) for s in opts.seeds]
-    print(json.dumps({'cosine': cosine(*g), 'norms': [float(x.norm()) for x in g],  # noqa: T201
-                      'samples': base.ppo.batch_size, 'seeds': list(opts.seeds)}))
+    row = {
+        'cosine': cosine(*g),
+        'norms': [float(x.norm()) for x in g],
+        'samples': base.ppo.batch_size,
+        'seeds': list(opts.seeds),
+    }
+    print(json.dumps(row))  # noqa: T201 (CLI output)
 
 
 if __name__ == '__main__':

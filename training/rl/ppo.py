@@ -156,7 +156,6 @@ from training.rl.timing import SectionTimer
 log = logging.getLogger(__name__)
 
 
-
 def shipped_policy(name: str = 'il_small.pt') -> Path:
     """A policy that ships with gsdrive_policy, as an absolute path (so `--init` works from
     any directory): the installed package share's (what policy_node loads), else the
@@ -177,8 +176,11 @@ args_from_dict = checkpointing.args_from_dict
 # UpdateStats fields logged under losses/ (the rest go to charts/).
 LOSS_NAMES = ('policy_loss', 'value_loss', 'entropy', 'kl_penalty')
 # RLConfig.freeze -> the policy's modules that keep their IL weights in RL.
-FREEZE = {'none': (), 'backbone': ('backbone',),
-          'encoder': ('backbone', 'lss', 'agents', 'ego_route', 'fusion', 'flow')}
+FREEZE = {
+    'none': (),
+    'backbone': ('backbone',),
+    'encoder': ('backbone', 'lss', 'agents', 'ego_route', 'fusion', 'flow'),
+}
 
 
 @dataclass(frozen=True)
@@ -244,32 +246,41 @@ class RLConfig:
 
     def __post_init__(self) -> None:
         if self.critic not in ('shared', 'detached'):
-            raise ValueError(f"RLConfig.critic must be 'shared' or 'detached', got "
-                             f'{self.critic!r}')
-        if not (math.isfinite(self.candidate_start_noise_m)
-                and self.candidate_start_noise_m >= 0):
-            raise ValueError(f'RLConfig.candidate_start_noise_m must be finite and >= 0, got '
-                             f'{self.candidate_start_noise_m}')
+            raise ValueError(
+                f"RLConfig.critic must be 'shared' or 'detached', got {self.critic!r}"
+            )
+        if not (math.isfinite(self.candidate_start_noise_m) and self.candidate_start_noise_m >= 0):
+            raise ValueError(
+                f'RLConfig.candidate_start_noise_m must be finite and >= 0, got '
+                f'{self.candidate_start_noise_m}'
+            )
         if not math.isfinite(self.candidate_scale_min):
-            raise ValueError(f'RLConfig.candidate_scale_min must be finite, got '
-                             f'{self.candidate_scale_min}')
+            raise ValueError(
+                f'RLConfig.candidate_scale_min must be finite, got {self.candidate_scale_min}'
+            )
         if self.value_learning_rate is not None and not (
-                math.isfinite(self.value_learning_rate) and self.value_learning_rate > 0):
-            raise ValueError(f'RLConfig.value_learning_rate must be None or finite and > 0, '
-                             f'got {self.value_learning_rate}')
+            math.isfinite(self.value_learning_rate) and self.value_learning_rate > 0
+        ):
+            raise ValueError(
+                f'RLConfig.value_learning_rate must be None or finite and > 0, '
+                f'got {self.value_learning_rate}'
+            )
         if not (math.isfinite(self.logit_scale) and self.logit_scale > 0):
-            raise ValueError(f'RLConfig.logit_scale must be finite and > 0, got '
-                             f'{self.logit_scale}')
+            raise ValueError(
+                f'RLConfig.logit_scale must be finite and > 0, got {self.logit_scale}'
+            )
         if not (math.isfinite(self.alpha_l) and 0 <= self.alpha_l <= 1):
             raise ValueError(f'RLConfig.alpha_l must be in [0, 1], got {self.alpha_l}')
         if self.ode_steps is not None and self.ode_steps < 1:
             raise ValueError(f'RLConfig.ode_steps must be >= 1, got {self.ode_steps}')
         if self.freeze not in FREEZE:
-            raise ValueError(f'RLConfig.freeze must be one of {sorted(FREEZE)}, got '
-                             f'{self.freeze!r}')
+            raise ValueError(
+                f'RLConfig.freeze must be one of {sorted(FREEZE)}, got {self.freeze!r}'
+            )
         if self.mode_rule not in ('top', 'sample', 'spread'):
-            raise ValueError(f"RLConfig.mode_rule must be 'top', 'sample' or 'spread', got "
-                             f'{self.mode_rule!r}')
+            raise ValueError(
+                f"RLConfig.mode_rule must be 'top', 'sample' or 'spread', got {self.mode_rule!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -327,16 +338,20 @@ class Args:
         if self.schedule_updates is not None and self.schedule_updates < 1:
             raise ValueError(f'schedule_updates must be >= 1, got {self.schedule_updates}')
         if self.updates < 1 or self.checkpoint_every < 1:
-            raise ValueError(f'updates ({self.updates}) and checkpoint_every '
-                             f'({self.checkpoint_every}) must be >= 1')
+            raise ValueError(
+                f'updates ({self.updates}) and checkpoint_every '
+                f'({self.checkpoint_every}) must be >= 1'
+            )
 
 
 # --- the action distribution -----------------------------------------------------------------
 
 
-def action_logits(logits_x: Tensor,  # [B, Ax] the policy's final anchor logits
-                  logits_y: Tensor,  # [B, Ay]
-                  logit_scale: float) -> tuple[Tensor, Tensor]:  # [B, Ax], [B, Ay]
+def action_logits(
+    logits_x: Tensor,  # [B, Ax] the policy's final anchor logits
+    logits_y: Tensor,  # [B, Ay]
+    logit_scale: float,
+) -> tuple[Tensor, Tensor]:  # [B, Ax], [B, Ay]
     """The logits of the sampled action distribution: logit_scale x the policy's logits.
 
     The one place the sharpness deviation is applied (module docstring); argmax unchanged.
@@ -344,9 +359,11 @@ def action_logits(logits_x: Tensor,  # [B, Ax] the policy's final anchor logits
     return logit_scale * logits_x, logit_scale * logits_y
 
 
-def sample_actions(logits_x: Tensor,  # [B, Ax] (already scaled)
-                   logits_y: Tensor,  # [B, Ay]
-                   generator: torch.Generator) -> Tensor:  # [B, 2] int64 anchor (x, y)
+def sample_actions(
+    logits_x: Tensor,  # [B, Ax] (already scaled)
+    logits_y: Tensor,  # [B, Ay]
+    generator: torch.Generator,
+) -> Tensor:  # [B, 2] int64 anchor (x, y)
     """One draw per head and row from softmax(logits), with `generator`."""
     out = []
     for logits in (logits_x, logits_y):
@@ -364,8 +381,9 @@ def as_batch(observations: list[Observation] | Observation) -> Observation:
 
 def flat_observations(rows: list[list[Observation]] | list[Observation]) -> Observation:
     """A rollout's T x N observations as one batch of T N, row t N + i = step t, env i."""
-    return Observation.collate([o for row in rows for o in
-                                ([row] if isinstance(row, Observation) else row)])
+    return Observation.collate(
+        [o for row in rows for o in ([row] if isinstance(row, Observation) else row)]
+    )
 
 
 # --- the rollout -----------------------------------------------------------------------------
@@ -426,11 +444,17 @@ class PPOTrainer:
         reference: The frozen KL reference (default: a copy of `policy` after the handover).
     """
 
-    def __init__(self, policy: GSDrivePolicy, backend: RolloutBackend, args: Args,
-                 reference: GSDrivePolicy | None = None) -> None:
+    def __init__(
+        self,
+        policy: GSDrivePolicy,
+        backend: RolloutBackend,
+        args: Args,
+        reference: GSDrivePolicy | None = None,
+    ) -> None:
         if backend.num_envs != args.ppo.num_envs:
-            raise ValueError(f'backend has {backend.num_envs} envs, ppo.num_envs is '
-                             f'{args.ppo.num_envs}')
+            raise ValueError(
+                f'backend has {backend.num_envs} envs, ppo.num_envs is {args.ppo.num_envs}'
+            )
         self.args = args
         self.policy = handover(policy, args.rl).eval()
         self.dist = distributed.info()
@@ -438,11 +462,19 @@ class PPOTrainer:
             cfg = args.ppo
             distributed.check_same(
                 ('num_envs', 'num_steps', 'minibatch_size', 'epochs', 'value_warmup_updates'),
-                (cfg.num_envs, cfg.num_steps, cfg.minibatch_size, cfg.epochs,
-                 cfg.value_warmup_updates), next(self.policy.parameters()).device)
+                (
+                    cfg.num_envs,
+                    cfg.num_steps,
+                    cfg.minibatch_size,
+                    cfg.epochs,
+                    cfg.value_warmup_updates,
+                ),
+                next(self.policy.parameters()).device,
+            )
             distributed.broadcast_module(self.policy)
-        self.reference = (copy.deepcopy(self.policy) if reference is None
-                          else handover(reference, args.rl)).eval()
+        self.reference = (
+            copy.deepcopy(self.policy) if reference is None else handover(reference, args.rl)
+        ).eval()
         for p in self.reference.parameters():
             p.requires_grad_(False)
         self.backend = backend
@@ -451,12 +483,12 @@ class PPOTrainer:
             module = getattr(self.policy, name)
             if module is not None:
                 module.requires_grad_(False)
-        self.frozen_backbone = self.policy.backbone is not None and 'backbone' in FREEZE[
-            args.rl.freeze]
+        self.frozen_backbone = (
+            self.policy.backbone is not None and 'backbone' in FREEZE[args.rl.freeze]
+        )
         """The backbone keeps its IL weights; its features are computed once per observation
         (`_image_features`) and reused by the reference and the update."""
-        self.il_phase = (ILPhase(self.policy, args.cycle, args.seed) if args.cycle.enabled
-                         else None)
+        self.il_phase = ILPhase(self.policy, args.cycle, args.seed) if args.cycle.enabled else None
         """The cyclic loop's IL phases (None: PPO alone)."""
         self.value_norm = ReturnNorm() if args.rl.value_norm else None
         """The value targets' running statistics (None: raw returns)."""
@@ -464,14 +496,28 @@ class PPOTrainer:
         lr = args.ppo.learning_rate
         # fused: one kernel over all parameters, the same update up to rounding and faster
         # (reports/rl/design_notes.md).
-        self.optimizer = torch.optim.Adam([
-            {'params': [p for p in self.policy.parameters()
-                        if id(p) not in value_ids and p.requires_grad], 'lr': lr},
-            {'params': list(self.policy.value_head.parameters()),
-             'lr': args.rl.value_learning_rate or lr}], fused=True)
+        self.optimizer = torch.optim.Adam(
+            [
+                {
+                    'params': [
+                        p
+                        for p in self.policy.parameters()
+                        if id(p) not in value_ids and p.requires_grad
+                    ],
+                    'lr': lr,
+                },
+                {
+                    'params': list(self.policy.value_head.parameters()),
+                    'lr': args.rl.value_learning_rate or lr,
+                },
+            ],
+            fused=True,
+        )
         self.kl = AdaptiveKL(args.kl)
-        self.generators = {name: torch.Generator().manual_seed(args.seed * 3 + i)
-                           for i, name in enumerate(('actions', 'candidates', 'minibatches'))}
+        self.generators = {
+            name: torch.Generator().manual_seed(args.seed * 3 + i)
+            for i, name in enumerate(('actions', 'candidates', 'minibatches'))
+        }
         self.update_index = 0
         self.obs: list[Observation] | None = None
         self.potential: Tensor | None = None
@@ -492,32 +538,43 @@ class PPOTrainer:
         config has none: `encode` then runs it itself)."""
         return self.policy.image_features(batch) if self.frozen_backbone else None
 
-    def _forward(self, policy: GSDrivePolicy, batch: Observation,
-                 fused: Tensor | None = None) -> Any:
+    def _forward(
+        self, policy: GSDrivePolicy, batch: Observation, fused: Tensor | None = None
+    ) -> Any:
         rl = self.args.rl
         return policy(batch, None, rl.cfg_scale, rl.ode_steps, fused)
 
-    def _probe_returns(self, batch: Observation,
-                       fused: Tensor | None = None) -> Tensor:  # [N, K] float64
+    def _probe_returns(
+        self, batch: Observation, fused: Tensor | None = None
+    ) -> Tensor:  # [N, K] float64
         """K candidates per env drawn from `batch` (the N current observations, `fused` their
         encoding when known), probed from the back end's current states."""
         rl, rw = self.args.rl, self.args.reward
-        hi = self.policy.cfg.flow.cfg_scale if rl.candidate_scale_max is None \
+        hi = (
+            self.policy.cfg.flow.cfg_scale
+            if rl.candidate_scale_max is None
             else rl.candidate_scale_max
+        )
         with self.timer('candidates'):
-            cand = self.policy.sample_candidates(batch, rw.num_candidates,
-                                                 self.generators['candidates'],
-                                                 (rl.candidate_scale_min, hi),
-                                                 rl.ode_steps, rl.mode_rule, fused,
-                                                 rl.candidate_start_noise_m)
+            cand = self.policy.sample_candidates(
+                batch,
+                rw.num_candidates,
+                self.generators['candidates'],
+                (rl.candidate_scale_min, hi),
+                rl.ode_steps,
+                rl.mode_rule,
+                fused,
+                rl.candidate_start_noise_m,
+            )
         with self.timer('probe'):
             returns = self.backend.probe(cand.trajectories, rw.horizon, rw.gamma)
         self._last_probe = (returns, candidate_diversity(cand.trajectories).cpu())
         return returns
 
     @torch.no_grad()
-    def shaped_reward(self, res: StepResult, batch: Observation | None = None,
-                      fused: Tensor | None = None) -> tuple[Tensor, Tensor]:  # [N], [N] f64
+    def shaped_reward(
+        self, res: StepResult, batch: Observation | None = None, fused: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:  # [N], [N] f64
         """r_t of the transitions `res` reports, and their probe terms (max over K).
 
         The probe runs from the back end's current states, the ones the actions led to
@@ -532,22 +589,27 @@ class PPOTrainer:
             batch, fused = as_batch(res.observations), None
         if rw.variant == 'potential' and rl.probe:
             if self.potential is None:
-                raise RuntimeError("variant 'potential' needs Phi of the states the actions "
-                                   'were taken in: `collect` probes them first')
+                raise RuntimeError(
+                    "variant 'potential' needs Phi of the states the actions "
+                    'were taken in: `collect` probes them first'
+                )
             # Every env: s_{t+1} where live, the new episode's first state where it ended.
             phi_next = probe_potential(self._probe_returns(batch, fused), rw, res.steps_left)
             shaping = potential_shaping(self.potential, phi_next, ~live, self.args.ppo.gamma)
             self.potential = phi_next
-            return (rw.w_env * res.reward + rw.w_probe * shaping,
-                    torch.where(live, phi_next, torch.zeros_like(phi_next)))
+            return (
+                rw.w_env * res.reward + rw.w_probe * shaping,
+                torch.where(live, phi_next, torch.zeros_like(phi_next)),
+            )
         if rl.probe and bool(live.any()):
             returns_k = self._probe_returns(batch, fused)
         else:
             returns_k = torch.zeros(n, k, dtype=torch.float64)
             rw = dataclasses.replace(rw, w_probe=0.0, w_probe_mean=0.0, variant='paper')
         mask = live[:, None].expand(n, k).contiguous()
-        reward = probe_reward(res.reward, returns_k, rw, mask,
-                              torch.where(live, res.steps_left, 0))
+        reward = probe_reward(
+            res.reward, returns_k, rw, mask, torch.where(live, res.steps_left, 0)
+        )
         best = torch.where(live, returns_k.amax(1), torch.zeros_like(res.reward))
         return reward, best
 
@@ -564,9 +626,23 @@ class PPOTrainer:
             with timer('env_step'):
                 self.obs = self.backend.reset()
         n = cfg.num_envs
-        rows: dict[str, list] = {key: [] for key in (
-            'obs', 'actions', 'logp', 'values', 'rewards', 'r_env', 'probe', 'next_values',
-            'terminated', 'truncated', 'probe_returns', 'diversity')}
+        rows: dict[str, list] = {
+            key: []
+            for key in (
+                'obs',
+                'actions',
+                'logp',
+                'values',
+                'rewards',
+                'r_env',
+                'probe',
+                'next_values',
+                'terminated',
+                'truncated',
+                'probe_returns',
+                'diversity',
+            )
+        }
         ep_returns: list[float] = []
         ep_lengths: list[int] = []
         obs = self.obs
@@ -577,8 +653,9 @@ class PPOTrainer:
             fused = self.policy.encode(batch, feats)
             out = self._forward(self.policy, batch, fused)
         if self.args.reward.variant == 'potential' and rl.probe and self.potential is None:
-            self.potential = probe_potential(self._probe_returns(batch, fused),
-                                             self.args.reward, self.backend.steps_left())
+            self.potential = probe_potential(
+                self._probe_returns(batch, fused), self.args.reward, self.backend.steps_left()
+            )
         for _ in range(cfg.num_steps):
             lx, ly = action_logits(out.logits_x, out.logits_y, rl.logit_scale)
             actions = sample_actions(lx, ly, self.generators['actions'])
@@ -595,19 +672,27 @@ class PPOTrainer:
                 trunc = res.truncated.nonzero()[:, 0].tolist()
                 if trunc:
                     finals = [res.final_observations[i] for i in trunc]
-                    next_values[trunc] = self._value(self._forward(
-                        self.policy, Observation.collate(finals)).value)
+                    next_values[trunc] = self._value(
+                        self._forward(self.policy, Observation.collate(finals)).value
+                    )
                 next_values[res.terminated.to(next_values.device)] = 0.0
             self._last_probe = None
             reward, best = self.shaped_reward(res, batch, fused)
             if self._last_probe is not None:
                 rows['probe_returns'].append(self._last_probe[0])
                 rows['diversity'].append(self._last_probe[1])
-            for key, value in (('obs', obs), ('actions', actions), ('logp', logp),
-                               ('values', self._value(out.value)), ('rewards', reward),
-                               ('r_env', res.reward),
-                               ('probe', best), ('next_values', next_values),
-                               ('terminated', res.terminated), ('truncated', res.truncated)):
+            for key, value in (
+                ('obs', obs),
+                ('actions', actions),
+                ('logp', logp),
+                ('values', self._value(out.value)),
+                ('rewards', reward),
+                ('r_env', res.reward),
+                ('probe', best),
+                ('next_values', next_values),
+                ('terminated', res.terminated),
+                ('truncated', res.truncated),
+            ):
                 rows[key].append(value)
             features.append(feats)
             for i in done.nonzero()[:, 0].tolist():
@@ -619,20 +704,37 @@ class PPOTrainer:
         image_features = None if features[0] is None else torch.stack(features)
         with timer('reference_forward'):
             flat = flat_observations(rows['obs'])
-            ref = self._forward(self.reference, flat, self.reference.encode(
-                flat, None if image_features is None else image_features.flatten(0, 1)))
+            ref = self._forward(
+                self.reference,
+                flat,
+                self.reference.encode(
+                    flat, None if image_features is None else image_features.flatten(0, 1)
+                ),
+            )
 
         def stack(key: str, dtype: torch.dtype | None = None) -> Tensor:
             v = torch.stack([v.to(self.device) for v in rows[key]])
             return v if dtype is None else v.to(dtype)
 
-        return Rollout(rows['obs'], stack('actions'), stack('logp'), stack('values'),
-                       ref.logits_x.view(t, n, -1), ref.logits_y.view(t, n, -1),
-                       stack('rewards', torch.float32), stack('r_env', torch.float32),
-                       stack('probe', torch.float32), stack('next_values'),
-                       stack('terminated'), stack('truncated'), ep_returns, ep_lengths,
-                       image_features, self._stacked(rows['probe_returns'], t),
-                       self._stacked(rows['diversity'], t))
+        return Rollout(
+            rows['obs'],
+            stack('actions'),
+            stack('logp'),
+            stack('values'),
+            ref.logits_x.view(t, n, -1),
+            ref.logits_y.view(t, n, -1),
+            stack('rewards', torch.float32),
+            stack('r_env', torch.float32),
+            stack('probe', torch.float32),
+            stack('next_values'),
+            stack('terminated'),
+            stack('truncated'),
+            ep_returns,
+            ep_lengths,
+            image_features,
+            self._stacked(rows['probe_returns'], t),
+            self._stacked(rows['diversity'], t),
+        )
 
     @staticmethod
     def _stacked(items: list[Tensor], t: int) -> Tensor | None:
@@ -645,8 +747,11 @@ class PPOTrainer:
             return head_output.clone()
         return self.value_norm.denormalise(head_output)
 
-    def _value_targets(self, returns: Tensor, values_old: Tensor,
-                       ) -> tuple[Tensor, Tensor, float | None]:
+    def _value_targets(
+        self,
+        returns: Tensor,
+        values_old: Tensor,
+    ) -> tuple[Tensor, Tensor, float | None]:
         """The value loss's returns, old values and clip, on the value head's scale.
 
         With `value_norm`, this rollout's returns (every rank's) update the statistics
@@ -656,11 +761,14 @@ class PPOTrainer:
         norm = self.value_norm
         if norm is None:
             return returns, values_old, clip
-        moments = torch.stack([returns.mean(), (returns ** 2).mean()]).double()
+        moments = torch.stack([returns.mean(), (returns**2).mean()]).double()
         first, second = distributed.all_mean(moments).tolist()
         norm.update(first, second, self.policy.value_head.mlp[-1])
-        return (norm.normalise(returns), norm.normalise(values_old),
-                None if clip is None else clip / norm.std)
+        return (
+            norm.normalise(returns),
+            norm.normalise(values_old),
+            None if clip is None else clip / norm.std,
+        )
 
     # --- the update -----------------------------------------------------------------------
 
@@ -681,19 +789,28 @@ class PPOTrainer:
             The phase's mean IL loss terms, or None (no phase now, or no cycle).
         """
         phase = self.il_phase
-        if phase is None or not phase.due(self.update_index,
-                                          self.args.ppo.value_warmup_updates):
+        if phase is None or not phase.due(self.update_index, self.args.ppo.value_warmup_updates):
             return None
         with self.timer('il_phase'):
             return phase.run()
 
     def _update(self, ro: Rollout) -> UpdateStats:
         cfg, rl = self.args.ppo, self.args.rl
-        adv, ret = gae(ro.rewards, ro.values, ro.next_values, ro.terminated, ro.truncated,
-                       cfg.gamma, cfg.gae_lambda)
+        adv, ret = gae(
+            ro.rewards,
+            ro.values,
+            ro.next_values,
+            ro.terminated,
+            ro.truncated,
+            cfg.gamma,
+            cfg.gae_lambda,
+        )
         batched = isinstance(ro.observations[0], Observation)
-        flat_obs = flat_observations(ro.observations) if batched \
+        flat_obs = (
+            flat_observations(ro.observations)
+            if batched
             else [o for row in ro.observations for o in row]
+        )
         adv, ret = adv.flatten(), ret.flatten()
         adv_n = distributed.normalise(adv, 1e-8)  # over every rank's rollout
         if rl.shuffle_advantages:  # the control: each action gets another's advantage
@@ -706,16 +823,22 @@ class PPOTrainer:
         feats = None if ro.image_features is None else ro.image_features.flatten(0, 1)
         warmup = self.update_index < cfg.value_warmup_updates
         c2 = cfg.ent_coef(self.progress())
-        params = list(self.policy.value_head.parameters()) if warmup \
+        params = (
+            list(self.policy.value_head.parameters())
+            if warmup
             else [p for p in self.policy.parameters() if p.requires_grad]
+        )
         sums: dict[str, float] = {}
         steps, stopped = 0, False
         for _ in range(cfg.epochs):
             order = torch.randperm(cfg.batch_size, generator=self.generators['minibatches'])
             for start in range(0, cfg.batch_size, cfg.minibatch_size):
-                idx = order[start:start + cfg.minibatch_size]
-                obs = flat_obs.select(idx.to(self.device)) if batched \
+                idx = order[start : start + cfg.minibatch_size]
+                obs = (
+                    flat_obs.select(idx.to(self.device))
+                    if batched
                     else Observation.collate([flat_obs[i] for i in idx.tolist()])
+                )
                 idx = idx.to(self.device)
                 f = None if feats is None else feats[idx]
                 stats: dict[str, Tensor | float] = {}
@@ -728,24 +851,30 @@ class PPOTrainer:
                 else:
                     fused = self.policy.encode(obs, f)
                     out = self._forward(self.policy, obs, fused)
-                    value = out.value if rl.critic == 'shared' else \
-                        self.policy.value_head(pool_queries(fused.detach()))
+                    value = (
+                        out.value
+                        if rl.critic == 'shared'
+                        else self.policy.value_head(pool_queries(fused.detach()))
+                    )
                     lx, ly = action_logits(out.logits_x, out.logits_y, rl.logit_scale)
                     rx, ry = action_logits(ref_x[idx], ref_y[idx], rl.logit_scale)
                     ax, ay = actions[idx, 0], actions[idx, 1]
                     logp = pair_log_prob(lx, ly, ax, ay)
-                    loss_pi, pstats = ppo_policy_loss(logp, logp_old[idx], adv_n[idx],
-                                                      cfg.clip)
+                    loss_pi, pstats = ppo_policy_loss(logp, logp_old[idx], adv_n[idx], cfg.clip)
                     loss_v = value_loss(value, v_old_t[idx], v_target[idx], v_clip)
                     ent = pair_entropy(lx, ly).mean()
                     d_ref = kl_to_reference(lx, ly, rx, ry, ax, ay)
                     term = self.kl.penalty(d_ref)
-                    loss = (loss_pi + cfg.value_coef * loss_v - c2 * ent
-                            + cfg.kl_coef * term.loss)
-                    stats.update(policy_loss=loss_pi.detach(), value_loss=loss_v.detach(),
-                                 entropy=ent.detach(), kl_ref=d_ref.detach(),
-                                 approx_kl=pstats.approx_kl, clip_fraction=pstats.clip_fraction,
-                                 kl_penalty=term.loss.detach())
+                    loss = loss_pi + cfg.value_coef * loss_v - c2 * ent + cfg.kl_coef * term.loss
+                    stats.update(
+                        policy_loss=loss_pi.detach(),
+                        value_loss=loss_v.detach(),
+                        entropy=ent.detach(),
+                        kl_ref=d_ref.detach(),
+                        approx_kl=pstats.approx_kl,
+                        clip_fraction=pstats.clip_fraction,
+                        kl_penalty=term.loss.detach(),
+                    )
                 self.optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if self.dist.world_size > 1:  # data-parallel: the ranks' mean gradient and
@@ -761,8 +890,9 @@ class PPOTrainer:
                 steps += 1
                 loss_value = float(stats.get('loss', loss.detach()))
                 if not math.isfinite(loss_value):
-                    raise FloatingPointError(f'PPO loss became {loss_value} at '
-                                             f'update {self.update_index}')
+                    raise FloatingPointError(
+                        f'PPO loss became {loss_value} at update {self.update_index}'
+                    )
                 if not warmup and self.kl.should_stop(stats['approx_kl']):
                     stopped = True
                     break
@@ -772,22 +902,33 @@ class PPOTrainer:
         mean = {key: value / steps for key, value in sums.items()}
         if self.dist.world_size > 1:  # the ranks' means (the same keys and steps on all)
             keys = sorted(mean)
-            agreed = distributed.all_mean(torch.tensor([mean[k] for k in keys],
-                                                       dtype=torch.float64, device=self.device))
+            agreed = distributed.all_mean(
+                torch.tensor([mean[k] for k in keys], dtype=torch.float64, device=self.device)
+            )
             mean = dict(zip(keys, agreed.tolist(), strict=True))
         return UpdateStats(
-            mean.get('policy_loss', 0.0), mean.get('value_loss', 0.0),
-            mean.get('entropy', 0.0), mean.get('kl_ref', 0.0), mean.get('approx_kl', 0.0),
-            mean.get('clip_fraction', 0.0), mean.get('kl_penalty', 0.0), self.kl.kappa,
-            self.kl.d_ema, mean.get('grad_norm', 0.0), steps, stopped)
+            mean.get('policy_loss', 0.0),
+            mean.get('value_loss', 0.0),
+            mean.get('entropy', 0.0),
+            mean.get('kl_ref', 0.0),
+            mean.get('approx_kl', 0.0),
+            mean.get('clip_fraction', 0.0),
+            mean.get('kl_penalty', 0.0),
+            self.kl.kappa,
+            self.kl.d_ema,
+            mean.get('grad_norm', 0.0),
+            steps,
+            stopped,
+        )
 
     def _agreed(self, loss: Tensor, stats: dict[str, Tensor | float]) -> dict[str, Tensor]:
         """The minibatch scalars every rank acts on, as their means over the ranks: the KL
         to the reference (the controller's EMA), approx_kl (the early stop) and the loss
         (a non-finite one on any rank stops every rank)."""
         names = [k for k in ('kl_ref', 'approx_kl') if k in stats]
-        local = torch.stack([loss.detach().float()]
-                            + [torch.as_tensor(stats[k]).detach().float() for k in names])
+        local = torch.stack(
+            [loss.detach().float()] + [torch.as_tensor(stats[k]).detach().float() for k in names]
+        )
         agreed = distributed.all_mean(local.to(self.device))
         return dict(zip(['loss', *names], agreed.unbind(), strict=True))
 
@@ -819,8 +960,7 @@ class PPOTrainer:
         checkpointing.load_rank_state(self, state)
 
 
-def update_scalars(trainer: PPOTrainer, rollout: Rollout, stats: UpdateStats
-                   ) -> dict[str, float]:
+def update_scalars(trainer: PPOTrainer, rollout: Rollout, stats: UpdateStats) -> dict[str, float]:
     """One update's namespaced scalars: its `UpdateStats` (losses/ and charts/), the
     rollout's rewards and `diagnostics.rollout_diagnostics` (explained variance, returns,
     the probe's statistics)."""
@@ -831,8 +971,15 @@ def update_scalars(trainer: PPOTrainer, rollout: Rollout, stats: UpdateStats
         values[f'{space}/{name}'] = float(value)
     values['charts/reward_mean'] = float(rollout.rewards.mean())
     values['charts/env_reward_mean'] = float(rollout.env_rewards.mean())
-    adv, ret = gae(rollout.rewards, rollout.values, rollout.next_values, rollout.terminated,
-                   rollout.truncated, cfg.gamma, cfg.gae_lambda)
+    adv, ret = gae(
+        rollout.rewards,
+        rollout.values,
+        rollout.next_values,
+        rollout.terminated,
+        rollout.truncated,
+        cfg.gamma,
+        cfg.gae_lambda,
+    )
     values.update(rollout_diagnostics(rollout, adv, ret))
     if 'probe/term_mean' not in values:
         values['probe/term_mean'] = float(rollout.probe_terms.mean())
@@ -872,15 +1019,36 @@ def cpu_preset() -> Args:
       paper's 0.3 -> 0.1 entropy weight pushed the policy away from IL every step.
     """
     return Args(
-        preset='cpu', config='tiny_state_map', init=None,
-        ppo=PPOConfig(num_envs=32, num_steps=16, minibatch_size=128, epochs=4,
-                      ent_coef_start=0.01, ent_coef_end=0.01, value_warmup_updates=10),
-        rl=RLConfig(critic='detached', mode_rule='spread', candidate_start_noise_m=0.3,
-                    candidate_scale_max=2.0, logit_scale=16.0),
-        backend=BackendConfig(batched=True, compile_probe=True, scene_count=200,
-                              max_cached_sims=200, envs_per_scene=8,
-                              reset_lateral_noise_m=0.5, reset_yaw_noise_rad=0.1,
-                              reset_speed_noise_mps=1.0))
+        preset='cpu',
+        config='tiny_state_map',
+        init=None,
+        ppo=PPOConfig(
+            num_envs=32,
+            num_steps=16,
+            minibatch_size=128,
+            epochs=4,
+            ent_coef_start=0.01,
+            ent_coef_end=0.01,
+            value_warmup_updates=10,
+        ),
+        rl=RLConfig(
+            critic='detached',
+            mode_rule='spread',
+            candidate_start_noise_m=0.3,
+            candidate_scale_max=2.0,
+            logit_scale=16.0,
+        ),
+        backend=BackendConfig(
+            batched=True,
+            compile_probe=True,
+            scene_count=200,
+            max_cached_sims=200,
+            envs_per_scene=8,
+            reset_lateral_noise_m=0.5,
+            reset_yaw_noise_rad=0.1,
+            reset_speed_noise_mps=1.0,
+        ),
+    )
 
 
 PRESETS = {'paper': paper_preset, 'cpu': cpu_preset}
@@ -898,13 +1066,17 @@ def preset_args(name: str, **changes: Any) -> Args:
 def handover(policy: GSDrivePolicy, rl: RLConfig) -> GSDrivePolicy:
     """The IL -> RL handover: alpha_L of the logit mix set to the RL value (in place)."""
     cfg = policy.cfg
-    policy.cfg = dataclasses.replace(cfg, logits=dataclasses.replace(cfg.logits,
-                                                                     alpha_l=rl.alpha_l))
+    policy.cfg = dataclasses.replace(
+        cfg, logits=dataclasses.replace(cfg.logits, alpha_l=rl.alpha_l)
+    )
     return policy
 
 
-def resume_trainer(path: Path, args: Args, backend: RolloutBackend | None = None,
-                   ) -> tuple[PPOTrainer, CameraRig | None]:
+def resume_trainer(
+    path: Path,
+    args: Args,
+    backend: RolloutBackend | None = None,
+) -> tuple[PPOTrainer, CameraRig | None]:
     """A trainer restored from `PPOTrainer.save`'s checkpoint, and the rig it was run with.
 
     Args:
@@ -924,8 +1096,7 @@ def resume_trainer(path: Path, args: Args, backend: RolloutBackend | None = None
 # --- the run ---------------------------------------------------------------------------------
 
 
-def make_backend(args: Args, policy_config: PolicyConfig, rig: CameraRig | None
-                 ) -> RolloutBackend:
+def make_backend(args: Args, policy_config: PolicyConfig, rig: CameraRig | None) -> RolloutBackend:
     """The back end `args.backend_kind` names."""
     if args.backend_kind == 'ros':
         return RosBackend(args.ros, policy_config, args.seed, args.device)
@@ -944,13 +1115,17 @@ def initial_policy(args: Args) -> tuple[GSDrivePolicy, CameraRig | None]:
     cfg = policy.cfg
     if not cfg.use_images:
         return policy, None
-    rig = nuscenes_rig(cfg.image_width, cfg.image_height) if rig is None \
+    rig = (
+        nuscenes_rig(cfg.image_width, cfg.image_height)
+        if rig is None
         else rig.scaled(cfg.image_width, cfg.image_height)
+    )
     return policy, rig
 
 
-def train(args: Args, policy: GSDrivePolicy | None = None,
-          backend: RolloutBackend | None = None) -> Path:
+def train(
+    args: Args, policy: GSDrivePolicy | None = None, backend: RolloutBackend | None = None
+) -> Path:
     """Run PPO; returns the path of the last checkpoint.
 
     Args:
@@ -963,8 +1138,10 @@ def train(args: Args, policy: GSDrivePolicy | None = None,
     """
     if not args.distributed:
         if distributed.launched_by_torchrun():
-            raise ValueError('launched by torchrun with WORLD_SIZE > 1 but without '
-                             '--distributed: every process would train alone into one out dir')
+            raise ValueError(
+                'launched by torchrun with WORLD_SIZE > 1 but without '
+                '--distributed: every process would train alone into one out dir'
+            )
         return _train(args, policy, backend)
     with distributed.process_group(args.device) as place:
         return _train(rank_args(args, place), policy, backend)
@@ -976,19 +1153,21 @@ def rank_args(args: Args, place: distributed.DistInfo) -> Args:
     namespaces (`ros.namespaces` lists world_size x num_envs of them)."""
     changes: dict[str, Any] = {
         'seed': distributed.rank_seed(args.seed, place.rank),
-        'device': distributed.rank_device(args.device, place.local_rank)}
+        'device': distributed.rank_device(args.device, place.local_rank),
+    }
     if args.backend_kind == 'ros':
         names, n = args.ros.namespaces, args.ppo.num_envs
         if len(names) != place.world_size * n:
-            raise ValueError(f'ros.namespaces must hold world_size x num_envs = '
-                             f'{place.world_size} x {n} namespaces, got {len(names)}')
-        block = names[place.rank * n:(place.rank + 1) * n]
+            raise ValueError(
+                f'ros.namespaces must hold world_size x num_envs = '
+                f'{place.world_size} x {n} namespaces, got {len(names)}'
+            )
+        block = names[place.rank * n : (place.rank + 1) * n]
         changes['ros'] = dataclasses.replace(args.ros, namespaces=block)
     return dataclasses.replace(args, **changes)
 
 
-def _train(args: Args, policy: GSDrivePolicy | None,
-           backend: RolloutBackend | None) -> Path:
+def _train(args: Args, policy: GSDrivePolicy | None, backend: RolloutBackend | None) -> Path:
     """`train`'s loop, on this rank's settings (`rank_args`)."""
     owned = backend is None
     if args.threads:
@@ -1008,15 +1187,22 @@ def _train(args: Args, policy: GSDrivePolicy | None,
     try:
         args.out_dir.mkdir(parents=True, exist_ok=True)
         tb = SummaryWriter(str(args.out_dir / 'tb')) if lead else None
-        meta = {'args': {k: str(v) for k, v in dataclasses.asdict(args).items()},
-                'settings': args_to_dict(args)}
+        meta = {
+            'args': {k: str(v) for k, v in dataclasses.asdict(args).items()},
+            'settings': args_to_dict(args),
+        }
         last = args.out_dir / 'last.pt'
         t0 = time.monotonic()
         start = trainer.update_index
         scalars = ScalarLog(args.out_dir / 'scalars.json', start) if lead else None
-        bar = tqdm(range(start, args.updates), initial=start, total=args.updates,
-                   desc=f'PPO {trainer.policy.cfg.name}', dynamic_ncols=True,
-                   disable=not (args.progress and lead))
+        bar = tqdm(
+            range(start, args.updates),
+            initial=start,
+            total=args.updates,
+            desc=f'PPO {trainer.policy.cfg.name}',
+            dynamic_ncols=True,
+            disable=not (args.progress and lead),
+        )
         for update in bar:
             t_collect = time.monotonic()
             rollout = trainer.collect()
@@ -1029,20 +1215,25 @@ def _train(args: Args, policy: GSDrivePolicy | None,
                 values = update_scalars(trainer, rollout, stats)
                 values['charts/collect_s'] = t_update - t_collect
                 values['charts/update_s'] = t_end - t_update
-                values['charts/env_steps_per_s'] = (
-                    args.ppo.batch_size / max(t_end - t_collect, 1e-9))
+                values['charts/env_steps_per_s'] = args.ppo.batch_size / max(
+                    t_end - t_collect, 1e-9
+                )
                 for name, value in (imitation or {}).items():
                     values[f'il_phase/{name}'] = value
                 for name, value in values.items():
                     tb.add_scalar(name, value, step)
                 scalars.add(step, values)
                 scalars.write()
-                for ret, length in zip(rollout.episode_returns, rollout.episode_lengths,
-                                       strict=True):
+                for ret, length in zip(
+                    rollout.episode_returns, rollout.episode_lengths, strict=True
+                ):
                     tb.add_scalar('charts/episode_return', ret, step)
                     tb.add_scalar('charts/episode_length', length, step)
-                bar.set_postfix(r=f'{float(rollout.rewards.mean()):.2f}',
-                                kl=f'{stats.kl_ref:.3f}', v=f'{stats.value_loss:.2f}')
+                bar.set_postfix(
+                    r=f'{float(rollout.rewards.mean()):.2f}',
+                    kl=f'{stats.kl_ref:.3f}',
+                    v=f'{stats.value_loss:.2f}',
+                )
             if step % args.checkpoint_every == 0 or step == args.updates:
                 meta['wall_s'] = time.monotonic() - t0
                 trainer.save(last, rig, meta)

@@ -179,30 +179,42 @@ class PPOConfig:
     value_warmup_updates: int = 50
 
     def __post_init__(self) -> None:
-        _require(_finite(self.learning_rate) and self.learning_rate > 0,
-                 f'PPOConfig.learning_rate must be finite and > 0, got {self.learning_rate}')
-        _require(_finite(self.clip) and 0 < self.clip < 1,
-                 f'PPOConfig.clip must be in (0, 1), got {self.clip}')
+        _require(
+            _finite(self.learning_rate) and self.learning_rate > 0,
+            f'PPOConfig.learning_rate must be finite and > 0, got {self.learning_rate}',
+        )
+        _require(
+            _finite(self.clip) and 0 < self.clip < 1,
+            f'PPOConfig.clip must be in (0, 1), got {self.clip}',
+        )
         for name in ('gamma', 'gae_lambda'):
             v = getattr(self, name)
             _require(_finite(v) and 0 <= v <= 1, f'PPOConfig.{name} must be in [0, 1], got {v}')
         for name in ('ent_coef_start', 'ent_coef_end', 'value_coef', 'kl_coef'):
             v = getattr(self, name)
             _require(_finite(v) and v >= 0, f'PPOConfig.{name} must be finite and >= 0, got {v}')
-        _require(_finite(self.max_grad_norm) and self.max_grad_norm > 0,
-                 f'PPOConfig.max_grad_norm must be finite and > 0, got {self.max_grad_norm}')
-        _require(self.value_clip is None or (_finite(self.value_clip) and self.value_clip > 0),
-                 f'PPOConfig.value_clip must be None or finite and > 0, got {self.value_clip}')
+        _require(
+            _finite(self.max_grad_norm) and self.max_grad_norm > 0,
+            f'PPOConfig.max_grad_norm must be finite and > 0, got {self.max_grad_norm}',
+        )
+        _require(
+            self.value_clip is None or (_finite(self.value_clip) and self.value_clip > 0),
+            f'PPOConfig.value_clip must be None or finite and > 0, got {self.value_clip}',
+        )
         for name in ('epochs', 'minibatch_size', 'num_envs', 'num_steps'):
             v = getattr(self, name)
-            _require(isinstance(v, int) and v >= 1, f'PPOConfig.{name} must be an int >= 1, '
-                     f'got {v}')
-        _require(isinstance(self.value_warmup_updates, int) and self.value_warmup_updates >= 0,
-                 'PPOConfig.value_warmup_updates must be an int >= 0, got '
-                 f'{self.value_warmup_updates}')
-        _require(self.batch_size % self.minibatch_size == 0,
-                 f'PPOConfig.minibatch_size ({self.minibatch_size}) must divide the rollout '
-                 f'of num_envs x num_steps = {self.batch_size} samples')
+            _require(
+                isinstance(v, int) and v >= 1, f'PPOConfig.{name} must be an int >= 1, got {v}'
+            )
+        _require(
+            isinstance(self.value_warmup_updates, int) and self.value_warmup_updates >= 0,
+            f'PPOConfig.value_warmup_updates must be an int >= 0, got {self.value_warmup_updates}',
+        )
+        _require(
+            self.batch_size % self.minibatch_size == 0,
+            f'PPOConfig.minibatch_size ({self.minibatch_size}) must divide the rollout '
+            f'of num_envs x num_steps = {self.batch_size} samples',
+        )
 
     @property
     def batch_size(self) -> int:
@@ -216,8 +228,9 @@ class PPOConfig:
 
     def ent_coef(self, progress: float) -> float:
         """c2 at training progress in [0, 1] (linear from ent_coef_start to ent_coef_end)."""
-        _require(_finite(progress) and 0 <= progress <= 1,
-                 f'progress must be in [0, 1], got {progress}')
+        _require(
+            _finite(progress) and 0 <= progress <= 1, f'progress must be in [0, 1], got {progress}'
+        )
         return self.ent_coef_start + (self.ent_coef_end - self.ent_coef_start) * progress
 
 
@@ -247,16 +260,24 @@ class KLConfig:
         for name in ('kappa_base', 'd_target'):
             v = getattr(self, name)
             _require(_finite(v) and v > 0, f'KLConfig.{name} must be finite and > 0, got {v}')
-        _require(_finite(self.alpha) and 0 <= self.alpha < 1,
-                 f'KLConfig.alpha must be in [0, 1), got {self.alpha}')
-        _require(_finite(self.max_factor) and self.max_factor >= 1,
-                 f'KLConfig.max_factor must be finite and >= 1, got {self.max_factor}')
-        _require(self.early_stop_factor is None
-                 or (_finite(self.early_stop_factor) and self.early_stop_factor > 0),
-                 'KLConfig.early_stop_factor must be None or finite and > 0, got '
-                 f'{self.early_stop_factor}')
-        _require(_finite(self.ema_init) and self.ema_init >= 0,
-                 f'KLConfig.ema_init must be finite and >= 0, got {self.ema_init}')
+        _require(
+            _finite(self.alpha) and 0 <= self.alpha < 1,
+            f'KLConfig.alpha must be in [0, 1), got {self.alpha}',
+        )
+        _require(
+            _finite(self.max_factor) and self.max_factor >= 1,
+            f'KLConfig.max_factor must be finite and >= 1, got {self.max_factor}',
+        )
+        _require(
+            self.early_stop_factor is None
+            or (_finite(self.early_stop_factor) and self.early_stop_factor > 0),
+            'KLConfig.early_stop_factor must be None or finite and > 0, got '
+            f'{self.early_stop_factor}',
+        )
+        _require(
+            _finite(self.ema_init) and self.ema_init >= 0,
+            f'KLConfig.ema_init must be finite and >= 0, got {self.ema_init}',
+        )
 
 
 ProbeVariant = Literal['paper', 'release', 'potential']
@@ -295,17 +316,24 @@ class ProbeRewardConfig:
     def __post_init__(self) -> None:
         for name in ('w_env', 'w_probe', 'w_probe_mean'):
             v = getattr(self, name)
-            _require(_finite(v) and v >= 0,
-                     f'ProbeRewardConfig.{name} must be finite and >= 0, got {v}')
-        _require(self.variant in ('paper', 'release', 'potential'),
-                 "ProbeRewardConfig.variant must be 'paper', 'release' or 'potential', got "
-                 f'{self.variant!r}')
+            _require(
+                _finite(v) and v >= 0, f'ProbeRewardConfig.{name} must be finite and >= 0, got {v}'
+            )
+        _require(
+            self.variant in ('paper', 'release', 'potential'),
+            "ProbeRewardConfig.variant must be 'paper', 'release' or 'potential', got "
+            f'{self.variant!r}',
+        )
         for name in ('num_candidates', 'horizon'):
             v = getattr(self, name)
-            _require(isinstance(v, int) and v >= 1,
-                     f'ProbeRewardConfig.{name} must be an int >= 1, got {v}')
-        _require(_finite(self.gamma) and 0 <= self.gamma <= 1,
-                 f'ProbeRewardConfig.gamma must be in [0, 1], got {self.gamma}')
+            _require(
+                isinstance(v, int) and v >= 1,
+                f'ProbeRewardConfig.{name} must be an int >= 1, got {v}',
+            )
+        _require(
+            _finite(self.gamma) and 0 <= self.gamma <= 1,
+            f'ProbeRewardConfig.gamma must be in [0, 1], got {self.gamma}',
+        )
 
 
 # --- the action pair -------------------------------------------------------------------------
@@ -318,17 +346,20 @@ def _check_logits(name: str, logits: Tensor) -> None:
 
 def _check_actions(name: str, action: Tensor, logits: Tensor) -> None:
     if action.shape != logits.shape[:1] or action.dtype not in (torch.int64, torch.int32):
-        raise ValueError(f'{name} must be an integer [B] = [{logits.shape[0]}] tensor, got '
-                         f'{action.dtype} {tuple(action.shape)}')
+        raise ValueError(
+            f'{name} must be an integer [B] = [{logits.shape[0]}] tensor, got '
+            f'{action.dtype} {tuple(action.shape)}'
+        )
     if action.numel() and (int(action.min()) < 0 or int(action.max()) >= logits.shape[1]):
         raise ValueError(f'{name} holds indices outside [0, {logits.shape[1]})')
 
 
-def pair_log_prob(logits_x: Tensor,  # [B, Ax]
-                  logits_y: Tensor,  # [B, Ay]
-                  action_x: Tensor,  # [B] int64 anchor index
-                  action_y: Tensor,  # [B] int64 anchor index
-                  ) -> Tensor:  # [B]
+def pair_log_prob(
+    logits_x: Tensor,  # [B, Ax]
+    logits_y: Tensor,  # [B, Ay]
+    action_x: Tensor,  # [B] int64 anchor index
+    action_y: Tensor,  # [B] int64 anchor index
+) -> Tensor:  # [B]
     """log pi(a) = log softmax(logits_x)[a_x] + log softmax(logits_y)[a_y] (independent heads)."""
     _check_logits('logits_x', logits_x)
     _check_logits('logits_y', logits_y)
@@ -345,9 +376,10 @@ def _entropy(logits: Tensor) -> Tensor:  # [B, A] -> [B]
     return -torch.where(p > 0, p * logp, torch.zeros_like(p)).sum(-1)
 
 
-def pair_entropy(logits_x: Tensor,  # [B, Ax]
-                 logits_y: Tensor,  # [B, Ay]
-                 ) -> Tensor:  # [B] nats
+def pair_entropy(
+    logits_x: Tensor,  # [B, Ax]
+    logits_y: Tensor,  # [B, Ay]
+) -> Tensor:  # [B] nats
     """Entropy of the pair of independent categoricals: H(pi_x) + H(pi_y) (the joint's).
 
     Anchors with logit -inf (probability 0) contribute 0.
@@ -355,16 +387,19 @@ def pair_entropy(logits_x: Tensor,  # [B, Ax]
     _check_logits('logits_x', logits_x)
     _check_logits('logits_y', logits_y)
     if logits_x.shape[0] != logits_y.shape[0]:
-        raise ValueError(f'logits_x {tuple(logits_x.shape)} and logits_y '
-                         f'{tuple(logits_y.shape)} differ in batch size')
+        raise ValueError(
+            f'logits_x {tuple(logits_x.shape)} and logits_y '
+            f'{tuple(logits_y.shape)} differ in batch size'
+        )
     return _entropy(logits_x) + _entropy(logits_y)
 
 
-def categorical_pair_kl(logits_x: Tensor,  # [B, Ax]
-                        logits_y: Tensor,  # [B, Ay]
-                        ref_logits_x: Tensor,  # [B, Ax]
-                        ref_logits_y: Tensor,  # [B, Ay]
-                        ) -> Tensor:  # [B] nats
+def categorical_pair_kl(
+    logits_x: Tensor,  # [B, Ax]
+    logits_y: Tensor,  # [B, Ay]
+    ref_logits_x: Tensor,  # [B, Ax]
+    ref_logits_y: Tensor,  # [B, Ay]
+) -> Tensor:  # [B] nats
     """The exact D_KL(pi || pi_ref) of the pair (the sum of the two heads' KLs).
 
     Not the paper's estimator (that is `kl_to_reference`): a diagnostic, and its test oracle.
@@ -372,8 +407,9 @@ def categorical_pair_kl(logits_x: Tensor,  # [B, Ax]
     for name, a, b in (('x', logits_x, ref_logits_x), ('y', logits_y, ref_logits_y)):
         _check_logits(f'logits_{name}', a)
         if a.shape != b.shape:
-            raise ValueError(f'logits_{name} {tuple(a.shape)} and ref_logits_{name} '
-                             f'{tuple(b.shape)} differ')
+            raise ValueError(
+                f'logits_{name} {tuple(a.shape)} and ref_logits_{name} {tuple(b.shape)} differ'
+            )
     out = []
     for a, b in ((logits_x, ref_logits_x), (logits_y, ref_logits_y)):
         logp, logq = torch.log_softmax(a, dim=-1), torch.log_softmax(b, dim=-1)
@@ -392,12 +428,15 @@ class Advantages(NamedTuple):
     returns: Tensor
 
 
-def gae(rewards: Tensor,  # [T, N]
-        values: Tensor,  # [T, N] V(s_t)
-        next_values: Tensor,  # [T, N] V(s_{t+1}), s_{t+1} the true next observation
-        terminated: Tensor,  # [T, N] bool
-        truncated: Tensor,  # [T, N] bool
-        gamma: float, lam: float) -> Advantages:
+def gae(
+    rewards: Tensor,  # [T, N]
+    values: Tensor,  # [T, N] V(s_t)
+    next_values: Tensor,  # [T, N] V(s_{t+1}), s_{t+1} the true next observation
+    terminated: Tensor,  # [T, N] bool
+    truncated: Tensor,  # [T, N] bool
+    gamma: float,
+    lam: float,
+) -> Advantages:
     """GAE(lambda) over a rollout of T steps of N envs, terminations and time limits apart.
 
     Row t is the transition s_t --a_t--> s_{t+1} of each env:
@@ -430,14 +469,20 @@ def gae(rewards: Tensor,  # [T, N]
     """
     if rewards.ndim != 2:
         raise ValueError(f'rewards must be [T, N], got {tuple(rewards.shape)}')
-    for name, t in (('values', values), ('next_values', next_values),
-                    ('terminated', terminated), ('truncated', truncated)):
+    for name, t in (
+        ('values', values),
+        ('next_values', next_values),
+        ('terminated', terminated),
+        ('truncated', truncated),
+    ):
         if t.shape != rewards.shape:
-            raise ValueError(f'{name} must have the rewards\' shape {tuple(rewards.shape)}, '
-                             f'got {tuple(t.shape)}')
+            raise ValueError(
+                f"{name} must have the rewards' shape {tuple(rewards.shape)}, got {tuple(t.shape)}"
+            )
     if terminated.dtype != torch.bool or truncated.dtype != torch.bool:
-        raise ValueError(f'terminated and truncated must be bool, got {terminated.dtype} and '
-                         f'{truncated.dtype}')
+        raise ValueError(
+            f'terminated and truncated must be bool, got {terminated.dtype} and {truncated.dtype}'
+        )
     if not (_finite(gamma) and 0 <= gamma <= 1 and _finite(lam) and 0 <= lam <= 1):
         raise ValueError(f'gamma and lam must be in [0, 1], got {gamma} and {lam}')
     not_terminal = (~terminated).to(rewards.dtype)
@@ -465,24 +510,29 @@ class PolicyStats(NamedTuple):
     """Eq. (22): mean((ratio - 1) - log ratio), the k3 estimate of D_KL(pi_old || pi_new)."""
 
 
-def k3_kl(logp_other: Tensor,  # [B] log pi_other(a)
-          logp_sampler: Tensor,  # [B] log pi_sampler(a), a drawn from pi_sampler
-          ) -> Tensor:  # [] nats
+def k3_kl(
+    logp_other: Tensor,  # [B] log pi_other(a)
+    logp_sampler: Tensor,  # [B] log pi_sampler(a), a drawn from pi_sampler
+) -> Tensor:  # [] nats
     """Eq. (22)'s estimator: mean(rho - 1 - log rho), rho = pi_other(a) / pi_sampler(a).
 
     Unbiased for D_KL(pi_sampler || pi_other) when a ~ pi_sampler; >= 0 per sample.
     """
     if logp_other.shape != logp_sampler.shape or logp_other.ndim != 1:
-        raise ValueError(f'logp_other {tuple(logp_other.shape)} and logp_sampler '
-                         f'{tuple(logp_sampler.shape)} must be the same [B]')
+        raise ValueError(
+            f'logp_other {tuple(logp_other.shape)} and logp_sampler '
+            f'{tuple(logp_sampler.shape)} must be the same [B]'
+        )
     log_rho = logp_other - logp_sampler
     return (torch.expm1(log_rho) - log_rho).mean()
 
 
-def ppo_policy_loss(logp_new: Tensor,  # [B] log pi_theta(a), summed over the pair, graph
-                    logp_old: Tensor,  # [B] log pi_theta_old(a) at collection
-                    advantages: Tensor,  # [B]
-                    clip: float) -> tuple[Tensor, PolicyStats]:
+def ppo_policy_loss(
+    logp_new: Tensor,  # [B] log pi_theta(a), summed over the pair, graph
+    logp_old: Tensor,  # [B] log pi_theta_old(a) at collection
+    advantages: Tensor,  # [B]
+    clip: float,
+) -> tuple[Tensor, PolicyStats]:
     """The clipped surrogate of eq. (19), as a loss to minimise (mean over samples).
 
     loss = -mean(min(eta A, clip(eta, 1 - clip, 1 + clip) A)), eta = exp(logp_new - logp_old)
@@ -491,8 +541,10 @@ def ppo_policy_loss(logp_new: Tensor,  # [B] log pi_theta(a), summed over the pa
     normalisation is the caller's).
     """
     if not (logp_new.ndim == 1 and logp_new.shape == logp_old.shape == advantages.shape):
-        raise ValueError(f'logp_new {tuple(logp_new.shape)}, logp_old {tuple(logp_old.shape)} '
-                         f'and advantages {tuple(advantages.shape)} must be the same [B]')
+        raise ValueError(
+            f'logp_new {tuple(logp_new.shape)}, logp_old {tuple(logp_old.shape)} '
+            f'and advantages {tuple(advantages.shape)} must be the same [B]'
+        )
     if not (_finite(clip) and 0 < clip < 1):
         raise ValueError(f'clip must be in (0, 1), got {clip}')
     log_ratio = logp_new - logp_old.detach()
@@ -506,19 +558,23 @@ def ppo_policy_loss(logp_new: Tensor,  # [B] log pi_theta(a), summed over the pa
     return loss, PolicyStats(clip_fraction, approx_kl)
 
 
-def value_loss(values_new: Tensor,  # [B] V_theta(s)
-               values_old: Tensor,  # [B] V at collection
-               returns: Tensor,  # [B] GAE returns
-               clip: float | None) -> Tensor:  # []
+def value_loss(
+    values_new: Tensor,  # [B] V_theta(s)
+    values_old: Tensor,  # [B] V at collection
+    returns: Tensor,  # [B] GAE returns
+    clip: float | None,
+) -> Tensor:  # []
     """0.5 * mean(max((V - Re)^2, (V_clipped - Re)^2)), V_clipped = V_old + clip(V - V_old).
 
     Eq. (20) with a 0.5 factor (c1 absorbs it) and PPO2's value clipping; clip None:
     0.5 * mean((V - Re)^2).
     """
     if not (values_new.ndim == 1 and values_new.shape == values_old.shape == returns.shape):
-        raise ValueError(f'values_new {tuple(values_new.shape)}, values_old '
-                         f'{tuple(values_old.shape)} and returns {tuple(returns.shape)} must '
-                         'be the same [B]')
+        raise ValueError(
+            f'values_new {tuple(values_new.shape)}, values_old '
+            f'{tuple(values_old.shape)} and returns {tuple(returns.shape)} must '
+            'be the same [B]'
+        )
     if clip is not None and not (_finite(clip) and clip > 0):
         raise ValueError(f'clip must be None or finite and > 0, got {clip}')
     target = returns.detach()
@@ -547,25 +603,26 @@ class ReturnNorm:
     """
 
     def __init__(self, beta: float = 0.99, min_std: float = 1e-2) -> None:
-        _require(_finite(beta) and 0 <= beta < 1, f'ReturnNorm beta must be in [0, 1), got '
-                 f'{beta}')
-        _require(_finite(min_std) and min_std > 0, f'ReturnNorm min_std must be finite and '
-                 f'> 0, got {min_std}')
+        _require(_finite(beta) and 0 <= beta < 1, f'ReturnNorm beta must be in [0, 1), got {beta}')
+        _require(
+            _finite(min_std) and min_std > 0,
+            f'ReturnNorm min_std must be finite and > 0, got {min_std}',
+        )
         self.beta, self.min_std = float(beta), float(min_std)
         self.first, self.second, self.updates = 0.0, 0.0, 0  # biased EMA moments
 
     @property
     def mean(self) -> float:
         """The debiased mean (0 before the first update)."""
-        return self.first / (1 - self.beta ** self.updates) if self.updates else 0.0
+        return self.first / (1 - self.beta**self.updates) if self.updates else 0.0
 
     @property
     def std(self) -> float:
         """The debiased standard deviation, at least `min_std` (1 before the first update)."""
         if not self.updates:
             return 1.0
-        second = self.second / (1 - self.beta ** self.updates)
-        return max(math.sqrt(max(second - self.mean ** 2, 0.0)), self.min_std)
+        second = self.second / (1 - self.beta**self.updates)
+        return max(math.sqrt(max(second - self.mean**2, 0.0)), self.min_std)
 
     def normalise(self, x: Tensor) -> Tensor:
         return (x - self.mean) / self.std
@@ -573,12 +630,15 @@ class ReturnNorm:
     def denormalise(self, x: Tensor) -> Tensor:
         return x * self.std + self.mean
 
-    def update(self, batch_mean: float, batch_second_moment: float,
-               last_layer: torch.nn.Linear) -> None:
+    def update(
+        self, batch_mean: float, batch_second_moment: float, last_layer: torch.nn.Linear
+    ) -> None:
         """Fold one batch's target moments (E[x], E[x^2]) in and rescale `last_layer` (in
         place, without autograd) so that the denormalised outputs do not change."""
-        _require(_finite(batch_mean) and _finite(batch_second_moment),
-                 f'ReturnNorm moments must be finite, got {batch_mean}, {batch_second_moment}')
+        _require(
+            _finite(batch_mean) and _finite(batch_second_moment),
+            f'ReturnNorm moments must be finite, got {batch_mean}, {batch_second_moment}',
+        )
         old_mean, old_std = self.mean, self.std
         self.updates += 1
         self.first = self.beta * self.first + (1 - self.beta) * batch_mean
@@ -599,13 +659,14 @@ class ReturnNorm:
 # --- KL to the IL reference and the adaptive controller -------------------------------------
 
 
-def kl_to_reference(logits_x: Tensor,  # [B, Ax] current policy, with its graph
-                    logits_y: Tensor,  # [B, Ay]
-                    ref_logits_x: Tensor,  # [B, Ax] IL reference policy
-                    ref_logits_y: Tensor,  # [B, Ay]
-                    action_x: Tensor,  # [B] int64, the rollout's sampled x anchors
-                    action_y: Tensor,  # [B] int64, the rollout's sampled y anchors
-                    ) -> Tensor:  # [] nats, differentiable w.r.t. the current logits
+def kl_to_reference(
+    logits_x: Tensor,  # [B, Ax] current policy, with its graph
+    logits_y: Tensor,  # [B, Ay]
+    ref_logits_x: Tensor,  # [B, Ax] IL reference policy
+    ref_logits_y: Tensor,  # [B, Ay]
+    action_x: Tensor,  # [B] int64, the rollout's sampled x anchors
+    action_y: Tensor,  # [B] int64, the rollout's sampled y anchors
+) -> Tensor:  # [] nats, differentiable w.r.t. the current logits
     """Eq. (22) against the IL reference on the rollout's actions: the mean over samples of
     rho - 1 - log rho with rho = pi_ref(a) / pi_theta(a), an estimate of
     D_KL(pi_theta || pi_ref) (module docstring: why the sampler stays in the denominator).
@@ -614,8 +675,9 @@ def kl_to_reference(logits_x: Tensor,  # [B, Ax] current policy, with its graph
     """
     for name, a, b in (('x', logits_x, ref_logits_x), ('y', logits_y, ref_logits_y)):
         if a.shape != b.shape:
-            raise ValueError(f'logits_{name} {tuple(a.shape)} and ref_logits_{name} '
-                             f'{tuple(b.shape)} differ')
+            raise ValueError(
+                f'logits_{name} {tuple(a.shape)} and ref_logits_{name} {tuple(b.shape)} differ'
+            )
     logp = pair_log_prob(logits_x, logits_y, action_x, action_y)
     logp_ref = pair_log_prob(ref_logits_x.detach(), ref_logits_y.detach(), action_x, action_y)
     return k3_kl(logp_ref, logp)
@@ -638,12 +700,15 @@ def adaptive_kappa(d_ema: float, config: KLConfig) -> float:
     return base
 
 
-def kl_penalty(d_ema: Tensor,  # [] D_EMA, may carry a graph
-               kappa: float, d_target: float) -> Tensor:  # [] L_KL
+def kl_penalty(
+    d_ema: Tensor,  # [] D_EMA, may carry a graph
+    kappa: float,
+    d_target: float,
+) -> Tensor:  # [] L_KL
     """L_KL of eq. (27): kappa (2 Delta + Delta^2 / 2) if D_EMA > 0.25 D_target, else 0,
     with Delta = max(0, D_EMA - 0.5 D_target) (eq. (26)). Differentiable through d_ema."""
     delta = (d_ema - 0.5 * d_target).clamp_min(0.0)
-    loss = kappa * (2 * delta + 0.5 * delta ** 2)
+    loss = kappa * (2 * delta + 0.5 * delta**2)
     return torch.where(d_ema.detach() > 0.25 * d_target, loss, torch.zeros_like(loss))
 
 
@@ -730,14 +795,16 @@ def _check_candidates(returns_k: Tensor, mask: Tensor | None) -> Tensor:  # [N, 
     if mask is None:
         return torch.ones_like(returns_k, dtype=torch.bool)
     if mask.shape != returns_k.shape or mask.dtype != torch.bool:
-        raise ValueError(f'mask must be bool {tuple(returns_k.shape)}, got {mask.dtype} '
-                         f'{tuple(mask.shape)}')
+        raise ValueError(
+            f'mask must be bool {tuple(returns_k.shape)}, got {mask.dtype} {tuple(mask.shape)}'
+        )
     return mask
 
 
-def probe_term(returns_k: Tensor,  # [N, K] discounted H-step return of each candidate
-               mask: Tensor | None = None,  # [N, K] bool, True = a valid candidate
-               ) -> Tensor:  # [N]
+def probe_term(
+    returns_k: Tensor,  # [N, K] discounted H-step return of each candidate
+    mask: Tensor | None = None,  # [N, K] bool, True = a valid candidate
+) -> Tensor:  # [N]
     """max over the valid candidates of their returns (eq. (16)'s term, eq. (17)).
 
     An env with no valid candidate (e.g. a done env, not probed) gets 0.
@@ -747,9 +814,10 @@ def probe_term(returns_k: Tensor,  # [N, K] discounted H-step return of each can
     return torch.where(valid.any(dim=1), best, torch.zeros_like(best))
 
 
-def probe_mean(returns_k: Tensor,  # [N, K]
-               mask: Tensor | None = None,  # [N, K] bool
-               ) -> Tensor:  # [N]
+def probe_mean(
+    returns_k: Tensor,  # [N, K]
+    mask: Tensor | None = None,  # [N, K] bool
+) -> Tensor:  # [N]
     """Mean over the valid candidates (the release variant's "probe"); 0 where none is."""
     valid = _check_candidates(returns_k, mask)
     total = torch.where(valid, returns_k, torch.zeros_like(returns_k)).sum(dim=1)
@@ -757,17 +825,22 @@ def probe_mean(returns_k: Tensor,  # [N, K]
     return torch.where(count > 0, total / count.clamp_min(1), torch.zeros_like(total))
 
 
-def shaped_reward(r_env: Tensor,  # [N]
-                  probe: Tensor,  # [N] probe term
-                  w_env: float, w_probe: float) -> Tensor:  # [N]
+def shaped_reward(
+    r_env: Tensor,  # [N]
+    probe: Tensor,  # [N] probe term
+    w_env: float,
+    w_probe: float,
+) -> Tensor:  # [N]
     """Eq. (16): w_env * r_env + w_probe * probe."""
     if r_env.shape != probe.shape:
         raise ValueError(f'r_env {tuple(r_env.shape)} and probe {tuple(probe.shape)} differ')
     return w_env * r_env + w_probe * probe
 
 
-def probe_horizon_mask(steps_left: int | Tensor,  # scalar or [N] int
-                       horizon: int) -> Tensor:  # [H] or [N, H] bool
+def probe_horizon_mask(
+    steps_left: int | Tensor,  # scalar or [N] int
+    horizon: int,
+) -> Tensor:  # [H] or [N, H] bool
     """Which probe steps h = 0..H-1 lie inside the episode's time limit: h < steps_left.
 
     steps_left is the number of transitions the episode has left from the probed state
@@ -778,37 +851,43 @@ def probe_horizon_mask(steps_left: int | Tensor,  # scalar or [N] int
         raise ValueError(f'horizon must be an int >= 1, got {horizon}')
     left = torch.as_tensor(steps_left)
     if left.ndim > 1 or left.is_floating_point() or left.dtype == torch.bool:
-        raise ValueError(f'steps_left must be an int or an integer [N] tensor, got '
-                         f'{left.dtype} {tuple(left.shape)}')
+        raise ValueError(
+            f'steps_left must be an int or an integer [N] tensor, got '
+            f'{left.dtype} {tuple(left.shape)}'
+        )
     h = torch.arange(horizon, device=left.device)
     return h < left[..., None]
 
 
-def probe_horizon_scale(mask: Tensor,  # [H] or [N, H] bool, `probe_horizon_mask`
-                        gamma: float) -> Tensor:  # [] or [N] float64
+def probe_horizon_scale(
+    mask: Tensor,  # [H] or [N, H] bool, `probe_horizon_mask`
+    gamma: float,
+) -> Tensor:  # [] or [N] float64
     """The renormaliser of a probe cut by the time limit: sum_h gamma^h / sum_h mask_h gamma^h.
 
     1 where the whole horizon fits. Every row needs at least one step inside the limit
     (a probe from a state at the limit earns nothing to rescale: the caller skips it).
     """
     if mask.dtype != torch.bool or mask.ndim not in (1, 2) or mask.shape[-1] < 1:
-        raise ValueError(f'mask must be bool [H] or [N, H], got {mask.dtype} '
-                         f'{tuple(mask.shape)}')
+        raise ValueError(f'mask must be bool [H] or [N, H], got {mask.dtype} {tuple(mask.shape)}')
     if not (_finite(gamma) and 0 <= gamma <= 1):
         raise ValueError(f'gamma must be in [0, 1], got {gamma}')
     if not bool(mask[..., 0].all()):
-        raise ValueError('every probe needs its first step inside the time limit '
-                         '(steps_left >= 1); skip probes from states at the limit')
+        raise ValueError(
+            'every probe needs its first step inside the time limit '
+            '(steps_left >= 1); skip probes from states at the limit'
+        )
     disc = gamma ** torch.arange(mask.shape[-1], dtype=torch.float64, device=mask.device)
     return disc.sum() / torch.where(mask, disc, torch.zeros_like(disc)).sum(-1)
 
 
-def probe_reward(r_env: Tensor,  # [N]
-                 returns_k: Tensor,  # [N, K] the sim's probe returns
-                 config: ProbeRewardConfig,
-                 mask: Tensor | None = None,  # [N, K] bool valid candidates
-                 steps_left: Tensor | None = None,  # [N] int, transitions left (time limit)
-                 ) -> Tensor:  # [N]
+def probe_reward(
+    r_env: Tensor,  # [N]
+    returns_k: Tensor,  # [N, K] the sim's probe returns
+    config: ProbeRewardConfig,
+    mask: Tensor | None = None,  # [N, K] bool valid candidates
+    steps_left: Tensor | None = None,  # [N] int, transitions left (time limit)
+) -> Tensor:  # [N]
     """The shaped reward of `config.variant` from the base reward and the K probe returns.
 
     With steps_left given and `config.renormalise_time_limit`, each env's returns are first
@@ -817,8 +896,10 @@ def probe_reward(r_env: Tensor,  # [N]
     probe term is then 0).
     """
     if config.variant == 'potential':
-        raise ValueError("ProbeRewardConfig.variant 'potential' needs the previous state's "
-                         'potential: combine probe_potential and potential_shaping')
+        raise ValueError(
+            "ProbeRewardConfig.variant 'potential' needs the previous state's "
+            'potential: combine probe_potential and potential_shaping'
+        )
     valid = _check_candidates(returns_k, mask)
     returns_k = _renormalised(returns_k, valid, config, steps_left)
     reward = shaped_reward(r_env, probe_term(returns_k, valid), config.w_env, config.w_probe)
@@ -827,26 +908,32 @@ def probe_reward(r_env: Tensor,  # [N]
     return reward
 
 
-def _renormalised(returns_k: Tensor, valid: Tensor, config: ProbeRewardConfig,
-                  steps_left: Tensor | None) -> Tensor:  # [N, K]
+def _renormalised(
+    returns_k: Tensor, valid: Tensor, config: ProbeRewardConfig, steps_left: Tensor | None
+) -> Tensor:  # [N, K]
     if steps_left is not None and config.renormalise_time_limit:
         if steps_left.shape != returns_k.shape[:1]:
-            raise ValueError(f'steps_left must be [N] = [{returns_k.shape[0]}], got '
-                             f'{tuple(steps_left.shape)}')
+            raise ValueError(
+                f'steps_left must be [N] = [{returns_k.shape[0]}], got {tuple(steps_left.shape)}'
+            )
         at_limit = steps_left < 1
         if bool((at_limit & valid.any(dim=1)).any()):
-            raise ValueError('envs with steps_left < 1 have valid probe candidates: a state '
-                             'at the time limit cannot be probed (mask them out)')
-        scale = probe_horizon_scale(probe_horizon_mask(steps_left.clamp_min(1),
-                                                       config.horizon), config.gamma)
+            raise ValueError(
+                'envs with steps_left < 1 have valid probe candidates: a state '
+                'at the time limit cannot be probed (mask them out)'
+            )
+        scale = probe_horizon_scale(
+            probe_horizon_mask(steps_left.clamp_min(1), config.horizon), config.gamma
+        )
         returns_k = returns_k * scale.to(returns_k.dtype)[:, None]
     return returns_k
 
 
-def probe_potential(returns_k: Tensor,  # [N, K] the sim's probe returns from N states
-                    config: ProbeRewardConfig,
-                    steps_left: Tensor | None = None,  # [N] int, as `probe_reward`'s
-                    ) -> Tensor:  # [N]
+def probe_potential(
+    returns_k: Tensor,  # [N, K] the sim's probe returns from N states
+    config: ProbeRewardConfig,
+    steps_left: Tensor | None = None,  # [N] int, as `probe_reward`'s
+) -> Tensor:  # [N]
     """Phi(s) of the 'potential' variant: the probe term (max over K) of each probed state,
     after `probe_reward`'s time-limit renormalisation. Every state must be probeable
     (steps_left >= 1 where given)."""
@@ -854,10 +941,12 @@ def probe_potential(returns_k: Tensor,  # [N, K] the sim's probe returns from N 
     return probe_term(_renormalised(returns_k, valid, config, steps_left), valid)
 
 
-def potential_shaping(phi: Tensor,  # [N] Phi(s_t)
-                      phi_next: Tensor,  # [N] Phi(s_{t+1}) (ignored where `ended`)
-                      ended: Tensor,  # [N] bool: the transition ended the episode
-                      gamma: float) -> Tensor:  # [N]
+def potential_shaping(
+    phi: Tensor,  # [N] Phi(s_t)
+    phi_next: Tensor,  # [N] Phi(s_{t+1}) (ignored where `ended`)
+    ended: Tensor,  # [N] bool: the transition ended the episode
+    gamma: float,
+) -> Tensor:  # [N]
     """The potential-based shaping term gamma Phi(s_{t+1}) - Phi(s_t), with Phi = 0 after
     a transition that ended the episode (Ng, Harada and Russell 1999).
 
@@ -867,8 +956,10 @@ def potential_shaping(phi: Tensor,  # [N] Phi(s_t)
     can still earn.
     """
     if not (phi.shape == phi_next.shape == ended.shape and phi.ndim == 1):
-        raise ValueError(f'phi {tuple(phi.shape)}, phi_next {tuple(phi_next.shape)} and '
-                         f'ended {tuple(ended.shape)} must be the same [N]')
+        raise ValueError(
+            f'phi {tuple(phi.shape)}, phi_next {tuple(phi_next.shape)} and '
+            f'ended {tuple(ended.shape)} must be the same [N]'
+        )
     if ended.dtype != torch.bool:
         raise ValueError(f'ended must be bool, got {ended.dtype}')
     if not (_finite(gamma) and 0 <= gamma <= 1):

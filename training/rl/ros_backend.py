@@ -201,23 +201,31 @@ class RosBackendConfig:
         scene_pool(self.split, self.scene_count, 'RosBackendConfig')
         names = [Topics(ns).namespace for ns in self.namespaces]
         if not names or len(set(names)) != len(names):
-            raise ValueError(f'RosBackendConfig.namespaces must be distinct and non-empty, '
-                             f'got {self.namespaces}')
+            raise ValueError(
+                f'RosBackendConfig.namespaces must be distinct and non-empty, '
+                f'got {self.namespaces}'
+            )
         if self.width < 16 or self.height < 16:
-            raise ValueError(f'RosBackendConfig width/height must be >= 16, got '
-                             f'{self.width}x{self.height}')
+            raise ValueError(
+                f'RosBackendConfig width/height must be >= 16, got {self.width}x{self.height}'
+            )
         if self.time_limit_steps is not None and self.time_limit_steps < 1:
-            raise ValueError(f'RosBackendConfig.time_limit_steps must be >= 1, got '
-                             f'{self.time_limit_steps}')
+            raise ValueError(
+                f'RosBackendConfig.time_limit_steps must be >= 1, got {self.time_limit_steps}'
+            )
         if self.node_cached_scenes < 1:
-            raise ValueError(f'RosBackendConfig.node_cached_scenes must be >= 1, got '
-                             f'{self.node_cached_scenes}')
+            raise ValueError(
+                f'RosBackendConfig.node_cached_scenes must be >= 1, got {self.node_cached_scenes}'
+            )
         if self.node_threads < 0:
-            raise ValueError(f'RosBackendConfig.node_threads must be >= 0, got '
-                             f'{self.node_threads}')
+            raise ValueError(
+                f'RosBackendConfig.node_threads must be >= 0, got {self.node_threads}'
+            )
         if self.discovery_timeout_s <= 0 or self.call_timeout_s <= 0:
-            raise ValueError('RosBackendConfig timeouts must be > 0, got '
-                             f'{self.discovery_timeout_s} and {self.call_timeout_s}')
+            raise ValueError(
+                'RosBackendConfig timeouts must be > 0, got '
+                f'{self.discovery_timeout_s} and {self.call_timeout_s}'
+            )
 
 
 def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
@@ -229,7 +237,7 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
     preload: list[str] = []
     if config.preload_scenes:
         pool = scene_pool(config.split, config.scene_count, 'RosBackendConfig')
-        seeds = ','.join(str(int(s)) for s in pool[:config.node_cached_scenes])
+        seeds = ','.join(str(int(s)) for s in pool[: config.node_cached_scenes])
         preload = ['-p', f'preload_scenes:={seeds}']
     procs: list[NodeProcess] = []
     try:
@@ -237,18 +245,36 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
             name = Topics(ns).namespace.strip('/').replace('/', '_')
             # The standard form: the node (/<ns>/gsdrive_sim), its topics and services move
             # with the namespace, and so does its TF (nav2's multi-robot remaps).
-            argv = [exe, '--ros-args', '-r', f'__ns:={Topics(ns).namespace}',
-                    *TF_INTO_NAMESPACE, '-p', 'mode:=lockstep',
-                    '-p', f'width:={config.width}', '-p', f'height:={config.height}',
-                    '-p', f'reactive_agents:={str(config.reactive_agents).lower()}',
-                    '-p', f'time_limit_steps:={config.time_limit_steps or 0}',
-                    '-p', f'compile_probe:={str(config.compile_probe).lower()}',
-                    '-p', f'backend:={config.render_backend}',
-                    '-p', f'device:={config.device}',
-                    '-p', f'max_cached_scenes:={config.node_cached_scenes}', *preload,
-                    *reward_parameter_args(config.reward)]
-            procs.append(NodeProcess(f'sim_node {ns}', argv,
-                                     Path(config.log_dir) / f'{name}.log', env))
+            argv = [
+                exe,
+                '--ros-args',
+                '-r',
+                f'__ns:={Topics(ns).namespace}',
+                *TF_INTO_NAMESPACE,
+                '-p',
+                'mode:=lockstep',
+                '-p',
+                f'width:={config.width}',
+                '-p',
+                f'height:={config.height}',
+                '-p',
+                f'reactive_agents:={str(config.reactive_agents).lower()}',
+                '-p',
+                f'time_limit_steps:={config.time_limit_steps or 0}',
+                '-p',
+                f'compile_probe:={str(config.compile_probe).lower()}',
+                '-p',
+                f'backend:={config.render_backend}',
+                '-p',
+                f'device:={config.device}',
+                '-p',
+                f'max_cached_scenes:={config.node_cached_scenes}',
+                *preload,
+                *reward_parameter_args(config.reward),
+            ]
+            procs.append(
+                NodeProcess(f'sim_node {ns}', argv, Path(config.log_dir) / f'{name}.log', env)
+            )
     except BaseException:
         for proc in procs:
             proc.kill()
@@ -259,8 +285,9 @@ def start_sim_nodes(config: RosBackendConfig) -> list[NodeProcess]:
 class _Env:
     """One sim node: its clients, and the latest message of each stream it publishes."""
 
-    def __init__(self, node: Node, namespace: str, use_images: bool,
-                 use_road_edges: bool = False) -> None:
+    def __init__(
+        self, node: Node, namespace: str, use_images: bool, use_road_edges: bool = False
+    ) -> None:
         t = self.topics = Topics(namespace)
         self.namespace = t.namespace
         self.lock = threading.Lock()
@@ -272,17 +299,22 @@ class _Env:
         subs: list[tuple[type, str, str, Any]] = [
             (Odometry, t.odometry, 'odom', RELIABLE_QOS),
             (AgentDetectionArray, t.detections, 'dets', RELIABLE_QOS),
-            (PathMsg, t.route, 'route', LATCHED_QOS)]
+            (PathMsg, t.route, 'route', LATCHED_QOS),
+        ]
         self.episode_streams = ['route']
         if use_road_edges:
-            subs += [(PathMsg, t.route_left_edge, 'left_edge', LATCHED_QOS),
-                     (PathMsg, t.route_right_edge, 'right_edge', LATCHED_QOS)]
+            subs += [
+                (PathMsg, t.route_left_edge, 'left_edge', LATCHED_QOS),
+                (PathMsg, t.route_right_edge, 'right_edge', LATCHED_QOS),
+            ]
             self.episode_streams += ['left_edge', 'right_edge']
         if use_images:
             subs.append((CameraRigMsg, t.camera_rig, 'rig', LATCHED_QOS))
             for cam in CAMERA_NAMES:
-                subs += [(Image, t.image(cam), f'cam:{cam}', CAMERA_SUB_QOS),
-                         (CameraInfo, t.camera_info(cam), f'info:{cam}', CAMERA_SUB_QOS)]
+                subs += [
+                    (Image, t.image(cam), f'cam:{cam}', CAMERA_SUB_QOS),
+                    (CameraInfo, t.camera_info(cam), f'info:{cam}', CAMERA_SUB_QOS),
+                ]
                 self.frame_streams += [f'cam:{cam}', f'info:{cam}']
             self.episode_streams.append('rig')
         for msg_type, topic, stream, qos in subs:
@@ -302,6 +334,7 @@ class _Env:
         def keep(msg: Any) -> None:
             with self.lock:
                 self.inbox[stream] = msg
+
         return keep
 
     def clear(self, streams: Sequence[str]) -> None:
@@ -313,8 +346,9 @@ class _Env:
         """The streams' messages if every one holds `stamp_ns`, else None."""
         with self.lock:
             msgs = {s: self.inbox.get(s) for s in streams}
-        if all(m is not None and codecs.stamp_to_ns(m.header.stamp) == stamp_ns
-               for m in msgs.values()):
+        if all(
+            m is not None and codecs.stamp_to_ns(m.header.stamp) == stamp_ns for m in msgs.values()
+        ):
             return msgs
         return None
 
@@ -331,15 +365,29 @@ class RosBackend(RolloutBackend):
             reported at once (default: the ones `config.start_nodes` starts, or none).
     """
 
-    def __init__(self, config: RosBackendConfig, policy_config: PolicyConfig, seed: int = 0,
-                 device: torch.device | str = 'cpu',
-                 processes: Sequence[NodeProcess] | None = None) -> None:
-        if policy_config.use_images and config.start_nodes and (
-                (config.width, config.height) != (policy_config.image_width,
-                                                  policy_config.image_height)):
-            log.warning('sim nodes render %dx%d, the policy reads %dx%d: every frame is '
-                        'resized', config.width, config.height, policy_config.image_width,
-                        policy_config.image_height)
+    def __init__(
+        self,
+        config: RosBackendConfig,
+        policy_config: PolicyConfig,
+        seed: int = 0,
+        device: torch.device | str = 'cpu',
+        processes: Sequence[NodeProcess] | None = None,
+    ) -> None:
+        if (
+            policy_config.use_images
+            and config.start_nodes
+            and (
+                (config.width, config.height)
+                != (policy_config.image_width, policy_config.image_height)
+            )
+        ):
+            log.warning(
+                'sim nodes render %dx%d, the policy reads %dx%d: every frame is resized',
+                config.width,
+                config.height,
+                policy_config.image_width,
+                policy_config.image_height,
+            )
         self.config = config
         self.policy_config = policy_config
         self.device = torch.device(device)
@@ -361,9 +409,10 @@ class RosBackend(RolloutBackend):
         self.context.init()
         try:
             self.node = rclpy.create_node('gsdrive_rl_backend', context=self.context)
-            self.envs = [_Env(self.node, ns, policy_config.use_images,
-                              policy_config.fusion.use_road_edges)
-                         for ns in config.namespaces]
+            self.envs = [
+                _Env(self.node, ns, policy_config.use_images, policy_config.fusion.use_road_edges)
+                for ns in config.namespaces
+            ]
             self.executor = SingleThreadedExecutor(context=self.context)
             self.executor.add_node(self.node)
             self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -387,8 +436,9 @@ class RosBackend(RolloutBackend):
             try:
                 proc.check_alive()
             except NodeProcessError as exc:
-                raise RosBackendError(f'the sim node of {self.envs[i].namespace} died: '
-                                      f'{exc}') from exc
+                raise RosBackendError(
+                    f'the sim node of {self.envs[i].namespace} died: {exc}'
+                ) from exc
 
     def _wait_for_services(self) -> None:
         deadline = time.monotonic() + self.config.discovery_timeout_s
@@ -401,7 +451,8 @@ class RosBackend(RolloutBackend):
                             f'{client.srv_name} did not appear within '
                             f'{self.config.discovery_timeout_s:.0f} s: is a sim node running '
                             f'under {env.namespace} in this ROS_DOMAIN_ID (and, across hosts, '
-                            'ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET)?')
+                            'ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET)?'
+                        )
         time.sleep(SETTLE_S)
 
     def _wait(self, ids: Sequence[int], done: Callable[[int], bool], what: str) -> None:
@@ -417,15 +468,18 @@ class RosBackend(RolloutBackend):
                 self._check_alive(i)
             if time.monotonic() > deadline:
                 names = ', '.join(self.envs[i].namespace for i in pending)
-                raise RosBackendError(f'no {what} from the sim node(s) of {names} within '
-                                      f'{self.config.call_timeout_s:.0f} s (dead or stuck?)')
+                raise RosBackendError(
+                    f'no {what} from the sim node(s) of {names} within '
+                    f'{self.config.call_timeout_s:.0f} s (dead or stuck?)'
+                )
             time.sleep(0.002)
 
     def _call(self, calls: dict[int, tuple[Any, Any]], what: str) -> dict[int, Any]:
         """Send every env's request at once (env -> (client, request)); their responses,
         each checked for success."""
-        futures: dict[int, Future] = {i: client.call_async(req)
-                                      for i, (client, req) in calls.items()}
+        futures: dict[int, Future] = {
+            i: client.call_async(req) for i, (client, req) in calls.items()
+        }
         self._wait(list(futures), lambda i: futures[i].done(), f'{what} response')
         out = {}
         for i, fut in futures.items():
@@ -436,11 +490,14 @@ class RosBackend(RolloutBackend):
             out[i] = res
         return out
 
-    def _observe(self, ids: Sequence[int], stamps: dict[int, int], episode: bool
-                 ) -> dict[int, Observation]:
+    def _observe(
+        self, ids: Sequence[int], stamps: dict[int, int], episode: bool
+    ) -> dict[int, Observation]:
         """Wait for each env's observation at its stamp and decode it (as the policy node)."""
-        streams = {i: self.envs[i].frame_streams + (self.envs[i].episode_streams if episode
-                                                    else []) for i in ids}
+        streams = {
+            i: self.envs[i].frame_streams + (self.envs[i].episode_streams if episode else [])
+            for i in ids
+        }
         msgs: dict[int, dict[str, Any]] = {}
 
         def done(i: int) -> bool:
@@ -458,8 +515,9 @@ class RosBackend(RolloutBackend):
             if episode:
                 env.route = codecs.route_from_path(msgs['route'], expected_frame=WORLD_FRAME)
                 if cfg.fusion.use_road_edges:
-                    env.route = codecs.route_with_edges(env.route, msgs['left_edge'],
-                                                        msgs['right_edge'])
+                    env.route = codecs.route_with_edges(
+                        env.route, msgs['left_edge'], msgs['right_edge']
+                    )
                 if cfg.use_images:
                     rig = codecs.rig_from_msg(msgs['rig'], expected_frame=EGO_FRAME)
                     env.extrinsics = {c.name: c.T_ego_camera for c in rig.cameras}
@@ -471,8 +529,9 @@ class RosBackend(RolloutBackend):
                 for c in CAMERA_NAMES:
                     info = msgs[f'info:{c}']
                     intr, D = codecs.intrinsics_from_camera_info(info)
-                    img = codecs.image_from_msg(msgs[f'cam:{c}'],
-                                                expected_size=(intr.width, intr.height))
+                    img = codecs.image_from_msg(
+                        msgs[f'cam:{c}'], expected_size=(intr.width, intr.height)
+                    )
                     images.append(codecs.undistort_image(img, intr, D, info.distortion_model))
                     cams.append(Camera(c, info.header.frame_id, intr, env.extrinsics[c]))
                 rig = CameraRig(tuple(cams))
@@ -482,8 +541,9 @@ class RosBackend(RolloutBackend):
 
     def _step_msgs(self, i: int, action_xy: tuple[int, int]) -> tuple[Any, Any]:
         env = self.envs[i]
-        action = AnchorAction.from_indices(DEFAULT_ANCHOR_GRID, action_xy[0], action_xy[1],
-                                           max(env.stamp_ns, 0))
+        action = AnchorAction.from_indices(
+            DEFAULT_ANCHOR_GRID, action_xy[0], action_xy[1], max(env.stamp_ns, 0)
+        )
         return env.step_client, Step.Request(action=codecs.action_to_msg(action))
 
     def _start(self, ids: Sequence[int], replay: bool = False) -> None:
@@ -501,9 +561,18 @@ class RosBackend(RolloutBackend):
             env = self.envs[i]
             env.unanswered_first = False
             env.clear(env.frame_streams + env.episode_streams)
-        res = self._call({i: (self.envs[i].reset_client, Reset.Request(
-            scene_id=str(self.envs[i].scene_seed), seed=self.envs[i].reset_seed))
-            for i in ids}, 'reset')
+        res = self._call(
+            {
+                i: (
+                    self.envs[i].reset_client,
+                    Reset.Request(
+                        scene_id=str(self.envs[i].scene_seed), seed=self.envs[i].reset_seed
+                    ),
+                )
+                for i in ids
+            },
+            'reset',
+        )
         stamps = {i: codecs.stamp_to_ns(r.stamp) for i, r in res.items()}
         obs = self._observe(ids, stamps, episode=True)
         for i in ids:
@@ -555,8 +624,10 @@ class RosBackend(RolloutBackend):
     def step(self, actions: Tensor) -> StepResult:  # actions [N, 2] int64
         a = torch.as_tensor(actions)
         if a.shape != (self.num_envs, 2) or a.is_floating_point() or a.dtype == torch.bool:
-            raise ValueError(f'actions must be integer [{self.num_envs}, 2] anchor indices, '
-                             f'got {a.dtype} {tuple(a.shape)}')
+            raise ValueError(
+                f'actions must be integer [{self.num_envs}, 2] anchor indices, '
+                f'got {a.dtype} {tuple(a.shape)}'
+            )
         self.observations()  # raises before any reset
         n = self.num_envs
         pairs = {i: (int(a[i, 0]), int(a[i, 1])) for i in range(n)}
@@ -565,8 +636,9 @@ class RosBackend(RolloutBackend):
         finals: list[Observation | None] = [None] * n
         ended = []
         for i in range(n):
-            term, trunc = self.tally.record(i, float(res[i].reward), bool(res[i].terminated),
-                                            bool(res[i].truncated))
+            term, trunc = self.tally.record(
+                i, float(res[i].reward), bool(res[i].terminated), bool(res[i].truncated)
+            )
             self.envs[i].actions.append(pairs[i])
             if term or trunc:
                 if trunc:
@@ -575,53 +647,81 @@ class RosBackend(RolloutBackend):
         self._new_episodes(ended)
         return self.tally.result(self.observations(), finals, self.steps_left())
 
-    def probe(self, candidates: Tensor,  # [N, K, T, 2]
-              horizon: int, gamma: float) -> Tensor:  # [N, K] float64
+    def probe(
+        self,
+        candidates: Tensor,  # [N, K, T, 2]
+        horizon: int,
+        gamma: float,
+    ) -> Tensor:  # [N, K] float64
         c = self._check_candidates(candidates)
         k = c.shape[1]
         pts = c.detach().cpu().numpy()
         calls = {}
         for i, env in enumerate(self.envs):
-            traj = MultiModeTrajectory(env.stamp_ns, pts[i], np.full(k, 1.0 / k, np.float32),
-                                       self.policy_config.spec.dt_s, -1, EGO_FRAME)
-            calls[i] = (env.probe_client, Probe.Request(
-                candidates=codecs.trajectory_to_msg(traj), horizon_steps=int(horizon),
-                gamma=float(gamma)))
+            traj = MultiModeTrajectory(
+                env.stamp_ns,
+                pts[i],
+                np.full(k, 1.0 / k, np.float32),
+                self.policy_config.spec.dt_s,
+                -1,
+                EGO_FRAME,
+            )
+            calls[i] = (
+                env.probe_client,
+                Probe.Request(
+                    candidates=codecs.trajectory_to_msg(traj),
+                    horizon_steps=int(horizon),
+                    gamma=float(gamma),
+                ),
+            )
         res = self._call(calls, 'probe')
         rows = []
         for i in range(self.num_envs):
             if len(res[i].returns) != k:
-                raise RosBackendError(f'{self.envs[i].namespace}: probe returned '
-                                      f'{len(res[i].returns)} returns for {k} candidates')
+                raise RosBackendError(
+                    f'{self.envs[i].namespace}: probe returned '
+                    f'{len(res[i].returns)} returns for {k} candidates'
+                )
             rows.append(list(res[i].returns))
         return torch.tensor(rows, dtype=torch.float64)
 
     def steps_left(self) -> Tensor:  # [N] int64
         limit = self.config.time_limit_steps
-        return torch.tensor([(limit or cached_scenario(env.scene_seed).time_limit_steps)
-                             - len(env.actions) for env in self.envs], dtype=torch.int64)
+        return torch.tensor(
+            [
+                (limit or cached_scenario(env.scene_seed).time_limit_steps) - len(env.actions)
+                for env in self.envs
+            ],
+            dtype=torch.int64,
+        )
 
     def state_dict(self) -> dict[str, Any]:
-        return {'config': {'split': self.config.split,
-                           'scene_count': self.config.scene_count,
-                           'time_limit_steps': self.config.time_limit_steps,
-                           'reactive_agents': self.config.reactive_agents,
-                           'num_envs': self.num_envs},
-                'rng': self._rng.bit_generator.state,
-                'scene_seeds': [e.scene_seed for e in self.envs],
-                'reset_seeds': [e.reset_seed for e in self.envs],
-                'actions': [list(map(list, e.actions)) for e in self.envs],
-                **self.tally.state_dict()}
+        return {
+            'config': {
+                'split': self.config.split,
+                'scene_count': self.config.scene_count,
+                'time_limit_steps': self.config.time_limit_steps,
+                'reactive_agents': self.config.reactive_agents,
+                'num_envs': self.num_envs,
+            },
+            'rng': self._rng.bit_generator.state,
+            'scene_seeds': [e.scene_seed for e in self.envs],
+            'reset_seeds': [e.reset_seed for e in self.envs],
+            'actions': [list(map(list, e.actions)) for e in self.envs],
+            **self.tally.state_dict(),
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Reset every node to its saved episode and replay its actions (bit-for-bit)."""
         mine = self.state_dict()['config']
         if state.get('config') != mine:
-            raise ValueError(f'state was saved with {state.get("config")}, this back end has '
-                             f'{mine}')
+            raise ValueError(
+                f'state was saved with {state.get("config")}, this back end has {mine}'
+            )
         self._rng.bit_generator.state = state['rng']
-        for env, scene, seed, acts in zip(self.envs, state['scene_seeds'],
-                                          state['reset_seeds'], state['actions'], strict=True):
+        for env, scene, seed, acts in zip(
+            self.envs, state['scene_seeds'], state['reset_seeds'], state['actions'], strict=True
+        ):
             env.scene_seed, env.reset_seed = int(scene), int(seed)
             env.actions = [(int(x), int(y)) for x, y in acts]
         # `_advance` records no actions (only `step` does): the replay keeps the lists.
@@ -649,4 +749,3 @@ class RosBackend(RolloutBackend):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-

@@ -1,6 +1,6 @@
 """Drive the expert on a scenario and write bev.png, cameras.png and episode.mp4.
 
-    python -m training.visualize --seed 3 --out artifacts/vis/seed3
+python -m training.visualize --seed 3 --out artifacts/vis/seed3
 """
 
 from __future__ import annotations
@@ -31,9 +31,11 @@ logger = logging.getLogger(__name__)
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(prog='python -m training.visualize',
-                                description='Drive the expert on a scenario and write '
-                                'bev.png, cameras.png and episode.mp4.')
+    p = argparse.ArgumentParser(
+        prog='python -m training.visualize',
+        description='Drive the expert on a scenario and write '
+        'bev.png, cameras.png and episode.mp4.',
+    )
     p.add_argument('--seed', type=int, default=3, help='scenario seed')
     p.add_argument('--out', type=Path, required=True, help='output folder')
     p.add_argument('--max-steps', type=int, default=40)
@@ -57,8 +59,7 @@ def main() -> None:
     rig = nuscenes_rig(args.width, args.height)
     # The render-free run fixed the episode; replaying its steps (deterministic) renders it.
     state = sim.reset(trace.seed)
-    video = None if args.no_video else EpisodeVideo(args.out / 'episode.mp4', episode, map_,
-                                                    title)
+    video = None if args.no_video else EpisodeVideo(args.out / 'episode.mp4', episode, map_, title)
     last = trace.t_s.shape[0] - 1
     t_render = t_draw = 0.0
     for t in range(last + 1):
@@ -70,16 +71,16 @@ def main() -> None:
             if video is not None:
                 video.add_frame(images, t, rig.names)
             if t == last:
-                grid = camera_grid(images, rig.names, f'{title}\nstep {t}  t = '
-                                   f'{trace.t_s[t]:.1f} s')
+                grid = camera_grid(
+                    images, rig.names, f'{title}\nstep {t}  t = {trace.t_s[t]:.1f} s'
+                )
                 cv2.imwrite(str(args.out / 'cameras.png'), grid)
             t_draw += time.perf_counter() - t1
         if t < last:
             state, _ = sim.step(state, expert_driver(sim, state))
     if video is not None:
         video.close()
-    logger.info('%s\nrender %.1f s, draw + encode %.2f s -> %s', title, t_render, t_draw,
-                args.out)
+    logger.info('%s\nrender %.1f s, draw + encode %.2f s -> %s', title, t_render, t_draw, args.out)
 
 
 if __name__ == '__main__':

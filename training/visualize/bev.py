@@ -82,14 +82,18 @@ class BevConfig:
     trails: bool = True
 
     def __post_init__(self) -> None:
-        if not all(0 < lo <= hi for lo, hi in zip(self.min_size_px, self.max_size_px,
-                                                  strict=True)):
-            raise ValueError(f'need 0 < min_size_px <= max_size_px, got {self.min_size_px} '
-                             f'and {self.max_size_px}')
+        if not all(
+            0 < lo <= hi for lo, hi in zip(self.min_size_px, self.max_size_px, strict=True)
+        ):
+            raise ValueError(
+                f'need 0 < min_size_px <= max_size_px, got {self.min_size_px} '
+                f'and {self.max_size_px}'
+            )
         lo, hi = self.speed_range_mps
         if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise ValueError(f'speed_range_mps must be finite with lo < hi, got '
-                             f'{self.speed_range_mps}')
+            raise ValueError(
+                f'speed_range_mps must be finite with lo < hi, got {self.speed_range_mps}'
+            )
         if not (self.margin_m >= 0 and self.route_width_m > 0 and self.path_width_px >= 1):
             raise ValueError('margin_m must be >= 0, route_width_m > 0, path_width_px >= 1')
 
@@ -119,17 +123,22 @@ class BevView:
     def to_px(self, xy: np.ndarray) -> np.ndarray:  # [..., 2] world [m] -> [..., 2] (col, row)
         """Continuous pixel coordinates (column, row) of world points."""
         xy = np.asarray(xy, dtype=np.float64)
-        return np.stack([(xy[..., 0] - self.x0_m) * self.px_per_m,
-                         (self.y0_m - xy[..., 1]) * self.px_per_m], axis=-1)
+        return np.stack(
+            [(xy[..., 0] - self.x0_m) * self.px_per_m, (self.y0_m - xy[..., 1]) * self.px_per_m],
+            axis=-1,
+        )
 
     def to_pixel(self, xy: np.ndarray) -> np.ndarray:  # [..., 2] world [m] -> [..., 2] int
         """The pixel (column, row) each world point falls in."""
         return np.round(self.to_px(xy)).astype(np.int64)
 
 
-def fit_view(points_xy: np.ndarray,  # [N, 2] world [m]
-             max_size_px: tuple[int, int], min_size_px: tuple[int, int],
-             margin_m: float) -> BevView:
+def fit_view(
+    points_xy: np.ndarray,  # [N, 2] world [m]
+    max_size_px: tuple[int, int],
+    min_size_px: tuple[int, int],
+    margin_m: float,
+) -> BevView:
     """The view that shows every point with a margin at the largest scale that fits.
 
     The map area is at most `max_size_px` (width, height) and at least `min_size_px`; the
@@ -145,17 +154,30 @@ def fit_view(points_xy: np.ndarray,  # [N, 2] world [m]
     w = int(min(max(math.ceil(span[0] * scale), min_size_px[0]), max_size_px[0]))
     h = int(min(max(math.ceil(span[1] * scale), min_size_px[1]), max_size_px[1]))
     centre = 0.5 * (lo + hi)
-    return BevView(float(centre[0] - 0.5 * (w - 1) / scale),
-                   float(centre[1] + 0.5 * (h - 1) / scale), scale, w, h)
+    return BevView(
+        float(centre[0] - 0.5 * (w - 1) / scale),
+        float(centre[1] + 0.5 * (h - 1) / scale),
+        scale,
+        w,
+        h,
+    )
 
 
-def follow_view(centre_xy: np.ndarray,  # [2] world [m]
-                width_m: float, size_px: tuple[int, int]) -> BevView:
+def follow_view(
+    centre_xy: np.ndarray,  # [2] world [m]
+    width_m: float,
+    size_px: tuple[int, int],
+) -> BevView:
     """A view of `width_m` metres across, centred on a point (the video's ego window)."""
     w, h = size_px
     scale = (w - 1) / width_m
-    return BevView(float(centre_xy[0] - 0.5 * (w - 1) / scale),
-                   float(centre_xy[1] + 0.5 * (h - 1) / scale), scale, w, h)
+    return BevView(
+        float(centre_xy[0] - 0.5 * (w - 1) / scale),
+        float(centre_xy[1] + 0.5 * (h - 1) / scale),
+        scale,
+        w,
+        h,
+    )
 
 
 def episode_view(episode: EpisodeArrays, config: BevConfig = BevConfig()) -> BevView:
@@ -176,8 +198,10 @@ def _turbo_lut() -> np.ndarray:  # [256, 3] uint8 BGR
 _LUT = _turbo_lut()
 
 
-def speed_colors(speed_mps: np.ndarray,  # [N]
-                 speed_range_mps: tuple[float, float]) -> np.ndarray:  # [N, 3] uint8 BGR
+def speed_colors(
+    speed_mps: np.ndarray,  # [N]
+    speed_range_mps: tuple[float, float],
+) -> np.ndarray:  # [N, 3] uint8 BGR
     """Turbo colour map of speeds clipped to the range (blue slow, red fast)."""
     lo, hi = speed_range_mps
     u = np.clip((np.asarray(speed_mps, dtype=np.float64) - lo) / (hi - lo), 0.0, 1.0)
@@ -187,8 +211,14 @@ def speed_colors(speed_mps: np.ndarray,  # [N]
 # --- drawing primitives of the map ----------------------------------------------------------
 
 
-def _boxes(img: np.ndarray, view: BevView, boxes: np.ndarray,  # [N, 5]
-           fill: Color, edge: Color | None = None, heading: bool = True) -> None:
+def _boxes(
+    img: np.ndarray,
+    view: BevView,
+    boxes: np.ndarray,  # [N, 5]
+    fill: Color,
+    edge: Color | None = None,
+    heading: bool = True,
+) -> None:
     """Filled oriented boxes, an outline and a tick from the centre to the front edge."""
     if boxes.shape[0] == 0:
         return
@@ -203,8 +233,11 @@ def _boxes(img: np.ndarray, view: BevView, boxes: np.ndarray,  # [N, 5]
             polyline(img, np.stack([centre, front]), edge or BACKGROUND, 1)
 
 
-def _dashes(c: np.ndarray,  # [P, 2] px
-            dash_px: float, gap_px: float) -> list[np.ndarray]:  # pieces [k, 2]
+def _dashes(
+    c: np.ndarray,  # [P, 2] px
+    dash_px: float,
+    gap_px: float,
+) -> list[np.ndarray]:  # pieces [k, 2]
     """Cut a polyline into dashes of `dash_px` with `gap_px` between."""
     s = arc_length(c)
     pieces = []
@@ -234,14 +267,17 @@ def draw_map(img: np.ndarray, view: BevView, map_: MapArrays) -> None:
         if not junction:
             pieces += _dashes(view.to_px(c), dash, gap)
     if pieces:
-        cv2.polylines(img, [fixed_px(p) for p in pieces], False, LANE_LINE, 1, cv2.LINE_AA,
-                      SHIFT)
+        cv2.polylines(img, [fixed_px(p) for p in pieces], False, LANE_LINE, 1, cv2.LINE_AA, SHIFT)
     _boxes(img, view, map_.obstacle_boxes, OBSTACLE, heading=False)
 
 
-def draw_route(img: np.ndarray, view: BevView, route_xy: np.ndarray,  # [R, 2]
-               config: BevConfig = BevConfig(), goal_xy_m: tuple[float, float] | None = None,
-               ) -> None:
+def draw_route(
+    img: np.ndarray,
+    view: BevView,
+    route_xy: np.ndarray,  # [R, 2]
+    config: BevConfig = BevConfig(),
+    goal_xy_m: tuple[float, float] | None = None,
+) -> None:
     """The route as a thick band of `ROUTE`, and a goal flag, in place."""
     width = max(config.path_width_px + 4, int(round(config.route_width_m * view.px_per_m)))
     polyline(img, view.to_px(route_xy), ROUTE, width)
@@ -249,14 +285,17 @@ def draw_route(img: np.ndarray, view: BevView, route_xy: np.ndarray,  # [R, 2]
         c, r = view.to_px(np.asarray(goal_xy_m))
         pole = (int(round(c)), int(round(r)))
         cv2.line(img, pole, (pole[0], pole[1] - 18), TEXT, 2, cv2.LINE_AA)
-        flag = np.array([[pole[0], pole[1] - 18], [pole[0] + 12, pole[1] - 14],
-                         [pole[0], pole[1] - 10]], dtype=np.int32)
+        flag = np.array(
+            [[pole[0], pole[1] - 18], [pole[0] + 12, pole[1] - 14], [pole[0], pole[1] - 10]],
+            dtype=np.int32,
+        )
         cv2.fillPoly(img, [flag], GOAL, cv2.LINE_AA)
         put_label(img, 'goal', (pole[0] + 14, pole[1] - 26), 0.45, GOAL)
 
 
-def draw_agents(img: np.ndarray, view: BevView, episode: EpisodeArrays, t_index: int,
-                trails: bool = True) -> None:
+def draw_agents(
+    img: np.ndarray, view: BevView, episode: EpisodeArrays, t_index: int, trails: bool = True
+) -> None:
     """Agent boxes at `t_index` and (optionally) their centres over 0..t_index, in place."""
     if episode.agent_boxes is None:
         return
@@ -264,26 +303,39 @@ def draw_agents(img: np.ndarray, view: BevView, episode: EpisodeArrays, t_index:
     assert valid is not None
     if trails and t_index > 0:
         for a in range(boxes.shape[1]):
-            ok = valid[:t_index + 1, a]
+            ok = valid[: t_index + 1, a]
             if ok.sum() >= 2:
-                polyline(img, view.to_px(boxes[:t_index + 1, a, :2][ok]), AGENT_TRAIL, 1)
+                polyline(img, view.to_px(boxes[: t_index + 1, a, :2][ok]), AGENT_TRAIL, 1)
     now = valid[t_index]
     _boxes(img, view, boxes[t_index, now], AGENT, BACKGROUND)
 
 
-def draw_ego(img: np.ndarray, view: BevView, episode: EpisodeArrays, t_index: int,
-             config: BevConfig = BevConfig()) -> None:
+def draw_ego(
+    img: np.ndarray,
+    view: BevView,
+    episode: EpisodeArrays,
+    t_index: int,
+    config: BevConfig = BevConfig(),
+) -> None:
     """The ego path over 0..t_index coloured by speed, and the ego box at t_index, in place."""
-    px = view.to_px(episode.ego_xy_m[:t_index + 1])
-    colors = speed_colors(episode.speed_mps[:t_index + 1], config.speed_range_mps)
+    px = view.to_px(episode.ego_xy_m[: t_index + 1])
+    colors = speed_colors(episode.speed_mps[: t_index + 1], config.speed_range_mps)
     for k in range(px.shape[0] - 1):
-        color = tuple(int(v) for v in (0.5 * (colors[k].astype(np.float64)
-                                              + colors[k + 1])).round())
-        polyline(img, px[k:k + 2], color, config.path_width_px)
+        color = tuple(
+            int(v) for v in (0.5 * (colors[k].astype(np.float64) + colors[k + 1])).round()
+        )
+        polyline(img, px[k : k + 2], color, config.path_width_px)
     if px.shape[0] == 1:
         c = tuple(int(v) for v in colors[0])
-        cv2.circle(img, tuple(int(v) for v in np.round(px[0] * ONE)),
-                   config.path_width_px * ONE, c, -1, cv2.LINE_AA, SHIFT)
+        cv2.circle(
+            img,
+            tuple(int(v) for v in np.round(px[0] * ONE)),
+            config.path_width_px * ONE,
+            c,
+            -1,
+            cv2.LINE_AA,
+            SHIFT,
+        )
     _boxes(img, view, episode.ego_box(t_index)[None], EGO_FILL, EGO_EDGE)
 
 
@@ -310,21 +362,25 @@ def _scale_bar_m(px_per_m: float, max_px: float) -> float:
     return float(fits[-1] if fits else _NICE_M[0])
 
 
-def footer_bar(view: BevView, width_px: int, config: BevConfig = BevConfig(),
-               ) -> np.ndarray:  # [44, W, 3]
+def footer_bar(
+    view: BevView,
+    width_px: int,
+    config: BevConfig = BevConfig(),
+) -> np.ndarray:  # [44, W, 3]
     """Speed colour bar [m/s], legend swatches and a metres scale bar."""
     bar = np.full((44, width_px, 3), BAR, dtype=np.uint8)
     lo, hi = config.speed_range_mps
     x0, cb_w = 10, min(200, max(100, width_px // 5))
     ramp = speed_colors(np.linspace(lo, hi, cb_w), config.speed_range_mps)
-    bar[8:20, x0:x0 + cb_w] = ramp[None]
+    bar[8:20, x0 : x0 + cb_w] = ramp[None]
     step = _scale_bar_m(1.0, (hi - lo) / 2.0)
     for v in np.arange(lo, hi + 1e-9, step):
         c = x0 + int(round((v - lo) / (hi - lo) * (cb_w - 1)))
         cv2.line(bar, (c, 20), (c, 24), TEXT_DIM, 1)
         label = f'{v:g}'
-        put_text(bar, label, (min(c - text_width(label, 0.4) // 2, width_px - 10), 37), 0.4,
-                 TEXT_DIM)
+        put_text(
+            bar, label, (min(c - text_width(label, 0.4) // 2, width_px - 10), 37), 0.4, TEXT_DIM
+        )
     x = x0 + cb_w + 14
     put_text(bar, 'ego speed [m/s]', (x, 20), 0.42, TEXT)
     x += text_width('ego speed [m/s]', 0.42) + 18
@@ -347,17 +403,22 @@ def footer_bar(view: BevView, width_px: int, config: BevConfig = BevConfig(),
     for c in (right - length_px, right):
         cv2.line(bar, (c, 11), (c, 21), TEXT, 2)
     label = f'{length_m:g} m'
-    put_text(bar, label, (right - length_px // 2 - text_width(label, 0.42) // 2, 37), 0.42,
-             TEXT)
+    put_text(bar, label, (right - length_px // 2 - text_width(label, 0.42) // 2, 37), 0.42, TEXT)
     return bar
 
 
 # --- the bird's-eye view ----------------------------------------------------------------------
 
 
-def render_bev(episode: EpisodeArrays, map_: MapArrays | None, view: BevView, t_index: int,
-               agents_t_index: int | None = None, config: BevConfig = BevConfig(),
-               background: np.ndarray | None = None) -> np.ndarray:  # [h, w, 3] BGR
+def render_bev(
+    episode: EpisodeArrays,
+    map_: MapArrays | None,
+    view: BevView,
+    t_index: int,
+    agents_t_index: int | None = None,
+    config: BevConfig = BevConfig(),
+    background: np.ndarray | None = None,
+) -> np.ndarray:  # [h, w, 3] BGR
     """The map area of a bird's-eye view (no bars) at one sample.
 
     Args:
@@ -377,8 +438,9 @@ def render_bev(episode: EpisodeArrays, map_: MapArrays | None, view: BevView, t_
     agents_t = t_index if agents_t_index is None else agents_t_index
     if not 0 <= agents_t < episode.num_steps:
         raise ValueError(f'agents_t_index {agents_t} outside 0..{episode.num_steps - 1}')
-    img = (render_background(episode, map_, view, config) if background is None
-           else background.copy())
+    img = (
+        render_background(episode, map_, view, config) if background is None else background.copy()
+    )
     draw_agents(img, view, episode, agents_t, config.trails)
     draw_ego(img, view, episode, t_index, config)
     if episode.event is not None and episode.event.t_index <= t_index:
@@ -386,8 +448,9 @@ def render_bev(episode: EpisodeArrays, map_: MapArrays | None, view: BevView, t_
     return img
 
 
-def render_background(episode: EpisodeArrays, map_: MapArrays | None, view: BevView,
-                      config: BevConfig = BevConfig()) -> np.ndarray:  # [h, w, 3] BGR
+def render_background(
+    episode: EpisodeArrays, map_: MapArrays | None, view: BevView, config: BevConfig = BevConfig()
+) -> np.ndarray:  # [h, w, 3] BGR
     """What does not change over an episode: the map, the route and the goal."""
     img = np.empty((view.height_px, view.width_px, 3), dtype=np.uint8)
     img[:] = BACKGROUND
@@ -397,9 +460,14 @@ def render_background(episode: EpisodeArrays, map_: MapArrays | None, view: BevV
     return img
 
 
-def bev_image(episode: EpisodeArrays, map_: MapArrays | None, title: str,
-              config: BevConfig = BevConfig(), t_index: int | None = None,
-              agents_t_index: int | None = None) -> np.ndarray:  # [H, W, 3] uint8 BGR
+def bev_image(
+    episode: EpisodeArrays,
+    map_: MapArrays | None,
+    title: str,
+    config: BevConfig = BevConfig(),
+    t_index: int | None = None,
+    agents_t_index: int | None = None,
+) -> np.ndarray:  # [H, W, 3] uint8 BGR
     """A bird's-eye view of one episode with a title bar and a footer (legend, scale).
 
     Args:
@@ -418,22 +486,31 @@ def bev_image(episode: EpisodeArrays, map_: MapArrays | None, title: str,
     view, top = bev_layout(episode, title, config)
     t = episode.num_steps - 1 if t_index is None else t_index
     if agents_t_index is None:
-        agents_t_index = (episode.event.t_index if episode.event is not None
-                          and episode.event.t_index <= t else t)
+        agents_t_index = (
+            episode.event.t_index
+            if episode.event is not None and episode.event.t_index <= t
+            else t
+        )
     body = render_bev(episode, map_, view, t, agents_t_index, config)
-    return np.concatenate([title_bar(title, view.width_px), body,
-                           footer_bar(view, view.width_px, config)])
+    return np.concatenate(
+        [title_bar(title, view.width_px), body, footer_bar(view, view.width_px, config)]
+    )
 
 
-def bev_layout(episode: EpisodeArrays, title: str, config: BevConfig = BevConfig(),
-               ) -> tuple[BevView, int]:
+def bev_layout(
+    episode: EpisodeArrays,
+    title: str,
+    config: BevConfig = BevConfig(),
+) -> tuple[BevView, int]:
     """The view of `bev_image`'s map area and its first row in the image."""
     view = episode_view(episode, config)
     return view, title_bar(title, view.width_px).shape[0]
 
 
-def bev_from_trace(scenario: Scenario, trace: EpisodeTrace, title: str,
-                   config: BevConfig = BevConfig()) -> np.ndarray:  # [H, W, 3] uint8 BGR
+def bev_from_trace(
+    scenario: Scenario, trace: EpisodeTrace, title: str, config: BevConfig = BevConfig()
+) -> np.ndarray:  # [H, W, 3] uint8 BGR
     """`bev_image` of a simulated episode (`episode_arrays_from_trace`: agents from the log)."""
-    return bev_image(episode_arrays_from_trace(scenario, trace), map_arrays(scenario.road_map),
-                     title, config)
+    return bev_image(
+        episode_arrays_from_trace(scenario, trace), map_arrays(scenario.road_map), title, config
+    )

@@ -16,16 +16,21 @@ from training.visualize.draw import (
 )
 
 # The 2 x 3 camera grid: front row left to right, then the back row as seen facing forward.
-GRID_LAYOUT: tuple[tuple[str, ...], ...] = (('front_left', 'front', 'front_right'),
-                                            ('back_left', 'back', 'back_right'))
+GRID_LAYOUT: tuple[tuple[str, ...], ...] = (
+    ('front_left', 'front', 'front_right'),
+    ('back_left', 'back', 'back_right'),
+)
 
 
 # --- the camera grid --------------------------------------------------------------------------
 
 
-def camera_grid(images: Mapping[str, np.ndarray] | Sequence[np.ndarray] | np.ndarray,
-                names: Sequence[str] = CAMERA_NAMES, caption: str = '',
-                tile_size: tuple[int, int] | None = None) -> np.ndarray:  # [H, W, 3] BGR
+def camera_grid(
+    images: Mapping[str, np.ndarray] | Sequence[np.ndarray] | np.ndarray,
+    names: Sequence[str] = CAMERA_NAMES,
+    caption: str = '',
+    tile_size: tuple[int, int] | None = None,
+) -> np.ndarray:  # [H, W, 3] BGR
     """The six cameras in a 2 x 3 grid (`GRID_LAYOUT`), each labelled, over a caption bar.
 
     Args:
@@ -50,8 +55,9 @@ def camera_grid(images: Mapping[str, np.ndarray] | Sequence[np.ndarray] | np.nda
         by_name = {str(n): np.asarray(im) for n, im in zip(names, seq, strict=True)}
     for name, im in by_name.items():
         if im.ndim != 3 or im.shape[2] != 3 or im.dtype != np.uint8:
-            raise ValueError(f'camera {name!r}: expected [H, W, 3] uint8, got '
-                             f'{list(im.shape)} {im.dtype}')
+            raise ValueError(
+                f'camera {name!r}: expected [H, W, 3] uint8, got {list(im.shape)} {im.dtype}'
+            )
     if not by_name:
         raise ValueError('camera_grid needs at least one image')
     first = next(iter(by_name.values()))
@@ -78,8 +84,11 @@ def camera_grid(images: Mapping[str, np.ndarray] | Sequence[np.ndarray] | np.nda
     return grid
 
 
-def grid_cell(index: int, names: Sequence[str], tile_size: tuple[int, int],
-              ) -> tuple[int, int, int, int]:
+def grid_cell(
+    index: int,
+    names: Sequence[str],
+    tile_size: tuple[int, int],
+) -> tuple[int, int, int, int]:
     """Where camera `names[index]` lands in `camera_grid`: (row0, col0, row1, col1) [px]."""
     name = names[index]
     w, h = tile_size

@@ -39,20 +39,34 @@ def fixed_px(px: np.ndarray) -> np.ndarray:  # [..., 2] float -> int32 with SHIF
     return np.round(np.asarray(px) * ONE).astype(np.int32)
 
 
-def polyline(img: np.ndarray, px: np.ndarray, color: Color, thickness: int,
-             closed: bool = False) -> None:
+def polyline(
+    img: np.ndarray, px: np.ndarray, color: Color, thickness: int, closed: bool = False
+) -> None:
     """An anti-aliased sub-pixel polyline through `px` [P, 2], in place."""
     cv2.polylines(img, [fixed_px(px)], closed, color, thickness, cv2.LINE_AA, SHIFT)
 
 
-def put_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, color: Color,
-             thickness: int = 1) -> None:
+def put_text(
+    img: np.ndarray,
+    text: str,
+    org: tuple[int, int],
+    scale: float,
+    color: Color,
+    thickness: int = 1,
+) -> None:
     """Anti-aliased text with its baseline's left end at `org`, in place."""
     cv2.putText(img, text, org, FONT, scale, color, thickness, cv2.LINE_AA)
 
 
-def put_label(img: np.ndarray, text: str, org: tuple[int, int], scale: float, color: Color,
-              thickness: int = 1, pad: int = 3) -> None:
+def put_label(
+    img: np.ndarray,
+    text: str,
+    org: tuple[int, int],
+    scale: float,
+    color: Color,
+    thickness: int = 1,
+    pad: int = 3,
+) -> None:
     """Text on a filled dark box; `org` is the box's top-left corner."""
     (tw, th), base = cv2.getTextSize(text, FONT, scale, thickness)
     x, y = org

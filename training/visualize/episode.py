@@ -21,8 +21,11 @@ from training.driving_metrics import EpisodeLog
 
 # The events that fail an episode (`gsdrive_sim.core.sim.EPISODE_EVENTS`) -> marker label.
 FAILURE_LABELS: dict[str, str] = {
-    'collided_dynamic': 'collision', 'collided_static': 'collision (static)',
-    'off_road': 'off road', 'deviated': 'off route', 'wrong_way': 'wrong way',
+    'collided_dynamic': 'collision',
+    'collided_static': 'collision (static)',
+    'off_road': 'off road',
+    'deviated': 'off route',
+    'wrong_way': 'wrong way',
 }
 
 
@@ -53,14 +56,14 @@ class MapArrays:
         lanes = tuple(np.asarray(c, dtype=np.float64) for c in self.lane_centrelines)
         for i, c in enumerate(lanes):
             if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 2:
-                raise ValueError(f'lane centreline {i} must be [P >= 2, 2], got '
-                                 f'{list(c.shape)}')
+                raise ValueError(f'lane centreline {i} must be [P >= 2, 2], got {list(c.shape)}')
         junction = np.asarray(self.lane_in_junction, dtype=bool).reshape(-1)
         if junction.size == 0:
             junction = np.zeros(len(lanes), dtype=bool)
         if junction.shape != (len(lanes),):
-            raise ValueError(f'lane_in_junction must be [{len(lanes)}], got '
-                             f'{list(junction.shape)}')
+            raise ValueError(
+                f'lane_in_junction must be [{len(lanes)}], got {list(junction.shape)}'
+            )
         obs = np.asarray(self.obstacle_boxes, dtype=np.float64)
         if obs.ndim != 2 or obs.shape[1] != 5:
             raise ValueError(f'obstacle_boxes must be [O, 5], got {list(obs.shape)}')
@@ -124,8 +127,10 @@ class EpisodeArrays:
         yaw = np.asarray(self.ego_yaw_rad, dtype=np.float64).reshape(-1)
         speed = np.asarray(self.speed_mps, dtype=np.float64).reshape(-1)
         if yaw.shape != (n,) or speed.shape != (n,):
-            raise ValueError(f'ego_yaw_rad and speed_mps must be [{n}], got '
-                             f'{list(yaw.shape)} and {list(speed.shape)}')
+            raise ValueError(
+                f'ego_yaw_rad and speed_mps must be [{n}], got '
+                f'{list(yaw.shape)} and {list(speed.shape)}'
+            )
         if not (np.isfinite(xy).all() and np.isfinite(yaw).all() and np.isfinite(speed).all()):
             raise ValueError('the ego path has NaN/inf')
         route = np.asarray(self.route_xy, dtype=np.float64)
@@ -140,11 +145,15 @@ class EpisodeArrays:
             boxes = np.asarray(self.agent_boxes, dtype=np.float64)
             if boxes.ndim != 3 or boxes.shape[0] != n or boxes.shape[2] != 5:
                 raise ValueError(f'agent_boxes must be [{n}, A, 5], got {list(boxes.shape)}')
-            valid = (np.ones(boxes.shape[:2], dtype=bool) if self.agent_valid is None
-                     else np.asarray(self.agent_valid, dtype=bool))
+            valid = (
+                np.ones(boxes.shape[:2], dtype=bool)
+                if self.agent_valid is None
+                else np.asarray(self.agent_valid, dtype=bool)
+            )
             if valid.shape != boxes.shape[:2]:
-                raise ValueError(f'agent_valid must be {list(boxes.shape[:2])}, got '
-                                 f'{list(valid.shape)}')
+                raise ValueError(
+                    f'agent_valid must be {list(boxes.shape[:2])}, got {list(valid.shape)}'
+                )
             set_(self, 'agent_boxes', boxes)
             set_(self, 'agent_valid', valid & np.isfinite(boxes).all(-1))
         if self.event is not None and not 0 <= self.event.t_index < n:
@@ -160,8 +169,15 @@ class EpisodeArrays:
         x, y = self.ego_xy_m[t_index]
         yaw = float(self.ego_yaw_rad[t_index])
         off = self.ego_box_offset_m
-        return np.array([x + off * math.cos(yaw), y + off * math.sin(yaw),
-                         self.ego_size_m[0], self.ego_size_m[1], yaw])
+        return np.array(
+            [
+                x + off * math.cos(yaw),
+                y + off * math.sin(yaw),
+                self.ego_size_m[0],
+                self.ego_size_m[1],
+                yaw,
+            ]
+        )
 
 
 # --- from the simulator and from logs ---------------------------------------------------------
@@ -174,12 +190,16 @@ def map_arrays(road_map: RoadMap) -> MapArrays:
         drivable_polygons=road_map.drivable_polygons,
         lane_centrelines=tuple(ln.centreline for ln in road_map.lanes),
         lane_in_junction=np.array([ln.in_junction for ln in road_map.lanes], dtype=bool),
-        obstacle_boxes=np.stack([obs[:, 0], obs[:, 1], obs[:, 3], obs[:, 4], obs[:, 6]],
-                                axis=1).reshape(-1, 5))
+        obstacle_boxes=np.stack(
+            [obs[:, 0], obs[:, 1], obs[:, 3], obs[:, 4], obs[:, 6]], axis=1
+        ).reshape(-1, 5),
+    )
 
 
-def scenario_agent_boxes(scenario: Scenario, t_indices: np.ndarray,  # [T] int
-                         ) -> tuple[np.ndarray, np.ndarray]:  # [T, A, 5], [T, A] bool
+def scenario_agent_boxes(
+    scenario: Scenario,
+    t_indices: np.ndarray,  # [T] int
+) -> tuple[np.ndarray, np.ndarray]:  # [T, A, 5], [T, A] bool
     """The agents' logged boxes at sim steps (clamped to the log's length).
 
     This is where the log-replay simulator puts them. With reactive agents the simulator
@@ -193,9 +213,13 @@ def scenario_agent_boxes(scenario: Scenario, t_indices: np.ndarray,  # [T] int
     return boxes, scenario.log_valid[t].astype(bool)
 
 
-def failure_event(outcome: str, episode: EpisodeArrays, t_index: int,
-                  map_: MapArrays | None = None, road_map: RoadMap | None = None,
-                  ) -> BevEvent | None:
+def failure_event(
+    outcome: str,
+    episode: EpisodeArrays,
+    t_index: int,
+    map_: MapArrays | None = None,
+    road_map: RoadMap | None = None,
+) -> BevEvent | None:
     """The marker of a failed episode (None for 'route_complete', 'time_limit', ...).
 
     It sits between the ego box and the nearest agent (a collision) or obstacle (a static
@@ -237,24 +261,37 @@ def episode_arrays_from_trace(scenario: Scenario, trace: EpisodeTrace) -> Episod
     boxes, valid = scenario_agent_boxes(scenario, np.arange(n))
     route = np.asarray(trace.route_xy, dtype=np.float64)
     s = scenario.route_s_m
-    goal = (float(np.interp(scenario.goal_s_m, s, route[:, 0])),
-            float(np.interp(scenario.goal_s_m, s, route[:, 1])))
+    goal = (
+        float(np.interp(scenario.goal_s_m, s, route[:, 0])),
+        float(np.interp(scenario.goal_s_m, s, route[:, 1])),
+    )
     veh = scenario.config.vehicle
     dt = float(trace.t_s[1] - trace.t_s[0]) if n > 1 else 0.5
     episode = EpisodeArrays(
-        ego_xy_m=np.stack([trace.x_m, trace.y_m], axis=1), ego_yaw_rad=trace.yaw_rad,
-        speed_mps=trace.speed_mps, route_xy=route, agent_boxes=boxes, agent_valid=valid,
-        goal_xy_m=goal, ego_size_m=(veh.length_m, veh.width_m),
-        ego_box_offset_m=veh.box_offset_m, dt_s=dt)
-    event = failure_event(trace.outcome, episode, n - 1, map_arrays(scenario.road_map),
-                          scenario.road_map)
+        ego_xy_m=np.stack([trace.x_m, trace.y_m], axis=1),
+        ego_yaw_rad=trace.yaw_rad,
+        speed_mps=trace.speed_mps,
+        route_xy=route,
+        agent_boxes=boxes,
+        agent_valid=valid,
+        goal_xy_m=goal,
+        ego_size_m=(veh.length_m, veh.width_m),
+        ego_box_offset_m=veh.box_offset_m,
+        dt_s=dt,
+    )
+    event = failure_event(
+        trace.outcome, episode, n - 1, map_arrays(scenario.road_map), scenario.road_map
+    )
     return replace(episode, event=event)
 
 
-def episode_arrays_from_log(log: EpisodeLog, route_xy: np.ndarray | None = None,
-                            agent_boxes: np.ndarray | None = None,
-                            agent_valid: np.ndarray | None = None,
-                            vehicle: VehicleParams | None = None) -> EpisodeArrays:
+def episode_arrays_from_log(
+    log: EpisodeLog,
+    route_xy: np.ndarray | None = None,
+    agent_boxes: np.ndarray | None = None,
+    agent_valid: np.ndarray | None = None,
+    vehicle: VehicleParams | None = None,
+) -> EpisodeArrays:
     """An `EpisodeLog` (e.g. `episode_log_from_mcap`) as drawing arrays.
 
     Args:
@@ -273,11 +310,16 @@ def episode_arrays_from_log(log: EpisodeLog, route_xy: np.ndarray | None = None,
         raise ValueError('the log has no route: pass route_xy')
     n = log.t_s.shape[0]
     episode = EpisodeArrays(
-        ego_xy_m=np.stack([log.x_m, log.y_m], axis=1), ego_yaw_rad=log.yaw_rad,
-        speed_mps=log.speed_mps, route_xy=route, agent_boxes=agent_boxes,
-        agent_valid=agent_valid, ego_size_m=(vehicle.length_m, vehicle.width_m),
+        ego_xy_m=np.stack([log.x_m, log.y_m], axis=1),
+        ego_yaw_rad=log.yaw_rad,
+        speed_mps=log.speed_mps,
+        route_xy=route,
+        agent_boxes=agent_boxes,
+        agent_valid=agent_valid,
+        ego_size_m=(vehicle.length_m, vehicle.width_m),
         ego_box_offset_m=vehicle.box_offset_m,
-        dt_s=float(np.median(np.diff(log.t_s))) if n > 1 else 0.5)
+        dt_s=float(np.median(np.diff(log.t_s))) if n > 1 else 0.5,
+    )
     for name, outcome in (('collided', 'collided_dynamic'), ('off_road', 'off_road')):
         flags = getattr(log, name)
         if flags is not None and flags.ndim == 1 and flags.any():
@@ -286,23 +328,27 @@ def episode_arrays_from_log(log: EpisodeLog, route_xy: np.ndarray | None = None,
     return episode
 
 
-def boxes_ego_to_world(center_xy_m: np.ndarray,  # [N, 2] ego frame
-                       size_lw_m: np.ndarray,  # [N, 2] (length, width)
-                       yaw_rad: np.ndarray,  # [N] ego frame
-                       ego_xy_m: np.ndarray,  # [2] world, rear axle
-                       ego_yaw_rad: float) -> np.ndarray:  # [N, 5] world boxes
+def boxes_ego_to_world(
+    center_xy_m: np.ndarray,  # [N, 2] ego frame
+    size_lw_m: np.ndarray,  # [N, 2] (length, width)
+    yaw_rad: np.ndarray,  # [N] ego frame
+    ego_xy_m: np.ndarray,  # [2] world, rear axle
+    ego_yaw_rad: float,
+) -> np.ndarray:  # [N, 5] world boxes
     """Detections (ego frame) as world footprints (cx, cy, length, width, yaw)."""
     c, s = math.cos(ego_yaw_rad), math.sin(ego_yaw_rad)
     p = np.asarray(center_xy_m, dtype=np.float64).reshape(-1, 2)
     x = ego_xy_m[0] + c * p[:, 0] - s * p[:, 1]
     y = ego_xy_m[1] + s * p[:, 0] + c * p[:, 1]
     lw = np.asarray(size_lw_m, dtype=np.float64).reshape(-1, 2)
-    return np.stack([x, y, lw[:, 0], lw[:, 1], np.asarray(yaw_rad).reshape(-1) + ego_yaw_rad],
-                    axis=1)
+    return np.stack(
+        [x, y, lw[:, 0], lw[:, 1], np.asarray(yaw_rad).reshape(-1) + ego_yaw_rad], axis=1
+    )
 
 
-def track_boxes(frames: Sequence[tuple[np.ndarray, np.ndarray]],  # T x ([N_t], [N_t, 5])
-                ) -> tuple[np.ndarray, np.ndarray]:  # [T, A, 5], [T, A] bool
+def track_boxes(
+    frames: Sequence[tuple[np.ndarray, np.ndarray]],  # T x ([N_t], [N_t, 5])
+) -> tuple[np.ndarray, np.ndarray]:  # [T, A, 5], [T, A] bool
     """Per-frame detections (track ids, world boxes) as one array per track id.
 
     Tracks are the sorted union of the ids; a track absent from a frame is invalid there.
@@ -327,8 +373,10 @@ def trace_title(scenario: Scenario, trace: EpisodeTrace, method: str) -> str:
     end = int(np.argmin(np.linalg.norm(route - [trace.x_m[-1], trace.y_m[-1]], axis=1)))
     goal = scenario.goal_s_m - s[start]
     progress = s[end] - s[start]
-    return (f'seed {scenario.seed}  |  {method}  |  {trace.outcome}  |  '
-            f'{trace.t_s.shape[0] - 1} steps ({trace.t_s[-1]:.1f} s of '
-            f'{scenario.time_limit_steps * (trace.t_s[1] - trace.t_s[0]):.0f})  |  '
-            f'progress {progress:.0f} / {goal:.0f} m  |  mean speed '
-            f'{trace.speed_mps.mean():.1f} m/s  |  return {trace.episode_return:.2f}')
+    return (
+        f'seed {scenario.seed}  |  {method}  |  {trace.outcome}  |  '
+        f'{trace.t_s.shape[0] - 1} steps ({trace.t_s[-1]:.1f} s of '
+        f'{scenario.time_limit_steps * (trace.t_s[1] - trace.t_s[0]):.0f})  |  '
+        f'progress {progress:.0f} / {goal:.0f} m  |  mean speed '
+        f'{trace.speed_mps.mean():.1f} m/s  |  return {trace.episode_return:.2f}'
+    )

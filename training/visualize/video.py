@@ -92,8 +92,14 @@ class EpisodeVideo:
         config: Rate, codec and layout.
     """
 
-    def __init__(self, path: str | Path, episode: EpisodeArrays, map_: MapArrays | None,
-                 title: str, config: VideoConfig = VideoConfig()) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        episode: EpisodeArrays,
+        map_: MapArrays | None,
+        title: str,
+        config: VideoConfig = VideoConfig(),
+    ) -> None:
         self.path = Path(path)
         self.episode = episode
         self.map = map_
@@ -107,21 +113,32 @@ class EpisodeVideo:
     def __enter__(self) -> EpisodeVideo:
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         self.close()
 
-    def frame(self, images: Mapping[str, np.ndarray] | Sequence[np.ndarray] | np.ndarray
-              | None, t_index: int, names: Sequence[str] = CAMERA_NAMES,
-              caption: str | None = None) -> np.ndarray:  # [H, W, 3] uint8 BGR, even sizes
+    def frame(
+        self,
+        images: Mapping[str, np.ndarray] | Sequence[np.ndarray] | np.ndarray | None,
+        t_index: int,
+        names: Sequence[str] = CAMERA_NAMES,
+        caption: str | None = None,
+    ) -> np.ndarray:  # [H, W, 3] uint8 BGR, even sizes
         """One frame: the camera grid (if images) above a title bar (the video's title, then
         the caption) and the bird's-eye view at t_index."""
         ep, cfg = self.episode, self.config
         if not 0 <= t_index < ep.num_steps:
             raise ValueError(f't_index {t_index} outside 0..{ep.num_steps - 1}')
         t_s = t_index * ep.dt_s
-        text = caption if caption is not None else (
-            f'step {t_index}  t = {t_s:.1f} s  v = {ep.speed_mps[t_index]:.1f} m/s')
+        text = (
+            caption
+            if caption is not None
+            else (f'step {t_index}  t = {t_s:.1f} s  v = {ep.speed_mps[t_index]:.1f} m/s')
+        )
         parts = [] if images is None else [camera_grid(images, names)]
         width = parts[0].shape[1] if parts else cfg.bev.max_size_px[0]
         head = title_bar(f'{self.title}\n{text}', width)
@@ -132,15 +149,19 @@ class EpisodeVideo:
         parts += [head, body, footer_bar(view, width, cfg.bev)]
         return even_size(np.concatenate(parts))
 
-    def _frame_view(self, t_index: int, size_px: tuple[int, int],
-                    ) -> tuple[BevView, np.ndarray | None]:
+    def _frame_view(
+        self,
+        t_index: int,
+        size_px: tuple[int, int],
+    ) -> tuple[BevView, np.ndarray | None]:
         """The bird's-eye view of a frame, and its background when it can be reused."""
         cfg, ep = self.config, self.episode
         if cfg.follow_m is None:
-            if self._fixed is None or (self._fixed[0].width_px,
-                                       self._fixed[0].height_px) != size_px:
-                view = episode_view(ep, replace(cfg.bev, max_size_px=size_px,
-                                                min_size_px=size_px))
+            if (
+                self._fixed is None
+                or (self._fixed[0].width_px, self._fixed[0].height_px) != size_px
+            ):
+                view = episode_view(ep, replace(cfg.bev, max_size_px=size_px, min_size_px=size_px))
                 self._fixed = view, render_background(ep, self.map, view, cfg.bev)
             return self._fixed
         yaw = float(ep.ego_yaw_rad[t_index])
@@ -148,9 +169,13 @@ class EpisodeVideo:
         centre = ep.ego_xy_m[t_index] + ahead * np.array([math.cos(yaw), math.sin(yaw)])
         return follow_view(centre, cfg.follow_m, size_px), None
 
-    def add_frame(self, images: Mapping[str, np.ndarray] | Sequence[np.ndarray] | np.ndarray
-                  | None, t_index: int, names: Sequence[str] = CAMERA_NAMES,
-                  caption: str | None = None) -> None:
+    def add_frame(
+        self,
+        images: Mapping[str, np.ndarray] | Sequence[np.ndarray] | np.ndarray | None,
+        t_index: int,
+        names: Sequence[str] = CAMERA_NAMES,
+        caption: str | None = None,
+    ) -> None:
         """Write the frame of step t_index (`frames_per_step` times).
 
         Args:
@@ -163,15 +188,19 @@ class EpisodeVideo:
         size = (img.shape[1], img.shape[0])
         if self._writer is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*self.config.fourcc),
-                                     self.config.fps, size)
+            writer = cv2.VideoWriter(
+                str(self.path), cv2.VideoWriter_fourcc(*self.config.fourcc), self.config.fps, size
+            )
             if not writer.isOpened():
-                raise ValueError(f'OpenCV cannot write {self.path} with fourcc '
-                                 f'{self.config.fourcc!r}')
+                raise ValueError(
+                    f'OpenCV cannot write {self.path} with fourcc {self.config.fourcc!r}'
+                )
             self._writer, self.frame_size = writer, size
         elif size != self.frame_size:
-            raise ValueError(f'frame of step {t_index} is {size[0]}x{size[1]}, the video '
-                             f'{self.frame_size[0]}x{self.frame_size[1]}')
+            raise ValueError(
+                f'frame of step {t_index} is {size[0]}x{size[1]}, the video '
+                f'{self.frame_size[0]}x{self.frame_size[1]}'
+            )
         for _ in range(self.config.frames_per_step):
             self._writer.write(img)
         self.frames_written += self.config.frames_per_step

@@ -20,8 +20,10 @@ setup(
     zip_safe=True,
     maintainer='GSDrive-ROS developers',
     maintainer_email='gsdrive@example.com',
-    description=('GSDrive policy: lift-splat BEV, OT-guided flow-matching multi-mode trajectory '
-                 'head with CFG, anchor-logit and residual action heads, and the policy node.'),
+    description=(
+        'GSDrive policy: lift-splat BEV, OT-guided flow-matching multi-mode trajectory '
+        'head with CFG, anchor-logit and residual action heads, and the policy node.'
+    ),
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

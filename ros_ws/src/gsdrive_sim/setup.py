@@ -20,8 +20,10 @@ setup(
     zip_safe=False,
     maintainer='GSDrive-ROS developers',
     maintainer_email='gsdrive@example.com',
-    description=('GSDrive simulator: 3D Gaussian Splatting street scenes rendered to six cameras, '
-                 'driving dynamics, rewards, probing, and the sim node.'),
+    description=(
+        'GSDrive simulator: 3D Gaussian Splatting street scenes rendered to six cameras, '
+        'driving dynamics, rewards, probing, and the sim node.'
+    ),
     license='Apache-2.0',
     entry_points={
         'console_scripts': [

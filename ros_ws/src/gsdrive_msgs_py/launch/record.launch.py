@@ -12,12 +12,23 @@ from launch_ros.actions import Node
 
 
 def generate_launch_description() -> LaunchDescription:
-    return LaunchDescription([
-        DeclareLaunchArgument('namespace', default_value='/gsdrive'),
-        DeclareLaunchArgument('output', default_value=''),
-        DeclareLaunchArgument('source', default_value='live'),
-        Node(package='gsdrive_msgs_py', executable='record', name='gsdrive_record',
-             namespace=LaunchConfiguration('namespace'), output='screen',
-             parameters=[{'output': LaunchConfiguration('output'),
-                          'source': LaunchConfiguration('source')}]),
-    ])
+    return LaunchDescription(
+        [
+            DeclareLaunchArgument('namespace', default_value='/gsdrive'),
+            DeclareLaunchArgument('output', default_value=''),
+            DeclareLaunchArgument('source', default_value='live'),
+            Node(
+                package='gsdrive_msgs_py',
+                executable='record',
+                name='gsdrive_record',
+                namespace=LaunchConfiguration('namespace'),
+                output='screen',
+                parameters=[
+                    {
+                        'output': LaunchConfiguration('output'),
+                        'source': LaunchConfiguration('source'),
+                    }
+                ],
+            ),
+        ]
+    )

@@ -17,24 +17,43 @@ from launch_ros.actions import Node
 
 
 def generate_launch_description() -> LaunchDescription:
-    return LaunchDescription([
-        DeclareLaunchArgument('input'),
-        DeclareLaunchArgument('rate', default_value='1.0'),
-        DeclareLaunchArgument('loop', default_value='false'),
-        DeclareLaunchArgument('namespace', default_value='/gsdrive'),
-        DeclareLaunchArgument('topics', default_value="['']",
-                              description='Replay only these recorded topics (empty: all)'),
-        DeclareLaunchArgument('exclude', default_value="['']",
-                              description='Regular expressions of topics not to replay'),
-        DeclareLaunchArgument('include_policy_outputs', default_value='false',
-                              description='Also replay the recorded <namespace>/policy/...'),
-        Node(package='gsdrive_msgs_py', executable='replay', name='gsdrive_replay',
-             namespace=LaunchConfiguration('namespace'), output='screen',
-             parameters=[{'input': LaunchConfiguration('input'),
-                          'rate': LaunchConfiguration('rate'),
-                          'loop': LaunchConfiguration('loop'),
-                          'topics': LaunchConfiguration('topics'),
-                          'exclude': LaunchConfiguration('exclude'),
-                          'include_policy_outputs':
-                              LaunchConfiguration('include_policy_outputs')}]),
-    ])
+    return LaunchDescription(
+        [
+            DeclareLaunchArgument('input'),
+            DeclareLaunchArgument('rate', default_value='1.0'),
+            DeclareLaunchArgument('loop', default_value='false'),
+            DeclareLaunchArgument('namespace', default_value='/gsdrive'),
+            DeclareLaunchArgument(
+                'topics',
+                default_value="['']",
+                description='Replay only these recorded topics (empty: all)',
+            ),
+            DeclareLaunchArgument(
+                'exclude',
+                default_value="['']",
+                description='Regular expressions of topics not to replay',
+            ),
+            DeclareLaunchArgument(
+                'include_policy_outputs',
+                default_value='false',
+                description='Also replay the recorded <namespace>/policy/...',
+            ),
+            Node(
+                package='gsdrive_msgs_py',
+                executable='replay',
+                name='gsdrive_replay',
+                namespace=LaunchConfiguration('namespace'),
+                output='screen',
+                parameters=[
+                    {
+                        'input': LaunchConfiguration('input'),
+                        'rate': LaunchConfiguration('rate'),
+                        'loop': LaunchConfiguration('loop'),
+                        'topics': LaunchConfiguration('topics'),
+                        'exclude': LaunchConfiguration('exclude'),
+                        'include_policy_outputs': LaunchConfiguration('include_policy_outputs'),
+                    }
+                ],
+            ),
+        ]
+    )

@@ -15,13 +15,27 @@ from launch_ros.actions import Node
 
 
 def generate_launch_description() -> LaunchDescription:
-    return LaunchDescription([
-        DeclareLaunchArgument('checkpoint', default_value='',
-                              description='Policy checkpoint (empty: the shipped policy)'),
-        DeclareLaunchArgument('namespace', default_value='/gsdrive'),
-        DeclareLaunchArgument('calibration_yaml', default_value=''),
-        Node(package='gsdrive_policy', executable='policy_node', name='gsdrive_policy',
-             namespace=LaunchConfiguration('namespace'), output='screen',
-             parameters=[{'checkpoint': LaunchConfiguration('checkpoint'),
-                          'calibration_yaml': LaunchConfiguration('calibration_yaml')}]),
-    ])
+    return LaunchDescription(
+        [
+            DeclareLaunchArgument(
+                'checkpoint',
+                default_value='',
+                description='Policy checkpoint (empty: the shipped policy)',
+            ),
+            DeclareLaunchArgument('namespace', default_value='/gsdrive'),
+            DeclareLaunchArgument('calibration_yaml', default_value=''),
+            Node(
+                package='gsdrive_policy',
+                executable='policy_node',
+                name='gsdrive_policy',
+                namespace=LaunchConfiguration('namespace'),
+                output='screen',
+                parameters=[
+                    {
+                        'checkpoint': LaunchConfiguration('checkpoint'),
+                        'calibration_yaml': LaunchConfiguration('calibration_yaml'),
+                    }
+                ],
+            ),
+        ]
+    )

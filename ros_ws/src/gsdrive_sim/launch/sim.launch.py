@@ -19,17 +19,31 @@ TF_INTO_NAMESPACE = [('/tf', 'tf'), ('/tf_static', 'tf_static')]
 
 
 def generate_launch_description() -> LaunchDescription:
-    common = dict(package='gsdrive_sim', executable='sim_node', name='gsdrive_sim',
-                  namespace=LaunchConfiguration('namespace'), output='screen',
-                  parameters=[{'scenario_seed': LaunchConfiguration('scenario_seed'),
-                               'mode': LaunchConfiguration('mode')}])
+    common = dict(
+        package='gsdrive_sim',
+        executable='sim_node',
+        name='gsdrive_sim',
+        namespace=LaunchConfiguration('namespace'),
+        output='screen',
+        parameters=[
+            {
+                'scenario_seed': LaunchConfiguration('scenario_seed'),
+                'mode': LaunchConfiguration('mode'),
+            }
+        ],
+    )
     tf_in_ns = LaunchConfiguration('tf_in_namespace')
-    return LaunchDescription([
-        DeclareLaunchArgument('namespace', default_value='/gsdrive'),
-        DeclareLaunchArgument('scenario_seed', default_value='0'),
-        DeclareLaunchArgument('mode', default_value='lockstep'),
-        DeclareLaunchArgument('tf_in_namespace', default_value='false',
-                              description='Remap /tf and /tf_static into the namespace'),
-        Node(**common, condition=UnlessCondition(tf_in_ns)),
-        Node(**common, condition=IfCondition(tf_in_ns), remappings=TF_INTO_NAMESPACE),
-    ])
+    return LaunchDescription(
+        [
+            DeclareLaunchArgument('namespace', default_value='/gsdrive'),
+            DeclareLaunchArgument('scenario_seed', default_value='0'),
+            DeclareLaunchArgument('mode', default_value='lockstep'),
+            DeclareLaunchArgument(
+                'tf_in_namespace',
+                default_value='false',
+                description='Remap /tf and /tf_static into the namespace',
+            ),
+            Node(**common, condition=UnlessCondition(tf_in_ns)),
+            Node(**common, condition=IfCondition(tf_in_ns), remappings=TF_INTO_NAMESPACE),
+        ]
+    )

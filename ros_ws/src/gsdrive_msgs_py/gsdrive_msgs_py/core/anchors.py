@@ -76,11 +76,14 @@ class AnchorGrid:
     num_y: int = 61
 
     def __post_init__(self) -> None:
-        for lo, hi, n, axis in ((self.x_min_m, self.x_max_m, self.num_x, 'x'),
-                                (self.y_min_m, self.y_max_m, self.num_y, 'y')):
+        for lo, hi, n, axis in (
+            (self.x_min_m, self.x_max_m, self.num_x, 'x'),
+            (self.y_min_m, self.y_max_m, self.num_y, 'y'),
+        ):
             if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-                raise ValueError(f'anchor grid {axis} range must be finite and increasing: '
-                                 f'[{lo}, {hi}]')
+                raise ValueError(
+                    f'anchor grid {axis} range must be finite and increasing: [{lo}, {hi}]'
+                )
             if n < 2:
                 raise ValueError(f'anchor grid needs >= 2 anchors on {axis}, got {n}')
 
@@ -103,8 +106,10 @@ class AnchorGrid:
     @property
     def hash(self) -> str:
         """Stable 16-hex-digit hash of the grid definition."""
-        canon = json.dumps({k: (round(v, 9) if isinstance(v, float) else v)
-                            for k, v in asdict(self).items()}, sort_keys=True)
+        canon = json.dumps(
+            {k: (round(v, 9) if isinstance(v, float) else v) for k, v in asdict(self).items()},
+            sort_keys=True,
+        )
         return hashlib.sha256(canon.encode()).hexdigest()[:16]
 
     def waypoint(self, index_x: int, index_y: int) -> tuple[float, float]:
@@ -118,11 +123,17 @@ class AnchorGrid:
     def check_index_array(self, index_xy: np.ndarray) -> None:  # [..., 2] int
         """Raise ValueError unless every pair (x, y) of `index_xy` is on the grid."""
         idx = np.asarray(index_xy)
-        if idx.size and (idx.shape[-1] != 2 or idx.dtype.kind not in 'iu'
-                         or idx[..., 0].min() < 0 or idx[..., 0].max() >= self.num_x
-                         or idx[..., 1].min() < 0 or idx[..., 1].max() >= self.num_y):
-            raise ValueError(f'anchor indices {idx.tolist()} outside the {self.num_x}x'
-                             f'{self.num_y} grid')
+        if idx.size and (
+            idx.shape[-1] != 2
+            or idx.dtype.kind not in 'iu'
+            or idx[..., 0].min() < 0
+            or idx[..., 0].max() >= self.num_x
+            or idx[..., 1].min() < 0
+            or idx[..., 1].max() >= self.num_y
+        ):
+            raise ValueError(
+                f'anchor indices {idx.tolist()} outside the {self.num_x}x{self.num_y} grid'
+            )
 
     def waypoints(self, index_xy: np.ndarray) -> np.ndarray:  # [..., 2] int -> [..., 2] m
         """The waypoints (x, y) [m] that anchor index pairs name (checked): the one index ->
@@ -148,15 +159,22 @@ class AnchorGrid:
     @classmethod
     def from_dict(cls, data: dict) -> AnchorGrid:
         try:
-            return cls(float(data['x_min_m']), float(data['x_max_m']), int(data['num_x']),
-                       float(data['y_min_m']), float(data['y_max_m']), int(data['num_y']))
+            return cls(
+                float(data['x_min_m']),
+                float(data['x_max_m']),
+                int(data['num_x']),
+                float(data['y_min_m']),
+                float(data['y_max_m']),
+                int(data['num_y']),
+            )
         except (KeyError, TypeError) as exc:
             raise ValueError(f'malformed anchor grid description: missing or bad {exc}') from exc
 
 
 DEFAULT_ANCHOR_GRID = AnchorGrid()
-RELEASE_ANCHOR_GRID = AnchorGrid(x_min_m=-0.65, x_max_m=10.1, num_x=9, y_min_m=-4.2,
-                                 y_max_m=3.5, num_y=9)
+RELEASE_ANCHOR_GRID = AnchorGrid(
+    x_min_m=-0.65, x_max_m=10.1, num_x=9, y_min_m=-4.2, y_max_m=3.5, num_y=9
+)
 ANCHOR_GRIDS = {'default': DEFAULT_ANCHOR_GRID, 'release': RELEASE_ANCHOR_GRID}
 
 
@@ -169,4 +187,5 @@ def check_grid_hash(received: str, expected: AnchorGrid, what: str) -> None:
     if received != expected.hash:
         raise AnchorGridMismatch(
             f'{what} uses anchor grid {received!r}, expected {expected.hash!r} '
-            f'({expected.num_x}x{expected.num_y})')
+            f'({expected.num_x}x{expected.num_y})'
+        )

@@ -17,26 +17,31 @@ from torch import Tensor
 from gsdrive_msgs_py.core.anchors import AnchorGrid
 
 
-def anchor_tensors(grid: AnchorGrid, dtype: torch.dtype = torch.float64,
-                   device: torch.device | str | None = None) -> tuple[Tensor, Tensor]:
+def anchor_tensors(
+    grid: AnchorGrid, dtype: torch.dtype = torch.float64, device: torch.device | str | None = None
+) -> tuple[Tensor, Tensor]:
     """The grid's anchors ([num_x], [num_y], metres) as tensors."""
-    return (torch.as_tensor(grid.anchors_x, dtype=dtype, device=device),
-            torch.as_tensor(grid.anchors_y, dtype=dtype, device=device))
+    return (
+        torch.as_tensor(grid.anchors_x, dtype=dtype, device=device),
+        torch.as_tensor(grid.anchors_y, dtype=dtype, device=device),
+    )
 
 
-def anchor_waypoints(anchors_x: Tensor,  # [num_x]
-                     anchors_y: Tensor,  # [num_y]
-                     index_xy: Tensor,  # [..., 2] int64 anchor indices (x, y), on the grid
-                     ) -> Tensor:  # [..., 2] ego-frame waypoints [m]
+def anchor_waypoints(
+    anchors_x: Tensor,  # [num_x]
+    anchors_y: Tensor,  # [num_y]
+    index_xy: Tensor,  # [..., 2] int64 anchor indices (x, y), on the grid
+) -> Tensor:  # [..., 2] ego-frame waypoints [m]
     """The waypoints that in-grid anchor index pairs name (unchecked: see
     `check_anchor_indices`)."""
     return torch.stack([anchors_x[index_xy[..., 0]], anchors_y[index_xy[..., 1]]], dim=-1)
 
 
-def nearest_anchors(anchors_x: Tensor,  # [num_x]
-                    anchors_y: Tensor,  # [num_y]
-                    waypoint_xy: Tensor,  # [..., 2] ego frame [m]
-                    ) -> Tensor:  # [..., 2] int64 anchor indices (x, y)
+def nearest_anchors(
+    anchors_x: Tensor,  # [num_x]
+    anchors_y: Tensor,  # [num_y]
+    waypoint_xy: Tensor,  # [..., 2] ego frame [m]
+) -> Tensor:  # [..., 2] int64 anchor indices (x, y)
     """The anchor pair nearest to waypoints on each axis (the edge anchor outside the box)."""
     ix = (waypoint_xy[..., 0:1] - anchors_x).abs().argmin(-1)
     iy = (waypoint_xy[..., 1:2] - anchors_y).abs().argmin(-1)

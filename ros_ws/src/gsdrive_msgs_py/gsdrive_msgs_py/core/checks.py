@@ -13,5 +13,4 @@ def require_finite(obj: object, names: Iterable[str], *, positive: bool) -> None
         v = getattr(obj, name)
         if not (math.isfinite(v) and (v > 0 if positive else v >= 0)):
             bound = '> 0' if positive else '>= 0'
-            raise ValueError(f'{type(obj).__name__}.{name} must be finite and {bound}, '
-                             f'got {v}')
+            raise ValueError(f'{type(obj).__name__}.{name} must be finite and {bound}, got {v}')

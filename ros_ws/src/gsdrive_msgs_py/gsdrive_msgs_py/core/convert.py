@@ -42,8 +42,9 @@ def stamp_to_ns(stamp: Any) -> int:
 def check_frame(msg: Any, expected_frame: str | None, what: str) -> None:
     """Raise FrameMismatch when msg.header.frame_id differs from `expected_frame`."""
     if expected_frame is not None and msg.header.frame_id != expected_frame:
-        raise FrameMismatch(f'{what} is in frame {msg.header.frame_id!r}, '
-                            f'expected {expected_frame!r}')
+        raise FrameMismatch(
+            f'{what} is in frame {msg.header.frame_id!r}, expected {expected_frame!r}'
+        )
 
 
 def _bytes_view(data: Any) -> np.ndarray:
@@ -74,12 +75,12 @@ def image_from_msg(msg: Any, expected_size: tuple[int, int] | None = None) -> np
         raise ImageFormatError(f'image step {step} is smaller than 3 * width = {3 * w}')
     data = _bytes_view(msg.data)
     if data.size != step * h:
-        raise ImageFormatError(f'image data has {data.size} bytes, expected step * height = '
-                               f'{step} * {h} = {step * h}')
+        raise ImageFormatError(
+            f'image data has {data.size} bytes, expected step * height = {step} * {h} = {step * h}'
+        )
     if expected_size is not None and (w, h) != tuple(expected_size):
-        raise ImageFormatError(f'image is {w}x{h}, expected {expected_size[0]}x'
-                               f'{expected_size[1]}')
-    img = data.reshape(h, step)[:, :3 * w].reshape(h, w, 3)
+        raise ImageFormatError(f'image is {w}x{h}, expected {expected_size[0]}x{expected_size[1]}')
+    img = data.reshape(h, step)[:, : 3 * w].reshape(h, w, 3)
     if enc == 'bgr8':
         img = img[:, :, ::-1]
     return np.ascontiguousarray(img)
@@ -96,8 +97,7 @@ def intrinsics_from_camera_info(msg: Any) -> tuple[CameraIntrinsics, np.ndarray]
     D = np.asarray(msg.d, dtype=np.float64).reshape(-1)
     if not np.isfinite(D).all():
         raise ValueError('CameraInfo.d contains NaN/inf')
-    if D.size and msg.distortion_model not in ('plumb_bob', 'rational_polynomial',
-                                                'equidistant'):
+    if D.size and msg.distortion_model not in ('plumb_bob', 'rational_polynomial', 'equidistant'):
         raise ValueError(f'unsupported distortion model {msg.distortion_model!r}')
     return CameraIntrinsics.from_K(K, int(msg.width), int(msg.height)), D
 
@@ -122,8 +122,9 @@ def rig_from_msg(msg: Any, expected_frame: str | None = None) -> CameraRig:
     check_frame(msg, expected_frame, 'camera rig')
     cams = []
     for c in msg.cameras:
-        intr = CameraIntrinsics.from_K(np.asarray(c.k, dtype=np.float64), int(c.width),
-                                       int(c.height))
+        intr = CameraIntrinsics.from_K(
+            np.asarray(c.k, dtype=np.float64), int(c.width), int(c.height)
+        )
         cams.append(Camera(c.name, c.frame_id, intr, transform_to_matrix(c.transform_ego_camera)))
     return CameraRig(tuple(cams))
 
@@ -136,13 +137,16 @@ def detections_from_msg(msg: Any, expected_frame: str | None = None) -> Detectio
     return Detections(
         stamp_ns=stamp_to_ns(msg.header.stamp),
         frame_id=msg.header.frame_id,
-        center_m=np.array([(d.center.x, d.center.y, d.center.z) for d in dets],
-                          dtype=np.float64).reshape(n, 3),
-        size_m=np.array([(d.size.x, d.size.y, d.size.z) for d in dets],
-                        dtype=np.float64).reshape(n, 3),
+        center_m=np.array(
+            [(d.center.x, d.center.y, d.center.z) for d in dets], dtype=np.float64
+        ).reshape(n, 3),
+        size_m=np.array([(d.size.x, d.size.y, d.size.z) for d in dets], dtype=np.float64).reshape(
+            n, 3
+        ),
         yaw_rad=np.array([d.yaw_rad for d in dets], dtype=np.float64),
-        velocity_mps=np.array([(d.velocity.x, d.velocity.y, d.velocity.z) for d in dets],
-                              dtype=np.float64).reshape(n, 3),
+        velocity_mps=np.array(
+            [(d.velocity.x, d.velocity.y, d.velocity.z) for d in dets], dtype=np.float64
+        ).reshape(n, 3),
         category=tuple(d.category for d in dets),
         track_id=np.array([d.track_id for d in dets], dtype=np.uint32),
         score=np.array([d.score for d in dets], dtype=np.float32),
@@ -156,46 +160,64 @@ def trajectory_from_msg(msg: Any, expected_frame: str | None = None) -> MultiMod
     pts = np.asarray(msg.points_xy, dtype=np.float32)
     m, t = scores.shape[0], int(msg.num_points)
     if m == 0 or t == 0 or pts.size != m * t * 2:
-        raise ValueError(f'trajectory has {pts.size} coordinates, expected modes * points * 2 '
-                         f'= {m} * {t} * 2')
+        raise ValueError(
+            f'trajectory has {pts.size} coordinates, expected modes * points * 2 = {m} * {t} * 2'
+        )
     return MultiModeTrajectory(
-        stamp_ns=stamp_to_ns(msg.header.stamp), points_xy=pts.reshape(m, t, 2),
-        mode_scores=scores, dt_s=float(msg.dt_s), chosen_mode=int(msg.chosen_mode),
-        frame_id=msg.header.frame_id)
+        stamp_ns=stamp_to_ns(msg.header.stamp),
+        points_xy=pts.reshape(m, t, 2),
+        mode_scores=scores,
+        dt_s=float(msg.dt_s),
+        chosen_mode=int(msg.chosen_mode),
+        frame_id=msg.header.frame_id,
+    )
 
 
 def action_from_msg(msg: Any, expected_frame: str | None = None) -> AnchorAction:
     """gsdrive_interfaces/AnchorAction -> AnchorAction (validate it against a grid next)."""
     check_frame(msg, expected_frame, 'action')
     return AnchorAction(
-        stamp_ns=stamp_to_ns(msg.header.stamp), index_x=int(msg.anchor_x_index),
-        index_y=int(msg.anchor_y_index), waypoint_x_m=float(msg.waypoint_x_m),
-        waypoint_y_m=float(msg.waypoint_y_m), grid_hash=str(msg.anchor_grid_hash),
-        frame_id=msg.header.frame_id)
+        stamp_ns=stamp_to_ns(msg.header.stamp),
+        index_x=int(msg.anchor_x_index),
+        index_y=int(msg.anchor_y_index),
+        waypoint_x_m=float(msg.waypoint_x_m),
+        waypoint_y_m=float(msg.waypoint_y_m),
+        grid_hash=str(msg.anchor_grid_hash),
+        frame_id=msg.header.frame_id,
+    )
 
 
-def ego_from_odometry(msg: Any, expected_frame: str | None = None,
-                      expected_child_frame: str | None = None) -> EgoState:
+def ego_from_odometry(
+    msg: Any, expected_frame: str | None = None, expected_child_frame: str | None = None
+) -> EgoState:
     """nav_msgs/Odometry -> EgoState (speed = twist.linear.x, yaw rate = twist.angular.z)."""
     check_frame(msg, expected_frame, 'odometry')
     if expected_child_frame is not None and msg.child_frame_id != expected_child_frame:
-        raise FrameMismatch(f'odometry child frame is {msg.child_frame_id!r}, expected '
-                            f'{expected_child_frame!r}')
+        raise FrameMismatch(
+            f'odometry child frame is {msg.child_frame_id!r}, expected {expected_child_frame!r}'
+        )
     p = msg.pose.pose.position
     return EgoState(
-        stamp_ns=stamp_to_ns(msg.header.stamp), x_m=float(p.x), y_m=float(p.y),
-        z_m=float(p.z), yaw_rad=yaw_from_quaternion(msg.pose.pose.orientation),
+        stamp_ns=stamp_to_ns(msg.header.stamp),
+        x_m=float(p.x),
+        y_m=float(p.y),
+        z_m=float(p.z),
+        yaw_rad=yaw_from_quaternion(msg.pose.pose.orientation),
         speed_mps=float(msg.twist.twist.linear.x),
-        yaw_rate_rps=float(msg.twist.twist.angular.z), frame_id=msg.header.frame_id)
+        yaw_rate_rps=float(msg.twist.twist.angular.z),
+        frame_id=msg.header.frame_id,
+    )
 
 
 def route_from_path(msg: Any, expected_frame: str | None = None) -> Route:
     """nav_msgs/Path -> Route (the x, y of every pose)."""
     check_frame(msg, expected_frame, 'route')
-    pts = np.array([(ps.pose.position.x, ps.pose.position.y) for ps in msg.poses],
-                   dtype=np.float64).reshape(-1, 2)
-    return Route(stamp_ns=stamp_to_ns(msg.header.stamp), points_xy=pts,
-                 frame_id=msg.header.frame_id)
+    pts = np.array(
+        [(ps.pose.position.x, ps.pose.position.y) for ps in msg.poses], dtype=np.float64
+    ).reshape(-1, 2)
+    return Route(
+        stamp_ns=stamp_to_ns(msg.header.stamp), points_xy=pts, frame_id=msg.header.frame_id
+    )
 
 
 def route_with_edges(route: Route, left_msg: Any, right_msg: Any) -> Route:
@@ -205,8 +227,11 @@ def route_with_edges(route: Route, left_msg: Any, right_msg: Any) -> Route:
     Raises:
         ValueError: an edge Path of another stamp, frame or length than the route.
     """
-    return join_edges(route, route_from_path(left_msg, expected_frame=route.frame_id),
-                      route_from_path(right_msg, expected_frame=route.frame_id))
+    return join_edges(
+        route,
+        route_from_path(left_msg, expected_frame=route.frame_id),
+        route_from_path(right_msg, expected_frame=route.frame_id),
+    )
 
 
 def join_edges(route: Route, left: Route, right: Route) -> Route:
@@ -219,14 +244,18 @@ def join_edges(route: Route, left: Route, right: Route) -> Route:
     edges = []
     for side, edge in (('left', left), ('right', right)):
         if edge.frame_id != route.frame_id:
-            raise FrameMismatch(f'route is in frame {edge.frame_id!r}, expected '
-                                f'{route.frame_id!r}')
+            raise FrameMismatch(
+                f'route is in frame {edge.frame_id!r}, expected {route.frame_id!r}'
+            )
         if edge.stamp_ns != route.stamp_ns:
-            raise ValueError(f'{side} road edge stamped {edge.stamp_ns}, the route '
-                             f'{route.stamp_ns}')
+            raise ValueError(
+                f'{side} road edge stamped {edge.stamp_ns}, the route {route.stamp_ns}'
+            )
         if edge.points_xy.shape != route.points_xy.shape:
-            raise ValueError(f'{side} road edge has {edge.points_xy.shape[0]} points, the '
-                             f'route {route.points_xy.shape[0]}')
+            raise ValueError(
+                f'{side} road edge has {edge.points_xy.shape[0]} points, the '
+                f'route {route.points_xy.shape[0]}'
+            )
         edges.append(edge.points_xy)
     return Route(route.stamp_ns, route.points_xy, route.frame_id, edges[0], edges[1])
 
@@ -234,15 +263,17 @@ def join_edges(route: Route, left: Route, right: Route) -> Route:
 def plan_from_path(msg: Any, expected_frame: str | None = None) -> np.ndarray:  # [T, 2]
     """nav_msgs/Path of the chosen plan -> [T, 2] waypoints."""
     check_frame(msg, expected_frame, 'plan')
-    pts = np.array([(ps.pose.position.x, ps.pose.position.y) for ps in msg.poses],
-                   dtype=np.float64).reshape(-1, 2)
+    pts = np.array(
+        [(ps.pose.position.x, ps.pose.position.y) for ps in msg.poses], dtype=np.float64
+    ).reshape(-1, 2)
     if not np.isfinite(pts).all():
         raise ValueError('plan contains NaN/inf')
     return pts
 
 
-def compressed_image_from_msg(msg: Any,
-                              expected_size: tuple[int, int] | None = None) -> np.ndarray:
+def compressed_image_from_msg(
+    msg: Any, expected_size: tuple[int, int] | None = None
+) -> np.ndarray:
     """sensor_msgs/CompressedImage (jpeg or png) -> [H, W, 3] uint8 RGB.
 
     The `format` field may be 'jpeg', 'png' or image_transport's 'bgr8; jpeg compressed
@@ -252,21 +283,25 @@ def compressed_image_from_msg(msg: Any,
 
     fmt = str(msg.format).lower()
     if not any(k in fmt for k in ('jpeg', 'jpg', 'png')):
-        raise ImageFormatError(f'compressed image format {msg.format!r} not supported '
-                               '(jpeg or png)')
+        raise ImageFormatError(
+            f'compressed image format {msg.format!r} not supported (jpeg or png)'
+        )
     data = _bytes_view(msg.data)
     bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if bgr is None:
         raise ImageFormatError(f'cannot decode {data.size} bytes of {msg.format!r} image data')
     h, w = bgr.shape[:2]
     if expected_size is not None and (w, h) != tuple(expected_size):
-        raise ImageFormatError(f'image is {w}x{h}, expected {expected_size[0]}x'
-                               f'{expected_size[1]}')
+        raise ImageFormatError(f'image is {w}x{h}, expected {expected_size[0]}x{expected_size[1]}')
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
-def undistort_image(image: np.ndarray, intrinsics: CameraIntrinsics, D: np.ndarray,
-                    distortion_model: str = 'plumb_bob') -> np.ndarray:
+def undistort_image(
+    image: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    D: np.ndarray,
+    distortion_model: str = 'plumb_bob',
+) -> np.ndarray:
     """Remove lens distortion, keeping the pinhole intrinsics K (what the policy assumes).
 
     Args:
@@ -283,8 +318,10 @@ def undistort_image(image: np.ndarray, intrinsics: CameraIntrinsics, D: np.ndarr
     if not D.any():
         return image
     if image.shape[:2] != (intrinsics.height, intrinsics.width):
-        raise ImageFormatError(f'image is {image.shape[1]}x{image.shape[0]}, its CameraInfo '
-                               f'says {intrinsics.width}x{intrinsics.height}')
+        raise ImageFormatError(
+            f'image is {image.shape[1]}x{image.shape[0]}, its CameraInfo '
+            f'says {intrinsics.width}x{intrinsics.height}'
+        )
     K = intrinsics.K
     if distortion_model == 'equidistant':
         if D.size != 4:
@@ -296,12 +333,22 @@ def undistort_image(image: np.ndarray, intrinsics: CameraIntrinsics, D: np.ndarr
 
 
 # sensor_msgs/PointField datatype codes and the numpy types they name.
-POINT_FIELD_DTYPES = {1: np.int8, 2: np.uint8, 3: np.int16, 4: np.uint16, 5: np.int32,
-                      6: np.uint32, 7: np.float32, 8: np.float64}
+POINT_FIELD_DTYPES = {
+    1: np.int8,
+    2: np.uint8,
+    3: np.int16,
+    4: np.uint16,
+    5: np.int32,
+    6: np.uint32,
+    7: np.float32,
+    8: np.float64,
+}
 
 
-def points_from_pointcloud2(msg: Any, expected_frame: str | None = None,
-                            ) -> np.ndarray:  # [P, 3] float32
+def points_from_pointcloud2(
+    msg: Any,
+    expected_frame: str | None = None,
+) -> np.ndarray:  # [P, 3] float32
     """sensor_msgs/PointCloud2 -> [P, 3] float32 x, y, z in the message's frame (a copy).
 
     Any field layout with x, y and z fields of one float type (float32 or float64) reads,
@@ -317,27 +364,39 @@ def points_from_pointcloud2(msg: Any, expected_frame: str | None = None,
         raise ValueError(f'point cloud has no field(s) {missing}; fields are {sorted(fields)}')
     kinds = {POINT_FIELD_DTYPES.get(int(fields[n].datatype)) for n in ('x', 'y', 'z')}
     if len(kinds) != 1 or kinds.pop() not in (np.float32, np.float64):
-        raise ValueError('point cloud x, y, z must share one float type (PointField FLOAT32 '
-                         f'or FLOAT64), got datatypes '
-                         f'{[int(fields[n].datatype) for n in ("x", "y", "z")]}')
+        raise ValueError(
+            'point cloud x, y, z must share one float type (PointField FLOAT32 '
+            f'or FLOAT64), got datatypes '
+            f'{[int(fields[n].datatype) for n in ("x", "y", "z")]}'
+        )
     dtype = POINT_FIELD_DTYPES[int(fields['x'].datatype)]
     width, height = int(msg.width), int(msg.height)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
     size = np.dtype(dtype).itemsize
     for n in ('x', 'y', 'z'):
         if int(fields[n].offset) + size > point_step:
-            raise ValueError(f'point cloud field {n!r} at offset {int(fields[n].offset)} does '
-                             f'not fit the point step {point_step}')
+            raise ValueError(
+                f'point cloud field {n!r} at offset {int(fields[n].offset)} does '
+                f'not fit the point step {point_step}'
+            )
     if row_step < width * point_step:
-        raise ValueError(f'point cloud row_step {row_step} < width {width} x point_step '
-                         f'{point_step}')
+        raise ValueError(
+            f'point cloud row_step {row_step} < width {width} x point_step {point_step}'
+        )
     data = _bytes_view(msg.data)
     if data.size != row_step * height:
-        raise ValueError(f'point cloud holds {data.size} bytes, expected row_step {row_step} x '
-                         f'height {height} = {row_step * height}')
+        raise ValueError(
+            f'point cloud holds {data.size} bytes, expected row_step {row_step} x '
+            f'height {height} = {row_step * height}'
+        )
     if width * height == 0:
         return np.zeros((0, 3), np.float32)
-    rows = data.reshape(height, row_step)[:, :width * point_step].reshape(-1, point_step)
-    out = np.stack([rows[:, int(fields[n].offset):int(fields[n].offset) + size].copy()
-                    .view(dtype)[:, 0] for n in ('x', 'y', 'z')], axis=1).astype(np.float32)
+    rows = data.reshape(height, row_step)[:, : width * point_step].reshape(-1, point_step)
+    out = np.stack(
+        [
+            rows[:, int(fields[n].offset) : int(fields[n].offset) + size].copy().view(dtype)[:, 0]
+            for n in ('x', 'y', 'z')
+        ],
+        axis=1,
+    ).astype(np.float32)
     return out[np.isfinite(out).all(axis=1)]

@@ -57,16 +57,28 @@ class EpisodeReadError(ValueError):
         file_size: Size of the file [bytes].
     """
 
-    def __init__(self, path: Path, cause: BaseException, messages_read: int,
-                 readable_until_ns: int, byte_offset: int, file_size: int) -> None:
+    def __init__(
+        self,
+        path: Path,
+        cause: BaseException,
+        messages_read: int,
+        readable_until_ns: int,
+        byte_offset: int,
+        file_size: int,
+    ) -> None:
         self.path, self.messages_read = path, messages_read
         self.readable_until_ns, self.byte_offset, self.file_size = (
-            readable_until_ns, byte_offset, file_size)
-        until = (f'log time {readable_until_ns / 1e9:.3f} s' if readable_until_ns >= 0
-                 else 'no message')
+            readable_until_ns,
+            byte_offset,
+            file_size,
+        )
+        until = (
+            f'log time {readable_until_ns / 1e9:.3f} s' if readable_until_ns >= 0 else 'no message'
+        )
         super().__init__(
             f'{path}: truncated or corrupt MCAP ({type(cause).__name__}: {cause}); readable '
-            f'up to {until}: {messages_read} messages, byte {byte_offset} of {file_size}')
+            f'up to {until}: {messages_read} messages, byte {byte_offset} of {file_size}'
+        )
 
 
 @dataclass(frozen=True)
@@ -118,8 +130,9 @@ def split_msgdef(typename: str, text: str) -> list[tuple[str, str]]:
     """A ros2msg definition with dependencies -> [(typename, own text), ...]."""
     out, name, lines = [], typename, []
     for line in text.splitlines():
-        if line.strip() == MSGDEF_SEPARATOR or (set(line.strip()) == {'='}
-                                                 and len(line.strip()) >= 10):
+        if line.strip() == MSGDEF_SEPARATOR or (
+            set(line.strip()) == {'='} and len(line.strip()) >= 10
+        ):
             out.append((name, '\n'.join(lines)))
             name, lines = '', []
         elif not name and line.startswith('MSG: '):
@@ -143,8 +156,10 @@ class _Decoder:
 
     def add_schema(self, schema: Schema) -> None:
         if schema.encoding != 'ros2msg':
-            raise ValueError(f'schema {schema.name!r} has encoding {schema.encoding!r}; '
-                             'only ros2msg is supported')
+            raise ValueError(
+                f'schema {schema.name!r} has encoding {schema.encoding!r}; '
+                'only ros2msg is supported'
+            )
         types: dict = {}
         for name, text in split_msgdef(schema.name, schema.data.decode()):
             if name not in self.store.fielddefs and name not in types:
@@ -152,8 +167,9 @@ class _Decoder:
         try:
             self.store.register(types)
         except TypesysError as exc:
-            raise ValueError(f'schema {schema.name!r} conflicts with an earlier one: {exc}') \
-                from exc
+            raise ValueError(
+                f'schema {schema.name!r} conflicts with an earlier one: {exc}'
+            ) from exc
 
     def decode(self, data: bytes, typename: str) -> Any:
         return self.store.deserialize_cdr(data, typename)
@@ -169,10 +185,14 @@ class ChannelInfo:
     metadata: dict[str, str]
 
 
-def iter_messages(path: str | Path, topics: set[str] | None = None,
-                  on_error: Literal['raise', 'stop'] = 'raise',
-                  metadata_out: dict | None = None, decode: bool = True,
-                  channels_out: dict[str, ChannelInfo] | None = None) -> Iterator[RawMessage]:
+def iter_messages(
+    path: str | Path,
+    topics: set[str] | None = None,
+    on_error: Literal['raise', 'stop'] = 'raise',
+    metadata_out: dict | None = None,
+    decode: bool = True,
+    channels_out: dict[str, ChannelInfo] | None = None,
+) -> Iterator[RawMessage]:
     """Stream the messages of an MCAP in file order.
 
     Args:
@@ -203,18 +223,21 @@ def iter_messages(path: str | Path, topics: set[str] | None = None,
                 elif isinstance(record, Channel):
                     schema = schemas.get(record.schema_id)
                     if schema is None:
-                        raise ValueError(f'channel {record.topic} refers to unknown schema '
-                                         f'{record.schema_id}')
+                        raise ValueError(
+                            f'channel {record.topic} refers to unknown schema {record.schema_id}'
+                        )
                     if record.message_encoding != 'cdr':
-                        raise ValueError(f'channel {record.topic} has message encoding '
-                                         f'{record.message_encoding!r}; only cdr is supported')
+                        raise ValueError(
+                            f'channel {record.topic} has message encoding '
+                            f'{record.message_encoding!r}; only cdr is supported'
+                        )
                     if record.id not in channels and decode:
                         decoder.add_schema(schema)
                     channels[record.id] = (record.topic, schema.name)
                     if channels_out is not None:
                         channels_out[record.topic] = ChannelInfo(
-                            record.topic, schema.name, schema.data.decode(),
-                            dict(record.metadata))
+                            record.topic, schema.name, schema.data.decode(), dict(record.metadata)
+                        )
                 elif isinstance(record, Message):
                     if record.channel_id not in channels:
                         raise ValueError(f'message on unknown channel {record.channel_id}')
@@ -272,8 +295,9 @@ def read_episode_info(path: str | Path) -> EpisodeInfo | None:
         except EpisodeReadError as err:
             if EPISODE_METADATA_NAME not in metadata:
                 raise
-            log.warning('%s; using its last complete %s metadata record', err,
-                        EPISODE_METADATA_NAME)
+            log.warning(
+                '%s; using its last complete %s metadata record', err, EPISODE_METADATA_NAME
+            )
         found = metadata.get(EPISODE_METADATA_NAME)
     return None if found is None else EpisodeInfo.from_metadata(found)
 
@@ -282,13 +306,14 @@ class EpisodeNamespaceError(ValueError):
     """The topics asked for are not the file's: it was recorded under another namespace."""
 
 
-def recorded_namespaces(topics: Iterable[str],
-                        cameras: tuple[str, ...] = CAMERA_NAMES) -> set[str]:
+def recorded_namespaces(
+    topics: Iterable[str], cameras: tuple[str, ...] = CAMERA_NAMES
+) -> set[str]:
     """The stack namespaces of a file's topics: those of its camera images or odometry
     (`<ns>/camera/<cam>/image_raw`, `<ns>/ego/odom`; '' for the root)."""
     probe = Topics('')
     suffixes = [probe.image(c) for c in cameras] + [probe.odometry]
-    return {topic[:-len(sfx)] for topic in topics for sfx in suffixes if topic.endswith(sfx)}
+    return {topic[: -len(sfx)] for topic in topics for sfx in suffixes if topic.endswith(sfx)}
 
 
 def summary_topics(path: str | Path) -> set[str] | None:
@@ -304,8 +329,7 @@ def summary_topics(path: str | Path) -> set[str] | None:
     if summary is None:
         return None
     counts = summary.statistics.channel_message_counts if summary.statistics else None
-    return {c.topic for i, c in summary.channels.items()
-            if counts is None or counts.get(i, 0) > 0}
+    return {c.topic for i, c in summary.channels.items() if counts is None or counts.get(i, 0) > 0}
 
 
 @dataclass
@@ -356,8 +380,12 @@ class EpisodeSplitter:
             most half of it (log time).
     """
 
-    def __init__(self, state_topics: Iterable[str] = (), tolerance_ns: int = 50_000_000,
-                 window_ns: int = 2_000_000_000) -> None:
+    def __init__(
+        self,
+        state_topics: Iterable[str] = (),
+        tolerance_ns: int = 50_000_000,
+        window_ns: int = 2_000_000_000,
+    ) -> None:
         self.state_topics = frozenset(state_topics)
         self.tolerance_ns, self.window_ns = int(tolerance_ns), int(window_ns)
         self.current = 0  # the latest episode any topic is in
@@ -367,8 +395,13 @@ class EpisodeSplitter:
         # of its first message, [(item, stamp), ...]).
         self._held: dict[str, tuple[int, int, list[tuple[Any, int]]]] = {}
 
-    def push(self, item: Any, topic: str, stamp_ns: int, log_ns: int,
-             ) -> list[tuple[Any, int, bool]]:
+    def push(
+        self,
+        item: Any,
+        topic: str,
+        stamp_ns: int,
+        log_ns: int,
+    ) -> list[tuple[Any, int, bool]]:
         """Place a message (`item` is the caller's, returned as it is).
 
         Returns:
@@ -401,8 +434,11 @@ class EpisodeSplitter:
 
     def _behind_others(self, stamp_ns: int) -> bool:
         """Whether every stream of the current episode is past `stamp_ns`."""
-        others = [self._last_ns[k] for k, e in self._episode.items()
-                  if e == self.current and k not in self.state_topics]
+        others = [
+            self._last_ns[k]
+            for k, e in self._episode.items()
+            if e == self.current and k not in self.state_topics
+        ]
         return bool(others) and min(others) > stamp_ns + self.tolerance_ns
 
     def _release(self, topic: str, restarted: bool) -> list[tuple[Any, int, bool]]:
@@ -426,8 +462,13 @@ class EpisodeSplitter:
         self._last_ns[topic] = stamp_ns
         if self._episode[topic] > self.current:
             self.current = self._episode[topic]
-            log.info('header stamps restart on %s (%.3f s after %.3f s): episode %d', topic,
-                     stamp_ns / 1e9, (last or 0) / 1e9, self.current)
+            log.info(
+                'header stamps restart on %s (%.3f s after %.3f s): episode %d',
+                topic,
+                stamp_ns / 1e9,
+                (last or 0) / 1e9,
+                self.current,
+            )
         return self._episode[topic], False
 
 
@@ -504,10 +545,16 @@ class EpisodeReader:
         on_error: 'raise' EpisodeReadError at damage, or 'stop' (log it and end).
     """
 
-    def __init__(self, path: str | Path, topics: Topics | None = None,
-                 cameras: tuple[str, ...] = CAMERA_NAMES, tolerance_ns: int = 50_000_000,
-                 window_ns: int = 2_000_000_000, require_all_cameras: bool = True,
-                 on_error: Literal['raise', 'stop'] = 'raise') -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        topics: Topics | None = None,
+        cameras: tuple[str, ...] = CAMERA_NAMES,
+        tolerance_ns: int = 50_000_000,
+        window_ns: int = 2_000_000_000,
+        require_all_cameras: bool = True,
+        on_error: Literal['raise', 'stop'] = 'raise',
+    ) -> None:
         self.path = Path(path)
         self._topics = topics
         self.cameras = tuple(cameras)
@@ -545,7 +592,8 @@ class EpisodeReader:
                     raise EpisodeNamespaceError(
                         f'{self.path} names no namespace in its metadata and holds episode '
                         f'topics under {len(found)}: {sorted(found)}; pass '
-                        'topics=Topics(<one of them>)')
+                        'topics=Topics(<one of them>)'
+                    )
                 self._topics = Topics(found.pop()) if found else Topics()
         return self._topics
 
@@ -561,24 +609,39 @@ class EpisodeReader:
             raise EpisodeNamespaceError(
                 f'{self.path} has no episode topics under {t.namespace or "/"}: it was '
                 f'recorded under {sorted(found)} (read it with topics=None, or '
-                f'Topics({sorted(found)[0]!r}))')
+                f'Topics({sorted(found)[0]!r}))'
+            )
 
     def __iter__(self) -> Iterator[Frame]:
         t = self.topics
         image_topic = {t.image(c): c for c in self.cameras}
         info_topic = {t.camera_info(c): c for c in self.cameras}
-        wanted = set(image_topic) | set(info_topic) | {
-            t.camera_rig, t.detections, t.odometry, t.route, t.route_left_edge,
-            t.route_right_edge, t.action, t.lidar}
+        wanted = (
+            set(image_topic)
+            | set(info_topic)
+            | {
+                t.camera_rig,
+                t.detections,
+                t.odometry,
+                t.route,
+                t.route_left_edge,
+                t.route_right_edge,
+                t.action,
+                t.lidar,
+            }
+        )
         route_part = {t.route: 'route', t.route_left_edge: 'left', t.route_right_edge: 'right'}
-        splitter = EpisodeSplitter((t.camera_rig, *route_part), self.tolerance_ns,
-                                   self.window_ns)
+        splitter = EpisodeSplitter((t.camera_rig, *route_part), self.tolerance_ns, self.window_ns)
         intrinsics = {c: _PerEpisode() for c in self.cameras}
         rig, route = _PerEpisode(), _PerEpisode()
         # Each episode's latest route and edge messages: 'route', 'left', 'right'.
         route_msgs: dict[int, dict[str, Any]] = {}
-        stamped: dict[str, dict[int, deque]] = {t.detections: {}, t.odometry: {},
-                                                t.action: {}, t.lidar: {}}
+        stamped: dict[str, dict[int, deque]] = {
+            t.detections: {},
+            t.odometry: {},
+            t.action: {},
+            t.lidar: {},
+        }
         groups: list[_Group] = []
         # The streams a frame waits for, and each one's (episode, latest stamp).
         aligned = set(image_topic) | set(stamped)
@@ -603,8 +666,9 @@ class EpisodeReader:
             return True
 
         def nearest(topic: str, group: _Group) -> Any:
-            return _nearest(stamped[topic].get(group.episode, ()), group.stamp_ns,
-                            self.tolerance_ns)
+            return _nearest(
+                stamped[topic].get(group.episode, ()), group.stamp_ns, self.tolerance_ns
+            )
 
         # Episodes numbered by their frames: one that has none (a recording that began with
         # the latched rig and route of an episode reset before its first observation came)
@@ -617,19 +681,29 @@ class EpisodeReader:
             self.episodes = len(numbering)
             if self.require_all_cameras and len(group.images) < len(self.cameras):
                 missing = sorted(set(self.cameras) - set(group.images))
-                log.warning('%s: frame at %.3f s (episode %d) misses cameras %s; dropped',
-                            self.path, group.stamp_ns / 1e9, e, missing)
+                log.warning(
+                    '%s: frame at %.3f s (episode %d) misses cameras %s; dropped',
+                    self.path,
+                    group.stamp_ns / 1e9,
+                    e,
+                    missing,
+                )
                 self.frames_dropped += 1
                 return None
             det = nearest(t.detections, group)
             intr = {c: i.get(e) for c, i in intrinsics.items()}
             return Frame(
-                stamp_ns=group.stamp_ns, images=group.images,
-                intrinsics={c: i for c, i in intr.items() if i is not None}, rig=rig.get(e),
+                stamp_ns=group.stamp_ns,
+                images=group.images,
+                intrinsics={c: i for c, i in intr.items() if i is not None},
+                rig=rig.get(e),
                 detections=det if det is not None else Detections(group.stamp_ns),
-                ego=nearest(t.odometry, group), route=route.get(e),
-                action=nearest(t.action, group), episode_index=index,
-                points=nearest(t.lidar, group))
+                ego=nearest(t.odometry, group),
+                route=route.get(e),
+                action=nearest(t.action, group),
+                episode_index=index,
+                points=nearest(t.lidar, group),
+            )
 
         def forget_before(episode: int) -> None:
             for state in (rig, route, *intrinsics.values()):
@@ -667,15 +741,19 @@ class EpisodeReader:
                 cam = image_topic[topic]
                 img = convert.image_from_msg(msg)
                 for g in groups:
-                    if (g.episode == episode and abs(g.stamp_ns - stamp) <= self.tolerance_ns
-                            and cam not in g.images):
+                    if (
+                        g.episode == episode
+                        and abs(g.stamp_ns - stamp) <= self.tolerance_ns
+                        and cam not in g.images
+                    ):
                         g.images[cam], g.last_log_ns = img, now_ns
                         break
                 else:
                     groups.append(_Group(episode, stamp, now_ns, {cam: img}))
             elif topic in info_topic:
                 intrinsics[info_topic[topic]].set(
-                    episode, convert.intrinsics_from_camera_info(msg)[0])
+                    episode, convert.intrinsics_from_camera_info(msg)[0]
+                )
             elif topic == t.camera_rig:
                 rig.set(episode, convert.rig_from_msg(msg))
             elif topic in route_part:
@@ -686,22 +764,32 @@ class EpisodeReader:
             elif topic == t.lidar:
                 if msg.header.frame_id != EGO_FRAME:
                     if not self.points_skipped:
-                        log.warning('%s: point clouds on %s are in frame %r, not %r; skipped',
-                                    self.path, topic, msg.header.frame_id, EGO_FRAME)
+                        log.warning(
+                            '%s: point clouds on %s are in frame %r, not %r; skipped',
+                            self.path,
+                            topic,
+                            msg.header.frame_id,
+                            EGO_FRAME,
+                        )
                     self.points_skipped += 1
                     return
                 stamped[topic].setdefault(episode, deque(maxlen=64)).append(
-                    (stamp, convert.points_from_pointcloud2(msg)))
+                    (stamp, convert.points_from_pointcloud2(msg))
+                )
             else:
-                value = {t.detections: convert.detections_from_msg,
-                         t.odometry: convert.ego_from_odometry,
-                         t.action: convert.action_from_msg}[topic](msg)
+                value = {
+                    t.detections: convert.detections_from_msg,
+                    t.odometry: convert.ego_from_odometry,
+                    t.action: convert.action_from_msg,
+                }[topic](msg)
                 stamped[topic].setdefault(episode, deque(maxlen=64)).append(
-                    (value.stamp_ns, value))
+                    (value.stamp_ns, value)
+                )
 
         def ready() -> Iterator[Frame]:
-            while groups and (complete(groups[0])
-                              or now_ns - groups[0].last_log_ns > self.window_ns):
+            while groups and (
+                complete(groups[0]) or now_ns - groups[0].last_log_ns > self.window_ns
+            ):
                 frame = emit(groups.pop(0))
                 if frame is not None:
                     yield frame

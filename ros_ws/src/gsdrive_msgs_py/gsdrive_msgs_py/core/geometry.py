@@ -42,11 +42,13 @@ def quat_wxyz_to_rotmat(w: float, x: float, y: float, z: float) -> np.ndarray:  
     if not math.isfinite(n) or n < 1e-9:
         raise ValueError(f'invalid quaternion ({w}, {x}, {y}, {z})')
     w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def yaw_to_quat_wxyz(yaw_rad: float) -> tuple[float, float, float, float]:
@@ -69,29 +71,71 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:  # [..., 4] x [..
     """Hamilton product a * b of (w, x, y, z) quaternions."""
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz,
-                     aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:  # [N, 3, 3] -> [N, 4]
     """Rotation matrices to unit quaternions (the best-conditioned branch per row; the sign
     is the branch's, unlike `rotmat_to_quat_wxyz` and the torch twin, which keep w >= 0)."""
     m = R
-    diag = np.stack([1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2],
-                     1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-                     1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-                     1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2]], -1)
-    cand = np.stack([
-        np.stack([diag[:, 0], m[:, 2, 1] - m[:, 1, 2], m[:, 0, 2] - m[:, 2, 0],
-                  m[:, 1, 0] - m[:, 0, 1]], -1),
-        np.stack([m[:, 2, 1] - m[:, 1, 2], diag[:, 1], m[:, 0, 1] + m[:, 1, 0],
-                  m[:, 0, 2] + m[:, 2, 0]], -1),
-        np.stack([m[:, 0, 2] - m[:, 2, 0], m[:, 0, 1] + m[:, 1, 0], diag[:, 2],
-                  m[:, 1, 2] + m[:, 2, 1]], -1),
-        np.stack([m[:, 1, 0] - m[:, 0, 1], m[:, 0, 2] + m[:, 2, 0], m[:, 1, 2] + m[:, 2, 1],
-                  diag[:, 3]], -1)], axis=1)
+    diag = np.stack(
+        [
+            1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2],
+            1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+            1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
+            1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2],
+        ],
+        -1,
+    )
+    cand = np.stack(
+        [
+            np.stack(
+                [
+                    diag[:, 0],
+                    m[:, 2, 1] - m[:, 1, 2],
+                    m[:, 0, 2] - m[:, 2, 0],
+                    m[:, 1, 0] - m[:, 0, 1],
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    m[:, 2, 1] - m[:, 1, 2],
+                    diag[:, 1],
+                    m[:, 0, 1] + m[:, 1, 0],
+                    m[:, 0, 2] + m[:, 2, 0],
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    m[:, 0, 2] - m[:, 2, 0],
+                    m[:, 0, 1] + m[:, 1, 0],
+                    diag[:, 2],
+                    m[:, 1, 2] + m[:, 2, 1],
+                ],
+                -1,
+            ),
+            np.stack(
+                [
+                    m[:, 1, 0] - m[:, 0, 1],
+                    m[:, 0, 2] + m[:, 2, 0],
+                    m[:, 1, 2] + m[:, 2, 1],
+                    diag[:, 3],
+                ],
+                -1,
+            ),
+        ],
+        axis=1,
+    )
     q = cand[np.arange(R.shape[0]), diag.argmax(-1)]
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
@@ -105,24 +149,29 @@ def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray:  # [...] -> [...] i
     return np.arctan2(np.sin(angle_rad), np.cos(angle_rad))
 
 
-def world_to_ego(points_xy: np.ndarray,  # [..., 2] world [m]
-                 ego_xy: np.ndarray | tuple[float, float],  # [2]
-                 ego_yaw_rad: float) -> np.ndarray:  # [..., 2] ego frame [m]
+def world_to_ego(
+    points_xy: np.ndarray,  # [..., 2] world [m]
+    ego_xy: np.ndarray | tuple[float, float],  # [2]
+    ego_yaw_rad: float,
+) -> np.ndarray:  # [..., 2] ego frame [m]
     """World points in the ego frame of one ego pose."""
     c, s = np.cos(ego_yaw_rad), np.sin(ego_yaw_rad)
     d = np.asarray(points_xy, dtype=np.float64) - np.asarray(ego_xy, dtype=np.float64)
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
 
-def ego_to_world(points_xy: np.ndarray,  # [..., 2] ego frame [m]
-                 ego_xy: np.ndarray | tuple[float, float],  # [2]
-                 ego_yaw_rad: float) -> np.ndarray:  # [..., 2] world [m]
+def ego_to_world(
+    points_xy: np.ndarray,  # [..., 2] ego frame [m]
+    ego_xy: np.ndarray | tuple[float, float],  # [2]
+    ego_yaw_rad: float,
+) -> np.ndarray:  # [..., 2] world [m]
     """Ego-frame points of one ego pose in the world frame."""
     c, s = np.cos(ego_yaw_rad), np.sin(ego_yaw_rad)
     p = np.asarray(points_xy, dtype=np.float64)
     o = np.asarray(ego_xy, dtype=np.float64)
-    return np.stack([o[0] + c * p[..., 0] - s * p[..., 1], o[1] + s * p[..., 0] + c * p[..., 1]],
-                    axis=-1)
+    return np.stack(
+        [o[0] + c * p[..., 0] - s * p[..., 1], o[1] + s * p[..., 0] + c * p[..., 1]], axis=-1
+    )
 
 
 # --- polylines --------------------------------------------------------------------------
@@ -130,15 +179,15 @@ def ego_to_world(points_xy: np.ndarray,  # [..., 2] ego frame [m]
 
 def arc_length(points_xy: np.ndarray) -> np.ndarray:  # [P, 2] -> [P] [m]
     """Arc length of every vertex of a polyline (0 at the first)."""
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points_xy, axis=0),
-                                                           axis=1))])
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points_xy, axis=0), axis=1))])
 
 
-def polyline_feet(xy: np.ndarray,  # [N, 2]
-                  start: np.ndarray,  # [S, 2] segment starts
-                  seg: np.ndarray,  # [S, 2] segment vectors
-                  len2: np.ndarray,  # [S] squared segment lengths (> 0)
-                  ) -> tuple[np.ndarray, np.ndarray]:  # u [N, S] in [0, 1], dist2 [N, S]
+def polyline_feet(
+    xy: np.ndarray,  # [N, 2]
+    start: np.ndarray,  # [S, 2] segment starts
+    seg: np.ndarray,  # [S, 2] segment vectors
+    len2: np.ndarray,  # [S] squared segment lengths (> 0)
+) -> tuple[np.ndarray, np.ndarray]:  # u [N, S] in [0, 1], dist2 [N, S]
     """Every point's foot on every segment: its fraction along the segment and the squared
     distance to it."""
     rel = xy[:, None, :] - start[None]  # [N, S, 2]
@@ -147,16 +196,17 @@ def polyline_feet(xy: np.ndarray,  # [N, 2]
     return u, (e * e).sum(-1)
 
 
-def project_to_polyline(xy: np.ndarray,  # [N, 2]
-                        start: np.ndarray,  # [S, 2] segment starts
-                        seg: np.ndarray,  # [S, 2] segment vectors
-                        len2: np.ndarray,  # [S] squared segment lengths (> 0)
-                        seg_len: np.ndarray,  # [S] segment lengths
-                        seg_s: np.ndarray,  # [S] arc length of each segment's start
-                        prev_s: np.ndarray | None = None,  # [N] the last projections' s
-                        back_m: float = math.inf,
-                        ahead_m: float = math.inf,
-                        ) -> tuple[np.ndarray, np.ndarray]:  # s [N] [m], segment [N] int
+def project_to_polyline(
+    xy: np.ndarray,  # [N, 2]
+    start: np.ndarray,  # [S, 2] segment starts
+    seg: np.ndarray,  # [S, 2] segment vectors
+    len2: np.ndarray,  # [S] squared segment lengths (> 0)
+    seg_len: np.ndarray,  # [S] segment lengths
+    seg_s: np.ndarray,  # [S] arc length of each segment's start
+    prev_s: np.ndarray | None = None,  # [N] the last projections' s
+    back_m: float = math.inf,
+    ahead_m: float = math.inf,
+) -> tuple[np.ndarray, np.ndarray]:  # s [N] [m], segment [N] int
     """Arc length of each point's nearest foot on a polyline, searching, with `prev_s`,
     only the segments that start within [prev_s - back_m - 1, prev_s + ahead_m], so a
     route that passes near itself does not make the arc length jump (the simulator's

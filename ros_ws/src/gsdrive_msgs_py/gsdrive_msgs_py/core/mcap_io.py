@@ -75,7 +75,8 @@ class TypeRegistry:
         if not dirs:
             raise FileNotFoundError(
                 f'cannot find the {INTERFACES_PACKAGE} .msg files: build ros_ws and source '
-                'scripts/env.sh (AMENT_PREFIX_PATH)')
+                'scripts/env.sh (AMENT_PREFIX_PATH)'
+            )
         types: dict = {}
         for msg_file in sorted(dirs[0].glob('*.msg')):
             name = f'{INTERFACES_PACKAGE}/msg/{msg_file.stem}'
@@ -126,11 +127,16 @@ class TypeRegistry:
         for stamp_ns, parent, child, T in transforms:
             w, x, y, z = rotmat_to_quat_wxyz(np.asarray(T)[:3, :3])
             sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-            out.append(TrS(header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=parent),
-                           child_frame_id=child,
-                           transform=Tr(translation=Vec(x=float(T[0, 3]), y=float(T[1, 3]),
-                                                        z=float(T[2, 3])),
-                                        rotation=Quat(x=x, y=y, z=z, w=w))))
+            out.append(
+                TrS(
+                    header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=parent),
+                    child_frame_id=child,
+                    transform=Tr(
+                        translation=Vec(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+                        rotation=Quat(x=x, y=y, z=z, w=w),
+                    ),
+                )
+            )
         return self.serialize(t[TF_MESSAGE](transforms=out), TF_MESSAGE)
 
 
@@ -162,7 +168,10 @@ class EpisodeInfo:
         """MCAP metadata record values (strings; structured values as JSON)."""
         extra = {} if self.namespace is None else {'namespace': self.namespace}
         return {
-            **extra, 'source': self.source, 'scene_id': self.scene_id, 'seed': str(self.seed),
+            **extra,
+            'source': self.source,
+            'scene_id': self.scene_id,
+            'seed': str(self.seed),
             'rig': json.dumps(self.rig.to_dict()) if self.rig else '',
             'rig_digest': self.rig.digest() if self.rig else '',
             'anchor_grid': json.dumps(self.anchor_grid.to_dict()) if self.anchor_grid else '',
@@ -175,13 +184,18 @@ class EpisodeInfo:
     def from_metadata(cls, data: dict[str, str]) -> EpisodeInfo:
         try:
             return cls(
-                source=data.get('source', ''), scene_id=data.get('scene_id', ''),
+                source=data.get('source', ''),
+                scene_id=data.get('scene_id', ''),
                 seed=int(data.get('seed', '-1') or -1),
                 rig=CameraRig.from_dict(json.loads(data['rig'])) if data.get('rig') else None,
-                anchor_grid=(AnchorGrid.from_dict(json.loads(data['anchor_grid']))
-                             if data.get('anchor_grid') else None),
+                anchor_grid=(
+                    AnchorGrid.from_dict(json.loads(data['anchor_grid']))
+                    if data.get('anchor_grid')
+                    else None
+                ),
                 sim_config=json.loads(data.get('sim_config') or '{}'),
-                namespace=data.get('namespace'))
+                namespace=data.get('namespace'),
+            )
         except (ValueError, KeyError, TypeError) as exc:
             raise ValueError(f'malformed {EPISODE_METADATA_NAME} metadata: {exc}') from exc
 
@@ -199,9 +213,14 @@ class McapEpisodeWriter:
         clock: Monotonic time source for the chunk age [s] (tests pass a fake one).
     """
 
-    def __init__(self, path: str | Path, chunk_size: int = 1024 * 1024,
-                 registry: TypeRegistry | None = None, max_chunk_age_s: float | None = 1.0,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        chunk_size: int = 1024 * 1024,
+        registry: TypeRegistry | None = None,
+        max_chunk_age_s: float | None = 1.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         if chunk_size <= 0:
             raise ValueError(f'chunk_size must be > 0 bytes, got {chunk_size}')
         if max_chunk_age_s is not None and not max_chunk_age_s > 0:
@@ -213,8 +232,9 @@ class McapEpisodeWriter:
         self.max_chunk_age_s = max_chunk_age_s
         self._clock = clock
         self._file: BinaryIO = open(self.path, 'wb')
-        self._writer = Writer(self._file, chunk_size=_NO_CHUNK_LIMIT,
-                              compression=CompressionType.ZSTD)
+        self._writer = Writer(
+            self._file, chunk_size=_NO_CHUNK_LIMIT, compression=CompressionType.ZSTD
+        )
         self._writer.start(profile='ros2', library='gsdrive_msgs_py')
         self._file.flush()
         self._schemas: dict[str, int] = {}
@@ -227,38 +247,54 @@ class McapEpisodeWriter:
         self.message_count = 0
         self.chunk_count = 0
 
-    def add_channel(self, topic: str, typename: str, offered_qos_yaml: str,
-                    msgdef: str | None = None, type_hash: str | None = None) -> None:
+    def add_channel(
+        self,
+        topic: str,
+        typename: str,
+        offered_qos_yaml: str,
+        msgdef: str | None = None,
+        type_hash: str | None = None,
+    ) -> None:
         """Declare a topic. Without `msgdef`, the registry provides the definition text."""
         with self._lock:
             self._add_channel(topic, typename, offered_qos_yaml, msgdef, type_hash)
 
-    def _add_channel(self, topic: str, typename: str, offered_qos_yaml: str,
-                     msgdef: str | None, type_hash: str | None) -> None:
+    def _add_channel(
+        self,
+        topic: str,
+        typename: str,
+        offered_qos_yaml: str,
+        msgdef: str | None,
+        type_hash: str | None,
+    ) -> None:
         if topic in self._channels:
             if self._channels[topic][1] != typename:
-                raise ValueError(f'topic {topic} already recorded as {self._channels[topic][1]}, '
-                                 f'not {typename}')
+                raise ValueError(
+                    f'topic {topic} already recorded as {self._channels[topic][1]}, not {typename}'
+                )
             return
         if typename not in self._schemas:
             text = msgdef if msgdef is not None else self.registry.msgdef(typename)
             self._schemas[typename] = self._writer.register_schema(
-                name=typename, encoding='ros2msg', data=text.encode())
+                name=typename, encoding='ros2msg', data=text.encode()
+            )
         if type_hash is None and self.registry.knows(typename):
             type_hash = self.registry.type_hash(typename)
         meta = {'offered_qos_profiles': offered_qos_yaml}
         if type_hash:
             meta['topic_type_hash'] = type_hash
-        cid = self._writer.register_channel(topic=topic, message_encoding='cdr',
-                                            schema_id=self._schemas[typename], metadata=meta)
+        cid = self._writer.register_channel(
+            topic=topic, message_encoding='cdr', schema_id=self._schemas[typename], metadata=meta
+        )
         self._channels[topic] = (cid, typename)
         self._sequence[topic] = 0
 
     def has_channel(self, topic: str) -> bool:
         return topic in self._channels
 
-    def write(self, topic: str, cdr: bytes, log_time_ns: int,
-              publish_time_ns: int | None = None) -> None:
+    def write(
+        self, topic: str, cdr: bytes, log_time_ns: int, publish_time_ns: int | None = None
+    ) -> None:
         """Append one CDR message on a declared topic."""
         with self._lock:
             if self._closed:
@@ -269,10 +305,13 @@ class McapEpisodeWriter:
             seq = self._sequence[topic]
             self._sequence[topic] = seq + 1
             data = bytes(cdr)
-            self._writer.add_message(channel_id=cid, log_time=int(log_time_ns), data=data,
-                                     publish_time=int(publish_time_ns if publish_time_ns
-                                                      is not None else log_time_ns),
-                                     sequence=seq)
+            self._writer.add_message(
+                channel_id=cid,
+                log_time=int(log_time_ns),
+                data=data,
+                publish_time=int(publish_time_ns if publish_time_ns is not None else log_time_ns),
+                sequence=seq,
+            )
             self.message_count += 1
             now = self._clock()
             if self._chunk_opened_s is None:
@@ -281,8 +320,13 @@ class McapEpisodeWriter:
             if self._chunk_bytes >= self.chunk_size or self._is_stale(now):
                 self._close_chunk()
 
-    def write_tf(self, topic: str, transforms: list[tuple[int, str, str, np.ndarray]],
-                 log_time_ns: int, offered_qos_yaml: str) -> None:
+    def write_tf(
+        self,
+        topic: str,
+        transforms: list[tuple[int, str, str, np.ndarray]],
+        log_time_ns: int,
+        offered_qos_yaml: str,
+    ) -> None:
         """Append a tf2_msgs/msg/TFMessage (serialised by rosbags; no tf2 needed)."""
         with self._lock:
             self._add_channel(topic, TF_MESSAGE, offered_qos_yaml, None, None)
@@ -318,8 +362,11 @@ class McapEpisodeWriter:
             return True
 
     def _is_stale(self, now_s: float) -> bool:
-        return (self.max_chunk_age_s is not None and self._chunk_opened_s is not None
-                and now_s - self._chunk_opened_s >= self.max_chunk_age_s)
+        return (
+            self.max_chunk_age_s is not None
+            and self._chunk_opened_s is not None
+            and now_s - self._chunk_opened_s >= self.max_chunk_age_s
+        )
 
     def _close_chunk(self) -> None:
         if self._chunk_opened_s is None:
@@ -338,8 +385,12 @@ class McapEpisodeWriter:
                 self.chunk_count += 1
             self._writer.finish()
             self._file.close()
-        log.info('wrote %s: %d messages on %d topics', self.path, self.message_count,
-                 len(self._channels))
+        log.info(
+            'wrote %s: %d messages on %d topics',
+            self.path,
+            self.message_count,
+            len(self._channels),
+        )
 
     def __enter__(self) -> McapEpisodeWriter:
         return self

@@ -30,8 +30,17 @@ from mcap.stream_reader import StreamReader
 RECORD_SIZE_LIMIT = 1 << 30
 
 # What the mcap StreamReader raises at a truncated or corrupt record.
-MCAP_READ_ERRORS = (McapError, EOFError, struct.error, zstandard.ZstdError, ValueError,
-                    UnicodeDecodeError, KeyError, IndexError, AssertionError)
+MCAP_READ_ERRORS = (
+    McapError,
+    EOFError,
+    struct.error,
+    zstandard.ZstdError,
+    ValueError,
+    UnicodeDecodeError,
+    KeyError,
+    IndexError,
+    AssertionError,
+)
 
 
 class CountingFile:

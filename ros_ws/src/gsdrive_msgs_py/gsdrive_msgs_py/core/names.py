@@ -29,8 +29,10 @@ def normalize_namespace(namespace: str) -> str:
     if ns == '/':
         return ''
     if not _NAME_RE.match(ns):
-        raise ValueError(f'invalid ROS namespace {namespace!r}: use letters, digits and _ '
-                         'in /-separated tokens that start with a letter')
+        raise ValueError(
+            f'invalid ROS namespace {namespace!r}: use letters, digits and _ '
+            'in /-separated tokens that start with a letter'
+        )
     return ns
 
 
@@ -48,8 +50,9 @@ class Topics:
     relative: bool = False
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, 'namespace',
-                           '' if self.relative else normalize_namespace(self.namespace))
+        object.__setattr__(
+            self, 'namespace', '' if self.relative else normalize_namespace(self.namespace)
+        )
 
     @classmethod
     def relative_names(cls) -> Topics:
@@ -166,13 +169,26 @@ class Topics:
     def sensor_topics(self, cameras: tuple[str, ...] = CAMERA_NAMES) -> tuple[str, ...]:
         """Every topic a sim publishes for an episode (what `record` takes by default)."""
         per_cam = tuple(t for cam in cameras for t in (self.image(cam), self.camera_info(cam)))
-        return per_cam + (self.camera_rig, self.detections, self.detection_markers,
-                          self.odometry, self.route, self.route_left_edge,
-                          self.route_right_edge, self.clock, self.step_info)
+        return per_cam + (
+            self.camera_rig,
+            self.detections,
+            self.detection_markers,
+            self.odometry,
+            self.route,
+            self.route_left_edge,
+            self.route_right_edge,
+            self.clock,
+            self.step_info,
+        )
 
     def all_topics(self, cameras: tuple[str, ...] = CAMERA_NAMES) -> tuple[str, ...]:
-        return self.sensor_topics(cameras) + (self.trajectories, self.plan, self.action,
-                                              self.tf, self.tf_static)
+        return self.sensor_topics(cameras) + (
+            self.trajectories,
+            self.plan,
+            self.action,
+            self.tf,
+            self.tf_static,
+        )
 
     def owns(self, topic: str) -> bool:
         """True when `topic` lies under this namespace (an absolute name)."""

@@ -110,7 +110,7 @@ class ReindexReport:
 
     def describe(self) -> str:
         """A few lines for a person: what was recovered and what was lost."""
-        span = ((self.last_log_ns - self.first_log_ns) / 1e9 if self.messages else 0.0)
+        span = (self.last_log_ns - self.first_log_ns) / 1e9 if self.messages else 0.0
         meta = 'none'
         if self.episode_metadata:
             stage = self.episode_metadata_stage
@@ -128,8 +128,10 @@ class ReindexReport:
         if self.complete:
             lines.append(f'  input was complete ({self.file_size} bytes): nothing lost')
         else:
-            lines.append(f'  damaged: {self.damage}; readable up to byte {self.bytes_read} '
-                         f'of {self.file_size}: {self.bytes_lost} bytes lost')
+            lines.append(
+                f'  damaged: {self.damage}; readable up to byte {self.bytes_read} '
+                f'of {self.file_size}: {self.bytes_lost} bytes lost'
+            )
         if self.messages_dropped:
             lines.append(f'  {self.messages_dropped} messages without a channel left out')
         for topic, n in sorted(self.messages_per_topic.items()):
@@ -143,8 +145,12 @@ def default_output(input_path: str | Path) -> Path:
     return p.with_name(p.stem + OUTPUT_SUFFIX)
 
 
-def reindex(input_path: str | Path, output_path: str | Path | None = None,
-            overwrite: bool = False, chunk_size: int = 1024 * 1024) -> ReindexReport:
+def reindex(
+    input_path: str | Path,
+    output_path: str | Path | None = None,
+    overwrite: bool = False,
+    chunk_size: int = 1024 * 1024,
+) -> ReindexReport:
     """Copy every complete record of a (possibly damaged) MCAP into a new valid one.
 
     Args:
@@ -166,8 +172,10 @@ def reindex(input_path: str | Path, output_path: str | Path | None = None,
     if dst.exists() and dst.resolve() == src.resolve():
         raise ReindexError(f'output {dst} is the input; write the recovered file elsewhere')
     if dst.exists() and not overwrite:
-        raise ReindexError(f'{dst} exists ({dst.stat().st_size} bytes); not overwriting it '
-                           '(--overwrite to replace it)')
+        raise ReindexError(
+            f'{dst} exists ({dst.stat().st_size} bytes); not overwriting it '
+            '(--overwrite to replace it)'
+        )
     dst.parent.mkdir(parents=True, exist_ok=True)
     partial = dst.with_name(dst.name + '.partial')
     try:
@@ -200,47 +208,65 @@ def _copy(src: Path, dst: Path, out: BinaryIO, chunk_size: int) -> ReindexReport
         try:
             for record in scan_records(counted):
                 if isinstance(record, Header):
-                    writer = Writer(out, chunk_size=chunk_size,
-                                    compression=CompressionType.ZSTD)
+                    writer = Writer(out, chunk_size=chunk_size, compression=CompressionType.ZSTD)
                     writer.start(profile=record.profile, library=record.library)
                 elif writer is None:
-                    raise ReindexError(f'{src}: the first record is a {type(record).__name__}, '
-                                       'not a Header')
+                    raise ReindexError(
+                        f'{src}: the first record is a {type(record).__name__}, not a Header'
+                    )
                 elif isinstance(record, Schema):
                     if record.id not in schema_ids:
                         schema_ids[record.id] = writer.register_schema(
-                            record.name, record.encoding, record.data)
+                            record.name, record.encoding, record.data
+                        )
                         schema_names[record.id] = record.name
                 elif isinstance(record, Channel):
                     if record.id not in channel_ids and record.schema_id in schema_ids:
                         channel_ids[record.id] = writer.register_channel(
-                            record.topic, record.message_encoding,
-                            schema_ids[record.schema_id], dict(record.metadata))
+                            record.topic,
+                            record.message_encoding,
+                            schema_ids[record.schema_id],
+                            dict(record.metadata),
+                        )
                         topics[record.id] = record.topic
                         channel_types[record.id] = schema_names.get(record.schema_id, '')
                     elif record.schema_id not in schema_ids:
-                        log.warning('%s: channel %s refers to unknown schema %d; left out',
-                                    src, record.topic, record.schema_id)
+                        log.warning(
+                            '%s: channel %s refers to unknown schema %d; left out',
+                            src,
+                            record.topic,
+                            record.schema_id,
+                        )
                 elif isinstance(record, Message):
                     if record.channel_id not in channel_ids:
                         dropped += 1
                         continue
-                    writer.add_message(channel_ids[record.channel_id], record.log_time,
-                                       record.data, record.publish_time, record.sequence)
+                    writer.add_message(
+                        channel_ids[record.channel_id],
+                        record.log_time,
+                        record.data,
+                        record.publish_time,
+                        record.sequence,
+                    )
                     per_topic[topics[record.channel_id]] += 1
                     typename = channel_types[record.channel_id]
-                    if typename == RIG_TYPE or (typename == ACTION_TYPE
-                                                and typename not in last_of_type):
+                    if typename == RIG_TYPE or (
+                        typename == ACTION_TYPE and typename not in last_of_type
+                    ):
                         last_of_type[typename] = record.data
-                    first_ns = record.log_time if first_ns < 0 else min(first_ns,
-                                                                         record.log_time)
+                    first_ns = record.log_time if first_ns < 0 else min(first_ns, record.log_time)
                     last_ns = max(last_ns, record.log_time)
                 elif isinstance(record, Metadata):
                     metadata.pop(record.name, None)  # keep the order of the last records
                     metadata[record.name] = dict(record.metadata)
                 elif isinstance(record, Attachment):
-                    writer.add_attachment(record.create_time, record.log_time, record.name,
-                                          record.media_type, record.data)
+                    writer.add_attachment(
+                        record.create_time,
+                        record.log_time,
+                        record.name,
+                        record.media_type,
+                        record.data,
+                    )
                     attachments += 1
                 good_bytes = counted.count
                 if isinstance(record, DataEnd | Footer):  # the rest is the summary
@@ -256,28 +282,45 @@ def _copy(src: Path, dst: Path, out: BinaryIO, chunk_size: int) -> ReindexReport
             else:
                 damage = 'the file ends without summary and footer (the writer never finished)'
             if writer is None:
-                raise ReindexError(f'{src} is not an MCAP file, or is damaged before its '
-                                   f'first record ({damage})') from exc
+                raise ReindexError(
+                    f'{src} is not an MCAP file, or is damaged before its first record ({damage})'
+                ) from exc
     if writer is None:
         raise ReindexError(f'{src} has no MCAP records')
     if EPISODE_METADATA_NAME in metadata:
-        metadata[EPISODE_METADATA_NAME] = _completed(metadata[EPISODE_METADATA_NAME],
-                                                     last_of_type, src)
+        metadata[EPISODE_METADATA_NAME] = _completed(
+            metadata[EPISODE_METADATA_NAME], last_of_type, src
+        )
     for name, values in metadata.items():
         writer.add_metadata(name, values)
     writer.finish()
     if damage:
-        log.warning('%s: damaged at byte %d of %d (%s); recovered what came before', src,
-                    good_bytes, size, damage)
+        log.warning(
+            '%s: damaged at byte %d of %d (%s); recovered what came before',
+            src,
+            good_bytes,
+            size,
+            damage,
+        )
     episode = metadata.get(EPISODE_METADATA_NAME)
     return ReindexReport(
-        input=src, output=dst, messages=sum(per_topic.values()),
-        messages_per_topic=dict(per_topic), channels=len(channel_ids),
-        schemas=len(schema_ids) - 1, attachments=attachments,
-        metadata_names=tuple(metadata), episode_metadata=episode is not None,
-        episode_metadata_stage=(episode or {}).get('stage', ''), first_log_ns=first_ns,
-        last_log_ns=last_ns, bytes_read=good_bytes, file_size=size, damage=damage,
-        messages_dropped=dropped)
+        input=src,
+        output=dst,
+        messages=sum(per_topic.values()),
+        messages_per_topic=dict(per_topic),
+        channels=len(channel_ids),
+        schemas=len(schema_ids) - 1,
+        attachments=attachments,
+        metadata_names=tuple(metadata),
+        episode_metadata=episode is not None,
+        episode_metadata_stage=(episode or {}).get('stage', ''),
+        first_log_ns=first_ns,
+        last_log_ns=last_ns,
+        bytes_read=good_bytes,
+        file_size=size,
+        damage=damage,
+        messages_dropped=dropped,
+    )
 
 
 def _completed(meta: dict[str, str], messages: dict[str, bytes], src: Path) -> dict[str, str]:
@@ -289,8 +332,12 @@ def _completed(meta: dict[str, str], messages: dict[str, bytes], src: Path) -> d
         try:
             rig = rig_from_msg(registry.deserialize(messages[RIG_TYPE], RIG_TYPE))
         except (ValueError, KeyError, TypeError) as exc:
-            log.warning('%s: the recovered camera rig message is unreadable (%s); the '
-                        'metadata keeps no rig', src, exc)
+            log.warning(
+                '%s: the recovered camera rig message is unreadable (%s); the '
+                'metadata keeps no rig',
+                src,
+                exc,
+            )
         else:
             meta['rig'], meta['rig_digest'] = json.dumps(rig.to_dict()), rig.digest()
     if not meta.get('anchor_grid') and ACTION_TYPE in messages:
@@ -315,23 +362,37 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog='reindex',
         description='Recover a truncated or damaged MCAP (a recording killed without '
-                    'finishing): copy every complete message, schema, channel (with its '
-                    'metadata), attachment and the last metadata record of each name into '
-                    'a new, valid MCAP that rosbags, mcap and mcap_ros2 can open.',
+        'finishing): copy every complete message, schema, channel (with its '
+        'metadata), attachment and the last metadata record of each name into '
+        'a new, valid MCAP that rosbags, mcap and mcap_ros2 can open.',
         epilog='example: ros2 run gsdrive_msgs_py reindex episodes/run1.mcap '
-               'episodes/run1_fixed.mcap')
+        'episodes/run1_fixed.mcap',
+    )
     parser.add_argument('input', type=Path, help='the damaged .mcap')
-    parser.add_argument('output', type=Path, nargs='?', default=None,
-                        help=f'the recovered .mcap (default: <input stem>{OUTPUT_SUFFIX})')
-    parser.add_argument('--overwrite', action='store_true',
-                        help='replace an existing output file (never the input)')
-    parser.add_argument('--chunk-size', type=int, default=1024 * 1024,
-                        help='bytes per zstd chunk of the output (default: 1 MiB)')
+    parser.add_argument(
+        'output',
+        type=Path,
+        nargs='?',
+        default=None,
+        help=f'the recovered .mcap (default: <input stem>{OUTPUT_SUFFIX})',
+    )
+    parser.add_argument(
+        '--overwrite',
+        action='store_true',
+        help='replace an existing output file (never the input)',
+    )
+    parser.add_argument(
+        '--chunk-size',
+        type=int,
+        default=1024 * 1024,
+        help='bytes per zstd chunk of the output (default: 1 MiB)',
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format='reindex: %(message)s')
     try:
-        report = reindex(args.input, args.output, overwrite=args.overwrite,
-                         chunk_size=args.chunk_size)
+        report = reindex(
+            args.input, args.output, overwrite=args.overwrite, chunk_size=args.chunk_size
+        )
     except (FileNotFoundError, ReindexError) as exc:
         print(f'reindex: error: {exc}', file=sys.stderr)  # noqa: T201 (CLI output)
         return 2

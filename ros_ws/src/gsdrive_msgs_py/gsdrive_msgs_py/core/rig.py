@@ -17,15 +17,18 @@ import numpy as np
 import yaml
 
 CAMERA_NAMES: tuple[str, ...] = (
-    'front', 'front_left', 'front_right', 'back', 'back_left', 'back_right',
+    'front',
+    'front_left',
+    'front_right',
+    'back',
+    'back_left',
+    'back_right',
 )
 
 # Rotation taking optical-frame vectors (z fwd, x right, y down) to a body frame looking
 # along +x (x fwd, y left, z up): columns are the optical axes expressed in the body frame.
 R_BODY_OPTICAL = np.array(
-    [[0.0, 0.0, 1.0],
-     [-1.0, 0.0, 0.0],
-     [0.0, -1.0, 0.0]],
+    [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]],
 )
 
 
@@ -65,11 +68,11 @@ class CameraIntrinsics:
     def from_K(cls, K: np.ndarray, width: int, height: int) -> CameraIntrinsics:
         """Build from a 3x3 (or 9-element row-major) intrinsic matrix."""
         K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-        if K[0, 1] != 0.0 or K[1, 0] != 0.0 or K[2, 0] != 0.0 or K[2, 1] != 0.0 \
-                or K[2, 2] != 1.0:
+        if K[0, 1] != 0.0 or K[1, 0] != 0.0 or K[2, 0] != 0.0 or K[2, 1] != 0.0 or K[2, 2] != 1.0:
             raise ValueError(f'K is not a skew-free pinhole matrix: {K.tolist()}')
-        return cls(int(width), int(height), float(K[0, 0]), float(K[1, 1]),
-                   float(K[0, 2]), float(K[1, 2]))
+        return cls(
+            int(width), int(height), float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+        )
 
     @classmethod
     def from_hfov(cls, width: int, height: int, hfov_rad: float) -> CameraIntrinsics:
@@ -80,8 +83,9 @@ class CameraIntrinsics:
     def scaled(self, width: int, height: int) -> CameraIntrinsics:
         """The same camera resampled to another image size."""
         sx, sy = width / self.width, height / self.height
-        return CameraIntrinsics(width, height, self.fx * sx, self.fy * sy,
-                                self.cx * sx, self.cy * sy)
+        return CameraIntrinsics(
+            width, height, self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy
+        )
 
 
 @dataclass(frozen=True)
@@ -119,9 +123,12 @@ class Camera:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Camera):
             return NotImplemented
-        return (self.name == other.name and self.frame_id == other.frame_id
-                and self.intrinsics == other.intrinsics
-                and np.array_equal(self.T_ego_camera, other.T_ego_camera))
+        return (
+            self.name == other.name
+            and self.frame_id == other.frame_id
+            and self.intrinsics == other.intrinsics
+            and np.array_equal(self.T_ego_camera, other.T_ego_camera)
+        )
 
     def __hash__(self) -> int:
         return hash((self.name, self.frame_id, self.intrinsics, self.T_ego_camera.tobytes()))
@@ -132,8 +139,9 @@ def optical_frame_id(name: str) -> str:
     return f'cam_{name}_optical'
 
 
-def pose_ego_camera(x_m: float, y_m: float, z_m: float, yaw_rad: float,
-                    pitch_rad: float = 0.0) -> np.ndarray:  # [4, 4]
+def pose_ego_camera(
+    x_m: float, y_m: float, z_m: float, yaw_rad: float, pitch_rad: float = 0.0
+) -> np.ndarray:  # [4, 4]
     """T_ego_camera of an optical frame at (x, y, z) looking along yaw (and down by pitch)."""
     cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
     cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
@@ -189,29 +197,44 @@ class CameraRig:
 
     def scaled(self, width: int, height: int) -> CameraRig:
         """The same rig with every camera resampled to width x height."""
-        return CameraRig(tuple(
-            Camera(c.name, c.frame_id, c.intrinsics.scaled(width, height), c.T_ego_camera)
-            for c in self.cameras))
+        return CameraRig(
+            tuple(
+                Camera(c.name, c.frame_id, c.intrinsics.scaled(width, height), c.T_ego_camera)
+                for c in self.cameras
+            )
+        )
 
     def to_dict(self) -> dict:
         """Plain-data form (the calibration YAML layout)."""
-        return {'cameras': [
-            {'name': c.name, 'frame_id': c.frame_id,
-             'width': c.intrinsics.width, 'height': c.intrinsics.height,
-             'K': [float(v) for v in c.intrinsics.K.reshape(-1)],
-             'T_ego_camera': [[float(v) for v in row] for row in c.T_ego_camera]}
-            for c in self.cameras]}
+        return {
+            'cameras': [
+                {
+                    'name': c.name,
+                    'frame_id': c.frame_id,
+                    'width': c.intrinsics.width,
+                    'height': c.intrinsics.height,
+                    'K': [float(v) for v in c.intrinsics.K.reshape(-1)],
+                    'T_ego_camera': [[float(v) for v in row] for row in c.T_ego_camera],
+                }
+                for c in self.cameras
+            ]
+        }
 
     @classmethod
     def from_dict(cls, data: dict) -> CameraRig:
         try:
             entries = data['cameras']
             cameras = tuple(
-                Camera(str(e['name']), str(e['frame_id']),
-                       CameraIntrinsics.from_K(np.asarray(e['K'], dtype=np.float64),
-                                               int(e['width']), int(e['height'])),
-                       np.asarray(e['T_ego_camera'], dtype=np.float64))
-                for e in entries)
+                Camera(
+                    str(e['name']),
+                    str(e['frame_id']),
+                    CameraIntrinsics.from_K(
+                        np.asarray(e['K'], dtype=np.float64), int(e['width']), int(e['height'])
+                    ),
+                    np.asarray(e['T_ego_camera'], dtype=np.float64),
+                )
+                for e in entries
+            )
         except (KeyError, TypeError) as exc:
             raise ValueError(f'malformed camera rig description: missing or bad {exc}') from exc
         return cls(cameras)
@@ -269,6 +292,9 @@ def nuscenes_rig(width: int = DEFAULT_WIDTH, height: int = DEFAULT_HEIGHT) -> Ca
     for name in CAMERA_NAMES:
         x, y, z, yaw_deg, hfov_deg = _NUSCENES_MOUNTS[name]
         intr = CameraIntrinsics.from_hfov(width, height, math.radians(hfov_deg))
-        cams.append(Camera(name, optical_frame_id(name), intr,
-                           pose_ego_camera(x, y, z, math.radians(yaw_deg))))
+        cams.append(
+            Camera(
+                name, optical_frame_id(name), intr, pose_ego_camera(x, y, z, math.radians(yaw_deg))
+            )
+        )
     return CameraRig(tuple(cams))

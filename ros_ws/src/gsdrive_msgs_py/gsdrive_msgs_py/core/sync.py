@@ -55,22 +55,30 @@ class StampSynchronizer:
             time (a reset); smaller steps back are late messages, ignored.
     """
 
-    def __init__(self, required: list[str], optional: list[str] | None = None,
-                 tolerance_ns: int = 20_000_000, queue_size: int = 8,
-                 jump_back_ns: int = 250_000_000) -> None:
+    def __init__(
+        self,
+        required: list[str],
+        optional: list[str] | None = None,
+        tolerance_ns: int = 20_000_000,
+        queue_size: int = 8,
+        jump_back_ns: int = 250_000_000,
+    ) -> None:
         if not required:
             raise ValueError('a synchronizer needs at least one required stream')
         optional = list(optional or [])
         if len(set(required) | set(optional)) != len(required) + len(optional):
             raise ValueError(f'stream names must be unique: {required} {optional}')
         if tolerance_ns < 0 or queue_size < 1 or jump_back_ns <= tolerance_ns:
-            raise ValueError(f'bad tolerance {tolerance_ns}, queue size {queue_size} or '
-                             f'jump_back_ns {jump_back_ns} (must exceed the tolerance)')
+            raise ValueError(
+                f'bad tolerance {tolerance_ns}, queue size {queue_size} or '
+                f'jump_back_ns {jump_back_ns} (must exceed the tolerance)'
+            )
         self.required, self.optional = list(required), optional
         self.tolerance_ns, self.queue_size = int(tolerance_ns), int(queue_size)
         self.jump_back_ns = int(jump_back_ns)
-        self._queues: dict[str, deque] = {s: deque(maxlen=queue_size)
-                                          for s in self.required + self.optional}
+        self._queues: dict[str, deque] = {
+            s: deque(maxlen=queue_size) for s in self.required + self.optional
+        }
         self._lock = threading.Lock()
         self._last_emitted_ns = -1
         self._last_pushed_ns: dict[str, int] = {}

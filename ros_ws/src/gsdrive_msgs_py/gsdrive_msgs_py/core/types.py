@@ -20,12 +20,14 @@ def _finite(name: str, arr: np.ndarray) -> None:
         raise ValueError(f'{name} contains NaN/inf')
 
 
-def _frozen_array(arr: np.ndarray, dtype: type, shape_tail: tuple[int, ...],
-                  name: str) -> np.ndarray:
+def _frozen_array(
+    arr: np.ndarray, dtype: type, shape_tail: tuple[int, ...], name: str
+) -> np.ndarray:
     out = np.array(arr, dtype=dtype, copy=True)
     if out.ndim != 1 + len(shape_tail) or out.shape[1:] != shape_tail:
-        raise ValueError(f'{name} must have shape [N, {", ".join(map(str, shape_tail))}], '
-                         f'got {list(out.shape)}')
+        raise ValueError(
+            f'{name} must have shape [N, {", ".join(map(str, shape_tail))}], got {list(out.shape)}'
+        )
     out.setflags(write=False)
     return out
 
@@ -41,10 +43,22 @@ def _frozen_vector(arr: np.ndarray, dtype: type, n: int, name: str) -> np.ndarra
 # The agent categories of the stack's detections (the policy's one-hot, log scenarios,
 # markers) and the other spellings met in logs and scenes.
 AGENT_CATEGORIES: tuple[str, ...] = (
-    'car', 'truck', 'bus', 'pedestrian', 'bicycle', 'motorcycle', 'barrier', 'cone', 'other',
+    'car',
+    'truck',
+    'bus',
+    'pedestrian',
+    'bicycle',
+    'motorcycle',
+    'barrier',
+    'cone',
+    'other',
 )
-CATEGORY_ALIASES: dict[str, str] = {'parked_car': 'car', 'van': 'car', 'cyclist': 'bicycle',
-                                    'traffic_cone': 'cone'}
+CATEGORY_ALIASES: dict[str, str] = {
+    'parked_car': 'car',
+    'van': 'car',
+    'cyclist': 'bicycle',
+    'traffic_cone': 'cone',
+}
 
 
 # Track ids from here up name static map obstacles (parked cars, cones, barriers, ...):
@@ -100,8 +114,11 @@ class Detections:
         set_(self, 'center_m', center)
         set_(self, 'size_m', _frozen_array(self.size_m, np.float64, (3,), 'size_m'))
         set_(self, 'yaw_rad', _frozen_vector(self.yaw_rad, np.float64, n, 'yaw_rad'))
-        set_(self, 'velocity_mps',
-             _frozen_array(self.velocity_mps, np.float64, (3,), 'velocity_mps'))
+        set_(
+            self,
+            'velocity_mps',
+            _frozen_array(self.velocity_mps, np.float64, (3,), 'velocity_mps'),
+        )
         set_(self, 'category', tuple(str(c) for c in self.category))
         set_(self, 'track_id', _frozen_vector(self.track_id, np.uint32, n, 'track_id'))
         set_(self, 'score', _frozen_vector(self.score, np.float32, n, 'score'))
@@ -121,11 +138,15 @@ class Detections:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Detections):
             return NotImplemented
-        return (self.stamp_ns == other.stamp_ns and self.frame_id == other.frame_id
-                and self.category == other.category
-                and all(np.array_equal(getattr(self, k), getattr(other, k))
-                        for k in ('center_m', 'size_m', 'yaw_rad', 'velocity_mps',
-                                  'track_id', 'score')))
+        return (
+            self.stamp_ns == other.stamp_ns
+            and self.frame_id == other.frame_id
+            and self.category == other.category
+            and all(
+                np.array_equal(getattr(self, k), getattr(other, k))
+                for k in ('center_m', 'size_m', 'yaw_rad', 'velocity_mps', 'track_id', 'score')
+            )
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -137,11 +158,17 @@ def agent_detections(detections: Detections) -> Detections:
     keep = ~is_static_track(detections.track_id)
     if keep.all():
         return detections
-    return Detections(detections.stamp_ns, detections.frame_id, detections.center_m[keep],
-                      detections.size_m[keep], detections.yaw_rad[keep],
-                      detections.velocity_mps[keep],
-                      tuple(c for c, k in zip(detections.category, keep, strict=True) if k),
-                      detections.track_id[keep], detections.score[keep])
+    return Detections(
+        detections.stamp_ns,
+        detections.frame_id,
+        detections.center_m[keep],
+        detections.size_m[keep],
+        detections.yaw_rad[keep],
+        detections.velocity_mps[keep],
+        tuple(c for c, k in zip(detections.category, keep, strict=True) if k),
+        detections.track_id[keep],
+        detections.score[keep],
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -168,7 +195,8 @@ class MultiModeTrajectory:
         pts = np.array(self.points_xy, dtype=np.float32, copy=True)
         if pts.ndim != 3 or pts.shape[2] != 2 or pts.shape[0] < 1 or pts.shape[1] < 1:
             raise ValueError(
-                f'points_xy must have shape [modes, points, 2], got {list(pts.shape)}')
+                f'points_xy must have shape [modes, points, 2], got {list(pts.shape)}'
+            )
         scores = _frozen_vector(self.mode_scores, np.float32, pts.shape[0], 'mode_scores')
         _finite('trajectory points_xy', pts)
         _finite('trajectory mode_scores', scores)
@@ -197,10 +225,14 @@ class MultiModeTrajectory:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, MultiModeTrajectory):
             return NotImplemented
-        return (self.stamp_ns == other.stamp_ns and self.frame_id == other.frame_id
-                and self.dt_s == other.dt_s and self.chosen_mode == other.chosen_mode
-                and np.array_equal(self.points_xy, other.points_xy)
-                and np.array_equal(self.mode_scores, other.mode_scores))
+        return (
+            self.stamp_ns == other.stamp_ns
+            and self.frame_id == other.frame_id
+            and self.dt_s == other.dt_s
+            and self.chosen_mode == other.chosen_mode
+            and np.array_equal(self.points_xy, other.points_xy)
+            and np.array_equal(self.mode_scores, other.mode_scores)
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -227,14 +259,16 @@ class AnchorAction:
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.waypoint_x_m) and np.isfinite(self.waypoint_y_m)):
-            raise ValueError(f'action waypoint has NaN/inf: '
-                             f'({self.waypoint_x_m}, {self.waypoint_y_m})')
+            raise ValueError(
+                f'action waypoint has NaN/inf: ({self.waypoint_x_m}, {self.waypoint_y_m})'
+            )
         if self.index_x < 0 or self.index_y < 0:
             raise ValueError(f'anchor indices must be >= 0: ({self.index_x}, {self.index_y})')
 
     @classmethod
-    def from_indices(cls, grid: AnchorGrid, index_x: int, index_y: int,
-                     stamp_ns: int) -> AnchorAction:
+    def from_indices(
+        cls, grid: AnchorGrid, index_x: int, index_y: int, stamp_ns: int
+    ) -> AnchorAction:
         x, y = grid.waypoint(index_x, index_y)
         return cls(stamp_ns, int(index_x), int(index_y), x, y, grid.hash)
 
@@ -243,8 +277,10 @@ class AnchorAction:
         check_grid_hash(self.grid_hash, grid, 'action')
         x, y = grid.waypoint(self.index_x, self.index_y)
         if abs(x - self.waypoint_x_m) > 1e-6 or abs(y - self.waypoint_y_m) > 1e-6:
-            raise ValueError(f'action waypoint ({self.waypoint_x_m}, {self.waypoint_y_m}) does '
-                             f'not match anchors ({self.index_x}, {self.index_y}) = ({x}, {y})')
+            raise ValueError(
+                f'action waypoint ({self.waypoint_x_m}, {self.waypoint_y_m}) does '
+                f'not match anchors ({self.index_x}, {self.index_y}) = ({x}, {y})'
+            )
 
 
 @dataclass(frozen=True)
@@ -270,8 +306,7 @@ class EgoState:
     frame_id: str = WORLD_FRAME
 
     def __post_init__(self) -> None:
-        values = (self.x_m, self.y_m, self.z_m, self.yaw_rad, self.speed_mps,
-                  self.yaw_rate_rps)
+        values = (self.x_m, self.y_m, self.z_m, self.yaw_rad, self.speed_mps, self.yaw_rate_rps)
         if not np.isfinite(values).all():
             raise ValueError(f'ego state has NaN/inf: {values}')
 
@@ -288,8 +323,16 @@ class EgoState:
 # as gsdrive_interfaces/StepInfo fields (comfort is the sum of the simulator's
 # acceleration and jerk terms).
 STEP_REWARD_TERMS: tuple[str, ...] = (
-    'survival', 'progress', 'collision_dynamic', 'collision_static', 'off_road', 'comfort',
-    'completion', 'off_route', 'deviation', 'heading',
+    'survival',
+    'progress',
+    'collision_dynamic',
+    'collision_static',
+    'off_road',
+    'comfort',
+    'completion',
+    'off_route',
+    'deviation',
+    'heading',
 )
 
 
@@ -331,8 +374,9 @@ class StepReport:
 
     def __post_init__(self) -> None:
         if set(self.terms) != set(STEP_REWARD_TERMS):
-            raise ValueError(f'step report terms must be {sorted(STEP_REWARD_TERMS)}, got '
-                             f'{sorted(self.terms)}')
+            raise ValueError(
+                f'step report terms must be {sorted(STEP_REWARD_TERMS)}, got {sorted(self.terms)}'
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -369,8 +413,9 @@ class Route:
                 continue
             edge = _frozen_array(getattr(self, name), np.float64, (2,), f'route {name}')
             if edge.shape != pts.shape:
-                raise ValueError(f'route {name} has {edge.shape[0]} points, the route '
-                                 f'{pts.shape[0]}')
+                raise ValueError(
+                    f'route {name} has {edge.shape[0]} points, the route {pts.shape[0]}'
+                )
             _finite(f'route {name}', edge)
             object.__setattr__(self, name, edge)
 
@@ -385,8 +430,13 @@ class Route:
             return False
         edges_equal = not self.has_edges or (
             np.array_equal(self.left_edge_xy, other.left_edge_xy)
-            and np.array_equal(self.right_edge_xy, other.right_edge_xy))
-        return (self.stamp_ns == other.stamp_ns and self.frame_id == other.frame_id
-                and np.array_equal(self.points_xy, other.points_xy) and edges_equal)
+            and np.array_equal(self.right_edge_xy, other.right_edge_xy)
+        )
+        return (
+            self.stamp_ns == other.stamp_ns
+            and self.frame_id == other.frame_id
+            and np.array_equal(self.points_xy, other.points_xy)
+            and edges_equal
+        )
 
     __hash__ = None  # type: ignore[assignment]

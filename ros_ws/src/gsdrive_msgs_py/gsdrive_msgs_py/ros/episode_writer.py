@@ -34,12 +34,18 @@ class RosEpisodeWriter:
         chunk_size: Bytes per zstd chunk (a crash loses at most the open chunk).
     """
 
-    def __init__(self, path: str | Path, info: EpisodeInfo, topics: Topics | None = None,
-                 chunk_size: int = 1024 * 1024) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        info: EpisodeInfo,
+        topics: Topics | None = None,
+        chunk_size: int = 1024 * 1024,
+    ) -> None:
         self.topics = topics or Topics()
         # The namespace goes into the metadata, where readers find the topics.
-        self.info = info if info.namespace is not None else replace(
-            info, namespace=self.topics.namespace)
+        self.info = (
+            info if info.namespace is not None else replace(info, namespace=self.topics.namespace)
+        )
         self._mcap = McapEpisodeWriter(path, chunk_size=chunk_size)
         # The metadata goes in first too (readers take the last record): a writer that
         # dies before close still leaves a file that says what it holds.
@@ -50,8 +56,9 @@ class RosEpisodeWriter:
     def path(self) -> Path:
         return self._mcap.path
 
-    def write_msg(self, topic: str, msg: Any, log_time_ns: int,
-                  qos: QoSProfile | None = None) -> None:
+    def write_msg(
+        self, topic: str, msg: Any, log_time_ns: int, qos: QoSProfile | None = None
+    ) -> None:
         """Serialise and append one rclpy message (its channel is made on first use)."""
         if not self._mcap.has_channel(topic):
             qos = qos or publisher_qos(self.topics, topic)
@@ -62,9 +69,12 @@ class RosEpisodeWriter:
         """The latched part of an episode: camera rig, /tf_static, route and, when the route
         has them, its road edges (`route/left_edge`, `route/right_edge`)."""
         self.write_msg(self.topics.camera_rig, codecs.rig_to_msg(rig, stamp_ns), stamp_ns)
-        self._mcap.write_tf(self.topics.tf_static,
-                            [(stamp_ns, EGO_FRAME, c.frame_id, c.T_ego_camera)
-                             for c in rig.cameras], stamp_ns, offered_qos_yaml([LATCHED_QOS]))
+        self._mcap.write_tf(
+            self.topics.tf_static,
+            [(stamp_ns, EGO_FRAME, c.frame_id, c.T_ego_camera) for c in rig.cameras],
+            stamp_ns,
+            offered_qos_yaml([LATCHED_QOS]),
+        )
         if route is not None:
             self.write_msg(self.topics.route, codecs.route_to_path(route), stamp_ns)
             if route.has_edges:
@@ -72,35 +82,52 @@ class RosEpisodeWriter:
                 self.write_msg(self.topics.route_left_edge, left, stamp_ns)
                 self.write_msg(self.topics.route_right_edge, right, stamp_ns)
 
-    def write_observation(self, stamp_ns: int, rig: CameraRig,
-                          images: dict[str, np.ndarray], ego: EgoState,
-                          detections: Detections | None) -> None:
+    def write_observation(
+        self,
+        stamp_ns: int,
+        rig: CameraRig,
+        images: dict[str, np.ndarray],
+        ego: EgoState,
+        detections: Detections | None,
+    ) -> None:
         """One tick: six images + CameraInfo, detections (+ markers), odometry, /tf, /clock."""
         for cam in rig.cameras:
             if cam.name not in images:
                 raise ValueError(f'no image for camera {cam.name!r}')
-            self.write_msg(self.topics.image(cam.name),
-                           codecs.image_to_msg(images[cam.name], stamp_ns, cam.frame_id),
-                           stamp_ns)
-            self.write_msg(self.topics.camera_info(cam.name),
-                           codecs.camera_info_to_msg(cam.intrinsics, stamp_ns, cam.frame_id),
-                           stamp_ns)
+            self.write_msg(
+                self.topics.image(cam.name),
+                codecs.image_to_msg(images[cam.name], stamp_ns, cam.frame_id),
+                stamp_ns,
+            )
+            self.write_msg(
+                self.topics.camera_info(cam.name),
+                codecs.camera_info_to_msg(cam.intrinsics, stamp_ns, cam.frame_id),
+                stamp_ns,
+            )
         if detections is not None:
-            self.write_msg(self.topics.detections, codecs.detections_to_msg(detections),
-                           stamp_ns)
-            self.write_msg(self.topics.detection_markers,
-                           codecs.detections_to_markers(detections), stamp_ns)
+            self.write_msg(self.topics.detections, codecs.detections_to_msg(detections), stamp_ns)
+            self.write_msg(
+                self.topics.detection_markers, codecs.detections_to_markers(detections), stamp_ns
+            )
         self.write_msg(self.topics.odometry, codecs.ego_to_odometry(ego), stamp_ns)
-        self._mcap.write_tf(self.topics.tf, [(stamp_ns, ego.frame_id, EGO_FRAME,
-                                              ego.T_world_ego)],
-                            stamp_ns, offered_qos_yaml([RELIABLE_QOS]))
+        self._mcap.write_tf(
+            self.topics.tf,
+            [(stamp_ns, ego.frame_id, EGO_FRAME, ego.T_world_ego)],
+            stamp_ns,
+            offered_qos_yaml([RELIABLE_QOS]),
+        )
         self.write_msg(self.topics.clock, codecs.clock_msg(stamp_ns), stamp_ns)
 
-    def write_points(self, stamp_ns: int, points: np.ndarray,  # [P, 3]
-                     frame_id: str = EGO_FRAME) -> None:
+    def write_points(
+        self,
+        stamp_ns: int,
+        points: np.ndarray,  # [P, 3]
+        frame_id: str = EGO_FRAME,
+    ) -> None:
         """One LiDAR (or depth) sweep: [P, 3] points in `frame_id` (the ego frame)."""
-        self.write_msg(self.topics.lidar, codecs.points_to_pointcloud2(points, stamp_ns,
-                                                                       frame_id), stamp_ns)
+        self.write_msg(
+            self.topics.lidar, codecs.points_to_pointcloud2(points, stamp_ns, frame_id), stamp_ns
+        )
 
     def close(self) -> None:
         """Write the episode metadata and finish the file (valid MCAP afterwards)."""

@@ -20,35 +20,60 @@ from rclpy.qos import (
 )
 
 CAMERA_PUB_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=2,
-    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    history=HistoryPolicy.KEEP_LAST,
+    depth=2,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 CAMERA_SUB_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=2,
-    reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+    history=HistoryPolicy.KEEP_LAST,
+    depth=2,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
 RELIABLE_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=10,
-    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
 LATCHED_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1,
-    reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
 CLOCK_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST, depth=1,
-    reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE)
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.BEST_EFFORT,
+    durability=DurabilityPolicy.VOLATILE,
+)
 
-_HISTORY = {HistoryPolicy.KEEP_LAST: 'keep_last', HistoryPolicy.KEEP_ALL: 'keep_all',
-            HistoryPolicy.SYSTEM_DEFAULT: 'system_default', HistoryPolicy.UNKNOWN: 'unknown'}
-_RELIABILITY = {ReliabilityPolicy.RELIABLE: 'reliable',
-                ReliabilityPolicy.BEST_EFFORT: 'best_effort',
-                ReliabilityPolicy.SYSTEM_DEFAULT: 'system_default',
-                ReliabilityPolicy.UNKNOWN: 'unknown'}
-_DURABILITY = {DurabilityPolicy.VOLATILE: 'volatile',
-               DurabilityPolicy.TRANSIENT_LOCAL: 'transient_local',
-               DurabilityPolicy.SYSTEM_DEFAULT: 'system_default',
-               DurabilityPolicy.UNKNOWN: 'unknown'}
-_LIVELINESS = {LivelinessPolicy.AUTOMATIC: 'automatic',
-               LivelinessPolicy.MANUAL_BY_TOPIC: 'manual_by_topic',
-               LivelinessPolicy.SYSTEM_DEFAULT: 'system_default',
-               LivelinessPolicy.UNKNOWN: 'unknown'}
+_HISTORY = {
+    HistoryPolicy.KEEP_LAST: 'keep_last',
+    HistoryPolicy.KEEP_ALL: 'keep_all',
+    HistoryPolicy.SYSTEM_DEFAULT: 'system_default',
+    HistoryPolicy.UNKNOWN: 'unknown',
+}
+_RELIABILITY = {
+    ReliabilityPolicy.RELIABLE: 'reliable',
+    ReliabilityPolicy.BEST_EFFORT: 'best_effort',
+    ReliabilityPolicy.SYSTEM_DEFAULT: 'system_default',
+    ReliabilityPolicy.UNKNOWN: 'unknown',
+}
+_DURABILITY = {
+    DurabilityPolicy.VOLATILE: 'volatile',
+    DurabilityPolicy.TRANSIENT_LOCAL: 'transient_local',
+    DurabilityPolicy.SYSTEM_DEFAULT: 'system_default',
+    DurabilityPolicy.UNKNOWN: 'unknown',
+}
+_LIVELINESS = {
+    LivelinessPolicy.AUTOMATIC: 'automatic',
+    LivelinessPolicy.MANUAL_BY_TOPIC: 'manual_by_topic',
+    LivelinessPolicy.SYSTEM_DEFAULT: 'system_default',
+    LivelinessPolicy.UNKNOWN: 'unknown',
+}
 # rosbag2 (Jazzy) writes infinite durations as this pair.
 _INFINITE = {'sec': 9223372036, 'nsec': 854775807}
 
@@ -80,9 +105,12 @@ def _policy(table: dict, value: object, what: str) -> object:
 
 def qos_to_dict(qos: QoSProfile) -> dict:
     return {
-        'history': _HISTORY[qos.history], 'depth': int(qos.depth),
-        'reliability': _RELIABILITY[qos.reliability], 'durability': _DURABILITY[qos.durability],
-        'deadline': _duration_dict(qos.deadline), 'lifespan': _duration_dict(qos.lifespan),
+        'history': _HISTORY[qos.history],
+        'depth': int(qos.depth),
+        'reliability': _RELIABILITY[qos.reliability],
+        'durability': _DURABILITY[qos.durability],
+        'deadline': _duration_dict(qos.deadline),
+        'lifespan': _duration_dict(qos.lifespan),
         'liveliness': _LIVELINESS[qos.liveliness],
         'liveliness_lease_duration': _duration_dict(qos.liveliness_lease_duration),
         'avoid_ros_namespace_conventions': bool(qos.avoid_ros_namespace_conventions),
@@ -121,18 +149,21 @@ def qos_from_yaml(text: str) -> list[QoSProfile]:
         liveliness = _policy(_LIVELINESS, e.get('liveliness', 'automatic'), 'liveliness')
         if liveliness == LivelinessPolicy.UNKNOWN:
             liveliness = LivelinessPolicy.AUTOMATIC
-        out.append(QoSProfile(
-            history=history,
-            depth=depth,
-            reliability=reliability,
-            durability=durability,
-            deadline=_duration_from(e.get('deadline', {})),
-            lifespan=_duration_from(e.get('lifespan', {})),
-            liveliness=liveliness,
-            liveliness_lease_duration=_duration_from(e.get('liveliness_lease_duration', {})),
-            avoid_ros_namespace_conventions=bool(e.get('avoid_ros_namespace_conventions',
-                                                       False)),
-        ))
+        out.append(
+            QoSProfile(
+                history=history,
+                depth=depth,
+                reliability=reliability,
+                durability=durability,
+                deadline=_duration_from(e.get('deadline', {})),
+                lifespan=_duration_from(e.get('lifespan', {})),
+                liveliness=liveliness,
+                liveliness_lease_duration=_duration_from(e.get('liveliness_lease_duration', {})),
+                avoid_ros_namespace_conventions=bool(
+                    e.get('avoid_ros_namespace_conventions', False)
+                ),
+            )
+        )
     return out
 
 
@@ -142,12 +173,13 @@ def adapt_subscription_qos(offered: list[QoSProfile]) -> QoSProfile:
     As rosbag2 does: RELIABLE only when every publisher is reliable, TRANSIENT_LOCAL only
     when every publisher is, and a deep queue so a recorder keeps up with bursts.
     """
-    reliable = bool(offered) and all(q.reliability == ReliabilityPolicy.RELIABLE
-                                     for q in offered)
-    latched = bool(offered) and all(q.durability == DurabilityPolicy.TRANSIENT_LOCAL
-                                    for q in offered)
+    reliable = bool(offered) and all(q.reliability == ReliabilityPolicy.RELIABLE for q in offered)
+    latched = bool(offered) and all(
+        q.durability == DurabilityPolicy.TRANSIENT_LOCAL for q in offered
+    )
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST, depth=100,
+        history=HistoryPolicy.KEEP_LAST,
+        depth=100,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
-        durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched
-                    else DurabilityPolicy.VOLATILE))
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE),
+    )

@@ -58,48 +58,91 @@ class Recorder(Node):
         super().__init__('gsdrive_record', namespace=namespace, **node_kwargs)
         refuse_namespace_parameter(self)
         p = self.declare_parameter
-        p('output', '', ParameterDescriptor(
-            description='Output .mcap path (default: episodes/episode_<UTC time>.mcap)'))
-        p('overwrite', False, ParameterDescriptor(
-            description='Replace an existing output file (default: refuse, like rosbag2)'))
-        p('topics', [''], ParameterDescriptor(
-            description="Exact topics to record; empty: every topic under the node's "
-                        'namespace plus /tf and /tf_static'))
-        p('discovery_period_s', 0.25, ParameterDescriptor(
-            description='How often to look for new topics [s]'))
+        p(
+            'output',
+            '',
+            ParameterDescriptor(
+                description='Output .mcap path (default: episodes/episode_<UTC time>.mcap)'
+            ),
+        )
+        p(
+            'overwrite',
+            False,
+            ParameterDescriptor(
+                description='Replace an existing output file (default: refuse, like rosbag2)'
+            ),
+        )
+        p(
+            'topics',
+            [''],
+            ParameterDescriptor(
+                description="Exact topics to record; empty: every topic under the node's "
+                'namespace plus /tf and /tf_static'
+            ),
+        )
+        p(
+            'discovery_period_s',
+            0.25,
+            ParameterDescriptor(description='How often to look for new topics [s]'),
+        )
         p('source', 'live', ParameterDescriptor(description='Episode source for the metadata'))
         p('scene_id', '', ParameterDescriptor(description='Scene id for the metadata'))
         p('seed', -1, ParameterDescriptor(description='Scenario seed for the metadata'))
-        p('sim_config_json', '{}', ParameterDescriptor(
-            description='Simulator configuration (JSON object) for the metadata'))
-        p('max_chunk_age_s', 1.0, ParameterDescriptor(
-            description='Close (write out) a chunk once it is this old [s]: what a recorder '
-                        'killed without finishing loses at most',
-            floating_point_range=[FloatingPointRange(from_value=0.01, to_value=3600.0,
-                                                     step=0.0)]))
-        p('chunk_size_bytes', 1024 * 1024, ParameterDescriptor(
-            description='Close a chunk once it holds this many bytes (uncompressed)',
-            integer_range=[IntegerRange(from_value=1024, to_value=1 << 30, step=1)]))
+        p(
+            'sim_config_json',
+            '{}',
+            ParameterDescriptor(
+                description='Simulator configuration (JSON object) for the metadata'
+            ),
+        )
+        p(
+            'max_chunk_age_s',
+            1.0,
+            ParameterDescriptor(
+                description='Close (write out) a chunk once it is this old [s]: what a recorder '
+                'killed without finishing loses at most',
+                floating_point_range=[
+                    FloatingPointRange(from_value=0.01, to_value=3600.0, step=0.0)
+                ],
+            ),
+        )
+        p(
+            'chunk_size_bytes',
+            1024 * 1024,
+            ParameterDescriptor(
+                description='Close a chunk once it holds this many bytes (uncompressed)',
+                integer_range=[IntegerRange(from_value=1024, to_value=1 << 30, step=1)],
+            ),
+        )
         g = self.get_parameter
         self.topics = Topics(self.get_namespace())
         self.explicit = [t for t in g('topics').value if t]
-        output = Path(g('output').value or time.strftime(
-            'episodes/episode_%Y%m%d_%H%M%S.mcap', time.gmtime()))
+        output = Path(
+            g('output').value
+            or time.strftime('episodes/episode_%Y%m%d_%H%M%S.mcap', time.gmtime())
+        )
         if output.exists() and not g('overwrite').value:
-            raise FileExistsError(f'{output} exists ({output.stat().st_size} bytes); not '
-                                  'overwriting it (-p overwrite:=true to replace it)')
+            raise FileExistsError(
+                f'{output} exists ({output.stat().st_size} bytes); not '
+                'overwriting it (-p overwrite:=true to replace it)'
+            )
         try:
             sim_config = json.loads(g('sim_config_json').value or '{}')
         except json.JSONDecodeError as exc:
             raise ValueError(f'sim_config_json is not JSON: {exc}') from exc
         if not isinstance(sim_config, dict):
             raise ValueError(f'sim_config_json must be a JSON object, got {sim_config!r}')
-        self.info = EpisodeInfo(source=g('source').value, scene_id=g('scene_id').value,
-                                seed=int(g('seed').value), sim_config=sim_config,
-                                namespace=self.topics.namespace)
+        self.info = EpisodeInfo(
+            source=g('source').value,
+            scene_id=g('scene_id').value,
+            seed=int(g('seed').value),
+            sim_config=sim_config,
+            namespace=self.topics.namespace,
+        )
         max_age_s = float(g('max_chunk_age_s').value)
-        self.writer = McapEpisodeWriter(output, chunk_size=int(g('chunk_size_bytes').value),
-                                        max_chunk_age_s=max_age_s)
+        self.writer = McapEpisodeWriter(
+            output, chunk_size=int(g('chunk_size_bytes').value), max_chunk_age_s=max_age_s
+        )
         self.writer.add_metadata(EPISODE_METADATA_NAME, self._metadata('start'))
         self._subs: dict[str, object] = {}
         self._skipped: set[str] = set()
@@ -108,8 +151,9 @@ class Recorder(Node):
         self.create_timer(g('discovery_period_s').value, self._discover)
         # Close a chunk on time even when messages stop coming (writes check it too).
         self.create_timer(min(0.25, max_age_s / 2), self.writer.flush_if_stale)
-        self.get_logger().info(f'recording to {self.writer.path} (the stack in '
-                               f'{self.topics.namespace or "/"})')
+        self.get_logger().info(
+            f'recording to {self.writer.path} (the stack in {self.topics.namespace or "/"})'
+        )
 
     def _wanted(self, topic: str) -> bool:
         if self.explicit:
@@ -133,8 +177,12 @@ class Recorder(Node):
                 continue
             self.writer.add_channel(topic, typename, offered_qos_yaml(offered), msgdef)
             self._subs[topic] = self.create_subscription(
-                msg_type, topic, self._callback(topic, typename),
-                adapt_subscription_qos(offered), raw=True)
+                msg_type,
+                topic,
+                self._callback(topic, typename),
+                adapt_subscription_qos(offered),
+                raw=True,
+            )
             self.get_logger().info(f'recording {topic} [{typename}]')
 
     def _callback(self, topic: str, typename: str):
@@ -149,6 +197,7 @@ class Recorder(Node):
                 self._rig = rig_from_msg(deserialize_message(data, CameraRigMsg))
             elif typename == ACTION_TYPE and not self._grid_hash:
                 self._grid_hash = deserialize_message(data, AnchorActionMsg).anchor_grid_hash
+
         return on_message
 
     def _metadata(self, stage: str) -> dict[str, str]:
@@ -162,8 +211,9 @@ class Recorder(Node):
             meta = self.info.to_metadata()
         else:
             default = self._grid_hash in ('', DEFAULT_ANCHOR_GRID.hash)
-            meta = replace(self.info, rig=self._rig,
-                           anchor_grid=DEFAULT_ANCHOR_GRID if default else None).to_metadata()
+            meta = replace(
+                self.info, rig=self._rig, anchor_grid=DEFAULT_ANCHOR_GRID if default else None
+            ).to_metadata()
             if not default:
                 meta['anchor_grid_hash'] = self._grid_hash
         meta['stage'] = stage
@@ -197,7 +247,8 @@ def main(args: list[str] | None = None) -> None:
     finally:
         node.finish()
         node.get_logger().info(
-            f'finished {node.writer.path}: {node.writer.message_count} messages')
+            f'finished {node.writer.path}: {node.writer.message_count} messages'
+        )
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()

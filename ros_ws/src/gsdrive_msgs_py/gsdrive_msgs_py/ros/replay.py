@@ -88,8 +88,12 @@ class TopicFilter:
             policy outputs, dropped unless named in `include`; None replays them.
     """
 
-    def __init__(self, include: Sequence[str] = (), exclude: Sequence[str] = (),
-                 policy_prefix: str | None = None) -> None:
+    def __init__(
+        self,
+        include: Sequence[str] = (),
+        exclude: Sequence[str] = (),
+        policy_prefix: str | None = None,
+    ) -> None:
         self.include = tuple(t for t in include if t)
         bad = [t for t in self.include if not t.startswith('/')]
         if bad:
@@ -99,8 +103,9 @@ class TopicFilter:
             try:
                 self.exclude.append(re.compile(pattern))
             except re.error as exc:
-                raise ValueError(f'exclude pattern {pattern!r} is not a valid regular '
-                                 f'expression: {exc}') from exc
+                raise ValueError(
+                    f'exclude pattern {pattern!r} is not a valid regular expression: {exc}'
+                ) from exc
         self.policy_prefix = policy_prefix
 
     def skip_reason(self, topic: str) -> str | None:
@@ -110,8 +115,11 @@ class TopicFilter:
         for pattern in self.exclude:
             if pattern.fullmatch(topic):
                 return f'excluded by {pattern.pattern!r}'
-        if (self.policy_prefix is not None and topic.startswith(self.policy_prefix)
-                and topic not in self.include):
+        if (
+            self.policy_prefix is not None
+            and topic.startswith(self.policy_prefix)
+            and topic not in self.include
+        ):
             return POLICY_OUTPUT
         return None
 
@@ -119,8 +127,9 @@ class TopicFilter:
         """Raise ValueError naming every `include` topic the file does not have."""
         unknown = [t for t in self.include if t not in available]
         if unknown:
-            raise ValueError(f'topics {unknown} are not in the episode file; it has '
-                             f'{sorted(available)}')
+            raise ValueError(
+                f'topics {unknown} are not in the episode file; it has {sorted(available)}'
+            )
 
 
 class Replayer(Node):
@@ -133,29 +142,68 @@ class Replayer(Node):
         p('input', '', ParameterDescriptor(description='Episode .mcap to publish'))
         p('rate', 1.0, ParameterDescriptor(description='Playback speed factor (> 0)'))
         p('loop', False, ParameterDescriptor(description='Start over at the end'))
-        p('start_offset_s', 0.0, ParameterDescriptor(
-            description='Skip this much of the episode [s of log time]'))
+        p(
+            'start_offset_s',
+            0.0,
+            ParameterDescriptor(description='Skip this much of the episode [s of log time]'),
+        )
         p('remap', [''], ParameterDescriptor(description="Topic remaps '/from:=/to'"))
-        p('publish_clock', True, ParameterDescriptor(
-            description='Publish rosgraph_msgs/Clock from the log times'))
-        p('clock_topic', '', ParameterDescriptor(
-            description="Clock topic (default: 'clock' in the node's namespace; remap "
-                        '/clock to it)'))
-        p('delay_s', 1.0, ParameterDescriptor(
-            description='Wait before the first message so subscribers discover us [s]'))
-        p('wait_for_topics', [''], ParameterDescriptor(
-            description='Before playing, wait (up to wait_timeout_s) until each of these '
-                        'output topics has a subscriber'))
-        p('wait_timeout_s', 15.0, ParameterDescriptor(
-            description='Longest wait for wait_for_topics [s]'))
-        p('topics', [''], ParameterDescriptor(
-            description='Replay only these recorded topics (exact names; empty: all)'))
-        p('exclude', [''], ParameterDescriptor(
-            description='Do not replay topics whose whole name matches one of these regular '
-                        'expressions (a plain name excludes just that topic)'))
-        p('include_policy_outputs', False, ParameterDescriptor(
-            description="Also replay the recorded '<namespace>/policy/...' topics (off: a "
-                        'live policy node publishes them)'))
+        p(
+            'publish_clock',
+            True,
+            ParameterDescriptor(description='Publish rosgraph_msgs/Clock from the log times'),
+        )
+        p(
+            'clock_topic',
+            '',
+            ParameterDescriptor(
+                description="Clock topic (default: 'clock' in the node's namespace; remap "
+                '/clock to it)'
+            ),
+        )
+        p(
+            'delay_s',
+            1.0,
+            ParameterDescriptor(
+                description='Wait before the first message so subscribers discover us [s]'
+            ),
+        )
+        p(
+            'wait_for_topics',
+            [''],
+            ParameterDescriptor(
+                description='Before playing, wait (up to wait_timeout_s) until each of these '
+                'output topics has a subscriber'
+            ),
+        )
+        p(
+            'wait_timeout_s',
+            15.0,
+            ParameterDescriptor(description='Longest wait for wait_for_topics [s]'),
+        )
+        p(
+            'topics',
+            [''],
+            ParameterDescriptor(
+                description='Replay only these recorded topics (exact names; empty: all)'
+            ),
+        )
+        p(
+            'exclude',
+            [''],
+            ParameterDescriptor(
+                description='Do not replay topics whose whole name matches one of these regular '
+                'expressions (a plain name excludes just that topic)'
+            ),
+        )
+        p(
+            'include_policy_outputs',
+            False,
+            ParameterDescriptor(
+                description="Also replay the recorded '<namespace>/policy/...' topics (off: a "
+                'live policy node publishes them)'
+            ),
+        )
         g = self.get_parameter
         self.path = Path(g('input').value)
         self.rate = float(g('rate').value)
@@ -174,19 +222,24 @@ class Replayer(Node):
         self.moved_to = Topics(self.get_namespace())
         policy_prefix = f'{self.recorded.namespace}/policy/'
         self.filter = TopicFilter(
-            list(g('topics').value), list(g('exclude').value),
-            None if g('include_policy_outputs').value else policy_prefix)
+            list(g('topics').value),
+            list(g('exclude').value),
+            None if g('include_policy_outputs').value else policy_prefix,
+        )
         self._clock_pub = None
         if g('publish_clock').value:
             clock_topic = g('clock_topic').value or Topics.relative_names().clock
-            self._clock_pub = self.create_publisher(import_message_type(CLOCK_TYPE),
-                                                    clock_topic, CLOCK_QOS)
+            self._clock_pub = self.create_publisher(
+                import_message_type(CLOCK_TYPE), clock_topic, CLOCK_QOS
+            )
         self._pubs: dict[str, object] = {}
         self._skipped: set[str] = set()
         self.published = 0
         if self.recorded != self.moved_to:
-            self.get_logger().info(f'recorded under {self.recorded.namespace or "/"}: '
-                                   f'replaying under {self.moved_to.namespace or "/"}')
+            self.get_logger().info(
+                f'recorded under {self.recorded.namespace or "/"}: '
+                f'replaying under {self.moved_to.namespace or "/"}'
+            )
         self.filter.check_available(channels)
         for channel in channels.values():
             self._publisher(channel)
@@ -195,7 +248,8 @@ class Replayer(Node):
         if policy:
             self.get_logger().info(
                 f'not replaying the recorded policy outputs {policy} (a live policy node '
-                'publishes them); -p include_policy_outputs:=true replays them')
+                'publishes them); -p include_policy_outputs:=true replays them'
+            )
         others = sorted(t for t, r in reasons.items() if r not in (None, POLICY_OUTPUT))
         if others:
             self.get_logger().info(f'not replaying {others} (topics / exclude)')
@@ -215,8 +269,10 @@ class Replayer(Node):
         if len(found) == 1:
             return found.pop()
         if found:
-            self.get_logger().warning(f'{self.path} holds topics under {sorted(found)} and '
-                                      'names none in its metadata: replaying them as recorded')
+            self.get_logger().warning(
+                f'{self.path} holds topics under {sorted(found)} and '
+                'names none in its metadata: replaying them as recorded'
+            )
         return self.get_namespace().rstrip('/')
 
     def out_topic(self, topic: str) -> str:
@@ -227,7 +283,7 @@ class Replayer(Node):
         if topic in (self.recorded.tf, self.recorded.tf_static):
             return topic  # global, whatever the namespaces
         if self.recorded.owns(topic):
-            return self.moved_to.namespace + topic[len(self.recorded.namespace):]
+            return self.moved_to.namespace + topic[len(self.recorded.namespace) :]
         return topic
 
     def _channels(self) -> dict[str, ChannelInfo]:
@@ -241,11 +297,11 @@ class Replayer(Node):
         if summary is not None:
             for ch in summary.channels.values():
                 schema = summary.schemas[ch.schema_id]
-                channels[ch.topic] = ChannelInfo(ch.topic, schema.name, schema.data.decode(),
-                                                 dict(ch.metadata))
+                channels[ch.topic] = ChannelInfo(
+                    ch.topic, schema.name, schema.data.decode(), dict(ch.metadata)
+                )
             return channels
-        for _ in iter_messages(self.path, decode=False, on_error='stop',
-                               channels_out=channels):
+        for _ in iter_messages(self.path, decode=False, on_error='stop', channels_out=channels):
             pass
         return channels
 
@@ -256,8 +312,9 @@ class Replayer(Node):
             pending = [t for t in pending if self.count_subscribers(t) == 0]
             time.sleep(0.02)
         if pending:
-            self.get_logger().warning(f'no subscriber on {pending} after '
-                                      f'{self.wait_timeout_s} s; playing anyway')
+            self.get_logger().warning(
+                f'no subscriber on {pending} after {self.wait_timeout_s} s; playing anyway'
+            )
 
     def _publisher(self, channel: ChannelInfo):
         topic = channel.topic
@@ -324,8 +381,9 @@ class Replayer(Node):
         after the last publish would drop the samples DDS had not delivered yet."""
         for pub in list(self._pubs.values()) + [self._clock_pub]:
             if pub is not None and not pub.wait_for_all_acked(Duration(seconds=timeout_s)):
-                self.get_logger().warning(f'{pub.topic_name}: not every subscriber '
-                                          f'acknowledged within {timeout_s} s')
+                self.get_logger().warning(
+                    f'{pub.topic_name}: not every subscriber acknowledged within {timeout_s} s'
+                )
 
 
 def main(args: list[str] | None = None) -> None:

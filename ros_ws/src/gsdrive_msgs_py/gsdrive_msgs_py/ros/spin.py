@@ -42,8 +42,9 @@ def spin_until_shutdown(node: Node) -> None:
             except RuntimeError as exc:
                 if not node.context.ok():
                     break
-                node.get_logger().error(f'dropped a message that could not be taken: {exc}',
-                                        throttle_duration_sec=5.0)
+                node.get_logger().error(
+                    f'dropped a message that could not be taken: {exc}', throttle_duration_sec=5.0
+                )
     finally:
         executor.shutdown(timeout_sec=1.0)
 

@@ -16,8 +16,17 @@ from gsdrive_msgs_py.core.types import AGENT_CATEGORIES, canonical_category
 # Layout of one detection row (ego frame, SI units). The categories are the contract's
 # (gsdrive_msgs_py.core.types): names not listed map to 'other', aliases to their class.
 DETECTION_FIELDS: tuple[str, ...] = (
-    'x_m', 'y_m', 'z_m', 'length_m', 'width_m', 'height_m', 'cos_yaw', 'sin_yaw',
-    'vx_mps', 'vy_mps', 'score',
+    'x_m',
+    'y_m',
+    'z_m',
+    'length_m',
+    'width_m',
+    'height_m',
+    'cos_yaw',
+    'sin_yaw',
+    'vx_mps',
+    'vy_mps',
+    'score',
 ) + tuple(f'is_{c}' for c in AGENT_CATEGORIES)
 DETECTION_DIM = len(DETECTION_FIELDS)
 
@@ -27,9 +36,14 @@ def category_index(name: str) -> int:
     return AGENT_CATEGORIES.index(canonical_category(name))
 
 
-def detection_rows(center_m: np.ndarray, size_m: np.ndarray, yaw_rad: np.ndarray,
-                   velocity_mps: np.ndarray, score: np.ndarray,
-                   category: tuple[str, ...]) -> np.ndarray:
+def detection_rows(
+    center_m: np.ndarray,
+    size_m: np.ndarray,
+    yaw_rad: np.ndarray,
+    velocity_mps: np.ndarray,
+    score: np.ndarray,
+    category: tuple[str, ...],
+) -> np.ndarray:
     """Rows of DETECTION_FIELDS for N boxes already in the ego frame.
 
     Args:
@@ -66,8 +80,12 @@ class AgentEncoder(nn.Module):
         scale[3:6] = 10.0
         scale[8:10] = 10.0
         self.register_buffer('scale', scale, persistent=False)
-        self.mlp = nn.Sequential(nn.Linear(DETECTION_DIM, d_model), nn.ReLU(inplace=True),
-                                 nn.Linear(d_model, d_model), nn.LayerNorm(d_model))
+        self.mlp = nn.Sequential(
+            nn.Linear(DETECTION_DIM, d_model),
+            nn.ReLU(inplace=True),
+            nn.Linear(d_model, d_model),
+            nn.LayerNorm(d_model),
+        )
 
     def forward(self, detections: Tensor, mask: Tensor) -> Tensor:
         """Encode detections; masked rows give zero tokens (attention ignores them anyway).
@@ -80,10 +98,12 @@ class AgentEncoder(nn.Module):
             [B, N, d_model] tokens.
         """
         if detections.ndim != 3 or detections.shape[-1] != DETECTION_DIM:
-            raise ValueError(f'detections must be [B, N, {DETECTION_DIM}], '
-                             f'got {list(detections.shape)}')
+            raise ValueError(
+                f'detections must be [B, N, {DETECTION_DIM}], got {list(detections.shape)}'
+            )
         if mask.shape != detections.shape[:2]:
-            raise ValueError(f'detection mask must be {list(detections.shape[:2])}, '
-                             f'got {list(mask.shape)}')
+            raise ValueError(
+                f'detection mask must be {list(detections.shape[:2])}, got {list(mask.shape)}'
+            )
         tokens = self.mlp(detections / self.scale)
         return tokens * mask.unsqueeze(-1).to(tokens.dtype)

@@ -23,7 +23,9 @@ def conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.
     """Conv (no bias) -> BatchNorm -> ReLU."""
     return nn.Sequential(
         nn.Conv2d(c_in, c_out, kernel, stride, kernel // 2, bias=False),
-        nn.BatchNorm2d(c_out), nn.ReLU(inplace=True))
+        nn.BatchNorm2d(c_out),
+        nn.ReLU(inplace=True),
+    )
 
 
 class ChannelsLastMaxPool2d(nn.MaxPool2d):
@@ -52,8 +54,9 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(c_out)
         self.shortcut: nn.Module = nn.Identity()
         if stride != 1 or c_in != c_out:
-            self.shortcut = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False),
-                                          nn.BatchNorm2d(c_out))
+            self.shortcut = nn.Sequential(
+                nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out)
+            )
         nn.init.zeros_(self.bn2.weight)  # each block starts as the identity
 
     def forward(self, x: Tensor) -> Tensor:  # [B, c_in, H, W] -> [B, c_out, H/s, W/s]
@@ -68,8 +71,9 @@ class ResNetBackbone(nn.Module):
     def __init__(self, cfg: BackboneConfig) -> None:
         super().__init__()
         self.cfg = cfg
-        self.stem = nn.Sequential(conv_bn_relu(3, cfg.stem_channels, 7, 2),
-                                  ChannelsLastMaxPool2d(3, 2, 1))
+        self.stem = nn.Sequential(
+            conv_bn_relu(3, cfg.stem_channels, 7, 2), ChannelsLastMaxPool2d(3, 2, 1)
+        )
         stages = []
         c_in = cfg.stem_channels
         for i, (width, n) in enumerate(zip(cfg.widths, cfg.blocks, strict=True)):
@@ -79,8 +83,10 @@ class ResNetBackbone(nn.Module):
             stages.append(nn.Sequential(*blocks))
             c_in = width
         self.stages = nn.ModuleList(stages)
-        self.neck = nn.Sequential(conv_bn_relu(cfg.widths[2] + cfg.widths[3], cfg.neck_channels),
-                                  conv_bn_relu(cfg.neck_channels, cfg.neck_channels))
+        self.neck = nn.Sequential(
+            conv_bn_relu(cfg.widths[2] + cfg.widths[3], cfg.neck_channels),
+            conv_bn_relu(cfg.neck_channels, cfg.neck_channels),
+        )
         self.register_buffer('mean', torch.tensor(_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer('std', torch.tensor(_STD).view(1, 3, 1, 1), persistent=False)
         for m in self.modules():

@@ -83,10 +83,15 @@ class LoadedCheckpoint(NamedTuple):
     metadata: dict
 
 
-def save_checkpoint(path: str | Path, policy: GSDrivePolicy, step: int,
-                    rig: CameraRig | None = None, optimizer: dict | None = None,
-                    metadata: dict | None = None,
-                    weights_dtype: torch.dtype | None = None) -> None:
+def save_checkpoint(
+    path: str | Path,
+    policy: GSDrivePolicy,
+    step: int,
+    rig: CameraRig | None = None,
+    optimizer: dict | None = None,
+    metadata: dict | None = None,
+    weights_dtype: torch.dtype | None = None,
+) -> None:
     """Write a checkpoint atomically (a crash mid-write leaves the old file intact).
 
     Args:
@@ -104,34 +109,49 @@ def save_checkpoint(path: str | Path, policy: GSDrivePolicy, step: int,
         return v.to(weights_dtype) if cast else v
 
     payload = {
-        'format': FORMAT, 'config': config_to_dict(policy.cfg),
+        'format': FORMAT,
+        'config': config_to_dict(policy.cfg),
         'state_dict': {k: stored(k, v) for k, v in policy.state_dict().items()},
         'clusters': policy.centers.detach().cpu().clone(),
-        'anchor_grid': grid.to_dict(), 'anchor_grid_hash': grid.hash,
-        'rig': rig.to_dict() if rig is not None else None, 'step': int(step),
-        'optimizer': optimizer, 'metadata': dict(metadata or {}),
+        'anchor_grid': grid.to_dict(),
+        'anchor_grid_hash': grid.hash,
+        'rig': rig.to_dict() if rig is not None else None,
+        'step': int(step),
+        'optimizer': optimizer,
+        'metadata': dict(metadata or {}),
     }
     tmp = path.with_name(path.name + '.tmp')
     torch.save(payload, tmp)
     tmp.replace(path)
 
 
-def load_checkpoint(path: str | Path, device: torch.device | str = 'cpu',
-                    expected_grid: AnchorGrid = DEFAULT_ANCHOR_GRID) -> LoadedCheckpoint:
+def load_checkpoint(
+    path: str | Path,
+    device: torch.device | str = 'cpu',
+    expected_grid: AnchorGrid = DEFAULT_ANCHOR_GRID,
+) -> LoadedCheckpoint:
     """Read and check a checkpoint; see the module docstring for what is checked."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f'no checkpoint file {path}')
     try:
         data = torch.load(path, map_location='cpu', weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, KeyError,
-            pickle.UnpicklingError) as exc:  # what torch.load raises on non-checkpoints
-        raise ValueError(f'{path}: not a readable checkpoint (truncated or corrupt?): '
-                         f'{exc}') from exc
+    except (
+        RuntimeError,
+        EOFError,
+        OSError,
+        ValueError,
+        KeyError,
+        pickle.UnpicklingError,
+    ) as exc:  # what torch.load raises on non-checkpoints
+        raise ValueError(
+            f'{path}: not a readable checkpoint (truncated or corrupt?): {exc}'
+        ) from exc
     if not isinstance(data, dict) or data.get('format') != FORMAT:
         fmt = data.get('format') if isinstance(data, dict) else type(data).__name__
-        raise ValueError(f'{path}: not a GSDrive policy checkpoint (format {fmt!r}, '
-                         f'expected {FORMAT!r})')
+        raise ValueError(
+            f'{path}: not a GSDrive policy checkpoint (format {fmt!r}, expected {FORMAT!r})'
+        )
     missing = {'config', 'state_dict', 'anchor_grid_hash', 'step'} - set(data)
     if missing:
         raise ValueError(f'{path}: checkpoint misses {sorted(missing)}')
@@ -141,14 +161,23 @@ def load_checkpoint(path: str | Path, device: torch.device | str = 'cpu',
     except (TypeError, ValueError) as exc:
         raise ValueError(f'{path}: checkpoint config does not build: {exc}') from exc
     if config.grid.hash != data['anchor_grid_hash']:
-        raise ValueError(f'{path}: config grid {config.grid.hash} disagrees with the '
-                         f'recorded hash {data["anchor_grid_hash"]}')
+        raise ValueError(
+            f'{path}: config grid {config.grid.hash} disagrees with the '
+            f'recorded hash {data["anchor_grid_hash"]}'
+        )
     policy = GSDrivePolicy(config)
     try:  # float16-stored weights are copied into the float32 parameters
         policy.load_state_dict(data['state_dict'], strict=True)
     except RuntimeError as exc:
-        raise ValueError(f'{path}: weights do not fit config {config.name!r}: '
-                         f'{str(exc).splitlines()[0]}') from exc
+        raise ValueError(
+            f'{path}: weights do not fit config {config.name!r}: {str(exc).splitlines()[0]}'
+        ) from exc
     rig = CameraRig.from_dict(data['rig']) if data.get('rig') else None
-    return LoadedCheckpoint(policy.to(device).eval(), config, rig, int(data['step']),
-                            data.get('optimizer'), dict(data.get('metadata') or {}))
+    return LoadedCheckpoint(
+        policy.to(device).eval(),
+        config,
+        rig,
+        int(data['step']),
+        data.get('optimizer'),
+        dict(data.get('metadata') or {}),
+    )

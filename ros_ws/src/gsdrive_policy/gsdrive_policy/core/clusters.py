@@ -49,15 +49,18 @@ def assign_modes(trajectories: Tensor, centers: Tensor) -> Tensor:
         [...] long mode labels.
     """
     if trajectories.shape[-2:] != centers.shape[-2:] or centers.ndim != 3:
-        raise ValueError(f'trajectories [..., T, 2] {list(trajectories.shape)} do not match '
-                         f'centres [K, T, 2] {list(centers.shape)}')
+        raise ValueError(
+            f'trajectories [..., T, 2] {list(trajectories.shape)} do not match '
+            f'centres [K, T, 2] {list(centers.shape)}'
+        )
     lead = trajectories.shape[:-2]
     flat = trajectories.reshape(-1, *centers.shape[1:]).to(centers.dtype)
     return _sq_dist(flat, centers).argmin(dim=1).reshape(lead)
 
 
-def kmeans_trajectories(trajectories: Tensor, k: int, generator: torch.Generator,
-                        iters: int = 50) -> TrajectoryClusters:
+def kmeans_trajectories(
+    trajectories: Tensor, k: int, generator: torch.Generator, iters: int = 50
+) -> TrajectoryClusters:
     """Seeded k-means (k-means++ init, Lloyd updates) of trajectories.
 
     An empty cluster is re-seeded at the trajectory farthest from its centre.
@@ -81,14 +84,14 @@ def kmeans_trajectories(trajectories: Tensor, k: int, generator: torch.Generator
     x = trajectories.detach().to('cpu', torch.float64)
     first = int(torch.randint(n, (1,), generator=generator))
     centers = [x[first]]
-    d2 = _sq_dist(x, x[first:first + 1]).squeeze(1)
+    d2 = _sq_dist(x, x[first : first + 1]).squeeze(1)
     for _ in range(1, k):
         if float(d2.sum()) <= 0.0:
             idx = int(torch.randint(n, (1,), generator=generator))
         else:
             idx = int(torch.multinomial(d2 / d2.sum(), 1, generator=generator))
         centers.append(x[idx])
-        d2 = torch.minimum(d2, _sq_dist(x, x[idx:idx + 1]).squeeze(1))
+        d2 = torch.minimum(d2, _sq_dist(x, x[idx : idx + 1]).squeeze(1))
     c = torch.stack(centers)
     for _ in range(iters):
         dist = _sq_dist(x, c)
@@ -99,7 +102,7 @@ def kmeans_trajectories(trajectories: Tensor, k: int, generator: torch.Generator
         empty = (counts == 0).nonzero().flatten()
         if len(empty):
             far = dist.gather(1, labels[:, None]).squeeze(1).argsort(descending=True)
-            new_c[empty] = x[far[:len(empty)]]
+            new_c[empty] = x[far[: len(empty)]]
         if torch.equal(new_c, c):
             break
         c = new_c
@@ -113,8 +116,14 @@ def kmeans_trajectories(trajectories: Tensor, k: int, generator: torch.Generator
 
 def save_clusters(clusters: TrajectoryClusters, path: str | Path) -> None:
     """Write the clusters as a dict of tensors (read back with `load_clusters`)."""
-    torch.save({'centers': clusters.centers.cpu(), 'counts': clusters.counts.cpu(),
-                'inertia': clusters.inertia.cpu()}, Path(path))
+    torch.save(
+        {
+            'centers': clusters.centers.cpu(),
+            'counts': clusters.counts.cpu(),
+            'inertia': clusters.inertia.cpu(),
+        },
+        Path(path),
+    )
 
 
 def load_clusters(path: str | Path) -> TrajectoryClusters:
@@ -138,8 +147,9 @@ def load_clusters(path: str | Path) -> TrajectoryClusters:
     return TrajectoryClusters(centers, data['counts'], data['inertia'])
 
 
-def arc_trajectory(speed_mps: float, curvature_1pm: float,
-                   spec: TrajectorySpec = TRAJECTORY_SPEC) -> Tensor:
+def arc_trajectory(
+    speed_mps: float, curvature_1pm: float, spec: TrajectorySpec = TRAJECTORY_SPEC
+) -> Tensor:
     """Constant-speed, constant-curvature trajectory from the ego origin: [T, 2] [m]."""
     s = speed_mps * torch.tensor(spec.times_s(), dtype=torch.float64)
     if abs(curvature_1pm) < 1e-9:
@@ -162,6 +172,5 @@ def default_centers(num_modes: int, spec: TrajectorySpec = TRAJECTORY_SPEC) -> T
     yaw_rates = [math.copysign(c * c, c) * 0.5 for c in torch.linspace(-1, 1, 9).tolist()]
     fan = torch.stack([arc_trajectory(v, w / v, spec) for v in speeds for w in yaw_rates])
     if num_modes > fan.shape[0]:
-        raise ValueError(f'default_centers supports up to {fan.shape[0]} modes, '
-                         f'got {num_modes}')
+        raise ValueError(f'default_centers supports up to {fan.shape[0]} modes, got {num_modes}')
     return kmeans_trajectories(fan, num_modes, torch.Generator().manual_seed(0)).centers

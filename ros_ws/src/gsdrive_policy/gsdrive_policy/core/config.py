@@ -63,8 +63,9 @@ class BackboneConfig:
 
     def __post_init__(self) -> None:
         if len(self.widths) != 4 or len(self.blocks) != 4:
-            raise ValueError(f'backbone needs 4 stages, got widths {self.widths} and '
-                             f'blocks {self.blocks}')
+            raise ValueError(
+                f'backbone needs 4 stages, got widths {self.widths} and blocks {self.blocks}'
+            )
         for v in (self.stem_channels, self.neck_channels, *self.widths, *self.blocks):
             if int(v) != v or v < 1:
                 raise ValueError(f'backbone sizes must be positive integers: {self}')
@@ -108,8 +109,9 @@ class LSSConfig:
         for name in ('bev_range_m', 'depth_min_m'):
             _positive(name, getattr(self, name))
         if not self.depth_max_m > self.depth_min_m:
-            raise ValueError(f'depth_max_m {self.depth_max_m} must exceed depth_min_m '
-                             f'{self.depth_min_m}')
+            raise ValueError(
+                f'depth_max_m {self.depth_max_m} must exceed depth_min_m {self.depth_min_m}'
+            )
         if not self.z_max_m > self.z_min_m:
             raise ValueError(f'z_max_m {self.z_max_m} must exceed z_min_m {self.z_min_m}')
         for name in ('bev_cells', 'bev_channels', 'depth_bins', 'bev_token_cells'):
@@ -117,8 +119,10 @@ class LSSConfig:
                 raise ValueError(f'{name} must be >= 1, got {getattr(self, name)}')
         ratio = self.bev_cells // self.bev_token_cells
         if ratio * self.bev_token_cells != self.bev_cells or ratio & (ratio - 1):
-            raise ValueError(f'bev_cells {self.bev_cells} must be bev_token_cells '
-                             f'{self.bev_token_cells} times a power of two')
+            raise ValueError(
+                f'bev_cells {self.bev_cells} must be bev_token_cells '
+                f'{self.bev_token_cells} times a power of two'
+            )
 
     @property
     def cell_m(self) -> float:
@@ -164,8 +168,15 @@ class FusionConfig:
     use_road_edges: bool = False
 
     def __post_init__(self) -> None:
-        for name in ('d_model', 'num_heads', 'num_layers', 'num_queries', 'ffn_mult',
-                     'max_agents', 'route_points'):
+        for name in (
+            'd_model',
+            'num_heads',
+            'num_layers',
+            'num_queries',
+            'ffn_mult',
+            'max_agents',
+            'route_points',
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f'{name} must be >= 1, got {getattr(self, name)}')
         if self.d_model % self.num_heads:
@@ -217,8 +228,14 @@ class FlowConfig:
     traj_scale_m: float = 10.0
 
     def __post_init__(self) -> None:
-        for name in ('num_modes', 'd_model', 'num_layers', 'ode_steps', 'train_ode_steps',
-                     'sinkhorn_iters'):
+        for name in (
+            'num_modes',
+            'd_model',
+            'num_layers',
+            'ode_steps',
+            'train_ode_steps',
+            'sinkhorn_iters',
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f'{name} must be >= 1, got {getattr(self, name)}')
         if self.solver not in ('euler', 'midpoint'):
@@ -268,8 +285,9 @@ class LogitsConfig:
         _positive('temperature', self.temperature)
         _in_unit('alpha_l', self.alpha_l)
         if self.action_head not in ('residual', 'direct'):
-            raise ValueError(f"action_head must be 'residual' or 'direct', "
-                             f'got {self.action_head!r}')
+            raise ValueError(
+                f"action_head must be 'residual' or 'direct', got {self.action_head!r}"
+            )
         if self.hidden < 1 or self.action_point < 0:
             raise ValueError(f'bad hidden {self.hidden} or action_point {self.action_point}')
 
@@ -305,13 +323,14 @@ class PolicyConfig:
         if not self.name:
             raise ValueError('a policy config needs a name')
         if self.image_width < 16 or self.image_height < 16:
-            raise ValueError(f'image size {self.image_width}x{self.image_height} is below '
-                             f'16x16')
+            raise ValueError(f'image size {self.image_width}x{self.image_height} is below 16x16')
         if self.num_cameras < 1:
             raise ValueError(f'num_cameras must be >= 1, got {self.num_cameras}')
         if self.logits.action_point >= self.spec.num_points:
-            raise ValueError(f'action_point {self.logits.action_point} outside the '
-                             f'{self.spec.num_points}-point trajectory')
+            raise ValueError(
+                f'action_point {self.logits.action_point} outside the '
+                f'{self.spec.num_points}-point trajectory'
+            )
 
     @property
     def feature_size(self) -> tuple[int, int]:
@@ -323,11 +342,21 @@ class PolicyConfig:
 def small_config() -> PolicyConfig:
     """~4M parameters, 112x64 images, 64x64 BEV of +-32 m: fits CPU training."""
     return PolicyConfig(
-        name='small', image_width=112, image_height=64,
-        backbone=BackboneConfig(stem_channels=32, widths=(32, 64, 128, 256),
-                                blocks=(2, 2, 2, 1), neck_channels=128),
-        lss=LSSConfig(bev_cells=64, bev_range_m=32.0, bev_channels=16, depth_min_m=2.0,
-                      depth_max_m=34.0, depth_bins=32, bev_token_cells=8),
+        name='small',
+        image_width=112,
+        image_height=64,
+        backbone=BackboneConfig(
+            stem_channels=32, widths=(32, 64, 128, 256), blocks=(2, 2, 2, 1), neck_channels=128
+        ),
+        lss=LSSConfig(
+            bev_cells=64,
+            bev_range_m=32.0,
+            bev_channels=16,
+            depth_min_m=2.0,
+            depth_max_m=34.0,
+            depth_bins=32,
+            bev_token_cells=8,
+        ),
         fusion=FusionConfig(d_model=128, num_heads=4, num_layers=2, num_queries=8),
         flow=FlowConfig(d_model=128, num_layers=2),
         logits=LogitsConfig(hidden=128),
@@ -345,8 +374,11 @@ def image_free_config() -> PolicyConfig:
 
 
 def _with_map(cfg: PolicyConfig) -> PolicyConfig:
-    return replace(cfg, name=f'{cfg.name}_map', fusion=replace(
-        cfg.fusion, use_static_detections=True, use_road_edges=True, max_agents=48))
+    return replace(
+        cfg,
+        name=f'{cfg.name}_map',
+        fusion=replace(cfg.fusion, use_static_detections=True, use_road_edges=True, max_agents=48),
+    )
 
 
 def small_map_config() -> PolicyConfig:
@@ -365,13 +397,22 @@ def tiny_config() -> PolicyConfig:
     d = 64 into 4 queries, a one-layer flow head over 8 modes with 2 Euler steps, 112x64
     images as `small` (the same renders)."""
     return PolicyConfig(
-        name='tiny', image_width=112, image_height=64,
-        backbone=BackboneConfig(stem_channels=16, widths=(16, 32, 64, 128),
-                                blocks=(1, 1, 1, 1), neck_channels=64),
-        lss=LSSConfig(bev_cells=32, bev_range_m=32.0, bev_channels=8, depth_min_m=2.0,
-                      depth_max_m=34.0, depth_bins=16, bev_token_cells=8),
-        fusion=FusionConfig(d_model=64, num_heads=4, num_layers=1, num_queries=4,
-                            ffn_mult=2),
+        name='tiny',
+        image_width=112,
+        image_height=64,
+        backbone=BackboneConfig(
+            stem_channels=16, widths=(16, 32, 64, 128), blocks=(1, 1, 1, 1), neck_channels=64
+        ),
+        lss=LSSConfig(
+            bev_cells=32,
+            bev_range_m=32.0,
+            bev_channels=8,
+            depth_min_m=2.0,
+            depth_max_m=34.0,
+            depth_bins=16,
+            bev_token_cells=8,
+        ),
+        fusion=FusionConfig(d_model=64, num_heads=4, num_layers=1, num_queries=4, ffn_mult=2),
         flow=FlowConfig(num_modes=8, d_model=64, num_layers=1, solver='euler'),
         logits=LogitsConfig(hidden=64),
     )
@@ -392,10 +433,17 @@ def tiny_state_map_config() -> PolicyConfig:
     return _with_map(tiny_state_config())
 
 
-CONFIGS = {'small': small_config, 'paper': paper_config, 'image_free': image_free_config,
-           'small_map': small_map_config, 'image_free_map': image_free_map_config,
-           'tiny': tiny_config, 'tiny_state': tiny_state_config, 'tiny_map': tiny_map_config,
-           'tiny_state_map': tiny_state_map_config}
+CONFIGS = {
+    'small': small_config,
+    'paper': paper_config,
+    'image_free': image_free_config,
+    'small_map': small_map_config,
+    'image_free_map': image_free_map_config,
+    'tiny': tiny_config,
+    'tiny_state': tiny_state_config,
+    'tiny_map': tiny_map_config,
+    'tiny_state_map': tiny_state_map_config,
+}
 
 
 def get_config(name: str) -> PolicyConfig:
@@ -411,5 +459,6 @@ def get_config(name: str) -> PolicyConfig:
     try:
         return CONFIGS[name]()
     except KeyError:
-        raise ValueError(f'unknown policy config {name!r}; choose from {sorted(CONFIGS)}') \
-            from None
+        raise ValueError(
+            f'unknown policy config {name!r}; choose from {sorted(CONFIGS)}'
+        ) from None

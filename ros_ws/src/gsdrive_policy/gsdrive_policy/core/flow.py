@@ -136,16 +136,23 @@ def squared_cost(x0: Tensor, x1: Tensor) -> Tensor:
     Returns:
         [B, n, m] C_ij = mean_k ||x0_ik - x1_jk||^2 [m^2].
     """
-    if x0.ndim != 4 or x1.ndim != 4 or x0.shape[0] != x1.shape[0] \
-            or x0.shape[2:] != x1.shape[2:]:
-        raise ValueError(f'cost needs [B, n, T, 2] and [B, m, T, 2], got {list(x0.shape)} '
-                         f'and {list(x1.shape)}')
+    if x0.ndim != 4 or x1.ndim != 4 or x0.shape[0] != x1.shape[0] or x0.shape[2:] != x1.shape[2:]:
+        raise ValueError(
+            f'cost needs [B, n, T, 2] and [B, m, T, 2], got {list(x0.shape)} and {list(x1.shape)}'
+        )
     diff = x0.unsqueeze(2) - x1.unsqueeze(1)  # [B, n, m, T, 2]
     return diff.square().sum(-1).mean(-1)
 
 
-def sinkhorn_log(cost: Tensor, a: Tensor, b: Tensor, eps: float, iters: int,
-                 rho_a: float | None = None, rho_b: float | None = None) -> SinkhornResult:
+def sinkhorn_log(
+    cost: Tensor,
+    a: Tensor,
+    b: Tensor,
+    eps: float,
+    iters: int,
+    rho_a: float | None = None,
+    rho_b: float | None = None,
+) -> SinkhornResult:
     """Entropic (optionally unbalanced) OT by log-domain Sinkhorn, fixed iterations, batched.
 
     Solves min_P <P, C> + eps KL(P | a b^T) + rho_a KL(P 1 | a) + rho_b KL(P^T 1 | b); a
@@ -165,8 +172,10 @@ def sinkhorn_log(cost: Tensor, a: Tensor, b: Tensor, eps: float, iters: int,
         SinkhornResult(plan [B, n, m], f [B, n], g [B, m]).
     """
     if cost.ndim != 3 or a.shape != cost.shape[:2] or b.shape != (cost.shape[0], cost.shape[2]):
-        raise ValueError(f'sinkhorn needs cost [B, n, m], a [B, n], b [B, m]; got '
-                         f'{list(cost.shape)}, {list(a.shape)}, {list(b.shape)}')
+        raise ValueError(
+            f'sinkhorn needs cost [B, n, m], a [B, n], b [B, m]; got '
+            f'{list(cost.shape)}, {list(a.shape)}, {list(b.shape)}'
+        )
     if not eps > 0 or iters < 1:
         raise ValueError(f'sinkhorn needs eps > 0 and iters >= 1, got {eps}, {iters}')
     lam_a = 1.0 if rho_a is None else rho_a / (rho_a + eps)
@@ -175,17 +184,23 @@ def sinkhorn_log(cost: Tensor, a: Tensor, b: Tensor, eps: float, iters: int,
     f = torch.zeros_like(a)
     g = torch.zeros_like(b)
     for _ in range(iters):
-        f = -lam_a * eps * torch.logsumexp(log_b.unsqueeze(1) + (g.unsqueeze(1) - cost) / eps,
-                                           dim=2)
-        g = -lam_b * eps * torch.logsumexp(log_a.unsqueeze(2) + (f.unsqueeze(2) - cost) / eps,
-                                           dim=1)
-    log_plan = log_a.unsqueeze(2) + log_b.unsqueeze(1) \
-        + (f.unsqueeze(2) + g.unsqueeze(1) - cost) / eps
+        f = (
+            -lam_a
+            * eps
+            * torch.logsumexp(log_b.unsqueeze(1) + (g.unsqueeze(1) - cost) / eps, dim=2)
+        )
+        g = (
+            -lam_b
+            * eps
+            * torch.logsumexp(log_a.unsqueeze(2) + (f.unsqueeze(2) - cost) / eps, dim=1)
+        )
+    log_plan = (
+        log_a.unsqueeze(2) + log_b.unsqueeze(1) + (f.unsqueeze(2) + g.unsqueeze(1) - cost) / eps
+    )
     return SinkhornResult(log_plan.exp(), log_plan, f, g)
 
 
-def ot_coupling(x0: Tensor, x1: Tensor, eps: float, iters: int,
-                rho: float | None) -> Tensor:
+def ot_coupling(x0: Tensor, x1: Tensor, eps: float, iters: int, rho: float | None) -> Tensor:
     """Per-sample coupling of the M mode sources to the sample's targets.
 
     Uniform marginals a = 1 / n, b = 1 / m; the source marginal is KL-relaxed by rho (None
@@ -226,8 +241,10 @@ def ot_path_sample(x0: Tensor, x1: Tensor, log_plan: Tensor, t: Tensor) -> OTTar
     """
     bsz, n, m = log_plan.shape
     if x0.shape[:2] != (bsz, n) or x1.shape[:2] != (bsz, m) or x0.shape[2:] != x1.shape[2:]:
-        raise ValueError(f'plan {list(log_plan.shape)} does not match x0 {list(x0.shape)} and '
-                         f'x1 {list(x1.shape)}')
+        raise ValueError(
+            f'plan {list(log_plan.shape)} does not match x0 {list(x0.shape)} and '
+            f'x1 {list(x1.shape)}'
+        )
     if t.shape != (bsz, n):
         raise ValueError(f't must be [{bsz}, {n}], got {list(t.shape)}')
     log_a = torch.logsumexp(log_plan, dim=2)  # [B, n] log a_i
@@ -253,20 +270,24 @@ def ot_velocity_loss(v_pred: Tensor, v_target: Tensor, weights: Tensor) -> Tenso
         [] scalar loss.
     """
     if v_pred.shape != v_target.shape or weights.shape != v_pred.shape[:2]:
-        raise ValueError(f'velocity loss shapes: pred {list(v_pred.shape)}, target '
-                         f'{list(v_target.shape)}, weights {list(weights.shape)}')
+        raise ValueError(
+            f'velocity loss shapes: pred {list(v_pred.shape)}, target '
+            f'{list(v_target.shape)}, weights {list(weights.shape)}'
+        )
     per = (v_pred - v_target).square().flatten(2).mean(-1)  # [B, n]
     return (weights * per).sum(dim=1).mean()
 
 
-def uniform_times(shape: tuple[int, ...], generator: torch.Generator,
-                  device: torch.device | str) -> Tensor:
+def uniform_times(
+    shape: tuple[int, ...], generator: torch.Generator, device: torch.device | str
+) -> Tensor:
     """t ~ U[0, 1] drawn with `generator` (on its own device), then moved to `device`."""
     return torch.rand(shape, generator=generator, device=generator.device).to(device)
 
 
-def drop_condition(cond: Tensor, null_cond: Tensor, p: float,
-                   generator: torch.Generator) -> tuple[Tensor, Tensor]:
+def drop_condition(
+    cond: Tensor, null_cond: Tensor, p: float, generator: torch.Generator
+) -> tuple[Tensor, Tensor]:
     """Replace each sample's condition by the null condition with probability p (CFG).
 
     Args:
@@ -313,8 +334,7 @@ def integrate(velocity: VelocityFn, x0: Tensor, steps: int, solver: str = 'midpo
         [B, n, *S] x at t = 1.
     """
     if steps < 1 or solver not in ('euler', 'midpoint'):
-        raise ValueError(f'integrate needs steps >= 1 and euler|midpoint, got {steps}, '
-                         f'{solver!r}')
+        raise ValueError(f'integrate needs steps >= 1 and euler|midpoint, got {steps}, {solver!r}')
     h = 1.0 / steps
     x = x0
     tshape = (x0.shape[0], 1)
@@ -331,8 +351,9 @@ def integrate(velocity: VelocityFn, x0: Tensor, steps: int, solver: str = 'midpo
 def time_embedding(t: Tensor, dim: int) -> Tensor:
     """Sinusoidal embedding of t in [0, 1]: [...] -> [..., dim]."""
     half = dim // 2
-    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=t.device,
-                                                       dtype=t.dtype) / half)
+    freqs = torch.exp(
+        -math.log(1000.0) * torch.arange(half, device=t.device, dtype=t.dtype) / half
+    )
     angles = 1000.0 * t.unsqueeze(-1) * freqs
     emb = torch.cat([angles.sin(), angles.cos()], dim=-1)
     return emb if dim % 2 == 0 else torch.cat([emb, emb.new_zeros(*emb.shape[:-1], 1)], -1)
@@ -347,17 +368,25 @@ class VelocityNet(nn.Module):
     condition [B, Q, d], FFN. The output layer starts at zero.
     """
 
-    def __init__(self, num_modes: int, num_points: int, d_model: int, num_layers: int,
-                 num_heads: int, num_queries: int, traj_scale_m: float) -> None:
+    def __init__(
+        self,
+        num_modes: int,
+        num_points: int,
+        d_model: int,
+        num_layers: int,
+        num_heads: int,
+        num_queries: int,
+        traj_scale_m: float,
+    ) -> None:
         super().__init__()
         self.d_model = d_model
         self.traj_scale_m = traj_scale_m
         self.inp = nn.Linear(2 * num_points, d_model)
-        self.time = nn.Sequential(nn.Linear(d_model, d_model), nn.SiLU(),
-                                  nn.Linear(d_model, d_model))
+        self.time = nn.Sequential(
+            nn.Linear(d_model, d_model), nn.SiLU(), nn.Linear(d_model, d_model)
+        )
         self.mode = nn.Parameter(0.02 * torch.randn(num_modes, d_model))
-        self.layers = nn.ModuleList(DecoderLayer(d_model, num_heads, 4)
-                                    for _ in range(num_layers))
+        self.layers = nn.ModuleList(DecoderLayer(d_model, num_heads, 4) for _ in range(num_layers))
         self.norm = nn.LayerNorm(d_model)
         self.out = nn.Linear(d_model, 2 * num_points)
         nn.init.zeros_(self.out.weight)
@@ -378,8 +407,10 @@ class VelocityNet(nn.Module):
         """
         bsz, m = x_t.shape[:2]
         if m != self.mode.shape[0] or t.shape not in ((bsz, m), (bsz, 1)):
-            raise ValueError(f'velocity net expects [B, {self.mode.shape[0]}, T, 2] and t '
-                             f'[B, M] or [B, 1]; got {list(x_t.shape)} and {list(t.shape)}')
+            raise ValueError(
+                f'velocity net expects [B, {self.mode.shape[0]}, T, 2] and t '
+                f'[B, M] or [B, 1]; got {list(x_t.shape)} and {list(t.shape)}'
+            )
         h = self.inp(x_t.flatten(2) / self.traj_scale_m)
         h = h + self.time(time_embedding(t, self.d_model)) + self.mode
         for layer in self.layers:

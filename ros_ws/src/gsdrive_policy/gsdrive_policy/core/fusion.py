@@ -33,8 +33,11 @@ class DecoderLayer(nn.Module):
         self.norm_kv = nn.LayerNorm(d_model)
         self.cross_attn = nn.MultiheadAttention(d_model, num_heads, batch_first=True)
         self.norm_ffn = nn.LayerNorm(d_model)
-        self.ffn = nn.Sequential(nn.Linear(d_model, ffn_mult * d_model), nn.GELU(),
-                                 nn.Linear(ffn_mult * d_model, d_model))
+        self.ffn = nn.Sequential(
+            nn.Linear(d_model, ffn_mult * d_model),
+            nn.GELU(),
+            nn.Linear(ffn_mult * d_model, d_model),
+        )
 
     def forward(self, x: Tensor, context: Tensor, ignore: Tensor | None = None) -> Tensor:
         """One layer.
@@ -50,8 +53,12 @@ class DecoderLayer(nn.Module):
         h = self.norm_sa(x)
         x = x + self.self_attn(h, h, h, need_weights=False)[0]
         kv = self.norm_kv(context)
-        x = x + self.cross_attn(self.norm_q(x), kv, kv, key_padding_mask=ignore,
-                                need_weights=False)[0]
+        x = (
+            x
+            + self.cross_attn(self.norm_q(x), kv, kv, key_padding_mask=ignore, need_weights=False)[
+                0
+            ]
+        )
         return x + self.ffn(self.norm_ffn(x))
 
 
@@ -70,14 +77,14 @@ class EgoRouteEncoder(nn.Module):
         self.use_road_edges = cfg.use_road_edges
         route_in = 6 if cfg.use_road_edges else 2
         self.ego = nn.Sequential(nn.Linear(2, d), nn.ReLU(inplace=True), nn.Linear(d, d))
-        self.route = nn.Sequential(nn.Linear(route_in, d), nn.ReLU(inplace=True),
-                                   nn.Linear(d, d))
+        self.route = nn.Sequential(nn.Linear(route_in, d), nn.ReLU(inplace=True), nn.Linear(d, d))
         self.route_index = nn.Parameter(0.02 * torch.randn(cfg.route_points, d))
         scale = torch.tensor([SPEED_SCALE_MPS, YAW_RATE_SCALE_RPS])
         self.register_buffer('ego_scale', scale, persistent=False)
 
-    def forward(self, ego: Tensor, route: Tensor,
-                road_edges: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, ego: Tensor, route: Tensor, road_edges: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         """Encode.
 
         Args:
@@ -90,15 +97,18 @@ class EgoRouteEncoder(nn.Module):
             ([B, d] ego token, [B, P, d] route tokens).
         """
         if route.shape[1] != self.route_index.shape[0]:
-            raise ValueError(f'route must have {self.route_index.shape[0]} points, '
-                             f'got {route.shape[1]}')
+            raise ValueError(
+                f'route must have {self.route_index.shape[0]} points, got {route.shape[1]}'
+            )
         ego_tok = self.ego(ego / self.ego_scale)
         feats = route / self.route_scale_m  # [B, P, 2]
         if self.use_road_edges:
             if road_edges is None or road_edges.shape != (*route.shape[:2], 2, 2):
                 got = None if road_edges is None else list(road_edges.shape)
-                raise ValueError(f'use_road_edges needs road_edges [{route.shape[0]}, '
-                                 f'{route.shape[1]}, 2, 2], got {got}')
+                raise ValueError(
+                    f'use_road_edges needs road_edges [{route.shape[0]}, '
+                    f'{route.shape[1]}, 2, 2], got {got}'
+                )
             offsets = (road_edges - route.unsqueeze(2)).flatten(2) / ROAD_EDGE_SCALE_M
             feats = torch.cat([feats, offsets], dim=-1)  # [B, P, 6]
         route_tok = self.route(feats) + self.route_index
@@ -115,12 +125,19 @@ class QueryFusion(nn.Module):
         d = cfg.d_model
         self.queries = nn.Parameter(0.02 * torch.randn(cfg.num_queries, d))
         self.kind = nn.Parameter(0.02 * torch.randn(len(self.KINDS), d))
-        self.layers = nn.ModuleList(DecoderLayer(d, cfg.num_heads, cfg.ffn_mult)
-                                    for _ in range(cfg.num_layers))
+        self.layers = nn.ModuleList(
+            DecoderLayer(d, cfg.num_heads, cfg.ffn_mult) for _ in range(cfg.num_layers)
+        )
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, ego_tok: Tensor, route_tok: Tensor, agent_tok: Tensor,
-                agent_mask: Tensor, bev_tok: Tensor | None) -> Tensor:
+    def forward(
+        self,
+        ego_tok: Tensor,
+        route_tok: Tensor,
+        agent_tok: Tensor,
+        agent_mask: Tensor,
+        bev_tok: Tensor | None,
+    ) -> Tensor:
         """Fuse.
 
         Args:
@@ -134,8 +151,11 @@ class QueryFusion(nn.Module):
             [B, Q, d] fused queries.
         """
         b = ego_tok.shape[0]
-        parts = [agent_tok + self.kind[1], route_tok + self.kind[2],
-                 (ego_tok + self.kind[3]).unsqueeze(1)]
+        parts = [
+            agent_tok + self.kind[1],
+            route_tok + self.kind[2],
+            (ego_tok + self.kind[3]).unsqueeze(1),
+        ]
         valid = [agent_mask, agent_mask.new_ones(b, route_tok.shape[1] + 1)]
         if bev_tok is not None:
             parts.insert(0, bev_tok + self.kind[0])

@@ -21,8 +21,9 @@ class ModeHead(nn.Module):
 
     def __init__(self, d_model: int, num_modes: int) -> None:
         super().__init__()
-        self.mlp = nn.Sequential(nn.Linear(d_model, d_model), nn.GELU(),
-                                 nn.Linear(d_model, num_modes))
+        self.mlp = nn.Sequential(
+            nn.Linear(d_model, d_model), nn.GELU(), nn.Linear(d_model, num_modes)
+        )
 
     def forward(self, pooled: Tensor) -> Tensor:
         """Args: pooled [B, d]. Returns: [B, M] mode logits."""

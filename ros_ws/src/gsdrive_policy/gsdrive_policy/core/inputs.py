@@ -47,13 +47,21 @@ from gsdrive_policy.core.policy import PolicyOutput
 logger = logging.getLogger(__name__)
 
 # StepInfo flags that end an episode (gsdrive_sim.core.sim.EPISODE_EVENTS).
-EPISODE_END_FLAGS = ('collided_dynamic', 'collided_static', 'off_road', 'deviated',
-                     'wrong_way', 'route_complete', 'time_limit')
+EPISODE_END_FLAGS = (
+    'collided_dynamic',
+    'collided_static',
+    'off_road',
+    'deviated',
+    'wrong_way',
+    'route_complete',
+    'time_limit',
+)
 # diagnostic_msgs/DiagnosticStatus levels, as its `level` field holds them.
 OK, WARN, ERROR = b'\x00', b'\x01', b'\x02'
 STRAIGHT_AHEAD_M = 50.0  # the route assumed without one (require_route=False)
-RIG_MISMATCH = 'camera rig differs from the one the policy was trained on (intrinsics or ' \
-    'extrinsics)'
+RIG_MISMATCH = (
+    'camera rig differs from the one the policy was trained on (intrinsics or extrinsics)'
+)
 
 
 class CameraCalibration(NamedTuple):
@@ -81,13 +89,21 @@ class RouteUpdate(NamedTuple):
 
 def straight_ahead(ego: EgoState, stamp_ns: int, length_m: float = STRAIGHT_AHEAD_M) -> Route:
     """A route `length_m` straight ahead of the ego (the fallback without a route source)."""
-    return Route(stamp_ns, np.array(
-        [[ego.x_m, ego.y_m], [ego.x_m + length_m * np.cos(ego.yaw_rad),
-                              ego.y_m + length_m * np.sin(ego.yaw_rad)]]))
+    return Route(
+        stamp_ns,
+        np.array(
+            [
+                [ego.x_m, ego.y_m],
+                [
+                    ego.x_m + length_m * np.cos(ego.yaw_rad),
+                    ego.y_m + length_m * np.sin(ego.yaw_rad),
+                ],
+            ]
+        ),
+    )
 
 
-def join_route_edges(route: Route, left: Route | ValueError, right: Route | ValueError
-                     ) -> Route:
+def join_route_edges(route: Route, left: Route | ValueError, right: Route | ValueError) -> Route:
     """The route with its road edges, each decoded as a polyline of its own (or the error
     that decoding it raised), joined by `gsdrive_msgs_py.core.convert.join_edges`.
 
@@ -115,9 +131,15 @@ class PolicyInputs:
             `trained_rig` (default: a warning on this module's logger).
     """
 
-    def __init__(self, cameras: Sequence[str], cfg: PolicyConfig, require_route: bool = True,
-                 trained_rig: CameraRig | None = None, device: torch.device | str = 'cpu',
-                 on_rig_mismatch: Callable[[], None] | None = None) -> None:
+    def __init__(
+        self,
+        cameras: Sequence[str],
+        cfg: PolicyConfig,
+        require_route: bool = True,
+        trained_rig: CameraRig | None = None,
+        device: torch.device | str = 'cpu',
+        on_rig_mismatch: Callable[[], None] | None = None,
+    ) -> None:
         self.cameras, self.cfg, self.device = list(cameras), cfg, device
         self.trained_rig = trained_rig
         self.needs_edges = cfg.fusion.use_road_edges
@@ -174,8 +196,7 @@ class PolicyInputs:
         if len(parts) < 3 or len({stamp for stamp, _ in parts.values()}) > 1:
             return RouteUpdate()
         try:
-            self.route = join_route_edges(parts['route'][1], parts['left'][1],
-                                          parts['right'][1])
+            self.route = join_route_edges(parts['route'][1], parts['left'][1], parts['right'][1])
         except ValueError as exc:
             return RouteUpdate(error=exc)
         finally:
@@ -187,8 +208,14 @@ class PolicyInputs:
         return RouteUpdate(held=held)
 
     # ---- cameras and the observation ------------------------------------------------------
-    def camera_info_came(self, cam: str, intrinsics: CameraIntrinsics, D: np.ndarray,
-                         distortion_model: str, frame_id: str) -> None:
+    def camera_info_came(
+        self,
+        cam: str,
+        intrinsics: CameraIntrinsics,
+        D: np.ndarray,
+        distortion_model: str,
+        frame_id: str,
+    ) -> None:
         """Camera `cam`'s CameraInfo, decoded (D: [K] distortion coefficients)."""
         self.calibration[cam] = CameraCalibration(intrinsics, D, distortion_model, frame_id)
 
@@ -207,10 +234,15 @@ class PolicyInputs:
         """
         missing = [c for c in self.cameras if c not in self.extrinsics]
         if missing:
-            raise ValueError(f'no extrinsics for cameras {missing} (rig topic or '
-                             'calibration_yaml)')
-        rig = CameraRig(tuple(Camera(c, self.camera(c).frame_id, self.camera(c).intrinsics,
-                                     self.extrinsics[c]) for c in self.cameras))
+            raise ValueError(
+                f'no extrinsics for cameras {missing} (rig topic or calibration_yaml)'
+            )
+        rig = CameraRig(
+            tuple(
+                Camera(c, self.camera(c).frame_id, self.camera(c).intrinsics, self.extrinsics[c])
+                for c in self.cameras
+            )
+        )
         if self.trained_rig is not None and not self._rig_checked:
             size = self.trained_rig.cameras[0].intrinsics
             if rig.scaled(size.width, size.height).digest() != self.trained_rig.digest():
@@ -218,8 +250,13 @@ class PolicyInputs:
             self._rig_checked = True
         return rig
 
-    def observation(self, stamp_ns: int, ego: EgoState, detections: Detections | None,
-                    images: Sequence[np.ndarray] | None) -> Observation:
+    def observation(
+        self,
+        stamp_ns: int,
+        ego: EgoState,
+        detections: Detections | None,
+        images: Sequence[np.ndarray] | None,
+    ) -> Observation:
         """The observation of one input set (stamped `stamp_ns`), with the route in force
         (or, without one, 50 m straight ahead).
 
@@ -231,8 +268,7 @@ class PolicyInputs:
         """
         route = self.route or straight_ahead(ego, stamp_ns)
         rig = self.rig() if self.cfg.use_images else None
-        return observation_from_core(images, rig, ego, route, detections, self.cfg,
-                                     self.device)
+        return observation_from_core(images, rig, ego, route, detections, self.cfg, self.device)
 
 
 class PolicyAnswer(NamedTuple):
@@ -257,16 +293,22 @@ def answer_of(out: PolicyOutput, stamp_ns: int, cfg: PolicyConfig) -> PolicyAnsw
     """
     traj = out.trajectories[0].float().cpu().numpy()  # [M, T, 2]
     probs = out.mode_probs[0].float().cpu().numpy()  # [M]
-    bad = [name for name, v in (('trajectories', traj), ('mode probabilities', probs))
-           if not np.isfinite(v).all()]
+    bad = [
+        name
+        for name, v in (('trajectories', traj), ('mode probabilities', probs))
+        if not np.isfinite(v).all()
+    ]
     if bad:
-        raise NonFiniteOutputs(f'policy output at {stamp_ns} has NaN/inf {" and ".join(bad)} '
-                               '(is the checkpoint broken?): nothing published')
+        raise NonFiniteOutputs(
+            f'policy output at {stamp_ns} has NaN/inf {" and ".join(bad)} '
+            '(is the checkpoint broken?): nothing published'
+        )
     best = int(probs.argmax())
     return PolicyAnswer(
-        MultiModeTrajectory(stamp_ns, traj, probs, cfg.spec.dt_s, best), traj[best],
-        AnchorAction.from_indices(cfg.grid, int(out.action_x[0]), int(out.action_y[0]),
-                                  stamp_ns))
+        MultiModeTrajectory(stamp_ns, traj, probs, cfg.spec.dt_s, best),
+        traj[best],
+        AnchorAction.from_indices(cfg.grid, int(out.action_x[0]), int(out.action_y[0]), stamp_ns),
+    )
 
 
 class HealthReport(NamedTuple):
@@ -329,8 +371,14 @@ class InputHealth:
             self._problem = (level, message)
         return f'{message} ({reason}: {self.skipped[reason]} frames so far)'
 
-    def report(self, now_s: float, missing: list[str], last_arrival_ns: dict[str, int],
-               dropped_sets: int, time_jumps: int) -> HealthReport:
+    def report(
+        self,
+        now_s: float,
+        missing: list[str],
+        last_arrival_ns: dict[str, int],
+        dropped_sets: int,
+        time_jumps: int,
+    ) -> HealthReport:
         """The status now; forgets the skips reported.
 
         Args:
@@ -339,22 +387,26 @@ class InputHealth:
             dropped_sets, time_jumps: The synchronizer's counters.
         """
         stale = now_s - self.last_output_s > self.stale_after_ns / 1e9
-        late = [s for s, t in last_arrival_ns.items()
-                if now_s * 1e9 - t > self.stale_after_ns]
+        late = [s for s, t in last_arrival_ns.items() if now_s * 1e9 - t > self.stale_after_ns]
         level, message = OK, 'ok'
         # No episode runs: the last one ended and nothing arrived since its last observation.
         if self.episode_over and now_s - self.last_input_s > self.stale_after_ns / 1e9:
             stale, message = False, 'episode ended: waiting for the next one'
         if stale:
             level = WARN
-            message = (f'no output for {now_s - self.last_output_s:.1f} s; missing '
-                       f'{missing or late}')
+            message = (
+                f'no output for {now_s - self.last_output_s:.1f} s; missing {missing or late}'
+            )
         problem, self._problem = self._problem, None  # the worst skip since the last report
         if problem is not None and problem[0] >= level:
             level, message = problem
-        values = (('outputs', str(self.outputs)),
-                  ('skipped_frames', str(sum(self.skipped.values()))),
-                  *((k, str(v)) for k, v in self.skipped.items()),
-                  ('dropped_sets', str(dropped_sets)), ('time_jumps', str(time_jumps)),
-                  ('missing', ','.join(missing)), ('late', ','.join(late)))
+        values = (
+            ('outputs', str(self.outputs)),
+            ('skipped_frames', str(sum(self.skipped.values()))),
+            *((k, str(v)) for k, v in self.skipped.items()),
+            ('dropped_sets', str(dropped_sets)),
+            ('time_jumps', str(time_jumps)),
+            ('missing', ','.join(missing)),
+            ('late', ','.join(late)),
+        )
         return HealthReport(level, message, stale, values)

@@ -75,8 +75,9 @@ def anchor_similarity(coord: Tensor, anchors: Tensor, tau_s: float, delta_max: f
     return torch.exp(-(coord.unsqueeze(-1) - anchors).abs() / (tau_s * delta_max))
 
 
-def mode_log_probs(coord: Tensor, anchors: Tensor, tau_s: float, delta_max: float,
-                   temperature: float) -> Tensor:
+def mode_log_probs(
+    coord: Tensor, anchors: Tensor, tau_s: float, delta_max: float, temperature: float
+) -> Tensor:
     """log P(n | m) = log_softmax(s / temperature) over the anchors.
 
     Args:
@@ -118,17 +119,21 @@ class AnchorLogits(nn.Module):
             AxisLogits(x [B, Nx], y [B, Ny]) log-probabilities.
         """
         if trajectories.ndim != 4 or log_mode_weights.shape != trajectories.shape[:2]:
-            raise ValueError(f'trajectories [B, M, T, 2] and log weights [B, M] expected, '
-                             f'got {list(trajectories.shape)}, {list(log_mode_weights.shape)}')
+            raise ValueError(
+                f'trajectories [B, M, T, 2] and log weights [B, M] expected, '
+                f'got {list(trajectories.shape)}, {list(log_mode_weights.shape)}'
+            )
         c = self.cfg
         p = trajectories[:, :, c.action_point]  # [B, M, 2]
         px = p[..., 0].clamp(self.range_x[0], self.range_x[1])
         py = p[..., 1].clamp(self.range_y[0], self.range_y[1])
         lw = log_mode_weights.unsqueeze(-1)  # [B, M, 1]
-        lx = mode_log_probs(px, self.anchors_x.to(p.dtype), self.tau_x, self.delta_x,
-                            c.temperature)
-        ly = mode_log_probs(py, self.anchors_y.to(p.dtype), self.tau_y, self.delta_y,
-                            c.temperature)
+        lx = mode_log_probs(
+            px, self.anchors_x.to(p.dtype), self.tau_x, self.delta_x, c.temperature
+        )
+        ly = mode_log_probs(
+            py, self.anchors_y.to(p.dtype), self.tau_y, self.delta_y, c.temperature
+        )
         return AxisLogits(torch.logsumexp(lx + lw, dim=1), torch.logsumexp(ly + lw, dim=1))
 
     def targets(self, trajectory: Tensor) -> AxisLogits:
@@ -155,8 +160,10 @@ def mix_logits(traj: AxisLogits, residual: AxisLogits, alpha_l: float) -> AxisLo
     Returns:
         The mixed AxisLogits.
     """
-    return AxisLogits(alpha_l * traj.x + (1 - alpha_l) * residual.x,
-                      alpha_l * traj.y + (1 - alpha_l) * residual.y)
+    return AxisLogits(
+        alpha_l * traj.x + (1 - alpha_l) * residual.x,
+        alpha_l * traj.y + (1 - alpha_l) * residual.y,
+    )
 
 
 class ActionMLP(nn.Module):
@@ -165,14 +172,18 @@ class ActionMLP(nn.Module):
     def __init__(self, d_model: int, hidden: int, num_x: int, num_y: int) -> None:
         super().__init__()
         self.num_x = num_x
-        self.mlp = nn.Sequential(nn.Linear(d_model, hidden), nn.GELU(),
-                                 nn.Linear(hidden, hidden), nn.GELU(),
-                                 nn.Linear(hidden, num_x + num_y))
+        self.mlp = nn.Sequential(
+            nn.Linear(d_model, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, num_x + num_y),
+        )
 
     def forward(self, pooled: Tensor) -> AxisLogits:
         """Args: pooled [B, d]. Returns: AxisLogits(x [B, Nx], y [B, Ny])."""
         out = self.mlp(pooled)
-        return AxisLogits(out[:, :self.num_x], out[:, self.num_x:])
+        return AxisLogits(out[:, : self.num_x], out[:, self.num_x :])
 
 
 def soft_cross_entropy(logits: Tensor, target_logits: Tensor) -> Tensor:

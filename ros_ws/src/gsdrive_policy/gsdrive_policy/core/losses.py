@@ -83,8 +83,10 @@ def focal_mode_loss(mode_logits: Tensor, labels: Tensor, zeta: float, mu: float)
         [] scalar 1 / (B M) sum_ij Focal(p_ij, y_ij).
     """
     if mode_logits.ndim != 2 or labels.shape != mode_logits.shape[:1]:
-        raise ValueError(f'mode logits [B, M] and labels [B] expected, got '
-                         f'{list(mode_logits.shape)}, {list(labels.shape)}')
+        raise ValueError(
+            f'mode logits [B, M] and labels [B] expected, got '
+            f'{list(mode_logits.shape)}, {list(labels.shape)}'
+        )
     y = F.one_hot(labels, mode_logits.shape[1]).to(mode_logits.dtype)
     p = mode_logits.sigmoid()
     pos = -zeta * (1 - p).pow(mu) * F.logsigmoid(mode_logits)
@@ -92,8 +94,7 @@ def focal_mode_loss(mode_logits: Tensor, labels: Tensor, zeta: float, mu: float)
     return (y * pos + (1 - y) * neg).mean()
 
 
-def weighted_trajectory_mse(trajectories: Tensor, ground_truth: Tensor,
-                            weights: Tensor) -> Tensor:
+def weighted_trajectory_mse(trajectories: Tensor, ground_truth: Tensor, weights: Tensor) -> Tensor:
     """mean_b sum_i w_i mean ||T_i - \\hat{T}||^2 (per coordinate).
 
     Args:
@@ -121,8 +122,8 @@ def il_loss(out: TrainOutput, cfg: ILLossConfig) -> ILLoss:
     mode = focal_mode_loss(out.mode_logits, out.mode_labels, cfg.zeta, cfg.mu)
     mse = weighted_trajectory_mse(out.trajectories, out.ground_truth, out.ot_weights)
     vel = ot_velocity_loss(out.velocity_pred, out.velocity_target, out.ot_weights)
-    action = soft_cross_entropy(out.logits_x, out.target_logits_x) \
-        + soft_cross_entropy(out.logits_y, out.target_logits_y)
+    action = soft_cross_entropy(out.logits_x, out.target_logits_x) + soft_cross_entropy(
+        out.logits_y, out.target_logits_y
+    )
     total = cfg.w_mode * mode + cfg.w_traj * (mse + vel) + cfg.w_action * action
     return ILLoss(total, mode, mse, vel, action)
-

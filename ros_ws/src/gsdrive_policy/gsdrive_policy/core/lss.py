@@ -41,8 +41,13 @@ def depth_bin_centres(cfg: LSSConfig) -> Tensor:  # [D]
     return cfg.depth_min_m + step * (torch.arange(cfg.depth_bins, dtype=torch.float64) + 0.5)
 
 
-def frustum_points(K: Tensor, T_ego_camera: Tensor, depths_m: Tensor,
-                   feature_hw: tuple[int, int], image_hw: tuple[int, int]) -> Tensor:
+def frustum_points(
+    K: Tensor,
+    T_ego_camera: Tensor,
+    depths_m: Tensor,
+    feature_hw: tuple[int, int],
+    image_hw: tuple[int, int],
+) -> Tensor:
     """Ego-frame positions of every frustum point (pixel centre x depth bin).
 
     Feature cell (i, j) of an Hf x Wf map over an H x W image looks through the image point
@@ -64,8 +69,14 @@ def frustum_points(K: Tensor, T_ego_camera: Tensor, depths_m: Tensor,
     dev, dt = K.device, K.dtype
     v = (torch.arange(hf, device=dev, dtype=dt) + 0.5) * (h / hf)  # [Hf]
     u = (torch.arange(wf, device=dev, dtype=dt) + 0.5) * (w / wf)  # [Wf]
-    pix = torch.stack([u.view(1, wf).expand(hf, wf), v.view(hf, 1).expand(hf, wf),
-                       torch.ones(hf, wf, device=dev, dtype=dt)], dim=-1)  # [Hf, Wf, 3]
+    pix = torch.stack(
+        [
+            u.view(1, wf).expand(hf, wf),
+            v.view(hf, 1).expand(hf, wf),
+            torch.ones(hf, wf, device=dev, dtype=dt),
+        ],
+        dim=-1,
+    )  # [Hf, Wf, 3]
     rays = torch.einsum('bcij,hwj->bchwi', torch.linalg.inv(K), pix)  # [B, C, Hf, Wf, 3]
     R, t = T_ego_camera[..., :3, :3], T_ego_camera[..., :3, 3]  # [B, C, 3, 3], [B, C, 3]
     rays_ego = torch.einsum('bcij,bchwj->bchwi', R, rays)  # [B, C, Hf, Wf, 3]
@@ -107,16 +118,18 @@ class LiftSplatShoot(nn.Module):
         self.head = nn.Conv2d(in_channels, cfg.depth_bins + cfg.bev_channels, 1)
         self.register_buffer('depths_m', depth_bin_centres(cfg).float(), persistent=False)
         n_down = (cfg.bev_cells // cfg.bev_token_cells).bit_length() - 1
-        chans = [cfg.bev_channels] + [max(d_model >> (n_down - 1 - k), cfg.bev_channels)
-                                      for k in range(n_down)]
+        chans = [cfg.bev_channels] + [
+            max(d_model >> (n_down - 1 - k), cfg.bev_channels) for k in range(n_down)
+        ]
         layers: list[nn.Module] = [conv_bn_relu(cfg.bev_channels, chans[0])]
         layers += [conv_bn_relu(chans[k], chans[k + 1], 3, 2) for k in range(n_down)]
         layers += [conv_bn_relu(chans[-1], d_model), nn.Conv2d(d_model, d_model, 1)]
         self.encoder = nn.Sequential(*layers)
-        self.pos = nn.Parameter(0.02 * torch.randn(cfg.bev_token_cells ** 2, d_model))
+        self.pos = nn.Parameter(0.02 * torch.randn(cfg.bev_token_cells**2, d_model))
 
-    def forward(self, features: Tensor, K: Tensor, T_ego_camera: Tensor,
-                image_hw: tuple[int, int]) -> LSSOutput:
+    def forward(
+        self, features: Tensor, K: Tensor, T_ego_camera: Tensor, image_hw: tuple[int, int]
+    ) -> LSSOutput:
         """Lift, splat and encode.
 
         Args:
@@ -136,8 +149,9 @@ class LiftSplatShoot(nn.Module):
         frustum = depth.unsqueeze(3) * context.unsqueeze(2)  # [B, C, D, F, Hf, Wf]
         frustum = frustum.permute(0, 1, 2, 4, 5, 3).reshape(b, -1, self.cfg.bev_channels)
         with torch.no_grad():
-            pts = frustum_points(K.float(), T_ego_camera.float(), self.depths_m, (hf, wf),
-                                 image_hw).reshape(b, -1, 3)  # [B, C*D*Hf*Wf, 3]
+            pts = frustum_points(
+                K.float(), T_ego_camera.float(), self.depths_m, (hf, wf), image_hw
+            ).reshape(b, -1, 3)  # [B, C*D*Hf*Wf, 3]
         bev = splat(frustum, pts.to(frustum.dtype), self.cfg)  # [B, F, X, Y]
         tokens = self.encoder(bev).flatten(2).transpose(1, 2) + self.pos  # [B, T, d_model]
         return LSSOutput(bev, tokens, depth)

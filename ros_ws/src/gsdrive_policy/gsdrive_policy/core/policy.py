@@ -153,8 +153,9 @@ class GSDrivePolicy(nn.Module):
             torch.manual_seed(seed)
             self._build(cfg)
         self.register_buffer('centers', torch.zeros(cfg.flow.num_modes, cfg.spec.num_points, 2))
-        self.set_clusters(default_centers(cfg.flow.num_modes, cfg.spec) if centers is None
-                          else centers)
+        self.set_clusters(
+            default_centers(cfg.flow.num_modes, cfg.spec) if centers is None else centers
+        )
 
     def _build(self, cfg: PolicyConfig) -> None:
         self.cfg = cfg
@@ -162,14 +163,16 @@ class GSDrivePolicy(nn.Module):
         if cfg.flow.d_model != d:
             raise ValueError(f'flow d_model {cfg.flow.d_model} must equal fusion d_model {d}')
         self.backbone = ResNetBackbone(cfg.backbone) if cfg.use_images else None
-        self.lss = LiftSplatShoot(cfg.lss, cfg.backbone.neck_channels, d) \
-            if cfg.use_images else None
+        self.lss = (
+            LiftSplatShoot(cfg.lss, cfg.backbone.neck_channels, d) if cfg.use_images else None
+        )
         self.agents = AgentEncoder(d, f.agent_range_m)
         self.ego_route = EgoRouteEncoder(f)
         self.fusion = QueryFusion(f)
         m, t = cfg.flow.num_modes, cfg.spec.num_points
-        self.flow = VelocityNet(m, t, d, cfg.flow.num_layers, f.num_heads, f.num_queries,
-                                cfg.flow.traj_scale_m)
+        self.flow = VelocityNet(
+            m, t, d, cfg.flow.num_layers, f.num_heads, f.num_queries, cfg.flow.traj_scale_m
+        )
         self.mode_head = ModeHead(d, m)
         self.value_head = ValueHead(d)
         self.action_mlp = ActionMLP(d, cfg.logits.hidden, cfg.grid.num_x, cfg.grid.num_y)
@@ -182,8 +185,9 @@ class GSDrivePolicy(nn.Module):
             centers: [M, T, 2] centres [m].
         """
         if centers.shape != self.centers.shape:
-            raise ValueError(f'centres must be {list(self.centers.shape)}, '
-                             f'got {list(centers.shape)}')
+            raise ValueError(
+                f'centres must be {list(self.centers.shape)}, got {list(centers.shape)}'
+            )
         if not torch.isfinite(centers).all():
             raise ValueError('centres contain NaN/inf')
         with torch.no_grad():
@@ -207,11 +211,12 @@ class GSDrivePolicy(nn.Module):
         if obs.images is None:
             raise ValueError(f'config {self.cfg.name!r} needs images')
         b, c, _, h, w = obs.images.shape
-        if (h, w) != (self.cfg.image_height, self.cfg.image_width) \
-                or c != self.cfg.num_cameras:
-            raise ValueError(f'images must be [B, {self.cfg.num_cameras}, 3, '
-                             f'{self.cfg.image_height}, {self.cfg.image_width}] for '
-                             f'config {self.cfg.name!r}, got {list(obs.images.shape)}')
+        if (h, w) != (self.cfg.image_height, self.cfg.image_width) or c != self.cfg.num_cameras:
+            raise ValueError(
+                f'images must be [B, {self.cfg.num_cameras}, 3, '
+                f'{self.cfg.image_height}, {self.cfg.image_width}] for '
+                f'config {self.cfg.name!r}, got {list(obs.images.shape)}'
+            )
         feats = self.backbone(obs.images.flatten(0, 1))  # [B C, F, Hf, Wf]
         return feats.view(b, c, *feats.shape[1:])
 
@@ -230,18 +235,23 @@ class GSDrivePolicy(nn.Module):
         if self.backbone is not None:
             feats = self.image_features(obs) if image_features is None else image_features
             h, w = self.cfg.image_height, self.cfg.image_width
-            if image_features is not None and \
-                    tuple(feats.shape[:2]) != (obs.batch_size, self.cfg.num_cameras):
-                raise ValueError(f'image_features {list(feats.shape)} do not match the '
-                                 f'batch of {obs.batch_size} observations of '
-                                 f'{self.cfg.num_cameras} cameras')
+            if image_features is not None and tuple(feats.shape[:2]) != (
+                obs.batch_size,
+                self.cfg.num_cameras,
+            ):
+                raise ValueError(
+                    f'image_features {list(feats.shape)} do not match the '
+                    f'batch of {obs.batch_size} observations of '
+                    f'{self.cfg.num_cameras} cameras'
+                )
             bev_tok = self.lss(feats, obs.K, obs.T_ego_camera, (h, w)).tokens
         agent_tok = self.agents(obs.detections, obs.detection_mask)
         ego_tok, route_tok = self.ego_route(obs.ego, obs.route, obs.road_edges)
         return self.fusion(ego_tok, route_tok, agent_tok, obs.detection_mask, bev_tok)
 
-    def sample_trajectories(self, fused: Tensor, cfg_scale: float | Tensor,
-                            ode_steps: int) -> Tensor:
+    def sample_trajectories(
+        self, fused: Tensor, cfg_scale: float | Tensor, ode_steps: int
+    ) -> Tensor:
         """Integrate the guided velocity field from the cluster centres.
 
         Args:
@@ -253,8 +263,12 @@ class GSDrivePolicy(nn.Module):
             [B, M, T, 2] trajectories [m].
         """
         x0 = self.centers.unsqueeze(0).expand(fused.shape[0], -1, -1, -1).to(fused.dtype)
-        return integrate(lambda x, t: self.flow.guided(x, t, fused, cfg_scale), x0, ode_steps,
-                         self.cfg.flow.solver)
+        return integrate(
+            lambda x, t: self.flow.guided(x, t, fused, cfg_scale),
+            x0,
+            ode_steps,
+            self.cfg.flow.solver,
+        )
 
     def _heads(self, fused: Tensor, trajectories: Tensor) -> _Heads:
         pooled = pool_queries(fused)
@@ -269,9 +283,14 @@ class GSDrivePolicy(nn.Module):
             logits = mix_logits(traj, mlp, self.cfg.logits.alpha_l)
         return _Heads(mode_logits, log_w, logits, traj, self.value_head(pooled))
 
-    def forward(self, obs: Observation, generator: torch.Generator | None = None,
-                cfg_scale: float | None = None, ode_steps: int | None = None,
-                fused: Tensor | None = None) -> PolicyOutput:
+    def forward(
+        self,
+        obs: Observation,
+        generator: torch.Generator | None = None,
+        cfg_scale: float | None = None,
+        ode_steps: int | None = None,
+        fused: Tensor | None = None,
+    ) -> PolicyOutput:
         """Differentiable inference pass (see `act` for the no-grad API).
 
         Args:
@@ -295,14 +314,33 @@ class GSDrivePolicy(nn.Module):
         else:
             ax = _sample(h.logits.x, generator)
             ay = _sample(h.logits.y, generator)
-        wp = anchor_waypoints(self.anchor_logits.anchors_x, self.anchor_logits.anchors_y,
-                              torch.stack([ax, ay], dim=-1))
-        return PolicyOutput(traj, h.log_w.exp(), h.mode_logits, h.logits.x, h.logits.y,
-                            h.traj_logits.x, h.traj_logits.y, h.value, ax, ay, wp)
+        wp = anchor_waypoints(
+            self.anchor_logits.anchors_x,
+            self.anchor_logits.anchors_y,
+            torch.stack([ax, ay], dim=-1),
+        )
+        return PolicyOutput(
+            traj,
+            h.log_w.exp(),
+            h.mode_logits,
+            h.logits.x,
+            h.logits.y,
+            h.traj_logits.x,
+            h.traj_logits.y,
+            h.value,
+            ax,
+            ay,
+            wp,
+        )
 
     @torch.no_grad()
-    def act(self, obs: Observation, generator: torch.Generator | None = None,
-            cfg_scale: float | None = None, ode_steps: int | None = None) -> PolicyOutput:
+    def act(
+        self,
+        obs: Observation,
+        generator: torch.Generator | None = None,
+        cfg_scale: float | None = None,
+        ode_steps: int | None = None,
+    ) -> PolicyOutput:
         """Inference API: images in, action out (no autograd; call `eval()` first).
 
         Args:
@@ -317,12 +355,17 @@ class GSDrivePolicy(nn.Module):
         return self.forward(obs, generator, cfg_scale, ode_steps)
 
     @torch.no_grad()
-    def sample_candidates(self, obs: Observation, k: int, generator: torch.Generator,
-                          scale_range: tuple[float, float] | None = None,
-                          ode_steps: int | None = None,
-                          mode_rule: CandidateModeRule = 'top',
-                          fused: Tensor | None = None,
-                          start_noise_m: float = 0.0) -> Candidates:
+    def sample_candidates(
+        self,
+        obs: Observation,
+        k: int,
+        generator: torch.Generator,
+        scale_range: tuple[float, float] | None = None,
+        ode_steps: int | None = None,
+        mode_rule: CandidateModeRule = 'top',
+        fused: Tensor | None = None,
+        start_noise_m: float = 0.0,
+    ) -> Candidates:
         """K candidate futures per observation (the paper's probing samples).
 
         The head is run K times with guidance scales drawn uniformly from `scale_range`
@@ -359,8 +402,7 @@ class GSDrivePolicy(nn.Module):
         if k < 1:
             raise ValueError(f'k must be >= 1, got {k}')
         if mode_rule not in ('top', 'sample', 'spread'):
-            raise ValueError(f"mode_rule must be 'top', 'sample' or 'spread', got "
-                             f'{mode_rule!r}')
+            raise ValueError(f"mode_rule must be 'top', 'sample' or 'spread', got {mode_rule!r}")
         if not (math.isfinite(start_noise_m) and start_noise_m >= 0):
             raise ValueError(f'start_noise_m must be finite and >= 0, got {start_noise_m}')
         lo, hi = (0.0, self.cfg.flow.cfg_scale) if scale_range is None else scale_range
@@ -373,8 +415,8 @@ class GSDrivePolicy(nn.Module):
         noise = None
         if start_noise_m > 0:
             noise = start_noise_m * torch.randn(
-                (b, k, *self.centers.shape), generator=generator,
-                device=generator.device).to(fused)  # [B, K, M, T, 2]
+                (b, k, *self.centers.shape), generator=generator, device=generator.device
+            ).to(fused)  # [B, K, M, T, 2]
         traj = self._candidate_trajectories(fused, scales, steps, noise)  # [B, K, M, T, 2]
         w = log_mode_weights(self.mode_head(pool_queries(fused))).exp()  # [B, M]
         m = w.shape[1]
@@ -384,19 +426,23 @@ class GSDrivePolicy(nn.Module):
             ranked = w.argsort(dim=-1, descending=True, stable=True)  # [B, M]
             modes = ranked[:, torch.arange(k, device=w.device) % m]  # [B, K]
         else:
-            modes = torch.multinomial(w.to(generator.device), k, replacement=True,
-                                      generator=generator).to(fused.device)  # [B, K]
+            modes = torch.multinomial(
+                w.to(generator.device), k, replacement=True, generator=generator
+            ).to(fused.device)  # [B, K]
         idx = modes.view(b, k, 1, 1, 1).expand(-1, -1, 1, *traj.shape[-2:])
         cand = traj.gather(2, idx).squeeze(2)  # [B, K, T, 2]
         tgt = self.anchor_logits.targets(cand.flatten(0, 1))
-        return Candidates(cand, modes, scales, tgt.x.argmax(-1).view(b, k),
-                          tgt.y.argmax(-1).view(b, k))
+        return Candidates(
+            cand, modes, scales, tgt.x.argmax(-1).view(b, k), tgt.y.argmax(-1).view(b, k)
+        )
 
-    def _candidate_trajectories(self, fused: Tensor,  # [B, Q, d]
-                                scales: Tensor,  # [B, K] guidance scales
-                                steps: int,
-                                noise: Tensor | None,  # [B, K, M, T, 2] start noise [m]
-                                ) -> Tensor:  # [B, K, M, T, 2]
+    def _candidate_trajectories(
+        self,
+        fused: Tensor,  # [B, Q, d]
+        scales: Tensor,  # [B, K] guidance scales
+        steps: int,
+        noise: Tensor | None,  # [B, K, M, T, 2] start noise [m]
+    ) -> Tensor:  # [B, K, M, T, 2]
         """Every mode of K guided runs per observation.
 
         Without start noise and with the Euler solver, run k's first step is
@@ -412,8 +458,12 @@ class GSDrivePolicy(nn.Module):
             x0 = x0 + noise.flatten(0, 1)
         flat_scales = scales.flatten()
         if noise is not None or self.cfg.flow.solver != 'euler':
-            traj = integrate(lambda x, t: self.flow.guided(x, t, cond, flat_scales), x0,
-                             steps, self.cfg.flow.solver)
+            traj = integrate(
+                lambda x, t: self.flow.guided(x, t, cond, flat_scales),
+                x0,
+                steps,
+                self.cfg.flow.solver,
+            )
             return traj.view(b, k, *traj.shape[1:])
         h = 1.0 / steps
         c0 = self.centers.unsqueeze(0).expand(b, -1, -1, -1).to(fused.dtype)  # [B, M, T, 2]
@@ -430,9 +480,13 @@ class GSDrivePolicy(nn.Module):
             x = x + h * self.flow.guided(x, t, cond, flat_scales)
         return x.view(b, k, *x.shape[1:])
 
-    def forward_train(self, obs: Observation, ground_truth: Tensor,
-                      generator: torch.Generator,
-                      mode_labels: Tensor | None = None) -> TrainOutput:
+    def forward_train(
+        self,
+        obs: Observation,
+        ground_truth: Tensor,
+        generator: torch.Generator,
+        mode_labels: Tensor | None = None,
+    ) -> TrainOutput:
         """One IL forward pass: OT flow-matching targets, roll-out, heads.
 
         Args:
@@ -447,27 +501,42 @@ class GSDrivePolicy(nn.Module):
         fc = self.cfg.flow
         b = obs.batch_size
         if ground_truth.shape != (b, *self.centers.shape[1:]):
-            raise ValueError(f'ground_truth must be [{b}, {self.centers.shape[1]}, 2], '
-                             f'got {list(ground_truth.shape)}')
+            raise ValueError(
+                f'ground_truth must be [{b}, {self.centers.shape[1]}, 2], '
+                f'got {list(ground_truth.shape)}'
+            )
         fused = self.encode(obs)
         gt = ground_truth.to(fused.dtype)
         x0 = self.centers.unsqueeze(0).expand(b, -1, -1, -1).to(fused.dtype)
         with torch.no_grad():
-            log_plan = ot_coupling(x0, gt.unsqueeze(1), fc.sinkhorn_eps, fc.sinkhorn_iters,
-                               fc.sinkhorn_rho)
+            log_plan = ot_coupling(
+                x0, gt.unsqueeze(1), fc.sinkhorn_eps, fc.sinkhorn_iters, fc.sinkhorn_rho
+            )
         t = uniform_times(tuple(x0.shape[:2]), generator, fused.device).to(fused.dtype)
         ot = ot_path_sample(x0, gt.unsqueeze(1), log_plan, t)
         cond, dropped = drop_condition(fused, self.flow.null_cond, fc.cond_dropout, generator)
         v_pred = self.flow(ot.x_t, t, cond)
-        traj = integrate(lambda x, tt: self.flow(x, tt, fused), x0, fc.train_ode_steps,
-                         fc.solver)
+        traj = integrate(lambda x, tt: self.flow(x, tt, fused), x0, fc.train_ode_steps, fc.solver)
         h = self._heads(fused, traj)
         if mode_labels is None:
             mode_labels = assign_modes(gt, self.centers)
         tgt = self.anchor_logits.targets(gt)
-        return TrainOutput(v_pred, ot.velocity, ot.weights, t, traj, gt, h.mode_logits,
-                           mode_labels, h.logits.x, h.logits.y, tgt.x, tgt.y, h.value,
-                           dropped)
+        return TrainOutput(
+            v_pred,
+            ot.velocity,
+            ot.weights,
+            t,
+            traj,
+            gt,
+            h.mode_logits,
+            mode_labels,
+            h.logits.x,
+            h.logits.y,
+            tgt.x,
+            tgt.y,
+            h.value,
+            dropped,
+        )
 
 
 def _sample(logits: Tensor, generator: torch.Generator) -> Tensor:

@@ -28,7 +28,7 @@ from gsdrive_interfaces.msg import AgentDetectionArray, StepInfo
 from gsdrive_interfaces.msg import AnchorAction as AnchorActionMsg
 from gsdrive_interfaces.msg import CameraRig as CameraRigMsg
 from gsdrive_interfaces.msg import MultiModeTrajectory as MultiModeTrajectoryMsg
-from gsdrive_msgs_py.core import EGO_FRAME, WORLD_FRAME, CameraRig, Topics
+from gsdrive_msgs_py.core import CameraRig, Topics
 from gsdrive_msgs_py.core.sync import StampSynchronizer, SyncedSet
 from gsdrive_msgs_py.ros import codecs, contract
 from gsdrive_msgs_py.ros.qos import CAMERA_SUB_QOS, LATCHED_QOS, RELIABLE_QOS
@@ -50,34 +50,45 @@ class PolicyNode(Node):
         """`namespace`: the default one (`-r __ns:=` overrides it); `node_kwargs`: rclpy's."""
         super().__init__('gsdrive_policy', namespace=namespace, **node_kwargs)
         contract.refuse_namespace_parameter(self)
-        conf = self.config = PolicyNodeConfig(**{name: contract.declare_startup_parameter(
-            self, name, default, text.format(default_checkpoint=DEFAULT_CHECKPOINT))
-            for name, default, text in PolicyNodeConfig.parameters()})
+        fmt = {'default_checkpoint': DEFAULT_CHECKPOINT}
+        specs = [(n, d, text.format(**fmt)) for n, d, text in PolicyNodeConfig.parameters()]
+        conf = self.config = PolicyNodeConfig(**contract.declare_startup_parameters(self, specs))
         t = self.topics = Topics.relative_names()
         self.cameras, self.device = list(conf.cameras), torch.device(conf.device)
         ckpt = load_checkpoint(ckpt_path := conf.checkpoint or default_checkpoint(), self.device)
         self.policy, self.cfg, self.act_options = ckpt.policy, ckpt.config, conf.act_options()
         self.inputs = core.PolicyInputs(
-            self.cameras, self.cfg, conf.require_route, ckpt.rig, self.device,
-            lambda: self.get_logger().warning(core.RIG_MISMATCH))
+            self.cameras,
+            self.cfg,
+            conf.require_route,
+            ckpt.rig,
+            self.device,
+            lambda: self.get_logger().warning(core.RIG_MISMATCH),
+        )
+        slow = self.slow_inputs = frames.SlowInputs(self, self.inputs, self._run)
         if conf.calibration_yaml:
             calib = CameraRig.load_yaml(conf.calibration_yaml)
             self.inputs.extrinsics = {c.name: c.T_ego_camera for c in calib.cameras}
         else:
-            self.create_subscription(CameraRigMsg, t.camera_rig, self._on_rig, LATCHED_QOS)
+            self.create_subscription(CameraRigMsg, t.camera_rig, slow.rig, LATCHED_QOS)
         self.sync = StampSynchronizer(conf.sync_streams(), tolerance_ns=conf.sync_tolerance_ns)
         # The route's subscriptions first: when a new episode's route and first observation
         # are ready in one wait, the executor takes them in this order.
         sub = self.create_subscription
-        sub(Path, t.route, self._on_route_part('route'), LATCHED_QOS)
+        sub(Path, t.route, slow.route_part('route'), LATCHED_QOS)
         if self.inputs.needs_edges:
-            sub(Path, t.route_left_edge, self._on_route_part('left'), LATCHED_QOS)
-            sub(Path, t.route_right_edge, self._on_route_part('right'), LATCHED_QOS)
-        for cam, img_topic, info_topic in zip(self.cameras, conf.image_topic_names(),
-                                              conf.info_topic_names(), strict=True):
-            sub(CompressedImage if conf.compressed else Image, img_topic,
-                self._pusher(f'cam:{cam}'), CAMERA_SUB_QOS)
-            sub(CameraInfo, info_topic, self._info_cb(cam), CAMERA_SUB_QOS)
+            sub(Path, t.route_left_edge, slow.route_part('left'), LATCHED_QOS)
+            sub(Path, t.route_right_edge, slow.route_part('right'), LATCHED_QOS)
+        for cam, img_topic, info_topic in zip(
+            self.cameras, conf.image_topic_names(), conf.info_topic_names(), strict=True
+        ):
+            sub(
+                CompressedImage if conf.compressed else Image,
+                img_topic,
+                self._pusher(f'cam:{cam}'),
+                CAMERA_SUB_QOS,
+            )
+            sub(CameraInfo, info_topic, slow.camera_info(cam), CAMERA_SUB_QOS)
         sub(Odometry, t.odometry, self._pusher('odom'), RELIABLE_QOS)
         if conf.use_detections:
             sub(AgentDetectionArray, t.detections, self._pusher('dets'), RELIABLE_QOS)
@@ -90,8 +101,10 @@ class PolicyNode(Node):
         self.health = core.InputHealth(conf.stale_after_ns, time.monotonic())
         self.skips = frames.SkipLog(self, self.health)
         self.create_timer(1.0, self._report)
-        self.get_logger().info(f'policy {self.cfg.name!r} from {ckpt_path} '
-                               f'({self.policy.num_parameters()} parameters) ready')
+        self.get_logger().info(
+            f'policy {self.cfg.name!r} from {ckpt_path} '
+            f'({self.policy.num_parameters()} parameters) ready'
+        )
 
     # ---- inputs ---------------------------------------------------------------------------
     def _pusher(self, stream: str):
@@ -101,54 +114,19 @@ class PolicyNode(Node):
             jumps = self.sync.time_jumps
             self.sync.push(stream, stamp, msg, time.monotonic_ns())
             if self.sync.time_jumps != jumps:
-                self.get_logger().info(f'input time jumped back to {stamp / 1e9:.3f} s (a reset '
-                                       'or a replay loop): synchronizer buffers cleared')
+                self.get_logger().info(
+                    f'input time jumped back to {stamp / 1e9:.3f} s (a reset '
+                    'or a replay loop): synchronizer buffers cleared'
+                )
             if (synced := self.sync.pop()) is not None:
                 self._run(synced)
+
         return push
-
-    def _info_cb(self, cam: str):
-        def on_info(msg: CameraInfo) -> None:
-            try:
-                self.inputs.camera_info_came(cam, *codecs.intrinsics_from_camera_info(msg),
-                                             msg.distortion_model, msg.header.frame_id)
-            except ValueError as exc:
-                self.get_logger().warning(f'camera {cam}: bad CameraInfo: {exc}',
-                                          throttle_duration_sec=5.0)
-        return on_info
-
-    def _on_rig(self, msg: CameraRigMsg) -> None:
-        try:
-            rig = codecs.rig_from_msg(msg, expected_frame=EGO_FRAME)
-        except ValueError as exc:
-            self.get_logger().warning(f'bad camera rig message: {exc}', throttle_duration_sec=5.0)
-            return
-        self.inputs.extrinsics = {c.name: c.T_ego_camera for c in rig.cameras}
 
     def _on_step_info(self, msg: StepInfo) -> None:
         """The sim's step report: after one that ends an episode, inputs may stop."""
         if any(getattr(msg, flag) for flag in core.EPISODE_END_FLAGS):
             self.health.episode_ended(codecs.stamp_to_ns(msg.stamp))
-
-    def _on_route_part(self, part: str):
-        """The route ('route') or one of its edges ('left', 'right'), decoded; the core
-        joins the three parts of one stamp."""
-        def on_part(msg: Path) -> None:
-            try:
-                route = codecs.route_from_path(msg, expected_frame=WORLD_FRAME)
-            except ValueError as exc:
-                if part == 'route':
-                    self.get_logger().warning(f'bad route: {exc}', throttle_duration_sec=5.0)
-                    return
-                route = exc  # a bad edge still counts as its stamp's part: the join fails
-            update = self.inputs.route_came(route) if part == 'route' else \
-                self.inputs.edge_came(part, codecs.stamp_to_ns(msg.header.stamp), route)
-            if update.error is not None:
-                self.get_logger().warning(f'bad route edges: {update.error}',
-                                          throttle_duration_sec=5.0)
-            if update.held is not None:  # the input set held for the route is answered now
-                self._run(update.held)
-        return on_part
 
     # ---- one policy step ------------------------------------------------------------------
     def _run(self, synced: SyncedSet) -> None:
@@ -165,8 +143,12 @@ class PolicyNode(Node):
         if self.inputs.hold(synced):  # answered once the route (and its edges) came
             return
         try:
-            obs = self.inputs.observation(stamp, *frames.decode_input_set(
-                synced.items, self.cameras, self.inputs, self.cfg.use_images))
+            obs = self.inputs.observation(
+                stamp,
+                *frames.decode_input_set(
+                    synced.items, self.cameras, self.inputs, self.cfg.use_images
+                ),
+            )
         except ValueError as exc:
             self._skip('bad_inputs', DiagnosticStatus.WARN, f'bad inputs at {stamp}: {exc}')
             return
@@ -185,8 +167,13 @@ class PolicyNode(Node):
     # ---- health ---------------------------------------------------------------------------
     def _report(self) -> None:
         sync, name = self.sync, self.get_fully_qualified_name()
-        rep = self.health.report(time.monotonic(), sync.missing() + self.inputs.missing(),
-                                 sync.last_arrival_ns, sync.dropped, sync.time_jumps)
+        rep = self.health.report(
+            time.monotonic(),
+            sync.missing() + self.inputs.missing(),
+            sync.last_arrival_ns,
+            sync.dropped,
+            sync.time_jumps,
+        )
         self.pub_diag.publish(frames.diagnostics_message(rep, name))
         if rep.warn:
             self.get_logger().warning(rep.message, throttle_duration_sec=5.0)

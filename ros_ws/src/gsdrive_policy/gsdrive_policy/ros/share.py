@@ -15,7 +15,9 @@ def default_checkpoint() -> Path:
     try:
         share = Path(get_package_share_directory('gsdrive_policy'))
     except PackageNotFoundError as exc:
-        raise FileNotFoundError('gsdrive_policy is not installed (colcon build, then source '
-                                'the install), so its default policy cannot be found; pass '
-                                '-p checkpoint:=FILE') from exc
+        raise FileNotFoundError(
+            'gsdrive_policy is not installed (colcon build, then source '
+            'the install), so its default policy cannot be found; pass '
+            '-p checkpoint:=FILE'
+        ) from exc
     return share / DEFAULT_CHECKPOINT

@@ -94,8 +94,9 @@ class ActionGateConfig:
         if self.mode not in MODES:
             raise ValueError(f"mode must be 'lockstep' or 'realtime', got {self.mode!r}")
         if not self.stale_action_timeout_s > 0:
-            raise ValueError('stale_action_timeout_s must be > 0, got '
-                             f'{self.stale_action_timeout_s}')
+            raise ValueError(
+                f'stale_action_timeout_s must be > 0, got {self.stale_action_timeout_s}'
+            )
         if not self.republish_s >= 0:
             raise ValueError(f'republish_s must be >= 0, got {self.republish_s}')
 
@@ -152,9 +153,12 @@ class ActionGate:
             if action.stamp_ns not in self.observed_ns:
                 if action.stamp_ns in self.previous_ns:
                     return NOTHING  # a late answer from before the last reset or restore
-                return self._warn('unanswerable', now_s,
-                                  f'ignoring action for stamp {action.stamp_ns}: it answers '
-                                  f'none of the last {len(self.observed_ns)} observations')
+                return self._warn(
+                    'unanswerable',
+                    now_s,
+                    f'ignoring action for stamp {action.stamp_ns}: it answers '
+                    f'none of the last {len(self.observed_ns)} observations',
+                )
             self.latest_action, self._latest_action_s = action, now_s
             return Decision(Do.KEEP)
         if stamp_ns is None:
@@ -162,9 +166,11 @@ class ActionGate:
         if action.stamp_ns != stamp_ns:
             if action.stamp_ns in self.previous_ns:
                 return NOTHING  # a late answer from before the last reset (or auto-reset)
-            return self._warn('not_latest', now_s,
-                              f'ignoring action for stamp {action.stamp_ns}, latest '
-                              f'observation is {stamp_ns}')
+            return self._warn(
+                'not_latest',
+                now_s,
+                f'ignoring action for stamp {action.stamp_ns}, latest observation is {stamp_ns}',
+            )
         return Decision(Do.STEP, _waypoint(action))
 
     def on_tick(self, running: bool, now_s: float) -> Decision:
@@ -178,13 +184,15 @@ class ActionGate:
             # policy could answer, and every episode began with a brake.
             if now_s - self._timeline_s <= timeout_s:
                 return NOTHING
-            return self._warn('no_first_action', now_s,
-                              f'no action for the episode after {timeout_s} s: braking',
-                              Do.BRAKE)
+            return self._warn(
+                'no_first_action',
+                now_s,
+                f'no action for the episode after {timeout_s} s: braking',
+                Do.BRAKE,
+            )
         if now_s - self._latest_action_s <= timeout_s:
             return Decision(Do.STEP, _waypoint(self.latest_action))
-        return self._warn('stale_action', now_s, f'no action for {timeout_s} s: braking',
-                          Do.BRAKE)
+        return self._warn('stale_action', now_s, f'no action for {timeout_s} s: braking', Do.BRAKE)
 
     def on_idle(self, stamp_ns: int | None, now_s: float) -> Decision:
         """Lockstep's quiet timer fired: when nobody answered the current observation (stamp
@@ -195,8 +203,10 @@ class ActionGate:
             return NOTHING
         note = None
         if self.throttle.due('republish', REPUBLISH_NOTE_THROTTLE_S, now_s):
-            note = (f'no action for the observation at {stamp_ns / 1e9:.1f} s after {wait_s} '
-                    's: publishing it again')
+            note = (
+                f'no action for the observation at {stamp_ns / 1e9:.1f} s after {wait_s} '
+                's: publishing it again'
+            )
         if self._sent is not None and self._sent[0] == stamp_ns:
             return Decision(Do.RESEND, messages=self._sent[1], info=note)  # no new render
         return Decision(Do.PUBLISH, info=note)

@@ -19,26 +19,30 @@ from gsdrive_msgs_py.core.anchors_torch import (
 from gsdrive_sim.core.world import DTYPE, World
 
 
-def nearest_action(world: World,
-                   waypoint_xy: Tensor,  # [N, 2] ego frame [m]
-                   ) -> Tensor:  # [N, 2] int64 anchor indices (x, y)
+def nearest_action(
+    world: World,
+    waypoint_xy: Tensor,  # [N, 2] ego frame [m]
+) -> Tensor:  # [N, 2] int64 anchor indices (x, y)
     """The anchor pair nearest to waypoints on each axis (the edge anchor for a waypoint
     outside the grid's box), as `AnchorGrid.nearest`: what a probe executes for a target,
     and `waypoint_from_action`'s inverse on anchors."""
     return nearest_anchors(world.anchors_x, world.anchors_y, waypoint_xy)
 
 
-def anchor_waypoint(world: World,
-                    index_xy: Tensor,  # [N, 2] int64 anchor indices (x, y), in the grid
-                    ) -> Tensor:  # [N, 2] ego frame [m]
+def anchor_waypoint(
+    world: World,
+    index_xy: Tensor,  # [N, 2] int64 anchor indices (x, y), in the grid
+) -> Tensor:  # [N, 2] ego frame [m]
     """The waypoints of in-grid anchor indices, on the world's device (no checks: the
     probe's hot path)."""
     return anchor_waypoints(world.anchors_x, world.anchors_y, index_xy)
 
 
-def waypoint_from_action(grid: AnchorGrid,
-                         index_xy: Tensor | np.ndarray,  # [B, 2] int
-                         device: torch.device) -> Tensor:  # [B, 2] ego frame [m]
+def waypoint_from_action(
+    grid: AnchorGrid,
+    index_xy: Tensor | np.ndarray,  # [B, 2] int
+    device: torch.device,
+) -> Tensor:  # [B, 2] ego frame [m]
     """Anchor indices (x, y) -> waypoints on `grid`.
 
     Raises:

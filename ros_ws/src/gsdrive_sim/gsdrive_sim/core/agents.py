@@ -58,13 +58,25 @@ class IdmParams:
     substeps: int = 5
 
     def __post_init__(self) -> None:
-        require_finite(self, ('max_accel_mps2', 'comfort_decel_mps2', 'max_decel_mps2',
-                              'headway_s', 'exponent', 'lookahead_m'), positive=True)
+        require_finite(
+            self,
+            (
+                'max_accel_mps2',
+                'comfort_decel_mps2',
+                'max_decel_mps2',
+                'headway_s',
+                'exponent',
+                'lookahead_m',
+            ),
+            positive=True,
+        )
         if not (self.min_gap_m >= 0 and self.lateral_margin_m >= 0):
             raise ValueError('min_gap_m and lateral_margin_m must be >= 0')
         if self.lookahead_samples < 2 or self.substeps < 1:
-            raise ValueError(f'lookahead_samples must be >= 2 and substeps >= 1, got '
-                             f'{self.lookahead_samples}, {self.substeps}')
+            raise ValueError(
+                f'lookahead_samples must be >= 2 and substeps >= 1, got '
+                f'{self.lookahead_samples}, {self.substeps}'
+            )
 
 
 class Paths(NamedTuple):
@@ -103,9 +115,14 @@ def polyline_curvature(p: np.ndarray, window_m: float = 4.0) -> np.ndarray:  # [
     return np.abs(hi - lo) / np.maximum(span, 1e-6)
 
 
-def make_paths(polylines: list[np.ndarray], sizes: np.ndarray, desired_speed_mps: np.ndarray,
-               ref_offset_m: np.ndarray | None = None, device: torch.device | str = 'cpu',
-               lateral_accel_mps2: float = 2.0) -> Paths:
+def make_paths(
+    polylines: list[np.ndarray],
+    sizes: np.ndarray,
+    desired_speed_mps: np.ndarray,
+    ref_offset_m: np.ndarray | None = None,
+    device: torch.device | str = 'cpu',
+    lateral_accel_mps2: float = 2.0,
+) -> Paths:
     """Pack polylines [P_i, 2] (P_i >= 2, no repeated points) into padded `Paths`.
 
     `lateral_accel_mps2` sets the curve speeds: v = sqrt(a_lat / curvature).
@@ -135,14 +152,22 @@ def make_paths(polylines: list[np.ndarray], sizes: np.ndarray, desired_speed_mps
     def t(a: np.ndarray) -> Tensor:
         return torch.as_tensor(np.asarray(a, dtype=np.float64), device=device)
 
-    return Paths(t(xy), t(s), t(length), t(np.asarray(sizes).reshape(n, 3)),
-                 t(np.asarray(desired_speed_mps).reshape(n)), t(off.reshape(n)),
-                 t(np.minimum(vmax, 1e3)))
+    return Paths(
+        t(xy),
+        t(s),
+        t(length),
+        t(np.asarray(sizes).reshape(n, 3)),
+        t(np.asarray(desired_speed_mps).reshape(n)),
+        t(off.reshape(n)),
+        t(np.minimum(vmax, 1e3)),
+    )
 
 
-def path_pose(paths: Paths, s: Tensor,  # [B, N, ...] arc length [m]
-              with_curve_speed: bool = False,
-              ) -> tuple[Tensor, ...]:  # [B, N, ..., 2] point, [B, N, ...] heading (, speed)
+def path_pose(
+    paths: Paths,
+    s: Tensor,  # [B, N, ...] arc length [m]
+    with_curve_speed: bool = False,
+) -> tuple[Tensor, ...]:  # [B, N, ..., 2] point, [B, N, ...] heading (, speed)
     """Points and headings (and curve speeds) on each vehicle's path (clamped to its ends)."""
     b, n = s.shape[0], s.shape[1]
     rest = s.shape[2:]
@@ -168,8 +193,10 @@ def path_pose(paths: Paths, s: Tensor,  # [B, N, ...] arc length [m]
     return xy, yaw, v
 
 
-def path_boxes(paths: Paths, s: Tensor,  # [B, N]
-               ) -> Tensor:  # [B, N, 5] (cx, cy, length, width, yaw)
+def path_boxes(
+    paths: Paths,
+    s: Tensor,  # [B, N]
+) -> Tensor:  # [B, N, 5] (cx, cy, length, width, yaw)
     """Footprint boxes of vehicles at arc lengths s on their paths."""
     xy, yaw = path_pose(paths, s)
     off = paths.ref_offset_m[None]
@@ -194,18 +221,22 @@ class Leaders(NamedTuple):
     speed_cap_mps: Tensor
 
 
-def find_leaders(paths: Paths, s: Tensor,  # [B, N]
-                 valid: Tensor,  # [B, N] bool
-                 boxes: Tensor,  # [B, M, 5] every obstacle vehicle (the N first, then extra)
-                 speeds: Tensor,  # [B, M]
-                 obstacle_valid: Tensor,  # [B, M] bool
-                 params: IdmParams) -> Leaders:
+def find_leaders(
+    paths: Paths,
+    s: Tensor,  # [B, N]
+    valid: Tensor,  # [B, N] bool
+    boxes: Tensor,  # [B, M, 5] every obstacle vehicle (the N first, then extra)
+    speeds: Tensor,  # [B, M]
+    obstacle_valid: Tensor,  # [B, M] bool
+    params: IdmParams,
+) -> Leaders:
     """Corridor leader of every path vehicle (see the module docstring)."""
     b, n = s.shape
     m = boxes.shape[1]
     dev, dt = s.device, s.dtype
-    sigma = torch.linspace(0.0, params.lookahead_m, params.lookahead_samples, device=dev,
-                           dtype=dt)  # [S]
+    sigma = torch.linspace(
+        0.0, params.lookahead_m, params.lookahead_samples, device=dev, dtype=dt
+    )  # [S]
     centre_s = s + paths.ref_offset_m[None]
     pts, head, v_curve = path_pose(paths, centre_s[..., None] + sigma, True)  # [B, N, S, ..]
     cap = torch.sqrt(v_curve * v_curve + 2.0 * params.comfort_decel_mps2 * sigma).amin(-1)
@@ -216,8 +247,9 @@ def find_leaders(paths: Paths, s: Tensor,  # [B, N]
     bx, by = boxes[:, None, :, 0, None], boxes[:, None, :, 1, None]  # [B, 1, M, 1]
     # Capsule axis points at lambda = -1, 0, 1.
     axis_pts = ((bx - ax, by - ay), (bx, by), (bx + ax, by + ay))
-    reach = (0.5 * (paths.size[None, :, 1, None] + boxes[:, None, :, 3])
-             + params.lateral_margin_m)  # [B, N, M]
+    reach = (
+        0.5 * (paths.size[None, :, 1, None] + boxes[:, None, :, 3]) + params.lateral_margin_m
+    )  # [B, N, M]
     not_self = ~torch.eye(n, m, dtype=torch.bool, device=dev)
     ok = valid[:, :, None] & obstacle_valid[:, None, :] & not_self[None]  # [B, N, M]
     # Eagerly, the [B, N, M, S] pair tests run on chunks of path vehicles of under ATen's
@@ -259,11 +291,15 @@ def find_leaders(paths: Paths, s: Tensor,  # [B, N]
 _PAIR_CHUNK = 32_768
 
 
-def idm_step(paths: Paths, s: Tensor,  # [B, N]
-             speed: Tensor,  # [B, N]
-             valid: Tensor,  # [B, N] bool
-             leaders: Leaders, params: IdmParams, dt_s: float,
-             ) -> tuple[Tensor, Tensor, Tensor]:  # s, speed, valid, each [B, N]
+def idm_step(
+    paths: Paths,
+    s: Tensor,  # [B, N]
+    speed: Tensor,  # [B, N]
+    valid: Tensor,  # [B, N] bool
+    leaders: Leaders,
+    params: IdmParams,
+    dt_s: float,
+) -> tuple[Tensor, Tensor, Tensor]:  # s, speed, valid, each [B, N]
     """Integrate the IDM for one step; vehicles past their path's end become invalid."""
     h = dt_s / params.substeps
     v0 = torch.minimum(paths.desired_speed_mps[None], leaders.speed_cap_mps).clamp_min(0.1)
@@ -274,8 +310,7 @@ def idm_step(paths: Paths, s: Tensor,  # [B, N]
     v, x = speed, s
     lead_dx = v_lead.clamp_min(0.0) * h  # the leader's advance per sub-step (held)
     for _ in range(params.substeps):
-        s_star = params.min_gap_m + (v * params.headway_s + v * (v - v_lead) / root
-                                     ).clamp_min(0.0)
+        s_star = params.min_gap_m + (v * params.headway_s + v * (v - v_lead) / root).clamp_min(0.0)
         inter = torch.where(has, (s_star / gap.clamp_min(0.1)) ** 2, 0.0)
         a = params.max_accel_mps2 * (1.0 - (v / v0) ** params.exponent - inter)
         a = a.clamp(-params.max_decel_mps2, params.max_accel_mps2)

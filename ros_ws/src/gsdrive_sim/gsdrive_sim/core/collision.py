@@ -15,8 +15,9 @@ from torch import Tensor
 from gsdrive_sim.core.road_map import box_corners, points_in_polygon
 
 
-def box_corners_torch(box: Tensor,  # [..., 5]
-                      ) -> Tensor:  # [..., 4, 2] counter-clockwise
+def box_corners_torch(
+    box: Tensor,  # [..., 5]
+) -> Tensor:  # [..., 4, 2] counter-clockwise
     """Corners of oriented boxes (front-left, rear-left, rear-right, front-right)."""
     c, s = torch.cos(box[..., 4]), torch.sin(box[..., 4])
     hl, hw = 0.5 * box[..., 2], 0.5 * box[..., 3]
@@ -29,27 +30,58 @@ def box_corners_torch(box: Tensor,  # [..., 5]
     return torch.stack([x, y], dim=-1)
 
 
-def boxes_overlap(a: Tensor,  # [..., 5]
-                  b: Tensor,  # [..., 5] (broadcast against a)
-                  ) -> Tensor:  # [...] bool
+def boxes_overlap(
+    a: Tensor,  # [..., 5]
+    b: Tensor,  # [..., 5] (broadcast against a)
+) -> Tensor:  # [...] bool
     """Separating-axis test of oriented boxes (broadcasting over leading dims)."""
-    return sat_overlap(a[..., 0], a[..., 1], torch.cos(a[..., 4]), torch.sin(a[..., 4]),
-                       0.5 * a[..., 2], 0.5 * a[..., 3],
-                       b[..., 0], b[..., 1], torch.cos(b[..., 4]), torch.sin(b[..., 4]),
-                       0.5 * b[..., 2], 0.5 * b[..., 3])
+    return sat_overlap(
+        a[..., 0],
+        a[..., 1],
+        torch.cos(a[..., 4]),
+        torch.sin(a[..., 4]),
+        0.5 * a[..., 2],
+        0.5 * a[..., 3],
+        b[..., 0],
+        b[..., 1],
+        torch.cos(b[..., 4]),
+        torch.sin(b[..., 4]),
+        0.5 * b[..., 2],
+        0.5 * b[..., 3],
+    )
 
 
-def box_features(box: Tensor,  # [..., 5]
-                 ) -> Tensor:  # [..., 6] (cx, cy, cos yaw, sin yaw, half length, half width)
+def box_features(
+    box: Tensor,  # [..., 5]
+) -> Tensor:  # [..., 6] (cx, cy, cos yaw, sin yaw, half length, half width)
     """What `sat_overlap` needs of a box, for boxes tested many times (precompute once)."""
-    return torch.stack([box[..., 0], box[..., 1], torch.cos(box[..., 4]),
-                        torch.sin(box[..., 4]), 0.5 * box[..., 2], 0.5 * box[..., 3]], dim=-1)
+    return torch.stack(
+        [
+            box[..., 0],
+            box[..., 1],
+            torch.cos(box[..., 4]),
+            torch.sin(box[..., 4]),
+            0.5 * box[..., 2],
+            0.5 * box[..., 3],
+        ],
+        dim=-1,
+    )
 
 
-def sat_overlap(ax: Tensor, ay: Tensor, ca: Tensor, sa: Tensor,
-                hla: Tensor | float, hwa: Tensor | float,
-                bx: Tensor, by: Tensor, cb: Tensor, sb: Tensor,
-                hlb: Tensor | float, hwb: Tensor | float) -> Tensor:  # [...] bool
+def sat_overlap(
+    ax: Tensor,
+    ay: Tensor,
+    ca: Tensor,
+    sa: Tensor,
+    hla: Tensor | float,
+    hwa: Tensor | float,
+    bx: Tensor,
+    by: Tensor,
+    cb: Tensor,
+    sb: Tensor,
+    hlb: Tensor | float,
+    hwb: Tensor | float,
+) -> Tensor:  # [...] bool
     """Separating-axis test on box parts: centres, cos/sin of the yaws, half extents.
 
     Every argument broadcasts against the others (half extents may be plain floats).
@@ -62,35 +94,46 @@ def sat_overlap(ax: Tensor, ay: Tensor, ca: Tensor, sa: Tensor,
     pa2 = (dy * ca - dx * sa).abs()
     pb1 = (dx * cb + dy * sb).abs()
     pb2 = (dy * cb - dx * sb).abs()
-    sep = ((pa1 > hla + hlb * cr + hwb * sr) | (pa2 > hwa + hlb * sr + hwb * cr)
-           | (pb1 > hlb + hla * cr + hwa * sr) | (pb2 > hwb + hla * sr + hwa * cr))
+    sep = (
+        (pa1 > hla + hlb * cr + hwb * sr)
+        | (pa2 > hwa + hlb * sr + hwb * cr)
+        | (pb1 > hlb + hla * cr + hwa * sr)
+        | (pb2 > hwb + hla * sr + hwa * cr)
+    )
     return ~sep
 
 
-def boxes_overlap_reference(a: np.ndarray,  # [5]
-                            b: np.ndarray,  # [5]
-                            ) -> bool:
+def boxes_overlap_reference(
+    a: np.ndarray,  # [5]
+    b: np.ndarray,  # [5]
+) -> bool:
     """Slow twin: do the two box polygons intersect (edge crossing or containment)?"""
-    pa = box_corners(np.asarray(a[None, :2]), np.asarray([a[2]]), np.asarray([a[3]]),
-                     np.asarray([a[4]]))[0]
-    pb = box_corners(np.asarray(b[None, :2]), np.asarray([b[2]]), np.asarray([b[3]]),
-                     np.asarray([b[4]]))[0]
+    pa = box_corners(
+        np.asarray(a[None, :2]), np.asarray([a[2]]), np.asarray([a[3]]), np.asarray([a[4]])
+    )[0]
+    pb = box_corners(
+        np.asarray(b[None, :2]), np.asarray([b[2]]), np.asarray([b[3]]), np.asarray([b[4]])
+    )[0]
 
     def cross(o: np.ndarray, p: np.ndarray, q: np.ndarray) -> float:
         return float((p[0] - o[0]) * (q[1] - o[1]) - (p[1] - o[1]) * (q[0] - o[0]))
 
     def on_segment(p: np.ndarray, q: np.ndarray, r: np.ndarray) -> bool:
-        return (min(p[0], q[0]) <= r[0] <= max(p[0], q[0])
-                and min(p[1], q[1]) <= r[1] <= max(p[1], q[1]))
+        return min(p[0], q[0]) <= r[0] <= max(p[0], q[0]) and min(p[1], q[1]) <= r[1] <= max(
+            p[1], q[1]
+        )
 
-    def segments_intersect(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray,
-                           q2: np.ndarray) -> bool:
+    def segments_intersect(p1: np.ndarray, p2: np.ndarray, q1: np.ndarray, q2: np.ndarray) -> bool:
         d1, d2 = cross(q1, q2, p1), cross(q1, q2, p2)
         d3, d4 = cross(p1, p2, q1), cross(p1, p2, q2)
         if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and d1 and d2 and d3 and d4:
             return True
-        return ((d1 == 0 and on_segment(q1, q2, p1)) or (d2 == 0 and on_segment(q1, q2, p2))
-                or (d3 == 0 and on_segment(p1, p2, q1)) or (d4 == 0 and on_segment(p1, p2, q2)))
+        return (
+            (d1 == 0 and on_segment(q1, q2, p1))
+            or (d2 == 0 and on_segment(q1, q2, p2))
+            or (d3 == 0 and on_segment(p1, p2, q1))
+            or (d4 == 0 and on_segment(p1, p2, q2))
+        )
 
     for i in range(4):
         for j in range(4):
@@ -109,37 +152,50 @@ class RasterMap:
         device: Device of the tensor copy.
     """
 
-    def __init__(self, grid: np.ndarray, origin: tuple[float, float], resolution_m: float,
-                 device: torch.device | str) -> None:
+    def __init__(
+        self,
+        grid: np.ndarray,
+        origin: tuple[float, float],
+        resolution_m: float,
+        device: torch.device | str,
+    ) -> None:
         self.grid = torch.from_numpy(np.ascontiguousarray(grid)).to(device)
         self.height, self.width = int(grid.shape[0]), int(grid.shape[1])
         self.x0, self.y0 = float(origin[0]), float(origin[1])
         self.inv_res = 1.0 / float(resolution_m)
         # The same numbers as 0-d tensors for `lookup_xy`: a compiled step then reads them
         # as data, so one graph serves every map (Python floats would be baked in).
-        self._x0, self._y0, self._inv_res = (torch.tensor(v, dtype=torch.float64, device=device)
-                                             for v in (self.x0, self.y0, self.inv_res))
+        self._x0, self._y0, self._inv_res = (
+            torch.tensor(v, dtype=torch.float64, device=device)
+            for v in (self.x0, self.y0, self.inv_res)
+        )
         # The grid with a border of non-drivable cells: a cell index clamped to [-1, size]
         # then lands off the raster exactly when the point is, with no separate bounds test.
         padded = torch.zeros(self.height + 2, self.width + 2, dtype=torch.bool, device=device)
         padded[1:-1, 1:-1] = self.grid
         self._padded = padded
 
-    def lookup_xy(self, x: Tensor,  # [...] world [m]
-                  y: Tensor,  # [...] (same shape)
-                  ) -> Tensor:  # [...] bool
+    def lookup_xy(
+        self,
+        x: Tensor,  # [...] world [m]
+        y: Tensor,  # [...] (same shape)
+    ) -> Tensor:  # [...] bool
         """Drivable? (coordinates apart); points off the raster are not."""
         h, w = self._padded.shape  # height + 2, width + 2
         c = torch.floor((x - self._x0) * self._inv_res).long().clamp(-1, w - 2) + 1
         r = torch.floor((y - self._y0) * self._inv_res).long().clamp(-1, h - 2) + 1
         return self._padded[r, c]
 
-    def lookup(self, xy: Tensor,  # [..., 2] world [m]
-               ) -> Tensor:  # [...] bool
+    def lookup(
+        self,
+        xy: Tensor,  # [..., 2] world [m]
+    ) -> Tensor:  # [...] bool
         """Drivable? Points off the raster are not."""
         return self.lookup_xy(xy[..., 0], xy[..., 1])
 
-    def off_road(self, box: Tensor,  # [..., 5]
-                 ) -> Tensor:  # [...] bool
+    def off_road(
+        self,
+        box: Tensor,  # [..., 5]
+    ) -> Tensor:  # [...] bool
         """True when any footprint corner leaves the drivable area."""
         return ~self.lookup(box_corners_torch(box)).all(dim=-1)

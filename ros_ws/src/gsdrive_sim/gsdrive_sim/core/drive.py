@@ -71,9 +71,13 @@ class EpisodeTrace:
         return float(self.reward.sum())
 
 
-def run_episodes(sim: Simulator, driver: Driver, seeds: Sequence[int] = (0,),
-                 max_steps: int | None = None,
-                 start: StartPerturbation | None = None) -> list[EpisodeTrace]:
+def run_episodes(
+    sim: Simulator,
+    driver: Driver,
+    seeds: Sequence[int] = (0,),
+    max_steps: int | None = None,
+    start: StartPerturbation | None = None,
+) -> list[EpisodeTrace]:
     """Reset one element per seed and drive each to the end of its episode.
 
     Args:
@@ -109,22 +113,33 @@ def run_episodes(sim: Simulator, driver: Driver, seeds: Sequence[int] = (0,),
     route = np.asarray(sim.scenario.route_xy, dtype=np.float64)
     for b, seed in enumerate(seeds):
         n = int(lengths[b])
-        cols = {key: np.array([s[key][b] for s in snaps[:n + 1]]) for key in snaps[0]}
+        cols = {key: np.array([s[key][b] for s in snaps[: n + 1]]) for key in snaps[0]}
         ev = {name: np.array([e[b] for e in events[name][:n]], dtype=bool) for name in EVENTS}
         outcome = next((name for name in EVENTS if n and ev[name][-1]), 'max_steps')
-        traces.append(EpisodeTrace(
-            seed=int(seed), t_s=sim.dt_s * np.arange(n + 1, dtype=np.float64), **cols,
-            reward=np.array([r[b] for r in rewards[:n]], dtype=np.float64), events=ev,
-            route_xy=route, outcome=outcome))
+        traces.append(
+            EpisodeTrace(
+                seed=int(seed),
+                t_s=sim.dt_s * np.arange(n + 1, dtype=np.float64),
+                **cols,
+                reward=np.array([r[b] for r in rewards[:n]], dtype=np.float64),
+                events=ev,
+                route_xy=route,
+                outcome=outcome,
+            )
+        )
     return traces
 
 
 def _snapshot(state: SimState) -> dict[str, np.ndarray]:
     xy = state.ego_xy_m.cpu().numpy()
-    return {'x_m': xy[:, 0], 'y_m': xy[:, 1], 'yaw_rad': state.ego_yaw_rad.cpu().numpy(),
-            'speed_mps': state.ego_speed_mps.cpu().numpy(),
-            'yaw_rate_rps': state.ego_yaw_rate_rps.cpu().numpy(),
-            'steer_rad': state.ego_steer_rad.cpu().numpy()}
+    return {
+        'x_m': xy[:, 0],
+        'y_m': xy[:, 1],
+        'yaw_rad': state.ego_yaw_rad.cpu().numpy(),
+        'speed_mps': state.ego_speed_mps.cpu().numpy(),
+        'yaw_rate_rps': state.ego_yaw_rate_rps.cpu().numpy(),
+        'steer_rad': state.ego_steer_rad.cpu().numpy(),
+    }
 
 
 def expert_driver(sim: Simulator, state: SimState) -> Tensor:
@@ -156,6 +171,7 @@ def stop_driver(sim: Simulator, state: SimState) -> Tensor:
 
 def scaled_expert_driver(factor: float) -> Driver:
     """The expert's waypoint times `factor` (< 1: slower along the same curve)."""
+
     def drive(sim: Simulator, state: SimState) -> Tensor:
         return factor * sim.expert_waypoint(state)
 

@@ -76,17 +76,31 @@ class VehicleParams:
     max_reverse_speed_mps: float = 3.0
 
     def __post_init__(self) -> None:
-        require_finite(self, ('wheelbase_m', 'length_m', 'width_m', 'height_m',
-                              'max_steer_rad', 'max_steer_rate_rps', 'max_accel_mps2',
-                              'max_decel_mps2', 'max_speed_mps'), positive=True)
+        require_finite(
+            self,
+            (
+                'wheelbase_m',
+                'length_m',
+                'width_m',
+                'height_m',
+                'max_steer_rad',
+                'max_steer_rate_rps',
+                'max_accel_mps2',
+                'max_decel_mps2',
+                'max_speed_mps',
+            ),
+            positive=True,
+        )
         if not 0 <= self.rear_overhang_m < self.length_m:
-            raise ValueError(f'rear_overhang_m must be in [0, length_m), got '
-                             f'{self.rear_overhang_m}')
+            raise ValueError(
+                f'rear_overhang_m must be in [0, length_m), got {self.rear_overhang_m}'
+            )
         if not self.max_steer_rad < 0.5 * math.pi:
             raise ValueError(f'max_steer_rad must be < pi/2, got {self.max_steer_rad}')
         if not (math.isfinite(self.max_reverse_speed_mps) and self.max_reverse_speed_mps >= 0):
-            raise ValueError(f'max_reverse_speed_mps must be >= 0, got '
-                             f'{self.max_reverse_speed_mps}')
+            raise ValueError(
+                f'max_reverse_speed_mps must be >= 0, got {self.max_reverse_speed_mps}'
+            )
 
     @property
     def box_offset_m(self) -> float:
@@ -117,8 +131,7 @@ class DynamicsConfig:
         if not 1 <= self.substeps <= 1000:
             raise ValueError(f'substeps must be in 1..1000, got {self.substeps}')
         if self.controller not in ('speed', 'position'):
-            raise ValueError(f"controller must be 'speed' or 'position', got "
-                             f'{self.controller!r}')
+            raise ValueError(f"controller must be 'speed' or 'position', got {self.controller!r}")
 
 
 class EgoKinematics(NamedTuple):
@@ -154,8 +167,9 @@ class StepDynamics(NamedTuple):
     substep_yaw_rad: Tensor
 
 
-def plan_to_waypoint(waypoint_xy: Tensor,  # [B, 2] ego frame [m]
-                     ) -> tuple[Tensor, Tensor]:  # ([B] curvature [1/m], [B] arc [m])
+def plan_to_waypoint(
+    waypoint_xy: Tensor,  # [B, 2] ego frame [m]
+) -> tuple[Tensor, Tensor]:  # ([B] curvature [1/m], [B] arc [m])
     """Curvature and signed arc length of the circle from the ego to a waypoint."""
     x, y = waypoint_xy.unbind(1)
     d2 = x * x + y * y
@@ -170,8 +184,9 @@ def plan_to_waypoint(waypoint_xy: Tensor,  # [B, 2] ego frame [m]
 
 
 @functools.lru_cache(maxsize=32)
-def _substep_times(n: int, h: float, steer_rate: float, dtype: torch.dtype,
-                   device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+def _substep_times(
+    n: int, h: float, steer_rate: float, dtype: torch.dtype, device: torch.device
+) -> tuple[Tensor, Tensor, Tensor]:
     """Sub-step times t [S + 1] and the steering ramp +-(rate x t) (shared, never mutated).
 
     Made outside inference mode, so a first call from a probe caches ordinary tensors.
@@ -182,8 +197,12 @@ def _substep_times(n: int, h: float, steer_rate: float, dtype: torch.dtype,
         return t, ramp, -ramp
 
 
-def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m]
-                 params: VehicleParams, config: DynamicsConfig) -> StepDynamics:
+def bicycle_step(
+    ego: EgoKinematics,
+    waypoint_xy: Tensor,  # [B, 2] ego frame [m]
+    params: VehicleParams,
+    config: DynamicsConfig,
+) -> StepDynamics:
     """Track a waypoint for one step (see the module docstring)."""
     dt, n = config.dt_s, config.substeps
     h = dt / n
@@ -194,10 +213,10 @@ def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m
     rt = params.max_steer_rate_rps * dt
     want = steer_m - d0
     mag = want.abs()
-    delta = torch.where(mag < 0.5 * rt, rt * (1.0 - torch.sqrt((1.0 - 2.0 * mag / rt)
-                                                               .clamp_min(0.0))), rt)
-    steer_t = (d0 + torch.sign(want) * delta).clamp(-params.max_steer_rad,
-                                                     params.max_steer_rad)
+    delta = torch.where(
+        mag < 0.5 * rt, rt * (1.0 - torch.sqrt((1.0 - 2.0 * mag / rt).clamp_min(0.0))), rt
+    )
+    steer_t = (d0 + torch.sign(want) * delta).clamp(-params.max_steer_rad, params.max_steer_rad)
     if config.controller == 'speed':
         accel = (arc / dt - v0) / dt
     else:
@@ -205,13 +224,13 @@ def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m
     accel = accel.clamp(-params.max_decel_mps2, params.max_accel_mps2)
     # A compiled graph computes them in place (the cache is Python state it cannot trace).
     times = _substep_times.__wrapped__ if torch.compiler.is_compiling() else _substep_times
-    t, ramp, neg_ramp = times(n, h, params.max_steer_rate_rps, v0.dtype,
-                              v0.device)  # [S + 1] each
+    t, ramp, neg_ramp = times(n, h, params.max_steer_rate_rps, v0.dtype, v0.device)  # [S + 1] each
     ahead = arc >= 0
     lo = torch.where(ahead & (v0 >= 0), 0.0, -params.max_reverse_speed_mps).to(v0)
     hi = torch.where(~ahead & (v0 <= 0), 0.0, params.max_speed_mps).to(v0)
-    v = torch.minimum(torch.maximum(v0[:, None] + accel[:, None] * t, lo[:, None]),
-                      hi[:, None])  # [B, S + 1]
+    v = torch.minimum(
+        torch.maximum(v0[:, None] + accel[:, None] * t, lo[:, None]), hi[:, None]
+    )  # [B, S + 1]
     delta = d0[:, None] + torch.minimum(torch.maximum((steer_t - d0)[:, None], neg_ramp), ramp)
     v_mid = 0.5 * (v[:, 1:] + v[:, :-1])  # [B, S]
     dist = v_mid * h  # [B, S] signed arc per sub-step
@@ -226,18 +245,27 @@ def bicycle_step(ego: EgoKinematics, waypoint_xy: Tensor,  # [B, 2] ego frame [m
     yaw_rate = v_end * torch.tan(d_end) / L
     a_lat = (v_mid * v_mid * curv).mean(1)
     a_long = (v_end - v0) / dt
-    return StepDynamics(EgoKinematics(xs[:, -1], ys[:, -1], psi_end[:, -1], v_end, d_end),
-                        yaw_rate, torch.stack([a_long, a_lat], dim=1), accel, steer_t,
-                        torch.stack([xs, ys], dim=-1), psi_end)
+    return StepDynamics(
+        EgoKinematics(xs[:, -1], ys[:, -1], psi_end[:, -1], v_end, d_end),
+        yaw_rate,
+        torch.stack([a_long, a_lat], dim=1),
+        accel,
+        steer_t,
+        torch.stack([xs, ys], dim=-1),
+        psi_end,
+    )
 
 
-def ego_box(xy: Tensor,  # [..., 2] rear axle [m]
-            yaw: Tensor,  # [...]
-            params: VehicleParams) -> Tensor:  # [..., 5] (cx, cy, length, width, yaw)
+def ego_box(
+    xy: Tensor,  # [..., 2] rear axle [m]
+    yaw: Tensor,  # [...]
+    params: VehicleParams,
+) -> Tensor:  # [..., 5] (cx, cy, length, width, yaw)
     """The ego's oriented footprint box from its rear-axle pose."""
     off = params.box_offset_m
     cx = xy[..., 0] + off * torch.cos(yaw)
     cy = xy[..., 1] + off * torch.sin(yaw)
-    return torch.stack([cx, cy, torch.full_like(cx, params.length_m),
-                        torch.full_like(cx, params.width_m), yaw], dim=-1)
-
+    return torch.stack(
+        [cx, cy, torch.full_like(cx, params.length_m), torch.full_like(cx, params.width_m), yaw],
+        dim=-1,
+    )

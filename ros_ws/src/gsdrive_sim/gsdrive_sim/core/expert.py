@@ -51,9 +51,10 @@ from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_msgs_py.core.geometry_torch import wrap_angle
 from gsdrive_sim.core.agents import Leaders, find_leaders, idm_step, make_paths
 from gsdrive_sim.core.dynamics import ego_box, world_to_ego
-from gsdrive_sim.core.route import route_heading
+from gsdrive_sim.core.route import route_heading, route_point
 from gsdrive_sim.core.sim import Simulator
 from gsdrive_sim.core.state import SimState
+from gsdrive_sim.core.step import transition
 
 _DTYPE = torch.float64
 
@@ -95,18 +96,25 @@ class ExpertConfig:
     predict_same_direction_only: bool = True
 
     def __post_init__(self) -> None:
-        require_finite(self, ('max_decel_mps2', 'min_lookahead_m', 'max_lookahead_m',
-                              'lookahead_time_s', 'max_correction_accel_mps2'), positive=True)
-        for name in ('desired_speed_mps', 'max_accel_mps2', 'comfort_decel_mps2',
-                     'max_jerk_mps3'):
+        require_finite(
+            self,
+            (
+                'max_decel_mps2',
+                'min_lookahead_m',
+                'max_lookahead_m',
+                'lookahead_time_s',
+                'max_correction_accel_mps2',
+            ),
+            positive=True,
+        )
+        for name in ('desired_speed_mps', 'max_accel_mps2', 'comfort_decel_mps2', 'max_jerk_mps3'):
             value = getattr(self, name)
             if value is not None and not (math.isfinite(value) and value > 0):
                 raise ValueError(f'{name} must be a positive number or None, got {value}')
         if self.min_lookahead_m > self.max_lookahead_m:
             raise ValueError('min_lookahead_m must be <= max_lookahead_m')
         if any(not (math.isfinite(t) and t > 0) for t in self.prediction_times_s):
-            raise ValueError(f'prediction_times_s must be positive, got '
-                             f'{self.prediction_times_s}')
+            raise ValueError(f'prediction_times_s must be positive, got {self.prediction_times_s}')
         if not (math.isfinite(self.obstacle_margin_m) and self.obstacle_margin_m >= 0):
             raise ValueError(f'obstacle_margin_m must be >= 0, got {self.obstacle_margin_m}')
 
@@ -142,17 +150,18 @@ class Expert:
         sc = scen.config
         veh = sim.vehicle
         self.idm = sim.idm
-        v0 = scen.ego_desired_speed_mps if cfg.desired_speed_mps is None \
-            else cfg.desired_speed_mps
-        self.max_accel = self.idm.max_accel_mps2 if cfg.max_accel_mps2 is None \
-            else cfg.max_accel_mps2
-        self.comfort_decel = sc.expert_max_decel_mps2 if cfg.comfort_decel_mps2 is None \
-            else cfg.comfort_decel_mps2
-        self.max_jerk = sc.expert_max_jerk_mps3 if cfg.max_jerk_mps3 is None \
-            else cfg.max_jerk_mps3
+        v0 = scen.ego_desired_speed_mps if cfg.desired_speed_mps is None else cfg.desired_speed_mps
+        self.max_accel = (
+            self.idm.max_accel_mps2 if cfg.max_accel_mps2 is None else cfg.max_accel_mps2
+        )
+        self.comfort_decel = (
+            sc.expert_max_decel_mps2 if cfg.comfort_decel_mps2 is None else cfg.comfort_decel_mps2
+        )
+        self.max_jerk = sc.expert_max_jerk_mps3 if cfg.max_jerk_mps3 is None else cfg.max_jerk_mps3
         size = [[veh.length_m, veh.width_m, veh.height_m]]
-        self.path = make_paths([scen.route_xy], size, [max(float(v0), 0.1)],
-                               [veh.box_offset_m], device=sim.device)
+        self.path = make_paths(
+            [scen.route_xy], size, [max(float(v0), 0.1)], [veh.box_offset_m], device=sim.device
+        )
         # Static obstacles [1, O, 5] (cx, cy, length, width, yaw), narrowed so that the agents'
         # corridor margin becomes `obstacle_margin_m` for them (see `_accel`).
         obs = sim.obstacle_boxes.clone()
@@ -181,45 +190,67 @@ class Expert:
         s = state.route_s_m[:, None]  # [B, 1] rear-axle arc length on the route
         v = state.ego_speed_mps[:, None]
         self_box = ego_box(state.ego_xy_m, state.ego_yaw_rad, sim.vehicle)[:, None]  # [B,1,5]
-        a_boxes = torch.cat([state.agent_pose[..., :2],
-                             sim.agent_sizes[None, :, :2].expand(b, -1, -1),
-                             state.agent_pose[..., 2:3]], dim=-1)  # [B, A, 5]
+        a_boxes = torch.cat(
+            [
+                state.agent_pose[..., :2],
+                sim.agent_sizes[None, :, :2].expand(b, -1, -1),
+                state.agent_pose[..., 2:3],
+            ],
+            dim=-1,
+        )  # [B, A, 5]
         a_speed = state.agent_speed_mps  # [B, A]
         yaw = state.agent_pose[..., 2]
         vel = torch.stack([a_speed * torch.cos(yaw), a_speed * torch.sin(yaw)], dim=-1)
         times = (0.0, *self.config.prediction_times_s)
-        boxes = [a_boxes + torch.cat([t * vel, vel.new_zeros(b, vel.shape[1], 3)], dim=-1)
-                 for t in times]
+        boxes = [
+            a_boxes + torch.cat([t * vel, vel.new_zeros(b, vel.shape[1], 3)], dim=-1)
+            for t in times
+        ]
         speeds = [a_speed] * len(times)
         valid = [state.agent_valid] * len(times)
         if not self._no_obstacles:
             boxes.append(self._obstacle_boxes.expand(b, -1, -1))
-            speeds.append(torch.zeros(b, self._obstacle_boxes.shape[1], dtype=_DTYPE,
-                                      device=dev))
-            valid.append(torch.ones(b, self._obstacle_boxes.shape[1], dtype=torch.bool,
-                                    device=dev))
+            speeds.append(torch.zeros(b, self._obstacle_boxes.shape[1], dtype=_DTYPE, device=dev))
+            valid.append(
+                torch.ones(b, self._obstacle_boxes.shape[1], dtype=torch.bool, device=dev)
+            )
         m = max(x.shape[1] for x in boxes)
         pad = [m - x.shape[1] for x in boxes]
         n_var = len(boxes)
-        all_boxes = torch.cat([torch.cat([self_box, torch.nn.functional.pad(x, (0, 0, 0, p))],
-                                         dim=1) for x, p in zip(boxes, pad, strict=True)])
-        all_speeds = torch.cat([torch.cat([v, torch.nn.functional.pad(x, (0, p))], dim=1)
-                                for x, p in zip(speeds, pad, strict=True)])
+        all_boxes = torch.cat(
+            [
+                torch.cat([self_box, torch.nn.functional.pad(x, (0, 0, 0, p))], dim=1)
+                for x, p in zip(boxes, pad, strict=True)
+            ]
+        )
+        all_speeds = torch.cat(
+            [
+                torch.cat([v, torch.nn.functional.pad(x, (0, p))], dim=1)
+                for x, p in zip(speeds, pad, strict=True)
+            ]
+        )
         ok = torch.ones(b, 1, dtype=torch.bool, device=dev)
-        all_valid = torch.cat([torch.cat([ok, torch.nn.functional.pad(x, (0, p))], dim=1)
-                               for x, p in zip(valid, pad, strict=True)])
+        all_valid = torch.cat(
+            [
+                torch.cat([ok, torch.nn.functional.pad(x, (0, p))], dim=1)
+                for x, p in zip(valid, pad, strict=True)
+            ]
+        )
         s_all, v_all = s.repeat(n_var, 1), v.repeat(n_var, 1)  # [V * B, 1]
         ok_all = ok.repeat(n_var, 1)
-        lead = find_leaders(self.path, s_all, ok_all, all_boxes, all_speeds, all_valid,
-                            self.idm)
+        lead = find_leaders(self.path, s_all, ok_all, all_boxes, all_speeds, all_valid, self.idm)
         # Predicted variants: only leaders the ego would reach by then (and going our way).
-        t_all = torch.tensor([*times] + [0.0] * (n_var - len(times)), dtype=_DTYPE,
-                             device=dev).repeat_interleave(b)[:, None]  # [V * B, 1]
+        t_all = torch.tensor(
+            [*times] + [0.0] * (n_var - len(times)), dtype=_DTYPE, device=dev
+        ).repeat_interleave(b)[:, None]  # [V * B, 1]
         reached = (t_all == 0.0) | (lead.gap_m < v_all * t_all + self.idm.min_gap_m)
         if self.config.predict_same_direction_only:
             reached = reached & ((t_all == 0.0) | (lead.speed_mps > 0.0))
-        lead = Leaders(torch.where(reached, lead.gap_m, math.inf),
-                       torch.where(reached, lead.speed_mps, 0.0), lead.speed_cap_mps)
+        lead = Leaders(
+            torch.where(reached, lead.gap_m, math.inf),
+            torch.where(reached, lead.speed_mps, 0.0),
+            lead.speed_cap_mps,
+        )
         _, v_new, _ = idm_step(self.path, s_all, v_all, ok_all, lead, self.idm, sim.dt_s)
         accel = ((v_new - v_all) / sim.dt_s)[:, 0].reshape(n_var, b)
         return accel.amin(0)
@@ -239,17 +270,23 @@ class Expert:
 
     # --- lateral --------------------------------------------------------------------------
 
-    def waypoint_at(self, state: SimState,
-                    v_end: Tensor,  # [B] target speed at the step's end [m/s]
-                    ) -> Tensor:  # [B, 2] ego frame [m]
+    def waypoint_at(
+        self,
+        state: SimState,
+        v_end: Tensor,  # [B] target speed at the step's end [m/s]
+    ) -> Tensor:  # [B, 2] ego frame [m]
         """The waypoint of a step that ends at `v_end` (arc v_end dt, the speed controller's
         reading) on the pursuit circle toward the route, its correction bounded."""
         sim, cfg = self.sim, self.config
         ds = v_end * sim.dt_s  # [B]
         look = (cfg.lookahead_time_s * torch.maximum(v_end, state.ego_speed_mps)).clamp(
-            cfg.min_lookahead_m, cfg.max_lookahead_m)
-        target = world_to_ego(sim._route_point(state.route_s_m + look), state.ego_xy_m,
-                              state.ego_yaw_rad)  # [B, 2]
+            cfg.min_lookahead_m, cfg.max_lookahead_m
+        )
+        target = world_to_ego(
+            route_point(sim.world.route_line, state.route_s_m + look),
+            state.ego_xy_m,
+            state.ego_yaw_rad,
+        )  # [B, 2]
         d2 = (target * target).sum(-1).clamp_min(1e-9)
         kappa = 2.0 * target[:, 1] / d2
         # The route's own curvature over the lookahead: heading change per metre.
@@ -285,14 +322,15 @@ class Expert:
             for j in range(n):
                 if j:
                     wp = self.waypoint(cur)
-                cur, _ = sim._transition(cur, wp)
+                cur, _ = transition(sim.world, cur, wp)
                 pts.append(cur.ego_xy_m)
                 speeds.append(cur.ego_speed_mps)
             world = torch.stack(pts, dim=1)  # [B, T, 2]
             traj = world_to_ego(world, state.ego_xy_m, state.ego_yaw_rad)
             action = sim.nearest_action(first)
-        return ExpertPlan(first.clone(), traj.clone(), torch.stack(speeds, 1).clone(),
-                          action.clone())
+        return ExpertPlan(
+            first.clone(), traj.clone(), torch.stack(speeds, 1).clone(), action.clone()
+        )
 
 
 _EXPERTS: weakref.WeakKeyDictionary[Simulator, Expert] = weakref.WeakKeyDictionary()

@@ -16,10 +16,22 @@ from gsdrive_msgs_py.core.geometry_torch import quat_to_rotmat  # noqa: F401 (re
 
 SH_C0 = 0.28209479177387814  # Y_0^0: colour = SH_C0 * sh[:, 0] + 0.5
 SH_C1 = 0.4886025119029199
-SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
-         0.5462742152960396)
-SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
-         -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+SH_C2 = (
+    1.0925484305920792,
+    -1.0925484305920792,
+    0.31539156525252005,
+    -1.0925484305920792,
+    0.5462742152960396,
+)
+SH_C3 = (
+    -0.5900435899266435,
+    2.890611442640554,
+    -0.4570457994644658,
+    0.3731763325901154,
+    -0.4570457994644658,
+    1.445305721320277,
+    -0.5900435899266435,
+)
 
 
 def sh_basis(dirs: torch.Tensor, degree: int) -> torch.Tensor:  # [..., 3] -> [..., S]
@@ -30,13 +42,23 @@ def sh_basis(dirs: torch.Tensor, degree: int) -> torch.Tensor:  # [..., 3] -> [.
         out += [-SH_C1 * y, SH_C1 * z, -SH_C1 * x]
     if degree >= 2:
         xx, yy, zz = x * x, y * y, z * z
-        out += [SH_C2[0] * x * y, SH_C2[1] * y * z, SH_C2[2] * (2 * zz - xx - yy),
-                SH_C2[3] * x * z, SH_C2[4] * (xx - yy)]
+        out += [
+            SH_C2[0] * x * y,
+            SH_C2[1] * y * z,
+            SH_C2[2] * (2 * zz - xx - yy),
+            SH_C2[3] * x * z,
+            SH_C2[4] * (xx - yy),
+        ]
     if degree >= 3:
-        out += [SH_C3[0] * y * (3 * xx - yy), SH_C3[1] * x * y * z,
-                SH_C3[2] * y * (4 * zz - xx - yy), SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
-                SH_C3[4] * x * (4 * zz - xx - yy), SH_C3[5] * z * (xx - yy),
-                SH_C3[6] * x * (xx - 3 * yy)]
+        out += [
+            SH_C3[0] * y * (3 * xx - yy),
+            SH_C3[1] * x * y * z,
+            SH_C3[2] * y * (4 * zz - xx - yy),
+            SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+            SH_C3[4] * x * (4 * zz - xx - yy),
+            SH_C3[5] * z * (xx - yy),
+            SH_C3[6] * x * (xx - 3 * yy),
+        ]
     return torch.stack(out, dim=-1)
 
 
@@ -75,16 +97,17 @@ class GaussianSet:
 
     def __post_init__(self) -> None:
         n = self.means.shape[0] if self.means.ndim == 2 else -1
-        expected = {'means': (n, 3), 'log_scales': (n, 3), 'quats': (n, 4),
-                    'opacity_logits': (n,)}
+        expected = {'means': (n, 3), 'log_scales': (n, 3), 'quats': (n, 4), 'opacity_logits': (n,)}
         for name, shape in expected.items():
             t = getattr(self, name)
             if tuple(t.shape) != shape:
-                raise ValueError(f'GaussianSet.{name} must have shape {list(shape)}, '
-                                 f'got {list(t.shape)}')
+                raise ValueError(
+                    f'GaussianSet.{name} must have shape {list(shape)}, got {list(t.shape)}'
+                )
         if self.sh.ndim != 3 or self.sh.shape[0] != n or self.sh.shape[2] != 3:
             raise ValueError(
-                f'GaussianSet.sh must have shape [N, S, 3], got {list(self.sh.shape)}')
+                f'GaussianSet.sh must have shape [N, S, 3], got {list(self.sh.shape)}'
+            )
         sh_degree_of(self.sh.shape[1])
         devices = {t.device for t in self.tensors()}
         if len(devices) != 1:
@@ -130,12 +153,18 @@ class GaussianSet:
         return GaussianSet(*(torch.cat(p, dim=0) for p in parts))
 
     @staticmethod
-    def from_rgb(means: torch.Tensor, scales: torch.Tensor, quats: torch.Tensor,
-                 opacities: torch.Tensor, rgb: torch.Tensor, sh_degree: int = 0) -> GaussianSet:
+    def from_rgb(
+        means: torch.Tensor,
+        scales: torch.Tensor,
+        quats: torch.Tensor,
+        opacities: torch.Tensor,
+        rgb: torch.Tensor,
+        sh_degree: int = 0,
+    ) -> GaussianSet:
         """Build from activated values: scales [N, 3] m, opacities [N] in (0, 1), rgb [N, 3]."""
-        sh = torch.zeros(means.shape[0], num_sh_coeffs(sh_degree), 3,
-                         dtype=means.dtype, device=means.device)
+        sh = torch.zeros(
+            means.shape[0], num_sh_coeffs(sh_degree), 3, dtype=means.dtype, device=means.device
+        )
         sh[:, 0] = (rgb - 0.5) / SH_C0
         op = opacities.clamp(1e-6, 1 - 1e-6)
         return GaussianSet(means, scales.log(), quats, torch.log(op / (1 - op)), sh)
-

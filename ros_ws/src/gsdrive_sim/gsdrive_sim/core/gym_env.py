@@ -67,15 +67,22 @@ class GSDriveEnv(gym.Env):
 
     metadata = {'render_modes': ['rgb_array'], 'render_fps': 2}
 
-    def __init__(self, seeds: Sequence[int] | None = None,
-                 scenario_config: ScenarioConfig | None = None,
-                 sim_config: SimConfig | None = None, observation_mode: str = 'camera',
-                 image_size: tuple[int, int] = (224, 128), device: torch.device | str = 'cpu',
-                 backend: str = 'auto', render_mode: str | None = None,
-                 cache_size: int = 4) -> None:
+    def __init__(
+        self,
+        seeds: Sequence[int] | None = None,
+        scenario_config: ScenarioConfig | None = None,
+        sim_config: SimConfig | None = None,
+        observation_mode: str = 'camera',
+        image_size: tuple[int, int] = (224, 128),
+        device: torch.device | str = 'cpu',
+        backend: str = 'auto',
+        render_mode: str | None = None,
+        cache_size: int = 4,
+    ) -> None:
         if observation_mode not in OBSERVATION_MODES:
-            raise ValueError(f'observation_mode must be one of {OBSERVATION_MODES}, got '
-                             f'{observation_mode!r}')
+            raise ValueError(
+                f'observation_mode must be one of {OBSERVATION_MODES}, got {observation_mode!r}'
+            )
         if render_mode is not None and render_mode not in self.metadata['render_modes']:
             raise ValueError(f'render_mode must be None or rgb_array, got {render_mode!r}')
         self.seeds = tuple(int(s) for s in (split_seeds('train') if seeds is None else seeds))
@@ -100,7 +107,8 @@ class GSDriveEnv(gym.Env):
             'detections': spaces.Box(-np.inf, np.inf, (d, 10), np.float32),
             'detections_mask': spaces.MultiBinary(d),
             'detection_categories': spaces.MultiDiscrete(
-                np.full(d, len(AGENT_CATEGORIES), dtype=np.int64)),
+                np.full(d, len(AGENT_CATEGORIES), dtype=np.int64)
+            ),
             'ego': spaces.Box(-np.inf, np.inf, (2,), np.float32),
             'route': spaces.Box(-np.inf, np.inf, (r, 2), np.float32),
             'road_edges': spaces.Box(-np.inf, np.inf, (r, 2, 2), np.float32),
@@ -119,8 +127,7 @@ class GSDriveEnv(gym.Env):
         if seed in self._sims:
             self._sims.move_to_end(seed)
             return self._sims[seed]
-        sim = Simulator(cached_scenario(seed, self.scenario_config), self.sim_config,
-                        self.device)
+        sim = Simulator(cached_scenario(seed, self.scenario_config), self.sim_config, self.device)
         self._sims[seed] = sim
         while len(self._sims) > self.cache_size:
             self._sims.popitem(last=False)
@@ -133,18 +140,28 @@ class GSDriveEnv(gym.Env):
     def _observation(self) -> dict[str, np.ndarray]:
         assert self.sim is not None and self.state is not None
         o = self.sim.observation(self.state, 0)
-        out = {'intrinsics': self._K.copy(), 'extrinsics': self._T.copy(),
-               'detections': o.detections, 'detections_mask': o.detections_mask.astype(np.int8),
-               'detection_categories': o.detection_categories, 'ego': o.ego,
-               'route': o.route, 'road_edges': o.road_edges}
+        out = {
+            'intrinsics': self._K.copy(),
+            'extrinsics': self._T.copy(),
+            'detections': o.detections,
+            'detections_mask': o.detections_mask.astype(np.int8),
+            'detection_categories': o.detection_categories,
+            'ego': o.ego,
+            'route': o.route,
+            'road_edges': o.road_edges,
+        }
         self._images = None
         if self.observation_mode == 'camera':
             self._images = self._render_images()
             out['images'] = self._images
         return out
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None,
-              ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    def reset(
+        self,
+        *,
+        seed: int | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         options = options or {}
         if 'scenario_seed' in options:
@@ -152,22 +169,31 @@ class GSDriveEnv(gym.Env):
         else:
             scenario_seed = self.seeds[int(self.np_random.integers(len(self.seeds)))]
         self.sim = self._simulator(scenario_seed)
-        self.state = self.sim.reset(int(self.np_random.integers(2 ** 31 - 1)))
-        return self._observation(), {'scenario_seed': scenario_seed,
-                                     'stamp_ns': self.sim.stamp_ns(self.state)}
+        self.state = self.sim.reset(int(self.np_random.integers(2**31 - 1)))
+        return self._observation(), {
+            'scenario_seed': scenario_seed,
+            'stamp_ns': self.sim.stamp_ns(self.state),
+        }
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool,
-                                                dict[str, Any]]:
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         if self.sim is None or self.state is None:
             raise RuntimeError('call reset() before step()')
         a = np.asarray(action).reshape(-1)
         if a.shape != (2,) or not self.action_space.contains(a.astype(np.int64)):
-            raise ValueError(f'action must be 2 anchor indices in {self.action_space}, got '
-                             f'{action!r}')
+            raise ValueError(
+                f'action must be 2 anchor indices in {self.action_space}, got {action!r}'
+            )
         wp = self.sim.waypoint_from_action(a[None].astype(np.int64))
         self.state, out = self.sim.step(self.state, wp)
-        return (self._observation(), float(out.reward[0]), bool(out.terminated[0]),
-                bool(out.truncated[0]), step_info(out, 0))
+        return (
+            self._observation(),
+            float(out.reward[0]),
+            bool(out.terminated[0]),
+            bool(out.truncated[0]),
+            step_info(out, 0),
+        )
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != 'rgb_array' or self.sim is None:
@@ -182,8 +208,11 @@ def step_info(out: StepOutput, b: int) -> dict[str, Any]:
     """Plain-Python info of batch element b: 'reward/<term>' and the step flags."""
     info: dict[str, Any] = {f'reward/{k}': float(v[b]) for k, v in out.terms._asdict().items()}
     for k, v in out.info._asdict().items():
-        info[k] = bool(v[b]) if v.dtype == torch.bool else (
-            int(v[b]) if v.dtype == torch.int64 else float(v[b]))
+        info[k] = (
+            bool(v[b])
+            if v.dtype == torch.bool
+            else (int(v[b]) if v.dtype == torch.int64 else float(v[b]))
+        )
     return info
 
 

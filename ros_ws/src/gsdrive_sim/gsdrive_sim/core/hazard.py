@@ -42,9 +42,11 @@ from gsdrive_sim.core.road_map import RoadMap
 
 HAZARD_KINDS: tuple[str, ...] = ('cut_in', 'stopped_vehicle', 'crossing', 'slow_leader')
 
-HAZARD_SPLITS: dict[str, tuple[int, int]] = {'hazard_train': (30_000, 30_600),
-                                             'hazard_val': (40_000, 40_200),
-                                             'hazard_test': (50_000, 50_200)}
+HAZARD_SPLITS: dict[str, tuple[int, int]] = {
+    'hazard_train': (30_000, 30_600),
+    'hazard_val': (40_000, 40_200),
+    'hazard_test': (50_000, 50_200),
+}
 
 # Street layouts each kind is drawn on (one per street attempt, from the seed).
 HAZARD_LAYOUTS: dict[str, tuple[str, ...]] = {
@@ -132,10 +134,20 @@ class HazardConfig:
     def __post_init__(self) -> None:
         if self.street_attempts < 1 or self.draws_per_street < 1:
             raise ValueError('street_attempts and draws_per_street must be >= 1')
-        for name in ('initial_speed_factor', 'cut_in_gap_m', 'cut_in_speed_factor',
-                     'cut_in_start_m', 'cut_in_length_m', 'stopped_past_curve_m',
-                     'stopped_ahead_m', 'stopped_crawl_mps', 'crossing_speed_mps',
-                     'crossing_warning_m', 'slow_gap_m', 'slow_speed_factor'):
+        for name in (
+            'initial_speed_factor',
+            'cut_in_gap_m',
+            'cut_in_speed_factor',
+            'cut_in_start_m',
+            'cut_in_length_m',
+            'stopped_past_curve_m',
+            'stopped_ahead_m',
+            'stopped_crawl_mps',
+            'crossing_speed_mps',
+            'crossing_warning_m',
+            'slow_gap_m',
+            'slow_speed_factor',
+        ):
             lo, hi = getattr(self, name)
             if not 0.0 <= lo <= hi:
                 raise ValueError(f'{name} must be 0 <= lo <= hi, got {(lo, hi)}')
@@ -171,21 +183,28 @@ class HazardAgent(NamedTuple):
 # --- routes -----------------------------------------------------------------------------------
 
 
-def pick_route(kind: str, road_map: RoadMap, rng: np.random.Generator,
-               min_route_ahead_m: float) -> HazardRoute | None:
+def pick_route(
+    kind: str, road_map: RoadMap, rng: np.random.Generator, min_route_ahead_m: float
+) -> HazardRoute | None:
     """An ego spawn and lane chain suited to the hazard kind (None: the street has none)."""
     lanes = road_map.lanes
     lengths = np.array([ln.length_m for ln in lanes])
     lid = road_map.spawn_lane_ids.astype(int)
     s = road_map.spawn_s_m
     if kind == 'cut_in':
-        has_nb = np.array([(lanes[k].left_id >= 0 or lanes[k].right_id >= 0)
-                           and not lanes[k].in_junction for k in lid], dtype=bool)
+        has_nb = np.array(
+            [
+                (lanes[k].left_id >= 0 or lanes[k].right_id >= 0) and not lanes[k].in_junction
+                for k in lid
+            ],
+            dtype=bool,
+        )
         ok = np.flatnonzero(has_nb & (s >= 15.0) & (lengths[lid] - s >= 70.0))
     elif kind == 'crossing':
         conflicts = junction_conflicts(road_map)
-        leads = np.array([any(conflicts.get(c) for c in lanes[k].successors) for k in lid],
-                         dtype=bool)
+        leads = np.array(
+            [any(conflicts.get(c) for c in lanes[k].successors) for k in lid], dtype=bool
+        )
         to_end = lengths[lid] - s
         ok = np.flatnonzero(leads & (to_end >= 25.0) & (to_end <= 50.0))
     else:
@@ -201,8 +220,9 @@ def pick_route(kind: str, road_map: RoadMap, rng: np.random.Generator,
         conflicts = junction_conflicts(road_map)
         options = [c for c in lanes[ego_lane].successors if conflicts.get(c)]
         conn = int(options[int(rng.integers(len(options)))])
-        rest = lane_chain(road_map, conn, float(s[spawn]) + min_route_ahead_m
-                          - lengths[ego_lane], rng)
+        rest = lane_chain(
+            road_map, conn, float(s[spawn]) + min_route_ahead_m - lengths[ego_lane], rng
+        )
         return HazardRoute(spawn, [ego_lane] + rest)
     chain = lane_chain(road_map, ego_lane, float(s[spawn]) + min_route_ahead_m, rng)
     return HazardRoute(spawn, chain)
@@ -214,8 +234,11 @@ def junction_conflicts(road_map: RoadMap) -> dict[int, list[int]]:
     out: dict[int, list[int]] = {ln.lane_id: [] for ln in conn}
     for a in conn:
         for b in conn:
-            if b.lane_id <= a.lane_id or set(a.predecessors) & set(b.predecessors) \
-                    or set(a.successors) & set(b.successors):
+            if (
+                b.lane_id <= a.lane_id
+                or set(a.predecessors) & set(b.predecessors)
+                or set(a.successors) & set(b.successors)
+            ):
                 continue
             if polyline_crossing(np.asarray(a.centreline), np.asarray(b.centreline)) is None:
                 continue
@@ -224,9 +247,10 @@ def junction_conflicts(road_map: RoadMap) -> dict[int, list[int]]:
     return out
 
 
-def polyline_crossing(a: np.ndarray,  # [P, 2]
-                      b: np.ndarray,  # [Q, 2]
-                      ) -> tuple[float, float] | None:
+def polyline_crossing(
+    a: np.ndarray,  # [P, 2]
+    b: np.ndarray,  # [Q, 2]
+) -> tuple[float, float] | None:
     """Arc lengths (along a, along b) of the first crossing of two polylines, or None."""
     p, r = a[:-1], np.diff(a, axis=0)  # [P - 1, 2]
     q, t = b[:-1], np.diff(b, axis=0)  # [Q - 1, 2]
@@ -240,8 +264,10 @@ def polyline_crossing(a: np.ndarray,  # [P, 2]
         return None
     i, j = np.argwhere(hit)[0]
     sa, sb = arc_length(a), arc_length(b)
-    return (float(sa[i] + u[i, j] * np.linalg.norm(r[i])),
-            float(sb[j] + w[i, j] * np.linalg.norm(t[j])))
+    return (
+        float(sa[i] + u[i, j] * np.linalg.norm(r[i])),
+        float(sb[j] + w[i, j] * np.linalg.norm(t[j])),
+    )
 
 
 # --- hazard agents ----------------------------------------------------------------------------
@@ -258,12 +284,20 @@ def _stretch(p: np.ndarray, s_lo: float, s_hi: float) -> np.ndarray:  # [K, 2]
     return p[keep] if keep.any() else p[:1]
 
 
-def place_hazard(kind: str, road_map: RoadMap, route_chain: list[int], route: np.ndarray,
-                 ego_front_s_m: float, ego_desired_speed_mps: float,
-                 ego_initial_speed_mps: float, ego_width_m: float,
-                 agent_size: np.ndarray,  # [3] length, width, height [m]
-                 comfort_decel_mps2: float, rng: np.random.Generator,
-                 config: HazardConfig) -> HazardAgent | None:
+def place_hazard(
+    kind: str,
+    road_map: RoadMap,
+    route_chain: list[int],
+    route: np.ndarray,
+    ego_front_s_m: float,
+    ego_desired_speed_mps: float,
+    ego_initial_speed_mps: float,
+    ego_width_m: float,
+    agent_size: np.ndarray,  # [3] length, width, height [m]
+    comfort_decel_mps2: float,
+    rng: np.random.Generator,
+    config: HazardConfig,
+) -> HazardAgent | None:
     """Draw the hazard agent of a kind on the ego's route (None: it does not fit here).
 
     Args:
@@ -310,8 +344,12 @@ def place_hazard(kind: str, road_map: RoadMap, route_chain: list[int], route: np
             return None
         path = lane_change_path(road_map, nb, ego_lane, s_start, s_len, rng, s_nb + 250.0)
         v = ego_desired_speed_mps * rng.uniform(*config.cut_in_speed_factor)
-        keep = np.concatenate([_stretch(route, ego_front_s_m, centre + 30.0),
-                               _stretch(path, s_nb - 10.0, s_start + s_len + 10.0)])
+        keep = np.concatenate(
+            [
+                _stretch(route, ego_front_s_m, centre + 30.0),
+                _stretch(path, s_nb - 10.0, s_start + s_len + 10.0),
+            ]
+        )
         return HazardAgent(path, s_nb, float(v), float(v), float(centre), keep)
     if kind == 'crossing':
         conn = route_chain[1] if len(route_chain) > 1 else -1
@@ -328,8 +366,11 @@ def place_hazard(kind: str, road_map: RoadMap, route_chain: list[int], route: np
         # When a driver holding its initial speed reaches the near side of the path.
         v_e = max(ego_initial_speed_mps, 0.5)
         t_meet = (s_route - 0.5 * float(agent_size[1]) - ego_front_s_m) / v_e
-        warning = (v_e * v_e / (2.0 * comfort_decel_mps2) + v_e
-                   + float(rng.uniform(*config.crossing_warning_m)))
+        warning = (
+            v_e * v_e / (2.0 * comfort_decel_mps2)
+            + v_e
+            + float(rng.uniform(*config.crossing_warning_m))
+        )
         lead = warning / v_e
         # Its front enters the ego's path `lead` before the meeting and stays in it for
         # 2 reach / v: slow enough to be there for 1.2 leads.
@@ -338,14 +379,19 @@ def place_hazard(kind: str, road_map: RoadMap, route_chain: list[int], route: np
         s0 = s_path - reach + v * lead - v * t_meet
         if t_meet <= 0.0 or s0 < 2.0:
             return None
-        keep = np.concatenate([_stretch(route, ego_front_s_m, s_route + 10.0),
-                               _stretch(path, s0 - 15.0, s_path + 10.0)])
+        keep = np.concatenate(
+            [
+                _stretch(route, ego_front_s_m, s_route + 10.0),
+                _stretch(path, s0 - 15.0, s_path + 10.0),
+            ]
+        )
         return HazardAgent(path, float(s0), v, v, float(s_route), keep)
     raise ValueError(f'unknown hazard kind {kind!r}; choose one of {HAZARD_KINDS}')
 
 
-def _past_curve(route: np.ndarray, ego_front_s_m: float, rng: np.random.Generator,
-                config: HazardConfig) -> float:
+def _past_curve(
+    route: np.ndarray, ego_front_s_m: float, rng: np.random.Generator, config: HazardConfig
+) -> float:
     """Route arc length of the stopped car's rear: past the first curve that hides it, or
     `stopped_ahead_m` ahead on a street without one."""
     s = arc_length(route)
@@ -360,9 +406,11 @@ def _past_curve(route: np.ndarray, ego_front_s_m: float, rng: np.random.Generato
     return float(ego_front_s_m + rng.uniform(*config.stopped_ahead_m))
 
 
-def near_any(points: np.ndarray,  # [N, 2]
-             keep_clear: np.ndarray,  # [K, 2]
-             radius_m: float) -> np.ndarray:  # [N] bool
+def near_any(
+    points: np.ndarray,  # [N, 2]
+    keep_clear: np.ndarray,  # [K, 2]
+    radius_m: float,
+) -> np.ndarray:  # [N] bool
     """Which points lie within radius_m of any keep-clear point."""
     if len(points) == 0 or len(keep_clear) == 0:
         return np.zeros(len(points), dtype=bool)
@@ -372,8 +420,9 @@ def near_any(points: np.ndarray,  # [N, 2]
 
 def describe(kind: str) -> str:
     """A one-line description of a hazard kind (for reports)."""
-    return {'cut_in': 'a slower car changes into the ego lane close ahead',
-            'stopped_vehicle': 'a car stands in the ego lane past a curve, then crawls off',
-            'crossing': 'a slow vehicle crosses the junction in front of the ego',
-            'slow_leader': 'a slow car ahead in the ego lane'}[kind]
-
+    return {
+        'cut_in': 'a slower car changes into the ego lane close ahead',
+        'stopped_vehicle': 'a car stands in the ego lane past a curve, then crawls off',
+        'crossing': 'a slow vehicle crosses the junction in front of the ego',
+        'slow_leader': 'a slow car ahead in the ego lane',
+    }[kind]

@@ -14,8 +14,9 @@ from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.road_map import RoadMap
 
 
-def lane_chain(road_map: RoadMap, first: int, min_length_m: float,
-               rng: np.random.Generator) -> list[int]:
+def lane_chain(
+    road_map: RoadMap, first: int, min_length_m: float, rng: np.random.Generator
+) -> list[int]:
     """Lanes from `first` through random successors until min_length_m (at most 12)."""
     chain, total = [first], road_map.lanes[first].length_m
     while total < min_length_m and len(chain) < 12:
@@ -43,9 +44,15 @@ def chain_polyline(road_map: RoadMap, chain: list[int]) -> np.ndarray:  # [P, 2]
     return join_polylines([np.asarray(road_map.lanes[k].centreline) for k in chain])
 
 
-def lane_change_path(road_map: RoadMap, lane: int, target: int, s_start: float,
-                     s_len: float, rng: np.random.Generator, min_length_m: float,
-                     ) -> np.ndarray:  # [P, 2]
+def lane_change_path(
+    road_map: RoadMap,
+    lane: int,
+    target: int,
+    s_start: float,
+    s_len: float,
+    rng: np.random.Generator,
+    min_length_m: float,
+) -> np.ndarray:  # [P, 2]
     """Lane `lane` until s_start, a smooth blend into `target` over s_len, then target's
     successors (random, until min_length_m)."""
     src = resample(np.asarray(road_map.lanes[lane].centreline), 1.0)

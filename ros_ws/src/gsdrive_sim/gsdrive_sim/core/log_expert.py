@@ -41,14 +41,17 @@ def log_expert_waypoint(world: World, state: SimState) -> Tensor:  # [B, 2] ego 
     return lane_keeping_waypoint(world, state, ds)
 
 
-def lane_keeping_waypoint(world: World, state: SimState,
-                          ds: Tensor,  # [B] arc length to drive this step [m]
-                          ) -> Tensor:  # [B, 2] ego frame [m]
+def lane_keeping_waypoint(
+    world: World,
+    state: SimState,
+    ds: Tensor,  # [B] arc length to drive this step [m]
+) -> Tensor:  # [B, 2] ego frame [m]
     """The waypoint `ds` along the pure-pursuit circle toward the route (the expert's
     lateral rule: lookahead clamp(2 ds, 4, 20) m on the route ahead)."""
     look = (2.0 * ds).clamp(4.0, 20.0)
-    target = world_to_ego(route_point(world.route_line, state.route_s_m + look),
-                          state.ego_xy_m, state.ego_yaw_rad)  # [B, 2]
+    target = world_to_ego(
+        route_point(world.route_line, state.route_s_m + look), state.ego_xy_m, state.ego_yaw_rad
+    )  # [B, 2]
     d2 = (target * target).sum(-1).clamp_min(1e-9)
     kappa = 2.0 * target[:, 1] / d2
     phi = kappa * ds

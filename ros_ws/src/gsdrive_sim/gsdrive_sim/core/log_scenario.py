@@ -67,13 +67,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
-import cv2
 import numpy as np
 
 from gsdrive_msgs_py.core import EGO_FRAME, TRAJECTORY_SPEC
 from gsdrive_msgs_py.core.episode import Frame
 from gsdrive_msgs_py.core.geometry import arc_length, project_to_polyline, wrap_angle
 from gsdrive_msgs_py.core.types import agent_detections, canonical_category
+from gsdrive_sim.core.corridor import corridor_polygons
 from gsdrive_sim.core.procedural.layout import resample
 from gsdrive_sim.core.road_map import OBSTACLE_COLUMNS, Lane, RoadMap
 from gsdrive_sim.core.scenario import Scenario, ScenarioConfig, signed_curvature
@@ -89,10 +89,23 @@ from gsdrive_sim.core.scenario_json import (  # re-exported: callers import them
     scenario_to_json,
 )
 
-__all__ = ['LOG_SCENARIO_FORMAT', 'LOG_SCENARIO_SEED', 'LOG_SCENARIO_VERSION', 'METADATA_KEY',
-           'LogScenarioOptions', 'agent_category', 'attach_log_scenario', 'check_scenario',
-           'corridor_polygons', 'log_road_map', 'road_map_from_json', 'road_map_to_json',
-           'scenario_from_frames', 'scenario_from_json', 'scenario_to_json']
+__all__ = [
+    'LOG_SCENARIO_FORMAT',
+    'LOG_SCENARIO_SEED',
+    'LOG_SCENARIO_VERSION',
+    'METADATA_KEY',
+    'LogScenarioOptions',
+    'agent_category',
+    'attach_log_scenario',
+    'check_scenario',
+    'corridor_polygons',
+    'log_road_map',
+    'road_map_from_json',
+    'road_map_to_json',
+    'scenario_from_frames',
+    'scenario_from_json',
+    'scenario_to_json',
+]
 
 logger = logging.getLogger(__name__)
 
@@ -105,8 +118,6 @@ _SPAWN_END_MARGIN_M = 4.0
 _EGO_PATH_MIN_STEP_M = 1.0  # thinning of the ego path used as a route
 _AGENT_PATH_MIN_STEP_M = 0.5  # thinning of a moving agent's centres
 _STEER_MIN_SPEED_MPS = 1.0  # below, the initial steer comes from the route's curvature
-# Largest corridor raster (cells; 2 km x 0.3 km at 0.1 m): its distance transform is float32.
-_MAX_CORRIDOR_CELLS = 64_000_000
 
 
 @dataclass(frozen=True)
@@ -152,11 +163,14 @@ class LogScenarioOptions:
             elif not (math.isfinite(value) and value > 0):
                 raise ValueError(f'{f.name} must be finite and > 0, got {value}')
         if self.corridor_half_width_m < 0.5 * self.lane_width_m:
-            raise ValueError(f'corridor_half_width_m {self.corridor_half_width_m} must hold '
-                             f'the lane (>= lane_width_m / 2 = {0.5 * self.lane_width_m})')
+            raise ValueError(
+                f'corridor_half_width_m {self.corridor_half_width_m} must hold '
+                f'the lane (>= lane_width_m / 2 = {0.5 * self.lane_width_m})'
+            )
         if self.dt_tolerance_s >= 0.5 * TRAJECTORY_SPEC.dt_s:
-            raise ValueError(f'dt_tolerance_s must be < {0.5 * TRAJECTORY_SPEC.dt_s}, got '
-                             f'{self.dt_tolerance_s}')
+            raise ValueError(
+                f'dt_tolerance_s must be < {0.5 * TRAJECTORY_SPEC.dt_s}, got {self.dt_tolerance_s}'
+            )
 
 
 def agent_category(name: str) -> str:
@@ -168,8 +182,11 @@ def agent_category(name: str) -> str:
 # --- frames -> scenario -----------------------------------------------------------------------
 
 
-def scenario_from_frames(frames: Sequence[Frame], config: ScenarioConfig | None = None,
-                         options: LogScenarioOptions | None = None) -> Scenario:
+def scenario_from_frames(
+    frames: Sequence[Frame],
+    config: ScenarioConfig | None = None,
+    options: LogScenarioOptions | None = None,
+) -> Scenario:
     """The scenario of a logged episode (see the module docstring).
 
     Args:
@@ -189,11 +206,11 @@ def scenario_from_frames(frames: Sequence[Frame], config: ScenarioConfig | None 
     config = ScenarioConfig() if config is None else config
     opt = LogScenarioOptions() if options is None else options
     # The sim's static map obstacles (`agent_detections`) are not agents.
-    frames = [dataclasses.replace(f, detections=agent_detections(f.detections))
-              for f in frames]
+    frames = [dataclasses.replace(f, detections=agent_detections(f.detections)) for f in frames]
     _check_frames(frames, opt)
-    ego = np.array([(f.ego.x_m, f.ego.y_m, f.ego.yaw_rad, f.ego.speed_mps) for f in frames],
-                   dtype=np.float64)  # [T + 1, 4]
+    ego = np.array(
+        [(f.ego.x_m, f.ego.y_m, f.ego.yaw_rad, f.ego.speed_mps) for f in frames], dtype=np.float64
+    )  # [T + 1, 4]
     ego_xy = ego[:, :2]
     route_src = next((f.route.points_xy for f in frames if f.route is not None), None)
     if route_src is None:
@@ -201,37 +218,63 @@ def scenario_from_frames(frames: Sequence[Frame], config: ScenarioConfig | None 
         yaw_end = ego[-1, 2]
         if len(path) < 2 or arc_length(path)[-1] < _EGO_PATH_MIN_STEP_M:
             path, yaw_end = ego_xy[:1], ego[0, 2]  # (nearly) standing: its first heading
-        base = _dedupe(np.concatenate([path[:1] - opt.route_behind_m * _heading(ego[0, 2]),
-                                       path, path[-1:] + opt.route_ahead_m
-                                       * _heading(yaw_end)]))
+        base = _dedupe(
+            np.concatenate(
+                [
+                    path[:1] - opt.route_behind_m * _heading(ego[0, 2]),
+                    path,
+                    path[-1:] + opt.route_ahead_m * _heading(yaw_end),
+                ]
+            )
+        )
     else:
         base = _dedupe(np.asarray(route_src, dtype=np.float64))
         if base.shape[0] < 2:
             raise ValueError(f'the logged route has {base.shape[0]} distinct points')
     base_s = _project_sequence(base, ego_xy)
-    route = _cut_route(base, float(base_s[0]) - opt.route_behind_m,
-                       float(base_s[-1]) + opt.route_ahead_m)
+    route = _cut_route(
+        base, float(base_s[0]) - opt.route_behind_m, float(base_s[-1]) + opt.route_ahead_m
+    )
     route_s = _project_sequence(route, ego_xy)
     t_last = len(frames) - 1
     goal_s = max(float(route_s[-1]) - 0.5, float(route_s[0]) + 0.5)
     road_map = log_road_map(route, ego_xy, opt)
     agents = _agents(frames, opt)
     veh = config.vehicle
-    steer0 = _initial_steer(frames[0], route, float(route_s[0]), veh.wheelbase_m,
-                            veh.max_steer_rad)
+    steer0 = _initial_steer(
+        frames[0], route, float(route_s[0]), veh.wheelbase_m, veh.max_steer_rad
+    )
     scenario = Scenario(
-        seed=LOG_SCENARIO_SEED, config=config, road_map=road_map,
-        agent_ids=agents.ids, agent_categories=agents.categories, agent_sizes=agents.sizes,
-        agent_paths=agents.paths, agent_desired_speed_mps=agents.desired_speed_mps,
-        log_s_m=agents.s_m, log_speed_mps=agents.speed_mps, log_pose=agents.pose,
+        seed=LOG_SCENARIO_SEED,
+        config=config,
+        road_map=road_map,
+        agent_ids=agents.ids,
+        agent_categories=agents.categories,
+        agent_sizes=agents.sizes,
+        agent_paths=agents.paths,
+        agent_desired_speed_mps=agents.desired_speed_mps,
+        log_s_m=agents.s_m,
+        log_speed_mps=agents.speed_mps,
+        log_pose=agents.pose,
         log_valid=agents.valid,
-        ego_log=ego, ego_route_s_m=route_s, ego_initial_steer_rad=steer0,
-        ego_desired_speed_mps=float(max(ego[:, 3].max(), 0.0)), route_xy=route,
-        route_start_s_m=float(route_s[0]), goal_s_m=goal_s, expert_steps=t_last,
-        time_limit_steps=t_last + opt.time_limit_slack_steps, removed_agents=())
+        ego_log=ego,
+        ego_route_s_m=route_s,
+        ego_initial_steer_rad=steer0,
+        ego_desired_speed_mps=float(max(ego[:, 3].max(), 0.0)),
+        route_xy=route,
+        route_start_s_m=float(route_s[0]),
+        goal_s_m=goal_s,
+        expert_steps=t_last,
+        time_limit_steps=t_last + opt.time_limit_slack_steps,
+        removed_agents=(),
+    )
     check_scenario(scenario)
-    logger.debug('log scenario: %d steps, %d agents, route %.1f m', t_last,
-                 scenario.num_agents, float(scenario.route_s_m[-1]))
+    logger.debug(
+        'log scenario: %d steps, %d agents, route %.1f m',
+        t_last,
+        scenario.num_agents,
+        float(scenario.route_s_m[-1]),
+    )
     return scenario
 
 
@@ -243,25 +286,32 @@ def _check_frames(frames: list[Frame], opt: LogScenarioOptions) -> None:
         raise ValueError(f'frames come from several episodes {episodes}; pass one episode')
     missing = [k for k, f in enumerate(frames) if f.ego is None]
     if missing:
-        raise ValueError(f'frames {missing[:10]} (of {len(frames)}) have no odometry: the '
-                         'expert log needs the ego pose of every frame')
+        raise ValueError(
+            f'frames {missing[:10]} (of {len(frames)}) have no odometry: the '
+            'expert log needs the ego pose of every frame'
+        )
     stamps = np.array([f.stamp_ns for f in frames], dtype=np.int64)
     dt = np.diff(stamps) * 1e-9
     bad = np.flatnonzero(np.abs(dt - TRAJECTORY_SPEC.dt_s) > opt.dt_tolerance_s)
     if bad.size:
         k = int(bad[0])
-        raise ValueError(f'frames must be {TRAJECTORY_SPEC.dt_s} s apart (+- '
-                         f'{opt.dt_tolerance_s} s), the sim step; frame {k} -> {k + 1} is '
-                         f'{dt[k]:.3f} s apart ({bad.size} bad intervals)')
+        raise ValueError(
+            f'frames must be {TRAJECTORY_SPEC.dt_s} s apart (+- '
+            f'{opt.dt_tolerance_s} s), the sim step; frame {k} -> {k + 1} is '
+            f'{dt[k]:.3f} s apart ({bad.size} bad intervals)'
+        )
     for k, f in enumerate(frames):
         det = f.detections
         if len(det) and det.frame_id != EGO_FRAME:
-            raise ValueError(f'frame {k}: detections are in frame {det.frame_id!r}, not the '
-                             f'ego frame {EGO_FRAME!r}')
+            raise ValueError(
+                f'frame {k}: detections are in frame {det.frame_id!r}, not the '
+                f'ego frame {EGO_FRAME!r}'
+            )
         ids, counts = np.unique(det.track_id, return_counts=True)
         if (counts > 1).any():
-            raise ValueError(f'frame {k}: track ids {ids[counts > 1].tolist()} appear more '
-                             'than once')
+            raise ValueError(
+                f'frame {k}: track ids {ids[counts > 1].tolist()} appear more than once'
+            )
 
 
 class _Agents(NamedTuple):
@@ -319,14 +369,22 @@ def _agents(frames: list[Frame], opt: LogScenarioOptions) -> _Agents:
     return _Agents(
         ids=tuple(f'track_{tid}' for tid in track_ids),
         categories=tuple(agent_category(Counter(c).most_common(1)[0][0]) for c in cats),
-        sizes=np.array([np.median(np.stack(s), axis=0) for s in sizes],
-                       dtype=np.float64).reshape(n, 3),
-        paths=tuple(paths), desired_speed_mps=v0, s_m=log_s, speed_mps=speed, pose=pose,
-        valid=valid)
+        sizes=np.array([np.median(np.stack(s), axis=0) for s in sizes], dtype=np.float64).reshape(
+            n, 3
+        ),
+        paths=tuple(paths),
+        desired_speed_mps=v0,
+        s_m=log_s,
+        speed_mps=speed,
+        pose=pose,
+        valid=valid,
+    )
 
 
-def _agent_path(pose: np.ndarray,  # [K, 3] world (x, y, yaw) of the detections, K >= 1
-                opt: LogScenarioOptions) -> tuple[np.ndarray, np.ndarray]:  # [P, 2], [K]
+def _agent_path(
+    pose: np.ndarray,  # [K, 3] world (x, y, yaw) of the detections, K >= 1
+    opt: LogScenarioOptions,
+) -> tuple[np.ndarray, np.ndarray]:  # [P, 2], [K]
     """An agent's path polyline and the arc length of each detection on it."""
     xy = pose[:, :2]
     if np.linalg.norm(xy - xy[0], axis=1).max() <= opt.static_motion_m:
@@ -337,15 +395,15 @@ def _agent_path(pose: np.ndarray,  # [K, 3] world (x, y, yaw) of the detections,
     else:
         pts = _thin(xy, _AGENT_PATH_MIN_STEP_M)
         d = pts[-1] - pts[-2]
-        path = np.concatenate([pts, pts[-1:] + opt.agent_path_ahead_m * d
-                               / np.linalg.norm(d)])
+        path = np.concatenate([pts, pts[-1:] + opt.agent_path_ahead_m * d / np.linalg.norm(d)])
     # The path runs through the centres in order: a centre projects near its own vertex.
     return path, _project_sequence(path, xy, ahead_m=math.inf)
 
 
-def _run_rates(s: np.ndarray,  # [K] arc lengths at the detected rows
-               rows: np.ndarray,  # [K] their row indices (increasing)
-               ) -> np.ndarray:  # [K] speed [m/s], >= 0
+def _run_rates(
+    s: np.ndarray,  # [K] arc lengths at the detected rows
+    rows: np.ndarray,  # [K] their row indices (increasing)
+) -> np.ndarray:  # [K] speed [m/s], >= 0
     """ds/dt within each run of consecutive rows (central inside, one-sided at the ends)."""
     out = np.zeros(len(s))
     dt = TRAJECTORY_SPEC.dt_s
@@ -367,8 +425,9 @@ def _hold(values: np.ndarray, valid: np.ndarray) -> np.ndarray:  # [T + 1] -> [T
     return values[idx]
 
 
-def _initial_steer(frame: Frame, route: np.ndarray, s_m: float, wheelbase_m: float,
-                   max_steer_rad: float) -> float:
+def _initial_steer(
+    frame: Frame, route: np.ndarray, s_m: float, wheelbase_m: float, max_steer_rad: float
+) -> float:
     """Steering at t = 0: from the odometry's yaw rate and speed (kinematic bicycle, what
     the sim's odometry publishes), else (slower than 1 m/s) from the route's curvature."""
     ego = frame.ego
@@ -410,10 +469,12 @@ def _thin(points: np.ndarray, min_step_m: float) -> np.ndarray:  # [P, 2] -> [Q,
     return np.array(kept)
 
 
-def _project_sequence(poly: np.ndarray,  # [P, 2], P >= 2
-                      xy: np.ndarray,  # [N, 2] points in driving order
-                      back_m: float = 5.0, ahead_m: float = 40.0,
-                      ) -> np.ndarray:  # [N] arc lengths [m]
+def _project_sequence(
+    poly: np.ndarray,  # [P, 2], P >= 2
+    xy: np.ndarray,  # [N, 2] points in driving order
+    back_m: float = 5.0,
+    ahead_m: float = 40.0,
+) -> np.ndarray:  # [N] arc lengths [m]
     """Arc lengths of points on a polyline: the first the nearest foot point anywhere, each
     next one the nearest among segments starting in [s_prev - back, s_prev + ahead] (as the
     simulator projects the ego on its route), so a route that passes near itself does not
@@ -424,8 +485,17 @@ def _project_sequence(poly: np.ndarray,  # [P, 2], P >= 2
     out = np.zeros(len(xy))
     prev = None
     for k in range(len(xy)):
-        s, _ = project_to_polyline(xy[k:k + 1], a, d, len2, seg_len, seg_s,
-                                   None if prev is None else np.array([prev]), back_m, ahead_m)
+        s, _ = project_to_polyline(
+            xy[k : k + 1],
+            a,
+            d,
+            len2,
+            seg_len,
+            seg_s,
+            None if prev is None else np.array([prev]),
+            back_m,
+            ahead_m,
+        )
         out[k] = prev = float(s[0])
     return out
 
@@ -455,9 +525,11 @@ def _point_at(poly: np.ndarray, s: np.ndarray, s_q: float) -> np.ndarray:  # [2]
 # --- the road map -------------------------------------------------------------------------
 
 
-def log_road_map(route: np.ndarray,  # [R, 2] world [m]
-                 ego_xy: np.ndarray,  # [T + 1, 2] the expert's rear axle [m]
-                 options: LogScenarioOptions | None = None) -> RoadMap:
+def log_road_map(
+    route: np.ndarray,  # [R, 2] world [m]
+    ego_xy: np.ndarray,  # [T + 1, 2] the expert's rear axle [m]
+    options: LogScenarioOptions | None = None,
+) -> RoadMap:
     """The road map of a log scenario: one lane along the route, a corridor drivable area
     around the route and the ego path, no obstacles, spawn points on the lane.
 
@@ -472,8 +544,11 @@ def log_road_map(route: np.ndarray,  # [R, 2] world [m]
     opt = LogScenarioOptions() if options is None else options
     route = np.asarray(route, dtype=np.float64)
     lane = Lane(0, 0, route, opt.lane_width_m)
-    polygons = corridor_polygons([route, np.asarray(ego_xy, dtype=np.float64)],
-                                 opt.corridor_half_width_m, opt.corridor_resolution_m)
+    polygons = corridor_polygons(
+        [route, np.asarray(ego_xy, dtype=np.float64)],
+        opt.corridor_half_width_m,
+        opt.corridor_resolution_m,
+    )
     spawn, spawn_s = [], []
     c = lane.centreline
     s_all = arc_length(c)
@@ -483,45 +558,13 @@ def log_road_map(route: np.ndarray,  # [R, 2] world [m]
         p = _point_at(c, s_all, float(s))
         spawn.append((p[0], p[1], heads[k]))
         spawn_s.append(s)
-    return RoadMap(tuple(polygons), (lane,), np.zeros((0, len(OBSTACLE_COLUMNS))), (),
-                   np.array(spawn, dtype=np.float64).reshape(-1, 3),
-                   np.zeros(len(spawn), dtype=np.int64), np.array(spawn_s, dtype=np.float64),
-                   opt.raster_resolution_m)
-
-
-def corridor_polygons(polylines: Sequence[np.ndarray], half_width_m: float,
-                      resolution_m: float = 0.1) -> list[np.ndarray]:
-    """Simple, disjoint polygons [V_i, 2] covering the points within `half_width_m` of any
-    of the polylines [P_j, 2] (round ends and joins), traced from a raster of
-    `resolution_m` cells (accurate to about one cell); enclosed holes are filled."""
-    pts = np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1, 2) for p in polylines])
-    res = float(resolution_m)
-    margin = half_width_m + 3.0 * res
-    x0, y0 = pts.min(0) - margin
-    x1, y1 = pts.max(0) + margin
-    w = int(math.ceil((x1 - x0) / res)) + 1
-    h = int(math.ceil((y1 - y0) / res)) + 1
-    if w * h > _MAX_CORRIDOR_CELLS:
-        raise ValueError(f'the corridor raster would be {w} x {h} cells of {res} m (more '
-                         f'than {_MAX_CORRIDOR_CELLS}): cut the log into shorter episodes or '
-                         'use a coarser corridor_resolution_m')
-    lines = np.ones((h, w), dtype=np.uint8)  # 0 on the polylines
-    shift = 4
-    for p in polylines:
-        p = np.asarray(p, dtype=np.float64).reshape(-1, 2)
-        pix = np.round(((p - (x0, y0)) / res - 0.5) * (1 << shift)).astype(np.int32)
-        if len(pix) == 1:
-            pix = np.concatenate([pix, pix])
-        cv2.polylines(lines, [pix], False, 0, thickness=1, lineType=cv2.LINE_8, shift=shift)
-    dist = cv2.distanceTransform(lines, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # [px]
-    inside = (dist <= half_width_m / res + 0.5).astype(np.uint8)
-    contours, _ = cv2.findContours(inside, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-    out = []
-    for cnt in contours:
-        cnt = cv2.approxPolyDP(cnt, 1.0, True)[:, 0, :].astype(np.float64)  # [V, 2] (col, row)
-        if len(cnt) < 3:
-            continue
-        out.append(np.stack([x0 + (cnt[:, 0] + 0.5) * res, y0 + (cnt[:, 1] + 0.5) * res], 1))
-    if not out:
-        raise ValueError('the corridor around the route has no area')
-    return out
+    return RoadMap(
+        tuple(polygons),
+        (lane,),
+        np.zeros((0, len(OBSTACLE_COLUMNS))),
+        (),
+        np.array(spawn, dtype=np.float64).reshape(-1, 3),
+        np.zeros(len(spawn), dtype=np.int64),
+        np.array(spawn_s, dtype=np.float64),
+        opt.raster_resolution_m,
+    )

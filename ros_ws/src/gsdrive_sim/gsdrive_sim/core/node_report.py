@@ -21,13 +21,16 @@ def episode_outcome(out: StepReport) -> str:
     return 'unknown'
 
 
-def episode_end_message(out: StepReport, step_info_topic: str, reset_service: str,
-                        auto_reset: bool) -> str:
+def episode_end_message(
+    out: StepReport, step_info_topic: str, reset_service: str, auto_reset: bool
+) -> str:
     """The log line of the step `out` that ended its episode."""
-    return (f'episode ended at step {out.step_index}: {episode_outcome(out)} '
-            f'(route {out.route_progress_m:.1f} m; {step_info_topic} has every '
-            f'event); ' + ('starting the next one' if auto_reset
-                           else f'call {reset_service} for the next one'))
+    return (
+        f'episode ended at step {out.step_index}: {episode_outcome(out)} '
+        f'(route {out.route_progress_m:.1f} m; {step_info_topic} has every '
+        f'event); '
+        + ('starting the next one' if auto_reset else f'call {reset_service} for the next one')
+    )
 
 
 class FailureLog:

@@ -68,27 +68,38 @@ def stamp_ns(world: World, state: SimState, b: int = 0) -> int:
 def ego_state(world: World, state: SimState, b: int = 0) -> EgoState:
     """The ego of element b (world frame)."""
     x, y = state.ego_xy_m[b].tolist()
-    return EgoState(stamp_ns(world, state, b), x, y, float(state.ego_yaw_rad[b]),
-                    float(state.ego_speed_mps[b]), float(state.ego_yaw_rate_rps[b]))
+    return EgoState(
+        stamp_ns(world, state, b),
+        x,
+        y,
+        float(state.ego_yaw_rad[b]),
+        float(state.ego_speed_mps[b]),
+        float(state.ego_yaw_rate_rps[b]),
+    )
 
 
 def route(world: World, state: SimState, b: int = 0) -> Route:
     """The scenario's route (world frame) with its road edges (`World.route_edges_xy`)."""
     left, right = world.route_edges_xy
-    return Route(stamp_ns(world, state, b), world.scenario.route_xy,
-                 left_edge_xy=left, right_edge_xy=right)
+    return Route(
+        stamp_ns(world, state, b), world.scenario.route_xy, left_edge_xy=left, right_edge_xy=right
+    )
 
 
 def _agents_ego_frame(world: World, state: SimState, b: int) -> tuple[np.ndarray, ...]:
-    pose = state.agent_pose[b:b + 1]  # [1, A, 3]
-    rel = world_to_ego(pose[..., :2], state.ego_xy_m[b:b + 1],
-                       state.ego_yaw_rad[b:b + 1])[0].cpu().numpy()  # [A, 2]
+    pose = state.agent_pose[b : b + 1]  # [1, A, 3]
+    rel = (
+        world_to_ego(pose[..., :2], state.ego_xy_m[b : b + 1], state.ego_yaw_rad[b : b + 1])[0]
+        .cpu()
+        .numpy()
+    )  # [A, 2]
     yaw_w = pose[0, :, 2].cpu().numpy()
     yaw = wrap_angle(yaw_w - float(state.ego_yaw_rad[b]))
     v = state.agent_speed_mps[b].cpu().numpy()
     vel = np.stack([v * np.cos(yaw), v * np.sin(yaw)], axis=1)
-    ok = state.agent_valid[b].cpu().numpy() & (np.linalg.norm(rel, axis=1)
-                                               <= world.config.detection_range_m)
+    ok = state.agent_valid[b].cpu().numpy() & (
+        np.linalg.norm(rel, axis=1) <= world.config.detection_range_m
+    )
     return rel, yaw, vel, ok
 
 
@@ -101,23 +112,29 @@ def boxes_ego_frame(world: World, state: SimState, b: int) -> EgoFrameBoxes:
     scen = world.scenario
     sizes = scen.agent_sizes
     obs = scen.road_map.obstacles  # [O, 7]
-    o_rel = world_to_ego(torch.tensor(obs[None, :, :2], dtype=DTYPE, device=world.device),
-                         state.ego_xy_m[b:b + 1], state.ego_yaw_rad[b:b + 1])[0]
+    o_rel = world_to_ego(
+        torch.tensor(obs[None, :, :2], dtype=DTYPE, device=world.device),
+        state.ego_xy_m[b : b + 1],
+        state.ego_yaw_rad[b : b + 1],
+    )[0]
     o_rel = o_rel.cpu().numpy().reshape(-1, 2)  # [O, 2]
     o_idx = np.flatnonzero(np.linalg.norm(o_rel, axis=1) <= world.config.detection_range_m)
     o_yaw = obs[o_idx, 6] - float(state.ego_yaw_rad[b])
     cats, o_cats = scen.agent_categories, scen.road_map.obstacle_categories
     return EgoFrameBoxes(
-        center_m=np.concatenate([
-            np.concatenate([rel[idx], 0.5 * sizes[idx, 2:3]], axis=1),
-            np.concatenate([o_rel[o_idx], obs[o_idx, 2:3] + 0.5 * obs[o_idx, 5:6]],
-                           axis=1)]).reshape(-1, 3),
+        center_m=np.concatenate(
+            [
+                np.concatenate([rel[idx], 0.5 * sizes[idx, 2:3]], axis=1),
+                np.concatenate([o_rel[o_idx], obs[o_idx, 2:3] + 0.5 * obs[o_idx, 5:6]], axis=1),
+            ]
+        ).reshape(-1, 3),
         size_m=np.concatenate([sizes[idx], obs[o_idx, 3:6]]).reshape(-1, 3),
         yaw_rad=np.concatenate([yaw[idx], wrap_angle(o_yaw)]),
         velocity_xy_mps=np.concatenate([vel[idx], np.zeros((len(o_idx), 2))]),
         category=tuple(canonical_category(cats[i]) for i in idx)
         + tuple(canonical_category(o_cats[i]) for i in o_idx),
-        track_id=np.concatenate([idx + 1, STATIC_TRACK_ID_BASE + o_idx]).astype(np.int64))
+        track_id=np.concatenate([idx + 1, STATIC_TRACK_ID_BASE + o_idx]).astype(np.int64),
+    )
 
 
 def detections(world: World, state: SimState, b: int = 0) -> Detections:
@@ -128,23 +145,31 @@ def detections(world: World, state: SimState, b: int = 0) -> Detections:
     boxes = boxes_ego_frame(world, state, b)
     n = len(boxes.category)
     return Detections(
-        stamp_ns(world, state, b), center_m=boxes.center_m, size_m=boxes.size_m,
+        stamp_ns(world, state, b),
+        center_m=boxes.center_m,
+        size_m=boxes.size_m,
         yaw_rad=boxes.yaw_rad,
         velocity_mps=np.concatenate([boxes.velocity_xy_mps, np.zeros((n, 1))], axis=1),
-        category=boxes.category, track_id=boxes.track_id.astype(np.uint32),
-        score=np.ones(n, dtype=np.float32))
+        category=boxes.category,
+        track_id=boxes.track_id.astype(np.uint32),
+        score=np.ones(n, dtype=np.float32),
+    )
 
 
 def _route_ahead_s(world: World, state: SimState) -> Tensor:  # [B, R] route arc length [m]
     cfg = world.config
     return state.route_s_m[:, None] + cfg.route_spacing_m * torch.arange(
-        1, cfg.route_points + 1, dtype=DTYPE, device=world.device)
+        1, cfg.route_points + 1, dtype=DTYPE, device=world.device
+    )
 
 
 def route_ahead(world: World, state: SimState) -> Tensor:  # [B, R, 2] ego frame [m]
     """Route points ahead of the ego (spacing and count from the config)."""
-    return world_to_ego(route_point(world.route_line, _route_ahead_s(world, state)),
-                        state.ego_xy_m, state.ego_yaw_rad)
+    return world_to_ego(
+        route_point(world.route_line, _route_ahead_s(world, state)),
+        state.ego_xy_m,
+        state.ego_yaw_rad,
+    )
 
 
 def road_edges_ahead(world: World, state: SimState) -> Tensor:  # [B, R, 2, 2] ego [m]
@@ -173,8 +198,9 @@ def observation(world: World, state: SimState, b: int = 0) -> SimObservation:
     mask[:n] = True
     cats = np.zeros(d, dtype=np.int64)
     cats[:n] = [AGENT_CATEGORIES.index(boxes.category[i]) for i in order]
-    ego = np.array([float(state.ego_speed_mps[b]), float(state.ego_yaw_rate_rps[b])],
-                   dtype=np.float32)
+    ego = np.array(
+        [float(state.ego_speed_mps[b]), float(state.ego_yaw_rate_rps[b])], dtype=np.float32
+    )
     one = state.select(b)
     ahead = route_ahead(world, one)[0].cpu().numpy().astype(np.float32)
     edges = road_edges_ahead(world, one)[0].cpu().numpy().astype(np.float32)
@@ -187,19 +213,37 @@ def check_scene(world: World, scene: GaussianScene) -> None:
     sizes = scene.actor_sizes().numpy()
     want = world.scenario.agent_sizes
     if sizes.shape != want.shape or not np.allclose(sizes, want):
-        raise ValueError(f'scene actors {sizes.tolist()} do not match the scenario '
-                         f'agents {want.tolist()}')
+        raise ValueError(
+            f'scene actors {sizes.tolist()} do not match the scenario agents {want.tolist()}'
+        )
 
 
-def render(world: World, scene: GaussianScene, state: SimState, rig: CameraRig, b: int = 0,
-           backend: str = 'auto', config: RasterConfig | None = None) -> RenderOutput:
+def render(
+    world: World,
+    scene: GaussianScene,
+    state: SimState,
+    rig: CameraRig,
+    b: int = 0,
+    backend: str = 'auto',
+    config: RasterConfig | None = None,
+) -> RenderOutput:
     """The rig's cameras from the ego of element b (hidden agents are not drawn)."""
     if not 0 <= b < state.batch_size:
         raise ValueError(f'batch index {b} outside batch of {state.batch_size}')
     pose = state.agent_pose[b]
-    poses = torch.stack([pose[:, 0], pose[:, 1], torch.zeros_like(pose[:, 0]),
-                         pose[:, 2]], dim=1)  # [A, 4]
-    T = ego_pose(float(state.ego_xy_m[b, 0]), float(state.ego_xy_m[b, 1]),
-                 float(state.ego_yaw_rad[b]))
-    return render_rig(scene, poses if scene.num_actors else None, T, rig, config,
-                      backend, world.device, state.agent_valid[b].clone())
+    poses = torch.stack(
+        [pose[:, 0], pose[:, 1], torch.zeros_like(pose[:, 0]), pose[:, 2]], dim=1
+    )  # [A, 4]
+    T = ego_pose(
+        float(state.ego_xy_m[b, 0]), float(state.ego_xy_m[b, 1]), float(state.ego_yaw_rad[b])
+    )
+    return render_rig(
+        scene,
+        poses if scene.num_actors else None,
+        T,
+        rig,
+        config,
+        backend,
+        world.device,
+        state.agent_valid[b].clone(),
+    )

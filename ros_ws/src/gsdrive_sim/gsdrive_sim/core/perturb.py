@@ -28,6 +28,7 @@ from torch import Tensor
 
 from gsdrive_msgs_py.core.checks import require_finite
 from gsdrive_sim.core.collision import box_features, sat_overlap
+from gsdrive_sim.core.route import project_route_segment
 from gsdrive_sim.core.sim import Simulator
 from gsdrive_sim.core.state import SimState
 
@@ -78,9 +79,12 @@ class PerturbationRanges:
             raise ValueError('lateral_m, yaw_rad and time_shift_steps must be >= 0')
 
 
-def draw_start_perturbations(n: int, generator: np.random.Generator,
-                             ranges: PerturbationRanges = PerturbationRanges(),
-                             device: torch.device | str = 'cpu') -> StartPerturbation:
+def draw_start_perturbations(
+    n: int,
+    generator: np.random.Generator,
+    ranges: PerturbationRanges = PerturbationRanges(),
+    device: torch.device | str = 'cpu',
+) -> StartPerturbation:
     """n perturbations drawn uniformly within `ranges` (the time shift an integer)."""
     if n < 1:
         raise ValueError(f'n must be >= 1, got {n}')
@@ -93,12 +97,19 @@ def draw_start_perturbations(n: int, generator: np.random.Generator,
     def t(a: np.ndarray, dtype: torch.dtype = _DTYPE) -> Tensor:
         return torch.as_tensor(a, dtype=dtype, device=device)
 
-    return StartPerturbation(t(ranges.lateral_m * u[:, 0]), t(ranges.yaw_rad * u[:, 1]),
-                             t(speed), t(shift, torch.int64))
+    return StartPerturbation(
+        t(ranges.lateral_m * u[:, 0]), t(ranges.yaw_rad * u[:, 1]), t(speed), t(shift, torch.int64)
+    )
 
 
-def perturb_start(sim: Simulator, state: SimState, p: StartPerturbation,
-                  clear_m: float = 0.3, headway_s: float = 1.0, tries: int = 4) -> SimState:
+def perturb_start(
+    sim: Simulator,
+    state: SimState,
+    p: StartPerturbation,
+    clear_m: float = 0.3,
+    headway_s: float = 1.0,
+    tries: int = 4,
+) -> SimState:
     """A fresh episode's state (step 0, as `reset_batch` returns it) with the ego moved.
 
     A start must be drivable: where the moved ego (its box grown by `clear_m` on every
@@ -113,8 +124,9 @@ def perturb_start(sim: Simulator, state: SimState, p: StartPerturbation,
     """
     b = state.batch_size
     if any(int(t.shape[0]) != b for t in p):
-        raise ValueError(f'perturbation of {[int(t.shape[0]) for t in p]} elements for a '
-                         f'batch of {b}')
+        raise ValueError(
+            f'perturbation of {[int(t.shape[0]) for t in p]} elements for a batch of {b}'
+        )
     if bool((state.step != 0).any()):
         raise ValueError('perturb_start needs fresh states (step 0)')
     dev = sim.device
@@ -135,8 +147,9 @@ def perturb_start(sim: Simulator, state: SimState, p: StartPerturbation,
     return new
 
 
-def _start_blocked(sim: Simulator, state: SimState, clear_m: float,
-                   headway_s: float) -> Tensor:  # [B] bool
+def _start_blocked(
+    sim: Simulator, state: SimState, clear_m: float, headway_s: float
+) -> Tensor:  # [B] bool
     """The ego box of each element, grown by clear_m (and ahead by speed x headway_s),
     overlaps something or leaves the road (the sweep of `Simulator` at one pose)."""
     veh = sim.vehicle
@@ -150,8 +163,20 @@ def _start_blocked(sim: Simulator, state: SimState, clear_m: float,
     e = (cx[:, None], cy[:, None], c[:, None], s[:, None])  # [B, 1] each
     pose = state.agent_pose
     half = 0.5 * sim.agent_sizes[:, :2]  # [A, 2]
-    hit_a = sat_overlap(*e, hl, hw, pose[..., 0], pose[..., 1], torch.cos(pose[..., 2]),
-                        torch.sin(pose[..., 2]), half[:, 0], half[:, 1]) & state.agent_valid
+    hit_a = (
+        sat_overlap(
+            *e,
+            hl,
+            hw,
+            pose[..., 0],
+            pose[..., 1],
+            torch.cos(pose[..., 2]),
+            torch.sin(pose[..., 2]),
+            half[:, 0],
+            half[:, 1],
+        )
+        & state.agent_valid
+    )
     hit_o = sat_overlap(*e, hl, hw, *box_features(sim.obstacle_boxes).unbind(-1))
     lx = hl * torch.tensor([1.0, -1.0, -1.0, 1.0], dtype=_DTYPE, device=sim.device)  # [B, 4]
     ly = torch.tensor([hw, hw, -hw, -hw], dtype=_DTYPE, device=sim.device)
@@ -161,8 +186,9 @@ def _start_blocked(sim: Simulator, state: SimState, clear_m: float,
     return hit_a.any(1) | hit_o.any(1) | ~road.all(1)
 
 
-def _moved(sim: Simulator, state: SimState, shift: Tensor, speed_scale: Tensor, lat: Tensor,
-           dyaw: Tensor) -> SimState:
+def _moved(
+    sim: Simulator, state: SimState, shift: Tensor, speed_scale: Tensor, lat: Tensor, dyaw: Tensor
+) -> SimState:
     dev = sim.device
     ahead = shift.clamp_min(0).clamp(max=sim.log_last)
     late = (-shift).clamp_min(0).clamp(max=sim.time_limit_steps - 1)
@@ -171,14 +197,23 @@ def _moved(sim: Simulator, state: SimState, shift: Tensor, speed_scale: Tensor, 
     xy = e[:, :2] + lat[:, None] * torch.stack([-torch.sin(yaw0), torch.cos(yaw0)], dim=1)
     yaw = yaw0 + dyaw
     speed = (e[:, 3] * speed_scale.to(dev, _DTYPE)).clamp_min(0.0)
-    route_s = sim._project_route(xy, sim.ego_route_s[ahead])
+    line, window = sim.world.route_line, sim.config.route_window_m
+    route_s = project_route_segment(line, xy, sim.ego_route_s[ahead], window)[0]
     steer = torch.zeros_like(speed)
     return state.replace(
-        step=late, ego_xy_m=xy, ego_yaw_rad=yaw, ego_speed_mps=speed, ego_steer_rad=steer,
+        step=late,
+        ego_xy_m=xy,
+        ego_yaw_rad=yaw,
+        ego_speed_mps=speed,
+        ego_steer_rad=steer,
         ego_yaw_rate_rps=torch.zeros_like(speed),
-        ego_accel_mps2=torch.zeros_like(state.ego_accel_mps2), route_s_m=route_s,
-        agent_pose=sim.log_pose[late].clone(), agent_speed_mps=sim.log_speed[late].clone(),
-        agent_s_m=sim.log_s[late].clone(), agent_valid=sim.log_valid[late].clone())
+        ego_accel_mps2=torch.zeros_like(state.ego_accel_mps2),
+        route_s_m=route_s,
+        agent_pose=sim.log_pose[late].clone(),
+        agent_speed_mps=sim.log_speed[late].clone(),
+        agent_s_m=sim.log_s[late].clone(),
+        agent_valid=sim.log_valid[late].clone(),
+    )
 
 
 @dataclass(frozen=True)
@@ -208,8 +243,9 @@ class DeviationSchedule:
         if not 0.0 <= self.probability <= 1.0:
             raise ValueError(f'probability must be in [0, 1], got {self.probability}')
         if not 1 <= self.min_steps <= self.max_steps:
-            raise ValueError(f'need 1 <= min_steps <= max_steps, got {self.min_steps}, '
-                             f'{self.max_steps}')
+            raise ValueError(
+                f'need 1 <= min_steps <= max_steps, got {self.min_steps}, {self.max_steps}'
+            )
         require_finite(self, ('lateral_m',), positive=False)
         lo, hi = self.speed_scale
         if not (0.0 <= lo <= hi and math.isfinite(hi)):
@@ -225,21 +261,23 @@ class Deviator:
         generator: Its random draws (seeded by the caller).
     """
 
-    def __init__(self, schedule: DeviationSchedule, batch_size: int,
-                 generator: np.random.Generator) -> None:
+    def __init__(
+        self, schedule: DeviationSchedule, batch_size: int, generator: np.random.Generator
+    ) -> None:
         self.schedule = schedule
         self.rng = generator
         self.left = np.zeros(batch_size, dtype=np.int64)  # steps of the current deviation
         self.offset = np.zeros(batch_size)
         self.scale = np.ones(batch_size)
 
-    def __call__(self, waypoint_xy: Tensor,  # [B, 2] ego frame [m]
-                 ) -> tuple[Tensor, np.ndarray]:  # [B, 2], [B] bool deviating this step
+    def __call__(
+        self,
+        waypoint_xy: Tensor,  # [B, 2] ego frame [m]
+    ) -> tuple[Tensor, np.ndarray]:  # [B, 2], [B] bool deviating this step
         """The executed waypoints, and which elements deviate this step."""
         sch, n = self.schedule, self.left.shape[0]
         if waypoint_xy.shape[0] != n:
-            raise ValueError(f'waypoints of {waypoint_xy.shape[0]} elements for a deviator '
-                             f'of {n}')
+            raise ValueError(f'waypoints of {waypoint_xy.shape[0]} elements for a deviator of {n}')
         start = (self.left == 0) & (self.rng.random(n) < sch.probability)
         k = int(start.sum())
         if k:

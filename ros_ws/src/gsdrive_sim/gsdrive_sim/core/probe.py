@@ -65,8 +65,9 @@ logger = logging.getLogger(__name__)
 _PROBE_KEY_SALT = 0x5052_4F42_4520_4B31  # 'PROBE K1'
 
 
-def probe_rng_key(key: Tensor,  # [N] int64 a state's RNG keys
-                  ) -> Tensor:  # [N] int64
+def probe_rng_key(
+    key: Tensor,  # [N] int64 a state's RNG keys
+) -> Tensor:  # [N] int64
     """The RNG keys a probe draws its action noise from (unrelated to the real steps')."""
     return splitmix64(key ^ _PROBE_KEY_SALT)
 
@@ -85,22 +86,25 @@ class ProbeOutput(NamedTuple):
     actions: Tensor
 
 
-def probe_waypoints_world(world: World, state: SimState,
-                          trajectories: Tensor,  # [B, K, T, 2] ego frame of state [m]
-                          horizon: int) -> Tensor:  # [B, K, H, 2] world [m]
+def probe_waypoints_world(
+    world: World,
+    state: SimState,
+    trajectories: Tensor,  # [B, K, T, 2] ego frame of state [m]
+    horizon: int,
+) -> Tensor:  # [B, K, H, 2] world [m]
     """The world-frame targets of every probe step (extended at constant velocity)."""
     b = state.batch_size
     traj = torch.as_tensor(trajectories, device=world.device).to(DTYPE)
     if traj.ndim != 4 or traj.shape[0] != b or traj.shape[-1] != 2 or traj.shape[2] < 1:
-        raise ValueError(f'trajectories must be [{b}, K, T >= 1, 2], got '
-                         f'{list(traj.shape)}')
+        raise ValueError(f'trajectories must be [{b}, K, T >= 1, 2], got {list(traj.shape)}')
     if not bool(torch.isfinite(traj).all()):
         raise ValueError('trajectories contain NaN/inf')
     if horizon < 1:
         raise ValueError(f'horizon must be >= 1, got {horizon}')
     k, t = traj.shape[1], traj.shape[2]
-    pts = ego_to_world(traj.reshape(b, k * t, 2), state.ego_xy_m,
-                       state.ego_yaw_rad).reshape(b, k, t, 2)
+    pts = ego_to_world(traj.reshape(b, k * t, 2), state.ego_xy_m, state.ego_yaw_rad).reshape(
+        b, k, t, 2
+    )
     if horizon <= t:
         return pts[:, :, :horizon]
     last = pts[:, :, -1]
@@ -110,10 +114,14 @@ def probe_waypoints_world(world: World, state: SimState,
     return torch.cat([pts, extra], dim=2)
 
 
-def probe(world: World, state: SimState,
-          trajectories: Tensor,  # [B, K, T, 2] ego frame of state [m]
-          horizon: int, gamma: float,
-          return_actions: bool = False) -> Tensor | ProbeOutput:
+def probe(
+    world: World,
+    state: SimState,
+    trajectories: Tensor,  # [B, K, T, 2] ego frame of state [m]
+    horizon: int,
+    gamma: float,
+    return_actions: bool = False,
+) -> Tensor | ProbeOutput:
     """Discounted base-reward returns of K candidate trajectories (module docstring).
 
     Args:
@@ -132,11 +140,13 @@ def probe(world: World, state: SimState,
     if not (math.isfinite(gamma) and 0.0 <= gamma <= 1.0):
         raise ValueError(f'gamma must be in [0, 1], got {gamma}')
     if return_actions and world.config.probe_execution != 'anchors':
-        raise ValueError(f'return_actions needs probe_execution \'anchors\', got '
-                         f'{world.config.probe_execution!r}')
+        raise ValueError(
+            f"return_actions needs probe_execution 'anchors', got {world.config.probe_execution!r}"
+        )
     targets = probe_waypoints_world(world, state, trajectories, horizon)  # [B, K, H, 2]
-    if torch.is_grad_enabled() and (targets.requires_grad or any(
-            t.requires_grad for t in state.tensors().values())):
+    if torch.is_grad_enabled() and (
+        targets.requires_grad or any(t.requires_grad for t in state.tensors().values())
+    ):
         returns, actions = _probe(world, state, targets, gamma)
     else:
         # Nothing to differentiate: the rollout's intermediate states are never seen,
@@ -149,9 +159,12 @@ def probe(world: World, state: SimState,
     return ProbeOutput(returns, actions) if return_actions else returns
 
 
-def _probe(world: World, state: SimState,
-           targets: Tensor,  # [B, K, H, 2] world [m]
-           gamma: float) -> tuple[Tensor, Tensor | None]:  # [B, K], [B, K, H, 2]
+def _probe(
+    world: World,
+    state: SimState,
+    targets: Tensor,  # [B, K, H, 2] world [m]
+    gamma: float,
+) -> tuple[Tensor, Tensor | None]:  # [B, K], [B, K, H, 2]
     b, k, horizon = targets.shape[:3]
     noise = None
     if world.config.action_noise_m > 0:
@@ -160,24 +173,32 @@ def _probe(world: World, state: SimState,
         # probe step h, has element b's probe key and counter c + h, as h real steps
         # from the state with that key would.
         key = probe_rng_key(state.rng_key).repeat_interleave(k * horizon)  # [N * H]
-        ctr = (state.rng_counter.repeat_interleave(k)[:, None]
-               + torch.arange(horizon, device=world.device)).reshape(-1)
+        ctr = (
+            state.rng_counter.repeat_interleave(k)[:, None]
+            + torch.arange(horizon, device=world.device)
+        ).reshape(-1)
         noise = action_noise(world, key, ctr).reshape(b * k, horizon, 2)
-    disc = torch.tensor([gamma ** h for h in range(horizon)], dtype=DTYPE,
-                        device=world.device)
+    disc = torch.tensor([gamma**h for h in range(horizon)], dtype=DTYPE, device=world.device)
     if not world.config.compile_probe:
         return rollout(world, state, targets, noise, disc)
     # The graph's guards tell views (a slice of a step's output) from fresh tensors (a
     # reset) and inference tensors from others: fresh copies made here keep to one graph.
-    return compiled_rollout()(world, state.map(torch.clone), targets.clone(),
-                              None if noise is None else noise.clone(), disc)
+    return compiled_rollout()(
+        world,
+        state.map(torch.clone),
+        targets.clone(),
+        None if noise is None else noise.clone(),
+        disc,
+    )
 
 
-def rollout(world: World, state: SimState,
-            targets: Tensor,  # [B, K, H, 2] world [m]
-            noise: Tensor | None,  # [B * K, H, 2] action noise of every step [m]
-            disc: Tensor,  # [H] gamma^h
-            ) -> tuple[Tensor, Tensor | None]:  # returns [B, K], anchors [B, K, H, 2]
+def rollout(
+    world: World,
+    state: SimState,
+    targets: Tensor,  # [B, K, H, 2] world [m]
+    noise: Tensor | None,  # [B * K, H, 2] action noise of every step [m]
+    disc: Tensor,  # [H] gamma^h
+) -> tuple[Tensor, Tensor | None]:  # returns [B, K], anchors [B, K, H, 2]
     """The probe's H steps, written to compile into one graph.
 
     With 'anchors' execution each step's target, in the ego frame of the probe state,
@@ -195,8 +216,12 @@ def rollout(world: World, state: SimState,
             idx = nearest_action(world, wp)  # [B * K, 2]
             wp = anchor_waypoint(world, idx)
             actions.append(idx)
-        state, out = transition(world, state, wp if noise is None else wp + noise[:, h],
-                                probe_steps_left=horizon - 1 - h)
+        state, out = transition(
+            world,
+            state,
+            wp if noise is None else wp + noise[:, h],
+            probe_steps_left=horizon - 1 - h,
+        )
         ret = ret + disc[h] * out.reward
     executed = torch.stack(actions, dim=1).reshape(b, k, horizon, 2) if anchors else None
     return ret.reshape(b, k), executed
@@ -218,8 +243,7 @@ def compiled_rollout() -> Callable[..., tuple[Tensor, Tensor | None]]:
     if 'fn' not in _COMPILED:
         # Scalar CPU kernels: the rows are few (B x K), and torch 2.13's vectorised loop
         # tails trip a false index-bounds check in the reactive agents' gathers.
-        fn = torch.compile(rollout, dynamic=True, fullgraph=True,
-                           options={'cpp.simdlen': 1})
+        fn = torch.compile(rollout, dynamic=True, fullgraph=True, options={'cpp.simdlen': 1})
 
         def guarded(*args: object) -> tuple[Tensor, Tensor | None]:
             try:
@@ -227,12 +251,17 @@ def compiled_rollout() -> Callable[..., tuple[Tensor, Tensor | None]]:
                 # share one symbol, and the horizon's specialisation would fix both.
                 # Config floats become constants (the scenario's numbers are tensors):
                 # fewer graph inputs, a cheaper call.
-                with fx_config.patch(use_duck_shape=False), \
-                        torch._dynamo.config.patch(specialize_float=True):
+                with (
+                    fx_config.patch(use_duck_shape=False),
+                    torch._dynamo.config.patch(specialize_float=True),
+                ):
                     return fn(*args)
             except Exception as e:  # noqa: BLE001 no compiler, an unsupported op here ...
-                logger.warning('compiling the probe failed (%s: %s); it runs eagerly from '
-                               'now on', type(e).__name__, e)
+                logger.warning(
+                    'compiling the probe failed (%s: %s); it runs eagerly from now on',
+                    type(e).__name__,
+                    e,
+                )
                 _COMPILED['fn'] = rollout
                 return rollout(*args)
 

@@ -22,12 +22,15 @@ SKY_HORIZON_RGB = (0.80, 0.85, 0.90)
 GROUND_HAZE_RGB = (0.42, 0.43, 0.41)
 
 
-def ego_pose(x_m: float, y_m: float, yaw_rad: float, z_m: float = 0.0,
-             dtype: torch.dtype = torch.float64) -> torch.Tensor:  # [4, 4]
+def ego_pose(
+    x_m: float, y_m: float, yaw_rad: float, z_m: float = 0.0, dtype: torch.dtype = torch.float64
+) -> torch.Tensor:  # [4, 4]
     """T_world_ego of an ego at (x, y, z) with heading yaw on flat ground."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-    return torch.tensor([[c, -s, 0.0, x_m], [s, c, 0.0, y_m], [0.0, 0.0, 1.0, z_m],
-                         [0.0, 0.0, 0.0, 1.0]], dtype=dtype)
+    return torch.tensor(
+        [[c, -s, 0.0, x_m], [s, c, 0.0, y_m], [0.0, 0.0, 1.0, z_m], [0.0, 0.0, 0.0, 1.0]],
+        dtype=dtype,
+    )
 
 
 def rig_viewmats(T_world_ego: torch.Tensor, rig: CameraRig) -> torch.Tensor:  # [C, 4, 4]
@@ -51,12 +54,19 @@ def rig_viewmats(T_world_ego: torch.Tensor, rig: CameraRig) -> torch.Tensor:  # 
     return torch.cat([torch.cat([Rt, -Rt @ t], dim=2), bottom], dim=1)
 
 
-def sky_image(viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
-              ) -> torch.Tensor:  # [C, H, W, 3]
+def sky_image(
+    viewmats: torch.Tensor,
+    Ks: torch.Tensor,
+    width: int,
+    height: int,
+) -> torch.Tensor:  # [C, H, W, 3]
     """Sky gradient by pixel-ray elevation for cameras viewmats [C, 4, 4], Ks [C, 3, 3]."""
     dev, dt = viewmats.device, viewmats.dtype
-    v, u = torch.meshgrid(torch.arange(height, device=dev, dtype=dt) + 0.5,
-                          torch.arange(width, device=dev, dtype=dt) + 0.5, indexing='ij')
+    v, u = torch.meshgrid(
+        torch.arange(height, device=dev, dtype=dt) + 0.5,
+        torch.arange(width, device=dev, dtype=dt) + 0.5,
+        indexing='ij',
+    )
     pix = torch.stack([u, v, torch.ones_like(u)], -1)  # [H, W, 3]
     rays_cam = torch.einsum('cij,hwj->chwi', torch.linalg.inv(Ks.to(dt)), pix)
     R_wc = viewmats[:, :3, :3].transpose(1, 2)  # camera -> world
@@ -71,11 +81,17 @@ def sky_image(viewmats: torch.Tensor, Ks: torch.Tensor, width: int, height: int,
     return sky + (gnd - sky) * down
 
 
-def render_rig(scene: GaussianScene, actor_poses: torch.Tensor | None,
-               T_world_ego: torch.Tensor, rig: CameraRig,
-               config: RasterConfig | None = None, backend: str = 'auto',
-               device: torch.device | str = 'cpu', visible: torch.Tensor | None = None,
-               sky: bool = True) -> RenderOutput:
+def render_rig(
+    scene: GaussianScene,
+    actor_poses: torch.Tensor | None,
+    T_world_ego: torch.Tensor,
+    rig: CameraRig,
+    config: RasterConfig | None = None,
+    backend: str = 'auto',
+    device: torch.device | str = 'cpu',
+    visible: torch.Tensor | None = None,
+    sky: bool = True,
+) -> RenderOutput:
     """Render every rig camera from the ego pose.
 
     Args:
@@ -102,8 +118,10 @@ def render_rig(scene: GaussianScene, actor_poses: torch.Tensor | None,
     device = torch.device(device)
     if scene.device != device:
         scene = scene.to(device)
-    gaussians = scene.compose(None if actor_poses is None else actor_poses.to(device),
-                              None if visible is None else visible.to(device))
+    gaussians = scene.compose(
+        None if actor_poses is None else actor_poses.to(device),
+        None if visible is None else visible.to(device),
+    )
     dtype = gaussians.means.dtype
     viewmats = rig_viewmats(T_world_ego.to(device=device, dtype=torch.float64), rig)
     Ks = torch.from_numpy(np.asarray(rig.K)).to(device=device, dtype=dtype)
@@ -121,8 +139,13 @@ def to_rgb8(color: torch.Tensor) -> np.ndarray:  # [..., 3] float -> [..., 3] ui
     return (color.clamp(0.0, 1.0) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
 
 
-def depth_points(out: RenderOutput, rig: CameraRig, stride: int = 4, min_alpha: float = 0.95,
-                 max_range_m: float = 80.0) -> torch.Tensor:  # [P, 3] ego frame
+def depth_points(
+    out: RenderOutput,
+    rig: CameraRig,
+    stride: int = 4,
+    min_alpha: float = 0.95,
+    max_range_m: float = 80.0,
+) -> torch.Tensor:  # [P, 3] ego frame
     """Back-project a rig render's depth into points in the ego frame (a pseudo-LiDAR).
 
     Pixels on a `stride` grid whose accumulated alpha is at least `min_alpha` (a surface,
@@ -140,14 +163,19 @@ def depth_points(out: RenderOutput, rig: CameraRig, stride: int = 4, min_alpha: 
         [P, 3] float32 points in the ego frame, cameras in rig order.
     """
     if stride < 1 or not 0.0 < min_alpha <= 1.0 or max_range_m <= 0.0:
-        raise ValueError(f'need stride >= 1, min_alpha in (0, 1], max_range_m > 0; got '
-                         f'{stride}, {min_alpha}, {max_range_m}')
+        raise ValueError(
+            f'need stride >= 1, min_alpha in (0, 1], max_range_m > 0; got '
+            f'{stride}, {min_alpha}, {max_range_m}'
+        )
     c, h, w = out.depth.shape
     if c != len(rig):
         raise ValueError(f'render has {c} cameras, the rig {len(rig)}')
     dev = out.depth.device
-    v, u = torch.meshgrid(torch.arange(stride // 2, h, stride, device=dev),
-                          torch.arange(stride // 2, w, stride, device=dev), indexing='ij')
+    v, u = torch.meshgrid(
+        torch.arange(stride // 2, h, stride, device=dev),
+        torch.arange(stride // 2, w, stride, device=dev),
+        indexing='ij',
+    )
     alpha = out.alpha[:, v, u].double()  # [C, h', w']
     z = out.depth[:, v, u].double() / alpha.clamp_min(1e-6)
     pix = torch.stack([u + 0.5, v + 0.5, torch.ones_like(u, dtype=torch.float64)], -1)

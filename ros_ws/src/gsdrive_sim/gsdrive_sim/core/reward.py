@@ -153,18 +153,23 @@ class RouteEvents(NamedTuple):
 
 def off_route(route: RouteEvents, config: RewardConfig) -> tuple[Tensor, Tensor]:
     """(deviated, wrong_way) [B] bool: too far from the route, or facing away from it."""
-    return (route.lateral_m.abs() > config.max_deviation_m,
-            route.heading_error_rad.abs() > config.wrong_way_rad)
+    return (
+        route.lateral_m.abs() > config.max_deviation_m,
+        route.heading_error_rad.abs() > config.wrong_way_rad,
+    )
 
 
-def base_reward(progress_m: Tensor,  # [B] metres gained along the route
-                collided_dynamic: Tensor,  # [B] bool
-                collided_static: Tensor,  # [B] bool
-                off_road: Tensor,  # [B] bool
-                route: RouteEvents,
-                accel_mps2: Tensor,  # [B, 2] (longitudinal, lateral) of this step
-                prev_accel_mps2: Tensor,  # [B, 2] of the previous step
-                dt_s: float, config: RewardConfig) -> tuple[RewardTerms, Tensor]:
+def base_reward(
+    progress_m: Tensor,  # [B] metres gained along the route
+    collided_dynamic: Tensor,  # [B] bool
+    collided_static: Tensor,  # [B] bool
+    off_road: Tensor,  # [B] bool
+    route: RouteEvents,
+    accel_mps2: Tensor,  # [B, 2] (longitudinal, lateral) of this step
+    prev_accel_mps2: Tensor,  # [B, 2] of the previous step
+    dt_s: float,
+    config: RewardConfig,
+) -> tuple[RewardTerms, Tensor]:
     """The weighted terms and the jerk norm [B] [m/s^3] of one step."""
     dtype = progress_m.dtype
     deviated, wrong_way = off_route(route, config)
@@ -177,8 +182,8 @@ def base_reward(progress_m: Tensor,  # [B] metres gained along the route
     terms = RewardTerms(
         survival=safe.to(dtype) * config.survival_bonus,
         progress=progress_m * config.progress_per_m,
-        completion=done_well.to(dtype) * (config.completion_bonus
-                                          + config.survival_bonus * route.steps_left),
+        completion=done_well.to(dtype)
+        * (config.completion_bonus + config.survival_bonus * route.steps_left),
         collision_dynamic=collided_dynamic.to(dtype) * -config.collision_penalty,
         collision_static=collided_static.to(dtype) * -config.collision_penalty,
         off_road=off_road.to(dtype) * -config.off_road_penalty,

@@ -58,8 +58,9 @@ class Lane:
     def __post_init__(self) -> None:
         c = np.asarray(self.centreline, dtype=np.float64)
         if c.ndim != 2 or c.shape[1] != 2 or c.shape[0] < 2:
-            raise ValueError(f'lane {self.lane_id}: centreline must be [P >= 2, 2], got '
-                             f'{list(c.shape)}')
+            raise ValueError(
+                f'lane {self.lane_id}: centreline must be [P >= 2, 2], got {list(c.shape)}'
+            )
         if not np.isfinite(c).all():
             raise ValueError(f'lane {self.lane_id}: centreline has NaN/inf')
         if not self.width_m > 0.0:
@@ -88,10 +89,17 @@ class Lane:
         return np.concatenate([c + half * n, (c - half * n)[::-1]])
 
     def to_json(self) -> dict:
-        return {'lane_id': self.lane_id, 'road_id': self.road_id, 'width_m': self.width_m,
-                'left_id': self.left_id, 'right_id': self.right_id,
-                'successors': list(self.successors), 'predecessors': list(self.predecessors),
-                'in_junction': self.in_junction, 'speed_limit_mps': self.speed_limit_mps}
+        return {
+            'lane_id': self.lane_id,
+            'road_id': self.road_id,
+            'width_m': self.width_m,
+            'left_id': self.left_id,
+            'right_id': self.right_id,
+            'successors': list(self.successors),
+            'predecessors': list(self.predecessors),
+            'in_junction': self.in_junction,
+            'speed_limit_mps': self.speed_limit_mps,
+        }
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,8 +133,9 @@ class RoadMap:
         for i, p in enumerate(self.drivable_polygons):
             p = np.asarray(p, dtype=np.float64)
             if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 3 or not np.isfinite(p).all():
-                raise ValueError(f'drivable polygon {i} must be finite [V >= 3, 2], got '
-                                 f'{list(p.shape)}')
+                raise ValueError(
+                    f'drivable polygon {i} must be finite [V >= 3, 2], got {list(p.shape)}'
+                )
             polys.append(_frozen(p))
         if not polys:
             raise ValueError('a road map needs at least one drivable polygon')
@@ -140,16 +149,19 @@ class RoadMap:
                     raise ValueError(f'lane {i} refers to unknown lane {j}')
         obs = np.asarray(self.obstacles, dtype=np.float64).reshape(-1, len(OBSTACLE_COLUMNS))
         if len(self.obstacle_categories) != obs.shape[0]:
-            raise ValueError(f'{obs.shape[0]} obstacles but {len(self.obstacle_categories)} '
-                             'categories')
+            raise ValueError(
+                f'{obs.shape[0]} obstacles but {len(self.obstacle_categories)} categories'
+            )
         object.__setattr__(self, 'obstacles', _frozen(obs))
         object.__setattr__(self, 'obstacle_categories', tuple(self.obstacle_categories))
         spawn = np.asarray(self.spawn_points, dtype=np.float64).reshape(-1, 3)
         ids = np.asarray(self.spawn_lane_ids, dtype=np.int64).reshape(-1)
         s = np.asarray(self.spawn_s_m, dtype=np.float64).reshape(-1)
         if not spawn.shape[0] == ids.shape[0] == s.shape[0]:
-            raise ValueError(f'spawn arrays disagree: {spawn.shape[0]} points, {ids.shape[0]} '
-                             f'lane ids, {s.shape[0]} arc lengths')
+            raise ValueError(
+                f'spawn arrays disagree: {spawn.shape[0]} points, {ids.shape[0]} '
+                f'lane ids, {s.shape[0]} arc lengths'
+            )
         if ids.size and (ids.min() < 0 or ids.max() >= len(self.lanes)):
             raise ValueError(f'spawn lane ids outside 0..{len(self.lanes) - 1}')
         object.__setattr__(self, 'spawn_points', _frozen(spawn))
@@ -163,8 +175,12 @@ class RoadMap:
     def bounds(self) -> tuple[float, float, float, float]:
         """(x_min, y_min, x_max, y_max) of the drivable area [m]."""
         pts = np.concatenate(self.drivable_polygons)
-        return (float(pts[:, 0].min()), float(pts[:, 1].min()),
-                float(pts[:, 0].max()), float(pts[:, 1].max()))
+        return (
+            float(pts[:, 0].min()),
+            float(pts[:, 1].min()),
+            float(pts[:, 0].max()),
+            float(pts[:, 1].max()),
+        )
 
     def drivable_raster(self) -> tuple[np.ndarray, tuple[float, float], float]:
         """The drivable raster: (grid [H, W] bool, (x0, y0), resolution [m]).
@@ -213,9 +229,11 @@ class RoadMap:
             inside |= points_in_polygon(flat, poly)
         return inside.reshape(xy.shape[:-1])
 
-    def edge_offsets(self, polyline: np.ndarray,  # [N, 2] world [m]
-                     max_offset_m: float = 12.0,
-                     ) -> np.ndarray:  # [N, 2] (left, right) [m], in [0, max_offset_m]
+    def edge_offsets(
+        self,
+        polyline: np.ndarray,  # [N, 2] world [m]
+        max_offset_m: float = 12.0,
+    ) -> np.ndarray:  # [N, 2] (left, right) [m], in [0, max_offset_m]
         """How far the drivable area reaches beside each vertex of a polyline (a route).
 
         From each vertex, points are marched outwards along the polyline's left and right
@@ -250,8 +268,11 @@ class RoadMap:
 
     # --- lanes --------------------------------------------------------------------------
 
-    def project_to_lanes(self, xy: np.ndarray, lane_ids: np.ndarray | None = None,
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def project_to_lanes(
+        self,
+        xy: np.ndarray,
+        lane_ids: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Nearest lane centreline point of each query point.
 
         Args:
@@ -304,8 +325,12 @@ class RoadMap:
 
     def obstacle_corners(self) -> np.ndarray:  # [O, 4, 2]
         """Footprint corners of every obstacle box (counter-clockwise)."""
-        return box_corners(self.obstacles[:, 0:2], self.obstacles[:, 3], self.obstacles[:, 4],
-                           self.obstacles[:, 6])
+        return box_corners(
+            self.obstacles[:, 0:2],
+            self.obstacles[:, 3],
+            self.obstacles[:, 4],
+            self.obstacles[:, 6],
+        )
 
 
 # --- geometry helpers (numpy) ---------------------------------------------------------------
@@ -317,9 +342,12 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def raster_lookup(grid: np.ndarray | torch.Tensor, origin: tuple[float, float],
-                  resolution_m: float, xy: np.ndarray | torch.Tensor,
-                  ) -> np.ndarray | torch.Tensor:
+def raster_lookup(
+    grid: np.ndarray | torch.Tensor,
+    origin: tuple[float, float],
+    resolution_m: float,
+    xy: np.ndarray | torch.Tensor,
+) -> np.ndarray | torch.Tensor:
     """Look [..., 2] points up in a [H, W] bool raster (see `RoadMap.drivable_raster`)."""
     h, w = grid.shape
     if isinstance(xy, torch.Tensor):
@@ -353,12 +381,20 @@ def polyline_normals(c: np.ndarray) -> np.ndarray:  # [P, 2] -> [P, 2]
     return np.stack([-t[:, 1], t[:, 0]], axis=1)
 
 
-def box_corners(xy: np.ndarray, length: np.ndarray, width: np.ndarray,
-                yaw: np.ndarray) -> np.ndarray:  # [O, 4, 2]
+def box_corners(
+    xy: np.ndarray, length: np.ndarray, width: np.ndarray, yaw: np.ndarray
+) -> np.ndarray:  # [O, 4, 2]
     """Corners of oriented rectangles (centre xy [O, 2], sizes [O], yaw [O])."""
     c, s = np.cos(yaw), np.sin(yaw)
     hl, hw = 0.5 * np.asarray(length), 0.5 * np.asarray(width)
-    local = np.stack([np.stack([hl, hw], -1), np.stack([-hl, hw], -1),
-                      np.stack([-hl, -hw], -1), np.stack([hl, -hw], -1)], axis=1)  # [O, 4, 2]
+    local = np.stack(
+        [
+            np.stack([hl, hw], -1),
+            np.stack([-hl, hw], -1),
+            np.stack([-hl, -hw], -1),
+            np.stack([hl, -hw], -1),
+        ],
+        axis=1,
+    )  # [O, 4, 2]
     rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=1)  # [O, 2, 2]
     return np.einsum('oij,okj->oki', rot, local) + np.asarray(xy)[:, None, :]

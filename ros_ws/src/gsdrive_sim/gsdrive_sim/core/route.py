@@ -49,35 +49,47 @@ class RouteLine:
     s: Tensor
 
     @staticmethod
-    def from_polyline(route_xy: np.ndarray,  # [R, 2]
-                      route_s_m: np.ndarray,  # [R]
-                      device: torch.device) -> RouteLine:
+    def from_polyline(
+        route_xy: np.ndarray,  # [R, 2]
+        route_s_m: np.ndarray,  # [R]
+        device: torch.device,
+    ) -> RouteLine:
         def t(a: np.ndarray) -> Tensor:
             return torch.as_tensor(np.ascontiguousarray(a), dtype=_DTYPE, device=device)
 
         d = np.diff(route_xy, axis=0)
         len2 = t(np.maximum((d * d).sum(1), 1e-12))
-        return RouteLine(xy=t(route_xy), a=t(route_xy[:-1]), d=t(d), len2=len2,
-                         len=torch.sqrt(len2), seg_s=t(route_s_m[:-1]), s=t(route_s_m))
+        return RouteLine(
+            xy=t(route_xy),
+            a=t(route_xy[:-1]),
+            d=t(d),
+            len2=len2,
+            len=torch.sqrt(len2),
+            seg_s=t(route_s_m[:-1]),
+            s=t(route_s_m),
+        )
 
 
-def project_route_segment(line: RouteLine,
-                          xy: Tensor,  # [B, 2] world [m]
-                          prev_s: Tensor,  # [B] the previous arc length [m]
-                          window_m: float,
-                          ) -> tuple[Tensor, Tensor]:  # s [B] [m], segment [B] long
+def project_route_segment(
+    line: RouteLine,
+    xy: Tensor,  # [B, 2] world [m]
+    prev_s: Tensor,  # [B] the previous arc length [m]
+    window_m: float,
+) -> tuple[Tensor, Tensor]:  # s [B] [m], segment [B] long
     """Nearest route point among segments near the previous arc length, with the index of
     the segment it lies on."""
-    return project_to_polyline(xy, line.a, line.d, line.len2, line.len, line.seg_s, prev_s,
-                               0.25 * window_m, window_m)
+    return project_to_polyline(
+        xy, line.a, line.d, line.len2, line.len, line.seg_s, prev_s, 0.25 * window_m, window_m
+    )
 
 
-def route_offsets(line: RouteLine,
-                  xy: Tensor,  # [B, 2] world [m]
-                  yaw: Tensor,  # [B]
-                  route_s: Tensor,  # [B] the ego's route arc length
-                  seg: Tensor,  # [B] long, the route segment it projects on
-                  ) -> tuple[Tensor, Tensor]:  # lateral [B] [m], heading error [B]
+def route_offsets(
+    line: RouteLine,
+    xy: Tensor,  # [B, 2] world [m]
+    yaw: Tensor,  # [B]
+    route_s: Tensor,  # [B] the ego's route arc length
+    seg: Tensor,  # [B] long, the route segment it projects on
+) -> tuple[Tensor, Tensor]:  # lateral [B] [m], heading error [B]
     """Signed lateral offset (left positive) from the route at `route_s`, and the ego
     heading minus the route's there, wrapped to [-pi, pi)."""
     d = line.d[seg]  # [B, 2]
@@ -87,16 +99,18 @@ def route_offsets(line: RouteLine,
     return lateral, wrap_angle(yaw - torch.atan2(d[:, 1], d[:, 0]))
 
 
-def route_point(line: RouteLine,
-                s: Tensor,  # [...] route arc length [m]
-                ) -> Tensor:  # [..., 2] world [m]
+def route_point(
+    line: RouteLine,
+    s: Tensor,  # [...] route arc length [m]
+) -> Tensor:  # [..., 2] world [m]
     """The route point at arc length s (clamped to the route's ends)."""
     return polyline_point(s, line.s, line.xy)
 
 
-def route_heading(line: RouteLine,
-                  s: Tensor,  # [B] route arc length [m]
-                  ) -> Tensor:  # [B] [rad]
+def route_heading(
+    line: RouteLine,
+    s: Tensor,  # [B] route arc length [m]
+) -> Tensor:  # [B] [rad]
     """The heading of the route segment at arc length s (the end segments beyond the ends)."""
     d = line.d[segment_at(s, line.s)]  # [B, 2]
     return torch.atan2(d[:, 1], d[:, 0])

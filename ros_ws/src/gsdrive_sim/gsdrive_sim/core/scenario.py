@@ -63,8 +63,17 @@ from gsdrive_sim.core.scenario_run import (
 from gsdrive_sim.core.scene import GaussianScene
 
 # The names callers import from here (the config, splits and curvature live beside).
-__all__ = ['SPLITS', 'Scenario', 'ScenarioConfig', 'cached_scenario', 'make_scenario',
-           'signed_curvature', 'split_of', 'split_seeds', 'street_road_map']
+__all__ = [
+    'SPLITS',
+    'Scenario',
+    'ScenarioConfig',
+    'cached_scenario',
+    'make_scenario',
+    'signed_curvature',
+    'split_of',
+    'split_seeds',
+    'street_road_map',
+]
 
 logger = logging.getLogger(__name__)
 _DEFAULT_CONFIG = ScenarioConfig()  # the default draw (a frozen config: shared, never changed)
@@ -146,8 +155,9 @@ class Scenario:
     def split(self) -> str | None:
         return split_of(self.seed)
 
-    def build_scene(self, device: torch.device | str = 'cpu',
-                    n_gaussians: int | None = None) -> GaussianScene:
+    def build_scene(
+        self, device: torch.device | str = 'cpu', n_gaussians: int | None = None
+    ) -> GaussianScene:
         """The Gaussian street of this scenario (actor k is agent k).
 
         Args:
@@ -162,16 +172,20 @@ class Scenario:
         scene = build_street(seed, street, device)
         sizes = scene.actor_sizes().numpy()
         if sizes.shape != self.agent_sizes.shape or not np.allclose(sizes, self.agent_sizes):
-            raise ValueError(f'scene of seed {self.seed} has actor sizes {sizes.tolist()}, the '
-                             f'scenario {self.agent_sizes.tolist()}')
+            raise ValueError(
+                f'scene of seed {self.seed} has actor sizes {sizes.tolist()}, the '
+                f'scenario {self.agent_sizes.tolist()}'
+            )
         return scene
 
 
 # --- the road map without Gaussians ---------------------------------------------------------
 
 
-def street_road_map(seed: int, config: StreetConfig,
-                    ) -> tuple[RoadMap, np.ndarray, tuple[str, ...]]:
+def street_road_map(
+    seed: int,
+    config: StreetConfig,
+) -> tuple[RoadMap, np.ndarray, tuple[str, ...]]:
     """The road map and actor boxes [A, 3] and categories `build_street` would make.
 
     `procedural.street_map`: no Gaussians, the sizes come from the assets' first draws, so
@@ -206,41 +220,66 @@ def make_scenario(seed: int, config: ScenarioConfig = _DEFAULT_CONFIG) -> Scenar
             break
     assert best is not None
     if best['off_road_steps']:
-        logger.warning('scenario %d: the expert leaves the road or turns tighter than it can '
-                       'steer (%d steps flagged); kept the best draw',
-                       seed, best['off_road_steps'])
+        logger.warning(
+            'scenario %d: the expert leaves the road or turns tighter than it can '
+            'steer (%d steps flagged); kept the best draw',
+            seed,
+            best['off_road_steps'],
+        )
     return _scenario(seed, config, road_map, sizes, cats, best)
 
 
-def _scenario(seed: int, config: ScenarioConfig, road_map: RoadMap, sizes: np.ndarray,
-              cats: tuple[str, ...], r: dict, hazard: str | None = None,
-              street_seed: int | None = None) -> Scenario:
+def _scenario(
+    seed: int,
+    config: ScenarioConfig,
+    road_map: RoadMap,
+    sizes: np.ndarray,
+    cats: tuple[str, ...],
+    r: dict,
+    hazard: str | None = None,
+    street_seed: int | None = None,
+) -> Scenario:
     n_agents = sizes.shape[0]
     expert_steps = r['expert_steps']
     return Scenario(
-        seed=int(seed), config=config, road_map=road_map,
-        agent_ids=tuple(f'actor_{i}' for i in range(n_agents)), agent_categories=cats,
-        agent_sizes=sizes, agent_paths=tuple(r['agent_paths']),
+        seed=int(seed),
+        config=config,
+        road_map=road_map,
+        agent_ids=tuple(f'actor_{i}' for i in range(n_agents)),
+        agent_categories=cats,
+        agent_sizes=sizes,
+        agent_paths=tuple(r['agent_paths']),
         agent_desired_speed_mps=r['agent_v0'],
-        log_s_m=r['s'][:, :n_agents], log_speed_mps=r['v'][:, :n_agents],
-        log_pose=r['pose'], log_valid=r['valid'][:, :n_agents],
-        ego_log=r['ego_log'], ego_route_s_m=r['s'][:, -1], ego_initial_steer_rad=r['steer0'],
-        ego_desired_speed_mps=float(r['ego_v0']), route_xy=r['route'],
-        route_start_s_m=float(r['s'][0, -1]), goal_s_m=r['goal_s'],
+        log_s_m=r['s'][:, :n_agents],
+        log_speed_mps=r['v'][:, :n_agents],
+        log_pose=r['pose'],
+        log_valid=r['valid'][:, :n_agents],
+        ego_log=r['ego_log'],
+        ego_route_s_m=r['s'][:, -1],
+        ego_initial_steer_rad=r['steer0'],
+        ego_desired_speed_mps=float(r['ego_v0']),
+        route_xy=r['route'],
+        route_start_s_m=float(r['s'][0, -1]),
+        goal_s_m=r['goal_s'],
         expert_steps=expert_steps,
         time_limit_steps=expert_steps + config.time_limit_slack_steps,
-        removed_agents=tuple(r['removed']), hazard=hazard, street_seed=street_seed)
+        removed_agents=tuple(r['removed']),
+        hazard=hazard,
+        street_seed=street_seed,
+    )
 
 
-def _make_hazard_scenario(seed: int, kind: str, config: ScenarioConfig,
-                          hazard: HazardConfig) -> Scenario:
+def _make_hazard_scenario(
+    seed: int, kind: str, config: ScenarioConfig, hazard: HazardConfig
+) -> Scenario:
     """A hazard scene (see `gsdrive_sim.core.hazard`): streets and draws are tried in a fixed
     order until one passes every check, else the draw that passed the most is kept."""
     if config.street.n_actors < 1:
         raise ValueError(f'hazard seed {seed} needs a street with actors (n_actors >= 1)')
     dt = TRAJECTORY_SPEC.dt_s
-    total_steps = (config.max_expert_steps + config.time_limit_slack_steps
-                   + config.log_padding_steps)
+    total_steps = (
+        config.max_expert_steps + config.time_limit_slack_steps + config.log_padding_steps
+    )
     best, best_score = None, -1
     for attempt in range(hazard.street_attempts):
         street = dataclasses.replace(config.street, layout=hazard_layout(seed, attempt))
@@ -264,8 +303,13 @@ def _make_hazard_scenario(seed: int, kind: str, config: ScenarioConfig,
     if best is None:
         raise RuntimeError(f'hazard seed {seed} ({kind}): no street fits the hazard')
     if best_score < _HAZARD_FULL_SCORE:
-        logger.warning('hazard scenario %d (%s): no draw passed every check (score %d of %d); '
-                       'kept the best', seed, kind, best_score, _HAZARD_FULL_SCORE)
+        logger.warning(
+            'hazard scenario %d (%s): no draw passed every check (score %d of %d); kept the best',
+            seed,
+            kind,
+            best_score,
+            _HAZARD_FULL_SCORE,
+        )
     cfg, road_map, sizes, cats, r, sseed = best
     return _scenario(seed, cfg, road_map, sizes, cats, r, kind, sseed)
 
@@ -275,9 +319,17 @@ def _make_hazard_scenario(seed: int, kind: str, config: ScenarioConfig,
 _HAZARD_FULL_SCORE = 4
 
 
-def _draw_hazard(kind: str, config: ScenarioConfig, hazard: HazardConfig, road_map: RoadMap,
-                 raster: RasterMap, sizes: np.ndarray, rng: np.random.Generator,
-                 total_steps: int, dt: float) -> dict | None:
+def _draw_hazard(
+    kind: str,
+    config: ScenarioConfig,
+    hazard: HazardConfig,
+    road_map: RoadMap,
+    raster: RasterMap,
+    sizes: np.ndarray,
+    rng: np.random.Generator,
+    total_steps: int,
+    dt: float,
+) -> dict | None:
     """One hazard draw: route, ordinary agents, the hazard agent (actor 0), the joint run and
     its checks (`hazard_score`); None when the hazard does not fit or the safety pass would
     remove the hazard agent."""
@@ -292,24 +344,52 @@ def _draw_hazard(kind: str, config: ScenarioConfig, hazard: HazardConfig, road_m
     ego_v0 = limit * rng.uniform(*config.ego_speed_factor)
     ego_init_v = ego_v0 * rng.uniform(*hazard.initial_speed_factor)
     agents = ordinary_agents(config, road_map, spawn, sizes, rng)
-    route_s0 = float(road_map.project_to_lanes(road_map.spawn_points[spawn:spawn + 1, :2],
-                                               [ego_lane])[1][0])
+    route_s0 = float(
+        road_map.project_to_lanes(road_map.spawn_points[spawn : spawn + 1, :2], [ego_lane])[1][0]
+    )
     front = route_s0 + veh.box_offset_m + 0.5 * veh.length_m
-    h = place_hazard(kind, road_map, chain, route, front, ego_v0, ego_init_v, veh.width_m,
-                     sizes[0], config.idm.comfort_decel_mps2, rng, hazard)
+    h = place_hazard(
+        kind,
+        road_map,
+        chain,
+        route,
+        front,
+        ego_v0,
+        ego_init_v,
+        veh.width_m,
+        sizes[0],
+        config.idm.comfort_decel_mps2,
+        rng,
+        hazard,
+    )
     if h is None:
         return None
     # The hazard agent is actor 0; ordinary agents that would shield it are left out.
-    starts = np.array([_path_point(p, s) for p, s in zip(agents.paths, agents.s0,
-                                                          strict=True)]).reshape(-1, 2)
+    starts = np.array(
+        [_path_point(p, s) for p, s in zip(agents.paths, agents.s0, strict=True)]
+    ).reshape(-1, 2)
     blocked = near_any(starts, h.keep_clear, hazard.corridor_clear_m + 2.0)
     active = [bool(a and not b) for a, b in zip(agents.active, blocked, strict=True)]
-    agents = DrawnAgents([h.path] + agents.paths[1:], [h.s0_m] + agents.s0[1:],
-                          [h.desired_speed_mps] + agents.desired_speed_mps[1:],
-                          [h.initial_speed_mps] + agents.initial_speed_mps[1:],
-                          [True] + active[1:])
-    r = settle(config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v,
-               total_steps, dt, protected=(0,))
+    agents = DrawnAgents(
+        [h.path] + agents.paths[1:],
+        [h.s0_m] + agents.s0[1:],
+        [h.desired_speed_mps] + agents.desired_speed_mps[1:],
+        [h.initial_speed_mps] + agents.initial_speed_mps[1:],
+        [True] + active[1:],
+    )
+    r = settle(
+        config,
+        raster,
+        sizes,
+        agents,
+        route,
+        route_s0,
+        ego_v0,
+        ego_init_v,
+        total_steps,
+        dt,
+        protected=(0,),
+    )
     if r is None:
         return None
     # A constant-velocity driver (its initial speed, along the route) against the log and
@@ -318,13 +398,21 @@ def _draw_hazard(kind: str, config: ScenarioConfig, hazard: HazardConfig, road_m
     s_cv = r['s'].copy()
     s_cv[:, -1] = route_s0 + ego_init_v * dt * np.arange(s_cv.shape[0])
     cv_log = _hits_before_goal(r['paths'], s_cv, r['valid'], horizon, r['goal_s'])
-    s_re, _, valid_re = simulate_joint(r['paths'], r['s0'], r['v_init'], r['active'], horizon,
-                                       config.idm, dt, config.expert_max_decel_mps2,
-                                       config.expert_max_jerk_mps3, ego_speed_mps=ego_init_v)
+    s_re, _, valid_re = simulate_joint(
+        r['paths'],
+        r['s0'],
+        r['v_init'],
+        r['active'],
+        horizon,
+        config.idm,
+        dt,
+        config.expert_max_decel_mps2,
+        config.expert_max_jerk_mps3,
+        ego_speed_mps=ego_init_v,
+    )
     cv_reactive = _hits_before_goal(r['paths'], s_re, valid_re, horizon, r['goal_s'])
     past = r['goal_s'] > h.route_s_m
-    r['hazard_score'] = (int(r['off_road_steps'] == 0) + int(past) + int(cv_log)
-                         + int(cv_reactive))
+    r['hazard_score'] = int(r['off_road_steps'] == 0) + int(past) + int(cv_log) + int(cv_reactive)
     return r
 
 
@@ -333,14 +421,18 @@ def _path_point(path: np.ndarray, s_m: float) -> np.ndarray:  # [2]
     return np.array([np.interp(s_m, s, path[:, 0]), np.interp(s_m, s, path[:, 1])])
 
 
-def _hits_before_goal(paths: Paths, s: np.ndarray,  # [T + 1, N]
-                      valid: np.ndarray,  # [T + 1, N]
-                      horizon: int, goal_s_m: float) -> bool:
+def _hits_before_goal(
+    paths: Paths,
+    s: np.ndarray,  # [T + 1, N]
+    valid: np.ndarray,  # [T + 1, N]
+    horizon: int,
+    goal_s_m: float,
+) -> bool:
     """Does the ego (last row) touch agent 0 before it reaches the goal, within horizon?"""
     hits = contacts(paths, s, valid, horizon, 0.0)[:, 0]  # [horizon]
     done = np.flatnonzero(s[:horizon, -1] >= goal_s_m)
     end = int(done[0]) if done.size else horizon
-    return bool(hits[:end + 1].any())
+    return bool(hits[: end + 1].any())
 
 
 @functools.lru_cache(maxsize=64)
@@ -349,11 +441,20 @@ def cached_scenario(seed: int, config: ScenarioConfig = _DEFAULT_CONFIG) -> Scen
     return make_scenario(seed, config)
 
 
-def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMap,
-          sizes: np.ndarray, rng: np.random.Generator, total_steps: int, dt: float) -> dict:
+def _draw(
+    seed: int,
+    config: ScenarioConfig,
+    road_map: RoadMap,
+    raster: RasterMap,
+    sizes: np.ndarray,
+    rng: np.random.Generator,
+    total_steps: int,
+    dt: float,
+) -> dict:
     # Ego spawn and route.
-    spawn = pick_ego_spawn(road_map, rng, ahead_m=60.0, behind_m=20.0,
-                           approach_junction=bool(rng.random() < 0.6))
+    spawn = pick_ego_spawn(
+        road_map, rng, ahead_m=60.0, behind_m=20.0, approach_junction=bool(rng.random() < 0.6)
+    )
     ego_lane = int(road_map.spawn_lane_ids[spawn])
     ego_s = float(road_map.spawn_s_m[spawn])
     chain = lane_chain(road_map, ego_lane, ego_s + config.min_route_ahead_m, rng)
@@ -362,12 +463,12 @@ def _draw(seed: int, config: ScenarioConfig, road_map: RoadMap, raster: RasterMa
     ego_v0 = limit * rng.uniform(*config.ego_speed_factor)
     ego_init_v = ego_v0 * rng.uniform(*config.initial_speed_factor)
     agents = ordinary_agents(config, road_map, spawn, sizes, rng)
-    route_s0 = float(road_map.project_to_lanes(road_map.spawn_points[spawn:spawn + 1, :2],
-                                               [ego_lane])[1][0])
+    route_s0 = float(
+        road_map.project_to_lanes(road_map.spawn_points[spawn : spawn + 1, :2], [ego_lane])[1][0]
+    )
     # The route starts at the start of the ego lane, so its arc length is the lane's.
-    result = settle(config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v,
-                    total_steps, dt)
+    result = settle(
+        config, raster, sizes, agents, route, route_s0, ego_v0, ego_init_v, total_steps, dt
+    )
     assert result is not None  # nothing is protected from the safety pass
     return result
-
-

@@ -17,8 +17,12 @@ from gsdrive_sim.core.dynamics import VehicleParams
 from gsdrive_sim.core.hazard import HAZARD_SPLITS
 from gsdrive_sim.core.procedural import StreetConfig
 
-SPLITS: dict[str, tuple[int, int]] = {'train': (0, 600), 'val': (20_000, 20_200),
-                                      'test': (10_000, 10_200), **HAZARD_SPLITS}
+SPLITS: dict[str, tuple[int, int]] = {
+    'train': (0, 600),
+    'val': (20_000, 20_200),
+    'test': (10_000, 10_200),
+    **HAZARD_SPLITS,
+}
 
 
 def split_seeds(split: str) -> range:

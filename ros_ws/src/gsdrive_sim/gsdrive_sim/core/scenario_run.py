@@ -36,10 +36,18 @@ from gsdrive_sim.core.scenario_config import ScenarioConfig
 _SAFETY_SUBSTEPS = 5
 
 
-def simulate_joint(paths: Paths, s0: np.ndarray, v0: np.ndarray, active: np.ndarray, steps: int,
-                   idm: IdmParams, dt_s: float, ego_decel_mps2: float, ego_jerk_mps3: float,
-                   ego_speed_mps: float | None = None,
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def simulate_joint(
+    paths: Paths,
+    s0: np.ndarray,
+    v0: np.ndarray,
+    active: np.ndarray,
+    steps: int,
+    idm: IdmParams,
+    dt_s: float,
+    ego_decel_mps2: float,
+    ego_jerk_mps3: float,
+    ego_speed_mps: float | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Everyone on their paths for `steps` steps: s, speed [steps + 1, N], valid.
 
     The last row is the expert: its IDM acceleration over each step is clamped to
@@ -87,8 +95,7 @@ def simulate_joint(paths: Paths, s0: np.ndarray, v0: np.ndarray, active: np.ndar
         out_s.append(s[0])
         out_v.append(v[0])
         out_ok.append(valid[0])
-    return (torch.stack(out_s).numpy(), torch.stack(out_v).numpy(),
-            torch.stack(out_ok).numpy())
+    return (torch.stack(out_s).numpy(), torch.stack(out_v).numpy(), torch.stack(out_ok).numpy())
 
 
 class DrawnAgents(NamedTuple):
@@ -101,8 +108,13 @@ class DrawnAgents(NamedTuple):
     active: list[bool]
 
 
-def ordinary_agents(config: ScenarioConfig, road_map: RoadMap, spawn: int, sizes: np.ndarray,
-                    rng: np.random.Generator) -> DrawnAgents:
+def ordinary_agents(
+    config: ScenarioConfig,
+    road_map: RoadMap,
+    spawn: int,
+    sizes: np.ndarray,
+    rng: np.random.Generator,
+) -> DrawnAgents:
     """The street's actors on free spawn points, each on its lanes (some change lanes)."""
     n_agents = sizes.shape[0]
     poses = place_actors(road_map, spawn, sizes, rng, min_gap_m=3.0, ego_clearance_m=9.0)
@@ -124,11 +136,13 @@ def ordinary_agents(config: ScenarioConfig, road_map: RoadMap, spawn: int, sizes
         neighbours = [k for k in (ln.left_id, ln.right_id) if k >= 0]
         s_start = s_lane + float(rng.uniform(8.0, 40.0))
         s_len = float(rng.uniform(30.0, 45.0))
-        if (neighbours and rng.random() < config.lane_change_prob
-                and s_start + s_len < ln.length_m - 5.0):
+        if (
+            neighbours
+            and rng.random() < config.lane_change_prob
+            and s_start + s_len < ln.length_m - 5.0
+        ):
             target = neighbours[int(rng.integers(len(neighbours)))]
-            path = lane_change_path(road_map, lane, target, s_start, s_len, rng,
-                                    s_lane + 250.0)
+            path = lane_change_path(road_map, lane, target, s_start, s_len, rng, s_lane + 250.0)
         else:
             path = chain_polyline(road_map, lane_chain(road_map, lane, s_lane + 250.0, rng))
         agent_paths.append(path)
@@ -140,9 +154,13 @@ def ordinary_agents(config: ScenarioConfig, road_map: RoadMap, spawn: int, sizes
     return DrawnAgents(agent_paths, agent_s0, agent_v0, agent_v_init, active)
 
 
-def contacts(paths: Paths, s: np.ndarray,  # [T + 1, N] arc lengths, the ego last
-             valid: np.ndarray,  # [T + 1, N] bool
-             horizon: int, clearance_m: float) -> np.ndarray:  # [horizon, N - 1] bool
+def contacts(
+    paths: Paths,
+    s: np.ndarray,  # [T + 1, N] arc lengths, the ego last
+    valid: np.ndarray,  # [T + 1, N] bool
+    horizon: int,
+    clearance_m: float,
+) -> np.ndarray:  # [horizon, N - 1] bool
     """Which agents the ego's box (grown by clearance_m on every side) touches at each of
     the first `horizon` steps.
 
@@ -158,17 +176,28 @@ def contacts(paths: Paths, s: np.ndarray,  # [T + 1, N] arc lengths, the ego las
     ego_box = sub[:, -1].clone()
     ego_box[:, 2:4] += 2.0 * clearance_m
     ok_sub = torch.as_tensor(valid[:horizon, :-1])
-    ok_sub = torch.cat([(ok_sub[:-1] & ok_sub[1:]).repeat_interleave(_SAFETY_SUBSTEPS, 0),
-                        ok_sub[-1:]])
+    ok_sub = torch.cat(
+        [(ok_sub[:-1] & ok_sub[1:]).repeat_interleave(_SAFETY_SUBSTEPS, 0), ok_sub[-1:]]
+    )
     hits_sub = (boxes_overlap(ego_box[:, None], sub[:, :-1]) & ok_sub).numpy()
     hits = np.zeros((horizon, n_agents), dtype=bool)  # [horizon, A]: by step
     np.logical_or.at(hits, np.arange(hits_sub.shape[0]) // _SAFETY_SUBSTEPS, hits_sub)
     return hits
 
 
-def settle(config: ScenarioConfig, raster: RasterMap, sizes: np.ndarray, agents: DrawnAgents,
-           route: np.ndarray, route_s0: float, ego_v0: float, ego_init_v: float,
-           total_steps: int, dt: float, protected: tuple[int, ...] = ()) -> dict | None:
+def settle(
+    config: ScenarioConfig,
+    raster: RasterMap,
+    sizes: np.ndarray,
+    agents: DrawnAgents,
+    route: np.ndarray,
+    route_s0: float,
+    ego_v0: float,
+    ego_init_v: float,
+    total_steps: int,
+    dt: float,
+    protected: tuple[int, ...] = (),
+) -> dict | None:
     """The joint IDM run, the safety pass (None if it would remove a protected agent), the
     expert log, its goal and the off-road check."""
     veh = config.vehicle
@@ -186,17 +215,25 @@ def settle(config: ScenarioConfig, raster: RasterMap, sizes: np.ndarray, agents:
     clear = config.expert_clearance_m
     route_len = float(paths.length_m[-1])
     while True:
-        s, v, valid = simulate_joint(paths, s0, v_init, active, total_steps, config.idm, dt,
-                                     config.expert_max_decel_mps2, config.expert_max_jerk_mps3)
+        s, v, valid = simulate_joint(
+            paths,
+            s0,
+            v_init,
+            active,
+            total_steps,
+            config.idm,
+            dt,
+            config.expert_max_decel_mps2,
+            config.expert_max_jerk_mps3,
+        )
         reach = np.flatnonzero(s[:, -1] >= route_len - 15.0 - veh.box_offset_m)
-        expert_steps = max(1, int(min(config.max_expert_steps,
-                                      reach[0] if reach.size else 10 ** 9)))
+        expert_steps = max(1, int(min(config.max_expert_steps, reach[0] if reach.size else 10**9)))
         horizon = expert_steps + config.time_limit_slack_steps + 1
         boxes = path_boxes(paths, torch.as_tensor(s)).numpy()  # [T + 1, N, 5]
         hits = contacts(paths, s, valid, horizon, clear)
         if not hits.any():
             break
-        first = np.where(hits.any(0), hits.argmax(0), 10 ** 9)  # earliest contact
+        first = np.where(hits.any(0), hits.argmax(0), 10**9)  # earliest contact
         worst = int(first.argmin())
         if worst in protected:
             return None
@@ -206,7 +243,7 @@ def settle(config: ScenarioConfig, raster: RasterMap, sizes: np.ndarray, agents:
     e_s = s[:, -1]
     xy, yaw = path_pose(paths, torch.as_tensor(s).T[None])  # [1, N, T + 1, ...]
     xy, yaw = xy[0].transpose(0, 1).numpy(), yaw[0].T.numpy()  # [T + 1, N, 2], [T + 1, N]
-    off = raster.off_road(torch.as_tensor(boxes[:expert_steps + 1, -1])).numpy()
+    off = raster.off_road(torch.as_tensor(boxes[: expert_steps + 1, -1])).numpy()
     # Curves tighter than the steering allows (with a margin) count as leaving the road.
     kappa_max = 0.8 * math.tan(veh.max_steer_rad) / veh.wheelbase_m
     route_kappa = polyline_curvature(np.asarray(route))
@@ -218,15 +255,26 @@ def settle(config: ScenarioConfig, raster: RasterMap, sizes: np.ndarray, agents:
     pose[~valid[:, :-1]] = (1e6, 0.0, 0.0)
     kappa0 = signed_curvature(np.asarray(route), route_s0)
     return {
-        'agent_paths': agent_paths, 'agent_v0': np.array(agents.desired_speed_mps), 's': s,
-        'v': v, 'valid': valid, 'pose': pose,
+        'agent_paths': agent_paths,
+        'agent_v0': np.array(agents.desired_speed_mps),
+        's': s,
+        'v': v,
+        'valid': valid,
+        'pose': pose,
         'ego_log': np.concatenate([xy[:, -1], yaw[:, -1:], v[:, -1:]], axis=1),
-        'steer0': float(np.clip(math.atan(veh.wheelbase_m * kappa0), -veh.max_steer_rad,
-                                veh.max_steer_rad)),
-        'ego_v0': ego_v0, 'route': route, 'goal_s': float(e_s[expert_steps]) - 0.5,
-        'expert_steps': expert_steps, 'removed': removed,
+        'steer0': float(
+            np.clip(math.atan(veh.wheelbase_m * kappa0), -veh.max_steer_rad, veh.max_steer_rad)
+        ),
+        'ego_v0': ego_v0,
+        'route': route,
+        'goal_s': float(e_s[expert_steps]) - 0.5,
+        'expert_steps': expert_steps,
+        'removed': removed,
         'off_road_steps': int(off.sum()),
-        'paths': paths, 's0': s0, 'v_init': v_init, 'active': active,
+        'paths': paths,
+        's0': s0,
+        'v_init': v_init,
+        'active': active,
     }
 
 

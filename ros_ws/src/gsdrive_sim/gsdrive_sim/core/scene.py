@@ -31,9 +31,9 @@ uncompressed numpy zip archive (or compressed, `np.load` reads both) with these 
 attributes of `Lane.to_json`], "obstacle_categories": [str], "raster_resolution_m": float},
 "metadata": {free JSON: seed, layout, builder config, ...}}.
 
-The static part can also go to and from the common 3DGS `.ply` layout (`save_ply`,
-`load_ply`: x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2 rot_0..3, float32,
-binary little endian), which 3DGS viewers read.
+The static part can also go to and from the common 3DGS `.ply` layout (`scene_ply.save_ply`,
+`load_ply`, re-exported here: x y z nx ny nz f_dc_0..2 f_rest_* opacity scale_0..2 rot_0..3,
+float32, binary little endian), which 3DGS viewers read.
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ from gsdrive_msgs_py.core.geometry_torch import (  # noqa: F401 (re-exported)
 )
 from gsdrive_sim.core.gaussians import GaussianSet, num_sh_coeffs, sh_basis, sh_degree_of
 from gsdrive_sim.core.road_map import OBSTACLE_COLUMNS, Lane, RoadMap
+from gsdrive_sim.core.scene_ply import load_ply, save_ply  # noqa: F401 (re-exported)
 
 logger = logging.getLogger(__name__)
 
@@ -81,8 +82,9 @@ class ActorNode:
     def __post_init__(self) -> None:
         size = tuple(float(v) for v in self.size)
         if len(size) != 3 or not all(math.isfinite(v) and v > 0 for v in size):
-            raise ValueError(f'actor {self.actor_id!r}: size must be 3 positive floats, '
-                             f'got {self.size}')
+            raise ValueError(
+                f'actor {self.actor_id!r}: size must be 3 positive floats, got {self.size}'
+            )
         object.__setattr__(self, 'size', size)
 
 
@@ -110,11 +112,15 @@ class GaussianScene:
             raise ValueError(f'actor ids must be unique, got {ids}')
         for a in self.actors:
             if a.gaussians.sh.shape[1] != self.background.sh.shape[1]:
-                raise ValueError(f'actor {a.actor_id!r} has SH degree {a.gaussians.sh_degree}, '
-                                 f'background has {self.background.sh_degree}')
+                raise ValueError(
+                    f'actor {a.actor_id!r} has SH degree {a.gaussians.sh_degree}, '
+                    f'background has {self.background.sh_degree}'
+                )
             if a.gaussians.device != self.background.device:
-                raise ValueError(f'actor {a.actor_id!r} lives on {a.gaussians.device}, '
-                                 f'background on {self.background.device}')
+                raise ValueError(
+                    f'actor {a.actor_id!r} lives on {a.gaussians.device}, '
+                    f'background on {self.background.device}'
+                )
         try:
             json.dumps(self.metadata)
         except TypeError as exc:
@@ -133,8 +139,9 @@ class GaussianScene:
         return len(self.background) + sum(len(a.gaussians) for a in self.actors)
 
     def to(self, device: torch.device | str) -> GaussianScene:
-        actors = tuple(ActorNode(a.actor_id, a.category, a.size, a.gaussians.to(device))
-                       for a in self.actors)
+        actors = tuple(
+            ActorNode(a.actor_id, a.category, a.size, a.gaussians.to(device)) for a in self.actors
+        )
         return GaussianScene(self.background.to(device), actors, self.road_map, self.metadata)
 
     def with_actors(self, actors: tuple[ActorNode, ...] | list[ActorNode]) -> GaussianScene:
@@ -156,8 +163,9 @@ class GaussianScene:
                 self._cache['table'] = (None, torch.zeros(0, dtype=torch.long))
         return self._cache['table']
 
-    def compose(self, actor_poses: torch.Tensor | None = None,
-                visible: torch.Tensor | None = None) -> GaussianSet:
+    def compose(
+        self, actor_poses: torch.Tensor | None = None, visible: torch.Tensor | None = None
+    ) -> GaussianSet:
         """All Gaussians in the world frame for one set of actor poses.
 
         Means are rotated and translated, quaternions pre-multiplied by the pose rotation and,
@@ -175,8 +183,9 @@ class GaussianScene:
         n_act = len(self.actors)
         if n_act == 0 or (visible is not None and not bool(visible.any())):
             if actor_poses is not None and actor_poses.shape[0] != n_act:
-                raise ValueError(f'actor_poses has {actor_poses.shape[0]} rows, scene has '
-                                 f'{n_act} actors')
+                raise ValueError(
+                    f'actor_poses has {actor_poses.shape[0]} rows, scene has {n_act} actors'
+                )
             return self.background
         if actor_poses is None:
             raise ValueError(f'the scene has {n_act} actors: actor_poses is required')
@@ -186,8 +195,10 @@ class GaussianScene:
         if visible is not None:
             visible = torch.as_tensor(visible, device=self.device)
             if tuple(visible.shape) != (n_act,) or visible.dtype != torch.bool:
-                raise ValueError(f'visible must be a [{n_act}] bool tensor, got '
-                                 f'{visible.dtype} {list(visible.shape)}')
+                raise ValueError(
+                    f'visible must be a [{n_act}] bool tensor, got '
+                    f'{visible.dtype} {list(visible.shape)}'
+                )
             keep = visible[index]
             table = GaussianSet(*(t[keep] for t in table.tensors()))
             index = index[keep]
@@ -226,10 +237,12 @@ def poses_to_matrices(poses: torch.Tensor, n: int | None = None) -> torch.Tensor
         x, y, z, yaw = poses.unbind(-1)
         c, s = torch.cos(yaw), torch.sin(yaw)
         zero, one = torch.zeros_like(yaw), torch.ones_like(yaw)
-        return torch.stack([c, -s, zero, x, s, c, zero, y, zero, zero, one, z,
-                            zero, zero, zero, one], dim=-1).reshape(-1, 4, 4)
-    raise ValueError(f'actor_poses must be [A, 4, 4] or [A, 4] (x, y, z, yaw), got '
-                     f'{list(poses.shape)}')
+        return torch.stack(
+            [c, -s, zero, x, s, c, zero, y, zero, zero, one, z, zero, zero, zero, one], dim=-1
+        ).reshape(-1, 4, 4)
+    raise ValueError(
+        f'actor_poses must be [A, 4, 4] or [A, 4] (x, y, z, yaw), got {list(poses.shape)}'
+    )
 
 
 def _fibonacci_dirs(m: int) -> torch.Tensor:  # [m, 3] float64
@@ -268,14 +281,20 @@ def save_scene(path: str | Path, scene: GaussianScene, compressed: bool = False)
     else:
         s = scene.background.sh.shape[1]
         dt = scene.background.means.detach().cpu().numpy().dtype
-        tensors = [np.zeros((0, 3), dt), np.zeros((0, 3), dt), np.zeros((0, 4), dt),
-                   np.zeros((0,), dt), np.zeros((0, s, 3), dt)]
+        tensors = [
+            np.zeros((0, 3), dt),
+            np.zeros((0, 3), dt),
+            np.zeros((0, 4), dt),
+            np.zeros((0,), dt),
+            np.zeros((0, s, 3), dt),
+        ]
     for name, a in zip(_FIELDS, tensors, strict=True):
         arrays[f'actors.{name}'] = a
     counts = [len(a.gaussians) for a in scene.actors]
     arrays['actors.offsets'] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    arrays['actors.sizes'] = np.array([a.size for a in scene.actors],
-                                      dtype=np.float64).reshape(-1, 3)
+    arrays['actors.sizes'] = np.array([a.size for a in scene.actors], dtype=np.float64).reshape(
+        -1, 3
+    )
     map_meta = None
     if scene.road_map is not None:
         m = scene.road_map
@@ -290,13 +309,19 @@ def save_scene(path: str | Path, scene: GaussianScene, compressed: bool = False)
         arrays['map.spawn_points'] = np.asarray(m.spawn_points)
         arrays['map.spawn_lane_ids'] = np.asarray(m.spawn_lane_ids)
         arrays['map.spawn_s'] = np.asarray(m.spawn_s_m)
-        map_meta = {'lanes': [ln.to_json() for ln in m.lanes],
-                    'obstacle_categories': list(m.obstacle_categories),
-                    'raster_resolution_m': m.raster_resolution_m}
-    meta = {'format': SCENE_FORMAT, 'version': SCENE_VERSION,
-            'sh_degree': scene.background.sh_degree,
-            'actors': [{'id': a.actor_id, 'category': a.category} for a in scene.actors],
-            'map': map_meta, 'metadata': scene.metadata}
+        map_meta = {
+            'lanes': [ln.to_json() for ln in m.lanes],
+            'obstacle_categories': list(m.obstacle_categories),
+            'raster_resolution_m': m.raster_resolution_m,
+        }
+    meta = {
+        'format': SCENE_FORMAT,
+        'version': SCENE_VERSION,
+        'sh_degree': scene.background.sh_degree,
+        'actors': [{'id': a.actor_id, 'category': a.category} for a in scene.actors],
+        'map': map_meta,
+        'metadata': scene.metadata,
+    }
     arrays['meta'] = np.frombuffer(json.dumps(meta).encode('utf-8'), dtype=np.uint8)
     with path.open('wb') as f:
         (np.savez_compressed if compressed else np.savez)(f, **arrays)
@@ -326,8 +351,9 @@ class _Reader:
         ok_kind = {'f': a.dtype.kind == 'f', 'i': a.dtype.kind in 'iu', 'u1': a.dtype == np.uint8}
         if not ok_kind[kind]:
             raise self.fail(f'array {key!r} has dtype {a.dtype}')
-        if a.ndim != len(shape) or any(s is not None and s != d
-                                       for s, d in zip(shape, a.shape, strict=True)):
+        if a.ndim != len(shape) or any(
+            s is not None and s != d for s, d in zip(shape, a.shape, strict=True)
+        ):
             want = ['*' if s is None else s for s in shape]
             raise self.fail(f'array {key!r} has shape {list(a.shape)}, expected {want}')
         if kind == 'f' and not np.isfinite(a).all():
@@ -343,14 +369,16 @@ class _Reader:
     def gaussians(self, prefix: str, s: int, device: torch.device | str) -> GaussianSet:
         means = self.get(f'{prefix}.means', (None, 3), 'f')
         n = means.shape[0]
-        parts = [means, self.get(f'{prefix}.log_scales', (n, 3), 'f'),
-                 self.get(f'{prefix}.quats', (n, 4), 'f'),
-                 self.get(f'{prefix}.opacity_logits', (n,), 'f'),
-                 self.get(f'{prefix}.sh', (n, s, 3), 'f')]
+        parts = [
+            means,
+            self.get(f'{prefix}.log_scales', (n, 3), 'f'),
+            self.get(f'{prefix}.quats', (n, 4), 'f'),
+            self.get(f'{prefix}.opacity_logits', (n,), 'f'),
+            self.get(f'{prefix}.sh', (n, s, 3), 'f'),
+        ]
         if len({p.dtype for p in parts}) != 1:
             raise self.fail(f'{prefix} arrays mix dtypes {[str(p.dtype) for p in parts]}')
-        return GaussianSet(*(torch.from_numpy(np.ascontiguousarray(p)).to(device)
-                             for p in parts))
+        return GaussianSet(*(torch.from_numpy(np.ascontiguousarray(p)).to(device) for p in parts))
 
 
 ZIP_MAGIC = b'PK\x03\x04'  # every .npz (a zip archive) starts with it
@@ -372,15 +400,18 @@ def load_scene(path: str | Path, device: torch.device | str = 'cpu') -> Gaussian
     except OSError as exc:
         raise ValueError(f'scene file {path} cannot be read: {exc}') from exc
     if head != ZIP_MAGIC:  # before numpy, whose message for a text file is about pickles
-        raise ValueError(f'{path} is not a GSDrive scene file (a .npz archive written by '
-                         f'save_scene; it starts with {head!r})')
+        raise ValueError(
+            f'{path} is not a GSDrive scene file (a .npz archive written by '
+            f'save_scene; it starts with {head!r})'
+        )
     try:
         data = np.load(path, allow_pickle=False)
     except FileNotFoundError as exc:
         raise ValueError(f'scene file {path} does not exist') from exc
     except (OSError, EOFError, ValueError, zipfile.BadZipFile) as exc:
-        raise ValueError(f'scene file {path} is not a readable .npz archive '
-                         f'(truncated or corrupt?): {exc}') from exc
+        raise ValueError(
+            f'scene file {path} is not a readable .npz archive (truncated or corrupt?): {exc}'
+        ) from exc
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise ValueError(f'scene file {path} holds a single array, not a scene archive')
     with data:
@@ -389,8 +420,10 @@ def load_scene(path: str | Path, device: torch.device | str = 'cpu') -> Gaussian
 
 def _read_scene(r: _Reader, device: torch.device | str) -> GaussianScene:
     if 'meta' not in r.data.files:
-        raise ValueError(f'{r.path} is not a GSDrive scene file (an .npz archive with no '
-                         f"'meta' array; it holds {sorted(r.data.files)[:5]})")
+        raise ValueError(
+            f'{r.path} is not a GSDrive scene file (an .npz archive with no '
+            f"'meta' array; it holds {sorted(r.data.files)[:5]})"
+        )
     raw = r.get('meta', (None,), 'u1')
     try:
         meta = json.loads(raw.tobytes().decode('utf-8'))
@@ -443,109 +476,36 @@ def _read_map(r: _Reader, map_meta: dict) -> RoadMap:
         if len(lane_meta) != l_off.shape[0] - 1:
             raise ValueError(f'{len(lane_meta)} lanes in meta, {l_off.shape[0] - 1} in arrays')
         lanes = tuple(
-            Lane(int(m['lane_id']), int(m['road_id']), lane_pts[l_off[i]:l_off[i + 1]],
-                 float(m['width_m']), int(m['left_id']), int(m['right_id']),
-                 tuple(m['successors']), tuple(m['predecessors']), bool(m['in_junction']),
-                 float(m['speed_limit_mps']))
-            for i, m in enumerate(lane_meta))
+            Lane(
+                int(m['lane_id']),
+                int(m['road_id']),
+                lane_pts[l_off[i] : l_off[i + 1]],
+                float(m['width_m']),
+                int(m['left_id']),
+                int(m['right_id']),
+                tuple(m['successors']),
+                tuple(m['predecessors']),
+                bool(m['in_junction']),
+                float(m['speed_limit_mps']),
+            )
+            for i, m in enumerate(lane_meta)
+        )
         obstacles = r.get('map.obstacles', (len(categories), len(OBSTACLE_COLUMNS)), 'f')
         spawn = r.get('map.spawn_points', (None, 3), 'f')
         n_sp = spawn.shape[0]
-        return RoadMap(tuple(pts[p_off[i]:p_off[i + 1]] for i in range(len(p_off) - 1)),
-                       lanes, obstacles, categories, spawn,
-                       r.get('map.spawn_lane_ids', (n_sp,), 'i'),
-                       r.get('map.spawn_s', (n_sp,), 'f'), resolution)
+        return RoadMap(
+            tuple(pts[p_off[i] : p_off[i + 1]] for i in range(len(p_off) - 1)),
+            lanes,
+            obstacles,
+            categories,
+            spawn,
+            r.get('map.spawn_lane_ids', (n_sp,), 'i'),
+            r.get('map.spawn_s', (n_sp,), 'f'),
+            resolution,
+        )
     except (KeyError, TypeError) as exc:
         raise r.fail(f'malformed map meta ({type(exc).__name__}: {exc})') from exc
     except ValueError as exc:
         if str(exc).startswith('scene file'):
             raise
         raise r.fail(f'bad road map ({exc})') from exc
-
-
-# --- the common 3DGS .ply layout (static Gaussians only) -----------------------------------
-
-
-def _ply_names(s: int) -> list[str]:
-    return (['x', 'y', 'z', 'nx', 'ny', 'nz'] + [f'f_dc_{i}' for i in range(3)]
-            + [f'f_rest_{i}' for i in range(3 * (s - 1))] + ['opacity']
-            + [f'scale_{i}' for i in range(3)] + [f'rot_{i}' for i in range(4)])
-
-
-def save_ply(path: str | Path, gaussians: GaussianSet) -> None:
-    """Write Gaussians in the 3DGS `.ply` layout (f_rest channel-major, as 3DGS does)."""
-    g = gaussians.detach().to('cpu')
-    n, s = len(g), g.sh.shape[1]
-    names = _ply_names(s)
-    rest = g.sh[:, 1:].transpose(1, 2).reshape(n, -1)  # [N, 3 * (S - 1)], channel-major
-    cols = torch.cat([g.means, torch.zeros(n, 3), g.sh[:, 0], rest, g.opacity_logits[:, None],
-                      g.log_scales, g.quats], dim=1).to(torch.float32).numpy()
-    header = ['ply', 'format binary_little_endian 1.0', f'element vertex {n}']
-    header += [f'property float {name}' for name in names] + ['end_header']
-    with Path(path).open('wb') as f:
-        f.write(('\n'.join(header) + '\n').encode('ascii'))
-        f.write(np.ascontiguousarray(cols, dtype='<f4').tobytes())
-
-
-def load_ply(path: str | Path, device: torch.device | str = 'cpu') -> GaussianSet:
-    """Read Gaussians from a 3DGS `.ply` (binary little endian, float properties).
-
-    Raises:
-        ValueError: naming the file, for a missing file, a bad header, missing properties or
-            a truncated body.
-    """
-    path = Path(path)
-    try:
-        blob = path.read_bytes()
-    except OSError as exc:
-        raise ValueError(f'ply file {path} is unreadable: {exc}') from exc
-    end = blob.find(b'end_header\n')
-    if not blob.startswith(b'ply\n') or end < 0:
-        raise ValueError(f'ply file {path}: no "ply ... end_header" header')
-    lines = blob[:end].decode('ascii', errors='replace').splitlines()
-    if 'format binary_little_endian 1.0' not in lines:
-        raise ValueError(f'ply file {path}: only binary_little_endian 1.0 is supported')
-    n, props, in_vertex = None, [], False
-    for line in lines:
-        parts = line.split()
-        if parts[:1] == ['element']:
-            in_vertex = parts[1:2] == ['vertex']
-            if in_vertex:
-                try:
-                    n = int(parts[2])
-                except (IndexError, ValueError) as exc:
-                    raise ValueError(f'ply file {path}: bad line {line!r}') from exc
-        elif parts[:1] == ['property'] and in_vertex:
-            if len(parts) != 3 or parts[1] != 'float':
-                raise ValueError(f'ply file {path}: unsupported property {line!r}')
-            props.append(parts[2])
-    if n is None or n < 0:
-        raise ValueError(f'ply file {path}: no vertex element')
-    n_rest = sum(p.startswith('f_rest_') for p in props)
-    if n_rest % 3:
-        raise ValueError(f'ply file {path}: {n_rest} f_rest properties is not a multiple of 3')
-    s = n_rest // 3 + 1
-    try:
-        sh_degree_of(s)
-    except ValueError as exc:
-        raise ValueError(f'ply file {path}: {exc}') from exc
-    missing = [p for p in _ply_names(s) if p not in props and p not in ('nx', 'ny', 'nz')]
-    if missing:
-        raise ValueError(f'ply file {path}: missing properties {missing}')
-    body = blob[end + len(b'end_header\n'):]
-    need = n * len(props) * 4
-    if len(body) < need:
-        raise ValueError(f'ply file {path} is truncated: {len(body)} of {need} body bytes')
-    table = np.frombuffer(body[:need], dtype='<f4').reshape(n, len(props))
-    col = {p: i for i, p in enumerate(props)}
-
-    def take(names: list[str]) -> torch.Tensor:
-        return torch.from_numpy(table[:, [col[p] for p in names]].astype(np.float32))
-
-    rest = take([f'f_rest_{i}' for i in range(3 * (s - 1))]).reshape(n, 3, s - 1)
-    sh = torch.cat([take([f'f_dc_{i}' for i in range(3)])[:, None], rest.transpose(1, 2)], 1)
-    g = GaussianSet(take(['x', 'y', 'z']), take([f'scale_{i}' for i in range(3)]),
-                    take([f'rot_{i}' for i in range(4)]), take(['opacity'])[:, 0], sh)
-    if not all(torch.isfinite(t).all() for t in g.tensors()):
-        raise ValueError(f'ply file {path}: NaN/inf values')
-    return g.to(device)

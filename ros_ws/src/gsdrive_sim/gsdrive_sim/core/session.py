@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 MAX_PROBE_CANDIDATES = 64
 MAX_PROBE_HORIZON = 64
 # Procedural scenario seeds (the `scenario_seed` parameter's range).
-MAX_SCENARIO_SEED = 2 ** 31 - 1
+MAX_SCENARIO_SEED = 2**31 - 1
 
 
 class SimSessionError(RuntimeError):
@@ -82,12 +82,14 @@ class SimSessionConfig:
     def __post_init__(self) -> None:
         if self.max_cached_scenes < 1:
             raise ValueError(f'max_cached_scenes must be >= 1, got {self.max_cached_scenes}')
-        bad = [s for s in self.preload_scenes if not 0 <= int(s) < 2 ** 31]
+        bad = [s for s in self.preload_scenes if not 0 <= int(s) < 2**31]
         if bad:
             raise ValueError(f'preload_scenes must be procedural seeds in [0, 2^31), got {bad}')
         if len(set(self.preload_scenes)) > self.max_cached_scenes:
-            raise ValueError(f'preload_scenes names {len(set(self.preload_scenes))} scenes, '
-                             f'more than max_cached_scenes ({self.max_cached_scenes}) keeps')
+            raise ValueError(
+                f'preload_scenes names {len(set(self.preload_scenes))} scenes, '
+                f'more than max_cached_scenes ({self.max_cached_scenes}) keeps'
+            )
 
 
 _ASCII_DIGITS = re.compile(r'[0-9]+')
@@ -105,8 +107,10 @@ def parse_scene_seed(scene_id: str) -> int | None:
     if not _ASCII_DIGITS.fullmatch(scene_id):
         return None
     if len(scene_id) > 10 or int(scene_id) > MAX_SCENARIO_SEED:
-        raise SimSessionError(f'procedural scene id {_shown(scene_id)} is out of range: '
-                              f'seeds are in [0, {MAX_SCENARIO_SEED}]')
+        raise SimSessionError(
+            f'procedural scene id {_shown(scene_id)} is out of range: '
+            f'seeds are in [0, {MAX_SCENARIO_SEED}]'
+        )
     return int(scene_id)
 
 
@@ -151,8 +155,9 @@ def parse_seed_list(text: str) -> tuple[int, ...]:
             continue
         lo, sep, hi = token.partition('-')
         if not lo.isdigit() or (sep and not hi.isdigit()):
-            raise ValueError(f"bad scene seed {token!r} in {text!r}: write seeds and ranges "
-                             "such as '0-31,40'")
+            raise ValueError(
+                f"bad scene seed {token!r} in {text!r}: write seeds and ranges such as '0-31,40'"
+            )
         first, last = int(lo), int(hi) if sep else int(lo)
         if last < first:
             raise ValueError(f'bad scene range {token!r} in {text!r}: it runs backwards')
@@ -205,36 +210,40 @@ class SimSession:
                 found = path.is_file()
             except (OSError, ValueError) as exc:  # a name too long, a NUL byte
                 why = exc.strerror if isinstance(exc, OSError) else str(exc)
-                raise SimSessionError(f'scene id {_shown(source)} is neither a procedural '
-                                      f'seed nor a readable path ({why})') from exc
+                raise SimSessionError(
+                    f'scene id {_shown(source)} is neither a procedural '
+                    f'seed nor a readable path ({why})'
+                ) from exc
             if not found:
-                raise SimSessionError(f'scene file {_shown(source)} not found (a procedural '
-                                      'scene id is ASCII digits, a seed in [0, 2^31))')
+                raise SimSessionError(
+                    f'scene file {_shown(source)} not found (a procedural '
+                    'scene id is ASCII digits, a seed in [0, 2^31))'
+                )
             try:
                 scene = GaussianScene.load(path, self.device)
             except ValueError as exc:
                 raise SimSessionError(str(exc)) from exc
             if LOG_SCENARIO_KEY in scene.metadata:  # a scene reconstructed from a log
                 if scene.road_map is None:
-                    raise SimSessionError(f'scene file {path} has a log scenario but no road '
-                                          'map')
+                    raise SimSessionError(f'scene file {path} has a log scenario but no road map')
                 try:
-                    scenario = scenario_from_json(scene.metadata[LOG_SCENARIO_KEY],
-                                                  scene.road_map)
+                    scenario = scenario_from_json(scene.metadata[LOG_SCENARIO_KEY], scene.road_map)
                 except ValueError as exc:
                     raise SimSessionError(f'scene file {path}: {exc}') from exc
                 return scenario, scene, f'scene {path} (log scenario)'
             seed = scene.metadata.get('seed')
             if not isinstance(seed, int):
-                raise SimSessionError(f'scene file {path} names no procedural seed and no log '
-                                      'scenario in its metadata; its scenario cannot be drawn')
+                raise SimSessionError(
+                    f'scene file {path} names no procedural seed and no log '
+                    'scenario in its metadata; its scenario cannot be drawn'
+                )
             return cached_scenario(seed), scene, f'scene {path} (scenario {seed})'
         return cached_scenario(seed), None, f'procedural scenario {seed}'
 
     def reset(self, scene_id: str, seed: int) -> str:
         """Start an episode (scene_id: '' = configured, digits = procedural seed, or a
         scene file); returns a one-line summary."""
-        if not 0 <= int(seed) < 2 ** 63:
+        if not 0 <= int(seed) < 2**63:
             raise SimSessionError(f'seed must be in [0, 2^63), got {seed}')
         scenario, scene, what = self._scenario(scene_id)
         if scene is None and scenario.seed in self._sims:
@@ -267,10 +276,12 @@ class SimSession:
         return time.perf_counter() - t0
 
     def _simulator(self, scenario: Scenario) -> Simulator:
-        config = SimConfig(reactive_agents=self.config.reactive_agents or None,
-                           compile_probe=self.config.compile_probe,
-                           time_limit_steps=self.config.time_limit_steps or None,
-                           reward=self.config.reward)
+        config = SimConfig(
+            reactive_agents=self.config.reactive_agents or None,
+            compile_probe=self.config.compile_probe,
+            time_limit_steps=self.config.time_limit_steps or None,
+            reward=self.config.reward,
+        )
         return Simulator(scenario, config, device=self.device)
 
     def _keep(self, seed: int, sim: Simulator) -> None:
@@ -292,8 +303,7 @@ class SimSession:
         wp = np.asarray(waypoint_xy, dtype=np.float64).reshape(2)
         if not np.isfinite(wp).all():
             raise SimSessionError(f'waypoint has NaN/inf: {wp.tolist()}')
-        self.state, out = self.sim.step(self.state,
-                                        torch.tensor(wp[None], device=self.device))
+        self.state, out = self.sim.step(self.state, torch.tensor(wp[None], device=self.device))
         return step_report(out)
 
     def probe(self, trajectories_xy: np.ndarray, horizon: int, gamma: float) -> np.ndarray:
@@ -302,12 +312,16 @@ class SimSession:
         if self.done:
             raise SimSessionError('the episode has ended: nothing to probe (call reset)')
         if not (1 <= horizon <= MAX_PROBE_HORIZON) or not 0.0 < gamma <= 1.0:
-            raise SimSessionError(f'probe needs horizon in [1, {MAX_PROBE_HORIZON}] and gamma '
-                                  f'in (0, 1], got {horizon} and {gamma}')
+            raise SimSessionError(
+                f'probe needs horizon in [1, {MAX_PROBE_HORIZON}] and gamma '
+                f'in (0, 1], got {horizon} and {gamma}'
+            )
         arr = np.asarray(trajectories_xy, dtype=np.float64)
         if arr.ndim != 3 or not 1 <= arr.shape[0] <= MAX_PROBE_CANDIDATES:
-            raise SimSessionError(f'probe takes 1 to {MAX_PROBE_CANDIDATES} candidates '
-                                  f'[K, T, 2], got shape {list(arr.shape)}')
+            raise SimSessionError(
+                f'probe takes 1 to {MAX_PROBE_CANDIDATES} candidates '
+                f'[K, T, 2], got shape {list(arr.shape)}'
+            )
         traj = torch.as_tensor(arr, device=self.device)[None]
         return self.sim.probe(self.state, traj, horizon=horizon, gamma=gamma)[0].cpu().numpy()
 
@@ -341,7 +355,8 @@ class SimSession:
         if ds <= 1e-6:
             return np.zeros(2)
         wp = self.sim.lane_keeping_waypoint(
-            self.state, torch.tensor([ds], dtype=torch.float64, device=self.device))
+            self.state, torch.tensor([ds], dtype=torch.float64, device=self.device)
+        )
         return wp[0].cpu().numpy()
 
     def stamp_ns(self) -> int:
@@ -368,14 +383,20 @@ def step_report(out: StepOutput, b: int = 0) -> StepReport:
     terms = {name: float(getattr(out.terms, name)[b]) for name in out.terms._fields}
     terms['comfort'] = terms.pop('comfort_accel') + terms.pop('comfort_jerk')
     return StepReport(
-        reward=float(out.reward[b]), terminated=bool(out.terminated[b]),
-        truncated=bool(out.truncated[b]), terms=terms,
+        reward=float(out.reward[b]),
+        terminated=bool(out.terminated[b]),
+        truncated=bool(out.truncated[b]),
+        terms=terms,
         collided_dynamic=bool(info.collided_dynamic[b]),
-        collided_static=bool(info.collided_static[b]), off_road=bool(info.off_road[b]),
-        deviated=bool(info.deviated[b]), wrong_way=bool(info.wrong_way[b]),
-        route_complete=bool(info.route_complete[b]), time_limit=bool(info.time_limit[b]),
+        collided_static=bool(info.collided_static[b]),
+        off_road=bool(info.off_road[b]),
+        deviated=bool(info.deviated[b]),
+        wrong_way=bool(info.wrong_way[b]),
+        route_complete=bool(info.route_complete[b]),
+        time_limit=bool(info.time_limit[b]),
         progress_m=float(info.progress_m[b]),
         route_progress_m=float(info.route_progress_m[b]),
         lateral_offset_m=float(info.lateral_offset_m[b]),
         heading_error_rad=float(info.heading_error_rad[b]),
-        step_index=int(info.step_index[b]))
+        step_index=int(info.step_index[b]),
+    )

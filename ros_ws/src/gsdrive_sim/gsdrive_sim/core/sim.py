@@ -71,7 +71,6 @@ from gsdrive_sim.core import actions as _actions
 from gsdrive_sim.core import log_expert as _log_expert
 from gsdrive_sim.core import observe as _observe
 from gsdrive_sim.core import probe as _probe
-from gsdrive_sim.core import route as _route
 from gsdrive_sim.core import step as _step
 from gsdrive_sim.core.probe import ProbeOutput, probe_rng_key
 from gsdrive_sim.core.render import RasterConfig, RenderOutput
@@ -88,16 +87,32 @@ from gsdrive_sim.core.world import (
     build_world,
 )
 
-__all__ = ['EPISODE_EVENTS', 'PROBE_EXECUTIONS', 'ROAD_EDGE_SEARCH_M', 'ProbeOutput',
-           'SimConfig', 'SimObservation', 'Simulator', 'StepEvents', 'StepOutput',
-           'probe_rng_key']
+__all__ = [
+    'EPISODE_EVENTS',
+    'PROBE_EXECUTIONS',
+    'ROAD_EDGE_SEARCH_M',
+    'ProbeOutput',
+    'SimConfig',
+    'SimObservation',
+    'Simulator',
+    'StepEvents',
+    'StepOutput',
+    'probe_rng_key',
+]
 
 SimObservation = _observe.SimObservation
 _WORLD_FIELDS = frozenset(f.name for f in dataclasses.fields(World))
 _WORLD_READ = _WORLD_FIELDS | {'route_edges_xy', 'route_edges'}  # and its cached properties
 # The route's tensors under their old names: sim.route_d is sim.world.route_line.d.
-_ROUTE_FIELDS = {'route_xy': 'xy', 'route_a': 'a', 'route_d': 'd', 'route_len2': 'len2',
-                 'route_len': 'len', 'route_seg_s': 'seg_s', 'route_s': 's'}
+_ROUTE_FIELDS = {
+    'route_xy': 'xy',
+    'route_a': 'a',
+    'route_d': 'd',
+    'route_len2': 'len2',
+    'route_len': 'len',
+    'route_seg_s': 'seg_s',
+    'route_s': 's',
+}
 
 
 class Simulator:
@@ -109,8 +124,12 @@ class Simulator:
         device: Where every tensor lives.
     """
 
-    def __init__(self, scenario: Scenario, config: SimConfig | None = None,
-                 device: torch.device | str = 'cpu') -> None:
+    def __init__(
+        self,
+        scenario: Scenario,
+        config: SimConfig | None = None,
+        device: torch.device | str = 'cpu',
+    ) -> None:
         config = SimConfig() if config is None else config
         self.world = build_world(scenario, config, device)
         self._scene: GaussianScene | None = None
@@ -138,46 +157,33 @@ class Simulator:
         """A fresh episode per seed (B = len(seeds)), all of this scenario."""
         return _step.reset(self.world, seeds)
 
-    def step(self, state: SimState, waypoint_xy: Tensor,  # [B, 2] ego frame [m]
-             ) -> tuple[SimState, StepOutput]:
+    def step(
+        self,
+        state: SimState,
+        waypoint_xy: Tensor,  # [B, 2] ego frame [m]
+    ) -> tuple[SimState, StepOutput]:
         """Advance every batch element by one step towards its waypoint (`step.step`)."""
         return _step.step(self.world, state, waypoint_xy)
-
-    def _action_noise(self, key: Tensor, counter: Tensor) -> Tensor | float:
-        return _step.action_noise(self.world, key, counter)
-
-    def _transition(self, state: SimState, wp: Tensor,
-                    probe_steps_left: int | None = None) -> tuple[SimState, StepOutput]:
-        return _step.transition(self.world, state, wp, probe_steps_left)
 
     def done(self, state: SimState) -> Tensor:  # [B] bool
         return state.done
 
-    # --- route geometry ------------------------------------------------------------------
-
-    def _project_route(self, xy: Tensor, prev_s: Tensor) -> Tensor:  # [B, 2], [B] -> [B]
-        return self._project_route_segment(xy, prev_s)[0]
-
-    def _project_route_segment(self, xy: Tensor, prev_s: Tensor) -> tuple[Tensor, Tensor]:
-        return _route.project_route_segment(self.world.route_line, xy, prev_s,
-                                           self.config.route_window_m)
-
-    def _route_offsets(self, xy: Tensor, yaw: Tensor, route_s: Tensor,
-                       seg: Tensor) -> tuple[Tensor, Tensor]:
-        return _route.route_offsets(self.world.route_line, xy, yaw, route_s, seg)
-
-    def _route_point(self, s: Tensor) -> Tensor:  # [...] -> [..., 2] world [m]
-        return _route.route_point(self.world.route_line, s)
-
     # --- probing, actions, drivers -------------------------------------------------------
 
-    def probe(self, state: SimState, trajectories: Tensor, horizon: int, gamma: float,
-              return_actions: bool = False) -> Tensor | ProbeOutput:
+    def probe(
+        self,
+        state: SimState,
+        trajectories: Tensor,
+        horizon: int,
+        gamma: float,
+        return_actions: bool = False,
+    ) -> Tensor | ProbeOutput:
         """Discounted returns of K candidates [B, K, T, 2] (`probe.probe`)."""
         return _probe.probe(self.world, state, trajectories, horizon, gamma, return_actions)
 
-    def probe_waypoints_world(self, state: SimState, trajectories: Tensor,
-                              horizon: int) -> Tensor:  # [B, K, H, 2] world [m]
+    def probe_waypoints_world(
+        self, state: SimState, trajectories: Tensor, horizon: int
+    ) -> Tensor:  # [B, K, H, 2] world [m]
         return _probe.probe_waypoints_world(self.world, state, trajectories, horizon)
 
     def nearest_action(self, waypoint_xy: Tensor) -> Tensor:  # [N, 2] -> [N, 2] int64
@@ -230,14 +236,21 @@ class Simulator:
         _observe.check_scene(self.world, scene)
         self._scene = scene.to(self.device)
 
-    def render(self, state: SimState, rig: CameraRig, b: int = 0, backend: str = 'auto',
-               config: RasterConfig | None = None) -> RenderOutput:
+    def render(
+        self,
+        state: SimState,
+        rig: CameraRig,
+        b: int = 0,
+        backend: str = 'auto',
+        config: RasterConfig | None = None,
+    ) -> RenderOutput:
         """The rig's cameras from the ego of element b (hidden agents are not drawn)."""
         if not 0 <= b < state.batch_size:
             raise ValueError(f'batch index {b} outside batch of {state.batch_size}')
         return _observe.render(self.world, self.scene(), state, rig, b, backend, config)
 
-    def render_rgb8(self, state: SimState, rig: CameraRig, b: int = 0,
-                    backend: str = 'auto') -> np.ndarray:  # [C, H, W, 3] uint8
+    def render_rgb8(
+        self, state: SimState, rig: CameraRig, b: int = 0, backend: str = 'auto'
+    ) -> np.ndarray:  # [C, H, W, 3] uint8
         """`render`'s colour as 8-bit RGB images (what the node publishes and episodes hold)."""
         return to_rgb8(self.render(state, rig, b, backend).color)

@@ -71,11 +71,12 @@ class SnapshotStore(Generic[S]):
         if match is not None:
             episode, sequence = int(match[1]), int(match[2])
             if episode < self._episode and sequence < self._episode_first:
-                raise SnapshotError(f'snapshot token {token!r} was taken before the last '
-                                    'reset')
+                raise SnapshotError(f'snapshot token {token!r} was taken before the last reset')
             if episode == self._episode and self._episode_first <= sequence < self._issued:
-                raise SnapshotError(f'snapshot token {token!r} was evicted (store keeps the '
-                                    f'{self.capacity} newest)')
+                raise SnapshotError(
+                    f'snapshot token {token!r} was evicted (store keeps the '
+                    f'{self.capacity} newest)'
+                )
         shown = token if len(token) <= 80 else token[:80] + f'... ({len(token)} chars)'
         raise SnapshotError(f'unknown snapshot token {shown!r}')
 

@@ -52,16 +52,20 @@ def splitmix64(x: Tensor) -> Tensor:
     return z ^ _shr(z, 31)
 
 
-def rng_key_from_seed(seeds: Sequence[int] | Tensor,
-                      device: torch.device | str = 'cpu') -> Tensor:  # [B] int64
+def rng_key_from_seed(
+    seeds: Sequence[int] | Tensor, device: torch.device | str = 'cpu'
+) -> Tensor:  # [B] int64
     """RNG keys of a batch of seeds (distinct seeds give unrelated streams)."""
     s = torch.as_tensor(seeds, dtype=torch.int64, device=device).reshape(-1)
     return splitmix64(splitmix64(s) ^ _STREAM)
 
 
-def rng_uniform(key: Tensor,  # [B] int64
-                counter: Tensor,  # [B] int64
-                n: int, stream: int = 0) -> Tensor:  # [B, n] float64 in [0, 1)
+def rng_uniform(
+    key: Tensor,  # [B] int64
+    counter: Tensor,  # [B] int64
+    n: int,
+    stream: int = 0,
+) -> Tensor:  # [B, n] float64 in [0, 1)
     """n uniform draws per batch element from (key, counter, stream)."""
     idx = torch.arange(n, dtype=torch.int64, device=key.device)
     x = splitmix64(key[:, None] ^ splitmix64(counter[:, None] * _STREAM + stream))
@@ -125,8 +129,9 @@ class SimState:
             t = getattr(self, f.name)
             if not isinstance(t, Tensor) or t.ndim < 1 or t.shape[0] != b:
                 shape = list(t.shape) if isinstance(t, Tensor) else type(t).__name__
-                raise ValueError(f'SimState.{f.name} must be a tensor with batch dim {b}, '
-                                 f'got {shape}')
+                raise ValueError(
+                    f'SimState.{f.name} must be a tensor with batch dim {b}, got {shape}'
+                )
 
     @property
     def batch_size(self) -> int:
@@ -162,8 +167,9 @@ class SimState:
 
     def select(self, index: int | Sequence[int] | Tensor) -> SimState:
         """The sub-batch at `index` (an int keeps a batch dim of 1)."""
-        idx = torch.as_tensor([index] if isinstance(index, int) else index,
-                              dtype=torch.long, device=self.device)
+        idx = torch.as_tensor(
+            [index] if isinstance(index, int) else index, dtype=torch.long, device=self.device
+        )
         if idx.numel() and (idx.min() < 0 or idx.max() >= self.batch_size):
             raise ValueError(f'state index {idx.tolist()} outside batch of {self.batch_size}')
         return self.map(lambda t: t.index_select(0, idx))
@@ -174,8 +180,10 @@ class SimState:
     def equal(self, other: SimState) -> bool:
         """Bit-identical tensors (shape, dtype and values)."""
         a, b = self.tensors(), other.tensors()
-        return all(a[k].dtype == b[k].dtype and a[k].shape == b[k].shape
-                   and bool(torch.equal(a[k], b[k])) for k in a)
+        return all(
+            a[k].dtype == b[k].dtype and a[k].shape == b[k].shape and bool(torch.equal(a[k], b[k]))
+            for k in a
+        )
 
     @staticmethod
     def cat(states: Sequence[SimState]) -> SimState:

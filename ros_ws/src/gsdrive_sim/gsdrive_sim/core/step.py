@@ -33,8 +33,15 @@ _STREAM_RESET = 1
 _STREAM_ACTION = 2
 
 # The events that end an episode, in the order an outcome is named by (the first set).
-EPISODE_EVENTS = ('collided_dynamic', 'collided_static', 'off_road', 'deviated', 'wrong_way',
-                  'route_complete', 'time_limit')
+EPISODE_EVENTS = (
+    'collided_dynamic',
+    'collided_static',
+    'off_road',
+    'deviated',
+    'wrong_way',
+    'route_complete',
+    'time_limit',
+)
 
 
 class StepEvents(NamedTuple):
@@ -107,20 +114,30 @@ def reset(world: World, seeds: Sequence[int]) -> SimState:
     route_s = project_route_segment(world.route_line, xy, start_s, cfg.route_window_m)[0]
     false = torch.zeros(b, dtype=torch.bool, device=dev)
     return SimState(
-        step=torch.zeros(b, dtype=torch.int64, device=dev), ego_xy_m=xy,
-        ego_yaw_rad=yaw, ego_speed_mps=speed, ego_steer_rad=steer,
+        step=torch.zeros(b, dtype=torch.int64, device=dev),
+        ego_xy_m=xy,
+        ego_yaw_rad=yaw,
+        ego_speed_mps=speed,
+        ego_steer_rad=steer,
         ego_yaw_rate_rps=speed * torch.tan(steer) / world.vehicle.wheelbase_m,
-        ego_accel_mps2=torch.zeros(b, 2, dtype=DTYPE, device=dev), route_s_m=route_s,
+        ego_accel_mps2=torch.zeros(b, 2, dtype=DTYPE, device=dev),
+        route_s_m=route_s,
         agent_pose=world.log_pose[0].expand(b, -1, -1).clone(),
         agent_speed_mps=world.log_speed[0].expand(b, -1).clone(),
         agent_s_m=world.log_s[0].expand(b, -1).clone(),
         agent_valid=world.log_valid[0].expand(b, -1).clone(),
-        terminated=false, truncated=false.clone(), rng_key=key, rng_counter=counter + 1)
+        terminated=false,
+        truncated=false.clone(),
+        rng_key=key,
+        rng_counter=counter + 1,
+    )
 
 
-def step(world: World, state: SimState,
-         waypoint_xy: Tensor,  # [B, 2] ego frame [m]
-         ) -> tuple[SimState, StepOutput]:
+def step(
+    world: World,
+    state: SimState,
+    waypoint_xy: Tensor,  # [B, 2] ego frame [m]
+) -> tuple[SimState, StepOutput]:
     """Advance every batch element by one step towards its (noise-perturbed) waypoint.
 
     Raises:
@@ -135,8 +152,11 @@ def step(world: World, state: SimState,
     return transition(world, state, wp + action_noise(world, state.rng_key, state.rng_counter))
 
 
-def action_noise(world: World, key: Tensor, counter: Tensor,  # [N] int64 each
-                 ) -> Tensor | float:  # [N, 2] [m], or 0.0 without action noise
+def action_noise(
+    world: World,
+    key: Tensor,
+    counter: Tensor,  # [N] int64 each
+) -> Tensor | float:  # [N, 2] [m], or 0.0 without action noise
     """The waypoint perturbation drawn at RNG (key, counter)."""
     noise = world.config.action_noise_m
     if noise <= 0:
@@ -144,8 +164,12 @@ def action_noise(world: World, key: Tensor, counter: Tensor,  # [N] int64 each
     return noise * rng_normal(key, counter, 2, _STREAM_ACTION)
 
 
-def transition(world: World, state: SimState, wp: Tensor,  # [B, 2] ego frame [m]
-               probe_steps_left: int | None = None) -> tuple[SimState, StepOutput]:
+def transition(
+    world: World,
+    state: SimState,
+    wp: Tensor,  # [B, 2] ego frame [m]
+    probe_steps_left: int | None = None,
+) -> tuple[SimState, StepOutput]:
     """One step to the (perturbed) waypoint: everything of `step` but the RNG draw.
 
     The compiled probe runs exactly this (int64 RNG arithmetic stays out of compiled
@@ -168,8 +192,7 @@ def transition(world: World, state: SimState, wp: Tensor,  # [B, 2] ego frame [m
         a_pose, a_speed = world.log_pose[idx], world.log_speed[idx]
         a_s, a_valid = world.log_s[idx], world.log_valid[idx]
     hit_dyn, hit_static, off_road = sweep(world, state, dyn, a_pose, a_valid)
-    route_s, seg = project_route_segment(world.route_line, xy, state.route_s_m,
-                                         cfg.route_window_m)
+    route_s, seg = project_route_segment(world.route_line, xy, state.route_s_m, cfg.route_window_m)
     progress = route_s - state.route_s_m
     lateral, heading_err = route_offsets(world.route_line, xy, yaw, route_s, seg)
     complete = route_s >= world.goal_s
@@ -179,23 +202,59 @@ def transition(world: World, state: SimState, wp: Tensor,  # [B, 2] ego frame [m
         steps_left = torch.full_like(progress, float(probe_steps_left))
     route_ev = RouteEvents(lateral, heading_err, complete, steps_left)
     deviated, wrong_way = off_route(route_ev, cfg.reward)
-    terms, jerk = base_reward(progress, hit_dyn, hit_static, off_road, route_ev,
-                              dyn.accel_mps2, state.ego_accel_mps2, world.dt_s, cfg.reward)
+    terms, jerk = base_reward(
+        progress,
+        hit_dyn,
+        hit_static,
+        off_road,
+        route_ev,
+        dyn.accel_mps2,
+        state.ego_accel_mps2,
+        world.dt_s,
+        cfg.reward,
+    )
     terminated = hit_dyn | hit_static | off_road | deviated | wrong_way | complete
-    time_limit = (step_index >= world.time_limit if probe_steps_left is None
-                  else torch.zeros_like(complete))
+    time_limit = (
+        step_index >= world.time_limit if probe_steps_left is None else torch.zeros_like(complete)
+    )
     truncated = time_limit & ~terminated
-    new = SimState(step=step_index, ego_xy_m=xy, ego_yaw_rad=yaw,
-                   ego_speed_mps=dyn.state.speed_mps, ego_steer_rad=dyn.state.steer_rad,
-                   ego_yaw_rate_rps=dyn.yaw_rate_rps, ego_accel_mps2=dyn.accel_mps2,
-                   route_s_m=route_s, agent_pose=a_pose, agent_speed_mps=a_speed,
-                   agent_s_m=a_s, agent_valid=a_valid, terminated=terminated,
-                   truncated=truncated, rng_key=state.rng_key,
-                   rng_counter=state.rng_counter + 1)
+    new = SimState(
+        step=step_index,
+        ego_xy_m=xy,
+        ego_yaw_rad=yaw,
+        ego_speed_mps=dyn.state.speed_mps,
+        ego_steer_rad=dyn.state.steer_rad,
+        ego_yaw_rate_rps=dyn.yaw_rate_rps,
+        ego_accel_mps2=dyn.accel_mps2,
+        route_s_m=route_s,
+        agent_pose=a_pose,
+        agent_speed_mps=a_speed,
+        agent_s_m=a_s,
+        agent_valid=a_valid,
+        terminated=terminated,
+        truncated=truncated,
+        rng_key=state.rng_key,
+        rng_counter=state.rng_counter + 1,
+    )
     accel = dyn.accel_mps2.unbind(1)
-    info = StepEvents(hit_dyn, hit_static, off_road, deviated, wrong_way, complete,
-                    time_limit, progress, route_s, lateral, heading_err,
-                    dyn.state.speed_mps, accel[0], accel[1], jerk, step_index)
+    info = StepEvents(
+        hit_dyn,
+        hit_static,
+        off_road,
+        deviated,
+        wrong_way,
+        complete,
+        time_limit,
+        progress,
+        route_s,
+        lateral,
+        heading_err,
+        dyn.state.speed_mps,
+        accel[0],
+        accel[1],
+        jerk,
+        step_index,
+    )
     done = state.done
     # Compiled (the probe), the masking always runs: a data-dependent branch would
     # split the graph; eagerly it is skipped when nothing is done (most steps).
@@ -204,20 +263,28 @@ def transition(world: World, state: SimState, wp: Tensor,  # [B, 2] ego frame [m
         keep = ~done
         old = state.tensors()
         masks = {t.ndim: _batch_mask(done, t.ndim) for t in old.values()}
-        new = SimState(**{k: torch.where(masks[o.ndim], o, n) for (k, o), n in
-                          zip(old.items(), new.tensors().values(), strict=True)})
+        new = SimState(
+            **{
+                k: torch.where(masks[o.ndim], o, n)
+                for (k, o), n in zip(old.items(), new.tensors().values(), strict=True)
+            }
+        )
         terms = terms.masked(keep)
-        info = StepEvents(*(torch.where(done, 0, v) if v.dtype != torch.bool else v & keep
-                          for v in info))
+        info = StepEvents(
+            *(torch.where(done, 0, v) if v.dtype != torch.bool else v & keep for v in info)
+        )
         info = info._replace(step_index=new.step, route_progress_m=new.route_s_m)
         terminated, truncated = new.terminated, new.truncated
     return new, StepOutput(terms.total(), terms, terminated, truncated, info)
 
 
-def sweep(world: World, state: SimState, dyn: StepDynamics,
-          a_pose: Tensor,  # [B, A, 3] agents at the end of the step
-          a_valid: Tensor,  # [B, A] bool
-          ) -> tuple[Tensor, Tensor, Tensor]:  # [B] bool each
+def sweep(
+    world: World,
+    state: SimState,
+    dyn: StepDynamics,
+    a_pose: Tensor,  # [B, A, 3] agents at the end of the step
+    a_valid: Tensor,  # [B, A] bool
+) -> tuple[Tensor, Tensor, Tensor]:  # [B] bool each
     """Collisions (dynamic, static) and off-road at every dynamics sub-step.
 
     The ego is where the integrator put it at the end of each sub-step; agents move
@@ -246,8 +313,10 @@ def sweep(world: World, state: SimState, dyn: StepDynamics,
     hl, hw = world.ego_half
     e = (cx[..., None], cy[..., None], c[..., None], s[..., None])  # [B, S, 1] each
     half = world.agent_half  # [A, 2]
-    hit_a = sat_overlap(*e, hl, hw, ax, ay, torch.cos(ayaw), torch.sin(ayaw),
-                        half[:, 0], half[:, 1]) & a_ok  # [B, S, A]
+    hit_a = (
+        sat_overlap(*e, hl, hw, ax, ay, torch.cos(ayaw), torch.sin(ayaw), half[:, 0], half[:, 1])
+        & a_ok
+    )  # [B, S, A]
     hit_o = sat_overlap(*e, hl, hw, *world.obstacle_feat.unbind(-1))  # [B, S, O]
     lx, ly = world.ego_corner_x, world.ego_corner_y  # [4]
     px = cx[..., None] + c[..., None] * lx - s[..., None] * ly  # [B, S, 4]
@@ -261,25 +330,39 @@ def agents_reactive(world: World, state: SimState) -> tuple[Tensor, Tensor, Tens
     ego one more vehicle they yield to."""
     paths = world.agent_paths
     b = state.batch_size
-    a_boxes = torch.cat([state.agent_pose[..., :2], world.agent_sizes[None, :, :2].expand(
-        b, -1, -1), state.agent_pose[..., 2:3]], dim=-1)  # [B, A, 5]
+    a_boxes = torch.cat(
+        [
+            state.agent_pose[..., :2],
+            world.agent_sizes[None, :, :2].expand(b, -1, -1),
+            state.agent_pose[..., 2:3],
+        ],
+        dim=-1,
+    )  # [B, A, 5]
     e_box = ego_box(state.ego_xy_m, state.ego_yaw_rad, world.vehicle)[:, None]  # [B, 1, 5]
     boxes = torch.cat([a_boxes, e_box], dim=1)
     speeds = torch.cat([state.agent_speed_mps, state.ego_speed_mps[:, None]], dim=1)
-    ok = torch.cat([state.agent_valid, torch.ones(b, 1, dtype=torch.bool,
-                                                  device=world.device)], dim=1)
-    lead = find_leaders(paths, state.agent_s_m, state.agent_valid, boxes, speeds, ok,
-                        world.idm)
-    s, v, valid = idm_step(paths, state.agent_s_m, state.agent_speed_mps,
-                           state.agent_valid, lead, world.idm, world.dt_s)
+    ok = torch.cat(
+        [state.agent_valid, torch.ones(b, 1, dtype=torch.bool, device=world.device)], dim=1
+    )
+    lead = find_leaders(paths, state.agent_s_m, state.agent_valid, boxes, speeds, ok, world.idm)
+    s, v, valid = idm_step(
+        paths,
+        state.agent_s_m,
+        state.agent_speed_mps,
+        state.agent_valid,
+        lead,
+        world.idm,
+        world.dt_s,
+    )
     xy, yaw = path_pose(paths, s)
     pose = torch.cat([xy, yaw[..., None]], dim=-1)
     pose = torch.where(valid[..., None], pose, state.agent_pose)
     return pose, v, s, valid
 
 
-def _batch_mask(cond: Tensor,  # [B] bool
-                ndim: int) -> Tensor:  # [B, 1, ...] with ndim dims
+def _batch_mask(
+    cond: Tensor,  # [B] bool
+    ndim: int,
+) -> Tensor:  # [B, 1, ...] with ndim dims
     """A per-batch-element condition shaped to broadcast against ndim-dim tensors."""
     return cond.reshape(-1, *([1] * (ndim - 1)))
-

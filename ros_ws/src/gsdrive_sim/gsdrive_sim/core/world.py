@@ -89,19 +89,31 @@ class SimConfig:
 
     def __post_init__(self) -> None:
         if abs(self.dynamics.dt_s - TRAJECTORY_SPEC.dt_s) > 1e-12:
-            raise ValueError(f'dynamics.dt_s {self.dynamics.dt_s} must equal the trajectory '
-                             f'step {TRAJECTORY_SPEC.dt_s}')
+            raise ValueError(
+                f'dynamics.dt_s {self.dynamics.dt_s} must equal the trajectory '
+                f'step {TRAJECTORY_SPEC.dt_s}'
+            )
         if self.time_limit_steps is not None and self.time_limit_steps < 1:
             raise ValueError(f'time_limit_steps must be >= 1, got {self.time_limit_steps}')
-        require_finite(self, ('reset_lateral_noise_m', 'reset_yaw_noise_rad',
-                              'reset_speed_noise_mps', 'action_noise_m'), positive=False)
+        require_finite(
+            self,
+            (
+                'reset_lateral_noise_m',
+                'reset_yaw_noise_rad',
+                'reset_speed_noise_mps',
+                'action_noise_m',
+            ),
+            positive=False,
+        )
         if self.route_points < 2 or self.max_detections < 1:
             raise ValueError('route_points must be >= 2 and max_detections >= 1')
-        require_finite(self, ('route_spacing_m', 'detection_range_m', 'route_window_m'),
-                       positive=True)
+        require_finite(
+            self, ('route_spacing_m', 'detection_range_m', 'route_window_m'), positive=True
+        )
         if self.probe_execution not in PROBE_EXECUTIONS:
-            raise ValueError(f'probe_execution must be one of {PROBE_EXECUTIONS}, got '
-                             f'{self.probe_execution!r}')
+            raise ValueError(
+                f'probe_execution must be one of {PROBE_EXECUTIONS}, got {self.probe_execution!r}'
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -178,46 +190,69 @@ class World:
     @functools.cached_property
     def route_edges(self) -> Tensor:  # [R, 2, 2] world (left, right) x (x, y)
         left, right = self.route_edges_xy
-        return torch.as_tensor(np.stack([left, right], axis=1), dtype=DTYPE,
-                               device=self.device)
+        return torch.as_tensor(np.stack([left, right], axis=1), dtype=DTYPE, device=self.device)
 
 
-def build_world(scenario: Scenario, config: SimConfig,
-                device: torch.device | str = 'cpu') -> World:
+def build_world(
+    scenario: Scenario, config: SimConfig, device: torch.device | str = 'cpu'
+) -> World:
     """The scenario's tensors on `device` for `config` (see `World`)."""
     dev = torch.device(device)
     vehicle = scenario.config.vehicle
-    reactive = (scenario.config.reactive_agents if config.reactive_agents is None
-                else config.reactive_agents)
-    time_limit = (scenario.time_limit_steps if config.time_limit_steps is None
-                  else config.time_limit_steps)
+    reactive = (
+        scenario.config.reactive_agents
+        if config.reactive_agents is None
+        else config.reactive_agents
+    )
+    time_limit = (
+        scenario.time_limit_steps if config.time_limit_steps is None else config.time_limit_steps
+    )
     rm = scenario.road_map
 
     def t(a: np.ndarray, dtype: torch.dtype = DTYPE) -> Tensor:
         return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=dev)
 
     obs = rm.obstacles
-    obstacle_boxes = t(np.stack([obs[:, 0], obs[:, 1], obs[:, 3], obs[:, 4], obs[:, 6]],
-                                axis=1).reshape(-1, 5))  # [O, 5]
+    obstacle_boxes = t(
+        np.stack([obs[:, 0], obs[:, 1], obs[:, 3], obs[:, 4], obs[:, 6]], axis=1).reshape(-1, 5)
+    )  # [O, 5]
     agent_sizes = t(scenario.agent_sizes).reshape(-1, 3)  # [A, 3]
     hl, hw = 0.5 * vehicle.length_m, 0.5 * vehicle.width_m
     anchors = anchor_tensors(config.anchor_grid, DTYPE, dev)
     return World(
-        scenario=scenario, config=config, device=dev, vehicle=vehicle,
-        idm=scenario.config.idm, reactive=reactive, time_limit_steps=time_limit,
-        dt_s=config.dynamics.dt_s, raster=RasterMap(*rm.drivable_raster(), device=dev),
-        obstacle_boxes=obstacle_boxes, log_pose=t(scenario.log_pose),
-        log_speed=t(scenario.log_speed_mps), log_s=t(scenario.log_s_m),
-        log_valid=t(scenario.log_valid, torch.bool), log_last=scenario.log_steps,
+        scenario=scenario,
+        config=config,
+        device=dev,
+        vehicle=vehicle,
+        idm=scenario.config.idm,
+        reactive=reactive,
+        time_limit_steps=time_limit,
+        dt_s=config.dynamics.dt_s,
+        raster=RasterMap(*rm.drivable_raster(), device=dev),
+        obstacle_boxes=obstacle_boxes,
+        log_pose=t(scenario.log_pose),
+        log_speed=t(scenario.log_speed_mps),
+        log_s=t(scenario.log_s_m),
+        log_valid=t(scenario.log_valid, torch.bool),
+        log_last=scenario.log_steps,
         agent_sizes=agent_sizes,
-        agent_paths=make_paths(list(scenario.agent_paths), scenario.agent_sizes,
-                               scenario.agent_desired_speed_mps, device=dev),
-        ego_log=t(scenario.ego_log), ego_route_s=t(scenario.ego_route_s_m),
+        agent_paths=make_paths(
+            list(scenario.agent_paths),
+            scenario.agent_sizes,
+            scenario.agent_desired_speed_mps,
+            device=dev,
+        ),
+        ego_log=t(scenario.ego_log),
+        ego_route_s=t(scenario.ego_route_s_m),
         route_line=RouteLine.from_polyline(scenario.route_xy, scenario.route_s_m, dev),
-        goal_s_m=float(scenario.goal_s_m), obstacle_feat=box_features(obstacle_boxes),
-        agent_half=0.5 * agent_sizes[:, :2], ego_half=(hl, hw),
+        goal_s_m=float(scenario.goal_s_m),
+        obstacle_feat=box_features(obstacle_boxes),
+        agent_half=0.5 * agent_sizes[:, :2],
+        ego_half=(hl, hw),
         ego_corner_x=torch.tensor([hl, -hl, -hl, hl], dtype=DTYPE, device=dev),
         ego_corner_y=torch.tensor([hw, hw, -hw, -hw], dtype=DTYPE, device=dev),
         goal_s=torch.tensor(float(scenario.goal_s_m), dtype=DTYPE, device=dev),
         time_limit=torch.tensor(time_limit, dtype=torch.int64, device=dev),
-        anchors_x=anchors[0], anchors_y=anchors[1])
+        anchors_x=anchors[0],
+        anchors_y=anchors[1],
+    )

@@ -44,14 +44,22 @@ class SimPublishers:
         self.by_topic = {  # topic -> its publisher
             topic: node.create_publisher(msg_type, topic, publisher_qos(t, topic))
             for topic, msg_type in [
-                (t.clock, Clock), (t.camera_rig, CameraRigMsg), (t.route, Path),
-                (t.route_left_edge, Path), (t.route_right_edge, Path),
-                (t.detections, AgentDetectionArray), (t.detection_markers, MarkerArray),
-                (t.odometry, Odometry), (t.step_info, StepInfo),
-                (t.tf, TFMessage), (t.tf_static, TFMessage),
+                (t.clock, Clock),
+                (t.camera_rig, CameraRigMsg),
+                (t.route, Path),
+                (t.route_left_edge, Path),
+                (t.route_right_edge, Path),
+                (t.detections, AgentDetectionArray),
+                (t.detection_markers, MarkerArray),
+                (t.odometry, Odometry),
+                (t.step_info, StepInfo),
+                (t.tf, TFMessage),
+                (t.tf_static, TFMessage),
                 *([(t.lidar, PointCloud2)] if lidar else []),
                 *[(t.image(cam.name), Image) for cam in rig.cameras],
-                *[(t.camera_info(cam.name), CameraInfo) for cam in rig.cameras]]}
+                *[(t.camera_info(cam.name), CameraInfo) for cam in rig.cameras],
+            ]
+        }
 
     def publish(self, msgs: Messages) -> None:
         """Send each message on its topic, in order."""
@@ -62,8 +70,10 @@ class SimPublishers:
 def static_messages(session: SimSession, rig: CameraRig, topics: Topics) -> Messages:
     """The episode's latched part, as `RosEpisodeWriter.write_static` writes it."""
     stamp = session.stamp_ns()
-    msgs: Messages = [(topics.camera_rig, codecs.rig_to_msg(rig, stamp)),
-                      (topics.tf_static, TFMessage(transforms=codecs.rig_transforms(rig, stamp)))]
+    msgs: Messages = [
+        (topics.camera_rig, codecs.rig_to_msg(rig, stamp)),
+        (topics.tf_static, TFMessage(transforms=codecs.rig_transforms(rig, stamp))),
+    ]
     route = session.route()
     msgs.append((topics.route, codecs.route_to_path(route)))
     if route.has_edges:  # the sim's routes always have them
@@ -72,8 +82,9 @@ def static_messages(session: SimSession, rig: CameraRig, topics: Topics) -> Mess
     return msgs
 
 
-def observation_messages(session: SimSession, rig: CameraRig, topics: Topics,
-                         lidar_stride: int) -> tuple[int, Messages]:
+def observation_messages(
+    session: SimSession, rig: CameraRig, topics: Topics, lidar_stride: int
+) -> tuple[int, Messages]:
     """One tick, as `RosEpisodeWriter.write_observation` (+ `write_points`) writes it:
     returns its stamp [ns] and its messages (renders the cameras, and the depth points
     when `lidar_stride` > 0)."""
@@ -82,19 +93,25 @@ def observation_messages(session: SimSession, rig: CameraRig, topics: Topics,
     sensors = s.render_sensors(lidar_stride)
     msgs: Messages = [(t.clock, codecs.clock_msg(stamp))]
     for cam in rig.cameras:
-        msgs.append((t.image(cam.name),
-                     codecs.image_to_msg(sensors.images[cam.name], stamp, cam.frame_id)))
-        msgs.append((t.camera_info(cam.name),
-                     codecs.camera_info_to_msg(cam.intrinsics, stamp, cam.frame_id)))
+        msgs.append(
+            (t.image(cam.name), codecs.image_to_msg(sensors.images[cam.name], stamp, cam.frame_id))
+        )
+        msgs.append(
+            (
+                t.camera_info(cam.name),
+                codecs.camera_info_to_msg(cam.intrinsics, stamp, cam.frame_id),
+            )
+        )
     dets, ego = s.detections(), s.ego_state()
-    msgs += [(t.detections, codecs.detections_to_msg(dets)),
-             (t.detection_markers, codecs.detections_to_markers(dets)),
-             (t.odometry, codecs.ego_to_odometry(ego)),
-             (t.tf, TFMessage(transforms=[codecs.ego_transform(ego)]))]
+    msgs += [
+        (t.detections, codecs.detections_to_msg(dets)),
+        (t.detection_markers, codecs.detections_to_markers(dets)),
+        (t.odometry, codecs.ego_to_odometry(ego)),
+        (t.tf, TFMessage(transforms=[codecs.ego_transform(ego)])),
+    ]
     if sensors.points is not None:
         msgs.append((t.lidar, codecs.points_to_pointcloud2(sensors.points, stamp)))
     return stamp, msgs
-
 
 
 class SimOutbox:
@@ -104,10 +121,31 @@ class SimOutbox:
     action must answer, and what goes out again while none does).
     """
 
-    def __init__(self, publishers: SimPublishers, session: SimSession, gate: ActionGate,
-                 rig: CameraRig, topics: Topics, lidar_stride: int) -> None:
+    def __init__(
+        self,
+        publishers: SimPublishers,
+        session: SimSession,
+        gate: ActionGate,
+        rig: CameraRig,
+        topics: Topics,
+        lidar_stride: int,
+    ) -> None:
         self.publishers, self.session, self.gate = publishers, session, gate
         self.rig, self.topics, self.lidar_stride = rig, topics, lidar_stride
+
+    @classmethod
+    def for_node(
+        cls,
+        node: Node,
+        session: SimSession,
+        gate: ActionGate,
+        rig: CameraRig,
+        topics: Topics,
+        lidar_stride: int,
+    ) -> SimOutbox:
+        """The outbox of `node`, with its publishers (`lidar/points` when lidar_stride > 0)."""
+        publishers = SimPublishers(node, topics, rig, lidar=lidar_stride > 0)
+        return cls(publishers, session, gate, rig, topics, lidar_stride)
 
     def static(self) -> None:
         """The episode's latched part (after a reset)."""
@@ -115,8 +153,7 @@ class SimOutbox:
 
     def observation(self) -> None:
         """Render and send the current observation; the gate learns its stamp."""
-        stamp, msgs = observation_messages(self.session, self.rig, self.topics,
-                                           self.lidar_stride)
+        stamp, msgs = observation_messages(self.session, self.rig, self.topics, self.lidar_stride)
         self.send(msgs)
         self.gate.observed(stamp, msgs)
 
@@ -127,5 +164,6 @@ class SimOutbox:
 
     def step_report(self, report: StepReport) -> None:
         """The report of the step that led to the current state."""
-        self.publishers.publish([(self.topics.step_info, codecs.step_report_to_msg(
-            report, self.session.stamp_ns()))])
+        self.publishers.publish(
+            [(self.topics.step_info, codecs.step_report_to_msg(report, self.session.stamp_ns()))]
+        )

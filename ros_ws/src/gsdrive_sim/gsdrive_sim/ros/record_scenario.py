@@ -49,12 +49,20 @@ class RecordResult(NamedTuple):
     outcome: str
 
 
-def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 256,
-                    scenario_config: ScenarioConfig | None = None,
-                    sim_config: SimConfig | None = None, device: torch.device | str = 'cpu',
-                    backend: str = 'auto', max_steps: int | None = None,
-                    lidar_stride: int = 4, scene: GaussianScene | None = None,
-                    reset_seed: int = 0) -> RecordResult:
+def record_scenario(
+    seed: int,
+    out: str | Path,
+    width: int = 448,
+    height: int = 256,
+    scenario_config: ScenarioConfig | None = None,
+    sim_config: SimConfig | None = None,
+    device: torch.device | str = 'cpu',
+    backend: str = 'auto',
+    max_steps: int | None = None,
+    lidar_stride: int = 4,
+    scene: GaussianScene | None = None,
+    reset_seed: int = 0,
+) -> RecordResult:
     """Drive the expert through scenario `seed` and record the episode to `out`.
 
     Args:
@@ -85,10 +93,17 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
     # An edited scene is not the procedural scenario's: its id says so (readers that need
     # the true scene, e.g. the reconstruction's evaluation, must not take the seed's).
     scene_id = f'procedural:{seed}' if scene is None else f'procedural:{seed}/edited'
-    info = EpisodeInfo(source='sim', scene_id=scene_id, seed=int(seed), rig=rig,
-                       anchor_grid=grid,
-                       sim_config={'scenario': _plain(dataclasses.asdict(scenario_config)),
-                                   'sim': _plain(dataclasses.asdict(sim_config))})
+    info = EpisodeInfo(
+        source='sim',
+        scene_id=scene_id,
+        seed=int(seed),
+        rig=rig,
+        anchor_grid=grid,
+        sim_config={
+            'scenario': _plain(dataclasses.asdict(scenario_config)),
+            'sim': _plain(dataclasses.asdict(sim_config)),
+        },
+    )
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     state = sim.reset(reset_seed)
@@ -101,8 +116,9 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
             render = sim.render(state, rig, 0, backend)
             pixels = to_rgb8(render.color)
             images = {cam.name: pixels[i] for i, cam in enumerate(rig.cameras)}
-            writer.write_observation(stamp, rig, images, sim.ego_state(state),
-                                     sim.detections(state))
+            writer.write_observation(
+                stamp, rig, images, sim.ego_state(state), sim.detections(state)
+            )
             if lidar_stride:
                 writer.write_points(stamp, depth_points(render, rig, lidar_stride).numpy())
             if bool(state.done[0]) or (max_steps is not None and steps >= max_steps):
@@ -113,18 +129,20 @@ def record_scenario(seed: int, out: str | Path, width: int = 448, height: int = 
             writer.write_msg(topics.action, codecs.action_to_msg(action), stamp)
             state, step_out = sim.step(state, wp)
             steps += 1
-            writer.write_msg(topics.step_info,
-                             codecs.step_report_to_msg(step_report(step_out),
-                                                       sim.stamp_ns(state)),
-                             sim.stamp_ns(state))
+            writer.write_msg(
+                topics.step_info,
+                codecs.step_report_to_msg(step_report(step_out), sim.stamp_ns(state)),
+                sim.stamp_ns(state),
+            )
             flags = step_out.info
             for name in EPISODE_EVENTS:
                 if bool(getattr(flags, name)[0]):
                     outcome = name
                     break
     wall = time.perf_counter() - t0
-    logger.info('recorded scenario %d: %d steps (%s) to %s in %.1f s', seed, steps, outcome,
-                out, wall)
+    logger.info(
+        'recorded scenario %d: %d steps (%s) to %s in %.1f s', seed, steps, outcome, out, wall
+    )
     return RecordResult(out, steps, wall, outcome)
 
 
@@ -143,21 +161,37 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument('--out', type=Path, required=True, help='output .mcap path')
     parser.add_argument('--width', type=int, default=448)
     parser.add_argument('--height', type=int, default=256)
-    parser.add_argument('--n-gaussians', type=int, default=None,
-                        help='Gaussian budget of the scene (default: the scenario config)')
+    parser.add_argument(
+        '--n-gaussians',
+        type=int,
+        default=None,
+        help='Gaussian budget of the scene (default: the scenario config)',
+    )
     parser.add_argument('--backend', default='auto')
     parser.add_argument('--device', default='cpu')
     parser.add_argument('--max-steps', type=int, default=None)
-    parser.add_argument('--lidar-stride', type=int, default=4,
-                        help='pixel step of the depth points on the lidar topic (0: none)')
+    parser.add_argument(
+        '--lidar-stride',
+        type=int,
+        default=4,
+        help='pixel step of the depth points on the lidar topic (0: none)',
+    )
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format='%(message)s')
-    result = record_scenario(args.seed, args.out, args.width, args.height,
-                             sim_config=SimConfig(scene_n_gaussians=args.n_gaussians),
-                             device=args.device, backend=args.backend,
-                             max_steps=args.max_steps, lidar_stride=args.lidar_stride)
-    logger.info('%s: %d steps, %.1f s, %s', result.path, result.steps, result.wall_s,
-                result.outcome)
+    result = record_scenario(
+        args.seed,
+        args.out,
+        args.width,
+        args.height,
+        sim_config=SimConfig(scene_n_gaussians=args.n_gaussians),
+        device=args.device,
+        backend=args.backend,
+        max_steps=args.max_steps,
+        lidar_stride=args.lidar_stride,
+    )
+    logger.info(
+        '%s: %d steps, %.1f s, %s', result.path, result.steps, result.wall_s, result.outcome
+    )
 
 
 if __name__ == '__main__':

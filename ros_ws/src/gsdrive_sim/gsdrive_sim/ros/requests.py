@@ -48,8 +48,10 @@ def probe_request(req: Probe.Request) -> tuple[np.ndarray, int, float]:
         ValueError: A malformed trajectory message.
     """
     if len(req.candidates.mode_scores) > MAX_PROBE_CANDIDATES:
-        raise SimSessionError(f'probe takes at most {MAX_PROBE_CANDIDATES} candidates, '
-                              f'got {len(req.candidates.mode_scores)}')
+        raise SimSessionError(
+            f'probe takes at most {MAX_PROBE_CANDIDATES} candidates, '
+            f'got {len(req.candidates.mode_scores)}'
+        )
     traj = codecs.trajectory_from_msg(req.candidates, expected_frame=EGO_FRAME)
     return traj.points_xy, int(req.horizon_steps), float(req.gamma)
 
@@ -82,6 +84,7 @@ class CallbackGuard:
     def wrap(self, where: str, callback: Callable, srv: type | None = None) -> Callable:
         """`callback` with its unforeseen exceptions logged, not fatal; with `srv` (a
         service type) they are answered as `success: false` with the reason."""
+
         def run(*args):
             try:
                 return callback(*args)
@@ -92,4 +95,5 @@ class CallbackGuard:
                 out = srv.Response()
                 out.success, out.message = False, reason
                 return out
+
         return run

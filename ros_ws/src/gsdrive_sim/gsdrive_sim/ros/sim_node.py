@@ -37,7 +37,7 @@ from gsdrive_sim.core.node_report import episode_end_message
 from gsdrive_sim.core.session import SimSession, SimSessionError, release_freed_memory
 from gsdrive_sim.core.snapshots import SnapshotError, SnapshotStore
 from gsdrive_sim.ros import requests
-from gsdrive_sim.ros.publishing import SimOutbox, SimPublishers
+from gsdrive_sim.ros.publishing import SimOutbox
 
 
 class SimNode(Node):
@@ -48,8 +48,8 @@ class SimNode(Node):
         Node (a `context`, `parameter_overrides`: how a test builds one in-process)."""
         super().__init__('gsdrive_sim', namespace=namespace, **node_kwargs)
         contract.refuse_namespace_parameter(self)
-        self.config = c = SimNodeConfig.from_parameters(
-            {p.name: contract.declare_startup_parameter(self, *p) for p in SIM_NODE_PARAMETERS})
+        params = contract.declare_startup_parameters(self, SIM_NODE_PARAMETERS)
+        self.config = c = SimNodeConfig.from_parameters(params)
         self.topics = t = contract.Topics.relative_names()
         self.rig = nuscenes_rig(c.width, c.height)
         self.session = SimSession(c.session, self.rig)
@@ -57,17 +57,18 @@ class SimNode(Node):
             self.get_logger().info(f'preloaded {n} scenes in {self.session.preload():.1f} s')
         self.snapshots: SnapshotStore = SnapshotStore(c.max_snapshots)
         self.gate = ActionGate(c.gate, time.monotonic())
-        self.out = SimOutbox(SimPublishers(self, t, self.rig, lidar=c.lidar_stride > 0),
-                             self.session, self.gate, self.rig, t, c.lidar_stride)
+        self.out = SimOutbox.for_node(self, self.session, self.gate, self.rig, t, c.lidar_stride)
         self.guard = g = requests.CallbackGuard(self)
-        for srv, name, handler in ((Reset, t.srv_reset, self._on_reset),
-                                   (Step, t.srv_step, self._on_step),
-                                   (Snapshot, t.srv_snapshot, self._on_snapshot),
-                                   (Restore, t.srv_restore, self._on_restore),
-                                   (Probe, t.srv_probe, self._on_probe)):
+        for srv, name, handler in (
+            (Reset, t.srv_reset, self._on_reset),
+            (Step, t.srv_step, self._on_step),
+            (Snapshot, t.srv_snapshot, self._on_snapshot),
+            (Restore, t.srv_restore, self._on_restore),
+            (Probe, t.srv_probe, self._on_probe),
+        ):
             self.create_service(srv, name, g.wrap(name, handler, srv))
-        self.create_subscription(AnchorActionMsg, t.action, g.wrap(t.action, self._on_action),
-                                 contract.publisher_qos(t, t.action))
+        qos = contract.publisher_qos(t, t.action)
+        self.create_subscription(AnchorActionMsg, t.action, g.wrap(t.action, self._on_action), qos)
         self._scene_id = ''  # the scene of the last reset (auto_reset repeats it)
         # The first episode starts from a timer: no heavy work in __init__.
         self._start_timer = self.create_timer(0.0, self._start)
@@ -106,8 +107,8 @@ class SimNode(Node):
         self.out.step_report(out)
         self.out.observation()
         if out.terminated or out.truncated:
-            self.get_logger().info(episode_end_message(
-                out, self.topics.step_info, self.topics.srv_reset, self.config.auto_reset))
+            t, auto_reset = self.topics, self.config.auto_reset
+            self.get_logger().info(episode_end_message(out, t.step_info, t.srv_reset, auto_reset))
             if self.config.auto_reset:  # the scene of the last reset, with the next seed
                 try:
                     self._reset(self._scene_id, self.session.seed + 1)
@@ -163,8 +164,7 @@ class SimNode(Node):
         except ValueError as exc:
             self.get_logger().warning(f'rejected action: {exc}', throttle_duration_sec=2.0)
             return
-        decision = self.gate.on_action(action, self.session.running_stamp_ns(),
-                                       time.monotonic())
+        decision = self.gate.on_action(action, self.session.running_stamp_ns(), time.monotonic())
         try:
             self._execute(decision)
         except SimSessionError as exc:

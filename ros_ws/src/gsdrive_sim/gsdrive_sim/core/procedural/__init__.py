@@ -16,5 +16,16 @@ from gsdrive_sim.core.procedural.builder import (
 )
 from gsdrive_sim.core.procedural.layout import LAYOUTS, CrossSection
 
-__all__ = ['LAYOUTS', 'VEHICLE_STYLES', 'Asset', 'CrossSection', 'StreetConfig', 'StreetMap',
-           'asset_size', 'build_street', 'plan_street', 'street_map', 'vehicle_asset']
+__all__ = [
+    'LAYOUTS',
+    'VEHICLE_STYLES',
+    'Asset',
+    'CrossSection',
+    'StreetConfig',
+    'StreetMap',
+    'asset_size',
+    'build_street',
+    'plan_street',
+    'street_map',
+    'vehicle_asset',
+]

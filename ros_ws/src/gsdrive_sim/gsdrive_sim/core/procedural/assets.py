@@ -23,13 +23,25 @@ from gsdrive_sim.core.procedural.primitives import (
 )
 
 VEHICLE_STYLES: tuple[str, ...] = ('sedan', 'hatchback', 'suv', 'van', 'truck', 'bus')
-VEHICLE_CATEGORY = {'sedan': 'car', 'hatchback': 'car', 'suv': 'car', 'van': 'car',
-                    'truck': 'truck', 'bus': 'bus'}
+VEHICLE_CATEGORY = {
+    'sedan': 'car',
+    'hatchback': 'car',
+    'suv': 'car',
+    'van': 'car',
+    'truck': 'truck',
+    'bus': 'bus',
+}
 # Everyday car paint and how common it is.
 BODY_COLOURS: tuple[tuple[tuple[float, float, float], float], ...] = (
-    ((0.90, 0.90, 0.88), 0.22), ((0.05, 0.05, 0.06), 0.17), ((0.62, 0.63, 0.65), 0.15),
-    ((0.35, 0.36, 0.38), 0.14), ((0.10, 0.20, 0.45), 0.09), ((0.60, 0.06, 0.05), 0.09),
-    ((0.10, 0.24, 0.16), 0.04), ((0.68, 0.60, 0.46), 0.04), ((0.85, 0.68, 0.08), 0.02),
+    ((0.90, 0.90, 0.88), 0.22),
+    ((0.05, 0.05, 0.06), 0.17),
+    ((0.62, 0.63, 0.65), 0.15),
+    ((0.35, 0.36, 0.38), 0.14),
+    ((0.10, 0.20, 0.45), 0.09),
+    ((0.60, 0.06, 0.05), 0.09),
+    ((0.10, 0.24, 0.16), 0.04),
+    ((0.68, 0.60, 0.46), 0.04),
+    ((0.85, 0.68, 0.08), 0.02),
     ((0.85, 0.38, 0.08), 0.04),
 )
 GLASS = np.array([0.09, 0.12, 0.16])
@@ -53,8 +65,14 @@ def pick_body_colour(rng: np.random.Generator) -> np.ndarray:
     return cols[rng.choice(len(cols), p=p / p.sum())]
 
 
-def _add_quad(buf: GaussianBuffer, rng: np.random.Generator, corners: np.ndarray, step: float,
-              colour_fn, opacity: float = 0.97) -> None:
+def _add_quad(
+    buf: GaussianBuffer,
+    rng: np.random.Generator,
+    corners: np.ndarray,
+    step: float,
+    colour_fn,
+    opacity: float = 0.97,
+) -> None:
     """Tile a (possibly trapezoidal) planar quad; corners [4, 3] = p00, p10, p01, p11.
 
     colour_fn(a, b) -> rgb [n, 3] with (a, b) in [0, 1]^2 (a along p00->p10, b along
@@ -76,12 +94,18 @@ def _add_quad(buf: GaussianBuffer, rng: np.random.Generator, corners: np.ndarray
     su = OVERLAP * len_u / len(a)
     sv = OVERLAP * len_v / len(b)
     rgb = jitter_rgb(rng, colour_fn(A[:, 0], B[:, 0]), 0.03)
-    buf.add(means, np.broadcast_to([su, sv, THIN_M], (len(A), 3)),
-            frame_quats(du[None], dv[None])[0], opacity, rgb)
+    buf.add(
+        means,
+        np.broadcast_to([su, sv, THIN_M], (len(A), 3)),
+        frame_quats(du[None], dv[None])[0],
+        opacity,
+        rgb,
+    )
 
 
-def _box_quads(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float,
-               faces: str) -> dict[str, np.ndarray]:
+def _box_quads(
+    x0: float, x1: float, y0: float, y1: float, z0: float, z1: float, faces: str
+) -> dict[str, np.ndarray]:
     """Corner sets (p00, p10, p01, p11) of box faces; a runs along x (or y), b along z (or y).
 
     Faces: 'F' front x1, 'B' back x0, 'L' left y1, 'R' right y0, 'T' top z1.
@@ -96,8 +120,9 @@ def _box_quads(x0: float, x1: float, y0: float, y1: float, z0: float, z1: float,
     return {f: np.array(P[f], dtype=np.float64) for f in faces}
 
 
-def _wheel(buf: GaussianBuffer, x: float, y_out: float, side: float, r: float,
-           width: float, step: float) -> None:
+def _wheel(
+    buf: GaussianBuffer, x: float, y_out: float, side: float, r: float, width: float, step: float
+) -> None:
     """A wheel at (x, r) whose outer face is at y_out (side +1 left, -1 right)."""
     g = grid_1d(-r, r, max(step * 0.8, r / 5))
     X, Z = np.meshgrid(g, g, indexing='ij')
@@ -112,15 +137,23 @@ def _wheel(buf: GaussianBuffer, x: float, y_out: float, side: float, r: float,
     buf.add(means, [OVERLAP * cell, OVERLAP * cell, THIN_M], _Q_XZ, 0.98, rgb)
     n = max(10, int(2 * math.pi * r / max(step, 0.08)))
     th = np.arange(n) * 2 * math.pi / n
-    means = np.stack([x + r * np.cos(th), np.full(n, y_out - side * 0.5 * width),
-                      r + r * np.sin(th)], 1)
+    means = np.stack(
+        [x + r * np.cos(th), np.full(n, y_out - side * 0.5 * width), r + r * np.sin(th)], 1
+    )
     tang = np.stack([-np.sin(th), np.zeros(n), np.cos(th)], 1)
-    buf.add(means, [OVERLAP * 2 * math.pi * r / n, 0.45 * width, THIN_M],
-            frame_quats(tang, np.broadcast_to([0.0, 1.0, 0.0], tang.shape)), 0.98, TYRE)
+    buf.add(
+        means,
+        [OVERLAP * 2 * math.pi * r / n, 0.45 * width, THIN_M],
+        frame_quats(tang, np.broadcast_to([0.0, 1.0, 0.0], tang.shape)),
+        0.98,
+        TYRE,
+    )
 
 
-def _vehicle_shape(rng: np.random.Generator, style: str | None,
-                   ) -> tuple[str, float, float, float, float, float, tuple[float, ...]]:
+def _vehicle_shape(
+    rng: np.random.Generator,
+    style: str | None,
+) -> tuple[str, float, float, float, float, float, tuple[float, ...]]:
     """The first draws of `vehicle_asset`: style, size (L, W, H), body heights, cabin."""
     if style is None:
         style = str(rng.choice(VEHICLE_STYLES, p=[0.36, 0.2, 0.24, 0.1, 0.05, 0.05]))
@@ -148,8 +181,9 @@ def _vehicle_shape(rng: np.random.Generator, style: str | None,
     return style, L, W, H, c, zb, cab
 
 
-def vehicle_asset(rng: np.random.Generator, style: str | None = None,
-                  n_gaussians: int = 1200) -> Asset:
+def vehicle_asset(
+    rng: np.random.Generator, style: str | None = None, n_gaussians: int = 1200
+) -> Asset:
     """A vehicle in its box frame: body paint, glass, lights, plates, wheels, shadow.
 
     Args:
@@ -164,16 +198,24 @@ def vehicle_asset(rng: np.random.Generator, style: str | None = None,
     u = rng.uniform
     paint = pick_body_colour(rng)
     if style == 'bus':
-        paint = np.array([(0.85, 0.1, 0.08), (0.92, 0.92, 0.9), (0.1, 0.3, 0.6),
-                          (0.9, 0.7, 0.1)][int(rng.integers(4))])
+        paint = np.array(
+            [(0.85, 0.1, 0.08), (0.92, 0.92, 0.9), (0.1, 0.3, 0.6), (0.9, 0.7, 0.1)][
+                int(rng.integers(4))
+            ]
+        )
     x_cr, x_cf, slope_r, slope_f = cab
     x_rr, x_rf = x_cr + slope_r, x_cf - slope_f
     hw, hw_top = W / 2, W / 2 - (0.18 if H < 1.9 else 0.06)
     r_wheel = 0.5 if style in ('truck', 'bus') else u(0.30, 0.36)
     x_front_axle = L / 2 - (0.85 if style != 'bus' else 2.6)
     x_rear_axle = -L / 2 + (0.95 if style not in ('truck', 'bus') else 2.4)
-    area = 2 * L * (zb - c) + 2 * W * (zb - c) + L * W \
-        + 2 * (x_cf - x_cr) * (H - zb) + W * (H - zb) * 2
+    area = (
+        2 * L * (zb - c)
+        + 2 * W * (zb - c)
+        + L * W
+        + 2 * (x_cf - x_cr) * (H - zb)
+        + W * (H - zb) * 2
+    )
     step = float(np.clip(math.sqrt(area / max(n_gaussians * 0.85, 50)), 0.05, 0.6))
     dark = paint * 0.35 + 0.02
 
@@ -193,8 +235,9 @@ def vehicle_asset(rng: np.random.Generator, style: str | None = None,
         y = -hw + a * W
         z = c + b * (zb - c)
         col = np.broadcast_to(paint, (len(a), 3)).copy()
-        lamp = (np.abs(y) > hw - 0.45) & (np.abs(y) < hw - 0.07) & (z > zb - 0.24) \
-            & (z < zb - 0.05)
+        lamp = (
+            (np.abs(y) > hw - 0.45) & (np.abs(y) < hw - 0.07) & (z > zb - 0.24) & (z < zb - 0.05)
+        )
         grille = (np.abs(y) < 0.45) & (z > c + 0.18) & (z < zb - 0.1)
         plate = (np.abs(y) < 0.26) & (z > c + 0.06) & (z < c + 0.18)
         col[grille] = (0.06, 0.06, 0.07)
@@ -207,8 +250,9 @@ def vehicle_asset(rng: np.random.Generator, style: str | None = None,
         y = hw - a * W
         z = c + b * (zb - c)
         col = np.broadcast_to(paint, (len(a), 3)).copy()
-        lamp = (np.abs(y) > hw - 0.42) & (np.abs(y) < hw - 0.05) & (z > zb - 0.22) \
-            & (z < zb - 0.04)
+        lamp = (
+            (np.abs(y) > hw - 0.42) & (np.abs(y) < hw - 0.05) & (z > zb - 0.22) & (z < zb - 0.04)
+        )
         plate = (np.abs(y) < 0.26) & (z > c + 0.12) & (z < c + 0.26)
         col[lamp] = (0.78, 0.04, 0.04)
         col[plate] = (0.92, 0.92, 0.9)
@@ -257,8 +301,9 @@ def vehicle_asset(rng: np.random.Generator, style: str | None = None,
 
     for side in (1.0, -1.0):
         y_b, y_t = side * (hw - 0.04), side * hw_top
-        q = np.array([(bl[0], y_b, bl[1]), (br[0], y_b, br[1]), (tl[0], y_t, tl[1]),
-                      (tr[0], y_t, tr[1])])
+        q = np.array(
+            [(bl[0], y_b, bl[1]), (br[0], y_b, br[1]), (tl[0], y_t, tl[1]), (tr[0], y_t, tr[1])]
+        )
         _add_quad(buf, rng, q, step, side_glass)
 
     def windscreen(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -267,40 +312,75 @@ def vehicle_asset(rng: np.random.Generator, style: str | None = None,
         col[frame] = paint
         return col
 
-    ws = np.array([(x_cf, -(hw - 0.04), zb), (x_cf, hw - 0.04, zb), (x_rf, -hw_top, H_cab),
-                   (x_rf, hw_top, H_cab)])
+    ws = np.array(
+        [
+            (x_cf, -(hw - 0.04), zb),
+            (x_cf, hw - 0.04, zb),
+            (x_rf, -hw_top, H_cab),
+            (x_rf, hw_top, H_cab),
+        ]
+    )
     _add_quad(buf, rng, ws, step, windscreen)
-    rw = np.array([(x_cr, hw - 0.04, zb), (x_cr, -(hw - 0.04), zb), (x_rr, hw_top, H_cab),
-                   (x_rr, -hw_top, H_cab)])
+    rw = np.array(
+        [
+            (x_cr, hw - 0.04, zb),
+            (x_cr, -(hw - 0.04), zb),
+            (x_rr, hw_top, H_cab),
+            (x_rr, -hw_top, H_cab),
+        ]
+    )
     rear_fn = windscreen if style in ('sedan', 'hatchback', 'suv', 'bus') else plain(paint)
     _add_quad(buf, rng, rw, step, rear_fn)
-    roof = np.array([(x_rr, -hw_top, H_cab), (x_rf, -hw_top, H_cab), (x_rr, hw_top, H_cab),
-                     (x_rf, hw_top, H_cab)])
+    roof = np.array(
+        [
+            (x_rr, -hw_top, H_cab),
+            (x_rf, -hw_top, H_cab),
+            (x_rr, hw_top, H_cab),
+            (x_rf, hw_top, H_cab),
+        ]
+    )
     _add_quad(buf, rng, roof, step, plain(paint))
     for xa in (x_front_axle, x_rear_axle):
         for side in (1.0, -1.0):
-            _wheel(buf, xa, side * (hw + 0.01), side, r_wheel, 0.22 if r_wheel < 0.4 else 0.3,
-                   step)
+            _wheel(
+                buf, xa, side * (hw + 0.01), side, r_wheel, 0.22 if r_wheel < 0.4 else 0.3, step
+            )
     # Contact shadow under the body.
     xs = grid_1d(-L / 2, L / 2, max(L / 4, 1.0))
-    buf.add(np.stack([xs, np.zeros_like(xs), np.full_like(xs, 0.015)], 1),
-            [0.5 * L / len(xs), 0.42 * W, 0.005], [1.0, 0.0, 0.0, 0.0], 0.6,
-            (0.02, 0.02, 0.02))
+    buf.add(
+        np.stack([xs, np.zeros_like(xs), np.full_like(xs, 0.015)], 1),
+        [0.5 * L / len(xs), 0.42 * W, 0.005],
+        [1.0, 0.0, 0.0, 0.0],
+        0.6,
+        (0.02, 0.02, 0.02),
+    )
     return Asset(buf, (L, W, H), VEHICLE_CATEGORY[style])
 
 
 # --- street furniture and vegetation ---------------------------------------------------------
 
 
-def _column(buf: GaussianBuffer, x: float, y: float, z0: float, z1: float, radius: float,
-            rgb: np.ndarray | tuple, seg_m: float = 0.35) -> None:
+def _column(
+    buf: GaussianBuffer,
+    x: float,
+    y: float,
+    z0: float,
+    z1: float,
+    radius: float,
+    rgb: np.ndarray | tuple,
+    seg_m: float = 0.35,
+) -> None:
     """A vertical cylinder as a stack of elongated Gaussians."""
     z = grid_1d(z0, z1, seg_m)
     n = len(z)
     seg = (z1 - z0) / n
-    buf.add(np.stack([np.full(n, x), np.full(n, y), z], 1),
-            [radius * 0.8, radius * 0.8, OVERLAP * seg * 1.1], [1.0, 0.0, 0.0, 0.0], 0.98,
-            rgb)
+    buf.add(
+        np.stack([np.full(n, x), np.full(n, y), z], 1),
+        [radius * 0.8, radius * 0.8, OVERLAP * seg * 1.1],
+        [1.0, 0.0, 0.0, 0.0],
+        0.98,
+        rgb,
+    )
 
 
 def tree_asset(rng: np.random.Generator, n_gaussians: int = 250) -> Asset:
@@ -310,8 +390,15 @@ def tree_asset(rng: np.random.Generator, n_gaussians: int = 250) -> Asset:
     r = rng.uniform(1.3, 2.2) * (0.75 if conifer else 1.0)
     crown_h = r * (2.6 if conifer else rng.uniform(1.3, 1.8))
     buf = GaussianBuffer()
-    _column(buf, 0.0, 0.0, 0.0, trunk_h + 0.4 * crown_h, rng.uniform(0.1, 0.16),
-            np.array([0.24, 0.18, 0.12]) * rng.uniform(0.8, 1.2))
+    _column(
+        buf,
+        0.0,
+        0.0,
+        0.0,
+        trunk_h + 0.4 * crown_h,
+        rng.uniform(0.1, 0.16),
+        np.array([0.24, 0.18, 0.12]) * rng.uniform(0.8, 1.2),
+    )
     n = max(20, n_gaussians - 8)
     base = np.array([rng.uniform(0.12, 0.25), rng.uniform(0.30, 0.42), rng.uniform(0.08, 0.16)])
     if conifer:
@@ -346,10 +433,14 @@ def lamp_asset(rng: np.random.Generator, arm_m: float = 1.6) -> Asset:
     buf = GaussianBuffer()
     _column(buf, 0.0, 0.0, 0.0, h, 0.08, grey, seg_m=0.5)
     xs = grid_1d(0.0, arm_m, 0.3)
-    buf.add(np.stack([xs, np.zeros_like(xs), np.full_like(xs, h)], 1),
-            [OVERLAP * arm_m / len(xs) * 1.1, 0.05, 0.05], [1.0, 0, 0, 0], 0.98, grey)
-    buf.add([[arm_m, 0.0, h - 0.08]], [0.35, 0.16, 0.07], [1.0, 0, 0, 0], 0.98,
-            (0.85, 0.85, 0.8))
+    buf.add(
+        np.stack([xs, np.zeros_like(xs), np.full_like(xs, h)], 1),
+        [OVERLAP * arm_m / len(xs) * 1.1, 0.05, 0.05],
+        [1.0, 0, 0, 0],
+        0.98,
+        grey,
+    )
+    buf.add([[arm_m, 0.0, h - 0.08]], [0.35, 0.16, 0.07], [1.0, 0, 0, 0], 0.98, (0.85, 0.85, 0.8))
     return Asset(buf, (arm_m + 0.4, 0.4, h), 'pole')
 
 
@@ -360,8 +451,9 @@ def traffic_light_asset(rng: np.random.Generator) -> Asset:
     head = np.array([[0.0, 0.0, 3.6]])
     buf.add(head, [0.16, 0.16, 0.45], [1.0, 0, 0, 0], 0.99, (0.05, 0.05, 0.06))
     lit = int(rng.integers(3))
-    for k, (z, col) in enumerate(((3.9, (0.9, 0.1, 0.05)), (3.6, (0.95, 0.65, 0.05)),
-                                  (3.3, (0.1, 0.85, 0.3)))):
+    for k, (z, col) in enumerate(
+        ((3.9, (0.9, 0.1, 0.05)), (3.6, (0.95, 0.65, 0.05)), (3.3, (0.1, 0.85, 0.3)))
+    ):
         rgb = np.array(col) * (1.0 if k == lit else 0.25)
         buf.add([[0.17, 0.0, z]], [0.01, 0.09, 0.09], [1.0, 0, 0, 0], 0.99, rgb)
     return Asset(buf, (0.4, 0.4, 4.1), 'pole')
@@ -376,14 +468,17 @@ def sign_asset(rng: np.random.Generator) -> Asset:
     if kind == 0:  # red ring, white centre
         ring = np.stack([np.full(10, 0.03), 0.26 * np.cos(th), 2.6 + 0.26 * np.sin(th)], 1)
         buf.add(ring, [0.01, 0.09, 0.09], [1.0, 0, 0, 0], 0.99, (0.8, 0.06, 0.05))
-        buf.add([[0.04, 0.0, 2.6]], [0.01, 0.16, 0.16], [1.0, 0, 0, 0], 0.99,
-                (0.93, 0.93, 0.93))
+        buf.add([[0.04, 0.0, 2.6]], [0.01, 0.16, 0.16], [1.0, 0, 0, 0], 0.99, (0.93, 0.93, 0.93))
     else:  # blue disc or square
         col = (0.08, 0.25, 0.65)
-        buf.add([[0.03, -0.12, 2.48], [0.03, 0.12, 2.48], [0.03, -0.12, 2.72],
-                 [0.03, 0.12, 2.72]], [0.01, 0.14, 0.14], [1.0, 0, 0, 0], 0.99, col)
-        buf.add([[0.04, 0.0, 2.6]], [0.01, 0.05, 0.1], [1.0, 0, 0, 0], 0.99,
-                (0.9, 0.9, 0.9))
+        buf.add(
+            [[0.03, -0.12, 2.48], [0.03, 0.12, 2.48], [0.03, -0.12, 2.72], [0.03, 0.12, 2.72]],
+            [0.01, 0.14, 0.14],
+            [1.0, 0, 0, 0],
+            0.99,
+            col,
+        )
+        buf.add([[0.04, 0.0, 2.6]], [0.01, 0.05, 0.1], [1.0, 0, 0, 0], 0.99, (0.9, 0.9, 0.9))
     return Asset(buf, (0.2, 0.6, 2.9), 'pole')
 
 
@@ -406,14 +501,18 @@ def cone_asset(rng: np.random.Generator) -> Asset:
     """A traffic cone (orange, white band)."""
     h = _cone_height(rng)
     buf = GaussianBuffer()
-    buf.add([[0.0, 0.0, 0.02]], [0.16, 0.16, 0.015], [1.0, 0, 0, 0], 0.99,
-            (0.55, 0.2, 0.04))
+    buf.add([[0.0, 0.0, 0.02]], [0.16, 0.16, 0.015], [1.0, 0, 0, 0], 0.99, (0.55, 0.2, 0.04))
     z = grid_1d(0.04, h, 0.08)
     rad = 0.14 * (1 - z / h) + 0.025
     band = (z > 0.5 * h) & (z < 0.68 * h)
     rgb = np.where(band[:, None], [0.92, 0.92, 0.92], [0.95, 0.38, 0.04])
-    buf.add(np.stack([np.zeros_like(z), np.zeros_like(z), z], 1),
-            np.stack([rad, rad, np.full_like(z, 0.05)], 1), [1.0, 0, 0, 0], 0.99, rgb)
+    buf.add(
+        np.stack([np.zeros_like(z), np.zeros_like(z), z], 1),
+        np.stack([rad, rad, np.full_like(z, 0.05)], 1),
+        [1.0, 0, 0, 0],
+        0.99,
+        rgb,
+    )
     return Asset(buf, (0.36, 0.36, h), 'cone')
 
 
@@ -444,18 +543,24 @@ def barrier_asset(rng: np.random.Generator, step: float = 0.15) -> Asset:
 def bin_asset(rng: np.random.Generator, step: float = 0.2) -> Asset:
     """A skip / large waste container."""
     L, W, H = _bin_dims(rng)
-    col = np.array([(0.15, 0.35, 0.2), (0.1, 0.2, 0.45), (0.75, 0.55, 0.1),
-                    (0.35, 0.35, 0.37)][int(rng.integers(4))])
+    col = np.array(
+        [(0.15, 0.35, 0.2), (0.1, 0.2, 0.45), (0.75, 0.55, 0.1), (0.35, 0.35, 0.37)][
+            int(rng.integers(4))
+        ]
+    )
     buf = GaussianBuffer()
     for _f, q in _box_quads(-L / 2, L / 2, -W / 2, W / 2, 0.05, H, 'FBLRT').items():
         _add_quad(buf, rng, q, step, lambda a, b, c=col: np.broadcast_to(c, (len(a), 3)).copy())
-    buf.add([[0.0, 0.0, 0.015]], [0.5 * L, 0.5 * W, 0.005], [1.0, 0, 0, 0], 0.5,
-            (0.02, 0.02, 0.02))
+    buf.add(
+        [[0.0, 0.0, 0.015]], [0.5 * L, 0.5 * W, 0.005], [1.0, 0, 0, 0], 0.5, (0.02, 0.02, 0.02)
+    )
     return Asset(buf, (L, W, H), 'bin')
 
 
-def asset_size(kind: str, rng: np.random.Generator,
-               ) -> tuple[tuple[float, float, float], str]:
+def asset_size(
+    kind: str,
+    rng: np.random.Generator,
+) -> tuple[tuple[float, float, float], str]:
     """The box size (l, w, h) and category of the asset of `kind` built from `rng`, without
     building its Gaussians (the size comes from the generator's first draws).
 

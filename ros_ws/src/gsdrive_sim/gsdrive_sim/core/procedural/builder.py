@@ -54,11 +54,20 @@ logger = logging.getLogger(__name__)
 
 WHITE_PAINT = np.array([0.90, 0.90, 0.87])
 YELLOW_PAINT = np.array([0.88, 0.70, 0.16])
-FACADE_COLOURS = np.array([
-    (0.62, 0.30, 0.22), (0.55, 0.27, 0.20), (0.80, 0.74, 0.62), (0.88, 0.85, 0.78),
-    (0.70, 0.70, 0.68), (0.85, 0.78, 0.55), (0.45, 0.45, 0.47), (0.74, 0.60, 0.50),
-    (0.60, 0.66, 0.70), (0.92, 0.92, 0.90),
-])
+FACADE_COLOURS = np.array(
+    [
+        (0.62, 0.30, 0.22),
+        (0.55, 0.27, 0.20),
+        (0.80, 0.74, 0.62),
+        (0.88, 0.85, 0.78),
+        (0.70, 0.70, 0.68),
+        (0.85, 0.78, 0.55),
+        (0.45, 0.45, 0.47),
+        (0.74, 0.60, 0.50),
+        (0.60, 0.66, 0.70),
+        (0.92, 0.92, 0.90),
+    ]
+)
 
 
 @dataclass(frozen=True)
@@ -106,8 +115,9 @@ class StreetConfig:
         if self.parked_car_density + self.obstacle_density > 1.0:
             raise ValueError('parked_car_density + obstacle_density must be <= 1')
         if not 0.02 <= self.raster_resolution_m <= 1.0:
-            raise ValueError(f'raster_resolution_m must be in 0.02..1, got '
-                             f'{self.raster_resolution_m}')
+            raise ValueError(
+                f'raster_resolution_m must be in 0.02..1, got {self.raster_resolution_m}'
+            )
 
 
 @dataclass
@@ -154,14 +164,19 @@ class _Plan:
 
 
 def _cross_section(rng: np.random.Generator, max_lanes: int) -> CrossSection:
-    n = int(rng.choice([1, 2, 3][:max_lanes], p=[0.45, 0.45, 0.1][:max_lanes] /
-                       np.sum([0.45, 0.45, 0.1][:max_lanes])))
+    n = int(
+        rng.choice(
+            [1, 2, 3][:max_lanes],
+            p=[0.45, 0.45, 0.1][:max_lanes] / np.sum([0.45, 0.45, 0.1][:max_lanes]),
+        )
+    )
     w = float(rng.uniform(3.1, 3.6))
     park_r = float(rng.uniform(2.2, 2.5)) if rng.random() < 0.7 else 0.0
     park_l = float(rng.uniform(2.2, 2.5)) if rng.random() < 0.6 else 0.0
     if n == 1:
-        style = str(rng.choice(['dashed_white', 'double_yellow', 'solid_white'],
-                               p=[0.5, 0.25, 0.25]))
+        style = str(
+            rng.choice(['dashed_white', 'double_yellow', 'solid_white'], p=[0.5, 0.25, 0.25])
+        )
     else:
         style = str(rng.choice(['double_yellow', 'solid_white'], p=[0.5, 0.5]))
     speed = float(rng.choice([8.33, 13.89, 16.67], p=[0.2, 0.6, 0.2]))
@@ -178,23 +193,38 @@ def plan_street(seed: int, config: StreetConfig) -> _Plan:
         radius = float(rng.uniform(40.0, 110.0))
         angle = float(rng.uniform(0.6, 1.6)) * (1 if rng.random() < 0.5 else -1)
         angle = math.copysign(min(abs(angle), 0.8 * config.length_m / radius), angle)
-        layout = curve_layout(_cross_section(rng, 2), config.length_m, radius, angle,
-                              float(rng.uniform(0.3, 0.6)))
+        layout = curve_layout(
+            _cross_section(rng, 2), config.length_m, radius, angle, float(rng.uniform(0.3, 0.6))
+        )
     else:
-        layout = junction_layout(_cross_section(rng, 2), _cross_section(rng, 2),
-                                 0.5 * config.length_m, float(rng.uniform(4.0, 8.0)),
-                                 three_way=kind == 't_junction')
+        layout = junction_layout(
+            _cross_section(rng, 2),
+            _cross_section(rng, 2),
+            0.5 * config.length_m,
+            float(rng.uniform(4.0, 8.0)),
+            three_way=kind == 't_junction',
+        )
     tone = float(rng.uniform(0.26, 0.36))
-    plan = _Plan(layout, float(rng.uniform(0.12, 0.16)), float(rng.uniform(2.8, 4.5)),
-                 float(rng.uniform(1.0, 1.6)) if rng.random() < 0.35 else 0.0,
-                 np.array([tone, tone, tone * 1.02]),
-                 np.array([0.60, 0.59, 0.56]) * rng.uniform(0.85, 1.1))
+    plan = _Plan(
+        layout,
+        float(rng.uniform(0.12, 0.16)),
+        float(rng.uniform(2.8, 4.5)),
+        float(rng.uniform(1.0, 1.6)) if rng.random() < 0.35 else 0.0,
+        np.array([tone, tone, tone * 1.02]),
+        np.array([0.60, 0.59, 0.56]) * rng.uniform(0.85, 1.1),
+    )
     _plan_markings(plan)
     _plan_roadside(plan, rng, seed)
     _plan_parking(plan, rng, seed, config)
-    plan.actor_styles = [str(rng.choice(['sedan', 'hatchback', 'suv', 'van', 'truck', 'bus'],
-                                        p=[0.36, 0.2, 0.26, 0.1, 0.05, 0.03]))
-                         for _ in range(config.n_actors)]
+    plan.actor_styles = [
+        str(
+            rng.choice(
+                ['sedan', 'hatchback', 'suv', 'van', 'truck', 'bus'],
+                p=[0.36, 0.2, 0.26, 0.1, 0.05, 0.03],
+            )
+        )
+        for _ in range(config.n_actors)
+    ]
     return plan
 
 
@@ -229,13 +259,18 @@ def _plan_markings(plan: _Plan) -> None:
             if xs.n_left:
                 p, t = sample_at(ref, np.array([5.2]))
                 nrm = np.array([-t[0, 1], t[0, 0]])
-                plan.lines.append(_Line(np.stack([p[0] + 0.05 * nrm,
-                                                  p[0] + (xs.n_left * w) * nrm]), 0.4,
-                                        WHITE_PAINT))
+                plan.lines.append(
+                    _Line(
+                        np.stack([p[0] + 0.05 * nrm, p[0] + (xs.n_left * w) * nrm]),
+                        0.4,
+                        WHITE_PAINT,
+                    )
+                )
             d = -xs.right_extent_m + 0.4
             while d + 0.5 < xs.left_extent_m - 0.4:
-                plan.lines.append(_Line(offset(_sub(ref, 1.0, 4.0, 0.5), d + 0.25), 0.5,
-                                        WHITE_PAINT))
+                plan.lines.append(
+                    _Line(offset(_sub(ref, 1.0, 4.0, 0.5), d + 0.25), 0.5, WHITE_PAINT)
+                )
                 d += 1.0
 
 
@@ -253,11 +288,17 @@ def _plan_roadside(plan: _Plan, rng: np.random.Generator, seed: int) -> None:
                 break
             gap = float(rng.uniform(2.0, 6.0)) if rng.random() < 0.25 else 0.0
             floors = int(np.clip(floors_street + rng.integers(-1, 3), 1, 8))
-            lot = _Lot(_sub(front, s, s + width, 0.5), floors, float(rng.uniform(3.6, 4.3)),
-                       float(rng.uniform(2.9, 3.3)), float(rng.uniform(2.6, 3.6)),
-                       FACADE_COLOURS[int(rng.integers(len(FACADE_COLOURS)))]
-                       * rng.uniform(0.88, 1.08), bool(rng.random() < 0.45),
-                       (seed, 10, ki, len(plan.lots)), (True, True))
+            lot = _Lot(
+                _sub(front, s, s + width, 0.5),
+                floors,
+                float(rng.uniform(3.6, 4.3)),
+                float(rng.uniform(2.9, 3.3)),
+                float(rng.uniform(2.6, 3.6)),
+                FACADE_COLOURS[int(rng.integers(len(FACADE_COLOURS)))] * rng.uniform(0.88, 1.08),
+                bool(rng.random() < 0.45),
+                (seed, 10, ki, len(plan.lots)),
+                (True, True),
+            )
             plan.lots.append(lot)
             s += width + gap
         side_has_trees = rng.random() < 0.7
@@ -269,41 +310,54 @@ def _plan_roadside(plan: _Plan, rng: np.random.Generator, seed: int) -> None:
                 p, t = sample_at(kerb, np.array([st]))
                 xy = p[0] + d_tree * np.array([-t[0, 1], t[0, 0]])
                 if not _in_clear(xy, clear):
-                    plan.props.append(('tree', float(xy[0]), float(xy[1]), 0.0,
-                                       (seed, 11, ki, len(plan.props))))
+                    plan.props.append(
+                        ('tree', float(xy[0]), float(xy[1]), 0.0, (seed, 11, ki, len(plan.props)))
+                    )
         lamp_step = float(rng.uniform(22.0, 32.0))
         for st in np.arange(rng.uniform(5, 15), kl - 2, lamp_step):
             p, t = sample_at(kerb, np.array([st + 0.5 * lamp_step * side_has_trees]))
             xy = p[0] + 0.45 * np.array([-t[0, 1], t[0, 0]])
             yaw = math.atan2(-t[0, 0], t[0, 1])  # the right normal: towards the road
             if not _in_clear(xy, clear):
-                plan.props.append(('lamp', float(xy[0]), float(xy[1]), yaw,
-                                   (seed, 12, ki, len(plan.props))))
+                plan.props.append(
+                    ('lamp', float(xy[0]), float(xy[1]), yaw, (seed, 12, ki, len(plan.props)))
+                )
         if rng.random() < 0.6:
             st = float(rng.uniform(10, max(kl - 10, 11)))
             p, t = sample_at(kerb, np.array([st]))
             xy = p[0] + 0.35 * np.array([-t[0, 1], t[0, 0]])
             if not _in_clear(xy, clear):
-                plan.props.append(('sign', float(xy[0]), float(xy[1]),
-                                   math.atan2(-t[0, 1], -t[0, 0]),
-                                   (seed, 13, ki, len(plan.props))))
+                plan.props.append(
+                    (
+                        'sign',
+                        float(xy[0]),
+                        float(xy[1]),
+                        math.atan2(-t[0, 1], -t[0, 0]),
+                        (seed, 13, ki, len(plan.props)),
+                    )
+                )
     # Traffic lights at the junction: right of each incoming arm, facing arriving traffic.
     for piece in plan.layout.pieces:
         if piece.junction_at_start and piece.xs.n_left:
             p, t = sample_at(piece.ref, np.array([6.0]))
             nrm = np.array([-t[0, 1], t[0, 0]])
             xy = p[0] + (piece.xs.left_extent_m + 0.6) * nrm
-            plan.props.append(('light', float(xy[0]), float(xy[1]),
-                               math.atan2(t[0, 1], t[0, 0]),
-                               (seed, 14, piece.road_id, len(plan.props))))
+            plan.props.append(
+                (
+                    'light',
+                    float(xy[0]),
+                    float(xy[1]),
+                    math.atan2(t[0, 1], t[0, 0]),
+                    (seed, 14, piece.road_id, len(plan.props)),
+                )
+            )
 
 
 def _in_clear(xy: np.ndarray, clear: list[tuple[float, float, float]]) -> bool:
     return any(math.hypot(xy[0] - x, xy[1] - y) < r for x, y, r in clear)
 
 
-def _plan_parking(plan: _Plan, rng: np.random.Generator, seed: int,
-                  config: StreetConfig) -> None:
+def _plan_parking(plan: _Plan, rng: np.random.Generator, seed: int, config: StreetConfig) -> None:
     """Parked cars and out-of-lane obstacles in the parking strips."""
     for piece in plan.layout.pieces:
         xs, w = piece.xs, piece.xs.lane_width_m
@@ -322,10 +376,11 @@ def _plan_parking(plan: _Plan, rng: np.random.Generator, seed: int,
                 yaw = math.atan2(t[0, 1], t[0, 0]) + (math.pi if side > 0 else 0.0)
                 idx = (seed, 20, piece.road_id, side + 1, int(s * 10))
                 if u < config.parked_car_density:
-                    style = str(rng.choice(['sedan', 'hatchback', 'suv', 'van'],
-                                           p=[0.4, 0.25, 0.25, 0.1]))
+                    style = str(
+                        rng.choice(['sedan', 'hatchback', 'suv', 'van'], p=[0.4, 0.25, 0.25, 0.1])
+                    )
                     # Sizes are drawn later; bound them here: length <= 5.4, width <= 2.05.
-                    sag = 5.4 ** 2 * curv / 8.0
+                    sag = 5.4**2 * curv / 8.0
                     margin = 0.5 * width - 1.03 - sag - 0.04
                     if margin < 0.0:
                         continue
@@ -338,8 +393,9 @@ def _plan_parking(plan: _Plan, rng: np.random.Generator, seed: int,
                     if kind == 'cones':
                         for ci, k in enumerate((-1.5, 0.0, 1.5)):
                             q = p[0] + k * t[0] + d_mid * nrm
-                            plan.parked.append(('cone', float(q[0]), float(q[1]), yaw,
-                                                idx + (ci,)))
+                            plan.parked.append(
+                                ('cone', float(q[0]), float(q[1]), yaw, idx + (ci,))
+                            )
                     else:
                         xy = p[0] + d_mid * nrm
                         plan.parked.append((kind, float(xy[0]), float(xy[1]), yaw, idx))
@@ -358,8 +414,16 @@ def _max_curvature(c: np.ndarray) -> float:
 
 
 # Shares of the Gaussian budget per part of the scene (the rest is fixed small props).
-_SHARES = {'road': 0.24, 'facade': 0.27, 'sidewalk': 0.11, 'paint': 0.05, 'tree': 0.07,
-           'parked': 0.11, 'actor': 0.07, 'apron': 0.03}
+_SHARES = {
+    'road': 0.24,
+    'facade': 0.27,
+    'sidewalk': 0.11,
+    'paint': 0.05,
+    'tree': 0.07,
+    'parked': 0.11,
+    'actor': 0.07,
+    'apron': 0.03,
+}
 
 
 @dataclass(frozen=True)
@@ -377,11 +441,14 @@ class _Density:
 
     def scaled(self, factor: float) -> _Density:
         """Surface steps multiplied by factor (object counts unchanged)."""
-        return dataclasses.replace(self, road=min(self.road * factor, 1.5),
-                                   sidewalk=min(self.sidewalk * factor, 1.5),
-                                   facade=min(self.facade * factor, 1.8),
-                                   paint=min(self.paint * factor, 0.8),
-                                   apron=min(self.apron * factor, 12.0))
+        return dataclasses.replace(
+            self,
+            road=min(self.road * factor, 1.5),
+            sidewalk=min(self.sidewalk * factor, 1.5),
+            facade=min(self.facade * factor, 1.8),
+            paint=min(self.paint * factor, 0.8),
+            apron=min(self.apron * factor, 12.0),
+        )
 
     @staticmethod
     def for_budget(plan: _Plan, road_map: RoadMap, n: float) -> _Density:
@@ -390,12 +457,18 @@ class _Density:
         a_road = float(grid.sum()) * res * res
         kerb_len = sum(float(arc_length(k)[-1]) for k in plan.layout.kerbs)
         a_side = kerb_len * (plan.side_w + 0.4)
-        a_facade = sum(float(arc_length(lot.poly)[-1]) * (lot.ground_h + lot.floor_h
-                                                          * (lot.floors - 1) + 0.6) * 1.15
-                       for lot in plan.lots)
-        paint_len = sum(float(arc_length(ln.poly)[-1]) * max(1, round(ln.width / 0.22))
-                        * (1.0 if ln.dash is None else ln.dash[0] / sum(ln.dash))
-                        for ln in plan.lines)
+        a_facade = sum(
+            float(arc_length(lot.poly)[-1])
+            * (lot.ground_h + lot.floor_h * (lot.floors - 1) + 0.6)
+            * 1.15
+            for lot in plan.lots
+        )
+        paint_len = sum(
+            float(arc_length(ln.poly)[-1])
+            * max(1, round(ln.width / 0.22))
+            * (1.0 if ln.dash is None else ln.dash[0] / sum(ln.dash))
+            for ln in plan.lines
+        )
         n_trees = max(1, sum(p[0] == 'tree' for p in plan.props))
         n_cars = max(1, sum(p[0] in A.VEHICLE_STYLES for p in plan.parked))
         x0, y0, x1, y1 = road_map.bounds()
@@ -416,8 +489,12 @@ class _Density:
         )
 
 
-def _value_noise(rng: np.random.Generator, xy: np.ndarray, cell_m: float,
-                 bounds: tuple[float, float, float, float]) -> np.ndarray:
+def _value_noise(
+    rng: np.random.Generator,
+    xy: np.ndarray,
+    cell_m: float,
+    bounds: tuple[float, float, float, float],
+) -> np.ndarray:
     """Smooth noise in [-1, 1] at points xy [N, 2] (bilinear over a random lattice)."""
     x0, y0, x1, y1 = bounds
     nx, ny = int((x1 - x0) / cell_m) + 3, int((y1 - y0) / cell_m) + 3
@@ -426,12 +503,17 @@ def _value_noise(rng: np.random.Generator, xy: np.ndarray, cell_m: float,
     fy = np.clip((xy[:, 1] - y0) / cell_m, 0, ny - 1.001)
     ix, iy = fx.astype(int), fy.astype(int)
     tx, ty = fx - ix, fy - iy
-    return (lat[iy, ix] * (1 - tx) * (1 - ty) + lat[iy, ix + 1] * tx * (1 - ty)
-            + lat[iy + 1, ix] * (1 - tx) * ty + lat[iy + 1, ix + 1] * tx * ty)
+    return (
+        lat[iy, ix] * (1 - tx) * (1 - ty)
+        + lat[iy, ix + 1] * tx * (1 - ty)
+        + lat[iy + 1, ix] * (1 - tx) * ty
+        + lat[iy + 1, ix + 1] * tx * ty
+    )
 
 
-def _road_surface(buf: GaussianBuffer, plan: _Plan, road_map: RoadMap, dens: _Density,
-                  rng: np.random.Generator) -> None:
+def _road_surface(
+    buf: GaussianBuffer, plan: _Plan, road_map: RoadMap, dens: _Density, rng: np.random.Generator
+) -> None:
     grid, origin, res = road_map.drivable_raster()
     x_min, y_min, x_max, y_max = road_map.bounds()
     g = dens.road
@@ -443,8 +525,9 @@ def _road_surface(buf: GaussianBuffer, plan: _Plan, road_map: RoadMap, dens: _De
     xy = xy[raster_lookup(grid, origin, res, xy)]
     n = xy.shape[0]
     bounds = (x_min, y_min, x_max, y_max)
-    shade = 1.0 + 0.10 * _value_noise(rng, xy, 9.0, bounds) \
-        + 0.05 * _value_noise(rng, xy, 2.5, bounds)
+    shade = (
+        1.0 + 0.10 * _value_noise(rng, xy, 9.0, bounds) + 0.05 * _value_noise(rng, xy, 2.5, bounds)
+    )
     rgb = jitter_rgb(rng, plan.asphalt[None] * shade[:, None], 0.06)
     # A few darker repair patches.
     for _ in range(int(rng.integers(2, 7))):
@@ -452,8 +535,14 @@ def _road_surface(buf: GaussianBuffer, plan: _Plan, road_map: RoadMap, dens: _De
         half = rng.uniform(0.6, 2.5, 2)
         inside = (np.abs(xy - c) < half).all(1)
         rgb[inside] *= rng.uniform(0.75, 0.9)
-    scales = np.stack([OVERLAP * g * rng.uniform(1.0, 1.25, n),
-                       OVERLAP * g * rng.uniform(1.0, 1.25, n), np.full(n, THIN_M)], 1)
+    scales = np.stack(
+        [
+            OVERLAP * g * rng.uniform(1.0, 1.25, n),
+            OVERLAP * g * rng.uniform(1.0, 1.25, n),
+            np.full(n, THIN_M),
+        ],
+        1,
+    )
     means = np.concatenate([xy, np.zeros((n, 1))], 1)
     buf.add(means, scales, yaw_quats(rng.uniform(0, math.pi, n)), 0.99, rgb)
 
@@ -478,26 +567,37 @@ def _lines(buf: GaussianBuffer, plan: _Plan, dens: _Density, rng: np.random.Gene
             xy = p + d * nrm
             n = len(s)
             rgb = jitter_rgb(rng, np.broadcast_to(line.colour, (n, 3)), 0.04)
-            buf.add(np.concatenate([xy, np.full((n, 1), 0.012)], 1),
-                    np.stack([np.full(n, OVERLAP * step * 1.15),
-                              np.full(n, 0.5 * line.width / rows), np.full(n, 0.004)], 1),
-                    yaw_quats(yaw), rng.uniform(0.8, 0.97, n), rgb)
+            buf.add(
+                np.concatenate([xy, np.full((n, 1), 0.012)], 1),
+                np.stack(
+                    [
+                        np.full(n, OVERLAP * step * 1.15),
+                        np.full(n, 0.5 * line.width / rows),
+                        np.full(n, 0.004),
+                    ],
+                    1,
+                ),
+                yaw_quats(yaw),
+                rng.uniform(0.8, 0.97, n),
+                rgb,
+            )
 
 
-def _sidewalks(buf: GaussianBuffer, plan: _Plan, dens: _Density,
-               rng: np.random.Generator) -> None:
+def _sidewalks(buf: GaussianBuffer, plan: _Plan, dens: _Density, rng: np.random.Generator) -> None:
     kerb_grey = np.array([0.66, 0.66, 0.64])
     for kerb in plan.layout.kerbs:
         g = dens.sidewalk
         m, s, q, _, _ = vertical_ribbon(kerb, 0.0, plan.kerb_h, min(g, 0.6), plan.kerb_h)
-        buf.add(m, s, q, 0.99, jitter_rgb(rng, np.broadcast_to(kerb_grey * 0.9, (len(m), 3)),
-                                          0.05))
+        buf.add(
+            m, s, q, 0.99, jitter_rgb(rng, np.broadcast_to(kerb_grey * 0.9, (len(m), 3)), 0.05)
+        )
         m, s, q, _, _ = horizontal_ribbon(kerb, 0.0, 0.22, plan.kerb_h, min(g, 0.6), 0.22)
         buf.add(m, s, q, 0.99, jitter_rgb(rng, np.broadcast_to(kerb_grey, (len(m), 3)), 0.05))
         d0 = 0.22
         if plan.verge_w:
-            m, s, q, _, _ = horizontal_ribbon(kerb, d0, d0 + plan.verge_w, plan.kerb_h - 0.01,
-                                              g, g)
+            m, s, q, _, _ = horizontal_ribbon(
+                kerb, d0, d0 + plan.verge_w, plan.kerb_h - 0.01, g, g
+            )
             grass = np.array([0.24, 0.36, 0.14]) * (1 + 0.15 * rng.standard_normal((len(m), 1)))
             buf.add(m, s * 1.2, q, 0.99, jitter_rgb(rng, grass, 0.1))
             d0 += plan.verge_w
@@ -537,8 +637,14 @@ def _facades(buf: GaussianBuffer, plan: _Plan, dens: _Density) -> None:
         u = np.concatenate([t[S], np.zeros((len(S), 1))], 1)
         up = np.broadcast_to([0.0, 0.0, 1.0], u.shape)
         ds = length / n_s
-        scales = np.stack([np.full(len(S), OVERLAP * ds * 1.05), OVERLAP * dz[Z] * 1.05,
-                           np.full(len(S), THIN_M)], 1)
+        scales = np.stack(
+            [
+                np.full(len(S), OVERLAP * ds * 1.05),
+                OVERLAP * dz[Z] * 1.05,
+                np.full(len(S), THIN_M),
+            ],
+            1,
+        )
         # Window pattern in bay coordinates.
         a = (s[S] % bay) / bay
         zl, fi = z_local[Z], floor_idx[Z]
@@ -564,14 +670,22 @@ def _facades(buf: GaussianBuffer, plan: _Plan, dens: _Density) -> None:
         rgb[ground & ~shop_glass] = wall * 0.9
         lit = rng.random(n_bays * max(n_floors, 1)).reshape(n_bays, -1)
         win_key = lit[np.clip(bay_idx, 0, n_bays - 1), np.clip(fi, 0, lit.shape[1] - 1)]
-        glass = np.array([0.10, 0.13, 0.17])[None] * (1 + 0.8 * win_key[:, None]) \
-            + np.array([0.05, 0.08, 0.12])[None] * (zl[:, None] / 2.5)
+        glass = np.array([0.10, 0.13, 0.17])[None] * (1 + 0.8 * win_key[:, None]) + np.array(
+            [0.05, 0.08, 0.12]
+        )[None] * (zl[:, None] / 2.5)
         is_glass = window | shop_glass
         rgb[is_glass] = glass[is_glass]
         sill = upper & (np.abs(a - 0.5) < 0.5 * win_w + 0.05) & (zl > 0.65) & (zl <= 0.85)
         rgb[sill] = np.clip(wall * 1.25, 0, 0.95)
-        sign_col = np.array([(0.7, 0.1, 0.1), (0.1, 0.3, 0.6), (0.15, 0.15, 0.15),
-                             (0.1, 0.45, 0.25), (0.85, 0.6, 0.1)][int(rng.integers(5))])
+        sign_col = np.array(
+            [
+                (0.7, 0.1, 0.1),
+                (0.1, 0.3, 0.6),
+                (0.15, 0.15, 0.15),
+                (0.1, 0.45, 0.25),
+                (0.85, 0.6, 0.1),
+            ][int(rng.integers(5))]
+        )
         rgb[sign] = sign_col
         rgb[door] = np.array([0.22, 0.14, 0.09]) * rng.uniform(0.7, 1.4)
         rgb = jitter_rgb(rng, rgb, 0.035)
@@ -582,14 +696,17 @@ def _facades(buf: GaussianBuffer, plan: _Plan, dens: _Density) -> None:
             left = np.array([-t[end, 1], t[end, 0]])
             start = lot.poly[end]
             side = np.stack([start, start + depth * left])
-            m, sc, q, _, _ = vertical_ribbon(side, plan.kerb_h, top, dens.facade * 1.6,
-                                             dens.facade * 1.6)
-            buf.add(m, sc, q, 0.99, jitter_rgb(rng, np.broadcast_to(wall * 0.8, (len(m), 3)),
-                                               0.03))
+            m, sc, q, _, _ = vertical_ribbon(
+                side, plan.kerb_h, top, dens.facade * 1.6, dens.facade * 1.6
+            )
+            buf.add(
+                m, sc, q, 0.99, jitter_rgb(rng, np.broadcast_to(wall * 0.8, (len(m), 3)), 0.03)
+            )
 
 
-def _skyline(buf: GaussianBuffer, road_map: RoadMap, plan: _Plan, dens: _Density,
-             rng: np.random.Generator) -> None:
+def _skyline(
+    buf: GaussianBuffer, road_map: RoadMap, plan: _Plan, dens: _Density, rng: np.random.Generator
+) -> None:
     """Coarse ground apron beyond the sidewalks and a ring of hazy far buildings/trees."""
     x0, y0, x1, y1 = road_map.bounds()
     cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
@@ -613,8 +730,13 @@ def _skyline(buf: GaussianBuffer, road_map: RoadMap, plan: _Plan, dens: _Density
     xy = xy[dist[iy, ix] > plan.side_w + 4.5]
     n = xy.shape[0]
     col = np.array([0.36, 0.37, 0.31]) * (1 + 0.12 * rng.standard_normal((n, 1)))
-    buf.add(np.concatenate([xy, np.full((n, 1), 0.05)], 1),
-            [OVERLAP * step * 1.2, OVERLAP * step * 1.2, 0.02], [1.0, 0, 0, 0], 0.99, col)
+    buf.add(
+        np.concatenate([xy, np.full((n, 1), 0.05)], 1),
+        [OVERLAP * step * 1.2, OVERLAP * step * 1.2, 0.02],
+        [1.0, 0, 0, 0],
+        0.99,
+        col,
+    )
     ring = radius + 25.0
     n_panels = int(2 * math.pi * ring / 9.0)
     for k in range(n_panels):
@@ -645,8 +767,7 @@ def _place_props(buf: GaussianBuffer, plan: _Plan, dens: _Density) -> None:
         buf.extend(A.place(asset, x, y, yaw, plan.kerb_h))
 
 
-def _parked_assets(plan: _Plan, dens: _Density) -> list[tuple[A.Asset, str, float, float,
-                                                              float]]:
+def _parked_assets(plan: _Plan, dens: _Density) -> list[tuple[A.Asset, str, float, float, float]]:
     out = []
     for kind, x, y, yaw, seed in plan.parked:
         rng = np.random.default_rng(seed)
@@ -662,8 +783,9 @@ def _parked_assets(plan: _Plan, dens: _Density) -> list[tuple[A.Asset, str, floa
     return out
 
 
-def _parked_boxes(plan: _Plan) -> list[tuple[tuple[float, float, float], str, float, float,
-                                             float]]:
+def _parked_boxes(
+    plan: _Plan,
+) -> list[tuple[tuple[float, float, float], str, float, float, float]]:
     """(size, category, x, y, yaw) of every parked car and obstacle, as `_parked_assets`
     would make them, without their Gaussians."""
     out = []
@@ -675,8 +797,7 @@ def _parked_boxes(plan: _Plan) -> list[tuple[tuple[float, float, float], str, fl
 
 def _road_map(plan: _Plan, parked: list, config: StreetConfig) -> RoadMap:
     """The map of a plan whose parked objects are `_parked_assets` entries."""
-    return _road_map_of_boxes(plan, [(a.size, c, x, y, yaw) for a, c, x, y, yaw in parked],
-                              config)
+    return _road_map_of_boxes(plan, [(a.size, c, x, y, yaw) for a, c, x, y, yaw in parked], config)
 
 
 def _road_map_of_boxes(plan: _Plan, parked: list, config: StreetConfig) -> RoadMap:
@@ -695,14 +816,21 @@ def _road_map_of_boxes(plan: _Plan, parked: list, config: StreetConfig) -> RoadM
             spawn.append((p[0, 0], p[0, 1], math.atan2(t[0, 1], t[0, 0])))
             spawn_lane.append(lane.lane_id)
             spawn_s.append(s)
-    return RoadMap(tuple(plan.layout.drivable_polygons), tuple(lanes),
-                   np.array(boxes, dtype=np.float64).reshape(-1, 7), tuple(cats),
-                   np.array(spawn).reshape(-1, 3), np.array(spawn_lane, dtype=np.int64),
-                   np.array(spawn_s), config.raster_resolution_m)
+    return RoadMap(
+        tuple(plan.layout.drivable_polygons),
+        tuple(lanes),
+        np.array(boxes, dtype=np.float64).reshape(-1, 7),
+        tuple(cats),
+        np.array(spawn).reshape(-1, 3),
+        np.array(spawn_lane, dtype=np.int64),
+        np.array(spawn_s),
+        config.raster_resolution_m,
+    )
 
 
-def _surfaces(plan: _Plan, road_map: RoadMap, dens: _Density, seed: int,
-              config: StreetConfig) -> GaussianBuffer:
+def _surfaces(
+    plan: _Plan, road_map: RoadMap, dens: _Density, seed: int, config: StreetConfig
+) -> GaussianBuffer:
     """Road, paint, kerbs, sidewalks, facades and the far apron/skyline."""
     rng = np.random.default_rng([seed, 1])
     buf = GaussianBuffer()
@@ -715,21 +843,27 @@ def _surfaces(plan: _Plan, road_map: RoadMap, dens: _Density, seed: int,
     return buf
 
 
-def _objects(plan: _Plan, dens: _Density, seed: int,
-             ) -> tuple[GaussianBuffer, list[A.Asset], list]:
+def _objects(
+    plan: _Plan,
+    dens: _Density,
+    seed: int,
+) -> tuple[GaussianBuffer, list[A.Asset], list]:
     """Street furniture, trees, parked cars and obstacles (placed), and the actor assets."""
     buf = GaussianBuffer()
     _place_props(buf, plan, dens)
     parked = _parked_assets(plan, dens)
     for asset, _, x, y, yaw in parked:
         buf.extend(A.place(asset, x, y, yaw))
-    actors = [A.vehicle_asset(np.random.default_rng([seed, 4, i]), style, dens.actor)
-              for i, style in enumerate(plan.actor_styles)]
+    actors = [
+        A.vehicle_asset(np.random.default_rng([seed, 4, i]), style, dens.actor)
+        for i, style in enumerate(plan.actor_styles)
+    ]
     return buf, actors, parked
 
 
-def build_street(seed: int, config: StreetConfig = StreetConfig(),
-                 device: torch.device | str = 'cpu') -> GaussianScene:
+def build_street(
+    seed: int, config: StreetConfig = StreetConfig(), device: torch.device | str = 'cpu'
+) -> GaussianScene:
     """Build a procedural street scene.
 
     Args:
@@ -766,12 +900,20 @@ def build_street(seed: int, config: StreetConfig = StreetConfig(),
     total = len(buf) + sum(len(a.buffer) for a in actors)
     road_map = _road_map(plan, parked, config)
     background = buf.to_gaussian_set(config.sh_degree, device)
-    nodes = tuple(ActorNode(f'actor_{i}', a.category, a.size,
-                            a.buffer.to_gaussian_set(config.sh_degree, device))
-                  for i, a in enumerate(actors))
-    meta = {'generator': 'gsdrive_sim.core.procedural', 'seed': int(seed),
-            'layout': plan.layout.kind, 'config': dataclasses.asdict(config),
-            'road_step_m': round(dens.scaled(factor).road, 4), 'n_gaussians': total}
+    nodes = tuple(
+        ActorNode(
+            f'actor_{i}', a.category, a.size, a.buffer.to_gaussian_set(config.sh_degree, device)
+        )
+        for i, a in enumerate(actors)
+    )
+    meta = {
+        'generator': 'gsdrive_sim.core.procedural',
+        'seed': int(seed),
+        'layout': plan.layout.kind,
+        'config': dataclasses.asdict(config),
+        'road_step_m': round(dens.scaled(factor).road, 4),
+        'n_gaussians': total,
+    }
     logger.debug('built %s street seed %d: %d Gaussians', plan.layout.kind, seed, total)
     return GaussianScene(background, nodes, road_map, meta)
 

@@ -55,9 +55,16 @@ class CrossSection:
 
     def flipped(self) -> CrossSection:
         """The same road seen with the reference line reversed."""
-        return CrossSection(self.n_left, self.n_right, self.lane_width_m, self.park_left_m,
-                            self.park_right_m, self.shoulder_m, self.centre_style,
-                            self.speed_limit_mps)
+        return CrossSection(
+            self.n_left,
+            self.n_right,
+            self.lane_width_m,
+            self.park_left_m,
+            self.park_right_m,
+            self.shoulder_m,
+            self.centre_style,
+            self.speed_limit_mps,
+        )
 
 
 @dataclass
@@ -143,8 +150,7 @@ def _bezier(p0: np.ndarray, h0: np.ndarray, p3: np.ndarray, h3: np.ndarray) -> n
     k = 0.39 * chord if abs(float(h0 @ h3)) < 0.9 else chord / 3.0
     p1, p2 = p0 + k * h0, p3 - k * h3
     t = np.linspace(0.0, 1.0, max(8, int(chord * 2)))[:, None]
-    c = ((1 - t) ** 3) * p0 + 3 * ((1 - t) ** 2) * t * p1 + 3 * (1 - t) * t * t * p2 \
-        + (t ** 3) * p3
+    c = ((1 - t) ** 3) * p0 + 3 * ((1 - t) ** 2) * t * p1 + 3 * (1 - t) * t * t * p2 + (t**3) * p3
     return resample(c, 1.0)
 
 
@@ -165,14 +171,30 @@ def _piece_lanes(piece: RoadPiece, lanes: list[Lane]) -> None:
     ids_l = list(range(base + xs.n_right, base + xs.n_right + xs.n_left))
     for i, lid in enumerate(ids_r):
         c = offset(piece.ref, -(i + 0.5) * w)
-        lanes.append(Lane(lid, piece.road_id, c, w, ids_r[i - 1] if i > 0 else -1,
-                          ids_r[i + 1] if i + 1 < len(ids_r) else -1,
-                          speed_limit_mps=xs.speed_limit_mps))
+        lanes.append(
+            Lane(
+                lid,
+                piece.road_id,
+                c,
+                w,
+                ids_r[i - 1] if i > 0 else -1,
+                ids_r[i + 1] if i + 1 < len(ids_r) else -1,
+                speed_limit_mps=xs.speed_limit_mps,
+            )
+        )
     for j, lid in enumerate(ids_l):
         c = offset(piece.ref, (j + 0.5) * w)[::-1]
-        lanes.append(Lane(lid, piece.road_id, c, w, ids_l[j - 1] if j > 0 else -1,
-                          ids_l[j + 1] if j + 1 < len(ids_l) else -1,
-                          speed_limit_mps=xs.speed_limit_mps))
+        lanes.append(
+            Lane(
+                lid,
+                piece.road_id,
+                c,
+                w,
+                ids_l[j - 1] if j > 0 else -1,
+                ids_l[j + 1] if j + 1 < len(ids_l) else -1,
+                speed_limit_mps=xs.speed_limit_mps,
+            )
+        )
     piece.right_lane_ids, piece.left_lane_ids = ids_r, ids_l
 
 
@@ -191,8 +213,9 @@ def straight_layout(xs: CrossSection, length_m: float) -> Layout:
     return _single_piece_layout('straight', ref, xs)
 
 
-def curve_layout(xs: CrossSection, length_m: float, radius_m: float, angle_rad: float,
-                 lead_fraction: float) -> Layout:
+def curve_layout(
+    xs: CrossSection, length_m: float, radius_m: float, angle_rad: float, lead_fraction: float
+) -> Layout:
     """Straight, arc (signed angle: positive turns left), straight; centred on the origin."""
     arc_len = radius_m * abs(angle_rad)
     rest = max(length_m - arc_len, 20.0)
@@ -219,8 +242,13 @@ def _single_piece_layout(kind: str, ref: np.ndarray, xs: CrossSection) -> Layout
     return Layout(kind, [piece], lanes, [_piece_polygon(piece)], kerbs)
 
 
-def junction_layout(xs_a: CrossSection, xs_b: CrossSection, arm_length_m: float,
-                    corner_radius_m: float, three_way: bool) -> Layout:
+def junction_layout(
+    xs_a: CrossSection,
+    xs_b: CrossSection,
+    arm_length_m: float,
+    corner_radius_m: float,
+    three_way: bool,
+) -> Layout:
     """A cross (or T without the south arm) of road A (along x) and road B (along y).
 
     Arms k = 0..3 point east, north, west, south; road B's reference runs north.
@@ -260,8 +288,11 @@ def junction_layout(xs_a: CrossSection, xs_b: CrossSection, arm_length_m: float,
         polys.append(fillet)
     if three_way:
         y = -arm_xs[0].right_extent_m
-        kerbs.append(_line(np.array([starts[0] + arm_length_m, y]),
-                           np.array([-(starts[2] + arm_length_m), y])))
+        kerbs.append(
+            _line(
+                np.array([starts[0] + arm_length_m, y]), np.array([-(starts[2] + arm_length_m), y])
+            )
+        )
     # Connector lanes through the box.
     connectors: list[tuple[int, int, np.ndarray, float]] = []
     for a in range(4):
@@ -270,8 +301,7 @@ def junction_layout(xs_a: CrossSection, xs_b: CrossSection, arm_length_m: float,
         pa = arm_piece[a]
         u_a, n_a = frames[a]
         w_a = pa.xs.lane_width_m
-        for turn, b in (('straight', (a + 2) % 4), ('right', (a + 1) % 4),
-                        ('left', (a + 3) % 4)):
+        for turn, b in (('straight', (a + 2) % 4), ('right', (a + 1) % 4), ('left', (a + 3) % 4)):
             if not present[b]:
                 continue
             pb = arm_piece[b]
@@ -296,12 +326,23 @@ def junction_layout(xs_a: CrossSection, xs_b: CrossSection, arm_length_m: float,
     speed = min(xs_a.speed_limit_mps, xs_b.speed_limit_mps)
     for lane_in, lane_out, c, width in connectors:
         lid = len(lanes)
-        lanes.append(Lane(lid, junction_id, c, width, successors=(lane_out,),
-                          predecessors=(lane_in,), in_junction=True, speed_limit_mps=speed))
+        lanes.append(
+            Lane(
+                lid,
+                junction_id,
+                c,
+                width,
+                successors=(lane_out,),
+                predecessors=(lane_in,),
+                in_junction=True,
+                speed_limit_mps=speed,
+            )
+        )
         succ.setdefault(lane_in, []).append(lid)
         pred.setdefault(lane_out, []).append(lid)
-    lanes = [_with_topology(ln, succ.get(ln.lane_id, []), pred.get(ln.lane_id, []))
-             for ln in lanes]
+    lanes = [
+        _with_topology(ln, succ.get(ln.lane_id, []), pred.get(ln.lane_id, [])) for ln in lanes
+    ]
     keep = [(0.0, 0.0, float(np.linalg.norm(box[2] - box[0])) * 0.5 + corner_radius_m + 4.0)]
     kind = 't_junction' if three_way else 'junction'
     return Layout(kind, pieces, lanes, polys, kerbs, box, keep)
@@ -310,14 +351,23 @@ def junction_layout(xs_a: CrossSection, xs_b: CrossSection, arm_length_m: float,
 def _with_topology(lane: Lane, succ: list[int], pred: list[int]) -> Lane:
     if not succ and not pred:
         return lane
-    return Lane(lane.lane_id, lane.road_id, lane.centreline, lane.width_m, lane.left_id,
-                lane.right_id, tuple(lane.successors) + tuple(succ),
-                tuple(lane.predecessors) + tuple(pred), lane.in_junction,
-                lane.speed_limit_mps)
+    return Lane(
+        lane.lane_id,
+        lane.road_id,
+        lane.centreline,
+        lane.width_m,
+        lane.left_id,
+        lane.right_id,
+        tuple(lane.successors) + tuple(succ),
+        tuple(lane.predecessors) + tuple(pred),
+        lane.in_junction,
+        lane.speed_limit_mps,
+    )
 
 
-def _corner_kerb(corner: np.ndarray, dir_in: np.ndarray, dir_out: np.ndarray,
-                 radius_m: float, length_m: float) -> tuple[np.ndarray, np.ndarray]:
+def _corner_kerb(
+    corner: np.ndarray, dir_in: np.ndarray, dir_out: np.ndarray, radius_m: float, length_m: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Kerb coming along dir_in to a corner and leaving along dir_out, with a fillet.
 
     Returns:

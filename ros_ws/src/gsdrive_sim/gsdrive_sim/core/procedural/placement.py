@@ -14,8 +14,13 @@ import numpy as np
 from gsdrive_sim.core.road_map import RoadMap
 
 
-def pick_ego_spawn(road_map: RoadMap, rng: np.random.Generator, ahead_m: float = 60.0,
-                   behind_m: float = 40.0, approach_junction: bool = False) -> int:
+def pick_ego_spawn(
+    road_map: RoadMap,
+    rng: np.random.Generator,
+    ahead_m: float = 60.0,
+    behind_m: float = 40.0,
+    approach_junction: bool = False,
+) -> int:
     """A spawn point with >= ahead_m of lane (and successors) ahead and >= behind_m behind.
 
     With approach_junction, prefer points 20-45 m before the end of a lane that leads into
@@ -30,9 +35,13 @@ def pick_ego_spawn(road_map: RoadMap, rng: np.random.Generator, ahead_m: float =
     ok = np.flatnonzero((ahead >= ahead_m) & (road_map.spawn_s_m >= behind_m))
     if approach_junction:
         to_end = lengths[road_map.spawn_lane_ids] - road_map.spawn_s_m
-        leads_in = np.array([any(road_map.lanes[j].in_junction
-                                 for j in road_map.lanes[int(lid)].successors)
-                             for lid in road_map.spawn_lane_ids], dtype=bool)
+        leads_in = np.array(
+            [
+                any(road_map.lanes[j].in_junction for j in road_map.lanes[int(lid)].successors)
+                for lid in road_map.spawn_lane_ids
+            ],
+            dtype=bool,
+        )
         near = np.flatnonzero(leads_in & (to_end > 20.0) & (to_end < 45.0))
         if near.size:
             ok = near
@@ -41,9 +50,14 @@ def pick_ego_spawn(road_map: RoadMap, rng: np.random.Generator, ahead_m: float =
     return int(rng.choice(ok))
 
 
-def place_actors(road_map: RoadMap, ego_spawn: int, sizes: np.ndarray,
-                 rng: np.random.Generator, min_gap_m: float = 2.0,
-                 ego_clearance_m: float = 6.0) -> np.ndarray:  # [A, 4]
+def place_actors(
+    road_map: RoadMap,
+    ego_spawn: int,
+    sizes: np.ndarray,
+    rng: np.random.Generator,
+    min_gap_m: float = 2.0,
+    ego_clearance_m: float = 6.0,
+) -> np.ndarray:  # [A, 4]
     """Poses (x, y, z, yaw) for actors of box sizes [A, 3] on free spawn points.
 
     The first actor goes 12-25 m ahead of the ego on its lane when that lane is long

@@ -31,8 +31,14 @@ class GaussianBuffer:
     opacity: list[np.ndarray] = field(default_factory=list)
     rgb: list[np.ndarray] = field(default_factory=list)
 
-    def add(self, means: np.ndarray, scales: np.ndarray, quats: np.ndarray,
-            opacity: np.ndarray | float, rgb: np.ndarray) -> None:
+    def add(
+        self,
+        means: np.ndarray,
+        scales: np.ndarray,
+        quats: np.ndarray,
+        opacity: np.ndarray | float,
+        rgb: np.ndarray,
+    ) -> None:
         """Append n Gaussians; scales [n, 3] or [3], quats [n, 4] or [4], rgb [n, 3] or [3]."""
         means = np.asarray(means, dtype=np.float64).reshape(-1, 3)
         n = means.shape[0]
@@ -53,10 +59,17 @@ class GaussianBuffer:
 
     def arrays(self) -> tuple[np.ndarray, ...]:
         if not self.means:
-            return (np.zeros((0, 3)), np.ones((0, 3)), np.zeros((0, 4)), np.zeros(0),
-                    np.zeros((0, 3)))
-        return tuple(np.concatenate(getattr(self, k)) for k in
-                     ('means', 'scales', 'quats', 'opacity', 'rgb'))
+            return (
+                np.zeros((0, 3)),
+                np.ones((0, 3)),
+                np.zeros((0, 4)),
+                np.zeros(0),
+                np.zeros((0, 3)),
+            )
+        return tuple(
+            np.concatenate(getattr(self, k))
+            for k in ('means', 'scales', 'quats', 'opacity', 'rgb')
+        )
 
     def transformed(self, R: np.ndarray, t: np.ndarray) -> GaussianBuffer:
         """A copy moved by the rigid transform p -> R @ p + t (R [3, 3], t [3])."""
@@ -65,17 +78,26 @@ class GaussianBuffer:
         out.add(m @ R.T + t, s, quat_multiply(rotmat_to_quat(R[None])[0], q), o, c)
         return out
 
-    def to_gaussian_set(self, sh_degree: int = 0, device: torch.device | str = 'cpu',
-                        dtype: torch.dtype = torch.float32) -> GaussianSet:
+    def to_gaussian_set(
+        self,
+        sh_degree: int = 0,
+        device: torch.device | str = 'cpu',
+        dtype: torch.dtype = torch.float32,
+    ) -> GaussianSet:
         m, s, q, o, c = self.arrays()
         q = q / np.maximum(np.linalg.norm(q, axis=1, keepdims=True), 1e-12)
 
         def t(a: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(np.ascontiguousarray(a)).to(device=device, dtype=dtype)
 
-        return GaussianSet.from_rgb(t(m), t(np.maximum(s, 1e-5)), t(q),
-                                    t(np.clip(o, 1e-4, 1 - 1e-4)), t(np.clip(c, 0.0, 1.0)),
-                                    sh_degree)
+        return GaussianSet.from_rgb(
+            t(m),
+            t(np.maximum(s, 1e-5)),
+            t(q),
+            t(np.clip(o, 1e-4, 1 - 1e-4)),
+            t(np.clip(c, 0.0, 1.0)),
+            sh_degree,
+        )
 
 
 # --- quaternions (numpy, w x y z) ----------------------------------------------------------
@@ -99,8 +121,10 @@ def jitter_rgb(rng: np.random.Generator, rgb: np.ndarray, amount: float) -> np.n
     """Per-Gaussian brightness noise (shared across channels) plus a little chroma noise."""
     rgb = np.asarray(rgb, dtype=np.float64)
     n = rgb.shape[0]
-    return rgb * (1.0 + amount * rng.standard_normal((n, 1))) \
+    return (
+        rgb * (1.0 + amount * rng.standard_normal((n, 1)))
         + 0.25 * amount * rng.standard_normal((n, 3)) * rgb
+    )
 
 
 # --- surface tiling ------------------------------------------------------------------------
@@ -112,9 +136,14 @@ def grid_1d(lo: float, hi: float, step: float) -> np.ndarray:
     return lo + (np.arange(n) + 0.5) * (hi - lo) / n
 
 
-def quad_patch(origin: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray, size_u: float,
-               size_v: float, step: float,
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def quad_patch(
+    origin: np.ndarray,
+    axis_u: np.ndarray,
+    axis_v: np.ndarray,
+    size_u: float,
+    size_v: float,
+    step: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Tile a planar rectangle origin + a*u + b*v (a in [0, size_u], b in [0, size_v]).
 
     Returns:
@@ -131,12 +160,16 @@ def quad_patch(origin: np.ndarray, axis_u: np.ndarray, axis_v: np.ndarray, size_
     du, dv = size_u / len(a), size_v / len(b)
     scales = np.array([OVERLAP * du, OVERLAP * dv, THIN_M])
     quats = frame_quats(u[None], v[None])
-    return means, np.broadcast_to(scales, (len(A), 3)), np.broadcast_to(quats, (len(A), 4)), \
-        A, B
+    return means, np.broadcast_to(scales, (len(A), 3)), np.broadcast_to(quats, (len(A), 4)), A, B
 
 
-def vertical_ribbon(poly: np.ndarray, z0: float, z1: float, step_s: float, step_z: float,
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def vertical_ribbon(
+    poly: np.ndarray,
+    z0: float,
+    z1: float,
+    step_s: float,
+    step_z: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Tile the vertical surface above a 2D polyline from z0 to z1.
 
     Returns:
@@ -156,9 +189,14 @@ def vertical_ribbon(poly: np.ndarray, z0: float, z1: float, step_s: float, step_
     return means, scales, frame_quats(u, up), s[S], Z
 
 
-def horizontal_ribbon(poly: np.ndarray, d0: float, d1: float, z: float, step_s: float,
-                      step_d: float,
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def horizontal_ribbon(
+    poly: np.ndarray,
+    d0: float,
+    d1: float,
+    z: float,
+    step_s: float,
+    step_d: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Tile the horizontal strip between offsets d0 < d1 (left of the polyline) at height z.
 
     Returns:
@@ -179,8 +217,11 @@ def horizontal_ribbon(poly: np.ndarray, d0: float, d1: float, z: float, step_s: 
     return means, scales, yaw_quats(yaw), s[S], D
 
 
-def box_shell(size: tuple[float, float, float], step: float, faces: str = 'xXyYzZ',
-              ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+def box_shell(
+    size: tuple[float, float, float],
+    step: float,
+    faces: str = 'xXyYzZ',
+) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
     """Tile faces of an axis-aligned box [0, l] x [0, w] x [0, h] (a corner at the origin).
 
     Args:
@@ -194,9 +235,14 @@ def box_shell(size: tuple[float, float, float], step: float, faces: str = 'xXyYz
     """
     length, w, h = size
     ex, ey, ez = np.eye(3)
-    spec = {'x': ((0, 0, 0), ey, ez, w, h), 'X': ((length, 0, 0), ey, ez, w, h),
-            'y': ((0, 0, 0), ex, ez, length, h), 'Y': ((0, w, 0), ex, ez, length, h),
-            'z': ((0, 0, 0), ex, ey, length, w), 'Z': ((0, 0, h), ex, ey, length, w)}
+    spec = {
+        'x': ((0, 0, 0), ey, ez, w, h),
+        'X': ((length, 0, 0), ey, ez, w, h),
+        'y': ((0, 0, 0), ex, ez, length, h),
+        'Y': ((0, w, 0), ex, ez, length, h),
+        'z': ((0, 0, 0), ex, ey, length, w),
+        'Z': ((0, 0, h), ex, ey, length, w),
+    }
     out = []
     for f in faces:
         o, u, v, su, sv = spec[f]
@@ -205,8 +251,9 @@ def box_shell(size: tuple[float, float, float], step: float, faces: str = 'xXyYz
     return out
 
 
-def blob(rng: np.random.Generator, centre: np.ndarray, radii: np.ndarray, n: int,
-         size_m: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def blob(
+    rng: np.random.Generator, centre: np.ndarray, radii: np.ndarray, n: int, size_m: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """n roughly isotropic Gaussians filling an ellipsoid, denser near its surface.
 
     Returns:

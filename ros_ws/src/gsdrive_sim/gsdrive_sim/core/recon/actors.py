@@ -68,25 +68,46 @@ def actor_tracks(views: ViewSet, sh_degree: int = 0) -> list[ActorTrack]:
             T_eb[:3, 3] = det.center_m[i] - np.array([0.0, 0.0, 0.5 * det.size_m[i, 2]])
             T[f] = views.ego_poses[f].cpu().numpy() @ T_eb
             valid[f] = True
-            one = det.__class__(det.stamp_ns, det.frame_id, det.center_m[i:i + 1],
-                                det.size_m[i:i + 1], det.yaw_rad[i:i + 1],
-                                det.velocity_mps[i:i + 1], det.category[i:i + 1],
-                                det.track_id[i:i + 1], det.score[i:i + 1])
+            one = det.__class__(
+                det.stamp_ns,
+                det.frame_id,
+                det.center_m[i : i + 1],
+                det.size_m[i : i + 1],
+                det.yaw_rad[i : i + 1],
+                det.velocity_mps[i : i + 1],
+                det.category[i : i + 1],
+                det.track_id[i : i + 1],
+                det.score[i : i + 1],
+            )
             masks[f] = actor_mask(one, T_ce, K, width, height, dilate_px=0)
         node = template_actor(f'track_{tid}', category, size, sh_degree, tid)
-        out.append(ActorTrack(tid, category, size, torch.from_numpy(T).float(),
-                              torch.from_numpy(valid), torch.from_numpy(masks),
-                              node.gaussians))
+        out.append(
+            ActorTrack(
+                tid,
+                category,
+                size,
+                torch.from_numpy(T).float(),
+                torch.from_numpy(valid),
+                torch.from_numpy(masks),
+                node.gaussians,
+            )
+        )
     return out
 
 
-def place(gaussians: GaussianSet, T_world_box: torch.Tensor,  # [4, 4]
-          ) -> GaussianSet:
+def place(
+    gaussians: GaussianSet,
+    T_world_box: torch.Tensor,  # [4, 4]
+) -> GaussianSet:
     """Box-frame Gaussians in the world (differentiable; SH degree 0 needs no rotation)."""
     if gaussians.sh_degree > 0:
         raise ValueError('actor fitting supports SH degree 0 only')
     R, t = T_world_box[:3, :3].to(gaussians.means), T_world_box[:3, 3].to(gaussians.means)
     q = rotmat_to_quat(R[None]).expand(len(gaussians), 4)
-    return GaussianSet(gaussians.means @ R.T + t, gaussians.log_scales,
-                       quat_multiply(q, gaussians.quats), gaussians.opacity_logits,
-                       gaussians.sh)
+    return GaussianSet(
+        gaussians.means @ R.T + t,
+        gaussians.log_scales,
+        quat_multiply(q, gaussians.quats),
+        gaussians.opacity_logits,
+        gaussians.sh,
+    )

@@ -15,45 +15,57 @@ from gsdrive_sim.core.recon.views import ViewSet
 from gsdrive_sim.core.scene import rotmat_to_quat
 
 
-def voxel_downsample(points: torch.Tensor,  # [P, 3]
-                     voxel_m: float) -> torch.Tensor:  # [V, 3]
+def voxel_downsample(
+    points: torch.Tensor,  # [P, 3]
+    voxel_m: float,
+) -> torch.Tensor:  # [V, 3]
     """The mean point of every occupied voxel of edge `voxel_m`."""
     if voxel_m <= 0:
         raise ValueError(f'voxel_m must be > 0, got {voxel_m}')
     keys = torch.floor(points.double() / voxel_m).long()
     _, inverse, counts = torch.unique(keys, dim=0, return_inverse=True, return_counts=True)
-    sums = torch.zeros(counts.shape[0], 3, dtype=torch.float64,
-                       device=points.device).index_add_(
-        0, inverse, points.double())
+    sums = torch.zeros(counts.shape[0], 3, dtype=torch.float64, device=points.device).index_add_(
+        0, inverse, points.double()
+    )
     return (sums / counts[:, None]).to(points.dtype)
 
 
-def knn_distance(points: torch.Tensor, k: int = 3,  # [N, 3]
-                 block: int = 2048) -> torch.Tensor:  # [N]
+def knn_distance(
+    points: torch.Tensor,
+    k: int = 3,  # [N, 3]
+    block: int = 2048,
+) -> torch.Tensor:  # [N]
     """Root mean square distance of each point to its k nearest other points."""
     return _knn(points, k, block)[0]
 
 
-def _knn(points: torch.Tensor, k: int, block: int = 2048,
-         ) -> tuple[torch.Tensor, torch.Tensor]:  # [N] rms distance, [N, k] neighbour index
+def _knn(
+    points: torch.Tensor,
+    k: int,
+    block: int = 2048,
+) -> tuple[torch.Tensor, torch.Tensor]:  # [N] rms distance, [N, k] neighbour index
     n = points.shape[0]
     dev = points.device
     if n <= 1:
-        return (torch.ones(n, dtype=points.dtype, device=dev),
-                torch.zeros(n, 0, dtype=torch.long, device=dev))
+        return (
+            torch.ones(n, dtype=points.dtype, device=dev),
+            torch.zeros(n, 0, dtype=torch.long, device=dev),
+        )
     k = min(k, n - 1)
     dist = torch.empty(n, dtype=points.dtype, device=dev)
     index = torch.empty(n, k, dtype=torch.long, device=dev)
     for i in range(0, n, block):
-        d2 = torch.cdist(points[i:i + block], points).pow(2)
+        d2 = torch.cdist(points[i : i + block], points).pow(2)
         near = d2.topk(k + 1, dim=1, largest=False)  # the point itself comes first
-        dist[i:i + block] = near.values[:, 1:].mean(dim=1).sqrt()
-        index[i:i + block] = near.indices[:, 1:]
+        dist[i : i + block] = near.values[:, 1:].mean(dim=1).sqrt()
+        index[i : i + block] = near.indices[:, 1:]
     return dist, index
 
 
-def surface_frames(points: torch.Tensor, neighbours: torch.Tensor,  # [N, 3], [N, k]
-                   ) -> torch.Tensor:  # [N, 3, 3]
+def surface_frames(
+    points: torch.Tensor,
+    neighbours: torch.Tensor,  # [N, 3], [N, k]
+) -> torch.Tensor:  # [N, 3, 3]
     """Rotations whose third column is the local surface normal (PCA of the neighbours)."""
     nb = points[neighbours] - points[:, None]  # [N, k, 3]
     cov = nb.transpose(1, 2) @ nb  # [N, 3, 3]
@@ -64,8 +76,10 @@ def surface_frames(points: torch.Tensor, neighbours: torch.Tensor,  # [N, 3], [N
     return R.to(points.dtype)
 
 
-def point_colours(points: torch.Tensor, views: ViewSet,  # [N, 3]
-                  ) -> tuple[torch.Tensor, torch.Tensor]:  # [N, 3] rgb, [N] bool seen
+def point_colours(
+    points: torch.Tensor,
+    views: ViewSet,  # [N, 3]
+) -> tuple[torch.Tensor, torch.Tensor]:  # [N, 3] rgb, [N] bool seen
     """Colour of each point in the nearest training camera it projects into."""
     n, dev = points.shape[0], points.device
     best_z = torch.full((n,), float('inf'), device=dev)
@@ -88,10 +102,15 @@ def point_colours(points: torch.Tensor, views: ViewSet,  # [N, 3]
     return rgb, torch.isfinite(best_z)
 
 
-def init_gaussians(views: ViewSet, voxel_m: float = 0.15, max_points: int = 60_000,
-                   initial_opacity: float = 0.1, sh_degree: int = 0,
-                   generator: torch.Generator | None = None,
-                   flatness: float | None = 0.1) -> GaussianSet:
+def init_gaussians(
+    views: ViewSet,
+    voxel_m: float = 0.15,
+    max_points: int = 60_000,
+    initial_opacity: float = 0.1,
+    sh_degree: int = 0,
+    generator: torch.Generator | None = None,
+    flatness: float | None = 0.1,
+) -> GaussianSet:
     """Gaussians from the views' depth points (see the module docstring).
 
     Args:
@@ -109,8 +128,10 @@ def init_gaussians(views: ViewSet, voxel_m: float = 0.15, max_points: int = 60_0
         float32 Gaussians in the world frame, on the views' device.
     """
     if views.points_world.shape[0] == 0:
-        raise ValueError('the episode has no LiDAR / depth points (topic lidar/points): they '
-                         'are needed to initialise the Gaussians')
+        raise ValueError(
+            'the episode has no LiDAR / depth points (topic lidar/points): they '
+            'are needed to initialise the Gaussians'
+        )
     pts = voxel_downsample(views.points_world.float(), voxel_m)
     if pts.shape[0] > max_points:
         keep = torch.randperm(pts.shape[0], generator=generator)[:max_points]
@@ -126,6 +147,11 @@ def init_gaussians(views: ViewSet, voxel_m: float = 0.15, max_points: int = 60_0
         _, nbrs = _knn(pts, 8)
         quats = rotmat_to_quat(surface_frames(pts, nbrs))
         scales = scales * torch.tensor([1.0, 1.0, float(flatness)], device=pts.device)
-    return GaussianSet.from_rgb(pts, scales, quats,
-                                torch.full((n,), float(initial_opacity), device=pts.device),
-                                rgb, sh_degree)
+    return GaussianSet.from_rgb(
+        pts,
+        scales,
+        quats,
+        torch.full((n,), float(initial_opacity), device=pts.device),
+        rgb,
+        sh_degree,
+    )

@@ -95,13 +95,11 @@ class ReconConfig:
         for f in fields(self):
             value = getattr(self, f.name)
             if not math.isfinite(value) or value < 0:
-                raise ValueError(f'ReconConfig.{f.name} must be a finite number >= 0, '
-                                 f'got {value}')
+                raise ValueError(f'ReconConfig.{f.name} must be a finite number >= 0, got {value}')
         if self.iterations < 1:
             raise ValueError(f'ReconConfig.iterations must be >= 1, got {self.iterations}')
         if not 0.0 <= self.lambda_ssim <= 1.0:
-            raise ValueError(f'ReconConfig.lambda_ssim must be in [0, 1], got '
-                             f'{self.lambda_ssim}')
+            raise ValueError(f'ReconConfig.lambda_ssim must be in [0, 1], got {self.lambda_ssim}')
         if self.sh_degree > 3:
             raise ValueError(f'ReconConfig.sh_degree must be in 0..3, got {self.sh_degree}')
         if self.densify_every < 1:
@@ -118,8 +116,11 @@ class StepLosses(NamedTuple):
     num_gaussians: int
 
 
-def psnr(pred: torch.Tensor, target: torch.Tensor,  # [..., 3] in [0, 1]
-         mask: torch.Tensor | None = None) -> float:  # [...] bool
+def psnr(
+    pred: torch.Tensor,
+    target: torch.Tensor,  # [..., 3] in [0, 1]
+    mask: torch.Tensor | None = None,
+) -> float:  # [...] bool
     """Peak signal-to-noise ratio [dB] (over the masked pixels when a mask is given)."""
     err = (pred.clamp(0, 1) - target).pow(2)
     mse = err[mask].mean() if mask is not None else err.mean()
@@ -128,12 +129,21 @@ def psnr(pred: torch.Tensor, target: torch.Tensor,  # [..., 3] in [0, 1]
 
 def ssim(pred: torch.Tensor, target: torch.Tensor) -> float:  # [C, H, W, 3] each
     """Mean SSIM of a batch of images (pytorch-msssim, 11 px Gaussian window)."""
-    return float(ms_ssim(pred.clamp(0, 1).permute(0, 3, 1, 2),
-                         target.permute(0, 3, 1, 2), data_range=1.0, size_average=True))
+    return float(
+        ms_ssim(
+            pred.clamp(0, 1).permute(0, 3, 1, 2),
+            target.permute(0, 3, 1, 2),
+            data_range=1.0,
+            size_average=True,
+        )
+    )
 
 
-def composite_sky(out: RenderOutput, sky: torch.Tensor,  # [C, H, W, 3]
-                  config: RasterConfig) -> torch.Tensor:  # [C, H, W, 3]
+def composite_sky(
+    out: RenderOutput,
+    sky: torch.Tensor,  # [C, H, W, 3]
+    config: RasterConfig,
+) -> torch.Tensor:  # [C, H, W, 3]
     """The render's colour with the sky in place of the flat background (as `render_rig`)."""
     bg = config.background_tensor(out.color.device, out.color.dtype)
     return out.color + (1.0 - out.alpha)[..., None] * (sky.to(out.color) - bg)
@@ -154,10 +164,16 @@ class Reconstruction:
             are fitted.
     """
 
-    def __init__(self, views: ViewSet, init: GaussianSet, config: ReconConfig | None = None,
-                 generator: torch.Generator | None = None, backend: str = 'auto',
-                 raster: RasterConfig | None = None,
-                 actors: list[ActorTrack] | None = None) -> None:
+    def __init__(
+        self,
+        views: ViewSet,
+        init: GaussianSet,
+        config: ReconConfig | None = None,
+        generator: torch.Generator | None = None,
+        backend: str = 'auto',
+        raster: RasterConfig | None = None,
+        actors: list[ActorTrack] | None = None,
+    ) -> None:
         self.config = config = config or ReconConfig()
         self.views = views
         self.device = views.images.device
@@ -174,16 +190,19 @@ class Reconstruction:
         self._set_params(self._split_sh(init.to(self.device), config.sh_degree))
         self.fitted = [a for a in actors or () if a.pixels >= config.min_actor_pixels]
         self.actor_params: list[dict[str, torch.nn.Parameter]] = []
-        groups = [{'params': [self.params[name]], 'lr': self._base_lr(name), 'name': name}
-                  for name in _PARAMS]
+        groups = [
+            {'params': [self.params[name]], 'lr': self._base_lr(name), 'name': name}
+            for name in _PARAMS
+        ]
         for i, a in enumerate(self.fitted):
             t = self._split_sh(a.template.to(self.device), config.sh_degree)
-            ap = {k: torch.nn.Parameter(v.detach().float().contiguous().clone())
-                  for k, v in t.items()}
+            ap = {
+                k: torch.nn.Parameter(v.detach().float().contiguous().clone())
+                for k, v in t.items()
+            }
             self.actor_params.append(ap)
             for name in _PARAMS:
-                lr = (config.lr_means * max(a.size) if name == 'means'
-                      else self._base_lr(name))
+                lr = config.lr_means * max(a.size) if name == 'means' else self._base_lr(name)
                 groups.append({'params': [ap[name]], 'lr': lr, 'name': f'actor{i}.{name}'})
         self.optimizer = torch.optim.Adam(groups, eps=1e-15)
         self._fit_masks = torch.zeros_like(views.masks)
@@ -199,45 +218,76 @@ class Reconstruction:
         if sh.shape[1] < s:
             sh = torch.cat([sh, sh.new_zeros(sh.shape[0], s - sh.shape[1], 3)], 1)
         sh = sh[:, :s]
-        return {'means': g.means, 'log_scales': g.log_scales, 'quats': g.quats,
-                'opacity_logits': g.opacity_logits, 'sh_dc': sh[:, :1],
-                'sh_rest': sh[:, 1:]}
+        return {
+            'means': g.means,
+            'log_scales': g.log_scales,
+            'quats': g.quats,
+            'opacity_logits': g.opacity_logits,
+            'sh_dc': sh[:, :1],
+            'sh_rest': sh[:, 1:],
+        }
 
     def _set_params(self, tensors: dict[str, torch.Tensor]) -> None:
         for name in _PARAMS:
             self.params[name] = torch.nn.Parameter(
-                tensors[name].detach().float().contiguous().clone())
+                tensors[name].detach().float().contiguous().clone()
+            )
 
     def _base_lr(self, name: str) -> float:
         c = self.config
-        return {'means': c.lr_means * self.extent_m, 'log_scales': c.lr_log_scales,
-                'quats': c.lr_quats, 'opacity_logits': c.lr_opacity, 'sh_dc': c.lr_sh_dc,
-                'sh_rest': c.lr_sh_rest}[name]
+        return {
+            'means': c.lr_means * self.extent_m,
+            'log_scales': c.lr_log_scales,
+            'quats': c.lr_quats,
+            'opacity_logits': c.lr_opacity,
+            'sh_dc': c.lr_sh_dc,
+            'sh_rest': c.lr_sh_rest,
+        }[name]
 
     def gaussians(self) -> GaussianSet:
         """The current Gaussians (detached)."""
         p = self.params
-        return GaussianSet(p['means'].detach(), p['log_scales'].detach(),
-                           p['quats'].detach(), p['opacity_logits'].detach(),
-                           torch.cat([p['sh_dc'], p['sh_rest']], 1).detach())
+        return GaussianSet(
+            p['means'].detach(),
+            p['log_scales'].detach(),
+            p['quats'].detach(),
+            p['opacity_logits'].detach(),
+            torch.cat([p['sh_dc'], p['sh_rest']], 1).detach(),
+        )
 
     def _live(self) -> GaussianSet:
         p = self.params
-        return GaussianSet(p['means'], p['log_scales'], p['quats'], p['opacity_logits'],
-                           torch.cat([p['sh_dc'], p['sh_rest']], 1))
+        return GaussianSet(
+            p['means'],
+            p['log_scales'],
+            p['quats'],
+            p['opacity_logits'],
+            torch.cat([p['sh_dc'], p['sh_rest']], 1),
+        )
 
     @staticmethod
     def _set_of(p: dict[str, torch.Tensor]) -> GaussianSet:
-        return GaussianSet(p['means'], p['log_scales'], p['quats'], p['opacity_logits'],
-                           torch.cat([p['sh_dc'], p['sh_rest']], 1))
+        return GaussianSet(
+            p['means'],
+            p['log_scales'],
+            p['quats'],
+            p['opacity_logits'],
+            torch.cat([p['sh_dc'], p['sh_rest']], 1),
+        )
 
     def actor_gaussians(self) -> dict[int, GaussianSet]:
         """Track id -> the fitted Gaussians (box frame, detached) of every fitted actor."""
-        return {a.track_id: self._set_of(p).detach()
-                for a, p in zip(self.fitted, self.actor_params, strict=True)}
+        return {
+            a.track_id: self._set_of(p).detach()
+            for a, p in zip(self.fitted, self.actor_params, strict=True)
+        }
 
-    def _with_actors(self, background: GaussianSet, frame: int, detach: bool = False,
-                     ) -> GaussianSet:
+    def _with_actors(
+        self,
+        background: GaussianSet,
+        frame: int,
+        detach: bool = False,
+    ) -> GaussianSet:
         """The background plus the fitted actors seen in `frame` of the training views."""
         parts = [background]
         for a, p in zip(self.fitted, self.actor_params, strict=True):
@@ -251,8 +301,12 @@ class Reconstruction:
         return self.params['means'].shape[0]
 
     # --- rendering ----------------------------------------------------------------------
-    def render(self, views: ViewSet, frame: int, gaussians: GaussianSet | None = None,
-               ) -> tuple[torch.Tensor, RenderOutput]:  # [C, H, W, 3] with sky
+    def render(
+        self,
+        views: ViewSet,
+        frame: int,
+        gaussians: GaussianSet | None = None,
+    ) -> tuple[torch.Tensor, RenderOutput]:  # [C, H, W, 3] with sky
         """Colour (with the sky) and the raw render of one frame of `views`."""
         g = self._live() if gaussians is None else gaussians
         return render_frame(g, views, frame, self.raster, self.backend)
@@ -266,15 +320,17 @@ class Reconstruction:
         lr0 = c.lr_means * self.extent_m
         lr1 = c.lr_means_final * self.extent_m
         self.optimizer.param_groups[0]['lr'] = math.exp(
-            (1 - t) * math.log(lr0) + t * math.log(lr1))
+            (1 - t) * math.log(lr0) + t * math.log(lr1)
+        )
         f = int(torch.randint(views.num_frames, (1,), generator=self.generator))
         color, out = self.render(views, f, self._with_actors(self._live(), f))
         target = views.images[f]
         mask = views.masks[f] | self._fit_masks[f]
         pred = torch.where(mask[..., None], color, target)
         l1 = (pred - target).abs().sum() / (3.0 * mask.sum().clamp_min(1))
-        s = ms_ssim(pred.permute(0, 3, 1, 2), target.permute(0, 3, 1, 2), data_range=1.0,
-                    size_average=True)
+        s = ms_ssim(
+            pred.permute(0, 3, 1, 2), target.permute(0, 3, 1, 2), data_range=1.0, size_average=True
+        )
         loss = (1.0 - c.lambda_ssim) * l1 + c.lambda_ssim * (1.0 - s)
         depth_loss = torch.zeros(())
         if c.lambda_depth > 0:
@@ -298,9 +354,13 @@ class Reconstruction:
             self.densify_and_prune(prune_large=n > c.opacity_reset_every > 0)
         if c.opacity_reset_every and n % c.opacity_reset_every == 0 and n <= c.densify_until:
             self.reset_opacity()
-        return StepLosses(float(loss.detach()), float(l1.detach()), float(s.detach()),
-                          float(depth_loss.detach()),
-                          self.num_gaussians)
+        return StepLosses(
+            float(loss.detach()),
+            float(l1.detach()),
+            float(s.detach()),
+            float(depth_loss.detach()),
+            self.num_gaussians,
+        )
 
     # --- densification ------------------------------------------------------------------
     def _reset_stats(self) -> None:
@@ -390,19 +450,25 @@ class Reconstruction:
         return evaluate_views(self.gaussians(), views, self.raster, self.backend)
 
 
-def render_frame(gaussians: GaussianSet, views: ViewSet, frame: int, raster: RasterConfig,
-                 backend: str = 'auto') -> tuple[torch.Tensor, RenderOutput]:
+def render_frame(
+    gaussians: GaussianSet, views: ViewSet, frame: int, raster: RasterConfig, backend: str = 'auto'
+) -> tuple[torch.Tensor, RenderOutput]:
     """Colour [C, H, W, 3] (with the views' sky) and the raw render of one frame."""
     width, height = views.size
-    out = rasterize(gaussians, views.viewmats[frame], views.Ks[frame], width, height, raster,
-                    backend)
+    out = rasterize(
+        gaussians, views.viewmats[frame], views.Ks[frame], width, height, raster, backend
+    )
     return composite_sky(out, views.sky[frame], raster), out
 
 
 @torch.no_grad()
-def evaluate_views(gaussians: GaussianSet, views: ViewSet, raster: RasterConfig,
-                   backend: str = 'auto', truth: GaussianSet | None = None,
-                   ) -> dict[str, float]:
+def evaluate_views(
+    gaussians: GaussianSet,
+    views: ViewSet,
+    raster: RasterConfig,
+    backend: str = 'auto',
+    truth: GaussianSet | None = None,
+) -> dict[str, float]:
     """Mean PSNR / SSIM of every frame of `views` against its logged images (actor pixels
     excluded) and, with `truth` (the true static Gaussians), against their render."""
     scores: dict[str, list[float]] = {'psnr_db': [], 'ssim': []}

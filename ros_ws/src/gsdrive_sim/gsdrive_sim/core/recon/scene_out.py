@@ -29,8 +29,14 @@ from gsdrive_sim.core.scene import ActorNode, GaussianScene
 TEMPLATE_STYLES = {'car': 'sedan', 'van': 'van', 'truck': 'truck', 'bus': 'bus'}
 
 
-def template_actor(actor_id: str, category: str, size: tuple[float, float, float],
-                   sh_degree: int = 0, seed: int = 0, n_gaussians: int = 1200) -> ActorNode:
+def template_actor(
+    actor_id: str,
+    category: str,
+    size: tuple[float, float, float],
+    sh_degree: int = 0,
+    seed: int = 0,
+    n_gaussians: int = 1200,
+) -> ActorNode:
     """An actor node from the procedural asset of `category`, scaled to `size` (l, w, h).
 
     Means are scaled per axis; each Gaussian's scales by the geometric mean of the three
@@ -39,15 +45,15 @@ def template_actor(actor_id: str, category: str, size: tuple[float, float, float
     style = TEMPLATE_STYLES.get(category, 'sedan')
     asset = vehicle_asset(np.random.default_rng([seed, 7]), style, n_gaussians)
     g = asset.buffer.to_gaussian_set(sh_degree, 'cpu')
-    ratio = torch.tensor(size, dtype=g.means.dtype) / torch.tensor(asset.size,
-                                                                   dtype=g.means.dtype)
+    ratio = torch.tensor(size, dtype=g.means.dtype) / torch.tensor(asset.size, dtype=g.means.dtype)
     iso = math.log(float(ratio.prod()) ** (1.0 / 3.0))
     scaled = GaussianSet(g.means * ratio, g.log_scales + iso, g.quats, g.opacity_logits, g.sh)
     return ActorNode(actor_id, category, tuple(float(v) for v in size), scaled)
 
 
-def track_table(detections: tuple[Detections, ...] | list[Detections],
-                ) -> list[tuple[int, str, tuple[float, float, float]]]:
+def track_table(
+    detections: tuple[Detections, ...] | list[Detections],
+) -> list[tuple[int, str, tuple[float, float, float]]]:
     """(track id, category, median box size) of every track, in ascending track id."""
     sizes: dict[int, list[np.ndarray]] = {}
     cats: dict[int, list[str]] = {}
@@ -71,10 +77,13 @@ def procedural_seed(info: EpisodeInfo | None) -> int | None:
     return int(info.seed)
 
 
-def reconstructed_scene(background: GaussianSet, info: EpisodeInfo | None,
-                        detections: tuple[Detections, ...] | list[Detections],
-                        metadata: dict | None = None,
-                        fitted: dict[int, GaussianSet] | None = None) -> GaussianScene:
+def reconstructed_scene(
+    background: GaussianSet,
+    info: EpisodeInfo | None,
+    detections: tuple[Detections, ...] | list[Detections],
+    metadata: dict | None = None,
+    fitted: dict[int, GaussianSet] | None = None,
+) -> GaussianScene:
     """The scene of a reconstruction (see the module docstring).
 
     Args:
@@ -99,18 +108,27 @@ def reconstructed_scene(background: GaussianSet, info: EpisodeInfo | None,
         from gsdrive_sim.core.scenario import cached_scenario
 
         scenario = cached_scenario(seed)
-        actors = [template_actor(aid, cat, tuple(size), degree, i)
-                  for i, (aid, cat, size) in enumerate(zip(
-                      scenario.agent_ids, scenario.agent_categories,
-                      scenario.agent_sizes.tolist(), strict=True))]
+        actors = [
+            template_actor(aid, cat, tuple(size), degree, i)
+            for i, (aid, cat, size) in enumerate(
+                zip(
+                    scenario.agent_ids,
+                    scenario.agent_categories,
+                    scenario.agent_sizes.tolist(),
+                    strict=True,
+                )
+            )
+        ]
         for tid, g in (fitted or {}).items():
             if 1 <= tid <= len(actors):
                 a = actors[tid - 1]
                 actors[tid - 1] = ActorNode(a.actor_id, a.category, a.size, g.to('cpu'))
-        return GaussianScene(background, tuple(actors), scenario.road_map,
-                             {**meta, 'seed': seed})
+        return GaussianScene(background, tuple(actors), scenario.road_map, {**meta, 'seed': seed})
     fitted = fitted or {}
-    actors = [ActorNode(f'track_{tid}', cat, size, fitted[tid].to('cpu')) if tid in fitted
-              else template_actor(f'track_{tid}', cat, size, degree, tid)
-              for tid, cat, size in track_table(detections)]
+    actors = [
+        ActorNode(f'track_{tid}', cat, size, fitted[tid].to('cpu'))
+        if tid in fitted
+        else template_actor(f'track_{tid}', cat, size, degree, tid)
+        for tid, cat, size in track_table(detections)
+    ]
     return GaussianScene(background, tuple(actors), None, meta)

@@ -21,9 +21,13 @@ from gsdrive_sim.core.render import RasterConfig, rasterize
 
 
 @torch.no_grad()
-def unexplained_points(gaussians: GaussianSet, views: ViewSet, rel_margin: float = 0.1,
-                       min_alpha: float = 0.5, backend: str = 'auto',
-                       ) -> torch.Tensor:  # [P, 3] world
+def unexplained_points(
+    gaussians: GaussianSet,
+    views: ViewSet,
+    rel_margin: float = 0.1,
+    min_alpha: float = 0.5,
+    backend: str = 'auto',
+) -> torch.Tensor:  # [P, 3] world
     """The views' depth points in front of (or missing from) what `gaussians` render.
 
     Args:
@@ -41,12 +45,14 @@ def unexplained_points(gaussians: GaussianSet, views: ViewSet, rel_margin: float
     out = []
     raster = RasterConfig()
     for f in range(views.num_frames):
-        r = rasterize(gaussians, views.viewmats[f], views.Ks[f], width, height, raster,
-                      backend)
+        r = rasterize(gaussians, views.viewmats[f], views.Ks[f], width, height, raster, backend)
         surface = r.depth / r.alpha.clamp_min(1e-6)
         lidar = views.depth[f]
-        new = (lidar > 0) & views.masks[f] & (
-            (r.alpha < min_alpha) | (lidar < (1.0 - rel_margin) * surface))
+        new = (
+            (lidar > 0)
+            & views.masks[f]
+            & ((r.alpha < min_alpha) | (lidar < (1.0 - rel_margin) * surface))
+        )
         c, v, u = new.nonzero(as_tuple=True)
         if c.numel() == 0:
             continue
@@ -55,14 +61,19 @@ def unexplained_points(gaussians: GaussianSet, views: ViewSet, rel_margin: float
         K_inv = torch.linalg.inv(views.Ks[f].double())[c]  # [P, 3, 3]
         p_cam = torch.einsum('pij,pj->pi', K_inv, pix.double()) * z[:, None].double()
         T_wc = torch.linalg.inv(views.viewmats[f].double())[c]  # [P, 4, 4]
-        out.append((torch.einsum('pij,pj->pi', T_wc[:, :3, :3], p_cam)
-                    + T_wc[:, :3, 3]).float())
+        out.append((torch.einsum('pij,pj->pi', T_wc[:, :3, :3], p_cam) + T_wc[:, :3, 3]).float())
     return torch.cat(out) if out else torch.zeros(0, 3, device=views.depth.device)
 
 
-def update_init(gaussians: GaussianSet, views: ViewSet, rel_margin: float = 0.1,
-                voxel_m: float = 0.15, max_new: int = 30_000, backend: str = 'auto',
-                generator: torch.Generator | None = None) -> tuple[GaussianSet, int]:
+def update_init(
+    gaussians: GaussianSet,
+    views: ViewSet,
+    rel_margin: float = 0.1,
+    voxel_m: float = 0.15,
+    max_new: int = 30_000,
+    backend: str = 'auto',
+    generator: torch.Generator | None = None,
+) -> tuple[GaussianSet, int]:
     """The existing Gaussians plus new ones at the unexplained points of `views`.
 
     Returns:
@@ -72,6 +83,7 @@ def update_init(gaussians: GaussianSet, views: ViewSet, rel_margin: float = 0.1,
     if pts.shape[0] == 0:
         return gaussians, 0
     seeded = dataclasses.replace(views, points_world=pts)
-    new = init_gaussians(seeded, voxel_m, max_new, sh_degree=gaussians.sh_degree,
-                         generator=generator)
+    new = init_gaussians(
+        seeded, voxel_m, max_new, sh_degree=gaussians.sh_degree, generator=generator
+    )
     return GaussianSet.cat([gaussians.to(new.device).detach(), new]), len(new)

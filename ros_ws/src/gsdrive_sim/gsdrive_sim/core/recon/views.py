@@ -74,17 +74,39 @@ class ViewSet:
         """The same views restricted to some frames (points kept whole)."""
         idx = torch.as_tensor(frames, dtype=torch.long)
         pick = idx.tolist()
-        return ViewSet(self.images[idx], self.viewmats[idx], self.Ks[idx], self.masks[idx],
-                       self.depth[idx], self.sky[idx], self.points_world, self.ego_poses[idx],
-                       tuple(self.detections[i] for i in pick), self.camera_names, self.rig,
-                       self.info, tuple(self.stamps_ns[i] for i in pick))
+        return ViewSet(
+            self.images[idx],
+            self.viewmats[idx],
+            self.Ks[idx],
+            self.masks[idx],
+            self.depth[idx],
+            self.sky[idx],
+            self.points_world,
+            self.ego_poses[idx],
+            tuple(self.detections[i] for i in pick),
+            self.camera_names,
+            self.rig,
+            self.info,
+            tuple(self.stamps_ns[i] for i in pick),
+        )
 
     def to(self, device: torch.device | str) -> ViewSet:
         d = torch.device(device)
-        return ViewSet(self.images.to(d), self.viewmats.to(d), self.Ks.to(d),
-                       self.masks.to(d), self.depth.to(d), self.sky.to(d),
-                       self.points_world.to(d), self.ego_poses, self.detections,
-                       self.camera_names, self.rig, self.info, self.stamps_ns)
+        return ViewSet(
+            self.images.to(d),
+            self.viewmats.to(d),
+            self.Ks.to(d),
+            self.masks.to(d),
+            self.depth.to(d),
+            self.sky.to(d),
+            self.points_world.to(d),
+            self.ego_poses,
+            self.detections,
+            self.camera_names,
+            self.rig,
+            self.info,
+            self.stamps_ns,
+        )
 
 
 def split_frames(num_frames: int, holdout_every: int) -> tuple[list[int], list[int]]:
@@ -92,12 +114,12 @@ def split_frames(num_frames: int, holdout_every: int) -> tuple[list[int], list[i
     `holdout_every // 2` is held out (0: none)."""
     if holdout_every < 0:
         raise ValueError(f'holdout_every must be >= 0, got {holdout_every}')
-    held = [] if holdout_every == 0 else list(range(holdout_every // 2, num_frames,
-                                                     holdout_every))
+    held = [] if holdout_every == 0 else list(range(holdout_every // 2, num_frames, holdout_every))
     train = [i for i in range(num_frames) if i not in set(held)]
     if not train:
-        raise ValueError(f'{num_frames} frames leave none for training at holdout_every '
-                         f'{holdout_every}')
+        raise ValueError(
+            f'{num_frames} frames leave none for training at holdout_every {holdout_every}'
+        )
     return train, held
 
 
@@ -112,10 +134,15 @@ def box_corners_ego(det: Detections, samples: int = 5) -> np.ndarray:  # [N, S^3
     return np.stack([x, y, local[..., 2]], -1) + det.center_m[:, None, :]
 
 
-def actor_mask(det: Detections, T_camera_ego: np.ndarray,  # [C, 4, 4]
-               K: np.ndarray,  # [C, 3, 3]
-               width: int, height: int, dilate_px: int = 2, near_m: float = 0.1,
-               ) -> np.ndarray:  # [C, H, W] bool, True inside an actor
+def actor_mask(
+    det: Detections,
+    T_camera_ego: np.ndarray,  # [C, 4, 4]
+    K: np.ndarray,  # [C, 3, 3]
+    width: int,
+    height: int,
+    dilate_px: int = 2,
+    near_m: float = 0.1,
+) -> np.ndarray:  # [C, H, W] bool, True inside an actor
     """Pixels covered by the projected detection boxes (the convex hull of each box's grid
     points in front of the camera), dilated by `dilate_px`."""
     out = np.zeros((T_camera_ego.shape[0], height, width), np.uint8)
@@ -126,14 +153,18 @@ def actor_mask(det: Detections, T_camera_ego: np.ndarray,  # [C, 4, 4]
     for c in range(T_camera_ego.shape[0]):
         p = pts @ T_camera_ego[c, :3, :3].T + T_camera_ego[c, :3, 3]
         for i in range(len(det)):
-            q = p[i * n_per:(i + 1) * n_per]
+            q = p[i * n_per : (i + 1) * n_per]
             q = q[q[:, 2] > near_m]
             if len(q) < 3:
                 continue
             uv = q @ K[c].T
             uv = uv[:, :2] / uv[:, 2:3]
-            if (uv[:, 0].max() < 0 or uv[:, 0].min() > width or uv[:, 1].max() < 0
-                    or uv[:, 1].min() > height):
+            if (
+                uv[:, 0].max() < 0
+                or uv[:, 0].min() > width
+                or uv[:, 1].max() < 0
+                or uv[:, 1].min() > height
+            ):
                 continue
             uv = np.clip(uv, -4 * width, 5 * width)
             hull = cv2.convexHull(np.round(uv - 0.5).astype(np.int32))
@@ -144,9 +175,14 @@ def actor_mask(det: Detections, T_camera_ego: np.ndarray,  # [C, 4, 4]
     return out.astype(bool)
 
 
-def sparse_depth(points_ego: np.ndarray, T_camera_ego: np.ndarray,  # [P, 3], [C, 4, 4]
-                 K: np.ndarray, width: int, height: int, near_m: float = 0.1,
-                 ) -> np.ndarray:  # [C, H, W] float32, 0 = no point
+def sparse_depth(
+    points_ego: np.ndarray,
+    T_camera_ego: np.ndarray,  # [P, 3], [C, 4, 4]
+    K: np.ndarray,
+    width: int,
+    height: int,
+    near_m: float = 0.1,
+) -> np.ndarray:  # [C, H, W] float32, 0 = no point
     """The nearest point's optical-axis depth at each pixel a point projects into."""
     out = np.zeros((T_camera_ego.shape[0], height, width), np.float32)
     for c in range(T_camera_ego.shape[0]):
@@ -162,8 +198,12 @@ def sparse_depth(points_ego: np.ndarray, T_camera_ego: np.ndarray,  # [P, 3], [C
     return out
 
 
-def views_from_frames(frames: list[Frame], rig: CameraRig | None = None,
-                      info: EpisodeInfo | None = None, mask_actors: bool = True) -> ViewSet:
+def views_from_frames(
+    frames: list[Frame],
+    rig: CameraRig | None = None,
+    info: EpisodeInfo | None = None,
+    mask_actors: bool = True,
+) -> ViewSet:
     """Tensors of a list of episode frames (each needs ego odometry and a rig).
 
     Args:
@@ -178,8 +218,7 @@ def views_from_frames(frames: list[Frame], rig: CameraRig | None = None,
     """
     if not frames:
         raise ValueError('no frames to reconstruct from')
-    frames = [dataclasses.replace(f, detections=agent_detections(f.detections))
-              for f in frames]
+    frames = [dataclasses.replace(f, detections=agent_detections(f.detections)) for f in frames]
     rig = rig or frames[0].rig or (info.rig if info is not None else None)
     if rig is None:
         raise ValueError('the episode has no camera rig (topic camera/rig) and none was given')
@@ -193,22 +232,29 @@ def views_from_frames(frames: list[Frame], rig: CameraRig | None = None,
     K = np.asarray(rig.K)
     for k, f in enumerate(frames):
         if f.ego is None:
-            raise ValueError(f'frame {k} (stamp {f.stamp_ns}) has no ego odometry: the '
-                             'reconstruction needs a pose per frame')
+            raise ValueError(
+                f'frame {k} (stamp {f.stamp_ns}) has no ego odometry: the '
+                'reconstruction needs a pose per frame'
+            )
         missing = [n for n in names if n not in f.images]
         if missing:
             raise ValueError(f'frame {k} (stamp {f.stamp_ns}) misses cameras {missing}')
         for n in names:
             if f.images[n].shape != (height, width, 3):
-                raise ValueError(f'frame {k} camera {n}: image {list(f.images[n].shape)}, '
-                                 f'the rig says {[height, width, 3]}')
+                raise ValueError(
+                    f'frame {k} camera {n}: image {list(f.images[n].shape)}, '
+                    f'the rig says {[height, width, 3]}'
+                )
         T_we = f.ego.T_world_ego
         poses.append(T_we)
         viewmats.append(rig_viewmats(torch.from_numpy(T_we), rig))
         Ks.append(K)
         images.append(np.stack([f.images[n] for n in names]))
-        m = ~actor_mask(f.detections, T_ce, K, width, height) if mask_actors else \
-            np.ones((len(names), height, width), bool)
+        m = (
+            ~actor_mask(f.detections, T_ce, K, width, height)
+            if mask_actors
+            else np.ones((len(names), height, width), bool)
+        )
         masks.append(m)
         if f.points is not None and len(f.points):
             depth.append(sparse_depth(f.points.astype(np.float64), T_ce, K, width, height))
@@ -218,19 +264,27 @@ def views_from_frames(frames: list[Frame], rig: CameraRig | None = None,
     vm = torch.stack(viewmats)  # [F, C, 4, 4] float64
     Kt = torch.from_numpy(np.stack(Ks))
     sky = torch.stack([sky_image(v, k, width, height) for v, k in zip(vm, Kt, strict=True)])
-    pts = (torch.from_numpy(np.concatenate(points)).float() if points
-           else torch.zeros(0, 3))
+    pts = torch.from_numpy(np.concatenate(points)).float() if points else torch.zeros(0, 3)
     return ViewSet(
-        images=torch.from_numpy(np.stack(images)).float() / 255.0, viewmats=vm.float(),
-        Ks=Kt.float(), masks=torch.from_numpy(np.stack(masks)),
-        depth=torch.from_numpy(np.stack(depth)), sky=sky.float(), points_world=pts,
+        images=torch.from_numpy(np.stack(images)).float() / 255.0,
+        viewmats=vm.float(),
+        Ks=Kt.float(),
+        masks=torch.from_numpy(np.stack(masks)),
+        depth=torch.from_numpy(np.stack(depth)),
+        sky=sky.float(),
+        points_world=pts,
         ego_poses=torch.from_numpy(np.stack(poses)),
-        detections=tuple(f.detections for f in frames), camera_names=names, rig=rig,
-        info=info, stamps_ns=tuple(f.stamp_ns for f in frames))
+        detections=tuple(f.detections for f in frames),
+        camera_names=names,
+        rig=rig,
+        info=info,
+        stamps_ns=tuple(f.stamp_ns for f in frames),
+    )
 
 
-def load_views(path: str | Path, every: int = 1, max_frames: int | None = None,
-               mask_actors: bool = True) -> ViewSet:
+def load_views(
+    path: str | Path, every: int = 1, max_frames: int | None = None, mask_actors: bool = True
+) -> ViewSet:
     """The views of an episode MCAP (its first episode), every `every`-th frame."""
     if every < 1:
         raise ValueError(f'every must be >= 1, got {every}')

@@ -23,7 +23,16 @@ from gsdrive_sim.core.render.project import Projection, project
 from gsdrive_sim.core.render.reference import rasterize_reference
 
 __all__ = [
-    'DEFAULT_CONFIG', 'Projection', 'RasterConfig', 'RenderOutput', 'TileBins',
-    'available_backends', 'bin_tiles', 'composite', 'project', 'rasterize',
-    'rasterize_reference', 'resolve_backend',
+    'DEFAULT_CONFIG',
+    'Projection',
+    'RasterConfig',
+    'RenderOutput',
+    'TileBins',
+    'available_backends',
+    'bin_tiles',
+    'composite',
+    'project',
+    'rasterize',
+    'rasterize_reference',
+    'resolve_backend',
 ]

@@ -44,19 +44,23 @@ def resolve_backend(backend: str, device: torch.device) -> str:
     if _cpp.is_available():
         return 'cpp'
     if not _warned_fallback:
-        _log.warning('compiled rasterizer unavailable (%s); falling back to the slow torch '
-                     'backend', _cpp.build_error())
+        _log.warning(
+            'compiled rasterizer unavailable (%s); falling back to the slow torch backend',
+            _cpp.build_error(),
+        )
         _warned_fallback = True
     return 'torch'
 
 
-def rasterize(gaussians: GaussianSet,
-              viewmats: Tensor,  # [C, 4, 4]
-              Ks: Tensor,  # [C, 3, 3]
-              width: int,
-              height: int,
-              config: RasterConfig = DEFAULT_CONFIG,
-              backend: str = 'auto') -> RenderOutput:
+def rasterize(
+    gaussians: GaussianSet,
+    viewmats: Tensor,  # [C, 4, 4]
+    Ks: Tensor,  # [C, 3, 3]
+    width: int,
+    height: int,
+    config: RasterConfig = DEFAULT_CONFIG,
+    backend: str = 'auto',
+) -> RenderOutput:
     """Render N Gaussians into C cameras (colour, expected depth, alpha).
 
     Args:
@@ -88,5 +92,12 @@ def rasterize(gaussians: GaussianSet,
         return composite(proj, bins, width, height, config)
     if device.type != 'cpu':
         raise ValueError(f'backend {name!r} renders CPU tensors only, got {device}')
-    return _cpp.rasterize_gaussians(gaussians, viewmats, Ks, width, height, config,
-                                    simd='avx2' if name == 'cpp_avx2' else 'best')
+    return _cpp.rasterize_gaussians(
+        gaussians,
+        viewmats,
+        Ks,
+        width,
+        height,
+        config,
+        simd='avx2' if name == 'cpp_avx2' else 'best',
+    )

@@ -38,8 +38,9 @@ def tile_grid(width: int, height: int, tile_size: int) -> tuple[int, int]:
     return (width + tile_size - 1) // tile_size, (height + tile_size - 1) // tile_size
 
 
-def tile_ranges(proj: Projection, width: int, height: int,
-                tile_size: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def tile_ranges(
+    proj: Projection, width: int, height: int, tile_size: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Inclusive tile index ranges [x0, x1] x [y0, y1] of each support box, each [C, N].
 
     Culled Gaussians get an empty range (x1 < x0).
@@ -55,8 +56,9 @@ def tile_ranges(proj: Projection, width: int, height: int,
     return x0, x1, y0, y1
 
 
-def ellipse_meets_tiles(proj: Projection, flat: Tensor, tx: Tensor, ty: Tensor, width: int,
-                        height: int, tile_size: int) -> Tensor:  # -> [P] bool
+def ellipse_meets_tiles(
+    proj: Projection, flat: Tensor, tx: Tensor, ty: Tensor, width: int, height: int, tile_size: int
+) -> Tensor:  # -> [P] bool
     """Whether each splat's support ellipse meets the box of its tile's pixel centres.
 
     The quadratic d^2 = a dx^2 + 2 b dx dy + c dy^2 is minimised over the box: at the mean if
@@ -83,10 +85,15 @@ def ellipse_meets_tiles(proj: Projection, flat: Tensor, tx: Tensor, ty: Tensor, 
         return a * dx * dx + 2.0 * b * dx * dy + c * dy * dy
 
     best = torch.minimum(
-        torch.minimum(quad(dxlo, torch.clamp(-b * dxlo / c, dylo, dyhi)),
-                      quad(dxhi, torch.clamp(-b * dxhi / c, dylo, dyhi))),
-        torch.minimum(quad(torch.clamp(-b * dylo / a, dxlo, dxhi), dylo),
-                      quad(torch.clamp(-b * dyhi / a, dxlo, dxhi), dyhi)))
+        torch.minimum(
+            quad(dxlo, torch.clamp(-b * dxlo / c, dylo, dyhi)),
+            quad(dxhi, torch.clamp(-b * dxhi / c, dylo, dyhi)),
+        ),
+        torch.minimum(
+            quad(torch.clamp(-b * dylo / a, dxlo, dxhi), dylo),
+            quad(torch.clamp(-b * dyhi / a, dxlo, dxhi), dyhi),
+        ),
+    )
     return inside | (best <= r2)
 
 

@@ -22,13 +22,28 @@ _CHUNK_ELEMENTS = 1 << 22  # pixels x list entries evaluated at once
 
 def pack_features(proj: Projection) -> Tensor:  # -> [C * N, 10]
     """(mx, my, a, b, c, opacity, r, g, b, z) per camera-major Gaussian."""
-    feats = torch.cat([proj.means2d, proj.conics, proj.opacities[..., None], proj.colors,
-                       proj.depths[..., None]], dim=-1)
+    feats = torch.cat(
+        [
+            proj.means2d,
+            proj.conics,
+            proj.opacities[..., None],
+            proj.colors,
+            proj.depths[..., None],
+        ],
+        dim=-1,
+    )
     return feats.reshape(-1, 10)
 
 
-def composite_chunk(feats: Tensor, ids: Tensor, pix: Tensor, alpha_max: float,
-                    alpha_min: float, power_min: float, t_min: float) -> Tensor:
+def composite_chunk(
+    feats: Tensor,
+    ids: Tensor,
+    pix: Tensor,
+    alpha_max: float,
+    alpha_min: float,
+    power_min: float,
+    t_min: float,
+) -> Tensor:
     """Composite one chunk of tiles.
 
     Args:
@@ -59,8 +74,9 @@ def composite_chunk(feats: Tensor, ids: Tensor, pix: Tensor, alpha_max: float,
     return torch.cat([rgb, depth[..., None], t_final[..., None]], dim=-1)
 
 
-def composite(proj: Projection, bins: TileBins, width: int, height: int,
-              config: RasterConfig) -> RenderOutput:
+def composite(
+    proj: Projection, bins: TileBins, width: int, height: int, config: RasterConfig
+) -> RenderOutput:
     """Composite every tile (vectorised torch).
 
     Args:
@@ -79,13 +95,14 @@ def composite(proj: Projection, bins: TileBins, width: int, height: int,
     n_tiles = C * ty * tx
     feats = pack_features(proj)
     counts = bins.tile_offsets[1:] - bins.tile_offsets[:-1]  # [n_tiles]
-    ly, lx = torch.meshgrid(torch.arange(ts, device=device), torch.arange(ts, device=device),
-                            indexing='ij')
+    ly, lx = torch.meshgrid(
+        torch.arange(ts, device=device), torch.arange(ts, device=device), indexing='ij'
+    )
     local = torch.stack([lx.reshape(-1), ly.reshape(-1)], -1).to(dtype) + 0.5  # [P, 2]
     busy = torch.nonzero(counts > 0).reshape(-1)
     busy = busy[torch.argsort(counts[busy], descending=True)]
     counts_busy = counts[busy].tolist()
-    power_min = -0.5 * config.sigma_cutoff ** 2
+    power_min = -0.5 * config.sigma_cutoff**2
     out_tiles = torch.zeros(n_tiles, ts * ts, 5, device=device, dtype=dtype)
     out_tiles[:, :, 4] = 1.0
     results, done_ids = [], []
@@ -93,18 +110,27 @@ def composite(proj: Projection, bins: TileBins, width: int, height: int,
     while i < len(counts_busy):
         k = counts_busy[i]
         nt = max(1, min(len(counts_busy) - i, _CHUNK_ELEMENTS // (ts * ts * k)))
-        tiles = busy[i:i + nt]
+        tiles = busy[i : i + nt]
         starts = bins.tile_offsets[tiles]
         arange_k = torch.arange(k, device=device)
         rows = starts[:, None] + arange_k[None]
-        ids = torch.where(arange_k[None] < counts[tiles][:, None],
-                          bins.flat_ids[rows.clamp(max=bins.flat_ids.shape[0] - 1)],
-                          torch.full_like(rows, -1))
+        ids = torch.where(
+            arange_k[None] < counts[tiles][:, None],
+            bins.flat_ids[rows.clamp(max=bins.flat_ids.shape[0] - 1)],
+            torch.full_like(rows, -1),
+        )
         tyx = tiles % (ty * tx)
         origin = torch.stack([tyx % tx, tyx // tx], -1).to(dtype) * ts  # [nt, 2]
         pix = origin[:, None, :] + local[None]
-        args = (feats, ids, pix, config.alpha_max, config.alpha_min, power_min,
-                config.transmittance_min)
+        args = (
+            feats,
+            ids,
+            pix,
+            config.alpha_max,
+            config.alpha_min,
+            power_min,
+            config.transmittance_min,
+        )
         if torch.is_grad_enabled() and feats.requires_grad:
             res = torch.utils.checkpoint.checkpoint(composite_chunk, *args, use_reentrant=False)
         else:

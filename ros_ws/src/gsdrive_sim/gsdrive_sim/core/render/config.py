@@ -63,8 +63,9 @@ class RasterConfig:
         if self.eps2d < 0.0:
             raise ValueError(f'eps2d must be >= 0, got {self.eps2d}')
         if not 0.0 < self.alpha_min < self.alpha_max < 1.0:
-            raise ValueError('need 0 < alpha_min < alpha_max < 1, got '
-                             f'{self.alpha_min}, {self.alpha_max}')
+            raise ValueError(
+                f'need 0 < alpha_min < alpha_max < 1, got {self.alpha_min}, {self.alpha_max}'
+            )
         if not 0.0 < self.transmittance_min < 1.0:
             raise ValueError(f'transmittance_min must be in (0, 1), got {self.transmittance_min}')
         if self.sigma_cutoff <= 0.0:

@@ -75,10 +75,12 @@ def _build() -> ModuleType:
     if shutil.which(compiler) is None:
         raise CompilerUnavailableError(
             f'no C++ compiler ({compiler!r} not on PATH): install g++ (e.g. apt-get install '
-            'g++) or use backend="torch"')
+            'g++) or use backend="torch"'
+        )
     if shutil.which('ninja') is None:
-        raise CompilerUnavailableError('ninja is not on PATH: install ninja-build or use '
-                                       'backend="torch"')
+        raise CompilerUnavailableError(
+            'ninja is not on PATH: install ninja-build or use backend="torch"'
+        )
     from torch.utils import cpp_extension  # noqa: PLC0415 (slow import, only when building)
 
     key = source_hash()
@@ -87,12 +89,18 @@ def _build() -> ModuleType:
     try:
         build_dir.mkdir(parents=True, exist_ok=True)
         module = cpp_extension.load(
-            name=f'gsdrive_raster_{key}', sources=[str(CSRC / 'raster.cpp')],
-            extra_cflags=list(CFLAGS), extra_ldflags=list(LDFLAGS),
-            extra_include_paths=[str(CSRC)], build_directory=str(build_dir), verbose=False)
+            name=f'gsdrive_raster_{key}',
+            sources=[str(CSRC / 'raster.cpp')],
+            extra_cflags=list(CFLAGS),
+            extra_ldflags=list(LDFLAGS),
+            extra_include_paths=[str(CSRC)],
+            build_directory=str(build_dir),
+            verbose=False,
+        )
     except (RuntimeError, OSError, ImportError, subprocess.CalledProcessError) as exc:
-        raise CompilerUnavailableError(f'building the C++ rasterizer in {build_dir} failed: '
-                                       f'{exc}') from exc
+        raise CompilerUnavailableError(
+            f'building the C++ rasterizer in {build_dir} failed: {exc}'
+        ) from exc
     if not module.has_avx2():
         raise CompilerUnavailableError('this CPU lacks AVX2/FMA, which the compiled path needs')
     return module
@@ -147,9 +155,19 @@ def pack_splats(proj: Projection) -> Tensor:  # -> [C, N, 16] float32
     """(mx, my, a, b, c, opacity, r, g, b, z, rx, ry, r^2, 0, 0, 0): the compiled layout."""
     dtype = proj.means2d.dtype
     pad = torch.zeros(*proj.depths.shape, 3, dtype=dtype, device=proj.depths.device)
-    packed = torch.cat([proj.means2d, proj.conics, proj.opacities[..., None], proj.colors,
-                        proj.depths[..., None], proj.radii.to(dtype),
-                        proj.support2.to(dtype)[..., None], pad], dim=-1)
+    packed = torch.cat(
+        [
+            proj.means2d,
+            proj.conics,
+            proj.opacities[..., None],
+            proj.colors,
+            proj.depths[..., None],
+            proj.radii.to(dtype),
+            proj.support2.to(dtype)[..., None],
+            pad,
+        ],
+        dim=-1,
+    )
     return packed.to(torch.float32).contiguous()
 
 
@@ -160,21 +178,36 @@ class _Composite(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, packed: Tensor, cam_rows: Tensor, n_cams: int, width: int, height: int,
-                config: RasterConfig, simd_bits: int) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(
+        ctx,
+        packed: Tensor,
+        cam_rows: Tensor,
+        n_cams: int,
+        width: int,
+        height: int,
+        config: RasterConfig,
+        simd_bits: int,
+    ) -> tuple[Tensor, Tensor, Tensor]:
         ext = load_extension()
-        cut = (list(config.background), config.alpha_max, config.alpha_min,
-               -0.5 * config.sigma_cutoff ** 2, config.transmittance_min)
+        cut = (
+            list(config.background),
+            config.alpha_max,
+            config.alpha_min,
+            -0.5 * config.sigma_cutoff**2,
+            config.transmittance_min,
+        )
         offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
         color, depth, alpha, t_final, n_contrib = ext.render_fwd(
-            packed, offsets, ids, n_cams, width, height, *cut, simd_bits)
+            packed, offsets, ids, n_cams, width, height, *cut, simd_bits
+        )
         ctx.save_for_backward(packed, offsets, ids, t_final, n_contrib)
         ctx.meta = (n_cams, width, height, cut, simd_bits)
         return color, depth, alpha
 
     @staticmethod
-    def backward(ctx, g_color: Tensor | None, g_depth: Tensor | None,
-                 g_alpha: Tensor | None) -> tuple[Tensor | None, ...]:
+    def backward(
+        ctx, g_color: Tensor | None, g_depth: Tensor | None, g_alpha: Tensor | None
+    ) -> tuple[Tensor | None, ...]:
         packed, offsets, ids, t_final, n_contrib = ctx.saved_tensors
         n_cams, width, height, cut, simd_bits = ctx.meta
 
@@ -184,13 +217,26 @@ class _Composite(torch.autograd.Function):
             return g.to(torch.float32).contiguous()
 
         grad = load_extension().render_bwd(
-            packed, offsets, ids, t_final, n_contrib, prep(g_color, 3), prep(g_depth),
-            prep(g_alpha), n_cams, width, height, *cut, simd_bits)
+            packed,
+            offsets,
+            ids,
+            t_final,
+            n_contrib,
+            prep(g_color, 3),
+            prep(g_depth),
+            prep(g_alpha),
+            n_cams,
+            width,
+            height,
+            *cut,
+            simd_bits,
+        )
         return grad, None, None, None, None, None, None
 
 
-def rasterize_projected(proj: Projection, width: int, height: int, config: RasterConfig,
-                        simd: str = 'best') -> RenderOutput:
+def rasterize_projected(
+    proj: Projection, width: int, height: int, config: RasterConfig, simd: str = 'best'
+) -> RenderOutput:
     """Bin and composite a Projection with the compiled kernels.
 
     Args:
@@ -208,8 +254,9 @@ def rasterize_projected(proj: Projection, width: int, height: int, config: Raste
     packed = pack_splats(proj)
     C, N = packed.shape[:2]
     cam_rows = torch.arange(C + 1, dtype=torch.int64) * N
-    color, depth, alpha = _Composite.apply(packed.reshape(C * N, -1), cam_rows, C, width,
-                                           height, config, bits)
+    color, depth, alpha = _Composite.apply(
+        packed.reshape(C * N, -1), cam_rows, C, width, height, config, bits
+    )
     dtype = proj.means2d.dtype
     return RenderOutput(color.to(dtype), depth.to(dtype), alpha.to(dtype))
 
@@ -223,14 +270,32 @@ class _Project(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, means: Tensor, log_scales: Tensor, quats: Tensor, logits: Tensor,
-                viewmats: Tensor, Ks: Tensor, width: int, height: int,
-                config: RasterConfig) -> tuple[Tensor, Tensor, Tensor]:
-        opts = (width, height, config.near_m, config.far_m, config.eps2d, config.alpha_min,
-                config.sigma_cutoff, config.clamp_jacobian)
+    def forward(
+        ctx,
+        means: Tensor,
+        log_scales: Tensor,
+        quats: Tensor,
+        logits: Tensor,
+        viewmats: Tensor,
+        Ks: Tensor,
+        width: int,
+        height: int,
+        config: RasterConfig,
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        opts = (
+            width,
+            height,
+            config.near_m,
+            config.far_m,
+            config.eps2d,
+            config.alpha_min,
+            config.sigma_cutoff,
+            config.clamp_jacobian,
+        )
         empty_sh = torch.zeros(means.shape[0], 1, 3)
         packed, cam_rows, flat = load_extension().project_compact(
-            means, log_scales, quats, logits, empty_sh, viewmats, Ks, *opts, 0, False)
+            means, log_scales, quats, logits, empty_sh, viewmats, Ks, *opts, 0, False
+        )
         ctx.save_for_backward(means, log_scales, quats, logits, viewmats, Ks, flat)
         ctx.opts = opts
         ctx.mark_non_differentiable(cam_rows, flat)
@@ -241,30 +306,64 @@ class _Project(torch.autograd.Function):
         means, log_scales, quats, logits, viewmats, Ks, flat = ctx.saved_tensors
         grad_packed = grad_packed.to(torch.float32).contiguous()
         g_means, g_ls, g_q, g_logit = load_extension().project_bwd(
-            means, log_scales, quats, logits, viewmats, Ks, flat, grad_packed, *ctx.opts)
+            means, log_scales, quats, logits, viewmats, Ks, flat, grad_packed, *ctx.opts
+        )
         return g_means, g_ls, g_q, g_logit, None, None, None, None, None
 
 
-def _render_no_grad(f32: list[Tensor], cams: list[Tensor], width: int, height: int,
-                    config: RasterConfig, degree: int,
-                    simd_bits: int) -> tuple[Tensor, Tensor, Tensor]:
+def _render_no_grad(
+    f32: list[Tensor],
+    cams: list[Tensor],
+    width: int,
+    height: int,
+    config: RasterConfig,
+    degree: int,
+    simd_bits: int,
+) -> tuple[Tensor, Tensor, Tensor]:
     """Forward only: project just the visible splats, bin, composite (all in C++)."""
     ext = load_extension()
     with torch.no_grad():
         packed, cam_rows, _ = ext.project_compact(
-            *(t.detach() for t in f32), *cams, width, height, config.near_m, config.far_m,
-            config.eps2d, config.alpha_min, config.sigma_cutoff, config.clamp_jacobian, degree,
-            True)
+            *(t.detach() for t in f32),
+            *cams,
+            width,
+            height,
+            config.near_m,
+            config.far_m,
+            config.eps2d,
+            config.alpha_min,
+            config.sigma_cutoff,
+            config.clamp_jacobian,
+            degree,
+            True,
+        )
         offsets, ids = ext.bin_splats(packed, cam_rows, width, height)
         color, depth, alpha, _, _ = ext.render_fwd(
-            packed, offsets, ids, cams[0].shape[0], width, height, list(config.background),
-            config.alpha_max, config.alpha_min, -0.5 * config.sigma_cutoff ** 2,
-            config.transmittance_min, simd_bits)
+            packed,
+            offsets,
+            ids,
+            cams[0].shape[0],
+            width,
+            height,
+            list(config.background),
+            config.alpha_max,
+            config.alpha_min,
+            -0.5 * config.sigma_cutoff**2,
+            config.transmittance_min,
+            simd_bits,
+        )
     return color, depth, alpha
 
 
-def rasterize_gaussians(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int,
-                        height: int, config: RasterConfig, simd: str = 'best') -> RenderOutput:
+def rasterize_gaussians(
+    gaussians: GaussianSet,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    config: RasterConfig,
+    simd: str = 'best',
+) -> RenderOutput:
     """Render with the compiled path (projection, binning, compositing and their backward).
 
     Only visible (camera, Gaussian) pairs are materialised. Without gradients the SH colours
@@ -295,8 +394,7 @@ def rasterize_gaussians(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, wi
         flat = flat.long()
         rgb = shade_pairs(GaussianSet(*f32), cams[0], flat // N, flat % N, config)
         packed = torch.cat([geom[:, :6], rgb, geom[:, 9:]], dim=1).contiguous()
-        color, depth, alpha = _Composite.apply(packed, cam_rows, C, width, height, config,
-                                               bits)
+        color, depth, alpha = _Composite.apply(packed, cam_rows, C, width, height, config, bits)
     else:
         color, depth, alpha = _render_no_grad(f32, cams, width, height, config, degree, bits)
     dtype = gaussians.means.dtype

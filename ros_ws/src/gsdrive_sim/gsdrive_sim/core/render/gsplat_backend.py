@@ -23,8 +23,14 @@ def is_available() -> bool:
     return torch.cuda.is_available() and importlib.util.find_spec('gsplat') is not None
 
 
-def rasterize_gsplat(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int,
-                     height: int, config: RasterConfig) -> RenderOutput:
+def rasterize_gsplat(
+    gaussians: GaussianSet,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    config: RasterConfig,
+) -> RenderOutput:
     """Render with gsplat.rasterization (CUDA tensors)."""
     if gaussians.device.type != 'cuda':
         raise ValueError(f'the gsplat backend needs CUDA tensors, got {gaussians.device}')
@@ -34,9 +40,22 @@ def rasterize_gsplat(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width
     C = viewmats.shape[0]
     bg = config.background_tensor(gaussians.device, gaussians.means.dtype)
     img, alpha, _ = gsplat.rasterization(
-        gaussians.means, gaussians.quats, gaussians.log_scales.exp(),
-        torch.sigmoid(gaussians.opacity_logits), gaussians.sh[:, :(degree + 1) ** 2],
-        viewmats, Ks, width, height, near_plane=config.near_m, far_plane=config.far_m,
-        eps2d=config.eps2d, sh_degree=degree, render_mode='RGB+D', tile_size=config.tile_size,
-        backgrounds=torch.cat([bg, bg.new_zeros(1)])[None].expand(C, 4), packed=False)
+        gaussians.means,
+        gaussians.quats,
+        gaussians.log_scales.exp(),
+        torch.sigmoid(gaussians.opacity_logits),
+        gaussians.sh[:, : (degree + 1) ** 2],
+        viewmats,
+        Ks,
+        width,
+        height,
+        near_plane=config.near_m,
+        far_plane=config.far_m,
+        eps2d=config.eps2d,
+        sh_degree=degree,
+        render_mode='RGB+D',
+        tile_size=config.tile_size,
+        backgrounds=torch.cat([bg, bg.new_zeros(1)])[None].expand(C, 4),
+        packed=False,
+    )
     return RenderOutput(img[..., :3], img[..., 3], alpha[..., 0])

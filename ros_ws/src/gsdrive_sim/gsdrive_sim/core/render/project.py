@@ -46,14 +46,16 @@ class Projection(NamedTuple):
     support2: Tensor  # [C, N]
 
 
-def check_cameras(viewmats: Tensor, Ks: Tensor, width: int, height: int,
-                  device: torch.device) -> None:
+def check_cameras(
+    viewmats: Tensor, Ks: Tensor, width: int, height: int, device: torch.device
+) -> None:
     """Raise ValueError on badly shaped or placed camera tensors."""
     if viewmats.ndim != 3 or tuple(viewmats.shape[1:]) != (4, 4):
         raise ValueError(f'viewmats must be [C, 4, 4], got {list(viewmats.shape)}')
     if Ks.ndim != 3 or tuple(Ks.shape[1:]) != (3, 3) or Ks.shape[0] != viewmats.shape[0]:
-        raise ValueError(f'Ks must be [C, 3, 3] with C = {viewmats.shape[0]}, '
-                         f'got {list(Ks.shape)}')
+        raise ValueError(
+            f'Ks must be [C, 3, 3] with C = {viewmats.shape[0]}, got {list(Ks.shape)}'
+        )
     if viewmats.shape[0] == 0:
         raise ValueError('need at least one camera')
     if viewmats.device != device or Ks.device != device:
@@ -67,13 +69,21 @@ def resolve_sh_degree(gaussians: GaussianSet, config: RasterConfig) -> int:
     if config.sh_degree is None:
         return gaussians.sh_degree
     if config.sh_degree > gaussians.sh_degree:
-        raise ValueError(f'config.sh_degree={config.sh_degree} but the Gaussians carry only '
-                         f'degree {gaussians.sh_degree}')
+        raise ValueError(
+            f'config.sh_degree={config.sh_degree} but the Gaussians carry only '
+            f'degree {gaussians.sh_degree}'
+        )
     return config.sh_degree
 
 
-def project(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int, height: int,
-            config: RasterConfig) -> Projection:
+def project(
+    gaussians: GaussianSet,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    config: RasterConfig,
+) -> Projection:
     """Project and shade N Gaussians in C cameras.
 
     Args:
@@ -108,10 +118,12 @@ def project(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int, he
     # EWA: Sigma2d = J W Sigma W^T J^T = A A^T with A = J R_cam M, M = R_g diag(s).
     if config.clamp_jacobian:
         tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
-        u = torch.minimum(torch.maximum(u, -(cx / fx + 0.3 * tan_x)),
-                          (width - cx) / fx + 0.3 * tan_x)
-        v = torch.minimum(torch.maximum(v, -(cy / fy + 0.3 * tan_y)),
-                          (height - cy) / fy + 0.3 * tan_y)
+        u = torch.minimum(
+            torch.maximum(u, -(cx / fx + 0.3 * tan_x)), (width - cx) / fx + 0.3 * tan_x
+        )
+        v = torch.minimum(
+            torch.maximum(v, -(cy / fy + 0.3 * tan_y)), (height - cy) / fy + 0.3 * tan_y
+        )
     M = quat_to_rotmat(gaussians.quats) * gaussians.log_scales.exp()[:, None, :]  # [N, 3, 3]
     B = torch.einsum('cij,njk->cnik', R, M)  # [C, N, 3, 3]
     a0 = (fx * inv_z)[..., None] * (B[:, :, 0] - u[..., None] * B[:, :, 2])  # [C, N, 3]
@@ -127,18 +139,26 @@ def project(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int, he
     opac = torch.sigmoid(gaussians.opacity_logits)  # [N]
     # Support: d^2 <= min(sigma_cutoff^2, 2 ln(opacity / alpha_min)) (alpha >= alpha_min).
     with torch.no_grad():
-        r2 = torch.clamp(2.0 * torch.log(opac / config.alpha_min), max=config.sigma_cutoff ** 2)
+        r2 = torch.clamp(2.0 * torch.log(opac / config.alpha_min), max=config.sigma_cutoff**2)
         rx = torch.sqrt(torch.clamp(r2 * sxx, min=0.0)) * 1.001 + 1e-3  # [C, N]
         ry = torch.sqrt(torch.clamp(r2 * syy, min=0.0)) * 1.001 + 1e-3
         mx, my = means2d[..., 0], means2d[..., 1]
-        valid = (in_range & det_ok & (r2 > 0.0) & (mx + rx > 0.0) & (mx - rx < width)
-                 & (my + ry > 0.0) & (my - ry < height))
+        valid = (
+            in_range
+            & det_ok
+            & (r2 > 0.0)
+            & (mx + rx > 0.0)
+            & (mx - rx < width)
+            & (my + ry > 0.0)
+            & (my - ry < height)
+        )
         radii = torch.where(valid[..., None], torch.stack([rx, ry], dim=-1), 0.0)
 
     colors = shade(gaussians, viewmats, config)
     C = viewmats.shape[0]
-    return Projection(means2d, conics, z, opac[None].expand(C, -1), colors, radii, valid,
-                      r2[None].expand(C, -1))
+    return Projection(
+        means2d, conics, z, opac[None].expand(C, -1), colors, radii, valid, r2[None].expand(C, -1)
+    )
 
 
 def shade(gaussians: GaussianSet, viewmats: Tensor, config: RasterConfig) -> Tensor:
@@ -163,12 +183,13 @@ def shade(gaussians: GaussianSet, viewmats: Tensor, config: RasterConfig) -> Ten
     dirs = gaussians.means[None] - campos[:, None, :]  # [C, N, 3]
     dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     basis = sh_basis(dirs, degree)  # [C, N, S]
-    sh = gaussians.sh[:, :num_sh_coeffs(degree), :]  # [N, S, 3]
+    sh = gaussians.sh[:, : num_sh_coeffs(degree), :]  # [N, S, 3]
     return torch.clamp(torch.einsum('cns,nsk->cnk', basis, sh) + 0.5, min=0.0)
 
 
-def shade_pairs(gaussians: GaussianSet, viewmats: Tensor, cam: Tensor, idx: Tensor,
-                config: RasterConfig) -> Tensor:  # -> [V, 3]
+def shade_pairs(
+    gaussians: GaussianSet, viewmats: Tensor, cam: Tensor, idx: Tensor, config: RasterConfig
+) -> Tensor:  # -> [V, 3]
     """RGB of Gaussian idx[v] seen from camera cam[v] (only the visible pairs).
 
     Args:
@@ -190,5 +211,5 @@ def shade_pairs(gaussians: GaussianSet, viewmats: Tensor, cam: Tensor, idx: Tens
     dirs = gaussians.means[idx] - campos[cam]  # [V, 3]
     dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     basis = sh_basis(dirs, degree)  # [V, S]
-    sh = gaussians.sh[idx, :num_sh_coeffs(degree), :]  # [V, S, 3]
+    sh = gaussians.sh[idx, : num_sh_coeffs(degree), :]  # [V, S, 3]
     return torch.clamp(torch.einsum('vs,vsk->vk', basis, sh) + 0.5, min=0.0)

@@ -17,9 +17,19 @@ from gsdrive_sim.core.render.config import DEFAULT_CONFIG, RasterConfig, RenderO
 from gsdrive_sim.core.render.project import check_cameras, resolve_sh_degree, sh_basis
 
 
-def _project_one(mean: Tensor, log_scale: Tensor, quat: Tensor, opacity_logit: Tensor,
-                 sh: Tensor, viewmat: Tensor, K: Tensor, width: int, height: int,
-                 degree: int, config: RasterConfig) -> dict[str, Tensor] | None:
+def _project_one(
+    mean: Tensor,
+    log_scale: Tensor,
+    quat: Tensor,
+    opacity_logit: Tensor,
+    sh: Tensor,
+    viewmat: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    degree: int,
+    config: RasterConfig,
+) -> dict[str, Tensor] | None:
     """Screen-space Gaussian of one 3D Gaussian in one camera, None if culled."""
     R, t = viewmat[:3, :3], viewmat[:3, 3]
     p = R @ mean + t
@@ -35,8 +45,9 @@ def _project_one(mean: Tensor, log_scale: Tensor, quat: Tensor, opacity_logit: T
         u = torch.clamp(u, float(-(cx / fx + lim_x)), float((width - cx) / fx + lim_x))
         v = torch.clamp(v, float(-(cy / fy + lim_y)), float((height - cy) / fy + lim_y))
     zero = torch.zeros((), dtype=mean.dtype, device=mean.device)
-    J = torch.stack([torch.stack([fx / z, zero, -fx * u / z]),
-                     torch.stack([zero, fy / z, -fy * v / z])])  # [2, 3]
+    J = torch.stack(
+        [torch.stack([fx / z, zero, -fx * u / z]), torch.stack([zero, fy / z, -fy * v / z])]
+    )  # [2, 3]
     Rg = quat_to_rotmat(quat[None])[0]
     cov3d = Rg @ torch.diag(torch.exp(2.0 * log_scale)) @ Rg.T
     blur = config.eps2d * torch.eye(2, dtype=mean.dtype, device=mean.device)
@@ -46,13 +57,24 @@ def _project_one(mean: Tensor, log_scale: Tensor, quat: Tensor, opacity_logit: T
     conic = torch.linalg.inv(cov2d)
     campos = -R.T @ t
     direction = (mean - campos) / torch.linalg.norm(mean - campos)
-    rgb = sh_basis(direction[None], degree)[0] @ sh[:num_sh_coeffs(degree)] + 0.5
-    return {'mean2d': mean2d, 'conic': conic, 'depth': z,
-            'opacity': torch.sigmoid(opacity_logit), 'rgb': torch.clamp(rgb, min=0.0)}
+    rgb = sh_basis(direction[None], degree)[0] @ sh[: num_sh_coeffs(degree)] + 0.5
+    return {
+        'mean2d': mean2d,
+        'conic': conic,
+        'depth': z,
+        'opacity': torch.sigmoid(opacity_logit),
+        'rgb': torch.clamp(rgb, min=0.0),
+    }
 
 
-def rasterize_reference(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, width: int,
-                        height: int, config: RasterConfig = DEFAULT_CONFIG) -> RenderOutput:
+def rasterize_reference(
+    gaussians: GaussianSet,
+    viewmats: Tensor,
+    Ks: Tensor,
+    width: int,
+    height: int,
+    config: RasterConfig = DEFAULT_CONFIG,
+) -> RenderOutput:
     """Render like `rasterize`, one pixel and one Gaussian at a time.
 
     Args:
@@ -69,15 +91,25 @@ def rasterize_reference(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, wi
     dtype, dev = gaussians.means.dtype, gaussians.device
     degree = resolve_sh_degree(gaussians, config)
     bg = config.background_tensor(gaussians.device, dtype)
-    power_min = -0.5 * config.sigma_cutoff ** 2
+    power_min = -0.5 * config.sigma_cutoff**2
     colors, depths, alphas = [], [], []
     for c in range(viewmats.shape[0]):
         viewmat, K = viewmats[c].to(dtype), Ks[c].to(dtype)
         splats = []
         for n in range(len(gaussians)):
-            s = _project_one(gaussians.means[n], gaussians.log_scales[n], gaussians.quats[n],
-                             gaussians.opacity_logits[n], gaussians.sh[n], viewmat, K,
-                             width, height, degree, config)
+            s = _project_one(
+                gaussians.means[n],
+                gaussians.log_scales[n],
+                gaussians.quats[n],
+                gaussians.opacity_logits[n],
+                gaussians.sh[n],
+                viewmat,
+                K,
+                width,
+                height,
+                degree,
+                config,
+            )
             if s is not None:
                 splats.append(s)
         # Front to back; Python's sort is stable, so equal depths keep the index order.
@@ -106,6 +138,8 @@ def rasterize_reference(gaussians: GaussianSet, viewmats: Tensor, Ks: Tensor, wi
                 depths.append(depth)
                 alphas.append(1.0 - T)
     C = viewmats.shape[0]
-    return RenderOutput(torch.stack(colors).reshape(C, height, width, 3),
-                        torch.stack(depths).reshape(C, height, width),
-                        torch.stack(alphas).reshape(C, height, width))
+    return RenderOutput(
+        torch.stack(colors).reshape(C, height, width, 3),
+        torch.stack(depths).reshape(C, height, width),
+        torch.stack(alphas).reshape(C, height, width),
+    )

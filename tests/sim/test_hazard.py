@@ -18,6 +18,7 @@ from gsdrive_sim.core.hazard import (
     HazardConfig,
     hazard_kind,
     polyline_crossing,
+    street_seed,
 )
 from gsdrive_sim.core.scenario import (
     SPLITS,
@@ -73,6 +74,15 @@ def test_hazard_scene_is_deterministic_in_its_seed() -> None:
     )
     c = make_scenario(VAL[0] + 4, SMALL)  # the same kind, another scene
     assert c.hazard == a.hazard and not np.array_equal(a.ego_log[:3], c.ego_log[:3])
+
+
+def test_a_seed_whose_first_streets_fit_nothing_takes_a_later_street() -> None:
+    """hazard_train 30100 (a cut-in): none of the first `street_attempts` streets has room for
+    the hazard, so later ones are tried (it used to raise, mid-way through an RL run)."""
+    first = {street_seed(30100, a) for a in range(HazardConfig().street_attempts)}
+    s = make_scenario(30100)
+    assert s.hazard == 'cut_in'
+    assert s.street_seed not in first
 
 
 @pytest.mark.parametrize('seed', VAL)

@@ -269,11 +269,19 @@ def _scenario(
     )
 
 
+# Streets tried for a hazard seed whose first `HazardConfig.street_attempts` fit nothing, as
+# a multiple of those (seed 30100 of hazard_train is one).
+HAZARD_FALLBACK_FACTOR = 4
+
+
 def _make_hazard_scenario(
     seed: int, kind: str, config: ScenarioConfig, hazard: HazardConfig
 ) -> Scenario:
     """A hazard scene (see `gsdrive_sim.core.hazard`): streets and draws are tried in a fixed
-    order until one passes every check, else the draw that passed the most is kept."""
+    order until one passes every check, else the draw that passed the most is kept. Where
+    none of the first `street_attempts` streets fits the hazard at all, further streets are
+    tried (up to `HAZARD_FALLBACK_FACTOR` times as many) until one does: a seed that fits
+    within the first ones is built exactly as before."""
     if config.street.n_actors < 1:
         raise ValueError(f'hazard seed {seed} needs a street with actors (n_actors >= 1)')
     dt = TRAJECTORY_SPEC.dt_s
@@ -281,7 +289,9 @@ def _make_hazard_scenario(
         config.max_expert_steps + config.time_limit_slack_steps + config.log_padding_steps
     )
     best, best_score = None, -1
-    for attempt in range(hazard.street_attempts):
+    for attempt in range(hazard.street_attempts * HAZARD_FALLBACK_FACTOR):
+        if attempt >= hazard.street_attempts and best is not None:
+            break
         street = dataclasses.replace(config.street, layout=hazard_layout(seed, attempt))
         cfg = dataclasses.replace(config, street=street)
         sseed = street_seed(seed, attempt)

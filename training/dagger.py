@@ -429,6 +429,8 @@ def validate(args: Args, policy: GSDrivePolicy, rig: CameraRig | None) -> dict:
                 'scene_seed': r.scene_seed,
                 'reactive': r.reactive,
                 'outcome': r.trace.outcome,
+                'steps': int(r.trace.reward.shape[0]),
+                **r.metrics.to_dict(),  # as training.closed_loop's rows: paired_stats reads them
             }
             for r in results
         ],

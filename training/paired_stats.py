@@ -197,6 +197,14 @@ def outcomes_from_rows(rows: Iterable[Mapping[str, Any]]) -> Outcomes:
         raise ValueError('no episodes')
     modes, values = [], {k: [] for k in METRICS}
     for row in rows:
+        missing = [
+            f for f in ('scene_seed', 'success', 'collided', 'episode_reward') if f not in row
+        ]
+        if missing or ('mode' not in row and 'reactive' not in row):
+            raise ValueError(
+                f'an episode row lacks {missing or ["mode / reactive"]} (it has {sorted(row)}): '
+                'pairing needs the per-episode metrics of a training.closed_loop report'
+            )
         mode = row['mode'] if 'mode' in row else MODES[int(bool(row['reactive']))]
         modes.append(mode)
         for key, field in (('sr', 'success'), ('cr', 'collided'), ('er', 'episode_reward')):

@@ -14,6 +14,7 @@ from gsdrive_sim.core.expert import Expert
 from training import dagger
 from training.data import load_samples
 from training.il import dataset_config, episode_files
+from training.paired_stats import outcomes_from_rows, paired_comparison
 from training.sample_file import SampleFileError, load_sample_file, save_samples
 
 
@@ -64,6 +65,18 @@ def test_an_iteration_runs_end_to_end(run_dir: Path) -> None:
     assert scores[1]['samples'] > scores[0]['samples']  # aggregated
     val = json.loads((run_dir / 'val/iter_1.json').read_text())
     assert 'constant_velocity' in val['paired']['against']
+    # Two iterations' val reports pair scene by scene (training.paired_stats).
+    a, b = (
+        outcomes_from_rows(
+            [
+                r
+                for r in json.loads((run_dir / f'val/iter_{i}.json').read_text())['episodes']
+                if r['method'] == 'policy'
+            ]
+        )
+        for i in (0, 1)
+    )
+    assert paired_comparison(b, a).all.n_scenes == len(set(a.scene_seed.tolist()))
     assert load_checkpoint(run_dir / 'last.pt').step == 6
     assert not list((run_dir / 'ckpt').glob('*.partial.pt'))
 

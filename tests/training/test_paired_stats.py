@@ -205,6 +205,11 @@ def test_rows_as_closed_loop_reports_them() -> None:
     o = outcomes_from_rows(rows)
     assert o.keys == [(9, 'log_replay'), (9, 'reactive')]
     assert o.sr.tolist() == [1.0, 0.0] and o.cr.tolist() == [0.0, 1.0]
+    # Rows with outcomes only (an early DAgger val report) name what pairing needs.
+    with pytest.raises(ValueError, match=r"lacks \['success', 'collided', 'episode_reward'\]"):
+        outcomes_from_rows([{'scene_seed': 9, 'reactive': False, 'outcome': 'route_complete'}])
+    with pytest.raises(ValueError, match='mode / reactive'):
+        outcomes_from_rows([{k: v for k, v in rows[0].items() if k != 'reactive'}])
 
 
 def test_closed_loop_writes_paired(tmp_path: Path) -> None:

@@ -197,6 +197,9 @@ class Args:
     temperature is its inverse). Choose on val."""
     freeze: Literal['none', 'backbone', 'encoder'] | None = None
     """What keeps its IL weights in RL (None: the preset's, 'backbone'). Choose on val."""
+    kl_estimator: Literal['k3', 'exact'] | None = None
+    """The KL to the IL policy in the penalty (`RLConfig.kl_estimator`; None: the preset's,
+    'k3', the paper's). Choose on val."""
     alpha_l: float | None = None
     """alpha_L of the logit mix in RL (None: the preset's, 0.5; IL: 0.8). Choose on val."""
     envs_per_scene: int | None = None
@@ -311,7 +314,12 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
     rl = dataclasses.replace(
         base.rl,
         value_norm=args.value_norm,
-        **given(freeze=args.freeze, alpha_l=args.alpha_l, logit_scale=args.logit_scale),
+        **given(
+            freeze=args.freeze,
+            alpha_l=args.alpha_l,
+            logit_scale=args.logit_scale,
+            kl_estimator=args.kl_estimator,
+        ),
     )
     noise = (
         {}
@@ -675,6 +683,7 @@ def run(args: Args) -> dict[str, Any]:
             'kl_coef': trainer.ppo.kl_coef,
             'ent_coef': [trainer.ppo.ent_coef_start, trainer.ppo.ent_coef_end],
             'logit_scale': trainer.rl.logit_scale,
+            'kl_estimator': trainer.rl.kl_estimator,
             'freeze': trainer.rl.freeze,
             'alpha_l': trainer.rl.alpha_l,
             'critic': trainer.rl.critic,

@@ -222,6 +222,23 @@ def test_kl_to_reference_estimates_the_exact_kl_on_policy() -> None:
     assert float(est) == pytest.approx(exact, rel=0.03)
 
 
+def test_k3_gradient_explodes_where_the_exact_kls_stays_bounded() -> None:
+    # The policy has moved off the action the reference favours: pi(a) = e^-10 / Z,
+    # pi_ref(a) ~ 1. k3's gradient in log pi(a) is 1 - rho, rho = pi_ref(a) / pi(a) ~ e^10
+    # (5e4 here); the exact KL's gradient in the logits is pi (log pi - log pi_ref - KL),
+    # bounded by the log ratio (a few 1e-4 here). RLConfig.kl_estimator='exact' uses it.
+    lx = t64([[-10.0, 0.0, 0.0]]).requires_grad_()
+    ly = t64([[0.0, 0.0]]).requires_grad_()
+    rx, ry = t64([[10.0, 0.0, 0.0]]), t64([[0.0, 0.0]])
+    a = torch.tensor([0])
+    kl_to_reference(lx, ly, rx, ry, a, a).backward()
+    k3_grad = float(lx.grad.norm())
+    lx.grad = None
+    categorical_pair_kl(lx, ly, rx, ry).sum().backward()
+    exact_grad = float(lx.grad.norm())
+    assert k3_grad > 1e4 and exact_grad < 1.0
+
+
 def test_adaptive_kappa_three_cases_and_cap() -> None:
     # kappa_base 0.5, D_target 0.04: below 0.02 -> 0.8 * 0.5 = 0.4; in [0.02, 0.04] -> 0.5;
     # above: 0.5 (1 + 2 delta), delta = (D - 0.04) / 0.04: D 0.06 -> delta 0.5 -> 1.0;

@@ -130,6 +130,28 @@ def test_logit_scale_sharpens_sampling_only() -> None:
         RLConfig(logit_scale=0.0)
     with pytest.raises(ValueError, match='freeze'):
         RLConfig(freeze='heads')
+    with pytest.raises(ValueError, match='kl_estimator'):
+        RLConfig(kl_estimator='k2')
+
+
+@pytest.mark.parametrize('estimator', ['k3', 'exact'])
+def test_both_kl_estimators_train(tmp_path: Path, estimator: str) -> None:
+    """An update with either KL to the reference: the policy moves, the KL it logs is
+    finite and >= 0, and two updates from one seed log the same numbers."""
+    runs = []
+    for k in range(2):
+        args = tiny_args(
+            tmp_path / f'{estimator}{k}',
+            ppo=PPOConfig(value_warmup_updates=0),
+            rl=RLConfig(probe=False, kl_estimator=estimator),
+        )
+        torch.manual_seed(0)
+        tr = trainer(args)
+        before = params(tr.policy)
+        stats = tr.update(tr.collect())
+        runs.append(stats.kl_ref)
+        assert any(not torch.equal(before[n], p) for n, p in params(tr.policy).items())
+    assert math.isfinite(runs[0]) and runs[0] >= 0 and runs[0] == runs[1]
 
 
 def test_episode_tally_by_hand() -> None:

@@ -140,6 +140,7 @@ from training.rl.ppo_math import (
     PPOConfig,
     ProbeRewardConfig,
     ReturnNorm,
+    categorical_pair_kl,
     gae,
     kl_to_reference,
     pair_entropy,
@@ -227,6 +228,13 @@ class RLConfig:
         candidate_start_noise_m: Standard deviation of the noise added to the cluster
             centres each candidate run starts from [m] (0: the centres,
             `GSDrivePolicy.sample_candidates`).
+        kl_estimator: The KL to the IL reference in the adaptive penalty: 'k3' (eq. (22) on
+            the rollout's actions, `ppo_math.kl_to_reference`; the paper's) or 'exact' (the
+            exact D_KL(pi_theta || pi_ref) of the anchor pair, `ppo_math.categorical_pair_kl`;
+            ours). k3's gradient in log pi_theta(a) is 1 - pi_ref(a) / pi_theta(a): once the
+            policy has moved off an action the reference favours it grows without bound
+            (grad norms of 1e6 in the cpu pilot, reports/rl/cpu); the exact KL's gradient is
+            bounded by the log ratio.
     """
 
     logit_scale: float = 16.0
@@ -243,8 +251,13 @@ class RLConfig:
     shuffle_advantages: bool = False
     candidate_scale_min: float = 0.0
     candidate_start_noise_m: float = 0.0
+    kl_estimator: Literal['k3', 'exact'] = 'k3'
 
     def __post_init__(self) -> None:
+        if self.kl_estimator not in ('k3', 'exact'):
+            raise ValueError(
+                f"RLConfig.kl_estimator must be 'k3' or 'exact', got {self.kl_estimator!r}"
+            )
         if self.critic not in ('shared', 'detached'):
             raise ValueError(
                 f"RLConfig.critic must be 'shared' or 'detached', got {self.critic!r}"
@@ -863,7 +876,11 @@ class PPOTrainer:
                     loss_pi, pstats = ppo_policy_loss(logp, logp_old[idx], adv_n[idx], cfg.clip)
                     loss_v = value_loss(value, v_old_t[idx], v_target[idx], v_clip)
                     ent = pair_entropy(lx, ly).mean()
-                    d_ref = kl_to_reference(lx, ly, rx, ry, ax, ay)
+                    d_ref = (
+                        kl_to_reference(lx, ly, rx, ry, ax, ay)
+                        if rl.kl_estimator == 'k3'
+                        else categorical_pair_kl(lx, ly, rx.detach(), ry.detach()).mean()
+                    )
                     term = self.kl.penalty(d_ref)
                     loss = loss_pi + cfg.value_coef * loss_v - c2 * ent + cfg.kl_coef * term.loss
                     stats.update(

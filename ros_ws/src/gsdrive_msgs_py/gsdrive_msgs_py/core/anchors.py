@@ -20,6 +20,7 @@ neither (it stays available, with its own hash, for fidelity runs).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -103,9 +104,10 @@ class AnchorGrid:
     def spacing_y_m(self) -> float:
         return (self.y_max_m - self.y_min_m) / (self.num_y - 1)
 
-    @property
+    @functools.cached_property
     def hash(self) -> str:
-        """Stable 16-hex-digit hash of the grid definition."""
+        """Stable 16-hex-digit hash of the grid definition (computed once per grid: every
+        policy step that meets a simulator checks it)."""
         canon = json.dumps(
             {k: (round(v, 9) if isinstance(v, float) else v) for k, v in asdict(self).items()},
             sort_keys=True,

@@ -39,10 +39,13 @@ machine's fp32 GEMM rate at the torch thread count, timed on a 1024x256 @ 256x10
 product; `<arm>.steps_per_s_if_all_flops_at_matmul_rate` is that rate over the arm's
 GFLOP per env-step: what the loop would do if the network were its only cost and ran at
 the GEMM rate, an upper bound to set the goals beside.
-Two more arms (issue 23), at the `cpu` preset's shape with `--tiny-envs` (16) envs x
-`--tiny-steps` (16) steps, minibatches of 64, 4 epochs, the batched in-process back end
-(`BackendConfig.batched`: one policy forward for all envs, one sim call per scene) and
-the `cpu` preset's candidates (K = 5 spread over modes, noisy starts, H = 6):
+Two more arms (issue 23), at the `cpu` preset's shape, the one every RL run here trains
+at: `--tiny-envs` (32) envs x `--tiny-steps` (16) steps, minibatches of
+`--tiny-minibatch` (128), 4 epochs, the batched in-process back end
+(`BackendConfig.batched`: one policy forward for all envs, one sim call per scene), its
+compiled step and policy passes (`BackendConfig.compile_step`, `RLConfig.compile_policy`;
+they compile in the warm-up) and its candidates (K = 5 spread over modes, noisy starts,
+H = 6):
 - tiny_state: a fresh `tiny_state` policy (no cameras);
 - tiny_images: a fresh `tiny` policy, six cameras rendered at 112x64.
 Their scenes are the first `--tiny-scenes` train seeds (default 32, as the other arms), so
@@ -77,7 +80,14 @@ from gsdrive_policy.core.config import get_config
 from gsdrive_policy.core.policy import GSDrivePolicy
 from gsdrive_sim.core.scenario import cached_scenario, split_seeds
 from training.rl.backend import BackendConfig
-from training.rl.ppo import Args, PPOTrainer, initial_policy, make_backend, preset_args
+from training.rl.ppo import (
+    Args,
+    PPOTrainer,
+    initial_policy,
+    make_backend,
+    policy_pass,
+    preset_args,
+)
 from training.rl.ppo_math import PPOConfig
 from training.rl.ros_backend import RosBackendConfig
 
@@ -122,8 +132,11 @@ def counted_update(trainer: PPOTrainer) -> tuple[float, float]:
 
     The probe runs outside the counter: a compiled graph meeting a dispatch mode falls
     back to eager for the rest of the process, and its kernels are no matmuls anyway.
+    The policy's passes run eagerly here (`RLConfig.compile_policy`), so their matmuls
+    are counted.
     """
-    probe = trainer.backend.probe
+    probe, compiled = trainer.backend.probe, trainer.policy_pass
+    trainer.policy_pass = policy_pass
 
     def uncounted(*args, **kwargs):
         with _disable_current_modes():
@@ -139,6 +152,7 @@ def counted_update(trainer: PPOTrainer) -> tuple[float, float]:
             trainer.update(rollout)
     finally:
         del trainer.backend.probe  # the class's method again
+        trainer.policy_pass = compiled
         torch.backends.mha.set_fastpath_enabled(fast)
     return collect.get_total_flops() / 1e9, update.get_total_flops() / 1e9
 
@@ -221,7 +235,8 @@ def main() -> None:
         default=list(ARMS),
         help='arms to run (ros also needs no --skip-ros)',
     )
-    parser.add_argument('--tiny-envs', type=int, default=16)
+    parser.add_argument('--tiny-envs', type=int, default=32)
+    parser.add_argument('--tiny-minibatch', type=int, default=128)
     parser.add_argument('--tiny-steps', type=int, default=16)
     parser.add_argument('--tiny-scenes', type=int, default=SCENES)
     parser.add_argument(
@@ -273,7 +288,7 @@ def main() -> None:
                     cpu.ppo,
                     num_envs=opts.tiny_envs,
                     num_steps=opts.tiny_steps,
-                    minibatch_size=64,
+                    minibatch_size=opts.tiny_minibatch,
                     value_warmup_updates=0,
                 ),
                 backend=dataclasses.replace(

@@ -220,7 +220,8 @@ class Args:
     """Training episodes' time limit (None: each scenario's); evaluation uses the scenario's."""
     compile_probe: bool = False
     """Compile the probe (30-90 s once per process and horizon, then ~3x faster). The 'cpu'
-    preset compiles it anyway (except in `smoke`)."""
+    preset compiles it anyway (except in `smoke`), and its step and policy passes too
+    (`BackendConfig.compile_step`, `RLConfig.compile_policy`)."""
     checkpoint_every: int = 50
     """Write the trainer's `last.pt` every this many updates (the resume point)."""
     keep_checkpoints: bool = False
@@ -314,6 +315,7 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
     rl = dataclasses.replace(
         base.rl,
         value_norm=args.value_norm,
+        compile_policy=base.rl.compile_policy and not args.smoke,
         **given(
             freeze=args.freeze,
             alpha_l=args.alpha_l,
@@ -337,6 +339,7 @@ def trainer_args(args: Args, seed: int, init: Path | None) -> ppo.Args:
         base.backend,
         time_limit_steps=args.time_limit_steps,
         compile_probe=args.compile_probe or (base.backend.compile_probe and not args.smoke),
+        compile_step=base.backend.compile_step and not args.smoke,
         scene_count=args.scene_count,
         hazard_count=args.hazard_count,
         max_cached_sims=count + args.hazard_count,

@@ -333,3 +333,46 @@ def test_fast_crossing_cars_collide_between_step_ends() -> None:
     assert float(out.terms.collision_dynamic[0]) == -sim.config.reward.collision_penalty
     ret = sim.probe(state, wp[:, None, None], 1, 0.9)
     torch.testing.assert_close(ret[0], out.reward)
+
+
+def test_a_state_splits_into_views_that_concatenate_back() -> None:
+    sim = Simulator(scenario(3), NOISY)
+    state = sim.reset_batch([0, 1, 2])
+    rows = state.split()
+    assert [r.batch_size for r in rows] == [1, 1, 1]
+    assert SimState.cat(rows).equal(state)
+    assert rows[1].select(0).equal(state.select(1))
+    # Views, not copies: the rows share the batch's storage.
+    assert rows[2].ego_xy_m.untyped_storage().data_ptr() == (
+        state.ego_xy_m.untyped_storage().data_ptr()
+    )
+
+
+def test_the_compiled_step_equals_the_eager_step() -> None:
+    # Log agents, action noise, a time limit that ends elements mid-way (the masking of
+    # finished elements, which the compiled graph always runs); one graph for the batch
+    # sizes met (3, then 2).
+    from torch._dynamo.utils import counters
+
+    config = dataclasses.replace(NOISY, time_limit_steps=3)
+    eager = Simulator(scenario(3), config)
+    compiled = Simulator(scenario(3), dataclasses.replace(config, compile_step=True))
+    wps = torch.tensor([[3.0, 0.0], [1.5, 3.5], [4.0, -0.5]], dtype=torch.float64)
+    a, b = eager.reset_batch([0, 1, 2]), compiled.reset_batch([0, 1, 2])
+    graphs = None
+    for i in range(5):
+        if i == 3:  # another batch size
+            a, b, wps = a.select([0, 2]), b.select([0, 2]), wps[[0, 2]]
+        a, out_a = eager.step(a, wps)
+        b, out_b = compiled.step(b, wps)
+        for name, x in a.tensors().items():
+            y = b.tensors()[name]
+            assert x.dtype == y.dtype, name
+            torch.testing.assert_close(x, y, rtol=1e-12, atol=1e-12, msg=name)
+        torch.testing.assert_close(out_a.reward, out_b.reward, rtol=1e-12, atol=1e-12)
+        assert torch.equal(out_a.terminated, out_b.terminated)
+        assert torch.equal(out_a.truncated, out_b.truncated)
+        if i == 1:
+            graphs = counters['stats']['unique_graphs']
+    assert bool(a.done.all()) and bool(a.truncated.any())  # every element ended
+    assert counters['stats']['unique_graphs'] == graphs  # no recompilation

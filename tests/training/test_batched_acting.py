@@ -19,8 +19,9 @@ from gsdrive_msgs_py.core import nuscenes_rig
 from gsdrive_policy.core.config import get_config
 from gsdrive_policy.core.observation import Observation
 from gsdrive_policy.core.policy import GSDrivePolicy
+from gsdrive_sim.core.state import SimState
 from training.rl.backend import BackendConfig, BatchedInProcessBackend, InProcessBackend
-from training.rl.ppo import Args, PPOTrainer, as_batch, make_backend
+from training.rl.ppo import Args, PPOTrainer, as_batch, make_backend, policy_pass
 from training.rl.ppo_math import PPOConfig
 
 N = 6
@@ -120,6 +121,63 @@ def test_trainer_rollouts_match(tmp_path: Path) -> None:
     assert torch.equal(a.actions, b.actions)
     for key in ('log_probs', 'values', 'rewards', 'probe_terms', 'next_values'):
         torch.testing.assert_close(getattr(a, key), getattr(b, key), atol=1e-4, rtol=1e-4)
+
+
+def test_the_trainer_with_compiled_policy_passes_matches_the_eager_one(tmp_path: Path) -> None:
+    # RLConfig.compile_policy: collection (actions, log-probs, values, the probe's
+    # candidates and rewards), the reference's logits and an update, against eager.
+    args = Args(
+        out_dir=tmp_path,
+        init=None,
+        progress=False,
+        config='tiny_state',
+        ppo=PPOConfig(num_envs=4, num_steps=3, minibatch_size=6, value_warmup_updates=0),
+        backend=BackendConfig(scene_count=2, time_limit_steps=5, batched=True),
+    )
+    results = []
+    for compiled in (False, True):
+        run = dataclasses.replace(args, rl=dataclasses.replace(args.rl, compile_policy=compiled))
+        policy = GSDrivePolicy(get_config('tiny_state'), seed=0)
+        trainer = PPOTrainer(policy, make_backend(run, policy.cfg, None), run)
+        assert (trainer.policy_pass is policy_pass) != compiled
+        rollout = trainer.collect()
+        results.append((rollout, trainer.update(rollout)))
+    (a, stats_a), (b, stats_b) = results
+    assert torch.equal(a.actions, b.actions)
+    for key in ('log_probs', 'values', 'rewards', 'probe_terms', 'ref_logits_x'):
+        torch.testing.assert_close(getattr(a, key), getattr(b, key), atol=1e-4, rtol=1e-4)
+    assert stats_a.gradient_steps == stats_b.gradient_steps
+    for key in ('policy_loss', 'value_loss', 'kl_ref', 'grad_norm'):
+        assert getattr(stats_a, key) == pytest.approx(getattr(stats_b, key), rel=1e-3, abs=1e-5)
+
+
+def test_a_steps_group_states_serve_its_observations_and_probe(monkeypatch) -> None:
+    # After a step in which no episode ended, the next step, the observations and the
+    # probe reuse the step's group states instead of concatenating the per-env states.
+    cfg = BackendConfig(scene_count=2, time_limit_steps=20, envs_per_scene=3)
+    backend = BatchedInProcessBackend(cfg, N, get_config('tiny_state'), seed=1)
+    backend.reset()
+    act = torch.tensor([[60, 30]] * N)
+    backend.step(act)
+    cats: list[int] = []
+    real_cat = SimState.cat
+
+    def counted_cat(states):
+        cats.append(len(states))
+        return real_cat(states)
+
+    monkeypatch.setattr(SimState, 'cat', staticmethod(counted_cat))
+    res = backend.step(act)
+    assert not bool((res.terminated | res.truncated).any())
+    backend.observation_batch()
+    backend.probe(torch.zeros(N, 2, 4, 2), 2, 0.9)
+    backend.step(act)
+    assert cats == []
+    monkeypatch.undo()
+    # The reused states are the per-env states: observations equal a fresh concatenation.
+    fresh = BatchedInProcessBackend(cfg, N, get_config('tiny_state'), seed=1)
+    fresh.load_state_dict(backend.state_dict())
+    assert_same_observation(backend.observation_batch(), fresh.observation_batch())
 
 
 def test_scene_groups_share_a_scene_and_draw_uniformly() -> None:

@@ -293,6 +293,8 @@ class BackendConfig:
         render_backend: Renderer backend of `Simulator.render_rgb8` ('auto', ...).
         compile_probe: `SimConfig.compile_probe` (one compile per process, then ~3x faster
             probes).
+        compile_step: `SimConfig.compile_step` (one compile per process and agent mode,
+            then ~4x faster steps; the `cpu` preset's).
         max_cached_sims: Simulators kept per scene seed (a scene's first render builds its
             Gaussians, 0.4-0.9 s here; later draws of the scene reuse it).
         reward: Base reward of every step and probe (the RAD baseline's event rewards).
@@ -321,6 +323,7 @@ class BackendConfig:
     time_limit_steps: int | None = None
     render_backend: str = 'auto'
     compile_probe: bool = False
+    compile_step: bool = False
     max_cached_sims: int = 16
     reward: RewardConfig = field(default_factory=RewardConfig)
     batched: bool = False
@@ -350,6 +353,7 @@ class BackendConfig:
             reactive_agents=self.reactive_agents,
             time_limit_steps=self.time_limit_steps,
             compile_probe=self.compile_probe,
+            compile_step=self.compile_step,
             reward=self.reward,
             reset_lateral_noise_m=self.reset_lateral_noise_m,
             reset_yaw_noise_rad=self.reset_yaw_noise_rad,
@@ -613,6 +617,11 @@ class BatchedInProcessBackend(InProcessBackend):
         super().__init__(config, num_envs, policy_config, rig, seed, device)
         self._inputs: dict[int, SceneInputs] = {}
         self._anchors = anchor_tensors(self._sim_config.anchor_grid)
+        # Group states (a step's result, or a concatenation) beside the per-env states they
+        # hold: a step, the observations and the probe then share one group state instead
+        # of each concatenating the same states again. Matched by identity, so a reset (a
+        # new state object) or load_state_dict leaves an entry unused; each step starts anew.
+        self._batches: list[tuple[tuple[SimState, ...], SimState]] = []
 
     def _scene_inputs(self, scene_seed: int) -> SceneInputs:
         sim = self._sim(scene_seed)
@@ -631,9 +640,22 @@ class BatchedInProcessBackend(InProcessBackend):
         return groups
 
     def _group_state(self, ids: Sequence[int]) -> SimState:
-        return (
-            self._state(ids[0]) if len(ids) == 1 else SimState.cat([self._state(i) for i in ids])
-        )
+        return self._batch_of([self._state(i) for i in ids])
+
+    def _batch_of(self, states: Sequence[SimState]) -> SimState:
+        """`states` as one batch: the known group state when they are one, else their
+        concatenation (then known)."""
+        if len(states) == 1:
+            return states[0]
+        for known, group in self._batches:
+            same = len(known) == len(states)
+            if same and all(a is b for a, b in zip(known, states, strict=True)):
+                return group
+        group = SimState.cat(states)
+        if len(self._batches) >= self.num_envs:  # more than the envs can be in: stale ones
+            del self._batches[0]
+        self._batches.append((tuple(states), group))
+        return group
 
     def _observe_batch(
         self, states: Sequence[SimState], scene_seeds: Sequence[int]
@@ -645,7 +667,7 @@ class BatchedInProcessBackend(InProcessBackend):
         parts, order = [], []
         for seed, ids in groups.items():
             inputs = self._scene_inputs(seed)
-            st = states[ids[0]] if len(ids) == 1 else SimState.cat([states[j] for j in ids])
+            st = self._batch_of([states[j] for j in ids])
             cams = None
             if self.policy_config.use_images:
                 with self._timed('render'):
@@ -686,18 +708,22 @@ class BatchedInProcessBackend(InProcessBackend):
         self.tally.begin()
         finals: list[Observation | None] = [None] * self.num_envs
         ended: list[int] = []
+        batches = []
         for seed, ids in self._groups().items():
             sim = self._sim(seed)
             new, out = sim.step(self._group_state(ids), wp[ids])
             rewards = out.reward.tolist()
             terms, truncs = out.terminated.tolist(), out.truncated.tolist()
+            split = new.split() if len(ids) > 1 else (new,)
+            batches.append((split, new))
             for j, i in enumerate(ids):
                 term, trunc = self.tally.record(i, rewards[j], terms[j], truncs[j])
-                self.states[i] = new if len(ids) == 1 else new.select(j)
+                self.states[i] = split[j]
                 if trunc:
                     finals[i] = self._observe_batch([self.states[i]], [seed])
                 if term or trunc:
                     ended.append(i)
+        self._batches = batches  # the states before this step are gone
         for i in sorted(ended):  # in env order: the episode draws of InProcessBackend
             self._new_episode(i)
         return self.tally.result(self.observation_batch(), finals, self.steps_left())

@@ -123,7 +123,7 @@ from gsdrive_policy.core.checkpoint import load_checkpoint
 from gsdrive_policy.core.config import PolicyConfig, get_config
 from gsdrive_policy.core.heads import pool_queries
 from gsdrive_policy.core.observation import Observation
-from gsdrive_policy.core.policy import GSDrivePolicy
+from gsdrive_policy.core.policy import GSDrivePolicy, PolicyOutput
 from training.rl import checkpointing, distributed
 from training.rl.backend import (
     BackendConfig,
@@ -235,6 +235,13 @@ class RLConfig:
             policy has moved off an action the reference favours it grows without bound
             (grad norms of 1e6 in the cpu pilot, reports/rl/cpu); the exact KL's gradient is
             bounded by the log ratio.
+        compile_policy: Run the policy's encode + forward pass (collection, the reference's
+            logits, every minibatch's forward and backward) and the probe's candidates
+            under torch.compile (`PPOTrainer.policy_pass`, `sample_candidates`; ours, the
+            `cpu` preset's): the tiny configs' small matmuls and elementwise ops are fused,
+            the update ~1.3x faster (bench/rl.py); each batch shape compiles once (~1-2
+            min in all on 2 cores, then cached on disk). Equal to the eager passes to float
+            rounding, not bit for bit.
     """
 
     logit_scale: float = 16.0
@@ -252,6 +259,7 @@ class RLConfig:
     candidate_scale_min: float = 0.0
     candidate_start_noise_m: float = 0.0
     kl_estimator: Literal['k3', 'exact'] = 'k3'
+    compile_policy: bool = False
 
     def __post_init__(self) -> None:
         if self.kl_estimator not in ('k3', 'exact'):
@@ -383,6 +391,19 @@ def sample_actions(
         p = logits.softmax(-1).to(generator.device)
         out.append(torch.multinomial(p, 1, generator=generator)[:, 0].to(logits.device))
     return torch.stack(out, dim=1)
+
+
+def policy_pass(
+    policy: GSDrivePolicy,
+    batch: Observation,
+    feats: Tensor | None,
+    cfg_scale: float | None,
+    ode_steps: int | None,
+) -> tuple[Tensor, PolicyOutput]:
+    """`policy`'s fused queries of `batch` (`feats`: its frozen backbone's features, or
+    None) and its greedy forward pass on them: what PPO computes per step and minibatch."""
+    fused = policy.encode(batch, feats)
+    return fused, policy(batch, None, cfg_scale, ode_steps, fused)
 
 
 def as_batch(observations: list[Observation] | Observation) -> Observation:
@@ -538,6 +559,16 @@ class PPOTrainer:
         'potential'; None before the first probe)."""
         self._last_probe: tuple[Tensor, Tensor] | None = None
         """The last probe's [N, K] returns and [N] candidate diversity (diagnostics)."""
+        self.policy_pass = (
+            torch.compile(policy_pass, dynamic=False) if args.rl.compile_policy else policy_pass
+        )
+        """`policy_pass`, or it under torch.compile (`RLConfig.compile_policy`)."""
+        self.sample_candidates = (
+            torch.compile(self.policy.sample_candidates, dynamic=False)
+            if args.rl.compile_policy
+            else self.policy.sample_candidates
+        )
+        """The probe's candidates (`GSDrivePolicy.sample_candidates`, compiled likewise)."""
         self.timer = SectionTimer()
         """Wall time per part of collection and update (training.rl.timing); the back end
         times its renders into it too."""
@@ -557,6 +588,14 @@ class PPOTrainer:
         rl = self.args.rl
         return policy(batch, None, rl.cfg_scale, rl.ode_steps, fused)
 
+    def _encoded_forward(
+        self, policy: GSDrivePolicy, batch: Observation, feats: Tensor | None
+    ) -> tuple[Tensor, Any]:
+        """`policy`'s fused queries of `batch` and its forward pass on them, through
+        `policy_pass` (compiled with `RLConfig.compile_policy`)."""
+        rl = self.args.rl
+        return self.policy_pass(policy, batch, feats, rl.cfg_scale, rl.ode_steps)
+
     def _probe_returns(
         self, batch: Observation, fused: Tensor | None = None
     ) -> Tensor:  # [N, K] float64
@@ -569,7 +608,7 @@ class PPOTrainer:
             else rl.candidate_scale_max
         )
         with self.timer('candidates'):
-            cand = self.policy.sample_candidates(
+            cand = self.sample_candidates(
                 batch,
                 rw.num_candidates,
                 self.generators['candidates'],
@@ -663,8 +702,7 @@ class PPOTrainer:
         with timer('policy_forward'):
             batch = as_batch(obs)
             feats = self._image_features(batch)
-            fused = self.policy.encode(batch, feats)
-            out = self._forward(self.policy, batch, fused)
+            fused, out = self._encoded_forward(self.policy, batch, feats)
         if self.args.reward.variant == 'potential' and rl.probe and self.potential is None:
             self.potential = probe_potential(
                 self._probe_returns(batch, fused), self.args.reward, self.backend.steps_left()
@@ -679,8 +717,7 @@ class PPOTrainer:
             with timer('policy_forward'):
                 batch = as_batch(res.observations)
                 next_feats = self._image_features(batch)
-                fused = self.policy.encode(batch, next_feats)
-                next_out = self._forward(self.policy, batch, fused)
+                fused, next_out = self._encoded_forward(self.policy, batch, next_feats)
                 next_values = self._value(next_out.value)
                 trunc = res.truncated.nonzero()[:, 0].tolist()
                 if trunc:
@@ -717,12 +754,10 @@ class PPOTrainer:
         image_features = None if features[0] is None else torch.stack(features)
         with timer('reference_forward'):
             flat = flat_observations(rows['obs'])
-            ref = self._forward(
+            _, ref = self._encoded_forward(
                 self.reference,
                 flat,
-                self.reference.encode(
-                    flat, None if image_features is None else image_features.flatten(0, 1)
-                ),
+                None if image_features is None else image_features.flatten(0, 1),
             )
 
         def stack(key: str, dtype: torch.dtype | None = None) -> Tensor:
@@ -862,8 +897,7 @@ class PPOTrainer:
                     loss = cfg.value_coef * value_loss(v, v_old_t[idx], v_target[idx], v_clip)
                     stats['value_loss'] = loss.detach() / max(cfg.value_coef, 1e-12)
                 else:
-                    fused = self.policy.encode(obs, f)
-                    out = self._forward(self.policy, obs, fused)
+                    fused, out = self._encoded_forward(self.policy, obs, f)
                     value = (
                         out.value
                         if rl.critic == 'shared'
@@ -1034,6 +1068,9 @@ def cpu_preset() -> Args:
     - Entropy weight 0.01 (constant), KL coefficient 1.0, logit scale 16 (the exploration
       temperature is 1 / 16): placeholders to be chosen on val (issue 23 item 7); the
       paper's 0.3 -> 0.1 entropy weight pushed the policy away from IL every step.
+    - The policy's passes and the simulator's step under torch.compile
+      (`RLConfig.compile_policy`, `BackendConfig.compile_step`): the update's forward and
+      backward 1.5x faster on this CPU, a step of 16 envs 4x (bench/rl.py).
     """
     return Args(
         preset='cpu',
@@ -1054,10 +1091,12 @@ def cpu_preset() -> Args:
             candidate_start_noise_m=0.3,
             candidate_scale_max=2.0,
             logit_scale=16.0,
+            compile_policy=True,
         ),
         backend=BackendConfig(
             batched=True,
             compile_probe=True,
+            compile_step=True,
             scene_count=200,
             max_cached_sims=200,
             envs_per_scene=8,

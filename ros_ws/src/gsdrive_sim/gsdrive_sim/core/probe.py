@@ -44,22 +44,19 @@ torch.compile graph of the same `transition` code (equal to the eager probe to ~
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
-import torch.fx.experimental._config as fx_config
 from torch import Tensor
 
 from gsdrive_msgs_py.core.geometry_torch import ego_to_world, world_to_ego
 from gsdrive_sim.core.actions import anchor_waypoint, nearest_action
+from gsdrive_sim.core.compiled import compiled
 from gsdrive_sim.core.state import SimState, splitmix64
 from gsdrive_sim.core.step import action_noise, transition
 from gsdrive_sim.core.world import DTYPE, World
-
-logger = logging.getLogger(__name__)
 
 # The salt of the probe's RNG key (`probe_rng_key`): a probe draws its own numbers.
 _PROBE_KEY_SALT = 0x5052_4F42_4520_4B31  # 'PROBE K1'
@@ -227,43 +224,12 @@ def rollout(
     return ret.reshape(b, k), executed
 
 
-_COMPILED: dict[str, Callable[..., tuple[Tensor, Tensor | None]]] = {}
-
-
 def compiled_rollout() -> Callable[..., tuple[Tensor, Tensor | None]]:
-    """`rollout` under torch.compile (made once per process; eager where it fails).
+    """`rollout` under torch.compile (`compiled.compiled`: made once per process).
 
     One graph holds all H steps: a compiled call costs a few hundred microseconds of
     guards and wrappers (its inputs are the state and every scenario tensor), paid once
-    per probe instead of once per step. Shapes are dynamic (rows, agents, obstacles, map
-    and route sizes), so every scenario and batch shares the graph of a horizon, agent
-    mode and config. The first call compiles: about a minute on 2 CPU cores, more for
-    reactive agents and long horizons (torch caches the kernels on disk).
+    per probe instead of once per step. The first call compiles: about a minute on 2 CPU
+    cores, more for reactive agents and long horizons (torch caches the kernels on disk).
     """
-    if 'fn' not in _COMPILED:
-        # Scalar CPU kernels: the rows are few (B x K), and torch 2.13's vectorised loop
-        # tails trip a false index-bounds check in the reactive agents' gathers.
-        fn = torch.compile(rollout, dynamic=True, fullgraph=True, options={'cpp.simdlen': 1})
-
-        def guarded(*args: object) -> tuple[Tensor, Tensor | None]:
-            try:
-                # No duck shaping: equal sizes (say 8 rows and an 8-step horizon) would
-                # share one symbol, and the horizon's specialisation would fix both.
-                # Config floats become constants (the scenario's numbers are tensors):
-                # fewer graph inputs, a cheaper call.
-                with (
-                    fx_config.patch(use_duck_shape=False),
-                    torch._dynamo.config.patch(specialize_float=True),
-                ):
-                    return fn(*args)
-            except Exception as e:  # noqa: BLE001 no compiler, an unsupported op here ...
-                logger.warning(
-                    'compiling the probe failed (%s: %s); it runs eagerly from now on',
-                    type(e).__name__,
-                    e,
-                )
-                _COMPILED['fn'] = rollout
-                return rollout(*args)
-
-        _COMPILED['fn'] = guarded
-    return _COMPILED['fn']
+    return compiled(rollout)

@@ -125,12 +125,12 @@ class SimState:
 
     def __post_init__(self) -> None:
         b = self.step.shape[0] if self.step.ndim == 1 else -1
-        for f in dataclasses.fields(self):
-            t = getattr(self, f.name)
+        for name in _FIELD_NAMES:
+            t = getattr(self, name)
             if not isinstance(t, Tensor) or t.ndim < 1 or t.shape[0] != b:
                 shape = list(t.shape) if isinstance(t, Tensor) else type(t).__name__
                 raise ValueError(
-                    f'SimState.{f.name} must be a tensor with batch dim {b}, got {shape}'
+                    f'SimState.{name} must be a tensor with batch dim {b}, got {shape}'
                 )
 
     @property
@@ -150,7 +150,7 @@ class SimState:
         return self.terminated | self.truncated
 
     def tensors(self) -> dict[str, Tensor]:
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {name: getattr(self, name) for name in _FIELD_NAMES}
 
     def map(self, fn: Callable[[Tensor], Tensor]) -> SimState:
         """A new state with `fn` applied to every tensor."""
@@ -185,9 +185,18 @@ class SimState:
             for k in a
         )
 
+    def split(self) -> tuple[SimState, ...]:
+        """[B] -> B states of batch 1, views of this one's tensors (no copies)."""
+        rows = [t.split(1) for t in self.tensors().values()]
+        return tuple(SimState(*parts) for parts in zip(*rows, strict=True))
+
     @staticmethod
     def cat(states: Sequence[SimState]) -> SimState:
         if not states:
             raise ValueError('SimState.cat needs at least one state')
-        names = states[0].tensors().keys()
-        return SimState(**{k: torch.cat([s.tensors()[k] for s in states]) for k in names})
+        parts = [s.tensors() for s in states]
+        return SimState(**{k: torch.cat([p[k] for p in parts]) for k in _FIELD_NAMES})
+
+
+# The field names in order, once (dataclasses.fields per call was a hot spot of RL collection).
+_FIELD_NAMES = tuple(f.name for f in dataclasses.fields(SimState))

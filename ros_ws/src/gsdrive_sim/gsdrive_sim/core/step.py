@@ -22,6 +22,7 @@ from torch import Tensor
 from gsdrive_msgs_py.core.geometry_torch import wrap_angle
 from gsdrive_sim.core.agents import find_leaders, idm_step, path_pose
 from gsdrive_sim.core.collision import sat_overlap
+from gsdrive_sim.core.compiled import compiled
 from gsdrive_sim.core.dynamics import EgoKinematics, StepDynamics, bicycle_step, ego_box
 from gsdrive_sim.core.reward import RewardTerms, RouteEvents, base_reward, off_route
 from gsdrive_sim.core.route import project_route_segment, route_offsets
@@ -149,7 +150,10 @@ def step(
         raise ValueError(f'waypoint_xy must be [{b}, 2], got {list(wp.shape)}')
     if not bool(torch.isfinite(wp).all()):
         raise ValueError(f'waypoint_xy contains NaN/inf: {wp.tolist()}')
-    return transition(world, state, wp + action_noise(world, state.rng_key, state.rng_counter))
+    wp = wp + action_noise(world, state.rng_key, state.rng_counter)
+    if world.config.compile_step:  # fresh tensors keep to one graph (`compiled`)
+        return compiled(transition)(world, state.map(torch.clone), wp.clone())
+    return transition(world, state, wp)
 
 
 def action_noise(

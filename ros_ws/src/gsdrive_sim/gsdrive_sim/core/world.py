@@ -64,6 +64,12 @@ class SimConfig:
             want): ~3.5x faster on 2 CPU cores (2.2 against 8.3 ms at K=5, H=6) after a
             one-off compile per process, horizon, agent mode and probe execution (30-90 s
             there); the graph then serves every scenario and batch size.
+        compile_step: Run `step`'s transition as one torch.compile graph
+            (`compiled.compiled`; what the RL trainers' batched back end wants): ~4x
+            faster a call on 2 CPU cores (0.7 against 2.9 ms for 16 rows) after a one-off
+            compile per process and agent mode (~35 s). Equal to the eager step to float
+            rounding (bit for bit in the tests here), but only the eager step is what
+            the sim node and the evaluation run.
         probe_execution: What a probe step executes: 'anchors' (the candidate's target
             snapped to the nearest anchor pair, what the policy can do) or 'continuous'
             (the target itself); see `gsdrive_sim.core.probe`.
@@ -85,6 +91,7 @@ class SimConfig:
     scene_n_gaussians: int | None = None
     route_window_m: float = 40.0
     compile_probe: bool = False
+    compile_step: bool = False
     probe_execution: str = 'anchors'
 
     def __post_init__(self) -> None:

@@ -132,27 +132,32 @@ def counted_update(trainer: PPOTrainer) -> tuple[float, float]:
 
     The probe runs outside the counter: a compiled graph meeting a dispatch mode falls
     back to eager for the rest of the process, and its kernels are no matmuls anyway.
-    The policy's passes run eagerly here (`RLConfig.compile_policy`), so their matmuls
-    are counted.
+    So does the step (`BackendConfig.compile_step`: the same fallback). The policy's
+    passes run eagerly here (`RLConfig.compile_policy`), so their matmuls are counted.
     """
-    probe, compiled = trainer.backend.probe, trainer.policy_pass
-    trainer.policy_pass = policy_pass
+    backend = trainer.backend
+    probe, step = backend.probe, backend.step
+    compiled = trainer.policy_pass, trainer.sample_candidates
+    trainer.policy_pass, trainer.sample_candidates = policy_pass, trainer.policy.sample_candidates
 
-    def uncounted(*args, **kwargs):
-        with _disable_current_modes():
-            return probe(*args, **kwargs)
+    def uncounted(fn):
+        def call(*args, **kwargs):
+            with _disable_current_modes():
+                return fn(*args, **kwargs)
+
+        return call
 
     fast = torch.backends.mha.get_fastpath_enabled()
     torch.backends.mha.set_fastpath_enabled(False)  # count attention's matmuls
-    trainer.backend.probe = uncounted
+    backend.probe, backend.step = uncounted(probe), uncounted(step)
     try:
         with FlopCounterMode(display=False) as collect:
             rollout = trainer.collect()
         with FlopCounterMode(display=False) as update:
             trainer.update(rollout)
     finally:
-        del trainer.backend.probe  # the class's method again
-        trainer.policy_pass = compiled
+        del backend.probe, backend.step  # the class's methods again
+        trainer.policy_pass, trainer.sample_candidates = compiled
         torch.backends.mha.set_fastpath_enabled(fast)
     return collect.get_total_flops() / 1e9, update.get_total_flops() / 1e9
 

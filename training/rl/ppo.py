@@ -239,7 +239,7 @@ class RLConfig:
             logits, every minibatch's forward and backward) and the probe's candidates
             under torch.compile (`PPOTrainer.policy_pass`, `sample_candidates`; ours, the
             `cpu` preset's): the tiny configs' small matmuls and elementwise ops are fused,
-            the update ~1.3x faster (bench/rl.py); each batch shape compiles once (~1-2
+            the update ~1.3x faster (reports/rl/tiny.md); each batch shape compiles once (~1-2
             min in all on 2 cores, then cached on disk). Equal to the eager passes to float
             rounding, not bit for bit.
     """
@@ -1069,8 +1069,9 @@ def cpu_preset() -> Args:
       temperature is 1 / 16): placeholders to be chosen on val (issue 23 item 7); the
       paper's 0.3 -> 0.1 entropy weight pushed the policy away from IL every step.
     - The policy's passes and the simulator's step under torch.compile
-      (`RLConfig.compile_policy`, `BackendConfig.compile_step`): the update's forward and
-      backward 1.5x faster on this CPU, a step of 16 envs 4x (bench/rl.py).
+      (`RLConfig.compile_policy`, `BackendConfig.compile_step`): a minibatch's forward
+      and backward 1.5x faster on this CPU (the update ~1.3x), a step of 16 envs 4x
+      (reports/rl/tiny.md#throughput-session-16).
     """
     return Args(
         preset='cpu',

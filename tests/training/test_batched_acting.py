@@ -99,14 +99,18 @@ def test_batched_observations_with_cameras() -> None:
     assert_same_observation(as_batch(a.reset()), b.reset())
 
 
+def tiny_state_args(tmp_path: Path, ppo: PPOConfig, backend: BackendConfig) -> Args:
+    """A fresh `tiny_state` policy's trainer settings (no checkpoint, no progress bar)."""
+    return Args(
+        out_dir=tmp_path, init=None, progress=False, config='tiny_state', ppo=ppo, backend=backend
+    )
+
+
 def test_trainer_rollouts_match(tmp_path: Path) -> None:
-    args = Args(
-        out_dir=tmp_path,
-        init=None,
-        progress=False,
-        config='tiny_state',
-        ppo=PPOConfig(num_envs=4, num_steps=4, value_warmup_updates=0),
-        backend=BackendConfig(scene_count=2, time_limit_steps=5),
+    args = tiny_state_args(
+        tmp_path,
+        PPOConfig(num_envs=4, num_steps=4, value_warmup_updates=0),
+        BackendConfig(scene_count=2, time_limit_steps=5),
     )
     rollouts = []
     for batched in (False, True):
@@ -126,13 +130,10 @@ def test_trainer_rollouts_match(tmp_path: Path) -> None:
 def test_the_trainer_with_compiled_policy_passes_matches_the_eager_one(tmp_path: Path) -> None:
     # RLConfig.compile_policy: collection (actions, log-probs, values, the probe's
     # candidates and rewards), the reference's logits and an update, against eager.
-    args = Args(
-        out_dir=tmp_path,
-        init=None,
-        progress=False,
-        config='tiny_state',
-        ppo=PPOConfig(num_envs=4, num_steps=3, minibatch_size=6, value_warmup_updates=0),
-        backend=BackendConfig(scene_count=2, time_limit_steps=5, batched=True),
+    args = tiny_state_args(
+        tmp_path,
+        PPOConfig(num_envs=4, num_steps=3, minibatch_size=6, value_warmup_updates=0),
+        BackendConfig(scene_count=2, time_limit_steps=5, batched=True),
     )
     results = []
     for compiled in (False, True):

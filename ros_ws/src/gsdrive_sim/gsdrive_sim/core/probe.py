@@ -39,13 +39,12 @@ is deterministic per state but does not know the noise of the real steps to come
 steps from `state.replace(rng_key=probe_rng_key(state.rng_key))` draw the probe's noise.
 It is drawn up front for all H steps; with `compile_probe` the H steps then run as one
 torch.compile graph of the same `transition` code (equal to the eager probe to ~1e-15;
-`compiled_rollout`, made once per process).
+`compiled.compiled`, made once per process).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -178,9 +177,10 @@ def _probe(
     disc = torch.tensor([gamma**h for h in range(horizon)], dtype=DTYPE, device=world.device)
     if not world.config.compile_probe:
         return rollout(world, state, targets, noise, disc)
-    # The graph's guards tell views (a slice of a step's output) from fresh tensors (a
-    # reset) and inference tensors from others: fresh copies made here keep to one graph.
-    return compiled_rollout()(
+    # One graph holds all H steps: a compiled call's guards and wrappers (a few hundred
+    # microseconds: its inputs are the state and every scenario tensor) are paid once per
+    # probe, not per step. Fresh copies keep every call to one graph (`compiled`).
+    return compiled(rollout)(
         world,
         state.map(torch.clone),
         targets.clone(),
@@ -222,14 +222,3 @@ def rollout(
         ret = ret + disc[h] * out.reward
     executed = torch.stack(actions, dim=1).reshape(b, k, horizon, 2) if anchors else None
     return ret.reshape(b, k), executed
-
-
-def compiled_rollout() -> Callable[..., tuple[Tensor, Tensor | None]]:
-    """`rollout` under torch.compile (`compiled.compiled`: made once per process).
-
-    One graph holds all H steps: a compiled call costs a few hundred microseconds of
-    guards and wrappers (its inputs are the state and every scenario tensor), paid once
-    per probe instead of once per step. The first call compiles: about a minute on 2 CPU
-    cores, more for reactive agents and long horizons (torch caches the kernels on disk).
-    """
-    return compiled(rollout)
